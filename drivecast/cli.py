@@ -15,22 +15,27 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("pipelines.synthetic.cli", "write a synthetic Waymo-format world (tars + sidecars)"),
     "inspect": ("pipelines.waymo.inspect", "print one line per frame of a tar, tfrecord or glob"),
+    "sql": ("feature_store.sql_cli", "query the feature store with DuckDB (no query: interactive)"),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="drivecast", description=__doc__.splitlines()[0])
+def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
+    """The parser; only ``verb``'s module is imported and configured (the others stay unloaded)."""
+    parser = argparse.ArgumentParser(prog="drivecast", description="drivecast: Waymo driving logs into a feature store and car-following models.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for verb, (module_name, help_text) in COMMANDS.items():
-        module = importlib.import_module(module_name)
-        p = sub.add_parser(verb, help=help_text, description=help_text)
-        module.configure(p)
-        p.set_defaults(_module=module)
+    for name, (module_name, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == verb:
+            module = importlib.import_module(module_name)
+            module.configure(p)
+            p.set_defaults(_module=module)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    verb = next((a for a in argv if not a.startswith("-")), None)
+    args = build_parser(verb if verb in COMMANDS else None).parse_args(argv)
     return int(args._module.run(args) or 0)
 
 

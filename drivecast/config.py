@@ -1,0 +1,63 @@
+"""One typed configuration per job, loaded from an optional YAML file plus command-line overrides.
+
+Unknown keys are errors (a typo must never be silently ignored), and the resolved config is
+written into every output's metadata, so a file can always say how it was made.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+from drivecast import __version__
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ETLConfig(_Strict):
+    """Everything that decides what ``drivecast etl`` writes, and how it runs."""
+
+    input: list[str] = Field(default_factory=list, description="tars, tfrecords, dirs or globs")
+    store: str = "data/store"
+    cameras: Literal["FRONT", "all", "none"] = "all"
+    embedding_model: Literal["resnet152", "resnet50", "resnet18"] = "resnet50"
+    weights: str = Field("imagenet", description="imagenet | random | PATH to a state dict")
+    seed: int = Field(0, description="seed of random weights")
+    batch_size: int = Field(16, ge=1)
+    tolerance_m: float = Field(1.0, ge=0.0, description="front-car lateral tolerance")
+    preview_width: int = Field(224, ge=16, description="width of the JPEG previews in `images`")
+    split: str | None = Field(None, description="split when the file name does not tell")
+    strict: bool = Field(False, description="exit non-zero when any record is dead-lettered")
+    force: bool = Field(False, description="reprocess segments already in the ledger")
+    beam_args: list[str] = Field(default_factory=list)
+
+    # Fields that change no output: left out of the hash that keys the ledger.
+    _RUN_ONLY = frozenset({"input", "store", "strict", "force", "beam_args", "batch_size"})
+
+    def output_dict(self) -> dict[str, Any]:
+        """The fields that decide the contents of the store."""
+        return {k: v for k, v in self.model_dump().items() if k not in self._RUN_ONLY}
+
+    def config_hash(self) -> str:
+        """A short stable hash of the output-deciding fields and the code version."""
+        payload = json.dumps({"version": __version__, **self.output_dict()}, sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def load_config(model: type[_Strict], path: str | Path | None, overrides: dict[str, Any]):
+    """``model`` from the YAML file at ``path`` (if any), then ``overrides`` (None values skip)."""
+    data: dict[str, Any] = {}
+    if path:
+        loaded = yaml.safe_load(Path(path).read_text()) or {}
+        if not isinstance(loaded, dict):
+            raise ValueError(f"{path}: a config file must be a mapping of keys to values")
+        data.update(loaded)
+    data.update({k: v for k, v in overrides.items() if v is not None})
+    return model.model_validate(data)

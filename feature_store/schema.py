@@ -1,0 +1,191 @@
+"""The one schema module: every table's columns, Arrow types, units, frames and descriptions.
+
+The Parquet writer (store.py), the DuckDB views (catalog.py), the dataset builder and the API
+models all derive from these declarations; no column name is typed anywhere else by hand.
+
+Frames of reference (docs/waymo-format.md): *global* is the dataset's fixed world frame;
+*vehicle* is the car's own frame at that frame's timestamp (x forward, y left, z up). A column
+whose quantity has a frame says so in ``frame`` and, where it is not the paper's name, in its
+name (``_long`` / ``_lat`` are vehicle-frame x / y).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import pyarrow as pa
+
+GLOBAL, VEHICLE = "global", "vehicle"
+
+
+@dataclass(frozen=True)
+class Column:
+    """One column: its Arrow type, unit, frame of reference and meaning."""
+
+    name: str
+    type: pa.DataType
+    description: str
+    unit: str = ""
+    frame: str = ""  # GLOBAL | VEHICLE | "" (no frame)
+    nullable: bool = False
+
+    def field(self) -> pa.Field:
+        meta = {"description": self.description, "unit": self.unit, "frame": self.frame}
+        return pa.field(self.name, self.type, nullable=self.nullable, metadata=meta)
+
+
+@dataclass(frozen=True)
+class Table:
+    """A store table: columns, key, and the hive partition columns of its directory layout.
+
+    Partition columns are part of the path (``split=training/``), not of the file; they are
+    declared here so that views and writers agree on them.
+    """
+
+    name: str
+    description: str
+    columns: tuple[Column, ...]
+    key: tuple[str, ...]
+    partition_by: tuple[str, ...] = ()
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.columns]
+
+    def column(self, name: str) -> Column:
+        for c in self.columns:
+            if c.name == name:
+                return c
+        raise KeyError(f"table {self.name!r} has no column {name!r}")
+
+    def file_columns(self) -> tuple[Column, ...]:
+        """The columns stored inside each Parquet file (partition columns are in the path)."""
+        return tuple(c for c in self.columns if c.name not in self.partition_by)
+
+    def arrow_schema(self, extra_metadata: dict[str, str] | None = None) -> pa.Schema:
+        """The Parquet schema of one file of this table (partition columns excluded)."""
+        meta = {"table": self.name, "key": json.dumps(list(self.key))}
+        meta.update(extra_metadata or {})
+        return pa.schema([c.field() for c in self.file_columns()], metadata=meta)
+
+
+def _f64(name: str, description: str, unit: str = "", frame: str = "") -> Column:
+    return Column(name, pa.float64(), description, unit, frame)
+
+
+def _vec(prefix: str, what: str, unit: str, frame: str, axes: str = "xyz") -> tuple[Column, ...]:
+    return tuple(_f64(f"{prefix}{a}", f"{what}, {a} component", unit, frame) for a in axes)
+
+
+STRING, INT64, INT32, BOOL = pa.string(), pa.int64(), pa.int32(), pa.bool_()
+
+SEGMENT = Column("segment", STRING, "the segment's context name")
+TIMESTAMP = Column("timestamp_micros", INT64, "frame timestamp", "us")
+FRAME_INDEX = Column("frame_index", INT32, "0-based position of the frame in time order")
+SPLIT = Column("split", STRING, "training | validation | testing | unknown (from the tar name)")
+CAMERA = Column("camera", STRING, "camera name as in the CameraName enum, e.g. FRONT")
+SOURCE = Column("source", STRING, "the file (and tar member) the record came from")
+IMAGE_SHA256 = Column("image_sha256", STRING, "sha256 of the camera JPEG's bytes (hex)")
+MODEL_ID = Column(
+    "model_id", STRING, "embedding model, weights and preprocessing; vectors never mix across ids"
+)
+
+OBJECTS = Table(
+    name="objects",
+    description="every laser label of every frame, as Waymo gives it (boxes in the vehicle frame)",
+    key=("segment", "timestamp_micros", "object_id"),
+    partition_by=("split",),
+    columns=(
+        SEGMENT,
+        TIMESTAMP,
+        FRAME_INDEX,
+        SPLIT,
+        Column("object_id", STRING, "label id, stable across the frames of a segment"),
+        Column("type", INT32, "Label.Type: 0 unknown, 1 vehicle, 2 pedestrian, 3 sign, 4 cyclist"),
+        _f64("center_x_m", "box centre x", "m", VEHICLE),
+        _f64("center_y_m", "box centre y", "m", VEHICLE),
+        _f64("center_z_m", "box centre z", "m", VEHICLE),
+        _f64("length_m", "box extent along its own x", "m"),
+        _f64("width_m", "box extent along its own y", "m"),
+        _f64("height_m", "box extent along z", "m"),
+        _f64("heading_rad", "rotation of +x to the box front, in [-pi, pi)", "rad", VEHICLE),
+        _f64("speed_x_mps", "metadata speed x", "m/s", VEHICLE),
+        _f64("speed_y_mps", "metadata speed y", "m/s", VEHICLE),
+        _f64("speed_z_mps", "metadata speed z", "m/s", VEHICLE),
+        _f64("accel_x_mps2", "metadata acceleration x", "m/s^2", VEHICLE),
+        _f64("accel_y_mps2", "metadata acceleration y", "m/s^2", VEHICLE),
+        _f64("accel_z_mps2", "metadata acceleration z", "m/s^2", VEHICLE),
+        Column("num_lidar_points_in_box", INT32, "lidar points inside the box"),
+    ),
+)
+
+IMAGES = Table(
+    name="images",
+    description="downscaled JPEG previews of every camera image (for the CNN baseline and videos)",
+    key=("segment", "timestamp_micros", "camera"),
+    partition_by=("split", "camera"),
+    columns=(
+        SEGMENT,
+        TIMESTAMP,
+        FRAME_INDEX,
+        SPLIT,
+        CAMERA,
+        IMAGE_SHA256,
+        Column("width", INT32, "original image width", "px"),
+        Column("height", INT32, "original image height", "px"),
+        Column("preview_width", INT32, "preview width", "px"),
+        Column("preview_height", INT32, "preview height", "px"),
+        Column("preview_jpeg", pa.binary(), "the downscaled JPEG"),
+    ),
+)
+
+EMBEDDINGS = Table(
+    name="embeddings",
+    description="penultimate-layer CNN features of each camera image, one row per image per model",
+    key=("segment", "timestamp_micros", "camera", "model_id"),
+    partition_by=("model_id", "camera"),
+    columns=(
+        SEGMENT,
+        TIMESTAMP,
+        MODEL_ID,
+        CAMERA,
+        IMAGE_SHA256,
+        Column("embedding", pa.list_(pa.float32()), "feature vector (model-specific length)"),
+    ),
+)
+
+LEDGER = Table(
+    name="ledger",
+    description="one row per segment processed: what was done, with which code and config",
+    key=("segment",),
+    columns=(
+        SEGMENT,
+        SPLIT,
+        SOURCE,
+        Column("status", STRING, "ok | failed"),
+        Column("n_records", INT64, "records read"),
+        Column("n_frames", INT64, "frames written"),
+        Column("n_objects", INT64, "labels written"),
+        Column("n_images", INT64, "camera images written as previews"),
+        Column("n_dead_letters", INT64, "records rejected"),
+        Column("code_version", STRING, "drivecast version and feature code hash"),
+        Column("config_hash", STRING, "hash of the resolved ETL config"),
+        Column("config_json", STRING, "the resolved ETL config"),
+        Column("error", STRING, "why the segment failed (empty when ok)"),
+        Column("finished_at", STRING, "UTC time the segment's files were committed (ISO 8601)"),
+    ),
+)
+
+DEAD_LETTERS = Table(
+    name="dead_letters",
+    description="records rejected by the ETL, with where they came from and why",
+    key=("source", "record_index"),
+    columns=(
+        SOURCE,
+        Column("record_index", INT64, "0-based index of the record in its file (-1: whole file)"),
+        Column("segment", STRING, "the segment's context name, when known", nullable=True),
+        Column("stage", STRING, "read | parse | features | images | embed"),
+        Column("reason", STRING, "what was wrong"),
+    ),
+)
