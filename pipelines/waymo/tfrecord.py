@@ -3,12 +3,18 @@
 Each record is ``uint64 length | uint32 masked_crc32c(length bytes) | data[length] |
 uint32 masked_crc32c(data)``, little-endian, with CRC-32C (Castagnoli) masked as
 ``((c >> 15) | (c << 17)) + 0xa282ead8`` mod 2**32.
+
+Two kinds of bad record differ in what can follow them. A *framing* error (the length's CRC is
+wrong, the length is implausible, or the stream ends inside a record) leaves no trustworthy
+position for the next record, so reading must stop there. A *data* error (the data's CRC is
+wrong under an intact, CRC-checked length) still tells where the next record starts, so the
+record can be skipped and reading go on.
 """
 
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import BinaryIO
 
 import crc32c
@@ -16,27 +22,55 @@ import crc32c
 _MASK_DELTA = 0xA282EAD8
 _U64 = struct.Struct("<Q")
 _U32 = struct.Struct("<I")
-_HEADER_BYTES = 12  # length + its crc
+HEADER_BYTES = 12  # length (8) + its masked CRC (4)
+FOOTER_BYTES = 4  # the data's masked CRC
 # A record longer than this is taken as a corrupt length field rather than read into memory.
 MAX_RECORD_BYTES = 1 << 31
 
 
 class RecordError(ValueError):
-    """A record that cannot be read; names the file and the record's index in it."""
+    """A record that cannot be read; names the file and the record's index in it.
 
-    def __init__(self, path: str, index: int, reason: str, offset: int | None = None):
+    ``offset`` is the byte position of the record's header in the file (or tar member).
+    ``fatal`` is True for framing errors, after which nothing more of the file can be read;
+    False when the record's frame was intact and the records after it can still be read.
+    """
+
+    def __init__(
+        self,
+        path: str,
+        index: int,
+        reason: str,
+        offset: int | None = None,
+        fatal: bool = True,
+    ):
         self.path = path
         self.index = index
         self.reason = reason
         self.offset = offset
+        self.fatal = fatal
         where = f" at byte {offset}" if offset is not None else ""
         super().__init__(f"{path}: record {index}{where}: {reason}")
+
+    def __reduce__(self):
+        # Exceptions pickle as cls(*self.args) by default, which would lose the fields; Beam
+        # ships errors between workers (dead-letter outputs), so keep them whole.
+        return (type(self), (self.path, self.index, self.reason, self.offset, self.fatal))
+
+
+def crc32c_unmasked(data: bytes) -> int:
+    """The plain CRC-32C (Castagnoli) of ``data``, before TFRecord's masking."""
+    return crc32c.crc32c(data)
+
+
+def mask_crc(crc: int) -> int:
+    """TFRecord's masking of a CRC-32C: rotate right by 15 bits, add 0xa282ead8, mod 2**32."""
+    return (((crc >> 15) | (crc << 17)) + _MASK_DELTA) & 0xFFFFFFFF
 
 
 def masked_crc(data: bytes) -> int:
     """The masked CRC-32C that TFRecord stores."""
-    c = crc32c.crc32c(data)
-    return (((c >> 15) | (c << 17)) + _MASK_DELTA) & 0xFFFFFFFF
+    return mask_crc(crc32c.crc32c(data))
 
 
 def encode_record(data: bytes) -> bytes:
@@ -45,43 +79,112 @@ def encode_record(data: bytes) -> bytes:
     return b"".join((header, _U32.pack(masked_crc(header)), data, _U32.pack(masked_crc(data))))
 
 
+def _read_exact(stream: BinaryIO, n: int) -> bytes:
+    """Read ``n`` bytes, fewer only at end of stream (some streams return short reads)."""
+    first = stream.read(n)
+    if len(first) == n or not first:
+        return first
+    parts = [first]
+    got = len(first)
+    while got < n:
+        more = stream.read(n - got)
+        if not more:
+            break
+        parts.append(more)
+        got += len(more)
+    return b"".join(parts)
+
+
+def _unread_note(size: int | None, offset: int) -> str:
+    if size is None:
+        return "cannot resynchronise; the rest of the file is unread"
+    return f"cannot resynchronise; {max(size - offset, 0)} bytes from here to the end are unread"
+
+
+def iter_indexed_records(
+    stream: BinaryIO,
+    path: str,
+    verify: bool = True,
+    size: int | None = None,
+    on_bad_data: Callable[[RecordError], None] | None = None,
+) -> Iterator[tuple[int, int, bytes]]:
+    """Yield ``(index, offset, data)`` for each record of ``stream``.
+
+    ``offset`` is the byte position of the record's header. ``path`` only names the source in
+    errors; ``size`` (bytes in the stream, if known) lets a framing error say how much is left
+    unread. A framing error always raises a fatal ``RecordError``. A data-CRC mismatch raises a
+    non-fatal one, unless ``on_bad_data`` is given: then it receives the error and reading goes
+    on with the next record (the skipped index is not yielded). A stream that ends inside a
+    record is an error (a truncated file), never a silent partial read.
+    """
+    index = 0
+    offset = 0
+    while True:
+        header = _read_exact(stream, HEADER_BYTES)
+        if not header:
+            return
+        if len(header) < HEADER_BYTES:
+            raise RecordError(
+                path,
+                index,
+                f"truncated header: the file ends {len(header)} bytes into a "
+                f"{HEADER_BYTES}-byte record header",
+                offset,
+            )
+        length_bytes = header[:8]
+        (length,) = _U64.unpack(length_bytes)
+        (length_crc,) = _U32.unpack(header[8:])
+        if verify and masked_crc(length_bytes) != length_crc:
+            raise RecordError(
+                path,
+                index,
+                "length CRC mismatch (not a TFRecord file, or corrupt); "
+                + _unread_note(size, offset),
+                offset,
+            )
+        end = offset + HEADER_BYTES + length + FOOTER_BYTES
+        if length > MAX_RECORD_BYTES or (size is not None and end > size):
+            raise RecordError(
+                path,
+                index,
+                f"truncated or corrupt: a {length}-byte record would end at byte {end}, past "
+                f"the end of the file; " + _unread_note(size, offset),
+                offset,
+            )
+        body = _read_exact(stream, length + FOOTER_BYTES)
+        if len(body) < length + FOOTER_BYTES:
+            raise RecordError(
+                path,
+                index,
+                f"truncated record: the file ends {len(body)} bytes into a "
+                f"{length + FOOTER_BYTES}-byte record body",
+                offset,
+            )
+        data = body[:length]
+        (data_crc,) = _U32.unpack(body[length:])
+        if verify and masked_crc(data) != data_crc:
+            error = RecordError(path, index, "data CRC mismatch", offset, fatal=False)
+            if on_bad_data is None:
+                raise error
+            on_bad_data(error)
+        else:
+            yield index, offset, data
+        index += 1
+        offset += HEADER_BYTES + length + FOOTER_BYTES
+
+
 def iter_records(stream: BinaryIO, path: str, verify: bool = True) -> Iterator[bytes]:
     """Yield each record's data from ``stream``; raise ``RecordError`` on the first bad one.
 
     ``path`` only names the source in errors. A stream that ends inside a record is an error
     (a truncated file), never a silent partial read.
     """
-    index = 0
-    offset = 0
-    while True:
-        header = stream.read(_HEADER_BYTES)
-        if not header:
-            return
-        if len(header) < _HEADER_BYTES:
-            raise RecordError(path, index, f"truncated header ({len(header)} of 12 bytes)", offset)
-        length_bytes = header[:8]
-        (length,) = _U64.unpack(length_bytes)
-        (length_crc,) = _U32.unpack(header[8:])
-        if verify and masked_crc(length_bytes) != length_crc:
-            raise RecordError(path, index, "length CRC mismatch (not a TFRecord, or corrupt)", offset)
-        if length > MAX_RECORD_BYTES:
-            raise RecordError(path, index, f"implausible record length {length}", offset)
-        body = stream.read(length + 4)
-        if len(body) < length + 4:
-            raise RecordError(
-                path, index, f"truncated record ({len(body)} of {length + 4} bytes)", offset
-            )
-        data = body[:length]
-        (data_crc,) = _U32.unpack(body[length:])
-        if verify and masked_crc(data) != data_crc:
-            raise RecordError(path, index, "data CRC mismatch", offset)
+    for _, _, data in iter_indexed_records(stream, path, verify=verify):
         yield data
-        index += 1
-        offset += _HEADER_BYTES + length + 4
 
 
 class TFRecordWriter:
-    """Writes framed records to a binary stream."""
+    """Writes framed records to a binary stream (which the caller opens and closes)."""
 
     def __init__(self, stream: BinaryIO):
         self._stream = stream

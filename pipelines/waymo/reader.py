@@ -1,0 +1,198 @@
+"""Read the ``Frame`` records of a segment file, with every bad record named and accounted for.
+
+``read_frames(source)`` yields ``(record_index, Frame)``. What can go wrong, and what follows:
+
+- a framing error (the length's CRC is wrong, a file that ends inside a record, a member that is
+  not a TFRecord at all): the position of the next record is unknown, so reading that segment
+  stops, and the error says how many bytes are left unread;
+- a data-CRC mismatch, an undecodable protobuf, or a record that parses but is not a Waymo
+  Frame (no ``context.name`` or no ``timestamp_micros``: proto2 happily parses many garbage
+  byte strings) under an intact frame: that one record is bad, the next can still be read;
+- an empty file: no records at all, which is never taken for a segment with no frames.
+
+With ``on_error="raise"`` (the default) the first of these raises ``RecordError``; with
+``on_error="skip"`` each is passed to ``report`` and reading goes on where it can.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Collection, Iterator
+from typing import BinaryIO, Literal
+
+from google.protobuf.message import DecodeError
+
+from pipelines.waymo.protos.drivecast_waymo_pb2 import Frame
+from pipelines.waymo.sources import SegmentSource
+from pipelines.waymo.tfrecord import RecordError, iter_indexed_records
+
+OnError = Literal["raise", "skip"]
+Report = Callable[[RecordError], None]
+
+# Fields every parsed Frame must carry, and so every field selection keeps.
+_REQUIRED_FIELDS = frozenset({"context", "timestamp_micros"})
+_FRAME_FIELD_NUMBERS: dict[str, int] = {f.name: f.number for f in Frame.DESCRIPTOR.fields}
+
+
+def parse_frame(data: bytes, path: str, index: int, offset: int | None = None) -> Frame:
+    """Parse one record's bytes as a ``Frame``; ``RecordError`` (not fatal) when it is not one.
+
+    ``path``, ``index`` and ``offset`` only name the record in the error.
+    """
+    try:
+        frame = Frame.FromString(data)
+    except DecodeError as e:
+        raise RecordError(
+            path, index, f"undecodable protobuf, not a Frame ({e})", offset, fatal=False
+        ) from e
+    missing = []
+    if not frame.context.name:
+        missing.append("context.name")
+    if not frame.HasField("timestamp_micros"):
+        missing.append("timestamp_micros")
+    if missing:
+        raise RecordError(
+            path, index, f"not a Waymo Frame: no {' and no '.join(missing)}", offset, fatal=False
+        )
+    return frame
+
+
+def _read_varint(buf: memoryview, pos: int) -> tuple[int, int]:
+    result = 0
+    shift = 0
+    while True:
+        if pos >= len(buf) or shift > 63:
+            raise DecodeError("truncated or overlong varint")
+        b = buf[pos]
+        pos += 1
+        result |= (b & 0x7F) << shift
+        if not b & 0x80:
+            return result, pos
+        shift += 7
+
+
+def select_fields(data: bytes, keep: frozenset[int]) -> bytes:
+    """The serialized message ``data`` with only the top-level fields numbered in ``keep``.
+
+    Walks the wire format's top-level tags without decoding any value, so cutting the JPEGs
+    and lidar (nearly all of a real frame's bytes) out before parsing costs one pass over a few
+    hundred tags. Raises ``DecodeError`` on malformed wire data.
+    """
+    buf = memoryview(data)
+    kept: list[memoryview] = []
+    pos = 0
+    while pos < len(buf):
+        start = pos
+        key, pos = _read_varint(buf, pos)
+        wire_type = key & 7
+        if wire_type == 0:
+            _, pos = _read_varint(buf, pos)
+        elif wire_type == 1:
+            pos += 8
+        elif wire_type == 2:
+            length, pos = _read_varint(buf, pos)
+            pos += length
+        elif wire_type == 5:
+            pos += 4
+        else:  # groups (3, 4) are not used by any Waymo message
+            raise DecodeError(f"unsupported wire type {wire_type} at byte {start}")
+        if pos > len(buf):
+            raise DecodeError(f"field at byte {start} runs past the end of the message")
+        if key >> 3 in keep:
+            kept.append(buf[start:pos])
+    return b"".join(kept)
+
+
+def _field_numbers(fields: Collection[str]) -> frozenset[int]:
+    unknown = set(fields) - _FRAME_FIELD_NUMBERS.keys()
+    if unknown:
+        raise ValueError(
+            f"unknown Frame fields {sorted(unknown)}; known: {sorted(_FRAME_FIELD_NUMBERS)}"
+        )
+    return frozenset(_FRAME_FIELD_NUMBERS[name] for name in set(fields) | _REQUIRED_FIELDS)
+
+
+def _decode(
+    data: bytes, display: str, index: int, offset: int, keep: frozenset[int] | None
+) -> Frame:
+    if keep is not None:
+        try:
+            data = select_fields(data, keep)
+        except DecodeError as e:
+            raise RecordError(
+                display, index, f"undecodable protobuf, not a Frame ({e})", offset, fatal=False
+            ) from e
+    return parse_frame(data, display, index, offset)
+
+
+def iter_frames(
+    stream: BinaryIO,
+    display: str,
+    size: int | None = None,
+    on_error: OnError = "raise",
+    report: Report | None = None,
+    verify: bool = True,
+    fields: Collection[str] | None = None,
+) -> Iterator[tuple[int, Frame]]:
+    """``read_frames`` over an open stream; ``display`` names it in errors, ``size`` is its
+    length in bytes when known (so a framing error can say how much is left unread)."""
+    if on_error not in ("raise", "skip"):
+        raise ValueError(f"on_error must be 'raise' or 'skip', not {on_error!r}")
+    if on_error == "skip" and report is None:
+        raise ValueError("on_error='skip' needs a report callback, so that no record is lost")
+    keep = None if fields is None else _field_numbers(fields)
+    problems = 0
+
+    def handle(error: RecordError) -> None:
+        nonlocal problems
+        problems += 1
+        if on_error == "raise":
+            raise error
+        report(error)
+
+    records = iter_indexed_records(
+        stream,
+        display,
+        verify=verify,
+        size=size,
+        on_bad_data=handle if on_error == "skip" else None,
+    )
+    good = 0
+    try:
+        for index, offset, data in records:
+            try:
+                frame = _decode(data, display, index, offset, keep)
+            except RecordError as e:
+                handle(e)
+                continue
+            good += 1
+            yield index, frame
+    except RecordError as e:
+        # Raise mode: the first bad record, as raised. Skip mode: only a fatal framing error
+        # gets here (data-CRC errors go to on_bad_data), and it ends this segment.
+        if on_error == "raise":
+            raise
+        handle(e)
+        return
+    if good == 0 and problems == 0:
+        handle(RecordError(display, 0, "empty file: holds no records", 0))
+
+
+def read_frames(
+    source: SegmentSource,
+    on_error: OnError = "raise",
+    report: Report | None = None,
+    verify: bool = True,
+    fields: Collection[str] | None = None,
+) -> Iterator[tuple[int, Frame]]:
+    """Yield ``(record_index, Frame)`` for each good record of one segment file.
+
+    ``on_error="raise"`` raises the first ``RecordError``; ``"skip"`` passes each to ``report``
+    and reads on (a fatal framing error still ends that segment, after being reported).
+    ``verify=False`` skips both CRC checks. ``fields`` names the top-level ``Frame`` fields to
+    parse (``context`` and ``timestamp_micros`` are always kept); the others, e.g. ``images``,
+    are cut out before parsing, which makes a pose-and-labels read much cheaper.
+    """
+    with source.open() as stream:
+        yield from iter_frames(
+            stream, source.display, source.size, on_error, report, verify, fields
+        )

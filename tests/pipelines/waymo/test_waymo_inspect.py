@@ -1,0 +1,118 @@
+"""``drivecast inspect``: frame summaries, JSON lines, text lines, errors, --limit."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from drivecast.cli import main
+from pipelines.waymo.inspect import frame_summary
+from pipelines.waymo.protos.drivecast_waymo_pb2 import Label
+
+KEYS = {"segment", "timestamp_micros", "images", "laser_labels", "pose"}
+LABEL_KEYS = ["UNKNOWN", "VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST"]
+
+
+@pytest.fixture
+def world_tar(tmp_path, make_frames, make_segment_bytes, make_tar):
+    """A tar of two segments (2 and 3 frames), members in non-alphabetical order."""
+    return make_tar(
+        tmp_path / "training_0000.tar",
+        {
+            "segment-bbb_with_camera_labels.tfrecord": make_segment_bytes(make_frames(2, "bbb")),
+            "segment-aaa_with_camera_labels.tfrecord": make_segment_bytes(make_frames(3, "aaa")),
+        },
+    )
+
+
+def test_frame_summary(make_frame):
+    frame = make_frame(
+        jpeg_bytes={"FRONT": 300, "SIDE_RIGHT": 90},
+        label_types=[Label.TYPE_CYCLIST, Label.TYPE_VEHICLE, Label.TYPE_CYCLIST],
+        x_m=4.0,
+    )
+    summary = frame_summary(frame)
+    assert summary == {
+        "segment": frame.context.name,
+        "timestamp_micros": frame.timestamp_micros,
+        "images": {"FRONT": 300, "SIDE_RIGHT": 90},
+        "laser_labels": {"UNKNOWN": 0, "VEHICLE": 1, "PEDESTRIAN": 0, "SIGN": 0, "CYCLIST": 2},
+        "pose": [1, 0, 0, 4.0, 0, 1, 0, 2.0, 0, 0, 1, 0.5, 0, 0, 0, 1],
+    }
+    assert list(summary["laser_labels"]) == LABEL_KEYS
+    assert type(summary["timestamp_micros"]) is int
+    json.dumps(summary)  # plain JSON-ready values
+
+
+def test_json_lines_have_exactly_the_documented_keys(world_tar, capsys):
+    assert main(["inspect", str(world_tar), "--json"]) == 0
+    out, err = capsys.readouterr()
+    rows = [json.loads(line) for line in out.splitlines()]
+    assert err == ""
+    assert [(r["segment"], r["timestamp_micros"]) for r in rows] == [
+        ("bbb", 1_550_083_467_346_370),
+        ("bbb", 1_550_083_467_446_370),
+        ("aaa", 1_550_083_467_346_370),
+        ("aaa", 1_550_083_467_446_370),
+        ("aaa", 1_550_083_467_546_370),
+    ]  # every member, in archive order
+    for row in rows:
+        assert set(row) == KEYS
+        assert row["images"] == {"FRONT": 300, "SIDE_LEFT": 120}
+        assert list(row["laser_labels"]) == LABEL_KEYS
+        assert row["laser_labels"]["VEHICLE"] == 2 and row["laser_labels"]["SIGN"] == 0
+        assert len(row["pose"]) == 16 and all(isinstance(v, float) for v in row["pose"])
+
+
+def test_limit_stops_after_n_frames(world_tar, capsys):
+    assert main(["inspect", str(world_tar), "--json", "--limit", "3"]) == 0
+    assert len(capsys.readouterr().out.splitlines()) == 3
+
+
+def test_text_lines_are_aligned(world_tar, capsys):
+    assert main(["inspect", str(world_tar)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 5
+    assert len({len(line) for line in lines}) == 1  # same columns on every line
+    assert "bbb" in lines[0] and "aaa" in lines[4] and "V=2" in lines[0]
+    assert {line.index("cams=") for line in lines} == {lines[0].index("cams=")}
+
+
+def test_bad_records_are_reported_and_the_rest_printed(tmp_path, make_frames, make_records, capsys):
+    frames = make_frames(3)
+    path = make_records(
+        tmp_path / "s.tfrecord",
+        [frames[0].SerializeToString(), b"\x10\x05", frames[2].SerializeToString()],
+    )
+    assert main(["inspect", str(path), "--json"]) == 1
+    out, err = capsys.readouterr()
+    assert [json.loads(line)["timestamp_micros"] for line in out.splitlines()] == [
+        frames[0].timestamp_micros,
+        frames[2].timestamp_micros,
+    ]
+    (line,) = err.splitlines()
+    assert line.startswith(f"error: {path}: record 1 at byte ") and "not a Waymo Frame" in line
+
+
+def test_missing_path_exits_2(tmp_path, capsys):
+    assert main(["inspect", str(tmp_path / "nope.tar")]) == 2
+    assert "nope.tar" in capsys.readouterr().err
+
+
+def test_installed_console_script(world_tar):
+    script = Path(sys.executable).parent / "drivecast"
+    result = subprocess.run(
+        [str(script), "inspect", str(world_tar), "--json", "--limit", "2"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stderr == ""
+    rows = [json.loads(line) for line in result.stdout.splitlines()]
+    assert [set(r) for r in rows] == [KEYS, KEYS]
+    assert [r["segment"] for r in rows] == ["bbb", "bbb"]
