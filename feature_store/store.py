@@ -1,0 +1,443 @@
+"""The feature store on disk: one Parquet file per segment per table, written atomically.
+
+Layout under a store root ``DIR`` (hive-style partition folders, so DuckDB prunes them)::
+
+    DIR/<table>/<partition_col>=<value>/.../<segment>.parquet   (objects/split=training/S.parquet)
+    DIR/embeddings/model_id=<id>/camera=<CAM>/<segment>.parquet
+    DIR/ledger/<segment>.parquet          one row per segment, overwritten by every run
+    DIR/dead_letters/<name>.parquet       one file per segment or source file
+
+Partition values and segment names are percent-encoded in paths (``urllib.parse.quote``), which
+DuckDB decodes when it reads the partitions back; plain names such as ``training`` or
+``FRONT`` are unchanged.
+
+Every write goes to ``<file>.tmp-<uuid>`` in the final file's directory and is then renamed over
+the final name with ``os.replace``, so a reader sees either the old file or the new one, never a
+half-written one, and a crashed run leaves at most temporary files (``cleanup_temp``) that no
+``*.parquet`` glob matches. A rerun simply rewrites a segment's files.
+
+Paths are plain strings handled with ``os`` and pyarrow's local filesystem; the API is path-based
+so that an object-store backend can come later behind the same functions.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import json
+import os
+import re
+import time
+import uuid
+from collections.abc import Iterable, Iterator, Mapping
+from typing import Any
+from urllib.parse import quote
+
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+
+from feature_store.schema import DEAD_LETTERS, EMBEDDINGS, LEDGER, Table
+
+PARQUET = ".parquet"
+TMP_MARK = ".tmp-"
+COMPRESSION = "zstd"
+# Keys the schema itself puts into every file's key-value metadata (Table.arrow_schema).
+RESERVED_METADATA = frozenset({"table", "key"})
+
+Rows = pa.Table | pa.RecordBatch | Mapping[str, Any]  # or a pandas DataFrame
+
+
+class SchemaError(ValueError):
+    """Rows that do not match their table's declared schema; the message names the column."""
+
+
+# --------------------------------------------------------------------------------------- paths
+
+
+def _path_part(value: str, what: str) -> str:
+    """One path component: percent-encoded, never empty, never a separator."""
+    if not isinstance(value, str) or value == "":
+        raise ValueError(f"{what} must be a non-empty string, got {value!r}")
+    return quote(value, safe="")
+
+
+def table_dir(store: str, table: Table | str) -> str:
+    """The folder holding all files of ``table`` (a Table or its name)."""
+    name = table if isinstance(table, str) else table.name
+    return os.path.join(store, name)
+
+
+def partition_dir(store: str, table: Table, partitions: Mapping[str, str] | None = None) -> str:
+    """The hive partition folder of ``table`` for ``partitions`` (one value per partition column).
+
+    Raises ValueError unless ``partitions`` names exactly the table's partition columns.
+    """
+    partitions = dict(partitions or {})
+    expected, given = list(table.partition_by), sorted(partitions)
+    if sorted(expected) != given:
+        raise ValueError(
+            f"table {table.name!r} is partitioned by {expected}, got partitions {given}"
+        )
+    parts = [
+        f"{col}={_path_part(partitions[col], f'partition {table.name}.{col}')}"
+        for col in table.partition_by
+    ]
+    return os.path.join(table_dir(store, table), *parts)
+
+
+def segment_file(
+    store: str, table: Table, segment: str, partitions: Mapping[str, str] | None = None
+) -> str:
+    """The path of ``segment``'s file of ``table`` in the partition ``partitions``."""
+    name = _path_part(segment, "segment") + PARQUET
+    return os.path.join(partition_dir(store, table, partitions), name)
+
+
+def dead_letter_name(name: str) -> str:
+    """A file-name-safe form of a segment or source name, stable across runs.
+
+    Safe names are kept; any other name has its unsafe characters replaced by ``_`` and gets a
+    short hash of the original appended, so two sources never share a file.
+    """
+    if not name:
+        raise ValueError("dead-letter file name must be non-empty")
+    safe = re.sub(r"[^A-Za-z0-9_.-]", "_", name).strip(".") or "_"
+    if safe == name:
+        return name
+    return f"{safe}-{hashlib.sha256(name.encode()).hexdigest()[:8]}"
+
+
+def ledger_file(store: str, segment: str) -> str:
+    """The path of ``segment``'s ledger row."""
+    return segment_file(store, LEDGER, segment)
+
+
+def table_files(store: str, table: Table | str) -> list[str]:
+    """Every committed Parquet file of ``table`` (temporary files excluded), sorted."""
+    pattern = os.path.join(glob.escape(table_dir(store, table)), "**", "*" + PARQUET)
+    return sorted(glob.glob(pattern, recursive=True))
+
+
+def segment_files(store: str, table: Table, segment: str) -> list[str]:
+    """Every committed file of ``segment`` in ``table``, across all its partitions.
+
+    The ETL uses it to remove files a rerun no longer writes (say, a partition that moved).
+    """
+    name = _path_part(segment, "segment") + PARQUET
+    return [p for p in table_files(store, table) if os.path.basename(p) == name]
+
+
+# ---------------------------------------------------------------------------------- validation
+
+
+def _compatible(src: pa.DataType, dst: pa.DataType) -> bool:
+    """Whether values of ``src`` may be cast to ``dst`` (the cast itself is still checked)."""
+    if src == dst or pa.types.is_null(src):
+        return True
+    if pa.types.is_dictionary(src):
+        return _compatible(src.value_type, dst)
+    numeric = (pa.types.is_integer, pa.types.is_floating)
+    if any(f(src) for f in numeric) and any(f(dst) for f in numeric):
+        return True
+    for family in (
+        (pa.types.is_string, pa.types.is_large_string),
+        (pa.types.is_binary, pa.types.is_large_binary, pa.types.is_fixed_size_binary),
+    ):
+        if any(f(src) for f in family) and any(f(dst) for f in family):
+            return True
+    lists = (pa.types.is_list, pa.types.is_large_list, pa.types.is_fixed_size_list)
+    if any(f(src) for f in lists) and any(f(dst) for f in lists):
+        return _compatible(src.value_type, dst.value_type)
+    return False
+
+
+def _conform_column(table: Table, name: str, values: Any) -> pa.ChunkedArray:
+    """``values`` as the declared type of ``table.name``; SchemaError naming the column if not."""
+    col = table.column(name)
+    where = f"{table.name}.{name}"
+    if isinstance(values, pa.Array | pa.ChunkedArray):
+        arr = values
+    else:
+        try:
+            # Inferred, not converted to col.type: pa.array(values, type=...) truncates 1.5 to 1;
+            # the checked cast below refuses it.
+            arr = pa.array(values)
+        except (pa.ArrowInvalid, pa.ArrowTypeError, TypeError, ValueError, OverflowError) as exc:
+            raise SchemaError(f"column {where}: not convertible to {col.type}: {exc}") from exc
+    if not _compatible(arr.type, col.type):
+        raise SchemaError(f"column {where}: expected {col.type}, got {arr.type}")
+    if arr.type != col.type:
+        try:
+            arr = pc.cast(arr, col.type, safe=True)
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
+            raise SchemaError(
+                f"column {where}: cannot cast {arr.type} to {col.type} safely: {exc}"
+            ) from exc
+    if isinstance(arr, pa.Array):
+        arr = pa.chunked_array([arr], type=col.type)
+    if not col.nullable and arr.null_count:
+        raise SchemaError(f"column {where}: {arr.null_count} null value(s) in a non-null column")
+    return arr
+
+
+def _as_table(rows: Rows, table: Table) -> pa.Table:
+    if isinstance(rows, pa.Table):
+        return rows
+    if isinstance(rows, pa.RecordBatch):
+        return pa.Table.from_batches([rows])
+    if hasattr(rows, "columns") and hasattr(rows, "to_dict"):  # a pandas DataFrame
+        return pa.Table.from_pandas(rows, preserve_index=False)
+    if isinstance(rows, Mapping):
+        cols = {k: _conform_column(table, k, v) if k in table.names else v for k, v in rows.items()}
+        unknown = [k for k in cols if k not in table.names]
+        if unknown:
+            raise SchemaError(f"table {table.name!r} has no column(s) {unknown}")
+        return pa.table(cols)
+    raise TypeError(f"rows must be a pyarrow Table/RecordBatch or a dict of columns, got {rows!r}")
+
+
+def conform(
+    table: Table, rows: Rows, partitions: Mapping[str, str] | None = None
+) -> tuple[pa.Table, dict[str, str]]:
+    """Validate ``rows`` against ``table`` and return (file table, partition values).
+
+    The file table has exactly ``table.file_columns()`` in schema order and types (safe casts
+    only: an int may become a float, a float with a fraction may not become an int). Partition
+    columns may be given as ``partitions``, as constant columns of ``rows``, or both (then they
+    must agree); they are taken out of the file. Raises SchemaError naming the offending column
+    for an unknown, missing, mistyped or null-in-non-null column, or a non-constant partition.
+    """
+    data = _as_table(rows, table)
+    unknown = [n for n in data.column_names if n not in table.names]
+    if unknown:
+        raise SchemaError(f"table {table.name!r} has no column(s) {unknown}")
+    missing = [n for n in table.names if n not in data.column_names and n not in table.partition_by]
+    if missing:
+        raise SchemaError(f"table {table.name!r}: missing column(s) {missing}")
+    parts = dict(partitions or {})
+    extra = [k for k in parts if k not in table.partition_by]
+    if extra:
+        raise SchemaError(
+            f"table {table.name!r} is partitioned by {list(table.partition_by)}, not by {extra}"
+        )
+    for col in table.partition_by:
+        if col in data.column_names:
+            values = _conform_column(table, col, data.column(col)).unique().to_pylist()
+            if col in parts:
+                values = [v for v in values if v != parts[col]]
+                if values:
+                    raise SchemaError(
+                        f"partition column {table.name}.{col}: rows hold {values}, "
+                        f"partition is {parts[col]!r}"
+                    )
+            elif len(values) == 1:
+                parts[col] = values[0]
+            else:
+                raise SchemaError(
+                    f"partition column {table.name}.{col} must be constant in one file, "
+                    f"got {sorted(map(str, values))}"
+                )
+        elif col not in parts:
+            raise SchemaError(
+                f"table {table.name!r}: partition column {col!r} given neither in rows "
+                "nor in partitions"
+            )
+    columns = [_conform_column(table, c.name, data.column(c.name)) for c in table.file_columns()]
+    return pa.Table.from_arrays(columns, schema=table.arrow_schema()), parts
+
+
+def _metadata(metadata: Mapping[str, Any] | None) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for key, value in (metadata or {}).items():
+        if key in RESERVED_METADATA:
+            raise ValueError(f"metadata key {key!r} is reserved for the schema")
+        out[key] = value if isinstance(value, str) else json.dumps(value, sort_keys=True)
+    return out
+
+
+# ---------------------------------------------------------------------------------- writing
+
+
+def _atomic_write(path: str, schema: pa.Schema, tables: Iterable[pa.Table]) -> str:
+    """Write ``tables`` (each one row group or more) to ``path`` via a temp file + os.replace."""
+    directory = os.path.dirname(path)
+    os.makedirs(directory, exist_ok=True)
+    tmp = f"{path}{TMP_MARK}{uuid.uuid4().hex}"
+    try:
+        with open(tmp, "wb") as sink:
+            with pq.ParquetWriter(sink, schema, compression=COMPRESSION) as writer:
+                for t in tables:
+                    writer.write_table(t.replace_schema_metadata(schema.metadata))
+            sink.flush()
+            os.fsync(sink.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.remove(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def write_table(
+    store: str,
+    table: Table,
+    segment: str,
+    rows: Rows | Iterable[Rows],
+    partitions: Mapping[str, str] | None = None,
+    metadata: Mapping[str, Any] | None = None,
+) -> str:
+    """Write ``segment``'s rows of ``table`` as one Parquet file, atomically; return its path.
+
+    ``rows`` is a pyarrow Table or RecordBatch, a dict of columns, a pandas DataFrame, or an
+    iterable of those
+    (streamed one chunk at a time, e.g. image batches); zero rows write an empty file, which
+    still records that the segment was processed. Columns are validated and cast as in
+    ``conform``; partition values come from ``partitions`` or from constant columns of the
+    first chunk, and every later chunk must agree. ``metadata`` (e.g. the resolved config and
+    code version) goes into the file's key-value metadata, non-strings JSON-encoded, beside the
+    schema's own field metadata (descriptions, units, frames).
+    """
+    schema = table.arrow_schema(_metadata(metadata))
+    if isinstance(rows, pa.Table | pa.RecordBatch | Mapping) or hasattr(rows, "to_dict"):
+        chunks: Iterator[Rows] = iter([rows])
+    else:
+        chunks = iter(rows)
+    first = next(chunks, None)
+    if first is None:
+        first = {c.name: pa.array([], type=c.type) for c in table.file_columns()}
+    first_table, parts = conform(table, first, partitions)
+    path = segment_file(store, table, segment, parts)
+
+    def conformed() -> Iterator[pa.Table]:
+        yield first_table
+        for chunk in chunks:
+            yield conform(table, chunk, parts)[0]
+
+    return _atomic_write(path, schema, conformed())
+
+
+def cleanup_temp(store: str, older_than_s: float | None = None) -> list[str]:
+    """Remove temporary files left by crashed writes; return the paths removed.
+
+    With ``older_than_s`` only files not modified for that long are removed, so a cleanup may
+    run beside live writers; without it, call it only when no writer is running.
+    """
+    removed = []
+    now = time.time()
+    pattern = os.path.join(glob.escape(store), "**", f"*{PARQUET}{TMP_MARK}*")
+    for path in glob.glob(pattern, recursive=True):
+        try:
+            if older_than_s is not None and now - os.path.getmtime(path) < older_than_s:
+                continue
+            os.remove(path)
+            removed.append(path)
+        except FileNotFoundError:
+            continue
+    return sorted(removed)
+
+
+def read_metadata(path: str) -> dict[str, str]:
+    """A store file's key-value metadata (table, key, and what the writer added), decoded."""
+    meta = pq.read_schema(path).metadata or {}
+    return {k.decode(): v.decode() for k, v in meta.items() if not k.startswith(b"ARROW:")}
+
+
+# ------------------------------------------------------------------------------------ ledger
+
+
+def write_ledger_row(
+    store: str, row: Mapping[str, Any], metadata: Mapping[str, Any] | None = None
+) -> str:
+    """Write (overwrite) the one ledger row of ``row["segment"]``; return the file's path.
+
+    ``row`` holds one value per LEDGER column. The ETL writes it last, after the segment's
+    table files are committed, so an ``ok`` row means those files are complete.
+    """
+    if "segment" not in row:
+        raise SchemaError("ledger row: missing column ['segment']")
+    columns = {k: [v] for k, v in row.items()}
+    return write_table(store, LEDGER, row["segment"], columns, metadata=metadata)
+
+
+def read_ledger(store: str) -> dict[str, dict[str, Any]]:
+    """Every segment's ledger row, keyed by segment (empty for a fresh store)."""
+    files = table_files(store, LEDGER)
+    if not files:
+        return {}
+    rows = ds.dataset(files, format="parquet", schema=LEDGER.arrow_schema()).to_table()
+    return {r["segment"]: r for r in rows.to_pylist()}
+
+
+def segment_done(
+    store: str, segment: str, config_hash: str, code_version: str | None = None
+) -> bool:
+    """Whether ``segment`` finished ``ok`` with this config (and code version, when given).
+
+    Reads only that segment's ledger file, so it is cheap to ask per segment.
+    """
+    path = ledger_file(store, segment)
+    if not os.path.exists(path):
+        return False
+    rows = pq.read_table(path, columns=["status", "config_hash", "code_version"]).to_pylist()
+    return any(
+        r["status"] == "ok"
+        and r["config_hash"] == config_hash
+        and (code_version is None or r["code_version"] == code_version)
+        for r in rows
+    )
+
+
+def pending_segments(
+    store: str, segments: Iterable[str], config_hash: str, code_version: str | None = None
+) -> list[str]:
+    """The segments of ``segments`` (order kept) not yet done with this config and code."""
+    ledger = read_ledger(store)
+
+    def done(seg: str) -> bool:
+        r = ledger.get(seg)
+        return (
+            r is not None
+            and r["status"] == "ok"
+            and r["config_hash"] == config_hash
+            and (code_version is None or r["code_version"] == code_version)
+        )
+
+    return [s for s in segments if not done(s)]
+
+
+# ------------------------------------------------------------------------------ dead letters
+
+
+def write_dead_letters(
+    store: str,
+    name: str,
+    rows: Rows | Iterable[Rows],
+    metadata: Mapping[str, Any] | None = None,
+) -> str:
+    """Write (overwrite) the dead letters of one segment or source ``name``; return the path.
+
+    Zero rows still write an (empty) file, so a rerun that no longer rejects anything clears
+    the previous run's letters.
+    """
+    path_name = dead_letter_name(name)
+    return write_table(store, DEAD_LETTERS, path_name, rows, metadata=metadata)
+
+
+# ------------------------------------------------------------------------------- embeddings
+
+
+def embedded_hashes(store: str, model_id: str) -> set[str]:
+    """Every ``image_sha256`` already embedded under ``model_id`` (reads only that column)."""
+    root = os.path.join(
+        table_dir(store, EMBEDDINGS), f"model_id={_path_part(model_id, 'model_id')}"
+    )
+    pattern = os.path.join(glob.escape(root), "**", "*" + PARQUET)
+    files = sorted(glob.glob(pattern, recursive=True))
+    if not files:
+        return set()
+    column = ds.dataset(files, format="parquet").to_table(columns=["image_sha256"]).column(0)
+    return set(pc.unique(column).to_pylist())

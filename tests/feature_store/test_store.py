@@ -1,0 +1,240 @@
+"""The store on disk: layout, atomic writes, schema validation, ledger, dead letters, hashes."""
+
+from __future__ import annotations
+
+import glob
+import os
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from feature_store import store
+from feature_store.schema import DEAD_LETTERS, EMBEDDINGS, IMAGES, LEDGER, OBJECTS, Table
+from feature_store.store import SchemaError
+
+
+def example_rows(table: Table, n: int, **fixed: object) -> dict[str, list]:
+    """``n`` rows of ``table`` with a plausible value of each column's type (``fixed`` wins)."""
+
+    def value(col, i):
+        t = col.type
+        if pa.types.is_string(t):
+            return f"{col.name}-{i}"
+        if pa.types.is_integer(t):
+            return i
+        if pa.types.is_floating(t):
+            return i + 0.5
+        if pa.types.is_binary(t):
+            return bytes([i % 256]) * 10
+        if pa.types.is_list(t):
+            return [float(i)] * 4
+        raise AssertionError(f"no example for {t}")
+
+    return {
+        c.name: [fixed[c.name]] * n if c.name in fixed else [value(c, i) for i in range(n)]
+        for c in table.columns
+    }
+
+
+def tmp_files(root) -> list[str]:
+    return glob.glob(os.path.join(str(root), "**", "*.tmp-*"), recursive=True)
+
+
+def test_layout_schema_and_metadata(tmp_path):
+    root = str(tmp_path)
+    rows = example_rows(OBJECTS, 3, segment="seg1", split="training")
+    path = store.write_table(root, OBJECTS, "seg1", rows, metadata={"config": {"a": 1}})
+
+    assert path == os.path.join(root, "objects", "split=training", "seg1.parquet")
+    assert path == store.segment_file(root, OBJECTS, "seg1", {"split": "training"})
+    schema = pq.read_schema(path)
+    assert schema.names == [c.name for c in OBJECTS.file_columns()]  # split is in the path
+    assert schema.field("center_x_m").metadata[b"unit"] == b"m"
+    assert schema.field("center_x_m").metadata[b"frame"] == b"vehicle"
+    assert store.read_metadata(path)["config"] == '{"a": 1}'
+    assert store.read_metadata(path)["table"] == "objects"
+    assert pq.ParquetFile(path).metadata.row_group(0).column(0).compression == "ZSTD"
+    assert pq.read_table(path).num_rows == 3
+    assert tmp_files(root) == []
+
+
+def test_partitions_from_argument_and_encoded(tmp_path):
+    root = str(tmp_path)
+    rows = example_rows(EMBEDDINGS, 2)
+    del rows["model_id"], rows["camera"]
+    path = store.write_table(
+        root, EMBEDDINGS, "seg/1", rows, partitions={"model_id": "r18/v1", "camera": "FRONT"}
+    )
+    assert path == os.path.join(
+        root, "embeddings", "model_id=r18%2Fv1", "camera=FRONT", "seg%2F1.parquet"
+    )
+    assert store.segment_files(root, EMBEDDINGS, "seg/1") == [path]
+
+
+def test_failure_mid_write_leaves_no_file(tmp_path):
+    root = str(tmp_path)
+    good = example_rows(OBJECTS, 2, segment="seg1", split="training")
+
+    def chunks():
+        yield good
+        raise RuntimeError("worker died")  # after the temp file has been created and written
+
+    with pytest.raises(RuntimeError, match="worker died"):
+        store.write_table(root, OBJECTS, "seg1", chunks())
+    assert not os.path.exists(store.segment_file(root, OBJECTS, "seg1", {"split": "training"}))
+    assert tmp_files(root) == []
+
+
+def test_failed_rewrite_keeps_previous_file(tmp_path):
+    root = str(tmp_path)
+    first = store.write_table(root, OBJECTS, "s", example_rows(OBJECTS, 2, split="training"))
+
+    def chunks():
+        yield example_rows(OBJECTS, 5, split="training")
+        yield {"no_such_column": [1]}
+
+    with pytest.raises(SchemaError, match="no_such_column"):
+        store.write_table(root, OBJECTS, "s", chunks())
+    assert pq.read_table(first).num_rows == 2
+    assert tmp_files(root) == []
+
+
+def test_streamed_chunks_and_empty_file(tmp_path):
+    root = str(tmp_path)
+    parts = {"split": "training", "camera": "FRONT"}
+    chunks = (pa.table(example_rows(IMAGES, 2, **parts)) for _ in range(3))
+    path = store.write_table(root, IMAGES, "s", chunks)
+    assert pq.read_table(path).num_rows == 6
+
+    empty = store.write_table(root, IMAGES, "e", [], partitions=parts)
+    assert pq.read_table(empty).num_rows == 0
+    assert pq.read_schema(empty).names == [c.name for c in IMAGES.file_columns()]
+
+
+def test_cleanup_temp(tmp_path):
+    root = str(tmp_path)
+    final = store.write_table(root, OBJECTS, "s", example_rows(OBJECTS, 1, split="training"))
+    stale = final + ".tmp-deadbeef"
+    with open(stale, "wb") as f:
+        f.write(b"PAR1 half a file")
+    assert store.cleanup_temp(root, older_than_s=3600) == []  # it may be a live writer's
+    assert store.cleanup_temp(root) == [stale]
+    assert os.path.exists(final) and tmp_files(root) == []
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda r: r.pop("heading_rad"), r"missing column\(s\) \['heading_rad'\]"),
+        (lambda r: r.update(bogus=[1, 2]), r"no column\(s\) \['bogus'\]"),
+        (lambda r: r.update(center_x_m=["a", "b"]), "objects.center_x_m"),
+        (lambda r: r.update(type=[1.5, 2.0]), "objects.type"),
+        (lambda r: r.update(object_id=["a", None]), "objects.object_id: 1 null"),
+        (lambda r: r.update(split=["training", "validation"]), "objects.split must be constant"),
+        (lambda r: r.pop("split"), "partition column 'split'"),
+    ],
+)
+def test_schema_errors_name_the_column(tmp_path, change, message):
+    rows = example_rows(OBJECTS, 2)
+    rows["split"] = ["training"] * 2
+    change(rows)
+    with pytest.raises(SchemaError, match=message):
+        store.write_table(str(tmp_path), OBJECTS, "s", rows)
+    assert store.table_files(str(tmp_path), OBJECTS) == []
+
+
+def test_arrow_input_is_type_checked_and_cast_safely(tmp_path):
+    root = str(tmp_path)
+    rows = example_rows(OBJECTS, 2, split="training")
+    rows["type"] = pa.array([1, 2], pa.int64())  # int64 -> int32 is safe for these values
+    rows["center_x_m"] = pa.array([1, 2], pa.int16())  # ints become floats
+    path = store.write_table(root, OBJECTS, "s", pa.table(rows))
+    back = pq.read_table(path)
+    assert back.schema.field("type").type == pa.int32()
+    assert back.column("center_x_m").to_pylist() == [1.0, 2.0]
+
+    rows["type"] = pa.array([1, 2**40], pa.int64())
+    with pytest.raises(SchemaError, match="objects.type: cannot cast"):
+        store.write_table(root, OBJECTS, "s", pa.table(rows))
+    rows["type"] = pa.array(["1", "2"])
+    with pytest.raises(SchemaError, match="objects.type: expected int32, got string"):
+        store.write_table(root, OBJECTS, "s", pa.table(rows))
+
+
+def test_partition_argument_must_agree_with_rows(tmp_path):
+    rows = example_rows(OBJECTS, 2, split="training")
+    with pytest.raises(SchemaError, match="rows hold \\['training'\\]"):
+        store.write_table(str(tmp_path), OBJECTS, "s", rows, partitions={"split": "validation"})
+    with pytest.raises(SchemaError, match="not by \\['camera'\\]"):
+        store.write_table(str(tmp_path), OBJECTS, "s", rows, partitions={"camera": "FRONT"})
+
+
+def test_ledger_round_trip_and_done(tmp_path):
+    root = str(tmp_path)
+    assert store.read_ledger(root) == {}
+    row = {k: v[0] for k, v in example_rows(LEDGER, 1).items()}
+    row.update(segment="seg1", status="ok", config_hash="c1", code_version="v1")
+    path = store.write_ledger_row(root, row, metadata={"config": row["config_json"]})
+    assert path == os.path.join(root, "ledger", "seg1.parquet")
+    assert store.read_ledger(root) == {"seg1": row}
+
+    assert store.segment_done(root, "seg1", "c1")
+    assert store.segment_done(root, "seg1", "c1", code_version="v1")
+    assert not store.segment_done(root, "seg1", "c1", code_version="v2")
+    assert not store.segment_done(root, "seg1", "c2")
+    assert not store.segment_done(root, "seg2", "c1")
+    assert store.pending_segments(root, ["seg2", "seg1", "seg3"], "c1") == ["seg2", "seg3"]
+
+    store.write_ledger_row(root, {**row, "status": "failed", "error": "boom"})  # overwrites
+    assert store.read_ledger(root)["seg1"]["error"] == "boom"
+    assert not store.segment_done(root, "seg1", "c1")
+    assert len(store.table_files(root, LEDGER)) == 1
+
+
+def test_dead_letters_round_trip(tmp_path):
+    root = str(tmp_path)
+    source = "gs://bucket/training_0000.tar"
+    rows = {
+        "source": [source, source],
+        "record_index": [3, -1],
+        "segment": ["seg1", None],
+        "stage": ["read", "parse"],
+        "reason": ["bad CRC", "truncated"],
+    }
+    path = store.write_dead_letters(root, source, rows)
+    name = os.path.basename(path)
+    assert name.startswith("gs___bucket_training_0000.tar-") and name.endswith(".parquet")
+    assert os.path.dirname(path) == os.path.join(root, "dead_letters")
+    assert pq.read_table(path).to_pydict() == rows
+    assert store.dead_letter_name("seg1") == "seg1"
+    assert store.dead_letter_name("a/b") != store.dead_letter_name("a_b")
+
+    store.write_dead_letters(root, source, {k: [] for k in DEAD_LETTERS.names})
+    assert pq.read_table(path).num_rows == 0  # a clean rerun clears the old letters
+
+
+def test_embedded_hashes(tmp_path):
+    root = str(tmp_path)
+    assert store.embedded_hashes(root, "m1") == set()
+    for model, camera, seg, hashes in [
+        ("m1", "FRONT", "s1", ["a", "b"]),
+        ("m1", "SIDE_LEFT", "s1", ["c"]),
+        ("m1", "FRONT", "s2", ["a", "d"]),
+        ("m2", "FRONT", "s1", ["x"]),
+    ]:
+        rows = example_rows(EMBEDDINGS, len(hashes), model_id=model, camera=camera, segment=seg)
+        rows["image_sha256"] = hashes
+        store.write_table(root, EMBEDDINGS, seg, rows)
+    assert store.embedded_hashes(root, "m1") == {"a", "b", "c", "d"}
+    assert store.embedded_hashes(root, "m2") == {"x"}
+    assert store.embedded_hashes(root, "m3") == set()
+
+
+def test_pandas_dataframe_input(tmp_path):
+    import pandas as pd
+
+    frame = pd.DataFrame(example_rows(OBJECTS, 3, split="training"))
+    path = store.write_table(str(tmp_path), OBJECTS, "s", frame)
+    back = pq.read_table(path)
+    assert back.num_rows == 3 and back.schema.field("segment").type == pa.string()

@@ -1,0 +1,80 @@
+"""docker-compose.yml: valid for Compose, and the services run what the README promises.
+
+No Docker engine is needed: ``config`` only parses and validates the file.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+
+import pytest
+import yaml
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+COMPOSE_FILE = os.path.join(REPO, "docker-compose.yml")
+
+
+def compose_command() -> list[str] | None:
+    """``docker-compose`` (Debian's package) or ``docker compose`` (the plugin), if present."""
+    if shutil.which("docker-compose"):
+        return ["docker-compose"]
+    if shutil.which("docker"):
+        probe = subprocess.run(["docker", "compose", "version"], capture_output=True, timeout=60)
+        if probe.returncode == 0:
+            return ["docker", "compose"]
+    return None
+
+
+def run_compose(*args: str) -> subprocess.CompletedProcess:
+    cmd = compose_command()
+    if cmd is None:
+        pytest.skip("neither docker-compose nor the docker compose plugin is installed")
+    return subprocess.run(
+        [*cmd, "-f", COMPOSE_FILE, *args], capture_output=True, text=True, cwd=REPO, timeout=120
+    )
+
+
+def test_compose_config_is_valid():
+    proc = run_compose("config", "-q")
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_compose_services_and_profiles():
+    proc = run_compose("--profile", "flink", "config", "--services")
+    assert proc.returncode == 0, proc.stderr
+    assert set(proc.stdout.split()) == {
+        "etl",
+        "etl-flink",
+        "jobmanager",
+        "taskmanager",
+        "beam-worker",
+        "jobserver",
+    }
+    profiles = run_compose("config", "--profiles")
+    assert profiles.returncode == 0, profiles.stderr
+    assert profiles.stdout.split() == ["flink"]
+
+
+def test_services_run_the_documented_commands():
+    with open(COMPOSE_FILE) as f:
+        services = yaml.safe_load(f)["services"]
+    assert services["etl"]["command"] == [
+        "drivecast",
+        "etl",
+        "--input",
+        "/data/input",
+        "--store",
+        "/data/store",
+    ]
+    assert "./data:/data" in services["etl"]["volumes"]
+    flink = services["etl-flink"]["command"]
+    assert flink[:6] == services["etl"]["command"]
+    assert "--runner=PortableRunner" in flink and "--job_endpoint=jobserver:8099" in flink
+    # Only etl starts by default; the Flink cluster and its client need --profile flink.
+    assert "profiles" not in services["etl"]
+    assert all(s["profiles"] == ["flink"] for name, s in services.items() if name != "etl")
+    assert services["jobmanager"]["image"] == services["taskmanager"]["image"] == "flink:1.19"
+    assert services["jobserver"]["image"] == "apache/beam_flink1.19_job_server:2.78.0"
+    assert os.path.exists(os.path.join(REPO, "Dockerfile"))
