@@ -91,6 +91,86 @@ MODEL_ID = Column(
     "model_id", STRING, "embedding model, weights and preprocessing; vectors never mix across ids"
 )
 
+
+def _flag(name: str, description: str) -> Column:
+    return Column(name, BOOL, description)
+
+
+FRAMES = Table(
+    name="frames",
+    description=(
+        "one row per frame: the car's motion in both frames, the paper's 12 features and "
+        "targets under the paper's names, and the corrected (vehicle-frame) quantities"
+    ),
+    key=("segment", "timestamp_micros"),
+    partition_by=("split",),
+    columns=(
+        SEGMENT,
+        TIMESTAMP,
+        FRAME_INDEX,
+        SPLIT,
+        SOURCE,
+        Column("time_of_day", STRING, "Context.stats.time_of_day (Day, Night, Dawn/Dusk)"),
+        Column("weather", STRING, "Context.stats.weather"),
+        Column("location", STRING, "Context.stats.location"),
+        Column("pose", pa.list_(pa.float64(), 16), "Frame.pose, vehicle to global, row-major"),
+        _f64("position_x_m", "car position x (pose translation)", "m", GLOBAL),
+        _f64("position_y_m", "car position y (pose translation)", "m", GLOBAL),
+        _f64("position_z_m", "car position z (pose translation)", "m", GLOBAL),
+        _f64("yaw_rad", "car heading (yaw of the pose)", "rad", GLOBAL),
+        Column("num_images", INT32, "camera images in the frame"),
+        # time handling (feature_store.kinematics)
+        _f64("dt_s", "time since the previous frame (0 at frame 0)", "s"),
+        _flag("duplicate_timestamp", "same timestamp as the previous frame"),
+        _flag("time_gap", "more than 1.5 nominal frame periods since the previous frame"),
+        _flag("run_start", "first frame of an evenly sampled run (frame 0 or after a break)"),
+        Column("run_index", INT32, "index of the evenly sampled run; windows never cross runs"),
+        # own motion
+        *_vec("v", "own velocity (FRONT camera Velocity; the paper's vx vy vz)", "m/s", GLOBAL),
+        *_vec(
+            "a", "own acceleration by velocity difference (the paper's targets)", "m/s^2", GLOBAL
+        ),
+        _f64("speed_long_mps", "own velocity along the car's heading", "m/s", VEHICLE),
+        _f64("speed_lat_mps", "own velocity to the car's left", "m/s", VEHICLE),
+        _f64("accel_long_mps2", "own acceleration along the car's heading", "m/s^2", VEHICLE),
+        _f64("accel_lat_mps2", "own acceleration to the car's left", "m/s^2", VEHICLE),
+        _f64("yaw_rate_rps", "yaw rate (Velocity.w_z, else from poses)", "rad/s"),
+        _f64("path_curvature_per_m", "curvature of the car's path, left positive", "1/m"),
+        # the paper's front car (straight ray, its mixed frames kept on purpose)
+        _f64("dx", "paper: front box centre x", "m", VEHICLE),
+        _f64("dy", "paper: front box centre y", "m", VEHICLE),
+        *_vec("vf", "paper: front car velocity minus own velocity", "m/s", GLOBAL),
+        *_vec("af", "paper: finite difference of the relative velocity", "m/s^2", GLOBAL),
+        Column("num_v_labels", INT32, "paper: vehicle labels in the frame"),
+        _flag("paper_front_found", "paper: the straight ray hit a vehicle"),
+        Column("paper_front_id", STRING, "paper: Label.id of the front car, empty when none"),
+        # the corrected front car (corridor along the car's path)
+        _flag("front_found", "corrected: the path corridor hit a vehicle"),
+        Column("front_id", STRING, "corrected: Label.id of the front car, empty when none"),
+        _f64("front_dx_m", "corrected: front box centre x", "m", VEHICLE),
+        _f64("front_dy_m", "corrected: front box centre y", "m", VEHICLE),
+        _f64("front_gap_m", "corrected: path distance to the front car's footprint", "m"),
+        _f64(
+            "front_speed_long_mps", "corrected: front car speed along own heading", "m/s", VEHICLE
+        ),
+        _f64("front_speed_lat_mps", "corrected: front car speed to own left", "m/s", VEHICLE),
+        _f64(
+            "front_rel_speed_long_mps", "corrected: front minus own speed, forward", "m/s", VEHICLE
+        ),
+        _f64("front_rel_speed_lat_mps", "corrected: front minus own speed, left", "m/s", VEHICLE),
+        _f64(
+            "front_accel_long_mps2", "corrected: front car acceleration, forward", "m/s^2", VEHICLE
+        ),
+        _f64("front_accel_lat_mps2", "corrected: front car acceleration, left", "m/s^2", VEHICLE),
+        _f64(
+            "front_rel_accel_long_mps2",
+            "corrected: front minus own acceleration, forward",
+            "m/s^2",
+            VEHICLE,
+        ),
+    ),
+)
+
 OBJECTS = Table(
     name="objects",
     description="every laser label of every frame, as Waymo gives it (boxes in the vehicle frame)",
