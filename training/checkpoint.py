@@ -1,0 +1,119 @@
+"""Self-describing checkpoints: one file rebuilds the model, its normalisers and its provenance.
+
+A checkpoint is a ``torch.save`` dict, readable with ``torch.load(weights_only=True)``:
+
+- ``format`` / ``format_version``: ``"drivecast-checkpoint"`` / 1.
+- ``kind``: ``"torch"`` (a ``build_model`` model), ``"tree"`` (a ``TreeBaseline``) or ``"idm"``.
+- ``arch``: the model's resolved constructor arguments, ``{"name": ..., ...}``; for torch
+  models ``build_model(**arch)`` rebuilds the module, so no outside config is needed.
+- ``state``: torch: the ``state_dict``; tree: the joblib bytes as a uint8 tensor; idm: its
+  fitted parameters.
+- ``normalizer``: None, one ``Normalizer``'s state, or a dict of named ones (e.g. ``x``, ``emb``,
+  ``y``), returned in the same form.
+- ``meta``: the caller's JSON-able provenance: recipe, feature list, dataset id, code version,
+  metrics... It is stored as given and returned as given.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import nn
+
+from training.baselines import TreeBaseline
+from training.idm import IDM
+from training.models import Normalizer, build_model
+
+FORMAT = "drivecast-checkpoint"
+FORMAT_VERSION = 1
+Model = nn.Module | TreeBaseline | IDM
+Normalizers = Normalizer | Mapping[str, Normalizer] | None
+
+
+def save_checkpoint(
+    path: str | os.PathLike[str],
+    model: Model,
+    arch: Mapping[str, Any] | None = None,
+    normalizer: Normalizers = None,
+    meta: Mapping[str, Any] | None = None,
+) -> None:
+    """Write ``model`` with its ``arch`` (default ``model.arch``), normalisers and ``meta``.
+
+    For torch models the file is checked at save time, not at load time: ``arch`` must rebuild
+    a module whose parameter names and shapes match ``model``'s.
+    """
+    arch = dict(model.arch if arch is None else arch)
+    meta = dict(meta or {})
+    try:
+        json.dumps(meta)
+        json.dumps(arch)
+    except TypeError as exc:
+        raise TypeError(f"arch and meta must be JSON-able: {exc}") from exc
+    if isinstance(model, nn.Module):
+        kind, state = "torch", model.state_dict()
+        _check_rebuilds(arch, state)
+    elif isinstance(model, TreeBaseline):
+        kind, state = "tree", torch.frombuffer(bytearray(model.to_bytes()), dtype=torch.uint8)
+    elif isinstance(model, IDM):
+        kind, state = "idm", model.state_dict()
+    else:
+        raise TypeError(f"cannot checkpoint a {type(model).__name__}")
+    torch.save(
+        {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": kind, "arch": arch,
+         "state": state, "normalizer": _normalizer_state(normalizer), "meta": meta,
+         "torch_version": str(torch.__version__)},
+        path,
+    )  # fmt: skip
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
+) -> tuple[Model, Normalizers, dict[str, Any]]:
+    """Read a checkpoint → ``(model, normalizer, meta)``; torch models come back in eval mode."""
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise ValueError(f"{os.fspath(path)} is not a {FORMAT} file")
+    if ckpt["format_version"] != FORMAT_VERSION:
+        raise ValueError(f"{os.fspath(path)}: format version {ckpt['format_version']}, "
+                         f"this code reads {FORMAT_VERSION}")  # fmt: skip
+    arch, state = dict(ckpt["arch"]), ckpt["state"]
+    if ckpt["kind"] == "torch":
+        model: Model = build_model(**arch)
+        model.load_state_dict(state)
+        model.eval()
+    elif ckpt["kind"] == "tree":
+        model = TreeBaseline.from_bytes(state.numpy().tobytes())
+    elif ckpt["kind"] == "idm":
+        model = IDM.from_state_dict(arch, state)
+    else:
+        raise ValueError(f"{os.fspath(path)}: unknown model kind {ckpt['kind']!r}")
+    return model, _normalizer_from_state(ckpt["normalizer"]), dict(ckpt["meta"])
+
+
+def _check_rebuilds(arch: dict[str, Any], state: Mapping[str, torch.Tensor]) -> None:
+    rebuilt = build_model(**arch).state_dict()
+    want = {k: tuple(v.shape) for k, v in state.items()}
+    got = {k: tuple(v.shape) for k, v in rebuilt.items()}
+    if want != got:
+        diff = sorted(set(want.items()) ^ set(got.items()))[:5]
+        raise ValueError(f"arch {arch} does not rebuild this model; first differences: {diff}")
+
+
+def _normalizer_state(normalizer: Normalizers) -> dict[str, Any] | None:
+    if normalizer is None:
+        return None
+    if isinstance(normalizer, Normalizer):
+        return {"single": normalizer.state_dict()}
+    return {"named": {k: n.state_dict() for k, n in normalizer.items()}}
+
+
+def _normalizer_from_state(state: dict[str, Any] | None) -> Normalizers:
+    if state is None:
+        return None
+    if "single" in state:
+        return Normalizer.from_state_dict(state["single"])
+    return {k: Normalizer.from_state_dict(s) for k, s in state["named"].items()}

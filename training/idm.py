@@ -1,0 +1,164 @@
+"""The Intelligent Driver Model (Treiber et al. 2000), fitted by bounded least squares.
+
+    a = a_max [1 - (v / v0)^delta - (s* / s)^2],  s* = s0 + v T + v dv / (2 sqrt(a_max b))
+
+with v the car's longitudinal speed (m/s), s the gap to the front car (m), dv = v - v_lead the
+closing speed (m/s, positive when approaching). Without a front car only the free-road term
+``a_max [1 - (v / v0)^delta]`` applies. Gap and speed are whatever the recipe measures (the
+paper's dx is centre to centre, so a fitted s0 absorbs the car lengths).
+
+Fitting: each training window gives one sample, the state at the last observed frame and the
+first future longitudinal acceleration ``y[:, 0, 0]`` (a_{t+1} = (v_{t+1} - v_t) / dt drives
+the car from frame t to t+1). ``delta`` is fixed (4, the usual value) unless ``fit_delta``: it
+is poorly identified from car-following data.
+
+Prediction: the IDM is rolled forward P steps of ``dt`` from the last observed state, the lead
+car keeping its last speed; speed never goes below 0 (a stopped car does not reverse), so the
+reported acceleration is the speed change actually applied. Lateral (and vertical) = 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from scipy.optimize import least_squares
+
+_NAMES = ("a_max", "v0", "time_headway", "s0", "b", "delta")
+# Physically plausible ranges: (lower, upper) per parameter, units as in IDMParams.
+_BOUNDS = {"a_max": (0.05, 10.0), "v0": (0.5, 70.0), "time_headway": (0.05, 10.0),
+           "s0": (0.0, 20.0), "b": (0.05, 15.0), "delta": (1.0, 10.0)}  # fmt: skip
+_START = {"a_max": 1.0, "v0": 20.0, "time_headway": 1.5, "s0": 2.0, "b": 2.0, "delta": 4.0}
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    """a_max (m/s^2) maximum acceleration, v0 (m/s) desired speed, time_headway (s) T,
+    s0 (m) jam gap, b (m/s^2) comfortable deceleration, delta (-) acceleration exponent."""
+
+    a_max: float
+    v0: float
+    time_headway: float
+    s0: float
+    b: float
+    delta: float = 4.0
+
+
+def idm_acceleration(
+    p: IDMParams,
+    speed: np.ndarray,
+    gap: np.ndarray,
+    closing: np.ndarray,
+    front_found: np.ndarray,
+    min_gap_m: float = 0.5,
+) -> np.ndarray:
+    """IDM acceleration (m/s^2), elementwise over arrays of one shape (speed m/s, gap m,
+    closing m/s, front_found bool). Gaps below ``min_gap_m`` count as ``min_gap_m``: the
+    interaction term then demands a hard brake instead of dividing by ~0."""
+    v = np.maximum(speed, 0.0)
+    free = 1.0 - (v / p.v0) ** p.delta
+    s_star = p.s0 + v * p.time_headway + v * closing / (2.0 * np.sqrt(p.a_max * p.b))
+    # s* < 0 (fast-opening gap) would make the term act like a pull; IDM clamps it at 0.
+    interaction = (np.maximum(s_star, 0.0) / np.maximum(gap, min_gap_m)) ** 2
+    return p.a_max * (free - np.where(front_found, interaction, 0.0))
+
+
+class IDM:
+    """IDM fitted to windows; ``fit`` / ``predict`` on explicit per-frame arrays.
+
+    Arrays (B windows, T observed frames): ``speed`` (B, T) m/s longitudinal, ``gap`` (B, T) m,
+    ``closing`` (B, T) m/s, ``front_found`` (B, T) bool; ``y`` (B, P, K) m/s^2 with the
+    longitudinal acceleration at ``[..., 0]`` (the corrected recipe's vehicle-frame ax).
+    ``dt`` (s) is the frame interval (Waymo: 0.1 s).
+    """
+
+    def __init__(
+        self, dt: float = 0.1, delta: float = 4.0, fit_delta: bool = False, min_gap_m: float = 0.5
+    ) -> None:
+        self.dt, self.delta, self.fit_delta, self.min_gap_m = dt, delta, fit_delta, min_gap_m
+        self.arch = {"name": "idm", "dt": dt, "delta": delta, "fit_delta": fit_delta,
+                     "min_gap_m": min_gap_m}  # fmt: skip
+        self.params: IDMParams | None = None
+        self.shape: dict[str, int] = {}  # n_pred, n_targets once fitted
+        self.report: dict[str, Any] = {}
+
+    def _free(self) -> tuple[str, ...]:
+        return _NAMES if self.fit_delta else _NAMES[:-1]
+
+    def _params(self, theta: np.ndarray) -> IDMParams:
+        values = dict(zip(self._free(), theta.tolist(), strict=True))
+        return IDMParams(**({"delta": self.delta} | values))
+
+    def fit(self, speed, gap, closing, front_found, y: np.ndarray) -> IDM:
+        """Least-squares fit of the IDM parameters; sets ``params`` and ``report``."""
+        v, s, dv, found = (a[:, -1] for a in _check(speed, gap, closing, front_found))
+        y = np.asarray(y, np.float64)
+        if y.ndim != 3 or len(y) != len(v):
+            raise ValueError(f"y must be (B={len(v)}, P, K), got {y.shape}")
+        target = y[:, 0, 0]  # (B,) the acceleration the last observed state drives
+
+        def residuals(theta: np.ndarray) -> np.ndarray:  # (B,)
+            return idm_acceleration(self._params(theta), v, s, dv, found, self.min_gap_m) - target
+
+        names = self._free()
+        lower, upper = (np.array([_BOUNDS[n][i] for n in names]) for i in (0, 1))
+        start = np.array([self.delta if n == "delta" else _START[n] for n in names])
+        sol = least_squares(residuals, np.clip(start, lower, upper), bounds=(lower, upper),
+                            x_scale="jac")  # fmt: skip
+        self.params = self._params(sol.x)
+        self.shape = {"n_pred": y.shape[1], "n_targets": y.shape[2]}
+        self.report = {
+            "params": asdict(self.params),
+            "rmse_mps2": float(np.sqrt(np.mean(sol.fun**2))),
+            "n_windows": int(len(v)),
+            "n_free_road": int((~found).sum()),
+            "n_gap_below_min": int((found & (s < self.min_gap_m)).sum()),
+            "at_bound": [n for n, x, lo, hi in zip(names, sol.x, lower, upper, strict=True)
+                         if np.isclose(x, lo) or np.isclose(x, hi)],
+            "success": bool(sol.success),
+            "message": str(sol.message),
+        }  # fmt: skip
+        return self
+
+    def predict(self, speed, gap, closing, front_found) -> np.ndarray:
+        """Roll the IDM P steps from the last observed state → (B, P, K) float32, m/s^2."""
+        if self.params is None:
+            raise RuntimeError("IDM is not fitted")
+        v, s, dv, found = (a[:, -1].copy() for a in _check(speed, gap, closing, front_found))
+        v_lead = v - dv  # constant lead speed (m/s)
+        out = np.zeros((len(v), self.shape["n_pred"], self.shape["n_targets"]), np.float32)
+        for step in range(self.shape["n_pred"]):
+            a = idm_acceleration(self.params, v, s, v - v_lead, found, self.min_gap_m)
+            v_next = np.maximum(v + a * self.dt, 0.0)
+            out[:, step, 0] = (v_next - v) / self.dt
+            # Constant acceleration over the step: the car covers dt (v + v_next) / 2.
+            s = s - self.dt * ((v + v_next) / 2.0 - v_lead)
+            v = v_next
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        """Fitted parameters, shapes and report as plain JSON-able values."""
+        if self.params is None:
+            raise RuntimeError("IDM is not fitted")
+        return {"params": asdict(self.params), "shape": self.shape, "report": self.report}
+
+    @classmethod
+    def from_state_dict(cls, arch: dict[str, Any], state: dict[str, Any]) -> IDM:
+        """Rebuild from ``arch`` (``IDM.arch``) and ``state_dict()``."""
+        model = cls(**{k: v for k, v in arch.items() if k != "name"})
+        model.params = IDMParams(**state["params"])
+        model.shape, model.report = dict(state["shape"]), dict(state["report"])
+        return model
+
+
+def _check(speed, gap, closing, front_found) -> tuple[np.ndarray, ...]:
+    arrays = [np.asarray(a, np.float64) for a in (speed, gap, closing)]
+    found = np.asarray(front_found, bool)
+    if found.ndim != 2 or any(a.shape != found.shape for a in arrays):
+        shapes = [a.shape for a in (*arrays, found)]
+        raise ValueError(f"speed, gap, closing, front_found must all be (B, T); got {shapes}")
+    if not all(np.isfinite(a[found]).all() for a in arrays[1:]) or not np.isfinite(arrays[0]).all():
+        raise ValueError("non-finite speed, or non-finite gap/closing where front_found")
+    # Where no front car, gap and closing are 0 by convention; they are not read.
+    return (*arrays, found)
