@@ -16,11 +16,23 @@ from dataclasses import dataclass
 import numpy as np
 
 # Camera names and their enum values (CameraName.Name in the proto).
-CAMERA_NAMES: dict[int, str] = {1: "FRONT", 2: "FRONT_LEFT", 3: "FRONT_RIGHT", 4: "SIDE_LEFT", 5: "SIDE_RIGHT"}
+CAMERA_NAMES: dict[int, str] = {
+    1: "FRONT",
+    2: "FRONT_LEFT",
+    3: "FRONT_RIGHT",
+    4: "SIDE_LEFT",
+    5: "SIDE_RIGHT",
+}
 CAMERA_IDS: dict[str, int] = {v: k for k, v in CAMERA_NAMES.items()}
 
 FULL_WIDTH = 1920
-FULL_HEIGHT = {"FRONT": 1280, "FRONT_LEFT": 1280, "FRONT_RIGHT": 1280, "SIDE_LEFT": 886, "SIDE_RIGHT": 886}
+FULL_HEIGHT = {
+    "FRONT": 1280,
+    "FRONT_LEFT": 1280,
+    "FRONT_RIGHT": 1280,
+    "SIDE_LEFT": 886,
+    "SIDE_RIGHT": 886,
+}
 # Yaw of each camera's optical axis from the vehicle's +x axis (radians, left positive).
 CAMERA_YAW_RAD = {
     "FRONT": 0.0,

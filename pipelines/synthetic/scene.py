@@ -89,6 +89,21 @@ class GroundTruth:
     accel_lat_mps2: np.ndarray  # (T,) ego's true acceleration to its left
     light_state_ahead: list[str]  # "none" | LIGHT_RED | LIGHT_YELLOW | LIGHT_GREEN
     curvature_per_m: np.ndarray  # (T,) road curvature at the ego
+    # Added with the simulator (world.py); defaults keep older constructors working. All (T,).
+    # Ego speed (m/s), yaw rate (rad/s, left positive) and its own brake lights.
+    speed_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    yaw_rate_radps: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    brake_light: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    # The lead: bumper-to-bumper gap along the lane (m), speed (m/s), lateral offset from the
+    # centre of the ego's lane (m, left positive), NaN without a lead; its brake lights.
+    lead_gap_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    lead_speed_mps: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    lead_lane_offset_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    lead_brake_light: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    # Ego front bumper to the stop line of the light ahead (m), NaN where there is none.
+    light_distance_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    on_curve: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # |curvature| > 1e-3
+    scenario: str = ""  # the lead car's scripted behaviour (world.SCENARIOS)
 
 
 @dataclass

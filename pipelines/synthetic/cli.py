@@ -1,0 +1,60 @@
+"""``drivecast synth``: write a synthetic Waymo-format world (tars + ground-truth sidecars)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return value
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="directory to write into")
+    parser.add_argument("--tars", type=_positive, default=1, help="tars per split (default 1)")
+    parser.add_argument(
+        "--segments-per-tar", type=_positive, default=2, help="segments in each tar (default 2)"
+    )
+    parser.add_argument(
+        "--frames", type=_positive, default=199, help="frames per segment at 10 Hz (default 199)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
+    parser.add_argument(
+        "--image-width", type=_positive, default=480, help="rendered width in pixels (default 480)"
+    )
+    parser.add_argument(
+        "--cameras",
+        choices=("all", "FRONT"),
+        default="all",
+        help="render all five cameras or only FRONT (default all)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from pipelines.synthetic.writer import TRUTH_DIR, write_world
+
+    def progress(line: str) -> None:
+        print(f"synth: {line}", file=sys.stderr, flush=True)
+
+    paths = write_world(
+        args.out,
+        tars=args.tars,
+        segments_per_tar=args.segments_per_tar,
+        frames=args.frames,
+        seed=args.seed,
+        image_width=args.image_width,
+        cameras=args.cameras,
+        progress=progress,
+    )
+    n_tars = sum(p.suffix == ".tar" for p in paths)
+    n_segments = len(paths) - n_tars
+    print(
+        f"wrote {n_tars} tars ({args.tars} training, {args.tars} validation), "
+        f"{n_segments} segments of {args.frames} frames ({args.cameras} cameras, "
+        f"{args.image_width} px wide) to {args.out}, truth sidecars in {args.out}/{TRUTH_DIR}"
+    )
+    return 0

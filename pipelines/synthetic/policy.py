@@ -1,0 +1,187 @@
+"""The hidden car-following policy of the synthetic Waymo car, and the driver model of traffic.
+
+Everything a learner must recover lives here: an Intelligent Driver Model (Treiber et al.,
+2000) with per-segment parameters, which reacts to the gap and closing speed of the lead car,
+stops for red lights, and brakes *early* when the lead car's brake lights come on (the lights
+are drawn in the camera images and appear in no label). Commands pass through a pedal model:
+the brake lights follow the driver's foot at once, while the acceleration follows the command
+with a lag and a jerk limit, so an image shows a braking manoeuvre before any velocity does.
+
+All quantities are scalars or numpy arrays along the vehicle's own path (longitudinal):
+speeds in m/s, accelerations in m/s^2, gaps bumper to bumper in metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# Hard physical bounds of every simulated acceleration (m/s^2): braking beyond ~0.8 g or
+# accelerating beyond ~0.3 g is out of reach of the cars modelled here.
+MAX_DECEL_MPS2 = 7.5
+MAX_ACCEL_MPS2 = 3.0
+# Brake-light hysteresis on the commanded acceleration (m/s^2): the foot moves to the brake
+# pedal below the first, off it above the second; mild decelerations are coasting.
+BRAKE_ON_MPS2 = -0.6
+BRAKE_OFF_MPS2 = -0.2
+STOPPED_MPS = 0.05  # below this a car holding a non-positive command keeps its brakes on
+# The Waymo car reacts to a stop line (red light) from this distance (metres), fading in from
+# 75% of it so that the command never jumps as a light comes into range.
+LIGHT_RANGE_M = 150.0
+
+
+@dataclass(frozen=True)
+class DriverParams:
+    """One driver's car-following parameters (IDM names in brackets)."""
+
+    desired_speed_mps: float  # [v0] on a straight, free road
+    time_headway_s: float  # [T]
+    min_gap_m: float  # [s0] at standstill, bumper to bumper
+    max_accel_mps2: float  # [a]
+    comfort_decel_mps2: float  # [b]
+    pedal_tau_s: float  # lag of the acceleration behind the command
+    jerk_limit_mps3: float  # most the acceleration changes per second
+    brake_anticipation_mps: float  # speed drop assumed of a lead car whose brake lights are on
+    yellow_decel_mps2: float  # stops at yellow when it can do so with at most this deceleration
+    noise_std_mps2: float  # std of the driver's acceleration noise (Ornstein-Uhlenbeck)
+    noise_tau_s: float  # correlation time of that noise
+    perception_range_m: float  # gap beyond which a lead car is not reacted to
+    curve_lat_accel_mps2: float  # lateral acceleration the driver accepts on curves
+
+
+def sample_ego_params(rng: np.random.Generator, speed_limit_mps: float) -> DriverParams:
+    """A Waymo car's policy for one segment: cautious, smooth, and different every segment."""
+    return DriverParams(
+        desired_speed_mps=speed_limit_mps * rng.uniform(0.95, 1.1),
+        time_headway_s=rng.uniform(1.0, 2.0),
+        min_gap_m=rng.uniform(2.0, 4.0),
+        max_accel_mps2=rng.uniform(1.0, 2.0),
+        comfort_decel_mps2=rng.uniform(1.5, 3.0),
+        pedal_tau_s=rng.uniform(0.25, 0.45),
+        jerk_limit_mps3=rng.uniform(5.0, 8.0),
+        brake_anticipation_mps=rng.uniform(2.0, 5.0),
+        yellow_decel_mps2=rng.uniform(2.5, 4.0),
+        noise_std_mps2=rng.uniform(0.05, 0.2),
+        noise_tau_s=rng.uniform(0.5, 2.0),
+        perception_range_m=rng.uniform(55.0, 65.0),
+        curve_lat_accel_mps2=rng.uniform(1.5, 2.5),
+    )
+
+
+def idm_free(v: np.ndarray, v0: np.ndarray, a_max: np.ndarray, b_free: np.ndarray) -> np.ndarray:
+    """Free-road acceleration: IDM's ``a (1 - (v / v0)^4)`` below the desired speed ``v0``,
+    and a speed-tracking deceleration (at most ``b_free``) above it, which keeps a desired
+    speed of zero (a scripted stop) well defined."""
+    v0_safe = np.maximum(v0, 0.1)
+    below = a_max * (1.0 - (np.minimum(v, v0_safe) / v0_safe) ** 4)
+    above = -np.minimum(b_free, 0.8 * (v - v0))
+    return np.where(v <= v0, below, above)
+
+
+def idm_interaction(
+    v: np.ndarray,
+    dv: np.ndarray,
+    gap_m: np.ndarray,
+    params_s0: np.ndarray,
+    params_t: np.ndarray,
+    a_max: np.ndarray,
+    b: np.ndarray,
+) -> np.ndarray:
+    """IDM's interaction term ``-a (s* / s)^2`` (<= 0) for closing speed ``dv = v - v_lead``.
+
+    An infinite gap gives 0; gaps are floored at 0.1 m so that contact gives a large finite
+    braking command rather than a division by zero.
+    """
+    s_star = params_s0 + np.maximum(0.0, v * params_t + v * dv / (2.0 * np.sqrt(a_max * b)))
+    return -a_max * (s_star / np.maximum(gap_m, 0.1)) ** 2
+
+
+def must_stop_for_light(
+    state: str, distance_m: np.ndarray, v: np.ndarray, accept_decel_mps2: np.ndarray | float
+) -> np.ndarray:
+    """Whether drivers ``distance_m`` before a stop line treat it as a standing obstacle.
+
+    Red: stop unless it is physically too late. Yellow: stop where it can be done with at most
+    ``accept_decel_mps2``, else drive through (the yellow lasts long enough to clear).
+    Past the line (negative distance) or at green: no.
+    """
+    distance_m = np.asarray(distance_m, dtype=float)
+    if state == "green":
+        return np.zeros(distance_m.shape, dtype=bool)
+    decel = MAX_DECEL_MPS2 if state == "red" else accept_decel_mps2
+    v = np.asarray(v, dtype=float)
+    return (distance_m >= 0.0) & (distance_m > v * v / (2.0 * decel))
+
+
+def ego_command(
+    p: DriverParams,
+    v: float,
+    curve_speed_mps: float,
+    lead_gap_m: float,
+    lead_speed_mps: float,
+    lead_brake_light: bool,
+    stop_line_gap_m: float,
+    noise_mps2: float,
+) -> float:
+    """The hidden policy: the Waymo car's commanded acceleration (m/s^2, along its heading).
+
+    ``lead_gap_m`` is ``inf`` without a lead car; ``stop_line_gap_m`` is ``inf`` unless a red
+    (or stoppable yellow) light is ahead. A lead whose brake lights are on is treated as if it
+    were already ``brake_anticipation_mps`` slower, which brakes before the closing speed
+    shows. Its interaction fades out between 75% and 100% of the perception range, so the
+    command never jumps when a lead car comes into range.
+    """
+    v0 = min(p.desired_speed_mps, curve_speed_mps)
+    free = float(idm_free(np.float64(v), np.float64(v0), p.max_accel_mps2, p.comfort_decel_mps2))
+    interaction = 0.0
+    if np.isfinite(lead_gap_m):
+        v_lead = lead_speed_mps
+        if lead_brake_light:
+            v_lead = max(0.0, v_lead - p.brake_anticipation_mps)
+        fade = np.clip((p.perception_range_m - lead_gap_m) / (0.25 * p.perception_range_m), 0, 1)
+        interaction = fade * float(
+            idm_interaction(
+                v,
+                v - v_lead,
+                lead_gap_m,
+                p.min_gap_m,
+                p.time_headway_s,
+                p.max_accel_mps2,
+                p.comfort_decel_mps2,
+            )
+        )
+    if np.isfinite(stop_line_gap_m):
+        # A stop line is a standing obstacle; the nearer constraint of the two governs.
+        fade = np.clip((LIGHT_RANGE_M - stop_line_gap_m) / (0.25 * LIGHT_RANGE_M), 0, 1)
+        stop = fade * float(
+            idm_interaction(
+                v,
+                v,
+                stop_line_gap_m,
+                0.5,
+                p.time_headway_s,
+                p.max_accel_mps2,
+                p.comfort_decel_mps2,
+            )
+        )
+        interaction = min(interaction, stop)
+    a = free + interaction
+    return float(np.clip(a + noise_mps2, -MAX_DECEL_MPS2, MAX_ACCEL_MPS2))
+
+
+def pedal_step(
+    a: np.ndarray, a_cmd: np.ndarray, dt_s: float, tau_s: np.ndarray, jerk_mps3: np.ndarray
+) -> np.ndarray:
+    """The acceleration one step later: a first-order lag behind the command, jerk-limited."""
+    step = (a_cmd - a) * np.minimum(dt_s / tau_s, 1.0)
+    step = np.clip(step, -jerk_mps3 * dt_s, jerk_mps3 * dt_s)
+    return np.clip(a + step, -MAX_DECEL_MPS2, MAX_ACCEL_MPS2)
+
+
+def brake_light_step(lit: np.ndarray, a_cmd: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Brake lights after this step's command: on with the foot on the pedal (hysteresis),
+    and kept on by a car standing still with a non-positive command."""
+    pressing = np.where(lit, a_cmd < BRAKE_OFF_MPS2, a_cmd < BRAKE_ON_MPS2)
+    holding = (v < STOPPED_MPS) & (a_cmd <= 0.05)
+    return pressing | holding
