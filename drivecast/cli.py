@@ -16,6 +16,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("pipelines.synthetic.cli", "write a synthetic Waymo-format world (tars + sidecars)"),
     "inspect": ("pipelines.waymo.inspect", "print one line per frame of a tar, tfrecord or glob"),
     "sql": ("feature_store.sql_cli", "query the feature store with DuckDB (no query: interactive)"),
+    "dataset": ("feature_store.dataset_cli", "build training datasets from the store by recipe"),
+    "etl": ("pipelines.etl_cli", "run the Beam ETL from Waymo tars into the feature store"),
 }
 
 

@@ -1,0 +1,466 @@
+"""The dataset builder: a recipe over the store's ``frames`` → windows of (inputs, targets).
+
+All per-frame work happens in DuckDB, in one query over the ``frames`` view:
+
+- each input and target is smoothed with ``AVG(col) OVER (PARTITION BY segment, run_index
+  ORDER BY frame_index ROWS BETWEEN p PRECEDING AND f FOLLOWING)``, centred (p = f) or
+  trailing (f = 0), the same numbers as feature_store.smoothing's numpy functions, shrinking
+  windows at a run's ends included;
+- each frame's position in its run and the run's length give, in SQL, whether a window of
+  ``past + future`` frames starts there (every ``stride``-th frame of a run, and the window
+  fits inside the run). Partitioning by (segment, run_index) means no window and no average
+  crosses a segment boundary or a time break (feature_store.kinematics).
+
+The ordered per-frame matrix is fetched once (Arrow → numpy) and windows are gathered with
+fancy indexing, ``X[starts[:, None] + arange(past)]``: no Python loop over rows. Every valid
+window is taken once (stride 1 by default): consecutive windows overlap, as is standard, and
+none is duplicated (the authors' sampling with replacement is not copied).
+
+Output under ``<out_dir>/<dataset_id>/`` (``out_dir`` defaults to ``<store>/datasets``)::
+
+    manifest.json          recipe (full definition), parameters, store files read, counts
+    frame_keys.parquet     one row per frame fetched: segment, timestamp_micros, frame_index,
+                           split (the store's), run_index, dataset_split
+    <split>/x.npy          (W, past, F) float32 inputs          split in train, val, test
+    <split>/y.npy          (W, future, K) float32 targets
+    <split>/rows.npy       (W, past + future) int64 rows of frame_keys.parquet of each window
+
+so a trainer joins embeddings or images by (segment, timestamp_micros) of a window's rows.
+The folder is written under a temporary name and renamed into place, so a reader never sees a
+half-written dataset. ``dataset_id`` hashes the resolved recipe, the builder version and the
+frames files read (path relative to the store, size, mtime): the same store and recipe give
+the same id, and a build whose manifest exists is skipped unless ``force``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from drivecast import __version__
+from feature_store import catalog, store
+from feature_store.registry import DATASET_SPLITS, Recipe, Smoothing, assign_splits, get_recipe
+from feature_store.schema import FRAMES
+
+# Bumped whenever the builder's output for the same recipe and store would change.
+BUILDER_VERSION = 1
+DATASETS = "datasets"
+MANIFEST = "manifest.json"
+FRAME_KEYS = "frame_keys.parquet"
+ARRAYS = ("x", "y", "rows")
+_ASSIGN = "_dataset_split_assignment"
+_SNAPSHOT = "_dataset_frames"
+
+
+def _ident(name: str) -> str:
+    return '"' + name.replace('"', '""') + '"'
+
+
+def _frame_clause(s: Smoothing) -> str:
+    before = f"{s.preceding} PRECEDING" if s.preceding else "CURRENT ROW"
+    after = f"{s.following} FOLLOWING" if s.following else "CURRENT ROW"
+    return f"ROWS BETWEEN {before} AND {after}"
+
+
+def smoothed_sql(column: str, smoothing: Smoothing) -> str:
+    """The SQL of ``column`` smoothed inside its run (a DOUBLE; booleans count as 0 / 1)."""
+    return (
+        f"AVG(CAST({_ident(column)} AS DOUBLE)) OVER (PARTITION BY segment, run_index "
+        f"ORDER BY frame_index {_frame_clause(smoothing)})"
+    )
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """The matrix query of a recipe: SQL, and which result columns are x's and y's."""
+
+    sql: str
+    x_columns: tuple[str, ...]
+    y_columns: tuple[str, ...]
+
+
+def source_columns(recipe: Recipe) -> list[str]:
+    """The frames columns a build of ``recipe`` reads: keys, run, inputs and targets."""
+    keys = ["segment", "timestamp_micros", "frame_index", "split", "run_index"]
+    return keys + list(dict.fromkeys(recipe.input_names + recipe.targets))
+
+
+def plan(recipe: Recipe, source: str = "frames", assignment: str = _ASSIGN) -> _Plan:
+    """The one query that gives every assigned frame, ordered, with smoothed inputs, targets
+    and a ``window_start`` flag. ``source`` names a relation with ``source_columns(recipe)``
+    (the frames view, or a snapshot of it), ``assignment`` one of (segment, split_code)."""
+    aliases: dict[tuple[str, Smoothing], str] = {}  # the same average is computed once
+
+    def alias(column: str, smoothing: Smoothing) -> str:
+        key = (column, smoothing)
+        if key not in aliases:
+            aliases[key] = f"_c{len(aliases)}"
+        return aliases[key]
+
+    x_cols = tuple(alias(c, recipe.smoothing) for c in recipe.input_names)
+    y_cols = tuple(alias(c, recipe.target_smoothing) for c in recipe.targets)
+    smoothed = ",\n           ".join(
+        f"{smoothed_sql(c, s)} AS {a}" for (c, s), a in aliases.items()
+    )
+    span = recipe.past + recipe.future
+    sql = f"""
+WITH src AS (
+    SELECT f.*, a.split_code
+    FROM {_ident(source)} AS f JOIN {_ident(assignment)} AS a USING (segment)
+), smoothed AS (
+    SELECT split_code, segment, timestamp_micros, frame_index, split, run_index,
+           {smoothed},
+           ROW_NUMBER() OVER (PARTITION BY segment, run_index ORDER BY frame_index) - 1
+               AS position_in_run,
+           COUNT(*) OVER (PARTITION BY segment, run_index) AS run_length
+    FROM src
+)
+SELECT *,
+       (position_in_run % {recipe.stride} = 0
+        AND position_in_run + {span} <= run_length) AS window_start
+FROM smoothed
+ORDER BY split_code, segment, run_index, frame_index
+"""
+    return _Plan(sql, x_cols, y_cols)
+
+
+# ---------------------------------------------------------------------------------- identity
+
+
+def store_files(store_dir: str) -> list[dict[str, Any]]:
+    """The frames files a build reads: path relative to the store, size (bytes), mtime (ns)."""
+    out = []
+    for path in store.table_files(store_dir, FRAMES):
+        st = os.stat(path)
+        rel = os.path.relpath(path, store_dir).replace(os.sep, "/")
+        out.append({"path": rel, "size": st.st_size, "mtime_ns": st.st_mtime_ns})
+    return out
+
+
+def dataset_id(recipe: Recipe, files: list[dict[str, Any]]) -> str:
+    """``<recipe name>-<hash>`` of the resolved recipe, the builder version and ``files``."""
+    payload = {
+        "builder_version": BUILDER_VERSION,
+        "recipe": recipe.definition(),
+        "files": files,
+    }
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
+    return f"{recipe.name}-{hashlib.sha256(text.encode()).hexdigest()[:16]}"
+
+
+def default_out_dir(store_dir: str) -> str:
+    """Where datasets of ``store_dir`` go unless told otherwise: ``<store>/datasets``."""
+    return os.path.join(store_dir, DATASETS)
+
+
+# ---------------------------------------------------------------------------------- datasets
+
+
+@dataclass
+class BuiltDataset:
+    """A built dataset on disk: its manifest and (lazily loaded) arrays.
+
+    ``numpy(split)`` → ``(x, y)``: x ``(W, past, F)`` float32 inputs (``feature_names``),
+    y ``(W, future, K)`` float32 targets (``target_names``). ``rows(split)`` ``(W, past +
+    future)`` int64: each window's rows of ``frame_keys()``. ``reused``: read from disk (a
+    build that found its dataset already there, or ``load_dataset``), not built by this call.
+    """
+
+    path: str
+    manifest: dict[str, Any]
+    reused: bool = False
+    _arrays: dict[tuple[str, str], np.ndarray] = field(default_factory=dict, repr=False)
+    _keys: pa.Table | None = field(default=None, repr=False)
+
+    @property
+    def dataset_id(self) -> str:
+        return self.manifest["dataset_id"]
+
+    @property
+    def recipe(self) -> Recipe:
+        """The recipe exactly as it was built (from the manifest's definition)."""
+        return Recipe.from_definition(self.manifest["recipe"]["definition"])
+
+    @property
+    def feature_names(self) -> list[str]:
+        return list(self.manifest["feature_names"])
+
+    @property
+    def target_names(self) -> list[str]:
+        return list(self.manifest["target_names"])
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Windows per split."""
+        return {s: c["windows"] for s, c in self.manifest["counts"].items()}
+
+    def _array(self, split: str, name: str) -> np.ndarray:
+        if split not in DATASET_SPLITS:
+            raise KeyError(f"no split {split!r}; splits are {DATASET_SPLITS}")
+        key = (split, name)
+        if key not in self._arrays:
+            self._arrays[key] = np.load(os.path.join(self.path, split, f"{name}.npy"))
+        return self._arrays[key]
+
+    def numpy(self, split: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(x, y)`` of ``split``: ``(W, past, F)`` and ``(W, future, K)`` float32."""
+        return self._array(split, "x"), self._array(split, "y")
+
+    def torch(self, split: str) -> tuple[Any, Any]:
+        """``(x, y)`` of ``split`` as torch tensors sharing the numpy arrays' memory."""
+        import torch
+
+        x, y = self.numpy(split)
+        return torch.from_numpy(x), torch.from_numpy(y)
+
+    def rows(self, split: str) -> np.ndarray:
+        """``(W, past + future)`` int64: each window's frames as rows of ``frame_keys()``."""
+        return self._array(split, "rows")
+
+    def frame_keys(self) -> pa.Table:
+        """One row per frame: segment, timestamp_micros, frame_index, split, run_index,
+        dataset_split."""
+        if self._keys is None:
+            self._keys = pq.read_table(os.path.join(self.path, FRAME_KEYS))
+        return self._keys
+
+    def window_keys(self, split: str) -> dict[str, np.ndarray]:
+        """Each window's keys: ``segment`` ``(W,)`` and ``timestamp_micros``, ``frame_index``
+        ``(W, past + future)`` (the first ``past`` columns are the observed frames)."""
+        keys, rows = self.frame_keys(), self.rows(split)
+        seg = keys.column("segment").to_numpy(zero_copy_only=False)
+        ts = keys.column("timestamp_micros").to_numpy()
+        fi = keys.column("frame_index").to_numpy()
+        return {"segment": seg[rows[:, 0]], "timestamp_micros": ts[rows], "frame_index": fi[rows]}
+
+
+def _segment_splits(con: Any, source: str) -> dict[str, str]:
+    """Each segment's store split; ValueError when a segment sits under two splits, or when
+    a frame lacks its run or position (a window could then cross a time break)."""
+    src = _ident(source)
+    missing = con.sql(
+        f"SELECT list(DISTINCT segment ORDER BY segment) FROM {src} "
+        "WHERE run_index IS NULL OR frame_index IS NULL OR split IS NULL"
+    ).fetchall()[0][0]
+    if missing:
+        raise ValueError(f"frames without run_index, frame_index or split in segments {missing}")
+    rows = con.sql(
+        f"SELECT segment, list(DISTINCT split ORDER BY split) FROM {src} GROUP BY segment"
+    ).fetchall()
+    mixed = {seg: splits for seg, splits in rows if len(splits) != 1}
+    if mixed:
+        raise ValueError(f"segments under more than one split in the store: {mixed}")
+    return {seg: splits[0] for seg, splits in rows}
+
+
+def _windows(
+    starts: np.ndarray, past: int, future: int, xm: np.ndarray, ym: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gather windows from the per-frame matrices: rows (W, past + future), x, y."""
+    rows = starts[:, None] + np.arange(past + future, dtype=np.int64)  # (W, past + future)
+    return xm[rows[:, :past]], ym[rows[:, past:]], rows
+
+
+def _matrix(table: pa.Table, columns: tuple[str, ...]) -> np.ndarray:
+    """``(N, len(columns))`` float32 from result columns (one conversion per column)."""
+    out = np.empty((table.num_rows, len(columns)), dtype=np.float32)
+    for j, name in enumerate(columns):
+        out[:, j] = table.column(name).to_numpy()
+    return out
+
+
+def _check_finite(x: np.ndarray, names: list[str], what: str, split: str) -> None:
+    bad = ~np.isfinite(x).all(axis=(0, 1))  # (F,)
+    if bad.any():
+        cols = [n for n, b in zip(names, bad, strict=True) if b]
+        raise ValueError(f"{split}: non-finite (NULL or NaN) {what} in windows of {cols}")
+
+
+def _utc_now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+def build_dataset(
+    store_dir: str,
+    recipe: Recipe | str,
+    past: int | None = None,
+    future: int | None = None,
+    stride: int | None = None,
+    out_dir: str | None = None,
+    force: bool = False,
+) -> BuiltDataset:
+    """Build (or find already built) the windows of ``recipe`` over the store's frames.
+
+    ``past``, ``future``, ``stride`` default to the recipe's (10, 5, 1). ``out_dir`` holds
+    dataset folders (default ``<store>/datasets``). Raises ValueError when a segment sits
+    under two store splits or a window holds a non-finite value (nothing is filled silently),
+    RuntimeError when the frames files change while the build reads them.
+    """
+    base = get_recipe(recipe) if isinstance(recipe, str) else recipe
+    rec = base.with_params(past, future, stride)
+    out_dir = out_dir or default_out_dir(store_dir)
+    files = store_files(store_dir)
+    did = dataset_id(rec, files)
+    final = os.path.join(out_dir, did)
+    if not force and os.path.exists(os.path.join(final, MANIFEST)):
+        return load_dataset(final)
+
+    p = plan(rec, _SNAPSHOT)
+    with catalog.connect(store_dir) as con:
+        # One read of the files for both queries below (each file opened once).
+        cols = ", ".join(_ident(c) for c in source_columns(rec))
+        snapshot = f"CREATE TEMP TABLE {_ident(_SNAPSHOT)} AS SELECT {cols} FROM frames;"
+        con.execute(snapshot)
+        seg_splits = _segment_splits(con, _SNAPSHOT)
+        assigned = assign_splits(seg_splits, rec)
+        code = {s: i for i, s in enumerate(DATASET_SPLITS)}
+        segs = sorted(assigned)
+        con.register(
+            _ASSIGN,
+            pa.table(
+                {
+                    "segment": pa.array(segs, pa.string()),
+                    "split_code": pa.array([code[assigned[s]] for s in segs], pa.int8()),
+                }
+            ),
+        )
+        table = con.sql(p.sql).to_arrow_table()
+    if store_files(store_dir) != files:
+        raise RuntimeError(f"frames files in {store_dir!r} changed during the build; rebuild")
+
+    xm, ym = _matrix(table, p.x_columns), _matrix(table, p.y_columns)
+    split_code = table.column("split_code").to_numpy()
+    starts_all = np.flatnonzero(table.column("window_start").to_numpy(zero_copy_only=False))
+    feature_names, target_names = list(rec.input_names), list(rec.targets)
+    arrays: dict[tuple[str, str], np.ndarray] = {}
+    counts: dict[str, dict[str, int]] = {}
+    for split, k in code.items():
+        starts = starts_all[split_code[starts_all] == k]
+        x, y, rows = _windows(starts, rec.past, rec.future, xm, ym)
+        _check_finite(x, feature_names, "inputs", split)
+        _check_finite(y, target_names, "targets", split)
+        arrays[(split, "x")], arrays[(split, "y")], arrays[(split, "rows")] = x, y, rows
+        counts[split] = {
+            "windows": int(len(starts)),
+            "segments": sum(1 for s in assigned.values() if s == split),
+            "frames": int(np.count_nonzero(split_code == k)),
+        }
+
+    dataset_split = pa.array(np.array(DATASET_SPLITS, dtype=object)[split_code], pa.string())
+    keys = pa.table(
+        {
+            "segment": table.column("segment"),
+            "timestamp_micros": table.column("timestamp_micros"),
+            "frame_index": table.column("frame_index"),
+            "split": table.column("split"),
+            "run_index": table.column("run_index"),
+            "dataset_split": dataset_split,
+        }
+    )
+    manifest = {
+        "dataset_id": did,
+        "recipe": {
+            "name": rec.name,
+            "version": rec.version,
+            "recipe_id": rec.recipe_id,
+            "causal": rec.causal,
+            "definition": rec.definition(),
+        },
+        "params": {"past": rec.past, "future": rec.future, "stride": rec.stride},
+        "feature_names": feature_names,
+        "target_names": target_names,
+        "split_codes": code,
+        "counts": counts,
+        "excluded_segments": sorted(set(seg_splits) - set(assigned)),
+        "store": os.path.abspath(store_dir),
+        "store_files": files,
+        "sql": snapshot + "\n" + p.sql.strip(),
+        "arrays": {
+            s: {a: {"path": f"{s}/{a}.npy", "shape": list(arrays[(s, a)].shape)} for a in ARRAYS}
+            for s in DATASET_SPLITS
+        },
+        "frame_keys": FRAME_KEYS,
+        "builder_version": BUILDER_VERSION,
+        "drivecast_version": __version__,
+        "created_at": _utc_now(),
+    }
+    _write(final, manifest, arrays, keys, force)
+    return BuiltDataset(final, manifest, reused=False, _arrays=arrays, _keys=keys)
+
+
+def _write(
+    final: str,
+    manifest: dict[str, Any],
+    arrays: dict[tuple[str, str], np.ndarray],
+    keys: pa.Table,
+    force: bool,
+) -> None:
+    """Write the dataset folder under a temporary name, then rename it into place."""
+    parent = os.path.dirname(final)
+    os.makedirs(parent, exist_ok=True)
+    # Hidden, so list_datasets never sees a folder still being written.
+    tmp = os.path.join(parent, f".{os.path.basename(final)}{store.TMP_MARK}{uuid.uuid4().hex}")
+    try:
+        for split in DATASET_SPLITS:
+            os.makedirs(os.path.join(tmp, split))
+            for a in ARRAYS:
+                np.save(os.path.join(tmp, split, f"{a}.npy"), arrays[(split, a)])
+        pq.write_table(keys, os.path.join(tmp, FRAME_KEYS), compression=store.COMPRESSION)
+        with open(os.path.join(tmp, MANIFEST), "w") as f:
+            json.dump(manifest, f, indent=2, sort_keys=True)
+            f.write("\n")
+        old = None
+        if os.path.exists(final):
+            if not force and os.path.exists(os.path.join(final, MANIFEST)):
+                shutil.rmtree(tmp)  # another build of the same id finished first: same content
+                return
+            old = f"{tmp}-old"
+            os.replace(final, old)
+        os.replace(tmp, final)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def load_dataset(
+    path_or_id: str, store_dir: str | None = None, out_dir: str | None = None
+) -> BuiltDataset:
+    """A built dataset from its folder, or from its id under ``out_dir`` (default
+    ``<store>/datasets``). FileNotFoundError when there is none."""
+    path = path_or_id
+    if not os.path.isfile(os.path.join(path, MANIFEST)):
+        parent = out_dir or (default_out_dir(store_dir) if store_dir else None)
+        if parent is None:
+            raise FileNotFoundError(f"no dataset at {path_or_id!r} (give store_dir for an id)")
+        path = os.path.join(parent, path_or_id)
+    manifest_path = os.path.join(path, MANIFEST)
+    if not os.path.isfile(manifest_path):
+        raise FileNotFoundError(f"no dataset manifest at {manifest_path!r}")
+    with open(manifest_path) as f:
+        manifest = json.load(f)
+    return BuiltDataset(path, manifest, reused=True)
+
+
+def list_datasets(store_dir: str, out_dir: str | None = None) -> list[BuiltDataset]:
+    """Every built dataset under ``out_dir`` (default ``<store>/datasets``), oldest first."""
+    parent = out_dir or default_out_dir(store_dir)
+    if not os.path.isdir(parent):
+        return []
+    found = [
+        load_dataset(os.path.join(parent, name))
+        for name in sorted(os.listdir(parent))
+        if not name.startswith(".") and os.path.isfile(os.path.join(parent, name, MANIFEST))
+    ]
+    return sorted(found, key=lambda d: (d.manifest["created_at"], d.dataset_id))

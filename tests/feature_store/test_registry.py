@@ -1,0 +1,123 @@
+"""The feature registry and the recipes: columns exist, recipes say what they mean, splits."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from feature_store import registry as reg
+from feature_store.features import PAPER_FEATURES, PAPER_TARGETS
+from feature_store.registry import (
+    CORRECTED_RECIPE,
+    FEATURES,
+    PAPER_RECIPE,
+    RECIPES,
+    Recipe,
+    Smoothing,
+    assign_splits,
+    get_recipe,
+)
+from feature_store.schema import EMBEDDINGS, FRAMES
+
+
+def test_every_feature_column_exists_in_its_table_with_the_schema_unit():
+    for f in FEATURES.values():
+        table = FRAMES if f.table == "frames" else EMBEDDINGS
+        col = table.column(f.column)  # KeyError if missing
+        assert (f.unit, f.frame) == (col.unit, col.frame), f.name
+        assert f.description and f.version >= 1
+    frames_features = [f for f in FEATURES.values() if f.group != reg.EMBEDDING]
+    assert all(f.table == "frames" and f.column in FRAMES.names for f in frames_features)
+
+
+def test_groups_hold_the_paper_and_corrected_names():
+    assert [f.name for f in reg.features_in(reg.PAPER)] == list(PAPER_FEATURES)
+    assert [f.name for f in reg.features_in(reg.PAPER_TARGET)] == list(PAPER_TARGETS)
+    assert [f.name for f in reg.features_in(reg.CORRECTED_TARGET)] == [
+        "accel_long_mps2",
+        "accel_lat_mps2",
+    ]
+    emb = reg.features_in(reg.EMBEDDING)
+    assert [f.camera for f in emb] == list(reg.CAMERAS)
+    assert all(f.table == "embeddings" and f.column == "embedding" for f in emb)
+    assert FEATURES["front_gap_m"].frame == "" and FEATURES["front_dy_m"].frame == "vehicle"
+    with pytest.raises(KeyError, match="no feature"):
+        reg.get_feature("nope")
+
+
+def test_paper_recipe_is_the_authors():
+    r = get_recipe("paper")
+    assert r.input_names == PAPER_FEATURES + PAPER_TARGETS and len(r.input_names) == 15
+    assert r.targets == ("ax", "ay", "az")
+    assert r.smoothing == r.target_smoothing == Smoothing("centred", 9)
+    assert (r.past, r.future, r.stride, r.split_rule, r.detector) == (10, 5, 1, "tar", "paper")
+    assert not r.causal
+
+
+def test_corrected_recipe_is_causal_vehicle_frame():
+    r = get_recipe("corrected")
+    assert reg.DEFAULT_RECIPE == "corrected"
+    assert r.smoothing.kind == "trailing" and r.smoothing.following == 0 and r.causal
+    assert r.targets == ("accel_long_mps2", "accel_lat_mps2")
+    assert r.input_names[-2:] == r.targets and len(r.input_names) == 13
+    assert r.split_rule == "segment" and r.detector == "corrected"
+    assert not set(r.input_names) & {"vx", "vy", "vz", "dx", "dy", "ax", "ay", "az"}
+    for name in r.input_names:
+        assert FEATURES[name].frame in ("vehicle", ""), name
+
+
+def test_recipe_ids_stable_and_sensitive():
+    assert CORRECTED_RECIPE.recipe_id == get_recipe("corrected").recipe_id
+    assert CORRECTED_RECIPE.recipe_id != PAPER_RECIPE.recipe_id
+    assert CORRECTED_RECIPE.with_params(past=8).recipe_id != CORRECTED_RECIPE.recipe_id
+    assert CORRECTED_RECIPE.with_params().recipe_id == CORRECTED_RECIPE.recipe_id
+    other = dataclasses.replace(CORRECTED_RECIPE, smoothing=Smoothing("trailing", 3))
+    assert other.recipe_id != CORRECTED_RECIPE.recipe_id
+    assert Recipe.from_definition(PAPER_RECIPE.definition()) == PAPER_RECIPE
+    assert set(RECIPES) == {"paper", "corrected"}
+    with pytest.raises(KeyError, match="no recipe"):
+        get_recipe("nope")
+
+
+def test_recipe_validation():
+    with pytest.raises(ValueError, match="detector"):
+        dataclasses.replace(CORRECTED_RECIPE, inputs=("dx", "speed_long_mps"))
+    with pytest.raises(ValueError, match="odd"):
+        Smoothing("centred", 4)
+    with pytest.raises(ValueError, match="kind"):
+        Smoothing("gaussian", 3)
+    with pytest.raises(ValueError, match="past"):
+        CORRECTED_RECIPE.with_params(past=0)
+    with pytest.raises(ValueError, match="frames feature"):
+        dataclasses.replace(CORRECTED_RECIPE, inputs=("embedding_front",))
+    with pytest.raises(ValueError, match="repeats"):
+        dataclasses.replace(CORRECTED_RECIPE, inputs=("accel_long_mps2",))
+
+
+def test_tar_split_rule():
+    got = assign_splits(
+        {"a": "training", "b": "validation", "c": "testing", "d": "unknown"}, PAPER_RECIPE
+    )
+    assert got == {"a": "train", "b": "test", "c": "test"}
+
+
+def test_segment_split_rule():
+    segs = {f"train-{i}": "training" for i in range(50)}
+    segs |= {"v": "validation", "t": "testing"} | {f"u-{i}": "unknown" for i in range(30)}
+    got = assign_splits(segs, CORRECTED_RECIPE)
+    assert set(got) == set(segs)  # every segment exactly one split
+    assert got["v"] == got["t"] == "test"
+    train_part = [got[s] for s in segs if s.startswith("train-")]
+    assert set(train_part) == {"train", "val"} and 3 <= train_part.count("val") <= 20
+    assert set(got[s] for s in segs if s.startswith("u-")) == {"train", "val", "test"}
+    # stable: the same name lands in the same split whatever else is in the store
+    more = assign_splits(segs | {f"train-{i}": "training" for i in range(50, 80)}, CORRECTED_RECIPE)
+    assert all(more[s] == got[s] for s in segs)
+    # two training segments: one each
+    two = assign_splits({"x": "training", "y": "training"}, CORRECTED_RECIPE)
+    assert sorted(two.values()) == ["train", "val"]
+    low = next(f"s{i}" for i in range(100) if reg.segment_fraction(f"s{i}") < 0.2)
+    assert assign_splits({low: "training"}, CORRECTED_RECIPE) == {low: "train"}  # alone: train
+    assert 0 <= reg.segment_fraction("abc") < 1
+    assert reg.segment_fraction("abc") == reg.segment_fraction("abc")
