@@ -9,7 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
@@ -39,11 +39,21 @@ class ETLConfig(_Strict):
     beam_args: list[str] = Field(default_factory=list)
 
     # Fields that change no output: left out of the hash that keys the ledger.
-    _RUN_ONLY = frozenset({"input", "store", "strict", "force", "beam_args", "batch_size"})
+    _RUN_ONLY: ClassVar[frozenset[str]] = frozenset(
+        {"input", "store", "strict", "force", "beam_args", "batch_size"}
+    )
 
     def output_dict(self) -> dict[str, Any]:
         """The fields that decide the contents of the store."""
         return {k: v for k, v in self.model_dump().items() if k not in self._RUN_ONLY}
+
+    # The fields that decide the frames, objects and images tables (embeddings have model ids).
+    _FEATURE_FIELDS: ClassVar[tuple[str, ...]] = ("tolerance_m", "preview_width", "split")
+
+    def features_hash(self) -> str:
+        """A short stable hash of what decides a segment's non-embedding tables, with the code."""
+        payload = {"version": __version__, **{k: getattr(self, k) for k in self._FEATURE_FIELDS}}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
     def config_hash(self) -> str:
         """A short stable hash of the output-deciding fields and the code version."""

@@ -1,0 +1,163 @@
+"""The embedding stage of the ETL: one (segment, camera) unit in, its embeddings file out.
+
+A unit carries a reference to the segment file, never image bytes, so nothing heavy passes
+through a shuffle; the bytes are read here, where they are embedded. The cache is keyed by
+``(model_id, image_sha256)``: an image whose vector exists under the model id (in this
+segment's file or in any other) is never embedded again.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.dataset as pds
+import pyarrow.parquet as pq
+
+from feature_store import schema
+from feature_store import store as fs
+from pipelines.embedding.decode import image_sha256
+from pipelines.waymo.reader import read_frames
+from pipelines.waymo.records import CAMERA_ENUM
+from pipelines.waymo.sources import SegmentSource
+
+EMBED_FIELDS = ("context", "timestamp_micros", "images")
+
+
+@dataclass(frozen=True)
+class EmbedUnit:
+    """Embed one camera's images of one segment (a reference: no image bytes)."""
+
+    source: SegmentSource
+    segment: str
+    camera: str
+
+
+@dataclass
+class EmbedOutcome:
+    segment: str
+    camera: str
+    n_images: int = 0
+    n_embedded: int = 0
+    n_cached: int = 0
+    n_failed: int = 0
+    seconds: float = 0.0
+
+
+def embeddings_file(store: str, model_id: str, unit: EmbedUnit) -> str:
+    return fs.segment_file(
+        store, schema.EMBEDDINGS, unit.segment, {"model_id": model_id, "camera": unit.camera}
+    )
+
+
+def existing_vectors(store: str, model_id: str, hashes: set[str]) -> dict[str, np.ndarray]:
+    """Vectors already in the store under ``model_id`` for any of ``hashes``."""
+    if not hashes:
+        return {}
+    root = os.path.join(fs.table_dir(store, schema.EMBEDDINGS), f"model_id={model_id}")
+    if not os.path.isdir(root):
+        return {}
+    dataset = pds.dataset(root, format="parquet", partitioning="hive")
+    wanted = pa.array(sorted(hashes), pa.string())
+    table = dataset.to_table(
+        columns=["image_sha256", "embedding"], filter=pds.field("image_sha256").isin(wanted)
+    )
+    out: dict[str, np.ndarray] = {}
+    for sha, vec in zip(
+        table.column("image_sha256").to_pylist(), table.column("embedding").to_pylist(), strict=True
+    ):
+        out.setdefault(sha, np.asarray(vec, np.float32))
+    return out
+
+
+def camera_jpegs(unit: EmbedUnit, report) -> list[tuple[int, str, bytes]]:
+    """``(timestamp_micros, sha256, jpeg)`` of the unit's camera images, in time order."""
+    want = CAMERA_ENUM.Value(unit.camera)
+    out = []
+    for _, frame in read_frames(unit.source, on_error="skip", report=report, fields=EMBED_FIELDS):
+        if frame.context.name != unit.segment:
+            continue
+        for image in frame.images:
+            if image.name == want:
+                data = bytes(image.image)
+                out.append((int(frame.timestamp_micros), image_sha256(data), data))
+    out.sort(key=lambda r: r[0])
+    return out
+
+
+def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = None):
+    """Embed what the unit lacks and rewrite its file; returns (EmbedOutcome, dead letters).
+
+    ``known``: hashes already embedded anywhere under the model id (checked before embedding).
+    Rewrites nothing when every image of the unit is already in its file.
+    """
+    import time
+
+    start = time.perf_counter()
+    model_id = embedder.model_id
+    path = embeddings_file(store, model_id, unit)
+    have: dict[str, np.ndarray] = {}
+    if os.path.exists(path):
+        t = pq.read_table(path, columns=["image_sha256", "embedding"])
+        have = {
+            s: np.asarray(v, np.float32)
+            for s, v in zip(t.column(0).to_pylist(), t.column(1).to_pylist(), strict=True)
+        }
+    letters: list[dict] = []
+
+    def report(err) -> None:
+        letters.append(
+            {
+                "source": unit.source.display,
+                "record_index": err.index,
+                "segment": unit.segment,
+                "stage": "embed",
+                "reason": err.reason,
+            }
+        )
+
+    images = camera_jpegs(unit, report)
+    outcome = EmbedOutcome(unit.segment, unit.camera, n_images=len(images))
+    missing = {sha for _, sha, _ in images if sha not in have}
+    if not missing:
+        outcome.n_cached = len(images)
+        outcome.seconds = time.perf_counter() - start
+        return outcome, letters
+    if known:
+        have.update(existing_vectors(store, model_id, missing & known))
+    todo = [(ts, sha, jpeg) for ts, sha, jpeg in images if sha not in have]
+    seen: set[str] = set()
+    todo = [r for r in todo if not (r[1] in seen or seen.add(r[1]))]  # one embedding per content
+    names = [f"{unit.source.display} {unit.camera} t={ts}" for ts, _, _ in todo]
+    result = embedder.try_embed_jpegs([j for _, _, j in todo], names)
+    for i, vec in zip(result.indices, result.vectors, strict=True):
+        have[todo[i][1]] = vec
+    for err in result.errors:
+        letters.append(
+            {
+                "source": unit.source.display,
+                "record_index": -1,
+                "segment": unit.segment,
+                "stage": "embed",
+                "reason": str(err),
+            }
+        )
+    outcome.n_embedded = len(result.indices)
+    outcome.n_failed = len(result.errors)
+    outcome.n_cached = len(images) - len(todo)
+    rows = [(ts, sha) for ts, sha, _ in images if sha in have]
+    table = {
+        "segment": [unit.segment] * len(rows),
+        "timestamp_micros": [ts for ts, _ in rows],
+        "image_sha256": [sha for _, sha in rows],
+        "embedding": pa.array([have[sha] for _, sha in rows], pa.list_(pa.float32())),
+    }
+    parts = {"model_id": model_id, "camera": unit.camera}
+    fs.write_table(store, schema.EMBEDDINGS, unit.segment, table, parts, embedder.describe())
+    if letters:
+        name = f"{unit.segment}.embed.{model_id}.{unit.camera}"
+        fs.write_dead_letters(store, name, {k: [d[k] for d in letters] for k in letters[0]})
+    outcome.seconds = time.perf_counter() - start
+    return outcome, letters

@@ -1,0 +1,210 @@
+"""The per-segment stage of the ETL: one segment file in, its table files in the store out.
+
+``process_segment`` is the whole stage as a plain function (the Beam DoFn in etl.py is a thin
+wrapper around it): read the records (CRC-checked, bad ones dead-lettered), put frames in time
+order, compute every feature with feature_store's pure functions, make the image previews, and
+commit the segment's files atomically, the ledger row last, so an ``ok`` ledger row means the
+segment's files are complete and a crashed run resumes without duplicates.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+
+import numpy as np
+
+from feature_store import schema
+from feature_store import store as fs
+from feature_store.features import FeatureParams, segment_features
+from pipelines.embedding.decode import ImageDecodeError, image_sha256
+from pipelines.previews import make_preview
+from pipelines.waymo.reader import read_frames
+from pipelines.waymo.records import (
+    camera_images,
+    frames_to_records,
+    segment_name_from_file,
+    split_from_path,
+)
+from pipelines.waymo.sources import SegmentSource
+from pipelines.waymo.tfrecord import RecordError
+
+# Top-level Frame fields the stage needs; lidar and the rest are cut before parsing.
+SEGMENT_FIELDS = ("context", "timestamp_micros", "pose", "images", "laser_labels")
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """What a worker needs to process segments (picklable; built from ETLConfig)."""
+
+    store: str
+    tolerance_m: float
+    preview_width: int
+    split: str | None
+    config_hash: str
+    code_version: str
+    config_json: str
+
+
+@dataclass
+class SegmentOutcome:
+    """What the stage did with one segment file: counts for the summary and the ledger."""
+
+    segment: str
+    split: str
+    source: str
+    status: str  # ok | failed
+    n_records: int = 0
+    n_frames: int = 0
+    n_objects: int = 0
+    n_images: int = 0
+    n_dead_letters: int = 0
+    error: str = ""
+    cameras: dict[str, int] = field(default_factory=dict)  # camera -> images
+
+
+def _dead_letter(source: str, index: int, stage: str, reason: str, segment: str | None) -> dict:
+    return {
+        "source": source,
+        "record_index": index,
+        "segment": segment,
+        "stage": stage,
+        "reason": reason,
+    }
+
+
+def source_split(source: SegmentSource, override: str | None) -> str:
+    """The split of a source: from its tar or file name, else ``override``, else unknown."""
+    found = split_from_path(source.path, default="")
+    return found or override or "unknown"
+
+
+def process_segment(source: SegmentSource, cfg: StageConfig) -> SegmentOutcome:
+    """Run the whole per-segment stage for ``source``; never raises for bad input."""
+    display = source.display
+    split = source_split(source, cfg.split)
+    letters: list[dict] = []
+    indexed = []
+    images = []  # (record_index, camera, sha256, preview, preview_w, preview_h, w, h)
+    segment: str | None = None
+
+    def report(err: RecordError) -> None:
+        letters.append(_dead_letter(display, err.index, "read", err.reason, segment))
+
+    for index, frame in read_frames(source, on_error="skip", report=report, fields=SEGMENT_FIELDS):
+        name = frame.context.name
+        if segment is None:
+            segment = name
+        elif name != segment:
+            reason = f"frame of segment {name!r} inside segment {segment!r}"
+            letters.append(_dead_letter(display, index, "parse", reason, segment))
+            continue
+        for camera, jpeg in camera_images(frame):
+            try:
+                preview = make_preview(
+                    jpeg, cfg.preview_width, f"{display} record {index} {camera}"
+                )
+            except ImageDecodeError as exc:
+                letters.append(_dead_letter(display, index, "images", str(exc), segment))
+                continue
+            images.append((index, camera, image_sha256(jpeg), *preview))
+        for image in frame.images:  # the bytes are in the preview now; the embed stage rereads
+            image.ClearField("image")
+        indexed.append((index, frame))
+
+    segment = segment or segment_name_from_file(source.member or source.path)
+    n_records = len(indexed) + sum(1 for d in letters if d["stage"] in ("read", "parse"))
+    outcome = SegmentOutcome(segment, split, display, "ok", n_records=n_records)
+    if not indexed:
+        outcome.status = "failed"
+        outcome.error = letters[0]["reason"] if letters else "no frames"
+    else:
+        _write_tables(cfg, outcome, indexed, images)
+    for d in letters:
+        d["segment"] = segment
+    outcome.n_dead_letters = len(letters)
+    fs.write_dead_letters(cfg.store, segment, _columns(schema.DEAD_LETTERS, letters))
+    fs.write_ledger_row(cfg.store, _ledger_row(cfg, outcome), metadata={"config": cfg.config_json})
+    return outcome
+
+
+def _columns(table: schema.Table, rows: list[dict]) -> dict[str, list]:
+    return {c.name: [r[c.name] for r in rows] for c in table.columns}
+
+
+def _write_tables(cfg: StageConfig, outcome: SegmentOutcome, indexed, images) -> None:
+    segment, split = outcome.segment, outcome.split
+    meta = {"config": cfg.config_json, "code_version": cfg.code_version}
+    records = frames_to_records(segment, indexed)
+    t = records.inputs.n_frames
+    features = segment_features(records.inputs, FeatureParams(tolerance_m=cfg.tolerance_m))
+    frames = {
+        "segment": [segment] * t,
+        "timestamp_micros": records.inputs.timestamp_micros,
+        "frame_index": np.arange(t, dtype=np.int32),
+        "source": [outcome.source] * t,
+        **{k: [v] * t for k, v in records.context.items()},
+        **records.frame_columns,
+        **features,
+    }
+    frames["pose"] = list(frames["pose"])
+    fs.write_table(cfg.store, schema.FRAMES, segment, frames, {"split": split}, meta)
+    n = len(records.object_columns["object_id"])
+    objects = {"segment": [segment] * n, **records.object_columns}
+    fs.write_table(cfg.store, schema.OBJECTS, segment, objects, {"split": split}, meta)
+
+    frame_of_record = {int(r): i for i, r in enumerate(records.record_index)}
+    ts = records.inputs.timestamp_micros
+    by_camera: dict[str, list] = {}
+    for rec, camera, sha, jpeg, pw, ph, w, h in images:
+        by_camera.setdefault(camera, []).append((frame_of_record[rec], sha, jpeg, pw, ph, w, h))
+    for camera, rows in sorted(by_camera.items()):
+        rows.sort(key=lambda r: r[0])
+        cols = list(zip(*rows, strict=True))
+        fi = np.array(cols[0], dtype=np.int32)
+        table = {
+            "segment": [segment] * len(rows),
+            "timestamp_micros": ts[fi],
+            "frame_index": fi,
+            "image_sha256": list(cols[1]),
+            "preview_jpeg": list(cols[2]),
+            "preview_width": list(cols[3]),
+            "preview_height": list(cols[4]),
+            "width": list(cols[5]),
+            "height": list(cols[6]),
+        }
+        parts = {"split": split, "camera": camera}
+        fs.write_table(cfg.store, schema.IMAGES, segment, table, parts, meta)
+        outcome.cameras[camera] = len(rows)
+    outcome.n_frames = t
+    outcome.n_objects = n
+    outcome.n_images = len(images)
+
+
+def _ledger_row(cfg: StageConfig, o: SegmentOutcome) -> dict:
+    return {
+        "segment": o.segment,
+        "split": o.split,
+        "source": o.source,
+        "status": o.status,
+        "n_records": o.n_records,
+        "n_frames": o.n_frames,
+        "n_objects": o.n_objects,
+        "n_images": o.n_images,
+        "n_dead_letters": o.n_dead_letters,
+        "code_version": cfg.code_version,
+        "config_hash": cfg.config_hash,
+        "config_json": cfg.config_json,
+        "error": o.error,
+        "finished_at": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
+
+
+def progress(message: str) -> None:
+    """One progress line on stderr (works from any worker process)."""
+    print(f"[drivecast etl] {message}", file=sys.stderr, flush=True)
+
+
+def outcome_dict(o: SegmentOutcome) -> dict:
+    return asdict(o)

@@ -1,0 +1,182 @@
+"""Waymo ``Frame`` messages of one segment → the arrays and rows the feature store keeps.
+
+Pure conversion, no I/O: the Beam pipeline, tests and the server all use it. Frames are put in
+time order here (file order is never trusted); duplicate timestamps and gaps are kept and
+flagged later by feature_store.kinematics.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import posixpath
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from feature_store.features import SegmentInputs
+from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Frame
+
+CAMERA_ENUM = CameraName.Name
+FRONT = CAMERA_ENUM.Value("FRONT")
+_MEMBER_RE = re.compile(r"^segment-(?P<name>.+?)(_with_camera_labels)?\.tfrecord$")
+_SPLITS = ("training", "validation", "testing")
+
+
+def segment_name_from_file(file_name: str) -> str:
+    """The context name in ``segment-<name>_with_camera_labels.tfrecord`` (else the stem)."""
+    base = posixpath.basename(file_name)
+    m = _MEMBER_RE.match(base)
+    if m:
+        return m.group("name")
+    return base.split(".")[0]
+
+
+def split_from_path(path: str, default: str = "unknown") -> str:
+    """training | validation | testing from a tar or file name (``training_0003.tar``)."""
+    base = posixpath.basename(path).lower()
+    for split in _SPLITS:
+        if base.startswith(split):
+            return split
+    for part in reversed(path.lower().split("/")[:-1]):
+        if part in _SPLITS:
+            return part
+    return default
+
+
+@dataclass(frozen=True)
+class SegmentRecords:
+    """A segment's frames in time order, as arrays (``inputs``) and table columns."""
+
+    segment: str
+    record_index: np.ndarray  # (T,) record index of each frame in its file
+    inputs: SegmentInputs
+    context: dict[str, str]  # time_of_day, weather, location
+    frame_columns: dict[str, np.ndarray]  # pose, position, yaw, num_images
+    object_columns: dict[str, np.ndarray]  # the objects table's per-label columns
+
+
+def _velocity(frame: Frame) -> tuple[np.ndarray, float]:
+    """The car's velocity (global frame) and yaw rate from the FRONT image, else any camera.
+
+    Cameras are picked by name, never by list position (a defect of the paper's code).
+    """
+    chosen = None
+    for image in frame.images:
+        if image.name == FRONT:
+            chosen = image
+            break
+        if chosen is None and image.HasField("velocity"):
+            chosen = image
+    if chosen is None or not chosen.HasField("velocity"):
+        return np.full(3, np.nan), np.nan
+    v = chosen.velocity
+    w_z = v.w_z if v.HasField("w_z") else np.nan
+    return np.array([v.v_x, v.v_y, v.v_z], dtype=float), float(w_z)
+
+
+def frames_to_records(segment: str, indexed: Sequence[tuple[int, Frame]]) -> SegmentRecords:
+    """Convert one segment's ``(record_index, Frame)`` pairs into arrays and columns.
+
+    Frames are sorted by timestamp (stable, so duplicates keep file order).
+    """
+    order = sorted(range(len(indexed)), key=lambda i: indexed[i][1].timestamp_micros)
+    frames = [indexed[i][1] for i in order]
+    t_count = len(frames)
+    ts = np.array([f.timestamp_micros for f in frames], dtype=np.int64)
+    pose = np.array(
+        [
+            np.array(f.pose.transform, dtype=float).reshape(4, 4)
+            if len(f.pose.transform) == 16
+            else np.full((4, 4), np.nan)
+            for f in frames
+        ]
+    ).reshape(t_count, 4, 4)
+    vel = np.empty((t_count, 3))
+    yaw_rate = np.empty(t_count)
+    for i, f in enumerate(frames):
+        vel[i], yaw_rate[i] = _velocity(f)
+
+    lab_frame, lab_id, lab_type, lab_pts = [], [], [], []
+    box, spd, acc = [], [], []
+    for i, f in enumerate(frames):
+        for lab in f.laser_labels:
+            b, m = lab.box, lab.metadata
+            lab_frame.append(i)
+            lab_id.append(lab.id)
+            lab_type.append(lab.type)
+            lab_pts.append(lab.num_lidar_points_in_box)
+            box.append((b.center_x, b.center_y, b.center_z, b.length, b.width, b.height, b.heading))
+            spd.append((m.speed_x, m.speed_y, m.speed_z))
+            acc.append((m.accel_x, m.accel_y, m.accel_z))
+    n = len(lab_frame)
+    box_a = np.array(box, dtype=float).reshape(n, 7)
+    spd_a = np.array(spd, dtype=float).reshape(n, 3)
+    acc_a = np.array(acc, dtype=float).reshape(n, 3)
+    inputs = SegmentInputs(
+        timestamp_micros=ts,
+        pose=pose,
+        velocity_global=vel,
+        label_frame=np.array(lab_frame, dtype=np.int64),
+        label_id=np.array(lab_id, dtype=object),
+        label_type=np.array(lab_type, dtype=np.int64),
+        box_center=box_a[:, 0:3],
+        box_size=box_a[:, 3:6],
+        box_heading=box_a[:, 6],
+        label_speed=spd_a,
+        label_accel=acc_a,
+        yaw_rate=yaw_rate,
+    )
+    stats = frames[0].context.stats if frames else None
+    context = {
+        "time_of_day": stats.time_of_day if stats else "",
+        "weather": stats.weather if stats else "",
+        "location": stats.location if stats else "",
+    }
+    frame_columns = {
+        "pose": pose.reshape(t_count, 16),
+        "position_x_m": pose[:, 0, 3],
+        "position_y_m": pose[:, 1, 3],
+        "position_z_m": pose[:, 2, 3],
+        "yaw_rad": np.arctan2(pose[:, 1, 0], pose[:, 0, 0]),
+        "num_images": np.array([len(f.images) for f in frames], dtype=np.int32),
+    }
+    object_columns = {
+        "timestamp_micros": ts[inputs.label_frame] if n else np.zeros(0, np.int64),
+        "frame_index": inputs.label_frame.astype(np.int32),
+        "object_id": inputs.label_id,
+        "type": inputs.label_type.astype(np.int32),
+        "center_x_m": box_a[:, 0],
+        "center_y_m": box_a[:, 1],
+        "center_z_m": box_a[:, 2],
+        "length_m": box_a[:, 3],
+        "width_m": box_a[:, 4],
+        "height_m": box_a[:, 5],
+        "heading_rad": box_a[:, 6],
+        "speed_x_mps": spd_a[:, 0],
+        "speed_y_mps": spd_a[:, 1],
+        "speed_z_mps": spd_a[:, 2],
+        "accel_x_mps2": acc_a[:, 0],
+        "accel_y_mps2": acc_a[:, 1],
+        "accel_z_mps2": acc_a[:, 2],
+        "num_lidar_points_in_box": np.array(lab_pts, dtype=np.int32),
+    }
+    return SegmentRecords(
+        segment=segment,
+        record_index=np.array([indexed[i][0] for i in order], dtype=np.int64),
+        inputs=inputs,
+        context=context,
+        frame_columns=frame_columns,
+        object_columns=object_columns,
+    )
+
+
+def camera_images(frame: Frame) -> list[tuple[str, bytes]]:
+    """``(camera name, JPEG bytes)`` of each image of ``frame``, cameras by enum name."""
+    return [(CAMERA_ENUM.Name(image.name), bytes(image.image)) for image in frame.images]
+
+
+def image_sha256(jpeg: bytes) -> str:
+    """The content key of an image: sha256 of its JPEG bytes, hex."""
+    return hashlib.sha256(jpeg).hexdigest()

@@ -1,0 +1,218 @@
+"""The Beam ETL end to end on the synthetic world: store contents, reruns, resume, bad input."""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from drivecast.config import ETLConfig
+from feature_store import schema
+from feature_store import store as fs
+from feature_store.catalog import connect
+from feature_store.features import FeatureParams, segment_features
+from pipelines import etl
+from pipelines.waymo.reader import read_frames
+from pipelines.waymo.records import frames_to_records
+from pipelines.waymo.sources import list_sources
+from pipelines.waymo.tfrecord import encode_record, iter_records
+
+EMBED = dict(cameras="FRONT", embedding_model="resnet18", weights="random", batch_size=8)
+
+
+def config(inputs, store, **kw) -> ETLConfig:
+    return ETLConfig(input=[str(p) for p in inputs], store=str(store), **{**EMBED, **kw})
+
+
+def store_files(store) -> dict[str, int]:
+    """Every committed file of a store and its mtime (ns)."""
+    out = {}
+    for root, _, files in os.walk(store):
+        for f in files:
+            p = os.path.join(root, f)
+            out[os.path.relpath(p, store)] = os.stat(p).st_mtime_ns
+    return out
+
+
+def table_rows(store, table: str, order: str) -> list[tuple]:
+    cols = ", ".join(c for c in schema_of(table).names)
+    return connect(str(store)).execute(f"SELECT {cols} FROM {table} ORDER BY {order}").fetchall()
+
+
+def schema_of(name: str) -> schema.Table:
+    return {t.name: t for t in (schema.FRAMES, schema.OBJECTS, schema.IMAGES, schema.EMBEDDINGS)}[
+        name
+    ]
+
+
+@pytest.fixture(scope="module")
+def etl_store(small_world, tmp_path_factory):
+    store = tmp_path_factory.mktemp("store")
+    summary = etl.run(config([small_world / "*.tar"], store))
+    return store, summary
+
+
+def test_run_fills_every_table(etl_store, small_world):
+    store, summary = etl_store
+    con = connect(str(store))
+    n_sources = len(list_sources(str(small_world / "*.tar")))
+    assert n_sources == 4
+    ledger = con.execute("SELECT status, n_frames FROM ledger").fetchall()
+    assert ledger == [("ok", 24)] * 4
+    assert con.execute("SELECT count(*) FROM frames").fetchall()[0][0] == 4 * 24
+    splits = dict(con.execute("SELECT split, count(*) FROM frames GROUP BY 1").fetchall())
+    assert splits == {"training": 48, "validation": 48}
+    cams = dict(con.execute("SELECT camera, count(*) FROM images GROUP BY 1").fetchall())
+    assert cams == {c: 96 for c in etl.CAMERA_CHOICES["all"]}
+    emb = con.execute(
+        "SELECT camera, count(*), min(len(embedding)), max(len(embedding)) FROM embeddings "
+        "GROUP BY 1"
+    ).fetchall()
+    assert emb == [("FRONT", 96, 512, 512)]
+    assert summary.counters["images_embedded"] == 96
+    assert summary.counters["frames"] == 96
+    # every FRONT image's embedding row points at its own image by content hash
+    joined = con.execute(
+        "SELECT count(*) FROM images i JOIN embeddings e USING (segment, timestamp_micros, camera)"
+        " WHERE i.image_sha256 = e.image_sha256"
+    ).fetchall()[0][0]
+    assert joined == 96
+    assert con.execute("SELECT count(*) FROM dead_letters").fetchall()[0][0] == 0
+    model_ids = {r[0] for r in con.execute("SELECT DISTINCT model_id FROM embeddings").fetchall()}
+    assert model_ids == {summary.plan.model_id} and "random" in summary.plan.model_id
+
+
+def test_rerun_does_nothing_and_rewrites_nothing(etl_store, small_world):
+    store, _ = etl_store
+    before = store_files(store)
+    rows = table_rows(store, "frames", "segment, timestamp_micros")
+    summary = etl.run(config([small_world / "*.tar"], store))
+    assert summary.plan.nothing_to_do
+    assert summary.counters == {}
+    assert store_files(store) == before
+    assert table_rows(store, "frames", "segment, timestamp_micros") == rows
+
+
+def test_pipeline_features_equal_the_pure_functions(etl_store, small_world):
+    store, _ = etl_store
+    source = list_sources(str(small_world / "training_0000.tar"))[0]
+    records = frames_to_records("x", list(read_frames(source)))
+    expected = segment_features(records.inputs, FeatureParams(tolerance_m=1.0))
+    segment = next(read_frames(source))[1].context.name
+    table = pq.read_table(
+        fs.segment_file(str(store), schema.FRAMES, segment, {"split": "training"})
+    )
+    assert table.num_rows == records.inputs.n_frames
+    for name, values in expected.items():
+        got = table.column(name).to_numpy(zero_copy_only=False)
+        if values.dtype.kind in "fc":
+            np.testing.assert_array_equal(got, values, err_msg=name)
+        else:
+            assert list(got) == list(values), name
+
+
+def test_new_tar_processes_only_its_segments(world_copy, tmp_path):
+    store = tmp_path / "store"
+    first = [world_copy / "training_0000.tar"]
+    etl.run(config(first, store, cameras="none"))
+    before = store_files(store)
+    summary = etl.run(config([world_copy / "*.tar"], store, cameras="none"))
+    assert len(summary.plan.to_process) == 2 and summary.plan.skipped == 2
+    after = store_files(store)
+    assert {k: v for k, v in after.items() if k in before} == before
+
+
+def _member_bytes(tar_path: Path) -> list[tuple[str, bytes]]:
+    with tarfile.open(tar_path) as tar:
+        return [(m.name, tar.extractfile(m).read()) for m in tar.getmembers()]
+
+
+def test_corrupt_and_truncated_inputs_land_in_dead_letters(world_copy, tmp_path):
+    (name, data), (name2, data2) = _member_bytes(world_copy / "training_0000.tar")
+    records = list(iter_records(io.BytesIO(data), name))
+    # a flipped byte inside record 3's data: that record is rejected, the rest goes on
+    damaged = bytearray(b"".join(encode_record(r) for r in records))
+    offset = sum(len(encode_record(r)) for r in records[:3]) + 12 + 40
+    damaged[offset] ^= 0xFF
+    bad = tmp_path / "bad" / "training_0099.tar"
+    bad.parent.mkdir()
+    with tarfile.open(bad, "w") as tar:
+        for member, payload in ((name, bytes(damaged)), (name2, data2[: len(data2) // 2])):
+            info = tarfile.TarInfo(member)
+            info.size = len(payload)
+            tar.addfile(info, io.BytesIO(payload))
+    store = tmp_path / "store"
+    summary = etl.run(config([bad, world_copy / "validation_0000.tar"], store, cameras="none"))
+    con = connect(str(store))
+    letters = con.execute("SELECT source, record_index, stage, reason FROM dead_letters").fetchall()
+    flipped = [r for r in letters if r[0].endswith(name)]
+    assert [(r[1], r[2]) for r in flipped] == [(3, "read")] and "CRC" in flipped[0][3]
+    truncated = [r for r in letters if r[0].endswith(name2)]
+    assert len(truncated) == 1 and "truncated" in truncated[0][3]
+    assert all(str(bad) in r[0] for r in letters)
+    frames = dict(con.execute("SELECT segment, count(*) FROM frames GROUP BY 1").fetchall())
+    assert len(frames) == 4  # both damaged segments kept their good frames; validation whole
+    assert frames[_ctx(records[0])] == 23 and min(frames.values()) < 23
+    assert summary.counters["dead_letters"] == 2
+    assert etl.dead_letter_count(str(store)) == 2
+
+
+def _ctx(record: bytes) -> str:
+    from pipelines.waymo.protos.drivecast_waymo_pb2 import Frame
+
+    return Frame.FromString(record).context.name
+
+
+def test_strict_exits_non_zero_on_dead_letters(tmp_path, world_copy):
+    from drivecast.cli import main
+
+    (name, data), _ = _member_bytes(world_copy / "training_0000.tar")
+    bad = tmp_path / "segment-broken_with_camera_labels.tfrecord"
+    bad.write_bytes(data[: len(data) - 10])
+    store = tmp_path / "store"
+    args = ["etl", "--input", str(bad), "--store", str(store), "--cameras", "none"]
+    assert main(args) == 0
+    assert main([*args, "--strict", "--force"]) == 1
+
+
+def test_killed_run_resumes_to_the_same_store(small_world, tmp_path):
+    reference = tmp_path / "reference"
+    etl.run(config([small_world / "*.tar"], reference, cameras="none"))
+    store = tmp_path / "store"
+    cmd = [sys.executable, "-m", "drivecast", "etl", "--input", str(small_world / "*.tar"),
+           "--store", str(store), "--cameras", "none"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ledger_dir = store / "ledger"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if ledger_dir.is_dir() and any(p.suffix == ".parquet" for p in ledger_dir.iterdir()):
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_before = len(fs.read_ledger(str(store)))
+    assert done_before < 4, "the run finished before it could be killed"
+    summary = etl.run(config([small_world / "*.tar"], store, cameras="none"))
+    assert len(summary.plan.to_process) == 4 - done_before
+    for table, order in (("frames", "segment, timestamp_micros"), ("objects", "1, 2, 5")):
+        assert table_rows(store, table, order) == table_rows(reference, table, order), table
+    assert not [p for p in store_files(store) if ".tmp-" in p]
+
+
+def test_multi_process_runner_equals_in_process(small_world, tmp_path, etl_store):
+    store = tmp_path / "mp"
+    beam_args = ["--runner=DirectRunner", "--direct_running_mode=multi_processing",
+                 "--direct_num_workers=2"]  # fmt: skip
+    etl.run(config([small_world / "*.tar"], store, cameras="none", beam_args=beam_args))
+    reference, _ = etl_store
+    for table, order in (("frames", "segment, timestamp_micros"), ("objects", "1, 2, 5")):
+        assert table_rows(store, table, order) == table_rows(reference, table, order), table
