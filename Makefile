@@ -10,10 +10,10 @@ SYNTH ?= $(DATA)/synthetic
 STORE ?= $(DATA)/store
 # Real data: make etl INPUT='path/to/*.tar'. Empty means the synthetic sample.
 INPUT ?=
-SYNTH_ARGS ?= --tars 1 --segments-per-tar 2 --frames 199 --seed 0
+SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth inspect test lint format proto bench clean
+.PHONY: setup etl synth sql test lint format proto bench clean
 
 setup: $(STAMP)
 
@@ -29,14 +29,20 @@ $(SYNTH)/.done: $(STAMP)
 
 synth: $(SYNTH)/.done
 
-# Until the Beam ETL lands this generates the synthetic sample and inspects it.
+# The main job. No INPUT: the synthetic sample (generated once), embedded with seeded RANDOM
+# resnet18 weights since these machines cannot download pretrained ones. Real data:
+#   make etl INPUT='/data/waymo/*.tar' ETL_ARGS='--weights imagenet --embedding-model resnet152'
+ETL_ARGS ?= --cameras all --embedding-model resnet18 --weights random
 etl: $(STAMP)
 ifeq ($(strip $(INPUT)),)
 	@$(MAKE) --no-print-directory synth
-	$(BIN)/drivecast inspect '$(SYNTH)/*.tar' --limit 5
+	$(BIN)/drivecast etl --input '$(SYNTH)/*.tar' --store $(STORE) $(ETL_ARGS)
 else
-	$(BIN)/drivecast inspect '$(INPUT)' --limit 5
+	$(BIN)/drivecast etl --input $(INPUT) --store $(STORE) $(ETL_ARGS)
 endif
+
+sql: $(STAMP)
+	$(BIN)/drivecast sql --store $(STORE)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

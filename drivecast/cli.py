@@ -24,7 +24,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
     """The parser; only ``verb``'s module is imported and configured (the others stay unloaded)."""
-    parser = argparse.ArgumentParser(prog="drivecast", description="drivecast: Waymo driving logs into a feature store and car-following models.")
+    parser = argparse.ArgumentParser(
+        prog="drivecast",
+        description="drivecast: Waymo driving logs into a feature store and car-following models.",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (module_name, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
