@@ -186,10 +186,12 @@ def make_transforms():
     class EmbedDoFn(beam.DoFn):
         """Thin: loads the model once per worker, embeds one unit, counts."""
 
-        def __init__(self, spec: dict, store: str, batch_size: int):
+        def __init__(self, spec: dict, store: str, batch_size: int, expected: int = 0):
             self.spec = spec
             self.store = store
             self.batch_size = batch_size
+            self.expected = expected  # units this run expects, for progress lines only
+            self.done = 0
             self.embedded = Metrics.counter("etl", "images_embedded")
             self.cached = Metrics.counter("etl", "images_cached")
 
@@ -206,8 +208,11 @@ def make_transforms():
             self.embedded.inc(outcome.n_embedded)
             self.cached.inc(outcome.n_cached)
             rate = outcome.n_embedded / outcome.seconds if outcome.seconds else 0.0
+            self.done += 1
+            of = f"/{self.expected}" if self.expected else ""
             progress(
-                f"embedded {unit.segment} {unit.camera}: {outcome.n_embedded} new, "
+                f"[{self.done}{of} on this worker] embedded {unit.segment} {unit.camera}: "
+                f"{outcome.n_embedded} new, "
                 f"{outcome.n_cached} cached ({rate:.1f} img/s)"
             )
             yield outcome
@@ -215,18 +220,16 @@ def make_transforms():
     class EmbedImages(beam.PTransform):
         """EmbedUnit → EmbedOutcome: references fan out, bytes are read where embedded."""
 
-        def __init__(self, spec: dict, store: str, batch_size: int):
+        def __init__(self, spec: dict, store: str, batch_size: int, expected: int = 0):
             super().__init__()
             self.spec = spec
             self.store = store
             self.batch_size = batch_size
+            self.expected = expected
 
         def expand(self, units):
-            return (
-                units
-                | "Fan out images" >> beam.Reshuffle()
-                | "Embed" >> beam.ParDo(EmbedDoFn(self.spec, self.store, self.batch_size))
-            )
+            embed = EmbedDoFn(self.spec, self.store, self.batch_size, self.expected)
+            return units | "Fan out images" >> beam.Reshuffle() | "Embed" >> beam.ParDo(embed)
 
     return ExtractSegments, EmbedImages
 
@@ -243,7 +246,8 @@ def build(pipeline, cfg: ETLConfig, work: Plan):
     earlier = pipeline | "Embeddings missing" >> beam.Create(work.to_embed)
     units = (extracted.embed, earlier) | "All embedding units" >> beam.Flatten()
     spec = {"model": cfg.embedding_model, "weights": cfg.weights, "seed": cfg.seed}
-    embedded = units | "Embed images" >> EmbedImages(spec, cfg.store, cfg.batch_size)
+    expected = len(work.to_process) * len(cameras) + len(work.to_embed)
+    embedded = units | "Embed images" >> EmbedImages(spec, cfg.store, cfg.batch_size, expected)
     return extracted.outcomes, embedded
 
 
@@ -326,11 +330,11 @@ def print_summary(summary: RunSummary, cfg: ETLConfig, out=sys.stdout) -> None:
     embedded = one("SELECT count(*) FROM embeddings WHERE model_id = ?", [work.model_id or ""])[0]
     rows = [
         ("segment files in input", len(work.sources)),
+        ("already done (skipped)", work.skipped),
         ("processed this run", len(work.to_process)),
         ("frames processed this run", summary.counters.get("frames", 0)),
         ("images embedded this run", summary.counters.get("images_embedded", 0)),
         ("images found in the cache", summary.counters.get("images_cached", 0)),
-        ("already done (skipped)", work.skipped),
         ("segments in store (ok)", segs_ok),
         ("segments failed", failed),
         ("frames in store", frames),
