@@ -19,7 +19,8 @@ rectangle: centre, length, width and heading, vehicle frame of its frame), neare
   the paper's. The corridor also ends after a quarter turn (|kappa| s <= pi / 2): beyond it the
   circle doubles back and "along the path" stops meaning "ahead"; a footprint with any sample
   beyond it is not a hit. At the entry to or exit from a curve the car's own curvature is not
-  the road's ahead: the corridor then bends to meet each box tangentially, see
+  the road's ahead: the corridor then bends along a clothoid to meet each box tangentially, no
+  more than the frame's vehicles agree the road bends (``road_bend_rate``), see
   ``corridor_hits`` (``bend_to_heading_rad``; 0 gives the plain arc).
 
 Distances are metres along the ray / arc from the vehicle origin (vehicle frame of that frame).
@@ -44,6 +45,10 @@ DEFAULT_TOLERANCE_M = 1.0
 DEFAULT_CORRIDOR_RANGE_M = 100.0
 DEFAULT_SAMPLES_PER_EDGE = 4
 DEFAULT_BEND_TO_HEADING_RAD = 0.5
+# Boxes nearer than this (m along the arc) do not vote on the road's bend: a heading error of
+# 0.01 rad at s means a bend-rate error of 0.02 / s^2, large near the car, and the bend hardly
+# moves a near box anyway.
+MIN_BEND_EVIDENCE_M = 10.0
 
 
 @dataclass(frozen=True)
@@ -136,6 +141,49 @@ def ray_hits(
     return _entry(*slab_extent(corners, tolerance_m), max_range_m)
 
 
+def heading_offsets(
+    box_center: np.ndarray, box_heading: np.ndarray, curvature_per_m: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each box centre's arc length ``s_c`` (m) on the arc of ``curvature_per_m`` ``(N,)`` and
+    its heading minus the arc's tangent there, ``dh`` (rad, wrapped), ``(N,)`` each."""
+    center = np.asarray(box_center, dtype=float).reshape(-1, 3)[:, :2]
+    kappa = np.asarray(curvature_per_m, dtype=float).reshape(-1)
+    s_c, _, phi_c = path_coordinates(center, kappa)
+    return s_c, wrap_angle(np.asarray(box_heading, dtype=float) - phi_c)
+
+
+def road_bend_rate(
+    n_frames: int,
+    label_frame: np.ndarray,
+    s_c: np.ndarray,
+    dh: np.ndarray,
+    votes: np.ndarray,
+) -> np.ndarray:
+    """Per frame ``(T,)``, the clothoid rate c (1/m^2) of the road ahead that its boxes agree on.
+
+    A box following the road at arc length ``s_c`` turned ``dh`` from the arc implies
+    c = 2 dh / s_c^2 (``corridor_hits``); the frame's value is the median over the boxes with
+    ``votes`` ``(N,)`` True, 0 in a frame without any. Why a median: a car changing lanes is
+    turned by its lane change, not by the road (0.1-0.2 rad for a few seconds), and with others
+    in view it is outvoted.
+    """
+    frame = _check_frames(n_frames, label_frame)
+    s = np.asarray(s_c, dtype=float)
+    c = 2.0 * np.asarray(dh, dtype=float) / np.where(s > 0.0, s, 1.0) ** 2
+    voting = np.asarray(votes, dtype=bool) & (s > 0.0)
+    f, c = frame[voting], c[voting]
+    order = np.lexsort((c, f))
+    f, c = f[order], c[order]
+    count = np.bincount(f, minlength=n_frames)
+    start = np.concatenate(([0], np.cumsum(count)[:-1]))
+    has = count > 0
+    lo = start[has] + (count[has] - 1) // 2
+    hi = start[has] + count[has] // 2
+    out = np.zeros(n_frames, dtype=float)
+    out[has] = 0.5 * (c[lo] + c[hi])
+    return out
+
+
 def corridor_hits(
     box_center: np.ndarray,
     box_size: np.ndarray,
@@ -145,6 +193,7 @@ def corridor_hits(
     max_range_m: float = DEFAULT_CORRIDOR_RANGE_M,
     samples_per_edge: int = DEFAULT_SAMPLES_PER_EDGE,
     bend_to_heading_rad: float = DEFAULT_BEND_TO_HEADING_RAD,
+    bend_rate_per_m2: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The path corridor {0 < s <= max_range_m, |d| <= tolerance_m} against box footprints.
 
@@ -152,26 +201,36 @@ def corridor_hits(
     left positive) in each box's frame. Returns ``(hit (N,) bool, entry_m (N,))``, entry being
     the arc length (m) at which the corridor enters the footprint (0 where not hit).
 
-    ``bend_to_heading_rad``: 0 gives the plain arc. Above 0, for a box whose heading differs
-    from the arc's tangent at its centre by dh with |dh| <= bend_to_heading_rad, the corridor
-    bends so as to meet the box tangentially: a curvature changing linearly along the path (a
-    clothoid, as road curves are built) deviates from the arc by e(s) = c s^3 / 6 with slope
-    e'(s) = c s^2 / 2, so e = s * dh / 3 at the box's arc length s; the box is tested at offset
-    d - e. Why: at the entry to or exit from a curve the car's own curvature is not the road's
-    ahead, and a car in the own lane 40-70 m ahead drifts metres off the plain arc, while a car
-    in the next lane keeps its lane offset whatever the bend. Boxes turned further (crossing or
-    oncoming traffic) get the plain arc.
+    ``bend_to_heading_rad``: 0 gives the plain arc. Above 0, a box whose heading differs from
+    the arc's tangent at its centre by dh with |dh| <= bend_to_heading_rad is tested against a
+    corridor bent along a clothoid: a curvature changing linearly along the path (as road curves
+    are built) deviates from the arc by e(s) = c s^3 / 6 with slope e'(s) = c s^2 / 2; the box
+    is tested at offset d - e(s_c), s_c its centre's arc length. Each box's own heading asks for
+    c = 2 dh / s_c^2, the corridor meeting it tangentially (e = s_c dh / 3). ``bend_rate_per_m2``
+    ``(N,)``, the c its frame's vehicles agree on (``road_bend_rate``), bounds that: e is the
+    smaller of the two bends where they turn the same way, 0 where they do not. So a car turned
+    by its own lane change is not bent to when the others do not turn (a car cutting in stays
+    in the corridor, one cutting out leaves it), and a far box is never bent by more than its
+    own heading asks (a clothoid rate from near boxes, extrapolated as s^3, could be metres
+    off). None: the box's own bend alone. Why bend at all: at the
+    entry to or exit from a curve the car's own curvature is not the road's ahead, and a car in
+    the own lane 40-70 m ahead drifts metres off the plain arc, while a car in the next lane
+    keeps its lane offset whatever the bend. Boxes turned further (crossing or oncoming
+    traffic) get the plain arc.
     """
     corners = _footprints(box_center, box_size, box_heading)
     boundary = sample_polygon_boundary(corners, samples_per_edge)  # (N, 4K, 2)
     kappa = np.asarray(curvature_per_m, dtype=float).reshape(-1)
     s, d, phi = path_coordinates(boundary, kappa[:, None])
     if bend_to_heading_rad > 0.0:
-        center = np.asarray(box_center, dtype=float).reshape(-1, 3)[:, :2]
-        s_c, _, phi_c = path_coordinates(center, kappa)
-        dh = wrap_angle(np.asarray(box_heading, dtype=float) - phi_c)
+        s_c, dh = heading_offsets(box_center, box_heading, kappa)
         bend = (np.abs(dh) <= bend_to_heading_rad) & (s_c > 0.0)
-        d = d - np.where(bend, s_c * dh / 3.0, 0.0)[:, None]
+        e = s_c * dh / 3.0
+        if bend_rate_per_m2 is not None:
+            road = np.asarray(bend_rate_per_m2, dtype=float).reshape(-1) * s_c**3 / 6.0
+            agree = np.sign(road) == np.sign(e)
+            e = np.where(agree, np.sign(e) * np.minimum(np.abs(e), np.abs(road)), 0.0)
+        d = d - np.where(bend, e, 0.0)[:, None]
     within_turn = np.all(np.abs(phi) <= 0.5 * np.pi, axis=-1)
     hit, entry = _entry(*slab_extent(np.stack([s, d], axis=-1), tolerance_m), max_range_m)
     hit &= within_turn
@@ -249,12 +308,18 @@ def detect_front_corrected(
     """The path-following detector over a segment's labels (see ``corridor_hits``).
 
     ``curvature_per_m`` ``(T,)`` is the car's path curvature per frame (1/m, left positive,
-    kinematics.path_curvature). Only labels of type TYPE_VEHICLE take part.
+    kinematics.path_curvature). Only labels of type TYPE_VEHICLE take part. The corridor bends
+    at the frame's ``road_bend_rate``, voted by its vehicles at least ``MIN_BEND_EVIDENCE_M``
+    ahead along the arc and turned at most ``bend_to_heading_rad`` from it.
     """
     frame = _check_frames(n_frames, label_frame)
     kappa = np.asarray(curvature_per_m, dtype=float)
     if kappa.shape != (n_frames,):
         raise ValueError(f"curvature_per_m must have shape ({n_frames},), got {kappa.shape}")
+    vehicle = np.asarray(label_type) == TYPE_VEHICLE
+    s_c, dh = heading_offsets(box_center, box_heading, kappa[frame])
+    votes = vehicle & (np.abs(dh) <= bend_to_heading_rad) & (s_c >= MIN_BEND_EVIDENCE_M)
+    rate = road_bend_rate(n_frames, frame, s_c, dh, votes)
     hit, entry = corridor_hits(
         box_center,
         box_size,
@@ -264,6 +329,7 @@ def detect_front_corrected(
         max_range_m,
         samples_per_edge,
         bend_to_heading_rad,
+        rate[frame],
     )
-    hit &= np.asarray(label_type) == TYPE_VEHICLE
+    hit &= vehicle
     return nearest_per_frame(n_frames, frame, hit, entry)

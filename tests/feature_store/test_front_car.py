@@ -165,3 +165,25 @@ def test_curve_entry_corridor_bends_to_the_own_lane_car():
     # Crossing traffic is not bent to: a car across the corridor ahead is still detected.
     crossing = corrected(1, boxes((0, 1, 30.0, 0.0, np.pi / 2)), [0.0])
     np.testing.assert_array_equal(crossing.found, [True])
+
+
+def test_car_cutting_in_is_not_bent_away_when_the_others_go_straight():
+    # A straight road; a car 20 m ahead turns 0.15 rad to the right into the own lane, its
+    # front-right corner 0.7 m left of the axis. The own-lane car 40 m ahead and the left lane's
+    # car 30 m ahead go straight: the road does not bend, so the corridor does not either.
+    cut_in = (0, 1, 20.0, 1.9, -0.15)
+    labels = boxes(cut_in, (0, 1, 40.0, 0.0, 0.0), (0, 1, 30.0, 3.5, 0.0))
+    front = corrected(1, labels, [0.0])
+    np.testing.assert_array_equal(front.label_index, [0])
+    # Bent to its own heading alone (e = s dh / 3 = -1 m) the corridor would miss it.
+    hit, _ = fc.corridor_hits(*labels[2:], np.zeros(3), bend_rate_per_m2=None)
+    np.testing.assert_array_equal(hit, [False, True, False])
+
+
+def test_road_bend_rate_is_the_median_of_the_votes():
+    s_c = np.array([20.0, 40.0, 30.0, 10.0, 50.0])
+    dh = np.array([-0.15, 0.0, 0.0, 0.2, 0.5])
+    votes = np.array([True, True, True, True, False])
+    frame = np.array([0, 0, 0, 1, 1])
+    rate = fc.road_bend_rate(3, frame, s_c, dh, votes)
+    np.testing.assert_allclose(rate, [0.0, 2 * 0.2 / 100.0, 0.0])  # frame 2: no votes
