@@ -14,8 +14,6 @@ from typing import Any, ClassVar, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
-from drivecast import __version__
-
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -52,13 +50,11 @@ class ETLConfig(_Strict):
 
     def features_hash(self) -> str:
         """A short stable hash of what decides a segment's non-embedding tables, with the code."""
-        payload = {"version": __version__, **{k: getattr(self, k) for k in self._FEATURE_FIELDS}}
-        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+        from drivecast.version import feature_code_version
 
-    def config_hash(self) -> str:
-        """A short stable hash of the output-deciding fields and the code version."""
-        payload = json.dumps({"version": __version__, **self.output_dict()}, sort_keys=True)
-        return hashlib.sha256(payload.encode()).hexdigest()[:16]
+        fields = {k: getattr(self, k) for k in self._FEATURE_FIELDS}
+        payload = {"version": feature_code_version(), **fields}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def load_config(model: type[_Strict], path: str | Path | None, overrides: dict[str, Any]):

@@ -21,8 +21,8 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from drivecast import __version__
 from drivecast.config import ETLConfig
+from drivecast.version import feature_code_version
 from feature_store import store as fs
 from pipelines.embed_stage import EmbedUnit
 from pipelines.segment_stage import StageConfig, progress
@@ -36,7 +36,7 @@ CAMERA_CHOICES = {
 
 
 def code_version() -> str:
-    return f"drivecast-{__version__}"
+    return feature_code_version()
 
 
 def stage_config(cfg: ETLConfig) -> StageConfig:
