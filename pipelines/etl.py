@@ -12,6 +12,8 @@ store path, a shared process, or one worker.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import shutil
@@ -277,30 +279,50 @@ def _counters(result) -> dict[str, int]:
     return out
 
 
+class StoreBusy(RuntimeError):
+    """Another ETL run holds the store."""
+
+
+@contextlib.contextmanager
+def store_lock(store: str):
+    """One ETL run per store at a time: the plan, temp-file cleanup and ledger assume it."""
+    os.makedirs(store, exist_ok=True)
+    with open(os.path.join(store, ".etl.lock"), "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as exc:
+            raise StoreBusy(f"another drivecast etl is running on {store}") from exc
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
     """Plan, then (if anything is to do) run the pipeline; the only place with pipeline I/O."""
     start = time.perf_counter()
-    os.makedirs(cfg.store, exist_ok=True)
-    work = plan(cfg)
-    if work.nothing_to_do:
-        return RunSummary(work, {}, time.perf_counter() - start)
-    progress(
-        f"{len(work.sources)} segment files: {len(work.to_process)} to process, "
-        f"{work.skipped} done before, {len(work.to_embed)} embedding units of earlier segments"
-    )
-    beam = _beam()
-    tmp = tempfile.mkdtemp(prefix="beam-", dir=cfg.store)  # Beam leaves temp folders behind
-    old_tmp = tempfile.tempdir
-    tempfile.tempdir = tmp
-    try:
-        pipeline = test_pipeline or beam.Pipeline(options=pipeline_options(cfg.beam_args))
-        build(pipeline, cfg, work)
-        result = pipeline.run()
-        result.wait_until_finish()
-        counters = _counters(result)
-    finally:
-        tempfile.tempdir = old_tmp
-        shutil.rmtree(tmp, ignore_errors=True)
+    with store_lock(cfg.store):
+        work = plan(cfg)
+        if work.nothing_to_do:
+            return RunSummary(work, {}, time.perf_counter() - start)
+        progress(
+            f"{len(work.sources)} segment files: {len(work.to_process)} to process, "
+            f"{work.skipped} done before, {len(work.to_embed)} embedding units of earlier "
+            "segments"
+        )
+        beam = _beam()
+        tmp = tempfile.mkdtemp(prefix="beam-", dir=cfg.store)  # Beam leaves temp folders behind
+        old_tmp = tempfile.tempdir
+        tempfile.tempdir = tmp
+        try:
+            pipeline = test_pipeline or beam.Pipeline(options=pipeline_options(cfg.beam_args))
+            build(pipeline, cfg, work)
+            result = pipeline.run()
+            result.wait_until_finish()
+            counters = _counters(result)
+        finally:
+            tempfile.tempdir = old_tmp
+            shutil.rmtree(tmp, ignore_errors=True)
     return RunSummary(work, counters, time.perf_counter() - start)
 
 

@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         )
     try:
         summary = etl.run(cfg)
-    except (WeightsUnavailable, FileNotFoundError, ValueError) as exc:
+    except (WeightsUnavailable, etl.StoreBusy, FileNotFoundError, ValueError) as exc:
         print(f"drivecast etl: {exc}", file=sys.stderr)
         return 2
     etl.print_summary(summary, cfg)

@@ -216,3 +216,10 @@ def test_multi_process_runner_equals_in_process(small_world, tmp_path, etl_store
     reference, _ = etl_store
     for table, order in (("frames", "segment, timestamp_micros"), ("objects", "1, 2, 5")):
         assert table_rows(store, table, order) == table_rows(reference, table, order), table
+
+
+def test_a_second_run_on_a_busy_store_stops_at_once(small_world, tmp_path):
+    store = tmp_path / "store"
+    with etl.store_lock(str(store)), pytest.raises(etl.StoreBusy, match="another drivecast etl"):
+        etl.run(config([small_world / "*.tar"], store, cameras="none"))
+    assert not (store / "ledger").exists()
