@@ -9,37 +9,14 @@ import os
 import subprocess
 import sys
 
-import pyarrow as pa
 import pytest
+from store_rows import example_rows
 
 from drivecast.cli import main
 from feature_store import store
-from feature_store.schema import EMBEDDINGS, IMAGES, OBJECTS, Table
+from feature_store.schema import EMBEDDINGS, IMAGES, OBJECTS
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-
-def example_rows(table: Table, n: int, **fixed: object) -> dict[str, list]:
-    """``n`` rows of ``table`` with a plausible value of each column's type (``fixed`` wins)."""
-
-    def value(col, i):
-        t = col.type
-        if pa.types.is_string(t):
-            return f"{col.name}-{i}"
-        if pa.types.is_integer(t):
-            return i
-        if pa.types.is_floating(t):
-            return i + 0.5
-        if pa.types.is_binary(t):
-            return bytes([i % 256]) * 10
-        if pa.types.is_list(t):
-            return [float(i)] * 4
-        raise AssertionError(f"no example for {t}")
-
-    return {
-        c.name: [fixed[c.name]] * n if c.name in fixed else [value(c, i) for i in range(n)]
-        for c in table.columns
-    }
 
 
 @pytest.fixture(scope="module")
