@@ -13,7 +13,7 @@ INPUT ?=
 SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth sql test lint format proto bench clean
+.PHONY: setup etl synth train sql test lint format proto bench clean
 
 setup: $(STAMP)
 
@@ -40,6 +40,13 @@ ifeq ($(strip $(INPUT)),)
 else
 	$(BIN)/drivecast etl --input $(INPUT) --store $(STORE) $(ETL_ARGS)
 endif
+
+# Trains every model of the paper's table (and the IDM reference) on the store that `make etl`
+# builds, then writes data/reports/. TRAIN_ARGS='--quick' for a smoke run.
+TRAIN_ARGS ?=
+train: etl
+	$(BIN)/drivecast train --store $(STORE) --model all --threads 2 $(TRAIN_ARGS)
+	$(BIN)/drivecast report --store $(STORE)
 
 sql: $(STAMP)
 	$(BIN)/drivecast sql --store $(STORE)

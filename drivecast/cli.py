@@ -19,6 +19,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sql": ("feature_store.sql_cli", "query the feature store with DuckDB (no query: interactive)"),
     "dataset": ("feature_store.dataset_cli", "build training datasets from the store by recipe"),
     "etl": ("pipelines.etl_cli", "run the Beam ETL from Waymo tars into the feature store"),
+    "train": ("training.cli", "train the paper's models and baselines from a store dataset"),
+    "evaluate": ("training.cli", "evaluate registered models on their dataset's test split"),
+    "report": ("training.cli", "write the MAE and training-time tables and plots"),
+    "models": ("training.cli", "list the model registry"),
 }
 
 

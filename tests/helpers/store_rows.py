@@ -1,4 +1,4 @@
-"""Helpers shared by the feature-store tests (tests/ is on pytest's pythonpath)."""
+"""Helpers shared by the feature-store tests (tests/helpers is on pytest's pythonpath)."""
 
 from __future__ import annotations
 

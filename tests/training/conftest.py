@@ -1,0 +1,44 @@
+"""A tiny store for the training tests, built once per session by the real ETL.
+
+Two training and two validation segments of 40 frames, five 160-px cameras, previews in the
+store; no embeddings (the trainer's cache fills them). The ETL runs with ``cameras="none"``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from drivecast.config import ETLConfig
+from pipelines import etl
+from pipelines.synthetic.writer import write_world
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def tiny_store(tmp_path_factory) -> str:
+    root = tmp_path_factory.mktemp("train_store")
+    write_world(root / "world", tars=1, segments_per_tar=2, frames=40, seed=3, image_width=160)
+    tars = sorted(str(p) for p in Path(root / "world").glob("*.tar"))
+    store = str(root / "store")
+    etl.run(ETLConfig(input=tars, store=store, cameras="none", preview_width=160))
+    return store
+
+
+def quick_options(store: str, tmp_path: Path, **kw):
+    from training.jobs import Options
+
+    return Options(store=store, models_dir=str(tmp_path / "models"), quick=True,
+                   resnet_image_size=32, threads=1, **kw)  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def trained(tiny_store, tmp_path_factory):
+    """Every model of the table trained once in quick mode: ``(session, {name: entry})``."""
+    from training.jobs import MODELS, Session
+
+    session = Session(quick_options(tiny_store, tmp_path_factory.mktemp("trained")))
+    return session, {name: session.train(name) for name in MODELS}

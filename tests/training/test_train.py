@@ -1,0 +1,119 @@
+"""Training on a real tiny store: every model learns, tensors are joined right, checkpoints
+round-trip to identical predictions."""
+
+import numpy as np
+import pytest
+import torch
+
+from feature_store import catalog
+from training.checkpoint import load_checkpoint
+from training.jobs import MODELS, Session, evaluate_entry
+from training.registry import Registry
+from training.train import predict
+
+from .conftest import quick_options
+
+TORCH_MODELS = ("nn", "cnn", "nn_cnn", "lstm_12", "lstm_front", "lstm_all", "lstm_all-cnnenc")
+
+
+def test_every_model_is_registered_with_finite_metrics(trained):
+    _, entries = trained
+    assert set(entries) == set(MODELS)
+    for name, e in entries.items():
+        m = e.metrics()
+        assert np.isfinite([m["mae_x"], m["mae_y"], m["rmse_x"], m["rmse_y"]]).all(), name
+        meta = e.meta()
+        assert meta["dataset_id"] and meta["code_version"].startswith("drivecast-")
+        assert meta["feature_names"] and meta["target_names"] == ["accel_long_mps2",
+                                                                  "accel_lat_mps2"]  # fmt: skip
+
+
+def test_torch_models_loss_falls(tiny_store, tmp_path):
+    session = Session(quick_options(tiny_store, tmp_path, epochs=6))
+    for name in TORCH_MODELS:
+        meta = session.train(name).meta()
+        loss = meta["history"]["train_loss"]
+        assert loss[-1] < loss[0], f"{name}: train loss {loss}"
+
+
+def test_gru_cell_trains(tiny_store, tmp_path):
+    session = Session(quick_options(tiny_store, tmp_path, cell="gru", epochs=4))
+    e = session.train("lstm_front")
+    model, _, _ = load_checkpoint(e.checkpoint)
+    assert isinstance(model.encoder, torch.nn.GRU)
+    loss = e.meta()["history"]["train_loss"]
+    assert loss[-1] < loss[0]
+
+
+def test_trees_and_idm_beat_a_constant_on_train(trained):
+    session, entries = trained
+    t, _, _ = session.tensors()
+    tr = t.splits["train"]
+    constant = np.abs(tr.y.numpy() - tr.y.numpy().mean((0, 1))).mean()
+    for name in ("xgboost", "lightgbm", "stacked"):
+        model, _, _ = load_checkpoint(entries[name].checkpoint)
+        mae = np.abs(model.predict(tr.x.numpy()) - tr.y.numpy()).mean()
+        # LightGBM needs 20 windows per leaf: on 26 it may not split, so "no worse" suffices.
+        assert mae < constant * (1.02 if name == "lightgbm" else 1.0), name
+    idm, _, _ = load_checkpoint(entries["idm"].checkpoint)
+    assert idm.report["n_windows"] == len(tr)
+
+
+def test_batches_index_frame_tensors(trained):
+    session, _ = trained
+    t, _, _ = session.tensors(5, False, "resnet")
+    b = t.batch("train", torch.arange(4), ("x", "emb"))
+    past = session.dataset.manifest["params"]["past"]
+    assert b["x"].shape == (4, past, len(t.feature_names))
+    assert b["emb"].shape == (4, past, 5, t.emb_dim)  # (B, T, C, D)
+    assert b["y"].shape == (4, 5, 2)
+    timg, _, _ = session.tensors(0, True)
+    assert timg.batch("val", torch.arange(3), ("img",))["img"].shape == (3, 3, 96, 144)
+
+
+def test_embeddings_are_joined_by_segment_timestamp_and_camera(trained):
+    session, _ = trained
+    t, _, _ = session.tensors(5, False, "resnet")
+    keys = session.dataset.frame_keys()
+    row = int(t.splits["train"].obs[0, 3])
+    seg, ts = keys.column("segment")[row].as_py(), keys.column("timestamp_micros")[row].as_py()
+    for c, cam in enumerate(t.cameras):
+        vec = (
+            catalog.query(
+                session.options.store,
+                f"SELECT embedding FROM embeddings WHERE model_id = '{t.embedding_model_id}' "
+                f"AND segment = '{seg}' AND timestamp_micros = {ts} AND camera = '{cam}'",
+            )
+            .column(0)[0]
+            .as_py()
+        )
+        want = t.emb_prep.transform(np.asarray(vec, np.float32)[None])[0]
+        np.testing.assert_allclose(t.emb[row, c].numpy(), want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["lstm_all", "nn_cnn", "xgboost", "idm"])
+def test_checkpoint_round_trip_gives_identical_predictions(trained, name):
+    session, entries = trained
+    e = entries[name]
+    before, _ = e.predictions()
+    evaluate_entry(e, session.options.store)  # rebuilds from the checkpoint alone
+    after, _ = e.predictions()
+    np.testing.assert_array_equal(before, after)
+
+
+def test_checkpoint_is_self_describing(trained):
+    session, entries = trained
+    model, norms, meta = load_checkpoint(entries["lstm_12"].checkpoint)
+    assert meta["recipe"] == "corrected" and set(norms) == {"x", "y"}
+    assert model.arch["name"] == "lstm_12"
+    assert model.arch["n_features"] == len(meta["feature_names"])
+    t, _, _ = session.tensors()
+    np.testing.assert_allclose(norms["x"].mean, t.x_norm.mean)  # fitted on the training split
+    pred = predict(model, t, "test", norms["y"])
+    np.testing.assert_array_equal(pred, entries["lstm_12"].predictions()[0])
+
+
+def test_registry_versions_increment(tmp_path):
+    reg = Registry(str(tmp_path))
+    a, b = reg.new("nn", {"dataset_id": "d1"}), reg.new("nn", {"dataset_id": "d2"})
+    assert (a.version, b.version) == ("v0001", "v0002")

@@ -1,0 +1,39 @@
+"""The training verbs end to end through their argument parsers."""
+
+import argparse
+
+from training import cli
+
+from .conftest import tiny_store  # noqa: F401 (fixture)
+
+
+def run(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="drivecast")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for verb in cli.VERBS:
+        cli.configure(sub.add_parser(verb))
+    return cli.run(parser.parse_args(argv))
+
+
+def test_train_evaluate_report_and_list(tiny_store, tmp_path, capsys):  # noqa: F811
+    models = str(tmp_path / "models")
+    assert run(["train", "--store", tiny_store, "--model", "lstm_12", "--quick",
+                "--models-dir", models, "--threads", "1"]) == 0  # fmt: skip
+    assert run(["models", "list", "--models-dir", models]) == 0
+    assert "lstm_12\tv0001" in capsys.readouterr().out
+    assert run(["evaluate", "--store", tiny_store, "--models-dir", models]) == 0
+    assert "lstm_12 v0001: MAE x" in capsys.readouterr().out
+    out = tmp_path / "reports"
+    assert run(["report", "--models-dir", models, "--out", str(out)]) == 0
+    assert (out / "report.md").exists() and (out / "mae.csv").exists()
+
+
+def test_paper_recipe_with_gru(tiny_store, tmp_path):  # noqa: F811
+    models = str(tmp_path / "models")
+    assert run(["train", "--store", tiny_store, "--recipe", "paper", "--model", "lstm_12",
+                "--cell", "gru", "--quick", "--models-dir", models]) == 0  # fmt: skip
+    from training.registry import Registry
+
+    meta = Registry(models).latest("lstm_12").meta()
+    assert meta["recipe"] == "paper" and len(meta["feature_names"]) == 15
+    assert meta["options"]["cell"] == "gru"

@@ -1,0 +1,341 @@
+"""A built dataset → training tensors, made once per dataset and indexed per batch.
+
+Everything an epoch reads lives in a few tensors built here, once:
+
+- per split: ``x`` (W, T, F) normalised inputs, ``y`` (W, P, K) targets in m/s^2 (unscaled),
+  ``obs`` (W, T) int64 rows of the dataset's ``frame_keys`` of each window's observed frames;
+- per frame (rows of ``frame_keys``): ``emb`` (N, C, D) float32 embeddings of C cameras in the
+  fixed order of ``feature_store.registry.CAMERAS`` (standardised with statistics of the
+  training frames), and ``img`` (N, 3, H, W) uint8 FRONT previews resized to one size.
+
+Wide embeddings (a ResNet's 512 or 2048) are reduced once, here, to ``EMB_COMPONENTS``
+principal components of the standardised training-frame vectors (then standardised again):
+the camera channels' first layer would otherwise project D-wide vectors of every frame of
+every window at every step, which alone made ``lstm_all`` several times slower than
+``lstm_12`` on a CPU. The projection travels in the checkpoint (``Tensors.emb_prep``).
+
+A batch is then pure tensor indexing: ``emb[obs[idx]]`` (B, T, C, D) and
+``img[obs[idx, -1]]`` (B, 3, H, W), the last observed frame's image. No Python loop over
+windows, and overlapping windows share one embedding per frame instead of one per window.
+
+Embeddings and previews are joined by (segment, timestamp_micros[, camera]) from the store's
+``embeddings`` and ``images`` views. A window whose observed frames lack a needed embedding or
+image is dropped, and the count is kept in ``Tensors.dropped`` (never zero-filled).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import torch
+from torch import Tensor
+
+from feature_store import catalog
+from feature_store.datasets import BuiltDataset
+from feature_store.registry import CAMERAS, DATASET_SPLITS
+from training.models import Normalizer
+
+EMB_COMPONENTS = 64  # embeddings wider than this are reduced to this many principal components
+IMG_HW = (96, 144)  # (H, W) the CNN baselines' input: FRONT previews resized to this
+EmbedFn = Callable[[list[bytes]], np.ndarray]  # N JPEGs -> (N, D) float32
+
+
+def camera_list(n_cameras: int) -> tuple[str, ...]:
+    """The cameras of a model with ``n_cameras`` channels: FRONT, or all five by name."""
+    if n_cameras not in (1, len(CAMERAS)):
+        raise ValueError(f"n_cameras must be 1 or {len(CAMERAS)}, got {n_cameras}")
+    return CAMERAS[:n_cameras]
+
+
+@dataclass
+class Split:
+    """One split's windows: ``x`` (W, T, F) normalised, ``y`` (W, P, K) m/s^2, ``obs`` (W, T)
+    frame rows, ``segment`` (W,) str, ``x_raw`` (W, T, F) the unnormalised inputs."""
+
+    x: Tensor
+    y: Tensor
+    obs: Tensor
+    segment: np.ndarray
+    x_raw: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.y)
+
+
+@dataclass
+class Tensors:
+    """Training tensors of one dataset (see the module docstring)."""
+
+    dataset: BuiltDataset
+    splits: dict[str, Split]
+    x_norm: Normalizer
+    cameras: tuple[str, ...] = ()
+    embedding_model_id: str | None = None
+    emb: Tensor | None = None  # (N, C, D) standardised
+    emb_prep: EmbeddingPrep | None = None
+    img: Tensor | None = None  # (N, 3, H, W) uint8
+    jpegs: np.ndarray | None = None  # (N, C) object: preview JPEG bytes (no-cache mode)
+    embed_fn: EmbedFn | None = None  # no-cache mode: embeds JPEGs per batch
+    dropped: dict[str, int] = field(default_factory=dict)  # windows dropped per split
+
+    @property
+    def feature_names(self) -> list[str]:
+        return self.dataset.feature_names
+
+    @property
+    def target_names(self) -> list[str]:
+        return self.dataset.target_names
+
+    @property
+    def emb_dim(self) -> int:
+        if self.emb is not None:
+            return int(self.emb.shape[-1])
+        if self.emb_prep is not None:
+            return self.emb_prep.out_dim
+        raise RuntimeError("these tensors carry no embeddings")
+
+    def batch(self, split: str, idx: Tensor, inputs: Sequence[str]) -> dict[str, Tensor]:
+        """The inputs ``inputs`` and ``y`` of windows ``idx`` (B,) of ``split``."""
+        s = self.splits[split]
+        out = {"y": s.y[idx]}  # (B, P, K)
+        obs = s.obs[idx]  # (B, T)
+        for name in inputs:
+            if name == "x":
+                out["x"] = s.x[idx]  # (B, T, F)
+            elif name == "emb":
+                out["emb"] = self._emb(obs)  # (B, T, C, D)
+            elif name == "img":
+                if self.img is None:
+                    raise RuntimeError("these tensors carry no images")
+                out["img"] = self.img[obs[:, -1]]  # (B, 3, H, W)
+            else:
+                raise KeyError(f"unknown model input {name!r}")
+        return out
+
+    def _emb(self, obs: Tensor) -> Tensor:
+        if self.embed_fn is None:
+            if self.emb is None:
+                raise RuntimeError("these tensors carry no embeddings")
+            return self.emb[obs]  # (B, T, C, D)
+        # No-cache mode: what a naive pipeline does, every image of every window, every batch.
+        assert self.jpegs is not None and self.emb_prep is not None
+        b, t = obs.shape
+        c = len(self.cameras)
+        jpegs = self.jpegs[obs.numpy()].reshape(-1).tolist()  # B*T*C JPEGs
+        vec = self.embed_fn(jpegs).reshape(b, t, c, -1)  # (B, T, C, D)
+        return torch.from_numpy(self.emb_prep.transform(vec))  # (B, T, C, D')
+
+
+@dataclass
+class EmbeddingPrep:
+    """Standardise (``norm``), optionally project onto principal components (``components``
+    (D, D')), standardise again (``out_norm``); all fitted on training frames only."""
+
+    norm: Normalizer
+    components: np.ndarray | None = None
+    out_norm: Normalizer | None = None
+
+    @property
+    def out_dim(self) -> int:
+        return len(self.norm.mean) if self.components is None else self.components.shape[1]
+
+    @classmethod
+    def fit(cls, vectors: np.ndarray, max_dim: int = EMB_COMPONENTS) -> EmbeddingPrep:
+        """Fit on training vectors ``(n, D)``."""
+        norm = Normalizer().fit(vectors)
+        if vectors.shape[-1] <= max_dim:
+            return cls(norm)
+        z = norm.transform(vectors.astype(np.float32)).astype(np.float64)  # (n, D)
+        _, _, vt = np.linalg.svd(z - z.mean(0), full_matrices=False)
+        # contiguous, as it is when read back from a checkpoint: the same BLAS path, same bits
+        comps = np.ascontiguousarray(vt[:max_dim].T, dtype=np.float32)  # (D, D')
+        return cls(norm, comps, Normalizer().fit(z.astype(np.float32) @ comps))
+
+    def transform(self, vectors: np.ndarray) -> np.ndarray:
+        """``(..., D)`` → ``(..., D')`` float32."""
+        z = self.norm.transform(vectors.astype(np.float32, copy=False))
+        if self.components is None:
+            return z
+        return self.out_norm.transform(z @ self.components)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Plain lists (JSON-able), for checkpoint metadata."""
+        return {
+            "norm": self.norm.state_dict(),
+            "components": None if self.components is None else self.components.tolist(),
+            "out_norm": None if self.out_norm is None else self.out_norm.state_dict(),
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Any]) -> EmbeddingPrep:
+        comps = state["components"]
+        out = state["out_norm"]
+        return cls(
+            Normalizer.from_state_dict(state["norm"]),
+            None if comps is None else np.asarray(comps, np.float32),
+            None if out is None else Normalizer.from_state_dict(out),
+        )
+
+
+def _segments(dataset: BuiltDataset, split: str) -> np.ndarray:
+    return np.asarray(dataset.window_keys(split)["segment"], dtype=object)
+
+
+def frame_table(dataset: BuiltDataset) -> pa.Table:
+    """``frame_keys`` with a ``row`` column (its row number), for joins in DuckDB."""
+    keys = dataset.frame_keys().select(["segment", "timestamp_micros"])
+    return keys.append_column("row", pa.array(np.arange(keys.num_rows, dtype=np.int64)))
+
+
+def needed_rows(dataset: BuiltDataset) -> np.ndarray:
+    """Sorted frame rows that are an observed frame of some window, any split."""
+    past = dataset.manifest["params"]["past"]
+    parts = [dataset.rows(s)[:, :past].ravel() for s in DATASET_SPLITS]
+    return np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
+
+
+def load_embeddings(
+    store: str, dataset: BuiltDataset, model_id: str, cameras: Sequence[str]
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(emb (N, C, D) float32, present (N, C) bool)`` of ``model_id`` for each frame row."""
+    n = dataset.frame_keys().num_rows
+    cam_index = {c: i for i, c in enumerate(cameras)}
+    with catalog.connect(store) as con:
+        con.register("_frames", frame_table(dataset))
+        t = con.sql(
+            """SELECT f.row, e.camera, e.embedding
+               FROM _frames f JOIN embeddings e USING (segment, timestamp_micros)
+               WHERE e.model_id = ? AND list_contains(?, e.camera)""",
+            params=[model_id, list(cameras)],
+        ).to_arrow_table()
+    present = np.zeros((n, len(cameras)), bool)
+    if t.num_rows == 0:
+        return np.zeros((n, len(cameras), 0), np.float32), present
+    flat = t.column("embedding").combine_chunks()
+    dims = np.unique(pa.compute.list_value_length(flat).to_numpy())
+    if len(dims) != 1:
+        raise ValueError(f"embeddings of {model_id!r} have several widths: {dims.tolist()}")
+    vec = flat.flatten().to_numpy().astype(np.float32).reshape(t.num_rows, int(dims[0]))
+    rows = t.column("row").to_numpy()
+    cams = np.array([cam_index[c] for c in t.column("camera").to_pylist()], np.int64)
+    emb = np.zeros((n, len(cameras), int(dims[0])), np.float32)
+    emb[rows, cams] = vec  # (N, C, D)
+    present[rows, cams] = True
+    return emb, present
+
+
+def load_previews(
+    store: str, dataset: BuiltDataset, cameras: Sequence[str], rows: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(jpegs (N, C) object, present (N, C) bool)``: each frame row's preview JPEG bytes per
+    camera (None where absent); ``rows`` limits the fetch to those frame rows."""
+    n = dataset.frame_keys().num_rows
+    frames = frame_table(dataset)
+    if rows is not None:
+        frames = frames.take(pa.array(rows))
+    cam_index = {c: i for i, c in enumerate(cameras)}
+    with catalog.connect(store) as con:
+        con.register("_frames", frames)
+        t = con.sql(
+            """SELECT f.row, i.camera, i.preview_jpeg
+               FROM _frames f JOIN images i USING (segment, timestamp_micros)
+               WHERE list_contains(?, i.camera)""",
+            params=[list(cameras)],
+        ).to_arrow_table()
+    jpegs = np.full((n, len(cameras)), None, dtype=object)
+    r = t.column("row").to_numpy()
+    c = np.array([cam_index[x] for x in t.column("camera").to_pylist()], np.int64)
+    jpegs[r, c] = t.column("preview_jpeg").to_pylist()
+    return jpegs, jpegs != None  # noqa: E711 (elementwise on an object array)
+
+
+def decode_previews(jpegs: Sequence[bytes], hw: tuple[int, int] = IMG_HW) -> np.ndarray:
+    """JPEG previews → (N, 3, H, W) uint8 RGB, each resized (stretched) to ``hw``."""
+    out = np.empty((len(jpegs), 3, *hw), np.uint8)
+    for i, data in enumerate(jpegs):
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ValueError(f"preview {i} does not decode")
+        small = cv2.resize(bgr, hw[::-1], interpolation=cv2.INTER_AREA)  # (H, W, 3) BGR
+        out[i] = cv2.cvtColor(small, cv2.COLOR_BGR2RGB).transpose(2, 0, 1)
+    return out
+
+
+def build_tensors(
+    dataset: BuiltDataset,
+    store: str | None = None,
+    embedding_model_id: str | None = None,
+    n_cameras: int = 0,
+    images: bool = False,
+    embed_fn: EmbedFn | None = None,
+    emb_prep: EmbeddingPrep | None = None,
+    x_norm: Normalizer | None = None,
+) -> Tensors:
+    """Tensors of ``dataset``; with ``n_cameras`` the embeddings of ``embedding_model_id``
+    (from ``store``), with ``images`` the FRONT previews. ``embed_fn`` selects the no-cache
+    mode: previews are kept as JPEG bytes and embedded per batch (the benchmark's naive
+    pipeline); the normaliser is still fitted on cached training embeddings when present,
+    else on one pass of ``embed_fn`` over the training frames. ``emb_prep`` reuses a fitted
+    embedding preparation (a checkpoint's) and ``x_norm`` a fitted input normaliser, instead
+    of fitting them on the training split."""
+    past = dataset.manifest["params"]["past"]
+    n = dataset.frame_keys().num_rows
+    ok = np.ones(n, bool)  # frame rows with every needed input
+    cameras = camera_list(n_cameras) if n_cameras else ()
+    emb = present = jpegs = None
+    if n_cameras:
+        if store is None or embedding_model_id is None:
+            raise ValueError("camera models need a store and an embedding model id")
+        if embed_fn is None:
+            emb, present = load_embeddings(store, dataset, embedding_model_id, cameras)
+        else:
+            jpegs, present = load_previews(store, dataset, cameras, needed_rows(dataset))
+        ok &= present.all(axis=1)
+    img = None
+    if images:
+        if store is None:
+            raise ValueError("image models need a store")
+        front, have = load_previews(store, dataset, ("FRONT",), needed_rows(dataset))
+        ok &= have[:, 0]
+        img_np = np.zeros((n, 3, *IMG_HW), np.uint8)
+        rows = np.flatnonzero(have[:, 0])
+        img_np[rows] = decode_previews(front[rows, 0].tolist())
+        img = torch.from_numpy(img_np)
+
+    splits: dict[str, Split] = {}
+    dropped: dict[str, int] = {}
+    for split in DATASET_SPLITS:
+        x, y = dataset.numpy(split)
+        obs = dataset.rows(split)[:, :past]  # (W, T)
+        keep = ok[obs].all(axis=1)
+        dropped[split] = int((~keep).sum())
+        splits[split] = Split(
+            x=torch.empty(0), y=torch.from_numpy(np.ascontiguousarray(y[keep])),
+            obs=torch.from_numpy(np.ascontiguousarray(obs[keep])),
+            segment=_segments(dataset, split)[keep], x_raw=np.ascontiguousarray(x[keep]),
+        )  # fmt: skip
+    if len(splits["train"]) == 0:
+        raise ValueError(f"dataset {dataset.dataset_id} has no usable training window")
+    x_norm = x_norm or Normalizer().fit(splits["train"].x_raw)
+    for s in splits.values():
+        s.x = torch.from_numpy(x_norm.transform(s.x_raw))  # (W, T, F)
+
+    t = Tensors(dataset, splits, x_norm, cameras, embedding_model_id, dropped=dropped, img=img)
+    if n_cameras:
+        train_rows = np.unique(splits["train"].obs.numpy())
+        if emb is not None:
+            d = emb.shape[-1]
+            t.emb_prep = emb_prep or EmbeddingPrep.fit(emb[train_rows].reshape(-1, d))
+            t.emb = torch.from_numpy(t.emb_prep.transform(emb))  # (N, C, D')
+        else:
+            assert jpegs is not None and embed_fn is not None
+            if emb_prep is None:
+                sample = embed_fn(jpegs[train_rows].reshape(-1).tolist())  # (n*C, D)
+                emb_prep = EmbeddingPrep.fit(sample)
+            t.emb_prep, t.jpegs, t.embed_fn = emb_prep, jpegs, embed_fn
+    return t

@@ -1,0 +1,195 @@
+"""Image encoders as embedding models, and the trainer's side of the embedding cache.
+
+Two kinds of embedding model, each with a ``model_id`` that changes with anything that changes
+its vectors, so a cached vector can never be served for another model:
+
+- ``PreviewResNet``: a torchvision ResNet through the ETL's own ``Embedder`` (same decode,
+  weights and batching), fed the store's preview JPEGs. Its id is the ETL's ``model_id(spec)``
+  plus ``_src-preview``: the ETL embeds the full-size camera images from the tars, which the
+  trainer never reads, and a preview gives slightly different vectors.
+- ``StoreCNN``: a ``CNNEncoder`` trained on the store itself (the ``cnn`` baseline's body,
+  trained on training segments only); id ``storecnn-<sha256 of its weights>_...``.
+
+``ensure_embeddings`` is the cache: it finds the images of a dataset's segments that have no
+row under the model id, copies vectors already computed for the same image bytes elsewhere,
+embeds only the rest (once), writes them to the store's ``embeddings`` table (one file per
+segment and camera, as the ETL does) and says how many it computed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from feature_store import catalog, schema
+from feature_store import store as fs
+from feature_store.datasets import BuiltDataset
+from training.data import IMG_HW, decode_previews
+from training.models import CNNEncoder
+
+STORE_CNN_PREFIX = "storecnn-"
+PREVIEW_SUFFIX = "_src-preview"
+
+
+class PreviewResNet:
+    """The ETL's ResNet ``Embedder`` on preview JPEGs (see the module docstring)."""
+
+    def __init__(self, spec, batch_size: int = 32) -> None:
+        from pipelines.embedding import Embedder
+
+        self.embedder = Embedder(spec, batch_size=batch_size, device="cpu")
+        self.model_id = self.embedder.model_id + PREVIEW_SUFFIX
+        self.dim = self.embedder.dim
+
+    def embed_jpegs(self, jpegs: list[bytes]) -> np.ndarray:
+        """N JPEGs → (N, D) float32."""
+        return self.embedder.embed_jpegs(jpegs)
+
+    def describe(self) -> dict[str, object]:
+        return self.embedder.describe() | {"model_id": self.model_id, "source": "preview_jpeg"}
+
+
+class StoreCNN:
+    """A trained ``CNNEncoder`` as an embedding model over previews resized to ``hw``."""
+
+    def __init__(self, encoder: CNNEncoder, hw: tuple[int, int] = IMG_HW, batch: int = 256):
+        self.encoder = encoder.eval()
+        self.hw, self.batch, self.dim = hw, batch, encoder.embed_dim
+        buf = io.BytesIO()
+        torch.save(encoder.state_dict(), buf)
+        digest = hashlib.sha256(buf.getvalue()).hexdigest()[:16]
+        self.model_id = f"{STORE_CNN_PREFIX}{digest}_pp1-{hw[0]}x{hw[1]}-stretch-area-rgb"
+
+    def embed_jpegs(self, jpegs: list[bytes]) -> np.ndarray:
+        """N JPEGs → (N, D) float32."""
+        out = [np.zeros((0, self.dim), np.float32)]
+        for s in range(0, len(jpegs), self.batch):
+            img = torch.from_numpy(decode_previews(jpegs[s : s + self.batch], self.hw))
+            out.append(self.encoder.embed(img).numpy())  # (b, D)
+        return np.concatenate(out)
+
+    def describe(self) -> dict[str, object]:
+        return {"model_id": self.model_id, "model": "cnn_encoder", "arch": self.encoder.arch,
+                "image_hw": list(self.hw), "dim": self.dim, "source": "preview_jpeg"}  # fmt: skip
+
+
+@dataclass
+class CacheReport:
+    """What ``ensure_embeddings`` did: images computed (one per distinct image content), rows
+    copied from the vector of identical image bytes (stored before, or computed in this call),
+    rows already there, and the seconds it took."""
+
+    model_id: str
+    computed: int = 0
+    copied: int = 0
+    cached: int = 0
+    seconds: float = 0.0
+
+    def line(self) -> str:
+        return (f"embeddings [{self.model_id}]: {self.computed} computed, {self.copied} copied "
+                f"from identical images, {self.cached} cached ({self.seconds:.1f} s)")  # fmt: skip
+
+
+def _segments(dataset: BuiltDataset) -> list[str]:
+    return sorted(set(dataset.frame_keys().column("segment").to_pylist()))
+
+
+def coverage(store: str, dataset: BuiltDataset, model_id: str, cameras: Sequence[str]) -> float:
+    """Fraction of the dataset's images of ``cameras`` that have a row under ``model_id``."""
+    with catalog.connect(store) as con:
+        got, total = con.execute(
+            """SELECT count(e.segment), count(*) FROM images i
+               LEFT JOIN (SELECT * FROM embeddings WHERE model_id = ?) e
+                 USING (segment, timestamp_micros, camera)
+               WHERE list_contains(?, i.segment) AND list_contains(?, i.camera)""",
+            [model_id, _segments(dataset), list(cameras)],
+        ).fetchall()[0]
+    return got / total if total else 0.0
+
+
+def store_model_ids(store: str) -> list[str]:
+    """Every embedding model id in the store, sorted."""
+    rows = catalog.query(store, "SELECT DISTINCT model_id FROM embeddings ORDER BY 1")
+    return rows.column(0).to_pylist()
+
+
+def ensure_embeddings(
+    store: str, dataset: BuiltDataset, model, cameras: Sequence[str]
+) -> CacheReport:
+    """Give every image of ``dataset``'s segments and ``cameras`` a vector under
+    ``model.model_id`` (``model.embed_jpegs``), computing only those not cached."""
+    start = time.perf_counter()
+    mid = model.model_id
+    report = CacheReport(mid)
+    with catalog.connect(store) as con:
+        args = [mid, _segments(dataset), list(cameras)]
+        missing = con.sql(
+            """SELECT i.segment, i.timestamp_micros, i.camera, i.image_sha256, i.preview_jpeg
+               FROM images i
+               LEFT JOIN (SELECT * FROM embeddings WHERE model_id = ?) e
+                 USING (segment, timestamp_micros, camera)
+               WHERE list_contains(?, i.segment) AND list_contains(?, i.camera)
+                 AND e.segment IS NULL
+               ORDER BY i.segment, i.camera, i.timestamp_micros""",
+            params=args,
+        ).to_arrow_table()
+        report.cached = con.execute(
+            """SELECT count(*) FROM embeddings
+               WHERE model_id = ? AND list_contains(?, segment) AND list_contains(?, camera)""",
+            args,
+        ).fetchall()[0][0]
+        shas = sorted(set(missing.column("image_sha256").to_pylist()))
+        known = con.execute(
+            """SELECT image_sha256, any_value(embedding) FROM embeddings
+               WHERE model_id = ? AND list_contains(?, image_sha256) GROUP BY 1""",
+            [mid, shas],
+        ).fetchall()
+    if missing.num_rows == 0:
+        report.seconds = time.perf_counter() - start
+        return report
+    vectors = {sha: np.asarray(v, np.float32) for sha, v in known}
+    todo: dict[str, bytes] = {}
+    for sha, jpeg in zip(missing.column("image_sha256").to_pylist(),
+                         missing.column("preview_jpeg").to_pylist(), strict=True):  # fmt: skip
+        if sha not in vectors:
+            todo.setdefault(sha, jpeg)  # one embedding per content
+    if todo:
+        vecs = model.embed_jpegs(list(todo.values()))  # (n, D)
+        vectors.update(zip(todo, vecs, strict=True))
+    report.computed = len(todo)
+    report.copied = missing.num_rows - len(todo)  # rows served by identical image bytes
+    _write(store, model, missing, vectors)
+    report.seconds = time.perf_counter() - start
+    return report
+
+
+def _write(store: str, model, missing: pa.Table, vectors: dict[str, np.ndarray]) -> None:
+    """Merge the new rows into each (segment, camera) file of the model id, atomically."""
+    seg = np.asarray(missing.column("segment").to_pylist(), dtype=object)
+    cam = np.asarray(missing.column("camera").to_pylist(), dtype=object)
+    for s, c in sorted(set(zip(seg, cam, strict=True))):
+        sel = np.flatnonzero((seg == s) & (cam == c))
+        part = missing.take(pa.array(sel))
+        shas = part.column("image_sha256").to_pylist()
+        new = pa.table({
+            "segment": part.column("segment"),
+            "timestamp_micros": part.column("timestamp_micros"),
+            "image_sha256": part.column("image_sha256"),
+            "embedding": pa.array([vectors[h] for h in shas], pa.list_(pa.float32())),
+        })  # fmt: skip
+        parts = {"model_id": model.model_id, "camera": c}
+        path = fs.segment_file(store, schema.EMBEDDINGS, s, parts)
+        try:
+            old = pq.read_table(path, columns=new.column_names)
+            new = pa.concat_tables([old.cast(new.schema), new])
+        except FileNotFoundError:
+            pass
+        fs.write_table(store, schema.EMBEDDINGS, s, new, parts, model.describe())

@@ -1,0 +1,141 @@
+"""The torch training loop: minibatch Adam on standardised targets, early stopping, timing.
+
+One loop serves every torch model: a batch is ``Tensors.batch(split, idx, model.inputs)`` (pure
+indexing into tensors built once), the model is called with the inputs it names and predicts
+standardised targets ``(B, P, K)``; the loss is their mean squared error. After every epoch the
+validation loss decides early stopping (``patience`` epochs without improvement of at least
+``min_delta``), and the weights of the best epoch are restored at the end. The test split is
+never read here.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from training.data import Tensors
+from training.models import Normalizer
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings (``quick``: a few epochs, for tests and smoke runs)."""
+
+    epochs: int = 150
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    patience: int = 15
+    min_delta: float = 1e-4
+    seed: int = 0
+    max_batches: int | None = None  # per epoch; None: all (the benchmark caps no-cache runs)
+
+    @classmethod
+    def quick(cls, **kw) -> TrainConfig:
+        return cls(**({"epochs": 3, "patience": 3} | kw))
+
+
+@dataclass
+class History:
+    """Per-epoch losses (MSE of standardised targets) and wall seconds."""
+
+    train_loss: list[float] = field(default_factory=list)
+    val_loss: list[float] = field(default_factory=list)
+    epoch_seconds: list[float] = field(default_factory=list)
+    best_epoch: int = -1
+    stopped_early: bool = False
+    seconds: float = 0.0
+
+    @property
+    def epochs(self) -> int:
+        return len(self.train_loss)
+
+    def to_dict(self) -> dict:
+        return asdict(self) | {"epochs": self.epochs}
+
+
+def predict(
+    model: nn.Module, t: Tensors, split: str, y_norm: Normalizer, batch_size: int = 512
+) -> np.ndarray:
+    """Predictions of ``model`` over ``split``, in m/s^2: (W, P, K) float32."""
+    model.eval()
+    n = len(t.splits[split])
+    out = []
+    with torch.no_grad():
+        for s in range(0, n, batch_size):
+            idx = torch.arange(s, min(s + batch_size, n))
+            b = t.batch(split, idx, model.inputs)
+            out.append(y_norm.inverse_transform(model(**{k: b[k] for k in model.inputs})))
+    if not out:
+        k = t.splits[split].y.shape[1:]
+        return np.zeros((0, *k), np.float32)
+    return torch.cat(out).numpy()
+
+
+def _loss(model: nn.Module, b: dict[str, Tensor], y_norm: Normalizer) -> Tensor:
+    pred = model(**{k: b[k] for k in model.inputs})  # (B, P, K) standardised
+    return nn.functional.mse_loss(pred, y_norm.transform(b["y"]))
+
+
+def _val_loss(model: nn.Module, t: Tensors, y_norm: Normalizer, cfg: TrainConfig) -> float:
+    n = len(t.splits["val"])
+    if n == 0:
+        return float("nan")
+    model.eval()
+    total = 0.0
+    with torch.no_grad():
+        for s in range(0, n, 512):
+            idx = torch.arange(s, min(s + 512, n))
+            total += _loss(model, t.batch("val", idx, model.inputs), y_norm).item() * len(idx)
+    return total / n
+
+
+def fit(model: nn.Module, t: Tensors, cfg: TrainConfig) -> tuple[Normalizer, History]:
+    """Train ``model`` on ``t``'s train split, early-stopped on val; returns the target
+    normaliser (fitted on train targets) and the history. The model ends with its best
+    validation weights (the last epoch's when there is no validation split)."""
+    torch.manual_seed(cfg.seed)
+    g = torch.Generator().manual_seed(cfg.seed)
+    y_norm = Normalizer().fit(t.splits["train"].y.numpy())
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    hist = History()
+    best, best_state, bad = float("inf"), None, 0
+    n = len(t.splits["train"])
+    start = time.perf_counter()
+    for epoch in range(cfg.epochs):
+        t0 = time.perf_counter()
+        model.train()
+        perm = torch.randperm(n, generator=g)
+        total, seen = 0.0, 0
+        for i, s in enumerate(range(0, n, cfg.batch_size)):
+            if cfg.max_batches is not None and i >= cfg.max_batches:
+                break
+            idx = perm[s : s + cfg.batch_size]
+            loss = _loss(model, t.batch("train", idx, model.inputs), y_norm)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total, seen = total + loss.item() * len(idx), seen + len(idx)
+        hist.train_loss.append(total / max(seen, 1))
+        val = _val_loss(model, t, y_norm, cfg)
+        hist.val_loss.append(val)
+        hist.epoch_seconds.append(time.perf_counter() - t0)
+        score = val if np.isfinite(val) else hist.train_loss[-1]
+        if score < best - cfg.min_delta:
+            best, bad, hist.best_epoch = score, 0, epoch
+            best_state = copy.deepcopy(model.state_dict())
+        else:
+            bad += 1
+            if bad >= cfg.patience:
+                hist.stopped_early = True
+                break
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    model.eval()
+    hist.seconds = time.perf_counter() - start
+    return y_norm, hist
