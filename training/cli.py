@@ -8,7 +8,6 @@ The dispatcher (drivecast/cli.py) imports this one module for all four verbs and
 from __future__ import annotations
 
 import argparse
-import json
 
 VERBS = ("train", "evaluate", "report", "models")
 
@@ -122,5 +121,5 @@ def _models(args: argparse.Namespace) -> int:
             mae = f"MAE x {m['mae_x']:.4f} y {m['mae_y']:.4f}" if "mae_x" in m else ""
             print(f"{name}\t{e.version}\t{meta.get('dataset_id', '')}\t{mae}")
     if not reg.names():
-        print(json.dumps({"models": [], "root": args.models_dir}))
+        print(f"no models registered under {args.models_dir} (drivecast train --model all)")
     return 0
