@@ -13,7 +13,7 @@ INPUT ?=
 SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth train sql test lint format proto bench clean
+.PHONY: setup etl synth train sql test lint format proto bench bench-etl clean
 
 setup: $(STAMP)
 
@@ -67,8 +67,20 @@ proto: $(STAMP)
 	$(BIN)/python -m grpc_tools.protoc -I $(PROTO_DIR) --python_out=$(PROTO_DIR) \
 		--pyi_out=$(PROTO_DIR) $(PROTO_DIR)/drivecast_waymo.proto
 
-bench: $(STAMP)
+# Benchmarks print a figure and its ratio to a baseline measured in the same run
+# (benchmarks/README.md). BENCH_ARGS=--quick for a smoke run of the ETL ones.
+BENCH_ARGS ?=
+bench: bench-etl
 	$(BIN)/python benchmarks/synth.py
+	$(BIN)/python benchmarks/render.py
+	$(BIN)/python benchmarks/detection.py
+	$(BIN)/python benchmarks/dataset_build.py
+
+bench-etl: $(STAMP)
+	$(BIN)/python benchmarks/etl.py $(BENCH_ARGS)
+	$(BIN)/python benchmarks/rerun.py $(BENCH_ARGS)
+	$(BIN)/python benchmarks/etl_memory.py $(BENCH_ARGS)
+	$(BIN)/python benchmarks/embed_stage.py $(BENCH_ARGS)
 
 clean:
 	rm -rf $(DATA) .pytest_cache
