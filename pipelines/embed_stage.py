@@ -9,6 +9,7 @@ segment's file or in any other) is never embedded again.
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,8 +94,6 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
     ``known``: hashes already embedded anywhere under the model id (checked before embedding).
     Rewrites nothing when every image of the unit is already in its file.
     """
-    import time
-
     start = time.perf_counter()
     model_id = embedder.model_id
     path = embeddings_file(store, model_id, unit)
