@@ -31,7 +31,9 @@ class ETLConfig(_Strict):
     batch_size: int = Field(16, ge=1)
     tolerance_m: float = Field(1.0, ge=0.0, description="front-car lateral tolerance")
     preview_width: int = Field(224, ge=16, description="width of the JPEG previews in `images`")
-    split: str | None = Field(None, description="split when the file name does not tell")
+    split: Literal["training", "validation", "testing"] | None = Field(
+        None, description="split when the file name does not tell"
+    )
     strict: bool = Field(False, description="exit non-zero when any record is dead-lettered")
     force: bool = Field(False, description="reprocess segments already in the ledger")
     beam_args: list[str] = Field(default_factory=list)
@@ -46,7 +48,8 @@ class ETLConfig(_Strict):
         return {k: v for k, v in self.model_dump().items() if k not in self._RUN_ONLY}
 
     # The fields that decide the frames, objects and images tables (embeddings have model ids).
-    _FEATURE_FIELDS: ClassVar[tuple[str, ...]] = ("tolerance_m", "preview_width", "split")
+    # (The split is not here: the plan compares each segment's resolved split itself.)
+    _FEATURE_FIELDS: ClassVar[tuple[str, ...]] = ("tolerance_m", "preview_width")
 
     def features_hash(self) -> str:
         """A short stable hash of what decides a segment's non-embedding tables, with the code."""

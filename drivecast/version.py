@@ -19,6 +19,7 @@ FEATURE_MODULES = (
     "feature_store.geometry",
     "feature_store.kinematics",
     "feature_store.schema",
+    "pipelines.embedding.decode",
     "pipelines.previews",
     "pipelines.segment_stage",
     "pipelines.waymo.reader",

@@ -104,20 +104,11 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
             s: np.asarray(v, np.float32)
             for s, v in zip(t.column(0).to_pylist(), t.column(1).to_pylist(), strict=True)
         }
+    from_file = len(have)
     letters: list[dict] = []
+    read_errors: list = []  # the segment stage dead-letters these already; counted only
 
-    def report(err) -> None:
-        letters.append(
-            {
-                "source": unit.source.display,
-                "record_index": err.index,
-                "segment": unit.segment,
-                "stage": "embed",
-                "reason": err.reason,
-            }
-        )
-
-    images = camera_jpegs(unit, report)
+    images = camera_jpegs(unit, read_errors.append)
     outcome = EmbedOutcome(unit.segment, unit.camera, n_images=len(images))
     missing = {sha for _, sha, _ in images if sha not in have}
     if not missing:
@@ -146,6 +137,14 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
     outcome.n_embedded = len(result.indices)
     outcome.n_failed = len(result.errors)
     outcome.n_cached = len(images) - len(todo)
+    name = f"{unit.segment}.embed.{model_id}.{unit.camera}"
+    old_letters = fs.segment_file(store, schema.DEAD_LETTERS, fs.dead_letter_name(name))
+    if letters or os.path.exists(old_letters):  # an empty file clears an earlier run's letters
+        rows_dl = {c.name: [d[c.name] for d in letters] for c in schema.DEAD_LETTERS.columns}
+        fs.write_dead_letters(store, name, rows_dl)
+    if len(have) == from_file and os.path.exists(path):
+        outcome.seconds = time.perf_counter() - start
+        return outcome, letters  # nothing new to add: leave the file as it is
     rows = [(ts, sha) for ts, sha, _ in images if sha in have]
     table = {
         "segment": [unit.segment] * len(rows),
@@ -155,8 +154,5 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
     }
     parts = {"model_id": model_id, "camera": unit.camera}
     fs.write_table(store, schema.EMBEDDINGS, unit.segment, table, parts, embedder.describe())
-    if letters:
-        name = f"{unit.segment}.embed.{model_id}.{unit.camera}"
-        fs.write_dead_letters(store, name, {k: [d[k] for d in letters] for k in letters[0]})
     outcome.seconds = time.perf_counter() - start
     return outcome, letters

@@ -27,7 +27,7 @@ from drivecast.config import ETLConfig
 from drivecast.version import feature_code_version
 from feature_store import store as fs
 from pipelines.embed_stage import EmbedUnit
-from pipelines.segment_stage import StageConfig, progress
+from pipelines.segment_stage import StageConfig, progress, source_split
 from pipelines.waymo.sources import SegmentSource, list_sources
 
 CAMERA_CHOICES = {
@@ -37,10 +37,6 @@ CAMERA_CHOICES = {
 }
 
 
-def code_version() -> str:
-    return feature_code_version()
-
-
 def stage_config(cfg: ETLConfig) -> StageConfig:
     return StageConfig(
         store=cfg.store,
@@ -48,7 +44,7 @@ def stage_config(cfg: ETLConfig) -> StageConfig:
         preview_width=cfg.preview_width,
         split=cfg.split,
         config_hash=cfg.features_hash(),
-        code_version=code_version(),
+        code_version=feature_code_version(),
         config_json=json.dumps(cfg.output_dict(), sort_keys=True),
     )
 
@@ -83,8 +79,8 @@ def missing_embedding_units(
         """
         SELECT i.segment, i.camera
         FROM images i
-        LEFT JOIN (SELECT DISTINCT image_sha256 FROM embeddings WHERE model_id = ?) e
-          ON i.image_sha256 = e.image_sha256
+        LEFT JOIN (SELECT segment, camera, image_sha256 FROM embeddings WHERE model_id = ?) e
+          ON i.segment = e.segment AND i.camera = e.camera AND i.image_sha256 = e.image_sha256
         GROUP BY i.segment, i.camera
         HAVING count(e.image_sha256) < count(*)
         ORDER BY i.segment, i.camera
@@ -105,7 +101,8 @@ def plan(cfg: ETLConfig) -> Plan:
     done: dict[str, SegmentSource] = {}
     for src in sources:
         row = by_source.get(src.display)
-        if cfg.force or row is None or row["config_hash"] != features_hash:
+        stale = row is None or row["config_hash"] != features_hash
+        if cfg.force or stale or row["split"] != source_split(src, cfg.split):
             to_process.append(src)
         elif row["status"] != "ok":
             failed_before.append(f"{src.display}: {row['error']}")
@@ -195,6 +192,7 @@ def make_transforms():
             self.expected = expected  # units this run expects, for progress lines only
             self.done = 0
             self.embedded = Metrics.counter("etl", "images_embedded")
+            self.failed = Metrics.counter("etl", "images_failed")
             self.cached = Metrics.counter("etl", "images_cached")
 
         def setup(self):
@@ -209,6 +207,7 @@ def make_transforms():
             outcome, _ = embed_unit(unit, self.embedder, self.store, self.known)
             self.embedded.inc(outcome.n_embedded)
             self.cached.inc(outcome.n_cached)
+            self.failed.inc(outcome.n_failed)
             rate = outcome.n_embedded / outcome.seconds if outcome.seconds else 0.0
             self.done += 1
             of = f"/{self.expected}" if self.expected else ""

@@ -1,6 +1,6 @@
 """``drivecast etl``: run the Beam ETL from Waymo segment files into the feature store.
 
-Arguments after ``--`` (and any option the ETL does not know) go to Beam's pipeline options,
+Arguments after ``--`` go to Beam's pipeline options,
 e.g. ``-- --runner=DirectRunner --direct_running_mode=multi_processing --direct_num_workers=2``
 or ``--runner=PortableRunner --job_endpoint=localhost:8099`` for Flink.
 """
@@ -59,6 +59,7 @@ def config_from_args(args: argparse.Namespace) -> ETLConfig:
 def run(args: argparse.Namespace) -> int:
     from pipelines import etl
     from pipelines.embedding.ids import WeightsUnavailable
+    from pipelines.waymo.sources import MissingFilesystemError
 
     cfg = config_from_args(args)
     if cfg.weights == "random" and cfg.cameras != "none":
@@ -67,11 +68,13 @@ def run(args: argparse.Namespace) -> int:
             f"{cfg.seed}): labelled in the model id, never mixed with pretrained vectors",
             file=sys.stderr,
         )
+    errors = (WeightsUnavailable, MissingFilesystemError, etl.StoreBusy, FileNotFoundError)
     try:
         summary = etl.run(cfg)
-    except (WeightsUnavailable, etl.StoreBusy, FileNotFoundError, ValueError) as exc:
+    except (*errors, ValueError) as exc:
         print(f"drivecast etl: {exc}", file=sys.stderr)
         return 2
     etl.print_summary(summary, cfg)
-    dead = etl.dead_letter_count(cfg.store)
+    # --strict judges this run: letters of segments and images it processed, not older ones.
+    dead = summary.counters.get("dead_letters", 0) + summary.counters.get("images_failed", 0)
     return 1 if cfg.strict and dead else 0

@@ -9,8 +9,9 @@ segment's files are complete and a crashed run resumes without duplicates.
 
 from __future__ import annotations
 
+import os
 import sys
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
 import numpy as np
@@ -81,48 +82,69 @@ def source_split(source: SegmentSource, override: str | None) -> str:
 
 
 def process_segment(source: SegmentSource, cfg: StageConfig) -> SegmentOutcome:
-    """Run the whole per-segment stage for ``source``; never raises for bad input."""
+    """Run the whole per-segment stage for ``source``; never raises for bad input.
+
+    Whatever goes wrong inside (an unreadable file, a feature that cannot be computed) makes
+    the segment ``failed`` with the reason in the ledger and a dead letter, and the run goes on.
+    The segment's files from an earlier run that this run did not rewrite (another split, a
+    camera no longer present, or all of them when it failed) are removed, so no view ever holds
+    two versions of a segment.
+    """
     display = source.display
     split = source_split(source, cfg.split)
     letters: list[dict] = []
     indexed = []
     images = []  # (record_index, camera, sha256, preview, preview_w, preview_h, w, h)
     segment: str | None = None
+    written: set[str] = set()
 
     def report(err: RecordError) -> None:
         letters.append(_dead_letter(display, err.index, "read", err.reason, segment))
 
-    for index, frame in read_frames(source, on_error="skip", report=report, fields=SEGMENT_FIELDS):
-        name = frame.context.name
-        if segment is None:
-            segment = name
-        elif name != segment:
-            reason = f"frame of segment {name!r} inside segment {segment!r}"
-            letters.append(_dead_letter(display, index, "parse", reason, segment))
-            continue
-        for camera, jpeg in camera_images(frame):
-            try:
-                preview = make_preview(
-                    jpeg, cfg.preview_width, f"{display} record {index} {camera}"
-                )
-            except ImageDecodeError as exc:
-                letters.append(_dead_letter(display, index, "images", str(exc), segment))
+    outcome = SegmentOutcome("", split, display, "ok")
+    try:
+        for index, frame in read_frames(
+            source, on_error="skip", report=report, fields=SEGMENT_FIELDS
+        ):
+            name = frame.context.name
+            if segment is None:
+                segment = name
+            elif name != segment:
+                reason = f"frame of segment {name!r} inside segment {segment!r}"
+                letters.append(_dead_letter(display, index, "parse", reason, segment))
                 continue
-            images.append((index, camera, image_sha256(jpeg), *preview))
-        for image in frame.images:  # the bytes are in the preview now; the embed stage rereads
-            image.ClearField("image")
-        indexed.append((index, frame))
-
-    segment = segment or segment_name_from_file(source.member or source.path)
-    n_records = len(indexed) + sum(1 for d in letters if d["stage"] in ("read", "parse"))
-    outcome = SegmentOutcome(segment, split, display, "ok", n_records=n_records)
-    if not indexed:
+            for camera, jpeg in camera_images(frame):
+                try:
+                    preview = make_preview(jpeg, cfg.preview_width, f"{display} #{index} {camera}")
+                except ImageDecodeError as exc:
+                    letters.append(_dead_letter(display, index, "images", str(exc), segment))
+                    continue
+                images.append((index, camera, image_sha256(jpeg), *preview))
+            for image in frame.images:  # the bytes are in the preview now; embedding rereads
+                image.ClearField("image")
+            indexed.append((index, frame))
+        outcome.segment = segment or segment_name_from_file(source.member or source.path)
+        if indexed:
+            written = _write_tables(cfg, outcome, indexed, images)
+        else:
+            outcome.status = "failed"
+            outcome.error = letters[0]["reason"] if letters else "no frames"
+    except Exception as exc:  # noqa: BLE001 (one bad segment must not sink the run)
+        outcome.segment = (
+            outcome.segment or segment or segment_name_from_file(source.member or source.path)
+        )
         outcome.status = "failed"
-        outcome.error = letters[0]["reason"] if letters else "no frames"
-    else:
-        _write_tables(cfg, outcome, indexed, images)
+        outcome.error = f"{type(exc).__name__}: {exc}"
+        letters.append(_dead_letter(display, -1, "segment", outcome.error, outcome.segment))
+        written = set()
+    segment = outcome.segment
+    for table in (schema.FRAMES, schema.OBJECTS, schema.IMAGES):
+        for path in fs.segment_files(cfg.store, table, segment):
+            if path not in written:
+                os.remove(path)
     for d in letters:
         d["segment"] = segment
+    outcome.n_records = len(indexed) + sum(1 for d in letters if d["stage"] in ("read", "parse"))
     outcome.n_dead_letters = len(letters)
     fs.write_dead_letters(cfg.store, segment, _columns(schema.DEAD_LETTERS, letters))
     fs.write_ledger_row(cfg.store, _ledger_row(cfg, outcome), metadata={"config": cfg.config_json})
@@ -133,7 +155,8 @@ def _columns(table: schema.Table, rows: list[dict]) -> dict[str, list]:
     return {c.name: [r[c.name] for r in rows] for c in table.columns}
 
 
-def _write_tables(cfg: StageConfig, outcome: SegmentOutcome, indexed, images) -> None:
+def _write_tables(cfg: StageConfig, outcome: SegmentOutcome, indexed, images) -> set[str]:
+    """Write the segment's frames, objects and images files; return their paths."""
     segment, split = outcome.segment, outcome.split
     meta = {"config": cfg.config_json, "code_version": cfg.code_version}
     records = frames_to_records(segment, indexed)
@@ -149,10 +172,10 @@ def _write_tables(cfg: StageConfig, outcome: SegmentOutcome, indexed, images) ->
         **features,
     }
     frames["pose"] = list(frames["pose"])
-    fs.write_table(cfg.store, schema.FRAMES, segment, frames, {"split": split}, meta)
+    written = {fs.write_table(cfg.store, schema.FRAMES, segment, frames, {"split": split}, meta)}
     n = len(records.object_columns["object_id"])
     objects = {"segment": [segment] * n, **records.object_columns}
-    fs.write_table(cfg.store, schema.OBJECTS, segment, objects, {"split": split}, meta)
+    written.add(fs.write_table(cfg.store, schema.OBJECTS, segment, objects, {"split": split}, meta))
 
     frame_of_record = {int(r): i for i, r in enumerate(records.record_index)}
     ts = records.inputs.timestamp_micros
@@ -175,11 +198,12 @@ def _write_tables(cfg: StageConfig, outcome: SegmentOutcome, indexed, images) ->
             "height": list(cols[6]),
         }
         parts = {"split": split, "camera": camera}
-        fs.write_table(cfg.store, schema.IMAGES, segment, table, parts, meta)
+        written.add(fs.write_table(cfg.store, schema.IMAGES, segment, table, parts, meta))
         outcome.cameras[camera] = len(rows)
     outcome.n_frames = t
     outcome.n_objects = n
     outcome.n_images = len(images)
+    return written
 
 
 def _ledger_row(cfg: StageConfig, o: SegmentOutcome) -> dict:
@@ -204,7 +228,3 @@ def _ledger_row(cfg: StageConfig, o: SegmentOutcome) -> dict:
 def progress(message: str) -> None:
     """One progress line on stderr (works from any worker process)."""
     print(f"[drivecast etl] {message}", file=sys.stderr, flush=True)
-
-
-def outcome_dict(o: SegmentOutcome) -> dict:
-    return asdict(o)

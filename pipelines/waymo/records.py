@@ -7,7 +7,6 @@ flagged later by feature_store.kinematics.
 
 from __future__ import annotations
 
-import hashlib
 import posixpath
 import re
 from collections.abc import Sequence
@@ -64,10 +63,12 @@ def _velocity(frame: Frame) -> tuple[np.ndarray, float]:
     """
     chosen = None
     for image in frame.images:
+        if not image.HasField("velocity"):
+            continue
         if image.name == FRONT:
             chosen = image
             break
-        if chosen is None and image.HasField("velocity"):
+        if chosen is None:
             chosen = image
     if chosen is None or not chosen.HasField("velocity"):
         return np.full(3, np.nan), np.nan
@@ -175,8 +176,3 @@ def frames_to_records(segment: str, indexed: Sequence[tuple[int, Frame]]) -> Seg
 def camera_images(frame: Frame) -> list[tuple[str, bytes]]:
     """``(camera name, JPEG bytes)`` of each image of ``frame``, cameras by enum name."""
     return [(CAMERA_ENUM.Name(image.name), bytes(image.image)) for image in frame.images]
-
-
-def image_sha256(jpeg: bytes) -> str:
-    """The content key of an image: sha256 of its JPEG bytes, hex."""
-    return hashlib.sha256(jpeg).hexdigest()

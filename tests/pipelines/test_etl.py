@@ -223,3 +223,30 @@ def test_a_second_run_on_a_busy_store_stops_at_once(small_world, tmp_path):
     with etl.store_lock(str(store)), pytest.raises(etl.StoreBusy, match="another drivecast etl"):
         etl.run(config([small_world / "*.tar"], store, cameras="none"))
     assert not (store / "ledger").exists()
+
+
+def test_a_changed_split_moves_the_segment_without_duplicates(world_copy, tmp_path):
+    (name, data), _ = _member_bytes(world_copy / "training_0000.tar")
+    seg_file = tmp_path / name
+    seg_file.write_bytes(data)
+    store = tmp_path / "store"
+    etl.run(config([seg_file], store, cameras="none", split="training"))
+    summary = etl.run(config([seg_file], store, cameras="none", split="validation"))
+    assert len(summary.plan.to_process) == 1
+    con = connect(str(store))
+    assert con.execute("SELECT DISTINCT split FROM frames").fetchall() == [("validation",)]
+    assert con.execute("SELECT count(*) FROM frames").fetchall()[0][0] == 24
+    assert con.execute("SELECT DISTINCT split FROM objects").fetchall() == [("validation",)]
+
+
+def test_a_bad_record_is_one_dead_letter_even_when_images_are_embedded(world_copy, tmp_path):
+    (name, data), _ = _member_bytes(world_copy / "training_0000.tar")
+    bad = tmp_path / name
+    bad.write_bytes(data[: len(data) - 10])  # the last record is truncated
+    store = tmp_path / "store"
+    summary = etl.run(config([bad], store))  # FRONT embedded with resnet18
+    assert summary.counters["dead_letters"] == 1
+    assert etl.dead_letter_count(str(store)) == 1
+    assert summary.counters["images_embedded"] == 23
+    # a rerun after the same run finds nothing to do: the broken record is not re-queued
+    assert etl.run(config([bad], store)).plan.nothing_to_do

@@ -180,3 +180,17 @@ def _varint(n: int) -> bytes:
         out.append(byte | (0x80 if n else 0))
         if not n:
             return bytes(out)
+
+
+def test_own_velocity_falls_back_to_a_camera_that_has_one():
+    from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Frame
+    from pipelines.waymo.records import frames_to_records
+
+    frame = Frame(timestamp_micros=1)
+    frame.context.name = "s"
+    frame.pose.transform.extend([1.0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 1.0])
+    frame.images.add(name=CameraName.Name.Value("FRONT"))  # no velocity on FRONT
+    side = frame.images.add(name=CameraName.Name.Value("SIDE_LEFT"))
+    side.velocity.v_x, side.velocity.v_y = 3.0, 4.0
+    records = frames_to_records("s", [(0, frame)])
+    assert records.inputs.velocity_global.tolist() == [[3.0, 4.0, 0.0]]
