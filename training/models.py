@@ -224,6 +224,20 @@ class DenseNN(nn.Module):
         return self.head(self.features(x)).view(-1, self.n_pred, self.n_targets)
 
 
+class _AvgMaxPool(nn.Module):
+    """Global average and global max pooling, concatenated on the channel axis."""
+
+    def forward(self, x: Tensor) -> Tensor:  # (B, C, H, W) -> (B, 2C, 1, 1)
+        return torch.cat([x.mean((2, 3), keepdim=True), x.amax((2, 3), keepdim=True)], 1)
+
+
+_POOLS: dict[str, Any] = {
+    "avg": lambda: nn.AdaptiveAvgPool2d(1),
+    "max": lambda: nn.AdaptiveMaxPool2d(1),
+    "avgmax": _AvgMaxPool,
+}
+
+
 def _mlp(n_in: int, hidden: tuple[int, ...]) -> nn.Sequential:
     layers: list[nn.Module] = []
     for h in hidden:
@@ -235,15 +249,21 @@ def _mlp(n_in: int, hidden: tuple[int, ...]) -> nn.Sequential:
 class CNNEncoder(nn.Module):
     """Small image encoder: (B, 3, H, W) RGB → (B, D) embedding; the CNN baseline's body.
 
-    Three conv → batch norm → ReLU → max-pool blocks, global average pooling (any H, W) and a
-    dense layer to ``embed_dim``. Separable from the head on purpose: once trained it can be
+    Three conv → batch norm → ReLU → max-pool blocks, global pooling (any H, W) and a dense
+    layer to ``embed_dim``. ``pool``: "avg" (global average), "max" (global max: a feature a
+    few pixels wide, a brake light or a signal lamp, is not diluted by the rest of the image)
+    or "avgmax" (both, concatenated). Separable from the head on purpose: once trained it can be
     saved alone (``build_model("cnn_encoder", ...)`` rebuilds it) and registered as an
     embedding model whose ``embed`` output is cached per image, like a ResNet's.
     uint8 input is scaled to [0, 1] here, so every caller feeds the same raw pixels.
     """
 
-    def __init__(self, embed_dim: int = 64, channels: tuple[int, ...] = (16, 32, 64)) -> None:
+    def __init__(
+        self, embed_dim: int = 64, channels: tuple[int, ...] = (16, 32, 64), pool: str = "avg"
+    ) -> None:
         super().__init__()
+        if pool not in _POOLS:
+            raise ValueError(f"pool must be one of {list(_POOLS)}, got {pool!r}")
         self.embed_dim = embed_dim
         blocks: list[nn.Module] = []
         c_in = 3
@@ -251,8 +271,9 @@ class CNNEncoder(nn.Module):
             blocks += [nn.Conv2d(c_in, c, 3, padding=1, bias=False), nn.BatchNorm2d(c),
                        nn.ReLU(), nn.MaxPool2d(2)]  # fmt: skip
             c_in = c
-        self.conv = nn.Sequential(*blocks, nn.AdaptiveAvgPool2d(1), nn.Flatten())
-        self.dense = nn.Sequential(nn.Linear(c_in, embed_dim), nn.ReLU())
+        self.conv = nn.Sequential(*blocks, _POOLS[pool](), nn.Flatten())
+        width = 2 * c_in if pool == "avgmax" else c_in
+        self.dense = nn.Sequential(nn.Linear(width, embed_dim), nn.ReLU())
 
     def forward(self, img: Tensor) -> Tensor:
         """``img`` (B, 3, H, W) uint8 or float in [0, 1] → (B, D)."""
@@ -283,10 +304,11 @@ class CNN(nn.Module):
         embed_dim: int = 64,
         channels: tuple[int, ...] = (16, 32, 64),
         n_pred: int = N_PRED,
+        pool: str = "avg",
     ) -> None:
         super().__init__()
         self.n_targets, self.n_pred = n_targets, n_pred
-        self.encoder = CNNEncoder(embed_dim, channels)
+        self.encoder = CNNEncoder(embed_dim, channels, pool)
         self.head = nn.Linear(embed_dim, n_pred * n_targets)
 
     def forward(self, img: Tensor) -> Tensor:
@@ -309,12 +331,13 @@ class NNCNN(nn.Module):
         channels: tuple[int, ...] = (16, 32, 64),
         n_obs: int = N_OBS,
         n_pred: int = N_PRED,
+        pool: str = "avg",
     ) -> None:
         super().__init__()
         self.n_targets, self.n_pred = n_targets, n_pred
         self.nn = DenseNN(n_features, n_targets, hidden, window, n_obs, n_pred)
         del self.nn.head  # only its hidden layers are used
-        self.encoder = CNNEncoder(embed_dim, channels)
+        self.encoder = CNNEncoder(embed_dim, channels, pool)
         self.head = nn.Linear(hidden[-1] + embed_dim, n_pred * n_targets)
 
     def forward(self, x: Tensor, img: Tensor) -> Tensor:

@@ -163,6 +163,22 @@ def test_cnn_encoder_is_separable_and_embeds():
     assert isinstance(cnn.encoder, CNNEncoder)
 
 
+@pytest.mark.parametrize("pool", ["avg", "max", "avgmax"])
+def test_cnn_encoder_pooling_options(pool):
+    encoder = build_model("cnn_encoder", embed_dim=16, channels=[8, 16], pool=pool)
+    assert encoder.arch["pool"] == pool
+    img = torch.zeros(2, 3, 24, 36, dtype=torch.uint8)
+    img[0, 0, 10:12, 17:19] = 255  # a 2x2 red dot, a brake light's size at low resolution
+    assert encoder.embed(img).shape == (2, 16)
+    if pool != "avg":  # global max pooling keeps a small bright spot out of the average
+        pooled = encoder.conv(img.float() / 255.0)
+        assert not torch.allclose(pooled[0], pooled[1])
+    # an old checkpoint's arch (no "pool") rebuilds the average pooling it was trained with
+    assert build_model("cnn_encoder", embed_dim=16, channels=[8, 16]).arch["pool"] == "avg"
+    with pytest.raises(ValueError, match="pool"):
+        build_model("cnn_encoder", pool="median")
+
+
 @pytest.mark.parametrize("case", CASES)
 def test_checkpoint_round_trip(case, tmp_path):
     model = build(case)
