@@ -53,7 +53,7 @@ from feature_store.registry import DATASET_SPLITS, Recipe, Smoothing, assign_spl
 from feature_store.schema import FRAMES
 
 # Bumped whenever the builder's output for the same recipe and store would change.
-BUILDER_VERSION = 1
+BUILDER_VERSION = 2  # 2: val topped up to floor(0.2 n) training segments
 DATASETS = "datasets"
 MANIFEST = "manifest.json"
 FRAME_KEYS = "frame_keys.parquet"

@@ -390,11 +390,12 @@ def assign_splits(segment_splits: dict[str, str], recipe: Recipe) -> dict[str, s
     ``tar`` (paper): training → train, validation and testing → test; unknown is left out
     (it came from no tar of either kind).
     ``segment`` (corrected): validation and testing → test. A training segment goes to val
-    when ``segment_fraction`` < ``val_fraction``, else train; with at least 2 training
-    segments val gets at least one (the lowest fraction) and train keeps at least one; a lone
-    training segment is train. A
-    threshold rather than a rank keeps a segment where it was when new segments arrive. An
-    unknown segment: fraction < val → val, < val + test → test, else train.
+    when ``segment_fraction`` < ``val_fraction``, else train. A threshold rather than a rank
+    keeps a segment where it was when new segments arrive; but a small store can draw few
+    fractions under it (18 segments once drew none), and early stopping on one segment is
+    noise, so val is topped up with the lowest fractions to ``floor(val_fraction * n)``
+    segments (at least one when n >= 2), and train keeps at least one; a lone training segment
+    is train. An unknown segment: fraction < val → val, < val + test → test, else train.
     """
     out: dict[str, str] = {}
     if recipe.split_rule == "tar":
@@ -423,8 +424,9 @@ def assign_splits(segment_splits: dict[str, str], recipe: Recipe) -> dict[str, s
         out[training[0]] = "train"
     elif len(training) >= 2 and recipe.val_fraction > 0:
         ranked = sorted(training, key=segment_fraction)
-        if not any(out[s] == "val" for s in training):
-            out[ranked[0]] = "val"
+        wanted = max(1, int(recipe.val_fraction * len(training)))
+        for seg in ranked[:wanted]:
+            out[seg] = "val"
         if not any(out[s] == "train" for s in training):
             out[ranked[-1]] = "train"
     return out

@@ -121,3 +121,15 @@ def test_segment_split_rule():
     assert assign_splits({low: "training"}, CORRECTED_RECIPE) == {low: "train"}  # alone: train
     assert 0 <= reg.segment_fraction("abc") < 1
     assert reg.segment_fraction("abc") == reg.segment_fraction("abc")
+
+
+def test_val_is_topped_up_to_a_fifth_of_the_training_segments():
+    from feature_store.registry import assign_splits, get_recipe, segment_fraction
+
+    recipe = get_recipe("corrected")
+    # 18 training segments whose fractions all lie above val_fraction: the threshold draws none
+    names = [f"seg-{i}" for i in range(400) if segment_fraction(f"seg-{i}") >= 0.25][:18]
+    got = assign_splits({n: "training" for n in names}, recipe)
+    val = sorted((n for n in names if got[n] == "val"), key=segment_fraction)
+    assert len(val) == 3 and val == sorted(names, key=segment_fraction)[:3]
+    assert sum(v == "train" for v in got.values()) == 15
