@@ -22,6 +22,8 @@ so that an object-store backend can come later behind the same functions.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import glob
 import hashlib
 import json
@@ -441,3 +443,26 @@ def embedded_hashes(store: str, model_id: str) -> set[str]:
         return set()
     column = ds.dataset(files, format="parquet").to_table(columns=["image_sha256"]).column(0)
     return set(pc.unique(column).to_pylist())
+
+
+# ------------------------------------------------------------------------------------ lock
+
+
+class StoreBusy(RuntimeError):
+    """Another writer (an ETL run, a trainer filling embeddings) holds the store."""
+
+
+@contextlib.contextmanager
+def store_lock(store: str):
+    """One writer per store at a time: the ETL's plan, temp-file cleanup and ledger assume it,
+    and the trainer's embedding writes take it too."""
+    os.makedirs(store, exist_ok=True)
+    with open(os.path.join(store, ".etl.lock"), "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as exc:
+            raise StoreBusy(f"another drivecast etl (or a trainer) is writing {store}") from exc
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)

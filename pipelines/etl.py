@@ -12,8 +12,6 @@ store path, a shared process, or one worker.
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import json
 import os
 import shutil
@@ -26,6 +24,7 @@ from dataclasses import dataclass, field
 from drivecast.config import ETLConfig
 from drivecast.version import feature_code_version
 from feature_store import store as fs
+from feature_store.store import StoreBusy, store_lock  # noqa: F401 (re-exported)
 from pipelines.embed_stage import EmbedUnit
 from pipelines.segment_stage import StageConfig, progress, source_split
 from pipelines.waymo.sources import SegmentSource, list_sources
@@ -276,25 +275,6 @@ def _counters(result) -> dict[str, int]:
     for c in result.metrics().query()["counters"]:
         out[c.key.metric.name] = out.get(c.key.metric.name, 0) + int(c.committed or c.attempted)
     return out
-
-
-class StoreBusy(RuntimeError):
-    """Another ETL run holds the store."""
-
-
-@contextlib.contextmanager
-def store_lock(store: str):
-    """One ETL run per store at a time: the plan, temp-file cleanup and ledger assume it."""
-    os.makedirs(store, exist_ok=True)
-    with open(os.path.join(store, ".etl.lock"), "a+") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError as exc:
-            raise StoreBusy(f"another drivecast etl is running on {store}") from exc
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:

@@ -166,7 +166,8 @@ def ensure_embeddings(
         vectors.update(zip(todo, vecs, strict=True))
     report.computed = len(todo)
     report.copied = missing.num_rows - len(todo)  # rows served by identical image bytes
-    _write(store, model, missing, vectors)
+    with fs.store_lock(store):
+        _write(store, model, missing, vectors)
     report.seconds = time.perf_counter() - start
     return report
 
