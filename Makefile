@@ -23,7 +23,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	@touch $@
 
-$(SYNTH)/.done: $(STAMP)
+$(SYNTH)/.done: | $(STAMP)
 	$(BIN)/drivecast synth --out $(SYNTH) $(SYNTH_ARGS)
 	@touch $@
 
