@@ -57,11 +57,19 @@ def config_from_args(args: argparse.Namespace) -> ETLConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
     from pipelines import etl
     from pipelines.embedding.ids import WeightsUnavailable
     from pipelines.waymo.sources import MissingFilesystemError
 
-    cfg = config_from_args(args)
+    try:
+        cfg = config_from_args(args)
+    except ValidationError as exc:
+        for err in exc.errors():
+            field = ".".join(str(p) for p in err["loc"])
+            print(f"drivecast etl: {field}: {err['msg']} (got {err['input']!r})", file=sys.stderr)
+        return 2
     if cfg.weights == "random" and cfg.cameras != "none":
         print(
             f"[drivecast etl] embeddings use RANDOM {cfg.embedding_model} weights (seed "

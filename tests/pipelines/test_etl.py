@@ -250,3 +250,11 @@ def test_a_bad_record_is_one_dead_letter_even_when_images_are_embedded(world_cop
     assert summary.counters["images_embedded"] == 23
     # a rerun after the same run finds nothing to do: the broken record is not re-queued
     assert etl.run(config([bad], store)).plan.nothing_to_do
+
+
+def test_a_bad_setting_is_a_clear_error_naming_it(small_world, tmp_path, capsys):
+    from drivecast.cli import main
+
+    args = ["etl", "--input", str(small_world / "training_0000.tar"), "--store", str(tmp_path)]
+    assert main([*args, "--split", "val"]) == 2
+    assert "split" in capsys.readouterr().err
