@@ -20,6 +20,7 @@ import pyarrow.parquet as pq
 from feature_store import schema
 from feature_store import store as fs
 from pipelines.embedding.decode import image_sha256
+from pipelines.segment_stage import columns, dead_letter
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import CAMERA_ENUM
 from pipelines.waymo.sources import SegmentSource
@@ -125,23 +126,14 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
     for i, vec in zip(result.indices, result.vectors, strict=True):
         have[todo[i][1]] = vec
     for err in result.errors:
-        letters.append(
-            {
-                "source": unit.source.display,
-                "record_index": -1,
-                "segment": unit.segment,
-                "stage": "embed",
-                "reason": str(err),
-            }
-        )
+        letters.append(dead_letter(unit.source.display, -1, "embed", str(err), unit.segment))
     outcome.n_embedded = len(result.indices)
     outcome.n_failed = len(result.errors)
     outcome.n_cached = len(images) - len(todo)
     name = f"{unit.segment}.embed.{model_id}.{unit.camera}"
     old_letters = fs.segment_file(store, schema.DEAD_LETTERS, fs.dead_letter_name(name))
     if letters or os.path.exists(old_letters):  # an empty file clears an earlier run's letters
-        rows_dl = {c.name: [d[c.name] for d in letters] for c in schema.DEAD_LETTERS.columns}
-        fs.write_dead_letters(store, name, rows_dl)
+        fs.write_dead_letters(store, name, columns(schema.DEAD_LETTERS, letters))
     if len(have) == from_file and os.path.exists(path):
         outcome.seconds = time.perf_counter() - start
         return outcome, letters  # nothing new to add: leave the file as it is

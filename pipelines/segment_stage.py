@@ -65,7 +65,8 @@ class SegmentOutcome:
     cameras: dict[str, int] = field(default_factory=dict)  # camera -> images
 
 
-def _dead_letter(source: str, index: int, stage: str, reason: str, segment: str | None) -> dict:
+def dead_letter(source: str, index: int, stage: str, reason: str, segment: str | None) -> dict:
+    """One row of the dead_letters table."""
     return {
         "source": source,
         "record_index": index,
@@ -99,7 +100,7 @@ def process_segment(source: SegmentSource, cfg: StageConfig) -> SegmentOutcome:
     written: set[str] = set()
 
     def report(err: RecordError) -> None:
-        letters.append(_dead_letter(display, err.index, "read", err.reason, segment))
+        letters.append(dead_letter(display, err.index, "read", err.reason, segment))
 
     outcome = SegmentOutcome("", split, display, "ok")
     try:
@@ -111,13 +112,13 @@ def process_segment(source: SegmentSource, cfg: StageConfig) -> SegmentOutcome:
                 segment = name
             elif name != segment:
                 reason = f"frame of segment {name!r} inside segment {segment!r}"
-                letters.append(_dead_letter(display, index, "parse", reason, segment))
+                letters.append(dead_letter(display, index, "parse", reason, segment))
                 continue
             for camera, jpeg in camera_images(frame):
                 try:
                     preview = make_preview(jpeg, cfg.preview_width, f"{display} #{index} {camera}")
                 except ImageDecodeError as exc:
-                    letters.append(_dead_letter(display, index, "images", str(exc), segment))
+                    letters.append(dead_letter(display, index, "images", str(exc), segment))
                     continue
                 images.append((index, camera, image_sha256(jpeg), *preview))
             for image in frame.images:  # the bytes are in the preview now; embedding rereads
@@ -135,7 +136,7 @@ def process_segment(source: SegmentSource, cfg: StageConfig) -> SegmentOutcome:
         )
         outcome.status = "failed"
         outcome.error = f"{type(exc).__name__}: {exc}"
-        letters.append(_dead_letter(display, -1, "segment", outcome.error, outcome.segment))
+        letters.append(dead_letter(display, -1, "segment", outcome.error, outcome.segment))
         written = set()
     segment = outcome.segment
     for table in (schema.FRAMES, schema.OBJECTS, schema.IMAGES):
@@ -146,12 +147,13 @@ def process_segment(source: SegmentSource, cfg: StageConfig) -> SegmentOutcome:
         d["segment"] = segment
     outcome.n_records = len(indexed) + sum(1 for d in letters if d["stage"] in ("read", "parse"))
     outcome.n_dead_letters = len(letters)
-    fs.write_dead_letters(cfg.store, segment, _columns(schema.DEAD_LETTERS, letters))
+    fs.write_dead_letters(cfg.store, segment, columns(schema.DEAD_LETTERS, letters))
     fs.write_ledger_row(cfg.store, _ledger_row(cfg, outcome), metadata={"config": cfg.config_json})
     return outcome
 
 
-def _columns(table: schema.Table, rows: list[dict]) -> dict[str, list]:
+def columns(table: schema.Table, rows: list[dict]) -> dict[str, list]:
+    """Row dicts as the column lists of ``table`` (what store.write_table takes)."""
     return {c.name: [r[c.name] for r in rows] for c in table.columns}
 
 
