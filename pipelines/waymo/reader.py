@@ -111,9 +111,23 @@ def _field_numbers(fields: Collection[str]) -> frozenset[int]:
     return frozenset(_FRAME_FIELD_NUMBERS[name] for name in set(fields) | _REQUIRED_FIELDS)
 
 
+# Below this size a record is parsed whole and the unselected fields cleared after: upb parses
+# a small frame in ~6 us, while walking its top-level tags in Python (one per label) takes ~25.
+# A real frame (~5 MB, most of it lidar) is far above it, and cutting before parsing saves
+# copying megabytes (~35 us against ~350 us for a 3 MB frame).
+SELECT_MIN_BYTES = 256 * 1024
+_CLEARABLE = {num: name for name, num in _FRAME_FIELD_NUMBERS.items()}
+
+
 def _decode(
     data: bytes, display: str, index: int, offset: int, keep: frozenset[int] | None
 ) -> Frame:
+    if keep is not None and len(data) < SELECT_MIN_BYTES:
+        frame = parse_frame(data, display, index, offset)
+        for num, name in _CLEARABLE.items():
+            if num not in keep:
+                frame.ClearField(name)
+        return frame
     if keep is not None:
         try:
             data = select_fields(data, keep)
@@ -189,8 +203,10 @@ def read_frames(
     ``on_error="raise"`` raises the first ``RecordError``; ``"skip"`` passes each to ``report``
     and reads on (a fatal framing error still ends that segment, after being reported).
     ``verify=False`` skips both CRC checks. ``fields`` names the top-level ``Frame`` fields to
-    parse (``context`` and ``timestamp_micros`` are always kept); the others, e.g. ``images``,
-    are cut out before parsing, which makes a pose-and-labels read much cheaper.
+    parse (``context`` and ``timestamp_micros`` are always kept); the others, e.g. ``images``
+    or lidar, are left out: cut from the wire bytes before parsing when the record is large
+    (``SELECT_MIN_BYTES``), which makes a pose-and-labels read of a real frame much cheaper,
+    and cleared after parsing when it is small.
     """
     with source.open() as stream:
         yield from iter_frames(

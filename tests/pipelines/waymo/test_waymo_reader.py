@@ -154,6 +154,27 @@ def test_field_selection_cuts_images_before_parsing(tmp_path, make_frames, make_
         list(read_frames(_one_source(path), fields=["lidar"]))
 
 
+def test_large_records_are_cut_before_parsing_small_ones_cleared_after(
+    tmp_path, make_frames, make_records
+):
+    from google.protobuf.unknown_fields import UnknownFieldSet
+
+    from pipelines.waymo.reader import SELECT_MIN_BYTES
+
+    small, big = make_frames(2)
+    big.images[0].image = bytes(SELECT_MIN_BYTES)  # a large JPEG-sized field
+    lidar = b"\x2a\x03\x08\x01\x00"  # an undeclared field 5 (lasers), as real frames carry
+    records = [small.SerializeToString() + lidar, big.SerializeToString() + lidar]
+    path = make_records(tmp_path / "s.tfrecord", records)
+    got = dict(read_frames(_one_source(path), fields=["pose", "laser_labels"]))
+    for i, full in enumerate((small, big)):
+        assert len(got[i].images) == 0
+        assert got[i].pose == full.pose and list(got[i].laser_labels) == list(full.laser_labels)
+    assert len(UnknownFieldSet(got[1])) == 0  # cut: the lidar bytes were never parsed
+    whole = dict(read_frames(_one_source(path)))
+    assert len(whole[1].images[0].image) == SELECT_MIN_BYTES
+
+
 def test_select_fields_keeps_wire_bytes_of_chosen_fields(make_frame):
     frame = make_frame()
     data = frame.SerializeToString()
