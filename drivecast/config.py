@@ -31,6 +31,11 @@ class ETLConfig(_Strict):
     batch_size: int = Field(16, ge=1)
     tolerance_m: float = Field(1.0, ge=0.0, description="front-car lateral tolerance")
     preview_width: int = Field(224, ge=16, description="width of the JPEG previews in `images`")
+    previews: bool = Field(
+        True,
+        description="previews of every camera in `images`; when off, only the embedded "
+        "cameras' images are read (with --cameras none, no image is touched)",
+    )
     split: Literal["training", "validation", "testing"] | None = Field(
         None, description="split when the file name does not tell"
     )
@@ -49,7 +54,7 @@ class ETLConfig(_Strict):
 
     # The fields that decide the frames, objects and images tables (embeddings have model ids).
     # (The split is not here: the plan compares each segment's resolved split itself.)
-    _FEATURE_FIELDS: ClassVar[tuple[str, ...]] = ("tolerance_m", "preview_width")
+    _FEATURE_FIELDS: ClassVar[tuple[str, ...]] = ("tolerance_m", "preview_width", "previews")
 
     def features_hash(self) -> str:
         """A short stable hash of what decides a segment's non-embedding tables, with the code."""

@@ -262,6 +262,14 @@ def _metadata(metadata: Mapping[str, Any] | None) -> dict[str, str]:
 # ---------------------------------------------------------------------------------- writing
 
 
+def _dictionary_columns(schema: pa.Schema) -> list[str]:
+    """Columns worth dictionary-encoding: strings (segment, source, object ids) repeat; floats
+    and JPEG bytes do not, and encoding them costs a third of a frames file's write time."""
+    return [
+        f.name for f in schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)
+    ]
+
+
 def _atomic_write(path: str, schema: pa.Schema, tables: Iterable[pa.Table]) -> str:
     """Write ``tables`` (each one row group or more) to ``path`` via a temp file + os.replace."""
     directory = os.path.dirname(path)
@@ -269,7 +277,9 @@ def _atomic_write(path: str, schema: pa.Schema, tables: Iterable[pa.Table]) -> s
     tmp = f"{path}{TMP_MARK}{uuid.uuid4().hex}"
     try:
         with open(tmp, "wb") as sink:
-            with pq.ParquetWriter(sink, schema, compression=COMPRESSION) as writer:
+            with pq.ParquetWriter(
+                sink, schema, compression=COMPRESSION, use_dictionary=_dictionary_columns(schema)
+            ) as writer:
                 for t in tables:
                     writer.write_table(t.replace_schema_metadata(schema.metadata))
             sink.flush()

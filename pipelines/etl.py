@@ -41,6 +41,8 @@ def stage_config(cfg: ETLConfig) -> StageConfig:
         store=cfg.store,
         tolerance_m=cfg.tolerance_m,
         preview_width=cfg.preview_width,
+        previews=cfg.previews,
+        embed_cameras=CAMERA_CHOICES[cfg.cameras],
         split=cfg.split,
         config_hash=cfg.features_hash(),
         code_version=feature_code_version(),

@@ -30,6 +30,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--tolerance", type=float, default=None, help="front-car tolerance (m)")
     parser.add_argument("--preview-width", type=int, default=None)
+    parser.add_argument(
+        "--no-previews",
+        dest="previews",
+        action="store_false",
+        default=None,
+        help="previews only of the embedded cameras (with --cameras none: no image work)",
+    )
     parser.add_argument("--split", default=None, help="split when the file name does not say")
     parser.add_argument("--strict", action="store_true", default=None, help="dead letters fail")
     parser.add_argument("--force", action="store_true", default=None, help="redo done segments")
@@ -48,6 +55,7 @@ def config_from_args(args: argparse.Namespace) -> ETLConfig:
         "batch_size": args.batch_size,
         "tolerance_m": args.tolerance,
         "preview_width": args.preview_width,
+        "previews": args.previews,
         "split": args.split,
         "strict": args.strict,
         "force": args.force,

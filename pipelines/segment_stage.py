@@ -42,6 +42,8 @@ class StageConfig:
     store: str
     tolerance_m: float
     preview_width: int
+    previews: bool  # every camera's images; else only those of embed_cameras
+    embed_cameras: tuple[str, ...]
     split: str | None
     config_hash: str
     code_version: str
@@ -114,7 +116,7 @@ def process_segment(source: SegmentSource, cfg: StageConfig) -> SegmentOutcome:
                 reason = f"frame of segment {name!r} inside segment {segment!r}"
                 letters.append(dead_letter(display, index, "parse", reason, segment))
                 continue
-            for camera, jpeg in camera_images(frame):
+            for camera, jpeg in camera_images(frame, None if cfg.previews else cfg.embed_cameras):
                 try:
                     preview = make_preview(jpeg, cfg.preview_width, f"{display} #{index} {camera}")
                 except ImageDecodeError as exc:
@@ -147,7 +149,9 @@ def process_segment(source: SegmentSource, cfg: StageConfig) -> SegmentOutcome:
         d["segment"] = segment
     outcome.n_records = len(indexed) + sum(1 for d in letters if d["stage"] in ("read", "parse"))
     outcome.n_dead_letters = len(letters)
-    fs.write_dead_letters(cfg.store, segment, columns(schema.DEAD_LETTERS, letters))
+    old_letters = fs.segment_file(cfg.store, schema.DEAD_LETTERS, fs.dead_letter_name(segment))
+    if letters or os.path.exists(old_letters):  # an empty file clears an earlier run's letters
+        fs.write_dead_letters(cfg.store, segment, columns(schema.DEAD_LETTERS, letters))
     fs.write_ledger_row(cfg.store, _ledger_row(cfg, outcome), metadata={"config": cfg.config_json})
     return outcome
 

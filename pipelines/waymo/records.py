@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import posixpath
 import re
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -86,42 +86,40 @@ def frames_to_records(segment: str, indexed: Sequence[tuple[int, Frame]]) -> Seg
     frames = [indexed[i][1] for i in order]
     t_count = len(frames)
     ts = np.array([f.timestamp_micros for f in frames], dtype=np.int64)
+    nan_pose = [np.nan] * 16
     pose = np.array(
-        [
-            np.array(f.pose.transform, dtype=float).reshape(4, 4)
-            if len(f.pose.transform) == 16
-            else np.full((4, 4), np.nan)
-            for f in frames
-        ]
+        [list(f.pose.transform) if len(f.pose.transform) == 16 else nan_pose for f in frames],
+        dtype=float,
     ).reshape(t_count, 4, 4)
     vel = np.empty((t_count, 3))
     yaw_rate = np.empty(t_count)
     for i, f in enumerate(frames):
         vel[i], yaw_rate[i] = _velocity(f)
 
-    lab_frame, lab_id, lab_type, lab_pts = [], [], [], []
-    box, spd, acc = [], [], []
+    # One tuple per label, converted once (a real frame has ~100 labels: this loop is the
+    # stage's hottest Python). Columns: frame, type, points, box (7), speed (3), accel (3).
+    lab_id: list[str] = []
+    numeric = []
     for i, f in enumerate(frames):
         for lab in f.laser_labels:
             b, m = lab.box, lab.metadata
-            lab_frame.append(i)
             lab_id.append(lab.id)
-            lab_type.append(lab.type)
-            lab_pts.append(lab.num_lidar_points_in_box)
-            box.append((b.center_x, b.center_y, b.center_z, b.length, b.width, b.height, b.heading))
-            spd.append((m.speed_x, m.speed_y, m.speed_z))
-            acc.append((m.accel_x, m.accel_y, m.accel_z))
-    n = len(lab_frame)
-    box_a = np.array(box, dtype=float).reshape(n, 7)
-    spd_a = np.array(spd, dtype=float).reshape(n, 3)
-    acc_a = np.array(acc, dtype=float).reshape(n, 3)
+            numeric.append(
+                (i, lab.type, lab.num_lidar_points_in_box,
+                 b.center_x, b.center_y, b.center_z, b.length, b.width, b.height, b.heading,
+                 m.speed_x, m.speed_y, m.speed_z, m.accel_x, m.accel_y, m.accel_z)
+            )  # fmt: skip
+    n = len(lab_id)
+    num = np.array(numeric, dtype=float).reshape(n, 16)
+    lab_frame, lab_type, lab_pts = (num[:, k].astype(np.int64) for k in range(3))
+    box_a, spd_a, acc_a = num[:, 3:10], num[:, 10:13], num[:, 13:16]
     inputs = SegmentInputs(
         timestamp_micros=ts,
         pose=pose,
         velocity_global=vel,
-        label_frame=np.array(lab_frame, dtype=np.int64),
+        label_frame=lab_frame,
         label_id=np.array(lab_id, dtype=object),
-        label_type=np.array(lab_type, dtype=np.int64),
+        label_type=lab_type,
         box_center=box_a[:, 0:3],
         box_size=box_a[:, 3:6],
         box_heading=box_a[:, 6],
@@ -161,7 +159,7 @@ def frames_to_records(segment: str, indexed: Sequence[tuple[int, Frame]]) -> Seg
         "accel_x_mps2": acc_a[:, 0],
         "accel_y_mps2": acc_a[:, 1],
         "accel_z_mps2": acc_a[:, 2],
-        "num_lidar_points_in_box": np.array(lab_pts, dtype=np.int32),
+        "num_lidar_points_in_box": lab_pts.astype(np.int32),
     }
     return SegmentRecords(
         segment=segment,
@@ -173,6 +171,12 @@ def frames_to_records(segment: str, indexed: Sequence[tuple[int, Frame]]) -> Seg
     )
 
 
-def camera_images(frame: Frame) -> list[tuple[str, bytes]]:
-    """``(camera name, JPEG bytes)`` of each image of ``frame``, cameras by enum name."""
-    return [(CAMERA_ENUM.Name(image.name), bytes(image.image)) for image in frame.images]
+def camera_images(frame: Frame, cameras: Collection[str] | None = None) -> list[tuple[str, bytes]]:
+    """``(camera name, JPEG bytes)`` of each image of ``frame`` (only of ``cameras`` if given),
+    cameras by enum name; the bytes of other cameras are never copied."""
+    out = []
+    for image in frame.images:
+        name = CAMERA_ENUM.Name(image.name)
+        if cameras is None or name in cameras:
+            out.append((name, bytes(image.image)))
+    return out

@@ -258,3 +258,37 @@ def test_a_bad_setting_is_a_clear_error_naming_it(small_world, tmp_path, capsys)
     args = ["etl", "--input", str(small_world / "training_0000.tar"), "--store", str(tmp_path)]
     assert main([*args, "--split", "val"]) == 2
     assert "split" in capsys.readouterr().err
+
+
+def test_no_previews_touches_only_the_embedded_cameras_images(small_world, tmp_path, etl_store):
+    reference, _ = etl_store
+    numbers = tmp_path / "numbers"
+    etl.run(config([small_world / "*.tar"], numbers, cameras="none", previews=False))
+    front = tmp_path / "front"
+    etl.run(config([small_world / "*.tar"], front, previews=False))
+    images = "SELECT camera, count(*) FROM images GROUP BY 1"
+    assert connect(str(numbers)).execute(images).fetchall() == []
+    assert connect(str(front)).execute(images).fetchall() == [("FRONT", 96)]
+    for table, order in (("frames", "segment, timestamp_micros"), ("objects", "1, 2, 5")):
+        assert table_rows(numbers, table, order) == table_rows(reference, table, order), table
+    front_rows = "SELECT * FROM images WHERE camera = 'FRONT' ORDER BY segment, frame_index"
+    assert (
+        connect(str(front)).execute(front_rows).fetchall()
+        == connect(str(reference)).execute(front_rows).fetchall()
+    )
+    # a later run that wants every camera's previews reprocesses (previews decide `images`)
+    summary = etl.run(config([small_world / "*.tar"], numbers, cameras="none"))
+    assert len(summary.plan.to_process) == 4
+    assert len(connect(str(numbers)).execute(images).fetchall()) == 5
+
+
+def test_cli_flags_reach_the_config():
+    from drivecast.cli import build_parser
+    from pipelines.etl_cli import config_from_args
+
+    args = build_parser("etl").parse_args(
+        ["etl", "--input", "x.tar", "--no-previews", "--cameras", "none", "--preview-width", "96"]
+    )
+    cfg = config_from_args(args)
+    assert (cfg.previews, cfg.cameras, cfg.preview_width) == (False, "none", 96)
+    assert config_from_args(build_parser("etl").parse_args(["etl", "--input", "x"])).previews
