@@ -194,6 +194,7 @@ def corridor_hits(
     samples_per_edge: int = DEFAULT_SAMPLES_PER_EDGE,
     bend_to_heading_rad: float = DEFAULT_BEND_TO_HEADING_RAD,
     bend_rate_per_m2: np.ndarray | None = None,
+    prefilter: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The path corridor {0 < s <= max_range_m, |d| <= tolerance_m} against box footprints.
 
@@ -217,24 +218,43 @@ def corridor_hits(
     the own lane 40-70 m ahead drifts metres off the plain arc, while a car in the next lane
     keeps its lane offset whatever the bend. Boxes turned further (crossing or oncoming
     traffic) get the plain arc.
+
+    ``prefilter``: sample only the boxes that can reach the corridor. The offset d is a signed
+    distance to the path (1-Lipschitz), so a box whose centre lies further than tolerance plus
+    its half-diagonal from the (bent) corridor cannot touch it; the result is the same, and
+    cheaper where most labels are parked, oncoming or in other lanes.
     """
-    corners = _footprints(box_center, box_size, box_heading)
-    boundary = sample_polygon_boundary(corners, samples_per_edge)  # (N, 4K, 2)
+    center = np.asarray(box_center, dtype=float).reshape(-1, 3)
+    size = np.asarray(box_size, dtype=float).reshape(-1, 3)
+    heading = np.asarray(box_heading, dtype=float).reshape(-1)
     kappa = np.asarray(curvature_per_m, dtype=float).reshape(-1)
-    s, d, phi = path_coordinates(boundary, kappa[:, None])
+    s_c, d_c, phi_c = path_coordinates(center[:, :2], kappa)
+    shift = np.zeros_like(kappa)  # the bend e, the same for every point of a box
     if bend_to_heading_rad > 0.0:
-        s_c, dh = heading_offsets(box_center, box_heading, kappa)
+        dh = wrap_angle(heading - phi_c)
         bend = (np.abs(dh) <= bend_to_heading_rad) & (s_c > 0.0)
         e = s_c * dh / 3.0
         if bend_rate_per_m2 is not None:
             road = np.asarray(bend_rate_per_m2, dtype=float).reshape(-1) * s_c**3 / 6.0
             agree = np.sign(road) == np.sign(e)
             e = np.where(agree, np.sign(e) * np.minimum(np.abs(e), np.abs(road)), 0.0)
-        d = d - np.where(bend, e, 0.0)[:, None]
+        shift = np.where(bend, e, 0.0)
+    hit = np.zeros(kappa.shape, dtype=bool)
+    entry = np.zeros(kappa.shape, dtype=float)
+    reach = 0.5 * np.hypot(size[:, 0], size[:, 1])
+    cand = np.abs(d_c - shift) <= tolerance_m + reach + 1e-9 if prefilter else np.ones_like(hit)
+    if not cand.any():
+        return hit, entry
+    corners = _footprints(center[cand], size[cand], heading[cand])
+    boundary = sample_polygon_boundary(corners, samples_per_edge)  # (n, 4K, 2)
+    s, d, phi = path_coordinates(boundary, kappa[cand, None])
+    d = d - shift[cand, None]
     within_turn = np.all(np.abs(phi) <= 0.5 * np.pi, axis=-1)
-    hit, entry = _entry(*slab_extent(np.stack([s, d], axis=-1), tolerance_m), max_range_m)
-    hit &= within_turn
-    return hit, np.where(hit, entry, 0.0)
+    h, u = _entry(*slab_extent(np.stack([s, d], axis=-1), tolerance_m), max_range_m)
+    h &= within_turn
+    hit[cand] = h
+    entry[cand] = np.where(h, u, 0.0)
+    return hit, entry
 
 
 def _check_frames(n_frames: int, label_frame: np.ndarray) -> np.ndarray:
@@ -320,16 +340,18 @@ def detect_front_corrected(
     s_c, dh = heading_offsets(box_center, box_heading, kappa[frame])
     votes = vehicle & (np.abs(dh) <= bend_to_heading_rad) & (s_c >= MIN_BEND_EVIDENCE_M)
     rate = road_bend_rate(n_frames, frame, s_c, dh, votes)
-    hit, entry = corridor_hits(
-        box_center,
-        box_size,
-        box_heading,
-        kappa[frame],
+    v = np.flatnonzero(vehicle)  # only vehicles are tested (the geometry is the costly part)
+    hit = np.zeros(frame.size, dtype=bool)
+    entry = np.zeros(frame.size, dtype=float)
+    hit[v], entry[v] = corridor_hits(
+        np.asarray(box_center, dtype=float).reshape(-1, 3)[v],
+        np.asarray(box_size, dtype=float).reshape(-1, 3)[v],
+        np.asarray(box_heading, dtype=float).reshape(-1)[v],
+        kappa[frame][v],
         tolerance_m,
         max_range_m,
         samples_per_edge,
         bend_to_heading_rad,
-        rate[frame],
+        rate[frame][v],
     )
-    hit &= vehicle
     return nearest_per_frame(n_frames, frame, hit, entry)

@@ -187,3 +187,21 @@ def test_road_bend_rate_is_the_median_of_the_votes():
     frame = np.array([0, 0, 0, 1, 1])
     rate = fc.road_bend_rate(3, frame, s_c, dh, votes)
     np.testing.assert_allclose(rate, [0.0, 2 * 0.2 / 100.0, 0.0])  # frame 2: no votes
+
+
+def test_corridor_prefilter_changes_no_result():
+    rng = np.random.default_rng(7)
+    n = 4000
+    center = np.column_stack([rng.uniform(-30, 90, n), rng.uniform(-15, 15, n), np.zeros(n)])
+    size = np.column_stack([rng.uniform(0.5, 12, n), rng.uniform(0.5, 3, n), np.ones(n)])
+    heading = rng.uniform(-np.pi, np.pi, n)
+    kappa = rng.choice([0.0, 1 / 80, -1 / 150, 1 / 400], n)
+    rate = rng.normal(0, 2e-4, n)
+    for tol in (0.0, 1.0, 2.0):
+        fast = fc.corridor_hits(center, size, heading, kappa, tol, bend_rate_per_m2=rate)
+        full = fc.corridor_hits(
+            center, size, heading, kappa, tol, bend_rate_per_m2=rate, prefilter=False
+        )
+        assert fast[0].sum() > 50  # the case is not vacuous
+        np.testing.assert_array_equal(fast[0], full[0])
+        np.testing.assert_array_equal(fast[1], full[1])
