@@ -2,27 +2,39 @@
 
 Baseline: for every segment (``list_sources`` → ``SegmentSource.open``), ``iter_records`` with
 both CRC-32C checks, then ``Frame.FromString`` on each record: the least any reader of these
-files must do. ETL: ``etl.run(ETLConfig(cameras="none"))`` into a fresh store, in this process
-(FnApiRunner, Beam's in-process default): read, parse, features, image previews, Parquet
-writes, ledger. Repetitions alternate the two so that load from other processes hits both
-alike; medians are reported.
+files must do. The ETL legs run ``etl.run`` into a fresh store, in this process (FnApiRunner,
+Beam's in-process default) unless said:
 
-The input is a synthetic world generated once into a cache directory (``--cache``, default
-data/bench): FRONT camera only and small images (``--image-width``, default 160 px), so that
-~20,000 frames take minutes to generate and ~150 MB of disk. Small images make the preview
-work (decode + resize + JPEG encode per image) a smaller share than on real 1920x1280 frames.
+- ``etl``: ``cameras="none", previews=False``, the headline: read, parse, time order, every
+  feature, Parquet writes, ledger; no image is decoded (this is what "without embeddings"
+  leaves once the image work, which scales with JPEG decoding rather than with records, is
+  switched off);
+- ``etl+previews``: ``cameras="none"`` with the default previews (every image decoded at a
+  reduced size, resized and re-encoded);
+- ``etl 2 workers``: the headline on the multi-process DirectRunner with 2 workers (the loop
+  uses one core);
+- ``stage``: ``process_segment`` in a plain loop, no Beam (Beam's own share).
 
-Start-up is reported separately: the wall time of an ETL run on a 1-segment input (one
-member of the cached tar, extracted to a .tfrecord), and the fixed cost it implies (that time
-less one segment at the steady rate). The ETL has no switch to skip previews, so their share
-is estimated by timing ``make_preview`` alone on every image of the same input (held in
-memory), as a fourth leg of the same alternation, and subtracting it from the ETL's time.
-A third leg runs ``process_segment`` in a plain loop (no Beam) to show Beam's own share.
+Repetitions alternate the legs so that load from other processes hits all alike; medians are
+reported. Start-up is reported separately: a cold ``drivecast etl`` on a 1-segment input in a
+subprocess, and the fixed cost of an in-process run (a 1-segment run less one segment at the
+steady rate).
 
-    .venv/bin/python benchmarks/etl.py                # 104 segments x 199 frames, 3 repeats
-    .venv/bin/python benchmarks/etl.py --quick        # 4 segments x 50 frames, 1 repeat
-    .venv/bin/python benchmarks/etl.py --tars 1 --segments-per-tar 3 \\
-        --world-cameras all --image-width 1920         # full-size images: 5 cameras, 1920 px
+Two kinds of input, both synthetic worlds cached under ``--cache`` (default data/bench):
+
+- default: 104 segments x 199 frames (20,696), FRONT only, 160-px images: ~6 KB records, the
+  worst case for any per-frame work, since the loop spends ~13 us on a record;
+- ``--real-size``: records padded to the size of real ones (a real segment file is ~1 GB for
+  ~199 frames, ~5 MB a record): five cameras rendered at 1920 px, each image carrying filler in
+  an unused field up to ``--image-kb`` (real JPEGs are 200-400 KB; the ETL parses images, so
+  their bytes must be there), and the rest of ``--record-mb`` as five ``lasers`` fields
+  (Frame field 5) of incompressible bytes, as zlib-compressed range images are. The loop parses
+  them; the ETL, like a reader of real files, cuts them before parsing. Disk bounds this one
+  (12 segments, 2,388 frames, ~12 GB).
+
+    .venv/bin/python benchmarks/etl.py                 # 20,696 small frames, 3 repeats
+    .venv/bin/python benchmarks/etl.py --real-size     # 2,388 frames of ~5 MB
+    .venv/bin/python benchmarks/etl.py --quick         # 4 segments x 50 frames, 1 repeat
 """
 
 from __future__ import annotations
@@ -34,11 +46,14 @@ import shutil
 import statistics
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
 
 DEFAULT_CACHE = "data/bench"
+MULTI = ["--runner=DirectRunner", "--direct_running_mode=multi_processing",
+         "--direct_num_workers=2"]  # fmt: skip
 
 
 def world_dir(
@@ -76,6 +91,75 @@ def world_dir(
     return out
 
 
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, n = n & 0x7F, n >> 7
+        out.append(byte | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def _field(number: int, payload: bytes) -> bytes:
+    """A length-delimited protobuf field."""
+    return _varint(number << 3 | 2) + _varint(len(payload)) + payload
+
+
+IMAGE_FILLER_FIELD = 1000  # unused by CameraImage: kept by the parser as an unknown field
+LASER_NAMES = (1, 2, 3, 4, 5)  # TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, REAR
+
+
+def pad_record(data: bytes, image_bytes: int, record_bytes: int, noise: bytes) -> bytes:
+    """``data`` (a serialized Frame) grown to about ``record_bytes``: each camera image padded
+    to ``image_bytes`` with filler in an unused field, the rest as five ``lasers`` fields
+    (field 5; Laser.name [1] and an opaque field [2] of bytes taken from ``noise``)."""
+    from pipelines.waymo.protos.drivecast_waymo_pb2 import Frame
+
+    frame = Frame.FromString(data)
+    images = []
+    for image in frame.images:
+        raw = image.SerializeToString()
+        fill = max(0, image_bytes - len(raw))
+        images.append(_field(4, raw + _field(IMAGE_FILLER_FIELD, noise[:fill])))
+    frame.ClearField("images")
+    head = frame.SerializeToString() + b"".join(images)
+    per_laser = max(0, record_bytes - len(head)) // len(LASER_NAMES)
+    lasers = b"".join(
+        _field(5, b"\x08" + _varint(name) + _field(2, noise[k * 7919 : k * 7919 + per_laser]))
+        for k, name in enumerate(LASER_NAMES)
+    )
+    return head + lasers
+
+
+def real_size_world(cache: str, world: Path, image_kb: int, record_mb: float) -> Path:
+    """``world`` with every record padded by ``pad_record`` (cached; tars rewritten)."""
+    from pipelines.waymo.sources import list_sources
+    from pipelines.waymo.tfrecord import encode_record, iter_records
+
+    out = Path(cache) / f"{world.name}-pad{image_kb}k-{record_mb:g}mb"
+    if (out / ".done").exists():
+        return out
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    print(f"padding {world} to real-size records into {out} (once) ...", file=sys.stderr)
+    record_bytes = int(record_mb * 1e6)
+    noise = os.urandom(record_bytes + 8 * 7919)
+    for tar_path in sorted(world.glob("*.tar")):
+        tmp = out / (tar_path.name + ".partial")
+        with tarfile.open(tmp, "w") as tar:
+            for src in list_sources(str(tar_path)):
+                member = out / "member.partial"
+                with src.open() as stream, open(member, "wb") as sink:
+                    for data in iter_records(stream, src.display, verify=True):
+                        padded = pad_record(data, image_kb * 1000, record_bytes, noise)
+                        sink.write(encode_record(padded))
+                tar.add(member, arcname=src.member)
+                member.unlink()
+        os.replace(tmp, out / tar_path.name)
+    (out / ".done").write_text("{}")
+    return out
+
+
 def one_segment_file(world: Path) -> Path:
     """The first segment of ``world`` as a plain .tfrecord file (a 1-segment ETL input)."""
     from pipelines.waymo.sources import list_sources
@@ -93,20 +177,21 @@ def one_segment_file(world: Path) -> Path:
     return path
 
 
-def plain_read(inputs: list[str]) -> tuple[int, int]:
-    """(frames, images): read every record with both CRCs checked and parse it as a Frame."""
+def plain_read(inputs: list[str]) -> tuple[int, int, int]:
+    """(frames, images, bytes): read every record, both CRCs checked, and parse it as a Frame."""
     from pipelines.waymo.protos.drivecast_waymo_pb2 import Frame
     from pipelines.waymo.sources import list_sources
     from pipelines.waymo.tfrecord import iter_records
 
-    frames = images = 0
+    frames = images = size = 0
     for src in list_sources(inputs):
         with src.open() as stream:
             for data in iter_records(stream, src.display, verify=True):
                 frame = Frame.FromString(data)
                 frames += 1
                 images += len(frame.images)
-    return frames, images
+                size += len(data)
+    return frames, images, size
 
 
 def run_etl(inputs: list[str], scratch: str, **overrides) -> tuple[float, int]:
@@ -116,7 +201,7 @@ def run_etl(inputs: list[str], scratch: str, **overrides) -> tuple[float, int]:
 
     store = tempfile.mkdtemp(prefix="store-", dir=scratch)
     try:
-        cfg = ETLConfig(input=inputs, store=store, cameras="none", **overrides)
+        cfg = ETLConfig(input=inputs, store=store, **{"cameras": "none", **overrides})
         t0 = time.perf_counter()
         summary = etl.run(cfg)
         seconds = time.perf_counter() - t0
@@ -126,14 +211,15 @@ def run_etl(inputs: list[str], scratch: str, **overrides) -> tuple[float, int]:
 
 
 def run_stage(inputs: list[str], scratch: str) -> float:
-    """Wall seconds of ``process_segment`` over every source in a plain loop (no Beam)."""
+    """Wall seconds of ``process_segment`` (numbers only) over every source, no Beam."""
     from drivecast.config import ETLConfig
     from pipelines import etl
     from pipelines.segment_stage import process_segment
 
     store = tempfile.mkdtemp(prefix="store-", dir=scratch)
     try:
-        stage = etl.stage_config(ETLConfig(input=inputs, store=store, cameras="none"))
+        cfg = ETLConfig(input=inputs, store=store, cameras="none", previews=False)
+        stage = etl.stage_config(cfg)
         t0 = time.perf_counter()
         for src in etl.list_sources(inputs):
             process_segment(src, stage)
@@ -143,18 +229,11 @@ def run_stage(inputs: list[str], scratch: str) -> float:
 
 
 def cold_cli_seconds(inputs: list[str], scratch: str) -> float:
-    """Wall seconds of ``drivecast etl --cameras none`` in a fresh interpreter (imports count)."""
+    """Wall seconds of ``drivecast etl --cameras none --no-previews`` in a fresh interpreter."""
     store = tempfile.mkdtemp(prefix="store-", dir=scratch)
-    cmd = [
-        str(Path(sys.executable).with_name("drivecast")),
-        "etl",
-        "--input",
-        *inputs,
-        "--store",
-        store,
-        "--cameras",
-        "none",
-    ]
+    drivecast = str(Path(sys.executable).with_name("drivecast"))
+    cmd = [drivecast, "etl", "--input", *inputs, "--store", store, "--cameras", "none",
+           "--no-previews"]  # fmt: skip
     try:
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True, capture_output=True)
@@ -163,138 +242,98 @@ def cold_cli_seconds(inputs: list[str], scratch: str) -> float:
         shutil.rmtree(store, ignore_errors=True)
 
 
-def input_jpegs(inputs: list[str]) -> list[bytes]:
-    """Every camera image of the input, as the segment stage sees them (JPEG bytes)."""
-    from pipelines.waymo.reader import read_frames
-    from pipelines.waymo.records import camera_images
-    from pipelines.waymo.sources import list_sources
-
-    return [
-        jpeg
-        for src in list_sources(inputs)
-        for _, frame in read_frames(src, fields=("images",))
-        for _, jpeg in camera_images(frame)
-    ]
-
-
-def previews_seconds(jpegs: list[bytes], width: int) -> float:
-    """Wall seconds of ``make_preview`` alone (decode + resize + JPEG encode) on ``jpegs``."""
-    from pipelines.previews import make_preview
-
-    t0 = time.perf_counter()
-    for jpeg in jpegs:
-        make_preview(jpeg, width)
-    return time.perf_counter() - t0
+LEGS = {
+    "etl": dict(previews=False),
+    "etl+previews": dict(),
+    "etl 2 workers": dict(previews=False, beam_args=MULTI),
+}
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cache", default=DEFAULT_CACHE, help="where the synthetic input is kept")
-    p.add_argument("--tars", type=int, default=4, help="tars per split")
-    p.add_argument("--segments-per-tar", type=int, default=13)
+    p.add_argument("--tars", type=int, default=None, help="tars per split (default 4; 1)")
+    p.add_argument("--segments-per-tar", type=int, default=None, help="default 13; real 6")
     p.add_argument("--frames", type=int, default=199, help="frames per segment")
-    p.add_argument("--image-width", type=int, default=160, help="synthetic FRONT image width")
-    p.add_argument(
-        "--world-cameras",
-        default="FRONT",
-        choices=("FRONT", "all"),
-        help="cameras rendered in the synthetic input",
-    )
+    p.add_argument("--real-size", action="store_true", help="~5 MB records (see above)")
+    p.add_argument("--image-kb", type=int, default=300, help="--real-size: bytes per image")
+    p.add_argument("--record-mb", type=float, default=5.0, help="--real-size: bytes per record")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--skip", nargs="*", default=[], choices=sorted(LEGS), help="legs to leave out")
     p.add_argument("--quick", action="store_true", help="smoke run: 4 x 50 frames, 1 repeat")
     args = p.parse_args(argv)
+    tars, per_tar = (1, 6) if args.real_size else (4, 13)
+    tars, per_tar = args.tars or tars, args.segments_per_tar or per_tar
     if args.quick:
-        args.tars, args.segments_per_tar, args.frames, args.repeats = 1, 2, 50, 1
+        tars, per_tar, args.frames, args.repeats = 1, 2, 50, 1
 
-    from drivecast.config import ETLConfig
-
-    world = world_dir(
-        args.cache,
-        args.tars,
-        args.segments_per_tar,
-        args.frames,
-        args.image_width,
-        args.world_cameras,
-    )
+    if args.real_size:
+        base_world = world_dir(args.cache, tars, per_tar, args.frames, 1920, "all")
+        world = real_size_world(args.cache, base_world, args.image_kb, args.record_mb)
+    else:
+        world = world_dir(args.cache, tars, per_tar, args.frames, 160, "FRONT")
     inputs = [str(world / "*.tar")]
     one = [str(one_segment_file(world))]
-    preview_width = ETLConfig().preview_width
+    legs = ["loop", "stage", *(k for k in LEGS if k not in args.skip)]
+    times: dict[str, list[float]] = {k: [] for k in legs}
+    one_s, cold_s = [], []
     scratch = tempfile.mkdtemp(prefix="bench-etl-", dir=args.cache)
+    counted: dict[str, int] = {}
     try:
         plain_read(inputs)  # warm the page cache and the imports
-        run_etl(one, scratch)  # warm Beam's imports
-        jpegs = input_jpegs(inputs)
-        previews_seconds(jpegs[:50], preview_width)  # warm-up
-        base_s, stage_s, etl_s, prev_s, one_s, cold_s = [], [], [], [], [], []
-        n_frames = n_images = etl_frames = 0
-        legs = ["base", "stage", "etl", "previews"]
+        run_etl(one, scratch, previews=False)  # warm Beam's imports
+        n_frames = n_images = n_bytes = 0
         for rep in range(args.repeats):
-            for which in legs if rep % 2 == 0 else legs[::-1]:
-                if which == "base":
-                    t0 = time.perf_counter()
-                    n_frames, n_images = plain_read(inputs)
-                    base_s.append(time.perf_counter() - t0)
-                elif which == "previews":
-                    prev_s.append(previews_seconds(jpegs, preview_width))
-                elif which == "stage":
-                    stage_s.append(run_stage(inputs, scratch))
+            for leg in legs if rep % 2 == 0 else legs[::-1]:
+                t0 = time.perf_counter()
+                if leg == "loop":
+                    n_frames, n_images, n_bytes = plain_read(inputs)
+                    times[leg].append(time.perf_counter() - t0)
+                elif leg == "stage":
+                    times[leg].append(run_stage(inputs, scratch))
                 else:
-                    s, etl_frames = run_etl(inputs, scratch)
-                    etl_s.append(s)
-            one_s.append(run_etl(one, scratch)[0])
+                    seconds, counted[leg] = run_etl(inputs, scratch, **LEGS[leg])
+                    times[leg].append(seconds)
+            one_s.append(run_etl(one, scratch, previews=False)[0])
             cold_s.append(cold_cli_seconds(one, scratch))
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
-    if etl_frames != n_frames:
-        print(f"WARNING: the ETL counted {etl_frames} frames, the loop read {n_frames}")
-    base, stage_t, etl_t, prev_total, one_t, cold_t = (
-        statistics.median(x) for x in (base_s, stage_s, etl_s, prev_s, one_s, cold_s)
-    )
-    seg_frames = n_frames / (2 * args.tars * args.segments_per_tar)
-    base_fps, etl_fps = n_frames / base, n_frames / etl_t
-    startup = max(0.0, one_t - seg_frames / etl_fps)
-    steady_fps = n_frames / (etl_t - startup)
-    noprev_fps = n_frames / (etl_t - prev_total)
-    noprev_steady_fps = n_frames / (etl_t - startup - prev_total)
+    for leg, n in counted.items():
+        if n != n_frames:
+            print(f"WARNING: {leg} counted {n} frames, the loop read {n_frames}")
+    med = {k: statistics.median(v) for k, v in times.items()}
+    base_fps = n_frames / med["loop"]
+    n_segments = 2 * tars * per_tar
+    one_t, cold_t = statistics.median(one_s), statistics.median(cold_s)
+    etl_fps = n_frames / med["etl"] if "etl" in med else 0.0
+    startup = max(0.0, one_t - n_frames / n_segments / etl_fps) if etl_fps else 0.0
+    kind = "real-size records" if args.real_size else "small records"
     print(
-        f"input: {world} | {n_frames} frames, {n_images} images ({args.world_cameras}) "
-        f"{args.image_width} px wide | previews {preview_width} px | median of {args.repeats} | "
+        f"input: {world} | {kind}: {n_frames} frames, {n_images} images, "
+        f"{n_bytes / n_frames / 1e3:.0f} KB a record | median of {args.repeats} | "
         f"load average {os.getloadavg()[0]:.2f}"
     )
-    print(f"  plain read+CRC+parse loop    {base_fps:8.0f} frames/s  ({base:.2f} s)")
+    print(f"  {'plain read+CRC+parse loop':28s} {base_fps:8.0f} frames/s  ({med['loop']:.2f} s)")
+    for leg in legs[1:]:
+        fps = n_frames / med[leg]
+        name = "process_segment, no Beam" if leg == "stage" else leg
+        target = "  (target >= 0.7)" if leg == "etl" else ""
+        print(
+            f"  {name:28s} {fps:8.0f} frames/s  ({med[leg]:.2f} s)  ratio "
+            f"{fps / base_fps:.3f}{target}"
+        )
+    if "etl" in med:
+        steady = n_frames / (med["etl"] - startup)
+        print(
+            f"  Beam's share of the etl leg {1 - med['stage'] / med['etl']:.0%}; start-up: cold "
+            f"CLI run on 1 segment {cold_t:.2f} s (interpreter, imports, plan, pipeline); "
+            f"in-process fixed cost ~{startup:.2f} s; etl without it {steady:.0f} frames/s, "
+            f"ratio {steady / base_fps:.3f}"
+        )
     print(
-        f"  ETL, cameras=none            {etl_fps:8.0f} frames/s  ({etl_t:.2f} s)"
-        f"  ratio {etl_fps / base_fps:.3f}  (target >= 0.7)"
-    )
-    print(
-        f"  process_segment loop, no Beam {n_frames / stage_t:7.0f} frames/s  ({stage_t:.2f} s)"
-        f"  ratio {base / stage_t:.3f}; Beam's share of the ETL {1 - stage_t / etl_t:.0%}"
-    )
-    print(
-        f"  start-up: cold CLI run on 1 segment {cold_t:.2f} s (interpreter, imports, plan, "
-        f"pipeline); in-process 1-segment run {one_t:.2f} s, fixed cost ~{startup:.2f} s; "
-        f"ETL without it {steady_fps:.0f} frames/s, ratio {steady_fps / base_fps:.3f}"
-    )
-    print(
-        f"  previews: make_preview alone on the same {n_images} images {prev_total:.2f} s "
-        f"({prev_total / n_images * 1e3:.2f} ms/image), {prev_total / etl_t:.0%} of the ETL's "
-        f"{etl_t:.2f} s"
-    )
-    print(
-        f"  ETL less previews (estimate) {noprev_fps:8.0f} frames/s  ratio "
-        f"{noprev_fps / base_fps:.3f}; less previews and start-up "
-        f"{noprev_steady_fps:.0f} frames/s, ratio {noprev_steady_fps / base_fps:.3f}"
-    )
-    print(
-        "  all runs (s): loop "
-        + " ".join(f"{x:.2f}" for x in base_s)
-        + " | etl "
-        + " ".join(f"{x:.2f}" for x in etl_s)
-        + " | stage "
-        + " ".join(f"{x:.2f}" for x in stage_s)
-        + " | previews "
-        + " ".join(f"{x:.2f}" for x in prev_s)
+        "  all runs (s): "
+        + " | ".join(f"{k} " + " ".join(f"{x:.2f}" for x in v) for k, v in times.items())
         + " | 1-segment "
         + " ".join(f"{x:.2f}" for x in one_s)
         + " | cold 1-segment "
