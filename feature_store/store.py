@@ -384,43 +384,6 @@ def read_ledger(store: str) -> dict[str, dict[str, Any]]:
     return {r["segment"]: r for r in rows.to_pylist()}
 
 
-def segment_done(
-    store: str, segment: str, config_hash: str, code_version: str | None = None
-) -> bool:
-    """Whether ``segment`` finished ``ok`` with this config (and code version, when given).
-
-    Reads only that segment's ledger file, so it is cheap to ask per segment.
-    """
-    path = ledger_file(store, segment)
-    if not os.path.exists(path):
-        return False
-    rows = pq.read_table(path, columns=["status", "config_hash", "code_version"]).to_pylist()
-    return any(
-        r["status"] == "ok"
-        and r["config_hash"] == config_hash
-        and (code_version is None or r["code_version"] == code_version)
-        for r in rows
-    )
-
-
-def pending_segments(
-    store: str, segments: Iterable[str], config_hash: str, code_version: str | None = None
-) -> list[str]:
-    """The segments of ``segments`` (order kept) not yet done with this config and code."""
-    ledger = read_ledger(store)
-
-    def done(seg: str) -> bool:
-        r = ledger.get(seg)
-        return (
-            r is not None
-            and r["status"] == "ok"
-            and r["config_hash"] == config_hash
-            and (code_version is None or r["code_version"] == code_version)
-        )
-
-    return [s for s in segments if not done(s)]
-
-
 # ------------------------------------------------------------------------------ dead letters
 
 

@@ -148,7 +148,7 @@ def test_partition_argument_must_agree_with_rows(tmp_path):
         store.write_table(str(tmp_path), OBJECTS, "s", rows, partitions={"camera": "FRONT"})
 
 
-def test_ledger_round_trip_and_done(tmp_path):
+def test_ledger_round_trip_and_overwrite(tmp_path):
     root = str(tmp_path)
     assert store.read_ledger(root) == {}
     row = {k: v[0] for k, v in example_rows(LEDGER, 1).items()}
@@ -157,16 +157,8 @@ def test_ledger_round_trip_and_done(tmp_path):
     assert path == os.path.join(root, "ledger", "seg1.parquet")
     assert store.read_ledger(root) == {"seg1": row}
 
-    assert store.segment_done(root, "seg1", "c1")
-    assert store.segment_done(root, "seg1", "c1", code_version="v1")
-    assert not store.segment_done(root, "seg1", "c1", code_version="v2")
-    assert not store.segment_done(root, "seg1", "c2")
-    assert not store.segment_done(root, "seg2", "c1")
-    assert store.pending_segments(root, ["seg2", "seg1", "seg3"], "c1") == ["seg2", "seg3"]
-
     store.write_ledger_row(root, {**row, "status": "failed", "error": "boom"})  # overwrites
     assert store.read_ledger(root)["seg1"]["error"] == "boom"
-    assert not store.segment_done(root, "seg1", "c1")
     assert len(store.table_files(root, LEDGER)) == 1
 
 
