@@ -27,6 +27,7 @@ from feature_store import store as fs
 from feature_store.store import StoreBusy, store_lock  # noqa: F401 (re-exported)
 from pipelines.embed_stage import EmbedUnit
 from pipelines.segment_stage import StageConfig, progress, source_split
+from pipelines.waymo.records import segment_name_from_file
 from pipelines.waymo.sources import SegmentSource, list_sources
 
 CAMERA_CHOICES = {
@@ -60,6 +61,7 @@ class Plan:
     skipped: int
     failed_before: list[str] = field(default_factory=list)
     model_id: str | None = None
+    duplicates: list[str] = field(default_factory=list)  # files of a segment seen twice
 
     @property
     def nothing_to_do(self) -> bool:
@@ -92,16 +94,28 @@ def missing_embedding_units(
 
 
 def plan(cfg: ETLConfig) -> Plan:
-    """Decide what to do: segments not in the ledger with this config, embeddings missing."""
+    """Decide what to do: segments not in the ledger with this config, embeddings missing.
+
+    A source is matched to its ledger row by the segment its file is named after (Waymo's
+    ``segment-<name>_with_camera_labels.tfrecord``), else by its path: so a moved or re-mounted
+    tar is not reprocessed, and a segment found in two files of the input is processed once
+    (the other file is reported, not read).
+    """
     sources = list_sources(cfg.input)
     fs.cleanup_temp(cfg.store)
     ledger = fs.read_ledger(cfg.store) if os.path.isdir(cfg.store) else {}
     by_source = {row["source"]: row for row in ledger.values()}
     features_hash = cfg.features_hash()
-    to_process, failed_before = [], []
+    to_process, failed_before, duplicates = [], [], []
     done: dict[str, SegmentSource] = {}
+    first_file: dict[str, SegmentSource] = {}
     for src in sources:
-        row = by_source.get(src.display)
+        name = segment_name_from_file(src.member or src.path)
+        if name in first_file:
+            duplicates.append(f"{src.display} (segment {name}, also in {first_file[name].display})")
+            continue
+        first_file[name] = src
+        row = ledger.get(name) or by_source.get(src.display)
         stale = row is None or row["config_hash"] != features_hash
         if cfg.force or stale or row["split"] != source_split(src, cfg.split):
             to_process.append(src)
@@ -116,8 +130,8 @@ def plan(cfg: ETLConfig) -> Plan:
 
         model_id = model_id_of(cfg.embedding_model, cfg.weights, cfg.seed)
         to_embed = missing_embedding_units(cfg, model_id, done)
-    skipped = len(sources) - len(to_process)
-    return Plan(sources, to_process, to_embed, skipped, failed_before, model_id)
+    skipped = len(sources) - len(to_process) - len(duplicates)
+    return Plan(sources, to_process, to_embed, skipped, failed_before, model_id, duplicates)
 
 
 # ------------------------------------------------------------------------------ Beam stages
@@ -290,6 +304,7 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
             f"{len(work.sources)} segment files: {len(work.to_process)} to process, "
             f"{work.skipped} done before, {len(work.to_embed)} embedding units of earlier "
             "segments"
+            + (f", {len(work.duplicates)} duplicate files skipped" if work.duplicates else "")
         )
         beam = _beam()
         tmp = tempfile.mkdtemp(prefix="beam-", dir=cfg.store)  # Beam leaves temp folders behind
@@ -358,5 +373,7 @@ def print_summary(summary: RunSummary, cfg: ETLConfig, out=sys.stdout) -> None:
             "(drivecast sql 'SELECT * FROM dead_letters')",
             file=out,
         )
+    for line in work.duplicates:
+        print(f"  skipped, a segment already in the input: {line}", file=out)
     for line in work.failed_before:
         print(f"  failed earlier (use --force to retry): {line}", file=out)

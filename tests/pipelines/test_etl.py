@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -129,6 +130,28 @@ def test_new_tar_processes_only_its_segments(world_copy, tmp_path):
     assert len(summary.plan.to_process) == 2 and summary.plan.skipped == 2
     after = store_files(store)
     assert {k: v for k, v in after.items() if k in before} == before
+
+
+def test_a_moved_tar_is_not_reprocessed_and_a_segment_twice_is_read_once(world_copy, tmp_path):
+    store = tmp_path / "store"
+    etl.run(config([world_copy / "training_0000.tar"], store, cameras="none"))
+    before = store_files(store)
+    moved = tmp_path / "mounted-elsewhere"
+    moved.mkdir()
+    shutil.move(world_copy / "training_0000.tar", moved / "training_0000.tar")
+    summary = etl.run(config([moved / "training_0000.tar"], store, cameras="none"))
+    assert summary.plan.nothing_to_do and summary.plan.skipped == 2
+    assert store_files(store) == before
+
+    both = tmp_path / "both"
+    cfg = config([moved / "training_0000.tar", world_copy / "*.tar"], both, cameras="none")
+    (world_copy / "training_0000.tar").symlink_to(moved / "training_0000.tar")
+    summary = etl.run(cfg)
+    assert len(summary.plan.to_process) == 4 and len(summary.plan.duplicates) == 2
+    assert connect(str(both)).execute("SELECT count(*) FROM frames").fetchall()[0][0] == 4 * 24
+    out = io.StringIO()
+    etl.print_summary(summary, cfg, out=out)
+    assert out.getvalue().count("skipped, a segment already in the input") == 2
 
 
 def _member_bytes(tar_path: Path) -> list[tuple[str, bytes]]:
