@@ -2,19 +2,11 @@
 
 from __future__ import annotations
 
-import math
-
 import cv2
-import numpy as np
 
-from pipelines.embedding.decode import ImageDecodeError, jpeg_size
+from pipelines.embedding.decode import ImageDecodeError, decode_reduced, jpeg_size
 
 PREVIEW_QUALITY = 90
-_REDUCED = {
-    8: cv2.IMREAD_REDUCED_COLOR_8,
-    4: cv2.IMREAD_REDUCED_COLOR_4,
-    2: cv2.IMREAD_REDUCED_COLOR_2,
-}
 
 
 def make_preview(
@@ -24,20 +16,14 @@ def make_preview(
 
     The preview keeps the aspect ratio at ``width`` pixels wide (never upscaled). The JPEG is
     decoded at the largest libjpeg reduction that keeps at least ``width`` pixels, which is far
-    cheaper than a full decode of a 1920-px frame. Raises ``ImageDecodeError`` naming ``name``.
+    cheaper than a full decode of a 1920-px frame, with the embedding's decoder and checks.
+    Raises ``ImageDecodeError`` naming ``name`` (also for a truncated JPEG).
     """
     dims = jpeg_size(jpeg) if jpeg else None
     if dims is None:
         raise ImageDecodeError(name, "not a JPEG (no readable frame header)")
     w0, h0 = dims
-    flag = cv2.IMREAD_COLOR
-    for r, reduced_flag in _REDUCED.items():
-        if math.ceil(w0 / r) >= width:
-            flag = reduced_flag
-            break
-    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), flag | cv2.IMREAD_IGNORE_ORIENTATION)
-    if bgr is None:
-        raise ImageDecodeError(name, f"not a decodable image ({len(jpeg)} bytes)")
+    bgr = decode_reduced(jpeg, width, 0, name)
     out_w = min(width, w0)
     out_h = max(1, round(h0 * out_w / w0))
     if bgr.shape[1] != out_w or bgr.shape[0] != out_h:

@@ -96,19 +96,24 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
-def choose_reduction(width: int, height: int, size: int) -> int:
-    """Largest JPEG decode reduction r in {8, 4, 2, 1} keeping ceil(side / r) >= ``size``.
+def choose_reduction(width: int, height: int, size: int, min_height: int | None = None) -> int:
+    """Largest JPEG decode reduction r in {8, 4, 2, 1} keeping ceil(width / r) >= ``size`` and
+    ceil(height / r) >= ``min_height`` (default ``size``).
 
     libjpeg's scaled decode yields ``ceil(width / r) x ceil(height / r)`` pixels.
     """
+    min_h = size if min_height is None else min_height
     for r in REDUCTIONS:
-        if math.ceil(width / r) >= size and math.ceil(height / r) >= size:
+        if math.ceil(width / r) >= size and math.ceil(height / r) >= min_h:
             return r
     return 1
 
 
-def decode_image(data: bytes, size: int, name: str = "<bytes>") -> np.ndarray:
-    """Decode a camera JPEG to ``(size, size, 3)`` uint8 RGB: reduced decode, then INTER_AREA.
+def decode_reduced(
+    data: bytes, min_width: int, min_height: int, name: str = "<bytes>"
+) -> np.ndarray:
+    """A camera JPEG decoded to BGR at the largest reduction keeping ``min_width`` x
+    ``min_height`` pixels (the full size when its header cannot be read).
 
     ``name`` identifies the image in the ``ImageDecodeError`` raised for bytes that are empty,
     not an image, or truncated (libjpeg would otherwise return a silently grey-filled frame).
@@ -118,7 +123,7 @@ def decode_image(data: bytes, size: int, name: str = "<bytes>") -> np.ndarray:
     dims = jpeg_size(data)
     if dims is not None and b"\xff\xd9" not in data[-64:]:
         raise ImageDecodeError(name, "truncated JPEG (no end-of-image marker)")
-    reduction = choose_reduction(*dims, size) if dims is not None else 1
+    reduction = choose_reduction(*dims, min_width, min_height) if dims is not None else 1
     flags = _DECODE_FLAGS[reduction] | cv2.IMREAD_IGNORE_ORIENTATION
     try:
         bgr = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
@@ -126,6 +131,16 @@ def decode_image(data: bytes, size: int, name: str = "<bytes>") -> np.ndarray:
         raise ImageDecodeError(name, f"OpenCV error: {exc}") from exc
     if bgr is None:
         raise ImageDecodeError(name, f"not a decodable image ({len(data)} bytes)")
+    return bgr
+
+
+def decode_image(data: bytes, size: int, name: str = "<bytes>") -> np.ndarray:
+    """Decode a camera JPEG to ``(size, size, 3)`` uint8 RGB: reduced decode, then INTER_AREA.
+
+    ``name`` identifies the image in the ``ImageDecodeError`` raised for bytes that are empty,
+    not an image, or truncated (libjpeg would otherwise return a silently grey-filled frame).
+    """
+    bgr = decode_reduced(data, size, size, name)
     if bgr.shape[:2] != (size, size):
         bgr = cv2.resize(bgr, (size, size), interpolation=cv2.INTER_AREA)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
