@@ -91,18 +91,11 @@ def world_dir(
     return out
 
 
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        byte, n = n & 0x7F, n >> 7
-        out.append(byte | (0x80 if n else 0))
-        if not n:
-            return bytes(out)
-
-
 def _field(number: int, payload: bytes) -> bytes:
     """A length-delimited protobuf field."""
-    return _varint(number << 3 | 2) + _varint(len(payload)) + payload
+    from pipelines.waymo.reader import encode_varint
+
+    return encode_varint(number << 3 | 2) + encode_varint(len(payload)) + payload
 
 
 IMAGE_FILLER_FIELD = 1000  # unused by CameraImage: kept by the parser as an unknown field
@@ -125,7 +118,7 @@ def pad_record(data: bytes, image_bytes: int, record_bytes: int, noise: bytes) -
     head = frame.SerializeToString() + b"".join(images)
     per_laser = max(0, record_bytes - len(head)) // len(LASER_NAMES)
     lasers = b"".join(
-        _field(5, b"\x08" + _varint(name) + _field(2, noise[k * 7919 : k * 7919 + per_laser]))
+        _field(5, bytes([0x08, name]) + _field(2, noise[k * 7919 : k * 7919 + per_laser]))
         for k, name in enumerate(LASER_NAMES)
     )
     return head + lasers

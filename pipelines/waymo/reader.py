@@ -70,6 +70,16 @@ def _read_varint(buf: memoryview, pos: int) -> tuple[int, int]:
         shift += 7
 
 
+def encode_varint(n: int) -> bytes:
+    """``n`` >= 0 as a protobuf base-128 varint (the inverse of the reader's)."""
+    out = bytearray()
+    while True:
+        byte, n = n & 0x7F, n >> 7
+        out.append(byte | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
 def select_fields(data: bytes, keep: frozenset[int]) -> bytes:
     """The serialized message ``data`` with only the top-level fields numbered in ``keep``.
 

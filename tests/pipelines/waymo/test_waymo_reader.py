@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from pipelines.waymo.reader import read_frames, select_fields
+from pipelines.waymo.reader import encode_varint, read_frames, select_fields
 from pipelines.waymo.sources import list_sources
 from pipelines.waymo.tfrecord import HEADER_BYTES, RecordError, encode_record
 
@@ -180,7 +180,7 @@ def test_select_fields_keeps_wire_bytes_of_chosen_fields(make_frame):
     data = frame.SerializeToString()
     assert select_fields(data, frozenset({1, 2, 3, 4, 6})) == data
     only_ts = select_fields(data, frozenset({2}))
-    assert only_ts == b"\x10" + _varint(frame.timestamp_micros)
+    assert only_ts == b"\x10" + encode_varint(frame.timestamp_micros)
 
 
 def test_malformed_wire_data_under_field_selection(tmp_path, make_frames, make_records):
@@ -192,15 +192,6 @@ def test_malformed_wire_data_under_field_selection(tmp_path, make_frames, make_r
     got = list(read_frames(_one_source(path), "skip", errors.append, fields=["pose"]))
     assert [i for i, _ in got] == [1]
     assert [e.index for e in errors] == [0] and "undecodable" in errors[0].reason
-
-
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        byte, n = n & 0x7F, n >> 7
-        out.append(byte | (0x80 if n else 0))
-        if not n:
-            return bytes(out)
 
 
 def test_own_velocity_falls_back_to_a_camera_that_has_one():
@@ -215,3 +206,11 @@ def test_own_velocity_falls_back_to_a_camera_that_has_one():
     side.velocity.v_x, side.velocity.v_y = 3.0, 4.0
     records = frames_to_records("s", [(0, frame)])
     assert records.inputs.velocity_global.tolist() == [[3.0, 4.0, 0.0]]
+
+
+def test_varint_round_trip():
+    from pipelines.waymo.reader import _read_varint
+
+    for n in (0, 1, 127, 128, 300, 2**35 + 7, 2**63 - 1):
+        data = encode_varint(n) + b"\x01"
+        assert _read_varint(memoryview(data), 0) == (n, len(data) - 1)
