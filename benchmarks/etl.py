@@ -29,8 +29,10 @@ Two kinds of input, both synthetic worlds cached under ``--cache`` (default data
   an unused field up to ``--image-kb`` (real JPEGs are 200-400 KB; the ETL parses images, so
   their bytes must be there), and the rest of ``--record-mb`` as five ``lasers`` fields
   (Frame field 5) of incompressible bytes, as zlib-compressed range images are. The loop parses
-  them; the ETL, like a reader of real files, cuts them before parsing. Disk bounds this one
-  (12 segments, 2,388 frames, ~12 GB).
+  them; the ETL, like a reader of real files, cuts them before parsing. Labels are topped up to
+  ``--labels`` a frame (real frames have ~50, the synthetic ~16) with copies of the frame's
+  own moved 25 m or more to the side, so the per-label work is a real frame's too. Disk bounds
+  this one (12 segments, 2,388 frames, ~12 GB).
 
     .venv/bin/python benchmarks/etl.py                 # 20,696 small frames, 3 repeats
     .venv/bin/python benchmarks/etl.py --real-size     # 2,388 frames of ~5 MB
@@ -102,13 +104,23 @@ IMAGE_FILLER_FIELD = 1000  # unused by CameraImage: kept by the parser as an unk
 LASER_NAMES = (1, 2, 3, 4, 5)  # TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, REAR
 
 
-def pad_record(data: bytes, image_bytes: int, record_bytes: int, noise: bytes) -> bytes:
-    """``data`` (a serialized Frame) grown to about ``record_bytes``: each camera image padded
-    to ``image_bytes`` with filler in an unused field, the rest as five ``lasers`` fields
-    (field 5; Laser.name [1] and an opaque field [2] of bytes taken from ``noise``)."""
+def pad_record(
+    data: bytes, image_bytes: int, record_bytes: int, noise: bytes, labels: int = 0
+) -> bytes:
+    """``data`` (a serialized Frame) grown to about ``record_bytes``: labels topped up to
+    ``labels`` with copies of the frame's own moved 25 m or more to either side (new ids, so
+    out of any corridor), each camera image padded to ``image_bytes`` with filler in an unused
+    field, the rest as five ``lasers`` fields (field 5; Laser.name [1] and an opaque field [2]
+    of bytes taken from ``noise``)."""
     from pipelines.waymo.protos.drivecast_waymo_pb2 import Frame
 
     frame = Frame.FromString(data)
+    originals = list(frame.laser_labels)
+    for k in range(max(0, labels - len(originals)) if originals else 0):
+        copy = frame.laser_labels.add()
+        copy.CopyFrom(originals[k % len(originals)])
+        copy.id = f"{copy.id}-copy{k}"
+        copy.box.center_y += (25.0 + 2.0 * (k // len(originals))) * (1 if k % 2 else -1)
     images = []
     for image in frame.images:
         raw = image.SerializeToString()
@@ -124,12 +136,12 @@ def pad_record(data: bytes, image_bytes: int, record_bytes: int, noise: bytes) -
     return head + lasers
 
 
-def real_size_world(cache: str, world: Path, image_kb: int, record_mb: float) -> Path:
+def real_size_world(cache: str, world: Path, image_kb: int, record_mb: float, labels: int) -> Path:
     """``world`` with every record padded by ``pad_record`` (cached; tars rewritten)."""
     from pipelines.waymo.sources import list_sources
     from pipelines.waymo.tfrecord import encode_record, iter_records
 
-    out = Path(cache) / f"{world.name}-pad{image_kb}k-{record_mb:g}mb"
+    out = Path(cache) / f"{world.name}-pad{image_kb}k-{record_mb:g}mb-{labels}labels"
     if (out / ".done").exists():
         return out
     shutil.rmtree(out, ignore_errors=True)
@@ -144,7 +156,7 @@ def real_size_world(cache: str, world: Path, image_kb: int, record_mb: float) ->
                 member = out / "member.partial"
                 with src.open() as stream, open(member, "wb") as sink:
                     for data in iter_records(stream, src.display, verify=True):
-                        padded = pad_record(data, image_kb * 1000, record_bytes, noise)
+                        padded = pad_record(data, image_kb * 1000, record_bytes, noise, labels)
                         sink.write(encode_record(padded))
                 tar.add(member, arcname=src.member)
                 member.unlink()
@@ -251,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--real-size", action="store_true", help="~5 MB records (see above)")
     p.add_argument("--image-kb", type=int, default=300, help="--real-size: bytes per image")
     p.add_argument("--record-mb", type=float, default=5.0, help="--real-size: bytes per record")
+    p.add_argument("--labels", type=int, default=50, help="--real-size: labels per frame")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--skip", nargs="*", default=[], choices=sorted(LEGS), help="legs to leave out")
     p.add_argument("--quick", action="store_true", help="smoke run: 4 x 50 frames, 1 repeat")
@@ -262,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.real_size:
         base_world = world_dir(args.cache, tars, per_tar, args.frames, 1920, "all")
-        world = real_size_world(args.cache, base_world, args.image_kb, args.record_mb)
+        world = real_size_world(args.cache, base_world, args.image_kb, args.record_mb, args.labels)
     else:
         world = world_dir(args.cache, tars, per_tar, args.frames, 160, "FRONT")
     inputs = [str(world / "*.tar")]
