@@ -301,6 +301,11 @@ def build_tensors(
         if store is None:
             raise ValueError("image models need a store")
         front, have = load_previews(store, dataset, ("FRONT",), needed_rows(dataset))
+        if not have.any():
+            raise ValueError(
+                f"the store {store} holds no FRONT previews: image models need an ETL run with "
+                "previews (the default) or with --cameras FRONT|all"
+            )
         ok &= have[:, 0]
         img_np = np.zeros((n, 3, *IMG_HW), np.uint8)
         rows = np.flatnonzero(have[:, 0])

@@ -117,3 +117,20 @@ def test_registry_versions_increment(tmp_path):
     reg = Registry(str(tmp_path))
     a, b = reg.new("nn", {"dataset_id": "d1"}), reg.new("nn", {"dataset_id": "d2"})
     assert (a.version, b.version) == ("v0001", "v0002")
+
+
+def test_image_model_on_a_store_without_previews_says_why(tmp_path):
+    from pathlib import Path
+
+    from drivecast.config import ETLConfig
+    from pipelines import etl
+    from pipelines.synthetic.writer import write_world
+
+    write_world(tmp_path / "w", tars=1, segments_per_tar=1, frames=30, seed=4, image_width=64)
+    tars = sorted(str(p) for p in Path(tmp_path / "w").glob("*.tar"))
+    store = str(tmp_path / "store")
+    etl.run(ETLConfig(input=tars, store=store, cameras="none", previews=False))
+    session = Session(quick_options(store, tmp_path, epochs=1))
+    session.train("lstm_12")  # numbers alone train
+    with pytest.raises(ValueError, match="no FRONT previews"):
+        session.train("cnn")
