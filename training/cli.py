@@ -41,6 +41,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
             help="the ResNet the trainer runs on previews when the store lacks ETL vectors",
         )  # fmt: skip
         parser.add_argument("--resnet-weights", default="random", help="imagenet|random|PATH")
+        parser.add_argument(
+            "--cam-dropout", type=float, default=None,
+            help="dropout on the camera models' embeddings (default 0.6, chosen on validation)",
+        )  # fmt: skip
         parser.add_argument("--report-dir", default=None, help="also write the report here")
     if verb == "evaluate":
         parser.add_argument("--model", default="all", help="all or a registered model name")
@@ -68,6 +72,7 @@ def _train(args: argparse.Namespace) -> int:
         datasets_dir=args.datasets_dir, quick=args.quick, cell=args.cell, seed=args.seed,
         epochs=args.epochs, embedding_cache=not args.no_embedding_cache, resnet=args.resnet,
         resnet_weights=args.resnet_weights, threads=args.threads,
+        **({} if args.cam_dropout is None else {"cam_dropout": args.cam_dropout}),
     )  # fmt: skip
     session = Session(opts)
     for name in names:

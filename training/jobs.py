@@ -63,6 +63,10 @@ class Options:
     resnet_image_size: int = 224
     threads: int | None = None
     tree_jobs: int = 1  # XGBoost / LightGBM / scikit-learn threads
+    # Dropout on the camera models' embeddings (training only). 0.6 was chosen on the
+    # validation split of a 36-segment world (docs/EXPERIMENTS.md): without it the camera
+    # channels memorised the training segments and lost to lstm_12.
+    cam_dropout: float = 0.6
     max_batches: int | None = None
 
     def train_config(self) -> TrainConfig:
@@ -85,7 +89,7 @@ def arch_for(base: str, t: Tensors, o: Options) -> dict[str, Any]:
         arch = {"n_features": f, "n_targets": k, "cell": o.cell, "hidden": 16 if o.quick else 128}
         if base != "lstm_12":
             arch |= {"emb_dim": t.emb_dim, "cam_proj": 8 if o.quick else 16,
-                     "cam_hidden": 8 if o.quick else 16}  # fmt: skip
+                     "cam_hidden": 8 if o.quick else 16, "cam_dropout": o.cam_dropout}  # fmt: skip
         return arch
     if base == "nn":
         return {"n_features": f, "n_targets": k}

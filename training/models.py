@@ -117,13 +117,20 @@ class CameraEncoder(nn.Module):
     orders of magnitude, and a fixed per-vector LayerNorm would discard their norm.
     """
 
-    def __init__(self, emb_dim: int, proj: int, hidden: int, cell: str) -> None:
+    def __init__(
+        self, emb_dim: int, proj: int, hidden: int, cell: str, dropout: float = 0.0
+    ) -> None:
         super().__init__()
+        # Dropout on the embedding's dimensions (training only): with a few dozen segments a
+        # camera channel can memorise frames by their scenery, which dropout makes harder.
+        # (No parameters, so checkpoints saved before it existed still load.)
+        self.drop = nn.Dropout(dropout)
         self.proj = nn.Sequential(nn.Linear(emb_dim, proj), nn.ReLU())
         self.rnn = _CELLS[cell](proj, hidden, batch_first=True)
 
     def forward(self, emb: Tensor) -> Tensor:
-        return _final_hidden(self.rnn, self.proj(emb))  # (B, T, D) -> (B, T, proj) -> (B, H)
+        # (B, T, D) -> (B, T, proj) -> (B, H)
+        return _final_hidden(self.rnn, self.proj(self.drop(emb)))
 
 
 class Seq2Seq(nn.Module):
@@ -148,6 +155,7 @@ class Seq2Seq(nn.Module):
         cam_proj: int = 64,
         cam_hidden: int = 64,
         n_pred: int = N_PRED,
+        cam_dropout: float = 0.0,
     ) -> None:
         super().__init__()
         if cell not in _CELLS:
@@ -156,7 +164,8 @@ class Seq2Seq(nn.Module):
         self.n_cameras, self.emb_dim = n_cameras, emb_dim
         self.encoder = _CELLS[cell](n_features, hidden, batch_first=True)
         self.cameras = nn.ModuleList(
-            CameraEncoder(emb_dim, cam_proj, cam_hidden, cell) for _ in range(n_cameras)
+            CameraEncoder(emb_dim, cam_proj, cam_hidden, cell, cam_dropout)
+            for _ in range(n_cameras)
         )
         self.decoder = _CELLS[cell](hidden + n_cameras * cam_hidden, hidden, batch_first=True)
         self.head = nn.Linear(hidden, n_targets)

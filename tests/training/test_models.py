@@ -231,3 +231,17 @@ def test_normalizer_rejects_bad_input():
     norm = Normalizer().fit(np.zeros((4, 3)))
     with pytest.raises(ValueError, match="features"):
         norm.transform(np.zeros((4, 2), np.float32))
+
+
+def test_camera_dropout_acts_in_training_only_and_keeps_the_state_dict():
+    plain = build_model("lstm_front", emb_dim=8, cam_proj=4, cam_hidden=4, hidden=8)
+    torch.manual_seed(0)
+    drop = build_model("lstm_front", emb_dim=8, cam_proj=4, cam_hidden=4, hidden=8,
+                       cam_dropout=0.5)  # fmt: skip
+    assert plain.state_dict().keys() == drop.state_dict().keys()  # old checkpoints load
+    drop.load_state_dict(plain.state_dict())
+    x, emb = torch.randn(3, 10, 12), torch.randn(3, 10, 1, 8)
+    drop.eval(), plain.eval()
+    assert torch.equal(drop(x, emb), plain(x, emb))
+    drop.train()
+    assert not torch.equal(drop(x, emb), plain(x, emb))
