@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 from feature_store import schema
 from feature_store import store as fs
 from pipelines.embedding.decode import image_sha256
-from pipelines.segment_stage import columns, dead_letter
+from pipelines.segment_stage import dead_letter, write_letters
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import CAMERA_ENUM
 from pipelines.waymo.sources import SegmentSource
@@ -130,10 +130,7 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
     outcome.n_embedded = len(result.indices)
     outcome.n_failed = len(result.errors)
     outcome.n_cached = len(images) - len(todo)
-    name = f"{unit.segment}.embed.{model_id}.{unit.camera}"
-    old_letters = fs.segment_file(store, schema.DEAD_LETTERS, fs.dead_letter_name(name))
-    if letters or os.path.exists(old_letters):  # an empty file clears an earlier run's letters
-        fs.write_dead_letters(store, name, columns(schema.DEAD_LETTERS, letters))
+    write_letters(store, f"{unit.segment}.embed.{model_id}.{unit.camera}", letters)
     if len(have) == from_file and os.path.exists(path):
         outcome.seconds = time.perf_counter() - start
         return outcome, letters  # nothing new to add: leave the file as it is

@@ -149,11 +149,17 @@ def process_segment(source: SegmentSource, cfg: StageConfig) -> SegmentOutcome:
         d["segment"] = segment
     outcome.n_records = len(indexed) + sum(1 for d in letters if d["stage"] in ("read", "parse"))
     outcome.n_dead_letters = len(letters)
-    old_letters = fs.segment_file(cfg.store, schema.DEAD_LETTERS, fs.dead_letter_name(segment))
-    if letters or os.path.exists(old_letters):  # an empty file clears an earlier run's letters
-        fs.write_dead_letters(cfg.store, segment, columns(schema.DEAD_LETTERS, letters))
+    write_letters(cfg.store, segment, letters)
     fs.write_ledger_row(cfg.store, _ledger_row(cfg, outcome), metadata={"config": cfg.config_json})
     return outcome
+
+
+def write_letters(store: str, name: str, letters: list[dict]) -> None:
+    """Write the dead letters of ``name`` (a segment, or a segment's embedding unit); with none,
+    only an earlier run's file is overwritten (emptied), so a clean segment writes no file."""
+    old = fs.segment_file(store, schema.DEAD_LETTERS, fs.dead_letter_name(name))
+    if letters or os.path.exists(old):
+        fs.write_dead_letters(store, name, columns(schema.DEAD_LETTERS, letters))
 
 
 def columns(table: schema.Table, rows: list[dict]) -> dict[str, list]:
