@@ -141,15 +141,24 @@ def ray_hits(
     return _entry(*slab_extent(corners, tolerance_m), max_range_m)
 
 
+def _centre_on_path(
+    box_center: np.ndarray, box_heading: np.ndarray, curvature_per_m: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(s_c, d_c, dh)`` ``(N,)`` each: the box centres' arc length and offset (m) on the arc
+    of ``curvature_per_m`` and their heading minus the arc's tangent there (rad, wrapped)."""
+    center = np.asarray(box_center, dtype=float).reshape(-1, 3)[:, :2]
+    kappa = np.asarray(curvature_per_m, dtype=float).reshape(-1)
+    s_c, d_c, phi_c = path_coordinates(center, kappa)
+    return s_c, d_c, wrap_angle(np.asarray(box_heading, dtype=float).reshape(-1) - phi_c)
+
+
 def heading_offsets(
     box_center: np.ndarray, box_heading: np.ndarray, curvature_per_m: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Each box centre's arc length ``s_c`` (m) on the arc of ``curvature_per_m`` ``(N,)`` and
     its heading minus the arc's tangent there, ``dh`` (rad, wrapped), ``(N,)`` each."""
-    center = np.asarray(box_center, dtype=float).reshape(-1, 3)[:, :2]
-    kappa = np.asarray(curvature_per_m, dtype=float).reshape(-1)
-    s_c, _, phi_c = path_coordinates(center, kappa)
-    return s_c, wrap_angle(np.asarray(box_heading, dtype=float) - phi_c)
+    s_c, _, dh = _centre_on_path(box_center, box_heading, curvature_per_m)
+    return s_c, dh
 
 
 def road_bend_rate(
@@ -228,10 +237,9 @@ def corridor_hits(
     size = np.asarray(box_size, dtype=float).reshape(-1, 3)
     heading = np.asarray(box_heading, dtype=float).reshape(-1)
     kappa = np.asarray(curvature_per_m, dtype=float).reshape(-1)
-    s_c, d_c, phi_c = path_coordinates(center[:, :2], kappa)
+    s_c, d_c, dh = _centre_on_path(center, heading, kappa)
     shift = np.zeros_like(kappa)  # the bend e, the same for every point of a box
     if bend_to_heading_rad > 0.0:
-        dh = wrap_angle(heading - phi_c)
         bend = (np.abs(dh) <= bend_to_heading_rad) & (s_c > 0.0)
         e = s_c * dh / 3.0
         if bend_rate_per_m2 is not None:
