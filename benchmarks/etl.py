@@ -257,8 +257,8 @@ LEGS = {
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cache", default=DEFAULT_CACHE, help="where the synthetic input is kept")
-    p.add_argument("--tars", type=int, default=None, help="per split: 4; real-size 1")
-    p.add_argument("--segments-per-tar", type=int, default=None, help="default 13; --real-size 6")
+    p.add_argument("--tars", type=int, default=None, help="per split: 4; --real-size 1")
+    p.add_argument("--segments-per-tar", type=int, default=None, help="per tar: 13; --real-size 6")
     p.add_argument("--frames", type=int, default=199, help="frames per segment")
     p.add_argument("--real-size", action="store_true", help="~5 MB records (see above)")
     p.add_argument("--image-kb", type=int, default=300, help="--real-size: bytes per image")
@@ -291,8 +291,8 @@ def main(argv: list[str] | None = None) -> int:
         n_frames = n_images = n_bytes = 0
         for rep in range(args.repeats):
             for leg in legs if rep % 2 == 0 else legs[::-1]:
-                t0 = time.perf_counter()
                 if leg == "loop":
+                    t0 = time.perf_counter()
                     n_frames, n_images, n_bytes = plain_read(inputs)
                     times[leg].append(time.perf_counter() - t0)
                 elif leg == "stage":

@@ -96,7 +96,7 @@ def frames_to_records(segment: str, indexed: Sequence[tuple[int, Frame]]) -> Seg
     for i, f in enumerate(frames):
         vel[i], yaw_rate[i] = _velocity(f)
 
-    # One tuple per label, converted once (a real frame has ~100 labels: this loop is the
+    # One tuple per label, converted once (a real frame has ~50 labels: this loop is the
     # stage's hottest Python). Columns: frame, type, points, box (7), speed (3), accel (3).
     lab_id: list[str] = []
     numeric = []
