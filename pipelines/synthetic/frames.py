@@ -7,12 +7,12 @@ import math
 
 import numpy as np
 
-from pipelines.synthetic import policy
+from pipelines.synthetic import cues, policy
 from pipelines.synthetic.ego import EGO_LENGTH_M, ego_pose
 from pipelines.synthetic.roads import curvature_at, road_point, wrap_angle
 from pipelines.synthetic.scene import Actor, GroundTruth, Road, SceneFrame, TrafficLight
 from pipelines.synthetic.scenery import Walkers, walkers_at
-from pipelines.synthetic.signals import JUNCTION_WIDTH_M, Signal
+from pipelines.synthetic.signals import JUNCTION_WIDTH_M
 from pipelines.synthetic.simulation import Record
 from pipelines.synthetic.timeline import WARMUP_STEPS
 from pipelines.synthetic.traffic import Agents
@@ -27,18 +27,19 @@ def scene_frames(
     rec: Record,
     statics: list[Actor],
     walkers: Walkers,
-    signals: list[Signal],
     step_micros: np.ndarray,
     t_s: np.ndarray,
     d_ego: float,
     ego: policy.DriverParams,
     scenario: str,
 ) -> tuple[list[SceneFrame], GroundTruth]:
-    """Scene frames (the recorded steps after warm-up) and the ground truth of each."""
+    """Scene frames (the recorded steps after warm-up) and the ground truth of each; the
+    lights are those of ``rec`` (as they ran)."""
     first = WARMUP_STEPS
     n_frames = len(t_s) - first
     static_xy = np.array([a.center[:2] for a in statics]).reshape(-1, 2)
     heads = []  # (signal, position, facing): one head over each lane of the ego's direction
+    signals = rec.signals  # as they ran: actuated ones with their change times
     for g in signals:
         s_head = g.stop_s_m + JUNCTION_WIDTH_M
         for lane in range(road.n_lanes):
@@ -73,6 +74,8 @@ def scene_frames(
                 accel=acc[i],
                 brake_light=bool(rec.brake[k, i]),
                 color_bgr=ag.colors[i],
+                indicator=int(rec.indicator[k, i]),
+                beacon=bool(ag.beacon[i]),
             )
             for i in np.flatnonzero(near)
         ]
@@ -123,5 +126,7 @@ def scene_frames(
         light_distance_m=light_distance,
         on_curve=np.abs(kappa) > ON_CURVE_CURVATURE_PER_M,
         scenario=scenario,
+        **cues.cue_flags(rec.ego_cues, sl),
+        policy_reacting_to=cues.reacting_to(rec.ego_cues, sl),
     )
     return frames, truth

@@ -1,11 +1,20 @@
 """The hidden car-following policy of the synthetic Waymo car, and the driver model of traffic.
 
 Everything a learner must recover lives here: an Intelligent Driver Model (Treiber et al.,
-2000) with per-segment parameters, which reacts to the gap and closing speed of the lead car,
-stops for red lights, and brakes *early* when the lead car's brake lights come on (the lights
-are drawn in the camera images and appear in no label). Commands pass through a pedal model:
-the brake lights follow the driver's foot at once, while the acceleration follows the command
-with a lag and a jerk limit, so an image shows a braking manoeuvre before any velocity does.
+2000) with per-segment parameters, which reacts to the gap and closing speed of the lead car
+and to four cues that only the camera images show (no label or numeric feature carries them):
+
+- ``brake_light``: the lead's brake lights; it brakes *early*, as if the lead were slower;
+- ``light``: a red or yellow traffic light, a standing obstacle at its stop line;
+- ``far_queue``: a stopped queue or slow vehicle in its lane beyond the labels' range; it
+  eases off (stops accelerating and slows, ``ease_off``);
+- ``indicator``: a car in the next lane blinking towards its lane; it opens the gap, following
+  that car as if it were already the lead.
+
+The last three it reacts to after its reaction time (cues.py keeps those delays). Commands pass
+through a pedal model: the brake lights follow the driver's foot at once, while the
+acceleration follows the command with a lag and a jerk limit, so an image shows a braking
+manoeuvre before any velocity does.
 
 All quantities are scalars or numpy arrays along the vehicle's own path (longitudinal):
 speeds in m/s, accelerations in m/s^2, gaps bumper to bumper in metres.
@@ -29,6 +38,15 @@ STOPPED_MPS = 0.05  # below this a car holding a non-positive command keeps its 
 # The Waymo car reacts to a stop line (red light) from this distance (metres), fading in from
 # 75% of it so that the command never jumps as a light comes into range.
 LIGHT_RANGE_M = 150.0
+# Names of the camera-only cues (the truth sidecar's ``policy_reacting_to`` values).
+CUE_LIGHT, CUE_FAR_QUEUE, CUE_INDICATOR, CUE_BRAKE_LIGHT = (
+    "light",
+    "far_queue",
+    "indicator",
+    "brake_light",
+)
+CUES = (CUE_LIGHT, CUE_FAR_QUEUE, CUE_INDICATOR, CUE_BRAKE_LIGHT)
+_LEAD = "lead"  # the plain lead car: numbers show it, so it is not a cue
 
 
 @dataclass(frozen=True)
@@ -48,6 +66,9 @@ class DriverParams:
     noise_tau_s: float  # correlation time of that noise
     perception_range_m: float  # gap beyond which a lead car is not reacted to
     curve_lat_accel_mps2: float  # lateral acceleration the driver accepts on curves
+    reaction_s: float  # from a light's change, a far queue or an indicator to the reaction
+    sight_range_m: float  # gap within which a stopped queue or slow vehicle is noticed
+    ease_decel_mps2: float  # how hard it eases off for one
 
 
 def sample_ego_params(rng: np.random.Generator, speed_limit_mps: float) -> DriverParams:
@@ -66,6 +87,9 @@ def sample_ego_params(rng: np.random.Generator, speed_limit_mps: float) -> Drive
         noise_tau_s=rng.uniform(0.5, 2.0),
         perception_range_m=rng.uniform(55.0, 65.0),
         curve_lat_accel_mps2=rng.uniform(1.5, 2.5),
+        reaction_s=rng.uniform(0.4, 1.0),
+        sight_range_m=rng.uniform(130.0, 150.0),
+        ease_decel_mps2=rng.uniform(1.0, 2.0),
     )
 
 
@@ -76,7 +100,8 @@ def idm_free(v: np.ndarray, v0: np.ndarray, a_max: np.ndarray, b_free: np.ndarra
     v0_safe = np.maximum(v0, 0.1)
     below = a_max * (1.0 - (np.minimum(v, v0_safe) / v0_safe) ** 4)
     above = -np.minimum(b_free, 0.8 * (v - v0))
-    return np.where(v <= v0, below, above)
+    # Strictly below: a car standing at a desired speed of zero holds (0), never creeps off.
+    return np.where(v < v0, below, above)
 
 
 def idm_interaction(
@@ -114,60 +139,114 @@ def must_stop_for_light(
     return (distance_m >= 0.0) & (distance_m > v * v / (2.0 * decel))
 
 
-def ego_command(
-    p: DriverParams,
-    v: float,
-    curve_speed_mps: float,
-    lead_gap_m: float,
-    lead_speed_mps: float,
-    lead_brake_light: bool,
-    stop_line_gap_m: float,
-    noise_mps2: float,
-) -> float:
-    """The hidden policy: the Waymo car's commanded acceleration (m/s^2, along its heading).
+@dataclass(frozen=True)
+class Seen:
+    """What the Waymo car's policy reacts to at one step, its reaction delays applied.
 
-    ``lead_gap_m`` is ``inf`` without a lead car; ``stop_line_gap_m`` is ``inf`` unless a red
-    (or stoppable yellow) light is ahead. A lead whose brake lights are on is treated as if it
-    were already ``brake_anticipation_mps`` slower, which brakes before the closing speed
-    shows. Its interaction fades out between 75% and 100% of the perception range, so the
-    command never jumps when a lead car comes into range.
+    Gaps are bumper to bumper along the lane (m, ``inf`` when absent), speeds m/s.
     """
+
+    lead_gap_m: float = np.inf
+    lead_speed_mps: float = 0.0
+    lead_brake_light: bool = False
+    stop_line_gap_m: float = np.inf  # a red (or stoppable yellow) light's stop line
+    far_gap_m: float = np.inf  # a stopped queue or slow vehicle it eases off for
+    far_speed_mps: float = 0.0
+    merger_gap_m: float = np.inf  # a car in the next lane indicating towards the ego lane
+    merger_speed_mps: float = 0.0
+
+
+STOP_LINE_HEADWAY_S = 0.3  # the IDM time headway the policy keeps to a stop line
+# Easing off for a far queue: this many times the deceleration that would just match its
+# speed this far (m) behind it, at most the driver's ease_decel_mps2.
+EASE_FACTOR = 1.6
+EASE_MARGIN_M = 30.0
+
+
+def ego_terms(p: DriverParams, v: float, seen: Seen) -> dict[str, float]:
+    """The policy's following terms (m/s^2, <= 0) by what causes them: ``lead`` (or
+    ``brake_light`` while the lead's brake lights are on), ``light`` and ``indicator``.
+
+    A lead whose brake lights are on is treated as if it were already
+    ``brake_anticipation_mps`` slower, which brakes before the closing speed shows; its
+    interaction fades out between 75% and 100% of the perception range and a stop line's
+    between 75% and 100% of ``LIGHT_RANGE_M``, so the command never jumps as one comes into
+    range; a stop line is approached with ``STOP_LINE_HEADWAY_S``, not the following
+    headway. An indicating car is followed as if it were the lead.
+    """
+
+    def follow(gap_m: float, dv: float, s0: float, headway_s: float = p.time_headway_s) -> float:
+        return float(
+            idm_interaction(v, dv, gap_m, s0, headway_s, p.max_accel_mps2, p.comfort_decel_mps2)
+        )
+
+    terms: dict[str, float] = {}
+    if np.isfinite(seen.lead_gap_m):
+        v_lead = seen.lead_speed_mps
+        if seen.lead_brake_light:
+            v_lead = max(0.0, v_lead - p.brake_anticipation_mps)
+        fade = np.clip(
+            (p.perception_range_m - seen.lead_gap_m) / (0.25 * p.perception_range_m), 0, 1
+        )
+        name = CUE_BRAKE_LIGHT if seen.lead_brake_light else _LEAD
+        terms[name] = float(fade) * follow(seen.lead_gap_m, v - v_lead, p.min_gap_m)
+    if np.isfinite(seen.stop_line_gap_m):
+        fade = np.clip((LIGHT_RANGE_M - seen.stop_line_gap_m) / (0.25 * LIGHT_RANGE_M), 0, 1)
+        # No time gap is kept to a stop line: the approach brakes near the comfortable rate.
+        stop = follow(seen.stop_line_gap_m, v, 0.5, STOP_LINE_HEADWAY_S)
+        terms[CUE_LIGHT] = float(fade) * stop
+    if np.isfinite(seen.merger_gap_m):
+        terms[CUE_INDICATOR] = follow(seen.merger_gap_m, v - seen.merger_speed_mps, p.min_gap_m)
+    return terms
+
+
+def ease_off(p: DriverParams, v: float, seen: Seen) -> float:
+    """The acceleration (m/s^2, <= 0) the policy holds at most while it eases off for a far
+    queue: ``EASE_FACTOR`` times the deceleration that matches the queue's speed
+    ``EASE_MARGIN_M`` behind it, capped at ``ease_decel_mps2``; 0 without one."""
+    if not np.isfinite(seen.far_gap_m):
+        return 0.0
+    closing = max(v * v - seen.far_speed_mps**2, 0.0)
+    need = closing / (2.0 * max(seen.far_gap_m - EASE_MARGIN_M, 10.0))
+    return -min(p.ease_decel_mps2, EASE_FACTOR * need)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One step of the hidden policy: the command (m/s^2), the cue that set it ('' when none
+    did: a free road or a plain lead) and every cue that shaped it."""
+
+    command_mps2: float
+    governing: str
+    used: frozenset[str]
+
+
+def ego_decision(
+    p: DriverParams, v: float, curve_speed_mps: float, seen: Seen, noise_mps2: float
+) -> Decision:
+    """The hidden policy: the free-road term plus the nearest constraint of ``ego_terms``,
+    held below ``ease_off`` while a far queue is seen, plus the driver's noise, within the
+    physical bounds. A cue is *used* when its term is negative (easing: when it binds)."""
     v0 = min(p.desired_speed_mps, curve_speed_mps)
     free = float(idm_free(np.float64(v), np.float64(v0), p.max_accel_mps2, p.comfort_decel_mps2))
-    interaction = 0.0
-    if np.isfinite(lead_gap_m):
-        v_lead = lead_speed_mps
-        if lead_brake_light:
-            v_lead = max(0.0, v_lead - p.brake_anticipation_mps)
-        fade = np.clip((p.perception_range_m - lead_gap_m) / (0.25 * p.perception_range_m), 0, 1)
-        interaction = fade * float(
-            idm_interaction(
-                v,
-                v - v_lead,
-                lead_gap_m,
-                p.min_gap_m,
-                p.time_headway_s,
-                p.max_accel_mps2,
-                p.comfort_decel_mps2,
-            )
-        )
-    if np.isfinite(stop_line_gap_m):
-        # A stop line is a standing obstacle; the nearer constraint of the two governs.
-        fade = np.clip((LIGHT_RANGE_M - stop_line_gap_m) / (0.25 * LIGHT_RANGE_M), 0, 1)
-        stop = fade * float(
-            idm_interaction(
-                v,
-                v,
-                stop_line_gap_m,
-                0.5,
-                p.time_headway_s,
-                p.max_accel_mps2,
-                p.comfort_decel_mps2,
-            )
-        )
-        interaction = min(interaction, stop)
-    a = free + interaction
-    return float(np.clip(a + noise_mps2, -MAX_DECEL_MPS2, MAX_ACCEL_MPS2))
+    terms = ego_terms(p, v, seen)
+    a = free + min(terms.values(), default=0.0)
+    used = {name for name, term in terms.items() if name in CUES and term < 0.0}
+    name = min(terms, key=terms.__getitem__) if terms else ""
+    name = name if name in used else ""
+    cap = ease_off(p, v, seen)
+    if cap < min(a, 0.0):
+        a, name = cap, CUE_FAR_QUEUE
+        used.add(CUE_FAR_QUEUE)
+    command = float(np.clip(a + noise_mps2, -MAX_DECEL_MPS2, MAX_ACCEL_MPS2))
+    return Decision(command, name, frozenset(used))
+
+
+def ego_command(
+    p: DriverParams, v: float, curve_speed_mps: float, seen: Seen, noise_mps2: float
+) -> float:
+    """The hidden policy's commanded acceleration (m/s^2, along the heading): ``ego_decision``."""
+    return ego_decision(p, v, curve_speed_mps, seen, noise_mps2).command_mps2
 
 
 def pedal_step(

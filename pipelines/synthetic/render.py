@@ -5,10 +5,11 @@ Painter's algorithm: a sky gradient, then the ground plane, road surface and lan
 camera. Objects are boxes (vehicles get a body and a cabin), filled face by face with
 back-face culling; lamps are quads on a face or discs facing the camera.
 
-Brake lights and traffic-light states reach a model only through these images (no label
-carries them), so they are drawn deliberately exaggerated: bright, saturated and never smaller
-than a couple of pixels at 224 px width. All geometry arrives in the global frame (x east,
-y north, z up, metres); the ground is the plane z = ego_pose z (the world is flat).
+Brake lights, indicators, a works vehicle's beacon and traffic-light states reach a model only
+through these images (no label carries them), so they are drawn deliberately exaggerated:
+bright, saturated and never smaller than a couple of pixels at 224 px width. All geometry
+arrives in the global frame (x east, y north, z up, metres); the ground is the plane
+z = ego_pose z (the world is flat).
 
 Rendering is pure and deterministic: the same inputs give the same arrays and JPEG bytes.
 """
@@ -121,6 +122,7 @@ def _surface(base: np.ndarray, pal: Palette) -> np.ndarray:
 TAIL_OFF, TAIL_NIGHT, TAIL_NIGHT_GLOW = (25, 25, 105), (35, 35, 175), (12, 12, 80)
 BRAKE, BRAKE_GLOW = (110, 110, 255), (25, 25, 235)
 HEAD_ON, HEAD_GLOW = (215, 245, 255), (120, 140, 150)
+AMBER, AMBER_GLOW = (0, 165, 255), (0, 110, 230)  # indicators and beacons
 SIGNAL_LIT = {LIGHT_RED: (60, 60, 255), LIGHT_YELLOW: (40, 215, 255), LIGHT_GREEN: (170, 255, 60)}
 SIGNAL_GLOW = {LIGHT_RED: (20, 20, 200), LIGHT_YELLOW: (0, 150, 210), LIGHT_GREEN: (110, 200, 20)}
 SIGNAL_DARK = {LIGHT_RED: (30, 30, 60), LIGHT_YELLOW: (30, 55, 65), LIGHT_GREEN: (45, 60, 30)}
@@ -180,6 +182,24 @@ def _add_vehicle(b: raster.MeshBuilder, actor: Actor, pal: Palette) -> None:
     if braking:
         x_back = -(0.35 * length + 0.02) if car else rear_x
         b.lamp(at(x_back, 0.0, height - 0.12), lat, 0.4, 0.07, back, BRAKE)
+    if actor.indicator:
+        _add_indicator(b, at, actor.indicator * (width / 2.0 - 0.1), rear_x, front_x,
+                       0.75 * body_h + half_h + 0.14, fwd, back, lat)  # fmt: skip
+    if actor.beacon:
+        b.box(at(0.0, 0.0, height + 0.1), (0.3, 0.3, 0.2), yaw, HOUSING)
+        b.disc(at(0.0, 0.0, height + 0.25), (0.0, 0.0, 1.0), -1.0, 0.35,
+               2.4 / REFERENCE_WIDTH_PX, AMBER)  # fmt: skip
+        for side in (lamp_y, -lamp_y):  # hazard lamps, steady
+            b.disc(at(rear_x - 0.01, side, 0.75 * body_h + 0.3), back, 0.0, 0.3,
+                   1.4 / REFERENCE_WIDTH_PX, AMBER)  # fmt: skip
+
+
+def _add_indicator(b, at, left_m, rear_x, front_x, up_m, fwd, back, lat) -> None:
+    """Lit indicator lamps on one side (``left_m`` from the centre, m): rear and front
+    corners, each with a glow disc, so a blink shows at 224 px from tens of metres."""
+    for x, normal in ((rear_x - 0.01, back), (front_x + 0.01, fwd)):
+        b.disc(at(x, left_m, up_m), normal, 0.0, 0.42, 1.8 / REFERENCE_WIDTH_PX, AMBER_GLOW)
+        b.lamp(at(x + (0.01 if x < 0 else -0.01), left_m, up_m), lat, 0.16, 0.1, normal, AMBER)
 
 
 def _add_actor(b: raster.MeshBuilder, actor: Actor, ground_z: float, pal: Palette) -> None:

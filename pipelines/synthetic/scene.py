@@ -54,6 +54,8 @@ class Actor:
     velocity: np.ndarray  # (3,) m/s
     accel: np.ndarray  # (3,) m/s^2
     brake_light: bool = False  # rear lights lit bright (vehicles)
+    indicator: int = 0  # +1 left / -1 right indicator lamps lit in this frame, 0 none
+    beacon: bool = False  # an amber roof beacon (a slow works vehicle)
     color_bgr: tuple[int, int, int] = (128, 128, 128)
     parked: bool = False
 
@@ -104,6 +106,14 @@ class GroundTruth:
     light_distance_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
     on_curve: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # |curvature| > 1e-3
     scenario: str = ""  # the lead car's scripted behaviour (world.SCENARIOS)
+    # Camera-only cues (cues.py), per frame: each flag is true while its cue is visible and
+    # the policy reacts to it, or will once its reaction time has passed; and the cue the
+    # policy's command follows ('' for none).
+    cue_light: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    cue_far_queue: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    cue_indicator: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    cue_brake_light: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    policy_reacting_to: list[str] = field(default_factory=list)
 
 
 @dataclass

@@ -19,8 +19,27 @@ from pipelines.synthetic.ids import object_id
 from pipelines.synthetic.scene import TYPE_CYCLIST, TYPE_VEHICLE, Road
 from pipelines.synthetic.timeline import FRAME_DT_S, WARMUP_STEPS
 
-SCENARIOS = ("cruise", "slow_down", "stop_and_go", "hard_brake", "cut_in", "cut_out", "free")
-SCENARIO_WEIGHTS = (0.2, 0.16, 0.14, 0.14, 0.15, 0.15, 0.06)
+SCENARIOS = (
+    "cruise",
+    "slow_down",
+    "stop_and_go",
+    "hard_brake",
+    "cut_in",
+    "cut_out",
+    "free",
+    "light_change",
+    "far_queue",
+)
+SCENARIO_WEIGHTS = (0.04, 0.06, 0.1, 0.06, 0.12, 0.04, 0.06, 0.34, 0.18)
+# A far queue's tail is first within the Waymo car's sight this long into the recorded frames.
+FAR_QUEUE_SEEN_S = (0.5, 8.0)
+FAR_QUEUE_SIGHT_M = 150.0  # the farthest the policy notices one (policy.sight_range_m)
+SLOW_VEHICLE_SHARE = 0.4  # of far queues: a lone works vehicle with an amber beacon instead
+QUEUE_MOVES_OFF_SHARE = 0.5  # of stopped far queues
+INDICATE_S = (1.0, 2.0)  # a cutting-in car indicates this long before it moves over
+# Scenarios in which a car of the next lane may also merge in front (with this chance).
+MERGE_SCENARIOS = ("cruise", "free", "light_change")
+MERGE_SHARE = 1.0
 # Car body colours, BGR.
 PALETTE = (
     (235, 235, 235),
@@ -60,6 +79,7 @@ class Agents:
     tau: np.ndarray
     jerk: np.ndarray
     lat_accel: np.ndarray  # accepted lateral acceleration on curves
+    beacon: np.ndarray  # bool: an amber roof beacon (a slow works vehicle)
 
 
 def vehicle_size(rng: np.random.Generator) -> tuple[float, float, float]:
@@ -122,6 +142,93 @@ def lead_speed_profile(
     return v, b_free
 
 
+def _far_queue(
+    rng,
+    add,
+    ego_params: policy.DriverParams,
+    v_ego: float,
+    d_ego: float,
+    fixed: list[tuple[float, float]],
+    t_s: np.ndarray,
+    v_lane: float,
+) -> None:
+    """A stopped queue of 2-4 cars, or a lone works vehicle crawling at 2-5 m/s with an amber
+    beacon, in the Waymo car's lane, placed so that its tail comes within
+    ``FAR_QUEUE_SIGHT_M`` of the car ``FAR_QUEUE_SEEN_S`` into the recorded frames (the car
+    starts at ``v_ego`` m/s); the lane between is kept clear (``fixed`` reservations). Half the
+    stopped queues move off again (towards ``v_lane``) 4-12 s into the recorded frames, as
+    when the light they wait at turns green."""
+    t_first = WARMUP_STEPS * FRAME_DT_S
+    t_seen = t_first + float(rng.uniform(*FAR_QUEUE_SEEN_S))
+    slow = bool(rng.random() < SLOW_VEHICLE_SHARE)
+    v_far = float(rng.uniform(2.0, 5.0)) if slow else 0.0
+    profile = np.full(len(t_s), v_far)
+    if not slow and rng.random() < QUEUE_MOVES_OFF_SHARE:
+        profile[t_s >= t_first + rng.uniform(4.0, 12.0)] = v_lane
+    v_approach = 0.5 * (v_ego + ego_params.desired_speed_mps)
+    tail_gap = FAR_QUEUE_SIGHT_M + (v_approach - v_far) * t_seen
+    p = EGO_START_S_M + EGO_LENGTH_M / 2 + tail_gap
+    for k in range(1 if slow else int(rng.integers(2, 5))):
+        dims = (rng.uniform(7.0, 9.0), 2.5, 3.0) if slow else vehicle_size(rng)
+        if k:
+            p += rng.uniform(1.5, 3.0)  # standing bumper to bumper
+        p += dims[0] / 2
+        add(p, d_ego, 1, dims, v_far, v_far, beacon=slow, profile=profile)
+        p += dims[0] / 2
+    fixed.append((0.5 * (EGO_START_S_M + p), p - EGO_START_S_M + 10.0))
+
+
+def cut_in_band(v_ego: float, closing_mps, max_gap_m: float) -> tuple:
+    """The bumper gaps (m) ahead of a Waymo car at ``v_ego`` m/s, closing in at
+    ``closing_mps``, in which a car of the next lane cuts in: at least 0.8 s (and 8 m, more
+    when closing; broadcasts over an array of ``closing_mps``), at most ``max_gap_m`` or
+    15 m + 1.2 s."""
+    lo = np.maximum(8.0, 0.8 * v_ego + 1.5 * np.asarray(closing_mps))
+    return lo, max(max_gap_m, 15.0 + 1.2 * v_ego)
+
+
+@dataclass(frozen=True)
+class CutInPlan:
+    """Where a car that will cut in starts: its speed, bumper gap ahead of the Waymo car
+    (placed so that it is inside ``cut_in_band`` when the cut-in may start), and the try."""
+
+    v_mps: float
+    gap_m: float
+    t_from_s: float
+    max_gap_m: float
+
+
+def _plan_cut_in(rng, v_ego: float, v_cut: float, t_range_s: tuple[float, float]) -> CutInPlan:
+    """A cut-in by a car at ``v_cut`` m/s in front of a Waymo car at about ``v_ego``, tried
+    from ``t_range_s`` (drawn) after the first recorded frame."""
+    t_from = WARMUP_STEPS * FRAME_DT_S + float(rng.uniform(*t_range_s))
+    max_gap = float(rng.uniform(15.0, 30.0))
+    closing = max(v_ego - v_cut, 0.5)
+    lo, hi = cut_in_band(v_ego, closing, max_gap)
+    return CutInPlan(v_cut, 0.5 * (float(lo) + hi) + closing * t_from, t_from, max_gap)
+
+
+def _place_cut_in(rng, add, road: Road, fixed, neighbours: list[int], d_ego: float,
+                  plan: CutInPlan) -> LaneChange:  # fmt: skip
+    """Add the car of ``plan`` to a neighbouring lane; its lane change (which car cuts in is
+    decided at the time, see simulation.cut_in_candidate), indicating first."""
+    lane = int(rng.choice(neighbours))
+    dims = vehicle_size(rng)
+    p_cut = EGO_START_S_M + (EGO_LENGTH_M + dims[0]) / 2 + plan.gap_m
+    add(p_cut, road.lateral_offset_m(lane), 1, dims, plan.v_mps, plan.v_mps)
+    fixed[lane].append((p_cut, dims[0]))
+    return LaneChange(
+        -1,
+        d_ego,
+        plan.t_from_s,
+        WARMUP_STEPS * FRAME_DT_S + 16.0,
+        rng.uniform(2.5, 4.0),
+        from_d=tuple(road.lateral_offset_m(k) for k in neighbours),
+        max_gap_m=plan.max_gap_m,
+        indicate_s=float(rng.uniform(*INDICATE_S)),
+    )
+
+
 @dataclass
 class LaneChange:
     """A scripted lane change, tried from ``t_from_s`` until ``t_until_s``."""
@@ -133,6 +240,7 @@ class LaneChange:
     length_s: float  # manoeuvre duration at the speed it starts with
     from_d: tuple[float, ...] = ()
     max_gap_m: float = 40.0  # a cut-in starts at most this far ahead of the Waymo car
+    indicate_s: float = 0.0  # the indicator blinks this long before the move (0: none)
 
 
 @dataclass
@@ -186,6 +294,7 @@ def place_traffic(
                 tau=rng.uniform(0.25, 0.45),
                 jerk=rng.uniform(5.0, 9.0),
                 lat_accel=rng.uniform(1.8, 2.6),
+                beacon=False,
             )
         )
         specs[-1].update(over)
@@ -208,32 +317,29 @@ def place_traffic(
     )
     fixed: dict[int, list[tuple[float, float]]] = {k: [] for k in range(n_lanes)}
     fixed[ego_lane].append((EGO_START_S_M, EGO_LENGTH_M))
-    if scen == "free":  # no car ahead for the first 200 m
+    if scen in ("free", "light_change"):  # no car ahead for the first 200 m
         fixed[ego_lane].append((EGO_START_S_M + 100.0, 200.0))
+    if scen == "far_queue":
+        _far_queue(rng, add, ego_params, v_lead, d_ego, fixed[ego_lane], t_s,
+                   lane_speed[ego_lane])  # fmt: skip
 
     lead_i = -1
     lane_changes: list[LaneChange] = []
     t_first = WARMUP_STEPS * FRAME_DT_S
     neighbours = [k for k in (ego_lane - 1, ego_lane + 1) if 0 <= k < n_lanes]
-    if scen != "free":
+    if scen not in ("free", "light_change", "far_queue"):
         lead_dims = vehicle_size(rng)
         base_gap = ego_params.min_gap_m + ego_params.time_headway_s * v_lead
         gap = base_gap + rng.uniform(0.0, 12.0)
         if scen == "cut_in":
-            # A car in a neighbouring lane, a little slower than the Waymo car wants to go,
-            # which the Waymo car comes up to; placed so that it is within the cut-in's band
-            # once the cut-in may start. Which car cuts in is decided at the time (see
-            # cut_in_candidate).
-            t_from = t_first + rng.uniform(0.0, 6.0)
-            max_gap = rng.uniform(15.0, 30.0)
-            v_cut = ego_params.desired_speed_mps - rng.uniform(1.0, 3.0)
-            closing = max(ego_params.desired_speed_mps - v_cut, 0.5)
-            cut_gap = max_gap + 0.8 * closing * t_from
-            gap = max(gap, cut_gap + rng.uniform(30.0, 45.0))
+            # A car in a neighbouring lane, a little slower than the Waymo car can go behind
+            # its lead (which it starts at, speeding up while the lead is out of reach).
+            v_ego = 0.5 * (v_lead + max(ego_params.desired_speed_mps, v_lead))
+            plan = _plan_cut_in(rng, v_ego, max(3.0, v_lead - rng.uniform(0.5, 2.0)), (0.0, 4.0))
+            gap = max(gap, plan.gap_m + rng.uniform(30.0, 45.0))
         p_lead = EGO_START_S_M + (EGO_LENGTH_M + lead_dims[0]) / 2 + gap
         profile, b_free = lead_speed_profile(rng, scen, t_s, v_lead, t_first)
-        lead_i = add(p_lead, d_ego, 1, lead_dims, v_lead, v_lead, b_free=b_free)
-        specs[lead_i]["profile"] = profile
+        lead_i = add(p_lead, d_ego, 1, lead_dims, v_lead, v_lead, b_free=b_free, profile=profile)
         # Keep the lane clear between the Waymo car and its lead (one long reservation).
         fixed[ego_lane].append((0.5 * (EGO_START_S_M + p_lead), p_lead - EGO_START_S_M))
         if scen == "cut_out":
@@ -253,22 +359,13 @@ def place_traffic(
                 )
             )
         if scen == "cut_in":
-            lane = int(rng.choice(neighbours))
-            dims = vehicle_size(rng)
-            p_cut = EGO_START_S_M + (EGO_LENGTH_M + dims[0]) / 2 + cut_gap
-            add(p_cut, road.lateral_offset_m(lane), 1, dims, v_lead, v_cut)
-            fixed[lane].append((p_cut, dims[0]))
-            lane_changes.append(
-                LaneChange(
-                    -1,
-                    d_ego,
-                    t_from,
-                    t_first + 16.0,
-                    rng.uniform(2.5, 4.0),
-                    from_d=tuple(road.lateral_offset_m(k) for k in neighbours),
-                    max_gap_m=max_gap,
-                )
-            )
+            lane_changes.append(_place_cut_in(rng, add, road, fixed, neighbours, d_ego, plan))
+    if scen in MERGE_SCENARIOS and neighbours and rng.random() < MERGE_SHARE:
+        # A car of the next lane, a little slower than the Waymo car's free speed, merges in
+        # front of it.
+        v_ego = 0.5 * (v_lead + ego_params.desired_speed_mps)
+        plan = _plan_cut_in(rng, v_ego, max(3.0, v_ego - rng.uniform(0.5, 2.5)), (0.0, 10.0))
+        lane_changes.append(_place_cut_in(rng, add, road, fixed, neighbours, d_ego, plan))
     for lane in range(n_lanes):
         v_l = lane_speed[lane]
         for p, dims in fill_lane(
@@ -325,8 +422,10 @@ def place_traffic(
         tau=np.array([sp["tau"] for sp in specs]),
         jerk=np.array([sp["jerk"] for sp in specs]),
         lat_accel=np.array([sp["lat_accel"] for sp in specs]),
+        beacon=np.array([sp["beacon"] for sp in specs], dtype=bool),
     )
     v_target = np.tile(ag.v_target, (n_steps, 1))
-    if lead_i >= 0:
-        v_target[:, lead_i] = specs[lead_i]["profile"]
+    for i, sp in enumerate(specs):
+        if "profile" in sp:  # a scripted desired speed over time
+            v_target[:, i] = sp["profile"]
     return Traffic(ag, v_target, lane_changes, parking)

@@ -6,8 +6,10 @@ lives in road coordinates (``s`` along the centreline, ``d`` to its left, metres
 the car in front with an IDM driver (policy.py, simulation.py), so nothing overlaps; positions
 are then mapped to the global frame (frames.py). The lead car of the Waymo car plays one of a
 few behaviours (cruise, slow-down, stop-and-go, hard brake, cut-in from the next lane, cut-out
-to it), traffic lights at junctions cycle (signals.py), and parked cars, pedestrians and signs
-line the road (scenery.py).
+to it; or there is none: a free road, a light that turns ahead, a queue far ahead), traffic
+lights at junctions cycle or turn when the car approaches (signals.py), and parked cars,
+pedestrians and signs line the road (scenery.py). The Waymo car's hidden policy reacts to
+four cues that only its cameras show (cues.py, policy.py).
 
 This module is the entry point, ``simulate_segment``, and re-exports the names callers use.
 All outputs are in the global frame (x, y in metres, z up, headings in radians from +x,
@@ -120,8 +122,13 @@ def simulate_segment(
     ego_params = policy.sample_ego_params(rng, v_lim)
     ego_lane = int(rng.integers(0, n_lanes))
     d_ego = road.lateral_offset_m(ego_lane)
-    signals = place_signals(rng, v_lim, duration_s)
     traffic = place_traffic(rng, road, road_len, v_lim, scen, ego_params, ego_lane, t_s)
+    # A light that turns as the car comes up to it: placed for its expected speed (it starts
+    # at its lane's speed and speeds up on the free road).
+    v_expected = 0.5 * (float(traffic.agents.v[0]) + ego_params.desired_speed_mps)
+    light_change = (v_expected, ego_params.reaction_s) if scen == "light_change" else None
+    # A far queue stands in a jam, not at a light: no junction comes first.
+    signals = place_signals(rng, v_lim, duration_s, light_change, scen != "far_queue")
     statics = static_objects(rng, road, signals, traffic.parking, edge, edge_on, road_len)
     walkers = pedestrians(rng, edge, edge_on, v_lim, duration_s)
     sim = run(
@@ -142,7 +149,6 @@ def simulate_segment(
         sim,
         statics,
         walkers,
-        signals,
         step_micros,
         t_s,
         d_ego,

@@ -50,6 +50,11 @@ TRUTH_COLUMNS: tuple[tuple[str, pa.DataType, str], ...] = (
     ("curvature_per_m", pa.float64(), "road curvature at the ego, left positive"),
     ("on_curve", pa.bool_(), "|curvature| > 1/1000 per m"),
     ("scenario", pa.string(), "the lead car's scripted behaviour in this segment"),
+    ("cue_light", pa.bool_(), "a red/yellow light ahead the policy stops for (images only)"),
+    ("cue_far_queue", pa.bool_(), "a stopped queue / slow vehicle beyond label range it eases for"),
+    ("cue_indicator", pa.bool_(), "a lit indicator of a car about to cut in, whose gap it opens"),
+    ("cue_brake_light", pa.bool_(), "the lit brake lights of the lead it brakes early for"),
+    ("policy_reacting_to", pa.string(), "the cue the policy's command follows; '' if none"),
     ("time_of_day", pa.string(), "Day | Dawn/Dusk | Night"),
     ("weather", pa.string(), "sunny | rain"),
 )
@@ -91,6 +96,11 @@ def truth_table(segment: Segment, split: str) -> pa.Table:
         "curvature_per_m": t.curvature_per_m,
         "on_curve": t.on_curve,
         "scenario": [t.scenario] * n,
+        "cue_light": t.cue_light,
+        "cue_far_queue": t.cue_far_queue,
+        "cue_indicator": t.cue_indicator,
+        "cue_brake_light": t.cue_brake_light,
+        "policy_reacting_to": t.policy_reacting_to,
         "time_of_day": [segment.time_of_day] * n,
         "weather": [segment.weather] * n,
     }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import cv2
@@ -306,3 +307,40 @@ def test_nearer_car_hides_the_farther_whatever_the_actor_order():
     # Its roof still shows above the near car.
     roof, _ = project_to_image(rig[0], pose(), np.array([[30.0, EGO_Y, 1.5]]))
     assert np.abs(window(both, roof[0], 0) - window(near_only, roof[0], 0)).sum() > 0
+
+
+def _amberness(px: np.ndarray) -> float:
+    """Largest (red + green) / 2 - blue over BGR pixels (N, 3): high for amber, ~0 for grey."""
+    return float(((px[:, 2] + px[:, 1]) / 2 - px[:, 0]).max())
+
+
+@pytest.mark.parametrize("distance_m", [15.0, 40.0])
+@pytest.mark.parametrize("time_of_day", ["Day", "Night"])
+def test_indicators_are_amber_on_the_signalling_side_at_cnn_resolution(distance_m, time_of_day):
+    # A car in the lane to the right, indicating left (towards the ego's lane).
+    rig, road = camera_rig(480, "FRONT"), straight_road()
+    x, y = 1.5 + distance_m + 2.3, EGO_Y - LANE_W
+    corners = np.array([[x - 2.3, y + dy, 0.95] for dy in (0.85, -0.85)])  # left, right
+    uv, _ = project_to_image(rig[0], pose(), corners)
+    amber = {}
+    for side in (0, 1):
+        scene = frame([car(x, y, indicator=side)])
+        img, scale = to_cnn(render_frame(scene, road, rig, time_of_day, "sunny")["FRONT"])
+        half = max(1, int(round(0.3 * rig[0].f_u * scale / distance_m)))
+        amber[side] = [_amberness(window(img, p * scale, half).reshape(-1, 3)) for p in uv]
+    assert amber[1][0] > amber[0][0] + 60, amber  # lit on the left
+    assert amber[1][1] < amber[1][0] - 40, amber  # not on the right
+
+
+def test_a_works_vehicle_beacon_shows_beyond_label_range_at_cnn_resolution():
+    rig, road = camera_rig(480, "FRONT"), straight_road()
+    x = 1.5 + 120.0 + 4.0
+    truck = Actor("works", TYPE_VEHICLE, np.array([x, EGO_Y, 1.5]), 8.0, 2.5, 3.0, 0.0,
+                  np.zeros(3), np.zeros(3), color_bgr=(200, 200, 200), beacon=True)  # fmt: skip
+    roof, _ = project_to_image(rig[0], pose(), np.array([[x, EGO_Y, 3.25]]))
+    amber = {}
+    for beacon in (False, True):
+        scene = frame([dataclasses.replace(truck, beacon=beacon)])
+        img, scale = to_cnn(render_frame(scene, road, rig, "Day", "sunny")["FRONT"])
+        amber[beacon] = _amberness(window(img, roof[0] * scale, 2).reshape(-1, 3))
+    assert amber[True] > amber[False] + 80, amber

@@ -25,11 +25,13 @@ N_FRAMES = 120
 # cut-out waits for room in the target lane, so some seeds never see one: these do.
 CASES = [
     (0, None),
-    (1, "cut_in"),
+    (8, "cut_in"),
     (2, "hard_brake"),
-    (5, "cut_out"),
+    (7, "cut_out"),
     (4, "stop_and_go"),
     (3, "slow_down"),
+    (6, "light_change"),
+    (7, "far_queue"),
 ]
 
 
@@ -201,7 +203,7 @@ def test_curved_roads_give_lateral_acceleration(segments: list[Segment]) -> None
 def test_brake_lights_come_on_before_the_deceleration() -> None:
     # The lead's brake lights are lit at the first frame of each braking manoeuvre; its
     # deceleration passes 1 m/s^2 only frames later.
-    seg = simulate_segment(1, 199, scenario="hard_brake")
+    seg = simulate_segment(2, 199, scenario="hard_brake")
     lead = next(x for x in seg.truth.lead_id if x)
     lit, decel = [], []
     for f in seg.frames:
@@ -264,11 +266,13 @@ def test_pedal_lags_and_lights_lead() -> None:
 
 def test_policy_brakes_earlier_when_the_lead_brake_lights_are_on() -> None:
     p = policy.sample_ego_params(np.random.default_rng(0), 15.0)
-    dark = policy.ego_command(p, 12.0, 99.0, 25.0, 12.0, False, math.inf, 0.0)
-    lit = policy.ego_command(p, 12.0, 99.0, 25.0, 12.0, True, math.inf, 0.0)
+
+    def command(**seen) -> float:
+        return policy.ego_command(p, 12.0, 99.0, policy.Seen(**seen), 0.0)
+
+    dark = command(lead_gap_m=25.0, lead_speed_mps=12.0)
+    lit = command(lead_gap_m=25.0, lead_speed_mps=12.0, lead_brake_light=True)
     assert lit < dark - 0.2
-    far = policy.ego_command(p, 12.0, 99.0, 500.0, 0.0, False, math.inf, 0.0)
-    free = policy.ego_command(p, 12.0, 99.0, math.inf, 0.0, False, math.inf, 0.0)
-    assert far == free  # beyond the perception range a lead does not matter
-    red = policy.ego_command(p, 12.0, 99.0, math.inf, 0.0, False, 30.0, 0.0)
-    assert red < -1.0
+    far = command(lead_gap_m=500.0, lead_speed_mps=0.0)
+    assert far == command()  # beyond the perception range a lead does not matter
+    assert command(stop_line_gap_m=30.0) < -1.0

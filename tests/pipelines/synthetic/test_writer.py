@@ -15,7 +15,7 @@ from pipelines.synthetic.cameras import camera_rig
 from pipelines.synthetic.labels import LABEL_RANGE_M, LabelNoise, segment_frames
 from pipelines.synthetic.scene import TYPE_PEDESTRIAN, TYPE_SIGN, TYPE_VEHICLE, SceneFrame
 from pipelines.synthetic.world import simulate_segment
-from pipelines.synthetic.writer import TRUTH_SCHEMA, read_truth, write_world
+from pipelines.synthetic.writer import TRUTH_SCHEMA, read_truth, truth_table, write_world
 from pipelines.waymo.protos import drivecast_waymo_pb2 as wpb
 from pipelines.waymo.tfrecord import iter_records
 
@@ -249,3 +249,13 @@ def test_write_world_rejects_bad_arguments(tmp_path: Path) -> None:
         write_world(tmp_path, frames=0, render=flat_render)
     with pytest.raises(ValueError, match="cameras"):
         write_world(tmp_path, cameras="REAR", render=flat_render)
+
+
+def test_sidecar_carries_the_cue_flags_and_what_the_policy_reacts_to() -> None:
+    seg = simulate_segment(6, 120, scenario="light_change")
+    table = truth_table(seg, "training").to_pydict()
+    t = seg.truth
+    for name in ("cue_light", "cue_far_queue", "cue_indicator", "cue_brake_light"):
+        assert table[name] == getattr(t, name).tolist()
+    assert table["policy_reacting_to"] == t.policy_reacting_to
+    assert any(table["cue_light"]) and "light" in table["policy_reacting_to"]
