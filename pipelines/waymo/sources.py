@@ -1,16 +1,20 @@
 """Where segment files are: expand inputs into one ``SegmentSource`` per segment file.
 
 Inputs are a ``.tar`` of ``.tfrecord`` members (the perception v1 distribution), a single
-``.tfrecord`` file, a directory holding either, or a glob; local paths, ``gs://`` and ``s3://``
-all go through Beam's ``FileSystems``. A segment file is the unit of work: a tar is listed by
-reading its 512-byte member headers and *seeking* over member data (a real tar is ~25 GB,
-often in object storage), and each member is later read in place, without extracting it.
+``.tfrecord`` file, a directory holding either, or a glob. Local paths are read with plain
+``open``/``glob``; only URLs (``gs://``, ``s3://``, ...) go through Beam's ``FileSystems``, which
+is imported on first use, so reading a local file never pays for importing Beam (~1.5 s).
+
+A segment file is the unit of work: a tar is listed by reading its 512-byte member headers and
+*seeking* over member data (a real tar is ~25 GB, often in object storage), and each member is
+later read in place, without extracting it.
 
 Everything here is picklable, so sources can be shipped to Beam workers.
 """
 
 from __future__ import annotations
 
+import glob
 import importlib.util
 import io
 import os.path
@@ -19,9 +23,6 @@ import tarfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import BinaryIO
-
-from apache_beam.io.filesystem import CompressionTypes
-from apache_beam.io.filesystems import FileSystems
 
 # Schemes whose Beam filesystem needs an extra, and a module that the extra installs.
 _SCHEME_EXTRAS: dict[str, tuple[str, str]] = {
@@ -120,6 +121,21 @@ def _scheme(path: str) -> str | None:
     return head.lower() if sep else None
 
 
+def _filesystems():
+    """Beam's FileSystems, imported only for URLs (the import costs ~1.5 s).
+
+    Outside a pipeline nobody has given FileSystems options, and the s3:// filesystem refuses
+    to start without them: empty ones are set then, never over a pipeline's own.
+    """
+    from apache_beam.io.filesystems import FileSystems
+
+    if getattr(FileSystems, "_pipeline_options", None) is None:
+        from apache_beam.options.pipeline_options import PipelineOptions
+
+        FileSystems.set_options(PipelineOptions([]))
+    return FileSystems
+
+
 def _module_available(name: str) -> bool:
     try:
         return importlib.util.find_spec(name) is not None
@@ -143,18 +159,22 @@ def check_filesystem(path: str) -> None:
             )
     elif scheme is not None:
         try:
-            FileSystems.get_filesystem(path)
+            _filesystems().get_filesystem(path)
         except Exception as e:  # Beam raises ValueError or BeamIOError here
             raise MissingFilesystemError(f"{path}: no filesystem for {scheme}://: {e}") from e
 
 
 def open_file(path: str) -> BinaryIO:
-    """Open ``path`` for binary reading through Beam FileSystems, never decompressing it.
+    """Open ``path`` for binary reading (a URL through Beam FileSystems), never decompressing it.
 
     Compression is never inferred from the name: ``.tar`` or ``.gz`` bytes are read as they are.
     """
+    if _scheme(path) is None:
+        return open(path, "rb")
     check_filesystem(path)
-    return FileSystems.open(path, compression_type=CompressionTypes.UNCOMPRESSED)
+    from apache_beam.io.filesystem import CompressionTypes
+
+    return _filesystems().open(path, compression_type=CompressionTypes.UNCOMPRESSED)
 
 
 def is_tar(path: str) -> bool:
@@ -194,8 +214,23 @@ def list_tar_members(stream: BinaryIO, path: str) -> list[SegmentSource]:
 
 def _match(pattern: str) -> list[tuple[str, int]]:
     """(path, size in bytes) of each file matching ``pattern``; [] when none."""
-    results = FileSystems.match([pattern])
+    if _scheme(pattern) is None:
+        found = []
+        paths = glob.glob(pattern) if any(c in _GLOB_CHARS for c in pattern) else [pattern]
+        for path in paths:
+            try:
+                found.append((path, os.stat(path).st_size))
+            except OSError:  # vanished, or a dangling link: not a file to read
+                continue
+        return found
+    results = _filesystems().match([pattern])
     return [(m.path, m.size_in_bytes) for r in results for m in r.metadata_list]
+
+
+def _join(directory: str, name: str) -> str:
+    if _scheme(directory) is None:
+        return os.path.join(directory, name)
+    return _filesystems().join(directory, name)
 
 
 def _is_local_dir(path: str) -> bool:
@@ -227,9 +262,7 @@ def _expand(spec: str) -> list[tuple[str, int]]:
 def _expand_dir(directory: str) -> list[tuple[str, int]]:
     prefix = directory.rstrip("/")
     files = [
-        (p, s)
-        for p, s in _match(FileSystems.join(prefix, "*"))
-        if _is_input_name(p) and not _is_local_dir(p)
+        (p, s) for p, s in _match(_join(prefix, "*")) if _is_input_name(p) and not _is_local_dir(p)
     ]
     if not files:
         raise FileNotFoundError(f"{directory}: directory holds no .tar or .tfrecord files")

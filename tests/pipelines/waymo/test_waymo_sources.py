@@ -172,3 +172,21 @@ def test_s3_without_extra_names_the_extra():
 def test_unknown_scheme_is_a_clear_error():
     with pytest.raises(MissingFilesystemError, match="nosuchfs://"):
         list_sources("nosuchfs://x/y.tar")
+
+
+def test_reading_a_local_file_does_not_import_beam(tmp_path, make_tar):
+    """Beam's import costs ~1.5 s: `drivecast inspect` of a local file must not pay it."""
+    import subprocess
+    import sys
+
+    tar = make_tar(tmp_path / "t.tar", {"s.tfrecord": b"data"})
+    code = (
+        "import sys\n"
+        "from pipelines.waymo.sources import list_sources\n"
+        "from pipelines.waymo import reader\n"
+        f"(s,) = list_sources([{str(tar)!r}, {str(tmp_path)!r} + '/*.tar'])\n"
+        "assert s.open().read() == b'data'\n"
+        "print('apache_beam' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
