@@ -8,6 +8,7 @@ The dispatcher (drivecast/cli.py) imports this one module for all four verbs and
 from __future__ import annotations
 
 import argparse
+import sys
 
 VERBS = ("train", "evaluate", "report", "models")
 
@@ -20,7 +21,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     common = {"store": "data/store", "models_dir": "data/models"}
     if verb in ("train", "evaluate", "report"):
         parser.add_argument("--store", default=common["store"], help="feature store folder")
-    parser.add_argument("--models-dir", default=common["models_dir"], help="model registry")
+    if verb != "models":
+        parser.add_argument("--models-dir", default=common["models_dir"], help="model registry")
     if verb == "train":
         from training.jobs import MODELS
 
@@ -51,7 +53,25 @@ def configure(parser: argparse.ArgumentParser) -> None:
     if verb == "report":
         parser.add_argument("--out", default="data/reports", help="report folder")
     if verb == "models":
-        parser.add_argument("action", choices=["list"], help="list registered models")
+        sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+        ls = sub.add_parser(
+            "list", help="every registered version: created, dataset, quick, test MAE, alias",
+            description="List every registered model version, oldest first per model: "
+            "creation time, dataset id, whether it was a --quick smoke run, its test MAE, and "
+            "the word champion beside the version the champion alias names.",
+        )  # fmt: skip
+        promote = sub.add_parser(
+            "promote", help="point the champion alias at NAME[:VERSION] (atomically)",
+            description="Point the champion alias at a registered version (NAME alone: its "
+            "newest). The alias file is replaced atomically, so a server following it sees the "
+            "old champion or the new one.",
+        )  # fmt: skip
+        promote.add_argument("ref", metavar="NAME[:VERSION]", help="e.g. lstm_12 or lstm_12:v0003")
+        promote.add_argument("--reason", default="", help="why (kept in the alias record)")
+        for p in (ls, promote):
+            p.add_argument("--models-dir", default=common["models_dir"],
+                           help="model registry (default: %(default)s)")  # fmt: skip
+        return
 
 
 def run(args: argparse.Namespace) -> int:
@@ -112,19 +132,56 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _models(args: argparse.Namespace) -> int:
-    from training.registry import Registry
+    from training.registry import CHAMPION, NotRegistered, Registry
 
     reg = Registry(args.models_dir)
+    if args.action == "promote":
+        try:
+            entry = reg.promote(args.ref, reason=args.reason)
+        except (NotRegistered, ValueError) as exc:
+            print(f"drivecast models promote: {exc}", file=sys.stderr)
+            return 2
+        print(f"{CHAMPION} -> {entry.ref}")
+        return 0
+    rows = model_rows(reg)
+    if not rows:
+        print(f"no models in {args.models_dir}: run drivecast train", file=sys.stderr)
+        return 0
+    print(format_table(MODEL_COLUMNS, rows))
+    return 0
+
+
+MODEL_COLUMNS = ("MODEL", "VERSION", "CREATED", "DATASET", "QUICK", "TEST MAE X", "TEST MAE Y",
+                 "ALIAS")  # fmt: skip
+
+
+def model_rows(reg) -> list[tuple[str, ...]]:
+    """One row of ``MODEL_COLUMNS`` per registered version."""
+    aliases: dict[tuple[str, str], list[str]] = {}
+    for a in reg.aliases():
+        e = reg.alias(a)
+        if e is not None:
+            aliases.setdefault((e.name, e.version), []).append(a)
+    rows = []
     for name in reg.names():
         for e in reg.versions(name):
             meta = e.meta()
-            m = {}
             try:
                 m = e.metrics()
             except FileNotFoundError:
-                pass
-            mae = f"MAE x {m['mae_x']:.4f} y {m['mae_y']:.4f}" if "mae_x" in m else ""
-            print(f"{name}\t{e.version}\t{meta.get('dataset_id', '')}\t{mae}")
-    if not reg.names():
-        print(f"no models registered under {args.models_dir} (drivecast train --model all)")
-    return 0
+                m = {}
+            maes = [f"{m[k]:.4f}" if isinstance(m.get(k), float) else "-"
+                    for k in ("mae_x", "mae_y")]  # fmt: skip
+            quick = meta.get("options", {}).get("quick")
+            rows.append((name, e.version, meta.get("created_at", "-"), meta.get("dataset_id", "-"),
+                         {True: "yes", False: "no"}.get(quick, "-"), *maes,
+                         ",".join(aliases.get((name, e.version), [])) or "-"))  # fmt: skip
+    return rows
+
+
+def format_table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> str:
+    """Left-aligned columns two spaces apart, a header line first."""
+    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
+    lines = ["  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)).rstrip()
+             for r in [header, *rows]]  # fmt: skip
+    return "\n".join(lines)

@@ -265,11 +265,12 @@ class Session:
         test = t.splits["test"]
         check_disjoint(test.segment, s_train)
         meta["test_segments"] = sorted(set(test.segment))
-        entry = self.registry.new(name, meta)
-        save_checkpoint(entry.checkpoint, model, normalizer=norms, meta=meta)
         m = metrics(pred, test.y.numpy())
-        entry.write_metrics(m)
-        entry.write_predictions(pred, test.y.numpy())
+        with self.registry.draft(name) as d:
+            save_checkpoint(d.checkpoint, model, normalizer=norms, meta=meta)
+            d.write_metrics(m)
+            d.write_predictions(pred, test.y.numpy())
+            entry = self.registry.commit(d, meta)
         log(f"{name} {entry.version}: MAE x {m['mae_x']:.4f} y {m['mae_y']:.4f} "
             f"({fit_s:.1f} s{f', {epochs} epochs' if epochs else ''})")  # fmt: skip
         if base == "cnn":
@@ -285,8 +286,9 @@ class Session:
             "embedding_model_id": store_cnn.model_id, "image_hw": list(IMG_HW),
             "trained_as": "penultimate layer of the cnn baseline, training segments only",
         }  # fmt: skip
-        entry = self.registry.new(CNN_ENCODER, m)
-        save_checkpoint(entry.checkpoint, e, meta=m)
+        with self.registry.draft(CNN_ENCODER) as d:
+            save_checkpoint(d.checkpoint, e, meta=m)
+            entry = self.registry.commit(d, m)
         log(f"registered {CNN_ENCODER} {entry.version} as embedding model {store_cnn.model_id}")
 
 

@@ -1,24 +1,41 @@
-"""The model registry: ``<root>/<model>/<version>/`` folders, one per trained model.
+"""The model registry: ``<root>/<model>/<version>/`` folders, one per trained model, and aliases.
 
 Each version folder holds::
 
     checkpoint.pt     self-describing (training/checkpoint.py): arch, recipe, features,
                       normalisation statistics fitted on the training split, provenance
-    meta.json         model, version, dataset id and path, recipe, features, targets,
-                      embedding model id, code version, training config, timings, history
-    metrics.json      test-split metrics (training/evaluate.py)
-    predictions.npz   test predictions and truth (W, P, K), for the report's plots
+    meta.json         model, version, created_at, dataset id and path, recipe, features,
+                      targets, embedding model id, code version, options, timings, history
+    metrics.json      test-split metrics on its own dataset (training/evaluate.py)
+    predictions.npz   those test predictions and truth (W, P, K) with each window's keys
+    evaluations/<dataset id>/   the same two files for an evaluation on another dataset
 
-Versions are ``v0001``, ``v0002``, ... per model, created atomically (``os.mkdir``), so two
-trainers never write into one folder. ``root`` defaults to ``data/models`` under the working
-directory.
+**Nothing is ever visible half-registered.** A version is written into a hidden staging folder
+``<root>/<model>/.staging-<uuid>`` (``Registry.draft``) and renamed to ``vNNNN`` last, under a
+per-model lock, so a reader (``versions``, the server, the retraining cycle) sees a complete
+folder or none, and a killed trainer leaves only a staging folder that no listing shows.
+
+**Aliases** (``champion``) are JSON files ``<root>/_aliases/<alias>.json`` naming a model and a
+version, replaced atomically (written to a temporary file, then renamed over the old one), so a
+reader sees the old champion or the new one, never a torn file. ``promote`` sets one,
+``alias`` reads it, ``resolve`` turns ``NAME``, ``NAME:VERSION`` or ``champion`` into an Entry.
+
+``root`` defaults to ``data/models`` under the working directory.
 """
 
 from __future__ import annotations
 
+import contextlib
+import datetime as _dt
+import fcntl
 import hashlib
 import json
 import os
+import re
+import shutil
+import time
+import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +47,20 @@ from drivecast import __version__
 DEFAULT_ROOT = os.path.join("data", "models")
 CHECKPOINT, META, METRICS = "checkpoint.pt", "meta.json", "metrics.json"
 PREDICTIONS = "predictions.npz"
+EVALUATIONS = "evaluations"
+ALIASES = "_aliases"
+CHAMPION = "champion"
+_STAGING = ".staging-"
+_VERSION = re.compile(r"^v(\d{4,})$")
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+_STALE_STAGING_S = 24 * 3600.0  # a draft lives seconds; one a day old is a killed trainer's
+
+
+class NotRegistered(LookupError):
+    """A model reference that names no registered version (the message says which)."""
+
+    def __str__(self) -> str:  # LookupError's str() would quote the message
+        return str(self.args[0]) if self.args else ""
 
 
 def code_version() -> str:
@@ -40,13 +71,52 @@ def code_version() -> str:
     return f"drivecast-{__version__}+{h.hexdigest()[:12]}"
 
 
+def utc_now() -> str:
+    """The current UTC time, ISO 8601 to the second."""
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+def _read_json(path: str) -> dict[str, Any]:
+    with open(path) as f:
+        return json.load(f)
+
+
+def write_json(path: str, data: dict[str, Any]) -> None:
+    """Write ``data`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    tmp = f"{path}.tmp-{uuid.uuid4().hex}"
+    try:
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=2, sort_keys=True, default=float)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(tmp)
+        raise
+
+
+def normalise_version(version: str) -> str:
+    """``3``, ``v3`` or ``v0003`` → ``v0003``; ValueError for anything else."""
+    m = re.fullmatch(r"v?(\d+)", version.strip())
+    if not m:
+        raise ValueError(f"version {version!r} is not v<number> (e.g. v0003)")
+    return f"v{int(m.group(1)):04d}"
+
+
 @dataclass(frozen=True)
 class Entry:
-    """One registered model version."""
+    """One registered model version (or, before ``commit``, a draft of one)."""
 
     name: str
     version: str
     path: str
+
+    @property
+    def ref(self) -> str:
+        """``NAME:VERSION``, the form ``Registry.resolve`` reads back."""
+        return f"{self.name}:{self.version}"
 
     @property
     def checkpoint(self) -> str:
@@ -56,66 +126,104 @@ class Entry:
         return _read_json(os.path.join(self.path, META))
 
     def metrics(self) -> dict[str, Any]:
+        """Test metrics on the model's own dataset; FileNotFoundError when not evaluated."""
         return _read_json(os.path.join(self.path, METRICS))
 
+    def evaluation_dir(self, dataset_id: str | None = None) -> str:
+        """Where the evaluation on ``dataset_id`` lives (None or its own dataset: the top)."""
+        if dataset_id is None or dataset_id == self.meta().get("dataset_id"):
+            return self.path
+        return os.path.join(self.path, EVALUATIONS, dataset_id)
+
+    def evaluated_datasets(self) -> list[str]:
+        """Dataset ids this version has been evaluated on, its own first."""
+        evaluated = os.path.exists(os.path.join(self.path, METRICS))
+        own = [self.meta()["dataset_id"]] if evaluated else []
+        other = os.path.join(self.path, EVALUATIONS)
+        return own + (sorted(os.listdir(other)) if os.path.isdir(other) else [])
+
     def predictions(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(pred, true)`` on the test split, (W, P, K) each."""
+        """``(pred, true)`` on its own dataset's test split, (W, P, K) each, m/s^2."""
         with np.load(os.path.join(self.path, PREDICTIONS)) as z:
             return z["pred"], z["true"]
 
     def write_metrics(self, metrics: dict[str, Any]) -> None:
-        _write_json(os.path.join(self.path, METRICS), metrics)
+        write_json(os.path.join(self.path, METRICS), metrics)
 
     def write_predictions(self, pred: np.ndarray, true: np.ndarray) -> None:
         np.savez_compressed(os.path.join(self.path, PREDICTIONS), pred=pred, true=true)
 
 
-def _read_json(path: str) -> dict[str, Any]:
-    with open(path) as f:
-        return json.load(f)
-
-
-def _write_json(path: str, data: dict[str, Any]) -> None:
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=2, sort_keys=True, default=float)
-        f.write("\n")
-    os.replace(tmp, path)
-
-
 class Registry:
-    """Model versions under ``root`` (see the module docstring)."""
+    """Model versions and aliases under ``root`` (see the module docstring)."""
 
     def __init__(self, root: str = DEFAULT_ROOT) -> None:
         self.root = root
 
-    def new(self, name: str, meta: dict[str, Any]) -> Entry:
-        """Create the next version folder of ``name`` and write ``meta.json`` into it."""
+    # ------------------------------------------------------------------------ registering
+
+    @contextlib.contextmanager
+    def draft(self, name: str) -> Iterator[Entry]:
+        """A staging folder for a new version of ``name``: write its files into ``draft.path``
+        inside the ``with`` and end with ``commit(draft, meta)``; on an exception (or without a
+        commit) the staging folder is removed, and no listing ever showed it::
+
+            with registry.draft("lstm_12") as d:
+                save_checkpoint(d.checkpoint, model, ...)
+                entry = registry.commit(d, meta)
+        """
+        if not _NAME.match(name) or name.startswith("_"):
+            raise ValueError(f"model name {name!r} must be letters, digits, '_', '.', '-'")
         base = os.path.join(self.root, name)
         os.makedirs(base, exist_ok=True)
-        n = len(self.versions(name)) + 1
-        while True:
-            version = f"v{n:04d}"
-            try:
-                os.mkdir(os.path.join(base, version))
-                break
-            except FileExistsError:
-                n += 1
-        entry = Entry(name, version, os.path.join(base, version))
-        meta = {"model": name, "version": version, "code_version": code_version()} | meta
-        _write_json(os.path.join(entry.path, META), meta)
-        return entry
+        self._clean_staging(base)
+        staging = os.path.join(base, f"{_STAGING}{uuid.uuid4().hex}")
+        os.mkdir(staging)
+        try:
+            yield Entry(name, "", staging)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)  # gone already when committed
 
-    def versions(self, name: str) -> list[Entry]:
-        """Every version of ``name`` that has a checkpoint, oldest first."""
+    def commit(self, draft: Entry, meta: dict[str, Any]) -> Entry:
+        """Write ``meta.json`` into ``draft`` and rename it to the next version; return it."""
+        base = os.path.dirname(draft.path)
+        with _locked(os.path.join(base, ".lock")):
+            n = max((int(_VERSION.match(v).group(1)) for v in self._version_dirs(draft.name)),
+                    default=0) + 1  # fmt: skip
+            version = f"v{n:04d}"
+            full = {"model": draft.name, "version": version, "created_at": utc_now(),
+                    "code_version": code_version()} | meta  # fmt: skip
+            write_json(os.path.join(draft.path, META), full)
+            final = os.path.join(base, version)
+            os.rename(draft.path, final)  # under the lock: final cannot exist
+        return Entry(draft.name, version, final)
+
+    def _clean_staging(self, base: str) -> None:
+        now = time.time()
+        for d in os.listdir(base):
+            if not d.startswith(_STAGING):
+                continue
+            path = os.path.join(base, d)
+            try:
+                stale = now - os.path.getmtime(path) > _STALE_STAGING_S
+            except FileNotFoundError:  # another trainer committed (renamed) it meanwhile
+                continue
+            if stale:
+                shutil.rmtree(path, ignore_errors=True)
+
+    # --------------------------------------------------------------------------- reading
+
+    def _version_dirs(self, name: str) -> list[str]:
         base = os.path.join(self.root, name)
         if not os.path.isdir(base):
             return []
-        return [
-            Entry(name, v, os.path.join(base, v))
-            for v in sorted(os.listdir(base))
-            if v.startswith("v") and os.path.isfile(os.path.join(base, v, CHECKPOINT))
-        ]
+        found = [v for v in os.listdir(base) if _VERSION.match(v)]
+        return sorted(found, key=lambda v: int(v[1:]))
+
+    def versions(self, name: str) -> list[Entry]:
+        """Every committed version of ``name``, oldest first."""
+        base = os.path.join(self.root, name)
+        return [Entry(name, v, os.path.join(base, v)) for v in self._version_dirs(name)]
 
     def latest(self, name: str, dataset_id: str | None = None) -> Entry | None:
         """The newest version of ``name`` (trained on ``dataset_id`` when given)."""
@@ -129,4 +237,93 @@ class Registry:
         """Every model name with at least one version."""
         if not os.path.isdir(self.root):
             return []
-        return sorted(n for n in os.listdir(self.root) if self.versions(n))
+        return sorted(
+            n for n in os.listdir(self.root)
+            if not n.startswith(("_", ".")) and self._version_dirs(n)
+        )  # fmt: skip
+
+    def resolve(self, ref: str) -> Entry:
+        """``NAME`` (its newest version), ``NAME:VERSION`` (``v0003``, ``v3`` or ``3``) or an
+        alias (``champion``) → its Entry; NotRegistered says what is missing."""
+        if ref in self.aliases():
+            entry = self.alias(ref)
+            if entry is None:
+                raise NotRegistered(f"alias {ref!r} names a version that no longer exists")
+            return entry
+        name, _, version = ref.partition(":")
+        if not name:
+            raise NotRegistered(f"{ref!r} names no model (NAME or NAME:VERSION)")
+        if not version:
+            entry = self.latest(name)
+            if entry is None:
+                if ref == CHAMPION:
+                    raise NotRegistered(
+                        f"no champion in {self.root}: promote one with "
+                        "drivecast models promote NAME[:VERSION]"
+                    )
+                known = ", ".join(self.names()) or "none"
+                raise NotRegistered(f"no model {name!r} in {self.root} (registered: {known})")
+            return entry
+        v = normalise_version(version)
+        path = os.path.join(self.root, name, v)
+        if not os.path.isdir(path):
+            have = ", ".join(e.version for e in self.versions(name)) or "none"
+            raise NotRegistered(f"no version {v} of {name!r} in {self.root} (versions: {have})")
+        return Entry(name, v, path)
+
+    # --------------------------------------------------------------------------- aliases
+
+    def alias_path(self, alias: str = CHAMPION) -> str:
+        """The alias's file (its mtime changes whenever it is promoted: a cheap watch)."""
+        return os.path.join(self.root, ALIASES, f"{alias}.json")
+
+    def aliases(self) -> list[str]:
+        """The aliases set in this registry."""
+        d = os.path.join(self.root, ALIASES)
+        if not os.path.isdir(d):
+            return []
+        return sorted(f[: -len(".json")] for f in os.listdir(d) if f.endswith(".json"))
+
+    def alias_record(self, alias: str = CHAMPION) -> dict[str, Any] | None:
+        """The alias file's content (model, version, promoted_at, previous, reason) or None."""
+        try:
+            return _read_json(self.alias_path(alias))
+        except FileNotFoundError:
+            return None
+
+    def alias(self, alias: str = CHAMPION) -> Entry | None:
+        """The Entry the alias names, or None when it is not set (or names a deleted version)."""
+        rec = self.alias_record(alias)
+        if rec is None:
+            return None
+        path = os.path.join(self.root, rec["model"], rec["version"])
+        return Entry(rec["model"], rec["version"], path) if os.path.isdir(path) else None
+
+    def promote(self, ref: str, alias: str = CHAMPION, reason: str = "") -> Entry:
+        """Point ``alias`` at the version ``ref`` names (``NAME`` means its newest), atomically;
+        the record keeps the previous target and ``reason``. Returns the new target."""
+        if not _NAME.match(alias):
+            raise ValueError(f"alias {alias!r} must be letters, digits, '_', '.', '-'")
+        if ref == alias or ref in self.aliases():
+            raise ValueError(f"promote a model version (NAME[:VERSION]), not the alias {ref!r}")
+        entry = self.resolve(ref)
+        os.makedirs(os.path.join(self.root, ALIASES), exist_ok=True)
+        with _locked(os.path.join(self.root, ALIASES, ".lock")):
+            old = self.alias_record(alias)
+            record = {"alias": alias, "model": entry.name, "version": entry.version,
+                      "promoted_at": utc_now(), "reason": reason,
+                      "previous": None if old is None else
+                      {"model": old["model"], "version": old["version"]}}  # fmt: skip
+            write_json(self.alias_path(alias), record)
+        return entry
+
+
+@contextlib.contextmanager
+def _locked(path: str) -> Iterator[None]:
+    """An exclusive, blocking ``flock`` on ``path`` (held for milliseconds)."""
+    with open(path, "a+") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)

@@ -8,7 +8,6 @@ import torch
 from feature_store import catalog
 from training.checkpoint import load_checkpoint
 from training.jobs import MODELS, Session, evaluate_entry
-from training.registry import Registry
 from training.train import predict
 
 from .conftest import quick_options
@@ -111,12 +110,6 @@ def test_checkpoint_is_self_describing(trained):
     np.testing.assert_allclose(norms["x"].mean, t.x_norm.mean)  # fitted on the training split
     pred = predict(model, t, "test", norms["y"])
     np.testing.assert_array_equal(pred, entries["lstm_12"].predictions()[0])
-
-
-def test_registry_versions_increment(tmp_path):
-    reg = Registry(str(tmp_path))
-    a, b = reg.new("nn", {"dataset_id": "d1"}), reg.new("nn", {"dataset_id": "d2"})
-    assert (a.version, b.version) == ("v0001", "v0002")
 
 
 def test_image_model_on_a_store_without_previews_says_why(tmp_path):

@@ -20,7 +20,8 @@ def test_train_evaluate_report_and_list(tiny_store, tmp_path, capsys):  # noqa: 
     assert run(["train", "--store", tiny_store, "--model", "lstm_12", "--quick",
                 "--models-dir", models, "--threads", "1"]) == 0  # fmt: skip
     assert run(["models", "list", "--models-dir", models]) == 0
-    assert "lstm_12\tv0001" in capsys.readouterr().out
+    assert any(line.split()[:2] == ["lstm_12", "v0001"]
+               for line in capsys.readouterr().out.splitlines())  # fmt: skip
     assert run(["evaluate", "--store", tiny_store, "--models-dir", models]) == 0
     assert "lstm_12 v0001: MAE x" in capsys.readouterr().out
     out = tmp_path / "reports"
