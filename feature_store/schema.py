@@ -87,6 +87,9 @@ SPLIT = Column("split", STRING, "training | validation | testing | unknown (from
 CAMERA = Column("camera", STRING, "camera name as in the CameraName enum, e.g. FRONT")
 SOURCE = Column("source", STRING, "the file (and tar member) the record came from")
 IMAGE_SHA256 = Column("image_sha256", STRING, "sha256 of the camera JPEG's bytes (hex)")
+LABEL_TYPE = Column(
+    "type", INT32, "Label.Type: 0 unknown, 1 vehicle, 2 pedestrian, 3 sign, 4 cyclist"
+)
 MODEL_ID = Column(
     "model_id", STRING, "embedding model, weights and preprocessing; vectors never mix across ids"
 )
@@ -182,7 +185,7 @@ OBJECTS = Table(
         FRAME_INDEX,
         SPLIT,
         Column("object_id", STRING, "label id, stable across the frames of a segment"),
-        Column("type", INT32, "Label.Type: 0 unknown, 1 vehicle, 2 pedestrian, 3 sign, 4 cyclist"),
+        LABEL_TYPE,
         _f64("center_x_m", "box centre x", "m", VEHICLE),
         _f64("center_y_m", "box centre y", "m", VEHICLE),
         _f64("center_z_m", "box centre z", "m", VEHICLE),
@@ -217,6 +220,69 @@ IMAGES = Table(
         Column("preview_width", INT32, "preview width", "px"),
         Column("preview_height", INT32, "preview height", "px"),
         Column("preview_jpeg", pa.binary(), "the downscaled JPEG"),
+    ),
+)
+
+CALIBRATIONS = Table(
+    name="calibrations",
+    description=(
+        "one row per camera per segment: Waymo's CameraCalibration (feature_store/camera.py "
+        "projects with it: u = -y/x, v = -z/x in the camera frame, then distortion, f and c)"
+    ),
+    key=("segment", "camera"),
+    partition_by=("split",),
+    columns=(
+        SEGMENT,
+        SPLIT,
+        CAMERA,
+        _f64("f_u", "focal length along image x", "px"),
+        _f64("f_v", "focal length along image y", "px"),
+        _f64("c_u", "principal point, image x", "px"),
+        _f64("c_v", "principal point, image y", "px"),
+        _f64("k1", "radial distortion, r^2 coefficient"),
+        _f64("k2", "radial distortion, r^4 coefficient"),
+        _f64("p1", "tangential distortion p1"),
+        _f64("p2", "tangential distortion p2"),
+        _f64("k3", "radial distortion, r^6 coefficient"),
+        Column(
+            "extrinsic",
+            pa.list_(pa.float64(), 16),
+            "camera frame (x forward, y left, z up) to vehicle frame, 4x4 row-major",
+            "m",
+            VEHICLE,
+        ),
+        Column("width", INT32, "full image width", "px"),
+        Column("height", INT32, "full image height", "px"),
+    ),
+)
+
+_BOX_EDGES = (("x0", "left", "x"), ("y0", "top", "y"), ("x1", "right", "x"), ("y1", "bottom", "y"))
+
+CAMERA_BOXES = Table(
+    name="camera_boxes",
+    description=(
+        "every laser label projected into every camera it is visible in: the clipped bounds of "
+        "its 8 projected box corners, in full-image and in preview pixels (x right, y down)"
+    ),
+    key=("segment", "timestamp_micros", "camera", "label_id"),
+    partition_by=("split",),
+    columns=(
+        SEGMENT,
+        TIMESTAMP,
+        FRAME_INDEX,
+        SPLIT,
+        CAMERA,
+        Column("label_id", STRING, "laser label id (objects.object_id)"),
+        LABEL_TYPE,
+        *(
+            _f64(name, f"box {edge} edge, image {axis}, full image, in [0, {dim}]", "px")
+            for name, edge, axis in _BOX_EDGES
+            for dim in ["width" if axis == "x" else "height"]
+        ),
+        *(
+            _f64(f"preview_{name}", f"box {edge} edge, image {axis}, preview image", "px")
+            for name, edge, axis in _BOX_EDGES
+        ),
     ),
 )
 

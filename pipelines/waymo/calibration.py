@@ -1,0 +1,68 @@
+"""A segment's ``CameraCalibration`` messages → the arrays of feature_store.camera.
+
+Pure conversion, no I/O. Every frame of a Waymo segment repeats the same context; the first
+frame that carries calibrations is used. A calibration that cannot be used (wrong number of
+intrinsics or extrinsic values, no image size, a camera named twice) is left out with a reason,
+so one bad camera costs only its own boxes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+
+from feature_store.camera import Calibrations
+from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraCalibration, CameraName, Frame
+
+
+def _problem(cal: CameraCalibration, seen: set[int]) -> str:
+    if cal.name in seen:
+        return "camera calibrated twice (the first is kept)"
+    if len(cal.intrinsic) != 9:
+        return f"{len(cal.intrinsic)} intrinsics (expected 9)"
+    if len(cal.extrinsic.transform) != 16:
+        return f"{len(cal.extrinsic.transform)} extrinsic values (expected 16)"
+    if cal.width <= 0 or cal.height <= 0:
+        return f"image size {cal.width}x{cal.height}"
+    values = np.array([*cal.intrinsic, *cal.extrinsic.transform])
+    if not np.all(np.isfinite(values)):
+        return "non-finite intrinsic or extrinsic"
+    if abs(np.linalg.det(values[9:].reshape(4, 4))) < 1e-9:
+        return "singular extrinsic"
+    return ""
+
+
+def calibrations_from_messages(
+    messages: Iterable[CameraCalibration],
+) -> tuple[Calibrations, list[tuple[str, str]]]:
+    """The usable calibrations, in camera enum order, and ``(camera name, reason)`` for each
+    one left out."""
+    kept: dict[int, CameraCalibration] = {}
+    problems = []
+    for cal in messages:
+        known = cal.name in CameraName.Name.values() and cal.name != CameraName.UNKNOWN
+        name = CameraName.Name.Name(cal.name) if known else ""
+        reason = _problem(cal, set(kept)) if name else f"unknown camera enum {cal.name}"
+        if reason:
+            problems.append((name or str(cal.name), reason))
+            continue
+        kept[cal.name] = cal
+    cams = [kept[k] for k in sorted(kept)]
+    extrinsic = np.array([list(c.extrinsic.transform) for c in cams], dtype=float)
+    calibrations = Calibrations(
+        camera=np.array([CameraName.Name.Name(c.name) for c in cams], dtype=object),
+        intrinsic=np.array([list(c.intrinsic) for c in cams], dtype=float).reshape(-1, 9),
+        extrinsic=extrinsic.reshape(-1, 4, 4),
+        width=np.array([c.width for c in cams], dtype=np.int64),
+        height=np.array([c.height for c in cams], dtype=np.int64),
+    )
+    return calibrations, problems
+
+
+def segment_calibrations(frames: Iterable[Frame]) -> tuple[Calibrations, list[tuple[str, str]]]:
+    """The calibrations of a segment's frames (from the first frame that has any)."""
+    for frame in frames:
+        if frame.context.camera_calibrations:
+            return calibrations_from_messages(frame.context.camera_calibrations)
+    return calibrations_from_messages([])
