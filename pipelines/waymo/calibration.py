@@ -1,4 +1,4 @@
-"""A segment's ``CameraCalibration`` messages → the arrays of feature_store.camera.
+"""A segment's ``CameraCalibration`` messages → feature_store.camera's arrays and table rows.
 
 Pure conversion, no I/O. Every frame of a Waymo segment repeats the same context; the first
 frame that carries calibrations is used. A calibration that cannot be used (wrong number of
@@ -9,11 +9,13 @@ so one bad camera costs only its own boxes.
 from __future__ import annotations
 
 from collections.abc import Iterable
+from dataclasses import dataclass
 
 import numpy as np
 
-from feature_store.camera import Calibrations
+from feature_store.camera import Calibrations, calibration_columns, camera_box_columns
 from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraCalibration, CameraName, Frame
+from pipelines.waymo.records import SegmentRecords
 
 
 def _problem(cal: CameraCalibration, seen: set[int]) -> str:
@@ -66,3 +68,29 @@ def segment_calibrations(frames: Iterable[Frame]) -> tuple[Calibrations, list[tu
         if frame.context.camera_calibrations:
             return calibrations_from_messages(frame.context.camera_calibrations)
     return calibrations_from_messages([])
+
+
+@dataclass(frozen=True)
+class CameraTables:
+    """A segment's rows of the ``calibrations`` and ``camera_boxes`` tables (split excluded),
+    and ``(camera, reason)`` for each calibration left out (its camera has no boxes)."""
+
+    calibrations: dict[str, object]
+    camera_boxes: dict[str, object]
+    problems: list[tuple[str, str]]
+
+
+def camera_tables(
+    records: SegmentRecords, frames: Iterable[Frame], preview_width: int
+) -> CameraTables:
+    """The camera tables of one segment: its calibrations (from ``frames``' context) and every
+    laser label of ``records`` projected into every camera it is visible in, with boxes also
+    in the pixels of previews ``preview_width`` wide (as the ``images`` table's)."""
+    calibrations, problems = segment_calibrations(frames)
+    return CameraTables(
+        calibrations=calibration_columns(records.segment, calibrations),
+        camera_boxes=camera_box_columns(
+            records.segment, records.inputs, calibrations, preview_width
+        ),
+        problems=problems,
+    )
