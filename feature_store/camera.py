@@ -88,9 +88,11 @@ def vehicle_to_camera(points_vehicle: np.ndarray, extrinsic: np.ndarray) -> np.n
     """
     inv = np.linalg.inv(np.asarray(extrinsic, dtype=float))  # (C, 4, 4) vehicle -> camera
     p = np.asarray(points_vehicle, dtype=float)
-    rot = inv[:, :3, :3].reshape((len(inv),) + (1,) * (p.ndim - 1) + (3, 3))
-    trans = inv[:, :3, 3].reshape((len(inv),) + (1,) * (p.ndim - 1) + (3,))
-    return np.einsum("...ij,...j->...i", rot, p[None]) + trans
+    n_cam = len(inv)
+    # One (M, 3) x (3, 3C) product for all cameras (a batched 3x3 matmul is far slower).
+    rot = inv[:, :3, :3].transpose(2, 0, 1).reshape(3, 3 * n_cam)  # [j, c*3 + i] = R_c[i, j]
+    out = (p.reshape(-1, 3) @ rot).reshape(-1, n_cam, 3).transpose(1, 0, 2) + inv[:, None, :3, 3]
+    return out.reshape((n_cam,) + p.shape)
 
 
 def fold_radius(intrinsic: np.ndarray) -> np.ndarray:
@@ -111,9 +113,27 @@ def fold_radius(intrinsic: np.ndarray) -> np.ndarray:
     return out
 
 
-def _per_camera(values: np.ndarray, ndim: int) -> np.ndarray:
-    """``(C,)`` values shaped ``(C, 1, ..., 1)`` to broadcast against ``ndim``-d point arrays."""
+def _per_row(values: np.ndarray, ndim: int) -> np.ndarray:
+    """``(R,)`` values shaped ``(R, 1, ..., 1)`` to broadcast against ``ndim``-d point arrays."""
     return values.reshape((len(values),) + (1,) * (ndim - 1))
+
+
+def _pixels(p: np.ndarray, k: np.ndarray, fold: np.ndarray) -> np.ndarray:
+    """Pixels ``(R, ..., 2)`` of camera-frame points ``(R, ..., 3)``; row r has intrinsics
+    ``k[r]`` (9) and fold radius ``fold[r]``."""
+    f_u, f_v, c_u, c_v, k1, k2, p1, p2, k3 = (_per_row(k[:, i], p.ndim - 1) for i in range(9))
+    # A point at x = 0 gives inf/NaN pixels (never an error): callers mask such points out.
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        u = -p[..., 1] / p[..., 0]
+        v = -p[..., 2] / p[..., 0]
+        pull = np.minimum(1.0, _per_row(fold, p.ndim - 1) / np.hypot(u, v))
+        pull = np.where(np.isfinite(pull), pull, 1.0)
+        u, v = u * pull, v * pull
+        r2 = u * u + v * v
+        d = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        ud = u * d + 2.0 * p1 * u * v + p2 * (r2 + 2.0 * u * u)
+        vd = v * d + p1 * (r2 + 2.0 * v * v) + 2.0 * p2 * u * v
+        return np.stack([f_u * ud + c_u, f_v * vd + c_v], axis=-1)
 
 
 def project_to_pixels(points_camera: np.ndarray, intrinsic: np.ndarray) -> np.ndarray:
@@ -122,21 +142,15 @@ def project_to_pixels(points_camera: np.ndarray, intrinsic: np.ndarray) -> np.nd
     Waymo's model with distortion; the caller keeps only points with camera-frame x > 0 (others
     give meaningless pixels, never an error). Points beyond ``fold_radius`` are pulled in to it.
     """
-    p = np.asarray(points_camera, dtype=float)
     k = np.asarray(intrinsic, dtype=float).reshape(-1, 9)
-    f_u, f_v, c_u, c_v, k1, k2, p1, p2, k3 = (_per_camera(k[:, i], p.ndim - 1) for i in range(9))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = -p[..., 1] / p[..., 0]
-        v = -p[..., 2] / p[..., 0]
-        r = np.hypot(u, v)
-        pull = np.minimum(1.0, _per_camera(fold_radius(k), p.ndim - 1) / r)
-    pull = np.where(np.isfinite(pull), pull, 1.0)
-    u, v = u * pull, v * pull
-    r2 = u * u + v * v
-    d = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    ud = u * d + 2.0 * p1 * u * v + p2 * (r2 + 2.0 * u * u)
-    vd = v * d + p1 * (r2 + 2.0 * v * v) + 2.0 * p2 * u * v
-    return np.stack([f_u * ud + c_u, f_v * vd + c_v], axis=-1)
+    return _pixels(np.asarray(points_camera, dtype=float), k, fold_radius(k))
+
+
+def _bounds(px: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row, the min and max ``(R, 2)`` of pixels ``(R, K, 2)`` where ``valid`` ``(R, K)``."""
+    lo = np.where(valid[..., None], px, np.inf).min(axis=1)
+    hi = np.where(valid[..., None], px, -np.inf).max(axis=1)
+    return lo, hi
 
 
 def project_boxes(
@@ -154,24 +168,35 @@ def project_boxes(
     """
     corners = box_corners(center, size, heading_rad)  # (N, 8, 3) vehicle frame
     cam = vehicle_to_camera(corners, calibrations.extrinsic)  # (C, N, 8, 3)
-    a, b = cam[:, :, _EDGES[:, 0]], cam[:, :, _EDGES[:, 1]]  # (C, N, 12, 3)
-    da, db = a[..., 0] - NEAR_M, b[..., 0] - NEAR_M
-    crosses = (da < 0.0) != (db < 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(crosses, da / (da - db), 0.0)
-    crossing = a + t[..., None] * (b - a)
-    crossing[..., 0] = np.where(crosses, NEAR_M, crossing[..., 0])
-    points = np.concatenate([cam, crossing], axis=2)  # (C, N, 20, 3)
-    valid = np.concatenate([cam[..., 0] >= NEAR_M, crosses], axis=2)  # (C, N, 20)
-    px = project_to_pixels(points, calibrations.intrinsic)  # (C, N, 20, 2)
-    lo = np.where(valid[..., None], px, np.inf).min(axis=2)  # (C, N, 2)
-    hi = np.where(valid[..., None], px, -np.inf).max(axis=2)
-    limit = np.stack([calibrations.width, calibrations.height], axis=1).astype(float)[:, None]
+    n_cam, n = cam.shape[:2]
+    front = cam[..., 0] >= NEAR_M  # (C, N, 8)
+    # Only pairs with a corner in front of the camera are projected, and only those with
+    # corners on both sides of the near plane get the crossings of their edges.
+    ci, ni = np.nonzero(front.any(axis=2))  # P pairs
+    k = np.asarray(calibrations.intrinsic, dtype=float)
+    fold = fold_radius(k)
+    lo, hi = _bounds(_pixels(cam[ci, ni], k[ci], fold[ci]), front[ci, ni])  # (P, 2)
+    cut = np.flatnonzero(~front[ci, ni].all(axis=1))  # S pairs among the P
+    if len(cut):
+        pts = cam[ci[cut], ni[cut]]  # (S, 8, 3)
+        a, b = pts[:, _EDGES[:, 0]], pts[:, _EDGES[:, 1]]  # (S, 12, 3)
+        da, db = a[..., 0] - NEAR_M, b[..., 0] - NEAR_M
+        crosses = (da < 0.0) != (db < 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(crosses, da / (da - db), 0.0)
+        crossing = a + t[..., None] * (b - a)
+        crossing[..., 0] = NEAR_M
+        c_lo, c_hi = _bounds(_pixels(crossing, k[ci[cut]], fold[ci[cut]]), crosses)
+        lo[cut] = np.minimum(lo[cut], c_lo)
+        hi[cut] = np.maximum(hi[cut], c_hi)
+    limit = np.stack([calibrations.width[ci], calibrations.height[ci]], axis=1).astype(float)
     lo = np.clip(lo, 0.0, limit)
     hi = np.clip(hi, 0.0, limit)
-    visible = valid.any(axis=2) & np.all(hi > lo, axis=-1)
-    boxes = np.concatenate([lo, hi], axis=-1)
-    boxes[~visible] = np.nan
+    shown = np.all(hi > lo, axis=1)
+    boxes = np.full((n_cam, n, 4), np.nan)
+    boxes[ci[shown], ni[shown]] = np.concatenate([lo, hi], axis=1)[shown]
+    visible = np.zeros((n_cam, n), dtype=bool)
+    visible[ci[shown], ni[shown]] = True
     return boxes, visible
 
 
