@@ -8,6 +8,7 @@ import cv2
 import imageio_ffmpeg
 import numpy as np
 import pytest
+from video_frames import decode
 
 from serving.video import VideoError, VideoWriter, contact_sheet, write_png
 
@@ -20,18 +21,6 @@ def frames(n: int) -> list[np.ndarray]:
         f = np.full((SIZE[1], SIZE[0], 3), 40, np.uint8)
         cv2.rectangle(f, (10 + 5 * k, 20), (40 + 5 * k, 60), (0, 200, 0), -1)
         out.append(f)
-    return out
-
-
-def decode(path) -> list[np.ndarray]:
-    cap = cv2.VideoCapture(str(path))
-    out = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        out.append(f)
-    cap.release()
     return out
 
 

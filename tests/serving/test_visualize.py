@@ -7,6 +7,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from video_frames import decode
 
 from drivecast.cli import main
 from drivecast.config import ETLConfig
@@ -79,14 +80,8 @@ def test_video_has_every_frame_and_the_front_cars_box(store, segment, tmp_path, 
     argv = ["visualize", "--segment", seg, "--store", str(store), "--out", str(out)]
     assert main(argv + (["--png", str(png)] if ext == ".mp4" else [])) == 0
     assert "no predictions table in the store: true values only" in capsys.readouterr().err
-    cap = cv2.VideoCapture(str(out))
-    assert cap.get(cv2.CAP_PROP_FPS) == pytest.approx(10.0)
-    decoded = []
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        decoded.append(frame)
+    assert cv2.VideoCapture(str(out)).get(cv2.CAP_PROP_FPS) == pytest.approx(10.0)
+    decoded = decode(out)
     assert len(decoded) == N_FRAMES
     assert decoded[0].shape == (vz.SIZE[1], vz.SIZE[0], 3)
     # The corrected front car's box is drawn in green where camera_boxes puts it.
