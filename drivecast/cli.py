@@ -3,6 +3,11 @@
 Each verb lives in its own module, which exposes ``configure(parser)`` and ``run(args) -> int``
 and keeps heavy imports (Beam, torch) inside ``run`` so that ``drivecast --help`` and light
 verbs stay fast.
+
+Handled here once for every verb: a closed standard output (``drivecast inspect ... | head -1``)
+ends the command quietly; Ctrl-C exits 130 with one line; an error that escapes a verb prints
+one line (``--debug`` prints the traceback instead). A verb reports a user's mistake itself,
+with one line on stderr and exit status 2.
 """
 
 from __future__ import annotations
@@ -10,7 +15,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
+
+from drivecast import __version__
 
 # verb -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -24,6 +32,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("training.cli", "write the MAE and training-time tables and plots"),
     "models": ("training.cli", "list the model registry"),
 }
+INTERRUPTED = 130
+INTERNAL_ERROR = 1
+BROKEN_PIPE = 141  # 128 + SIGPIPE
 
 
 def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
@@ -31,6 +42,10 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="drivecast",
         description="drivecast: Waymo driving logs into a feature store and car-following models.",
+    )
+    parser.add_argument("--version", action="version", version=f"drivecast {__version__}")
+    parser.add_argument(
+        "--debug", action="store_true", help="show the Python traceback of an error"
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (module_name, help_text) in COMMANDS.items():
@@ -49,14 +64,46 @@ class _QuietBeamImport(logging.Filter):
         return "apitools not found" not in record.getMessage()
 
 
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so the interpreter's final flush of a closed pipe is quiet."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(format="%(levelname)s %(name)s: %(message)s")
     for handler in logging.getLogger().handlers:
         handler.addFilter(_QuietBeamImport())
     argv = sys.argv[1:] if argv is None else list(argv)
-    verb = next((a for a in argv if not a.startswith("-")), None)
-    args = build_parser(verb if verb in COMMANDS else None).parse_args(argv)
-    return int(args._module.run(args) or 0)
+    debug = "--debug" in argv[: next((i for i, a in enumerate(argv) if a in COMMANDS), len(argv))]
+    try:
+        verb = next((a for a in argv if not a.startswith("-")), None)
+        args = build_parser(verb if verb in COMMANDS else None).parse_args(argv)
+        code = int(args._module.run(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, inside the handler, not at exit
+        return code
+    except BrokenPipeError:
+        # The reader of our output went away (`| head -1`): nothing left to say to it. The
+        # status is a shell's for a process ended by SIGPIPE, as `cat` would give.
+        _silence_stdout()
+        return BROKEN_PIPE
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print("interrupted", file=sys.stderr)
+        return INTERRUPTED
+    except Exception as exc:
+        if debug:
+            raise
+        print(
+            f"error: {type(exc).__name__}: {exc} (drivecast --debug ... shows the traceback)",
+            file=sys.stderr,
+        )
+        return INTERNAL_ERROR
 
 
 if __name__ == "__main__":

@@ -2,22 +2,50 @@
 
 Each view reads ``DIR/<table>/**/*.parquet`` with hive partitioning (partition values as
 strings, never auto-typed) and ``union_by_name``, and selects the schema's columns in the
-schema's order, cast to the schema's types. A table with no files yet gets a view over an
-empty relation of the same columns, so a query on a fresh store returns no rows instead of an
-error. A view is a snapshot of which tables had files when it was created: call
+schema's order, cast to the schema's types; an enumerated column (``objects.type``) shows its
+names as a DuckDB ENUM, so ``WHERE type = 'CYCLIST'`` works. A table with no files yet gets a
+view over an empty relation of the same columns, so a query on a fresh store returns no rows
+instead of an error. A view is a snapshot of which tables had files when it was created: call
 ``create_views`` again (or reconnect) after the first files of a table are written.
+
+Beside the tables, the view ``columns`` (table_name, column_name, type, unit, frame,
+description, nullable, is_partition) describes every column of every table, from schema.py.
+The SQL itself is built in feature_store.views, from ``describe_schema()``.
+
+Three kinds of connection:
+
+- ``connect``: the views, nothing else (the project's own code);
+- ``connect_local`` (feature_store.views): for ``drivecast sql``; settings that name paths are
+  locked, and ``execute_local`` refuses any statement that could write inside the store
+  (feature_store.sql_safety);
+- ``connect_sandboxed``: for queries over HTTP; reads nothing outside the store, writes
+  nothing, loads no extension, changes no setting (``execute_sandboxed`` runs queries only and
+  raises ``QueryRefused`` for the rest).
+
+This module does not import feature_store.store: that pulls in pyarrow.dataset and pandas;
+the two agree on the layout by test.
 """
 
 from __future__ import annotations
 
-import functools
 import os
 
 import duckdb
 import pyarrow as pa
 
-from feature_store import schema, store
-from feature_store.schema import Table
+from feature_store import schema, views
+from feature_store.schema import Column, Table
+from feature_store.sql_safety import QueryRefused, check_sandboxed
+from feature_store.views import (
+    COLUMNS_VIEW,
+    connect_local,
+    execute_local,
+    statements,
+)
+
+__all__ = ["COLUMNS_VIEW", "QueryRefused", "connect_local", "execute_local", "statements"]
+
+SANDBOX_MEMORY_LIMIT = "2GB"
 
 
 def tables() -> list[Table]:
@@ -26,62 +54,107 @@ def tables() -> list[Table]:
     return list(found.values())
 
 
-def _literal(text: str) -> str:
-    return "'" + text.replace("'", "''") + "'"
+def view_names() -> list[str]:
+    """The names of every view a connection has: the tables, then ``columns``."""
+    return views.view_names(describe_schema())
 
 
-def _ident(name: str) -> str:
-    return '"' + name.replace('"', '""') + '"'
+_ARROW_TO_DUCKDB = (
+    (pa.types.is_boolean, "BOOLEAN"),
+    (lambda t: t == pa.int8(), "TINYINT"),
+    (lambda t: t == pa.int16(), "SMALLINT"),
+    (lambda t: t == pa.int32(), "INTEGER"),
+    (lambda t: t == pa.int64(), "BIGINT"),
+    (lambda t: t == pa.uint8(), "UTINYINT"),
+    (lambda t: t == pa.uint16(), "USMALLINT"),
+    (lambda t: t == pa.uint32(), "UINTEGER"),
+    (lambda t: t == pa.uint64(), "UBIGINT"),
+    (lambda t: t == pa.float32(), "FLOAT"),
+    (lambda t: t == pa.float64(), "DOUBLE"),
+    (lambda t: pa.types.is_string(t) or pa.types.is_large_string(t), "VARCHAR"),
+    (lambda t: pa.types.is_binary(t) or pa.types.is_large_binary(t), "BLOB"),
+)
 
 
-@functools.cache
+def arrow_to_duckdb(t: pa.DataType) -> str:
+    """The DuckDB type name DuckDB gives an Arrow type (the types schema.py uses)."""
+    if pa.types.is_fixed_size_list(t):
+        return f"{arrow_to_duckdb(t.value_type)}[{t.list_size}]"
+    if pa.types.is_list(t) or pa.types.is_large_list(t):
+        return f"{arrow_to_duckdb(t.value_type)}[]"
+    for test, name in _ARROW_TO_DUCKDB:
+        if test(t):
+            return name
+    raise TypeError(f"no DuckDB type known for Arrow type {t} (add it to catalog.py)")
+
+
+def view_type(column: Column) -> str:
+    """A column's type in the views: its Arrow type's DuckDB type, an ENUM for enum columns."""
+    return views.enum_type(column.enum) if column.enum else arrow_to_duckdb(column.type)
+
+
 def duckdb_types(table: Table) -> dict[str, str]:
-    """Each column's DuckDB type name, as DuckDB itself maps the column's Arrow type."""
-    empty = pa.schema([c.field() for c in table.columns]).empty_table()
-    with duckdb.connect() as con:
-        rel = con.from_arrow(empty)
-        return {name: str(t) for name, t in zip(rel.columns, rel.types, strict=True)}
+    """Each column's DuckDB type name in the view of ``table``."""
+    return {c.name: view_type(c) for c in table.columns}
 
 
-def _source(store_dir: str, table: Table) -> str:
-    # Absolute, so the view still resolves from another working directory or database file.
-    root = store_dir if "://" in store_dir else os.path.abspath(store_dir)
-    pattern = store.table_dir(root, table) + "/**/*" + store.PARQUET
-    return (
-        f"read_parquet({_literal(pattern)}, hive_partitioning = true, "
-        "union_by_name = true, hive_types_autocast = false)"
+def table_info(table: Table) -> views.TableInfo:
+    """``table`` as the views show it."""
+    return views.TableInfo(
+        table.name,
+        table.description,
+        tuple(
+            views.ColumnInfo(
+                c.name,
+                view_type(c),
+                c.unit,
+                c.frame,
+                c.description,
+                c.nullable,
+                c.enum,
+                c.name in table.partition_by,
+            )
+            for c in table.columns
+        ),
     )
 
 
-def view_sql(store_dir: str, table: Table) -> str:
-    """The ``CREATE OR REPLACE VIEW`` statement of ``table`` over the files now in ``store_dir``.
-
-    A schema column that no file holds yet (files written before the column was declared) is
-    NULL in the view rather than an error for every query.
-    """
-    types = duckdb_types(table)
-    present: set[str] = set()
-    if store.table_files(store_dir, table):
-        source = _source(store_dir, table)
-        with duckdb.connect() as con:
-            present = {r[0] for r in con.sql(f"DESCRIBE SELECT * FROM {source}").fetchall()}
-    cols = [
-        f"CAST({_ident(n) if n in present else 'NULL'} AS {types[n]}) AS {_ident(n)}"
-        for n in table.names
-    ]
-    tail = f"FROM {_source(store_dir, table)}" if present else "LIMIT 0"
-    return f"CREATE OR REPLACE VIEW {_ident(table.name)} AS SELECT {', '.join(cols)} {tail};"
+def describe_schema() -> list[views.TableInfo]:
+    """Every table of schema.py as the views show it (what feature_store.views caches)."""
+    return [table_info(t) for t in tables()]
 
 
-def init_sql(store_dir: str) -> str:
-    """All views' statements, one per line (the init file of an interactive ``duckdb``)."""
-    return "\n".join(view_sql(store_dir, t) for t in tables()) + "\n"
+def table_glob(store_dir: str, table: Table) -> str:
+    """The glob of every committed file of ``table`` (absolute, for a local store)."""
+    return views.table_glob(store_dir, table.name)
+
+
+def view_sql(store_dir: str, table: Table, present: set[str] | None = None) -> str:
+    """The ``CREATE OR REPLACE VIEW`` statement of ``table`` (feature_store.views.view_sql)."""
+    return views.view_sql(store_dir, table_info(table), present)
+
+
+def columns_view_sql() -> str:
+    """The ``columns`` view: one row per column of every table of schema.py."""
+    return views.columns_view_sql(describe_schema())
 
 
 def create_views(con: duckdb.DuckDBPyConnection, store_dir: str) -> None:
-    """Create (or replace) one view per table of schema.py on ``con``."""
-    for t in tables():
-        con.execute(view_sql(store_dir, t))
+    """Create (or replace) one view per table of schema.py, and ``columns``, on ``con``."""
+    views.create_views(con, store_dir, describe_schema())
+
+
+def init_sql(store_dir: str) -> str:
+    """Statements creating every view over the files now in ``store_dir``, one per line."""
+    con = duckdb.connect()
+    try:
+        create_views(con, store_dir)
+        found = dict(
+            con.execute("SELECT view_name, sql FROM duckdb_views() WHERE NOT internal").fetchall()
+        )
+    finally:
+        con.close()
+    return "\n".join(found[name] for name in view_names()) + "\n"
 
 
 def connect(store_dir: str, database: str = ":memory:") -> duckdb.DuckDBPyConnection:
@@ -110,3 +183,58 @@ def query(store_dir: str, sql: str) -> pa.Table:
     """Run ``sql`` against the store's views on a fresh in-memory connection."""
     with connect(store_dir) as con:
         return execute(con, sql)
+
+
+# ---------------------------------------------------------------------- queries over HTTP
+
+
+def connect_sandboxed(store_dir: str) -> duckdb.DuckDBPyConnection:
+    """A connection for queries over HTTP: the store's views and nothing else.
+
+    DuckDB itself refuses any file outside the store (``enable_external_access = false``,
+    the store the only allowed directory, symlinks out of it refused), extension installs
+    and loads, Python-variable scans, and any change of setting (``lock_configuration``).
+    Because DuckDB's allowed directory permits writes too, statements must go through
+    ``execute_sandboxed``, which runs queries only.
+    """
+    if "://" in store_dir:
+        raise ValueError(f"a sandboxed connection needs a local store, not {store_dir!r}")
+    root = os.path.realpath(store_dir)
+    con = duckdb.connect(
+        config={
+            "python_enable_replacements": False,
+            "autoinstall_known_extensions": False,
+            "autoload_known_extensions": False,
+            "allow_community_extensions": False,
+            "memory_limit": SANDBOX_MEMORY_LIMIT,
+        }
+    )
+    try:
+        con.execute("SET allowed_directories = ?", [[root + os.sep]])
+        con.execute("SET enable_external_access = false")
+        create_views(con, root)
+        con.execute("SET lock_configuration = true")
+    except BaseException:
+        con.close()
+        raise
+    return con
+
+
+def execute_sandboxed(con: duckdb.DuckDBPyConnection, sql: str) -> pa.Table:
+    """Run the queries of ``sql`` on a ``connect_sandboxed`` connection; the last one's rows.
+
+    Raises ``QueryRefused`` (one line) for any statement that is not a query, and for a query
+    DuckDB refuses (a file outside the store); other DuckDB errors (syntax, unknown column)
+    propagate as ``duckdb.Error``. Every statement is checked before the first one runs.
+    """
+    parsed = statements(con, sql)
+    for statement in parsed:
+        check_sandboxed(statement)
+    result = pa.table({})
+    for statement in parsed:
+        try:
+            rel = con.sql(statement.query)
+            result = rel.to_arrow_table() if rel is not None else pa.table({})
+        except duckdb.PermissionException as e:
+            raise QueryRefused(f"refused: only the store's files can be read here ({e})") from e
+    return result

@@ -25,7 +25,7 @@ def segment_inputs(con: duckdb.DuckDBPyConnection, segment: str) -> SegmentInput
         raise KeyError(f"segment {segment!r} is not in the store")
     labels = con.execute(
         """
-        SELECT frame_index, object_id, type, center_x_m, center_y_m, center_z_m,
+        SELECT frame_index, object_id, enum_code(type) AS type, center_x_m, center_y_m, center_z_m,
                length_m, width_m, height_m, heading_rad, speed_x_mps, speed_y_mps, speed_z_mps,
                accel_x_mps2, accel_y_mps2, accel_z_mps2
         FROM objects WHERE segment = ? ORDER BY frame_index, object_id

@@ -29,6 +29,9 @@ class Column:
     unit: str = ""
     frame: str = ""  # GLOBAL | VEHICLE | "" (no frame)
     nullable: bool = False
+    # Names of the integer codes 0, 1, ... of an enumerated column: files keep the codes, SQL
+    # views show the names (an ENUM), so queries can say ``type = 'CYCLIST'``.
+    enum: tuple[str, ...] = ()
 
     def field(self) -> pa.Field:
         meta = {"description": self.description, "unit": self.unit, "frame": self.frame}
@@ -79,6 +82,8 @@ def _vec(prefix: str, what: str, unit: str, frame: str, axes: str = "xyz") -> tu
 
 
 STRING, INT64, INT32, BOOL = pa.string(), pa.int64(), pa.int32(), pa.bool_()
+# Label.Type of the Waymo format (docs/waymo-format.md), without the TYPE_ prefix, by code.
+LABEL_TYPES = ("UNKNOWN", "VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST")
 
 SEGMENT = Column("segment", STRING, "the segment's context name")
 TIMESTAMP = Column("timestamp_micros", INT64, "frame timestamp", "us")
@@ -182,7 +187,12 @@ OBJECTS = Table(
         FRAME_INDEX,
         SPLIT,
         Column("object_id", STRING, "label id, stable across the frames of a segment"),
-        Column("type", INT32, "Label.Type: 0 unknown, 1 vehicle, 2 pedestrian, 3 sign, 4 cyclist"),
+        Column(
+            "type",
+            INT32,
+            "Label.Type: 0 unknown, 1 vehicle, 2 pedestrian, 3 sign, 4 cyclist (names in SQL)",
+            enum=LABEL_TYPES,
+        ),
         _f64("center_x_m", "box centre x", "m", VEHICLE),
         _f64("center_y_m", "box centre y", "m", VEHICLE),
         _f64("center_z_m", "box centre z", "m", VEHICLE),

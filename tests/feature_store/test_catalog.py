@@ -138,3 +138,172 @@ def test_column_missing_from_older_files_is_null(objects_store):
     with catalog.connect(objects_store) as con:
         assert describe(con, "objects") == schema_columns(OBJECTS)
         assert con.sql("SELECT num_lidar_points_in_box FROM objects").fetchall() == [(None,)]
+
+
+# ----------------------------------------------------------------- schema in SQL, enums
+
+
+def test_duckdb_type_names_match_duckdbs_own_arrow_mapping():
+    with duckdb.connect() as con:
+        for table in catalog.tables():
+            plain = [c for c in table.columns if not c.enum]
+            empty = pa.schema([c.field() for c in plain]).empty_table()
+            rel = con.from_arrow(empty)
+            assert [str(t) for t in rel.types] == [catalog.arrow_to_duckdb(c.type) for c in plain]
+
+
+def test_catalog_glob_lists_the_files_store_writes(objects_store):
+    with duckdb.connect() as con:
+        pattern = catalog.table_glob(objects_store, OBJECTS)
+        globbed = sorted(
+            r[0] for r in con.execute("SELECT file FROM glob(?)", [pattern]).fetchall()
+        )
+    assert globbed == store.table_files(objects_store, OBJECTS)
+
+
+def test_columns_view_describes_every_schema_column(objects_store):
+    with catalog.connect(objects_store) as con:
+        rows = con.sql(
+            "SELECT table_name, column_name, type, unit, frame, description, is_partition "
+            "FROM columns"
+        ).fetchall()
+    expected = [
+        (
+            t.name,
+            c.name,
+            catalog.view_type(c),
+            c.unit,
+            c.frame,
+            c.description,
+            c.name in t.partition_by,
+        )
+        for t in catalog.tables()
+        for c in t.columns
+    ]
+    assert rows == expected
+    assert ("objects", "center_x_m", "DOUBLE", "m", "vehicle") in [r[:5] for r in rows]
+
+
+def test_label_types_by_name(objects_store):
+    # example rows have type codes 0, 1, 2 (s1) and 0, 1 (s2)
+    with catalog.connect(objects_store) as con:
+        got = con.sql(
+            "SELECT type, count(*) FROM objects WHERE type IN ('VEHICLE', 'PEDESTRIAN') "
+            "GROUP BY 1 ORDER BY 1"
+        ).fetchall()
+        assert got == [("VEHICLE", 2), ("PEDESTRIAN", 1)]
+        assert con.sql("SELECT count(*) FROM objects WHERE type = 'CYCLIST'").fetchall() == [(0,)]
+        assert con.sql("SELECT min(enum_code(type)) FROM objects").fetchall() == [(0,)]
+
+
+def test_enum_code_without_a_name_is_an_error_not_null(tmp_path):
+    root = str(tmp_path)
+    rows = example_rows(OBJECTS, 1, segment="s9", split="training")
+    rows["type"] = [7]
+    store.write_table(root, OBJECTS, "s9", rows)
+    with pytest.raises(duckdb.Error, match="type holds a code with no name in schema.py: 7"):
+        catalog.query(root, "SELECT type FROM objects")
+
+
+def test_a_table_added_to_schema_gets_a_view(tmp_path, monkeypatch):
+    from feature_store import schema
+
+    extra = schema.Table(
+        name="predictions_test",
+        description="a table another engineer adds",
+        key=("segment",),
+        columns=(schema.SEGMENT, schema.Column("horizon", pa.int32(), "frames ahead")),
+    )
+    monkeypatch.setattr(schema, "PREDICTIONS_TEST", extra, raising=False)
+    with catalog.connect(str(tmp_path)) as con:
+        assert describe(con, "predictions_test") == [("segment", "VARCHAR"), ("horizon", "INTEGER")]
+        assert con.sql(
+            "SELECT count(*) FROM columns WHERE table_name = 'predictions_test'"
+        ).fetchall() == [(2,)]
+
+
+def test_views_cache_is_current_and_rebuilt_when_damaged(tmp_path, monkeypatch):
+    from feature_store import views
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert views.describe() == catalog.describe_schema()
+    (cache,) = (tmp_path / "drivecast").glob("views-*.json")
+    cache.write_text("{ not json")
+    assert views.describe() == catalog.describe_schema()
+    assert cache.read_text().startswith("[")
+
+
+# --------------------------------------------------------------------- the HTTP sandbox
+
+
+@pytest.fixture
+def sandbox(objects_store):
+    with catalog.connect_sandboxed(objects_store) as con:
+        yield con
+
+
+def test_sandbox_answers_queries(sandbox, objects_store):
+    assert catalog.execute_sandboxed(sandbox, "SELECT count(*) AS n FROM objects").to_pylist() == [
+        {"n": 5}
+    ]
+    direct = f"SELECT count(*) AS n FROM read_parquet('{objects_store}/objects/**/*.parquet')"
+    assert catalog.execute_sandboxed(sandbox, direct).to_pylist() == [{"n": 5}]
+    for q in (
+        "DESCRIBE objects",
+        "SHOW TABLES",
+        "SUMMARIZE objects",
+        "EXPLAIN SELECT 1",
+        "SELECT * FROM columns",
+    ):
+        assert catalog.execute_sandboxed(sandbox, q).num_rows > 0, q
+
+
+@pytest.mark.parametrize(
+    "statement",
+    [
+        "COPY (SELECT 1) TO '{out}/x.csv'",
+        "COPY (SELECT * FROM objects) TO '{store}/objects/split=training/x.parquet'",
+        "ATTACH '{out}/a.duckdb' AS a",
+        "ATTACH ':memory:' AS m",
+        "SELECT * FROM read_text('/etc/passwd')",
+        "SELECT * FROM read_text('{store}/../secret.txt')",
+        "SELECT * FROM read_text('{store}/link/secret.txt')",  # a symlink out of the store
+        "SELECT * FROM read_text('{store}2/secret.txt')",  # a sibling sharing its prefix
+        "SELECT * FROM glob('/etc/*')",
+        "INSTALL httpfs",
+        "LOAD json",
+        "SET threads = 1",
+        "SET enable_external_access = true",
+        "PRAGMA threads = 1",
+        "RESET memory_limit",
+        "CALL pragma_version()",
+        "CREATE TABLE t AS SELECT 1",
+        "EXPLAIN ANALYZE COPY (SELECT 1) TO '{out}/y.csv'",
+        "SELECT 1; COPY (SELECT 1) TO '{out}/z.csv'",
+        "EXPORT DATABASE '{out}/e'",
+    ],
+)
+def test_sandbox_refuses_writes_reads_outside_and_changes(
+    sandbox, objects_store, tmp_path, statement
+):
+    out = tmp_path / "out"
+    out.mkdir()
+    (tmp_path / "secret.txt").write_text("secret")
+    sibling = tmp_path / "store2"
+    sibling.mkdir()
+    (sibling / "secret.txt").write_text("secret")
+    link = os.path.join(objects_store, "link")
+    if not os.path.lexists(link):
+        os.symlink(tmp_path, link)
+    before = sorted(store.table_files(objects_store, OBJECTS))
+    with pytest.raises(catalog.QueryRefused, match="^refused: ") as info:
+        catalog.execute_sandboxed(sandbox, statement.format(store=objects_store, out=out))
+    assert "\n" not in str(info.value)
+    assert list(out.iterdir()) == []
+    assert sorted(store.table_files(objects_store, OBJECTS)) == before
+    assert catalog.execute_sandboxed(sandbox, "SELECT current_setting('threads') AS t").num_rows
+
+
+def test_sandbox_lets_sql_errors_through_as_duckdb_errors(sandbox):
+    with pytest.raises(duckdb.Error, match="no_such_column"):
+        catalog.execute_sandboxed(sandbox, "SELECT no_such_column FROM objects")
