@@ -28,8 +28,10 @@ Two kinds of input, both synthetic worlds cached under ``--cache`` (default data
   ~199 frames, ~5 MB a record): five cameras rendered at 1920 px, each image carrying filler in
   an unused field up to ``--image-kb`` (real JPEGs are 200-400 KB; the ETL parses images, so
   their bytes must be there), and the rest of ``--record-mb`` as five ``lasers`` fields
-  (Frame field 5) of incompressible bytes, as zlib-compressed range images are. The loop parses
-  them; the ETL, like a reader of real files, cuts them before parsing. Labels are topped up to
+  (Frame field 5), each a ``Laser`` whose ``ri_return1`` is a ``RangeImage`` holding
+  incompressible ``range_image_compressed`` bytes, as zlib-compressed range images are: valid
+  records under Waymo's own schema (pipelines/waymo/lidar_schema.py). The loop parses them;
+  the ETL, like a reader of real files, cuts them before parsing. Labels are topped up to
   ``--labels`` a frame (real frames have ~50, the synthetic ~16) with copies of the frame's
   own moved 25 m or more to the side, so the per-label work is a real frame's too. Disk bounds
   this one (12 segments, 2,388 frames, ~12 GB).
@@ -93,15 +95,7 @@ def world_dir(
     return out
 
 
-def _field(number: int, payload: bytes) -> bytes:
-    """A length-delimited protobuf field."""
-    from pipelines.waymo.reader import encode_varint
-
-    return encode_varint(number << 3 | 2) + encode_varint(len(payload)) + payload
-
-
 IMAGE_FILLER_FIELD = 1000  # unused by CameraImage: kept by the parser as an unknown field
-LASER_NAMES = (1, 2, 3, 4, 5)  # TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, REAR
 
 
 def pad_record(
@@ -110,8 +104,9 @@ def pad_record(
     """``data`` (a serialized Frame) grown to about ``record_bytes``: labels topped up to
     ``labels`` with copies of the frame's own moved 25 m or more to either side (new ids, so
     out of any corridor), each camera image padded to ``image_bytes`` with filler in an unused
-    field, the rest as five ``lasers`` fields (field 5; Laser.name [1] and an opaque field [2]
-    of bytes taken from ``noise``)."""
+    field, the rest as five ``lasers`` fields (field 5: a Laser with its name and a RangeImage
+    ``ri_return1`` whose ``range_image_compressed`` bytes are taken from ``noise``)."""
+    from pipelines.waymo.lidar_schema import LASER_NAMES, laser_field, length_delimited
     from pipelines.waymo.protos.drivecast_waymo_pb2 import Frame
 
     frame = Frame.FromString(data)
@@ -125,12 +120,12 @@ def pad_record(
     for image in frame.images:
         raw = image.SerializeToString()
         fill = max(0, image_bytes - len(raw))
-        images.append(_field(4, raw + _field(IMAGE_FILLER_FIELD, noise[:fill])))
+        images.append(length_delimited(4, raw + length_delimited(IMAGE_FILLER_FIELD, noise[:fill])))
     frame.ClearField("images")
     head = frame.SerializeToString() + b"".join(images)
     per_laser = max(0, record_bytes - len(head)) // len(LASER_NAMES)
     lasers = b"".join(
-        _field(5, bytes([0x08, name]) + _field(2, noise[k * 7919 : k * 7919 + per_laser]))
+        laser_field(name, noise[k * 7919 : k * 7919 + per_laser])
         for k, name in enumerate(LASER_NAMES)
     )
     return head + lasers
@@ -141,7 +136,8 @@ def real_size_world(cache: str, world: Path, image_kb: int, record_mb: float, la
     from pipelines.waymo.sources import list_sources
     from pipelines.waymo.tfrecord import encode_record, iter_records
 
-    out = Path(cache) / f"{world.name}-pad{image_kb}k-{record_mb:g}mb-{labels}labels"
+    # "-ri": lidar padded as RangeImage messages (earlier caches held raw bytes there).
+    out = Path(cache) / f"{world.name}-pad{image_kb}k-{record_mb:g}mb-{labels}labels-ri"
     if (out / ".done").exists():
         return out
     shutil.rmtree(out, ignore_errors=True)

@@ -33,17 +33,7 @@ _REQUIRED_FIELDS = frozenset({"context", "timestamp_micros"})
 _FRAME_FIELD_NUMBERS: dict[str, int] = {f.name: f.number for f in Frame.DESCRIPTOR.fields}
 
 
-def parse_frame(data: bytes, path: str, index: int, offset: int | None = None) -> Frame:
-    """Parse one record's bytes as a ``Frame``; ``RecordError`` (not fatal) when it is not one.
-
-    ``path``, ``index`` and ``offset`` only name the record in the error.
-    """
-    try:
-        frame = Frame.FromString(data)
-    except DecodeError as e:
-        raise RecordError(
-            path, index, f"undecodable protobuf, not a Frame ({e})", offset, fatal=False
-        ) from e
+def _check_frame(frame: Frame, path: str, index: int, offset: int | None) -> Frame:
     missing = []
     if not frame.context.name:
         missing.append("context.name")
@@ -54,6 +44,24 @@ def parse_frame(data: bytes, path: str, index: int, offset: int | None = None) -
             path, index, f"not a Waymo Frame: no {' and no '.join(missing)}", offset, fatal=False
         )
     return frame
+
+
+def _undecodable(path: str, index: int, offset: int | None, e: Exception) -> RecordError:
+    return RecordError(path, index, f"undecodable protobuf, not a Frame ({e})", offset, fatal=False)
+
+
+def parse_frame(
+    data: bytes | memoryview, path: str, index: int, offset: int | None = None
+) -> Frame:
+    """Parse one record's bytes as a ``Frame``; ``RecordError`` (not fatal) when it is not one.
+
+    ``path``, ``index`` and ``offset`` only name the record in the error.
+    """
+    try:
+        frame = Frame.FromString(data)
+    except DecodeError as e:
+        raise _undecodable(path, index, offset, e) from e
+    return _check_frame(frame, path, index, offset)
 
 
 def _read_varint(buf: memoryview, pos: int) -> tuple[int, int]:
@@ -80,36 +88,60 @@ def encode_varint(n: int) -> bytes:
             return bytes(out)
 
 
-def select_fields(data: bytes, keep: frozenset[int]) -> bytes:
-    """The serialized message ``data`` with only the top-level fields numbered in ``keep``.
-
-    Walks the wire format's top-level tags without decoding any value, so cutting the JPEGs
-    and lidar (nearly all of a real frame's bytes) out before parsing costs one pass over a few
-    hundred tags. Raises ``DecodeError`` on malformed wire data.
-    """
-    buf = memoryview(data)
-    kept: list[memoryview] = []
-    pos = 0
-    while pos < len(buf):
+def wire_fields(buf: memoryview) -> Iterator[tuple[int, int, int, int, int]]:
+    """``(number, wire_type, start, value, end)`` of each field of the serialized message
+    ``buf``, without decoding any value: the field's bytes are ``buf[start:end]``; for a
+    length-delimited field (wire type 2) its payload is ``buf[value:end]``, for a varint
+    (wire type 0) ``value`` is the number itself. Raises ``DecodeError`` on malformed data."""
+    pos, size = 0, len(buf)
+    while pos < size:
         start = pos
         key, pos = _read_varint(buf, pos)
         wire_type = key & 7
+        value = pos
         if wire_type == 0:
-            _, pos = _read_varint(buf, pos)
+            value, pos = _read_varint(buf, pos)
         elif wire_type == 1:
             pos += 8
         elif wire_type == 2:
-            length, pos = _read_varint(buf, pos)
-            pos += length
+            length, value = _read_varint(buf, pos)
+            pos = value + length
         elif wire_type == 5:
             pos += 4
         else:  # groups (3, 4) are not used by any Waymo message
             raise DecodeError(f"unsupported wire type {wire_type} at byte {start}")
-        if pos > len(buf):
+        if pos > size:
             raise DecodeError(f"field at byte {start} runs past the end of the message")
-        if key >> 3 in keep:
-            kept.append(buf[start:pos])
-    return b"".join(kept)
+        yield key >> 3, wire_type, start, value, pos
+
+
+def kept_runs(data: bytes | memoryview, keep: frozenset[int]) -> list[memoryview]:
+    """The stretches of ``data`` (a serialized message) holding the top-level fields numbered
+    in ``keep``, neighbours joined: views into ``data``, nothing copied. Parsing them one after
+    another (``MergeFromString``) gives the message with only those fields."""
+    buf = memoryview(data)
+    runs: list[memoryview] = []
+    run_start = run_end = -1
+    for number, _, start, _, end in wire_fields(buf):
+        if number not in keep:
+            continue
+        if start != run_end:
+            if run_end >= 0:
+                runs.append(buf[run_start:run_end])
+            run_start = start
+        run_end = end
+    if run_end >= 0:
+        runs.append(buf[run_start:run_end])
+    return runs
+
+
+def select_fields(data: bytes | memoryview, keep: frozenset[int]) -> bytes:
+    """The serialized message ``data`` with only the top-level fields numbered in ``keep``.
+
+    Walks the wire format's top-level tags without decoding any value. Raises
+    ``DecodeError`` on malformed wire data.
+    """
+    return b"".join(kept_runs(data, keep))
 
 
 def _field_numbers(fields: Collection[str]) -> frozenset[int]:
@@ -130,22 +162,26 @@ _CLEARABLE = {num: name for name, num in _FRAME_FIELD_NUMBERS.items()}
 
 
 def _decode(
-    data: bytes, display: str, index: int, offset: int, keep: frozenset[int] | None
+    data: memoryview, display: str, index: int, offset: int, keep: frozenset[int] | None
 ) -> Frame:
-    if keep is not None and len(data) < SELECT_MIN_BYTES:
+    if keep is None:
+        return parse_frame(data, display, index, offset)
+    if len(data) < SELECT_MIN_BYTES:
         frame = parse_frame(data, display, index, offset)
         for num, name in _CLEARABLE.items():
             if num not in keep:
                 frame.ClearField(name)
         return frame
-    if keep is not None:
-        try:
-            data = select_fields(data, keep)
-        except DecodeError as e:
-            raise RecordError(
-                display, index, f"undecodable protobuf, not a Frame ({e})", offset, fatal=False
-            ) from e
-    return parse_frame(data, display, index, offset)
+    # The kept fields are parsed straight from the record's buffer, run by run (a message
+    # parsed in parts is the message parsed whole), so nothing is copied before upb copies
+    # the values it keeps.
+    frame = Frame()
+    try:
+        for run in kept_runs(data, keep):
+            frame.MergeFromString(run)
+    except DecodeError as e:
+        raise _undecodable(display, index, offset, e) from e
+    return _check_frame(frame, display, index, offset)
 
 
 def iter_frames(
@@ -156,7 +192,8 @@ def iter_frames(
     report: Report | None = None,
     verify: bool = True,
     fields: Collection[str] | None = None,
-) -> Iterator[tuple[int, Frame]]:
+    with_data: bool = False,
+) -> Iterator[tuple[int, Frame]] | Iterator[tuple[int, Frame, memoryview]]:
     """``read_frames`` over an open stream; ``display`` names it in errors, ``size`` is its
     length in bytes when known (so a framing error can say how much is left unread)."""
     if on_error not in ("raise", "skip"):
@@ -189,7 +226,7 @@ def iter_frames(
                 handle(e)
                 continue
             good += 1
-            yield index, frame
+            yield (index, frame, data) if with_data else (index, frame)
     except RecordError as e:
         # Raise mode: the first bad record, as raised. Skip mode: only a fatal framing error
         # gets here (data-CRC errors go to on_bad_data), and it ends this segment.
@@ -207,7 +244,8 @@ def read_frames(
     report: Report | None = None,
     verify: bool = True,
     fields: Collection[str] | None = None,
-) -> Iterator[tuple[int, Frame]]:
+    with_data: bool = False,
+) -> Iterator[tuple[int, Frame]] | Iterator[tuple[int, Frame, memoryview]]:
     """Yield ``(record_index, Frame)`` for each good record of one segment file.
 
     ``on_error="raise"`` raises the first ``RecordError``; ``"skip"`` passes each to ``report``
@@ -216,9 +254,11 @@ def read_frames(
     parse (``context`` and ``timestamp_micros`` are always kept); the others, e.g. ``images``
     or lidar, are left out: cut from the wire bytes before parsing when the record is large
     (``SELECT_MIN_BYTES``), which makes a pose-and-labels read of a real frame much cheaper,
-    and cleared after parsing when it is small.
+    and cleared after parsing when it is small. ``with_data=True`` yields
+    ``(record_index, Frame, record)`` with the record's bytes (a memoryview), for readers of
+    fields left unparsed.
     """
     with source.open() as stream:
         yield from iter_frames(
-            stream, source.display, source.size, on_error, report, verify, fields
+            stream, source.display, source.size, on_error, report, verify, fields, with_data
         )

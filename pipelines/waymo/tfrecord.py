@@ -58,7 +58,7 @@ class RecordError(ValueError):
         return (type(self), (self.path, self.index, self.reason, self.offset, self.fatal))
 
 
-def crc32c_unmasked(data: bytes) -> int:
+def crc32c_unmasked(data: bytes | memoryview) -> int:
     """The plain CRC-32C (Castagnoli) of ``data``, before TFRecord's masking."""
     return crc32c.crc32c(data)
 
@@ -68,7 +68,7 @@ def mask_crc(crc: int) -> int:
     return (((crc >> 15) | (crc << 17)) + _MASK_DELTA) & 0xFFFFFFFF
 
 
-def masked_crc(data: bytes) -> int:
+def masked_crc(data: bytes | memoryview) -> int:
     """The masked CRC-32C that TFRecord stores."""
     return mask_crc(crc32c.crc32c(data))
 
@@ -107,8 +107,13 @@ def iter_indexed_records(
     verify: bool = True,
     size: int | None = None,
     on_bad_data: Callable[[RecordError], None] | None = None,
-) -> Iterator[tuple[int, int, bytes]]:
+) -> Iterator[tuple[int, int, memoryview]]:
     """Yield ``(index, offset, data)`` for each record of ``stream``.
+
+    ``data`` is a read-only memoryview of the record's bytes: each record is read once, into
+    its own buffer, and its CRC and any parsing work on that view (a real record is ~5 MB;
+    slicing out a ``bytes`` copy was a quarter of the read path). Protobuf parses it as it
+    is; ``bytes(data)`` makes a copy where one is needed.
 
     ``offset`` is the byte position of the record's header. ``path`` only names the source in
     errors; ``size`` (bytes in the stream, if known) lets a framing error say how much is left
@@ -160,8 +165,9 @@ def iter_indexed_records(
                 f"{length + FOOTER_BYTES}-byte record body",
                 offset,
             )
-        data = body[:length]
-        (data_crc,) = _U32.unpack(body[length:])
+        view = memoryview(body)
+        data = view[:length]
+        (data_crc,) = _U32.unpack_from(body, length)
         if verify and masked_crc(data) != data_crc:
             error = RecordError(path, index, "data CRC mismatch", offset, fatal=False)
             if on_bad_data is None:
@@ -173,8 +179,9 @@ def iter_indexed_records(
         offset += HEADER_BYTES + length + FOOTER_BYTES
 
 
-def iter_records(stream: BinaryIO, path: str, verify: bool = True) -> Iterator[bytes]:
-    """Yield each record's data from ``stream``; raise ``RecordError`` on the first bad one.
+def iter_records(stream: BinaryIO, path: str, verify: bool = True) -> Iterator[memoryview]:
+    """Yield each record's data (a memoryview, as ``iter_indexed_records``) from ``stream``;
+    raise ``RecordError`` on the first bad one.
 
     ``path`` only names the source in errors. A stream that ends inside a record is an error
     (a truncated file), never a silent partial read.
