@@ -1,16 +1,21 @@
 """``drivecast inspect PATH...``: one line per frame of a tar, tfrecord, directory or glob.
 
-With ``--json`` each line is one JSON object with exactly the keys of ``frame_summary``.
-Bad records are reported on stderr, naming the file and the record index; the other records are
-still printed, and the exit status is 1. A path that matches nothing exits with 2.
+With ``--json`` each line is one JSON object with exactly the keys of ``frame_summary``
+(strict JSON: a NaN or infinite number is ``null``). Bad records are reported on stderr, naming
+the file and the record index; the other records are still printed, and the exit status is 1.
+A path that matches nothing exits with 2.
+
+Only the fields a summary shows are parsed (context, timestamp, pose, labels); the images'
+sizes are read off the wire format, so neither JPEGs nor lidar are ever copied out of a record.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import logging
+import math
 import sys
+from collections.abc import Iterable
 from typing import Any
 
 from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Frame, Label
@@ -21,29 +26,64 @@ LABEL_TYPES: dict[int, str] = {
 }
 
 
-def frame_summary(frame: Frame) -> dict[str, Any]:
+_CAMERAS = {v.number: v.name for v in CameraName.Name.DESCRIPTOR.values}
+# The fields a summary reads; images are summarised from the record's bytes (image_sizes).
+SUMMARY_FIELDS = ("context", "timestamp_micros", "pose", "laser_labels")
+_IMAGES_FIELD = Frame.DESCRIPTOR.fields_by_name["images"].number
+
+
+def image_sizes(record: bytes | memoryview) -> list[tuple[str, int]]:
+    """``(camera name, JPEG size in bytes)`` of each image of a serialized Frame, read off the
+    wire (CameraImage ``name`` [1] and ``image`` [2]) without parsing or copying the JPEGs.
+    A camera code outside the enum reads as UNKNOWN, as protobuf parses it."""
+    from pipelines.waymo.reader import wire_fields
+
+    buf = memoryview(record)
+    out = []
+    for number, wire, _, value, end in wire_fields(buf):
+        if number != _IMAGES_FIELD or wire != 2:
+            continue
+        name, size = 0, 0
+        for inner, inner_wire, _, inner_value, inner_end in wire_fields(buf[value:end]):
+            if inner == 1 and inner_wire == 0:
+                name = inner_value
+            elif inner == 2 and inner_wire == 2:
+                size = inner_end - inner_value
+        out.append((_CAMERAS.get(name, "UNKNOWN"), size))
+    return out
+
+
+def frame_summary(frame: Frame, images: Iterable[tuple[str, int]] | None = None) -> dict[str, Any]:
     """What one frame holds, as plain JSON-ready values.
 
     Keys: ``segment`` (context name), ``timestamp_micros`` (int, microseconds since the Unix
     epoch), ``images`` (camera name, e.g. "FRONT", to its JPEG's size in bytes), ``laser_labels``
     (count per label type, all five types present, zeros included), ``pose`` (the 16 numbers of
-    ``Frame.pose``: the row-major 4x4 vehicle-to-global transform, metres).
+    ``Frame.pose``: the row-major 4x4 vehicle-to-global transform, metres). ``images``: the
+    ``image_sizes`` of the frame's record when the frame was parsed without its images.
     """
-    images: dict[str, int] = {}
-    for image in frame.images:
-        name = CameraName.Name.Name(image.name)
+    if images is None:
+        images = [(CameraName.Name.Name(i.name), len(i.image)) for i in frame.images]
+    sizes: dict[str, int] = {}
+    for name, size in images:
         # A camera should appear once per frame; summing keeps a duplicate visible, not lost.
-        images[name] = images.get(name, 0) + len(image.image)
+        sizes[name] = sizes.get(name, 0) + size
     counts = dict.fromkeys(LABEL_TYPES.values(), 0)
     for label in frame.laser_labels:
         counts[LABEL_TYPES[label.type]] += 1
     return {
         "segment": frame.context.name,
         "timestamp_micros": int(frame.timestamp_micros),
-        "images": images,
+        "images": sizes,
         "laser_labels": counts,
         "pose": list(frame.pose.transform),
     }
+
+
+def to_json(summary: dict[str, Any]) -> str:
+    """A summary as one line of strict JSON: NaN and infinities (a corrupt pose) as null."""
+    pose = [v if math.isfinite(v) else None for v in summary["pose"]]
+    return json.dumps({**summary, "pose": pose}, allow_nan=False)
 
 
 def format_line(index: int, summary: dict[str, Any]) -> str:
@@ -82,24 +122,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    # Beam is imported here, not at module level, so `drivecast --help` stays fast. Without
-    # its gcp extra, Beam logs an "apitools not found" warning at import: noise on the stderr
-    # that carries this verb's error lines (gs:// paths get their own clear error).
-    root = logging.getLogger()
-    level = root.level
-    root.setLevel(logging.ERROR)
-    try:
-        from apache_beam.io.filesystems import FileSystems
-        from apache_beam.options.pipeline_options import PipelineOptions
+    from google.protobuf.message import DecodeError
 
-        from pipelines.waymo.reader import read_frames
-        from pipelines.waymo.sources import MissingFilesystemError, list_sources
-    finally:
-        root.setLevel(level)
+    from pipelines.waymo.reader import read_frames
+    from pipelines.waymo.sources import MissingFilesystemError, list_sources
+    from pipelines.waymo.tfrecord import RecordError
 
-    # Outside a pipeline nobody has given FileSystems options, and the s3:// filesystem
-    # refuses to start without them.
-    FileSystems.set_options(PipelineOptions([]))
     try:
         sources = list_sources(args.path)
     except (FileNotFoundError, MissingFilesystemError, ValueError) as e:
@@ -115,9 +143,17 @@ def run(args: argparse.Namespace) -> int:
 
     printed = 0
     for source in sources:
-        for index, frame in read_frames(source, on_error="skip", report=report):
-            summary = frame_summary(frame)
-            print(json.dumps(summary) if args.json else format_line(index, summary))
+        frames = read_frames(
+            source, on_error="skip", report=report, fields=SUMMARY_FIELDS, with_data=True
+        )
+        for index, frame, record in frames:
+            try:
+                sizes = image_sizes(record)
+            except DecodeError as e:  # the images were not parsed: their bytes are checked here
+                report(RecordError(source.display, index, f"undecodable images ({e})", fatal=False))
+                continue
+            summary = frame_summary(frame, sizes)
+            print(to_json(summary) if args.json else format_line(index, summary))
             printed += 1
             if args.limit is not None and printed >= args.limit:
                 return 1 if bad else 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,8 +12,9 @@ import pytest
 
 from drivecast.cli import main
 from pipelines.waymo.inspect import frame_summary
-from pipelines.waymo.protos.drivecast_waymo_pb2 import Label
+from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Label
 
+REPO = str(Path(__file__).resolve().parents[3])
 KEYS = {"segment", "timestamp_micros", "images", "laser_labels", "pose"}
 LABEL_KEYS = ["UNKNOWN", "VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST"]
 
@@ -116,3 +118,95 @@ def test_installed_console_script(world_tar):
     rows = [json.loads(line) for line in result.stdout.splitlines()]
     assert [set(r) for r in rows] == [KEYS, KEYS]
     assert [r["segment"] for r in rows] == ["bbb", "bbb"]
+
+
+def _strict_json(line: str):
+    def refuse(constant):
+        raise ValueError(f"not JSON: {constant}")
+
+    return json.loads(line, parse_constant=refuse)
+
+
+def test_json_has_null_for_non_finite_numbers(tmp_path, make_frame, make_records, capsys):
+    frame = make_frame()
+    frame.pose.transform[3] = float("nan")
+    frame.pose.transform[7] = float("inf")
+    frame.pose.transform[11] = float("-inf")
+    path = make_records(tmp_path / "s.tfrecord", [frame.SerializeToString()])
+    assert main(["inspect", str(path), "--json"]) == 0
+    row = _strict_json(capsys.readouterr().out.splitlines()[0])
+    assert row["pose"][3] is None and row["pose"][7] is None and row["pose"][11] is None
+    assert row["pose"][0] == 1.0
+
+
+def test_image_sizes_from_the_wire_equal_the_parsed_ones(make_frame):
+    from pipelines.waymo.inspect import image_sizes
+
+    frame = make_frame(jpeg_bytes={"FRONT": 300_000, "SIDE_LEFT": 5, "FRONT_RIGHT": 128})
+    frame.images.add().name = CameraName.FRONT  # a duplicate camera with no bytes
+    frame.images[0].velocity.v_x = 3.0
+    data = frame.SerializeToString()
+    assert image_sizes(data) == [
+        ("FRONT", 300_000),
+        ("SIDE_LEFT", 5),
+        ("FRONT_RIGHT", 128),
+        ("FRONT", 0),
+    ]
+    assert frame_summary(frame, image_sizes(data)) == frame_summary(frame)
+
+
+def test_undecodable_images_are_a_bad_record(tmp_path, make_frame, make_records, capsys):
+    good = make_frame()
+    bad = make_frame().SerializeToString() + b"\x22\x03\x12\x05a"  # an image claiming 5 bytes
+    path = make_records(tmp_path / "s.tfrecord", [bad, good.SerializeToString()])
+    assert main(["inspect", str(path), "--json"]) == 1
+    out, err = capsys.readouterr()
+    assert len(out.splitlines()) == 1 and "record 0" in err and "undecodable" in err
+
+
+def test_closed_pipe_is_quiet(tmp_path, make_frames, make_records):
+    path = make_records(tmp_path / "s.tfrecord", [f.SerializeToString() for f in make_frames(2000)])
+    cmd = f"{sys.executable} -m drivecast inspect {path} --json | head -1"
+    proc = subprocess.run(
+        ["bash", "-c", cmd],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": REPO},
+    )
+    assert json.loads(proc.stdout)["segment"]
+    assert proc.stderr == ""  # no BrokenPipeError traceback
+
+
+def _sources_imports_beam() -> bool:
+    code = "import sys, pipelines.waymo.sources; print('apache_beam' in sys.modules)"
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": REPO},
+        timeout=120,
+    )
+    return proc.stdout.strip() == "True"
+
+
+@pytest.mark.skipif(
+    _sources_imports_beam(),
+    reason="pipelines/waymo/sources.py still imports Beam at module level (lazy on main)",
+)
+def test_inspecting_a_local_file_imports_no_beam(tmp_path, make_frames, make_records):
+    path = make_records(tmp_path / "s.tfrecord", [f.SerializeToString() for f in make_frames(2)])
+    code = (
+        "import sys\n"
+        "from drivecast.cli import main\n"
+        f"rc = main(['inspect', {str(path)!r}, '--json'])\n"
+        "print(rc, sorted({'apache_beam', 'torch', 'pandas'} & set(sys.modules)))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": REPO},
+        timeout=120,
+    )
+    assert proc.stdout.splitlines()[-1] == "0 []", proc.stderr
