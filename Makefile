@@ -48,6 +48,8 @@ train: etl
 	$(BIN)/drivecast train --store $(STORE) --model all --threads 2 $(TRAIN_ARGS)
 	$(BIN)/drivecast report --store $(STORE)
 
+# An SQL session over the store: history, multi-line statements, .tables, .schema, .mode,
+# .maxrows; nothing it runs may write into the store.
 sql: $(STAMP)
 	$(BIN)/drivecast sql --store $(STORE)
 
