@@ -149,6 +149,24 @@ def _target_after(tokens, start: int, what: str, sql: str) -> str:
     )
 
 
+# COPY options that name files inside the target folder: DuckDB follows a '..' in them out of
+# it, so they may hold no path at all.
+_FILE_NAME_OPTIONS = frozenset({"filename_pattern", "file_extension"})
+
+
+def _check_file_names(options: list[tuple[str, duckdb.token_type]], sql: str) -> None:
+    for k, tok in enumerate(options):
+        if _word(tok) not in _FILE_NAME_OPTIONS:
+            continue
+        value = next((t for t in options[k + 1 : k + 3] if t[1] == _TT.string_const), None)
+        text = _string_value(value[0]) if value else None
+        if text is None or "/" in text or "\\" in text or ".." in text:
+            raise QueryRefused(
+                f"refused: COPY's {tok[0].upper()} must be a plain file name (no '/' or '..'), "
+                f"so that files land in the target folder: {_short(sql)}"
+            )
+
+
 def _write_targets(statement: duckdb.Statement) -> list[str]:
     """The paths ``statement`` would write, for the statement kinds that write files."""
     sql = statement.query
@@ -163,6 +181,7 @@ def _write_targets(statement: duckdb.Statement) -> list[str]:
             if word == "from":  # COPY table FROM 'file': reads a file into a table
                 return []
             if word == "to":
+                _check_file_names(tokens[i + 2 :], sql)
                 return [_target_after(tokens, i + 1, "COPY ... TO", sql)]
         raise QueryRefused(f"refused: cannot tell where this COPY writes: {_short(sql)}")
     if kind == st.EXPORT:

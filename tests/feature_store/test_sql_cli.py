@@ -320,6 +320,10 @@ def _snapshot(root: str) -> dict[str, bytes]:
         "COPY (SELECT 1 AS a) TO '{parent}' (FORMAT parquet, PARTITION_BY (a), OVERWRITE)",
         "COPY (SELECT 1 AS a) TO 'file://{store}/f.csv'",
         "COPY (SELECT 1 AS a) TO $${store}/d.csv$$",
+        "COPY (SELECT 1 AS a, 2 AS b) TO '{parent}/out' "
+        "(FORMAT csv, PARTITION_BY (a), FILENAME_PATTERN '../../store/x_{{i}}')",
+        "COPY (SELECT 1 AS a) TO '{parent}/out2' (FORMAT csv, PER_THREAD_OUTPUT, "
+        "FILE_EXTENSION '/../../store/y')",
         "ATTACH '{store}/x.duckdb' AS w",
         "EXPORT DATABASE '{store}/export'",
         "EXPLAIN ANALYZE COPY (SELECT 1) TO '{store}/e.csv'",
