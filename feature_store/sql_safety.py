@@ -7,11 +7,13 @@ Two rules, both applied to each statement as DuckDB's own parser splits and type
   target as a quoted path (anything else is refused, as it cannot be checked before it runs);
   the path is resolved as DuckDB resolves it (``~``, relative to the working directory, ``..``)
   and then through symlinks, and it is refused when it lies inside the store or the store
-  inside it (an ``OVERWRITE`` of a parent folder would wipe the store). ``EXPLAIN`` and
-  ``PREPARE`` are checked by the statement they wrap, and ``import_database`` (which runs the
-  statements of files) is refused. Settings that name paths (``temp_directory``,
-  ``home_directory``, ...) are locked by the connection itself (``catalog.connect_local``),
-  so ``~`` and relative paths keep meaning what this check takes them to mean.
+  inside it (an ``OVERWRITE`` of a parent folder would wipe the store); COPY's
+  ``FILENAME_PATTERN`` and ``FILE_EXTENSION`` may not hold a path (DuckDB follows their
+  ``..``). ``EXPLAIN`` and ``PREPARE`` are checked by the statement they wrap, and
+  ``import_database`` (which runs the statements of files) is refused. Settings that name
+  paths (``temp_directory``, ``home_directory``, ...) are locked by the connection itself
+  (feature_store.views.connect_local), so ``~`` and relative paths keep meaning what this
+  check takes them to mean.
 - ``check_sandboxed`` (queries over HTTP): only queries (SELECT, DESCRIBE, SHOW, SUMMARIZE,
   and EXPLAIN of those). The sandboxed connection (``catalog.connect_sandboxed``) also turns
   off DuckDB's file access outside the store, extensions and configuration changes, so a
