@@ -13,7 +13,8 @@ Legs, frames/s, each a full pass over the file, the same fields touched after pa
 - ``etl read``: ``read_frames(fields=SEGMENT_FIELDS)``, the ETL's read path;
 - ``etl read, tar member``: the same from the tar (target: within 5 % of the file);
 - ``inspect --json``: the whole ``drivecast inspect --json FILE > /dev/null`` in a fresh
-  interpreter, start-up included; its start-up alone is ``inspect`` on a 1-frame file;
+  interpreter, start-up included; its start-up alone is ``inspect`` on a 1-frame file, beside
+  ``python -c pass`` (the interpreter's own start, which no CLI can beat);
 - ``tf.data``: Waymo's tutorial path (``TFRecordDataset`` + ``ParseFromString``) when
   TensorFlow is importable, else reported as skipped.
 
@@ -45,6 +46,7 @@ RECORD_BYTES = 4_900_000
 LABELS = 50
 CAMERAS = (1, 2, 3, 4, 5)
 SEGMENT = "12345678901234567890_1000_000_1020_000"
+STARTUP_LEGS = ("inspect start-up", "python -c pass")
 
 
 def build_record(
@@ -172,6 +174,13 @@ def inspect_cli(path: Path) -> float:
     return time.perf_counter() - t0
 
 
+def interpreter_start() -> float:
+    """Wall seconds of ``python -c pass``: the floor under any CLI's start-up on this machine."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "pass"], check=True)
+    return time.perf_counter() - t0
+
+
 def _timed(fn, *args) -> tuple[float, int]:
     t0 = time.perf_counter()
     n = fn(*args)
@@ -213,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
             "etl read, tar member": lambda: _timed(etl_read, tar_source),
             "inspect --json (CLI)": lambda: (inspect_cli(path), args.frames),
             "inspect start-up": lambda: (inspect_cli(tiny), 1),
+            "python -c pass": lambda: (interpreter_start(), 1),
         }
         if have_tf:
             legs["tf.data"] = lambda: _timed(tf_data, path)
@@ -223,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         for rep in range(args.repeats):
             for name in names if rep % 2 == 0 else names[::-1]:
                 seconds, n = legs[name]()
-                if n != (1 if name == "inspect start-up" else args.frames):
+                if n != (1 if name in STARTUP_LEGS else args.frames):
                     raise SystemExit(f"{name} read {n} frames, not {args.frames}")
                 times[name].append(seconds)
         size = os.path.getsize(path)
@@ -232,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(folder, ignore_errors=True)
 
     med = {k: statistics.median(v) for k, v in times.items()}
-    fps = {k: args.frames / v for k, v in med.items() if k != "inspect start-up"}
+    fps = {k: args.frames / v for k, v in med.items() if k not in STARTUP_LEGS}
     print(
         f"{args.frames} records of {size / args.frames / 1e6:.2f} MB | median of {args.repeats} "
         f"alternating runs | load average {os.getloadavg()[0]:.2f}"
@@ -244,10 +254,16 @@ def main(argv: list[str] | None = None) -> int:
     if not have_tf:
         print("  tf.data                  skipped: TensorFlow is not importable here")
     startup = med["inspect start-up"]
-    steady = args.frames / max(med["inspect --json (CLI)"] - startup, 1e-9)
+    work = med["inspect --json (CLI)"] - startup
+    steady = (
+        f"inspect without it {args.frames / work:.1f} frames/s, "
+        f"{args.frames / work / fps['bare loop']:.2f}x bare"
+        if work > 0
+        else "the file is too small to tell inspect's reading from its start-up"
+    )
     print(
-        f"  inspect start-up (1 small frame, whole CLI) {startup:.3f} s (target < 0.3); "
-        f"inspect without it {steady:.1f} frames/s, {steady / fps['bare loop']:.2f}x bare"
+        f"  inspect start-up (1 small frame, whole CLI) {startup:.3f} s (target < 0.3; "
+        f"python -c pass {med['python -c pass']:.3f} s); {steady}"
     )
     print(
         f"  tar member / plain file: {fps['etl read, tar member'] / fps['etl read']:.3f} "
