@@ -212,6 +212,7 @@ def connect_sandboxed(store_dir: str) -> duckdb.DuckDBPyConnection:
     try:
         con.execute("SET allowed_directories = ?", [[root + os.sep]])
         con.execute("SET enable_external_access = false")
+        con.execute("SET enable_progress_bar = false")  # a server's stderr is no terminal
         create_views(con, root)
         con.execute("SET lock_configuration = true")
     except BaseException:
@@ -220,8 +221,28 @@ def connect_sandboxed(store_dir: str) -> duckdb.DuckDBPyConnection:
     return con
 
 
-def execute_sandboxed(con: duckdb.DuckDBPyConnection, sql: str) -> pa.Table:
-    """Run the queries of ``sql`` on a ``connect_sandboxed`` connection; the last one's rows.
+def _rows(rel: duckdb.DuckDBPyRelation, max_rows: int | None) -> pa.Table:
+    """A query's rows as Arrow, streamed and stopped after ``max_rows`` when given."""
+    if max_rows is None:
+        return rel.to_arrow_table()
+    reader = rel.to_arrow_reader(max(1, min(max_rows, 10_000)))
+    batches, n = [], 0
+    try:
+        for batch in reader:
+            if n >= max_rows:
+                break
+            batches.append(batch)
+            n += batch.num_rows
+    finally:
+        reader.close()
+    return pa.Table.from_batches(batches, schema=reader.schema).slice(0, max_rows)
+
+
+def execute_sandboxed(
+    con: duckdb.DuckDBPyConnection, sql: str, max_rows: int | None = None
+) -> pa.Table:
+    """Run the queries of ``sql`` on a ``connect_sandboxed`` connection; the last one's rows
+    (at most ``max_rows``: ask for one more to know whether there are more).
 
     Raises ``QueryRefused`` (one line) for any statement that is not a query, and for a query
     DuckDB refuses (a file outside the store); other DuckDB errors (syntax, unknown column)
@@ -234,7 +255,7 @@ def execute_sandboxed(con: duckdb.DuckDBPyConnection, sql: str) -> pa.Table:
     for statement in parsed:
         try:
             rel = con.sql(statement.query)
-            result = rel.to_arrow_table() if rel is not None else pa.table({})
+            result = _rows(rel, max_rows) if rel is not None else pa.table({})
         except duckdb.PermissionException as e:
             raise QueryRefused(f"refused: only the store's files can be read here ({e})") from e
     return result

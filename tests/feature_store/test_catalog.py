@@ -307,3 +307,10 @@ def test_sandbox_refuses_writes_reads_outside_and_changes(
 def test_sandbox_lets_sql_errors_through_as_duckdb_errors(sandbox):
     with pytest.raises(duckdb.Error, match="no_such_column"):
         catalog.execute_sandboxed(sandbox, "SELECT no_such_column FROM objects")
+
+
+def test_sandbox_stops_reading_after_max_rows(sandbox):
+    got = catalog.execute_sandboxed(sandbox, "SELECT * FROM range(100000000) t(i)", max_rows=41)
+    assert got.num_rows == 41 and got.column("i").to_pylist()[-1] == 40
+    small = catalog.execute_sandboxed(sandbox, "SELECT * FROM objects", max_rows=41)
+    assert small.num_rows == 5 and small.column_names == OBJECTS.names
