@@ -18,7 +18,9 @@ Legs, frames/s, each a full pass over the file, the same fields touched after pa
 - ``tf.data``: Waymo's tutorial path (``TFRecordDataset`` + ``ParseFromString``) when
   TensorFlow is importable, else reported as skipped.
 
-Repetitions alternate the legs' order; medians are reported, with the ratios to the bare loop.
+Repetitions alternate the legs' order. Rates are medians over repetitions; a ratio is the
+median of the per-repetition ratios (two legs of one repetition run seconds apart, so load that
+comes and goes on a shared machine hits both alike).
 
     .venv/bin/python benchmarks/reader.py               # 60 frames, 7 repetitions
     .venv/bin/python benchmarks/reader.py --quick       # 8 frames, 3 repetitions
@@ -98,8 +100,15 @@ def write_inputs(folder: Path, frames: int) -> tuple[Path, Path, Path]:
     with open(path, "wb") as f:
         for i in range(frames):
             f.write(encode_record(build_record(i, pool)))
-    with tarfile.open(tar_path, "w") as tar:
-        tar.add(path, arcname=member)
+    # The tar is written with large writes, as the segment file is: the page cache keeps a
+    # file written in 16 KB pieces (tarfile's copy buffer) in small folios, which read back
+    # ~20-40 % slower whoever reads them, and that would be measured instead of the reader.
+    info = tarfile.TarInfo(member)
+    info.size = path.stat().st_size
+    with open(tar_path, "wb") as out, open(path, "rb") as f:
+        out.write(info.tobuf(format=tarfile.GNU_FORMAT))
+        shutil.copyfileobj(f, out, 64 << 20)
+        out.write(b"\0" * ((-info.size) % tarfile.BLOCKSIZE + 2 * tarfile.BLOCKSIZE))
     tiny.write_bytes(encode_record(build_record(0, pool, image_bytes=1000, record_bytes=0)))
     return path, tar_path, tiny
 
@@ -247,10 +256,14 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.frames} records of {size / args.frames / 1e6:.2f} MB | median of {args.repeats} "
         f"alternating runs | load average {os.getloadavg()[0]:.2f}"
     )
-    tf_fps = fps.get("tf.data")
+
+    def ratio(leg: str, base: str) -> float:
+        """Median over repetitions of base's time / leg's time (leg's speed relative to base)."""
+        return statistics.median(b / x for x, b in zip(times[leg], times[base], strict=True))
+
     for name, rate in fps.items():
-        vs_tf = f"  {rate / tf_fps:5.2f}x tf.data" if tf_fps else ""
-        print(f"  {name:24s} {rate:8.1f} frames/s  {rate / fps['bare loop']:5.2f}x bare{vs_tf}")
+        vs_tf = f"  {ratio(name, 'tf.data'):5.2f}x tf.data" if "tf.data" in times else ""
+        print(f"  {name:24s} {rate:8.1f} frames/s  {ratio(name, 'bare loop'):5.2f}x bare{vs_tf}")
     if not have_tf:
         print("  tf.data                  skipped: TensorFlow is not importable here")
     startup = med["inspect start-up"]
@@ -266,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         f"python -c pass {med['python -c pass']:.3f} s); {steady}"
     )
     print(
-        f"  tar member / plain file: {fps['etl read, tar member'] / fps['etl read']:.3f} "
+        f"  tar member / plain file: {ratio('etl read, tar member', 'etl read'):.3f} "
         "(target within 5 %)"
     )
     print(
