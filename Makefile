@@ -13,7 +13,7 @@ INPUT ?=
 SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth train sql test lint format proto bench bench-etl clean
+.PHONY: setup etl synth train sql test lint format proto bench bench-etl bench-sql clean
 
 setup: $(STAMP)
 
@@ -72,7 +72,8 @@ proto: $(STAMP)
 # Benchmarks print a figure and its ratio to a baseline measured in the same run
 # (benchmarks/README.md). BENCH_ARGS=--quick for a smoke run of the ETL ones.
 BENCH_ARGS ?=
-bench: bench-etl
+bench: bench-etl bench-sql
+	$(BIN)/python benchmarks/reader.py
 	$(BIN)/python benchmarks/synth.py
 	$(BIN)/python benchmarks/render.py
 	$(BIN)/python benchmarks/detection.py
@@ -83,6 +84,10 @@ bench-etl: $(STAMP)
 	$(BIN)/python benchmarks/rerun.py $(BENCH_ARGS)
 	$(BIN)/python benchmarks/etl_memory.py $(BENCH_ARGS)
 	$(BIN)/python benchmarks/embed_stage.py $(BENCH_ARGS)
+
+# One query through `drivecast sql` against bare DuckDB, on the store `make etl` builds.
+bench-sql: etl
+	$(BIN)/python benchmarks/sql.py --store $(STORE)
 
 clean:
 	rm -rf $(DATA) .pytest_cache
