@@ -29,6 +29,9 @@ class Column:
     unit: str = ""
     frame: str = ""  # GLOBAL | VEHICLE | "" (no frame)
     nullable: bool = False
+    # Names of the integer codes 0, 1, ... of an enumerated column: files keep the codes, SQL
+    # views show the names (an ENUM), so queries can say ``type = 'CYCLIST'``.
+    enum: tuple[str, ...] = ()
 
     def field(self) -> pa.Field:
         meta = {"description": self.description, "unit": self.unit, "frame": self.frame}
@@ -79,6 +82,8 @@ def _vec(prefix: str, what: str, unit: str, frame: str, axes: str = "xyz") -> tu
 
 
 STRING, INT64, INT32, BOOL = pa.string(), pa.int64(), pa.int32(), pa.bool_()
+# Label.Type of the Waymo format (docs/waymo-format.md), without the TYPE_ prefix, by code.
+LABEL_TYPES = ("UNKNOWN", "VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST")
 
 SEGMENT = Column("segment", STRING, "the segment's context name")
 TIMESTAMP = Column("timestamp_micros", INT64, "frame timestamp", "us")
@@ -88,7 +93,10 @@ CAMERA = Column("camera", STRING, "camera name as in the CameraName enum, e.g. F
 SOURCE = Column("source", STRING, "the file (and tar member) the record came from")
 IMAGE_SHA256 = Column("image_sha256", STRING, "sha256 of the camera JPEG's bytes (hex)")
 LABEL_TYPE = Column(
-    "type", INT32, "Label.Type: 0 unknown, 1 vehicle, 2 pedestrian, 3 sign, 4 cyclist"
+    "type",
+    INT32,
+    "Label.Type: 0 unknown, 1 vehicle, 2 pedestrian, 3 sign, 4 cyclist (names in SQL)",
+    enum=LABEL_TYPES,
 )
 MODEL_ID = Column(
     "model_id", STRING, "embedding model, weights and preprocessing; vectors never mix across ids"
