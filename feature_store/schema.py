@@ -243,7 +243,29 @@ LEDGER = Table(
         SEGMENT,
         SPLIT,
         SOURCE,
-        Column("status", STRING, "ok | failed"),
+        Column(
+            "source_fingerprint",
+            STRING,
+            "what was read: file or member name, offset, size (bytes), file mtime (ns); a "
+            "source that no longer matches is processed again",
+        ),
+        Column(
+            "other_sources",
+            pa.list_(STRING),
+            "fingerprints of other sources of the same segment, not read (exact copies, or "
+            "conflicting sources with fewer frames: dead_letters names them)",
+        ),
+        Column(
+            "files",
+            pa.list_(STRING),
+            "the segment's table files, relative to the store; one missing makes the segment "
+            "pending again",
+        ),
+        Column(
+            "status",
+            STRING,
+            "ok | partial (frames written, some records dead-lettered) | failed (no frame)",
+        ),
         Column("n_records", INT64, "records read"),
         Column("n_frames", INT64, "frames written"),
         Column("n_objects", INT64, "labels written"),
@@ -265,7 +287,13 @@ DEAD_LETTERS = Table(
         SOURCE,
         Column("record_index", INT64, "0-based index of the record in its file (-1: whole file)"),
         Column("segment", STRING, "the segment's context name, when known", nullable=True),
-        Column("stage", STRING, "read | parse | features | images | embed"),
+        Column(
+            "stage",
+            STRING,
+            "list (an input that is not a readable tar, a truncated member) | read | parse "
+            "(not a Frame, a non-finite value, another segment's frame) | segment | images | "
+            "embed | conflict (a source of a segment already read from another source)",
+        ),
         Column("reason", STRING, "what was wrong"),
     ),
 )

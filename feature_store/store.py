@@ -7,14 +7,19 @@ Layout under a store root ``DIR`` (hive-style partition folders, so DuckDB prune
     DIR/ledger/<segment>.parquet          one row per segment, overwritten by every run
     DIR/dead_letters/<name>.parquet       one file per segment or source file
 
-Partition values and segment names are percent-encoded in paths (``urllib.parse.quote``), which
-DuckDB decodes when it reads the partitions back; plain names such as ``training`` or
-``FRONT`` are unchanged.
+Partition values are percent-encoded in paths (``urllib.parse.quote``), which DuckDB decodes
+when it reads the partitions back; plain values such as ``training`` or ``FRONT`` are unchanged.
+A segment's file name is ``file_stem(segment)``: the name itself when it is short and plain, else
+a bounded, escaped prefix and a hash of the whole name, so that no segment name (300
+characters, ``/``, ``..``, unicode) can fail a write or reach outside its folder. The real name
+is always in the rows.
 
 Every write goes to ``<file>.tmp-<uuid>`` in the final file's directory and is then renamed over
 the final name with ``os.replace``, so a reader sees either the old file or the new one, never a
 half-written one, and a crashed run leaves at most temporary files (``cleanup_temp``) that no
-``*.parquet`` glob matches. A rerun simply rewrites a segment's files.
+``*.parquet`` glob matches. ``stage_table`` + ``commit`` split the two steps, so that a segment's
+tables are all written before any is renamed into place: a full disk then leaves the previous
+files untouched. A rerun simply rewrites a segment's files.
 
 Paths are plain strings handled with ``os`` and pyarrow's local filesystem; the API is path-based
 so that an object-store backend can come later behind the same functions.
@@ -32,6 +37,7 @@ import re
 import time
 import uuid
 from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass
 from typing import Any
 from urllib.parse import quote
 
@@ -89,26 +95,38 @@ def partition_dir(store: str, table: Table, partitions: Mapping[str, str] | None
     return os.path.join(table_dir(store, table), *parts)
 
 
+# A name kept as it is: short, plain ASCII, not hidden, never mistaken for a temporary file.
+_PLAIN_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,119}")
+_ESCAPED_PREFIX = 64
+
+
+def file_stem(name: str) -> str:
+    """The file name (without ``.parquet``) of a segment or source ``name``, stable across runs.
+
+    A plain name (``[A-Za-z0-9_.-]``, at most 120 characters, not starting with a dot) is kept.
+    Any other is its first 64 characters with each but ``[A-Za-z0-9_-]`` replaced by ``_``, then
+    ``~`` and 16 hex digits of the sha256 of the whole name: at most 81 characters, one path
+    component, and never equal to a kept name (those hold no ``~``).
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a segment or source name must be a non-empty string, got {name!r}")
+    if _PLAIN_NAME.fullmatch(name) and TMP_MARK not in name:
+        return name
+    prefix = re.sub(r"[^A-Za-z0-9_-]", "_", name[:_ESCAPED_PREFIX])  # no dot: never hidden
+    digest = hashlib.sha256(name.encode("utf-8", "surrogatepass")).hexdigest()[:16]
+    return f"{prefix}~{digest}"
+
+
 def segment_file(
     store: str, table: Table, segment: str, partitions: Mapping[str, str] | None = None
 ) -> str:
     """The path of ``segment``'s file of ``table`` in the partition ``partitions``."""
-    name = _path_part(segment, "segment") + PARQUET
-    return os.path.join(partition_dir(store, table, partitions), name)
+    return os.path.join(partition_dir(store, table, partitions), file_stem(segment) + PARQUET)
 
 
 def dead_letter_name(name: str) -> str:
-    """A file-name-safe form of a segment or source name, stable across runs.
-
-    Safe names are kept; any other name has its unsafe characters replaced by ``_`` and gets a
-    short hash of the original appended, so two sources never share a file.
-    """
-    if not name:
-        raise ValueError("dead-letter file name must be non-empty")
-    safe = re.sub(r"[^A-Za-z0-9_.-]", "_", name).strip(".") or "_"
-    if safe == name:
-        return name
-    return f"{safe}-{hashlib.sha256(name.encode()).hexdigest()[:8]}"
+    """The dead-letter file stem of a segment or source ``name`` (``file_stem``)."""
+    return file_stem(name)
 
 
 def ledger_file(store: str, segment: str) -> str:
@@ -127,8 +145,9 @@ def segment_files(store: str, table: Table, segment: str) -> list[str]:
 
     The ETL uses it to remove files a rerun no longer writes (say, a partition that moved).
     """
-    name = _path_part(segment, "segment") + PARQUET
-    return [p for p in table_files(store, table) if os.path.basename(p) == name]
+    levels = ["*"] * len(table.partition_by)  # one folder level per partition column
+    pattern = os.path.join(glob.escape(table_dir(store, table)), *levels, file_stem(segment))
+    return sorted(glob.glob(pattern + PARQUET))
 
 
 # ---------------------------------------------------------------------------------- validation
@@ -270,8 +289,16 @@ def _dictionary_columns(schema: pa.Schema) -> list[str]:
     ]
 
 
-def _atomic_write(path: str, schema: pa.Schema, tables: Iterable[pa.Table]) -> str:
-    """Write ``tables`` (each one row group or more) to ``path`` via a temp file + os.replace."""
+@dataclass(frozen=True)
+class Staged:
+    """A table file written to its temporary name, not yet in place (``commit`` renames it)."""
+
+    tmp: str
+    path: str
+
+
+def _stage(path: str, schema: pa.Schema, tables: Iterable[pa.Table]) -> Staged:
+    """Write ``tables`` (each one row group or more) to a temp file beside ``path``."""
     directory = os.path.dirname(path)
     os.makedirs(directory, exist_ok=True)
     tmp = f"{path}{TMP_MARK}{uuid.uuid4().hex}"
@@ -284,14 +311,55 @@ def _atomic_write(path: str, schema: pa.Schema, tables: Iterable[pa.Table]) -> s
                     writer.write_table(t.replace_schema_metadata(schema.metadata))
             sink.flush()
             os.fsync(sink.fileno())
-        os.replace(tmp, path)
     except BaseException:
-        try:
-            os.remove(tmp)
-        except FileNotFoundError:
-            pass
+        discard([Staged(tmp, path)])
         raise
-    return path
+    return Staged(tmp, path)
+
+
+def commit(staged: Iterable[Staged]) -> list[str]:
+    """Rename staged files into place (``os.replace``: needs no free space); their paths."""
+    done = []
+    for s in staged:
+        os.replace(s.tmp, s.path)
+        done.append(s.path)
+    return done
+
+
+def discard(staged: Iterable[Staged]) -> None:
+    """Remove staged files that will not be committed (best effort: a failed removal is left
+    to ``cleanup_temp``)."""
+    for s in staged:
+        with contextlib.suppress(OSError):
+            os.remove(s.tmp)
+
+
+def stage_table(
+    store: str,
+    table: Table,
+    segment: str,
+    rows: Rows | Iterable[Rows],
+    partitions: Mapping[str, str] | None = None,
+    metadata: Mapping[str, Any] | None = None,
+) -> Staged:
+    """``write_table``'s first step: validate and write the file under its temporary name."""
+    schema = table.arrow_schema(_metadata(metadata))
+    if isinstance(rows, pa.Table | pa.RecordBatch | Mapping) or hasattr(rows, "to_dict"):
+        chunks: Iterator[Rows] = iter([rows])
+    else:
+        chunks = iter(rows)
+    first = next(chunks, None)
+    if first is None:
+        first = {c.name: pa.array([], type=c.type) for c in table.file_columns()}
+    first_table, parts = conform(table, first, partitions)
+    path = segment_file(store, table, segment, parts)
+
+    def conformed() -> Iterator[pa.Table]:
+        yield first_table
+        for chunk in chunks:
+            yield conform(table, chunk, parts)[0]
+
+    return _stage(path, schema, conformed())
 
 
 def write_table(
@@ -313,23 +381,12 @@ def write_table(
     code version) goes into the file's key-value metadata, non-strings JSON-encoded, beside the
     schema's own field metadata (descriptions, units, frames).
     """
-    schema = table.arrow_schema(_metadata(metadata))
-    if isinstance(rows, pa.Table | pa.RecordBatch | Mapping) or hasattr(rows, "to_dict"):
-        chunks: Iterator[Rows] = iter([rows])
-    else:
-        chunks = iter(rows)
-    first = next(chunks, None)
-    if first is None:
-        first = {c.name: pa.array([], type=c.type) for c in table.file_columns()}
-    first_table, parts = conform(table, first, partitions)
-    path = segment_file(store, table, segment, parts)
-
-    def conformed() -> Iterator[pa.Table]:
-        yield first_table
-        for chunk in chunks:
-            yield conform(table, chunk, parts)[0]
-
-    return _atomic_write(path, schema, conformed())
+    staged = stage_table(store, table, segment, rows, partitions, metadata)
+    try:
+        return commit([staged])[0]
+    except BaseException:
+        discard([staged])
+        raise
 
 
 def cleanup_temp(store: str, older_than_s: float | None = None) -> list[str]:
@@ -375,13 +432,36 @@ def write_ledger_row(
     return write_table(store, LEDGER, row["segment"], columns, metadata=metadata)
 
 
+def remove_ledger_row(store: str, segment: str) -> bool:
+    """Remove ``segment``'s ledger row (it becomes pending); whether there was one."""
+    try:
+        os.remove(ledger_file(store, segment))
+    except FileNotFoundError:
+        return False
+    return True
+
+
 def read_ledger(store: str) -> dict[str, dict[str, Any]]:
-    """Every segment's ledger row, keyed by segment (empty for a fresh store)."""
+    """Every segment's ledger row, keyed by segment (empty for a fresh store).
+
+    Columns an older file lacks are None. A ledger file that cannot be read (damaged by hand,
+    say) is left out, so its segment is pending again rather than the whole store unreadable.
+    """
     files = table_files(store, LEDGER)
     if not files:
         return {}
-    rows = ds.dataset(files, format="parquet", schema=LEDGER.arrow_schema()).to_table()
-    return {r["segment"]: r for r in rows.to_pylist()}
+    schema = LEDGER.arrow_schema()
+    try:
+        rows = ds.dataset(files, format="parquet", schema=schema).to_table().to_pylist()
+    except (OSError, pa.ArrowException):
+        rows = []
+        for path in files:
+            try:
+                one = ds.dataset(path, format="parquet", schema=schema).to_table()
+            except (OSError, pa.ArrowException):
+                continue
+            rows.extend(one.to_pylist())
+    return {r["segment"]: r for r in rows}
 
 
 # ------------------------------------------------------------------------------ dead letters
@@ -398,8 +478,7 @@ def write_dead_letters(
     Zero rows still write an (empty) file, so a rerun that no longer rejects anything clears
     the previous run's letters.
     """
-    path_name = dead_letter_name(name)
-    return write_table(store, DEAD_LETTERS, path_name, rows, metadata=metadata)
+    return write_table(store, DEAD_LETTERS, name, rows, metadata=metadata)
 
 
 # ------------------------------------------------------------------------------- embeddings

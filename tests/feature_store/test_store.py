@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import glob
 import os
+import re
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -45,7 +46,11 @@ def test_partitions_from_argument_and_encoded(tmp_path):
         root, EMBEDDINGS, "seg/1", rows, partitions={"model_id": "r18/v1", "camera": "FRONT"}
     )
     assert path == os.path.join(
-        root, "embeddings", "model_id=r18%2Fv1", "camera=FRONT", "seg%2F1.parquet"
+        root,
+        "embeddings",
+        "model_id=r18%2Fv1",
+        "camera=FRONT",
+        store.file_stem("seg/1") + ".parquet",
     )
     assert store.segment_files(root, EMBEDDINGS, "seg/1") == [path]
 
@@ -151,8 +156,11 @@ def test_partition_argument_must_agree_with_rows(tmp_path):
 def test_ledger_round_trip_and_overwrite(tmp_path):
     root = str(tmp_path)
     assert store.read_ledger(root) == {}
-    row = {k: v[0] for k, v in example_rows(LEDGER, 1).items()}
+    row = {
+        k: v[0] for k, v in example_rows(LEDGER, 1).items() if k not in ("files", "other_sources")
+    }
     row.update(segment="seg1", status="ok", config_hash="c1", code_version="v1")
+    row.update(files=["frames/split=training/seg1.parquet"], other_sources=[])
     path = store.write_ledger_row(root, row, metadata={"config": row["config_json"]})
     assert path == os.path.join(root, "ledger", "seg1.parquet")
     assert store.read_ledger(root) == {"seg1": row}
@@ -174,7 +182,7 @@ def test_dead_letters_round_trip(tmp_path):
     }
     path = store.write_dead_letters(root, source, rows)
     name = os.path.basename(path)
-    assert name.startswith("gs___bucket_training_0000.tar-") and name.endswith(".parquet")
+    assert name.startswith("gs___bucket_training_0000_tar~") and name.endswith(".parquet")
     assert os.path.dirname(path) == os.path.join(root, "dead_letters")
     assert pq.read_table(path).to_pydict() == rows
     assert store.dead_letter_name("seg1") == "seg1"
@@ -208,3 +216,64 @@ def test_pandas_dataframe_input(tmp_path):
     path = store.write_table(str(tmp_path), OBJECTS, "s", frame)
     back = pq.read_table(path)
     assert back.num_rows == 3 and back.schema.field("segment").type == pa.string()
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "x" * 300,
+        "a/b",
+        "../../etc",
+        "..",
+        ".hidden",
+        "ünï-cödé 名前",
+        "seg.parquet.tmp-1",
+        "a\x00b",
+    ],
+)
+def test_any_segment_name_gives_a_safe_bounded_file_name(tmp_path, name):
+    """Defect 1: a 300-character context name failed the write with ENAMETOOLONG."""
+    root = str(tmp_path)
+    stem = store.file_stem(name)
+    assert len(stem) <= 81 and re.fullmatch(
+        r"[A-Za-z0-9_][A-Za-z0-9_.~-]*|[A-Za-z0-9_.-]*~[0-9a-f]{16}", stem
+    )
+    rows = example_rows(OBJECTS, 2, segment=name, split="training")
+    path = store.write_table(root, OBJECTS, name, rows)
+    assert os.path.dirname(path) == os.path.join(root, "objects", "split=training")
+    assert pq.read_table(path).column("segment").to_pylist() == [name, name]  # the real name
+    assert store.segment_files(root, OBJECTS, name) == [path]
+    assert store.cleanup_temp(root) == []
+
+
+def test_file_stems_keep_plain_names_and_never_collide():
+    assert store.file_stem("10017090168044687777_6380_000_6400_000") == (
+        "10017090168044687777_6380_000_6400_000"
+    )
+    names = ["a/b", "a_b", "a?b", "x" * 300, "x" * 301, "a_b~" + "0" * 16]
+    assert len({store.file_stem(n) for n in names}) == len(names)
+
+
+def test_staged_files_appear_only_when_committed(tmp_path):
+    root = str(tmp_path)
+    first = store.write_table(root, OBJECTS, "s", example_rows(OBJECTS, 2, split="training"))
+    staged = store.stage_table(root, OBJECTS, "s", example_rows(OBJECTS, 5, split="training"))
+    assert staged.path == first and pq.read_table(first).num_rows == 2
+    store.discard([staged])
+    assert tmp_files(root) == [] and pq.read_table(first).num_rows == 2
+    staged = store.stage_table(root, OBJECTS, "s", example_rows(OBJECTS, 5, split="training"))
+    assert store.commit([staged]) == [first] and pq.read_table(first).num_rows == 5
+
+
+def test_an_unreadable_ledger_file_costs_only_its_segment(tmp_path):
+    root = str(tmp_path)
+    row = {
+        k: v[0] for k, v in example_rows(LEDGER, 1).items() if k not in ("files", "other_sources")
+    }
+    row.update(files=[], other_sources=[])
+    for seg in ("a", "b"):
+        store.write_ledger_row(root, {**row, "segment": seg})
+    with open(store.ledger_file(root, "a"), "wb") as f:
+        f.write(b"garbage")
+    assert set(store.read_ledger(root)) == {"b"}
+    assert store.remove_ledger_row(root, "b") and not store.remove_ledger_row(root, "b")
