@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         from apache_beam.options.pipeline_options import PipelineOptions
 
         from pipelines.waymo.reader import read_frames
-        from pipelines.waymo.sources import MissingFilesystemError, list_sources
+        from pipelines.waymo.sources import MissingFilesystemError, scan_inputs, truncation_reason
     finally:
         root.setLevel(level)
 
@@ -101,12 +101,20 @@ def run(args: argparse.Namespace) -> int:
     # refuses to start without them.
     FileSystems.set_options(PipelineOptions([]))
     try:
-        sources = list_sources(args.path)
+        listing = scan_inputs(args.path)
     except (FileNotFoundError, MissingFilesystemError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    sources = listing.sources
 
     bad = 0
+    for problem in listing.problems:  # a file that is not a tar, a damaged or cut tar
+        bad += 1
+        print(f"error: {problem.source}: {problem.reason}", file=sys.stderr)
+    for source in sources:
+        if source.missing_bytes:  # its complete records are still printed below
+            bad += 1
+            print(f"error: {source.display}: {truncation_reason(source)}", file=sys.stderr)
 
     def report(error: Exception) -> None:
         nonlocal bad

@@ -14,6 +14,7 @@ Everything here is picklable, so sources can be shipped to Beam workers.
 
 from __future__ import annotations
 
+import functools
 import glob
 import importlib.util
 import io
@@ -21,7 +22,7 @@ import os.path
 import posixpath
 import tarfile
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import BinaryIO
 
 # Schemes whose Beam filesystem needs an extra, and a module that the extra installs.
@@ -33,7 +34,8 @@ _GLOB_CHARS = frozenset("*?[")
 
 
 class MissingFilesystemError(ImportError):
-    """A path's scheme (gs://, s3://) needs an optional extra that is not installed."""
+    """A path's scheme (gs://, s3://) cannot be used here: it needs an optional extra that is
+    not installed, or (s3://) credentials that are not configured."""
 
 
 @dataclass(frozen=True)
@@ -43,12 +45,17 @@ class SegmentSource:
     ``path`` is the file as FileSystems names it (local path or URL); ``member`` the member's
     name inside the tar, or None for a plain file. ``offset`` and ``size`` (bytes) locate the
     segment's data in ``path``: the member's data for a tar, 0 and the file's size otherwise.
+    ``mtime_ns`` is the file's modification time (ns since the epoch; 0 when unknown).
+    ``missing_bytes`` > 0 says the tar ends inside this member: ``size`` bytes are present, that
+    many more were declared in its header.
     """
 
     path: str
     member: str | None
     offset: int
     size: int
+    mtime_ns: int = 0
+    missing_bytes: int = 0
 
     @property
     def display(self) -> str:
@@ -56,6 +63,14 @@ class SegmentSource:
         tar member (e.g. ``/data/training_0000.tar/segment-..._with_camera_labels.tfrecord``).
         """
         return self.path if self.member is None else f"{self.path}/{self.member}"
+
+    @property
+    def fingerprint(self) -> str:
+        """What identifies the bytes read, wherever the file is mounted: the file or member
+        name, offset, size and the file's mtime. The ledger keeps it, so a source that changed
+        (cut, completed, replaced) is processed again, and a moved tar is not."""
+        name = self.member if self.member is not None else posixpath.basename(self.path)
+        return f"{name}@{self.offset}+{self.size}:{self.mtime_ns}"
 
     def open(self) -> BinaryIO:
         """A binary stream over exactly this segment's bytes (seekable within them)."""
@@ -143,6 +158,26 @@ def _module_available(name: str) -> bool:
         return False
 
 
+def _s3_configured() -> bool:
+    """Whether Beam's S3 client has credentials: from the pipeline's options or boto3's chain."""
+    from apache_beam.options.pipeline_options import S3Options
+
+    options = getattr(_filesystems(), "_pipeline_options", None)
+    if options is not None and options.view_as(S3Options).s3_access_key_id:
+        return True
+    return _boto3_has_credentials()
+
+
+@functools.cache
+def _boto3_has_credentials() -> bool:
+    try:
+        import boto3
+
+        return boto3.session.Session().get_credentials() is not None
+    except Exception:  # noqa: BLE001 (a broken AWS config file: no usable credentials)
+        return False
+
+
 def check_filesystem(path: str) -> None:
     """Raise ``MissingFilesystemError`` naming the extra when ``path``'s scheme needs one.
 
@@ -156,6 +191,13 @@ def check_filesystem(path: str) -> None:
             raise MissingFilesystemError(
                 f"{path}: reading {scheme}:// paths needs the {extra} extra: "
                 f"pip install 'drivecast[{extra}]'"
+            )
+        if scheme == "s3" and not _s3_configured():
+            # Beam's S3 client would retry the missing credentials for minutes, with tracebacks.
+            raise MissingFilesystemError(
+                f"{path}: no AWS credentials found (set AWS_ACCESS_KEY_ID and "
+                "AWS_SECRET_ACCESS_KEY, ~/.aws/credentials, or pass -- --s3_access_key_id=... "
+                "--s3_secret_access_key=... [--s3_endpoint_url=...])"
             )
     elif scheme is not None:
         try:
@@ -182,49 +224,158 @@ def is_tar(path: str) -> bool:
     return path.lower().endswith(".tar")
 
 
+def is_segment_name(path: str) -> bool:
+    """Whether a tar member (or a file in a directory) is a segment file, by its name:
+    ``*.tfrecord*``. Others (a ``LICENSE`` member) are skipped and reported, not read."""
+    return ".tfrecord" in posixpath.basename(path.rstrip("/")).lower()
+
+
 def _is_input_name(path: str) -> bool:
-    name = posixpath.basename(path.rstrip("/")).lower()
-    return name.endswith(".tar") or ".tfrecord" in name
+    return is_tar(path.rstrip("/")) or is_segment_name(path)
 
 
-def list_tar_members(stream: BinaryIO, path: str) -> list[SegmentSource]:
-    """One source per regular-file member of the tar in ``stream``, in archive order.
+@dataclass(frozen=True)
+class InputProblem:
+    """A file, or part of one, that cannot be read as segments (a dead letter of the listing).
+
+    ``source``: the file, or ``file/member``. ``environmental``: an I/O failure (permission,
+    EIO) rather than the bytes themselves, so the next run tries again.
+    """
+
+    source: str
+    reason: str
+    environmental: bool = False
+
+
+@dataclass
+class InputListing:
+    """What the inputs hold: the segment sources, what could not be read, what was skipped.
+
+    ``files``: every file listed (tars and segment files), so letters of an earlier problem
+    with a file can be cleared once it reads. ``skipped``: tar members that are not segment
+    files by name (``LICENSE``), as ``path/member``.
+    """
+
+    sources: list[SegmentSource] = field(default_factory=list)
+    problems: list[InputProblem] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    files: list[str] = field(default_factory=list)
+
+    def extend(self, other: InputListing) -> None:
+        self.sources.extend(other.sources)
+        self.problems.extend(other.problems)
+        self.skipped.extend(other.skipped)
+        self.files.extend(other.files)
+
+
+def _blocks(size: int) -> int:
+    """Bytes a member of ``size`` bytes occupies in a tar (whole 512-byte blocks)."""
+    return -(-size // tarfile.BLOCKSIZE) * tarfile.BLOCKSIZE
+
+
+def _is_zero_block(stream: BinaryIO, offset: int) -> bool:
+    stream.seek(offset)
+    return not stream.read(tarfile.BLOCKSIZE).strip(b"\0")
+
+
+def _stream_size(stream: BinaryIO) -> int:
+    pos = stream.tell()
+    end = stream.seek(0, io.SEEK_END)
+    stream.seek(pos)
+    return end
+
+
+def list_tar_members(
+    stream: BinaryIO, path: str, size: int | None = None, mtime_ns: int = 0
+) -> InputListing:
+    """One source per segment-file member of the tar in ``stream``, in archive order.
 
     Reads only the members' headers and seeks over their data, so the bytes read are a few
-    KB per member whatever the members' sizes. Non-file members (directories, links) are left
-    out; every regular file is kept, so a stray non-TFRecord member is reported when read rather
-    than dropped here. ``path`` names the tar in the sources and in errors. Raises
-    ``ValueError`` for a stream that is not a tar, a truncated one, or one without files.
+    KB per member whatever the members' sizes. Directories and links are left out; a regular
+    member that is not a segment file by name (``LICENSE``) is listed in ``skipped``. Whatever
+    cannot be read costs only itself and is a problem of the listing: a file that is not a tar
+    at all, an empty tar, a damaged member header (the members after it are still found), and
+    the end of a truncated tar (its complete members are sources; the member it cuts is a source
+    of the bytes present, with ``missing_bytes`` set). ``path`` names the tar in the sources
+    and problems; ``size`` is its length in bytes (found by seeking when not given).
     """
+    out = InputListing(files=[path])
+    size = _stream_size(stream) if size is None else size
+    first = stream.read(tarfile.BLOCKSIZE)
+    if not first.strip(b"\0"):
+        out.problems.append(InputProblem(path, "tar file holds no member files"))
+        return out
     try:
-        # "r:" (no compression detection), and a fileobj, so that tarfile seeks rather than
-        # reading through member data.
-        with tarfile.open(fileobj=stream, mode="r:") as archive:
-            members = [
-                SegmentSource(path, info.name, info.offset_data, info.size)
-                for info in archive
-                if info.isreg()
-            ]
-    except tarfile.TarError as e:
-        raise ValueError(f"{path}: not a readable tar file: {e}") from e
-    if not members:
-        raise ValueError(f"{path}: tar file holds no member files")
-    return members
+        tarfile.TarInfo.frombuf(first, tarfile.ENCODING, "surrogateescape")
+    except tarfile.HeaderError as e:
+        out.problems.append(InputProblem(path, f"not a readable tar file: {e}"))
+        return out
+    stream.seek(0)
+    expected = 0  # where the next member header should start
+    last = ""
+    # "r:" (no compression detection), and a fileobj, so that tarfile seeks rather than reading
+    # through member data; ignore_zeros so that a damaged header is skipped, not the end.
+    with tarfile.open(fileobj=stream, mode="r:", ignore_zeros=True) as archive:
+        while True:
+            try:
+                info = archive.next()
+            except tarfile.TarError:  # the data of the member before runs past the end
+                break
+            if info is None:
+                break
+            if info.offset > expected and not _is_zero_block(stream, expected):
+                out.problems.append(
+                    InputProblem(
+                        path,
+                        f"bytes {expected} to {info.offset} hold no valid member header (a "
+                        "damaged tar header): the member stored there is lost",
+                    )
+                )
+            expected = info.offset_data + _blocks(info.size)
+            last = info.name
+            if not info.isreg():
+                continue
+            if not is_segment_name(info.name):
+                out.skipped.append(f"{path}/{info.name}")
+                continue
+            present = max(0, min(info.size, size - info.offset_data))
+            out.sources.append(
+                SegmentSource(
+                    path, info.name, info.offset_data, present, mtime_ns, info.size - present
+                )
+            )  # a cut one is a source of what is there; the segment stage dead-letters the rest
+        stop = archive.offset
+    if expected > size and not (out.sources and out.sources[-1].missing_bytes):
+        out.problems.append(
+            InputProblem(path, f"the tar ends inside member {last!r}: any later members are lost")
+        )
+    elif stop < size and expected <= stop and not _is_zero_block(stream, stop):
+        out.problems.append(
+            InputProblem(path, f"the tar ends inside a member header at byte {stop}")
+        )
+    if not out.sources and not out.skipped and not out.problems:
+        out.problems.append(InputProblem(path, "tar file holds no member files"))
+    return out
 
 
-def _match(pattern: str) -> list[tuple[str, int]]:
-    """(path, size in bytes) of each file matching ``pattern``; [] when none."""
+def _match(pattern: str) -> list[tuple[str, int, int]]:
+    """(path, size in bytes, mtime in ns) of each file matching ``pattern``; [] when none."""
     if _scheme(pattern) is None:
         found = []
         paths = glob.glob(pattern) if any(c in _GLOB_CHARS for c in pattern) else [pattern]
         for path in paths:
             try:
-                found.append((path, os.stat(path).st_size))
+                st = os.stat(path)
             except OSError:  # vanished, or a dangling link: not a file to read
                 continue
+            found.append((path, st.st_size, st.st_mtime_ns))
         return found
     results = _filesystems().match([pattern])
-    return [(m.path, m.size_in_bytes) for r in results for m in r.metadata_list]
+    return [
+        (m.path, m.size_in_bytes, int((m.last_updated_in_seconds or 0) * 1e9))
+        for r in results
+        for m in r.metadata_list
+    ]
 
 
 def _join(directory: str, name: str) -> str:
@@ -237,11 +388,11 @@ def _is_local_dir(path: str) -> bool:
     return _scheme(path) is None and os.path.isdir(path)
 
 
-def _expand(spec: str) -> list[tuple[str, int]]:
-    """The files (path, size in bytes) that one input names."""
+def _expand(spec: str) -> list[tuple[str, int, int]]:
+    """The files (path, size in bytes, mtime in ns) that one input names."""
     check_filesystem(spec)
     if any(c in _GLOB_CHARS for c in spec):
-        files = [(p, s) for p, s in _match(spec) if not _is_local_dir(p)]
+        files = [f for f in _match(spec) if not _is_local_dir(f[0])]
         if not files:
             raise FileNotFoundError(f"{spec}: no files match this pattern")
         return files
@@ -259,35 +410,66 @@ def _expand(spec: str) -> list[tuple[str, int]]:
     return files
 
 
-def _expand_dir(directory: str) -> list[tuple[str, int]]:
+def _expand_dir(directory: str) -> list[tuple[str, int, int]]:
     prefix = directory.rstrip("/")
     files = [
-        (p, s) for p, s in _match(_join(prefix, "*")) if _is_input_name(p) and not _is_local_dir(p)
+        f for f in _match(_join(prefix, "*")) if _is_input_name(f[0]) and not _is_local_dir(f[0])
     ]
     if not files:
         raise FileNotFoundError(f"{directory}: directory holds no .tar or .tfrecord files")
     return files
 
 
-def list_sources(inputs: str | Sequence[str]) -> list[SegmentSource]:
+def scan_inputs(inputs: str | Sequence[str]) -> InputListing:
     """Expand inputs into segment sources, sorted by file path, tar members in archive order.
 
     Each input is a file (``.tar`` or TFRecord), a directory (its ``*.tar`` and
     ``*.tfrecord*`` files, not recursive), or a glob (every match). A file named twice is
-    listed once. Raises ``FileNotFoundError`` naming an input that matches nothing, and
-    ``MissingFilesystemError`` when a scheme's extra is missing.
+    listed once. A file that cannot be listed (not a tar, truncated, unreadable) is a problem
+    of the listing, and the other files are still listed. Raises ``FileNotFoundError`` naming
+    an input that matches nothing, and ``MissingFilesystemError`` when a scheme's extra is
+    missing: mistakes in the command line, not in the data.
     """
     specs = [inputs] if isinstance(inputs, str) else list(inputs)
     if not specs:
         raise FileNotFoundError("no inputs given")
-    files: dict[str, int] = {}
+    files: dict[str, tuple[int, int]] = {}
     for spec in specs:
-        files.update(_expand(spec))
-    sources: list[SegmentSource] = []
+        files.update({path: (size, mtime) for path, size, mtime in _expand(spec)})
+    out = InputListing()
     for path in sorted(files):
-        if is_tar(path):
+        size, mtime_ns = files[path]
+        if not is_tar(path):
+            out.files.append(path)
+            out.sources.append(SegmentSource(path, None, 0, size, mtime_ns))
+            continue
+        try:
             with open_file(path) as stream:
-                sources.extend(list_tar_members(stream, path))
-        else:
-            sources.append(SegmentSource(path, None, 0, files[path]))
-    return sources
+                out.extend(list_tar_members(stream, path, size, mtime_ns))
+        except OSError as e:
+            out.files.append(path)
+            out.problems.append(InputProblem(path, f"cannot read the file: {e}", True))
+    return out
+
+
+def list_sources(inputs: str | Sequence[str]) -> list[SegmentSource]:
+    """``scan_inputs``' sources, for callers that take any problem of the listing as an error:
+    raises ``ValueError`` naming the first problem's file (and ``FileNotFoundError`` /
+    ``MissingFilesystemError`` as ``scan_inputs``)."""
+    listing = scan_inputs(inputs)
+    if listing.problems:
+        first = listing.problems[0]
+        raise ValueError(f"{first.source}: {first.reason}")
+    for source in listing.sources:
+        if source.missing_bytes:
+            raise ValueError(f"{source.display}: {truncation_reason(source)}")
+    return listing.sources
+
+
+def truncation_reason(source: SegmentSource) -> str:
+    """Why a member cut by the end of its tar is incomplete (for its dead letter)."""
+    declared = source.size + source.missing_bytes
+    return (
+        f"the tar ends inside this member: {source.size} of its {declared} bytes are present, "
+        "the records after them (and any later members of the tar) are missing"
+    )

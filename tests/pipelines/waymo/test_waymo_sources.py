@@ -14,6 +14,7 @@ from pipelines.waymo.sources import (
     _module_available,
     list_sources,
     list_tar_members,
+    scan_inputs,
 )
 
 
@@ -57,14 +58,14 @@ def test_plain_file_is_one_source(tmp_path):
     path = tmp_path / "segment-a_with_camera_labels.tfrecord"
     path.write_bytes(b"0123456789")
     (source,) = list_sources(str(path))
-    assert source == SegmentSource(str(path), None, 0, 10)
+    assert source == SegmentSource(str(path), None, 0, 10, path.stat().st_mtime_ns)
     assert source.display == str(path)
     with source.open() as stream:
         assert stream.read() == b"0123456789"
 
 
 def test_tar_members_are_sources_reading_exactly_their_bytes(tmp_path, make_tar):
-    members = {"segment-b.tfrecord": b"B" * 700, "segment-a.tfrecord": b"A" * 5, "empty": b""}
+    members = {"segment-b.tfrecord": b"B" * 700, "segment-a.tfrecord": b"A" * 5, "e.tfrecord": b""}
     tar = make_tar(tmp_path / "training_0000.tar", members)
     sources = list_sources(str(tar))
     # archive order, not name order
@@ -87,7 +88,9 @@ def test_tar_listing_seeks_over_member_data(tmp_path, make_tar):
     tar = make_tar(tmp_path / "training_0001.tar", {n: big for n in names})
     tar_size = tar.stat().st_size
     counting = CountingReader(tar)
-    sources = list_tar_members(counting, str(tar))
+    listing = list_tar_members(counting, str(tar), mtime_ns=tar.stat().st_mtime_ns)
+    sources = listing.sources
+    assert listing.problems == [] and listing.skipped == []
     assert [s.member for s in sources] == names
     assert all(s.size == len(big) for s in sources)
     assert counting.seeks >= len(names)
@@ -141,7 +144,7 @@ def test_bad_and_empty_tars_name_the_file(tmp_path, make_tar):
     whole = make_tar(tmp_path / "whole.tar", {"s.tfrecord": b"s" * 5000}).read_bytes()
     cut = tmp_path / "cut.tar"
     cut.write_bytes(whole[:2000])
-    with pytest.raises(ValueError, match="cut.tar"):
+    with pytest.raises(ValueError, match="cut.tar/s.tfrecord: the tar ends inside this member"):
         list_sources(str(cut))
     empty = make_tar(tmp_path / "empty.tar", {})
     with pytest.raises(ValueError, match="empty.tar: tar file holds no member"):
@@ -190,3 +193,84 @@ def test_reading_a_local_file_does_not_import_beam(tmp_path, make_tar):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_a_truncated_tar_lists_its_complete_members_and_what_is_left_of_the_cut_one(
+    tmp_path, make_tar
+):
+    """Defect 3: one cut tar made the whole listing fail ("unexpected end of data")."""
+    members = {f"segment-{i}.tfrecord": bytes([65 + i]) * 3000 for i in range(3)}
+    whole = make_tar(tmp_path / "whole.tar", members).read_bytes()
+    cut = tmp_path / "training_0001.tar"
+    cut.write_bytes(whole[: 512 + 3072 + 512 + 1000])  # 1000 bytes into the second member
+    (tmp_path / "training_0002.tar").write_bytes(whole)
+    listing = scan_inputs(str(tmp_path / "training_*.tar"))
+    assert listing.problems == []
+    got = [(os.path.basename(s.path), s.member, s.size, s.missing_bytes) for s in listing.sources]
+    assert got == [
+        ("training_0001.tar", "segment-0.tfrecord", 3000, 0),
+        ("training_0001.tar", "segment-1.tfrecord", 1000, 2000),
+        *[("training_0002.tar", m, 3000, 0) for m in members],
+    ]
+    with listing.sources[1].open() as stream:
+        assert stream.read() == b"B" * 1000
+
+
+def test_a_damaged_member_header_costs_only_that_member(tmp_path, make_tar):
+    members = {f"segment-{i}.tfrecord": bytes([65 + i]) * 3000 for i in range(3)}
+    data = bytearray(make_tar(tmp_path / "t.tar", members).read_bytes())
+    second = 512 + 3072  # the second member's header
+    data[second + 100] ^= 0xFF  # its mode field: the header checksum no longer matches
+    (tmp_path / "t.tar").write_bytes(bytes(data))
+    listing = scan_inputs(str(tmp_path / "t.tar"))
+    assert [s.member for s in listing.sources] == ["segment-0.tfrecord", "segment-2.tfrecord"]
+    (problem,) = listing.problems
+    assert problem.source == str(tmp_path / "t.tar") and "damaged tar header" in problem.reason
+
+
+def test_a_text_file_named_tar_costs_only_itself(tmp_path, make_tar):
+    """Defect 8: a text file named .tar in a directory aborted the whole listing."""
+    (tmp_path / "notes.tar").write_text("not a tar at all\n" * 50)
+    make_tar(tmp_path / "training_0000.tar", {"segment-a.tfrecord": b"a" * 10})
+    listing = scan_inputs(str(tmp_path))
+    assert [s.member for s in listing.sources] == ["segment-a.tfrecord"]
+    (problem,) = listing.problems
+    assert problem.source == str(tmp_path / "notes.tar")
+    assert "not a readable tar file" in problem.reason and not problem.environmental
+
+
+def test_non_segment_members_are_skipped_by_name_and_reported(tmp_path, make_tar):
+    """Defect 8: Waymo's tars hold a LICENSE member, which became a failed segment."""
+    tar = make_tar(tmp_path / "t.tar", {"LICENSE": b"terms", "segment-a.tfrecord": b"a"})
+    listing = scan_inputs(str(tar))
+    assert [s.member for s in listing.sources] == ["segment-a.tfrecord"]
+    assert listing.skipped == [f"{tar}/LICENSE"] and listing.problems == []
+
+
+def test_fingerprint_follows_the_bytes_not_the_mount(tmp_path, make_tar):
+    (tmp_path / "a").mkdir()
+    tar = make_tar(tmp_path / "a" / "t.tar", {"segment-a.tfrecord": b"a" * 10})
+    (source,) = list_sources(str(tar))
+    moved = tmp_path / "b" / "t.tar"
+    moved.parent.mkdir()
+    os.rename(tar, moved)
+    (again,) = list_sources(str(moved))
+    assert again.fingerprint == source.fingerprint and again.display != source.display
+    make_tar(moved, {"segment-a.tfrecord": b"a" * 11})
+    assert list_sources(str(moved))[0].fingerprint != source.fingerprint
+
+
+def test_s3_without_credentials_is_one_clear_error(monkeypatch):
+    """Defect 9: Beam's S3 client retried missing credentials for minutes, with tracebacks."""
+    if not _module_available("boto3"):
+        pytest.skip("aws extra not installed (the extra's own error is tested above)")
+    from pipelines.waymo import sources
+
+    for var in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN", "AWS_PROFILE"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("AWS_SHARED_CREDENTIALS_FILE", "/nonexistent/credentials")
+    monkeypatch.setenv("AWS_CONFIG_FILE", "/nonexistent/config")
+    monkeypatch.setenv("AWS_EC2_METADATA_DISABLED", "true")
+    sources._boto3_has_credentials.cache_clear()
+    with pytest.raises(MissingFilesystemError, match="no AWS credentials"):
+        list_sources("s3://no-such-bucket/x.tar")
