@@ -3,14 +3,22 @@
 Pure conversion, no I/O: the Beam pipeline, tests and the server all use it. Frames are put in
 time order here (file order is never trusted); duplicate timestamps and gaps are kept and
 flagged later by feature_store.kinematics.
+
+Values are checked where they enter the store: a frame whose timestamp lies outside
+``[0, MAX_TIMESTAMP_MICROS)`` or that carries a NaN or infinite number in a field the store
+keeps (pose, the own velocity, a label's box or metadata) is *rejected*: left out of every
+table, with a reason naming the field (``SegmentRecords.rejected``), which the ETL turns into a
+dead letter. A field that is absent (no velocity, no yaw rate) is not a bad value: it is NaN
+in the arrays, as before, and documented as such.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import posixpath
 import re
 from collections.abc import Collection, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -21,6 +29,16 @@ CAMERA_ENUM = CameraName.Name
 FRONT = CAMERA_ENUM.Value("FRONT")
 _MEMBER_RE = re.compile(r"^segment-(?P<name>.+?)(_with_camera_labels)?\.tfrecord$")
 _SPLITS = ("training", "validation", "testing")
+# Timestamps from the epoch up to 2**53 us (the year 2255): differences cannot overflow int64
+# and float64 holds each exactly. A real segment is ~1.5e15 us; beyond this, a value is corrupt.
+MAX_TIMESTAMP_MICROS = 2**53
+_VELOCITY_FIELDS = ("v_x", "v_y", "v_z")
+# The label fields of frames_to_records' numeric columns 3..15, as named in a reason.
+_LABEL_FIELDS = (
+    "box.center_x", "box.center_y", "box.center_z", "box.length", "box.width", "box.height",
+    "box.heading", "metadata.speed_x", "metadata.speed_y", "metadata.speed_z",
+    "metadata.accel_x", "metadata.accel_y", "metadata.accel_z",
+)  # fmt: skip
 
 
 def segment_name_from_file(file_name: str) -> str:
@@ -54,12 +72,16 @@ class SegmentRecords:
     context: dict[str, str]  # time_of_day, weather, location
     frame_columns: dict[str, np.ndarray]  # pose, position, yaw, num_images
     object_columns: dict[str, np.ndarray]  # the objects table's per-label columns
+    # record index -> why that frame was left out (a bad timestamp, a non-finite value)
+    rejected: dict[int, str] = field(default_factory=dict)
 
 
-def _velocity(frame: Frame) -> tuple[np.ndarray, float]:
-    """The car's velocity (global frame) and yaw rate from the FRONT image, else any camera.
+def _velocity(frame: Frame) -> tuple[np.ndarray, float, str | None]:
+    """The car's velocity (global frame) and yaw rate from the FRONT image, else any camera,
+    and the first non-finite field of that velocity (None when all are finite).
 
-    Cameras are picked by name, never by list position (a defect of the paper's code).
+    Cameras are picked by name, never by list position (a defect of the paper's code). An absent
+    velocity or yaw rate is NaN (not a bad value); a NaN or infinity given in the file is.
     """
     chosen = None
     for image in frame.images:
@@ -71,30 +93,69 @@ def _velocity(frame: Frame) -> tuple[np.ndarray, float]:
         if chosen is None:
             chosen = image
     if chosen is None or not chosen.HasField("velocity"):
-        return np.full(3, np.nan), np.nan
+        return np.full(3, np.nan), np.nan, None
     v = chosen.velocity
+    given = [(name, getattr(v, name)) for name in _VELOCITY_FIELDS]
+    if v.HasField("w_z"):
+        given.append(("w_z", v.w_z))
+    bad = next((f"{n} = {x}" for n, x in given if not np.isfinite(x)), None)
+    if bad is not None:
+        bad = f"images[{CAMERA_ENUM.Name(chosen.name)}].velocity.{bad}"
     w_z = v.w_z if v.HasField("w_z") else np.nan
-    return np.array([v.v_x, v.v_y, v.v_z], dtype=float), float(w_z)
+    return np.array([v.v_x, v.v_y, v.v_z], dtype=float), float(w_z), bad
+
+
+def _rejections(frames: Sequence[Frame], record_index: Sequence[int], ts, pose, given_pose,
+                bad_velocity, num, n_labels) -> dict[int, str]:  # fmt: skip
+    """record index -> the first bad field of each frame that cannot enter the store."""
+    out: dict[int, str] = {}
+    for i in np.flatnonzero((ts < 0) | (ts >= MAX_TIMESTAMP_MICROS)):
+        out[record_index[i]] = (
+            f"timestamp_micros {int(ts[i])} is outside [0, 2**53) us (the epoch to the year "
+            "2255): a corrupt timestamp"
+        )
+    flat = pose.reshape(len(frames), 16)
+    for i in np.flatnonzero(given_pose & ~np.isfinite(flat).all(axis=1)):
+        k = int(np.flatnonzero(~np.isfinite(flat[i]))[0])
+        out.setdefault(record_index[i], f"non-finite value: pose.transform[{k}] = {flat[i, k]}")
+    for i, bad in enumerate(bad_velocity):
+        if bad is not None:
+            out.setdefault(record_index[i], f"non-finite value: {bad}")
+    bad_rows = np.flatnonzero(~np.isfinite(num[:, 3:16]).all(axis=1))
+    first_label = np.cumsum(n_labels) - n_labels  # index of each frame's first label in num
+    for row in bad_rows:
+        i = int(num[row, 0])
+        col = int(np.flatnonzero(~np.isfinite(num[row, 3:16]))[0])
+        reason = (
+            f"non-finite value: laser_labels[{row - first_label[i]}].{_LABEL_FIELDS[col]} = "
+            f"{num[row, 3 + col]}"
+        )
+        out.setdefault(record_index[i], reason)
+    return out
 
 
 def frames_to_records(segment: str, indexed: Sequence[tuple[int, Frame]]) -> SegmentRecords:
     """Convert one segment's ``(record_index, Frame)`` pairs into arrays and columns.
 
-    Frames are sorted by timestamp (stable, so duplicates keep file order).
+    Frames are sorted by timestamp (stable, so duplicates keep file order). A frame that cannot
+    enter the store (see the module docstring) is left out and named in ``rejected``.
     """
     order = sorted(range(len(indexed)), key=lambda i: indexed[i][1].timestamp_micros)
     frames = [indexed[i][1] for i in order]
     t_count = len(frames)
     ts = np.array([f.timestamp_micros for f in frames], dtype=np.int64)
     nan_pose = [np.nan] * 16
+    given_pose = np.array([len(f.pose.transform) == 16 for f in frames], dtype=bool)
     pose = np.array(
         [list(f.pose.transform) if len(f.pose.transform) == 16 else nan_pose for f in frames],
         dtype=float,
     ).reshape(t_count, 4, 4)
     vel = np.empty((t_count, 3))
     yaw_rate = np.empty(t_count)
+    bad_velocity = []
     for i, f in enumerate(frames):
-        vel[i], yaw_rate[i] = _velocity(f)
+        vel[i], yaw_rate[i], bad = _velocity(f)
+        bad_velocity.append(bad)
 
     # One tuple per label, converted once (a real frame has ~50 labels: this loop is the
     # stage's hottest Python). Columns: frame, type, points, box (7), speed (3), accel (3).
@@ -111,6 +172,13 @@ def frames_to_records(segment: str, indexed: Sequence[tuple[int, Frame]]) -> Seg
             )  # fmt: skip
     n = len(lab_id)
     num = np.array(numeric, dtype=float).reshape(n, 16)
+    records = [indexed[i][0] for i in order]
+    n_labels = np.array([len(f.laser_labels) for f in frames], dtype=np.int64)
+    rejected = _rejections(frames, records, ts, pose, given_pose, bad_velocity, num, n_labels)
+    if rejected:  # rare: convert again without the rejected frames
+        kept = [(r, f) for r, f in indexed if r not in rejected]
+        out = frames_to_records(segment, kept)
+        return dataclasses.replace(out, rejected={**rejected, **out.rejected})
     lab_frame, lab_type, lab_pts = (num[:, k].astype(np.int64) for k in range(3))
     box_a, spd_a, acc_a = num[:, 3:10], num[:, 10:13], num[:, 13:16]
     inputs = SegmentInputs(
