@@ -19,26 +19,23 @@ import pyarrow.parquet as pq
 
 from feature_store import schema
 from feature_store import store as fs
+from pipelines.dead_letters import WHOLE_FILE, dead_letter, write_letters
 from pipelines.embedding.decode import image_sha256
-from pipelines.segment_stage import dead_letter, write_letters
+from pipelines.units import EmbedUnit
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import CAMERA_ENUM
-from pipelines.waymo.sources import SegmentSource
 
 EMBED_FIELDS = ("context", "timestamp_micros", "images")
 
 
-@dataclass(frozen=True)
-class EmbedUnit:
-    """Embed one camera's images of one segment (a reference: no image bytes)."""
-
-    source: SegmentSource
-    segment: str
-    camera: str
-
-
 @dataclass
 class EmbedOutcome:
+    """What embedding one unit did: images seen, embedded, found in the cache, failed.
+
+    ``error``: why the unit could not be embedded at all (empty when it was); its vectors are
+    then missing from the store, and the next run's plan finds the unit again.
+    """
+
     segment: str
     camera: str
     n_images: int = 0
@@ -46,6 +43,12 @@ class EmbedOutcome:
     n_cached: int = 0
     n_failed: int = 0
     seconds: float = 0.0
+    error: str = ""
+
+
+def letters_name(unit: EmbedUnit, model_id: str) -> str:
+    """The dead-letter file name of one embedding unit."""
+    return f"{unit.segment}.embed.{model_id}.{unit.camera}"
 
 
 def embeddings_file(store: str, model_id: str, unit: EmbedUnit) -> str:
@@ -74,8 +77,23 @@ def existing_vectors(store: str, model_id: str, hashes: set[str]) -> dict[str, n
     return out
 
 
-def camera_jpegs(unit: EmbedUnit, report) -> list[tuple[int, str, bytes]]:
-    """``(timestamp_micros, sha256, jpeg)`` of the unit's camera images, in time order."""
+def previewed(store: str, unit: EmbedUnit) -> set[tuple[int, str]]:
+    """``(timestamp_micros, image_sha256)`` of the unit's rows in the ``images`` table: the
+    images of frames that entered the store (a rejected frame's image is not embedded)."""
+    mark = f"{os.sep}camera={unit.camera}{os.sep}"
+    out: set[tuple[int, str]] = set()
+    for path in fs.segment_files(store, schema.IMAGES, unit.segment):
+        if mark in path:
+            t = pq.read_table(path, columns=[schema.TIMESTAMP.name, schema.IMAGE_SHA256.name])
+            out.update(zip(t.column(0).to_pylist(), t.column(1).to_pylist(), strict=True))
+    return out
+
+
+def camera_jpegs(
+    unit: EmbedUnit, report, keep: set[tuple[int, str]] | None = None
+) -> list[tuple[int, str, bytes]]:
+    """``(timestamp_micros, sha256, jpeg)`` of the unit's camera images, in time order (only
+    those in ``keep``, when given)."""
     want = CAMERA_ENUM.Value(unit.camera)
     out = []
     for _, frame in read_frames(unit.source, on_error="skip", report=report, fields=EMBED_FIELDS):
@@ -84,7 +102,9 @@ def camera_jpegs(unit: EmbedUnit, report) -> list[tuple[int, str, bytes]]:
         for image in frame.images:
             if image.name == want:
                 data = bytes(image.image)
-                out.append((int(frame.timestamp_micros), image_sha256(data), data))
+                row = (int(frame.timestamp_micros), image_sha256(data), data)
+                if keep is None or row[:2] in keep:
+                    out.append(row)
     out.sort(key=lambda r: r[0])
     return out
 
@@ -109,7 +129,7 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
     letters: list[dict] = []
     read_errors: list = []  # the segment stage dead-letters these already; counted only
 
-    images = camera_jpegs(unit, read_errors.append)
+    images = camera_jpegs(unit, read_errors.append, previewed(store, unit))
     outcome = EmbedOutcome(unit.segment, unit.camera, n_images=len(images))
     missing = {sha for _, sha, _ in images if sha not in have}
     if not missing:
@@ -126,11 +146,13 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
     for i, vec in zip(result.indices, result.vectors, strict=True):
         have[todo[i][1]] = vec
     for err in result.errors:
-        letters.append(dead_letter(unit.source.display, -1, "embed", str(err), unit.segment))
+        letters.append(
+            dead_letter(unit.source.display, WHOLE_FILE, "embed", str(err), unit.segment)
+        )
     outcome.n_embedded = len(result.indices)
     outcome.n_failed = len(result.errors)
     outcome.n_cached = len(images) - len(todo)
-    write_letters(store, f"{unit.segment}.embed.{model_id}.{unit.camera}", letters)
+    write_letters(store, letters_name(unit, model_id), letters)
     if len(have) == from_file and os.path.exists(path):
         outcome.seconds = time.perf_counter() - start
         return outcome, letters  # nothing new to add: leave the file as it is

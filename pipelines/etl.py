@@ -1,40 +1,63 @@
-"""The ETL as an Apache Beam pipeline: Waymo segment files in, the feature store out.
+"""The ETL run: Waymo segment files in, the feature store out.
 
-    list work (one unit = one segment file; tars listed by seeking)
-      → ExtractSegments: read records, time order, features, previews, write tables, ledger
-      → EmbedImages: fan out (segment, camera) references → read, decode, batched CNN → write
+    scan the inputs → (lock the store) → plan (plan.py: no Beam, no torch) → check the weights
+      → the Beam graph of stages.py → the summary, read back from the store
 
-``plan`` runs first, without Beam's pipeline or torch: when the ledger and the store show
-nothing to do, ``run`` returns before paying for either. Every DoFn is a thin wrapper over a
-plain function of segment_stage.py / embed_stage.py; nothing assumes a local disk beyond the
-store path, a shared process, or one worker.
+``run`` is the only place with pipeline I/O. Nothing is created for inputs that match nothing;
+when the plan finds nothing to do, ``run`` returns before paying for Beam or torch (also on a
+read-only store). A run whose segments the environment failed (a full disk, an I/O error)
+reports them as pending: the next run processes them, and ``RunSummary.complete`` is False.
 """
 
 from __future__ import annotations
 
+import contextlib
+import glob
 import json
+import logging
 import os
 import shutil
-import sys
 import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 
 from drivecast.config import ETLConfig
 from drivecast.version import feature_code_version
+from feature_store import schema
 from feature_store import store as fs
 from feature_store.store import StoreBusy, store_lock  # noqa: F401 (re-exported)
-from pipelines.embed_stage import EmbedUnit
-from pipelines.segment_stage import StageConfig, progress, source_split
-from pipelines.waymo.records import segment_name_from_file
-from pipelines.waymo.sources import SegmentSource, list_sources
+from pipelines.dead_letters import WHOLE_FILE, clear_letters, dead_letter, write_letters
+from pipelines.plan import (  # noqa: F401 (re-exported)
+    CAMERA_CHOICES,
+    Plan,
+    is_done,
+    missing_embedding_units,
+    plan,
+)
+from pipelines.segment_stage import StageConfig
+from pipelines.units import EmbedUnit, SegmentWork  # noqa: F401 (re-exported)
+from pipelines.waymo.sources import InputProblem, scan_inputs
 
-CAMERA_CHOICES = {
-    "none": (),
-    "FRONT": ("FRONT",),
-    "all": ("FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT"),
-}
+log = logging.getLogger("drivecast.etl")
+BEAM_TEMP_PREFIX = "beam-"
+
+
+class StoreError(ValueError):
+    """The store path cannot be a store (it names a file): a mistake in the command line."""
+
+
+class StoreNotWritable(OSError):
+    """The store cannot be written (read-only, no permission) while there is work to do."""
+
+
+class WeightsError(RuntimeError):
+    """The embedding weights asked for cannot be loaded; the message says what to do."""
+
+
+class BeamOptionsError(ValueError):
+    """Options after ``--`` that no Beam runner recognises."""
 
 
 def stage_config(cfg: ETLConfig) -> StageConfig:
@@ -51,316 +74,340 @@ def stage_config(cfg: ETLConfig) -> StageConfig:
     )
 
 
-@dataclass
-class Plan:
-    """What a run must do, decided from the ledger and the store before any pipeline starts."""
-
-    sources: list[SegmentSource]
-    to_process: list[SegmentSource]
-    to_embed: list[EmbedUnit]  # units of segments already processed
-    skipped: int
-    failed_before: list[str] = field(default_factory=list)
-    model_id: str | None = None
-    duplicates: list[str] = field(default_factory=list)  # files of a segment seen twice
-
-    @property
-    def nothing_to_do(self) -> bool:
-        return not self.to_process and not self.to_embed
+def embedding_spec(cfg: ETLConfig) -> dict:
+    return {"model": cfg.embedding_model, "weights": cfg.weights, "seed": cfg.seed}
 
 
-def missing_embedding_units(
-    cfg: ETLConfig, model_id: str, done: dict[str, SegmentSource]
-) -> list[EmbedUnit]:
-    """(segment, camera) units of processed segments whose images lack vectors under the id."""
-    cameras = CAMERA_CHOICES[cfg.cameras]
-    if not cameras or not done:
-        return []
-    from feature_store.catalog import connect  # DuckDB: light, no Beam, no torch
-
-    con = connect(cfg.store)
-    rows = con.execute(
-        """
-        SELECT i.segment, i.camera
-        FROM images i
-        LEFT JOIN (SELECT segment, camera, image_sha256 FROM embeddings WHERE model_id = ?) e
-          ON i.segment = e.segment AND i.camera = e.camera AND i.image_sha256 = e.image_sha256
-        GROUP BY i.segment, i.camera
-        HAVING count(e.image_sha256) < count(*)
-        ORDER BY i.segment, i.camera
-        """,
-        [model_id],
-    ).fetchall()
-    return [EmbedUnit(done[seg], seg, cam) for seg, cam in rows if seg in done and cam in cameras]
+# ------------------------------------------------------------------------------ checks
 
 
-def plan(cfg: ETLConfig) -> Plan:
-    """Decide what to do: segments not in the ledger with this config, embeddings missing.
-
-    A source is matched to its ledger row by the segment its file is named after (Waymo's
-    ``segment-<name>_with_camera_labels.tfrecord``), else by its path: so a moved or re-mounted
-    tar is not reprocessed, and a segment found in two files of the input is processed once
-    (the other file is reported, not read).
-    """
-    sources = list_sources(cfg.input)
-    fs.cleanup_temp(cfg.store)
-    ledger = fs.read_ledger(cfg.store) if os.path.isdir(cfg.store) else {}
-    by_source = {row["source"]: row for row in ledger.values()}
-    features_hash = cfg.features_hash()
-    to_process, failed_before, duplicates = [], [], []
-    done: dict[str, SegmentSource] = {}
-    first_file: dict[str, SegmentSource] = {}
-    for src in sources:
-        name = segment_name_from_file(src.member or src.path)
-        if name in first_file:
-            duplicates.append(f"{src.display} (segment {name}, also in {first_file[name].display})")
-            continue
-        first_file[name] = src
-        row = ledger.get(name) or by_source.get(src.display)
-        stale = row is None or row["config_hash"] != features_hash
-        if cfg.force or stale or row["split"] != source_split(src, cfg.split):
-            to_process.append(src)
-        elif row["status"] != "ok":
-            failed_before.append(f"{src.display}: {row['error']}")
-        else:
-            done[row["segment"]] = src
-    model_id = None
-    to_embed: list[EmbedUnit] = []
-    if CAMERA_CHOICES[cfg.cameras]:
-        from pipelines.embedding.ids import model_id_of
-
-        model_id = model_id_of(cfg.embedding_model, cfg.weights, cfg.seed)
-        to_embed = missing_embedding_units(cfg, model_id, done)
-    skipped = len(sources) - len(to_process) - len(duplicates)
-    return Plan(sources, to_process, to_embed, skipped, failed_before, model_id, duplicates)
-
-
-# ------------------------------------------------------------------------------ Beam stages
-
-
-def _beam():
-    import apache_beam as beam
-
-    return beam
-
-
-def make_transforms():
-    """The composite transforms (built lazily so importing this module needs no Beam)."""
-    beam = _beam()
-    from apache_beam.metrics import Metrics
-
-    class SegmentDoFn(beam.DoFn):
-        """Thin: runs process_segment, counts, and yields its outcome and embedding units."""
-
-        def __init__(self, stage: StageConfig, cameras: Sequence[str]):
-            self.stage = stage
-            self.cameras = tuple(cameras)
-            self.frames = Metrics.counter("etl", "frames")
-            self.dead = Metrics.counter("etl", "dead_letters")
-            self.failed = Metrics.counter("etl", "segments_failed")
-
-        def process(self, source: SegmentSource):
-            from pipelines.segment_stage import process_segment
-
-            start = time.perf_counter()
-            outcome = process_segment(source, self.stage)
-            self.frames.inc(outcome.n_frames)
-            self.dead.inc(outcome.n_dead_letters)
-            if outcome.status != "ok":
-                self.failed.inc()
-            progress(
-                f"segment {outcome.segment}: {outcome.status}, {outcome.n_frames} frames, "
-                f"{outcome.n_objects} labels, {outcome.n_images} images, "
-                f"{outcome.n_dead_letters} dead letters ({time.perf_counter() - start:.1f} s)"
-            )
-            yield outcome
-            for camera in self.cameras:
-                if outcome.status == "ok" and outcome.cameras.get(camera):
-                    yield beam.pvalue.TaggedOutput(
-                        "embed", EmbedUnit(source, outcome.segment, camera)
-                    )
-
-    class ExtractSegments(beam.PTransform):
-        """SegmentSource → SegmentOutcome (main) and EmbedUnit (tag ``embed``)."""
-
-        def __init__(self, stage: StageConfig, cameras: Sequence[str]):
-            super().__init__()
-            self.stage = stage
-            self.cameras = cameras
-
-        def expand(self, sources):
-            return (
-                sources
-                | "Fan out segments" >> beam.Reshuffle()
-                | "Process segment"
-                >> beam.ParDo(SegmentDoFn(self.stage, self.cameras)).with_outputs(
-                    "embed", main="outcomes"
-                )
-            )
-
-    class EmbedDoFn(beam.DoFn):
-        """Thin: loads the model once per worker, embeds one unit, counts."""
-
-        def __init__(self, spec: dict, store: str, batch_size: int, expected: int = 0):
-            self.spec = spec
-            self.store = store
-            self.batch_size = batch_size
-            self.expected = expected  # units this run expects, for progress lines only
-            self.done = 0
-            self.embedded = Metrics.counter("etl", "images_embedded")
-            self.failed = Metrics.counter("etl", "images_failed")
-            self.cached = Metrics.counter("etl", "images_cached")
-
-        def setup(self):
-            from pipelines.embedding import Embedder, EmbeddingSpec
-
-            self.embedder = Embedder(EmbeddingSpec(**self.spec), batch_size=self.batch_size)
-            self.known = fs.embedded_hashes(self.store, self.embedder.model_id)
-
-        def process(self, unit: EmbedUnit):
-            from pipelines.embed_stage import embed_unit
-
-            outcome, _ = embed_unit(unit, self.embedder, self.store, self.known)
-            self.embedded.inc(outcome.n_embedded)
-            self.cached.inc(outcome.n_cached)
-            self.failed.inc(outcome.n_failed)
-            rate = outcome.n_embedded / outcome.seconds if outcome.seconds else 0.0
-            self.done += 1
-            of = f"/{self.expected}" if self.expected else ""
-            progress(
-                f"[{self.done}{of} on this worker] embedded {unit.segment} {unit.camera}: "
-                f"{outcome.n_embedded} new, "
-                f"{outcome.n_cached} cached ({rate:.1f} img/s)"
-            )
-            yield outcome
-
-    class EmbedImages(beam.PTransform):
-        """EmbedUnit → EmbedOutcome: references fan out, bytes are read where embedded."""
-
-        def __init__(self, spec: dict, store: str, batch_size: int, expected: int = 0):
-            super().__init__()
-            self.spec = spec
-            self.store = store
-            self.batch_size = batch_size
-            self.expected = expected
-
-        def expand(self, units):
-            embed = EmbedDoFn(self.spec, self.store, self.batch_size, self.expected)
-            return units | "Fan out images" >> beam.Reshuffle() | "Embed" >> beam.ParDo(embed)
-
-    return ExtractSegments, EmbedImages
-
-
-def build(pipeline, cfg: ETLConfig, work: Plan):
-    """Attach the ETL to ``pipeline``; returns the segment and embedding outcome PCollections."""
-    beam = _beam()
-    ExtractSegments, EmbedImages = make_transforms()
-    cameras = CAMERA_CHOICES[cfg.cameras]
-    sources = pipeline | "Segments to process" >> beam.Create(work.to_process)
-    extracted = sources | "Extract segments" >> ExtractSegments(stage_config(cfg), cameras)
-    if not cameras:
-        return extracted.outcomes, None
-    earlier = pipeline | "Embeddings missing" >> beam.Create(work.to_embed)
-    units = (extracted.embed, earlier) | "All embedding units" >> beam.Flatten()
-    spec = {"model": cfg.embedding_model, "weights": cfg.weights, "seed": cfg.seed}
-    expected = len(work.to_process) * len(cameras) + len(work.to_embed)
-    embedded = units | "Embed images" >> EmbedImages(spec, cfg.store, cfg.batch_size, expected)
-    return extracted.outcomes, embedded
+def check_store_path(store: str) -> None:
+    """StoreError when ``store`` names something that is not a directory."""
+    if os.path.exists(store) and not os.path.isdir(store):
+        raise StoreError(f"--store {store}: is a file, not a store directory")
 
 
 def pipeline_options(beam_args: Sequence[str]):
-    from apache_beam.options.pipeline_options import PipelineOptions
+    """Beam's options from ``beam_args`` (the FnApiRunner unless a runner is named).
+
+    Raises BeamOptionsError naming options that neither Beam nor the chosen runner defines
+    (Beam itself would only log that it discards them), and for an unknown runner.
+    """
+    from apache_beam.options.pipeline_options import PipelineOptions, StandardOptions
 
     args = list(beam_args)
     if not any(a.startswith("--runner") for a in args):
         # In-process by default; the plain DirectRunner would first try to fetch Prism.
         args.append("--runner=FnApiRunner")
-    return PipelineOptions(args)
+    options = PipelineOptions(args)
+    runner = options.view_as(StandardOptions).runner
+    if runner:
+        from apache_beam.runners.runner import create_runner
+
+        try:
+            create_runner(runner)  # imports the runner's module, so its options are known
+        except (ValueError, ImportError) as exc:
+            raise BeamOptionsError(f"-- --runner={runner}: not a Beam runner ({exc})") from exc
+    known = set(PipelineOptions([]).get_all_options())
+    given = set(options.get_all_options(retain_unknown_options=True))
+    unknown = sorted(given - known)
+    if unknown:
+        flags = ", ".join(f"--{name}" for name in unknown)
+        raise BeamOptionsError(
+            f"Beam options after -- not recognised by Beam or the {runner} runner: {flags}"
+        )
+    return options
+
+
+def check_weights(cfg: ETLConfig) -> None:
+    """Load the embedding weights once, before any segment is processed (WeightsError if not).
+
+    The in-process runner reuses the loaded model (models.cached_backbone).
+    """
+    from pipelines.embedding.ids import WeightsUnavailable
+    from pipelines.embedding.models import EmbeddingSpec, cached_backbone
+
+    spec = EmbeddingSpec(cfg.embedding_model, cfg.weights, cfg.seed)
+    try:
+        cached_backbone(spec)
+    except WeightsUnavailable as exc:
+        if spec.weights_kind == "imagenet":
+            raise WeightsError(_imagenet_offline(spec)) from exc
+        raise WeightsError(f"--weights {cfg.weights}: {exc}") from exc
+    except Exception as exc:  # noqa: BLE001 (torch.load of a garbage file raises many kinds)
+        raise WeightsError(
+            f"--weights {cfg.weights}: not a state dict torch can read ({type(exc).__name__}: "
+            f"{exc}); save one with torch.save(model.state_dict(), PATH)"
+        ) from exc
+
+
+def _imagenet_offline(spec) -> str:
+    import torch
+
+    from pipelines.embedding.models import imagenet_cache_path, imagenet_weights
+
+    w = imagenet_weights(spec.model)
+    return (
+        f"--weights imagenet: torchvision's {spec.model} ImageNet weights are not in the torch "
+        f"cache and cannot be downloaded (offline?).\n"
+        f"  the file it needs: {os.path.basename(w.url)} (from {w.url})\n"
+        f"  put it here: {imagenet_cache_path(spec.model)}  (torch.hub.get_dir()/checkpoints, "
+        f"torch.hub.get_dir() = {torch.hub.get_dir()}; TORCH_HOME moves it)\n"
+        "  or use: --weights random --seed N (seeded, labelled random in the model id, not "
+        "pretrained), or --weights PATH (a state dict file)"
+    )
+
+
+# ------------------------------------------------------------------------------ the run
 
 
 @dataclass
 class RunSummary:
-    """What a run did: its plan, the Beam counters of this run, and its wall time."""
+    """What a run did, read back from the store after it (never from Beam's metrics).
+
+    ``processed``: the ledger rows of this run's segments that are now done. ``pending``: work
+    the environment failed (no matching ledger row): the next run does it. ``embed_missing``:
+    units still lacking vectors. ``embedded``: embedding rows added under the model id.
+    ``read_only``: the store could not be written (only planned). ``input_problems``: files
+    that could not be listed (dead letters, or environmental and retried).
+    """
 
     plan: Plan
-    counters: dict[str, int]
     seconds: float
+    processed: list[dict] = field(default_factory=list)
+    pending: list[SegmentWork] = field(default_factory=list)
+    embed_missing: list[EmbedUnit] = field(default_factory=list)
+    embedded: int = 0
+    read_only: str = ""
+    input_problems: list[InputProblem] = field(default_factory=list)
+
+    @property
+    def environmental_problems(self) -> list[InputProblem]:
+        return [p for p in self.input_problems if p.environmental]
+
+    @property
+    def complete(self) -> bool:
+        """Whether the store holds everything this run should have written."""
+        return not (self.pending or self.embed_missing or self.environmental_problems)
+
+    @property
+    def frames(self) -> int:
+        """Frames written this run."""
+        return sum(r["n_frames"] for r in self.processed)
 
 
-def _counters(result) -> dict[str, int]:
-    out: dict[str, int] = {}
-    for c in result.metrics().query()["counters"]:
-        out[c.key.metric.name] = out.get(c.key.metric.name, 0) + int(c.committed or c.attempted)
-    return out
+def remove_run_dirs(store: str) -> list[str]:
+    """Remove the Beam temp folders of earlier runs that were killed (call under the lock)."""
+    removed = []
+    for path in glob.glob(os.path.join(glob.escape(store), BEAM_TEMP_PREFIX + "*")):
+        if os.path.isdir(path):
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(path)
+    return removed
+
+
+def input_letters_name(path: str) -> str:
+    """The dead-letter file name of the listing problems of one input file."""
+    return f"input {path}"
+
+
+def write_input_letters(store: str, listing) -> None:
+    """One letters file per input file with a (non-environmental) listing problem; a file that
+    lists cleanly now has its old letters removed."""
+    by_file: dict[str, list[dict]] = {}
+    for p in listing.problems:
+        if not p.environmental:
+            by_file.setdefault(p.source, []).append(
+                dead_letter(p.source, WHOLE_FILE, "list", p.reason, None)
+            )
+    for path in listing.files:
+        if path not in by_file:
+            clear_letters(store, input_letters_name(path))
+    for path, letters in by_file.items():
+        write_letters(store, input_letters_name(path), letters)
+
+
+def _embedding_rows(store: str, model_id: str | None) -> int:
+    if not model_id:
+        return 0
+    from feature_store.catalog import connect
+
+    with connect(store) as con:
+        sql = "SELECT count(*) FROM embeddings WHERE model_id = ?"
+        return con.execute(sql, [model_id]).fetchall()[0][0]
+
+
+def _after(cfg: ETLConfig, work: Plan, summary: RunSummary, before: int, started: str) -> None:
+    """Fill ``summary`` from the store as the run left it (rows finished since ``started``,
+    an ISO 8601 UTC time as the ledger's ``finished_at``)."""
+    ledger = fs.read_ledger(cfg.store)
+    for w in work.work:
+        segment = w.segment or w.source.fingerprint
+        row = ledger.get(w.segment) if w.segment else _row_of(ledger, w.source.fingerprint)
+        fresh = row is not None and (row.get("finished_at") or "") >= started
+        if fresh and is_done(cfg, row, w.source, list(w.other_sources)):
+            summary.processed.append(row)
+            if row["status"] != "failed":
+                work.done[row["segment"]] = w.source
+        else:
+            log.debug("pending: %s", segment)
+            summary.pending.append(w)
+    if work.model_id:
+        summary.embed_missing = missing_embedding_units(cfg, work.model_id, work.done)
+        summary.embedded = _embedding_rows(cfg.store, work.model_id) - before
+
+
+def _row_of(ledger: dict, fingerprint: str) -> dict | None:
+    return next((r for r in ledger.values() if r.get("source_fingerprint") == fingerprint), None)
 
 
 def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
-    """Plan, then (if anything is to do) run the pipeline; the only place with pipeline I/O."""
+    """Scan, lock, plan, then (if anything is to do) run the pipeline; summarise from the store.
+
+    Raises FileNotFoundError for inputs that match nothing (before anything is created),
+    StoreError for a store path that is a file, StoreBusy when another writer holds the store,
+    WeightsError and BeamOptionsError before any segment is processed.
+    """
     start = time.perf_counter()
-    with store_lock(cfg.store):
-        work = plan(cfg)
-        if work.nothing_to_do:
-            return RunSummary(work, {}, time.perf_counter() - start)
-        progress(
-            f"{len(work.sources)} segment files: {len(work.to_process)} to process, "
-            f"{work.skipped} done before, {len(work.to_embed)} embedding units of earlier "
-            "segments"
-            + (f", {len(work.duplicates)} duplicate files skipped" if work.duplicates else "")
-        )
-        beam = _beam()
-        tmp = tempfile.mkdtemp(prefix="beam-", dir=cfg.store)  # Beam leaves temp folders behind
-        old_tmp = tempfile.tempdir
-        tempfile.tempdir = tmp
+    check_store_path(cfg.store)
+    if cfg.beam_args:
+        pipeline_options(cfg.beam_args)  # refuse unknown options before any work
+    if any("://" in spec for spec in cfg.input):
+        from apache_beam.io.filesystems import FileSystems
+
+        FileSystems.set_options(pipeline_options(cfg.beam_args))  # e.g. --s3_endpoint_url
+    listing = scan_inputs(cfg.input)
+    with contextlib.ExitStack() as stack:
         try:
-            pipeline = test_pipeline or beam.Pipeline(options=pipeline_options(cfg.beam_args))
-            build(pipeline, cfg, work)
-            result = pipeline.run()
-            result.wait_until_finish()
-            counters = _counters(result)
-        finally:
-            tempfile.tempdir = old_tmp
-            shutil.rmtree(tmp, ignore_errors=True)
-    return RunSummary(work, counters, time.perf_counter() - start)
+            stack.enter_context(store_lock(cfg.store))
+        except OSError as exc:  # a read-only store, or a folder that cannot be made
+            work = plan(cfg, listing)
+            summary = RunSummary(work, time.perf_counter() - start, read_only=str(exc))
+            summary.input_problems = list(listing.problems)
+            if not work.nothing_to_do:
+                raise StoreNotWritable(
+                    f"cannot write the store {cfg.store} ({exc.strerror or exc}): "
+                    f"{len(work.work)} segments and {len(work.to_embed)} embedding units are "
+                    "left to do"
+                ) from exc
+            return summary
+        fs.cleanup_temp(cfg.store)
+        remove_run_dirs(cfg.store)
+        work = plan(cfg, listing)
+        summary = RunSummary(work, 0.0, input_problems=list(listing.problems))
+        write_input_letters(cfg.store, listing)
+        if work.nothing_to_do:
+            summary.seconds = time.perf_counter() - start
+            return summary
+        log.info(
+            "%d segment files: %d to process, %d done before, %d embedding units of earlier "
+            "segments%s",
+            len(work.sources), len(work.work), work.skipped, len(work.to_embed),
+            f", {len(work.same_sources) + len(work.conflicts)} other sources of a segment "
+            "not read" if work.same_sources or work.conflicts else "",
+        )  # fmt: skip
+        cameras = CAMERA_CHOICES[cfg.cameras]
+        if cameras and (work.work or work.to_embed):
+            check_weights(cfg)
+        before = _embedding_rows(cfg.store, work.model_id)
+        started = datetime.now(UTC).replace(microsecond=0).isoformat()
+        _run_pipeline(cfg, work, test_pipeline)
+        _after(cfg, work, summary, before, started)
+    summary.seconds = time.perf_counter() - start
+    return summary
+
+
+def _run_pipeline(cfg: ETLConfig, work: Plan, test_pipeline=None) -> None:
+    import apache_beam as beam
+
+    from pipelines.stages import ETL
+
+    cameras = CAMERA_CHOICES[cfg.cameras]
+    tmp = tempfile.mkdtemp(prefix=BEAM_TEMP_PREFIX, dir=cfg.store)  # Beam leaves temp files
+    old_tmp = tempfile.tempdir
+    tempfile.tempdir = tmp
+    try:
+        pipeline = test_pipeline or beam.Pipeline(options=pipeline_options(cfg.beam_args))
+        spec = embedding_spec(cfg) if cameras else None
+        expected = len(work.work) * len(cameras) + len(work.to_embed)
+        etl = ETL(stage_config(cfg), cameras, spec, cfg.batch_size, work.to_embed, expected)
+        _ = pipeline | "Segments to process" >> beam.Create(work.work) | "ETL" >> etl
+        result = pipeline.run()
+        result.wait_until_finish()
+    finally:
+        tempfile.tempdir = old_tmp
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------ summary
 
 
 def dead_letter_count(store: str) -> int:
     """Dead letters in the store (all runs)."""
     from feature_store.catalog import connect
 
-    return connect(store).execute("SELECT count(*) FROM dead_letters").fetchall()[0][0]
+    with connect(store) as con:
+        return con.execute("SELECT count(*) FROM dead_letters").fetchall()[0][0]
 
 
-def print_summary(summary: RunSummary, cfg: ETLConfig, out=sys.stdout) -> None:
-    """The final table: what the store holds and what this run did."""
+def run_dead_letters(summary: RunSummary, cfg: ETLConfig) -> int:
+    """Dead letters of what this run processed: its segments' (ledger), their embedding units'
+    and its input files' (what ``--strict`` judges; older letters do not count)."""
     from feature_store.catalog import connect
 
-    con = connect(cfg.store)
-    work = summary.plan
-
-    def one(sql: str, params=()) -> tuple:
-        return con.execute(sql, list(params)).fetchall()[0]
-
-    segs_ok, frames = one(
-        "SELECT count(*), coalesce(sum(n_frames), 0) FROM ledger WHERE status = 'ok'"
+    n = sum(r["n_dead_letters"] for r in summary.processed)
+    n += sum(1 for p in summary.input_problems if not p.environmental)
+    segments = sorted(
+        {r["segment"] for r in summary.processed} | {u.segment for u in summary.plan.to_embed}
     )
-    failed = one("SELECT count(*) FROM ledger WHERE status <> 'ok'")[0]
-    dead = one("SELECT count(*) FROM dead_letters")[0]
-    images = one("SELECT count(*) FROM images")[0]
-    embedded = one("SELECT count(*) FROM embeddings WHERE model_id = ?", [work.model_id or ""])[0]
+    if segments and summary.plan.model_id and os.path.isdir(cfg.store):
+        with connect(cfg.store) as con:
+            n += con.execute(
+                "SELECT count(*) FROM dead_letters WHERE stage = 'embed' AND "
+                "list_contains(?, segment)",
+                [segments],
+            ).fetchall()[0][0]
+    return n
+
+
+def print_summary(summary: RunSummary, cfg: ETLConfig, out=None) -> None:
+    """The final table: what the store holds (counted in its tables) and what this run did."""
+    import sys
+
+    from feature_store.catalog import connect
+
+    out = out or sys.stdout
+    work = summary.plan
+    if not os.path.isdir(cfg.store):
+        print(f"drivecast etl → {cfg.store}: nothing written", file=out)
+        return
+    with connect(cfg.store) as con:
+
+        def one(sql: str, params=()) -> tuple:
+            return con.execute(sql, list(params)).fetchall()[0]
+
+        segments, frames = one("SELECT count(DISTINCT segment), count(*) FROM frames")
+        status = dict(con.execute("SELECT status, count(*) FROM ledger GROUP BY 1").fetchall())
+        dead = one("SELECT count(*) FROM dead_letters")[0]
+        images = one("SELECT count(*) FROM images")[0]
+        sql = "SELECT count(*) FROM embeddings WHERE model_id = ?"
+        embedded = one(sql, [work.model_id or ""])[0]
     rows = [
         ("segment files in input", len(work.sources)),
         ("already done (skipped)", work.skipped),
-        ("processed this run", len(work.to_process)),
-        ("frames processed this run", summary.counters.get("frames", 0)),
-        ("images embedded this run", summary.counters.get("images_embedded", 0)),
-        ("images found in the cache", summary.counters.get("images_cached", 0)),
-        ("segments in store (ok)", segs_ok),
-        ("segments failed", failed),
+        ("processed this run", len(summary.processed)),
+        ("frames written this run", summary.frames),
+        ("embeddings written this run", summary.embedded),
+        ("pending (the next run retries)", len(summary.pending)),
+        ("segments in store", segments),
+        ("  ok / partial / failed", "{} / {} / {}".format(
+            status.get("ok", 0), status.get("partial", 0), status.get("failed", 0))),
         ("frames in store", frames),
         ("camera images (previews)", images),
         ("embeddings under the model id", embedded),
         ("dead letters", dead),
         ("seconds", round(summary.seconds, 1)),
-    ]
+    ]  # fmt: skip
     width = max(len(k) for k, _ in rows)
     print(f"drivecast etl → {cfg.store}", file=out)
     for k, v in rows:
@@ -369,11 +416,26 @@ def print_summary(summary: RunSummary, cfg: ETLConfig, out=sys.stdout) -> None:
         print(f"  model id: {work.model_id}", file=out)
     if dead:
         print(
-            f"  dead letters: {os.path.join(cfg.store, 'dead_letters')}/ "
+            f"  dead letters: {os.path.join(cfg.store, schema.DEAD_LETTERS.name)}/ "
             "(drivecast sql 'SELECT * FROM dead_letters')",
             file=out,
         )
-    for line in work.duplicates:
-        print(f"  skipped, a segment already in the input: {line}", file=out)
+    for line in work.listing.skipped:
+        print(f"  skipped, not a segment file by its name: {line}", file=out)
+    for p in summary.input_problems:
+        kind = "cannot read now (retried)" if p.environmental else "unreadable input"
+        print(f"  {kind}: {p.source}: {p.reason}", file=out)
+    for line in work.same_sources:
+        print(f"  not read, the same bytes as a source read: {line}", file=out)
+    for line in work.conflicts:
+        print(f"  not read, a conflicting source of a segment: {line}", file=out)
     for line in work.failed_before:
         print(f"  failed earlier (use --force to retry): {line}", file=out)
+    for w in summary.pending:
+        print(f"  pending (an environment failure; the next run retries): {w.source.display}",
+              file=out)  # fmt: skip
+    if summary.embed_missing:
+        print(f"  embedding units still missing (the next run retries): "
+              f"{len(summary.embed_missing)}", file=out)  # fmt: skip
+    if not summary.complete:
+        print("  the store is INCOMPLETE: rerun the same command to finish it", file=out)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import cv2
 
 from pipelines.embedding.decode import ImageDecodeError, decode_reduced, jpeg_size
@@ -9,10 +11,19 @@ from pipelines.embedding.decode import ImageDecodeError, decode_reduced, jpeg_si
 PREVIEW_QUALITY = 90
 
 
-def make_preview(
-    jpeg: bytes, width: int, name: str = "<bytes>"
-) -> tuple[bytes, int, int, int, int]:
-    """``(preview JPEG, preview width, preview height, original width, original height)``.
+class Preview(NamedTuple):
+    """A downscaled JPEG and its size, with the original's (pixels); fields are named as the
+    ``images`` table's columns (feature_store/schema.py)."""
+
+    preview_jpeg: bytes
+    preview_width: int
+    preview_height: int
+    width: int
+    height: int
+
+
+def make_preview(jpeg: bytes, width: int, name: str = "<bytes>") -> Preview:
+    """The ``Preview`` of one camera JPEG.
 
     The preview keeps the aspect ratio at ``width`` pixels wide (never upscaled). The JPEG is
     decoded at the largest libjpeg reduction that keeps at least ``width`` pixels, which is far
@@ -31,4 +42,4 @@ def make_preview(
     ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, PREVIEW_QUALITY])
     if not ok:
         raise ImageDecodeError(name, "preview could not be encoded")
-    return buf.tobytes(), out_w, out_h, w0, h0
+    return Preview(buf.tobytes(), out_w, out_h, w0, h0)

@@ -1,16 +1,25 @@
-"""The per-segment stage of the ETL: one segment file in, its table files in the store out.
+"""The per-segment stage of the ETL: one segment source in, its table files in the store out.
 
-``process_segment`` is the whole stage as a plain function (the Beam DoFn in etl.py is a thin
-wrapper around it): read the records (CRC-checked, bad ones dead-lettered), put frames in time
-order, compute every feature with feature_store's pure functions, make the image previews, and
-commit the segment's files atomically, the ledger row last, so an ``ok`` ledger row means the
-segment's files are complete and a crashed run resumes without duplicates.
+``process_segment`` is the whole stage as a plain function (the Beam DoFn in stages.py is a
+thin wrapper around it): read the records (CRC-checked, bad ones dead-lettered), put frames in
+time order, compute every feature with feature_store's pure functions, make the image previews,
+and commit the segment's files: every table file is written under a temporary name first and
+all are renamed into place together, then the dead letters, then the ledger row last. So an
+``ok`` or ``partial`` ledger row means the segment's files are complete, a crashed run resumes
+without duplicates, and a full disk leaves the previous files as they were.
+
+It never raises for one segment's problem. A problem of the data (no readable frame, a feature
+that cannot be computed) makes the segment ``failed``, recorded in the ledger and the dead
+letters; a problem of the environment (a full disk, an I/O error, a permission) makes the
+outcome ``retry``: no ledger row claims the segment, and the next run processes it again.
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import logging
 import os
-import sys
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
@@ -19,25 +28,33 @@ import numpy as np
 from feature_store import schema
 from feature_store import store as fs
 from feature_store.features import FeatureParams, segment_features
+from pipelines.dead_letters import WHOLE_FILE, dead_letter, stage_letters
 from pipelines.embedding.decode import ImageDecodeError, image_sha256
-from pipelines.previews import make_preview
+from pipelines.failures import describe, is_environmental
+from pipelines.previews import Preview, make_preview
+from pipelines.units import SegmentWork, fallback_name, source_split
 from pipelines.waymo.reader import read_frames
-from pipelines.waymo.records import (
-    camera_images,
-    frames_to_records,
-    segment_name_from_file,
-    split_from_path,
-)
-from pipelines.waymo.sources import SegmentSource
+from pipelines.waymo.records import SegmentRecords, camera_images, frames_to_records
+from pipelines.waymo.sources import SegmentSource, truncation_reason
 from pipelines.waymo.tfrecord import RecordError
+
+log = logging.getLogger("drivecast.etl")
 
 # Top-level Frame fields the stage needs; lidar and the rest are cut before parsing.
 SEGMENT_FIELDS = ("context", "timestamp_micros", "pose", "images", "laser_labels")
+# The tables this stage writes one file per segment of; a table added to the stage is added
+# here too, so that a rerun removes the files it no longer writes.
+SEGMENT_TABLES = (schema.FRAMES, schema.OBJECTS, schema.IMAGES)
+
+OK, PARTIAL, FAILED, RETRY = "ok", "partial", "failed", "retry"
 
 
 @dataclass(frozen=True)
 class StageConfig:
-    """What a worker needs to process segments (picklable; built from ETLConfig)."""
+    """What a worker needs to process segments (picklable; built from ETLConfig).
+
+    ``code_version``, ``config_hash`` and ``config_json`` are named as the ledger's columns.
+    """
 
     store: str
     tolerance_m: float
@@ -52,191 +69,288 @@ class StageConfig:
 
 @dataclass
 class SegmentOutcome:
-    """What the stage did with one segment file: counts for the summary and the ledger."""
+    """What the stage did with one segment. Its fields are named as the ledger's columns (the
+    ledger row is built from them), plus ``cameras`` (camera -> images written).
+
+    ``status``: ok | partial (some records dead-lettered) | failed (no frame) | retry (the
+    environment failed: nothing recorded, the next run tries again).
+    """
 
     segment: str
     split: str
     source: str
-    status: str  # ok | failed
+    source_fingerprint: str
+    status: str = OK
+    other_sources: list[str] = field(default_factory=list)
+    files: list[str] = field(default_factory=list)  # relative to the store
     n_records: int = 0
     n_frames: int = 0
     n_objects: int = 0
     n_images: int = 0
     n_dead_letters: int = 0
     error: str = ""
-    cameras: dict[str, int] = field(default_factory=dict)  # camera -> images
+    finished_at: str = ""
+    cameras: dict[str, int] = field(default_factory=dict)
 
 
-def dead_letter(source: str, index: int, stage: str, reason: str, segment: str | None) -> dict:
-    """One row of the dead_letters table."""
-    return {
-        "source": source,
-        "record_index": index,
-        "segment": segment,
-        "stage": stage,
-        "reason": reason,
-    }
+@dataclass(frozen=True)
+class ImageRow:
+    """One camera image of one record, previewed (fields as the images table's columns)."""
+
+    record_index: int
+    camera: str
+    image_sha256: str
+    preview: Preview
 
 
-def source_split(source: SegmentSource, override: str | None) -> str:
-    """The split of a source: from its tar or file name, else ``override``, else unknown."""
-    found = split_from_path(source.path, default="")
-    return found or override or "unknown"
+@dataclass(frozen=True)
+class TableFile:
+    """The rows of one table file of a segment (what ``fs.stage_table`` takes)."""
+
+    table: schema.Table
+    rows: dict
+    partitions: dict[str, str]
 
 
-def process_segment(source: SegmentSource, cfg: StageConfig) -> SegmentOutcome:
-    """Run the whole per-segment stage for ``source``; never raises for bad input.
+@dataclass
+class _Read:
+    """What reading a source gave: its segment's frames, previews and rejected records."""
 
-    Whatever goes wrong inside (an unreadable file, a feature that cannot be computed) makes
-    the segment ``failed`` with the reason in the ledger and a dead letter, and the run goes on.
+    segment: str | None
+    indexed: list = field(default_factory=list)  # (record_index, Frame)
+    images: list[ImageRow] = field(default_factory=list)
+    letters: list[dict] = field(default_factory=list)
+
+
+def ledger_row(cfg: StageConfig, outcome: SegmentOutcome) -> dict:
+    """The ledger row of ``outcome``: every LEDGER column from the outcome or the config."""
+    values = {**dataclasses.asdict(cfg), **dataclasses.asdict(outcome)}
+    return {name: values[name] for name in schema.LEDGER.names}
+
+
+def process_segment(work: SegmentWork | SegmentSource, cfg: StageConfig) -> SegmentOutcome:
+    """Run the whole per-segment stage for ``work`` (or a bare source); never raises for one
+    segment's problem (see the module docstring).
+
     The segment's files from an earlier run that this run did not rewrite (another split, a
     camera no longer present, or all of them when it failed) are removed, so no view ever holds
     two versions of a segment.
     """
+    if isinstance(work, SegmentSource):
+        work = SegmentWork(work)
+    source = work.source
+    outcome = SegmentOutcome(
+        segment=work.segment or "",
+        split=source_split(source, cfg.split),
+        source=source.display,
+        source_fingerprint=source.fingerprint,
+        other_sources=sorted(work.other_sources),
+    )
+    try:
+        read = _read(work, cfg)
+    except Exception as exc:  # noqa: BLE001 (one bad segment must not sink the run)
+        outcome.segment = outcome.segment or fallback_name(source)
+        if is_environmental(exc):
+            return _retry(cfg, outcome, exc, committed=False)
+        read = _Read(outcome.segment)
+        letter = dead_letter(source.display, WHOLE_FILE, "segment", describe(exc), None)
+        read.letters.append(letter)
+    outcome.segment = read.segment or outcome.segment or fallback_name(source)
+    letters = [*work.letters, *read.letters]
+    tables: list[TableFile] = []
+    try:
+        tables = _tables(cfg, outcome, read, letters)
+    except Exception as exc:  # noqa: BLE001 (a feature that cannot be computed: this segment's)
+        if is_environmental(exc):
+            return _retry(cfg, outcome, exc, committed=False)
+        letters.append(dead_letter(source.display, WHOLE_FILE, "features", describe(exc), None))
+        tables = []
+    if not tables:
+        outcome.status = FAILED
+        own = [d for d in letters if d["source"] == source.display]
+        outcome.error = own[0]["reason"] if own else "no frames"
+        outcome.n_frames = outcome.n_objects = outcome.n_images = 0
+        outcome.cameras = {}
+    elif any(d["source"] == source.display for d in letters):
+        outcome.status = PARTIAL
+    for d in letters:
+        d["segment"] = outcome.segment
+    outcome.n_records = len(read.indexed) + sum(
+        1 for d in letters if d["stage"] in ("read", "parse") and d["record_index"] >= 0
+    )
+    outcome.n_dead_letters = len(letters)
+    return _commit(cfg, outcome, tables, letters)
+
+
+def _read(work: SegmentWork, cfg: StageConfig) -> _Read:
+    """Read the segment's frames and previews; every rejected record becomes a letter."""
+    source = work.source
     display = source.display
-    split = source_split(source, cfg.split)
-    letters: list[dict] = []
-    indexed = []
-    images = []  # (record_index, camera, sha256, preview, preview_w, preview_h, w, h)
-    segment: str | None = None
-    written: set[str] = set()
+    out = _Read(work.segment)
 
     def report(err: RecordError) -> None:
-        letters.append(dead_letter(display, err.index, "read", err.reason, segment))
+        out.letters.append(dead_letter(display, err.index, "read", err.reason, None))
 
-    outcome = SegmentOutcome("", split, display, "ok")
-    try:
-        for index, frame in read_frames(
-            source, on_error="skip", report=report, fields=SEGMENT_FIELDS
-        ):
-            name = frame.context.name
-            if segment is None:
-                segment = name
-            elif name != segment:
-                reason = f"frame of segment {name!r} inside segment {segment!r}"
-                letters.append(dead_letter(display, index, "parse", reason, segment))
-                continue
-            for camera, jpeg in camera_images(frame, None if cfg.previews else cfg.embed_cameras):
-                try:
-                    preview = make_preview(jpeg, cfg.preview_width, f"{display} #{index} {camera}")
-                except ImageDecodeError as exc:
-                    letters.append(dead_letter(display, index, "images", str(exc), segment))
-                    continue
-                images.append((index, camera, image_sha256(jpeg), *preview))
-            for image in frame.images:  # the bytes are in the preview now; embedding rereads
-                image.ClearField("image")
-            indexed.append((index, frame))
-        outcome.segment = segment or segment_name_from_file(source.member or source.path)
-        if indexed:
-            written = _write_tables(cfg, outcome, indexed, images)
-        else:
-            outcome.status = "failed"
-            outcome.error = letters[0]["reason"] if letters else "no frames"
-    except Exception as exc:  # noqa: BLE001 (one bad segment must not sink the run)
-        outcome.segment = (
-            outcome.segment or segment or segment_name_from_file(source.member or source.path)
+    if source.missing_bytes:
+        out.letters.append(
+            dead_letter(display, WHOLE_FILE, "read", truncation_reason(source), None)
         )
-        outcome.status = "failed"
-        outcome.error = f"{type(exc).__name__}: {exc}"
-        letters.append(dead_letter(display, -1, "segment", outcome.error, outcome.segment))
-        written = set()
-    segment = outcome.segment
-    for table in (schema.FRAMES, schema.OBJECTS, schema.IMAGES):
-        for path in fs.segment_files(cfg.store, table, segment):
-            if path not in written:
-                os.remove(path)
-    for d in letters:
-        d["segment"] = segment
-    outcome.n_records = len(indexed) + sum(1 for d in letters if d["stage"] in ("read", "parse"))
-    outcome.n_dead_letters = len(letters)
-    write_letters(cfg.store, segment, letters)
-    fs.write_ledger_row(cfg.store, _ledger_row(cfg, outcome), metadata={"config": cfg.config_json})
-    return outcome
+    cameras = None if cfg.previews else cfg.embed_cameras
+    for index, frame in read_frames(source, on_error="skip", report=report, fields=SEGMENT_FIELDS):
+        name = frame.context.name
+        if out.segment is None:
+            out.segment = name
+        elif name != out.segment:
+            reason = f"frame of segment {name!r} inside segment {out.segment!r}"
+            out.letters.append(dead_letter(display, index, "parse", reason, None))
+            continue
+        for camera, jpeg in camera_images(frame, cameras):
+            try:
+                preview = make_preview(jpeg, cfg.preview_width, f"{display} #{index} {camera}")
+            except ImageDecodeError as exc:
+                out.letters.append(dead_letter(display, index, "images", str(exc), None))
+                continue
+            out.images.append(ImageRow(index, camera, image_sha256(jpeg), preview))
+        for image in frame.images:  # the bytes are in the preview now; embedding rereads
+            image.ClearField("image")
+        out.indexed.append((index, frame))
+    return out
 
 
-def write_letters(store: str, name: str, letters: list[dict]) -> None:
-    """Write the dead letters of ``name`` (a segment, or a segment's embedding unit); with none,
-    only an earlier run's file is overwritten (emptied), so a clean segment writes no file."""
-    old = fs.segment_file(store, schema.DEAD_LETTERS, fs.dead_letter_name(name))
-    if letters or os.path.exists(old):
-        fs.write_dead_letters(store, name, columns(schema.DEAD_LETTERS, letters))
+def _tables(
+    cfg: StageConfig, outcome: SegmentOutcome, read: _Read, letters: list[dict]
+) -> list[TableFile]:
+    """The segment's table files (none when no frame can enter the store); fills the counts.
 
-
-def columns(table: schema.Table, rows: list[dict]) -> dict[str, list]:
-    """Row dicts as the column lists of ``table`` (what store.write_table takes)."""
-    return {c.name: [r[c.name] for r in rows] for c in table.columns}
-
-
-def _write_tables(cfg: StageConfig, outcome: SegmentOutcome, indexed, images) -> set[str]:
-    """Write the segment's frames, objects and images files; return their paths."""
+    A frame rejected by ``frames_to_records`` (a corrupt timestamp, a non-finite value) becomes
+    a letter, and its previews are left out with it.
+    """
+    if not read.indexed:
+        return []
+    records = frames_to_records(outcome.segment, read.indexed)
+    display = outcome.source
+    for index, reason in sorted(records.rejected.items()):
+        letters.append(dead_letter(display, index, "parse", reason, None))
+    if records.inputs.n_frames == 0:
+        return []
     segment, split = outcome.segment, outcome.split
-    meta = {"config": cfg.config_json, "code_version": cfg.code_version}
-    records = frames_to_records(segment, indexed)
+    out = [
+        TableFile(schema.FRAMES, _frames_rows(cfg, outcome, records), {"split": split}),
+        TableFile(schema.OBJECTS, _objects_rows(segment, records), {"split": split}),
+    ]
+    by_camera = _images_rows(segment, records, read.images)
+    for camera, rows in sorted(by_camera.items()):
+        out.append(TableFile(schema.IMAGES, rows, {"split": split, "camera": camera}))
+        outcome.cameras[camera] = len(rows["image_sha256"])
+    outcome.n_frames = records.inputs.n_frames
+    outcome.n_objects = len(records.object_columns["object_id"])
+    outcome.n_images = sum(outcome.cameras.values())
+    return out
+
+
+def _frames_rows(cfg: StageConfig, outcome: SegmentOutcome, records: SegmentRecords) -> dict:
     t = records.inputs.n_frames
     features = segment_features(records.inputs, FeatureParams(tolerance_m=cfg.tolerance_m))
-    frames = {
-        "segment": [segment] * t,
-        "timestamp_micros": records.inputs.timestamp_micros,
-        "frame_index": np.arange(t, dtype=np.int32),
-        "source": [outcome.source] * t,
+    rows = {
+        schema.SEGMENT.name: [outcome.segment] * t,
+        schema.TIMESTAMP.name: records.inputs.timestamp_micros,
+        schema.FRAME_INDEX.name: np.arange(t, dtype=np.int32),
+        schema.SOURCE.name: [outcome.source] * t,
         **{k: [v] * t for k, v in records.context.items()},
         **records.frame_columns,
         **features,
     }
-    frames["pose"] = list(frames["pose"])
-    written = {fs.write_table(cfg.store, schema.FRAMES, segment, frames, {"split": split}, meta)}
-    n = len(records.object_columns["object_id"])
-    objects = {"segment": [segment] * n, **records.object_columns}
-    written.add(fs.write_table(cfg.store, schema.OBJECTS, segment, objects, {"split": split}, meta))
+    rows["pose"] = list(rows["pose"])
+    return rows
 
+
+def _objects_rows(segment: str, records: SegmentRecords) -> dict:
+    n = len(records.object_columns["object_id"])
+    return {schema.SEGMENT.name: [segment] * n, **records.object_columns}
+
+
+def _images_rows(segment: str, records: SegmentRecords, images: list[ImageRow]) -> dict:
+    """camera -> the images table's columns for that camera, in frame order; previews of
+    frames that did not enter the store are left out."""
     frame_of_record = {int(r): i for i, r in enumerate(records.record_index)}
     ts = records.inputs.timestamp_micros
-    by_camera: dict[str, list] = {}
-    for rec, camera, sha, jpeg, pw, ph, w, h in images:
-        by_camera.setdefault(camera, []).append((frame_of_record[rec], sha, jpeg, pw, ph, w, h))
-    for camera, rows in sorted(by_camera.items()):
+    by_camera: dict[str, list[tuple[int, ImageRow]]] = {}
+    for row in images:
+        if row.record_index in frame_of_record:
+            by_camera.setdefault(row.camera, []).append((frame_of_record[row.record_index], row))
+    out = {}
+    for camera, rows in by_camera.items():
         rows.sort(key=lambda r: r[0])
-        cols = list(zip(*rows, strict=True))
-        fi = np.array(cols[0], dtype=np.int32)
-        table = {
-            "segment": [segment] * len(rows),
-            "timestamp_micros": ts[fi],
-            "frame_index": fi,
-            "image_sha256": list(cols[1]),
-            "preview_jpeg": list(cols[2]),
-            "preview_width": list(cols[3]),
-            "preview_height": list(cols[4]),
-            "width": list(cols[5]),
-            "height": list(cols[6]),
+        fi = np.array([i for i, _ in rows], dtype=np.int32)
+        cols = {
+            schema.SEGMENT.name: [segment] * len(rows),
+            schema.TIMESTAMP.name: ts[fi],
+            schema.FRAME_INDEX.name: fi,
+            schema.IMAGE_SHA256.name: [r.image_sha256 for _, r in rows],
         }
-        parts = {"split": split, "camera": camera}
-        written.add(fs.write_table(cfg.store, schema.IMAGES, segment, table, parts, meta))
-        outcome.cameras[camera] = len(rows)
-    outcome.n_frames = t
-    outcome.n_objects = n
-    outcome.n_images = len(images)
-    return written
+        for name in Preview._fields:
+            cols[name] = [getattr(r.preview, name) for _, r in rows]
+        out[camera] = cols
+    return out
 
 
-def _ledger_row(cfg: StageConfig, o: SegmentOutcome) -> dict:
-    return {
-        "segment": o.segment,
-        "split": o.split,
-        "source": o.source,
-        "status": o.status,
-        "n_records": o.n_records,
-        "n_frames": o.n_frames,
-        "n_objects": o.n_objects,
-        "n_images": o.n_images,
-        "n_dead_letters": o.n_dead_letters,
-        "code_version": cfg.code_version,
-        "config_hash": cfg.config_hash,
-        "config_json": cfg.config_json,
-        "error": o.error,
-        "finished_at": datetime.now(UTC).isoformat(timespec="seconds"),
-    }
+def _commit(
+    cfg: StageConfig, outcome: SegmentOutcome, tables: list[TableFile], letters: list[dict]
+) -> SegmentOutcome:
+    """Stage every file, rename them all into place, remove stale ones, write the ledger row.
+
+    An environmental failure before the first rename leaves the store as it was; one after it
+    removes the ledger row, so that the segment is pending again either way. Rows the schema
+    refuses (a data problem) make the segment failed, with the reason as a letter.
+    """
+    meta = {"config": cfg.config_json, "code_version": cfg.code_version}
+    staged: list[fs.Staged] = []
+    committed = False
+    try:
+        for t in tables:
+            staged.append(
+                fs.stage_table(cfg.store, t.table, outcome.segment, t.rows, t.partitions, meta)
+            )
+        letters_file = stage_letters(cfg.store, outcome.segment, letters)
+        if letters_file is not None:
+            staged.append(letters_file)
+        committed = True
+        written = set(fs.commit(staged))
+        staged = []
+        for table in SEGMENT_TABLES:
+            for path in fs.segment_files(cfg.store, table, outcome.segment):
+                if path not in written:
+                    os.remove(path)
+        if letters_file is not None:
+            written.discard(letters_file.path)
+        outcome.files = sorted(os.path.relpath(p, cfg.store) for p in written)
+        outcome.finished_at = datetime.now(UTC).isoformat(timespec="seconds")
+        row = ledger_row(cfg, outcome)
+        fs.write_ledger_row(cfg.store, row, metadata={"config": cfg.config_json})
+    except Exception as exc:  # noqa: BLE001 (one segment's files must not sink the run)
+        fs.discard(staged)
+        if is_environmental(exc) or not tables:
+            return _retry(cfg, outcome, exc, committed)
+        letter = dead_letter(outcome.source, WHOLE_FILE, "segment", describe(exc), outcome.segment)
+        failed = dataclasses.replace(
+            outcome, status=FAILED, error=letter["reason"], n_frames=0, n_objects=0,
+            n_images=0, n_dead_letters=len(letters) + 1, cameras={},
+        )  # fmt: skip
+        return _commit(cfg, failed, [], [*letters, letter])
+    return outcome
 
 
-def progress(message: str) -> None:
-    """One progress line on stderr (works from any worker process)."""
-    print(f"[drivecast etl] {message}", file=sys.stderr, flush=True)
+def _retry(
+    cfg: StageConfig, outcome: SegmentOutcome, exc: BaseException, committed: bool
+) -> SegmentOutcome:
+    """The outcome of a segment the environment failed: nothing claims it, the next run
+    processes it again (its ledger row is removed once any of its files may have changed)."""
+    outcome.status = RETRY
+    outcome.error = describe(exc)
+    if committed:
+        with contextlib.suppress(OSError):
+            fs.remove_ledger_row(cfg.store, outcome.segment)
+    log.warning(
+        "segment %s: not written, retried by the next run: %s", outcome.segment, outcome.error
+    )
+    return outcome

@@ -79,8 +79,8 @@ def test_run_fills_every_table(etl_store, small_world):
         "GROUP BY 1"
     ).fetchall()
     assert emb == [("FRONT", 96, 512, 512)]
-    assert summary.counters["images_embedded"] == 96
-    assert summary.counters["frames"] == 96
+    assert summary.embedded == 96
+    assert summary.frames == 96 and summary.complete
     # every FRONT image's embedding row points at its own image by content hash
     joined = con.execute(
         "SELECT count(*) FROM images i JOIN embeddings e USING (segment, timestamp_micros, camera)"
@@ -98,7 +98,7 @@ def test_rerun_does_nothing_and_rewrites_nothing(etl_store, small_world):
     rows = table_rows(store, "frames", "segment, timestamp_micros")
     summary = etl.run(config([small_world / "*.tar"], store))
     assert summary.plan.nothing_to_do
-    assert summary.counters == {}
+    assert summary.processed == []
     assert store_files(store) == before
     assert table_rows(store, "frames", "segment, timestamp_micros") == rows
 
@@ -147,11 +147,11 @@ def test_a_moved_tar_is_not_reprocessed_and_a_segment_twice_is_read_once(world_c
     cfg = config([moved / "training_0000.tar", world_copy / "*.tar"], both, cameras="none")
     (world_copy / "training_0000.tar").symlink_to(moved / "training_0000.tar")
     summary = etl.run(cfg)
-    assert len(summary.plan.to_process) == 4 and len(summary.plan.duplicates) == 2
+    assert len(summary.plan.to_process) == 4 and len(summary.plan.same_sources) == 2
     assert connect(str(both)).execute("SELECT count(*) FROM frames").fetchall()[0][0] == 4 * 24
     out = io.StringIO()
     etl.print_summary(summary, cfg, out=out)
-    assert out.getvalue().count("skipped, a segment already in the input") == 2
+    assert out.getvalue().count("not read, the same bytes as a source read") == 2
 
 
 def _member_bytes(tar_path: Path) -> list[tuple[str, bytes]]:
@@ -174,7 +174,8 @@ def test_corrupt_and_truncated_inputs_land_in_dead_letters(world_copy, tmp_path)
             info.size = len(payload)
             tar.addfile(info, io.BytesIO(payload))
     store = tmp_path / "store"
-    summary = etl.run(config([bad, world_copy / "validation_0000.tar"], store, cameras="none"))
+    cfg = config([bad, world_copy / "validation_0000.tar"], store, cameras="none")
+    summary = etl.run(cfg)
     con = connect(str(store))
     letters = con.execute("SELECT source, record_index, stage, reason FROM dead_letters").fetchall()
     flipped = [r for r in letters if r[0].endswith(name)]
@@ -185,7 +186,7 @@ def test_corrupt_and_truncated_inputs_land_in_dead_letters(world_copy, tmp_path)
     frames = dict(con.execute("SELECT segment, count(*) FROM frames GROUP BY 1").fetchall())
     assert len(frames) == 4  # both damaged segments kept their good frames; validation whole
     assert frames[_ctx(records[0])] == 23 and min(frames.values()) < 23
-    assert summary.counters["dead_letters"] == 2
+    assert etl.run_dead_letters(summary, cfg) == 2
     assert etl.dead_letter_count(str(store)) == 2
 
 
@@ -267,10 +268,11 @@ def test_a_bad_record_is_one_dead_letter_even_when_images_are_embedded(world_cop
     bad = tmp_path / name
     bad.write_bytes(data[: len(data) - 10])  # the last record is truncated
     store = tmp_path / "store"
-    summary = etl.run(config([bad], store))  # FRONT embedded with resnet18
-    assert summary.counters["dead_letters"] == 1
+    cfg = config([bad], store)
+    summary = etl.run(cfg)  # FRONT embedded with resnet18
+    assert etl.run_dead_letters(summary, cfg) == 1
     assert etl.dead_letter_count(str(store)) == 1
-    assert summary.counters["images_embedded"] == 23
+    assert summary.embedded == 23
     # a rerun after the same run finds nothing to do: the broken record is not re-queued
     assert etl.run(config([bad], store)).plan.nothing_to_do
 

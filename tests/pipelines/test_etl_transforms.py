@@ -14,7 +14,9 @@ from apache_beam.testing.util import assert_that, equal_to
 from drivecast.config import ETLConfig
 from feature_store.catalog import connect
 from pipelines import etl
+from pipelines.stages import EmbedImages, ExtractSegments
 from pipelines.synthetic.writer import write_world
+from pipelines.units import EmbedUnit, SegmentWork
 from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Frame
 from pipelines.waymo.sources import list_sources
 from pipelines.waymo.tfrecord import TFRecordWriter, iter_records
@@ -29,14 +31,14 @@ def _cfg(inputs, store, **kw) -> ETLConfig:
 def test_extract_segments_outcomes_and_embedding_units(small_world, tmp_path):
     sources = list_sources(str(small_world / "*.tar"))
     cfg = _cfg([small_world / "*.tar"], tmp_path / "store", cameras="FRONT")
-    ExtractSegments, _ = etl.make_transforms()
+    work = [SegmentWork(s) for s in sources]
     with BeamTestPipeline(options=IN_PROCESS) as p:
-        out = p | beam.Create(sources) | ExtractSegments(etl.stage_config(cfg), ["FRONT"])
+        out = p | beam.Create(work) | ExtractSegments(etl.stage_config(cfg), ["FRONT"])
         summary = out.outcomes | "Counts" >> beam.Map(
             lambda o: (o.status, o.n_frames, o.n_images, o.n_dead_letters)
         )
         assert_that(summary, equal_to([("ok", 24, 120, 0)] * 4), label="outcomes")
-        units = out.embed | "Unit" >> beam.Map(lambda u: (u.source.display, u.camera))
+        units = out["embed"] | "Unit" >> beam.Map(lambda u: (u.source.display, u.camera))
         assert_that(units, equal_to([(s.display, "FRONT") for s in sources]), label="units")
 
 
@@ -45,9 +47,8 @@ def test_embed_images_transform_writes_vectors(small_world, tmp_path):
     source = list_sources(str(small_world / "training_0000.tar"))[0]
     etl.run(_cfg([source.path], store, cameras="none"))
     segment = connect(str(store)).execute("SELECT min(segment) FROM frames").fetchall()[0][0]
-    units = [etl.EmbedUnit(source, segment, "FRONT")]
+    units = [EmbedUnit(source, segment, "FRONT")]
     cfg = _cfg([source.path], store, cameras="FRONT", embedding_model="resnet18", weights="random")
-    _, EmbedImages = etl.make_transforms()
     spec = {"model": "resnet18", "weights": "random", "seed": 0}
     with BeamTestPipeline(options=IN_PROCESS) as p:
         done = p | beam.Create(units) | EmbedImages(spec, cfg.store, 8)

@@ -1,0 +1,63 @@
+"""Dead letters: one row per rejected record (or whole file), naming the file, index and reason.
+
+Every stage of the ETL routes what it rejects here; nothing is dropped silently. The rows are
+those of ``feature_store.schema.DEAD_LETTERS``, written one file per segment (or per embedding
+unit, or per unreadable input file) by ``write_letters``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+
+from feature_store import schema
+from feature_store import store as fs
+
+WHOLE_FILE = -1  # record_index of a letter about a whole file (or member), not one record
+
+
+def dead_letter(source: str, index: int, stage: str, reason: str, segment: str | None) -> dict:
+    """One row of the dead_letters table (``index``: record index, or WHOLE_FILE)."""
+    return {
+        "source": source,
+        "record_index": index,
+        "segment": segment,
+        "stage": stage,
+        "reason": reason,
+    }
+
+
+def columns(table: schema.Table, rows: list[dict]) -> dict[str, list]:
+    """Row dicts as the column lists of ``table`` (what store.write_table takes)."""
+    return {c.name: [r[c.name] for r in rows] for c in table.columns}
+
+
+def letters_file(store: str, name: str) -> str:
+    """The dead-letter file of ``name`` (a segment, an embedding unit or an input file)."""
+    return fs.segment_file(store, schema.DEAD_LETTERS, name)
+
+
+def stage_letters(store: str, name: str, letters: list[dict]) -> fs.Staged | None:
+    """Stage the dead letters of ``name`` (see ``write_letters``); None when nothing to write."""
+    if not letters and not os.path.exists(letters_file(store, name)):
+        return None
+    rows = columns(schema.DEAD_LETTERS, letters)
+    return fs.stage_table(store, schema.DEAD_LETTERS, name, rows)
+
+
+def write_letters(store: str, name: str, letters: list[dict]) -> None:
+    """Write the dead letters of ``name`` (a segment, or a segment's embedding unit); with none,
+    only an earlier run's file is overwritten (emptied), so a clean segment writes no file."""
+    staged = stage_letters(store, name, letters)
+    if staged is not None:
+        try:
+            fs.commit([staged])
+        except BaseException:
+            fs.discard([staged])
+            raise
+
+
+def clear_letters(store: str, name: str) -> None:
+    """Remove the dead-letter file of ``name``, if any (its problem is gone)."""
+    with contextlib.suppress(FileNotFoundError):
+        os.remove(letters_file(store, name))

@@ -1,0 +1,266 @@
+"""What an ETL run must do, decided from the inputs, the ledger and the store before Beam or
+torch is imported: when nothing is to do, a run pays for neither.
+
+A segment's identity is its context name (the frames'), never its file name. Each source is
+matched to the ledger by its fingerprint (file or member name, offset, size, mtime: a moved
+tar matches, a changed file does not); a source the ledger does not know is *peeked*: its first
+readable frame names its segment (one record read). Sources are then grouped by segment:
+
+- one source: processed unless the ledger already holds it, with this config, with every file
+  the ledger lists still present;
+- several sources of one segment (a copy under another name, a file holding another segment's
+  frames): the source with the most frames of the segment is read (ties: the first by name), the
+  others are not. They are named in the summary, a conflicting one (other bytes) also in the dead
+  letters, and their fingerprints are kept in the segment's ledger row, so a plain rerun reads
+  none of them again. Deciding needs the frames counted in each source, which is done only when
+  a group holds a source the ledger does not know.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+from drivecast.config import ETLConfig
+from feature_store import store as fs
+from pipelines.dead_letters import WHOLE_FILE, dead_letter
+from pipelines.units import EmbedUnit, SegmentWork, fallback_name, source_split
+from pipelines.waymo.reader import read_frames
+from pipelines.waymo.sources import InputListing, SegmentSource, scan_inputs
+
+CAMERA_CHOICES = {
+    "none": (),
+    "FRONT": ("FRONT",),
+    "all": ("FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT"),
+}
+_IDENTITY_FIELDS = ("context", "timestamp_micros")
+_PEEK_THREADS = 8  # peeks are I/O (one record each, maybe in object storage)
+
+
+@dataclass
+class Plan:
+    """What a run must do, decided from the ledger and the store before any pipeline starts.
+
+    ``work``: segments to process. ``to_embed``: embedding units of segments processed before.
+    ``done``: segment -> its source, for segments the ledger holds as ok or partial.
+    ``same_sources``: lines naming sources not read because they are the same bytes as the one
+    read (a file listed twice, an exact copy); ``conflicts``: sources of a segment with other
+    bytes, not read (also dead letters). ``skipped``: sources already done.
+    """
+
+    listing: InputListing
+    work: list[SegmentWork]
+    to_embed: list[EmbedUnit]
+    done: dict[str, SegmentSource]
+    skipped: int
+    failed_before: list[str] = field(default_factory=list)
+    same_sources: list[str] = field(default_factory=list)
+    conflicts: list[str] = field(default_factory=list)
+    model_id: str | None = None
+
+    @property
+    def sources(self) -> list[SegmentSource]:
+        return self.listing.sources
+
+    @property
+    def to_process(self) -> list[SegmentSource]:
+        return [w.source for w in self.work]
+
+    @property
+    def nothing_to_do(self) -> bool:
+        return not self.work and not self.to_embed
+
+
+def _ignore(_error) -> None:
+    """Peeks and counts skip bad records silently: the segment stage dead-letters each."""
+
+
+def peek_segment(source: SegmentSource) -> str | None:
+    """The context name of the first readable frame of ``source`` (None: none is readable)."""
+    try:
+        for _, frame in read_frames(source, "skip", _ignore, fields=_IDENTITY_FIELDS):
+            return frame.context.name
+    except Exception:  # noqa: BLE001 (unreadable now: the stage reports it, naming the cause)
+        return None
+    return None
+
+
+def count_frames(source: SegmentSource, segment: str) -> int:
+    """How many distinct frames (timestamps) of ``segment`` ``source`` holds."""
+    seen: set[int] = set()
+    try:
+        for _, frame in read_frames(source, "skip", _ignore, fields=_IDENTITY_FIELDS):
+            if frame.context.name == segment:
+                seen.add(frame.timestamp_micros)
+    except Exception:  # noqa: BLE001 (what was read so far counts)
+        pass
+    return len(seen)
+
+
+def content_sha256(source: SegmentSource) -> str:
+    """sha256 of a source's bytes (only for two sources of one segment of the same size)."""
+    h = hashlib.sha256()
+    with source.open() as stream:
+        for chunk in iter(lambda: stream.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _map(fn, items: list) -> list:
+    if len(items) < 2:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(_PEEK_THREADS) as pool:
+        return list(pool.map(fn, items))
+
+
+@dataclass
+class _Group:
+    """The sources of one segment and how they were resolved."""
+
+    segment: str
+    winner: SegmentSource
+    others: list[str] = field(default_factory=list)  # fingerprints not read
+    same: list[str] = field(default_factory=list)  # summary lines: the same bytes
+    conflicts: list[str] = field(default_factory=list)  # summary lines: other bytes
+    letters: list[dict] = field(default_factory=list)
+
+
+def _resolve(segment: str, sources: list[SegmentSource], row: dict | None) -> _Group:
+    """Which source of ``segment`` is read (see the module docstring)."""
+    fps = {s.fingerprint for s in sources}
+    if row is not None and row.get("source_fingerprint") in fps:
+        known = {row["source_fingerprint"], *(row.get("other_sources") or [])}
+        if fps <= known:  # decided before: read none again
+            winner = next(s for s in sources if s.fingerprint == row["source_fingerprint"])
+            return _describe(segment, winner, sources, {})
+    if len(fps) == 1:
+        return _describe(segment, sources[0], sources, {})
+    distinct = list({s.fingerprint: s for s in sources}.values())
+    counts = dict(zip((s.fingerprint for s in distinct), _map(
+        lambda s: count_frames(s, segment), distinct), strict=True))  # fmt: skip
+    winner = min(sources, key=lambda s: (-counts[s.fingerprint], s.display))
+    return _describe(segment, winner, sources, counts)
+
+
+def _describe(
+    segment: str, winner: SegmentSource, sources: list[SegmentSource], counts: dict[str, int]
+) -> _Group:
+    group = _Group(segment, winner)
+    for s in sources:
+        if s is winner:
+            continue
+        if s.fingerprint == winner.fingerprint:
+            group.same.append(f"{s.display}: the same file as {winner.display}")
+            continue
+        group.others.append(s.fingerprint)
+        if not counts:  # decided by an earlier run, which wrote the letters
+            group.conflicts.append(f"{s.display}: segment {segment} is read from {winner.display}")
+        elif s.size == winner.size and content_sha256(s) == content_sha256(winner):
+            group.same.append(f"{s.display}: an exact copy of {winner.display}")
+        else:
+            reason = (
+                f"holds {counts[s.fingerprint]} frames of segment {segment!r}, which is read "
+                f"from {winner.display} ({counts[winner.fingerprint]} frames): not read"
+            )
+            group.conflicts.append(f"{s.display}: {reason}")
+            group.letters.append(dead_letter(s.display, WHOLE_FILE, "conflict", reason, segment))
+    group.others = sorted(set(group.others))
+    return group
+
+
+def files_present(store: str, row: dict[str, Any]) -> bool:
+    """Whether every table file the ledger row lists is still in the store."""
+    files = row.get("files")
+    if files is None:  # a row from before the ledger listed its files
+        return False
+    return all(os.path.exists(os.path.join(store, f)) for f in files)
+
+
+def is_done(cfg: ETLConfig, row: dict | None, source: SegmentSource, others: list[str]) -> bool:
+    """Whether the ledger row says ``source`` was processed as this run would process it."""
+    return (
+        row is not None
+        and row.get("source_fingerprint") == source.fingerprint
+        and set(others) <= set(row.get("other_sources") or [])
+        and row["config_hash"] == cfg.features_hash()
+        and row["split"] == source_split(source, cfg.split)
+        and files_present(cfg.store, row)
+    )
+
+
+def missing_embedding_units(
+    cfg: ETLConfig, model_id: str, done: dict[str, SegmentSource]
+) -> list[EmbedUnit]:
+    """(segment, camera) units of processed segments whose images lack vectors under the id."""
+    cameras = CAMERA_CHOICES[cfg.cameras]
+    if not cameras or not done:
+        return []
+    from feature_store.catalog import connect  # DuckDB: light, no Beam, no torch
+
+    with connect(cfg.store) as con:
+        rows = con.execute(
+            """
+            SELECT i.segment, i.camera
+            FROM images i
+            LEFT JOIN (SELECT segment, camera, image_sha256 FROM embeddings WHERE model_id = ?) e
+              ON i.segment = e.segment AND i.camera = e.camera
+             AND i.image_sha256 = e.image_sha256
+            GROUP BY i.segment, i.camera
+            HAVING count(e.image_sha256) < count(*)
+            ORDER BY i.segment, i.camera
+            """,
+            [model_id],
+        ).fetchall()
+    return [EmbedUnit(done[seg], seg, cam) for seg, cam in rows if seg in done and cam in cameras]
+
+
+def model_id_of(cfg: ETLConfig) -> str | None:
+    """The embedding model id of ``cfg`` (None with ``--cameras none``); no torch import."""
+    if not CAMERA_CHOICES[cfg.cameras]:
+        return None
+    from pipelines.embedding.ids import model_id_of as of
+
+    return of(cfg.embedding_model, cfg.weights, cfg.seed)
+
+
+def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
+    """Decide what to do with ``cfg.input`` (``listing``: already scanned) against the store."""
+    listing = scan_inputs(cfg.input) if listing is None else listing
+    ledger = fs.read_ledger(cfg.store) if os.path.isdir(cfg.store) else {}
+    name_of: dict[str, str | None] = {}  # fingerprint -> segment, from the ledger or a peek
+    for segment, row in ledger.items():
+        for fp in [row.get("source_fingerprint"), *(row.get("other_sources") or [])]:
+            if fp:
+                name_of.setdefault(fp, segment)
+    unknown = list({s.fingerprint: s for s in listing.sources if s.fingerprint not in name_of})
+    by_fp = {s.fingerprint: s for s in listing.sources}
+    name_of.update(zip(unknown, _map(peek_segment, [by_fp[fp] for fp in unknown]), strict=True))
+    groups: dict[str, list[SegmentSource]] = {}
+    named: set[str] = set()  # segments that a frame (not only a file name) named
+    for src in listing.sources:
+        name = name_of[src.fingerprint]
+        groups.setdefault(name or fallback_name(src), []).append(src)
+        if name:
+            named.add(name)
+    out = Plan(listing, [], [], {}, 0, model_id=model_id_of(cfg))
+    for segment in sorted(groups):
+        row = ledger.get(segment)
+        group = _resolve(segment, groups[segment], row)
+        out.same_sources.extend(group.same)
+        out.conflicts.extend(group.conflicts)
+        if cfg.force or not is_done(cfg, row, group.winner, group.others):
+            name = segment if segment in named else None
+            letters = tuple(group.letters)
+            out.work.append(SegmentWork(group.winner, name, tuple(group.others), letters))
+        elif row["status"] == "failed":
+            out.failed_before.append(f"{group.winner.display}: {row['error']}")
+            out.skipped += 1
+        else:
+            out.done[segment] = group.winner
+            out.skipped += 1
+    if out.model_id is not None:
+        out.to_embed = missing_embedding_units(cfg, out.model_id, out.done)
+    return out

@@ -1,0 +1,46 @@
+"""The units of work the ETL's stages pass along: references to bytes, never the bytes.
+
+Plain, picklable dataclasses, importable without Beam or torch (the plan builds them).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pipelines.waymo.records import segment_name_from_file, split_from_path
+from pipelines.waymo.sources import SegmentSource
+
+
+def source_split(source: SegmentSource, override: str | None) -> str:
+    """The split of a source: from its tar or file name, else ``override``, else unknown."""
+    return split_from_path(source.path, default="") or override or "unknown"
+
+
+def fallback_name(source: SegmentSource) -> str:
+    """The segment a source is taken for when none of its frames can be read: its file name's."""
+    return segment_name_from_file(source.member or source.path) or source.display
+
+
+@dataclass(frozen=True)
+class SegmentWork:
+    """Process one segment from ``source``.
+
+    ``segment``: the context name the plan found in the source's first frame (None: take it
+    from the frames). ``other_sources``: fingerprints of other sources of the same segment that
+    are not read (kept in the ledger, so a rerun does not read them either). ``letters``:
+    dead-letter rows about those sources, written with the segment's own.
+    """
+
+    source: SegmentSource
+    segment: str | None = None
+    other_sources: tuple[str, ...] = ()
+    letters: tuple[dict, ...] = ()
+
+
+@dataclass(frozen=True)
+class EmbedUnit:
+    """Embed one camera's images of one segment (a reference: no image bytes)."""
+
+    source: SegmentSource
+    segment: str
+    camera: str
