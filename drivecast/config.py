@@ -29,7 +29,9 @@ class ETLConfig(_Strict):
     weights: str = Field("imagenet", description="imagenet | random | PATH to a state dict")
     seed: int = Field(0, description="seed of random weights")
     batch_size: int = Field(16, ge=1)
-    tolerance_m: float = Field(1.0, ge=0.0, description="front-car lateral tolerance")
+    tolerance_m: float = Field(
+        1.0, ge=0.0, allow_inf_nan=False, description="front-car lateral tolerance"
+    )
     preview_width: int = Field(224, ge=16, description="width of the JPEG previews in `images`")
     previews: bool = Field(
         True,
@@ -65,13 +67,36 @@ class ETLConfig(_Strict):
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
+class ConfigError(ValueError):
+    """A config file that is missing, unreadable, not YAML, or not a mapping (names the file)."""
+
+
 def load_config(model: type[_Strict], path: str | Path | None, overrides: dict[str, Any]):
-    """``model`` from the YAML file at ``path`` (if any), then ``overrides`` (None values skip)."""
+    """``model`` from the YAML file at ``path`` (if any), then ``overrides`` (None values skip).
+
+    Raises ConfigError for a file that cannot be used, pydantic's ValidationError for values.
+    """
     data: dict[str, Any] = {}
     if path:
-        loaded = yaml.safe_load(Path(path).read_text()) or {}
+        try:
+            text = Path(path).read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+            raise ConfigError(f"--config {path}: cannot read it ({reason})") from exc
+        try:
+            loaded = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            where = getattr(exc, "problem_mark", None)
+            at = f" at line {where.line + 1}, column {where.column + 1}" if where else ""
+            problem = getattr(exc, "problem", None) or exc
+            raise ConfigError(f"--config {path}: not valid YAML{at}: {problem}") from exc
+        if loaded is None:
+            loaded = {}
         if not isinstance(loaded, dict):
-            raise ValueError(f"{path}: a config file must be a mapping of keys to values")
+            raise ConfigError(
+                f"--config {path}: a config file must be a mapping of keys to values, "
+                f"not a {type(loaded).__name__}"
+            )
         data.update(loaded)
     data.update({k: v for k, v in overrides.items() if v is not None})
     return model.model_validate(data)

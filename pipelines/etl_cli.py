@@ -2,15 +2,24 @@
 
 Arguments after ``--`` go to Beam's pipeline options,
 e.g. ``-- --runner=DirectRunner --direct_running_mode=multi_processing --direct_num_workers=2``
-or ``--runner=PortableRunner --job_endpoint=localhost:8099`` for Flink.
+or ``--runner=PortableRunner --job_endpoint=localhost:8099`` for Flink; an option no runner
+recognises is refused.
+
+Exit status: 0 when the store holds everything the inputs give; 1 when it is incomplete (a
+segment the environment failed, e.g. a full disk, is pending: rerun the same command) or, with
+``--strict``, when this run dead-lettered anything; 2 for a mistake in the command line (one
+line on stderr, never a traceback).
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 
 from drivecast.config import ETLConfig, load_config
+
+log = logging.getLogger("drivecast.etl")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -64,33 +73,63 @@ def config_from_args(args: argparse.Namespace) -> ETLConfig:
     return load_config(ETLConfig, args.config, overrides)
 
 
+def _log_progress() -> None:
+    """Progress lines (logger ``drivecast.etl``) on stderr, one per segment and unit."""
+    if not log.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("[drivecast etl] %(message)s"))
+        log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    log.propagate = False
+
+
+def _error(message: str, code: int = 2) -> int:
+    print(f"drivecast etl: {message}", file=sys.stderr)
+    return code
+
+
 def run(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
+    from drivecast.config import ConfigError
     from pipelines import etl
     from pipelines.embedding.ids import WeightsUnavailable
     from pipelines.waymo.sources import MissingFilesystemError
 
+    _log_progress()
     try:
         cfg = config_from_args(args)
+    except ConfigError as exc:
+        return _error(str(exc))
     except ValidationError as exc:
         for err in exc.errors():
             field = ".".join(str(p) for p in err["loc"])
-            print(f"drivecast etl: {field}: {err['msg']} (got {err['input']!r})", file=sys.stderr)
+            _error(f"{field}: {err['msg']} (got {err['input']!r})")
         return 2
     if cfg.weights == "random" and cfg.cameras != "none":
-        print(
-            f"[drivecast etl] embeddings use RANDOM {cfg.embedding_model} weights (seed "
-            f"{cfg.seed}): labelled in the model id, never mixed with pretrained vectors",
-            file=sys.stderr,
-        )
-    errors = (WeightsUnavailable, MissingFilesystemError, etl.StoreBusy, FileNotFoundError)
+        log.warning(
+            "embeddings use RANDOM %s weights (seed %d): labelled in the model id, never mixed "
+            "with pretrained vectors", cfg.embedding_model, cfg.seed,
+        )  # fmt: skip
+    mistakes = (
+        WeightsUnavailable, etl.WeightsError, MissingFilesystemError, etl.StoreBusy,
+        etl.StoreError, etl.BeamOptionsError, FileNotFoundError,
+    )  # fmt: skip
     try:
         summary = etl.run(cfg)
-    except (*errors, ValueError) as exc:
-        print(f"drivecast etl: {exc}", file=sys.stderr)
-        return 2
+    except mistakes as exc:
+        return _error(str(exc))
+    except etl.StoreNotWritable as exc:
+        return _error(str(exc), 1)
+    except OSError as exc:  # the environment (e.g. the store's disk) failed outside a segment
+        return _error(f"the store is incomplete, rerun to finish it: {exc}", 1)
+    if summary.read_only:
+        n = len(summary.plan.sources)
+        print(f"drivecast etl: nothing to do: the {n} segment files of the input are in "
+              f"{cfg.store} (read-only)")  # fmt: skip
+        return 0
     etl.print_summary(summary, cfg)
+    if not summary.complete:
+        return 1
     # --strict judges this run: letters of segments and images it processed, not older ones.
-    dead = summary.counters.get("dead_letters", 0) + summary.counters.get("images_failed", 0)
-    return 1 if cfg.strict and dead else 0
+    return 1 if cfg.strict and etl.run_dead_letters(summary, cfg) else 0

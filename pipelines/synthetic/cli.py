@@ -40,16 +40,21 @@ def run(args: argparse.Namespace) -> int:
     def progress(line: str) -> None:
         print(f"synth: {line}", file=sys.stderr, flush=True)
 
-    paths = write_world(
-        args.out,
-        tars=args.tars,
-        segments_per_tar=args.segments_per_tar,
-        frames=args.frames,
-        seed=args.seed,
-        image_width=args.image_width,
-        cameras=args.cameras,
-        progress=progress,
-    )
+    try:
+        paths = write_world(
+            args.out,
+            tars=args.tars,
+            segments_per_tar=args.segments_per_tar,
+            frames=args.frames,
+            seed=args.seed,
+            image_width=args.image_width,
+            cameras=args.cameras,
+            progress=progress,
+        )
+    except OSError as exc:  # an unwritable --out: one line, not a traceback
+        where = exc.filename or args.out
+        print(f"drivecast synth: cannot write {where}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     n_tars = sum(p.suffix == ".tar" for p in paths)
     n_segments = len(paths) - n_tars
     print(
