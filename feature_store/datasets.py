@@ -37,6 +37,7 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import logging
 import os
 import shutil
 import uuid
@@ -60,6 +61,7 @@ FRAME_KEYS = "frame_keys.parquet"
 ARRAYS = ("x", "y", "rows")
 _ASSIGN = "_dataset_split_assignment"
 _SNAPSHOT = "_dataset_frames"
+log = logging.getLogger("drivecast.dataset")
 
 
 def _ident(name: str) -> str:
@@ -279,11 +281,23 @@ def _matrix(table: pa.Table, columns: tuple[str, ...]) -> np.ndarray:
     return out
 
 
-def _check_finite(x: np.ndarray, names: list[str], what: str, split: str) -> None:
-    bad = ~np.isfinite(x).all(axis=(0, 1))  # (F,)
-    if bad.any():
-        cols = [n for n, b in zip(names, bad, strict=True) if b]
-        raise ValueError(f"{split}: non-finite (NULL or NaN) {what} in windows of {cols}")
+def _finite_windows(
+    x: np.ndarray, y: np.ndarray, rows: np.ndarray, segments: np.ndarray, names: list[str]
+) -> tuple[np.ndarray, dict[str, dict[str, Any]]]:
+    """Which windows hold only finite inputs and targets ``(W,)``, and for each segment with a
+    window that does not: how many windows it loses and in which columns (x's then y's)."""
+    bad_x = ~np.isfinite(x).all(axis=1)  # (W, F)
+    bad_y = ~np.isfinite(y).all(axis=1)  # (W, K)
+    bad = np.concatenate([bad_x, bad_y], axis=1)  # (W, F + K)
+    ok = ~bad.any(axis=1)
+    dropped: dict[str, dict[str, Any]] = {}
+    for w in np.flatnonzero(~ok):
+        entry = dropped.setdefault(str(segments[rows[w, 0]]), {"windows": 0, "columns": set()})
+        entry["windows"] += 1
+        entry["columns"].update(n for n, b in zip(names, bad[w], strict=True) if b)
+    for entry in dropped.values():
+        entry["columns"] = sorted(entry["columns"])
+    return ok, dropped
 
 
 def _utc_now() -> str:
@@ -302,9 +316,11 @@ def build_dataset(
     """Build (or find already built) the windows of ``recipe`` over the store's frames.
 
     ``past``, ``future``, ``stride`` default to the recipe's (10, 5, 1). ``out_dir`` holds
-    dataset folders (default ``<store>/datasets``). Raises ValueError when a segment sits
-    under two store splits or a window holds a non-finite value (nothing is filled silently),
-    RuntimeError when the frames files change while the build reads them.
+    dataset folders (default ``<store>/datasets``). A window holding a non-finite value (NaN,
+    inf, or NULL in the store) is left out, never filled: the manifest's
+    ``non_finite_windows`` names each such segment with its count and columns, and a warning is
+    logged. Raises ValueError when a segment sits under two store splits, RuntimeError when the
+    frames files change while the build reads them.
     """
     base = get_recipe(recipe) if isinstance(recipe, str) else recipe
     rec = base.with_params(past, future, stride)
@@ -344,17 +360,28 @@ def build_dataset(
     feature_names, target_names = list(rec.input_names), list(rec.targets)
     arrays: dict[tuple[str, str], np.ndarray] = {}
     counts: dict[str, dict[str, int]] = {}
+    segment_of_row = table.column("segment").to_numpy(zero_copy_only=False)
+    non_finite: dict[str, dict[str, Any]] = {}
     for split, k in code.items():
         starts = starts_all[split_code[starts_all] == k]
         x, y, rows = _windows(starts, rec.past, rec.future, xm, ym)
-        _check_finite(x, feature_names, "inputs", split)
-        _check_finite(y, target_names, "targets", split)
+        # A NaN or infinity (a NULL in the store) costs only the windows holding it, named by
+        # segment in the manifest; nothing is filled in, and no segment stops the build.
+        ok, dropped = _finite_windows(x, y, rows, segment_of_row, feature_names + target_names)
+        x, y, rows = x[ok], y[ok], rows[ok]
+        non_finite.update(dropped)
         arrays[(split, "x")], arrays[(split, "y")], arrays[(split, "rows")] = x, y, rows
         counts[split] = {
-            "windows": int(len(starts)),
+            "windows": int(len(rows)),
+            "non_finite_windows": int(np.count_nonzero(~ok)),
             "segments": sum(1 for s in assigned.values() if s == split),
             "frames": int(np.count_nonzero(split_code == k)),
         }
+    for seg, entry in sorted(non_finite.items()):
+        log.warning(
+            "segment %s: %d windows left out, non-finite (NaN, inf or NULL) values in %s",
+            seg, entry["windows"], ", ".join(entry["columns"]),
+        )  # fmt: skip
 
     dataset_split = pa.array(np.array(DATASET_SPLITS, dtype=object)[split_code], pa.string())
     keys = pa.table(
@@ -382,6 +409,7 @@ def build_dataset(
         "split_codes": code,
         "counts": counts,
         "excluded_segments": sorted(set(seg_splits) - set(assigned)),
+        "non_finite_windows": non_finite,
         "store": os.path.abspath(store_dir),
         "store_files": files,
         "sql": snapshot + "\n" + p.sql.strip(),
