@@ -73,10 +73,22 @@ def config_from_args(args: argparse.Namespace) -> ETLConfig:
     return load_config(ETLConfig, args.config, overrides)
 
 
+class _Stderr(logging.StreamHandler):
+    """A handler on whatever ``sys.stderr`` is when a line is logged (not when it was made)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
+
+
 def _log_progress() -> None:
     """Progress lines (logger ``drivecast.etl``) on stderr, one per segment and unit."""
-    if not log.handlers:
-        handler = logging.StreamHandler(sys.stderr)
+    if not any(isinstance(h, _Stderr) for h in log.handlers):
+        handler = _Stderr()
         handler.setFormatter(logging.Formatter("[drivecast etl] %(message)s"))
         log.addHandler(handler)
     log.setLevel(logging.INFO)

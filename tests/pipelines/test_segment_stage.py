@@ -1,0 +1,89 @@
+"""process_segment on its own (no Beam): its outcome, files, ledger row and letters."""
+
+from __future__ import annotations
+
+import os
+
+import pyarrow.parquet as pq
+
+from drivecast.config import ETLConfig
+from feature_store import schema
+from feature_store import store as fs
+from pipelines import etl
+from pipelines.segment_stage import FAILED, OK, PARTIAL, RETRY, ledger_row, process_segment
+from pipelines.units import SegmentWork
+from pipelines.waymo.sources import list_sources
+
+
+def stage(store, **kw):
+    return etl.stage_config(ETLConfig(input=["x"], store=str(store), cameras="none", **kw))
+
+
+def test_a_good_segment_commits_every_table_and_its_ledger_row(tiny_world, tmp_path):
+    source = list_sources(str(tiny_world / "training_0000.tar"))[0]
+    cfg = stage(tmp_path / "store")
+    outcome = process_segment(source, cfg)
+    assert outcome.status == OK and outcome.n_frames == 12 and outcome.n_records == 12
+    assert outcome.n_images == 12 and outcome.cameras == {"FRONT": 12}
+    assert outcome.source_fingerprint == source.fingerprint and outcome.split == "training"
+    expect = {
+        f"frames/split=training/{outcome.segment}.parquet",
+        f"objects/split=training/{outcome.segment}.parquet",
+        f"images/split=training/camera=FRONT/{outcome.segment}.parquet",
+    }
+    assert set(outcome.files) == expect
+    assert pq.read_table(tmp_path / "store" / sorted(expect)[0]).num_rows == 12
+    (row,) = fs.read_ledger(cfg.store).values()
+    assert row == {**ledger_row(cfg, outcome)}
+    assert not os.path.exists(tmp_path / "store" / "dead_letters")  # a clean segment: no file
+
+
+def test_frames_of_another_segment_are_letters_and_the_segment_partial(
+    tiny_world, inputs, tmp_path
+):
+    (_, a), (_, b) = inputs.members(tiny_world / "training_0000.tar")
+    mixed = inputs.segment_file(tmp_path, "mixed", [*inputs.records(a)[:6], *inputs.records(b)[:2]])
+    (source,) = list_sources(str(mixed))
+    segment = inputs.frames(a)[0].context.name
+    outcome = process_segment(SegmentWork(source, segment), stage(tmp_path / "store"))
+    assert (outcome.status, outcome.segment, outcome.n_frames) == (PARTIAL, segment, 6)
+    letters = pq.read_table(
+        fs.segment_file(str(tmp_path / "store"), schema.DEAD_LETTERS, segment)
+    ).to_pylist()
+    assert [(d["record_index"], d["stage"]) for d in letters] == [(6, "parse"), (7, "parse")]
+    assert all("inside segment" in d["reason"] and d["segment"] == segment for d in letters)
+
+
+def test_no_readable_frame_is_failed_and_removes_the_segments_old_files(
+    tiny_world, inputs, tmp_path
+):
+    (member, data), _ = inputs.members(tiny_world / "training_0000.tar")
+    path = tmp_path / member
+    path.write_bytes(data)
+    cfg = stage(tmp_path / "store")
+    good = process_segment(list_sources(str(path))[0], cfg)
+    path.write_bytes(b"\0" * 100)  # the file is replaced by garbage
+    outcome = process_segment(SegmentWork(list_sources(str(path))[0], good.segment), cfg)
+    assert outcome.status == FAILED and outcome.files == [] and "CRC" in outcome.error
+    for table in (schema.FRAMES, schema.OBJECTS, schema.IMAGES):
+        assert fs.segment_files(cfg.store, table, good.segment) == []
+    assert fs.read_ledger(cfg.store)[good.segment]["status"] == FAILED
+
+
+def test_an_unwritable_store_is_retry_and_never_raises(tiny_world, tmp_path):
+    source = list_sources(str(tiny_world / "training_0000.tar"))[0]
+    blocker = tmp_path / "file"
+    blocker.write_text("a file where the store's folders would go")
+    outcome = process_segment(source, stage(blocker / "store"))  # ENOTDIR on every write
+    assert outcome.status == RETRY and "NotADirectoryError" in outcome.error
+
+
+def test_a_vanished_source_is_retry(tiny_world, inputs, tmp_path):
+    (member, data), _ = inputs.members(tiny_world / "training_0000.tar")
+    path = tmp_path / member
+    path.write_bytes(data)
+    (source,) = list_sources(str(path))
+    os.remove(path)
+    outcome = process_segment(source, stage(tmp_path / "store"))
+    assert outcome.status == RETRY and "FileNotFoundError" in outcome.error
+    assert fs.read_ledger(str(tmp_path / "store")) == {}
