@@ -290,11 +290,28 @@ def test_load_round_trip_and_torch(built):
         load_dataset("corrected-nope", root)
 
 
-def test_non_finite_value_and_mixed_splits_are_errors(tmp_path):
+def test_a_non_finite_value_costs_only_its_windows_and_names_the_segment(tmp_path, caplog):
+    """Defect 6 of issue 8: one NaN failed the build for the whole store, naming no segment."""
+    clean = str(tmp_path / "clean")
+    write_store(clean, {"seg_a": SEGMENTS["seg_a"], "seg_c": SEGMENTS["seg_c"]})
     root = str(tmp_path / "nan")
-    write_store(root, {"seg_a": SEGMENTS["seg_a"]}, {("seg_a", "front_gap_m", 3): np.nan})
-    with pytest.raises(ValueError, match="front_gap_m"):
-        build_dataset(root, "corrected")
+    overrides = {("seg_a", "front_gap_m", 3): np.nan, ("seg_a", "ax", 20): np.inf}
+    write_store(root, {"seg_a": SEGMENTS["seg_a"], "seg_c": SEGMENTS["seg_c"]}, overrides)
+    ds = build_dataset(root, "corrected")
+    ref = build_dataset(clean, "corrected")
+    entry = ds.manifest["non_finite_windows"]
+    assert list(entry) == ["seg_a"] and set(entry["seg_a"]["columns"]) <= {"front_gap_m", "ax"}
+    assert "front_gap_m" in entry["seg_a"]["columns"]
+    assert entry["seg_a"]["windows"] > 0 and "seg_a" in caplog.text
+    lost = sum(c["non_finite_windows"] for c in ds.manifest["counts"].values())
+    assert lost == entry["seg_a"]["windows"]
+    assert sum(ds.counts.values()) == sum(ref.counts.values()) - lost
+    for split in ("train", "val", "test"):
+        x, y = ds.numpy(split)
+        assert np.isfinite(x).all() and np.isfinite(y).all()
+
+
+def test_mixed_splits_are_an_error(tmp_path):
     mixed = str(tmp_path / "mixed")
     store.write_table(mixed, FRAMES, "s", frames_rows("s", "training", even(16), 0))
     store.write_table(mixed, FRAMES, "s", frames_rows("s", "validation", even(16), 0))
