@@ -210,7 +210,7 @@ def run_etl(inputs: list[str], scratch: str, **overrides) -> tuple[float, int]:
         t0 = time.perf_counter()
         summary = etl.run(cfg)
         seconds = time.perf_counter() - t0
-        return seconds, summary.counters.get("frames", 0)
+        return seconds, summary.frames
     finally:
         shutil.rmtree(store, ignore_errors=True)
 
@@ -220,13 +220,14 @@ def run_stage(inputs: list[str], scratch: str) -> float:
     from drivecast.config import ETLConfig
     from pipelines import etl
     from pipelines.segment_stage import process_segment
+    from pipelines.waymo.sources import list_sources
 
     store = tempfile.mkdtemp(prefix="store-", dir=scratch)
     try:
         cfg = ETLConfig(input=inputs, store=store, cameras="none", previews=False)
         stage = etl.stage_config(cfg)
         t0 = time.perf_counter()
-        for src in etl.list_sources(inputs):
+        for src in list_sources(inputs):
             process_segment(src, stage)
         return time.perf_counter() - t0
     finally:

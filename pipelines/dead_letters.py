@@ -10,6 +10,8 @@ from __future__ import annotations
 import contextlib
 import os
 
+import pyarrow.parquet as pq
+
 from feature_store import schema
 from feature_store import store as fs
 
@@ -55,6 +57,14 @@ def write_letters(store: str, name: str, letters: list[dict]) -> None:
         except BaseException:
             fs.discard([staged])
             raise
+
+
+def read_letters(store: str, name: str) -> list[dict]:
+    """The dead letters of ``name`` now in the store ([] when it has no file)."""
+    path = letters_file(store, name)
+    if not os.path.exists(path):
+        return []
+    return pq.read_table(path).to_pylist()
 
 
 def clear_letters(store: str, name: str) -> None:

@@ -77,15 +77,18 @@ def existing_vectors(store: str, model_id: str, hashes: set[str]) -> dict[str, n
     return out
 
 
-def previewed(store: str, unit: EmbedUnit) -> set[tuple[int, str]]:
+def previewed(store: str, unit: EmbedUnit) -> set[tuple[int, str]] | None:
     """``(timestamp_micros, image_sha256)`` of the unit's rows in the ``images`` table: the
-    images of frames that entered the store (a rejected frame's image is not embedded)."""
+    images of frames that entered the store (a rejected frame's image is not embedded). None
+    when the store has no images file of the unit (then every image of the source is)."""
     mark = f"{os.sep}camera={unit.camera}{os.sep}"
+    paths = [p for p in fs.segment_files(store, schema.IMAGES, unit.segment) if mark in p]
+    if not paths:
+        return None
     out: set[tuple[int, str]] = set()
-    for path in fs.segment_files(store, schema.IMAGES, unit.segment):
-        if mark in path:
-            t = pq.read_table(path, columns=[schema.TIMESTAMP.name, schema.IMAGE_SHA256.name])
-            out.update(zip(t.column(0).to_pylist(), t.column(1).to_pylist(), strict=True))
+    for path in paths:
+        t = pq.read_table(path, columns=[schema.TIMESTAMP.name, schema.IMAGE_SHA256.name])
+        out.update(zip(t.column(0).to_pylist(), t.column(1).to_pylist(), strict=True))
     return out
 
 

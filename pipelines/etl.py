@@ -28,7 +28,13 @@ from drivecast.version import feature_code_version
 from feature_store import schema
 from feature_store import store as fs
 from feature_store.store import StoreBusy, store_lock  # noqa: F401 (re-exported)
-from pipelines.dead_letters import WHOLE_FILE, clear_letters, dead_letter, write_letters
+from pipelines.dead_letters import (
+    WHOLE_FILE,
+    clear_letters,
+    dead_letter,
+    read_letters,
+    write_letters,
+)
 from pipelines.plan import (  # noqa: F401 (re-exported)
     CAMERA_CHOICES,
     Plan,
@@ -224,7 +230,9 @@ def write_input_letters(store: str, listing) -> None:
         if path not in by_file:
             clear_letters(store, input_letters_name(path))
     for path, letters in by_file.items():
-        write_letters(store, input_letters_name(path), letters)
+        name = input_letters_name(path)
+        if read_letters(store, name) != letters:  # a rerun rewrites nothing
+            write_letters(store, name, letters)
 
 
 def _embedding_rows(store: str, model_id: str | None) -> int:
