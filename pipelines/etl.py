@@ -311,8 +311,9 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
             "%d segment files: %d to process, %d done before, %d embedding units of earlier "
             "segments%s",
             len(work.sources), len(work.work), work.skipped, len(work.to_embed),
-            f", {len(work.same_sources) + len(work.conflicts)} other sources of a segment "
-            "not read" if work.same_sources or work.conflicts else "",
+            f", {len(work.same_sources) + len(work.conflicts) + len(work.decided_before)} "
+            "other sources of a segment not read"
+            if work.same_sources or work.conflicts or work.decided_before else "",
         )  # fmt: skip
         cameras = CAMERA_CHOICES[cfg.cameras]
         if cameras and (work.work or work.to_embed):
@@ -437,6 +438,8 @@ def print_summary(summary: RunSummary, cfg: ETLConfig, out=None) -> None:
         print(f"  not read, the same bytes as a source read: {line}", file=out)
     for line in work.conflicts:
         print(f"  not read, a conflicting source of a segment: {line}", file=out)
+    for line in work.decided_before:
+        print(f"  not read, as an earlier run decided: {line}", file=out)
     for line in work.failed_before:
         print(f"  failed earlier (use --force to retry): {line}", file=out)
     for w in summary.pending:

@@ -48,7 +48,8 @@ class Plan:
     ``done``: segment -> its source, for segments the ledger holds as ok or partial.
     ``same_sources``: lines naming sources not read because they are the same bytes as the one
     read (a file listed twice, an exact copy); ``conflicts``: sources of a segment with other
-    bytes, not read (also dead letters). ``skipped``: sources already done.
+    bytes, not read (also dead letters); ``decided_before``: sources an earlier run resolved
+    so (kept in the ledger, not read again). ``skipped``: sources already done.
     """
 
     listing: InputListing
@@ -59,6 +60,7 @@ class Plan:
     failed_before: list[str] = field(default_factory=list)
     same_sources: list[str] = field(default_factory=list)
     conflicts: list[str] = field(default_factory=list)
+    decided_before: list[str] = field(default_factory=list)
     model_id: str | None = None
 
     @property
@@ -125,6 +127,7 @@ class _Group:
     others: list[str] = field(default_factory=list)  # fingerprints not read
     same: list[str] = field(default_factory=list)  # summary lines: the same bytes
     conflicts: list[str] = field(default_factory=list)  # summary lines: other bytes
+    decided_before: list[str] = field(default_factory=list)  # summary lines: an earlier run's
     letters: list[dict] = field(default_factory=list)
 
 
@@ -157,7 +160,9 @@ def _describe(
             continue
         group.others.append(s.fingerprint)
         if not counts:  # decided by an earlier run, which wrote the letters
-            group.conflicts.append(f"{s.display}: segment {segment} is read from {winner.display}")
+            group.decided_before.append(
+                f"{s.display}: segment {segment} is read from {winner.display}"
+            )
         elif s.size == winner.size and content_sha256(s) == content_sha256(winner):
             group.same.append(f"{s.display}: an exact copy of {winner.display}")
         else:
@@ -251,6 +256,7 @@ def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
         group = _resolve(segment, groups[segment], row)
         out.same_sources.extend(group.same)
         out.conflicts.extend(group.conflicts)
+        out.decided_before.extend(group.decided_before)
         if cfg.force or not is_done(cfg, row, group.winner, group.others):
             name = segment if segment in named else None
             letters = tuple(group.letters)

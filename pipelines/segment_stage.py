@@ -120,6 +120,7 @@ class _Read:
     indexed: list = field(default_factory=list)  # (record_index, Frame)
     images: list[ImageRow] = field(default_factory=list)
     letters: list[dict] = field(default_factory=list)
+    n_records: int = 0  # records read: good, bad and of other segments
 
 
 def ledger_row(cfg: StageConfig, outcome: SegmentOutcome) -> dict:
@@ -175,9 +176,7 @@ def process_segment(work: SegmentWork | SegmentSource, cfg: StageConfig) -> Segm
         outcome.status = PARTIAL
     for d in letters:
         d["segment"] = outcome.segment
-    outcome.n_records = len(read.indexed) + sum(
-        1 for d in letters if d["stage"] in ("read", "parse") and d["record_index"] >= 0
-    )
+    outcome.n_records = read.n_records
     outcome.n_dead_letters = len(letters)
     return _commit(cfg, outcome, tables, letters)
 
@@ -189,6 +188,7 @@ def _read(work: SegmentWork, cfg: StageConfig) -> _Read:
     out = _Read(work.segment)
 
     def report(err: RecordError) -> None:
+        out.n_records += 1
         out.letters.append(dead_letter(display, err.index, "read", err.reason, None))
 
     if source.missing_bytes:
@@ -197,6 +197,7 @@ def _read(work: SegmentWork, cfg: StageConfig) -> _Read:
         )
     cameras = None if cfg.previews else cfg.embed_cameras
     for index, frame in read_frames(source, on_error="skip", report=report, fields=SEGMENT_FIELDS):
+        out.n_records += 1
         name = frame.context.name
         if out.segment is None:
             out.segment = name

@@ -4,8 +4,9 @@
                                    └─ EmbedUnit ─┬─ EmbedImages ─ EmbedOutcome ┴─ Flatten ─ outcomes
          EmbedUnits of earlier segments ─────────┘
 
-``ETL`` is the whole graph as one composite with one leaf (the flattened outcomes), and each
-consumer of the multi-output ParDo keeps only the elements of its own type: some runners
+``ETL`` is the whole graph as one composite with one leaf (the flattened outcomes; with no
+camera to embed, the segment ParDo itself, which then has one output), and each consumer of
+the multi-output ParDo keeps only the elements of its own type: some runners
 (Beam's DaskRunner) compute only the last leaf, or hand a consumer every output whatever its
 tag. No DoFn raises for one segment's or one unit's problem. The summary of a run is read from
 the store afterwards, never from these outcomes or from Beam's metrics (counted here for the
@@ -84,22 +85,20 @@ class SegmentDoFn(beam.DoFn):
 
 
 class ExtractSegments(beam.PTransform):
-    """SegmentWork → SegmentOutcome (main, ``outcomes``) and EmbedUnit (tag ``embed``)."""
+    """SegmentWork → SegmentOutcome (main, ``outcomes``) and EmbedUnit (tag ``embed``); with
+    no camera to embed, the SegmentOutcomes alone (one output, nothing to tell apart)."""
 
     def __init__(self, stage: StageConfig, cameras: Sequence[str]):
         super().__init__()
         self.stage = stage
-        self.cameras = cameras
+        self.cameras = tuple(cameras)
 
     def expand(self, work):
-        return (
-            work
-            | "Fan out segments" >> beam.Reshuffle()
-            | "Process segment"
-            >> beam.ParDo(SegmentDoFn(self.stage, self.cameras)).with_outputs(
-                EMBED, main="outcomes"
-            )
-        )
+        fanned = work | "Fan out segments" >> beam.Reshuffle()
+        process = beam.ParDo(SegmentDoFn(self.stage, self.cameras))
+        if not self.cameras:
+            return fanned | "Process segment" >> process
+        return fanned | "Process segment" >> process.with_outputs(EMBED, main="outcomes")
 
 
 class EmbedDoFn(beam.DoFn):
@@ -190,10 +189,10 @@ class ETL(beam.PTransform):
         self.expected_units = expected_units  # for progress lines only
 
     def expand(self, work):
+        if not self.cameras or self.spec is None:  # one output: the ParDo is the leaf
+            return work | "Extract segments" >> ExtractSegments(self.stage, ())
         extracted = work | "Extract segments" >> ExtractSegments(self.stage, self.cameras)
         outcomes = extracted.outcomes | "Segment outcomes" >> beam.Filter(is_segment_outcome)
-        if not self.cameras or self.spec is None:
-            return outcomes | "Outcomes" >> beam.Map(_outcome)
         new = extracted[EMBED] | "Embedding units" >> beam.Filter(is_embed_unit)
         earlier = work.pipeline | "Embeddings missing" >> beam.Create(self.earlier)
         units = (new, earlier) | "All embedding units" >> beam.Flatten()
