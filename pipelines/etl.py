@@ -141,9 +141,10 @@ def check_weights(cfg: ETLConfig) -> None:
             raise WeightsError(_imagenet_offline(spec)) from exc
         raise WeightsError(f"--weights {cfg.weights}: {exc}") from exc
     except Exception as exc:  # noqa: BLE001 (torch.load of a garbage file raises many kinds)
+        first = (str(exc).strip().splitlines() or [""])[0][:160]
         raise WeightsError(
             f"--weights {cfg.weights}: not a state dict torch can read ({type(exc).__name__}: "
-            f"{exc}); save one with torch.save(model.state_dict(), PATH)"
+            f"{first}); save one with torch.save(model.state_dict(), PATH)"
         ) from exc
 
 
@@ -245,14 +246,19 @@ def _embedding_rows(store: str, model_id: str | None) -> int:
         return con.execute(sql, [model_id]).fetchall()[0][0]
 
 
-def _after(cfg: ETLConfig, work: Plan, summary: RunSummary, before: int, started: str) -> None:
-    """Fill ``summary`` from the store as the run left it (rows finished since ``started``,
-    an ISO 8601 UTC time as the ledger's ``finished_at``)."""
+def _after(
+    cfg: ETLConfig, work: Plan, summary: RunSummary, before: int, started: str, rows_before
+) -> None:
+    """Fill ``summary`` from the store as the run left it: a segment was written by this run
+    when its ledger row changed or was finished since ``started`` (ISO 8601 UTC, as the
+    ledger's ``finished_at``; a worker's clock may lag, a changed row says it all the same)."""
     ledger = fs.read_ledger(cfg.store)
     for w in work.work:
         segment = w.segment or w.source.fingerprint
         row = ledger.get(w.segment) if w.segment else _row_of(ledger, w.source.fingerprint)
-        fresh = row is not None and (row.get("finished_at") or "") >= started
+        fresh = row is not None and (
+            (row.get("finished_at") or "") >= started or row != rows_before.get(row["segment"])
+        )
         if fresh and is_done(cfg, row, w.source, list(w.other_sources)):
             summary.processed.append(row)
             if row["status"] != "failed":
@@ -307,6 +313,9 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
         if work.nothing_to_do:
             summary.seconds = time.perf_counter() - start
             return summary
+        cameras = CAMERA_CHOICES[cfg.cameras]
+        if cameras and (work.work or work.to_embed):
+            check_weights(cfg)
         log.info(
             "%d segment files: %d to process, %d done before, %d embedding units of earlier "
             "segments%s",
@@ -315,13 +324,11 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
             "other sources of a segment not read"
             if work.same_sources or work.conflicts or work.decided_before else "",
         )  # fmt: skip
-        cameras = CAMERA_CHOICES[cfg.cameras]
-        if cameras and (work.work or work.to_embed):
-            check_weights(cfg)
         before = _embedding_rows(cfg.store, work.model_id)
         started = datetime.now(UTC).replace(microsecond=0).isoformat()
+        rows_before = fs.read_ledger(cfg.store)
         _run_pipeline(cfg, work, test_pipeline)
-        _after(cfg, work, summary, before, started)
+        _after(cfg, work, summary, before, started, rows_before)
     summary.seconds = time.perf_counter() - start
     return summary
 

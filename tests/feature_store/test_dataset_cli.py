@@ -91,8 +91,21 @@ def test_build_options_and_list(capsys, store_dir, tmp_path):
 
 def test_build_error_exits_1(capsys, tmp_path):
     root = str(tmp_path / "bad")
+    store.write_table(root, FRAMES, "s", frames_rows("s", "training", 16))
+    store.write_table(root, FRAMES, "s", frames_rows("s", "validation", 16))
+    rc, _, err = cli(capsys, "build", "--store", root)
+    assert rc == 1 and "more than one split" in err
+
+
+def test_a_segment_with_nan_costs_only_its_windows(capsys, tmp_path):
+    """Issue 8: one segment's NaN no longer fails the build for the whole store."""
+    root = str(tmp_path / "nan")
     rows = frames_rows("s", "training", 16)
     rows["front_gap_m"] = np.full(16, np.nan)
     store.write_table(root, FRAMES, "s", rows)
-    rc, _, err = cli(capsys, "build", "--store", root)
-    assert rc == 1 and "front_gap_m" in err
+    store.write_table(root, FRAMES, "t", frames_rows("t", "training", 16))
+    rc, out, _ = cli(capsys, "build", "--store", root)
+    assert rc == 0
+    path = next(line.split(" ", 1)[1] for line in out.splitlines() if line.startswith("path "))
+    entry = load_dataset(path).manifest["non_finite_windows"]
+    assert list(entry) == ["s"] and entry["s"]["columns"] == ["front_gap_m"]

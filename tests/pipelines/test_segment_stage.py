@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 
 import pyarrow.parquet as pq
@@ -87,3 +88,48 @@ def test_a_vanished_source_is_retry(tiny_world, inputs, tmp_path):
     outcome = process_segment(source, stage(tmp_path / "store"))
     assert outcome.status == RETRY and "FileNotFoundError" in outcome.error
     assert fs.read_ledger(str(tmp_path / "store")) == {}
+
+
+def test_an_io_error_while_reading_is_retry_and_keeps_the_old_row(
+    tiny_world, monkeypatch, tmp_path
+):
+    source = list_sources(str(tiny_world / "training_0000.tar"))[0]
+    cfg = stage(tmp_path / "store")
+    first = process_segment(source, cfg)
+    row = fs.read_ledger(cfg.store)[first.segment]
+
+    def failing(*args, **kwargs):
+        yield from ()
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr("pipelines.segment_stage.read_frames", failing)
+    outcome = process_segment(source, cfg)
+    assert outcome.status == RETRY and "[EIO]" in outcome.error
+    assert fs.read_ledger(cfg.store)[first.segment] == row  # nothing claimed, nothing lost
+
+
+def test_a_full_disk_mid_segment_leaves_the_previous_files_untouched(
+    tiny_world, inputs, monkeypatch, tmp_path
+):
+    (member, data), _ = inputs.members(tiny_world / "training_0000.tar")
+    path = tmp_path / member
+    path.write_bytes(data[: len(data) // 2])
+    cfg = stage(tmp_path / "store")
+    old = process_segment(list_sources(str(path))[0], cfg)
+    before = {f: (tmp_path / "store" / f).read_bytes() for f in old.files}
+    path.write_bytes(data)
+    real = fs.stage_table
+    calls = []
+
+    def full_disk(*args, **kwargs):
+        calls.append(args[1].name)
+        if len(calls) == 2:  # the frames file is staged, the objects file hits ENOSPC
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(fs, "stage_table", full_disk)
+    outcome = process_segment(list_sources(str(path))[0], cfg)
+    assert outcome.status == RETRY and "ENOSPC" in outcome.error
+    assert {f: (tmp_path / "store" / f).read_bytes() for f in old.files} == before
+    assert fs.cleanup_temp(cfg.store) == []  # the staged frames file was discarded
+    assert fs.read_ledger(cfg.store)[old.segment]["source_fingerprint"] == old.source_fingerprint
