@@ -157,7 +157,7 @@ def process_segment(work: SegmentWork | SegmentSource, cfg: StageConfig) -> Segm
         letter = dead_letter(source.display, WHOLE_FILE, "segment", describe(exc), None)
         read.letters.append(letter)
     outcome.segment = read.segment or outcome.segment or fallback_name(source)
-    letters = [*work.letters, *read.letters]
+    letters = [*(dict(d) for d in work.letters), *read.letters]
     tables: list[TableFile] = []
     try:
         tables = _tables(cfg, outcome, read, letters)
@@ -210,6 +210,12 @@ def _read(work: SegmentWork, cfg: StageConfig) -> _Read:
                 preview = make_preview(jpeg, cfg.preview_width, f"{display} #{index} {camera}")
             except ImageDecodeError as exc:
                 out.letters.append(dead_letter(display, index, "images", str(exc), None))
+                continue
+            except Exception as exc:  # noqa: BLE001 (an odd image costs only itself)
+                if is_environmental(exc):
+                    raise
+                reason = f"{camera}: {describe(exc)}"
+                out.letters.append(dead_letter(display, index, "images", reason, None))
                 continue
             out.images.append(ImageRow(index, camera, image_sha256(jpeg), preview))
         for image in frame.images:  # the bytes are in the preview now; embedding rereads

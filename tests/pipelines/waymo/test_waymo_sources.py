@@ -274,3 +274,24 @@ def test_s3_without_credentials_is_one_clear_error(monkeypatch):
     sources._boto3_has_credentials.cache_clear()
     with pytest.raises(MissingFilesystemError, match="no AWS credentials"):
         list_sources("s3://no-such-bucket/x.tar")
+
+
+def test_inspect_prints_the_complete_members_of_a_cut_tar(
+    tmp_path, make_frames, make_segment_bytes, make_tar, capsys
+):
+    """Defect 3: `drivecast inspect` of a truncated tar printed nothing at all."""
+    import json
+
+    from drivecast.cli import main
+
+    first = make_segment_bytes(make_frames(3, "aaa"))
+    second = make_segment_bytes(make_frames(4, "bbb"))
+    whole = make_tar(tmp_path / "t.tar", {"segment-aaa.tfrecord": first,
+                                         "segment-bbb.tfrecord": second}).read_bytes()  # fmt: skip
+    cut = tmp_path / "cut.tar"
+    cut.write_bytes(whole[: whole.index(second) + len(second) // 2])
+    assert main(["inspect", str(cut), "--json"]) == 1
+    out, err = capsys.readouterr()
+    segments = [json.loads(line)["segment"] for line in out.splitlines()]
+    assert segments[:3] == ["aaa"] * 3 and 0 < segments.count("bbb") < 4
+    assert "the tar ends inside this member" in err and "Traceback" not in err
