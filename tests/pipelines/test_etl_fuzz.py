@@ -290,6 +290,14 @@ def twelve_segments(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def reference(twelve_segments, tmp_path_factory):
+    """The store of an uninterrupted run over the twelve segments."""
+    store = tmp_path_factory.mktemp("reference") / "store"
+    etl.run(config([twelve_segments / "*.tar"], store))
+    return store
+
+
 def _cmd(world, store) -> list[str]:
     return [sys.executable, "-m", "drivecast", "etl", "--input", str(world / "*.tar"),
             "--store", str(store), "--cameras", "none"]  # fmt: skip
@@ -300,10 +308,8 @@ def _env() -> dict[str, str]:
 
 
 def test_kill_9_at_three_points_then_a_rerun_equals_an_uninterrupted_run(
-    twelve_segments, tmp_path, snapshot
+    twelve_segments, reference, tmp_path, snapshot
 ):
-    reference = tmp_path / "reference"
-    etl.run(config([twelve_segments / "*.tar"], reference))
     store = tmp_path / "store"
     kills = 0
     for rows in (1, 4, 8):  # kill once the ledger holds this many segments
@@ -320,16 +326,13 @@ def test_kill_9_at_three_points_then_a_rerun_equals_an_uninterrupted_run(
             kills += 1
         proc.wait()
     assert kills >= 2, "the runs finished before they could be killed"
-    done = subprocess.run(_cmd(twelve_segments, store), env=_env(), capture_output=True)
-    assert done.returncode == 0, done.stderr
+    assert etl.run(config([twelve_segments / "*.tar"], store)).complete
     assert snapshot(store) == snapshot(reference)
     assert not [p for p in _mtimes(store) if ".tmp-" in p or "/beam-" in p]
     print(f"kill -9: {kills} runs killed mid-run", file=sys.stderr)
 
 
-def test_two_runs_at_once_lose_nothing(twelve_segments, tmp_path, snapshot):
-    reference = tmp_path / "reference"
-    etl.run(config([twelve_segments / "*.tar"], reference))
+def test_two_runs_at_once_lose_nothing(twelve_segments, reference, tmp_path, snapshot):
     store = tmp_path / "store"
     procs = [
         subprocess.Popen(_cmd(twelve_segments, store), env=_env(), stdout=subprocess.PIPE,
@@ -342,7 +345,7 @@ def test_two_runs_at_once_lose_nothing(twelve_segments, tmp_path, snapshot):
     for code, err in results:
         if code == 2:
             assert "another drivecast etl" in err and "Traceback" not in err
-    last = subprocess.run(_cmd(twelve_segments, store), env=_env(), capture_output=True)
-    assert last.returncode == 0
+    last = etl.run(config([twelve_segments / "*.tar"], store))
+    assert last.complete and last.plan.nothing_to_do
     assert snapshot(store) == snapshot(reference)
     print(f"two runs at once: exit codes {codes}", file=sys.stderr)
