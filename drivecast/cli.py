@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("training.cli", "evaluate registered models on their dataset's test split"),
     "report": ("training.cli", "write the MAE and training-time tables and plots"),
     "models": ("training.cli", "list the model registry"),
+    "serve": ("serving.cli", "serve the registry's models over HTTP (KServe-style API)"),
 }
 
 

@@ -23,6 +23,7 @@ from pipelines.embedding.decode import ImageDecodeError, image_sha256
 from pipelines.previews import make_preview
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import (
+    SegmentRecords,
     camera_images,
     frames_to_records,
     segment_name_from_file,
@@ -167,23 +168,34 @@ def columns(table: schema.Table, rows: list[dict]) -> dict[str, list]:
     return {c.name: [r[c.name] for r in rows] for c in table.columns}
 
 
-def _write_tables(cfg: StageConfig, outcome: SegmentOutcome, indexed, images) -> set[str]:
-    """Write the segment's frames, objects and images files; return their paths."""
-    segment, split = outcome.segment, outcome.split
-    meta = {"config": cfg.config_json, "code_version": cfg.code_version}
+def frames_columns(
+    segment: str, indexed, tolerance_m: float, source: str
+) -> tuple[SegmentRecords, dict]:
+    """One segment's ``(record_index, Frame)`` pairs → its records and the ``frames`` table's
+    columns (all but the ``split`` partition), in time order. The ETL writes these; the server
+    computes the same for frames it is sent."""
     records = frames_to_records(segment, indexed)
     t = records.inputs.n_frames
-    features = segment_features(records.inputs, FeatureParams(tolerance_m=cfg.tolerance_m))
+    features = segment_features(records.inputs, FeatureParams(tolerance_m=tolerance_m))
     frames = {
         "segment": [segment] * t,
         "timestamp_micros": records.inputs.timestamp_micros,
         "frame_index": np.arange(t, dtype=np.int32),
-        "source": [outcome.source] * t,
+        "source": [source] * t,
         **{k: [v] * t for k, v in records.context.items()},
         **records.frame_columns,
         **features,
     }
     frames["pose"] = list(frames["pose"])
+    return records, frames
+
+
+def _write_tables(cfg: StageConfig, outcome: SegmentOutcome, indexed, images) -> set[str]:
+    """Write the segment's frames, objects and images files; return their paths."""
+    segment, split = outcome.segment, outcome.split
+    meta = {"config": cfg.config_json, "code_version": cfg.code_version}
+    records, frames = frames_columns(segment, indexed, cfg.tolerance_m, outcome.source)
+    t = records.inputs.n_frames
     written = {fs.write_table(cfg.store, schema.FRAMES, segment, frames, {"split": split}, meta)}
     n = len(records.object_columns["object_id"])
     objects = {"segment": [segment] * n, **records.object_columns}

@@ -1,0 +1,192 @@
+"""The app factory: ``create_app(settings)`` → a FastAPI app serving the registry's models.
+
+Nothing is loaded at import time: the factory builds the state, the lifespan loads the models
+and starts the champion watcher, and the routers (serving/routes/) only read the state through
+typed dependencies (serving/deps.py). Client mistakes never become a 5xx: validation errors are
+422 with the field's location, over-limit bodies 413 (checked while the body streams in), an
+undecodable Frame 400, an unknown model or session 404, a timestamp going backwards 409.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections import Counter
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from drivecast import __version__
+from feature_store.features import FeatureParams
+from serving.deps import State
+from serving.inputs import InputError
+from serving.loader import ModelSet
+from serving.metrics import Metrics
+from serving.routes import health, models, sessions
+from serving.sessions import SessionConflict, SessionNotFound, SessionStore, TooManySessions
+from serving.settings import Settings
+from training.registry import Registry
+
+log = logging.getLogger("drivecast.serve")
+FRAMES_SUFFIX = ":predict_frames"
+
+
+def etl_settings(store: str) -> tuple[float | None, int | None]:
+    """``(tolerance_m, preview_width)`` the store's ETL used (the most common across its ledger
+    rows), or None where the store has no ledger."""
+    from feature_store.store import read_ledger
+
+    try:
+        rows = read_ledger(store).values()
+    except (OSError, ValueError):
+        return None, None
+    configs = [json.loads(r["config_json"]) for r in rows if r.get("config_json")]
+    tol = Counter(c.get("tolerance_m") for c in configs if "tolerance_m" in c).most_common(1)
+    width = Counter(c.get("preview_width") for c in configs if "preview_width" in c)
+    return (tol[0][0] if tol else None), (width.most_common(1)[0][0] if width else None)
+
+
+def build_state(settings: Settings) -> State:
+    """The app's state from ``settings`` (no model loaded yet)."""
+    metrics = Metrics()
+    tolerance, width = etl_settings(settings.store)
+    tolerance = settings.tolerance_m if settings.tolerance_m is not None else tolerance
+    width = settings.preview_width if settings.preview_width is not None else width
+    registry = Registry(settings.models_dir)
+    model_set = ModelSet.from_names(settings.models, registry, settings.store, metrics, width)
+    return State(
+        settings=settings,
+        models=model_set,
+        sessions=SessionStore(settings.max_sessions, settings.session_ttl_s),
+        metrics=metrics,
+        tolerance_m=FeatureParams().tolerance_m if tolerance is None else float(tolerance),
+        preview_width=width,
+    )
+
+
+class BodyLimit:
+    """ASGI middleware: 413 for a body over the limit, by Content-Length or while streaming
+    (``max_frames_bytes`` for ``:predict_frames``, ``max_body_bytes`` otherwise)."""
+
+    def __init__(self, app: Any, settings: Settings) -> None:
+        self.app, self.settings = app, settings
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        s = self.settings
+        limit = s.max_frames_bytes if scope["path"].endswith(FRAMES_SUFFIX) else s.max_body_bytes
+        length = dict(scope["headers"]).get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > limit:
+            response = _problem(413, _over(int(length), limit))
+            return await response(scope, receive, send)
+        seen = 0
+
+        async def limited_receive() -> dict:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > limit:
+                    # An HTTPException passes FastAPI's body reading unchanged (to a 413).
+                    raise HTTPException(413, _over(seen, limit))
+            return message
+
+        await self.app(scope, limited_receive, send)
+
+
+def _over(size: int, limit: int) -> str:
+    return f"request body of {size} bytes or more, over the limit of {limit} bytes"
+
+
+class RequestMetrics:
+    """ASGI middleware: requests by method, route template and status; latency by route."""
+
+    def __init__(self, app: Any, metrics: Metrics) -> None:
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        start = time.perf_counter()
+        status = 500
+
+        async def send_status(message: dict) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            route = getattr(scope.get("route"), "path", "unmatched")
+            method = scope["method"]
+            self.metrics.requests.inc(method=method, route=route, status=str(status))
+            self.metrics.latency.observe(time.perf_counter() - start, method=method, route=route)
+
+
+def _clean(err: dict[str, Any]) -> dict[str, Any]:
+    """A validation error item without the offending input (it may hold NaN, which JSON
+    cannot carry, or megabytes of body)."""
+    return {"loc": list(err.get("loc", ())), "msg": str(err.get("msg", "")),
+            "type": str(err.get("type", "value_error"))}  # fmt: skip
+
+
+def _problem(status: int, detail: str) -> JSONResponse:
+    return JSONResponse({"detail": detail}, status_code=status)
+
+
+def create_app(settings: Settings, state: State | None = None) -> FastAPI:
+    """The drivecast serving app for ``settings`` (``state``: a prebuilt one, for tests)."""
+    state = state or build_state(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        import torch
+
+        torch.set_num_threads(settings.torch_threads)
+        state.models.load_all(strict=False)
+        state.models.start(settings.reload_interval_s)
+        try:
+            yield
+        finally:
+            state.models.stop()
+
+    app = FastAPI(
+        title="drivecast serving",
+        version=__version__,
+        description="Car-following predictions of the registry's models, on the ETL's features.",
+        lifespan=lifespan,
+    )
+    app.state.drivecast = state
+    for r in (health.router, models.router, sessions.router):
+        app.include_router(r)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        return JSONResponse({"detail": [_clean(e) for e in exc.errors()]}, status_code=422)
+
+    @app.exception_handler(InputError)
+    async def _bad_input(request: Request, exc: InputError) -> JSONResponse:
+        return JSONResponse({"detail": [_clean(e) for e in exc.errors]}, status_code=422)
+
+    @app.exception_handler(SessionNotFound)
+    async def _no_session(request: Request, exc: SessionNotFound) -> JSONResponse:
+        return _problem(404, exc.args[0])
+
+    @app.exception_handler(SessionConflict)
+    async def _conflict(request: Request, exc: SessionConflict) -> JSONResponse:
+        return _problem(409, str(exc))
+
+    @app.exception_handler(TooManySessions)
+    async def _full(request: Request, exc: TooManySessions) -> JSONResponse:
+        return _problem(429, str(exc))
+
+    app.add_middleware(BodyLimit, settings=settings)
+    app.add_middleware(RequestMetrics, metrics=state.metrics)
+    return app

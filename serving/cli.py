@@ -1,0 +1,87 @@
+"""``drivecast serve``: the prediction API on uvicorn (serving/app.py).
+
+A model that cannot be served (unknown, or a recipe whose smoothing reads the future) stops the
+command with one line and exit status 2 before the server starts; ``champion`` with no alias
+yet starts a server that is not ready (``/readyz`` 503) until a model is promoted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--store", default=None, help="feature store (default data/store)")
+    parser.add_argument(
+        "--models", "--models-dir", dest="models_dir", default=None,
+        help="model registry (default data/models)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--model", action="append", default=None, metavar="NAME[:VERSION]|champion",
+        help="what to serve (repeat to serve several); default champion, which follows the "
+        "registry's alias and reloads when it changes",
+    )  # fmt: skip
+    parser.add_argument("--host", default=None, help="address to listen on (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=None, help="port (default 8000)")
+    parser.add_argument(
+        "--reload-interval", dest="reload_interval_s", type=float, default=None,
+        help="seconds between checks of the champion alias (default 2)",
+    )  # fmt: skip
+    parser.add_argument("--max-sessions", type=int, default=None, help="open sessions at most")
+    parser.add_argument(
+        "--session-ttl", dest="session_ttl_s", type=float, default=None,
+        help="seconds an idle session lives (default 300)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--preview-width", type=int, default=None,
+        help="preview width of the store's ETL, for models on previews (default: the ledger's)",
+    )  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from serving.settings import Settings
+
+    names = ("store", "models_dir", "host", "port", "reload_interval_s", "max_sessions",
+             "session_ttl_s", "preview_width")  # fmt: skip
+    overrides = {k: getattr(args, k) for k in names}
+    overrides["models"] = tuple(args.model) if args.model else None
+    try:
+        settings = Settings.from_env(**overrides)
+    except (ValidationError, ValueError) as exc:
+        print(f"drivecast serve: {_first_line(exc)}", file=sys.stderr)
+        return 2
+    for what, path, how in (
+        ("feature store", settings.store, "drivecast etl"),
+        ("model registry", settings.models_dir, "drivecast train"),
+    ):
+        if not os.path.isdir(path):
+            print(f"drivecast serve: no {what} at {path} (make one with {how})", file=sys.stderr)
+            return 2
+    import uvicorn
+
+    from serving.app import build_state, create_app
+    from serving.predictor import NotServable
+    from serving.resolve import UnknownModel
+
+    try:
+        state = build_state(settings)
+        state.models.load_all(strict=True)
+    except (NotServable, UnknownModel, ValueError) as exc:
+        print(f"drivecast serve: {exc}", file=sys.stderr)
+        return 2
+    app = create_app(settings, state)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+    return 0
+
+
+def _first_line(exc: Exception) -> str:
+    from pydantic import ValidationError
+
+    if isinstance(exc, ValidationError):
+        e = exc.errors()[0]
+        return f"{'.'.join(map(str, e['loc']))}: {e['msg']}"
+    return str(exc)

@@ -1,0 +1,68 @@
+"""Typed dependencies of the routers: the app's state, and the served model a URL names."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request
+
+from serving.loader import ModelSet, Slot
+from serving.metrics import Metrics
+from serving.predictor import Predictor
+from serving.sessions import SessionStore
+from serving.settings import Settings
+
+
+@dataclass
+class State:
+    """What one app instance holds (``app.state.drivecast``), made by ``create_app``."""
+
+    settings: Settings
+    models: ModelSet
+    sessions: SessionStore
+    metrics: Metrics
+    tolerance_m: float
+    preview_width: int | None
+
+
+def get_state(request: Request) -> State:
+    return request.app.state.drivecast
+
+
+StateDep = Annotated[State, Depends(get_state)]
+
+
+@dataclass(frozen=True)
+class Served:
+    """The slot a URL names and the predictor it serves at the request's start (kept for the
+    whole request, so a champion swap never changes the model under it)."""
+
+    slot: Slot
+    predictor: Predictor
+
+
+def find_slot(models: ModelSet, name: str) -> Slot:
+    """The slot served as ``name``, or serving a model named ``name``; 404 otherwise, 503 while
+    it has nothing loaded."""
+    slot = models.get(name)
+    if slot is None:
+        matches = [s for s in models.slots.values() if s.current and s.current.name == name]
+        slot = matches[0] if len(matches) == 1 else None
+    if slot is None:
+        names = ", ".join(models.slots)
+        raise HTTPException(404, f"no served model {name!r}; this server serves: {names}")
+    if slot.current is None:
+        raise HTTPException(503, f"{slot.served_as} has no model loaded yet: {slot.error}")
+    return slot
+
+
+def get_served(name: str, state: StateDep) -> Served:
+    slot = find_slot(state.models, name)
+    predictor = slot.current
+    if predictor is None:  # swapped out between the two reads: only to None never happens
+        raise HTTPException(503, f"{slot.served_as} has no model loaded")
+    return Served(slot, predictor)
+
+
+ServedDep = Annotated[Served, Depends(get_served)]

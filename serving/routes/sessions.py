@@ -1,0 +1,148 @@
+"""``/v1/sessions``: per-vehicle online history, one frame per call (serving/sessions.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, Response
+
+from serving.deps import Served, StateDep, find_slot
+from serving.describe import model_ref, predictions
+from serving.inputs import InputError, check_features, decode_b64, problem
+from serving.predictor import Predictor, smooth
+from serving.routes.models import run_forward
+from serving.schemas import (
+    Problem,
+    SessionCreate,
+    SessionFrame,
+    SessionInfo,
+    SessionUpdate,
+)
+from serving.sessions import Frame, Session, SessionConflict
+
+router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
+_NOT_FOUND = {404: {"model": Problem, "description": "no open session with this id"}}
+
+
+def _served(state, served_as: str) -> Served:
+    slot = find_slot(state.models, served_as)
+    return Served(slot, slot.current)
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=SessionInfo,
+    responses={
+        404: {"model": Problem, "description": "no such served model"},
+        413: {"model": Problem, "description": "the body is over the limit"},
+        429: {"model": Problem, "description": "the server's session limit is reached"},
+        503: {"model": Problem, "description": "the served name has no model loaded yet"},
+    },
+)
+def create_session(body: SessionCreate, state: StateDep) -> SessionInfo:
+    """Open a session for one vehicle on a served model (default: the only one served)."""
+    name = body.model
+    if name is None:
+        if len(state.models.slots) != 1:
+            raise HTTPException(404, f"name a model; served: {', '.join(state.models.slots)}")
+        name = next(iter(state.models.slots))
+    served = _served(state, name)
+    p = served.predictor
+    s = state.sessions.create(served.slot.served_as, p.history, p.embedding_model_id)
+    return SessionInfo(session_id=s.session_id, model=model_ref(served.slot, p),
+                       history=p.history, min_history=p.past,
+                       ttl_s=state.settings.session_ttl_s)  # fmt: skip
+
+
+def _frame(body: SessionFrame, s: Session, p: Predictor, preview_width) -> Frame:
+    """The frame's values and camera vectors, checked against the model (422 naming fields)."""
+    errors: list = []
+    present = {k for k in body.features.model_fields_set if getattr(body.features, k) is not None}
+    check_features(present, p, ("body", "features"), errors)
+    if p.embedding_model_id != s.embedding_model_id:
+        raise SessionConflict("the served model now reads other camera vectors: open a new session")
+    vectors: dict[str, np.ndarray] = {}
+    emb, img = body.embeddings or {}, body.images or {}
+    if "img" in p.model_inputs:
+        errors.append(problem(("body", "images"), f"{p.name} is an image model: use :predict"))
+    elif not p.cameras and (emb or img):
+        errors.append(problem(("body", "embeddings"), f"{p.name} takes no camera input"))
+    jpegs, names, cams = [], [], []
+    for cam in p.cameras if "emb" in p.model_inputs else ():
+        if cam in emb:
+            if len(emb[cam]) != p.emb_dim:
+                errors.append(
+                    problem(
+                        ("body", "embeddings", cam),
+                        f"{len(emb[cam])} numbers, not {p.emb_dim}",
+                        "wrong_length",
+                    )
+                )
+            vectors[cam] = np.asarray(emb[cam], np.float32)
+        elif cam in img and not p.images_unavailable:
+            jpegs.append(decode_b64(img[cam], ("body", "images", cam), errors))
+            names.append(f"body.images.{cam}")
+            cams.append(cam)
+        else:
+            errors.append(problem(("body", "embeddings", cam), f"missing: {p.name} reads {cam} "
+                                  f"({p.images_unavailable or 'embeddings or images'})",
+                                  "missing"))  # fmt: skip
+    for field, given in (("embeddings", emb), ("images", img)):
+        for cam in sorted(set(given) - set(p.cameras)):
+            errors.append(
+                problem(("body", field, cam), f"{p.name} reads cameras {list(p.cameras)}")
+            )
+    if errors:
+        raise InputError(errors)
+    if jpegs:
+        from pipelines.embedding.decode import ImageDecodeError
+
+        try:
+            for cam, v in zip(cams, p.encode(jpegs, names), strict=True):
+                vectors[cam] = v
+        except ImageDecodeError as exc:
+            raise InputError([problem(tuple(exc.name.split(".")), exc.reason)]) from exc
+    values = {n: float(getattr(body.features, n)) for n in present}
+    return Frame(body.timestamp_micros, values, vectors)
+
+
+@router.post(
+    "/{session_id}/frames",
+    response_model=SessionUpdate,
+    responses=_NOT_FOUND | {
+        409: {"model": Problem, "description": "time went backwards, or the model changed"},
+        413: {"model": Problem, "description": "the body is over the limit"},
+        503: {"model": Problem, "description": "the served name has no model loaded yet"},
+    },
+)  # fmt: skip
+def append_frame(session_id: str, body: SessionFrame, state: StateDep) -> SessionUpdate:
+    """Append one frame; once the session holds ``min_history`` frames of its run, the
+    prediction for the frames after this one."""
+    s = state.sessions.get(session_id)
+    served = _served(state, s.served_as)
+    p = served.predictor
+    with s.lock:
+        frame = _frame(body, s, p, state.preview_width)
+        restarted = s.append(frame)
+        ready = len(s.frames) >= p.past
+        arrays = None
+        if ready:
+            from serving.inputs import Arrays
+
+            series = s.series(p.inputs)  # (L, F)
+            x_raw = smooth(series[None], p.recipe)
+            emb = s.vectors(p.cameras, p.past)[None] if "emb" in p.model_inputs else None
+            arrays = Arrays(x_raw, emb)
+        n = len(s.frames)
+    pred = None
+    if arrays is not None:
+        pred = predictions(p, run_forward(state, served, arrays))[0]
+    return SessionUpdate(session_id=s.session_id, frames=n, run_restarted=restarted,
+                         ready=ready, prediction=pred, model=model_ref(served.slot, p))  # fmt: skip
+
+
+@router.delete("/{session_id}", status_code=204, response_class=Response, responses=_NOT_FOUND)
+def close_session(session_id: str, state: StateDep) -> Response:
+    """Close a session."""
+    state.sessions.delete(session_id)
+    return Response(status_code=204)

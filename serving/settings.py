@@ -1,0 +1,80 @@
+"""The server's one typed configuration: from ``DRIVECAST_SERVE_*`` variables plus overrides.
+
+``drivecast serve`` builds it from its flags; ``create_app(Settings(...))`` takes it directly
+(tests). Unknown keys are errors, as in every config of the project (drivecast/config.py).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+ENV_PREFIX = "DRIVECAST_SERVE_"
+CHAMPION = "champion"
+
+
+class Settings(BaseModel):
+    """Everything ``drivecast serve`` needs; sizes in bytes, times in seconds."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    store: str = Field("data/store", description="the feature store (for the ETL's settings)")
+    models_dir: str = Field("data/models", description="the model registry")
+    models: tuple[str, ...] = Field(
+        (CHAMPION,), description="what to serve: NAME, NAME:VERSION or champion (the alias)"
+    )
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    reload_interval_s: float = Field(
+        2.0, gt=0, description="how often the champion alias is checked for a change"
+    )
+    max_body_bytes: int = Field(8 << 20, ge=1024, description="JSON request bodies")
+    max_frames_bytes: int = Field(
+        128 << 20, ge=1024, description="TFRecord bodies of :predict_frames (a real frame ~5 MB)"
+    )
+    max_instances: int = Field(4096, ge=1, description="instances in one :predict request")
+    max_sessions: int = Field(10_000, ge=1, description="open sessions at once")
+    session_ttl_s: float = Field(300.0, gt=0, description="a session idle this long expires")
+    torch_threads: int = Field(
+        1, ge=1, description="torch CPU threads per forward (requests run on a thread pool)"
+    )
+    tolerance_m: float | None = Field(
+        None, ge=0, description="front-car tolerance of :predict_frames; None: the store's ETL"
+    )
+    preview_width: int | None = Field(
+        None, ge=16, description="preview width for preview-embedded models; None: the store's"
+    )
+
+    @field_validator("models")
+    @classmethod
+    def _some_model(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        if not v:
+            raise ValueError("serve at least one model")
+        return v
+
+    @classmethod
+    def from_env(cls, environ: dict[str, str] | None = None, **overrides: Any) -> Settings:
+        """Settings from ``DRIVECAST_SERVE_<FIELD>`` variables (``MODELS`` comma-separated),
+        then ``overrides`` (None values are skipped); unknown variables are errors."""
+        env = os.environ if environ is None else environ
+        data: dict[str, Any] = {}
+        for key, value in env.items():
+            if not key.startswith(ENV_PREFIX):
+                continue
+            name = key[len(ENV_PREFIX) :].lower()
+            if name not in cls.model_fields:
+                raise ValueError(f"{key}: no such setting; known: {sorted(cls.model_fields)}")
+            data[name] = value.split(",") if name == "models" else _env_value(value)
+        data.update({k: v for k, v in overrides.items() if v is not None})
+        return cls.model_validate(data)
+
+
+def _env_value(text: str) -> Any:
+    """A number or JSON literal as such, anything else as the string it is."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
