@@ -78,8 +78,10 @@ class ModelSet:
     def _load(self, slot: Slot) -> bool:
         """Resolve and (re)load ``slot``; True when it now serves another version."""
         with self._load_lock:
+            label = str(slot.spec)
             try:
                 entry = resolve(self.registry, slot.spec)
+                label = f"{entry.name}:{entry.version}"
                 cur = slot.current
                 if cur is not None and (cur.name, cur.version) == (entry.name, entry.version):
                     return False
@@ -92,7 +94,7 @@ class ModelSet:
                 slot.error = str(exc)
                 raise
             except Exception as exc:  # noqa: BLE001 (a broken file must not stop the server)
-                msg = f"loading {entry.name}:{entry.version} failed: {type(exc).__name__}: {exc}"
+                msg = f"loading {label} failed: {type(exc).__name__}: {exc}"
                 if slot.error != msg:
                     log.error("%s: %s", slot.served_as, msg)
                     self.metrics.reloads.inc(served_as=slot.served_as, outcome="failed")

@@ -10,17 +10,14 @@ process.
 
 from __future__ import annotations
 
-import contextlib
-import socket
 import tarfile
-import threading
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 import torch
+from serving_server import pinned, running, settings_for
 
 from drivecast.config import ETLConfig
 from pipelines.synthetic.writer import write_world
@@ -70,51 +67,6 @@ def world(tmp_path_factory) -> World:
     entries["lstm_12_seed1"] = Session(options(seed=1)).train("lstm_12")
     entries["paper"] = Session(options(recipe="paper")).train("lstm_12")
     return World(root, store, models, entries)
-
-
-def free_socket() -> socket.socket:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind(("127.0.0.1", 0))
-    return sock
-
-
-@contextlib.contextmanager
-def running(settings, state=None) -> Iterator[str]:
-    """A real uvicorn server of ``create_app(settings)`` on a free loopback port; yields its
-    base URL and stops it afterwards."""
-    import uvicorn
-
-    from serving.app import create_app
-
-    sock = free_socket()
-    port = sock.getsockname()[1]
-    config = uvicorn.Config(create_app(settings, state), log_level="warning", lifespan="on")
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    end = time.monotonic() + 60
-    while not server.started:
-        if not thread.is_alive() or time.monotonic() > end:
-            raise RuntimeError("the test server did not start")
-        time.sleep(0.02)
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(timeout=30)
-        sock.close()
-
-
-def settings_for(world: World, *models: str, **kw):
-    from serving.settings import Settings
-
-    return Settings(store=world.store, models_dir=world.models, models=models, **kw)
-
-
-def pinned(world: World, label: str) -> str:
-    e = world.entries[label]
-    return f"{e.name}:{e.version}"
 
 
 @pytest.fixture(scope="session")
