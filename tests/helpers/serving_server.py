@@ -52,3 +52,29 @@ def settings_for(world, *models: str, **kw):
 def pinned(world, label: str) -> str:
     e = world.entries[label]
     return f"{e.name}:{e.version}"
+
+
+def promote(models_dir: str, entry) -> None:
+    """Point the registry's champion alias at ``entry`` (atomically: a temp file renamed)."""
+    import json
+    import os
+
+    from serving.resolve import _ALIAS_FILE
+
+    path = os.path.join(models_dir, _ALIAS_FILE)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump({"model": entry.name, "version": entry.version}, f)
+    os.replace(tmp, path)
+
+
+def unpromote(models_dir: str) -> None:
+    """Remove the champion alias (a registry without a champion)."""
+    import os
+
+    from serving.resolve import _ALIAS_FILE
+
+    path = os.path.join(models_dir, _ALIAS_FILE)
+    if os.path.exists(path):
+        os.remove(path)

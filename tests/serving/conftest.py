@@ -1,6 +1,6 @@
 """A tiny store and registry for the serving tests, built once per session, and real servers.
 
-Two training and two validation segments of 40 frames with a FRONT camera (160 px), embedded
+One training and one validation (test) segment of 40 frames with a FRONT camera (160 px), embedded
 by the real ETL with a seeded random resnet18, so camera models use the ETL's vectors and the
 server can embed camera JPEGs with the same code. Quick models: lstm_12 (twice, seeds 0 and 1,
 for champion swaps), lightgbm, idm, lstm_front, and an lstm_12 of the paper recipe (which the
@@ -35,6 +35,15 @@ class World:
     def tars(self) -> list[Path]:
         return sorted((self.root / "world").glob("*.tar"))
 
+    def segments(self) -> list[str]:
+        """Every segment of the world (training and validation)."""
+        out = []
+        for tar in self.tars():
+            with tarfile.open(tar) as tf:
+                out += [m.name.split("segment-")[1].split("_with")[0] for m in tf.getmembers()
+                        if m.name.endswith(".tfrecord")]  # fmt: skip
+        return sorted(out)
+
     def segment_file(self, segment: str) -> bytes:
         """The bytes of one segment's tfrecord member, from its tar."""
         for tar in self.tars():
@@ -51,7 +60,7 @@ def world(tmp_path_factory) -> World:
     from training.jobs import Options, Session
 
     root = tmp_path_factory.mktemp("serve")
-    write_world(root / "world", tars=1, segments_per_tar=2, frames=40, seed=3, image_width=160,
+    write_world(root / "world", tars=1, segments_per_tar=1, frames=40, seed=3, image_width=160,
                 cameras="FRONT")  # fmt: skip
     store, models = str(root / "store"), str(root / "models")
     tars = [str(p) for p in sorted((root / "world").glob("*.tar"))]

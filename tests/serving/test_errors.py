@@ -185,10 +185,8 @@ def test_undecodable_frames_are_400_naming_the_record(limited, world):
 
 
 def test_frames_of_two_segments_are_400(limited, world):
-    w = eval_windows(world.entries["lstm_12"], world.store)
-    a, b = sorted(set(w.segment))[:2]
-    body = world.segment_file(a)[:0]
-    for seg in (a, b):
+    body = b""
+    for seg in world.segments()[:2]:
         data = world.segment_file(seg)
         (n,) = struct.unpack("<Q", data[:8])
         body += data[: 12 + n + 4]
