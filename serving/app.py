@@ -130,6 +130,42 @@ class RequestMetrics:
             self.metrics.latency.observe(time.perf_counter() - start, method=method, route=route)
 
 
+def _openapi(app: FastAPI, state: State) -> dict[str, Any]:
+    """The schema, made once the models are loaded: the served names are the examples of every
+    ``{name}``, and each served model gives a valid ``:predict`` body as an example (for /docs'
+    "try it out", and so that a fuzzer starts from requests that reach the model)."""
+    if app.openapi_schema is not None:
+        return app.openapi_schema
+    from fastapi.openapi.utils import get_openapi
+
+    schema = get_openapi(title=app.title, version=app.version, description=app.description,
+                         routes=app.routes)  # fmt: skip
+    for path in schema["paths"].values():
+        for op in path.values():
+            for param in op.get("parameters", []):
+                if param["name"] == "name" and param["in"] == "path":
+                    param["schema"]["examples"] = list(state.models.slots)
+    loaded = {k: s.current for k, s in state.models.slots.items() if s.current is not None}
+    body = schema["paths"]["/v1/models/{name}:predict"]["post"]["requestBody"]
+    body["content"]["application/json"]["examples"] = {
+        k: {"summary": f"an instance for {k}", "value": example_request(p)}
+        for k, p in loaded.items()
+    }
+    if len(loaded) == len(state.models.slots):  # complete: keep it
+        app.openapi_schema = schema
+    return schema
+
+
+def example_request(p) -> dict[str, Any]:
+    """A valid ``:predict`` body for predictor ``p``: zeros for every input and frame."""
+    inst: dict[str, Any] = {}
+    if "x" in p.model_inputs:
+        inst = {name: [0.0] * p.history for name in p.inputs}
+    if "emb" in p.model_inputs:
+        inst["embeddings"] = {c: [[0.0] * p.emb_dim] * p.past for c in p.cameras}
+    return {"instances": [inst]}
+
+
 def _clean(err: dict[str, Any]) -> dict[str, Any]:
     """A validation error item without the offending input (it may hold NaN, which JSON
     cannot carry, or megabytes of body)."""
@@ -187,6 +223,7 @@ def create_app(settings: Settings, state: State | None = None) -> FastAPI:
     async def _full(request: Request, exc: TooManySessions) -> JSONResponse:
         return _problem(429, str(exc))
 
+    app.openapi = lambda: _openapi(app, state)
     app.add_middleware(BodyLimit, settings=settings)
     app.add_middleware(RequestMetrics, metrics=state.metrics)
     return app

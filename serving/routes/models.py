@@ -27,7 +27,10 @@ _ERRORS = {
     404: {"model": Problem, "description": "no such served model"},
     503: {"model": Problem, "description": "the served name has no model loaded yet"},
 }
-_POST_ERRORS = _ERRORS | {413: {"model": Problem, "description": "the body is over the limit"}}
+_POST_ERRORS = _ERRORS | {
+    400: {"model": Problem, "description": "the body cannot be read (e.g. not UTF-8)"},
+    413: {"model": Problem, "description": "the body is over the limit"},
+}
 
 
 @router.get("", response_model=ModelList)
@@ -71,7 +74,10 @@ def predict(body: PredictRequest, served: ServedDep, state: StateDep) -> Predict
     openapi_extra={
         "requestBody": {
             "required": True,
-            "content": {TFRECORD: {"schema": {"type": "string", "format": "binary"}}},
+            "content": {
+                media: {"schema": {"type": "string", "format": "binary"}}
+                for media in (TFRECORD, "application/octet-stream")
+            },
         }
     },
 )

@@ -21,6 +21,7 @@ from serving.sessions import Frame, Session, SessionConflict
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
 _NOT_FOUND = {404: {"model": Problem, "description": "no open session with this id"}}
+_UNREADABLE = {400: {"model": Problem, "description": "the body cannot be read (e.g. not UTF-8)"}}
 
 
 def _served(state, served_as: str) -> Served:
@@ -32,7 +33,8 @@ def _served(state, served_as: str) -> Served:
     "",
     status_code=201,
     response_model=SessionInfo,
-    responses={
+    responses=_UNREADABLE
+    | {
         404: {"model": Problem, "description": "no such served model"},
         413: {"model": Problem, "description": "the body is over the limit"},
         429: {"model": Problem, "description": "the server's session limit is reached"},
@@ -109,7 +111,7 @@ def _frame(body: SessionFrame, s: Session, p: Predictor, preview_width) -> Frame
 @router.post(
     "/{session_id}/frames",
     response_model=SessionUpdate,
-    responses=_NOT_FOUND | {
+    responses=_NOT_FOUND | _UNREADABLE | {
         409: {"model": Problem, "description": "time went backwards, or the model changed"},
         413: {"model": Problem, "description": "the body is over the limit"},
         503: {"model": Problem, "description": "the served name has no model loaded yet"},
