@@ -27,6 +27,7 @@ from serving.inputs import InputError
 from serving.loader import ModelSet
 from serving.metrics import Metrics
 from serving.routes import health, models, sessions
+from serving.schemas import PredictRequest
 from serving.sessions import SessionConflict, SessionNotFound, SessionStore, TooManySessions
 from serving.settings import Settings
 from training.registry import Registry
@@ -104,7 +105,9 @@ def _over(size: int, limit: int) -> str:
 
 
 class RequestMetrics:
-    """ASGI middleware: requests by method, route template and status; latency by route."""
+    """ASGI middleware: requests by method, route template and status; latency by route; and
+    each response's own time in the app as a ``Server-Timing: app;dur=<ms>`` header (what
+    the benchmark reads to tell the server's time from the network's and the client's)."""
 
     def __init__(self, app: Any, metrics: Metrics) -> None:
         self.app, self.metrics = app, metrics
@@ -119,6 +122,9 @@ class RequestMetrics:
             nonlocal status
             if message["type"] == "http.response.start":
                 status = message["status"]
+                ms = (time.perf_counter() - start) * 1e3
+                timing = (b"server-timing", f"app;dur={ms:.3f}".encode())
+                message = {**message, "headers": [*message.get("headers", []), timing]}
             await send(message)
 
         try:
@@ -140,6 +146,12 @@ def _openapi(app: FastAPI, state: State) -> dict[str, Any]:
 
     schema = get_openapi(title=app.title, version=app.version, description=app.description,
                          routes=app.routes)  # fmt: skip
+    # The bodies parsed by serving.deps.json_body: their schemas, as FastAPI writes its own.
+    components = schema.setdefault("components", {}).setdefault("schemas", {})
+    for model in (PredictRequest,):
+        js = model.model_json_schema(ref_template="#/components/schemas/{model}")
+        components.update(js.pop("$defs", {}))
+        components[model.__name__] = js
     for path in schema["paths"].values():
         for op in path.values():
             for param in op.get("parameters", []):

@@ -35,6 +35,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="seconds an idle session lives (default 300)",
     )  # fmt: skip
     parser.add_argument(
+        "--access-log", action="store_true",
+        help="log every request (off by default: at a simulator's request rate it costs CPU)",
+    )  # fmt: skip
+    parser.add_argument(
         "--preview-width", type=int, default=None,
         help="preview width of the store's ETL, for models on previews (default: the ledger's)",
     )  # fmt: skip
@@ -61,6 +65,10 @@ def run(args: argparse.Namespace) -> int:
         if not os.path.isdir(path):
             print(f"drivecast serve: no {what} at {path} (make one with {how})", file=sys.stderr)
             return 2
+    # Before torch (and LightGBM) load OpenMP: a request runs on a pool thread, and OpenMP's
+    # default team per thread (all cores, spin-waiting) made a 2 ms forward take 5-11 ms there.
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, str(settings.torch_threads))
     import uvicorn
 
     from serving.app import build_state, create_app
@@ -74,7 +82,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"drivecast serve: {exc}", file=sys.stderr)
         return 2
     app = create_app(settings, state)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info")
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info",
+                access_log=args.access_log)  # fmt: skip
     return 0
 
 

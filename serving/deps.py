@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import BaseModel, ValidationError
 
 from serving.loader import ModelSet, Slot
 from serving.metrics import Metrics
 from serving.predictor import Predictor
+from serving.schemas import PredictRequest
 from serving.sessions import SessionStore
 from serving.settings import Settings
 
@@ -26,7 +30,9 @@ class State:
     preview_width: int | None
 
 
-def get_state(request: Request) -> State:
+# The dependencies are ``async`` (they never block): FastAPI runs a plain ``def`` dependency on
+# its thread pool, and each hop costs a thread wake-up, several ms on a busy machine.
+async def get_state(request: Request) -> State:
     return request.app.state.drivecast
 
 
@@ -57,7 +63,7 @@ def find_slot(models: ModelSet, name: str) -> Slot:
     return slot
 
 
-def get_served(name: str, state: StateDep) -> Served:
+async def get_served(name: str, state: StateDep) -> Served:
     slot = find_slot(state.models, name)
     predictor = slot.current
     if predictor is None:  # swapped out between the two reads: only to None never happens
@@ -66,3 +72,33 @@ def get_served(name: str, state: StateDep) -> Served:
 
 
 ServedDep = Annotated[Served, Depends(get_served)]
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def json_body(model: type[M]) -> Callable[[Request], Awaitable[M]]:
+    """A dependency parsing the request body as ``model`` straight from its bytes (pydantic's
+    JSON parser): for a 256-instance body 2-3x faster than FastAPI's ``json.loads`` followed by
+    validation of the Python objects. Errors are FastAPI's 422 items, located under ``body``.
+    The route documents the body itself (``openapi_extra``, serving/app.py fills the schema)."""
+
+    async def parse(request: Request) -> M:
+        body = await request.body()
+        try:
+            return model.model_validate_json(body)
+        except ValidationError as exc:
+            raise RequestValidationError(
+                [{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]
+            ) from None
+
+    return parse
+
+
+def documented_body(model: type[BaseModel]) -> dict[str, Any]:
+    """``openapi_extra`` declaring a ``json_body(model)`` route's JSON body."""
+    ref = {"$ref": f"#/components/schemas/{model.__name__}"}
+    return {"requestBody": {"required": True, "content": {"application/json": {"schema": ref}}}}
+
+
+PredictBody = Annotated[PredictRequest, Depends(json_body(PredictRequest))]

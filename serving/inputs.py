@@ -81,18 +81,24 @@ def check_features(present: set[str], p: Predictor, loc: tuple, errors: list) ->
         )  # fmt: skip
 
 
-def _series_length(inst: Any, p: Predictor, loc: tuple, errors: list) -> int:
-    """L of an instance's feature series, checked equal and within min_history..history."""
-    lengths = {name: len(getattr(inst, name)) for name in p.inputs}
-    if not lengths:
+def _series_length(values: list[list[float]], p: Predictor, loc: tuple, errors: list) -> int:
+    """L of an instance's feature series (``values`` in ``p.inputs`` order), checked equal
+    and within min_history..history."""
+    if not values:
         return 0
-    first = p.inputs[0]
-    length = lengths[first]
+    length = len(values[0])
     lo, hi = p.past, p.history
-    for name, n in lengths.items():
+    for name, v in zip(p.inputs, values, strict=True):
+        n = len(v)
         if n != length:
-            errors.append(problem((*loc, name), f"{n} values, but {first} has {length}: every "
-                                  "feature needs one value per frame", "wrong_length"))  # fmt: skip
+            errors.append(
+                problem(
+                    (*loc, name),
+                    f"{n} values, but {p.inputs[0]} has {length}: "
+                    "every feature needs one value per frame",
+                    "wrong_length",
+                )
+            )
         elif not lo <= n <= hi:
             errors.append(problem((*loc, name), f"{n} values; give {hi} frames of history "
                                   f"(fewer, down to {lo}, only where the run started later)",
@@ -171,15 +177,21 @@ def instances_to_arrays(instances: list[Any], p: Predictor, preview_width: int |
     if "emb" in p.model_inputs:
         emb = np.zeros((n, p.past, len(p.cameras), p.emb_dim), np.float32)
     jpegs: list[_Jpeg] = []
+    series: list[list[list[float]]] = []  # per instance: (F, L) in p.inputs order
+    needs_x = "x" in p.model_inputs
     for i, inst in enumerate(instances):
         loc = ("body", "instances", i)
-        present = {k for k in inst.model_fields_set if k not in CAMERA_FIELDS}
-        present = {k for k in present if getattr(inst, k) is not None}
+        fields = inst.__dict__
+        present = {
+            k for k in inst.model_fields_set if k not in CAMERA_FIELDS and fields[k] is not None
+        }
         before = len(errors)
         check_features(present, p, loc, errors)
-        if len(errors) == before and "x" in p.model_inputs:
-            lengths[i] = _series_length(inst, p, loc, errors)
+        values = [fields[f] for f in p.inputs] if len(errors) == before and needs_x else []
+        if values:
+            lengths[i] = _series_length(values, p, loc, errors)
             groups.setdefault(int(lengths[i]), []).append(i)
+        series.append(values)
         _camera_inputs(inst, i, int(lengths[i]), p, loc, errors,
                        None if emb is None else emb[i], jpegs)  # fmt: skip
         if len(errors) >= MAX_ERRORS:
@@ -189,8 +201,8 @@ def instances_to_arrays(instances: list[Any], p: Predictor, preview_width: int |
     x_raw = np.zeros((n, p.past, len(p.inputs)), np.float32)
     for rows in groups.values():
         # (n, F, L) -> (n, L, F): one smoothing call per history length
-        series = np.array([[getattr(instances[i], f) for f in p.inputs] for i in rows])
-        x_raw[rows] = smooth(series.transpose(0, 2, 1), p.recipe)
+        block = np.array([series[i] for i in rows], np.float64).transpose(0, 2, 1)
+        x_raw[rows] = smooth(block, p.recipe)
     out = Arrays(x_raw, emb)
     if jpegs:
         _embed(jpegs, p, out, preview_width)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import os
 import threading
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -111,12 +112,12 @@ class Predictor:
     def version(self) -> str:
         return self.entry.version
 
-    @property
+    @cached_property
     def inputs(self) -> tuple[str, ...]:
         """The model's input columns, in order (features, then past targets)."""
         return tuple(self.meta["feature_names"])
 
-    @property
+    @cached_property
     def targets(self) -> tuple[str, ...]:
         return tuple(self.meta["target_names"])
 
@@ -133,7 +134,7 @@ class Predictor:
         """Frames an instance carries: the window plus what the smoothing reads before it."""
         return self.recipe.past + self.recipe.smoothing.preceding
 
-    @property
+    @cached_property
     def model_inputs(self) -> tuple[str, ...]:
         """What the model reads: ``x``, and ``emb`` (camera vectors) or ``img`` (FRONT image)."""
         if self.kind == "torch":

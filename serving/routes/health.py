@@ -12,13 +12,13 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/healthz", response_model=Health)
-def healthz() -> Health:
+async def healthz() -> Health:
     """The process answers."""
     return Health(status="ok")
 
 
 @router.get("/readyz", response_model=Ready, responses={503: {"model": Ready}})
-def readyz(state: StateDep, response: Response) -> Ready:
+async def readyz(state: StateDep, response: Response) -> Ready:
     """Every served name has a model loaded (503 until then)."""
     models = {
         k: f"{s.current.name}:{s.current.version}" if s.current else None
@@ -31,7 +31,7 @@ def readyz(state: StateDep, response: Response) -> Ready:
 
 
 @router.get("/metrics", response_class=Response, responses={200: {"content": {CONTENT_TYPE: {}}}})
-def metrics(state: StateDep) -> Response:
+async def metrics(state: StateDep) -> Response:
     """Prometheus text exposition: requests, latency, batch sizes, models, reloads, sessions."""
     state.metrics.sessions.set(len(state.sessions))
     return Response(state.metrics.render(), media_type=CONTENT_TYPE)

@@ -2,13 +2,23 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+import time
+from collections.abc import Callable
+from typing import Annotated, TypeVar
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi import APIRouter, HTTPException, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from serving.deps import Served, ServedDep, State, StateDep, find_slot
+from serving.deps import (
+    PredictBody,
+    Served,
+    ServedDep,
+    State,
+    StateDep,
+    documented_body,
+    find_slot,
+)
 from serving.describe import model_info, model_ref, predictions
 from serving.inputs import Arrays, instances_to_arrays
 from serving.schemas import (
@@ -22,6 +32,9 @@ from serving.schemas import (
 )
 
 router = APIRouter(prefix="/v1/models", tags=["models"])
+# Requests of at most this many instances (and no images) run on the event loop.
+INLINE_INSTANCES = 16
+T = TypeVar("T")
 TFRECORD = "application/x-tfrecord"
 _ERRORS = {
     404: {"model": Problem, "description": "no such served model"},
@@ -34,17 +47,25 @@ _POST_ERRORS = _ERRORS | {
 
 
 @router.get("", response_model=ModelList)
-def list_models(state: StateDep) -> ModelList:
+async def list_models(state: StateDep) -> ModelList:
     """Every served model that is loaded."""
     return ModelList(models=[model_info(s, s.current) for s in state.models.slots.values()
                              if s.current is not None])  # fmt: skip
 
 
 @router.get("/{name}", response_model=ModelInfo, responses=_ERRORS)
-def get_model(name: str, state: StateDep) -> ModelInfo:
+async def get_model(name: str, state: StateDep) -> ModelInfo:
     """One served model: its inputs (names, units, frames), history, targets and test MAE."""
     slot = find_slot(state.models, name)
     return model_info(slot, slot.current)
+
+
+async def offload_if_large(work: Callable[[], T], instances: int, images: bool) -> T:
+    """Run ``work`` on the event loop when it is small (a few ms: no thread hop), else on the
+    thread pool (a large batch or images to embed must not hold up other requests)."""
+    if instances <= INLINE_INSTANCES and not images:
+        return work()
+    return await run_in_threadpool(work)
 
 
 def run_forward(state: State, served: Served, arrays: Arrays) -> np.ndarray:
@@ -54,16 +75,34 @@ def run_forward(state: State, served: Served, arrays: Arrays) -> np.ndarray:
     return out
 
 
-@router.post("/{name}:predict", response_model=PredictResponse, responses=_POST_ERRORS)
-def predict(body: PredictRequest, served: ServedDep, state: StateDep) -> PredictResponse:
+@router.post(
+    "/{name}:predict",
+    response_model=PredictResponse,
+    responses=_POST_ERRORS,
+    openapi_extra=documented_body(PredictRequest),
+)
+async def predict(
+    body: PredictBody, served: ServedDep, state: StateDep, response: Response
+) -> PredictResponse:
     """Predict the next frames' targets for each instance, all instances in one forward."""
     limit = state.settings.max_instances
     if len(body.instances) > limit:
         raise HTTPException(413, f"{len(body.instances)} instances; at most {limit} a request")
     p = served.predictor
-    arrays = instances_to_arrays(body.instances, p, state.preview_width)
-    out = run_forward(state, served, arrays)
-    return PredictResponse(predictions=predictions(p, out), model=model_ref(served.slot, p))
+
+    def work() -> PredictResponse:
+        t0 = time.perf_counter()
+        arrays = instances_to_arrays(body.instances, p, state.preview_width)
+        t1 = time.perf_counter()
+        out = run_forward(state, served, arrays)
+        t2 = time.perf_counter()
+        # the inputs' checks and smoothing, and the forward (beside the app's total time)
+        response.headers["server-timing"] = (
+            f"inputs;dur={(t1 - t0) * 1e3:.3f}, model;dur={(t2 - t1) * 1e3:.3f}"
+        )
+        return PredictResponse(predictions=predictions(p, out), model=model_ref(served.slot, p))
+
+    return await offload_if_large(work, len(body.instances), any(i.images for i in body.instances))
 
 
 @router.post(

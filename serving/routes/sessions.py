@@ -7,9 +7,9 @@ from fastapi import APIRouter, HTTPException, Response
 
 from serving.deps import Served, StateDep, find_slot
 from serving.describe import model_ref, predictions
-from serving.inputs import InputError, check_features, decode_b64, problem
+from serving.inputs import Arrays, InputError, check_features, decode_b64, problem
 from serving.predictor import Predictor, smooth
-from serving.routes.models import run_forward
+from serving.routes.models import offload_if_large, run_forward
 from serving.schemas import (
     Problem,
     SessionCreate,
@@ -41,7 +41,7 @@ def _served(state, served_as: str) -> Served:
         503: {"model": Problem, "description": "the served name has no model loaded yet"},
     },
 )
-def create_session(body: SessionCreate, state: StateDep) -> SessionInfo:
+async def create_session(body: SessionCreate, state: StateDep) -> SessionInfo:
     """Open a session for one vehicle on a served model (default: the only one served)."""
     name = body.model
     if name is None:
@@ -117,11 +117,15 @@ def _frame(body: SessionFrame, s: Session, p: Predictor, preview_width) -> Frame
         503: {"model": Problem, "description": "the served name has no model loaded yet"},
     },
 )  # fmt: skip
-def append_frame(session_id: str, body: SessionFrame, state: StateDep) -> SessionUpdate:
+async def append_frame(session_id: str, body: SessionFrame, state: StateDep) -> SessionUpdate:
     """Append one frame; once the session holds ``min_history`` frames of its run, the
     prediction for the frames after this one."""
     s = state.sessions.get(session_id)
     served = _served(state, s.served_as)
+    return await offload_if_large(lambda: _append(body, s, served, state), 1, bool(body.images))
+
+
+def _append(body: SessionFrame, s: Session, served: Served, state) -> SessionUpdate:
     p = served.predictor
     with s.lock:
         frame = _frame(body, s, p, state.preview_width)
@@ -129,8 +133,6 @@ def append_frame(session_id: str, body: SessionFrame, state: StateDep) -> Sessio
         ready = len(s.frames) >= p.past
         arrays = None
         if ready:
-            from serving.inputs import Arrays
-
             series = s.series(p.inputs)  # (L, F)
             x_raw = smooth(series[None], p.recipe)
             emb = s.vectors(p.cameras, p.past)[None] if "emb" in p.model_inputs else None
@@ -144,7 +146,7 @@ def append_frame(session_id: str, body: SessionFrame, state: StateDep) -> Sessio
 
 
 @router.delete("/{session_id}", status_code=204, response_class=Response, responses=_NOT_FOUND)
-def close_session(session_id: str, state: StateDep) -> Response:
+async def close_session(session_id: str, state: StateDep) -> Response:
     """Close a session."""
     state.sessions.delete(session_id)
     return Response(status_code=204)
