@@ -13,7 +13,7 @@ INPUT ?=
 SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth train sql test lint format proto bench bench-etl clean
+.PHONY: setup etl synth train serve sql test lint format proto bench bench-etl clean
 
 setup: $(STAMP)
 
@@ -47,6 +47,12 @@ TRAIN_ARGS ?=
 train: etl
 	$(BIN)/drivecast train --store $(STORE) --model all --threads 2 $(TRAIN_ARGS)
 	$(BIN)/drivecast report --store $(STORE)
+
+# Serves the registry's models over HTTP (the champion unless SERVE_ARGS='--model lstm_12').
+MODELS ?= $(DATA)/models
+SERVE_ARGS ?=
+serve: $(STAMP)
+	$(BIN)/drivecast serve --store $(STORE) --models $(MODELS) $(SERVE_ARGS)
 
 sql: $(STAMP)
 	$(BIN)/drivecast sql --store $(STORE)

@@ -1,6 +1,7 @@
 # drivecast under Docker Compose.
 #
 #   docker-compose run --rm etl                  # the ETL on ./data/input -> ./data/store
+#   docker-compose up -d serve                   # the champion over HTTP on port 8000
 #   docker-compose --profile flink up -d jobmanager taskmanager beam-worker jobserver
 #   docker-compose --profile flink run --rm etl-flink   # the same pipeline on the Flink cluster
 #
@@ -20,6 +21,22 @@ services:
   etl:
     <<: *drivecast
     command: ["drivecast", "etl", "--input", "/data/input", "--store", "/data/store"]
+
+  serve:
+    <<: *drivecast
+    command: ["drivecast", "serve", "--store", "/data/store", "--models", "/data/models",
+              "--model", "champion", "--host", "0.0.0.0", "--port", "8000"]
+    ports:
+      - "8000:8000"
+    restart: unless-stopped
+    healthcheck:
+      # ready = a model is loaded (503 before the first promotion)
+      test: ["CMD", "python", "-c",
+             "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz')"]
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 60s
 
   etl-flink:
     <<: *drivecast

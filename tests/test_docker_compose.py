@@ -46,6 +46,7 @@ def test_compose_services_and_profiles():
     assert proc.returncode == 0, proc.stderr
     assert set(proc.stdout.split()) == {
         "etl",
+        "serve",
         "etl-flink",
         "jobmanager",
         "taskmanager",
@@ -72,9 +73,22 @@ def test_services_run_the_documented_commands():
     flink = services["etl-flink"]["command"]
     assert flink[:6] == services["etl"]["command"]
     assert "--runner=PortableRunner" in flink and "--job_endpoint=jobserver:8099" in flink
-    # Only etl starts by default; the Flink cluster and its client need --profile flink.
-    assert "profiles" not in services["etl"]
-    assert all(s["profiles"] == ["flink"] for name, s in services.items() if name != "etl")
+    # etl and serve need no profile; the Flink cluster and its client need --profile flink.
+    default = {"etl", "serve"}
+    assert all("profiles" not in services[name] for name in default)
+    assert all(s["profiles"] == ["flink"] for name, s in services.items() if name not in default)
     assert services["jobmanager"]["image"] == services["taskmanager"]["image"] == "flink:1.19"
     assert services["jobserver"]["image"] == "apache/beam_flink1.19_job_server:2.78.0"
     assert os.path.exists(os.path.join(REPO, "Dockerfile"))
+
+
+def test_serve_service_serves_the_champion_on_the_shared_volume():
+    with open(COMPOSE_FILE) as f:
+        serve = yaml.safe_load(f)["services"]["serve"]
+    cmd = serve["command"]
+    assert cmd[:2] == ["drivecast", "serve"] and "./data:/data" in serve["volumes"]
+    args = dict(zip(cmd[2::2], cmd[3::2], strict=True))
+    assert args == {"--store": "/data/store", "--models": "/data/models", "--model": "champion",
+                    "--host": "0.0.0.0", "--port": "8000"}  # fmt: skip
+    assert "8000:8000" in serve["ports"]
+    assert "/readyz" in " ".join(serve["healthcheck"]["test"])

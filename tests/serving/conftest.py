@@ -71,10 +71,11 @@ def world(tmp_path_factory) -> World:
         return Options(store=store, models_dir=models, quick=True, threads=1,
                        resnet_image_size=32, **kw)  # fmt: skip
 
+    # The paper model first: "lstm_12" (its newest version) is then a corrected one.
+    entries = {"paper": Session(options(recipe="paper")).train("lstm_12")}
     s = Session(options())
-    entries = {n: s.train(n) for n in ("lstm_12", "lightgbm", "idm", "lstm_front")}
+    entries |= {n: s.train(n) for n in ("lstm_12", "lightgbm", "idm", "lstm_front")}
     entries["lstm_12_seed1"] = Session(options(seed=1)).train("lstm_12")
-    entries["paper"] = Session(options(recipe="paper")).train("lstm_12")
     return World(root, store, models, entries)
 
 
