@@ -1,11 +1,11 @@
-"""A tiny store and registry for the serving tests, built once per session, and real servers.
+"""A tiny store and registry for the serving tests, built once per session.
 
-One training and one validation (test) segment of 40 frames with a FRONT camera (160 px), embedded
-by the real ETL with a seeded random resnet18, so camera models use the ETL's vectors and the
-server can embed camera JPEGs with the same code. Quick models: lstm_12 (twice, seeds 0 and 1,
-for champion swaps), lightgbm, idm, lstm_front, and an lstm_12 of the paper recipe (which the
-server must refuse). Servers are uvicorn on a free loopback port, in a thread of the test
-process.
+One training and one validation (test) segment of 40 frames with a FRONT camera (160 px),
+embedded by the real ETL with a seeded random resnet18, so camera models use the ETL's vectors
+and the server can embed camera JPEGs with the same code. Quick models: lstm_12 (twice, seeds
+0 and 1, for champion swaps), lightgbm, idm, lstm_front, cnn (the FRONT image), and an lstm_12
+of the paper recipe (which the server must refuse). Servers are uvicorn on a free loopback
+port, in a thread of the test process (tests/helpers/serving_server.py).
 """
 
 from __future__ import annotations
@@ -74,14 +74,14 @@ def world(tmp_path_factory) -> World:
     # The paper model first: "lstm_12" (its newest version) is then a corrected one.
     entries = {"paper": Session(options(recipe="paper")).train("lstm_12")}
     s = Session(options())
-    entries |= {n: s.train(n) for n in ("lstm_12", "lightgbm", "idm", "lstm_front")}
+    entries |= {n: s.train(n) for n in ("lstm_12", "lightgbm", "idm", "lstm_front", "cnn")}
     entries["lstm_12_seed1"] = Session(options(seed=1)).train("lstm_12")
     return World(root, store, models, entries)
 
 
 @pytest.fixture(scope="session")
 def server(world) -> Iterator[str]:
-    """One server of lstm_12, lightgbm, idm and lstm_front (pinned versions)."""
-    names = [pinned(world, n) for n in ("lstm_12", "lightgbm", "idm", "lstm_front")]
+    """One server of lstm_12, lightgbm, idm, lstm_front and cnn (pinned versions)."""
+    names = [pinned(world, n) for n in ("lstm_12", "lightgbm", "idm", "lstm_front", "cnn")]
     with running(settings_for(world, *names)) as url:
         yield url

@@ -55,8 +55,11 @@ def _same(a, b) -> bool:
     return a == b
 
 
-def test_predict_frames_gives_the_etl_features_and_the_evaluation_predictions(world, server):
-    entry = world.entries["lstm_12"]
+@pytest.mark.parametrize("label", ["lstm_12", "lstm_front", "cnn"])
+def test_predict_frames_gives_the_etl_features_and_the_evaluation_predictions(world, server, label):
+    """From a segment file's bytes: the ETL's stored features, and the evaluation's predictions
+    (camera models embed the frames' own JPEGs; cnn reads the FRONT image's preview)."""
+    entry = world.entries[label]
     w = eval_windows(entry, world.store)
     segment = str(w.segment[0])  # a test segment
     body = world.segment_file(segment)
