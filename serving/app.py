@@ -10,7 +10,6 @@ undecodable Frame 400, an unknown model or session 404, a timestamp going backwa
 from __future__ import annotations
 
 import json
-import logging
 import time
 from collections import Counter
 from contextlib import asynccontextmanager
@@ -32,7 +31,6 @@ from serving.sessions import SessionConflict, SessionNotFound, SessionStore, Too
 from serving.settings import Settings
 from training.registry import Registry
 
-log = logging.getLogger("drivecast.serve")
 FRAMES_SUFFIX = ":predict_frames"
 
 

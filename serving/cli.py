@@ -8,6 +8,7 @@ yet starts a server that is not ready (``/readyz`` 503) until a model is promote
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 
@@ -81,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
     except (NotServable, UnknownModel, ValueError) as exc:
         print(f"drivecast serve: {exc}", file=sys.stderr)
         return 2
+    logging.getLogger("drivecast.serve").setLevel(logging.INFO)  # loads and swaps
     app = create_app(settings, state)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="info",
                 access_log=args.access_log)  # fmt: skip

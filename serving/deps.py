@@ -65,10 +65,8 @@ def find_slot(models: ModelSet, name: str) -> Slot:
 
 async def get_served(name: str, state: StateDep) -> Served:
     slot = find_slot(state.models, name)
-    predictor = slot.current
-    if predictor is None:  # swapped out between the two reads: only to None never happens
-        raise HTTPException(503, f"{slot.served_as} has no model loaded")
-    return Served(slot, predictor)
+    # A slot's predictor is only ever replaced by another one, never by None (serving/loader.py).
+    return Served(slot, slot.current)
 
 
 ServedDep = Annotated[Served, Depends(get_served)]

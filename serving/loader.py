@@ -107,7 +107,7 @@ class ModelSet:
             self.metrics.model.set(1, served_as=slot.served_as, name=new.name, version=new.version)
             self.metrics.reloads.inc(served_as=slot.served_as, outcome="loaded")
             was = f" (was {old.name}:{old.version})" if old else ""
-            log.warning("%s serves %s:%s%s", slot.served_as, new.name, new.version, was)
+            log.info("%s serves %s:%s%s", slot.served_as, new.name, new.version, was)
             return True
 
     def check_champion(self) -> None:

@@ -17,6 +17,7 @@ paper's centred average) cannot be served online: ``NotServable`` says so.
 
 from __future__ import annotations
 
+import json
 import os
 import threading
 from dataclasses import dataclass, field
@@ -70,8 +71,6 @@ def find_recipe(meta: dict[str, Any], store: str) -> Recipe:
     did = meta.get("dataset_id", "")
     for folder in (meta.get("dataset_path"), os.path.join(default_out_dir(store), did)):
         if folder and os.path.isfile(os.path.join(folder, MANIFEST)):
-            import json
-
             with open(os.path.join(folder, MANIFEST)) as f:
                 recipe = Recipe.from_definition(json.load(f)["recipe"]["definition"])
             if recipe.recipe_id == meta.get("recipe_id"):

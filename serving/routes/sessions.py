@@ -56,7 +56,7 @@ async def create_session(body: SessionCreate, state: StateDep) -> SessionInfo:
                        ttl_s=state.settings.session_ttl_s)  # fmt: skip
 
 
-def _frame(body: SessionFrame, s: Session, p: Predictor, preview_width) -> Frame:
+def _frame(body: SessionFrame, s: Session, p: Predictor) -> Frame:
     """The frame's values and camera vectors, checked against the model (422 naming fields)."""
     errors: list = []
     present = {k for k in body.features.model_fields_set if getattr(body.features, k) is not None}
@@ -128,7 +128,7 @@ async def append_frame(session_id: str, body: SessionFrame, state: StateDep) -> 
 def _append(body: SessionFrame, s: Session, served: Served, state) -> SessionUpdate:
     p = served.predictor
     with s.lock:
-        frame = _frame(body, s, p, state.preview_width)
+        frame = _frame(body, s, p)
         restarted = s.append(frame)
         ready = len(s.frames) >= p.past
         arrays = None

@@ -112,3 +112,19 @@ def test_metrics_exposition():
     assert "# TYPE drivecast_predict_batch_size histogram" in text
     with pytest.raises(ValueError):
         m.requests.inc(method="GET")
+
+
+def test_embedding_model_ids_rebuild_their_spec():
+    from pipelines.embedding.ids import EmbeddingSpec, model_id
+    from serving.images import ImagesUnavailable, spec_from_model_id
+
+    for spec in (EmbeddingSpec("resnet18", "random", 3, 224), EmbeddingSpec("resnet152"),
+                 EmbeddingSpec("resnet50", "imagenet", 0, 96)):  # fmt: skip
+        assert spec_from_model_id(model_id(spec)) == spec
+    with pytest.raises(ImagesUnavailable, match="from a file"):
+        spec_from_model_id("resnet18-avgpool_file-sha256-0123456789abcdef_pp1-224x224-stretch")
+    with pytest.raises(ImagesUnavailable, match="cannot be rebuilt"):
+        spec_from_model_id("vit-b16_whatever")
+    other_tv = model_id(EmbeddingSpec("resnet18", "random", 0)).replace("-tv0.", "-tv9.")
+    with pytest.raises(ImagesUnavailable):  # another torchvision's random weights
+        spec_from_model_id(other_tv)
