@@ -13,7 +13,7 @@ INPUT ?=
 SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth train sql test lint format proto bench bench-etl bench-sql clean
+.PHONY: setup etl synth train serve sql test lint format proto bench bench-etl bench-sql clean
 
 setup: $(STAMP)
 
@@ -50,6 +50,12 @@ train: etl
 
 # An SQL session over the store: history, multi-line statements, .tables, .schema, .mode,
 # .maxrows; nothing it runs may write into the store.
+# Serves the registry's models over HTTP (the champion unless SERVE_ARGS='--model lstm_12').
+MODELS ?= $(DATA)/models
+SERVE_ARGS ?=
+serve: $(STAMP)
+	$(BIN)/drivecast serve --store $(STORE) --models $(MODELS) $(SERVE_ARGS)
+
 sql: $(STAMP)
 	$(BIN)/drivecast sql --store $(STORE)
 

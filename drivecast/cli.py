@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("training.cli", "write the MAE and training-time tables and plots"),
     "models": ("training.cli", "list the model registry"),
     "visualize": ("serving.visualize", "write a segment's video: camera, front-car box, plots"),
+    "serve": ("serving.cli", "serve the registry's models over HTTP (KServe-style API)"),
 }
 INTERRUPTED = 130
 INTERNAL_ERROR = 1

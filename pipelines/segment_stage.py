@@ -242,7 +242,11 @@ def _tables(
         return []
     segment, split = outcome.segment, outcome.split
     out = [
-        TableFile(schema.FRAMES, _frames_rows(cfg, outcome, records), {"split": split}),
+        TableFile(
+            schema.FRAMES,
+            frame_rows(segment, outcome.source, records, cfg.tolerance_m),
+            {"split": split},
+        ),
         TableFile(schema.OBJECTS, _objects_rows(segment, records), {"split": split}),
     ]
     by_camera = _images_rows(segment, records, read.images)
@@ -255,20 +259,36 @@ def _tables(
     return out
 
 
-def _frames_rows(cfg: StageConfig, outcome: SegmentOutcome, records: SegmentRecords) -> dict:
+def frame_rows(segment: str, source: str, records: SegmentRecords, tolerance_m: float) -> dict:
+    """The ``frames`` table's columns (all but the ``split`` partition) of a segment's records,
+    in time order. The ETL writes these; the server computes the same for frames it is sent."""
     t = records.inputs.n_frames
-    features = segment_features(records.inputs, FeatureParams(tolerance_m=cfg.tolerance_m))
+    features = segment_features(records.inputs, FeatureParams(tolerance_m=tolerance_m))
     rows = {
-        schema.SEGMENT.name: [outcome.segment] * t,
+        schema.SEGMENT.name: [segment] * t,
         schema.TIMESTAMP.name: records.inputs.timestamp_micros,
         schema.FRAME_INDEX.name: np.arange(t, dtype=np.int32),
-        schema.SOURCE.name: [outcome.source] * t,
+        schema.SOURCE.name: [source] * t,
         **{k: [v] * t for k, v in records.context.items()},
         **records.frame_columns,
         **features,
     }
     rows["pose"] = list(rows["pose"])
     return rows
+
+
+def frames_columns(
+    segment: str, indexed, tolerance_m: float, source: str
+) -> tuple[SegmentRecords, dict]:
+    """``(record_index, Frame)`` pairs of one segment → its records and ``frames`` columns.
+
+    Raises ValueError naming the record when a frame cannot enter the store (the ETL instead
+    dead-letters such frames, one by one)."""
+    records = frames_to_records(segment, indexed)
+    if records.rejected:
+        index, reason = min(records.rejected.items())
+        raise ValueError(f"record {index}: {reason}")
+    return records, frame_rows(segment, source, records, tolerance_m)
 
 
 def _objects_rows(segment: str, records: SegmentRecords) -> dict:
