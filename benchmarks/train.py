@@ -24,13 +24,15 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import torch  # noqa: E402
 
+from training.config import TrainingConfig  # noqa: E402
 from training.data import build_tensors, camera_list  # noqa: E402
-from training.jobs import Options, Session, arch_for  # noqa: E402
+from training.jobs import Session  # noqa: E402
 from training.models import build_model  # noqa: E402
-from training.train import TrainConfig, fit  # noqa: E402
+from training.train import FitConfig, fit  # noqa: E402
+from training.trainers import arch_for  # noqa: E402
 
 
-def timed_fit(name: str, t, o: Options, cfg: TrainConfig) -> dict:
+def timed_fit(name: str, t, o: TrainingConfig, cfg: FitConfig) -> dict:
     torch.manual_seed(0)
     model = build_model(name, **arch_for(name, t, o))
     _, hist = fit(model, t, cfg)
@@ -38,7 +40,7 @@ def timed_fit(name: str, t, o: Options, cfg: TrainConfig) -> dict:
     return {"seconds": hist.seconds, "epochs": hist.epochs, "seconds_per_epoch": per_epoch}
 
 
-def time_steps(name: str, t, o: Options, k: int, batch_size: int = 64) -> float:
+def time_steps(name: str, t, o: TrainingConfig, k: int, batch_size: int = 64) -> float:
     """Seconds per training step (batch fetch, forward, backward, update) over ``k`` steps."""
     from training.models import Normalizer
 
@@ -69,11 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     tmp = tempfile.mkdtemp(prefix="bench-train-")
-    o = Options(store=args.store, models_dir=tmp, threads=args.threads)
+    o = TrainingConfig(store=args.store, models_dir=tmp, threads=args.threads)
     session = Session(o)
     if args.kind == "cnnenc":
         session.train("cnn")
-    cfg = TrainConfig(epochs=args.epochs, patience=args.epochs + 1)
+    cfg = FitConfig(epochs=args.epochs, patience=args.epochs + 1)
     out: dict = {"dataset_id": session.dataset.dataset_id, "epochs": args.epochs,
                  "threads": args.threads, "kind": args.kind,
                  "train_windows": len(session.tensors()[0].splits["train"])}  # fmt: skip

@@ -14,6 +14,8 @@ from typing import Any, ClassVar, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
+from pipelines.embedding import ids
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -25,7 +27,7 @@ class ETLConfig(_Strict):
     input: list[str] = Field(default_factory=list, description="tars, tfrecords, dirs or globs")
     store: str = "data/store"
     cameras: Literal["FRONT", "all", "none"] = "all"
-    embedding_model: Literal["resnet152", "resnet50", "resnet18"] = "resnet50"
+    embedding_model: Literal["resnet152", "resnet50", "resnet18"] = ids.DEFAULT_EMBEDDING_MODEL
     weights: str = Field("imagenet", description="imagenet | random | PATH to a state dict")
     seed: int = Field(0, description="seed of random weights")
     batch_size: int = Field(16, ge=1)

@@ -12,6 +12,8 @@ prints one line per dataset: id, recipe, windows per split, creation time.
 from __future__ import annotations
 
 import argparse
+import glob
+import os
 import sys
 from typing import TextIO
 
@@ -38,16 +40,35 @@ def configure(parser: argparse.ArgumentParser) -> None:
     ls.add_argument("--out", help="folder of dataset folders (default: STORE/datasets)")
 
 
+def store_problem(store: str, frames: bool = True) -> str | None:
+    """One line saying why ``store`` cannot be read (absent, not a folder, or with ``frames``
+    holding no frames), and how to make it; None when it can."""
+    make = f"drivecast etl --input 'TARS' --store {store} (make etl builds the synthetic sample)"
+    if not os.path.exists(store):
+        return f"no store at {store}: create it with {make}"
+    if not os.path.isdir(store):
+        return f"the store {store} is not a folder"
+    if frames and not glob.glob(os.path.join(glob.escape(store), "frames", "**", "*.parquet"),
+                                recursive=True):  # fmt: skip
+        return f"the store {store} holds no frames: fill it with {make}"
+    return None
+
+
 def _counts(counts: dict[str, int]) -> str:
     return " ".join(f"{s}={counts.get(s, 0)}" for s in DATASET_SPLITS)
 
 
 def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None = None) -> int:
-    """Run ``build`` or ``list``; 0 on success, 1 on a build error (message on stderr)."""
+    """Run ``build`` or ``list``; 0 on success, 2 when the store is missing (or, for ``build``,
+    holds no frames), 1 on a build error (message on stderr)."""
     from feature_store import datasets  # DuckDB and numpy only when the verb runs
 
     out = out or sys.stdout
     err = err or sys.stderr
+    problem = store_problem(args.store, frames=args.action == "build")
+    if problem:
+        print(f"drivecast dataset {args.action}: {problem}", file=err)
+        return 2
     if args.action == "list":
         found = datasets.list_datasets(args.store, args.out)
         for d in found:

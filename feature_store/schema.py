@@ -235,6 +235,29 @@ EMBEDDINGS = Table(
     ),
 )
 
+PREDICTIONS = Table(
+    name="predictions",
+    description=(
+        "every evaluated model version's predictions: one row per window, horizon and target "
+        "(drivecast train and drivecast evaluate write one file per model version and dataset)"
+    ),
+    key=("dataset_id", "model", "version", "segment", "timestamp_micros", "horizon", "target"),
+    partition_by=("dataset_id", "model"),
+    columns=(
+        Column("dataset_id", STRING, "the built dataset whose test windows were predicted"),
+        Column("model", STRING, "registered model name, e.g. lstm_12"),
+        Column("version", STRING, "registered model version, e.g. v0003"),
+        SEGMENT,
+        Column("timestamp_micros", INT64, "timestamp of the window's last observed frame", "us"),
+        Column("frame_index", INT32, "frame_index of the window's last observed frame"),
+        Column("horizon", INT32, "frames after the last observed one: 1 .. the recipe's future"),
+        Column("target", STRING, "the predicted frames column, e.g. accel_long_mps2"),
+        _f64("predicted", "the model's prediction of the target, in the target's frame", "m/s^2"),
+        # Not "true": an SQL keyword, so every query would have to quote it.
+        _f64("actual", "the target's value in the dataset (smoothed as the recipe says)", "m/s^2"),
+    ),
+)
+
 LEDGER = Table(
     name="ledger",
     description="one row per segment processed: what was done, with which code and config",

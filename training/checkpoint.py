@@ -3,11 +3,12 @@
 A checkpoint is a ``torch.save`` dict, readable with ``torch.load(weights_only=True)``:
 
 - ``format`` / ``format_version``: ``"drivecast-checkpoint"`` / 1.
-- ``kind``: ``"torch"`` (a ``build_model`` model), ``"tree"`` (a ``TreeBaseline``) or ``"idm"``.
+- ``kind``: ``"torch"`` (a ``build_model`` model), ``"tree"`` (a ``TreeBaseline``), ``"idm"`` or
+  ``"trivial"`` (a ``TrivialBaseline``: persist or zero).
 - ``arch``: the model's resolved constructor arguments, ``{"name": ..., ...}``; for torch
   models ``build_model(**arch)`` rebuilds the module, so no outside config is needed.
 - ``state``: torch: the ``state_dict``; tree: the joblib bytes as a uint8 tensor; idm: its
-  fitted parameters.
+  fitted parameters; trivial: nothing (``arch`` is all of it).
 - ``normalizer``: None, one ``Normalizer``'s state, or a dict of named ones (e.g. ``x``, ``emb``,
   ``y``), returned in the same form.
 - ``meta``: the caller's JSON-able provenance: recipe, feature list, dataset id, code version,
@@ -27,10 +28,11 @@ from torch import nn
 from training.baselines import TreeBaseline
 from training.idm import IDM
 from training.models import Normalizer, build_model
+from training.trivial import TrivialBaseline
 
 FORMAT = "drivecast-checkpoint"
 FORMAT_VERSION = 1
-Model = nn.Module | TreeBaseline | IDM
+Model = nn.Module | TreeBaseline | IDM | TrivialBaseline
 Normalizers = Normalizer | Mapping[str, Normalizer] | None
 
 
@@ -60,6 +62,8 @@ def save_checkpoint(
         kind, state = "tree", torch.frombuffer(bytearray(model.to_bytes()), dtype=torch.uint8)
     elif isinstance(model, IDM):
         kind, state = "idm", model.state_dict()
+    elif isinstance(model, TrivialBaseline):
+        kind, state = "trivial", {}
     else:
         raise TypeError(f"cannot checkpoint a {type(model).__name__}")
     torch.save(
@@ -89,6 +93,8 @@ def load_checkpoint(
         model = TreeBaseline.from_bytes(state.numpy().tobytes())
     elif ckpt["kind"] == "idm":
         model = IDM.from_state_dict(arch, state)
+    elif ckpt["kind"] == "trivial":
+        model = TrivialBaseline.from_arch(arch)
     else:
         raise ValueError(f"{os.fspath(path)}: unknown model kind {ckpt['kind']!r}")
     return model, _normalizer_from_state(ckpt["normalizer"]), dict(ckpt["meta"])

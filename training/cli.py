@@ -3,14 +3,33 @@
 The dispatcher (drivecast/cli.py) imports this one module for all four verbs and calls
 ``configure(parser)`` on the verb's subparser; the verb is the subparser's own name (its
 ``prog`` ends with it), recorded in the parsed arguments for ``run``.
+
+``train`` builds a ``TrainingConfig`` (training/config.py) from ``--config FILE`` and the flags
+(a flag given wins over the file); the flags' choices come from the registries (recipes,
+models, embedding models) and ``--help`` shows each default. A user's mistake (no store, an
+empty store, a bad value, a model or dataset that does not exist) is one line on stderr and
+exit status 2; a fit that diverges is exit status 1.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
+from typing import Any
 
 VERBS = ("train", "evaluate", "report", "models")
+DEFAULT_STORE, DEFAULT_MODELS = "data/store", "data/models"
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -18,116 +37,290 @@ def configure(parser: argparse.ArgumentParser) -> None:
     if verb not in VERBS:
         raise ValueError(f"training.cli serves {VERBS}, not {verb!r}")
     parser.set_defaults(_verb=verb)
-    common = {"store": "data/store", "models_dir": "data/models"}
-    if verb in ("train", "evaluate", "report"):
-        parser.add_argument("--store", default=common["store"], help="feature store folder")
-    if verb != "models":
-        parser.add_argument("--models-dir", default=common["models_dir"], help="model registry")
-    if verb == "train":
-        from training.jobs import MODELS
+    {
+        "train": _configure_train,
+        "evaluate": _configure_evaluate,
+        "report": _configure_report,
+        "models": _configure_models,
+    }[verb](parser)
 
-        parser.add_argument("--recipe", default="corrected", choices=["corrected", "paper"])
-        parser.add_argument("--model", default="all", help=f"all or one of {', '.join(MODELS)}")
-        parser.add_argument("--quick", action="store_true", help="few epochs, small models")
-        parser.add_argument("--cell", default="lstm", choices=["lstm", "gru"])
-        parser.add_argument("--epochs", type=int, default=None, help="maximum epochs")
-        parser.add_argument("--seed", type=int, default=0)
-        parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-        parser.add_argument("--datasets-dir", default=None, help="default <store>/datasets")
-        parser.add_argument(
-            "--no-embedding-cache", action="store_true",
-            help="recompute embeddings from the images per batch (benchmarks only)",
-        )  # fmt: skip
-        parser.add_argument(
-            "--resnet", default="resnet18", choices=["resnet18", "resnet50", "resnet152"],
-            help="the ResNet the trainer runs on previews when the store lacks ETL vectors",
-        )  # fmt: skip
-        parser.add_argument("--resnet-weights", default="random", help="imagenet|random|PATH")
-        parser.add_argument(
-            "--cam-dropout", type=float, default=None,
-            help="dropout on the camera models' embeddings (default 0.6, chosen on validation)",
-        )  # fmt: skip
-        parser.add_argument("--report-dir", default=None, help="also write the report here")
-    if verb == "evaluate":
-        parser.add_argument("--model", default="all", help="all or a registered model name")
-    if verb == "report":
-        parser.add_argument("--out", default="data/reports", help="report folder")
-    if verb == "models":
-        sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
-        ls = sub.add_parser(
-            "list", help="every registered version: created, dataset, quick, test MAE, alias",
-            description="List every registered model version, oldest first per model: "
-            "creation time, dataset id, whether it was a --quick smoke run, its test MAE, and "
-            "the word champion beside the version the champion alias names.",
-        )  # fmt: skip
-        promote = sub.add_parser(
-            "promote", help="point the champion alias at NAME[:VERSION] (atomically)",
-            description="Point the champion alias at a registered version (NAME alone: its "
-            "newest). The alias file is replaced atomically, so a server following it sees the "
-            "old champion or the new one.",
-        )  # fmt: skip
-        promote.add_argument("ref", metavar="NAME[:VERSION]", help="e.g. lstm_12 or lstm_12:v0003")
-        promote.add_argument("--reason", default="", help="why (kept in the alias record)")
-        for p in (ls, promote):
-            p.add_argument("--models-dir", default=common["models_dir"],
-                           help="model registry (default: %(default)s)")  # fmt: skip
-        return
+
+def _configure_train(parser: argparse.ArgumentParser) -> None:
+    from feature_store.registry import RECIPES
+    from pipelines.embedding.ids import DEFAULT_EMBEDDING_MODEL, FEATURE_DIMS
+    from training.config import DEFAULT_WEIGHTS, TrainingConfig
+    from training.specs import MODELS
+
+    d = {k: f.default for k, f in TrainingConfig.model_fields.items()}
+    parser.formatter_class = argparse.RawDescriptionHelpFormatter
+    parser.description = (
+        "Train models on a recipe's dataset of the store, evaluate each on its test split, "
+        "register it and write its predictions into the store.\n\nmodels: " + ", ".join(MODELS)
+    )
+    add = parser.add_argument
+    add("--config", default=None, help="YAML file of training settings (flags win)")
+    add("--store", default=None, help=f"feature store folder (default: {d['store']})")
+    add("--models-dir", default=None, help=f"model registry (default: {d['models_dir']})")
+    add("--datasets-dir", default=None, help="dataset folders (default: STORE/datasets)")
+    add("--recipe", default=None, choices=sorted(RECIPES), help=f"default: {d['recipe']}")
+    add(
+        "--model",
+        default=None,
+        metavar="NAME[,NAME]",
+        help="all, or model names separated by commas (default: all)",
+    )
+    add(
+        "--quick",
+        action="store_true",
+        default=None,
+        help="few epochs, small models: a smoke run, marked QUICK in every report",
+    )
+    add("--cell", default=None, choices=["lstm", "gru"], help=f"default: {d['cell']}")
+    add(
+        "--epochs",
+        type=_positive_int,
+        default=None,
+        help="maximum epochs, >= 1 (default: 150, --quick 3)",
+    )
+    add(
+        "--train-seed",
+        type=int,
+        default=None,
+        help=f"seed of initialisation, shuffling, ensembles (default: {d['train_seed']})",
+    )
+    add(
+        "--embedding-model",
+        default=None,
+        choices=sorted(FEATURE_DIMS),
+        help="the camera models' embedding model, as for drivecast etl (default: the one whose "
+        f"ETL vectors the store holds; if none, {DEFAULT_EMBEDDING_MODEL})",
+    )
+    add(
+        "--weights",
+        default=None,
+        help="imagenet | random | PATH, as for drivecast etl (default: the store's ETL "
+        f"vectors'; if none, {DEFAULT_WEIGHTS})",
+    )
+    add(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed of --weights random, as for drivecast etl (default: 0)",
+    )
+    add("--threads", type=_positive_int, default=None, help="torch CPU threads")
+    add(
+        "--no-embedding-cache",
+        dest="embedding_cache",
+        action="store_false",
+        default=None,
+        help="recompute embeddings from the images per batch (benchmarks only)",
+    )
+    add(
+        "--cam-dropout",
+        type=float,
+        default=None,
+        help=f"dropout on the camera models' embeddings (default: {d['cam_dropout']}, chosen "
+        "on validation)",
+    )
+    add("--report-dir", default=None, help="also write the report here")
+
+
+def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Evaluate registered versions on the test split of their own or another compatible "
+        "dataset; the predictions go into the store's predictions table."
+    )
+    parser.add_argument(
+        "--store", default=DEFAULT_STORE, help="feature store (default: %(default)s)"
+    )
+    parser.add_argument("--models-dir", default=DEFAULT_MODELS, help="default: %(default)s")
+    parser.add_argument(
+        "--model",
+        default="all",
+        metavar="NAME[:VERSION]",
+        help="a version, a name (its newest), champion, or all (default)",
+    )
+    parser.add_argument(
+        "--dataset",
+        default=None,
+        metavar="ID",
+        help="a built dataset of the same recipe (default: the model's own)",
+    )
+    parser.add_argument("--datasets-dir", default=None, help="default: STORE/datasets")
+
+
+def _configure_report(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Write the MAE table (with 95 % segment-bootstrap intervals and the trivial baselines), "
+        "the timing table and the figures for the models of one dataset."
+    )
+    parser.add_argument("--models-dir", default=DEFAULT_MODELS, help="default: %(default)s")
+    parser.add_argument(
+        "--out", default="data/reports", help="report folder (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--dataset",
+        default=None,
+        metavar="ID",
+        help="the dataset whose models to report (default: the newest trained)",
+    )
+    parser.add_argument(
+        "--store", default=None, help="only models trained on datasets of this store"
+    )
+
+
+def _configure_models(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    ls = sub.add_parser(
+        "list",
+        help="every registered version: created, dataset, quick, test MAE, alias",
+        description="List every registered model version, oldest first per model: "
+        "creation time, dataset id, whether it was a --quick smoke run, its test MAE, and "
+        "the word champion beside the version the champion alias names.",
+    )
+    promote = sub.add_parser(
+        "promote",
+        help="point the champion alias at NAME[:VERSION] (atomically)",
+        description="Point the champion alias at a registered version (NAME alone: its "
+        "newest). The alias file is replaced atomically, so a server following it sees the "
+        "old champion or the new one.",
+    )
+    promote.add_argument("ref", metavar="NAME[:VERSION]", help="e.g. lstm_12 or lstm_12:v0003")
+    promote.add_argument("--reason", default="", help="why (kept in the alias record)")
+    for p in (ls, promote):
+        p.add_argument("--models-dir", default=DEFAULT_MODELS, help="default: %(default)s")
 
 
 def run(args: argparse.Namespace) -> int:
-    return {"train": _train, "evaluate": _evaluate, "report": _report, "models": _models}[
-        args._verb
-    ](args)
+    logger = logging.getLogger("drivecast")
+    if logger.level == logging.NOTSET:
+        logger.setLevel(logging.INFO)  # the progress lines
+    verb = args._verb
+    try:
+        return {"train": _train, "evaluate": _evaluate, "report": _report, "models": _models}[verb](
+            args
+        )
+    except UserError as exc:
+        if getattr(args, "debug", False):
+            raise
+        print(f"drivecast {verb}: {exc}", file=sys.stderr)
+        return 2
+
+
+class UserError(Exception):
+    """A mistake of the command line or of the data it names: one line, exit 2."""
+
+
+def _check_store(store: str, verb: str, frames: bool = True) -> None:
+    from feature_store.dataset_cli import store_problem
+
+    problem = store_problem(store, frames)
+    if problem:
+        raise UserError(problem)
+
+
+def config_from_args(args: argparse.Namespace):
+    """The TrainingConfig of ``--config`` and the flags; UserError naming a bad field."""
+    from pydantic import ValidationError
+
+    from drivecast.config import load_config
+    from training.config import TrainingConfig
+
+    overrides: dict[str, Any] = {
+        k: getattr(args, k)
+        for k in (
+            "store",
+            "models_dir",
+            "datasets_dir",
+            "recipe",
+            "quick",
+            "cell",
+            "epochs",
+            "train_seed",
+            "embedding_model",
+            "weights",
+            "seed",
+            "threads",
+            "embedding_cache",
+            "cam_dropout",
+            "report_dir",
+        )
+    }
+    if args.model is not None:
+        overrides["models"] = [m.strip() for m in args.model.split(",") if m.strip()]
+    try:
+        return load_config(TrainingConfig, args.config, overrides)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        field = ".".join(str(p) for p in err["loc"]) or "config"
+        raise UserError(f"{field}: {err['msg']} (got {err['input']!r})") from None
+    except (OSError, ValueError) as exc:  # a missing or broken --config file
+        raise UserError(f"--config {args.config}: {exc}") from None
 
 
 def _train(args: argparse.Namespace) -> int:
-    from training.jobs import MODELS, Options, Session
+    cfg = config_from_args(args)
+    _check_store(cfg.store, "train")
+    from feature_store.store import StoreBusy
+    from pipelines.embedding.ids import WeightsUnavailable
+    from training.jobs import Session
+    from training.train import TrainingDiverged
 
-    names = MODELS if args.model == "all" else (args.model,)
-    unknown = [n for n in names if n not in MODELS]
-    if unknown:
-        raise SystemExit(f"unknown model {unknown[0]!r}; one of all, {', '.join(MODELS)}")
-    opts = Options(
-        store=args.store, recipe=args.recipe, models_dir=args.models_dir,
-        datasets_dir=args.datasets_dir, quick=args.quick, cell=args.cell, seed=args.seed,
-        epochs=args.epochs, embedding_cache=not args.no_embedding_cache, resnet=args.resnet,
-        resnet_weights=args.resnet_weights, threads=args.threads,
-        **({} if args.cam_dropout is None else {"cam_dropout": args.cam_dropout}),
-    )  # fmt: skip
-    session = Session(opts)
-    for name in names:
-        session.train(name)
-    if args.report_dir:
+    try:
+        session = Session(cfg)
+        session.train_all()
+    except TrainingDiverged as exc:
+        print(f"drivecast train: {exc}", file=sys.stderr)
+        return 1
+    except (ValueError, FileNotFoundError, WeightsUnavailable, StoreBusy) as exc:
+        raise UserError(exc) from None
+    if cfg.report_dir:
         from training.registry import Registry
         from training.report import write_report
 
-        print(write_report(Registry(args.models_dir), args.report_dir))
+        print(write_report(Registry(cfg.models_dir), cfg.report_dir, session.dataset.dataset_id))
     return 0
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from training.jobs import evaluate_entry
-    from training.registry import Registry
+    _check_store(args.store, "evaluate")
+    from training.jobs import IncompatibleDataset, evaluate_entry
+    from training.registry import NotRegistered, Registry
+    from training.specs import CNN_ENCODER
+    from training.uncertainty import segment_bootstrap
 
     reg = Registry(args.models_dir)
-    names = [n for n in reg.names() if n != "cnn_encoder"] if args.model == "all" else [args.model]
-    for name in names:
-        entry = reg.latest(name)
-        if entry is None:
-            raise SystemExit(f"no registered model {name!r} under {args.models_dir}")
-        m = evaluate_entry(entry, args.store)
-        print(
-            f"{name} {entry.version}: MAE x {m['mae_x']:.4f} y {m['mae_y']:.4f} "
-            f"RMSE x {m['rmse_x']:.4f} y {m['rmse_y']:.4f} ({m['n_windows']} windows)"
-        )
+    try:
+        if args.model == "all":
+            entries = [reg.latest(n) for n in reg.names() if n != CNN_ENCODER]
+            if not entries:
+                raise UserError(f"no models in {args.models_dir}: run drivecast train")
+        else:
+            entries = [reg.resolve(args.model)]
+        for entry in entries:
+            ev = evaluate_entry(entry, args.store, args.dataset, args.datasets_dir)
+            cis = segment_bootstrap(ev.window_errors(), ev.segment)
+            parts = [f"{n} {ci.text()}" for n, ci in zip(ev.target_names, cis, strict=True)]
+            print(
+                f"{entry.ref} on {ev.dataset_id}: test MAE (m/s^2, 95 % segment-bootstrap "
+                f"interval) {'; '.join(parts)} ({len(ev.pred)} windows, "
+                f"{len(set(ev.segment.tolist()))} segments)"
+            )
+    except (NotRegistered, IncompatibleDataset, FileNotFoundError, ValueError) as exc:
+        raise UserError(exc) from None
     return 0
 
 
 def _report(args: argparse.Namespace) -> int:
+    if args.store is not None:
+        _check_store(args.store, "report", frames=False)
     from training.registry import Registry
-    from training.report import write_report
+    from training.report import NoModels, write_report
 
-    print(write_report(Registry(args.models_dir), args.out))
+    try:
+        print(write_report(Registry(args.models_dir), args.out, args.dataset, args.store))
+    except (NoModels, ValueError, FileNotFoundError) as exc:
+        raise UserError(exc) from None
     return 0
 
 
@@ -139,8 +332,7 @@ def _models(args: argparse.Namespace) -> int:
         try:
             entry = reg.promote(args.ref, reason=args.reason)
         except (NotRegistered, ValueError) as exc:
-            print(f"drivecast models promote: {exc}", file=sys.stderr)
-            return 2
+            raise UserError(exc) from None
         print(f"{CHAMPION} -> {entry.ref}")
         return 0
     rows = model_rows(reg)
@@ -151,8 +343,16 @@ def _models(args: argparse.Namespace) -> int:
     return 0
 
 
-MODEL_COLUMNS = ("MODEL", "VERSION", "CREATED", "DATASET", "QUICK", "TEST MAE X", "TEST MAE Y",
-                 "ALIAS")  # fmt: skip
+MODEL_COLUMNS = (
+    "MODEL",
+    "VERSION",
+    "CREATED",
+    "DATASET",
+    "QUICK",
+    "TEST MAE X",
+    "TEST MAE Y",
+    "ALIAS",
+)
 
 
 def model_rows(reg) -> list[tuple[str, ...]]:
@@ -170,18 +370,29 @@ def model_rows(reg) -> list[tuple[str, ...]]:
                 m = e.metrics()
             except FileNotFoundError:
                 m = {}
-            maes = [f"{m[k]:.4f}" if isinstance(m.get(k), float) else "-"
-                    for k in ("mae_x", "mae_y")]  # fmt: skip
-            quick = meta.get("options", {}).get("quick")
-            rows.append((name, e.version, meta.get("created_at", "-"), meta.get("dataset_id", "-"),
-                         {True: "yes", False: "no"}.get(quick, "-"), *maes,
-                         ",".join(aliases.get((name, e.version), [])) or "-"))  # fmt: skip
+            maes = [
+                f"{m[k]:.4f}" if isinstance(m.get(k), float) else "-" for k in ("mae_x", "mae_y")
+            ]
+            quick = meta.get("options", {}).get("quick") if meta.get("kind") != "trivial" else None
+            rows.append(
+                (
+                    name,
+                    e.version,
+                    meta.get("created_at", "-"),
+                    meta.get("dataset_id", "-"),
+                    {True: "yes", False: "no"}.get(quick, "-"),
+                    *maes,
+                    ",".join(aliases.get((name, e.version), [])) or "-",
+                )
+            )
     return rows
 
 
 def format_table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> str:
     """Left-aligned columns two spaces apart, a header line first."""
     widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
-    lines = ["  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)).rstrip()
-             for r in [header, *rows]]  # fmt: skip
+    lines = [
+        "  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)).rstrip()
+        for r in [header, *rows]
+    ]
     return "\n".join(lines)

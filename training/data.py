@@ -99,6 +99,16 @@ class Tensors:
             return self.emb_prep.out_dim
         raise RuntimeError("these tensors carry no embeddings")
 
+    def window_keys(self, split: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each window's ``segment`` (W,), and ``timestamp_micros`` (W,) int64 and
+        ``frame_index`` (W,) int32 of its last observed frame."""
+        s = self.splits[split]
+        last = s.obs[:, -1].numpy()
+        keys = self.dataset.frame_keys()
+        ts = keys.column("timestamp_micros").to_numpy()[last].astype(np.int64)
+        fi = keys.column("frame_index").to_numpy()[last].astype(np.int32)
+        return s.segment, ts, fi
+
     def batch(self, split: str, idx: Tensor, inputs: Sequence[str]) -> dict[str, Tensor]:
         """The inputs ``inputs`` and ``y`` of windows ``idx`` (B,) of ``split``."""
         s = self.splits[split]
@@ -324,8 +334,11 @@ def build_tensors(
             obs=torch.from_numpy(np.ascontiguousarray(obs[keep])),
             segment=_segments(dataset, split)[keep], x_raw=np.ascontiguousarray(x[keep]),
         )  # fmt: skip
-    if len(splits["train"]) == 0:
-        raise ValueError(f"dataset {dataset.dataset_id} has no usable training window")
+    if len(splits["train"]) == 0 and x_norm is None:
+        raise ValueError(
+            f"dataset {dataset.dataset_id} has no usable training window "
+            f"(windows per split: {dataset.counts}; dropped for missing inputs: {dropped})"
+        )
     x_norm = x_norm or Normalizer().fit(splits["train"].x_raw)
     for s in splits.values():
         s.x = torch.from_numpy(x_norm.transform(s.x_raw))  # (W, T, F)

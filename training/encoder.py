@@ -121,6 +121,16 @@ def store_model_ids(store: str) -> list[str]:
     return rows.column(0).to_pylist()
 
 
+def etl_model_ids(store: str) -> list[str]:
+    """The ids of the ETL's own vectors in the store (not the trainer's preview or store-CNN
+    ones), ``DEFAULT_EMBEDDING_MODEL``'s first."""
+    from pipelines.embedding.ids import DEFAULT_EMBEDDING_MODEL
+
+    ids = [m for m in store_model_ids(store)
+           if not m.startswith(STORE_CNN_PREFIX) and PREVIEW_SUFFIX not in m]  # fmt: skip
+    return sorted(ids, key=lambda m: (not m.startswith(f"{DEFAULT_EMBEDDING_MODEL}-"), m))
+
+
 def ensure_embeddings(
     store: str, dataset: BuiltDataset, model, cameras: Sequence[str]
 ) -> CacheReport:

@@ -162,3 +162,49 @@ def _check(speed, gap, closing, front_found) -> tuple[np.ndarray, ...]:
         raise ValueError("non-finite speed, or non-finite gap/closing where front_found")
     # Where no front car, gap and closing are 0 by convention; they are not read.
     return (*arrays, found)
+
+
+# ------------------------------------------------------------------ recipes → IDM inputs
+# Each recipe measures speed, gap and closing speed in its own columns and frame; the mapping
+# is named per recipe, never guessed from which columns happen to be there.
+
+
+def _corrected_inputs(col: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
+    # Vehicle frame: speed along the heading, the path gap, closing = -(front - own) speed.
+    return (col["speed_long_mps"], col["front_gap_m"], -col["front_rel_speed_long_mps"],
+            col["front_found"] > 0.5)  # fmt: skip
+
+
+def _paper_inputs(col: dict[str, np.ndarray]) -> tuple[np.ndarray, ...]:
+    # Global velocities; the relative velocity vf projected on the own velocity's direction;
+    # dx (the paper's gap) is 0 when no front car was found (the paper's convention).
+    speed = np.hypot(col["vx"], col["vy"])
+    unit = np.stack([col["vx"], col["vy"]]) / np.maximum(speed, 1e-3)
+    closing = -(col["vfx"] * unit[0] + col["vfy"] * unit[1])
+    return speed, col["dx"], closing, col["dx"] != 0
+
+
+IDM_INPUTS = {"corrected": _corrected_inputs, "paper": _paper_inputs}
+
+
+def idm_inputs(recipe: str, feature_names: list[str], x_raw: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``(speed m/s, gap m, closing m/s, front_found bool)``, each (W, T), from a recipe's raw
+    inputs ``x_raw`` (W, T, F) whose columns are ``feature_names``."""
+    if recipe not in IDM_INPUTS:
+        raise ValueError(f"the IDM has no input mapping for recipe {recipe!r}; "
+                         f"known: {', '.join(IDM_INPUTS)}")  # fmt: skip
+    col = {n: x_raw[..., i] for i, n in enumerate(feature_names)}
+    return IDM_INPUTS[recipe](col)
+
+
+def idm_predict(model: IDM, recipe: str, feature_names: list[str], x_raw: np.ndarray) -> np.ndarray:
+    """IDM predictions (W, P, K) m/s^2 in the recipe's target frame: the corrected recipe's
+    targets are longitudinal first; the paper's are global x, y (z), so the longitudinal
+    acceleration is turned along the last observed velocity's direction."""
+    out = model.predict(*idm_inputs(recipe, feature_names, x_raw))  # longitudinal at [..., 0]
+    if recipe == "paper":
+        v = x_raw[:, -1, [feature_names.index("vx"), feature_names.index("vy")]]  # (W, 2)
+        unit = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-3)
+        along = out[..., 0].copy()
+        out[..., 0], out[..., 1] = along * unit[:, None, 0], along * unit[:, None, 1]
+    return out

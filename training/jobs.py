@@ -1,147 +1,72 @@
-"""Train, evaluate and register every model of the paper's table on one built dataset.
+"""A training session: one dataset, its tensors, and the models trained, evaluated, registered.
 
-``Session(options)`` builds (or finds) the dataset once, builds each kind of tensors once and
-trains models by name (``MODELS``). Model names:
+``Session(config)`` builds (or finds) the recipe's dataset once and builds each kind of tensors
+once; ``train(name)`` fits model ``name`` (training/specs.py) with the trainer of its kind
+(training/trainers.py), predicts the test split through the same ``Predictor`` the server uses
+(training/predictor.py), registers the version (staged, renamed last: training/registry.py)
+and writes its predictions into the store's ``predictions`` table. ``evaluate_entry`` does the
+evaluation again for any registered version, on its own or another compatible dataset.
 
-- ``idm`` (the IDM, fitted by least squares), ``nn``, ``xgboost``, ``lightgbm``, ``stacked``,
-  ``lstm_12`` (numeric features only), ``cnn`` and ``nn_cnn`` (FRONT preview images);
-- ``lstm_front`` / ``lstm_all``: + FRONT / all five cameras' ResNet embeddings: the ETL's
-  vectors when the store holds them for every image needed, else the ETL's ResNet run by the
-  trainer on the previews (``training/encoder.py``);
-- ``lstm_front-cnnenc`` / ``lstm_all-cnnenc``: the same with the embeddings of the store-trained
-  encoder (``cnn``'s body, registered as ``cnn_encoder``; trained first when absent).
+Camera models read the store's embeddings: the ETL's vectors of the configured embedding model
+when the store holds them for every image needed, else that model run by the trainer on the
+previews (training/encoder.py, computed once into the store); ``-cnnenc`` models read those of
+the store-trained encoder (``cnn``'s body, registered as ``cnn_encoder``; ``cnn`` is trained
+first when absent). The test split is read only after the fit; segments are checked disjoint.
 
-The test split is read only after training, by ``_evaluate``; segments are checked disjoint.
+Progress goes through ``logging`` (logger ``drivecast.train``): one line per epoch with the
+model's place in the session, the losses, the best epoch, seconds per epoch and an upper bound
+of the time left for the model.
 """
 
 from __future__ import annotations
 
+import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import torch
 
-from feature_store.datasets import BuiltDataset, build_dataset
+from feature_store.datasets import BuiltDataset, build_dataset, load_dataset
 from training import encoder as enc
-from training.baselines import NAMES as TREES
-from training.baselines import TreeBaseline
 from training.checkpoint import load_checkpoint, save_checkpoint
-from training.data import IMG_HW, EmbeddingPrep, Tensors, build_tensors, camera_list
-from training.evaluate import check_disjoint, metrics
-from training.idm import IDM
+from training.config import TrainingConfig
+from training.data import Tensors, build_tensors, camera_list
+from training.evaluate import Evaluation, check_disjoint, write_predictions
 from training.models import build_model
-from training.registry import Registry
-from training.train import TrainConfig, fit, predict
+from training.predictor import Predictor, load
+from training.registry import Entry, Registry
+from training.specs import CNN_ENCODER, MODELS, get_spec
+from training.train import History
+from training.trainers import Fitted, conv_arch, trainer_for
 
-MODELS = ("idm", "nn", "xgboost", "lightgbm", "stacked", "lstm_12", "cnn", "nn_cnn",
-          "lstm_front", "lstm_all", "lstm_front-cnnenc", "lstm_all-cnnenc")  # fmt: skip
-CNN_ENCODER = "cnn_encoder"
-_CAMERAS = {"lstm_12": 0, "lstm_front": 1, "lstm_all": 5}
-
-
-def log(msg: str) -> None:
-    print(f"[drivecast train] {msg}", flush=True)
+log = logging.getLogger("drivecast.train")
 
 
-@dataclass(frozen=True)
-class Options:
-    """What a training session uses; ``quick`` shrinks models and epochs for tests."""
-
-    store: str = "data/store"
-    recipe: str = "corrected"
-    models_dir: str = "data/models"
-    datasets_dir: str | None = None  # default <store>/datasets
-    quick: bool = False
-    cell: str = "lstm"
-    seed: int = 0
-    epochs: int | None = None  # None: TrainConfig's (or quick's) default
-    embedding_cache: bool = True
-    resnet: str = "resnet18"  # when the trainer must embed previews itself
-    resnet_weights: str = "random"
-    resnet_image_size: int = 224
-    threads: int | None = None
-    tree_jobs: int = 1  # XGBoost / LightGBM / scikit-learn threads
-    # Dropout on the camera models' embeddings (training only). 0.6 was chosen on the
-    # validation split of a 36-segment world (docs/EXPERIMENTS.md): without it the camera
-    # channels memorised the training segments and lost to lstm_12.
-    cam_dropout: float = 0.6
-    max_batches: int | None = None
-
-    def train_config(self) -> TrainConfig:
-        kw: dict[str, Any] = {"seed": self.seed, "max_batches": self.max_batches}
-        if self.epochs is not None:
-            kw["epochs"] = self.epochs
-        return TrainConfig.quick(**kw) if self.quick else TrainConfig(**kw)
-
-
-def conv_arch(o: Options) -> dict[str, Any]:
-    """The image encoder's size (CNNEncoder's defaults unless quick)."""
-    return {"embed_dim": 16, "channels": [8, 16, 16]} if o.quick else {}
-
-
-def arch_for(base: str, t: Tensors, o: Options) -> dict[str, Any]:
-    """Architecture arguments of torch model ``base`` on tensors ``t``."""
-    f, k = len(t.feature_names), len(t.target_names)
-    conv = conv_arch(o)
-    if base in _CAMERAS:
-        arch = {"n_features": f, "n_targets": k, "cell": o.cell, "hidden": 16 if o.quick else 128}
-        if base != "lstm_12":
-            arch |= {"emb_dim": t.emb_dim, "cam_proj": 8 if o.quick else 16,
-                     "cam_hidden": 8 if o.quick else 16, "cam_dropout": o.cam_dropout}  # fmt: skip
-        return arch
-    if base == "nn":
-        return {"n_features": f, "n_targets": k}
-    if base == "cnn":
-        return {"n_targets": k} | conv
-    if base == "nn_cnn":
-        return {"n_features": f, "n_targets": k} | conv
-    raise ValueError(f"{base!r} is not a torch model")
-
-
-def idm_inputs(t: Tensors, x_raw: np.ndarray) -> tuple[np.ndarray, ...]:
-    """(speed, gap, closing, front_found) (W, T) from the recipe's raw inputs."""
-    names = t.feature_names
-    col = {n: x_raw[..., names.index(n)] for n in names}
-    if "speed_long_mps" in col:  # corrected recipe (vehicle frame)
-        return (col["speed_long_mps"], col["front_gap_m"], -col["front_rel_speed_long_mps"],
-                col["front_found"] > 0.5)  # fmt: skip
-    speed = np.hypot(col["vx"], col["vy"])  # paper recipe: global velocities, relative vf
-    unit = np.stack([col["vx"], col["vy"]]) / np.maximum(speed, 1e-3)
-    closing = -(col["vfx"] * unit[0] + col["vfy"] * unit[1])
-    return speed, col["dx"], closing, col["dx"] != 0
-
-
-def idm_predict(model: IDM, t: Tensors, x_raw: np.ndarray) -> np.ndarray:
-    """IDM predictions in the recipe's target frame (paper: along the velocity direction)."""
-    out = model.predict(*idm_inputs(t, x_raw))  # (W, P, K), longitudinal at [..., 0]
-    if "vx" in t.feature_names:
-        names = t.feature_names
-        v = x_raw[:, -1, [names.index("vx"), names.index("vy")]]  # (W, 2)
-        unit = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-3)
-        along = out[..., 0].copy()
-        out[..., 0], out[..., 1] = along * unit[:, None, 0], along * unit[:, None, 1]
-    return out
+class IncompatibleDataset(ValueError):
+    """A dataset whose recipe (features, targets, windows) differs from the model's."""
 
 
 @dataclass
 class Session:
     """One dataset, its tensors, and the models trained on it."""
 
-    options: Options
+    config: TrainingConfig
     dataset: BuiltDataset = field(init=False)
     registry: Registry = field(init=False)
     _tensors: dict[tuple, tuple[Tensors, float]] = field(default_factory=dict, init=False)
     embedding_reports: list[enc.CacheReport] = field(default_factory=list, init=False)
+    dataset_seconds: float = field(default=0.0, init=False)
 
     def __post_init__(self) -> None:
-        o = self.options
-        if o.threads:
-            torch.set_num_threads(o.threads)
-        self.dataset = build_dataset(o.store, o.recipe, out_dir=o.datasets_dir)
-        self.registry = Registry(o.models_dir)
-        log(f"dataset {self.dataset.dataset_id}: {self.dataset.counts} windows")
+        c = self.config
+        if c.threads:
+            torch.set_num_threads(c.threads)
+        t0 = time.perf_counter()
+        self.dataset = build_dataset(c.store, c.recipe, out_dir=c.datasets_dir)
+        self.dataset_seconds = time.perf_counter() - t0
+        self.registry = Registry(c.models_dir)
+        log.info(f"dataset {self.dataset.dataset_id}: {self.dataset.counts} windows")
 
     # ----------------------------------------------------------------------------- inputs
 
@@ -150,169 +75,298 @@ class Session:
         means the store's ETL vectors are used as they are."""
         if kind == "cnnenc":
             return self._store_cnn()
-        for mid in enc.store_model_ids(self.options.store):
-            plain = not mid.startswith(enc.STORE_CNN_PREFIX) and enc.PREVIEW_SUFFIX not in mid
-            if plain and enc.coverage(self.options.store, self.dataset, mid, cameras) == 1.0:
+        c = self.config
+        if c.embedding_given:
+            from pipelines.embedding.ids import model_id_of
+
+            mid = model_id_of(*c.embedding_settings(), image_size=c.image_size)
+            if enc.coverage(c.store, self.dataset, mid, cameras) == 1.0:
                 return mid, None
+            return self.embedding_model_preview()
+        for mid in enc.etl_model_ids(c.store):
+            if enc.coverage(c.store, self.dataset, mid, cameras) == 1.0:
+                return mid, None
+        return self.embedding_model_preview()
+
+    def embedding_model_preview(self):
+        """``(model_id, embedder)``: the configured ResNet run on the store's previews."""
         from pipelines.embedding import EmbeddingSpec
 
-        o = self.options
-        spec = EmbeddingSpec(o.resnet, o.resnet_weights, o.seed, o.resnet_image_size)
-        model = enc.PreviewResNet(spec)
+        c = self.config
+        model = enc.PreviewResNet(EmbeddingSpec(*c.embedding_settings(), c.image_size))
         return model.model_id, model
 
     def _store_cnn(self):
         entry = self.registry.latest(CNN_ENCODER, self.dataset.dataset_id)
         if entry is None:
-            self.train("cnn")
-            entry = self.registry.latest(CNN_ENCODER, self.dataset.dataset_id)
+            raise ValueError(
+                f"no {CNN_ENCODER} for dataset {self.dataset.dataset_id}: train cnn first"
+            )
         model, _, _ = load_checkpoint(entry.checkpoint)
         store_cnn = enc.StoreCNN(model, tuple(entry.meta()["image_hw"]))
         return store_cnn.model_id, store_cnn
 
     def tensors(self, n_cameras: int = 0, images: bool = False, kind: str = "resnet"):
-        """``(Tensors, embedding seconds)``, built once per kind of input."""
+        """``(Tensors, embedding seconds, data seconds)``, built once per kind of input (both
+        seconds are 0 when the tensors were built before)."""
         key = (n_cameras, images, kind if n_cameras else "")
         if key in self._tensors:
-            return self._tensors[key][0], 0.0, self._tensors[key][1]
+            return self._tensors[key][0], 0.0, 0.0
         t0 = time.perf_counter()
         emb_s, mid, embed_fn = 0.0, None, None
+        c = self.config
         if n_cameras:
             cameras = camera_list(n_cameras)
             mid, model = self.embedding_model(kind, cameras)
-            if model is not None and self.options.embedding_cache:
-                rep = enc.ensure_embeddings(self.options.store, self.dataset, model, cameras)
+            if model is not None and c.embedding_cache:
+                rep = enc.ensure_embeddings(c.store, self.dataset, model, cameras)
                 self.embedding_reports.append(rep)
-                log(rep.line())
+                log.info(rep.line())
                 emb_s = rep.seconds
-            if not self.options.embedding_cache:
+            if not c.embedding_cache:
                 if model is None:  # ETL vectors cannot be recomputed from the store
                     mid, model = self.embedding_model_preview()
                 embed_fn = model.embed_jpegs
-        t = build_tensors(self.dataset, self.options.store, mid, n_cameras, images, embed_fn)
+        t = build_tensors(self.dataset, c.store, mid, n_cameras, images, embed_fn)
         if any(t.dropped.values()):
-            log(f"windows dropped for missing embeddings or images: {t.dropped}")
+            log.warning(f"windows dropped for missing embeddings or images: {t.dropped}")
         data_s = time.perf_counter() - t0 - emb_s
         self._tensors[key] = (t, data_s)
         return t, emb_s, data_s
 
-    def embedding_model_preview(self):
-        from pipelines.embedding import EmbeddingSpec
-
-        o = self.options
-        model = enc.PreviewResNet(EmbeddingSpec(o.resnet, o.resnet_weights, o.seed,
-                                                o.resnet_image_size))  # fmt: skip
-        return model.model_id, model
-
     # ----------------------------------------------------------------------------- training
 
-    def train_all(self, names: tuple[str, ...] = MODELS) -> list:
-        return [self.train(n) for n in names]
+    def plan(self, names: tuple[str, ...] | None = None) -> tuple[str, ...]:
+        """The models to train, in order: ``cnn`` goes before a ``-cnnenc`` model when the
+        dataset has no store-trained encoder yet."""
+        names = tuple(names or self.config.model_names)
+        for n in names:
+            get_spec(n)
+        needs_cnn = any(get_spec(n).embedding == "cnnenc" for n in names)
+        if needs_cnn and self.registry.latest(CNN_ENCODER, self.dataset.dataset_id) is None:
+            first = next(i for i, n in enumerate(names) if get_spec(n).embedding == "cnnenc")
+            if "cnn" not in names[:first]:
+                names = (
+                    tuple(n for n in names[:first] if n != "cnn")
+                    + ("cnn",)
+                    + tuple(n for n in names[first:] if n != "cnn")
+                )
+        return names
 
-    def train(self, name: str):
+    def train_all(self, names: tuple[str, ...] | None = None) -> list[Entry]:
+        """Train ``names`` (default: the config's) in ``plan`` order; their Entries."""
+        todo = self.plan(names)
+        return [self.train(n, (k, len(todo))) for k, n in enumerate(todo, 1)]
+
+    def train(self, name: str, position: tuple[int, int] = (1, 1)) -> Entry:
         """Train, evaluate on test, and register model ``name``; returns its registry Entry."""
-        if name not in MODELS:
-            raise ValueError(f"unknown model {name!r}; one of {list(MODELS)}")
-        base, _, kind = name.partition("-")
-        kind = kind or "resnet"
-        o = self.options
-        n_cam = _CAMERAS.get(base, 0)
-        t, emb_s, data_s = self.tensors(n_cam, base in ("cnn", "nn_cnn"), kind)
-        s_train = set(t.splits["train"].segment) | set(t.splits["val"].segment)
-        log(f"training {name} on {len(t.splits['train'])} windows")
+        spec = get_spec(name)
+        if spec.embedding == "cnnenc" and self.plan((name,)) != (name,):
+            self.train("cnn", position)
+        where = f"model {position[0]}/{position[1]} {name}"
         start = time.perf_counter()
-        meta: dict[str, Any] = {
-            "dataset_id": self.dataset.dataset_id, "dataset_path": self.dataset.path,
-            "recipe": self.dataset.recipe.name, "recipe_id": self.dataset.recipe.recipe_id,
-            "feature_names": t.feature_names, "target_names": t.target_names,
-            "cameras": list(t.cameras), "embedding_model_id": t.embedding_model_id,
-            "embedding_cache": o.embedding_cache, "options": asdict(o),
-            "train_segments": sorted(set(t.splits["train"].segment)),
-            "val_segments": sorted(set(t.splits["val"].segment)),
-            "dropped_windows": t.dropped,
-        }  # fmt: skip
-        history = None
-        cfg = o.train_config()
-        norms: dict[str, Any] = {"x": t.x_norm}
-        if base == "idm":
-            model: Any = IDM().fit(*idm_inputs(t, t.splits["train"].x_raw), t.splits["train"].y)
-            pred = idm_predict(model, t, t.splits["test"].x_raw)
-        elif base in TREES:
-            # OpenMP threads busy-wait: on a shared 2-core machine one thread was 5-10x faster.
-            model = TreeBaseline(base, quick=o.quick, seed=o.seed, n_jobs=o.tree_jobs)
-            tr, va = t.splits["train"], t.splits["val"]
-            val = (va.x.numpy(), va.y.numpy()) if len(va) else (None, None)
-            model.fit(tr.x.numpy(), tr.y.numpy(), *val)
-            pred = model.predict(t.splits["test"].x.numpy())
-        else:
-            torch.manual_seed(o.seed)
-            model = build_model(base, **arch_for(base, t, o))
-            y_norm, history = fit(model, t, cfg)
-            norms["y"] = y_norm
-            meta["train_config"] = asdict(cfg)
-            meta["history"] = history.to_dict()
-            if t.emb_prep is not None:
-                meta["emb_prep"] = t.emb_prep.state_dict()
-            if base in ("cnn", "nn_cnn"):
-                meta["image_hw"] = list(IMG_HW)
-            pred = predict(model, t, "test", y_norm)
-        fit_s = time.perf_counter() - start
-        epochs = history.epochs if history else None
-        meta["timing"] = {
-            "fit_seconds": fit_s, "embedding_seconds": emb_s, "data_seconds": data_s,
-            "epochs": epochs, "seconds_per_epoch": (history.seconds / epochs) if epochs else None,
-        }  # fmt: skip
+        t, emb_s, data_s = self.tensors(spec.cameras, spec.images, spec.embedding or "resnet")
+        s_train = set(t.splits["train"].segment) | set(t.splits["val"].segment)
+        log.info(
+            f"{where}: training on {len(t.splits['train'])} windows "
+            f"({len(t.splits['val'])} validation)"
+        )
+        t_fit = time.perf_counter()
+        fitted = trainer_for(spec).fit(spec, t, self.config, self._epoch_logger(where))
+        fit_s = time.perf_counter() - t_fit
+        t_eval = time.perf_counter()
+        meta = self._meta(spec.name, spec.kind, t, fitted)
+        predictor = Predictor(
+            fitted.model,
+            meta | self._checkpoint_only(t),
+            fitted.norms.get("x"),
+            fitted.norms.get("y"),
+            t.emb_prep,
+            name,
+        )
         test = t.splits["test"]
         check_disjoint(test.segment, s_train)
-        meta["test_segments"] = sorted(set(test.segment))
-        m = metrics(pred, test.y.numpy())
+        seg, ts, fi = t.window_keys("test")
+        ev = Evaluation(
+            name,
+            "",
+            self.dataset.dataset_id,
+            t.target_names,
+            predictor.predict_split(t, "test"),
+            test.y.numpy(),
+            seg,
+            ts,
+            fi,
+        )
+        eval_s = time.perf_counter() - t_eval
+        h = fitted.history
+        epochs_s = sum(h.epoch_seconds) if h else 0.0
+        meta["timing"] = {
+            "data_seconds": data_s,
+            "embedding_seconds": emb_s,
+            "fit_seconds": fit_s,
+            "epochs": h.epochs if h else None,
+            "epochs_seconds": epochs_s if h else None,
+            "seconds_per_epoch": epochs_s / h.epochs if h and h.epochs else None,
+            "best_epoch": h.best_epoch + 1 if h else None,
+            "evaluate_seconds": eval_s,
+            "dataset_seconds": self.dataset_seconds,
+        }
+        t_reg = time.perf_counter()
         with self.registry.draft(name) as d:
-            save_checkpoint(d.checkpoint, model, normalizer=norms, meta=meta)
-            d.write_metrics(m)
-            d.write_predictions(pred, test.y.numpy())
+            save_checkpoint(
+                d.checkpoint,
+                fitted.model,
+                normalizer=fitted.norms,
+                meta=meta | self._checkpoint_only(t),
+            )
+            ev.save(d.path)
             entry = self.registry.commit(d, meta)
-        log(f"{name} {entry.version}: MAE x {m['mae_x']:.4f} y {m['mae_y']:.4f} "
-            f"({fit_s:.1f} s{f', {epochs} epochs' if epochs else ''})")  # fmt: skip
-        if base == "cnn":
-            self._register_encoder(model, meta)
+        ev.version = entry.version
+        write_predictions(self.config.store, ev)
+        wall = time.perf_counter() - start
+        _update_timing(entry, wall, time.perf_counter() - t_reg)
+        m = ev.metrics()
+        maes = " ".join(f"{a} {m[f'mae_{a}']:.4f}" for a in "xyz" if f"mae_{a}" in m)
+        log.info(
+            f"{where} {entry.version}: test MAE {maes} m/s^2 ({wall:.1f} s"
+            f"{f', {h.epochs} epochs' if h else ''})"
+        )
+        if spec.base == "cnn":
+            self._register_encoder(fitted.model, meta)
         return entry
 
+    def _epoch_logger(self, where: str):
+        def on_epoch(h: History) -> None:
+            e = h.epochs
+            spe = sum(h.epoch_seconds) / e
+            val = f"{h.val_loss[-1]:.4f}" if h.validation else "none"
+            log.info(
+                f"{where}: epoch {e}/{h.max_epochs} train {h.train_loss[-1]:.4f} val {val}"
+                f" best epoch {h.best_epoch + 1} {spe:.2f} s/epoch"
+                f" ETA <= {spe * (h.max_epochs - e):.0f} s"
+            )
+
+        return on_epoch
+
+    def _meta(self, name: str, kind: str, t: Tensors, fitted: Fitted) -> dict[str, Any]:
+        ds = self.dataset
+        return {
+            "kind": kind,
+            "dataset_id": ds.dataset_id,
+            "dataset_path": ds.path,
+            "recipe": ds.recipe.name,
+            "recipe_id": ds.recipe.recipe_id,
+            "past": ds.manifest["params"]["past"],
+            "future": ds.manifest["params"]["future"],
+            "feature_names": t.feature_names,
+            "target_names": t.target_names,
+            "cameras": list(t.cameras),
+            "embedding_model_id": t.embedding_model_id,
+            "options": self.config.model_dump(mode="json"),
+            "train_segments": sorted(set(t.splits["train"].segment)),
+            "val_segments": sorted(set(t.splits["val"].segment)),
+            "test_segments": sorted(set(t.splits["test"].segment)),
+            "dropped_windows": t.dropped,
+        } | fitted.meta
+
+    def _checkpoint_only(self, t: Tensors) -> dict[str, Any]:
+        """What the checkpoint carries beside ``meta.json``'s fields: the recipe's definition
+        and the embedding preparation (a (D, 64) projection: too big for a listing to read)."""
+        out: dict[str, Any] = {"recipe_definition": self.dataset.recipe.definition()}
+        if t.emb_prep is not None:
+            out["emb_prep"] = t.emb_prep.state_dict()
+        return out
+
     def _register_encoder(self, cnn, meta: dict[str, Any]) -> None:
-        e = build_model(CNN_ENCODER, **conv_arch(self.options))
+        e = build_model(CNN_ENCODER, **conv_arch(self.config))
         e.load_state_dict(cnn.encoder.state_dict())
         store_cnn = enc.StoreCNN(e)
         keep = ("dataset_id", "dataset_path", "recipe", "train_segments", "val_segments")
         m = {k: meta[k] for k in keep} | {
-            "embedding_model_id": store_cnn.model_id, "image_hw": list(IMG_HW),
+            "embedding_model_id": store_cnn.model_id,
+            "image_hw": list(meta["image_hw"]),
+            "options": meta["options"],
             "trained_as": "penultimate layer of the cnn baseline, training segments only",
-        }  # fmt: skip
+        }
         with self.registry.draft(CNN_ENCODER) as d:
             save_checkpoint(d.checkpoint, e, meta=m)
             entry = self.registry.commit(d, m)
-        log(f"registered {CNN_ENCODER} {entry.version} as embedding model {store_cnn.model_id}")
+        log.info(
+            f"registered {CNN_ENCODER} {entry.version} as embedding model {store_cnn.model_id}"
+        )
 
 
-def evaluate_entry(entry, store: str) -> dict[str, Any]:
-    """Re-evaluate a registered model on its dataset's test split from its checkpoint alone
-    (plus the store, for embeddings and images); rewrites metrics.json."""
-    from feature_store.datasets import load_dataset
+def _update_timing(entry: Entry, wall_s: float, register_s: float) -> None:
+    """Add the wall time (known only once registered) to the committed ``meta.json``."""
+    import os
 
-    model, norms, meta = load_checkpoint(entry.checkpoint)
-    ds = load_dataset(meta["dataset_path"])
-    n_cam = len(meta.get("cameras") or [])
-    prep = EmbeddingPrep.from_state_dict(meta["emb_prep"]) if meta.get("emb_prep") else None
-    images = entry.name in ("cnn", "nn_cnn")
-    t = build_tensors(ds, store, meta.get("embedding_model_id"), n_cam, images, emb_prep=prep,
-                      x_norm=norms["x"])  # fmt: skip
-    test = t.splits["test"]
-    check_disjoint(test.segment, set(meta["train_segments"]) | set(meta["val_segments"]))
-    if isinstance(model, IDM):
-        pred = idm_predict(model, t, test.x_raw)
-    elif isinstance(model, TreeBaseline):
-        pred = model.predict(test.x.numpy())
+    from training.registry import META, write_json
+
+    meta = entry.meta()
+    meta["timing"] |= {"wall_seconds": wall_s, "register_seconds": register_s}
+    write_json(os.path.join(entry.path, META), meta)
+
+
+def dataset_for(
+    entry: Entry, store: str, dataset_id: str | None = None, datasets_dir: str | None = None
+) -> BuiltDataset:
+    """The dataset to evaluate ``entry`` on: ``dataset_id`` (under ``datasets_dir``, default
+    ``<store>/datasets``) or the one it was trained on; IncompatibleDataset when its recipe
+    differs from the model's."""
+    meta = entry.meta()
+    if dataset_id is None or dataset_id == meta["dataset_id"]:
+        try:
+            ds = load_dataset(meta["dataset_path"])
+        except FileNotFoundError:
+            ds = load_dataset(meta["dataset_id"], store, datasets_dir)
     else:
-        pred = predict(model, t, "test", norms["y"])
-    m = metrics(pred, test.y.numpy())
-    entry.write_metrics(m)
-    entry.write_predictions(pred, test.y.numpy())
-    return m
+        ds = load_dataset(dataset_id, store, datasets_dir)
+    if ds.recipe.recipe_id != meta["recipe_id"]:
+        raise IncompatibleDataset(
+            f"{entry.ref} was trained on recipe {meta['recipe']} ({meta['recipe_id']}); dataset "
+            f"{ds.dataset_id} is recipe {ds.recipe.name} ({ds.recipe.recipe_id}): its features, "
+            "targets or windows differ"
+        )
+    return ds
+
+
+def evaluate_entry(
+    entry: Entry, store: str, dataset_id: str | None = None, datasets_dir: str | None = None
+) -> Evaluation:
+    """Evaluate a registered version from its checkpoint alone (plus the store, for embeddings
+    and images) on the test split of ``dataset_id`` (default: its own dataset); the evaluation
+    is saved in the registry entry and written to the store's ``predictions`` table."""
+    predictor = load(entry)
+    ds = dataset_for(entry, store, dataset_id, datasets_dir)
+    meta = predictor.meta
+    t = build_tensors(
+        ds,
+        store,
+        predictor.embedding_model_id,
+        len(predictor.cameras),
+        "img" in predictor.inputs,
+        emb_prep=predictor.emb_prep,
+        x_norm=predictor.x_norm,
+    )
+    check_disjoint(
+        t.splits["test"].segment, set(meta["train_segments"]) | set(meta["val_segments"])
+    )
+    seg, ts, fi = t.window_keys("test")
+    ev = Evaluation(
+        entry.name,
+        entry.version,
+        ds.dataset_id,
+        predictor.target_names,
+        predictor.predict_split(t, "test"),
+        t.splits["test"].y.numpy(),
+        seg,
+        ts,
+        fi,
+    )
+    ev.save(entry.evaluation_dir(ds.dataset_id))
+    write_predictions(store, ev)
+    return ev
+
+
+__all__ = ["MODELS", "Session", "TrainingConfig", "evaluate_entry", "dataset_for"]

@@ -76,7 +76,8 @@ def utc_now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
-def _read_json(path: str) -> dict[str, Any]:
+def read_json(path: str) -> dict[str, Any]:
+    """A JSON file's content."""
     with open(path) as f:
         return json.load(f)
 
@@ -123,11 +124,11 @@ class Entry:
         return os.path.join(self.path, CHECKPOINT)
 
     def meta(self) -> dict[str, Any]:
-        return _read_json(os.path.join(self.path, META))
+        return read_json(os.path.join(self.path, META))
 
     def metrics(self) -> dict[str, Any]:
         """Test metrics on the model's own dataset; FileNotFoundError when not evaluated."""
-        return _read_json(os.path.join(self.path, METRICS))
+        return read_json(os.path.join(self.path, METRICS))
 
     def evaluation_dir(self, dataset_id: str | None = None) -> str:
         """Where the evaluation on ``dataset_id`` lives (None or its own dataset: the top)."""
@@ -146,12 +147,6 @@ class Entry:
         """``(pred, true)`` on its own dataset's test split, (W, P, K) each, m/s^2."""
         with np.load(os.path.join(self.path, PREDICTIONS)) as z:
             return z["pred"], z["true"]
-
-    def write_metrics(self, metrics: dict[str, Any]) -> None:
-        write_json(os.path.join(self.path, METRICS), metrics)
-
-    def write_predictions(self, pred: np.ndarray, true: np.ndarray) -> None:
-        np.savez_compressed(os.path.join(self.path, PREDICTIONS), pred=pred, true=true)
 
 
 class Registry:
@@ -287,7 +282,7 @@ class Registry:
     def alias_record(self, alias: str = CHAMPION) -> dict[str, Any] | None:
         """The alias file's content (model, version, promoted_at, previous, reason) or None."""
         try:
-            return _read_json(self.alias_path(alias))
+            return read_json(self.alias_path(alias))
         except FileNotFoundError:
             return None
 

@@ -1,41 +1,96 @@
-"""The report: the paper's MAE table with our figures beside, training times, and plots.
+"""The report: the paper's MAE table with ours beside, with intervals, baselines, timings, plots.
 
-``write_report(registry, out_dir)`` reads the newest version of every model in the registry
-and writes to ``out_dir`` (default ``data/reports``)::
+``write_report(registry, out_dir, dataset_id=None)`` reports the models evaluated on one
+dataset (default: the dataset of the newest trained model), the newest version of each, and
+writes to ``out_dir`` (default ``data/reports``)::
 
-    report.md           MAE table (paper layout, paper figures beside ours), timing table,
-                        the comparisons the issue asks about, links to the plots
-    mae.csv, timing.csv the same tables as CSV
-    learning_curves.png train / validation loss per epoch of each torch model
-    pred_vs_true.png    predicted against true x and y acceleration on the test split
+    report.md            the tables below, the orderings, the figures
+    mae.csv              test MAE per target with its 95 % segment-bootstrap interval, RMSE,
+                         the paper's figures beside; the trivial baselines first
+    differences.csv      each model's MAE difference to persist and to lstm_12, with intervals
+    timing.csv           wall time and what it is made of: data preparation, embedding, fit
+                         (in epochs and outside them), evaluation and registration
+    *.png + *.pdf        learning curves, predicted vs true, MAE by horizon, the time plot
+
+Honest by construction: ``persist`` and ``zero`` are rows like any other; every MAE has a
+segment-bootstrap interval (training/uncertainty.py) and every difference is paired on the
+windows both models predicted; an ordering is stated only when its interval excludes zero;
+a learned model that does not beat persistence is named as such; a report containing a
+``--quick`` model says so at the top and beside each such row.
 """
 
 from __future__ import annotations
 
 import csv
 import os
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from training.registry import Registry
+from training import figures
+from training.evaluate import Evaluation, load_evaluation, metrics
+from training.registry import PREDICTIONS, Entry, Registry
+from training.specs import MODELS, TRIVIAL
+from training.uncertainty import Interval, ordering, segment_bootstrap
 
 DEFAULT_OUT = os.path.join("data", "reports")
-# (our model name, the paper's row label, paper MAE x, paper MAE y, paper training hours)
-PAPER_ROWS: list[tuple[str, str, float | None, float | None, float | None]] = [
-    ("nn", "NN", 0.4014, 0.4312, None),
-    ("cnn", "CNN", 0.3272, 0.3123, None),
-    ("nn_cnn", "NN+CNN", 0.2985, 0.2802, None),
-    ("xgboost", "XGBoost", 0.3502, 0.3537, None),
-    ("lightgbm", "LightGBM", 0.3459, 0.3444, None),
-    ("stacked", "Stacked linear", 0.3623, 0.3222, None),
-    ("lstm_12", "LSTM 12 features", 0.3179, 0.3088, 1.8),
-    ("lstm_front", "LSTM + front camera", 0.1379, 0.1278, 9.0),
-    ("lstm_all", "LSTM + all cameras", 0.1327, 0.1363, 37.8),
-    ("lstm_front-cnnenc", "LSTM + front camera (store-trained encoder)", 0.1379, 0.1278, 9.0),
-    ("lstm_all-cnnenc", "LSTM + all cameras (store-trained encoder)", 0.1327, 0.1363, 37.8),
-    ("idm", "IDM (not in the paper)", None, None, None),
-]
+QUICK = "QUICK: smoke run, not a result"
+REFERENCES = ("persist", "lstm_12")
+# our model name -> (the paper's row label, paper MAE x, paper MAE y, paper training hours)
+PAPER_ROWS: dict[str, tuple[str, float | None, float | None, float | None]] = {
+    "persist": ("persistence (not in the paper)", None, None, None),
+    "zero": ("zero (not in the paper)", None, None, None),
+    "idm": ("IDM (not in the paper)", None, None, None),
+    "nn": ("NN", 0.4014, 0.4312, None),
+    "xgboost": ("XGBoost", 0.3502, 0.3537, None),
+    "lightgbm": ("LightGBM", 0.3459, 0.3444, None),
+    "stacked": ("Stacked linear", 0.3623, 0.3222, None),
+    "lstm_12": ("LSTM 12 features", 0.3179, 0.3088, 1.8),
+    "cnn": ("CNN", 0.3272, 0.3123, None),
+    "nn_cnn": ("NN+CNN", 0.2985, 0.2802, None),
+    "lstm_front": ("LSTM + front camera", 0.1379, 0.1278, 9.0),
+    "lstm_all": ("LSTM + all cameras", 0.1327, 0.1363, 37.8),
+    "lstm_front-cnnenc": ("LSTM + front camera (store-trained encoder)", 0.1379, 0.1278, 9.0),
+    "lstm_all-cnnenc": ("LSTM + all cameras (store-trained encoder)", 0.1327, 0.1363, 37.8),
+}
+# The paper's claims, checked on our data: (a, b) reads "a beats b".
+PAPER_CLAIMS = (
+    ("lstm_front", "lstm_12"),
+    ("lstm_front-cnnenc", "lstm_12"),
+    ("lstm_all", "lstm_12"),
+    ("lstm_12", "nn"),
+    ("lstm_12", "xgboost"),
+    ("lstm_12", "lightgbm"),
+    ("lstm_12", "stacked"),
+    ("lstm_12", "idm"),
+)
+
+
+class NoModels(LookupError):
+    """Nothing to report: no registered model (or none on the dataset asked for)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+@dataclass
+class Row:
+    """One model of the report: its entry, metadata and evaluation on the report's dataset."""
+
+    model: str
+    entry: Entry
+    meta: dict[str, Any]
+    ev: Evaluation
+
+    @property
+    def quick(self) -> bool:
+        """A learned model trained with ``--quick`` (the trivial baselines have no quick mode)."""
+        return self.learned and bool(self.meta.get("options", {}).get("quick"))
+
+    @property
+    def learned(self) -> bool:
+        return MODELS[self.model].kind != TRIVIAL if self.model in MODELS else True
 
 
 def _fmt(v: Any, digits: int = 4) -> str:
@@ -44,46 +99,142 @@ def _fmt(v: Any, digits: int = 4) -> str:
     return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
 
 
-def collect(registry: Registry) -> list[dict[str, Any]]:
-    """One row per model of ``PAPER_ROWS`` with a registered version (newest)."""
-    rows = []
-    for name, label, px, py, ph in PAPER_ROWS:
-        e = registry.latest(name)
-        if e is None:
+def _dataset_store(meta: dict[str, Any]) -> str | None:
+    import json
+
+    try:
+        with open(os.path.join(meta["dataset_path"], "manifest.json")) as f:
+            return json.load(f)["store"]
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def _candidates(registry: Registry, store: str | None) -> list[Entry]:
+    found = []
+    want = os.path.abspath(store) if store else None
+    for name in registry.names():
+        if name not in MODELS:
             continue
-        meta, m = e.meta(), e.metrics()
-        tm = meta.get("timing", {})
-        rows.append({
-            "model": name, "paper_label": label, "version": e.version,
-            "paper_mae_x": px, "paper_mae_y": py, "paper_hours": ph,
-            "mae_x": m.get("mae_x"), "mae_y": m.get("mae_y"),
-            "rmse_x": m.get("rmse_x"), "rmse_y": m.get("rmse_y"),
-            "test_windows": m.get("n_windows"), "dataset_id": meta.get("dataset_id"),
-            "embedding_model_id": meta.get("embedding_model_id"),
-            "fit_seconds": tm.get("fit_seconds"), "epochs": tm.get("epochs"),
-            "seconds_per_epoch": tm.get("seconds_per_epoch"),
-            "embedding_seconds": tm.get("embedding_seconds"),
-            "data_seconds": tm.get("data_seconds"),
-            "history": meta.get("history"), "entry": e,
-        })  # fmt: skip
-    return rows
+        for e in registry.versions(name):
+            if want is None or _dataset_store(e.meta()) == want:
+                found.append(e)
+    return found
 
 
-def comparisons(rows: list[dict[str, Any]]) -> list[str]:
-    """The orderings the issue asks about, stated from the MAE (mean of x and y)."""
-    mae = {r["model"]: (r["mae_x"] + r["mae_y"]) / 2 for r in rows if r["mae_x"] is not None}
-    out = []
+def collect(
+    registry: Registry, dataset_id: str | None = None, store: str | None = None
+) -> tuple[str, list[Row]]:
+    """``(dataset id, rows)``: the newest version of each model evaluated on the dataset
+    (default: the newest trained model's), in the report's order (trivial baselines first)."""
+    entries = _candidates(registry, store)
+    where = registry.root + (f" for the store {store}" if store else "")
+    if not entries:
+        raise NoModels(f"no models in {where}: run drivecast train")
+    if dataset_id is None:
+        newest = max(entries, key=lambda e: (e.meta().get("created_at", ""), e.path))
+        dataset_id = newest.meta()["dataset_id"]
+    rows = []
+    for name in MODELS:
+        for e in reversed([e for e in entries if e.name == name]):
+            folder = e.evaluation_dir(dataset_id)
+            if os.path.exists(os.path.join(folder, PREDICTIONS)):
+                rows.append(Row(name, e, e.meta(), load_evaluation(e, dataset_id)))
+                break
+    if not rows:
+        raise NoModels(
+            f"no model in {where} is evaluated on dataset {dataset_id}: "
+            f"run drivecast evaluate --dataset {dataset_id}"
+        )
+    return dataset_id, rows
 
-    def cmp(a: str, b: str) -> None:
-        if a in mae and b in mae:
-            verdict = "beats" if mae[a] < mae[b] else "does not beat"
-            out.append(f"- {a} {verdict} {b}: mean MAE {mae[a]:.4f} vs {mae[b]:.4f} m/s^2")
 
-    for a in ("lstm_front", "lstm_front-cnnenc"):
-        cmp(a, "lstm_12")
-    for b in ("nn", "xgboost", "lightgbm", "stacked", "idm"):
-        cmp("lstm_12", b)
+# ---------------------------------------------------------------------------- statistics
+
+
+def _keys(ev: Evaluation) -> np.ndarray:
+    return np.char.add(np.char.add(ev.segment.astype(str), "\x00"), ev.timestamp_micros.astype(str))
+
+
+def paired_difference(a: Evaluation, b: Evaluation) -> list[Interval]:
+    """MAE(a) - MAE(b) per target on the windows both predicted, with the interval."""
+    ia, ib = np.intersect1d(_keys(a), _keys(b), return_indices=True)[1:]
+    if len(ia) == 0:
+        raise ValueError(f"{a.model} and {b.model} share no test window")
+    diff = a.window_errors()[ia] - b.window_errors()[ib]  # (W', K)
+    return segment_bootstrap(diff, a.segment[ia])
+
+
+def intervals(rows: list[Row]) -> dict[str, list[Interval]]:
+    """Each model's MAE per target with its interval."""
+    return {r.model: segment_bootstrap(r.ev.window_errors(), r.ev.segment) for r in rows}
+
+
+def differences(rows: list[Row]) -> dict[str, dict[str, list[Interval]]]:
+    """``{reference: {model: [Interval per target]}}`` against persist and lstm_12."""
+    by = {r.model: r for r in rows}
+    out: dict[str, dict[str, list[Interval]]] = {}
+    for ref in REFERENCES:
+        if ref in by:
+            out[ref] = {
+                r.model: paired_difference(r.ev, by[ref].ev)
+                for r in rows
+                if r.model != ref and len(r.ev.target_names) == len(by[ref].ev.target_names)
+            }
     return out
+
+
+def orderings(rows: list[Row], diffs: dict[str, dict[str, list[Interval]]]) -> list[str]:
+    """The report's "Orderings" section: persistence first, then the paper's claims."""
+    targets = rows[0].ev.target_names
+    lines = [
+        "An order is stated only when the 95 % segment-bootstrap interval of the paired MAE "
+        "difference excludes zero; otherwise it is **within noise**.",
+        "",
+        "### Against persistence",
+        "",
+    ]
+    vs_persist = diffs.get("persist", {})
+    not_beating = []
+    for r in rows:
+        if r.model == "persist" or r.model not in vs_persist:
+            continue
+        for k, d in enumerate(vs_persist[r.model]):
+            lines.append(
+                f"- {figures.axis_label(targets[k], k)}: {ordering(r.model, 'persist', d)}"
+            )
+            if r.learned and not d.high < 0:
+                not_beating.append(
+                    (
+                        r.model,
+                        figures.axis_label(targets[k], k),
+                        "worse" if d.low > 0 else "within noise",
+                    )
+                )
+    if "persist" not in {r.model for r in rows}:
+        lines.append("- persist is not in this report: train it (drivecast train --model persist)")
+    lines.append("")
+    if not_beating:
+        lines.append(
+            "**Learned models that do not beat persistence:** "
+            + "; ".join(f"{m} on {t} ({why})" for m, t, why in not_beating)
+            + "."
+        )
+    elif vs_persist:
+        lines.append("Every learned model beats persistence on every target.")
+    lines += ["", "### The paper's orderings", ""]
+    by = {r.model: r for r in rows}
+    for a, b in PAPER_CLAIMS:
+        if a in by and b in by:
+            d = paired_difference(by[a].ev, by[b].ev)
+            for k, iv in enumerate(d):
+                lines.append(
+                    f"- {figures.axis_label(targets[k], k)}: {ordering(a, b, iv)}"
+                    f" (the paper: {a} beats {b})"
+                )
+    return lines
+
+
+# ---------------------------------------------------------------------------- tables
 
 
 def _table(header: list[str], body: list[list[str]]) -> list[str]:
@@ -98,111 +249,281 @@ def _write_csv(path: str, header: list[str], body: list[list[Any]]) -> None:
         w.writerows(body)
 
 
-def plot_learning_curves(rows: list[dict[str, Any]], path: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    curves = [r for r in rows if r["history"]]
-    n = max(len(curves), 1)
-    cols = min(n, 4)
-    nrows = (n + cols - 1) // cols
-    fig, axes = plt.subplots(nrows, cols, figsize=(4 * cols, 3 * nrows), squeeze=False)
-    for ax, r in zip(axes.flat, curves, strict=False):
-        h = r["history"]
-        ax.plot(h["train_loss"], label="train")
-        ax.plot(h["val_loss"], label="validation")
-        if h["best_epoch"] >= 0:
-            ax.axvline(h["best_epoch"], color="grey", ls=":", lw=1)
-        ax.set_title(r["model"], fontsize=9)
-        ax.set_xlabel("epoch")
-        ax.set_ylabel("MSE (standardised)")
-        ax.legend(fontsize=7)
-    for ax in list(axes.flat)[len(curves) :]:
-        ax.axis("off")
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+def _axes(rows: list[Row]) -> list[str]:
+    return list("xyz"[: max(len(r.ev.target_names) for r in rows)])
 
 
-def plot_pred_vs_true(rows: list[dict[str, Any]], path: str) -> None:
-    import matplotlib
+def mae_table(rows: list[Row], cis: dict[str, list[Interval]]):
+    """``(md header, md body, csv header, csv body)`` of the MAE table."""
+    axes = _axes(rows)
+    md_h = [
+        "model",
+        "note",
+        "paper row",
+        "paper MAE x",
+        "paper MAE y",
+        *[f"MAE {a} [95 % CI]" for a in axes],
+        "RMSE x",
+        "RMSE y",
+        "test windows",
+        "test segments",
+        "embedding model",
+    ]
+    csv_h = [
+        "model",
+        "version",
+        "note",
+        "quick",
+        "paper row",
+        "paper MAE x",
+        "paper MAE y",
+        *[c for a in axes for c in (f"MAE {a}", f"MAE {a} low", f"MAE {a} high")],
+        "RMSE x",
+        "RMSE y",
+        "test windows",
+        "test segments",
+        "dataset",
+        "embedding model",
+    ]
+    md_b, csv_b = [], []
+    for r in rows:
+        label, px, py, _ = PAPER_ROWS.get(r.model, (r.model, None, None, None))
+        m = metrics(r.ev.pred, r.ev.true)
+        ci = cis[r.model] + [None] * (len(axes) - len(cis[r.model]))
+        note = QUICK if r.quick else ""
+        n_seg = len(set(r.ev.segment.tolist()))
+        md_b.append(
+            [
+                r.model,
+                note,
+                label,
+                _fmt(px),
+                _fmt(py),
+                *[c.text() if c else "–" for c in ci],
+                _fmt(m.get("rmse_x")),
+                _fmt(m.get("rmse_y")),
+                str(len(r.ev.pred)),
+                str(n_seg),
+                r.meta.get("embedding_model_id") or "",
+            ]
+        )
+        csv_b.append(
+            [
+                r.model,
+                r.entry.version,
+                note,
+                r.quick,
+                label,
+                _fmt(px),
+                _fmt(py),
+                *[
+                    _fmt(v)
+                    for c in ci
+                    for v in ((c.value, c.low, c.high) if c else (None, None, None))
+                ],
+                _fmt(m.get("rmse_x")),
+                _fmt(m.get("rmse_y")),
+                len(r.ev.pred),
+                n_seg,
+                r.ev.dataset_id,
+                r.meta.get("embedding_model_id") or "",
+            ]
+        )
+    return md_h, md_b, csv_h, csv_b
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(len(rows), 2, figsize=(7, 3 * len(rows)), squeeze=False)
-    for i, r in enumerate(rows):
-        pred, true = r["entry"].predictions()  # (W, P, K)
-        for k, axis in enumerate(("x", "y")):
-            ax = axes[i, k]
-            ax.scatter(true[..., k].ravel(), pred[..., k].ravel(), s=2, alpha=0.3)
-            lim = [-2, 2]
-            ax.plot(lim, lim, color="grey", lw=1)
-            ax.set_xlim(lim)
-            ax.set_ylim(lim)
-            ax.set_title(f"{r['model']}: {axis} acc (m/s^2)", fontsize=9)
-            ax.set_xlabel("true")
-            ax.set_ylabel("predicted")
-    fig.tight_layout()
-    fig.savefig(path, dpi=70)
-    plt.close(fig)
+def difference_table(rows: list[Row], diffs: dict[str, dict[str, list[Interval]]]):
+    """``(md header, md body, csv header, csv body)`` of the differences to the references."""
+    axes = _axes(rows)
+    refs = [ref for ref in REFERENCES if ref in diffs]
+    md_h = ["model", *[f"Δ MAE {a} vs {ref}" for ref in refs for a in axes]]
+    csv_h = [
+        "model",
+        *[f"{c} {a} vs {ref}" for ref in refs for a in axes for c in ("diff", "low", "high")],
+    ]
+    md_b, csv_b = [], []
+    for r in rows:
+        cells, raw = [], []
+        for ref in refs:
+            d = diffs[ref].get(r.model)
+            for k in range(len(axes)):
+                iv = d[k] if d and k < len(d) else None
+                cells.append(iv.text(signed=True) if iv else "–")
+                raw += [_fmt(v) for v in ((iv.value, iv.low, iv.high) if iv else (None,) * 3)]
+        md_b.append([r.model + (" (QUICK)" if r.quick else ""), *cells])
+        csv_b.append([r.model, *raw])
+    return md_h, md_b, csv_h, csv_b
 
 
-def write_report(registry: Registry, out_dir: str = DEFAULT_OUT) -> str:
-    """Write the report files to ``out_dir``; returns the markdown path."""
-    rows = collect(registry)
-    if not rows:
-        raise FileNotFoundError(f"no trained models under {registry.root!r}: run drivecast train")
+def timing_table(rows: list[Row]):
+    """``(header, body)``: wall time and its parts, which add up (``other`` is the rest)."""
+    header = [
+        "model",
+        "wall s",
+        "data prep s",
+        "embedding s",
+        "fit s",
+        "epochs",
+        "s / epoch",
+        "in epochs s",
+        "fit outside epochs s",
+        "evaluate s",
+        "register s",
+        "other s",
+        "paper hours",
+    ]
+    body = []
+    for r in rows:
+        tm = r.meta.get("timing", {})
+        parts = [
+            tm.get(k)
+            for k in (
+                "data_seconds",
+                "embedding_seconds",
+                "fit_seconds",
+                "evaluate_seconds",
+                "register_seconds",
+            )
+        ]
+        wall = tm.get("wall_seconds")
+        other = wall - sum(p or 0.0 for p in parts) if wall is not None else None
+        in_ep = tm.get("epochs_seconds")
+        outside = tm["fit_seconds"] - in_ep if in_ep is not None else None
+        body.append(
+            [
+                r.model,
+                _fmt(wall, 2),
+                _fmt(parts[0], 2),
+                _fmt(parts[1], 2),
+                _fmt(parts[2], 2),
+                _fmt(tm.get("epochs")),
+                _fmt(tm.get("seconds_per_epoch"), 3),
+                _fmt(in_ep, 2),
+                _fmt(outside, 2),
+                _fmt(parts[3], 2),
+                _fmt(parts[4], 2),
+                _fmt(other, 2),
+                _fmt(PAPER_ROWS.get(r.model, (0, 0, 0, None))[3], 1),
+            ]
+        )
+    return header, body
+
+
+# ---------------------------------------------------------------------------- the report
+
+
+def write_report(
+    registry: Registry,
+    out_dir: str = DEFAULT_OUT,
+    dataset_id: str | None = None,
+    store: str | None = None,
+) -> str:
+    """Write the report files to ``out_dir``; returns the markdown path. NoModels when there
+    is nothing to report."""
+    dataset_id, rows = collect(registry, dataset_id, store)
     os.makedirs(out_dir, exist_ok=True)
-    mae_h = ["model", "paper row", "paper MAE x", "paper MAE y", "MAE x", "MAE y",
-             "RMSE x", "RMSE y", "test windows", "embedding model"]  # fmt: skip
-    mae_b = [[r["model"], r["paper_label"], _fmt(r["paper_mae_x"]), _fmt(r["paper_mae_y"]),
-              _fmt(r["mae_x"]), _fmt(r["mae_y"]), _fmt(r["rmse_x"]), _fmt(r["rmse_y"]),
-              _fmt(r["test_windows"]), r["embedding_model_id"] or ""] for r in rows]  # fmt: skip
-    time_h = ["model", "wall s (fit)", "epochs", "s / epoch", "embedding s (once)",
-              "tensor build s", "paper hours"]  # fmt: skip
-    time_b = [[r["model"], _fmt(r["fit_seconds"], 1), _fmt(r["epochs"]),
-               _fmt(r["seconds_per_epoch"], 3), _fmt(r["embedding_seconds"], 1),
-               _fmt(r["data_seconds"], 1), _fmt(r["paper_hours"], 1)] for r in rows]  # fmt: skip
-    _write_csv(os.path.join(out_dir, "mae.csv"), mae_h, mae_b)
+    cis = intervals(rows)
+    diffs = differences(rows)
+    md_h, md_b, csv_h, csv_b = mae_table(rows, cis)
+    dmd_h, dmd_b, dcsv_h, dcsv_b = difference_table(rows, diffs)
+    time_h, time_b = timing_table(rows)
+    _write_csv(os.path.join(out_dir, "mae.csv"), csv_h, csv_b)
+    _write_csv(os.path.join(out_dir, "differences.csv"), dcsv_h, dcsv_b)
     _write_csv(os.path.join(out_dir, "timing.csv"), time_h, time_b)
-    plot_learning_curves(rows, os.path.join(out_dir, "learning_curves.png"))
-    plot_pred_vs_true(rows, os.path.join(out_dir, "pred_vs_true.png"))
-    datasets = sorted({r["dataset_id"] for r in rows if r["dataset_id"]})
-    t12 = next((r for r in rows if r["model"] == "lstm_12"), None)
-    tall = next((r for r in rows if r["model"] == "lstm_all"), None)
-    lines = [
-        "# drivecast: the paper's table, rerun",
+    evals = [(r.model, r.ev) for r in rows]
+    curves = [(r.model, r.meta["history"]) for r in rows if r.meta.get("history")]
+    figs = []
+    if curves:
+        figures.learning_curves(curves, os.path.join(out_dir, "learning_curves.png"))
+        figs.append(("learning curves", "learning_curves.png"))
+    figures.pred_vs_true(evals, os.path.join(out_dir, "pred_vs_true.png"))
+    figures.mae_by_horizon(evals, os.path.join(out_dir, "mae_by_horizon.png"))
+    figs += [
+        ("predicted against true", "pred_vs_true.png"),
+        ("MAE by horizon", "mae_by_horizon.png"),
+    ]
+    shown = _time_plot_model(rows, cis)
+    if shown is not None:
+        figures.time_plot(shown.model, shown.ev, os.path.join(out_dir, "time_plot.png"))
+        figs.append((f"time plot ({shown.model})", "time_plot.png"))
+
+    quick = [r.model for r in rows if r.quick]
+    targets = rows[0].ev.target_names
+    lines = ["# drivecast: the paper's table, rerun", ""]
+    if quick:
+        lines += [
+            f"> **{QUICK}.** {len(quick)} of {len(rows)} models were trained with "
+            f"`--quick` (a few epochs, small models): {', '.join(quick)}. Their figures "
+            "test the pipeline, not the models.",
+            "",
+        ]
+    lines += [
+        f"Dataset {dataset_id} (recipe {rows[0].meta.get('recipe')}; targets "
+        f"{', '.join(figures.axis_label(t, k) for k, t in enumerate(targets))}). **The data "
+        "differ**: the paper's figures come from the Waymo Open Dataset v1 (32 training tars, "
+        "8 validation tars as test); ours from the store these models were trained on, so the "
+        "columns are not comparable one to one.",
         "",
-        f"Dataset(s): {', '.join(datasets)}. **The data differ**: the paper's figures come from "
-        "the Waymo Open Dataset v1 (32 training tars, 8 validation tars as test); ours from the "
-        "store these models were trained on, so the columns are not comparable one to one.",
+        "## Test MAE (m/s²)",
         "",
-        "## Test MAE (m/s^2), x = longitudinal, y = lateral",
+        "Mean absolute error over every test window and predicted frame, with its 95 % "
+        "segment-bootstrap interval (2,000 resamples of the test segments). `persist` holds "
+        "the last observed acceleration for all 5 future frames; `zero` predicts 0.",
         "",
-        *_table(mae_h, mae_b),
+        *_table(md_h, md_b),
+        "",
+        "## Differences to persistence and to lstm_12 (m/s²)",
+        "",
+        "Paired on the windows both models predicted; negative means lower error than the "
+        "reference. Intervals: 95 % segment bootstrap.",
+        "",
+        *_table(dmd_h, dmd_b),
         "",
         "## Orderings",
         "",
-        *comparisons(rows),
+        *orderings(rows, diffs),
         "",
         "## Training time",
         "",
-        "Wall seconds of the fit (early-stopped); embedding seconds are the one-off computation "
-        "of missing embeddings into the store's cache, shown apart; tensor build is the join of "
-        "the dataset with embeddings or images, once per kind of input.",
+        "Seconds of wall time per model and what they are made of: data prep (the join of the "
+        "dataset with embeddings or images, paid by the first model of each kind of input), "
+        "embedding (vectors missing from the store's cache, computed once), the fit (in the "
+        "epochs, and outside them: set-up, restoring the best weights, tree and IDM fits), the "
+        "test evaluation and the registration. `other` is whatever the parts leave of the "
+        "wall time, so each row adds up. The first torch model and the first tree model of a "
+        "process also pay their library's lazy imports, in `fit outside epochs` (torch's "
+        "optimiser imports torch._dynamo: seconds on a busy CPU).",
         "",
         *_table(time_h, time_b),
         "",
     ]
-    if t12 and tall and t12["seconds_per_epoch"] and tall["seconds_per_epoch"]:
-        ratio = tall["seconds_per_epoch"] / t12["seconds_per_epoch"]
-        lines += [f"lstm_all / lstm_12 per epoch: {ratio:.2f}x (the paper: 21x).", ""]
-    lines += ["![learning curves](learning_curves.png)", "",
-              "![predicted against true](pred_vs_true.png)", ""]  # fmt: skip
+    ds_s = {r.meta.get("timing", {}).get("dataset_seconds") for r in rows} - {None}
+    if ds_s:
+        lines += [
+            "Before the models, each session built (or found) the dataset once: "
+            + ", ".join(f"{s:.1f} s" for s in sorted(ds_s))
+            + ".",
+            "",
+        ]
+    by = {r.model: r.meta.get("timing", {}) for r in rows}
+    spe = {m: by.get(m, {}).get("seconds_per_epoch") for m in ("lstm_12", "lstm_all")}
+    if spe["lstm_12"] and spe["lstm_all"]:
+        lines += [
+            f"lstm_all / lstm_12 per epoch: {spe['lstm_all'] / spe['lstm_12']:.2f}x "
+            "(the paper: 21x).",
+            "",
+        ]
+    lines += ["## Figures", "", "Each also as PDF beside the PNG.", ""]
+    lines += [f"![{title}]({f})" + "\n" for title, f in figs]
     path = os.path.join(out_dir, "report.md")
     with open(path, "w") as f:
         f.write("\n".join(lines))
     return path
+
+
+def _time_plot_model(rows: list[Row], cis: dict[str, list[Interval]]) -> Row | None:
+    """The learned model with the lowest mean MAE over the targets (the time plot's)."""
+    learned = [r for r in rows if r.learned and len(r.ev.pred)]
+    if not learned:
+        return None
+    return min(learned, key=lambda r: np.mean([c.value for c in cis[r.model]]))

@@ -6,12 +6,21 @@ standardised targets ``(B, P, K)``; the loss is their mean squared error. After 
 validation loss decides early stopping (``patience`` epochs without improvement of at least
 ``min_delta``), and the weights of the best epoch are restored at the end. The test split is
 never read here.
+
+Nothing is recorded silently: without validation windows the history says so
+(``validation=False``, ``val_loss`` entries None, early stopping on the training loss, a
+warning logged), and a non-finite training or validation loss stops the fit with
+``TrainingDiverged`` instead of registering a model that learned NaN. ``on_epoch`` is called
+after every epoch with the history so far (the trainer's progress line).
 """
 
 from __future__ import annotations
 
 import copy
+import logging
+import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -21,9 +30,15 @@ from torch import Tensor, nn
 from training.data import Tensors
 from training.models import Normalizer
 
+log = logging.getLogger("drivecast.train")
+
+
+class TrainingDiverged(RuntimeError):
+    """A training or validation loss became NaN or infinite."""
+
 
 @dataclass(frozen=True)
-class TrainConfig:
+class FitConfig:
     """Optimisation settings (``quick``: a few epochs, for tests and smoke runs)."""
 
     epochs: int = 150
@@ -36,20 +51,24 @@ class TrainConfig:
     max_batches: int | None = None  # per epoch; None: all (the benchmark caps no-cache runs)
 
     @classmethod
-    def quick(cls, **kw) -> TrainConfig:
+    def quick(cls, **kw) -> FitConfig:
         return cls(**({"epochs": 3, "patience": 3} | kw))
 
 
 @dataclass
 class History:
-    """Per-epoch losses (MSE of standardised targets) and wall seconds."""
+    """Per-epoch losses (MSE of standardised targets) and wall seconds. ``best_epoch`` is
+    0-based (-1 before the first epoch); ``val_loss`` holds None for every epoch when there is
+    no validation split (``validation`` False). ``max_epochs`` is the configured limit."""
 
     train_loss: list[float] = field(default_factory=list)
-    val_loss: list[float] = field(default_factory=list)
+    val_loss: list[float | None] = field(default_factory=list)
     epoch_seconds: list[float] = field(default_factory=list)
     best_epoch: int = -1
     stopped_early: bool = False
     seconds: float = 0.0
+    validation: bool = True
+    max_epochs: int = 0
 
     @property
     def epochs(self) -> int:
@@ -82,10 +101,8 @@ def _loss(model: nn.Module, b: dict[str, Tensor], y_norm: Normalizer) -> Tensor:
     return nn.functional.mse_loss(pred, y_norm.transform(b["y"]))
 
 
-def _val_loss(model: nn.Module, t: Tensors, y_norm: Normalizer, cfg: TrainConfig) -> float:
+def _val_loss(model: nn.Module, t: Tensors, y_norm: Normalizer) -> float:
     n = len(t.splits["val"])
-    if n == 0:
-        return float("nan")
     model.eval()
     total = 0.0
     with torch.no_grad():
@@ -95,15 +112,22 @@ def _val_loss(model: nn.Module, t: Tensors, y_norm: Normalizer, cfg: TrainConfig
     return total / n
 
 
-def fit(model: nn.Module, t: Tensors, cfg: TrainConfig) -> tuple[Normalizer, History]:
+def fit(
+    model: nn.Module,
+    t: Tensors,
+    cfg: FitConfig,
+    on_epoch: Callable[[History], None] | None = None,
+) -> tuple[Normalizer, History]:
     """Train ``model`` on ``t``'s train split, early-stopped on val; returns the target
     normaliser (fitted on train targets) and the history. The model ends with its best
-    validation weights (the last epoch's when there is no validation split)."""
+    validation weights (the best training-loss epoch's when there is no validation split)."""
     torch.manual_seed(cfg.seed)
     g = torch.Generator().manual_seed(cfg.seed)
     y_norm = Normalizer().fit(t.splits["train"].y.numpy())
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    hist = History()
+    hist = History(validation=len(t.splits["val"]) > 0, max_epochs=cfg.epochs)
+    if not hist.validation:
+        log.warning("no validation windows: early stopping on the training loss")
     best, best_state, bad = float("inf"), None, 0
     n = len(t.splits["train"])
     start = time.perf_counter()
@@ -122,18 +146,25 @@ def fit(model: nn.Module, t: Tensors, cfg: TrainConfig) -> tuple[Normalizer, His
             opt.step()
             total, seen = total + loss.item() * len(idx), seen + len(idx)
         hist.train_loss.append(total / max(seen, 1))
-        val = _val_loss(model, t, y_norm, cfg)
+        val = _val_loss(model, t, y_norm) if hist.validation else None
         hist.val_loss.append(val)
         hist.epoch_seconds.append(time.perf_counter() - t0)
-        score = val if np.isfinite(val) else hist.train_loss[-1]
-        if score < best - cfg.min_delta:
+        score = hist.train_loss[-1] if val is None else val
+        if not math.isfinite(hist.train_loss[-1]) or not math.isfinite(score):
+            which = "training" if not math.isfinite(hist.train_loss[-1]) else "validation"
+            raise TrainingDiverged(f"{which} loss is {score} at epoch {epoch + 1}: the fit "
+                                   "diverged (nothing registered)")  # fmt: skip
+        improved = score < best - cfg.min_delta
+        if improved:
             best, bad, hist.best_epoch = score, 0, epoch
             best_state = copy.deepcopy(model.state_dict())
         else:
             bad += 1
-            if bad >= cfg.patience:
-                hist.stopped_early = True
-                break
+        if on_epoch is not None:
+            on_epoch(hist)
+        if not improved and bad >= cfg.patience:
+            hist.stopped_early = True
+            break
     if best_state is not None:
         model.load_state_dict(best_state)
     model.eval()

@@ -8,24 +8,25 @@ with the trainer's own ``fit`` (early-stopped on val) and scored by ``predict`` 
 there (that registration evaluates the cnn on test, as every registration does).
 """
 
-import dataclasses
 import sys
 import time
 
 import numpy as np
 import torch
 
-from training.jobs import Options, Session, arch_for
+from training.config import TrainingConfig
+from training.jobs import Session
 from training.models import build_model
 from training.train import fit, predict
+from training.trainers import arch_for
 
 
 def val_mae(session: Session, base: str, t, seed: int, **over) -> str:
-    o = dataclasses.replace(session.options, seed=seed, **over)
+    o = session.config.model_copy(update={"train_seed": seed, **over})
     torch.manual_seed(seed)
     model = build_model(base, **arch_for(base, t, o))
     t0 = time.perf_counter()
-    y_norm, h = fit(model, t, o.train_config())
+    y_norm, h = fit(model, t, o.fit_config())
     mae = np.abs(predict(model, t, "val", y_norm) - t.splits["val"].y.numpy()).mean(axis=(0, 1))
     return (
         f"val MAE x {mae[0]:.4f} y {mae[1]:.4f} | best epoch {h.best_epoch}/{h.epochs} "
@@ -36,7 +37,7 @@ def val_mae(session: Session, base: str, t, seed: int, **over) -> str:
 
 def main() -> None:
     store, models_dir, kinds, rates, seeds = sys.argv[1:6]
-    session = Session(Options(store=store, models_dir=models_dir, threads=2))
+    session = Session(TrainingConfig(store=store, models_dir=models_dir, threads=2))
     t12, _, _ = session.tensors(0)
     for seed in map(int, seeds.split(",")):
         print(f"lstm_12 seed {seed}:", val_mae(session, "lstm_12", t12, seed), flush=True)

@@ -18,8 +18,7 @@ _EXPORTS = {
     "EmbeddingSpec": "ids",
     "WeightsUnavailable": "ids",
     "model_id": "ids",
-    "add_embedding_arguments": "models",
-    "spec_from_args": "models",
+    "DEFAULT_EMBEDDING_MODEL": "ids",
 }
 
 __all__ = sorted(_EXPORTS)

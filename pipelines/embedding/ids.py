@@ -16,6 +16,9 @@ from pathlib import Path
 
 # Architecture -> width of the penultimate (pooled) features.
 FEATURE_DIMS: dict[str, int] = {"resnet18": 512, "resnet50": 2048, "resnet152": 2048}
+# The one default embedding model of every job (ETL, trainer, server). resnet50: ImageNet
+# features close to the paper's ResNet152V2 at a third of its CPU cost per image.
+DEFAULT_EMBEDDING_MODEL = "resnet50"
 # Bump whenever decode.py changes the pixels a model sees (geometry, interpolation, decode
 # reduction rule, normalisation): it is part of every model id, so old cache entries go stale.
 PREPROCESS_VERSION = 1
@@ -39,12 +42,12 @@ class WeightsUnavailable(RuntimeError):
 class EmbeddingSpec:
     """What determines an embedding: architecture, weights, seed (random only), input size.
 
-    ``model``: resnet18 | resnet50 | resnet152 (the paper used ResNet152V2, hence the default).
+    ``model``: resnet18 | resnet50 | resnet152 (default ``DEFAULT_EMBEDDING_MODEL``).
     ``weights``: "imagenet" | "random" | a state-dict path. ``seed``: used by "random" only.
     ``image_size``: side of the square model input in pixels.
     """
 
-    model: str = "resnet152"
+    model: str = DEFAULT_EMBEDDING_MODEL
     weights: str = "imagenet"
     seed: int = 0
     image_size: int = 224

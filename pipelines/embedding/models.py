@@ -17,7 +17,6 @@ Weights:
 
 from __future__ import annotations
 
-import argparse
 import os
 import threading
 from pathlib import Path
@@ -64,7 +63,7 @@ def _offline_message(spec: EmbeddingSpec, exc: BaseException) -> str:
         f"pre-seed the torch cache by copying {os.path.basename(w.url)} (from {w.url}) to "
         f"{imagenet_cache_path(spec.model)} (torch.hub.get_dir() is {torch.hub.get_dir()}; "
         "set TORCH_HOME to move it); or pass --weights PATH to a state dict file; or "
-        "--weights random (seeded by --embedding-seed, labelled random in the model id; "
+        "--weights random --seed N (seeded, labelled random in the model id; "
         "not pretrained, for tests and benchmarks only)."
     )
 
@@ -145,21 +144,3 @@ def clear_model_cache() -> None:
 def default_device() -> torch.device:
     """The GPU when one is present, else the CPU."""
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
-def add_embedding_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add --embedding-model, --weights, --embedding-seed, --image-size to a parser."""
-    parser.add_argument("--embedding-model", choices=sorted(FEATURE_DIMS), default="resnet152")
-    parser.add_argument(
-        "--weights",
-        default="imagenet",
-        help="imagenet (torchvision's pretrained, from the torch cache or downloaded), "
-        "random (seeded, labelled random in the model id) or PATH to a state dict",
-    )
-    parser.add_argument("--embedding-seed", type=int, default=0, help="seed for --weights random")
-    parser.add_argument("--image-size", type=int, default=224, help="model input side, pixels")
-
-
-def spec_from_args(args: argparse.Namespace) -> EmbeddingSpec:
-    """The EmbeddingSpec named by ``add_embedding_arguments``'s options."""
-    return EmbeddingSpec(args.embedding_model, args.weights, args.embedding_seed, args.image_size)

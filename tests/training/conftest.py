@@ -29,16 +29,19 @@ def tiny_store(tmp_path_factory) -> str:
 
 
 def quick_options(store: str, tmp_path: Path, **kw):
-    from training.jobs import Options
+    from training.config import TrainingConfig
 
-    return Options(store=store, models_dir=str(tmp_path / "models"), quick=True,
-                   resnet_image_size=32, threads=1, **kw)  # fmt: skip
+    # The store has no ETL vectors: camera models embed previews with a small random ResNet.
+    kw = {"embedding_model": "resnet18", "weights": "random", "image_size": 32} | kw
+    return TrainingConfig(store=store, models_dir=str(tmp_path / "models"), quick=True,
+                          threads=1, **kw)  # fmt: skip
 
 
 @pytest.fixture(scope="session")
 def trained(tiny_store, tmp_path_factory):
     """Every model of the table trained once in quick mode: ``(session, {name: entry})``."""
-    from training.jobs import MODELS, Session
+    from training.jobs import Session
+    from training.specs import MODELS
 
     session = Session(quick_options(tiny_store, tmp_path_factory.mktemp("trained")))
-    return session, {name: session.train(name) for name in MODELS}
+    return session, dict(zip(MODELS, session.train_all(tuple(MODELS)), strict=True))

@@ -2,15 +2,18 @@
 the no-cache mode embeds per batch and gives the same vectors."""
 
 import numpy as np
+import pytest
 import torch
 
 from training import encoder as enc
 from training.data import build_tensors
 from training.jobs import Session
 from training.models import build_model
-from training.train import TrainConfig, fit
+from training.train import FitConfig, fit
 
 from .conftest import quick_options
+
+pytestmark = pytest.mark.slow
 
 
 class Counting(enc.StoreCNN):
@@ -55,7 +58,7 @@ def test_training_reads_the_cache_and_never_runs_the_cnn(tiny_store, tmp_path):
     t = build_tensors(session.dataset, tiny_store, model.model_id, n_cameras=1)
     net = build_model("lstm_front", n_features=len(t.feature_names), n_targets=2, hidden=8,
                       emb_dim=t.emb_dim, cam_proj=4, cam_hidden=4)  # fmt: skip
-    fit(net, t, TrainConfig.quick())
+    fit(net, t, FitConfig.quick())
     assert model.calls == 0
 
 

@@ -31,6 +31,7 @@ def test_check_disjoint_raises_on_a_shared_segment():
         check_disjoint(["a", "b"], ["b", "c"])
 
 
+@pytest.mark.slow
 def test_evaluation_never_sees_a_training_segment(trained):
     session, entries = trained
     t, _, _ = session.tensors()
@@ -44,6 +45,7 @@ def test_evaluation_never_sees_a_training_segment(trained):
         assert e.metrics()["n_windows"] == len(t.splits["test"])
 
 
+@pytest.mark.slow
 def test_stored_metrics_are_those_of_the_stored_predictions(trained):
     _, entries = trained
     e = entries["lstm_12"]

@@ -7,10 +7,13 @@ import torch
 
 from feature_store import catalog
 from training.checkpoint import load_checkpoint
-from training.jobs import MODELS, Session, evaluate_entry
+from training.jobs import Session, evaluate_entry
+from training.specs import MODELS
 from training.train import predict
 
 from .conftest import quick_options
+
+pytestmark = pytest.mark.slow
 
 TORCH_MODELS = ("nn", "cnn", "nn_cnn", "lstm_12", "lstm_front", "lstm_all", "lstm_all-cnnenc")
 
@@ -79,7 +82,7 @@ def test_embeddings_are_joined_by_segment_timestamp_and_camera(trained):
     for c, cam in enumerate(t.cameras):
         vec = (
             catalog.query(
-                session.options.store,
+                session.config.store,
                 f"SELECT embedding FROM embeddings WHERE model_id = '{t.embedding_model_id}' "
                 f"AND segment = '{seg}' AND timestamp_micros = {ts} AND camera = '{cam}'",
             )
@@ -95,7 +98,7 @@ def test_checkpoint_round_trip_gives_identical_predictions(trained, name):
     session, entries = trained
     e = entries[name]
     before, _ = e.predictions()
-    evaluate_entry(e, session.options.store)  # rebuilds from the checkpoint alone
+    evaluate_entry(e, session.config.store)  # rebuilds from the checkpoint alone
     after, _ = e.predictions()
     np.testing.assert_array_equal(before, after)
 
@@ -127,3 +130,63 @@ def test_image_model_on_a_store_without_previews_says_why(tmp_path):
     session.train("lstm_12")  # numbers alone train
     with pytest.raises(ValueError, match="no FRONT previews"):
         session.train("cnn")
+
+
+def test_progress_is_one_line_per_epoch(tiny_store, tmp_path, caplog):
+    import logging
+    import re
+
+    caplog.set_level(logging.INFO, logger="drivecast.train")
+    session = Session(quick_options(tiny_store, tmp_path, epochs=2))
+    session.train_all(("persist", "lstm_12"))
+    lines = [r.getMessage() for r in caplog.records if r.name == "drivecast.train"]
+    pattern = (r"model 2/2 lstm_12: epoch (\d)/2 train \d+\.\d{4} val \d+\.\d{4} best epoch \d "
+               r"\d+\.\d\d s/epoch ETA <= \d+ s")  # fmt: skip
+    epochs = [re.fullmatch(pattern, line) for line in lines]
+    assert [m.group(1) for m in epochs if m] == ["1", "2"]
+    assert any(line.startswith("model 1/2 persist v") for line in lines)
+
+
+def _without_val(t):
+    import dataclasses
+
+    from training.data import Split
+
+    v = t.splits["val"]
+    empty = Split(v.x[:0], v.y[:0], v.obs[:0], v.segment[:0], v.x_raw[:0])
+    return dataclasses.replace(t, splits=t.splits | {"val": empty})
+
+
+def test_no_validation_split_is_said_not_recorded_as_nan(trained, caplog):
+    import json
+
+    from training.models import build_model
+    from training.train import FitConfig, fit
+
+    session, _ = trained
+    t = _without_val(session.tensors()[0])
+    model = build_model("lstm_12", n_features=len(t.feature_names), n_targets=2, hidden=8)
+    _, h = fit(model, t, FitConfig.quick(epochs=2))
+    assert not h.validation and h.val_loss == [None, None]
+    assert "null" in json.dumps(h.to_dict()) and "NaN" not in json.dumps(h.to_dict())
+    assert "no validation windows" in caplog.text
+
+
+def test_a_diverging_fit_stops_and_registers_nothing(trained):
+    from torch import nn
+
+    from training.train import FitConfig, TrainingDiverged, fit
+
+    class NaNModel(nn.Module):
+        inputs = ("x",)
+
+        def __init__(self):
+            super().__init__()
+            self.w = nn.Parameter(torch.ones(1))
+
+        def forward(self, x):
+            return x[:, :5, :2] * self.w * float("nan")
+
+    session, _ = trained
+    with pytest.raises(TrainingDiverged, match="training loss is nan at epoch 1"):
+        fit(NaNModel(), session.tensors()[0], FitConfig.quick())

@@ -2,9 +2,13 @@
 
 import argparse
 
+import pytest
+
 from training import cli
 
 from .conftest import tiny_store  # noqa: F401 (fixture)
+
+pytestmark = pytest.mark.slow
 
 
 def run(argv: list[str]) -> int:
@@ -23,7 +27,7 @@ def test_train_evaluate_report_and_list(tiny_store, tmp_path, capsys):  # noqa: 
     assert any(line.split()[:2] == ["lstm_12", "v0001"]
                for line in capsys.readouterr().out.splitlines())  # fmt: skip
     assert run(["evaluate", "--store", tiny_store, "--models-dir", models]) == 0
-    assert "lstm_12 v0001: MAE x" in capsys.readouterr().out
+    assert "lstm_12:v0001 on corrected-" in capsys.readouterr().out
     out = tmp_path / "reports"
     assert run(["report", "--models-dir", models, "--out", str(out)]) == 0
     assert (out / "report.md").exists() and (out / "mae.csv").exists()

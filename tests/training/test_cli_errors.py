@@ -1,0 +1,91 @@
+"""A user's mistake on a training verb is one line on stderr and exit 2, never a traceback."""
+
+import pytest
+
+from drivecast.cli import main
+
+
+def run(argv, capsys):
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse refusals
+        code = exc.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["train", "--store", "{missing}"],
+        ["evaluate", "--store", "{missing}"],
+        ["report", "--store", "{missing}"],
+        ["dataset", "build", "--store", "{missing}"],
+    ],
+)
+def test_a_missing_store_names_the_path_and_how_to_create_it(argv, tmp_path, capsys):
+    missing = str(tmp_path / "no-store")
+    code, out, err = run([a.format(missing=missing) for a in argv], capsys)
+    assert code == 2 and out == ""
+    assert err.count("\n") == 1 and f"no store at {missing}" in err and "drivecast etl" in err
+
+
+def test_an_empty_store_is_one_line(tmp_path, capsys):
+    (tmp_path / "store").mkdir()
+    code, _, err = run(["train", "--store", str(tmp_path / "store")], capsys)
+    assert code == 2 and err.count("\n") == 1 and "holds no frames" in err
+
+
+def test_report_without_models_says_run_train(tmp_path, capsys):
+    models = str(tmp_path / "models")
+    code, _, err = run(["report", "--models-dir", models, "--out", str(tmp_path / "r")], capsys)
+    assert code == 2
+    assert err.strip() == f"drivecast report: no models in {models}: run drivecast train"
+
+
+@pytest.mark.parametrize("epochs", ["0", "-1", "x"])
+def test_train_refuses_epochs_below_one(epochs, tmp_path, capsys):
+    code, _, err = run(["train", "--store", str(tmp_path), "--epochs", epochs], capsys)
+    assert code == 2 and "--epochs" in err and "Traceback" not in err
+
+
+def test_config_file_unknown_key_and_bad_value(tmp_path, capsys):
+    (tmp_path / "frames").mkdir()
+    (tmp_path / "frames" / "x.parquet").write_bytes(b"")  # the store check only looks
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text(f"store: {tmp_path}\nepoch: 3\n")
+    code, _, err = run(["train", "--config", str(cfg)], capsys)
+    assert code == 2 and "epoch: Extra inputs are not permitted" in err
+    cfg.write_text(f"store: {tmp_path}\nepochs: 0\n")
+    code, _, err = run(["train", "--config", str(cfg)], capsys)
+    assert code == 2 and "epochs: Input should be greater than or equal to 1" in err
+    cfg.write_text("- a list\n")
+    code, _, err = run(["train", "--config", str(cfg)], capsys)
+    assert code == 2 and "mapping" in err
+    code, _, err = run(["train", "--config", str(tmp_path / "nope.yaml")], capsys)
+    assert code == 2 and "nope.yaml" in err and err.count("\n") == 1
+    code, _, err = run(["train", "--store", str(tmp_path), "--model", "lstm_13"], capsys)
+    assert code == 2 and "unknown model 'lstm_13'" in err
+
+
+def test_help_shows_the_registries_choices_and_defaults(capsys):
+    code, out, _ = run(["train", "--help"], capsys)
+    assert code == 0
+    flat = " ".join(out.split())
+    assert "{corrected,paper}" in flat and "default: corrected" in flat
+    assert "{resnet152,resnet18,resnet50}" in flat and "persist, zero, idm" in flat
+    assert "--seed SEED seed of --weights random, as for drivecast etl" in flat
+    assert "--resnet" not in flat
+
+
+def test_config_values_and_flags(tmp_path):
+    from drivecast.config import load_config
+    from training.config import TrainingConfig
+
+    cfg = tmp_path / "t.yaml"
+    cfg.write_text("recipe: paper\nmodels: [persist, lstm_12]\nquick: true\n")
+    c = load_config(TrainingConfig, str(cfg), {"quick": None, "train_seed": 3})
+    assert (c.recipe, c.model_names, c.quick, c.train_seed) == ("paper", ("persist", "lstm_12"),
+                                                                True, 3)  # fmt: skip
+    assert TrainingConfig().model_names[:2] == ("persist", "zero")
+    assert not TrainingConfig().embedding_given and TrainingConfig(seed=1).embedding_given

@@ -1,0 +1,41 @@
+"""The segment bootstrap: intervals around the mean, resampling whole segments, honest orders."""
+
+import numpy as np
+import pytest
+
+from training.uncertainty import Interval, ordering, segment_bootstrap
+
+
+def test_interval_brackets_the_mean_and_resamples_segments_not_windows():
+    rng = np.random.default_rng(1)
+    seg = np.repeat([f"s{i}" for i in range(20)], 50)  # 20 segments x 50 windows
+    offsets = rng.normal(0, 1.0, 20)  # a per-segment error level dominates
+    err = np.repeat(offsets, 50) + rng.normal(0, 0.01, len(seg))
+    (ci,) = segment_bootstrap(err, seg)
+    assert ci.low < ci.value < ci.high
+    # The spread is that of 20 segment levels, not of 1,000 independent windows.
+    (by_window,) = segment_bootstrap(err, np.arange(len(err)).astype(str))
+    assert ci.high - ci.low > 3 * (by_window.high - by_window.low)
+    sd = offsets.std(ddof=1) / np.sqrt(20)
+    assert 0.7 * 3.92 * sd < ci.high - ci.low < 1.3 * 3.92 * sd
+
+
+def test_columns_are_separate_and_seeded():
+    seg = np.repeat(["a", "b", "c", "d"], 3)
+    v = np.stack([np.arange(12.0), np.zeros(12)], axis=1)
+    a, b = segment_bootstrap(v, seg)
+    assert b == Interval(0.0, 0.0, 0.0) and a.value == pytest.approx(5.5)
+    assert segment_bootstrap(v, seg) == [a, b]  # same seed, same draws
+
+
+def test_one_segment_gives_no_spread_and_mismatches_are_refused():
+    (ci,) = segment_bootstrap(np.array([1.0, 3.0]), np.array(["a", "a"]))
+    assert (ci.low, ci.value, ci.high) == (2.0, 2.0, 2.0)
+    with pytest.raises(ValueError, match="3 windows but 2"):
+        segment_bootstrap(np.zeros(3), np.array(["a", "b"]))
+
+
+def test_ordering_is_stated_only_outside_the_noise():
+    assert "within noise" in ordering("a", "b", Interval(-0.01, -0.03, 0.01))
+    assert ordering("a", "b", Interval(-0.02, -0.03, -0.01)).startswith("a beats b")
+    assert ordering("a", "b", Interval(0.02, 0.01, 0.03)).startswith("b beats a")

@@ -1,0 +1,106 @@
+"""The typed configuration of ``drivecast train``: a YAML file (``--config``) plus flags.
+
+Loaded with ``drivecast.config.load_config`` like the ETL's: unknown keys are errors, every
+value is checked here (``epochs`` >= 1, a known recipe, model and embedding model), and the
+resolved config is written into every registered model's ``meta.json`` (``options``).
+
+The embedding settings mean what they mean for ``drivecast etl``: ``embedding_model``,
+``weights`` and ``seed`` name the embedding model (its ``model_id``) whose vectors the camera
+models read. Left unset, the trainer uses the embedding model whose ETL vectors the store holds
+for every image it needs (``DEFAULT_EMBEDDING_MODEL``'s first when several do); when the store
+holds none, it runs ``DEFAULT_EMBEDDING_MODEL`` with ``imagenet`` weights (the ETL's defaults)
+on the previews. ``train_seed`` seeds the models' initialisation, shuffling and ensembles.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from feature_store.registry import DEFAULT_RECIPE, RECIPES
+from pipelines.embedding.ids import DEFAULT_EMBEDDING_MODEL, FEATURE_DIMS
+from training.specs import MODELS
+
+DEFAULT_WEIGHTS = "imagenet"  # the ETL's default (drivecast.config.ETLConfig)
+
+
+class TrainingConfig(BaseModel):
+    """Everything a training session uses; ``quick`` shrinks models and epochs (smoke runs)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    store: str = Field("data/store", description="feature store folder")
+    models_dir: str = Field("data/models", description="model registry")
+    datasets_dir: str | None = Field(None, description="default <store>/datasets")
+    recipe: str = Field(DEFAULT_RECIPE, description="a recipe of feature_store/registry.py")
+    models: list[str] = Field(["all"], description="model names, or all")
+    quick: bool = Field(False, description="few epochs, small models: a smoke run")
+    cell: Literal["lstm", "gru"] = "lstm"
+    epochs: int | None = Field(None, ge=1, description="maximum epochs (default 150; quick 3)")
+    train_seed: int = Field(0, description="seed of initialisation, shuffling, ensembles")
+    embedding_model: str | None = Field(None, description="resnet18 | resnet50 | resnet152")
+    weights: str | None = Field(None, description="imagenet | random | PATH to a state dict")
+    seed: int | None = Field(None, description="seed of --weights random")
+    image_size: int = Field(224, ge=32, le=2048, description="embedding model input side, px")
+    embedding_cache: bool = Field(True, description="False: re-embed per batch (benchmark)")
+    # Dropout on the camera models' embeddings (training only). 0.6 was chosen on the
+    # validation split of a 36-segment world (docs/EXPERIMENTS.md): without it the camera
+    # channels memorised the training segments and lost to lstm_12.
+    cam_dropout: float = Field(0.6, ge=0.0, lt=1.0)
+    threads: int | None = Field(None, ge=1, description="torch CPU threads")
+    # OpenMP threads busy-wait: on a shared 2-core machine one tree thread was 5-10x faster.
+    tree_jobs: int = Field(1, ge=1, description="XGBoost / LightGBM / scikit-learn threads")
+    max_batches: int | None = Field(None, ge=1, description="per epoch (benchmarks)")
+    report_dir: str | None = Field(None, description="also write the report here")
+
+    @field_validator("recipe")
+    @classmethod
+    def _known_recipe(cls, v: str) -> str:
+        if v not in RECIPES:
+            raise ValueError(f"unknown recipe {v!r}; one of {', '.join(RECIPES)}")
+        return v
+
+    @field_validator("models")
+    @classmethod
+    def _known_models(cls, v: list[str]) -> list[str]:
+        bad = [n for n in v if n != "all" and n not in MODELS]
+        if bad:
+            raise ValueError(f"unknown model {bad[0]!r}; one of all, {', '.join(MODELS)}")
+        if not v:
+            raise ValueError("name at least one model (or all)")
+        return v
+
+    @field_validator("embedding_model")
+    @classmethod
+    def _known_embedding(cls, v: str | None) -> str | None:
+        if v is not None and v not in FEATURE_DIMS:
+            raise ValueError(f"unknown embedding model {v!r}; one of {', '.join(FEATURE_DIMS)}")
+        return v
+
+    @property
+    def model_names(self) -> tuple[str, ...]:
+        """The models to train, in the registry's order for ``all``."""
+        return tuple(MODELS) if "all" in self.models else tuple(self.models)
+
+    @property
+    def embedding_given(self) -> bool:
+        """Whether any embedding setting was given (else the store's ETL vectors are used)."""
+        return any(v is not None for v in (self.embedding_model, self.weights, self.seed))
+
+    def embedding_settings(self) -> tuple[str, str, int]:
+        """``(model, weights, seed)`` of the embedding model the settings name (defaults filled)."""
+        return (
+            self.embedding_model or DEFAULT_EMBEDDING_MODEL,
+            self.weights or DEFAULT_WEIGHTS,
+            0 if self.seed is None else self.seed,
+        )
+
+    def fit_config(self):
+        """The optimisation settings of one torch fit (training/train.py)."""
+        from training.train import FitConfig
+
+        kw: dict[str, Any] = {"seed": self.train_seed, "max_batches": self.max_batches}
+        if self.epochs is not None:
+            kw["epochs"] = self.epochs
+        return FitConfig.quick(**kw) if self.quick else FitConfig(**kw)

@@ -1,0 +1,203 @@
+"""The report's figures, each written as PNG (150 dpi) and PDF, accelerations in m/s^2.
+
+- ``learning_curves``: train and validation loss per epoch of each torch model, integer epoch
+  ticks (epochs counted from 1), a labelled line at the best epoch (the weights kept).
+- ``pred_vs_true``: predicted against true acceleration per model and target, all horizons,
+  axes scaled to the data (equal on both axes), the identity line, the panel's MAE written on it.
+- ``mae_by_horizon``: MAE against the horizon (1..P frames after the last observed one), one
+  line per model, one panel per target.
+- ``time_plot``: the paper's figure: predicted and true acceleration against frame index for a
+  few test segments, the y axis fixed to [-2, 2] m/s^2 as in the paper.
+
+``plot_time_series(ax, ...)`` draws one panel of the time plot on any matplotlib Axes and
+``segment_series`` extracts its arrays from an Evaluation, so other figures (the browser's
+video) draw the same thing.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+import numpy as np
+
+from training.evaluate import Evaluation
+
+DPI = 150
+TIME_PLOT_YLIM = (-2.0, 2.0)  # m/s^2, the paper's time plot only
+UNIT = "m/s²"
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save(fig, path_png: str) -> list[str]:
+    """Write ``fig`` as PNG (``DPI``) and as PDF beside it; returns both paths."""
+    pdf = os.path.splitext(path_png)[0] + ".pdf"
+    fig.savefig(path_png, dpi=DPI, bbox_inches="tight")
+    fig.savefig(pdf, bbox_inches="tight")
+    _plt().close(fig)
+    return [path_png, pdf]
+
+
+def axis_label(target: str, index: int) -> str:
+    """``x (accel_long_mps2)``: the paper's component letter and the column."""
+    return f"{'xyz'[index]} ({target})" if index < 3 else target
+
+
+def _grid(n: int, cols: int, w: float, h: float):
+    plt = _plt()
+    cols = max(1, min(n, cols))
+    rows = max(1, (n + cols - 1) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(w * cols, h * rows), squeeze=False)
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    return fig, list(axes.flat)
+
+
+def learning_curves(curves: Sequence[tuple[str, dict]], path: str) -> list[str]:
+    """``curves``: (model, history dict of training/train.py) per torch model."""
+    from matplotlib.ticker import MaxNLocator
+
+    fig, axes = _grid(len(curves), 4, 4.0, 3.0)
+    for ax, (name, h) in zip(axes, curves, strict=False):
+        epochs = np.arange(1, len(h["train_loss"]) + 1)
+        ax.plot(epochs, h["train_loss"], marker=".", label="train")
+        if h.get("validation", True) and any(v is not None for v in h["val_loss"]):
+            val = [np.nan if v is None else v for v in h["val_loss"]]
+            ax.plot(epochs, val, marker=".", label="validation")
+        if h["best_epoch"] >= 0:
+            best = h["best_epoch"] + 1
+            ax.axvline(best, color="grey", ls=":", lw=1, label=f"best epoch {best}")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("epoch")
+        ax.set_ylabel("MSE of standardised targets")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return save(fig, path)
+
+
+def pred_vs_true(evals: Sequence[tuple[str, Evaluation]], path: str) -> list[str]:
+    """Predicted against true per model (rows) and target (columns), every horizon."""
+    plt = _plt()
+    k = max(len(ev.target_names) for _, ev in evals)
+    fig, axes = plt.subplots(len(evals), k, figsize=(3.4 * k, 3.2 * len(evals)), squeeze=False)
+    for i, (name, ev) in enumerate(evals):
+        for j, target in enumerate(ev.target_names):
+            ax = axes[i, j]
+            true, pred = ev.true[..., j].ravel(), ev.pred[..., j].ravel()
+            ax.scatter(true, pred, s=2, alpha=0.3, rasterized=True)
+            both = np.concatenate([true, pred])
+            lo, hi = (float(both.min()), float(both.max())) if both.size else (-1.0, 1.0)
+            pad = 0.05 * (hi - lo or 1.0)
+            lim = (lo - pad, hi + pad)
+            ax.plot(lim, lim, color="grey", lw=1)
+            ax.set_xlim(lim)
+            ax.set_ylim(lim)
+            ax.set_aspect("equal")
+            mae = float(np.abs(pred - true).mean()) if true.size else float("nan")
+            ax.text(
+                0.04,
+                0.96,
+                f"MAE {mae:.3f} {UNIT}",
+                transform=ax.transAxes,
+                va="top",
+                fontsize=8,
+                bbox={"facecolor": "white", "alpha": 0.8, "lw": 0},
+            )
+            ax.set_title(f"{name}: {axis_label(target, j)}", fontsize=9)
+            ax.set_xlabel(f"true ({UNIT})")
+            ax.set_ylabel(f"predicted ({UNIT})")
+        for j in range(len(ev.target_names), k):
+            axes[i, j].axis("off")
+    fig.tight_layout()
+    return save(fig, path)
+
+
+def mae_by_horizon(evals: Sequence[tuple[str, Evaluation]], path: str) -> list[str]:
+    """MAE against horizon (1..P), a line per model, a panel per target."""
+    plt = _plt()
+    targets = max((ev.target_names for _, ev in evals), key=len)
+    fig, axes = plt.subplots(1, len(targets), figsize=(4.5 * len(targets), 3.5), squeeze=False)
+    for j, target in enumerate(targets):
+        ax = axes[0, j]
+        for name, ev in evals:
+            if j >= len(ev.target_names):
+                continue
+            per = np.abs(ev.pred[..., j] - ev.true[..., j]).mean(axis=0)  # (P,)
+            ax.plot(np.arange(1, len(per) + 1), per, marker="o", ms=3, label=name)
+        ax.set_xticks(np.arange(1, ev.pred.shape[1] + 1))
+        ax.set_xlabel("horizon (frames after the last observed, 0.1 s each)")
+        ax.set_ylabel(f"test MAE ({UNIT})")
+        ax.set_title(axis_label(target, j), fontsize=9)
+        ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    return save(fig, path)
+
+
+def segment_series(
+    ev: Evaluation, segment: str, target: int, horizon: int = 1
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(frame_index, true, predicted)`` of one segment, in frame order: the prediction made
+    ``horizon`` frames ahead, placed at the frame it predicts (last observed + ``horizon``)."""
+    sel = np.flatnonzero(ev.segment == segment)
+    order = sel[np.argsort(ev.frame_index[sel], kind="stable")]
+    frames = ev.frame_index[order].astype(np.int64) + horizon
+    return frames, ev.true[order, horizon - 1, target], ev.pred[order, horizon - 1, target]
+
+
+def plot_time_series(
+    ax,
+    frames: np.ndarray,
+    true: np.ndarray,
+    pred: np.ndarray,
+    ylabel: str,
+    title: str = "",
+    ylim: tuple[float, float] | None = TIME_PLOT_YLIM,
+    label: str = "predicted",
+) -> None:
+    """One panel of the paper's time plot on ``ax``: true and predicted acceleration (m/s^2)
+    against frame index."""
+    ax.plot(frames, true, color="black", lw=1.2, label="true")
+    ax.plot(frames, pred, color="tab:red", lw=1.0, ls="--", label=label)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
+    ax.set_xlabel("frame index")
+    ax.set_ylabel(f"{ylabel} ({UNIT})")
+    if title:
+        ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="upper right")
+
+
+def time_plot(
+    name: str, ev: Evaluation, path: str, n_segments: int = 3, horizon: int = 1
+) -> list[str]:
+    """The paper's time plot of model ``name``: ``n_segments`` test segments (the ones with
+    the most windows) × the first two targets (x and y)."""
+    plt = _plt()
+    segs, counts = np.unique(ev.segment.astype(str), return_counts=True)
+    chosen = [segs[i] for i in np.argsort(-counts, kind="stable")[:n_segments]]
+    k = min(2, len(ev.target_names))
+    fig, axes = plt.subplots(len(chosen), k, figsize=(6.0 * k, 2.6 * len(chosen)), squeeze=False)
+    for i, seg in enumerate(chosen):
+        for j in range(k):
+            frames, true, pred = segment_series(ev, seg, j, horizon)
+            short = seg if len(seg) <= 28 else seg[:25] + "..."
+            plot_time_series(
+                axes[i, j],
+                frames,
+                true,
+                pred,
+                axis_label(ev.target_names[j], j),
+                f"{name}, {short}",
+                label=f"predicted ({horizon} ahead)",
+            )
+    fig.tight_layout()
+    return save(fig, path)

@@ -1,0 +1,189 @@
+"""One way to predict with a registered model: ``load(entry) -> Predictor``.
+
+The evaluation, the report and the server all predict through a ``Predictor``, so a served
+prediction cannot mean something else than an evaluated one. A Predictor is built from the
+checkpoint alone (training/checkpoint.py), which describes itself: the recipe (its full
+definition, so the server can apply the same smoothing), the input feature and target names in
+order, the window lengths, the normalisation fitted on the training split, the embedding model
+id and preparation of camera models, and the FRONT image size of image models.
+
+``Predictor.predict(x_raw, emb=None, img=None)`` takes raw windows, exactly as the dataset
+builder makes them from the store (smoothed as the recipe says, unnormalised):
+
+- ``x_raw`` (B, T, F) float32, the ``feature_names`` columns of T = ``past`` frames, oldest first;
+- ``emb`` (B, T, C, D) float32, the embedding model's raw vectors of the ``cameras`` (camera
+  models only);
+- ``img`` (B, 3, H, W) uint8 RGB, the last observed frame's FRONT preview resized to
+  ``image_hw`` with ``training.data.decode_previews`` (image models only);
+
+and returns (B, P, K) float32 accelerations in m/s^2 (``target_names``, P = ``future``).
+``predict_split(tensors, split)`` is the same computation over a built dataset's split.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from training.baselines import TreeBaseline
+from training.checkpoint import Model, load_checkpoint
+from training.data import EmbeddingPrep, Tensors
+from training.idm import IDM, idm_predict
+from training.models import Normalizer
+from training.trivial import TrivialBaseline
+
+_BATCH = 512
+
+
+@dataclass
+class Predictor:
+    """A fitted model with its normalisers and provenance (see the module docstring)."""
+
+    model: Model
+    meta: dict[str, Any]
+    x_norm: Normalizer | None = None
+    y_norm: Normalizer | None = None
+    emb_prep: EmbeddingPrep | None = None
+    name: str = ""
+    version: str = ""
+    _inputs: tuple[str, ...] = field(default=(), init=False)
+
+    def __post_init__(self) -> None:
+        self._inputs = tuple(getattr(self.model, "inputs", ("x",)))
+
+    # ------------------------------------------------------------------------ description
+
+    @property
+    def kind(self) -> str:
+        """``torch`` | ``tree`` | ``idm`` | ``trivial``."""
+        if isinstance(self.model, TreeBaseline):
+            return "tree"
+        if isinstance(self.model, IDM):
+            return "idm"
+        if isinstance(self.model, TrivialBaseline):
+            return "trivial"
+        return "torch"
+
+    @property
+    def feature_names(self) -> list[str]:
+        return list(self.meta["feature_names"])
+
+    @property
+    def target_names(self) -> list[str]:
+        return list(self.meta["target_names"])
+
+    @property
+    def recipe(self) -> str:
+        return self.meta["recipe"]
+
+    @property
+    def past(self) -> int:
+        return int(self.meta["past"])
+
+    @property
+    def future(self) -> int:
+        return int(self.meta["future"])
+
+    @property
+    def cameras(self) -> list[str]:
+        return list(self.meta.get("cameras") or [])
+
+    @property
+    def embedding_model_id(self) -> str | None:
+        return self.meta.get("embedding_model_id")
+
+    @property
+    def image_hw(self) -> tuple[int, int] | None:
+        hw = self.meta.get("image_hw")
+        return tuple(hw) if hw else None
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        """What ``predict`` needs besides ``x_raw``: a subset of ``("x", "emb", "img")``."""
+        return self._inputs
+
+    def describe(self) -> dict[str, Any]:
+        """What a client must send and gets back (JSON-able)."""
+        return {
+            "name": self.name,
+            "version": self.version,
+            "kind": self.kind,
+            "recipe": self.recipe,
+            "dataset_id": self.meta.get("dataset_id"),
+            "feature_names": self.feature_names,
+            "target_names": self.target_names,
+            "past": self.past,
+            "future": self.future,
+            "inputs": list(self.inputs),
+            "cameras": self.cameras,
+            "embedding_model_id": self.embedding_model_id,
+            "image_hw": list(self.image_hw) if self.image_hw else None,
+        }
+
+    # ------------------------------------------------------------------------ predicting
+
+    def predict(
+        self, x_raw: np.ndarray, emb: np.ndarray | None = None, img: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Raw windows → (B, P, K) float32 m/s^2 (shapes in the module docstring)."""
+        x_raw = np.asarray(x_raw, np.float32)
+        if x_raw.ndim != 3 or x_raw.shape[1:] != (self.past, len(self.feature_names)):
+            raise ValueError(
+                f"x_raw must be (B, {self.past}, {len(self.feature_names)}), got {x_raw.shape}"
+            )
+        if self.kind != "torch":
+            return self._numpy(x_raw)
+        batch: dict[str, torch.Tensor] = {"x": torch.from_numpy(self.x_norm.transform(x_raw))}
+        if "emb" in self.inputs:
+            if emb is None:
+                raise ValueError(f"{self.name} reads camera embeddings {self.cameras}: pass emb")
+            batch["emb"] = torch.from_numpy(self.emb_prep.transform(np.asarray(emb, np.float32)))
+        if "img" in self.inputs:
+            if img is None:
+                raise ValueError(f"{self.name} reads the FRONT image: pass img")
+            batch["img"] = torch.as_tensor(np.asarray(img))
+        return self._forward(batch)
+
+    def predict_split(self, t: Tensors, split: str) -> np.ndarray:
+        """Predictions over ``split`` of tensors built with this predictor's normalisers."""
+        s = t.splits[split]
+        if self.kind != "torch":
+            return self._numpy(s.x_raw)
+        out = [np.zeros((0, self.future, len(self.target_names)), np.float32)]
+        for start in range(0, len(s), _BATCH):
+            idx = torch.arange(start, min(start + _BATCH, len(s)))
+            out.append(self._forward(t.batch(split, idx, self.inputs)))
+        return np.concatenate(out)
+
+    def _numpy(self, x_raw: np.ndarray) -> np.ndarray:
+        if isinstance(self.model, TrivialBaseline):
+            return self.model.predict(x_raw)
+        if isinstance(self.model, IDM):
+            return idm_predict(self.model, self.recipe, self.feature_names, x_raw)
+        return self.model.predict(self.x_norm.transform(x_raw))  # trees read normalised x
+
+    def _forward(self, batch: dict[str, torch.Tensor]) -> np.ndarray:
+        self.model.eval()
+        with torch.no_grad():
+            out = self.model(**{k: batch[k] for k in self.inputs})  # (B, P, K) standardised
+        return self.y_norm.inverse_transform(out).numpy()
+
+
+def load(entry) -> Predictor:
+    """The Predictor of a registry Entry (or anything with ``checkpoint``, ``name``,
+    ``version``), rebuilt from its checkpoint alone."""
+    model, norms, meta = load_checkpoint(entry.checkpoint)
+    norms = norms or {}
+    prep = meta.get("emb_prep")
+    return Predictor(
+        model,
+        meta,
+        x_norm=norms.get("x"),
+        y_norm=norms.get("y"),
+        emb_prep=EmbeddingPrep.from_state_dict(prep) if prep else None,
+        name=entry.name,
+        version=entry.version,
+    )

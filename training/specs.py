@@ -1,0 +1,75 @@
+"""The model names the trainer knows, and what each one reads: plain data, importable without torch.
+
+A name fixes the kind of trainer (training/trainers.py), the inputs and, for the camera models,
+where the embeddings come from:
+
+- ``persist``, ``zero``: the trivial baselines (last observed acceleration held for the whole
+  future; zero). Every table starts with them: a model that does not beat persistence has
+  learned nothing a constant could not say.
+- ``idm``: the Intelligent Driver Model fitted by least squares (a reference the paper lacks).
+- ``nn``, ``cnn``, ``nn_cnn``: the paper's dense and image baselines (FRONT preview images).
+- ``xgboost``, ``lightgbm``, ``stacked``: the paper's tree and linear baselines.
+- ``lstm_12``: the encoder-decoder on the numeric features; ``lstm_front`` / ``lstm_all``: +
+  FRONT / all five cameras' ResNet embeddings (the ETL's vectors, else the ETL's ResNet run on
+  the previews); ``lstm_front-cnnenc`` / ``lstm_all-cnnenc``: the same with the embeddings of
+  the store-trained encoder (``cnn``'s body, registered as ``cnn_encoder``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+TRIVIAL, IDM, TREE, TORCH = "trivial", "idm", "tree", "torch"
+CNN_ENCODER = "cnn_encoder"
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """One trainable model name: its ``kind`` of trainer, the ``base`` model it builds (a name of
+    ``training.models.MODELS``, ``training.baselines.NAMES`` or ``training.trivial.NAMES``), how
+    many cameras' embeddings it reads, whether it reads the FRONT image, and the embedding
+    source (``resnet`` | ``cnnenc``) for camera models."""
+
+    name: str
+    kind: str
+    base: str
+    cameras: int = 0
+    images: bool = False
+    embedding: str = ""
+
+
+def _spec(name: str, kind: str, **kw) -> ModelSpec:
+    base, _, emb = name.partition("-")
+    cams = kw.pop("cameras", 0)
+    return ModelSpec(name, kind, base, cams, embedding=(emb or "resnet") if cams else "", **kw)
+
+
+# In the report's order: the trivial baselines first.
+MODELS: dict[str, ModelSpec] = {
+    s.name: s
+    for s in (
+        _spec("persist", TRIVIAL),
+        _spec("zero", TRIVIAL),
+        _spec("idm", IDM),
+        _spec("nn", TORCH),
+        _spec("xgboost", TREE),
+        _spec("lightgbm", TREE),
+        _spec("stacked", TREE),
+        _spec("lstm_12", TORCH),
+        _spec("cnn", TORCH, images=True),
+        _spec("nn_cnn", TORCH, images=True),
+        _spec("lstm_front", TORCH, cameras=1),
+        _spec("lstm_all", TORCH, cameras=5),
+        _spec("lstm_front-cnnenc", TORCH, cameras=1),
+        _spec("lstm_all-cnnenc", TORCH, cameras=5),
+    )
+}
+MODEL_NAMES = tuple(MODELS)
+
+
+def get_spec(name: str) -> ModelSpec:
+    """The spec of model ``name``; ValueError lists the known names."""
+    try:
+        return MODELS[name]
+    except KeyError:
+        raise ValueError(f"unknown model {name!r}; one of all, {', '.join(MODELS)}") from None
