@@ -11,8 +11,11 @@ Two recipes ship (docs/PAPER.md, docs/DESIGN.md):
 ``paper``
     The seed paper's recipe as its authors computed it: the 12 features plus the 3 past
     acceleration components as inputs (15 columns, as in their code), targets ``ax ay az``
-    (global frame), a centred 9-point moving average of every input and target series, split
-    by tar (``training`` tars train, ``validation`` and ``testing`` tars test). The centred
+    (global frame; all three are predicted and reported, though the paper's table shows x
+    and y only), a centred 9-point moving average of every input and target series, split by
+    tar (``validation`` and ``testing`` tars test; ``training`` tars train, with a validation
+    part for early stopping carved from their segments as the corrected recipe carves it:
+    version 2; version 1 had none, so its models early-stopped on nothing). The centred
     average of the last observed frames reads the 4 frames after them, which are frames the
     model must predict: **future information leaks into the inputs**. Kept on purpose, so the
     paper's table can be rerun; ``tests/feature_store/test_datasets.py`` shows the leak.
@@ -328,7 +331,7 @@ class Recipe:
 
 PAPER_RECIPE = Recipe(
     name="paper",
-    version=1,
+    version=2,
     inputs=PAPER_FEATURES,
     targets=PAPER_TARGETS,
     past_targets_as_inputs=True,
@@ -338,8 +341,8 @@ PAPER_RECIPE = Recipe(
     detector="paper",
     description=(
         "the seed paper as its authors computed it: 12 features + 3 past accelerations, "
-        "global-frame targets, centred 9-point smoothing (leaks the future into inputs), "
-        "split by tar"
+        "global-frame targets ax ay az, centred 9-point smoothing (leaks the future into "
+        "inputs), split by tar with a validation part of the training tars' segments"
     ),
 )
 
@@ -387,8 +390,8 @@ def assign_splits(segment_splits: dict[str, str], recipe: Recipe) -> dict[str, s
     ``segment_splits`` maps segment → its store split (training | validation | testing |
     unknown). Every segment gets exactly one split.
 
-    ``tar`` (paper): training → train, validation and testing → test; unknown is left out
-    (it came from no tar of either kind).
+    ``tar`` (paper): validation and testing → test; unknown is left out (it came from no tar of
+    either kind); training segments are split into train and val as below.
     ``segment`` (corrected): validation and testing → test. A training segment goes to val
     when ``segment_fraction`` < ``val_fraction``, else train. A threshold rather than a rank
     keeps a segment where it was when new segments arrive; but a small store can draw few
@@ -398,13 +401,6 @@ def assign_splits(segment_splits: dict[str, str], recipe: Recipe) -> dict[str, s
     is train. An unknown segment: fraction < val → val, < val + test → test, else train.
     """
     out: dict[str, str] = {}
-    if recipe.split_rule == "tar":
-        for seg, split in segment_splits.items():
-            if split == "training":
-                out[seg] = "train"
-            elif split in ("validation", "testing"):
-                out[seg] = "test"
-        return out
     training: list[str] = []
     for seg, split in segment_splits.items():
         u = segment_fraction(seg)
@@ -413,7 +409,7 @@ def assign_splits(segment_splits: dict[str, str], recipe: Recipe) -> dict[str, s
         elif split == "training":
             training.append(seg)
             out[seg] = "val" if u < recipe.val_fraction else "train"
-        else:
+        elif recipe.split_rule == "segment":
             if u < recipe.val_fraction:
                 out[seg] = "val"
             elif u < recipe.val_fraction + recipe.test_fraction:

@@ -59,12 +59,12 @@ def test_build_prints_id_path_and_counts_then_reuses(capsys, store_dir):
     path = lines[1].removeprefix("path ")
     assert path == os.path.join(store_dir, "datasets", dataset_id)
     assert lines[2:] == [
-        "train 9 windows (2 segments)",  # 20 - 15 + 1 and 17 - 15 + 1
-        "val 0 windows (0 segments)",
+        "train 3 windows (1 segments)",  # 17 - 15 + 1: tr2 trains
+        "val 6 windows (1 segments)",  # 20 - 15 + 1: tr1 is carved off for validation
         "test 2 windows (1 segments)",
     ]
     ds = load_dataset(dataset_id, store_dir)
-    assert ds.numpy("train")[0].shape == (9, 10, 15)
+    assert ds.numpy("train")[0].shape == (3, 10, 15)
     rc, again, _ = cli(capsys, "build", "--store", store_dir, "--recipe", "paper")
     assert rc == 0 and again.splitlines()[0] == f"dataset {dataset_id}  (reused)"
     rc, forced, _ = cli(capsys, "build", "--store", store_dir, "--recipe", "paper", "--force")
@@ -96,3 +96,13 @@ def test_build_error_exits_1(capsys, tmp_path):
     store.write_table(root, FRAMES, "s", rows)
     rc, _, err = cli(capsys, "build", "--store", root)
     assert rc == 1 and "front_gap_m" in err
+
+
+def test_a_missing_or_empty_store_exits_2_saying_how_to_fill_it(capsys, tmp_path):
+    missing = str(tmp_path / "nothing")
+    rc, out, err = cli(capsys, "build", "--store", missing)
+    assert rc == 2 and out == "" and f"no store at {missing}" in err and "drivecast etl" in err
+    assert not os.path.exists(missing)  # nothing created
+    os.mkdir(missing)
+    rc, _, err = cli(capsys, "build", "--store", missing)
+    assert rc == 2 and "holds no frames" in err and err.count("\n") == 1

@@ -101,15 +101,24 @@ def test_window_count_equals_hand_count(built):
     root, _, corrected, paper = built
     train_val = ["seg_a", "seg_gap", "seg_c", "seg_d"]
     paper_train = sum(hand_count(RUN_LENGTHS[s]) for s in train_val)
-    assert paper.counts["train"] == paper_train == 16 + (6 + 4) + 2 + 0
+
+    # The paper recipe carves its validation part from the training tars' segments.
+    def val_segments(ds):
+        k = ds.frame_keys().to_pydict()
+        return {s for s, d in zip(k["segment"], k["dataset_split"], strict=True) if d == "val"}
+
+    val = val_segments(paper)
+    assert val and val < set(train_val) and val == val_segments(corrected) & set(train_val)
+    assert paper.counts["train"] + paper.counts["val"] == paper_train == 16 + (6 + 4) + 2 + 0
     assert paper.counts["test"] == hand_count([22]) + hand_count([17]) == 11
-    assert paper.counts["val"] == 0
     everything = sum(hand_count(v) for v in RUN_LENGTHS.values())
     assert sum(corrected.counts.values()) == everything  # unknown is hashed in, not dropped
     strided = build_dataset(root, "paper", stride=3)
-    assert strided.counts["train"] == sum(hand_count(RUN_LENGTHS[s], 3) for s in train_val)
+    strided_n = strided.counts["train"] + strided.counts["val"]
+    assert strided_n == sum(hand_count(RUN_LENGTHS[s], 3) for s in train_val)
     shapes = paper.numpy("train")
-    assert shapes[0].shape == (paper_train, PAST, 15) and shapes[1].shape == (paper_train, 5, 3)
+    n_train = paper.counts["train"]
+    assert shapes[0].shape == (n_train, PAST, 15) and shapes[1].shape == (n_train, 5, 3)
     assert shapes[0].dtype == shapes[1].dtype == np.float32
 
 
@@ -130,9 +139,11 @@ def test_windows_never_cross_a_segment_or_a_time_gap(built):
             firsts = zip(wk["segment"], wk["frame_index"][:, 0], strict=True)
             starts = {(s, int(f)) for s, f in firsts}
             assert len(starts) == len(rows)  # no duplicate window
-    gap = paper.window_keys("train")
-    in_gap_segment = gap["segment"] == "seg_gap"
-    gap_starts = sorted(int(f) for f in gap["frame_index"][in_gap_segment, 0])
+    gap_starts = []
+    for split in ("train", "val"):  # seg_gap is a training tar's segment: train or val
+        gap = paper.window_keys(split)
+        in_gap_segment = gap["segment"] == "seg_gap"
+        gap_starts += sorted(int(f) for f in gap["frame_index"][in_gap_segment, 0])
     assert gap_starts == list(range(0, 6)) + list(range(20, 24))
 
 
@@ -215,9 +226,10 @@ def test_split_rules(built):
             per_segment.setdefault(r["segment"], set()).add(r["dataset_split"])
         assert all(len(s) == 1 for s in per_segment.values())  # no segment in two splits
     paper_split = {r["segment"]: r["dataset_split"] for r in paper.frame_keys().to_pylist()}
-    assert {s for s, v in paper_split.items() if v == "train"} == {
+    assert {s for s, v in paper_split.items() if v in ("train", "val")} == {
         "seg_a", "seg_gap", "seg_c", "seg_d"
     }  # fmt: skip
+    assert "val" in {paper_split[s] for s in ("seg_a", "seg_gap", "seg_c", "seg_d")}
     assert {s for s, v in paper_split.items() if v == "test"} == {"seg_v1", "seg_v2"}
     assert "seg_u" not in paper_split and paper.manifest["excluded_segments"] == ["seg_u"]
     corr = {r["segment"]: r["dataset_split"] for r in corrected.frame_keys().to_pylist()}

@@ -99,7 +99,15 @@ def test_tar_split_rule():
     got = assign_splits(
         {"a": "training", "b": "validation", "c": "testing", "d": "unknown"}, PAPER_RECIPE
     )
-    assert got == {"a": "train", "b": "test", "c": "test"}
+    assert got == {"a": "train", "b": "test", "c": "test"}  # a lone training segment trains
+
+
+def test_tar_split_rule_carves_validation_from_the_training_tars_as_corrected_does():
+    segs = {f"train-{i}": "training" for i in range(20)} | {"v": "validation", "t": "testing"}
+    paper, corrected = assign_splits(segs, PAPER_RECIPE), assign_splits(segs, CORRECTED_RECIPE)
+    assert paper == corrected
+    assert sum(v == "val" for v in paper.values()) == 4 and paper["v"] == paper["t"] == "test"
+    assert PAPER_RECIPE.version == 2  # the split changed what the recipe builds
 
 
 def test_segment_split_rule():

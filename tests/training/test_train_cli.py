@@ -39,6 +39,15 @@ def test_paper_recipe_with_gru(tiny_store, tmp_path):  # noqa: F811
                 "--cell", "gru", "--quick", "--models-dir", models]) == 0  # fmt: skip
     from training.registry import Registry
 
-    meta = Registry(models).latest("lstm_12").meta()
+    entry = Registry(models).latest("lstm_12")
+    meta = entry.meta()
     assert meta["recipe"] == "paper" and len(meta["feature_names"]) == 15
     assert meta["options"]["cell"] == "gru"
+    # A validation part carved from the training tars' segments: real validation losses.
+    assert meta["val_segments"] and meta["history"]["validation"]
+    assert all(isinstance(v, float) for v in meta["history"]["val_loss"])
+    assert meta["target_names"] == ["ax", "ay", "az"] and "mae_z" in entry.metrics()
+    from training.report import write_report
+
+    text = open(write_report(Registry(models), str(tmp_path / "r"))).read()
+    assert "MAE z [95 % CI]" in text and "z (az)" in text
