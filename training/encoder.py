@@ -10,10 +10,11 @@ its vectors, so a cached vector can never be served for another model:
 - ``StoreCNN``: a ``CNNEncoder`` trained on the store itself (the ``cnn`` baseline's body,
   trained on training segments only); id ``storecnn-<sha256 of its weights>_...``.
 
-``ensure_embeddings`` is the cache: it finds the images of a dataset's segments that have no
-row under the model id, copies vectors already computed for the same image bytes elsewhere,
-embeds only the rest (once), writes them to the store's ``embeddings`` table (one file per
-segment and camera, as the ETL does) and says how many it computed.
+``ensure_embeddings`` fills the store's embedding cache (feature_store/embeddings.py, the one
+home of its rules) for a dataset: it finds the images of the dataset's segments that lack their
+vector under the model id, copies vectors already computed for the same image bytes elsewhere,
+embeds only the rest (once), merges them into the ``embeddings`` table (one file per segment
+and camera, as the ETL does) and says how many it computed.
 """
 
 from __future__ import annotations
@@ -26,10 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 
-from feature_store import catalog, schema
+from feature_store import embeddings as emb
 from feature_store import store as fs
 from feature_store.datasets import BuiltDataset
 from training.data import IMG_HW, decode_previews
@@ -103,72 +103,30 @@ def _segments(dataset: BuiltDataset) -> list[str]:
 
 
 def coverage(store: str, dataset: BuiltDataset, model_id: str, cameras: Sequence[str]) -> float:
-    """Fraction of the dataset's images of ``cameras`` that have a row under ``model_id``."""
-    with catalog.connect(store) as con:
-        got, total = con.execute(
-            """SELECT count(e.segment), count(*) FROM images i
-               LEFT JOIN (SELECT * FROM embeddings WHERE model_id = ?) e
-                 USING (segment, timestamp_micros, camera)
-               WHERE list_contains(?, i.segment) AND list_contains(?, i.camera)""",
-            [model_id, _segments(dataset), list(cameras)],
-        ).fetchall()[0]
+    """Fraction of the dataset's images of ``cameras`` that have their vector under
+    ``model_id`` (feature_store/embeddings.py says when an image has one)."""
+    got, total = emb.counts(store, model_id, _segments(dataset), cameras)
     return got / total if total else 0.0
-
-
-def store_model_ids(store: str) -> list[str]:
-    """Every embedding model id in the store, sorted."""
-    rows = catalog.query(store, "SELECT DISTINCT model_id FROM embeddings ORDER BY 1")
-    return rows.column(0).to_pylist()
-
-
-def etl_model_ids(store: str) -> list[str]:
-    """The ids of the ETL's own vectors in the store (not the trainer's preview or store-CNN
-    ones), ``DEFAULT_EMBEDDING_MODEL``'s first."""
-    from pipelines.embedding.ids import DEFAULT_EMBEDDING_MODEL
-
-    ids = [m for m in store_model_ids(store)
-           if not m.startswith(STORE_CNN_PREFIX) and PREVIEW_SUFFIX not in m]  # fmt: skip
-    return sorted(ids, key=lambda m: (not m.startswith(f"{DEFAULT_EMBEDDING_MODEL}-"), m))
 
 
 def ensure_embeddings(
     store: str, dataset: BuiltDataset, model, cameras: Sequence[str]
 ) -> CacheReport:
     """Give every image of ``dataset``'s segments and ``cameras`` a vector under
-    ``model.model_id`` (``model.embed_jpegs``), computing only those not cached."""
+    ``model.model_id`` (``model.embed_jpegs``), computing only those whose bytes have no
+    vector under the id anywhere in the store."""
     start = time.perf_counter()
-    mid = model.model_id
+    mid, segments = model.model_id, _segments(dataset)
     report = CacheReport(mid)
-    with catalog.connect(store) as con:
-        args = [mid, _segments(dataset), list(cameras)]
-        missing = con.sql(
-            """SELECT i.segment, i.timestamp_micros, i.camera, i.image_sha256, i.preview_jpeg
-               FROM images i
-               LEFT JOIN (SELECT * FROM embeddings WHERE model_id = ?) e
-                 USING (segment, timestamp_micros, camera)
-               WHERE list_contains(?, i.segment) AND list_contains(?, i.camera)
-                 AND e.segment IS NULL
-               ORDER BY i.segment, i.camera, i.timestamp_micros""",
-            params=args,
-        ).to_arrow_table()
-        report.cached = con.execute(
-            """SELECT count(*) FROM embeddings
-               WHERE model_id = ? AND list_contains(?, segment) AND list_contains(?, camera)""",
-            args,
-        ).fetchall()[0][0]
-        shas = sorted(set(missing.column("image_sha256").to_pylist()))
-        known = con.execute(
-            """SELECT image_sha256, any_value(embedding) FROM embeddings
-               WHERE model_id = ? AND list_contains(?, image_sha256) GROUP BY 1""",
-            [mid, shas],
-        ).fetchall()
+    missing = emb.missing_images(store, mid, segments, cameras, previews=True)
+    report.cached = emb.counts(store, mid, segments, cameras)[0]
     if missing.num_rows == 0:
         report.seconds = time.perf_counter() - start
         return report
-    vectors = {sha: np.asarray(v, np.float32) for sha, v in known}
+    shas = missing.column("image_sha256").to_pylist()
+    vectors = emb.known_vectors(store, mid, set(shas))
     todo: dict[str, bytes] = {}
-    for sha, jpeg in zip(missing.column("image_sha256").to_pylist(),
-                         missing.column("preview_jpeg").to_pylist(), strict=True):  # fmt: skip
+    for sha, jpeg in zip(shas, missing.column("preview_jpeg").to_pylist(), strict=True):
         if sha not in vectors:
             todo.setdefault(sha, jpeg)  # one embedding per content
     if todo:
@@ -183,24 +141,30 @@ def ensure_embeddings(
 
 
 def _write(store: str, model, missing: pa.Table, vectors: dict[str, np.ndarray]) -> None:
-    """Merge the new rows into each (segment, camera) file of the model id, atomically."""
+    """Merge the new rows into each (segment, camera) file of the model id."""
     seg = np.asarray(missing.column("segment").to_pylist(), dtype=object)
     cam = np.asarray(missing.column("camera").to_pylist(), dtype=object)
     for s, c in sorted(set(zip(seg, cam, strict=True))):
-        sel = np.flatnonzero((seg == s) & (cam == c))
-        part = missing.take(pa.array(sel))
+        part = missing.take(pa.array(np.flatnonzero((seg == s) & (cam == c))))
         shas = part.column("image_sha256").to_pylist()
-        new = pa.table({
-            "segment": part.column("segment"),
-            "timestamp_micros": part.column("timestamp_micros"),
-            "image_sha256": part.column("image_sha256"),
-            "embedding": pa.array([vectors[h] for h in shas], pa.list_(pa.float32())),
-        })  # fmt: skip
-        parts = {"model_id": model.model_id, "camera": c}
-        path = fs.segment_file(store, schema.EMBEDDINGS, s, parts)
-        try:
-            old = pq.read_table(path, columns=new.column_names)
-            new = pa.concat_tables([old.cast(new.schema), new])
-        except FileNotFoundError:
-            pass
-        fs.write_table(store, schema.EMBEDDINGS, s, new, parts, model.describe())
+        rows = {
+            "timestamp_micros": part.column("timestamp_micros").to_numpy(),
+            "image_sha256": shas,
+            "embedding": [vectors[h] for h in shas],
+        }
+        emb.merge_vectors(store, model.model_id, s, c, rows, model.describe())
+
+
+def store_model_ids(store: str) -> list[str]:
+    """Every embedding model id in the store, sorted."""
+    return emb.model_ids(store)
+
+
+def etl_model_ids(store: str) -> list[str]:
+    """The ids of the ETL's own vectors in the store (not the trainer's preview or store-CNN
+    ones), ``DEFAULT_EMBEDDING_MODEL``'s first."""
+    from pipelines.embedding.ids import DEFAULT_EMBEDDING_MODEL
+
+    ids = [m for m in store_model_ids(store)
+           if not m.startswith(STORE_CNN_PREFIX) and PREVIEW_SUFFIX not in m]  # fmt: skip
+    return sorted(ids, key=lambda m: (not m.startswith(f"{DEFAULT_EMBEDDING_MODEL}-"), m))

@@ -1,0 +1,189 @@
+"""The embedding cache: one home for which images lack vectors, reusing them, and merging new ones.
+
+The ``embeddings`` table (schema.py) holds one vector per camera image per embedding model,
+``DIR/embeddings/model_id=<id>/camera=<CAM>/<segment>.parquet``. Its users (the ETL's embedding
+stage, the trainer, the server) all go through this module:
+
+- **An image has its vector** under a ``model_id`` when an embeddings row of that id has the
+  image's segment, camera and timestamp *and* its ``image_sha256``: a row made from other bytes
+  (the segment was re-read from a changed file) is stale and the image counts as missing.
+- **A vector is reused by content**: the same bytes give the same vector under one model id,
+  so ``known_vectors`` looks vectors up by ``image_sha256`` alone, wherever they were stored,
+  and an image seen before (in another segment, another camera, another run) is never
+  embedded again.
+- **Merging** new vectors into a (segment, camera) file rewrites it atomically (store.py's
+  writer): the old rows and the new, one per timestamp, the new winning.
+
+Nothing here embeds anything or imports torch: callers bring vectors.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.dataset as pds
+import pyarrow.parquet as pq
+
+from feature_store import schema
+from feature_store import store as fs
+
+_ROW_COLUMNS = ("timestamp_micros", "image_sha256", "embedding")
+
+
+def model_dir(store: str, model_id: str) -> str:
+    """The folder of every vector of ``model_id`` (its hive partition, percent-encoded)."""
+    # The parent of one camera's partition: store.py's one encoding rule for partition values.
+    one_camera = fs.partition_dir(store, schema.EMBEDDINGS, {"model_id": model_id, "camera": "_"})
+    return os.path.dirname(one_camera)
+
+
+def vector_file(store: str, model_id: str, segment: str, camera: str) -> str:
+    """The file of ``segment``'s ``camera`` vectors under ``model_id``."""
+    return fs.segment_file(
+        store, schema.EMBEDDINGS, segment, {"model_id": model_id, "camera": camera}
+    )
+
+
+def _filters(segments: Sequence[str] | None, cameras: Sequence[str] | None) -> tuple[str, list]:
+    sql, params = "", []
+    if segments is not None:
+        sql += " AND list_contains(?, i.segment)"
+        params.append(list(segments))
+    if cameras is not None:
+        sql += " AND list_contains(?, i.camera)"
+        params.append(list(cameras))
+    return sql, params
+
+
+def missing_images(
+    store: str,
+    model_id: str,
+    segments: Sequence[str] | None = None,
+    cameras: Sequence[str] | None = None,
+    previews: bool = False,
+) -> pa.Table:
+    """The ``images`` rows (segment, timestamp_micros, camera, image_sha256, and
+    ``preview_jpeg`` with ``previews``) that lack their vector under ``model_id`` (module
+    docstring), of ``segments`` and ``cameras`` (None: all), ordered by segment, camera, time."""
+    from feature_store import catalog  # DuckDB only when asked
+
+    where, params = _filters(segments, cameras)
+    cols = "i.segment, i.timestamp_micros, i.camera, i.image_sha256" + (
+        ", i.preview_jpeg" if previews else ""
+    )
+    with catalog.connect(store) as con:
+        return con.sql(
+            f"""SELECT {cols} FROM images i
+                LEFT JOIN (SELECT segment, timestamp_micros, camera, image_sha256
+                           FROM embeddings WHERE model_id = ?) e
+                  USING (segment, timestamp_micros, camera, image_sha256)
+                WHERE e.segment IS NULL {where}
+                ORDER BY i.segment, i.camera, i.timestamp_micros""",
+            params=[model_id, *params],
+        ).to_arrow_table()
+
+
+def missing_units(
+    store: str,
+    model_id: str,
+    cameras: Sequence[str] | None = None,
+    segments: Sequence[str] | None = None,
+) -> list[tuple[str, str]]:
+    """``(segment, camera)`` pairs with at least one image lacking its vector, sorted."""
+    t = missing_images(store, model_id, segments, cameras)
+    pairs = zip(t.column("segment").to_pylist(), t.column("camera").to_pylist(), strict=True)
+    return sorted(set(pairs))
+
+
+def counts(
+    store: str,
+    model_id: str,
+    segments: Sequence[str] | None = None,
+    cameras: Sequence[str] | None = None,
+) -> tuple[int, int]:
+    """``(images with their vector, images)`` of ``segments`` and ``cameras`` (None: all)."""
+    from feature_store import catalog
+
+    where, params = _filters(segments, cameras)
+    with catalog.connect(store) as con:
+        got, total = con.execute(
+            f"""SELECT count(e.segment), count(*) FROM images i
+                LEFT JOIN (SELECT segment, timestamp_micros, camera, image_sha256
+                           FROM embeddings WHERE model_id = ?) e
+                  USING (segment, timestamp_micros, camera, image_sha256)
+                WHERE true {where}""",
+            [model_id, *params],
+        ).fetchall()[0]
+    return int(got), int(total)
+
+
+def model_ids(store: str) -> list[str]:
+    """Every embedding model id with vectors in the store, sorted."""
+    from feature_store import catalog
+
+    rows = catalog.query(store, "SELECT DISTINCT model_id FROM embeddings ORDER BY 1")
+    return rows.column(0).to_pylist()
+
+
+def known_vectors(
+    store: str, model_id: str, hashes: set[str] | Sequence[str]
+) -> dict[str, np.ndarray]:
+    """Vectors already stored under ``model_id`` for any of the image ``hashes`` (by content,
+    wherever they were stored): sha256 → (D,) float32."""
+    root = model_dir(store, model_id)
+    wanted = sorted(set(hashes))
+    files = sorted(
+        glob.glob(os.path.join(glob.escape(root), "**", "*" + fs.PARQUET), recursive=True)
+    )
+    if not wanted or not files:
+        return {}
+    table = pds.dataset(files, format="parquet").to_table(
+        columns=["image_sha256", "embedding"],
+        filter=pds.field("image_sha256").isin(pa.array(wanted, pa.string())),
+    )
+    out: dict[str, np.ndarray] = {}
+    for sha, vec in zip(
+        table.column("image_sha256").to_pylist(), table.column("embedding").to_pylist(), strict=True
+    ):
+        out.setdefault(sha, np.asarray(vec, np.float32))
+    return out
+
+
+def merge_vectors(
+    store: str,
+    model_id: str,
+    segment: str,
+    camera: str,
+    rows: Mapping[str, Any],
+    metadata: Mapping[str, Any] | None = None,
+    keep_existing: bool = True,
+) -> str:
+    """Merge ``rows`` (``timestamp_micros``, ``image_sha256``, ``embedding``: equal-length
+    columns) into the (segment, camera) file of ``model_id``, atomically; returns its path.
+
+    With ``keep_existing`` the file's rows of other timestamps stay and a new row replaces the
+    old one of its timestamp; without, the file holds exactly ``rows`` (a unit that embedded
+    all of its images). Rows are written in time order. The caller holds the store's lock.
+    """
+    new = pa.table({
+        "timestamp_micros": pa.array(rows["timestamp_micros"], pa.int64()),
+        "image_sha256": pa.array(rows["image_sha256"], pa.string()),
+        "embedding": pa.array(list(rows["embedding"]), pa.list_(pa.float32())),
+    })  # fmt: skip
+    path = vector_file(store, model_id, segment, camera)
+    if keep_existing and os.path.exists(path):
+        old = pq.read_table(path, columns=list(_ROW_COLUMNS)).cast(new.schema)
+        fresh = set(new.column("timestamp_micros").to_pylist())
+        keep = [i for i, ts in enumerate(old.column("timestamp_micros").to_pylist())
+                if ts not in fresh]  # fmt: skip
+        new = pa.concat_tables([old.take(pa.array(keep, pa.int64())), new])
+    new = new.take(pc.sort_indices(new, [("timestamp_micros", "ascending")]))
+    table = new.append_column("segment", pa.array([segment] * new.num_rows, pa.string()))
+    parts = {"model_id": model_id, "camera": camera}
+    return fs.write_table(store, schema.EMBEDDINGS, segment, table, parts, metadata)
