@@ -41,8 +41,9 @@ else
 	$(BIN)/drivecast etl --input $(INPUT) --store $(STORE) $(ETL_ARGS)
 endif
 
-# Trains every model of the paper's table (and the IDM reference) on the store that `make etl`
-# builds, then writes data/reports/. TRAIN_ARGS='--quick' for a smoke run.
+# Trains every model of the paper's table, the trivial baselines (persist, zero) and the IDM
+# reference on the store that `make etl` builds, then writes data/reports/ for that store's
+# models. TRAIN_ARGS='--quick' for a smoke run (the report then says QUICK on every such row).
 TRAIN_ARGS ?=
 train: etl
 	$(BIN)/drivecast train --store $(STORE) --model all --threads 2 $(TRAIN_ARGS)
