@@ -256,35 +256,13 @@ def _axes(rows: list[Row]) -> list[str]:
 def mae_table(rows: list[Row], cis: dict[str, list[Interval]]):
     """``(md header, md body, csv header, csv body)`` of the MAE table."""
     axes = _axes(rows)
-    md_h = [
-        "model",
-        "note",
-        "paper row",
-        "paper MAE x",
-        "paper MAE y",
-        *[f"MAE {a} [95 % CI]" for a in axes],
-        "RMSE x",
-        "RMSE y",
-        "test windows",
-        "test segments",
-        "embedding model",
-    ]
-    csv_h = [
-        "model",
-        "version",
-        "note",
-        "quick",
-        "paper row",
-        "paper MAE x",
-        "paper MAE y",
-        *[c for a in axes for c in (f"MAE {a}", f"MAE {a} low", f"MAE {a} high")],
-        "RMSE x",
-        "RMSE y",
-        "test windows",
-        "test segments",
-        "dataset",
-        "embedding model",
-    ]
+    paper = ["paper row", "paper MAE x", "paper MAE y"]
+    tail = ["RMSE x", "RMSE y", "test windows", "test segments"]
+    md_h = ["model", "note", *paper, *[f"MAE {a} [95 % CI]" for a in axes], *tail,
+            "embedding model"]  # fmt: skip
+    csv_h = ["model", "version", "note", "quick", *paper,
+             *[c for a in axes for c in (f"MAE {a}", f"MAE {a} low", f"MAE {a} high")], *tail,
+             "dataset", "embedding model"]  # fmt: skip
     md_b, csv_b = [], []
     for r in rows:
         label, px, py, _ = PAPER_ROWS.get(r.model, (r.model, None, None, None))
