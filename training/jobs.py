@@ -352,6 +352,11 @@ def evaluate_entry(
     check_disjoint(
         t.splits["test"].segment, set(meta["train_segments"]) | set(meta["val_segments"])
     )
+    if t.dropped.get("test"):
+        log.warning(
+            f"{entry.ref} on {ds.dataset_id}: {t.dropped['test']} test windows lack embeddings "
+            f"or images under {predictor.embedding_model_id}: left out"
+        )
     seg, ts, fi = t.window_keys("test")
     ev = Evaluation(
         entry.name,
