@@ -176,28 +176,15 @@ class Session:
         fit_s = time.perf_counter() - t_fit
         t_eval = time.perf_counter()
         meta = self._meta(spec.name, spec.kind, t, fitted)
-        predictor = Predictor(
-            fitted.model,
-            meta | self._checkpoint_only(t),
-            fitted.norms.get("x"),
-            fitted.norms.get("y"),
-            t.emb_prep,
-            name,
-        )
+        predictor = Predictor(fitted.model, meta | self._checkpoint_only(t),
+                              x_norm=fitted.norms.get("x"), y_norm=fitted.norms.get("y"),
+                              emb_prep=t.emb_prep, name=name)  # fmt: skip
         test = t.splits["test"]
         check_disjoint(test.segment, s_train)
         seg, ts, fi = t.window_keys("test")
-        ev = Evaluation(
-            name,
-            "",
-            self.dataset.dataset_id,
-            t.target_names,
-            predictor.predict_split(t, "test"),
-            test.y.numpy(),
-            seg,
-            ts,
-            fi,
-        )
+        ev = Evaluation(name, "", self.dataset.dataset_id, t.target_names,
+                        pred=predictor.predict_split(t, "test"), true=test.y.numpy(),
+                        segment=seg, timestamp_micros=ts, frame_index=fi)  # fmt: skip
         eval_s = time.perf_counter() - t_eval
         h = fitted.history
         epochs_s = sum(h.epoch_seconds) if h else 0.0
@@ -358,17 +345,9 @@ def evaluate_entry(
             f"or images under {predictor.embedding_model_id}: left out"
         )
     seg, ts, fi = t.window_keys("test")
-    ev = Evaluation(
-        entry.name,
-        entry.version,
-        ds.dataset_id,
-        predictor.target_names,
-        predictor.predict_split(t, "test"),
-        t.splits["test"].y.numpy(),
-        seg,
-        ts,
-        fi,
-    )
+    ev = Evaluation(entry.name, entry.version, ds.dataset_id, predictor.target_names,
+                    pred=predictor.predict_split(t, "test"), true=t.splits["test"].y.numpy(),
+                    segment=seg, timestamp_micros=ts, frame_index=fi)  # fmt: skip
     ev.save(entry.evaluation_dir(ds.dataset_id))
     write_predictions(store, ev)
     return ev
