@@ -37,6 +37,13 @@ def _plt():
     return plt
 
 
+def style(i: int) -> dict:
+    """Line style of the i-th model: 20 colours, then other markers (14 models must differ)."""
+    import matplotlib
+
+    return {"color": matplotlib.colormaps["tab20"](i % 20), "marker": "osD^v"[i // 20 % 5]}
+
+
 def save(fig, path_png: str) -> list[str]:
     """Write ``fig`` as PNG (``DPI``) and as PDF beside it; returns both paths."""
     pdf = os.path.splitext(path_png)[0] + ".pdf"
@@ -128,11 +135,11 @@ def mae_by_horizon(evals: Sequence[tuple[str, Evaluation]], path: str) -> list[s
     fig, axes = plt.subplots(1, len(targets), figsize=(4.5 * len(targets), 3.5), squeeze=False)
     for j, target in enumerate(targets):
         ax = axes[0, j]
-        for name, ev in evals:
+        for i, (name, ev) in enumerate(evals):
             if j >= len(ev.target_names):
                 continue
             per = np.abs(ev.pred[..., j] - ev.true[..., j]).mean(axis=0)  # (P,)
-            ax.plot(np.arange(1, len(per) + 1), per, marker="o", ms=3, label=name)
+            ax.plot(np.arange(1, len(per) + 1), per, ms=3, label=name, **style(i))
         ax.set_xticks(np.arange(1, ev.pred.shape[1] + 1))
         ax.set_xlabel("horizon (frames after the last observed, 0.1 s each)")
         ax.set_ylabel(f"test MAE ({UNIT})")
