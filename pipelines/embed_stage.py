@@ -13,12 +13,9 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.dataset as pds
 import pyarrow.parquet as pq
 
-from feature_store import schema
-from feature_store import store as fs
+from feature_store import embeddings as emb
 from pipelines.embedding.decode import image_sha256
 from pipelines.segment_stage import dead_letter, write_letters
 from pipelines.waymo.reader import read_frames
@@ -48,32 +45,6 @@ class EmbedOutcome:
     seconds: float = 0.0
 
 
-def embeddings_file(store: str, model_id: str, unit: EmbedUnit) -> str:
-    return fs.segment_file(
-        store, schema.EMBEDDINGS, unit.segment, {"model_id": model_id, "camera": unit.camera}
-    )
-
-
-def existing_vectors(store: str, model_id: str, hashes: set[str]) -> dict[str, np.ndarray]:
-    """Vectors already in the store under ``model_id`` for any of ``hashes``."""
-    if not hashes:
-        return {}
-    root = os.path.join(fs.table_dir(store, schema.EMBEDDINGS), f"model_id={model_id}")
-    if not os.path.isdir(root):
-        return {}
-    dataset = pds.dataset(root, format="parquet", partitioning="hive")
-    wanted = pa.array(sorted(hashes), pa.string())
-    table = dataset.to_table(
-        columns=["image_sha256", "embedding"], filter=pds.field("image_sha256").isin(wanted)
-    )
-    out: dict[str, np.ndarray] = {}
-    for sha, vec in zip(
-        table.column("image_sha256").to_pylist(), table.column("embedding").to_pylist(), strict=True
-    ):
-        out.setdefault(sha, np.asarray(vec, np.float32))
-    return out
-
-
 def camera_jpegs(unit: EmbedUnit, report) -> list[tuple[int, str, bytes]]:
     """``(timestamp_micros, sha256, jpeg)`` of the unit's camera images, in time order."""
     want = CAMERA_ENUM.Value(unit.camera)
@@ -97,7 +68,7 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
     """
     start = time.perf_counter()
     model_id = embedder.model_id
-    path = embeddings_file(store, model_id, unit)
+    path = emb.vector_file(store, model_id, unit.segment, unit.camera)
     have: dict[str, np.ndarray] = {}
     if os.path.exists(path):
         t = pq.read_table(path, columns=["image_sha256", "embedding"])
@@ -117,7 +88,7 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
         outcome.seconds = time.perf_counter() - start
         return outcome, letters
     if known:
-        have.update(existing_vectors(store, model_id, missing & known))
+        have.update(emb.known_vectors(store, model_id, missing & known))
     todo = [(ts, sha, jpeg) for ts, sha, jpeg in images if sha not in have]
     seen: set[str] = set()
     todo = [r for r in todo if not (r[1] in seen or seen.add(r[1]))]  # one embedding per content
@@ -135,13 +106,12 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
         outcome.seconds = time.perf_counter() - start
         return outcome, letters  # nothing new to add: leave the file as it is
     rows = [(ts, sha) for ts, sha, _ in images if sha in have]
-    table = {
-        "segment": [unit.segment] * len(rows),
+    vectors = {
         "timestamp_micros": [ts for ts, _ in rows],
         "image_sha256": [sha for _, sha in rows],
-        "embedding": pa.array([have[sha] for _, sha in rows], pa.list_(pa.float32())),
+        "embedding": [have[sha] for _, sha in rows],
     }
-    parts = {"model_id": model_id, "camera": unit.camera}
-    fs.write_table(store, schema.EMBEDDINGS, unit.segment, table, parts, embedder.describe())
+    emb.merge_vectors(store, model_id, unit.segment, unit.camera, vectors, embedder.describe(),
+                      keep_existing=False)  # fmt: skip
     outcome.seconds = time.perf_counter() - start
     return outcome, letters

@@ -75,22 +75,10 @@ def missing_embedding_units(
     cameras = CAMERA_CHOICES[cfg.cameras]
     if not cameras or not done:
         return []
-    from feature_store.catalog import connect  # DuckDB: light, no Beam, no torch
+    from feature_store.embeddings import missing_units  # DuckDB: light, no Beam, no torch
 
-    con = connect(cfg.store)
-    rows = con.execute(
-        """
-        SELECT i.segment, i.camera
-        FROM images i
-        LEFT JOIN (SELECT segment, camera, image_sha256 FROM embeddings WHERE model_id = ?) e
-          ON i.segment = e.segment AND i.camera = e.camera AND i.image_sha256 = e.image_sha256
-        GROUP BY i.segment, i.camera
-        HAVING count(e.image_sha256) < count(*)
-        ORDER BY i.segment, i.camera
-        """,
-        [model_id],
-    ).fetchall()
-    return [EmbedUnit(done[seg], seg, cam) for seg, cam in rows if seg in done and cam in cameras]
+    units = missing_units(cfg.store, model_id, cameras)
+    return [EmbedUnit(done[seg], seg, cam) for seg, cam in units if seg in done]
 
 
 def plan(cfg: ETLConfig) -> Plan:
