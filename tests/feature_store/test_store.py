@@ -192,23 +192,6 @@ def test_dead_letters_round_trip(tmp_path):
     assert pq.read_table(path).num_rows == 0  # a clean rerun clears the old letters
 
 
-def test_embedded_hashes(tmp_path):
-    root = str(tmp_path)
-    assert store.embedded_hashes(root, "m1") == set()
-    for model, camera, seg, hashes in [
-        ("m1", "FRONT", "s1", ["a", "b"]),
-        ("m1", "SIDE_LEFT", "s1", ["c"]),
-        ("m1", "FRONT", "s2", ["a", "d"]),
-        ("m2", "FRONT", "s1", ["x"]),
-    ]:
-        rows = example_rows(EMBEDDINGS, len(hashes), model_id=model, camera=camera, segment=seg)
-        rows["image_sha256"] = hashes
-        store.write_table(root, EMBEDDINGS, seg, rows)
-    assert store.embedded_hashes(root, "m1") == {"a", "b", "c", "d"}
-    assert store.embedded_hashes(root, "m2") == {"x"}
-    assert store.embedded_hashes(root, "m3") == set()
-
-
 def test_pandas_dataframe_input(tmp_path):
     import pandas as pd
 

@@ -12,8 +12,9 @@ from drivecast.config import ETLConfig
 from feature_store import schema
 from feature_store import store as fs
 from feature_store.catalog import connect
+from feature_store.embeddings import vector_file
 from pipelines import etl
-from pipelines.embed_stage import embed_unit, embeddings_file
+from pipelines.embed_stage import embed_unit
 from pipelines.embedding import Embedder, EmbeddingSpec
 from pipelines.segment_stage import process_segment
 from pipelines.units import EmbedUnit
@@ -47,7 +48,7 @@ def test_embed_unit_writes_one_vector_per_image_then_serves_the_cache(
             "USING (segment, timestamp_micros, camera, image_sha256)"
         ).fetchall()[0]
     assert joined == (12, 512)
-    path = embeddings_file(store, embedder.model_id, unit)
+    path = vector_file(store, embedder.model_id, unit.segment, unit.camera)
     mtime = os.stat(path).st_mtime_ns
     again, _ = embed_unit(unit, embedder, store)
     assert (again.n_embedded, again.n_cached) == (0, 12)

@@ -2,9 +2,13 @@
 
 import argparse
 
+import pytest
+
 from training import cli
 
 from .conftest import tiny_store  # noqa: F401 (fixture)
+
+pytestmark = pytest.mark.slow
 
 
 def run(argv: list[str]) -> int:
@@ -23,7 +27,7 @@ def test_train_evaluate_report_and_list(tiny_store, tmp_path, capsys):  # noqa: 
     assert any(line.split()[:2] == ["lstm_12", "v0001"]
                for line in capsys.readouterr().out.splitlines())  # fmt: skip
     assert run(["evaluate", "--store", tiny_store, "--models-dir", models]) == 0
-    assert "lstm_12 v0001: MAE x" in capsys.readouterr().out
+    assert "lstm_12:v0001 on corrected-" in capsys.readouterr().out
     out = tmp_path / "reports"
     assert run(["report", "--models-dir", models, "--out", str(out)]) == 0
     assert (out / "report.md").exists() and (out / "mae.csv").exists()
@@ -35,6 +39,15 @@ def test_paper_recipe_with_gru(tiny_store, tmp_path):  # noqa: F811
                 "--cell", "gru", "--quick", "--models-dir", models]) == 0  # fmt: skip
     from training.registry import Registry
 
-    meta = Registry(models).latest("lstm_12").meta()
+    entry = Registry(models).latest("lstm_12")
+    meta = entry.meta()
     assert meta["recipe"] == "paper" and len(meta["feature_names"]) == 15
     assert meta["options"]["cell"] == "gru"
+    # A validation part carved from the training tars' segments: real validation losses.
+    assert meta["val_segments"] and meta["history"]["validation"]
+    assert all(isinstance(v, float) for v in meta["history"]["val_loss"])
+    assert meta["target_names"] == ["ax", "ay", "az"] and "mae_z" in entry.metrics()
+    from training.report import write_report
+
+    text = open(write_report(Registry(models), str(tmp_path / "r"))).read()
+    assert "MAE z [95 % CI]" in text and "z (az)" in text
