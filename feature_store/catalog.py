@@ -188,14 +188,16 @@ def query(store_dir: str, sql: str) -> pa.Table:
 # ---------------------------------------------------------------------- queries over HTTP
 
 
-def connect_sandboxed(store_dir: str) -> duckdb.DuckDBPyConnection:
+def connect_sandboxed(store_dir: str, timeout_s: float | None = None) -> duckdb.DuckDBPyConnection:
     """A connection for queries over HTTP: the store's views and nothing else.
 
     DuckDB itself refuses any file outside the store (``enable_external_access = false``,
     the store the only allowed directory, symlinks out of it refused), extension installs
     and loads, Python-variable scans, and any change of setting (``lock_configuration``).
     Because DuckDB's allowed directory permits writes too, statements must go through
-    ``execute_sandboxed``, which runs queries only.
+    ``execute_sandboxed``, which runs queries only. ``timeout_s``: DuckDB stops any query
+    running longer (``max_execution_time``, locked with the rest; an ``InterruptException``,
+    or an ``OSError`` saying INTERRUPT while rows stream).
     """
     if "://" in store_dir:
         raise ValueError(f"a sandboxed connection needs a local store, not {store_dir!r}")
@@ -207,6 +209,7 @@ def connect_sandboxed(store_dir: str) -> duckdb.DuckDBPyConnection:
             "autoload_known_extensions": False,
             "allow_community_extensions": False,
             "memory_limit": SANDBOX_MEMORY_LIMIT,
+            **({"max_execution_time": max(1, round(timeout_s * 1000))} if timeout_s else {}),
         }
     )
     try:

@@ -18,14 +18,16 @@ from typing import Any
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
 
 from drivecast import __version__
 from feature_store.features import FeatureParams
 from serving.deps import State
+from serving.html import STATIC
 from serving.inputs import InputError
 from serving.loader import ModelSet
 from serving.metrics import Metrics
-from serving.routes import health, models, sessions
+from serving.routes import docs, health, models, pages, sessions, sql
 from serving.schemas import PredictRequest
 from serving.sessions import SessionConflict, SessionNotFound, SessionStore, TooManySessions
 from serving.settings import Settings
@@ -208,10 +210,15 @@ def create_app(settings: Settings, state: State | None = None) -> FastAPI:
         version=__version__,
         description="Car-following predictions of the registry's models, on the ETL's features.",
         lifespan=lifespan,
+        docs_url=None,  # serving/routes/docs.py serves /docs and /redoc without a CDN
+        redoc_url=None,
     )
     app.state.drivecast = state
-    for r in (health.router, models.router, sessions.router):
+    for r in (health.router, models.router, sessions.router, pages.router, sql.router,
+              docs.router):  # fmt: skip
         app.include_router(r)
+    app.mount("/static/pages", StaticFiles(directory=STATIC), name="pages-static")
+    app.mount(docs.STATIC_URL, StaticFiles(directory=docs.assets()), name="docs-static")
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:

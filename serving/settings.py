@@ -10,7 +10,7 @@ import json
 import os
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 ENV_PREFIX = "DRIVECAST_SERVE_"
 CHAMPION = "champion"
@@ -47,6 +47,14 @@ class Settings(BaseModel):
     preview_width: int | None = Field(
         None, ge=16, description="preview width for preview-embedded models; None: the store's"
     )
+    # The browser view (serving/routes/pages.py, serving/routes/sql.py).
+    cache_dir: str | None = Field(
+        None,
+        description="where the pages' videos are cached; None: $XDG_CACHE_HOME/drivecast "
+        "(~/.cache/drivecast); never inside the store",
+    )
+    sql_max_rows: int = Field(2000, ge=1, le=100_000, description="rows of one /sql answer")
+    sql_timeout_s: float = Field(10.0, gt=0, description="a /sql query is stopped after this")
 
     @field_validator("models")
     @classmethod
@@ -54,6 +62,21 @@ class Settings(BaseModel):
         if not v:
             raise ValueError("serve at least one model")
         return v
+
+    @model_validator(mode="after")
+    def _cache_outside_store(self) -> Settings:
+        store, cache = os.path.realpath(self.store), os.path.realpath(self.cache_root)
+        if os.path.commonpath([store, cache]) == store:
+            raise ValueError(f"cache_dir {self.cache_root!r} is inside the store {self.store!r}")
+        return self
+
+    @property
+    def cache_root(self) -> str:
+        """The folder of the pages' caches: ``cache_dir``, else the user's cache folder."""
+        if self.cache_dir is not None:
+            return self.cache_dir
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        return os.path.join(base, "drivecast")
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None, **overrides: Any) -> Settings:

@@ -20,13 +20,21 @@ def free_socket() -> socket.socket:
 def running(settings, state=None) -> Iterator[str]:
     """A real uvicorn server of ``create_app(settings)`` on a free loopback port; yields its
     base URL and stops it afterwards."""
-    import uvicorn
-
     from serving.app import create_app
+
+    with serving(create_app(settings, state)) as url:
+        yield url
+
+
+@contextlib.contextmanager
+def serving(app) -> Iterator[str]:
+    """A real uvicorn server of ``app`` on a free loopback port; yields its base URL and stops
+    it afterwards."""
+    import uvicorn
 
     sock = free_socket()
     port = sock.getsockname()[1]
-    config = uvicorn.Config(create_app(settings, state), log_level="warning", lifespan="on")
+    config = uvicorn.Config(app, log_level="warning", lifespan="on")
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()

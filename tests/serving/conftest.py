@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from serving_server import pinned, running, settings_for
+from serving_server import pinned, running, serving, settings_for
 
 from drivecast.config import ETLConfig
 from pipelines.synthetic.writer import write_world
@@ -84,4 +84,22 @@ def server(world) -> Iterator[str]:
     """One server of lstm_12, lightgbm, idm, lstm_front and cnn (pinned versions)."""
     names = [pinned(world, n) for n in ("lstm_12", "lightgbm", "idm", "lstm_front", "cnn")]
     with running(settings_for(world, *names)) as url:
+        yield url
+
+
+@pytest.fixture(scope="session")
+def pages_world(tmp_path_factory):
+    """The browser view's tiny store: two 20-frame segments, dead letters, predictions
+    (tests/helpers/pages_store.py)."""
+    import pages_store
+
+    return pages_store.build(tmp_path_factory.mktemp("pages"))
+
+
+@pytest.fixture(scope="session")
+def pages_server(pages_world) -> Iterator[str]:
+    """A real uvicorn server of the pages of ``pages_world`` (no model served)."""
+    from pages_store import pages_app
+
+    with serving(pages_app(pages_world)) as url:
         yield url

@@ -1,0 +1,203 @@
+"""What the browser view shows of the store: its segments, each model's error on them, and one
+segment's objects and rows. Queries on a catalog connection (feature_store.catalog.connect).
+
+The ``predictions`` table (one row per model version, window, horizon and target: ``model``,
+``version``, ``segment``, ``timestamp_micros``, ``horizon``, ``target``, ``predicted`` and the
+true value, ``actual`` or ``true``) may be absent: then there are no errors to show.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import duckdb
+import pyarrow as pa
+
+from serving.visualize import TARGETS
+
+PREDICTIONS = "predictions"
+# The objects table of a segment page: (column, heading, unit).
+OBJECT_COLUMNS = (
+    ("object_id", "id", ""),
+    ("type", "type", ""),
+    ("center_x_m", "x", "m"),
+    ("center_y_m", "y", "m"),
+    ("length_m", "length", "m"),
+    ("width_m", "width", "m"),
+    ("heading_rad", "heading", "rad"),
+    ("speed_x_mps", "speed x", "m/s"),
+    ("speed_y_mps", "speed y", "m/s"),
+    ("num_lidar_points_in_box", "lidar points", ""),
+)
+BOX_COLUMNS = ("x0", "y0", "x1", "y1")
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One row of the segment list. ``front_share``: the fraction of frames with a front car
+    (corrected detector); None for a segment that has only dead letters."""
+
+    segment: str
+    split: str | None
+    time_of_day: str | None
+    weather: str | None
+    location: str | None
+    frames: int
+    front_share: float | None
+    dead_letters: int
+
+
+def has_view(con: duckdb.DuckDBPyConnection, name: str) -> bool:
+    """Whether the connection has a view (or table) ``name``."""
+    rows = con.execute(
+        "SELECT count(*) FROM information_schema.tables WHERE table_name = ?", [name]
+    ).fetchall()
+    return rows[0][0] > 0
+
+
+def view_columns(con: duckdb.DuckDBPyConnection, name: str) -> list[str]:
+    """The columns of view ``name``, in order."""
+    rows = con.execute(
+        "SELECT column_name FROM information_schema.columns WHERE table_name = ? "
+        "ORDER BY ordinal_position",
+        [name],
+    ).fetchall()
+    return [r[0] for r in rows]
+
+
+def segments(con: duckdb.DuckDBPyConnection) -> tuple[list[Segment], int]:
+    """Every segment of the store, by split and name, and the number of dead letters that name
+    no segment (a file that could not be read at all)."""
+    rows = con.execute(
+        """WITH f AS (
+               SELECT segment, any_value(split) AS split, any_value(time_of_day) AS tod,
+                      any_value(weather) AS weather, any_value(location) AS location,
+                      count(*) AS frames, avg(CAST(front_found AS DOUBLE)) AS front_share
+               FROM frames GROUP BY segment),
+           d AS (SELECT segment, count(*) AS n FROM dead_letters
+                 WHERE segment IS NOT NULL AND segment <> '' GROUP BY segment)
+           SELECT coalesce(f.segment, d.segment), f.split, f.tod, f.weather, f.location,
+                  coalesce(f.frames, 0), f.front_share, coalesce(d.n, 0)
+           FROM f FULL OUTER JOIN d ON f.segment = d.segment
+           ORDER BY f.split NULLS LAST, 1"""
+    ).fetchall()
+    (orphans,) = con.execute(
+        "SELECT count(*) FROM dead_letters WHERE segment IS NULL OR segment = ''"
+    ).fetchone()
+    return [Segment(*r) for r in rows], int(orphans)
+
+
+def version_key(version: str) -> tuple[int, int | str]:
+    """Versions in registry order: numbers by value, names (``v0003``) by text."""
+    return (0, int(version)) if version.isdigit() else (1, version)
+
+
+def model_versions(con: duckdb.DuckDBPyConnection, segment: str | None = None) -> list[str]:
+    """``NAME:VERSION`` of every model version with predictions (for ``segment`` when given),
+    by name, each model's newest version first."""
+    if not has_view(con, PREDICTIONS):
+        return []
+    where, params = ("WHERE segment = ?", [segment]) if segment is not None else ("", [])
+    found = con.execute(
+        f"SELECT DISTINCT model, CAST(version AS VARCHAR) FROM {PREDICTIONS} {where}", params
+    ).fetchall()
+    by_model: dict[str, list[str]] = {}
+    for m, v in found:
+        by_model.setdefault(m, []).append(v)
+    return [f"{m}:{v}" for m in sorted(by_model)
+            for v in sorted(by_model[m], key=version_key, reverse=True)]  # fmt: skip
+
+
+def truth_column(con: duckdb.DuckDBPyConnection) -> str:
+    """The predictions column holding the true value, quoted for SQL."""
+    return "actual" if "actual" in view_columns(con, PREDICTIONS) else '"true"'
+
+
+def newest_versions(con: duckdb.DuckDBPyConnection) -> list[str]:
+    """``NAME:VERSION`` of each model's newest version with predictions, by name."""
+    newest: dict[str, str] = {}
+    for mv in model_versions(con):
+        newest.setdefault(mv.split(":", 1)[0], mv)
+    return list(newest.values())
+
+
+def errors(
+    con: duckdb.DuckDBPyConnection,
+) -> tuple[list[str], dict[str, dict[str, dict[str, float]]]]:
+    """Each model's newest version (``NAME:VERSION``) and its mean absolute errors by segment:
+    segment -> model version -> axis (``x``, ``y``: the paper's two accelerations, from the
+    targets of serving.visualize.TARGETS) -> MAE in m/s^2 over every horizon predicted."""
+    columns = newest_versions(con)
+    if not columns:
+        return [], {}
+    truth = truth_column(con)
+    axis_of = [(t, axis) for axis, targets in TARGETS.items() for t in targets]
+    case = " ".join(f"WHEN '{t}' THEN '{axis}'" for t, axis in axis_of)
+    rows = con.execute(
+        f"""SELECT segment, model || ':' || CAST(version AS VARCHAR) AS mv,
+                   CASE target {case} END AS axis, avg(abs(predicted - {truth}))
+            FROM {PREDICTIONS}
+            WHERE model || ':' || CAST(version AS VARCHAR) IN (SELECT unnest(?))
+              AND target IN (SELECT unnest(?))
+              AND isfinite(predicted) AND isfinite({truth})
+            GROUP BY ALL""",
+        [columns, [t for t, _ in axis_of]],
+    ).fetchall()
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for segment, mv, axis, mae in rows:
+        if mae is not None and math.isfinite(mae):
+            out.setdefault(segment, {}).setdefault(mv, {})[axis] = float(mae)
+    return columns, out
+
+
+def objects_by_frame(
+    con: duckdb.DuckDBPyConnection, segment: str, camera: str
+) -> dict[int, list[list[Any]]]:
+    """frame index -> the frame's objects, nearest first: the ``OBJECT_COLUMNS`` values, then
+    the object's box in ``camera`` (full-image pixels, ``BOX_COLUMNS``; None where it is not
+    in that camera's image)."""
+    cols = ", ".join(f"o.{c}" for c, _, _ in OBJECT_COLUMNS)
+    box = ", ".join(f"b.{c}" for c in BOX_COLUMNS)
+    rows = con.execute(
+        f"""SELECT o.frame_index, {cols}, {box}
+            FROM objects o LEFT JOIN camera_boxes b
+              ON b.segment = o.segment AND b.timestamp_micros = o.timestamp_micros
+             AND b.label_id = o.object_id AND b.camera = ?
+            WHERE o.segment = ?
+            ORDER BY o.frame_index, o.center_x_m * o.center_x_m + o.center_y_m * o.center_y_m,
+                     o.object_id""",
+        [camera, segment],
+    ).fetchall()
+    out: dict[int, list[list[Any]]] = {}
+    for frame, *values in rows:
+        out.setdefault(int(frame), []).append([_plain(v) for v in values])
+    return out
+
+
+def _plain(value: Any) -> Any:
+    """A value as JSON data: floats rounded to centimetres, NaN as None."""
+    if isinstance(value, float):
+        return round(value, 2) if math.isfinite(value) else None
+    return value
+
+
+def segment_tables(con: duckdb.DuckDBPyConnection) -> list[str]:
+    """The views with a ``segment`` column, whose rows a segment page offers to download."""
+    rows = con.execute(
+        "SELECT DISTINCT table_name FROM information_schema.columns WHERE column_name = "
+        "'segment' ORDER BY 1"
+    ).fetchall()
+    return [r[0] for r in rows]
+
+
+def segment_rows(con: duckdb.DuckDBPyConnection, table: str, segment: str) -> pa.Table:
+    """The rows of ``segment`` in view ``table`` (one of ``segment_tables``; KeyError else)."""
+    if table not in segment_tables(con):
+        raise KeyError(table)
+    order = [c for c in ("frame_index", "timestamp_micros") if c in view_columns(con, table)]
+    sql = f'SELECT * FROM "{table}" WHERE segment = ?'
+    if order:
+        sql += " ORDER BY " + ", ".join(order)
+    return con.sql(sql, params=[segment]).to_arrow_table()
