@@ -218,7 +218,8 @@ def create_app(settings: Settings, state: State | None = None) -> FastAPI:
               docs.router):  # fmt: skip
         app.include_router(r)
     app.mount("/static/pages", StaticFiles(directory=STATIC), name="pages-static")
-    app.mount(docs.STATIC_URL, StaticFiles(directory=docs.assets()), name="docs-static")
+    if docs.assets() is not None:
+        app.mount(docs.STATIC_URL, StaticFiles(directory=docs.assets()), name="docs-static")
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
