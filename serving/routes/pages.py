@@ -123,6 +123,7 @@ def page_data(s: vz.SegmentSeries, objects: dict[int, list[list[Any]]]) -> dict[
         "front_id": s.front_id,
         "paper_front_id": s.paper_front_id,
         "object_columns": len(sg.OBJECT_COLUMNS),
+        "has_boxes": s.has_boxes,
         "objects": {str(k): v for k, v in objects.items()},
     }
 

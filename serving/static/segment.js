@@ -60,7 +60,8 @@
       cell(tr, role);
       values.slice(0, data.object_columns).forEach((v) => cell(tr, v === null ? "–" : v));
       const box = values.slice(data.object_columns);
-      cell(tr, box[0] === null ? "not in image" : box.map((v) => Math.round(v)).join(", "));
+      const none = data.has_boxes ? "not in image" : "–";  // no camera boxes in the store
+      cell(tr, box[0] === null ? none : box.map((v) => Math.round(v)).join(", "));
     }
   }
 

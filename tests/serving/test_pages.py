@@ -291,3 +291,21 @@ def test_api_docs_load_nothing_from_outside(http, page):
     assert "cdn" not in html and "fonts.googleapis" not in html
     assert http.get("/openapi.json").json()["info"]["title"] == "drivecast serving"
     assert not [p for p in http.get("/openapi.json").json()["paths"] if p.startswith("/segments")]
+
+
+def test_readme_browser_view_commands_work(pages_server):
+    import subprocess
+
+    readme = Path(__file__).parents[2] / "README.md"
+    section = readme.read_text().split("## The browser view (`drivecast serve`)")[1]
+    (block,) = re.findall(r"```bash\n(.*?)```", section.split("\n## ")[0], re.S)
+    serve, *curls = block.split("\ncurl")
+    assert serve.startswith(".venv/bin/drivecast serve")
+    script = "\n".join("curl" + c for c in curls).replace("localhost:8000", pages_server[7:])
+    r = subprocess.run(["bash", "-euo", "pipefail", "-c", script], capture_output=True,
+                       text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    rows, *csv = r.stdout.strip().splitlines()
+    assert json.loads(rows) == [{"split": "training", "frames": N_FRAMES},
+                                {"split": "validation", "frames": N_FRAMES}]  # fmt: skip
+    assert csv[0] == "segment,frame_index,speed_long_mps" and len(csv) == 4
