@@ -67,26 +67,35 @@ def view_columns(con: duckdb.DuckDBPyConnection, name: str) -> list[str]:
     return [r[0] for r in rows]
 
 
+_SEGMENTS_SQL = """
+    WITH f AS (
+        SELECT segment, any_value(split) AS split, any_value(time_of_day) AS tod,
+               any_value(weather) AS weather, any_value(location) AS location,
+               count(*) AS frames, avg(CAST(front_found AS DOUBLE)) AS front_share
+        FROM frames {where} GROUP BY segment),
+    d AS (SELECT segment, count(*) AS n FROM dead_letters
+          WHERE segment IS NOT NULL AND segment <> '' {and_where} GROUP BY segment)
+    SELECT coalesce(f.segment, d.segment), f.split, f.tod, f.weather, f.location,
+           coalesce(f.frames, 0), f.front_share, coalesce(d.n, 0)
+    FROM f FULL OUTER JOIN d ON f.segment = d.segment
+    ORDER BY f.split NULLS LAST, 1"""
+
+
 def segments(con: duckdb.DuckDBPyConnection) -> tuple[list[Segment], int]:
     """Every segment of the store, by split and name, and the number of dead letters that name
     no segment (a file that could not be read at all)."""
-    rows = con.execute(
-        """WITH f AS (
-               SELECT segment, any_value(split) AS split, any_value(time_of_day) AS tod,
-                      any_value(weather) AS weather, any_value(location) AS location,
-                      count(*) AS frames, avg(CAST(front_found AS DOUBLE)) AS front_share
-               FROM frames GROUP BY segment),
-           d AS (SELECT segment, count(*) AS n FROM dead_letters
-                 WHERE segment IS NOT NULL AND segment <> '' GROUP BY segment)
-           SELECT coalesce(f.segment, d.segment), f.split, f.tod, f.weather, f.location,
-                  coalesce(f.frames, 0), f.front_share, coalesce(d.n, 0)
-           FROM f FULL OUTER JOIN d ON f.segment = d.segment
-           ORDER BY f.split NULLS LAST, 1"""
-    ).fetchall()
+    rows = con.execute(_SEGMENTS_SQL.format(where="", and_where="")).fetchall()
     (orphans,) = con.execute(
         "SELECT count(*) FROM dead_letters WHERE segment IS NULL OR segment = ''"
     ).fetchone()
     return [Segment(*r) for r in rows], int(orphans)
+
+
+def segment(con: duckdb.DuckDBPyConnection, name: str) -> Segment | None:
+    """The row of segment ``name``, or None when it has no frames in the store."""
+    sql = _SEGMENTS_SQL.format(where="WHERE segment = $name", and_where="AND segment = $name")
+    rows = con.execute(sql, {"name": name}).fetchall()
+    return Segment(*rows[0]) if rows and rows[0][5] else None
 
 
 def version_key(version: str) -> tuple[int, int | str]:

@@ -67,11 +67,6 @@ def index(con: StoreDep, state: StateDep) -> HTMLResponse:
                 errors=errors, store=state.settings.store)  # fmt: skip
 
 
-def _summary(con: duckdb.DuckDBPyConnection, segment: str) -> sg.Segment | None:
-    rows, _ = sg.segments(con)
-    return next((s for s in rows if s.segment == segment and s.frames), None)
-
-
 def _cameras(con: duckdb.DuckDBPyConnection, segment: str) -> list[str]:
     rows = con.execute(
         "SELECT DISTINCT camera FROM images WHERE segment = ? ORDER BY camera = 'FRONT' DESC, 1",
@@ -133,7 +128,7 @@ def segment_page(
     segment: str, con: StoreDep, state: StateDep, model: ModelQuery = None,
     camera: CameraQuery = "FRONT",
 ) -> HTMLResponse:  # fmt: skip
-    seg = _summary(con, segment)
+    seg = sg.segment(con, segment)
     if seg is None:
         return _unknown_segment(segment)
     chosen = _choose(state, con, segment, model, camera)
@@ -160,7 +155,7 @@ def segment_video(
     camera: CameraQuery = "FRONT",
 ) -> Response:  # fmt: skip
     """The segment's video (H.264 MP4), made on the first request of its key and cached."""
-    if _summary(con, segment) is None:
+    if sg.segment(con, segment) is None:
         return _unknown_segment(segment)
     chosen = _choose(state, con, segment, model, camera)
     if isinstance(chosen, HTMLResponse):
@@ -181,7 +176,7 @@ def segment_rows(
     segment: str, table: str, fmt: Literal["csv", "parquet"], con: StoreDep
 ) -> Response:
     """The segment's rows of view ``table`` (any view with a ``segment`` column)."""
-    if _summary(con, segment) is None:
+    if sg.segment(con, segment) is None:
         return _unknown_segment(segment)
     try:
         rows = sg.segment_rows(con, table, segment)

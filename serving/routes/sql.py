@@ -48,6 +48,14 @@ EXAMPLES = (
 class QueryFailed(Exception):
     """A query that gives no rows: refused, wrong, or stopped; the message is one line."""
 
+    status = 400
+
+
+class Busy(QueryFailed):
+    """Every query slot stayed taken for the timeout."""
+
+    status = 503
+
 
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip()
@@ -58,7 +66,7 @@ def run_query(store: str, sql: str, max_rows: int, timeout_s: float) -> tuple[Re
     """(the rows of ``sql``'s last statement, at most ``max_rows``; whether there were more).
     Raises QueryFailed."""
     if not _running.acquire(timeout=timeout_s):
-        raise QueryFailed(f"the server is busy with {MAX_CONCURRENT} queries; try again")
+        raise Busy(f"the server is busy with {MAX_CONCURRENT} queries; try again")
     try:
         con = catalog.connect_sandboxed(store, timeout_s=timeout_s)
         try:
@@ -86,26 +94,26 @@ def sql(
     s = state.settings
     if not q.strip() and format != "html":
         return JSONResponse({"detail": "q: give a query, e.g. ?q=SELECT 1"}, status_code=422)
-    result, truncated, error = None, False, None
+    result, truncated, error, status = None, False, None, 200
     if q.strip():
         try:
             result, truncated = run_query(s.store, q, s.sql_max_rows, s.sql_timeout_s)
         except QueryFailed as exc:
-            error = str(exc)
+            error, status = str(exc), exc.status
     if format == "json":
         if error is not None:
-            return JSONResponse({"detail": error}, status_code=400)
+            return JSONResponse({"detail": error}, status_code=status)
         columns = [{"name": n, "type": t} for n, t in zip(result.names, result.types, strict=True)]
         return JSONResponse({"columns": columns, "rows": json_rows(result),
                              "truncated": truncated, "max_rows": s.sql_max_rows})  # fmt: skip
     if format == "csv":
         if error is not None:
-            return Response(error + "\n", status_code=400, media_type="text/plain")
+            return Response(error + "\n", status_code=status, media_type="text/plain")
         headers = {"content-disposition": 'attachment; filename="query.csv"',
                    "x-drivecast-truncated": str(truncated).lower()}  # fmt: skip
         return Response(format_csv(result), media_type="text/csv", headers=headers)
     return page(
-        "sql.html", status_code=400 if error else 200, title="SQL", q=q, error=error,
+        "sql.html", status_code=status, title="SQL", q=q, error=error,
         result=result, truncated=truncated, max_rows=s.sql_max_rows, timeout_s=s.sql_timeout_s,
         csv_href=sql_href(q) + "&format=csv", json_href=sql_href(q) + "&format=json",
         examples=EXAMPLES, help=catalog.describe_schema(),

@@ -266,6 +266,21 @@ def test_sql_query_is_stopped_after_the_timeout(pages_world):
     assert ok.json()["rows"] == [{"one": 1}]
 
 
+def test_sql_is_503_while_every_query_slot_stays_taken(pages_world):
+    from serving.routes import sql
+
+    with serving(pages_app(pages_world, sql_timeout_s=0.3)) as url:
+        taken = [sql._running.acquire(timeout=30) for _ in range(sql.MAX_CONCURRENT)]
+        try:
+            r = httpx.get(url + "/sql", params={"q": "SELECT 1", "format": "json"}, timeout=60)
+        finally:
+            for _ in taken:
+                sql._running.release()
+        ok = httpx.get(url + "/sql", params={"q": "SELECT 1 AS one", "format": "json"})
+    assert r.status_code == 503 and "busy" in r.json()["detail"]
+    assert ok.json()["rows"] == [{"one": 1}]
+
+
 def test_sql_without_a_query(http):
     assert http.get("/sql").status_code == 200
     r = http.get("/sql", params={"format": "json"})
