@@ -10,7 +10,7 @@ import json
 import os
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 ENV_PREFIX = "DRIVECAST_SERVE_"
 CHAMPION = "champion"
@@ -50,6 +50,7 @@ class Settings(BaseModel):
     # The browser view (serving/routes/pages.py, serving/routes/sql.py).
     cache_dir: str | None = Field(
         None,
+        validate_default=True,
         description="where the pages' videos are cached; None: $XDG_CACHE_HOME/drivecast "
         "(~/.cache/drivecast); never inside the store",
     )
@@ -63,20 +64,18 @@ class Settings(BaseModel):
             raise ValueError("serve at least one model")
         return v
 
-    @model_validator(mode="after")
-    def _cache_outside_store(self) -> Settings:
-        store, cache = os.path.realpath(self.store), os.path.realpath(self.cache_root)
-        if os.path.commonpath([store, cache]) == store:
-            raise ValueError(f"cache_dir {self.cache_root!r} is inside the store {self.store!r}")
-        return self
+    @field_validator("cache_dir")
+    @classmethod
+    def _cache_outside_store(cls, v: str | None, info: ValidationInfo) -> str | None:
+        store = os.path.realpath(info.data.get("store", cls.model_fields["store"].default))
+        if os.path.commonpath([store, os.path.realpath(_cache_root(v))]) == store:
+            raise ValueError(f"{_cache_root(v)!r} is inside the store {store!r}")
+        return v
 
     @property
     def cache_root(self) -> str:
         """The folder of the pages' caches: ``cache_dir``, else the user's cache folder."""
-        if self.cache_dir is not None:
-            return self.cache_dir
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        return os.path.join(base, "drivecast")
+        return _cache_root(self.cache_dir)
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None, **overrides: Any) -> Settings:
@@ -93,6 +92,13 @@ class Settings(BaseModel):
             data[name] = value.split(",") if name == "models" else _env_value(value)
         data.update({k: v for k, v in overrides.items() if v is not None})
         return cls.model_validate(data)
+
+
+def _cache_root(cache_dir: str | None) -> str:
+    if cache_dir is not None:
+        return cache_dir
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "drivecast")
 
 
 def _env_value(text: str) -> Any:

@@ -6,8 +6,6 @@ driver is not installed (.ci/run installs both)."""
 
 from __future__ import annotations
 
-import time
-
 import browser
 import cv2
 import numpy as np
@@ -87,14 +85,13 @@ def test_segment_page_plays_the_video_with_plots_and_objects_in_step(driver, pag
     video = "document.getElementById('video')"
     start = wait_for(driver, f"const v = {video}; return !v.paused && v.currentTime > 0 && "
                              "[v.currentTime]")[0]  # fmt: skip
-    time.sleep(1.0)
+    # It advances (or loops past the end) by more than a few frames.
+    wait_for(driver, f"return Math.abs({video}.currentTime - {start}) > 0.5", timeout_s=30)
     info = driver.execute_script(
-        f"const v = {video}; return [v.currentTime, v.paused, v.videoWidth, v.videoHeight, "
-        "v.duration, v.error]"
+        f"const v = {video}; return [v.paused, v.videoWidth, v.videoHeight, v.duration, v.error]"
     )
-    now, paused, width, height, duration, error = info
+    paused, width, height, duration, error = info
     assert error is None and not paused and (width, height) == (1280, 720)
-    assert now != pytest.approx(start, abs=0.05)  # it advanced (or looped past the end)
     assert duration == pytest.approx(N_FRAMES / 10, abs=0.15)
     # The plots: one point per frame; horizon 1 of the windows predicts frames 10..15.
     traces = driver.execute_script(
