@@ -23,12 +23,11 @@
   traces.push({ x: frames, y: data.gap_m, name: "front gap", yaxis: "y4", mode: "lines",
                 line: { color: "#2ca02c", width: 1.5 } });
 
-  const unit = (t) => (data.targets[t] || t);
   const layout = {
     grid: { rows: 4, columns: 1, pattern: "coupled", roworder: "top to bottom" },
-    margin: { l: 60, r: 10, t: 30, b: 40 },
+    margin: { l: 60, r: 10, t: 60, b: 40 },
     showlegend: true,
-    legend: { orientation: "h", y: 1.08 },
+    legend: { orientation: "h", x: 0, y: 1.01, yanchor: "bottom" },
     xaxis: { title: { text: "frame index" }, range: [-0.5, Math.max(n - 0.5, 0.5)] },
     yaxis: { title: { text: "x acc (m/s²)" }, range: [-2, 2], fixedrange: true },
     yaxis2: { title: { text: "y acc (m/s²)" }, range: [-2, 2], fixedrange: true },
@@ -37,10 +36,6 @@
     shapes: [{ type: "line", xref: "x", yref: "paper", x0: 0, x1: 0, y0: 0, y1: 1,
                line: { color: "#e00000", width: 1.5 } }],
     hovermode: "x",
-    annotations: [{ xref: "paper", yref: "paper", x: 0, y: 1.0, yanchor: "bottom",
-                    showarrow: false, font: { size: 11, color: "#666" },
-                    text: `x: ${unit("x")}, y: ${unit("y")}` +
-                          (data.model ? `; predicted by ${data.model}, 1 frame ahead` : "") }],
   };
   Plotly.newPlot(plot, traces, layout, { responsive: true, displaylogo: false });
 
