@@ -29,6 +29,9 @@ class Column:
     unit: str = ""
     frame: str = ""  # GLOBAL | VEHICLE | "" (no frame)
     nullable: bool = False
+    # Names of the integer codes 0, 1, ... of an enumerated column: files keep the codes, SQL
+    # views show the names (an ENUM), so queries can say ``type = 'CYCLIST'``.
+    enum: tuple[str, ...] = ()
 
     def field(self) -> pa.Field:
         meta = {"description": self.description, "unit": self.unit, "frame": self.frame}
@@ -79,6 +82,8 @@ def _vec(prefix: str, what: str, unit: str, frame: str, axes: str = "xyz") -> tu
 
 
 STRING, INT64, INT32, BOOL = pa.string(), pa.int64(), pa.int32(), pa.bool_()
+# Label.Type of the Waymo format (docs/waymo-format.md), without the TYPE_ prefix, by code.
+LABEL_TYPES = ("UNKNOWN", "VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST")
 
 SEGMENT = Column("segment", STRING, "the segment's context name")
 TIMESTAMP = Column("timestamp_micros", INT64, "frame timestamp", "us")
@@ -87,6 +92,12 @@ SPLIT = Column("split", STRING, "training | validation | testing | unknown (from
 CAMERA = Column("camera", STRING, "camera name as in the CameraName enum, e.g. FRONT")
 SOURCE = Column("source", STRING, "the file (and tar member) the record came from")
 IMAGE_SHA256 = Column("image_sha256", STRING, "sha256 of the camera JPEG's bytes (hex)")
+LABEL_TYPE = Column(
+    "type",
+    INT32,
+    "Label.Type: 0 unknown, 1 vehicle, 2 pedestrian, 3 sign, 4 cyclist (names in SQL)",
+    enum=LABEL_TYPES,
+)
 MODEL_ID = Column(
     "model_id", STRING, "embedding model, weights and preprocessing; vectors never mix across ids"
 )
@@ -182,7 +193,7 @@ OBJECTS = Table(
         FRAME_INDEX,
         SPLIT,
         Column("object_id", STRING, "label id, stable across the frames of a segment"),
-        Column("type", INT32, "Label.Type: 0 unknown, 1 vehicle, 2 pedestrian, 3 sign, 4 cyclist"),
+        LABEL_TYPE,
         _f64("center_x_m", "box centre x", "m", VEHICLE),
         _f64("center_y_m", "box centre y", "m", VEHICLE),
         _f64("center_z_m", "box centre z", "m", VEHICLE),
@@ -220,6 +231,69 @@ IMAGES = Table(
     ),
 )
 
+CALIBRATIONS = Table(
+    name="calibrations",
+    description=(
+        "one row per camera per segment: Waymo's CameraCalibration (feature_store/camera.py "
+        "projects with it: u = -y/x, v = -z/x in the camera frame, then distortion, f and c)"
+    ),
+    key=("segment", "camera"),
+    partition_by=("split",),
+    columns=(
+        SEGMENT,
+        SPLIT,
+        CAMERA,
+        _f64("f_u", "focal length along image x", "px"),
+        _f64("f_v", "focal length along image y", "px"),
+        _f64("c_u", "principal point, image x", "px"),
+        _f64("c_v", "principal point, image y", "px"),
+        _f64("k1", "radial distortion, r^2 coefficient"),
+        _f64("k2", "radial distortion, r^4 coefficient"),
+        _f64("p1", "tangential distortion p1"),
+        _f64("p2", "tangential distortion p2"),
+        _f64("k3", "radial distortion, r^6 coefficient"),
+        Column(
+            "extrinsic",
+            pa.list_(pa.float64(), 16),
+            "camera frame (x forward, y left, z up) to vehicle frame, 4x4 row-major",
+            "m",
+            VEHICLE,
+        ),
+        Column("width", INT32, "full image width", "px"),
+        Column("height", INT32, "full image height", "px"),
+    ),
+)
+
+_BOX_EDGES = (("x0", "left", "x"), ("y0", "top", "y"), ("x1", "right", "x"), ("y1", "bottom", "y"))
+
+CAMERA_BOXES = Table(
+    name="camera_boxes",
+    description=(
+        "every laser label projected into every camera it is visible in: the clipped bounds of "
+        "its 8 projected box corners, in full-image and in preview pixels (x right, y down)"
+    ),
+    key=("segment", "timestamp_micros", "camera", "label_id"),
+    partition_by=("split",),
+    columns=(
+        SEGMENT,
+        TIMESTAMP,
+        FRAME_INDEX,
+        SPLIT,
+        CAMERA,
+        Column("label_id", STRING, "laser label id (objects.object_id)"),
+        LABEL_TYPE,
+        *(
+            _f64(name, f"box {edge} edge, image {axis}, full image, in [0, {dim}]", "px")
+            for name, edge, axis in _BOX_EDGES
+            for dim in ["width" if axis == "x" else "height"]
+        ),
+        *(
+            _f64(f"preview_{name}", f"box {edge} edge, image {axis}, preview image", "px")
+            for name, edge, axis in _BOX_EDGES
+        ),
+    ),
+)
+
 EMBEDDINGS = Table(
     name="embeddings",
     description="penultimate-layer CNN features of each camera image, one row per image per model",
@@ -235,6 +309,29 @@ EMBEDDINGS = Table(
     ),
 )
 
+PREDICTIONS = Table(
+    name="predictions",
+    description=(
+        "every evaluated model version's predictions: one row per window, horizon and target "
+        "(drivecast train and drivecast evaluate write one file per model version and dataset)"
+    ),
+    key=("dataset_id", "model", "version", "segment", "timestamp_micros", "horizon", "target"),
+    partition_by=("dataset_id", "model"),
+    columns=(
+        Column("dataset_id", STRING, "the built dataset whose test windows were predicted"),
+        Column("model", STRING, "registered model name, e.g. lstm_12"),
+        Column("version", STRING, "registered model version, e.g. v0003"),
+        SEGMENT,
+        Column("timestamp_micros", INT64, "timestamp of the window's last observed frame", "us"),
+        Column("frame_index", INT32, "frame_index of the window's last observed frame"),
+        Column("horizon", INT32, "frames after the last observed one: 1 .. the recipe's future"),
+        Column("target", STRING, "the predicted frames column, e.g. accel_long_mps2"),
+        _f64("predicted", "the model's prediction of the target, in the target's frame", "m/s^2"),
+        # Not "true": an SQL keyword, so every query would have to quote it.
+        _f64("actual", "the target's value in the dataset (smoothed as the recipe says)", "m/s^2"),
+    ),
+)
+
 LEDGER = Table(
     name="ledger",
     description="one row per segment processed: what was done, with which code and config",
@@ -243,7 +340,29 @@ LEDGER = Table(
         SEGMENT,
         SPLIT,
         SOURCE,
-        Column("status", STRING, "ok | failed"),
+        Column(
+            "source_fingerprint",
+            STRING,
+            "what was read: file or member name, offset, size (bytes), file mtime (ns); a "
+            "source that no longer matches is processed again",
+        ),
+        Column(
+            "other_sources",
+            pa.list_(STRING),
+            "fingerprints of other sources of the same segment, not read (exact copies, or "
+            "conflicting sources with fewer frames: dead_letters names them)",
+        ),
+        Column(
+            "files",
+            pa.list_(STRING),
+            "the segment's table files, relative to the store; one missing makes the segment "
+            "pending again",
+        ),
+        Column(
+            "status",
+            STRING,
+            "ok | partial (frames written, some records dead-lettered) | failed (no frame)",
+        ),
         Column("n_records", INT64, "records read"),
         Column("n_frames", INT64, "frames written"),
         Column("n_objects", INT64, "labels written"),
@@ -265,7 +384,13 @@ DEAD_LETTERS = Table(
         SOURCE,
         Column("record_index", INT64, "0-based index of the record in its file (-1: whole file)"),
         Column("segment", STRING, "the segment's context name, when known", nullable=True),
-        Column("stage", STRING, "read | parse | features | images | embed"),
+        Column(
+            "stage",
+            STRING,
+            "list (an input that is not a readable tar, a truncated member) | read | parse "
+            "(not a Frame, a non-finite value, another segment's frame) | segment | images | "
+            "embed | conflict (a source of a segment already read from another source)",
+        ),
         Column("reason", STRING, "what was wrong"),
     ),
 )

@@ -13,32 +13,28 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.dataset as pds
 import pyarrow.parquet as pq
 
+from feature_store import embeddings as emb
 from feature_store import schema
 from feature_store import store as fs
+from pipelines.dead_letters import WHOLE_FILE, dead_letter, write_letters
 from pipelines.embedding.decode import image_sha256
-from pipelines.segment_stage import dead_letter, write_letters
+from pipelines.units import EmbedUnit
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import CAMERA_ENUM
-from pipelines.waymo.sources import SegmentSource
 
 EMBED_FIELDS = ("context", "timestamp_micros", "images")
 
 
-@dataclass(frozen=True)
-class EmbedUnit:
-    """Embed one camera's images of one segment (a reference: no image bytes)."""
-
-    source: SegmentSource
-    segment: str
-    camera: str
-
-
 @dataclass
 class EmbedOutcome:
+    """What embedding one unit did: images seen, embedded, found in the cache, failed.
+
+    ``error``: why the unit could not be embedded at all (empty when it was); its vectors are
+    then missing from the store, and the next run's plan finds the unit again.
+    """
+
     segment: str
     camera: str
     n_images: int = 0
@@ -46,36 +42,34 @@ class EmbedOutcome:
     n_cached: int = 0
     n_failed: int = 0
     seconds: float = 0.0
+    error: str = ""
 
 
-def embeddings_file(store: str, model_id: str, unit: EmbedUnit) -> str:
-    return fs.segment_file(
-        store, schema.EMBEDDINGS, unit.segment, {"model_id": model_id, "camera": unit.camera}
-    )
+def letters_name(unit: EmbedUnit, model_id: str) -> str:
+    """The dead-letter file name of one embedding unit."""
+    return f"{unit.segment}.embed.{model_id}.{unit.camera}"
 
 
-def existing_vectors(store: str, model_id: str, hashes: set[str]) -> dict[str, np.ndarray]:
-    """Vectors already in the store under ``model_id`` for any of ``hashes``."""
-    if not hashes:
-        return {}
-    root = os.path.join(fs.table_dir(store, schema.EMBEDDINGS), f"model_id={model_id}")
-    if not os.path.isdir(root):
-        return {}
-    dataset = pds.dataset(root, format="parquet", partitioning="hive")
-    wanted = pa.array(sorted(hashes), pa.string())
-    table = dataset.to_table(
-        columns=["image_sha256", "embedding"], filter=pds.field("image_sha256").isin(wanted)
-    )
-    out: dict[str, np.ndarray] = {}
-    for sha, vec in zip(
-        table.column("image_sha256").to_pylist(), table.column("embedding").to_pylist(), strict=True
-    ):
-        out.setdefault(sha, np.asarray(vec, np.float32))
+def previewed(store: str, unit: EmbedUnit) -> set[tuple[int, str]] | None:
+    """``(timestamp_micros, image_sha256)`` of the unit's rows in the ``images`` table: the
+    images of frames that entered the store (a rejected frame's image is not embedded). None
+    when the store has no images file of the unit (then every image of the source is)."""
+    mark = f"{os.sep}camera={unit.camera}{os.sep}"
+    paths = [p for p in fs.segment_files(store, schema.IMAGES, unit.segment) if mark in p]
+    if not paths:
+        return None
+    out: set[tuple[int, str]] = set()
+    for path in paths:
+        t = pq.read_table(path, columns=[schema.TIMESTAMP.name, schema.IMAGE_SHA256.name])
+        out.update(zip(t.column(0).to_pylist(), t.column(1).to_pylist(), strict=True))
     return out
 
 
-def camera_jpegs(unit: EmbedUnit, report) -> list[tuple[int, str, bytes]]:
-    """``(timestamp_micros, sha256, jpeg)`` of the unit's camera images, in time order."""
+def camera_jpegs(
+    unit: EmbedUnit, report, keep: set[tuple[int, str]] | None = None
+) -> list[tuple[int, str, bytes]]:
+    """``(timestamp_micros, sha256, jpeg)`` of the unit's camera images, in time order (only
+    those in ``keep``, when given)."""
     want = CAMERA_ENUM.Value(unit.camera)
     out = []
     for _, frame in read_frames(unit.source, on_error="skip", report=report, fields=EMBED_FIELDS):
@@ -84,7 +78,9 @@ def camera_jpegs(unit: EmbedUnit, report) -> list[tuple[int, str, bytes]]:
         for image in frame.images:
             if image.name == want:
                 data = bytes(image.image)
-                out.append((int(frame.timestamp_micros), image_sha256(data), data))
+                row = (int(frame.timestamp_micros), image_sha256(data), data)
+                if keep is None or row[:2] in keep:
+                    out.append(row)
     out.sort(key=lambda r: r[0])
     return out
 
@@ -97,7 +93,7 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
     """
     start = time.perf_counter()
     model_id = embedder.model_id
-    path = embeddings_file(store, model_id, unit)
+    path = emb.vector_file(store, model_id, unit.segment, unit.camera)
     have: dict[str, np.ndarray] = {}
     if os.path.exists(path):
         t = pq.read_table(path, columns=["image_sha256", "embedding"])
@@ -109,7 +105,7 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
     letters: list[dict] = []
     read_errors: list = []  # the segment stage dead-letters these already; counted only
 
-    images = camera_jpegs(unit, read_errors.append)
+    images = camera_jpegs(unit, read_errors.append, previewed(store, unit))
     outcome = EmbedOutcome(unit.segment, unit.camera, n_images=len(images))
     missing = {sha for _, sha, _ in images if sha not in have}
     if not missing:
@@ -117,7 +113,7 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
         outcome.seconds = time.perf_counter() - start
         return outcome, letters
     if known:
-        have.update(existing_vectors(store, model_id, missing & known))
+        have.update(emb.known_vectors(store, model_id, missing & known))
     todo = [(ts, sha, jpeg) for ts, sha, jpeg in images if sha not in have]
     seen: set[str] = set()
     todo = [r for r in todo if not (r[1] in seen or seen.add(r[1]))]  # one embedding per content
@@ -126,22 +122,23 @@ def embed_unit(unit: EmbedUnit, embedder, store: str, known: set[str] | None = N
     for i, vec in zip(result.indices, result.vectors, strict=True):
         have[todo[i][1]] = vec
     for err in result.errors:
-        letters.append(dead_letter(unit.source.display, -1, "embed", str(err), unit.segment))
+        letters.append(
+            dead_letter(unit.source.display, WHOLE_FILE, "embed", str(err), unit.segment)
+        )
     outcome.n_embedded = len(result.indices)
     outcome.n_failed = len(result.errors)
     outcome.n_cached = len(images) - len(todo)
-    write_letters(store, f"{unit.segment}.embed.{model_id}.{unit.camera}", letters)
+    write_letters(store, letters_name(unit, model_id), letters)
     if len(have) == from_file and os.path.exists(path):
         outcome.seconds = time.perf_counter() - start
         return outcome, letters  # nothing new to add: leave the file as it is
     rows = [(ts, sha) for ts, sha, _ in images if sha in have]
-    table = {
-        "segment": [unit.segment] * len(rows),
+    vectors = {
         "timestamp_micros": [ts for ts, _ in rows],
         "image_sha256": [sha for _, sha in rows],
-        "embedding": pa.array([have[sha] for _, sha in rows], pa.list_(pa.float32())),
+        "embedding": [have[sha] for _, sha in rows],
     }
-    parts = {"model_id": model_id, "camera": unit.camera}
-    fs.write_table(store, schema.EMBEDDINGS, unit.segment, table, parts, embedder.describe())
+    emb.merge_vectors(store, model_id, unit.segment, unit.camera, vectors, embedder.describe(),
+                      keep_existing=False)  # fmt: skip
     outcome.seconds = time.perf_counter() - start
     return outcome, letters
