@@ -1,14 +1,20 @@
 """Oracle gain of the camera-only cues: LightGBM on the numeric window, with and without the
 truth's cue flags appended, by grouped K-fold CV over the non-test segments.
 
-    python docs/experiments/oracle_cues.py WORK [--tars 4] [--segments-per-tar 6] [--folds 6]
+    python docs/experiments/oracle_cues.py WORK [--tars 10] [--segments-per-tar 6] [--folds 4]
 
-Builds (or reuses, when WORK holds them) a world with ``drivecast synth`` (FRONT camera only,
-64 px wide: the oracle needs no image), runs the numbers-only ETL (``--cameras none
---no-previews``) over the *training* tars only and builds the ``corrected`` dataset, so the
-test split (the validation tars) is never read. Every window of the non-test segments (the
-dataset's train and val splits) is then predicted out of fold: K folds by segment, each fit
-early-stopped on a held-out sixth of its training segments. Two inputs are compared:
+Builds the *training* tars of the world ``drivecast synth --seed S --tars N
+--segments-per-tar M`` would write (the same segments, byte for byte in everything but the
+images: the oracle reads no image, so a constant 16 x 8 JPEG stands in for the FRONT camera,
+and the validation tars, the test split, are never written or read), runs the numbers-only
+ETL (``drivecast etl --cameras none --no-previews``) and builds the ``corrected`` dataset
+(``drivecast dataset build``). World and store are cached under WORK, keyed by the world's
+arguments and the source of ``pipelines/synthetic``, so a rerun skips them and a change of the
+world rebuilds them. Every window of the non-test segments (the dataset's train and val
+splits) is then predicted out of fold: K folds by segment, each fit early-stopped on a
+held-out sixth of its training segments, with a lighter LightGBM than the trainer's (400
+trees at most, learning rate 0.1, 63 bins: minutes, not an hour; ``--trainer-lightgbm`` uses
+the trainer's settings). Two inputs are compared:
 
 - ``numeric``: the recipe's window (10 frames x the corrected features), as the trainer's
   lightgbm sees it;
@@ -28,6 +34,8 @@ observed or its predicted frames and not in the observed frames before those, so
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import os
 import subprocess
 import sys
@@ -38,8 +46,11 @@ import numpy as np
 
 from feature_store.datasets import load_dataset
 from pipelines.synthetic.policy import CUES
-from pipelines.synthetic.writer import read_truth
+from pipelines.synthetic.writer import read_truth, write_world
 from training.baselines import TreeBaseline
+
+# Quicker than the trainer's lightgbm (1,000 trees at 0.05), same features and early stopping.
+LIGHT_LIGHTGBM = {"n_estimators": 400, "learning_rate": 0.1, "max_bin": 63}
 
 FLAGS = tuple(f"cue_{c}" for c in CUES)
 
@@ -51,23 +62,47 @@ def drivecast(*args: str) -> str:
     return subprocess.run(cmd, check=True, stdout=subprocess.PIPE, text=True).stdout
 
 
-def build(work: Path, tars: int, per_tar: int, seed: int) -> str:
-    """The world, the store and the corrected dataset under ``work``; the dataset's path."""
-    world, store = work / "world", work / "store"
+def blank_render(frame, road, rig, time_of_day, weather) -> dict[str, bytes]:
+    """A constant small JPEG per camera: the numbers-only ETL never decodes it."""
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.full((8, 16, 3), 128, np.uint8))
+    return {c.name: buf.tobytes() for c in rig}
+
+
+def world_key(tars: int, per_tar: int, seed: int) -> str:
+    """A key of everything the world's numbers depend on: its arguments and the source of
+    ``pipelines/synthetic`` (and of the Waymo writer it uses)."""
+    root = Path(__file__).resolve().parents[2]
+    h = hashlib.sha256(json.dumps([tars, per_tar, seed]).encode())
+    for path in sorted((root / "pipelines" / "synthetic").glob("*.py")):
+        h.update(path.name.encode() + path.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def build(work: Path, tars: int, per_tar: int, seed: int) -> tuple[str, Path]:
+    """The training tars, the store and the corrected dataset under ``work``, cached by
+    ``world_key``; the dataset's path and the world's folder."""
+    key = world_key(tars, per_tar, seed)
+    world, store = work / f"world-{key}", work / f"store-{key}"
+    done = work / f"dataset-{key}.path"
+    if done.is_file():
+        print(f"reusing world {world} and its dataset", file=sys.stderr)
+        return done.read_text().strip(), world
     t0 = time.perf_counter()
-    if not (world / "truth").is_dir():
-        drivecast("synth", "--out", str(world), "--tars", str(tars), "--segments-per-tar",
-                  str(per_tar), "--seed", str(seed), "--cameras", "FRONT",
-                  "--image-width", "64")  # fmt: skip
+    write_world(world, tars=tars, segments_per_tar=per_tar, seed=seed, image_width=64,
+                cameras="FRONT", render=blank_render, splits=("training",))  # fmt: skip
     t1 = time.perf_counter()
     tar_paths = sorted(str(p) for p in world.glob("training_*.tar"))
     drivecast("etl", "--input", *tar_paths, "--store", str(store), "--cameras", "none",
               "--no-previews")  # fmt: skip
     t2 = time.perf_counter()
     out = drivecast("dataset", "build", "--store", str(store), "--recipe", "corrected")
-    print(f"synth {t1 - t0:.0f} s, etl {t2 - t1:.0f} s, dataset {time.perf_counter() - t2:.0f} s",
+    print(f"world {t1 - t0:.0f} s, etl {t2 - t1:.0f} s, dataset {time.perf_counter() - t2:.0f} s",
           file=sys.stderr)  # fmt: skip
-    return next(line.split(" ", 1)[1] for line in out.splitlines() if line.startswith("path "))
+    path = next(line.split(" ", 1)[1] for line in out.splitlines() if line.startswith("path "))
+    done.write_text(path + "\n")
+    return path, world
 
 
 def truth_lookup(world: Path) -> tuple[dict, np.ndarray, np.ndarray]:
@@ -83,13 +118,14 @@ def truth_lookup(world: Path) -> tuple[dict, np.ndarray, np.ndarray]:
 
 
 def windows(path: str, world: Path):
-    """x (W, T, F), y_x (W, P), segment (W,), flags (W, T, 4), precedes (W, 4) of the
+    """x (W, T, F), y_x (W, P), segment (W,), flags (W, T, 4), precedes (W, 4) and the
+    index in ``CUES`` of the cue the policy reacts to on each frame (W, T + P; -1: none) of the
     non-test windows. A cue precedes the response in a window when it is on in an observed
     frame, the policy reacts to it in the last two observed or the predicted frames, and not
     in the observed frames before those."""
     ds = load_dataset(path)
     index, flags, reacting = truth_lookup(world)
-    xs, ys, segs, fl, pre = [], [], [], [], []
+    xs, ys, segs, fl, pre, rea = [], [], [], [], [], []
     for split in ("train", "val"):
         x, y = ds.numpy(split)
         if not len(x):
@@ -106,12 +142,13 @@ def windows(path: str, world: Path):
         early = (react[:, : past - 2, None] == cue).any(axis=1)
         late = (react[:, past - 2 :, None] == cue).any(axis=1)
         pre.append(f.any(axis=1) & late & ~early)
+        rea.append(react)
         xs.append(x)
         ys.append(y[:, :, 0])
         segs.append(np.asarray(keys["segment"]))
         fl.append(f)
     return (np.concatenate(xs), np.concatenate(ys), np.concatenate(segs), np.concatenate(fl),
-            np.concatenate(pre))  # fmt: skip
+            np.concatenate(pre), np.concatenate(rea))  # fmt: skip
 
 
 def oracle_inputs(x: np.ndarray, flags: np.ndarray) -> np.ndarray:
@@ -142,21 +179,26 @@ def cv_predict(x, y, seg, folds: int, seed: int, jobs: int, **params) -> np.ndar
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("work", type=Path)
-    ap.add_argument("--tars", type=int, default=4)
+    ap.add_argument("--tars", type=int, default=10)
     ap.add_argument("--segments-per-tar", type=int, default=6)
     ap.add_argument("--seed", type=int, default=0, help="world seed")
-    ap.add_argument("--folds", type=int, default=6)
-    ap.add_argument("--jobs", type=int, default=2, help="LightGBM threads")
+    ap.add_argument("--folds", type=int, default=4)
     ap.add_argument(
-        "--learning-rate",
-        type=float,
-        help="LightGBM's (default: the trainer's, 0.05); "
-        "a larger one is a quicker, rougher smoke run",
+        "--jobs",
+        type=int,
+        default=1,
+        help="LightGBM threads (default 1: on a shared machine 2 threads ran 15x slower)",
     )
+    ap.add_argument(
+        "--trainer-lightgbm",
+        action="store_true",
+        help="the trainer's LightGBM settings (1,000 trees at 0.05: far slower)",
+    )
+    ap.add_argument("--save", type=Path, help="an .npz of the per-window errors, for analysis")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    path = build(args.work, args.tars, args.segments_per_tar, args.seed)
-    x, y, seg, flags, precedes = windows(path, args.work / "world")
+    path, world = build(args.work, args.tars, args.segments_per_tar, args.seed)
+    x, y, seg, flags, precedes, react = windows(path, world)
     n_seg = len(np.unique(seg))
     print(f"{len(x)} non-test windows of {n_seg} segments ({path})")
     print("| cue | windows with it on in an observed frame | ... and preceding the response |")
@@ -167,14 +209,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"| any | {100 * flags.any(axis=(1, 2)).mean():.1f} % | "
           f"{100 * precedes.any(axis=1).mean():.1f} % |")  # fmt: skip
     t1 = time.perf_counter()
-    params = {} if args.learning_rate is None else {"learning_rate": args.learning_rate}
-    if params:
-        print(f"smoke run: LightGBM learning rate {args.learning_rate}, not the trainer's")
+    params = {} if args.trainer_lightgbm else LIGHT_LIGHTGBM
+    print("LightGBM:", params or "the trainer's settings")
     err = {}
     for name, xin in (("numeric", x), ("oracle", oracle_inputs(x, flags))):
         pred, fold = cv_predict(xin, y, seg, args.folds, 0, args.jobs, **params)
         err[name] = np.abs(pred - y).mean(axis=1)  # (W,)
     t2 = time.perf_counter()
+    if args.save:
+        np.savez(args.save, seg=seg, flags=flags, precedes=precedes, react=react, y=y, **err)
     base, orc = err["numeric"].mean(), err["oracle"].mean()
     gain = 1.0 - orc / base
     rng = np.random.default_rng(0)

@@ -140,13 +140,18 @@ def write_world(
     cameras: str = "all",
     render: RenderFn | None = None,
     progress: Callable[[str], None] | None = None,
+    splits: tuple[str, ...] = SPLITS,
 ) -> list[Path]:
     """Write ``tars`` tars per split of ``segments_per_tar`` segments of ``frames`` frames.
 
     Returns the written paths: the tars (training first), then the truth sidecars. Each tar is
     written under a temporary name and renamed when complete. ``render`` defaults to
     ``pipelines.synthetic.render.render_frame``; ``progress`` receives one line per segment.
+    ``splits`` (a subset of ``SPLITS``) skips the others; a split's files are the same bytes
+    either way, since every segment is seeded by its own (seed, split, tar, index).
     """
+    if unknown := set(splits) - set(SPLITS):
+        raise ValueError(f"splits must be among {SPLITS}, got {sorted(unknown)}")
     for name, value in (
         ("tars", tars),
         ("segments_per_tar", segments_per_tar),
@@ -171,9 +176,9 @@ def write_world(
     )
     tar_paths, truth_paths = [], []
     seen: set[str] = set()
-    total = len(SPLITS) * tars * segments_per_tar
+    total = len(splits) * tars * segments_per_tar
     done = 0
-    for split in SPLITS:
+    for split in (s for s in SPLITS if s in splits):
         for t in range(tars):
             tar_path = out / f"{split}_{t:04d}.tar"
             partial = tar_path.with_name(tar_path.name + ".partial")
