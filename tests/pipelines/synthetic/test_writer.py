@@ -259,3 +259,17 @@ def test_sidecar_carries_the_cue_flags_and_what_the_policy_reacts_to() -> None:
         assert table[name] == getattr(t, name).tolist()
     assert table["policy_reacting_to"] == t.policy_reacting_to
     assert any(table["cue_light"]) and "light" in table["policy_reacting_to"]
+
+
+def test_one_split_only_writes_the_same_bytes_as_the_whole_world(tmp_path: Path) -> None:
+    kwargs = dict(tars=1, segments_per_tar=2, frames=2, seed=3, image_width=32, render=flat_render)
+    whole = write_world(tmp_path / "all", **kwargs)
+    train = write_world(tmp_path / "train", splits=("training",), **kwargs)
+    assert [p.name for p in train if p.suffix == ".tar"] == ["training_0000.tar"]
+    assert len(train) == 3  # the tar and its two segments' sidecars
+    assert (tmp_path / "train/training_0000.tar").read_bytes() == (
+        tmp_path / "all/training_0000.tar"
+    ).read_bytes()
+    assert len(whole) == 6
+    with pytest.raises(ValueError, match="splits"):
+        write_world(tmp_path / "x", splits=("testing",), **kwargs)
