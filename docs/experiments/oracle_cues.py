@@ -19,8 +19,9 @@ the trainer's settings). Two inputs are compared:
 - ``numeric``: the recipe's window (10 frames x the corrected features), as the trainer's
   lightgbm sees it;
 - ``oracle``: the same plus, per observed frame, the truth's four cue flags (cue_light,
-  cue_far_queue, cue_indicator, cue_brake_light) and, repeated on every frame, whether each
-  was on in any observed frame: what a perfect camera encoder could give.
+  cue_far_queue, cue_indicator, cue_brake_light) and, repeated on every frame, how many
+  frames ago each was first and last on in the window: what a perfect camera encoder could
+  give (the summary is a function of the flags, spelled out for the trees).
 
 It prints the MAE x (m/s^2, mean over the 5 predicted frames and the windows) of both, the
 relative gain ``1 - oracle / numeric``, its 95 % interval over 2,000 bootstrap resamples of
@@ -152,9 +153,15 @@ def windows(path: str, world: Path):
 
 
 def oracle_inputs(x: np.ndarray, flags: np.ndarray) -> np.ndarray:
-    """x with the per-frame flags and, on every frame, 'on in any observed frame'."""
-    any_on = np.repeat(flags.any(axis=1, keepdims=True), x.shape[1], axis=1)
-    return np.concatenate([x, flags, any_on], axis=2).astype(np.float32)
+    """x with the per-frame flags and, on every frame, per cue the frames since it was first
+    and last on in the window (the window's length when never): the same information as
+    the flags, in a form a tree splits on directly (how long ago a light turned)."""
+    past = x.shape[1]
+    on = flags.any(axis=1)  # (W, C)
+    first = np.where(on, past - 1 - flags.argmax(axis=1), past)
+    last = np.where(on, flags[:, ::-1].argmax(axis=1), past)
+    summary = np.repeat(np.concatenate([first, last], axis=1)[:, None], past, axis=1)
+    return np.concatenate([x, flags, summary], axis=2).astype(np.float32)
 
 
 def cv_predict(x, y, seg, folds: int, seed: int, jobs: int, **params) -> np.ndarray:
@@ -217,7 +224,8 @@ def main(argv: list[str] | None = None) -> int:
         err[name] = np.abs(pred - y).mean(axis=1)  # (W,)
     t2 = time.perf_counter()
     if args.save:
-        np.savez(args.save, seg=seg, flags=flags, precedes=precedes, react=react, y=y, **err)
+        np.savez(args.save, seg=seg.astype(str), flags=flags, precedes=precedes, react=react,
+                 y=y, **err)  # fmt: skip
     base, orc = err["numeric"].mean(), err["oracle"].mean()
     gain = 1.0 - orc / base
     rng = np.random.default_rng(0)

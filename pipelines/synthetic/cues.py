@@ -73,8 +73,9 @@ class Onset:
 
 @dataclass
 class CueRecord:
-    """Per simulated step and cue name (``policy.CUES``): raw, acted on, visible (n_steps,)
-    bool arrays; and the cue governing the command ('' for none)."""
+    """Per simulated step and cue name (``policy.CUES``): raw, acted on (governing the
+    command), visible (n_steps,) bool arrays; and the cue governing the command ('' for
+    none)."""
 
     n_steps: int
     raw: dict[str, np.ndarray] = field(default_factory=dict)
@@ -155,9 +156,11 @@ class Eyes:
         )
 
     def record(self, k: int, decision: policy.Decision) -> None:
-        """Note which cues the policy's decision at step ``k`` used and which governed."""
+        """Note which cue governed the policy's decision at step ``k``: the one it acts on (a
+        cue that only shaped a command another one set is not reacted to, so that the flags
+        and ``policy_reacting_to`` tell the same story)."""
         for name in CUES:
-            self.rec.act[name][k] = name in decision.used
+            self.rec.act[name][k] = decision.governing == name
         self.rec.governing[k] = decision.governing
 
 

@@ -8,8 +8,9 @@ and to four cues that only the camera images show (no label or numeric feature c
 - ``light``: a red or yellow traffic light, a standing obstacle at its stop line;
 - ``far_queue``: a stopped queue or slow vehicle in its lane beyond the labels' range; it
   eases off (stops accelerating and slows, ``ease_off``);
-- ``indicator``: a car in the next lane blinking towards its lane; it opens the gap, following
-  that car as if it were already the lead.
+- ``indicator``: a car in the next lane blinking towards its lane; it opens the gap: it lifts
+  off and brakes at its own courtesy rate (``yield_gap``), following that car as if it were
+  already the lead where that brakes harder.
 
 The last three it reacts to after its reaction time (cues.py keeps those delays). Commands pass
 through a pedal model: the brake lights follow the driver's foot at once, while the
@@ -69,6 +70,7 @@ class DriverParams:
     reaction_s: float  # from a light's change, a far queue or an indicator to the reaction
     sight_range_m: float  # gap within which a stopped queue or slow vehicle is noticed
     ease_decel_mps2: float  # how hard it eases off for one
+    yield_decel_mps2: float  # how hard it brakes to open the gap for a car indicating to cut in
 
 
 def sample_ego_params(rng: np.random.Generator, speed_limit_mps: float) -> DriverParams:
@@ -90,6 +92,7 @@ def sample_ego_params(rng: np.random.Generator, speed_limit_mps: float) -> Drive
         reaction_s=rng.uniform(0.4, 1.0),
         sight_range_m=rng.uniform(130.0, 150.0),
         ease_decel_mps2=rng.uniform(1.0, 2.0),
+        yield_decel_mps2=rng.uniform(1.2, 2.0),
     )
 
 
@@ -157,6 +160,7 @@ class Seen:
 
 
 STOP_LINE_HEADWAY_S = 0.3  # the IDM time headway the policy keeps to a stop line
+LIGHT_FIRMEST_MPS2 = 4.0  # the hardest the policy brakes for a light (m/s^2)
 # Easing off for a far queue: this many times the deceleration that would just match its
 # speed this far (m) behind it, at most the driver's ease_decel_mps2.
 EASE_FACTOR = 1.6
@@ -194,7 +198,9 @@ def ego_terms(p: DriverParams, v: float, seen: Seen) -> dict[str, float]:
         fade = np.clip((LIGHT_RANGE_M - seen.stop_line_gap_m) / (0.25 * LIGHT_RANGE_M), 0, 1)
         # No time gap is kept to a stop line: the approach brakes near the comfortable rate.
         stop = follow(seen.stop_line_gap_m, v, 0.5, STOP_LINE_HEADWAY_S)
-        terms[CUE_LIGHT] = float(fade) * stop
+        # A firm human stop at most: late for the line, it stops a little past it rather than
+        # brake as in an emergency (IDM's approach brakes harder the later it starts).
+        terms[CUE_LIGHT] = float(fade) * max(stop, -LIGHT_FIRMEST_MPS2)
     if np.isfinite(seen.merger_gap_m):
         terms[CUE_INDICATOR] = follow(seen.merger_gap_m, v - seen.merger_speed_mps, p.min_gap_m)
     return terms
@@ -211,6 +217,21 @@ def ease_off(p: DriverParams, v: float, seen: Seen) -> float:
     return -min(p.ease_decel_mps2, EASE_FACTOR * need)
 
 
+# Opening the gap for an indicating car: it brakes at yield_decel_mps2 while the gap to that car
+# is below this many times its desired following gap (s0 + T v).
+YIELD_GAP_FACTOR = 1.5
+
+
+def yield_gap(p: DriverParams, v: float, seen: Seen) -> float:
+    """The acceleration (m/s^2, <= 0) the policy holds at most while a car indicates to cut in
+    ``seen.merger_gap_m`` ahead: ``-yield_decel_mps2`` while that gap is short of
+    ``YIELD_GAP_FACTOR`` times the desired gap and the car is not pulling away; 0 otherwise."""
+    if not np.isfinite(seen.merger_gap_m) or seen.merger_speed_mps > v + 1.0:
+        return 0.0
+    desired = p.min_gap_m + p.time_headway_s * v
+    return -p.yield_decel_mps2 if seen.merger_gap_m < YIELD_GAP_FACTOR * desired else 0.0
+
+
 @dataclass(frozen=True)
 class Decision:
     """One step of the hidden policy: the command (m/s^2), the cue that set it ('' when none
@@ -225,8 +246,9 @@ def ego_decision(
     p: DriverParams, v: float, curve_speed_mps: float, seen: Seen, noise_mps2: float
 ) -> Decision:
     """The hidden policy: the free-road term plus the nearest constraint of ``ego_terms``,
-    held below ``ease_off`` while a far queue is seen, plus the driver's noise, within the
-    physical bounds. A cue is *used* when its term is negative (easing: when it binds)."""
+    held below ``ease_off`` while a far queue is seen and below ``yield_gap`` while a car
+    indicates to cut in, plus the driver's noise, within the physical bounds. A cue is *used*
+    when its term is negative (easing, yielding: when it binds)."""
     v0 = min(p.desired_speed_mps, curve_speed_mps)
     free = float(idm_free(np.float64(v), np.float64(v0), p.max_accel_mps2, p.comfort_decel_mps2))
     terms = ego_terms(p, v, seen)
@@ -234,10 +256,10 @@ def ego_decision(
     used = {name for name, term in terms.items() if name in CUES and term < 0.0}
     name = min(terms, key=terms.__getitem__) if terms else ""
     name = name if name in used else ""
-    cap = ease_off(p, v, seen)
-    if cap < min(a, 0.0):
-        a, name = cap, CUE_FAR_QUEUE
-        used.add(CUE_FAR_QUEUE)
+    for cue, cap in ((CUE_FAR_QUEUE, ease_off(p, v, seen)), (CUE_INDICATOR, yield_gap(p, v, seen))):
+        if cap < min(a, 0.0):
+            a, name = cap, cue
+            used.add(cue)
     command = float(np.clip(a + noise_mps2, -MAX_DECEL_MPS2, MAX_ACCEL_MPS2))
     return Decision(command, name, frozenset(used))
 

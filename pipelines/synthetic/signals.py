@@ -26,6 +26,13 @@ ACTUATED_SHARE = 0.8  # of the randomly placed junctions
 # A light turns for a stop at most this much gentler than the driver's accepted yellow
 # deceleration (margin for the pedal lag).
 STOPPABLE_MARGIN = 1.1
+# A street of actuated junctions (the light_change scenario): the first turns for the car this
+# long into the recorded frames (s), the next ones are a block (stop line to stop line, m,
+# beyond the junction) further on each.
+FIRST_TURN_S = (1.5, 5.0)
+STREET_JUNCTIONS = 4
+BLOCK_M = (40.0, 80.0)
+SIDE_RED_S = (1.5, 4.0)  # an actuated light's red: a pedestrian phase or a short side street
 
 
 @dataclass(frozen=True)
@@ -97,7 +104,7 @@ def should_turn(
 def _actuated(rng: np.random.Generator, stop_s: float, v_lim: float) -> Signal:
     """An actuated junction: ITE yellow (1 s + v / 6 m/s^2), a short side-street red."""
     decel = float(rng.uniform(*STOP_DECEL_MPS2))
-    return Signal(stop_s, math.inf, 1.0 + v_lim / 6.0, float(rng.uniform(3.0, 7.0)), 0.0, decel)
+    return Signal(stop_s, math.inf, 1.0 + v_lim / 6.0, float(rng.uniform(*SIDE_RED_S)), 0.0, decel)
 
 
 def place_signals(
@@ -111,9 +118,11 @@ def place_signals(
     a drive at 0.8x the speed limit ``v_lim`` (m/s) for ``duration_s``, each actuated with
     probability ``ACTUATED_SHARE`` (none unless ``junctions``); sorted by stop line.
 
-    ``light_change`` = (the car's expected speed, m/s; its reaction time, s) adds two
-    actuated junctions (others that crowd them are dropped): one placed so that the car
-    reaches it 1-10 s into the recorded frames, and the next one 90-150 m further on.
+    ``light_change`` = (the car's expected speed, m/s; its reaction time, s) adds a street of
+    ``STREET_JUNCTIONS`` actuated junctions (others that crowd them are dropped): the first
+    placed so that it turns for the car ``FIRST_TURN_S`` into the recorded frames, each next
+    one ``BLOCK_M`` past the one before (city blocks), which may turn too once the car is off
+    again.
     """
     reach = EGO_START_S_M + 0.8 * v_lim * duration_s
     signals: list[Signal] = []
@@ -130,13 +139,13 @@ def place_signals(
         signals.sort(key=lambda g: g.stop_s_m)
         return signals
     v, reaction_s = light_change
-    t_turn = WARMUP_STEPS * FRAME_DT_S + float(rng.uniform(1.0, 10.0))
+    t_turn = WARMUP_STEPS * FRAME_DT_S + float(rng.uniform(*FIRST_TURN_S))
     g = _actuated(rng, 0.0, v_lim)
     turn_m = min(stopping_distance_m(v, reaction_s, g.stop_decel_mps2), TRIGGER_RANGE_M[1])
     stop_s = EGO_START_S_M + max(turn_m, TRIGGER_RANGE_M[0]) + v * t_turn
     street = [Signal(stop_s, g.green_s, g.yellow_s, g.red_s, 0.0, g.stop_decel_mps2)]
-    # The next junction of the street, which may turn too once the car is off again.
-    stop_s += JUNCTION_WIDTH_M + float(rng.uniform(70.0, 130.0))
-    street.append(_actuated(rng, stop_s, v_lim))
+    for _ in range(STREET_JUNCTIONS - 1):
+        stop_s += JUNCTION_WIDTH_M + float(rng.uniform(*BLOCK_M))
+        street.append(_actuated(rng, stop_s, v_lim))
     signals = [s for s in signals if all(abs(s.stop_s_m - g.stop_s_m) > 80.0 for g in street)]
     return sorted(signals + street, key=lambda g: g.stop_s_m)

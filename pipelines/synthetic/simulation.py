@@ -169,7 +169,10 @@ def run(
             between = bool(lead[0] >= 0 and gap[0] < dist)
             # One step more than the reaction time: it acts on what it saw at the next step.
             rt = ego.reaction_s + FRAME_DT_S
-            if should_turn(g, dist, v[0], rt, ego.yellow_decel_mps2, between):
+            # A car speeding up (off again after the last light) is judged at the speed it
+            # will have when its brakes bite, so that the stop stays within what it accepts.
+            v_turn = float(v[0] + max(float(a[0]), 0.0) * (rt + ego.pedal_tau_s))
+            if should_turn(g, dist, v_turn, rt, ego.yellow_decel_mps2, between):
                 signals[i] = replace(g, t_change_s=float(t_s[k]))
 
         # What the Waymo car sees, and the braking terms of its hidden policy.

@@ -37,8 +37,10 @@ FAR_QUEUE_SIGHT_M = 150.0  # the farthest the policy notices one (policy.sight_r
 SLOW_VEHICLE_SHARE = 0.4  # of far queues: a lone works vehicle with an amber beacon instead
 QUEUE_MOVES_OFF_SHARE = 0.5  # of stopped far queues
 INDICATE_S = (1.0, 2.0)  # a cutting-in car indicates this long before it moves over
-# Scenarios in which a car of the next lane may also merge in front (with this chance).
-MERGE_SCENARIOS = ("cruise", "free", "light_change")
+# Scenarios in which a car of the next lane may also merge in front (with this chance). Not
+# on a street of lights that turn for the car (light_change): a car between would keep them
+# green.
+MERGE_SCENARIOS = ("cruise", "free")
 MERGE_SHARE = 1.0
 # Car body colours, BGR.
 PALETTE = (

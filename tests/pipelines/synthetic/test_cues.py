@@ -69,6 +69,26 @@ def test_policy_eases_off_for_a_far_queue_and_opens_the_gap_for_an_indicating_ca
     assert plain.governing == "" and plain.used == frozenset()  # a plain lead is no cue
 
 
+def test_the_policy_opens_the_gap_at_its_courtesy_rate_while_the_indicating_car_is_close():
+    v = 12.0
+    desired = PARAMS.min_gap_m + PARAMS.time_headway_s * v
+    close = policy.Seen(merger_gap_m=0.9 * policy.YIELD_GAP_FACTOR * desired, merger_speed_mps=v)
+    assert policy.yield_gap(PARAMS, v, close) == -PARAMS.yield_decel_mps2
+    far = policy.Seen(merger_gap_m=1.1 * policy.YIELD_GAP_FACTOR * desired, merger_speed_mps=v)
+    assert policy.yield_gap(PARAMS, v, far) == 0.0
+    away = policy.Seen(merger_gap_m=10.0, merger_speed_mps=v + 2.0)  # it pulls away: no need
+    assert policy.yield_gap(PARAMS, v, away) == 0.0
+    assert policy.yield_gap(PARAMS, v, policy.Seen()) == 0.0
+    # At cruise (free term ~0) the command is the courtesy rate, whatever the gap within it.
+    cruise = PARAMS.desired_speed_mps
+    for gap in (12.0, 20.0):
+        seen = policy.Seen(merger_gap_m=gap, merger_speed_mps=cruise - 0.5)
+        d = policy.ego_decision(PARAMS, cruise, 99.0, seen, 0.0)
+        assert d.governing == policy.CUE_INDICATOR
+        assert d.command_mps2 <= -PARAMS.yield_decel_mps2 + 1e-9
+    assert 1.2 <= PARAMS.yield_decel_mps2 <= 2.0
+
+
 def test_a_car_standing_with_desired_speed_zero_holds_still():
     # It used to command +a_max at v == v0 == 0 and creep off with its brake lights out.
     cmd = policy.idm_free(np.zeros(1), np.zeros(1), np.array([1.5]), np.array([2.0]))
@@ -130,8 +150,8 @@ def test_a_turning_light_is_seen_20_to_80_m_away_and_braked_for_after_the_reacti
     for seg in cue_segments["light_change"]:
         t = seg.truth
         for first, react in _reaction_frames(t, t.cue_light, policy.CUE_LIGHT):
-            if first == 0:
-                continue  # it turned before the recorded frames
+            if first == 0 or react + 5 >= len(t.lead_id):
+                continue  # it turned before the recorded frames, or too late to see the braking
             events += 1
             assert t.light_state_ahead[first] == "yellow"
             assert TRIGGER_RANGE_M[0] <= t.light_distance_m[first] <= TRIGGER_RANGE_M[1]
@@ -175,6 +195,65 @@ def test_a_cutting_in_car_indicates_first_and_the_car_opens_the_gap(cue_segments
         lead_changes = [f for f in range(first, len(t.lead_id)) if t.lead_id[f] != t.lead_id[first]]
         assert not lead_changes or lead_changes[0] - first >= 10
     assert events >= 2
+
+
+def test_a_street_of_lights_turns_for_the_car_again_and_stops_stay_human(cue_segments):
+    # The light_change street: after its first stop the car meets the next junctions, which
+    # turn again; every stop stays a firm human stop (never an emergency one), also when the
+    # car is speeding up again.
+    brakes = 0
+    for seg in cue_segments["light_change"]:
+        t = seg.truth
+        react = np.array(t.policy_reacting_to) == policy.CUE_LIGHT
+        brakes += int(react[0]) + int((react[1:] & ~react[:-1]).sum())
+        assert min(t.accel_long_mps2[react], default=0.0) > -5.0
+    assert brakes >= 5  # 4 segments of 16 s: more than one stop each (one street light: <= 4)
+
+
+def _runs(mask: np.ndarray, join: int = 0) -> list[tuple[int, int]]:
+    """(start, end) of the runs of ``mask``, runs closer than ``join`` frames joined."""
+    idx = np.flatnonzero(mask)
+    if not len(idx):
+        return []
+    cuts = np.flatnonzero(np.diff(idx) > join + 1)
+    starts = np.concatenate([[idx[0]], idx[cuts + 1]])
+    ends = np.concatenate([idx[cuts], [idx[-1]]])
+    return list(zip(starts.tolist(), ends.tolist(), strict=True))
+
+
+def test_truth_flags_match_what_the_policy_does(cue_segments):
+    # Every reaction to a delayed cue starts at least a reaction time (0.4 s at the least)
+    # after that cue's flag came on, the flag still on within 1.0 s (two steps of margin)
+    # before it; every flag that comes on in the recorded frames is reacted to while it is on
+    # or within that time. The brake lights are reacted to at once.
+    rt_frames = (3, 12)  # 0.4-1.0 s, plus a frame of sampling and the times' jitter
+    checked = 0
+    for segs in cue_segments.values():
+        for seg in segs:
+            t = seg.truth
+            n = len(t.lead_id)
+            reacting = np.array(t.policy_reacting_to)
+            for name in policy.CUES:
+                flag = np.asarray(getattr(t, f"cue_{name}"))
+                act = reacting == name
+                # Indicators blink: a run of lit frames and the dark ones between is one cue.
+                flag_runs = _runs(flag, join=4 if name == policy.CUE_INDICATOR else 0)
+                for start, _ in _runs(act):
+                    if name == policy.CUE_BRAKE_LIGHT:
+                        assert flag[start], (name, start)
+                        continue
+                    if start < rt_frames[1]:
+                        continue  # seen before the recorded frames
+                    # Never before the camera showed it for a reaction time; still shown
+                    # within one reaction time of it (a plain lead may govern meanwhile).
+                    assert any(f0 <= start - rt_frames[0] and f1 >= start - rt_frames[1]
+                               for f0, f1 in flag_runs), (name, start, flag_runs)  # fmt: skip
+                    checked += 1
+                for f0, f1 in flag_runs:
+                    if f0 == 0 or f0 + rt_frames[1] >= n:
+                        continue
+                    assert act[f0 : max(f1, f0 + rt_frames[1]) + 1].any(), (name, f0, f1)
+    assert checked >= 10
 
 
 def test_flags_and_reactions_are_consistent(cue_segments):

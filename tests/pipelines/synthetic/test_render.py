@@ -20,6 +20,7 @@ from pipelines.synthetic.render import (
 from pipelines.synthetic.scene import (
     LIGHT_GREEN,
     LIGHT_RED,
+    LIGHT_YELLOW,
     TYPE_CYCLIST,
     TYPE_PEDESTRIAN,
     TYPE_SIGN,
@@ -344,3 +345,44 @@ def test_a_works_vehicle_beacon_shows_beyond_label_range_at_cnn_resolution():
         img, scale = to_cnn(render_frame(scene, road, rig, "Day", "sunny")["FRONT"])
         amber[beacon] = _amberness(window(img, roof[0] * scale, 2).reshape(-1, 3))
     assert amber[True] > amber[False] + 80, amber
+
+
+@pytest.mark.parametrize("distance_m", [20.0, 50.0, 80.0])
+def test_a_light_turning_yellow_shows_where_its_head_is_drawn(distance_m):
+    # The light cue: the head the Waymo car sees turn, over the range it turns at (20-80 m).
+    rig, road = camera_rig(480, "FRONT"), straight_road()
+    head = np.array([1.5 + distance_m, EGO_Y, 5.5])
+    uv, _ = project_to_image(rig[0], pose(), head[None])
+    px = {}
+    for state in (LIGHT_GREEN, LIGHT_YELLOW):
+        light = TrafficLight(head, math.pi, state)
+        img, scale = to_cnn(render_frame(frame(lights=[light]), road, rig, "Day", "sunny")["FRONT"])
+        half = max(2, int(round(1.2 * rig[0].f_u * scale / distance_m)))
+        px[state] = window(img, uv[0] * scale, half).reshape(-1, 3)  # B, G, R
+
+    def yellowness(p: np.ndarray) -> float:
+        return float((np.minimum(p[:, 1], p[:, 2]) - p[:, 0]).max())  # min(G, R) - B
+
+    assert yellowness(px[LIGHT_YELLOW]) > 100, yellowness(px[LIGHT_YELLOW])
+    assert yellowness(px[LIGHT_GREEN]) < 60, yellowness(px[LIGHT_GREEN])
+
+
+@pytest.mark.parametrize("distance_m", [90.0, 140.0])
+def test_a_stopped_queue_beyond_label_range_is_drawn_in_the_front_preview(distance_m):
+    # The far-queue cue: cars the labels (75 m) do not reach still show in the image.
+    rig, road = camera_rig(480, "FRONT"), straight_road()
+    x = 1.5 + distance_m + 2.3
+    queue = [car(x, id="a", brake_light=True), car(x + 6.5, id="b", brake_light=True)]
+    uv, _ = project_to_image(rig[0], pose(), np.array([[x - 2.3, EGO_Y, 0.75]]))
+    img = {}
+    for actors in ((), queue):
+        jpeg = render_frame(frame(actors), road, rig, "Day", "sunny")["FRONT"]
+        img[bool(actors)], scale = to_cnn(jpeg)
+    diff = np.abs(img[True].astype(float) - img[False].astype(float)).sum(axis=2)
+    near = window(diff[..., None], uv[0] * scale, 3)
+    assert near.max() > 60, near.max()
+    # Only there: the rest of the image is the same road.
+    u, v = np.round(uv[0] * scale).astype(int)
+    away = diff.copy()
+    away[max(v - 8, 0) : v + 9, max(u - 8, 0) : u + 9] = 0
+    assert away.max() < 30, away.max()
