@@ -160,7 +160,6 @@ class Seen:
 
 
 STOP_LINE_HEADWAY_S = 0.3  # the IDM time headway the policy keeps to a stop line
-LIGHT_FIRMEST_MPS2 = 4.0  # the hardest the policy brakes for a light (m/s^2)
 # Easing off for a far queue: this many times the deceleration that would just match its
 # speed this far (m) behind it, at most the driver's ease_decel_mps2.
 EASE_FACTOR = 1.6
@@ -198,9 +197,7 @@ def ego_terms(p: DriverParams, v: float, seen: Seen) -> dict[str, float]:
         fade = np.clip((LIGHT_RANGE_M - seen.stop_line_gap_m) / (0.25 * LIGHT_RANGE_M), 0, 1)
         # No time gap is kept to a stop line: the approach brakes near the comfortable rate.
         stop = follow(seen.stop_line_gap_m, v, 0.5, STOP_LINE_HEADWAY_S)
-        # A firm human stop at most: late for the line, it stops a little past it rather than
-        # brake as in an emergency (IDM's approach brakes harder the later it starts).
-        terms[CUE_LIGHT] = float(fade) * max(stop, -LIGHT_FIRMEST_MPS2)
+        terms[CUE_LIGHT] = float(fade) * stop
     if np.isfinite(seen.merger_gap_m):
         terms[CUE_INDICATOR] = follow(seen.merger_gap_m, v - seen.merger_speed_mps, p.min_gap_m)
     return terms

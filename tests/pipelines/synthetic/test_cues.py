@@ -197,17 +197,17 @@ def test_a_cutting_in_car_indicates_first_and_the_car_opens_the_gap(cue_segments
     assert events >= 2
 
 
-def test_a_street_of_lights_turns_for_the_car_again_and_stops_stay_human(cue_segments):
+def test_a_street_of_lights_turns_for_the_car_again_and_stops_stay_human():
     # The light_change street: after its first stop the car meets the next junctions, which
-    # turn again; every stop stays a firm human stop (never an emergency one), also when the
-    # car is speeding up again.
+    # turn again; every stop stays within human braking (hard at worst, never an emergency
+    # stop), also when the car is speeding up again.
     brakes = 0
-    for seg in cue_segments["light_change"]:
-        t = seg.truth
+    for seed in range(4):
+        t = simulate_segment(seed, 199, scenario="light_change").truth
         react = np.array(t.policy_reacting_to) == policy.CUE_LIGHT
         brakes += int(react[0]) + int((react[1:] & ~react[:-1]).sum())
-        assert min(t.accel_long_mps2[react], default=0.0) > -5.0
-    assert brakes >= 5  # 4 segments of 16 s: more than one stop each (one street light: <= 4)
+        assert min(t.accel_long_mps2[react], default=0.0) > -6.0
+    assert brakes >= 7  # 4 segments of 20 s: about two stops each (one street light: <= 4)
 
 
 def _runs(mask: np.ndarray, join: int = 0) -> list[tuple[int, int]]:

@@ -25,9 +25,9 @@ N_FRAMES = 120
 # cut-out waits for room in the target lane, so some seeds never see one: these do.
 CASES = [
     (0, None),
-    (8, "cut_in"),
+    (3, "cut_in"),
     (2, "hard_brake"),
-    (7, "cut_out"),
+    (1, "cut_out"),
     (4, "stop_and_go"),
     (3, "slow_down"),
     (6, "light_change"),
@@ -220,15 +220,20 @@ def test_brake_lights_come_on_before_the_deceleration() -> None:
 
 
 def test_red_light_stops_the_car_before_the_line() -> None:
+    # Actuated reds are short (1.5-4 s), so the car often reaches the line as it turns green.
+    # Within a metre of the line at red it is stopping at a crawl: a red is never run (the
+    # distance to a line already passed is no longer in the truth, so speed is the check).
     stopped_at_red = 0
     for seed in range(6):
-        seg = simulate_segment(seed, 199, scenario="free")
-        t = seg.truth
-        red = np.array([s == "red" for s in t.light_state_ahead])
-        stopped = red & (t.speed_mps < 0.5)
-        stopped_at_red += stopped.sum()
-        assert (t.light_distance_m[stopped] >= -0.5).all()
-        assert (t.light_distance_m[red] <= policy.LIGHT_RANGE_M).all()
+        for scenario in ("free", "light_change"):
+            t = simulate_segment(seed, 199, scenario=scenario).truth
+            red = np.array([s == "red" for s in t.light_state_ahead])
+            at_line = red & (t.light_distance_m < 1.0)
+            assert (t.speed_mps[at_line] < 2.0).all(), (seed, scenario)
+            stopped = red & (t.speed_mps < 0.5)
+            stopped_at_red += stopped.sum()
+            assert (t.light_distance_m[stopped] >= -0.5).all()
+            assert (t.light_distance_m[red] <= policy.LIGHT_RANGE_M).all()
     assert stopped_at_red > 0
 
 
