@@ -49,14 +49,19 @@ train: etl
 	$(BIN)/drivecast train --store $(STORE) --model all --threads 2 $(TRAIN_ARGS)
 	$(BIN)/drivecast report --store $(STORE)
 
-# An SQL session over the store: history, multi-line statements, .tables, .schema, .mode,
-# .maxrows; nothing it runs may write into the store.
-# Serves the registry's models over HTTP (the champion unless SERVE_ARGS='--model lstm_12').
+# Serves the registry's champion over HTTP (SERVE_ARGS='--model lstm_12' serves one by name).
+# A registry with no champion yet (none marked in `models list`) gets CHAMPION's newest version
+# promoted first; an existing champion (e.g. one retraining promoted) is kept.
 MODELS ?= $(DATA)/models
+CHAMPION ?= lstm_12
 SERVE_ARGS ?=
 serve: $(STAMP)
+	@$(BIN)/drivecast models list --models-dir $(MODELS) | grep -qw champion \
+		|| $(BIN)/drivecast models promote $(CHAMPION) --models-dir $(MODELS)
 	$(BIN)/drivecast serve --store $(STORE) --models $(MODELS) $(SERVE_ARGS)
 
+# An SQL session over the store: history, multi-line statements, .tables, .schema, .mode,
+# .maxrows; nothing it runs may write into the store.
 sql: $(STAMP)
 	$(BIN)/drivecast sql --store $(STORE)
 

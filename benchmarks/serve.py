@@ -56,14 +56,16 @@ def build(root: Path) -> tuple[str, str]:
     from drivecast.config import ETLConfig
     from pipelines import etl
     from pipelines.synthetic.writer import write_world
-    from training.jobs import Options, Session
+    from training.config import TrainingConfig
+    from training.jobs import Session
 
     write_world(root / "world", tars=1, segments_per_tar=2, frames=199, seed=5, image_width=160,
                 cameras="FRONT")  # fmt: skip
     tars = [str(p) for p in sorted((root / "world").glob("*.tar"))]
     etl.run(ETLConfig(input=tars, store=str(store), cameras="none", previews=False))
     # Full-size models (what latency depends on), a few epochs (what it does not).
-    session = Session(Options(store=str(store), models_dir=str(models), epochs=5, threads=1))
+    cfg = TrainingConfig(store=str(store), models_dir=str(models), epochs=5, threads=1)
+    session = Session(cfg)
     for name in MODELS:
         session.train(name)
     return str(store), str(models)

@@ -74,12 +74,12 @@ def run(args: argparse.Namespace) -> int:
 
     from serving.app import build_state, create_app
     from serving.predictor import NotServable
-    from serving.resolve import UnknownModel
+    from training.registry import NotRegistered
 
     try:
         state = build_state(settings)
         state.models.load_all(strict=True)
-    except (NotServable, UnknownModel, ValueError) as exc:
+    except (NotServable, NotRegistered, ValueError) as exc:
         print(f"drivecast serve: {exc}", file=sys.stderr)
         return 2
     logging.getLogger("drivecast.serve").setLevel(logging.INFO)  # loads and swaps

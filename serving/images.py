@@ -13,6 +13,11 @@ id exist, and each is rebuilt from the id alone (plus the registry for the store
 
 An id that cannot be rebuilt (weights from a file this server does not have) leaves the
 model servable with embeddings only; ``ImagesUnavailable`` says why.
+
+Before embedding, every JPEG's vector is looked up in the store's embedding cache by its
+content (feature_store/embeddings.py: ``known_vectors`` by the JPEG's sha256 under the model
+id): an image the ETL or the trainer embedded before gets exactly their vector, and only the
+others are embedded. A request never writes into the store.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from feature_store import embeddings
 from training.encoder import PREVIEW_SUFFIX, STORE_CNN_PREFIX
 from training.registry import Registry
 
@@ -90,10 +96,41 @@ def previews(jpegs: Sequence[bytes], width: int, names: Sequence[str]) -> list[b
     return [make_preview(j, width, n)[0] for j, n in zip(jpegs, names, strict=True)]
 
 
-def camera_encoder(model_id: str, registry: Registry, preview_width: int | None) -> Encode:
-    """``encode(jpegs, names)`` → (N, D) float32 under ``model_id`` (weights loaded now);
-    ``ImagesUnavailable`` when this server cannot rebuild the model. ``encode`` raises
-    ``ImageDecodeError`` with the bad image's name."""
+def cached(encode: Encode, store: str, model_id: str) -> Encode:
+    """``encode`` behind the store's embedding cache: each JPEG's vector under ``model_id`` by
+    its sha256 when the store has one, ``encode`` (one call) for the rest; reads only."""
+    from pipelines.embedding.decode import image_sha256
+
+    def run(jpegs: Sequence[bytes], names: Sequence[str]) -> np.ndarray:
+        shas = [image_sha256(j) for j in jpegs]
+        known = embeddings.known_vectors(store, model_id, set(shas))
+        todo = [i for i, h in enumerate(shas) if h not in known]
+        new = encode([jpegs[i] for i in todo], [names[i] for i in todo]) if todo else None
+        dim = new.shape[1] if new is not None else len(next(iter(known.values())))
+        out = np.empty((len(jpegs), dim), np.float32)  # (N, D)
+        for i, h in enumerate(shas):
+            if h in known:
+                out[i] = known[h]
+        if new is not None:
+            out[todo] = new
+        return out
+
+    return run
+
+
+def camera_encoder(
+    model_id: str, registry: Registry, preview_width: int | None, store: str
+) -> Encode:
+    """``encode(jpegs, names)`` → (N, D) float32 under ``model_id``: the store's vector of a
+    JPEG seen before, else the model run now (its weights loaded here); ``ImagesUnavailable``
+    when this server cannot rebuild the model. ``encode`` raises ``ImageDecodeError`` with
+    the bad image's name."""
+    return cached(model_encoder(model_id, registry, preview_width), store, model_id)
+
+
+def model_encoder(model_id: str, registry: Registry, preview_width: int | None) -> Encode:
+    """The embedding model of ``model_id`` as ``encode(jpegs, names)`` (no cache): what the
+    ETL, or the trainer on previews, runs for that id."""
     from pipelines.embedding import Embedder, WeightsUnavailable
 
     def on_previews(encode: Encode) -> Encode:

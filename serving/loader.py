@@ -3,21 +3,24 @@
 A slot holds one ``Predictor``. A request takes the slot's predictor once, at its start, and
 uses that object to the end, so a swap (one reference assignment, after the new version has
 been loaded completely) never changes a model under a request in flight, and no request sees a
-half-loaded one. A pinned name (``NAME`` or ``NAME:VERSION``) is resolved once; ``champion`` is
-checked every ``reload_interval_s`` by a watcher thread, and a new target that fails to load
-(or must not be served) is logged and counted while the old one keeps serving.
+half-loaded one. A pinned name (``NAME`` or ``NAME:VERSION``) is resolved once. For ``champion``
+a watcher thread looks at the registry's alias file every ``reload_interval_s`` (one ``stat``:
+``promote`` replaces the file, so its inode and mtime change) and resolves the alias again only
+when the file changed; a new target that fails to load (or must not be served) is logged and
+counted while the old one keeps serving.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from dataclasses import dataclass, field
 
 from serving.metrics import Metrics
 from serving.predictor import NotServable, Predictor, load_predictor
-from serving.resolve import ModelSpec, UnknownModel, champion, parse_spec, resolve
-from training.registry import Registry
+from serving.resolve import ModelSpec, parse_spec
+from training.registry import CHAMPION, NotRegistered, Registry
 
 log = logging.getLogger("drivecast.serve")
 
@@ -47,6 +50,7 @@ class ModelSet:
     _stop: threading.Event = field(default_factory=threading.Event)
     _watcher: threading.Thread | None = None
     _load_lock: threading.Lock = field(default_factory=threading.Lock)
+    _alias_seen: tuple[int, int] | None = None  # the alias file's (inode, mtime) last resolved
 
     @classmethod
     def from_names(
@@ -67,11 +71,11 @@ class ModelSet:
 
     def load_all(self, strict: bool) -> None:
         """Load every slot; ``strict``: a pinned model that cannot load raises (``NotServable``
-        or ``UnknownModel``), else it stays empty with the reason."""
+        or ``NotRegistered``), else it stays empty with the reason."""
         for slot in self.slots.values():
             try:
                 self._load(slot)
-            except (NotServable, UnknownModel):
+            except (NotServable, NotRegistered):
                 if strict and not slot.spec.champion:
                     raise
 
@@ -79,17 +83,20 @@ class ModelSet:
         """Resolve and (re)load ``slot``; True when it now serves another version."""
         with self._load_lock:
             label = str(slot.spec)
+            if slot.spec.champion:
+                # Before resolving: a promotion in between then shows as a change next time.
+                self._alias_seen = self._alias_stamp()
             try:
-                entry = resolve(self.registry, slot.spec)
-                label = f"{entry.name}:{entry.version}"
+                entry = self.registry.resolve(label)
+                label = entry.ref
                 cur = slot.current
                 if cur is not None and (cur.name, cur.version) == (entry.name, entry.version):
                     return False
                 new = load_predictor(entry, self.store, self.registry, self.preview_width)
-            except (NotServable, UnknownModel) as exc:
+            except (NotServable, NotRegistered) as exc:
                 if slot.error != str(exc):
                     log.warning("%s: %s", slot.served_as, exc)
-                    if slot.current is not None or not isinstance(exc, UnknownModel):
+                    if slot.current is not None or not isinstance(exc, NotRegistered):
                         self.metrics.reloads.inc(served_as=slot.served_as, outcome="refused")
                 slot.error = str(exc)
                 raise
@@ -110,23 +117,27 @@ class ModelSet:
             log.info("%s serves %s:%s%s", slot.served_as, new.name, new.version, was)
             return True
 
+    def _alias_stamp(self) -> tuple[int, int] | None:
+        """``(inode, mtime_ns)`` of the champion alias file, None while there is none."""
+        try:
+            st = os.stat(self.registry.alias_path(CHAMPION))
+        except FileNotFoundError:
+            return None
+        return st.st_ino, st.st_mtime_ns
+
     def check_champion(self) -> None:
-        """Reload the champion slot when the alias points elsewhere (the watcher's one step)."""
-        slot = self.slots.get("champion")
-        if slot is None:
-            return
-        target = champion(self.registry)
-        cur = slot.current
-        if target is not None and cur is not None and (cur.name, cur.version) == target:
+        """Reload the champion slot when its alias file changed (the watcher's one step)."""
+        slot = self.slots.get(CHAMPION)
+        if slot is None or self._alias_stamp() == self._alias_seen:
             return
         try:
             self._load(slot)
-        except (NotServable, UnknownModel):
+        except (NotServable, NotRegistered):
             pass  # logged and counted; the old model keeps serving
 
     def start(self, interval_s: float) -> None:
         """Start the champion watcher (a daemon thread) when a champion slot exists."""
-        if "champion" not in self.slots or self._watcher is not None:
+        if CHAMPION not in self.slots or self._watcher is not None:
             return
 
         def watch() -> None:

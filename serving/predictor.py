@@ -1,24 +1,24 @@
-"""A registered model as a function of raw per-frame values: the recipe's smoothing, the
-checkpoint's normalisation, one batched forward.
+"""A registered model as a function of raw per-frame values: the recipe's smoothing, then
+training's own ``Predictor`` (training/predictor.py), the code evaluation predicts with.
 
-Values come in raw, as the store's ``frames`` table holds them. The predictor smooths each
-input series with the recipe's own smoothing (feature_store.smoothing: the same numbers as the
-dataset builder's SQL window averages, shrinking at a run's start included), keeps the last
-``past`` frames, and then does exactly what evaluation does with a dataset window
-(training/jobs.py): the checkpoint's input normaliser, the model, the target normaliser's
+Values come in raw, as the store's ``frames`` table holds them. The server smooths each input
+series with the recipe's own smoothing (feature_store.smoothing: the same numbers as the
+dataset builder's SQL window averages, shrinking at a run's start included) and keeps the last
+``past`` frames: a raw window exactly as the dataset builder makes it. From there training's
+``Predictor.predict`` does the rest, as it does for an evaluation: the checkpoint's input
+normaliser, the model (torch, trees, IDM or a trivial baseline), the target normaliser's
 inverse. So a window served from the store's raw values gives the evaluation's prediction.
 
 How much history an instance carries: ``history = past + smoothing.preceding`` frames (10 + 4
 for the corrected recipe), oldest first. Fewer, down to ``past``, means the run started there
 (a segment's first frames, or the first after a time break), which is what the builder does
-at a run's start. A recipe whose input smoothing reads frames after the one predicted (the
-paper's centred average) cannot be served online: ``NotServable`` says so.
+at a run's start. The recipe is the checkpoint's own definition; one whose input smoothing
+reads frames after the one predicted (the paper's centred average) cannot be served online:
+``NotServable`` says so.
 """
 
 from __future__ import annotations
 
-import json
-import os
 import threading
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -26,11 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from feature_store.datasets import MANIFEST, default_out_dir
-from feature_store.registry import RECIPES, Recipe
+from feature_store.registry import Recipe
 from feature_store.schema import FRAMES
 from feature_store.smoothing import centred_moving_average, trailing_moving_average
 from serving.images import Encode, ImagesUnavailable, camera_encoder
+from training import predictor as trained
 from training.registry import Entry, Registry
 
 
@@ -65,38 +65,32 @@ def smooth(series: np.ndarray, recipe: Recipe) -> np.ndarray:
     return np.moveaxis(out[-recipe.past :], 0, 1).astype(np.float32)  # (N, past, F)
 
 
-def find_recipe(meta: dict[str, Any], store: str) -> Recipe:
-    """The exact recipe a model was trained on: its dataset's manifest, else a shipped recipe
-    with the model's recipe id. ``NotServable`` when neither is found."""
-    did = meta.get("dataset_id", "")
-    for folder in (meta.get("dataset_path"), os.path.join(default_out_dir(store), did)):
-        if folder and os.path.isfile(os.path.join(folder, MANIFEST)):
-            with open(os.path.join(folder, MANIFEST)) as f:
-                recipe = Recipe.from_definition(json.load(f)["recipe"]["definition"])
-            if recipe.recipe_id == meta.get("recipe_id"):
-                return recipe
-    for recipe in RECIPES.values():
-        if recipe.recipe_id == meta.get("recipe_id"):
-            return recipe
-    raise NotServable(
-        f"the recipe of this model ({meta.get('recipe')!r}, id {meta.get('recipe_id')!r}) is "
-        f"neither in its dataset {did!r} nor a shipped recipe"
-    )
+def recipe_of(meta: dict[str, Any], label: str) -> Recipe:
+    """The exact recipe a model was trained on, from its checkpoint's definition;
+    ``NotServable`` when the checkpoint has none or it does not give the model's recipe id."""
+    definition = meta.get("recipe_definition")
+    if definition is None:
+        raise NotServable(
+            f"{label}'s checkpoint carries no recipe definition (an older drivecast trained "
+            "it): retrain it with drivecast train"
+        )
+    recipe = Recipe.from_definition(definition)
+    if recipe.recipe_id != meta.get("recipe_id"):
+        raise NotServable(
+            f"{label}'s recipe definition gives id {recipe.recipe_id}, not its recorded "
+            f"{meta.get('recipe_id')!r}: the checkpoint does not describe its own recipe"
+        )
+    return recipe
 
 
 @dataclass
 class Predictor:
-    """One loaded model version (see the module docstring). Built by ``load_predictor``."""
+    """One loaded model version: training's ``Predictor`` (``trained``) with what serving adds
+    (the recipe's smoothing, camera JPEG embedding, test metrics). Built by ``load_predictor``."""
 
     entry: Entry
-    meta: dict[str, Any]
+    trained: trained.Predictor
     recipe: Recipe
-    model: Any
-    kind: str  # torch | tree | idm
-    x_norm: Any
-    y_norm: Any = None
-    emb_prep: Any = None
-    image_hw: tuple[int, int] | None = None
     cameras: tuple[str, ...] = ()
     encode: Encode | None = None  # camera JPEGs -> raw vectors (None: embeddings only)
     images_unavailable: str = ""
@@ -111,14 +105,24 @@ class Predictor:
     def version(self) -> str:
         return self.entry.version
 
+    @property
+    def meta(self) -> dict[str, Any]:
+        """The checkpoint's description of the model (training/checkpoint.py)."""
+        return self.trained.meta
+
+    @property
+    def kind(self) -> str:
+        """``torch`` | ``tree`` | ``idm`` | ``trivial``."""
+        return self.trained.kind
+
     @cached_property
     def inputs(self) -> tuple[str, ...]:
         """The model's input columns, in order (features, then past targets)."""
-        return tuple(self.meta["feature_names"])
+        return tuple(self.trained.feature_names)
 
     @cached_property
     def targets(self) -> tuple[str, ...]:
-        return tuple(self.meta["target_names"])
+        return tuple(self.trained.target_names)
 
     @property
     def past(self) -> int:
@@ -133,46 +137,35 @@ class Predictor:
         """Frames an instance carries: the window plus what the smoothing reads before it."""
         return self.recipe.past + self.recipe.smoothing.preceding
 
-    @cached_property
+    @property
     def model_inputs(self) -> tuple[str, ...]:
         """What the model reads: ``x``, and ``emb`` (camera vectors) or ``img`` (FRONT image)."""
-        if self.kind == "torch":
-            return tuple(self.model.inputs)
-        return ("x",)
+        return self.trained.inputs
+
+    @property
+    def image_hw(self) -> tuple[int, int] | None:
+        return self.trained.image_hw
 
     @property
     def emb_dim(self) -> int:
         """Width D of the raw vectors a camera model takes (before its own projection)."""
-        return len(self.emb_prep.norm.mean) if self.emb_prep is not None else 0
+        prep = self.trained.emb_prep
+        return len(prep.norm.mean) if prep is not None and "emb" in self.model_inputs else 0
 
     @property
     def embedding_model_id(self) -> str | None:
-        return self.meta.get("embedding_model_id") if self.cameras else None
+        return self.trained.embedding_model_id if self.cameras else None
 
     def forward(
         self, x_raw: np.ndarray, emb: np.ndarray | None = None, img: np.ndarray | None = None
     ) -> np.ndarray:
         """One batched forward: ``x_raw`` (N, past, F) smoothed float32 inputs, ``emb`` (N,
         past, C, D) raw camera vectors, ``img`` (N, 3, H, W) uint8 → (N, future, K) float32
-        in the targets' units."""
-        if self.kind == "idm":
-            from training.jobs import idm_predict
-
-            return idm_predict(self.model, _Names(list(self.inputs)), x_raw).astype(np.float32)
-        x = self.x_norm.transform(x_raw)  # (N, past, F) float32
-        if self.kind == "tree":
-            with self._lock:  # one booster, one caller at a time
-                return self.model.predict(x)
-        import torch
-
-        feed: dict[str, Any] = {"x": torch.from_numpy(x)}
-        if "emb" in self.model_inputs:
-            feed["emb"] = torch.from_numpy(self.emb_prep.transform(emb))  # (N, past, C, D')
-        if "img" in self.model_inputs:
-            feed["img"] = torch.from_numpy(img)
-        with torch.no_grad():
-            out = self.model(**{k: feed[k] for k in self.model_inputs})
-            return self.y_norm.inverse_transform(out).numpy()  # (N, future, K)
+        in the targets' units (training's ``Predictor.predict``)."""
+        if self.kind == "torch":  # torch modules in eval mode take concurrent forwards
+            return self.trained.predict(x_raw, emb, img)
+        with self._lock:  # one booster (or fitted estimator) per caller at a time
+            return self.trained.predict(x_raw, emb, img)
 
     def decode_front(
         self, jpegs: list[bytes], names: list[str], preview_width: int | None
@@ -190,28 +183,18 @@ class Predictor:
         return decode_previews(previews(jpegs, preview_width, names), self.image_hw)
 
 
-@dataclass(frozen=True)
-class _Names:
-    """What ``training.jobs.idm_predict`` reads of its tensors: the input names."""
-
-    feature_names: list[str]
-
-
 def load_predictor(
     entry: Entry, store: str, registry: Registry, preview_width: int | None = None
 ) -> Predictor:
-    """Load ``entry``'s checkpoint as a ``Predictor``; ``NotServable`` for a model that must
-    not or cannot be served (a recipe that reads the future, an unknown kind)."""
-    from training.baselines import TreeBaseline
-    from training.checkpoint import load_checkpoint
-    from training.data import EmbeddingPrep
-    from training.idm import IDM
-
-    model, norms, meta = load_checkpoint(entry.checkpoint)
-    label = f"{entry.name}:{entry.version}"
+    """Load ``entry`` with training's loader (``training.predictor.load``) as a serving
+    ``Predictor``; ``NotServable`` for a model that must not or cannot be served (a recipe
+    that reads the future, inputs this server cannot give)."""
+    core = trained.load(entry)
+    meta = core.meta
+    label = entry.ref
     if "feature_names" not in meta:
         raise NotServable(f"{label} is not a prediction model (no input features)")
-    recipe = find_recipe(meta, store)
+    recipe = recipe_of(meta, label)
     if not recipe.causal:
         s = recipe.smoothing
         raise NotServable(
@@ -220,28 +203,23 @@ def load_predictor(
             "the last observed one, frames the model must predict (future information leaks "
             "into its inputs). Serve a model of a causal recipe, e.g. 'corrected'."
         )
-    norms = norms if isinstance(norms, dict) else {"x": norms}
-    kind = "idm" if isinstance(model, IDM) else "tree" if isinstance(model, TreeBaseline) else ""
-    kind = kind or "torch"
-    p = Predictor(entry, meta, recipe, model, kind, norms.get("x"), norms.get("y"))
+    ins = core.inputs
+    unknown = sorted(set(ins) - {"x", "emb", "img"})
+    if unknown or (core.kind == "torch" and "x" not in ins and "img" not in ins):
+        raise NotServable(f"{label} reads inputs this server cannot give it: {list(ins)}")
+    p = Predictor(entry, core, recipe)
     try:
         p.metrics = entry.metrics()
     except FileNotFoundError:
         p.metrics = {}
-    ins = p.model_inputs
     if "emb" in ins:
-        p.cameras = tuple(meta["cameras"])
-        p.emb_prep = EmbeddingPrep.from_state_dict(meta["emb_prep"])
+        p.cameras = tuple(core.cameras)
         try:
-            p.encode = camera_encoder(meta["embedding_model_id"], registry, preview_width)
+            p.encode = camera_encoder(core.embedding_model_id, registry, preview_width, store)
         except ImagesUnavailable as exc:
             p.images_unavailable = str(exc)
     if "img" in ins:
         p.cameras = ("FRONT",)
-        p.image_hw = tuple(meta["image_hw"])
         if preview_width is None:
             p.images_unavailable = "the store's preview width is unknown: pass --preview-width"
-    unknown = sorted(set(ins) - {"x", "emb", "img"})
-    if unknown or (kind == "torch" and "x" not in ins and "img" not in ins):
-        raise NotServable(f"{label} reads inputs this server cannot give it: {list(ins)}")
     return p

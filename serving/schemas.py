@@ -96,7 +96,7 @@ class ModelInfo(BaseModel):
     served_as: str = Field(description="the name in the URL: the model's, or 'champion'")
     name: str
     version: str
-    kind: str = Field(description="torch | tree | idm")
+    kind: str = Field(description="torch | tree | idm | trivial (persist, zero)")
     recipe: str
     recipe_id: str
     dataset_id: str

@@ -12,8 +12,9 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from training.registry import CHAMPION
+
 ENV_PREFIX = "DRIVECAST_SERVE_"
-CHAMPION = "champion"
 
 
 class Settings(BaseModel):

@@ -97,13 +97,6 @@ def parse_model(spec: str | None) -> tuple[str | None, str | None]:
     return name, version or None
 
 
-def _has_view(con: duckdb.DuckDBPyConnection, name: str) -> bool:
-    rows = con.execute(
-        "SELECT count(*) FROM information_schema.tables WHERE table_name = ?", [name]
-    ).fetchall()
-    return rows[0][0] > 0
-
-
 def _version_key(version: str) -> tuple[int, int | str]:
     return (0, int(version)) if version.isdigit() else (1, version)
 
@@ -117,8 +110,6 @@ def _predictions(
     Its rows (issue 9's layout): model, version, segment, timestamp_micros of the last observed
     frame, horizon 1..5, target, predicted. Horizon 1 predicts the next frame.
     """
-    if not _has_view(con, "predictions"):
-        return None, "", {}, "no predictions table in the store: true values only"
     rows = con.execute(
         """SELECT p.model, CAST(p.version AS VARCHAR), p.target, f.frame_index + p.horizon,
                   p.predicted

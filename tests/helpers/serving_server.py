@@ -44,9 +44,10 @@ def running(settings, state=None) -> Iterator[str]:
 
 
 def settings_for(world, *models: str, **kw):
+    """Settings serving ``models`` of the test world (``kw`` may name another store)."""
     from serving.settings import Settings
 
-    return Settings(store=world.store, models_dir=world.models, models=models, **kw)
+    return Settings(**({"store": world.store, "models_dir": world.models} | kw), models=models)
 
 
 def pinned(world, label: str) -> str:
@@ -55,26 +56,19 @@ def pinned(world, label: str) -> str:
 
 
 def promote(models_dir: str, entry) -> None:
-    """Point the registry's champion alias at ``entry`` (atomically: a temp file renamed)."""
-    import json
-    import os
+    """Point the registry's champion alias at ``entry`` (``Registry.promote``: atomic)."""
+    from training.registry import Registry
 
-    from serving.resolve import _ALIAS_FILE
-
-    path = os.path.join(models_dir, _ALIAS_FILE)
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump({"model": entry.name, "version": entry.version}, f)
-    os.replace(tmp, path)
+    Registry(models_dir).promote(entry.ref, reason="serving test")
 
 
 def unpromote(models_dir: str) -> None:
-    """Remove the champion alias (a registry without a champion)."""
+    """Remove the champion alias (a registry without a champion; the registry has no verb
+    for it, so the test removes the alias's file)."""
+    import contextlib
     import os
 
-    from serving.resolve import _ALIAS_FILE
+    from training.registry import Registry
 
-    path = os.path.join(models_dir, _ALIAS_FILE)
-    if os.path.exists(path):
-        os.remove(path)
+    with contextlib.suppress(FileNotFoundError):
+        os.remove(Registry(models_dir).alias_path())

@@ -2,10 +2,13 @@
 
 One training and one validation (test) segment of 40 frames with a FRONT camera (160 px),
 embedded by the real ETL with a seeded random resnet18, so camera models use the ETL's vectors
-and the server can embed camera JPEGs with the same code. Quick models: lstm_12 (twice, seeds
-0 and 1, for champion swaps), lightgbm, idm, lstm_front, cnn (the FRONT image), and an lstm_12
-of the paper recipe (which the server must refuse). Servers are uvicorn on a free loopback
-port, in a thread of the test process (tests/helpers/serving_server.py).
+and the server can embed camera JPEGs with the same code. Quick models, trained with training's
+documented Python API (``Session(TrainingConfig(...)).train(name)``, what ``drivecast train
+--quick`` runs), which also writes each one's test predictions into the store's
+``predictions`` table: lstm_12 (twice, train seeds 0 and 1, for champion swaps), lightgbm, idm,
+persist (a trivial baseline), lstm_front, cnn (the FRONT image), and an lstm_12 of the paper
+recipe (which the server must refuse). Servers are uvicorn on a free loopback port, in a thread of the test process
+(tests/helpers/serving_server.py).
 """
 
 from __future__ import annotations
@@ -57,7 +60,8 @@ class World:
 @pytest.fixture(scope="session")
 def world(tmp_path_factory) -> World:
     from pipelines import etl
-    from training.jobs import Options, Session
+    from training.config import TrainingConfig
+    from training.jobs import Session
 
     root = tmp_path_factory.mktemp("serve")
     write_world(root / "world", tars=1, segments_per_tar=1, frames=40, seed=3, image_width=160,
@@ -68,20 +72,21 @@ def world(tmp_path_factory) -> World:
                       weights="random", preview_width=160))  # fmt: skip
 
     def options(**kw):
-        return Options(store=store, models_dir=models, quick=True, threads=1,
-                       resnet_image_size=32, **kw)  # fmt: skip
+        return TrainingConfig(store=store, models_dir=models, quick=True, threads=1, **kw)
 
     # The paper model first: "lstm_12" (its newest version) is then a corrected one.
     entries = {"paper": Session(options(recipe="paper")).train("lstm_12")}
     s = Session(options())
-    entries |= {n: s.train(n) for n in ("lstm_12", "lightgbm", "idm", "lstm_front", "cnn")}
-    entries["lstm_12_seed1"] = Session(options(seed=1)).train("lstm_12")
+    names = ("lstm_12", "lightgbm", "idm", "persist", "lstm_front", "cnn")
+    entries |= {n: s.train(n) for n in names}
+    entries["lstm_12_seed1"] = Session(options(train_seed=1)).train("lstm_12")
     return World(root, store, models, entries)
 
 
 @pytest.fixture(scope="session")
 def server(world) -> Iterator[str]:
-    """One server of lstm_12, lightgbm, idm, lstm_front and cnn (pinned versions)."""
-    names = [pinned(world, n) for n in ("lstm_12", "lightgbm", "idm", "lstm_front", "cnn")]
+    """One server of lstm_12, lightgbm, idm, persist, lstm_front and cnn (pinned versions)."""
+    labels = ("lstm_12", "lightgbm", "idm", "persist", "lstm_front", "cnn")
+    names = [pinned(world, n) for n in labels]
     with running(settings_for(world, *names)) as url:
         yield url

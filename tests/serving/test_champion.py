@@ -13,7 +13,7 @@ import httpx
 import numpy as np
 import pytest
 from serving_server import promote, running, settings_for, unpromote
-from serving_windows import eval_windows, store_instances
+from serving_windows import store_instances, table_windows
 
 from serving.client import Client
 
@@ -24,8 +24,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 @pytest.fixture(scope="module")
 def instance(world) -> dict:
     e = world.entries["lstm_12"]
-    w = eval_windows(e, world.store)
-    return store_instances(world.store, w, e.meta()["feature_names"])[-1]
+    return store_instances(world.store, table_windows(world.store, e), e)[-1]
 
 
 def _expected(world, label: str, instance: dict) -> np.ndarray:

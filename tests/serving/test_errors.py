@@ -9,7 +9,7 @@ import struct
 import httpx
 import pytest
 from serving_server import pinned, running, settings_for
-from serving_windows import eval_windows, store_instances
+from serving_windows import store_instances, table_windows
 
 pytestmark = pytest.mark.slow
 
@@ -35,11 +35,7 @@ def good(world):
     out = {}
     for label in ("lstm_12", "lstm_front"):
         e = world.entries[label]
-        w = eval_windows(e, world.store)
-        meta = e.meta()
-        cams = tuple(meta["cameras"])
-        inst = store_instances(world.store, w, meta["feature_names"], meta["embedding_model_id"],
-                               cams)  # fmt: skip
+        inst = store_instances(world.store, table_windows(world.store, e), e)
         out[label] = max(inst, key=lambda i: len(i["front_gap_m"]))
     return out
 
@@ -164,7 +160,7 @@ def test_undecodable_frames_are_400_naming_the_record(limited, world):
     tf = {"content-type": "application/x-tfrecord"}
     assert "record 0" in _detail(limited.post(url, content=b"garbage", headers=tf), 400)
     assert "record 0" in _detail(limited.post(url, content=b"", headers=tf), 400)
-    segment = str(eval_windows(world.entries["lstm_12"], world.store).segment[0])
+    segment = str(table_windows(world.store, world.entries["lstm_12"]).segment[0])
     whole = world.segment_file(segment)
     records, pos = [], 0
     while pos < len(whole):

@@ -9,7 +9,7 @@ import httpx
 import numpy as np
 import pytest
 from serving_server import pinned, running, settings_for
-from serving_windows import eval_windows
+from serving_windows import table_windows
 
 from feature_store import catalog
 from serving.client import Client, ServingError
@@ -43,7 +43,7 @@ def _segment_frames(store: str, segment: str, names: list[str], model_id=None) -
 def test_a_session_predicts_what_evaluation_did(world, server, label):
     entry = world.entries[label]
     meta = entry.meta()
-    w = eval_windows(entry, world.store)
+    w = table_windows(world.store, entry)
     segment = str(w.segment[0])
     frames = _segment_frames(
         world.store,
@@ -75,7 +75,7 @@ def test_a_session_predicts_what_evaluation_did(world, server, label):
 
 def test_time_order_gaps_and_bad_frames(world, server):
     meta = world.entries["lstm_12"].meta()
-    seg = str(eval_windows(world.entries["lstm_12"], world.store).segment[0])
+    seg = str(table_windows(world.store, world.entries["lstm_12"]).segment[0])
     frames = _segment_frames(world.store, seg, meta["feature_names"])
     with Client(server) as c:
         s = c.open_session("lstm_12")
@@ -104,7 +104,7 @@ def test_time_order_gaps_and_bad_frames(world, server):
 def test_sessions_expire_and_are_bounded(world):
     settings = settings_for(world, pinned(world, "lstm_12"), session_ttl_s=0.5, max_sessions=2)
     meta = world.entries["lstm_12"].meta()
-    seg = str(eval_windows(world.entries["lstm_12"], world.store).segment[0])
+    seg = str(table_windows(world.store, world.entries["lstm_12"]).segment[0])
     f = _segment_frames(world.store, seg, meta["feature_names"])[0]
     with running(settings) as url, Client(url) as c:
         a = c.open_session()  # the only served model is the default

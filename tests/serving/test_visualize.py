@@ -79,7 +79,8 @@ def test_video_has_every_frame_and_the_front_cars_box(store, segment, tmp_path, 
     out, png = tmp_path / f"v{ext}", tmp_path / "sheet.png"
     argv = ["visualize", "--segment", seg, "--store", str(store), "--out", str(out)]
     assert main(argv + (["--png", str(png)] if ext == ".mp4" else [])) == 0
-    assert "no predictions table in the store: true values only" in capsys.readouterr().err
+    # The store's predictions view exists (empty: nothing evaluated on this store).
+    assert "no predictions for this segment: true values only" in capsys.readouterr().err
     assert cv2.VideoCapture(str(out)).get(cv2.CAP_PROP_FPS) == pytest.approx(10.0)
     decoded = decode(out)
     assert len(decoded) == N_FRAMES
@@ -138,11 +139,12 @@ def test_cursor_marks_the_current_frame():
 
 
 def _predictions(path, seg, ts, rows):
-    """A predictions file in issue 9's layout (the table lands with `drivecast evaluate`)."""
-    cols = ["model", "version", "dataset_id", "segment", "timestamp_micros", "horizon",
-            "target", "predicted", "true"]  # fmt: skip
-    data = [(m, v, "ds", seg, int(ts[i]), h, t, p, 0.0) for m, v, i, h, t, p in rows]
-    pq.write_table(pa.table(dict(zip(cols, zip(*data, strict=True), strict=True))), path)
+    """A file of ``predictions`` rows, with the table's own schema (feature_store/schema.py)."""
+    data = [{"dataset_id": "ds", "model": m, "version": v, "segment": seg,
+             "timestamp_micros": int(ts[i]), "frame_index": i, "horizon": h, "target": t,
+             "predicted": p, "actual": 0.0} for m, v, i, h, t, p in rows]  # fmt: skip
+    arrow = schema.PREDICTIONS.arrow_schema()
+    pq.write_table(pa.Table.from_pylist(data, schema=arrow), path)
 
 
 @pytest.mark.slow
@@ -158,7 +160,9 @@ def test_predictions_of_horizon_1_are_drawn_at_the_frame_they_predict(store, seg
                 ("lstm", "1", 9, 1, y, -0.25), ("lstm", "2", 9, 1, x, 1.5),
                 ("gru", "1", 10, 1, x, 0.75)]  # fmt: skip
         _predictions(tmp_path / "p.parquet", seg, ts, rows)
-        con.execute(f"CREATE VIEW predictions AS SELECT * FROM '{tmp_path / 'p.parquet'}'")
+        # In this connection only (the store's own view over its empty table is replaced).
+        p = tmp_path / "p.parquet"
+        con.execute(f"CREATE OR REPLACE VIEW predictions AS SELECT * FROM '{p}'")
         s = vz.load_series(con, seg, model="lstm:1")
         assert s.model == "lstm:1" and s.notes == []
         assert np.flatnonzero(np.isfinite(s.predicted["x"])).tolist() == [10]
