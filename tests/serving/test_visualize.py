@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import shutil
+
 import cv2
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
 from video_frames import decode
 
@@ -21,6 +21,7 @@ from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import frames_to_records, split_from_path
 from pipelines.waymo.sources import list_sources
 from serving import visualize as vz
+from training.evaluate import Evaluation, write_predictions
 
 N_FRAMES = 20
 
@@ -138,31 +139,35 @@ def test_cursor_marks_the_current_frame():
         assert (np.abs(column.astype(int) - vz.CURSOR_BGR).sum(axis=1) < 60).mean() > 0.8
 
 
-def _predictions(path, seg, ts, rows):
-    """A file of ``predictions`` rows, with the table's own schema (feature_store/schema.py)."""
-    data = [{"dataset_id": "ds", "model": m, "version": v, "segment": seg,
-             "timestamp_micros": int(ts[i]), "frame_index": i, "horizon": h, "target": t,
-             "predicted": p, "actual": 0.0} for m, v, i, h, t, p in rows]  # fmt: skip
-    arrow = schema.PREDICTIONS.arrow_schema()
-    pq.write_table(pa.Table.from_pylist(data, schema=arrow), path)
+def _evaluate(store, seg, ts, windows):
+    """Write each evaluation as ``drivecast evaluate`` does (training.evaluate: one file of
+    the store's ``predictions`` table per model version). ``windows``: (model, version) ->
+    (last observed frame, {target: [predicted at horizon 1, 2, ...]})."""
+    for (model, version), (i, by_target) in windows.items():
+        targets = list(by_target)
+        pred = np.array([list(by_target.values())], np.float32).transpose(0, 2, 1)  # (1, P, K)
+        ev = Evaluation(model=model, version=version, dataset_id="ds", target_names=targets,
+                        pred=pred, true=np.zeros_like(pred), segment=np.array([seg], object),
+                        timestamp_micros=np.array([ts[i]], np.int64),
+                        frame_index=np.array([i], np.int32))  # fmt: skip
+        write_predictions(str(store), ev)
 
 
 @pytest.mark.slow
 def test_predictions_of_horizon_1_are_drawn_at_the_frame_they_predict(store, segment, tmp_path):
     seg, _ = segment
-    with connect(str(store)) as con:
+    evaluated = tmp_path / "store"  # a copy: the module's store stays without predictions
+    shutil.copytree(store, evaluated)
+    with connect(str(evaluated)) as con:
         ts = con.execute(
             "SELECT timestamp_micros FROM frames WHERE segment = ? ORDER BY frame_index", [seg]
         ).fetchnumpy()["timestamp_micros"]
-        x, y = "accel_long_mps2", "accel_lat_mps2"
-        # model, version, last observed frame, horizon, target, predicted
-        rows = [("lstm", "1", 9, 1, x, 0.5), ("lstm", "1", 9, 2, x, 9.0),
-                ("lstm", "1", 9, 1, y, -0.25), ("lstm", "2", 9, 1, x, 1.5),
-                ("gru", "1", 10, 1, x, 0.75)]  # fmt: skip
-        _predictions(tmp_path / "p.parquet", seg, ts, rows)
-        # In this connection only (the store's own view over its empty table is replaced).
-        p = tmp_path / "p.parquet"
-        con.execute(f"CREATE OR REPLACE VIEW predictions AS SELECT * FROM '{p}'")
+    x, y = "accel_long_mps2", "accel_lat_mps2"
+    # (model, version) -> (last observed frame, target -> predicted at horizons 1, 2)
+    _evaluate(evaluated, seg, ts, {("lstm", "1"): (9, {x: [0.5, 9.0], y: [-0.25, 7.0]}),
+                                   ("lstm", "2"): (9, {x: [1.5]}),
+                                   ("gru", "1"): (10, {x: [0.75]})})  # fmt: skip
+    with connect(str(evaluated)) as con:
         s = vz.load_series(con, seg, model="lstm:1")
         assert s.model == "lstm:1" and s.notes == []
         assert np.flatnonzero(np.isfinite(s.predicted["x"])).tolist() == [10]
@@ -171,10 +176,10 @@ def test_predictions_of_horizon_1_are_drawn_at_the_frame_they_predict(store, seg
         several = vz.load_series(con, seg)
         assert several.predicted is None and "several models (gru, lstm)" in several.notes[0]
         assert "no predictions of idm for" in vz.load_series(con, seg, model="idm").notes[0]
-        static, axes = vz.background(s)
-        frame = vz.render_frame(s, static, axes, 10)
-        u, v = axes["x"].px(10, 0.5)
-        assert np.abs(frame[v, u].astype(int) - vz.PRED_BGR).sum() < 60  # the predicted dot
+    static, axes = vz.background(s)
+    frame = vz.render_frame(s, static, axes, 10)
+    u, v = axes["x"].px(10, 0.5)
+    assert np.abs(frame[v, u].astype(int) - vz.PRED_BGR).sum() < 60  # the predicted dot
 
 
 @pytest.mark.slow
