@@ -37,4 +37,3 @@ def parse_spec(text: str) -> ModelSpec:
     if name == CHAMPION and sep:
         raise ValueError(f"{text!r}: the {CHAMPION} alias takes no version")
     return ModelSpec(name, normalise_version(version) if version else None)
-

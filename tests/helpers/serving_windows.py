@@ -97,8 +97,7 @@ def observed_frames(store: str, w: Windows, entry) -> list[list[int]]:
     _, history = window_sizes(entry)
     with catalog.connect(store) as con:
         frames = con.execute(
-            "SELECT segment, run_index, timestamp_micros FROM frames "
-            "ORDER BY segment, frame_index"
+            "SELECT segment, run_index, timestamp_micros FROM frames ORDER BY segment, frame_index"
         ).fetchall()
     by_run: dict[tuple, list[int]] = {}
     where: dict[tuple, tuple] = {}

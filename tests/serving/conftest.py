@@ -7,8 +7,8 @@ documented Python API (``Session(TrainingConfig(...)).train(name)``, what ``driv
 --quick`` runs), which also writes each one's test predictions into the store's
 ``predictions`` table: lstm_12 (twice, train seeds 0 and 1, for champion swaps), lightgbm, idm,
 persist (a trivial baseline), lstm_front, cnn (the FRONT image), and an lstm_12 of the paper
-recipe (which the server must refuse). Servers are uvicorn on a free loopback port, in a thread of the test process
-(tests/helpers/serving_server.py).
+recipe (which the server must refuse). Servers are uvicorn on a free loopback port, in a
+thread of the test process (tests/helpers/serving_server.py).
 """
 
 from __future__ import annotations

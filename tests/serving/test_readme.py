@@ -39,8 +39,9 @@ def test_readme_serving_examples_work_as_written(world, tmp_path):
     sock.close()
     drivecast = [sys.executable, "-m", "drivecast"]
     try:
-        r = subprocess.run([*drivecast, *promote_line[1:], "--models-dir", world.models],
-                           env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)  # fmt: skip
+        promote = [*drivecast, *promote_line[1:], "--models-dir", world.models]
+        r = subprocess.run(promote, env=env, cwd=tmp_path, capture_output=True, text=True,
+                           timeout=120)  # fmt: skip
         assert r.returncode == 0, r.stderr
         champion = Registry(world.models).alias()
         assert champion == Registry(world.models).resolve(promote_line[3])
