@@ -1,9 +1,9 @@
 """What the browser view shows of the store: its segments, each model's error on them, and one
 segment's objects and rows. Queries on a catalog connection (feature_store.catalog.connect).
 
-The ``predictions`` table (one row per model version, window, horizon and target: ``model``,
-``version``, ``segment``, ``timestamp_micros``, ``horizon``, ``target``, ``predicted`` and the
-true value, ``actual`` or ``true``) may be absent: then there are no errors to show.
+The ``predictions`` table (feature_store/schema.py: one row per model version, window, horizon
+and target, with ``predicted`` and the true value ``actual``) holds what ``drivecast train`` and
+``drivecast evaluate`` wrote; while it has no rows there are no errors to show.
 """
 
 from __future__ import annotations
@@ -15,9 +15,10 @@ from typing import Any
 import duckdb
 import pyarrow as pa
 
+from feature_store import schema
 from serving.visualize import TARGETS
 
-PREDICTIONS = "predictions"
+PREDICTIONS = schema.PREDICTIONS.name
 # The objects table of a segment page: (column, heading, unit).
 OBJECT_COLUMNS = (
     ("object_id", "id", ""),
@@ -47,14 +48,6 @@ class Segment:
     frames: int
     front_share: float | None
     dead_letters: int
-
-
-def has_view(con: duckdb.DuckDBPyConnection, name: str) -> bool:
-    """Whether the connection has a view (or table) ``name``."""
-    rows = con.execute(
-        "SELECT count(*) FROM information_schema.tables WHERE table_name = ?", [name]
-    ).fetchall()
-    return rows[0][0] > 0
 
 
 def view_columns(con: duckdb.DuckDBPyConnection, name: str) -> list[str]:
@@ -106,8 +99,6 @@ def version_key(version: str) -> tuple[int, int | str]:
 def model_versions(con: duckdb.DuckDBPyConnection, segment: str | None = None) -> list[str]:
     """``NAME:VERSION`` of every model version with predictions (for ``segment`` when given),
     by name, each model's newest version first."""
-    if not has_view(con, PREDICTIONS):
-        return []
     where, params = ("WHERE segment = ?", [segment]) if segment is not None else ("", [])
     found = con.execute(
         f"SELECT DISTINCT model, CAST(version AS VARCHAR) FROM {PREDICTIONS} {where}", params
@@ -117,11 +108,6 @@ def model_versions(con: duckdb.DuckDBPyConnection, segment: str | None = None) -
         by_model.setdefault(m, []).append(v)
     return [f"{m}:{v}" for m in sorted(by_model)
             for v in sorted(by_model[m], key=version_key, reverse=True)]  # fmt: skip
-
-
-def truth_column(con: duckdb.DuckDBPyConnection) -> str:
-    """The predictions column holding the true value, quoted for SQL."""
-    return "actual" if "actual" in view_columns(con, PREDICTIONS) else '"true"'
 
 
 def newest_versions(con: duckdb.DuckDBPyConnection) -> list[str]:
@@ -141,16 +127,15 @@ def errors(
     columns = newest_versions(con)
     if not columns:
         return [], {}
-    truth = truth_column(con)
     axis_of = [(t, axis) for axis, targets in TARGETS.items() for t in targets]
     case = " ".join(f"WHEN '{t}' THEN '{axis}'" for t, axis in axis_of)
     rows = con.execute(
         f"""SELECT segment, model || ':' || CAST(version AS VARCHAR) AS mv,
-                   CASE target {case} END AS axis, avg(abs(predicted - {truth}))
+                   CASE target {case} END AS axis, avg(abs(predicted - actual))
             FROM {PREDICTIONS}
             WHERE model || ':' || CAST(version AS VARCHAR) IN (SELECT unnest(?))
               AND target IN (SELECT unnest(?))
-              AND isfinite(predicted) AND isfinite({truth})
+              AND isfinite(predicted) AND isfinite(actual)
             GROUP BY ALL""",
         [columns, [t for t, _ in axis_of]],
     ).fetchall()

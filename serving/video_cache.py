@@ -28,7 +28,6 @@ from serving import visualize
 
 # The per-segment tables serving.visualize.load_series reads.
 SEGMENT_TABLES = (schema.FRAMES, schema.IMAGES, schema.CALIBRATIONS, schema.CAMERA_BOXES)
-PREDICTIONS = "predictions"
 _locks: dict[str, threading.Lock] = {}
 _locks_guard = threading.Lock()
 
@@ -56,7 +55,7 @@ def _fingerprint(store: str, path: str) -> tuple[str, int, int]:
 def prediction_files(store: str, model: str | None) -> list[str]:
     """The ``predictions`` files holding ``model``'s rows (``NAME[:VERSION]``; all files when
     None, or when the table's layout does not show the model in its paths)."""
-    files = fs.table_files(store, PREDICTIONS)
+    files = fs.table_files(store, schema.PREDICTIONS.name)
     name, version = visualize.parse_model(model)
     if name is None:
         return files

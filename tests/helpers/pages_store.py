@@ -1,25 +1,17 @@
 """A tiny store for the browser view's tests (tests/serving/test_pages*.py), built once per
 session: one training and one validation segment of ``N_FRAMES`` frames with a FRONT camera
 (the real ETL, previews only), dead letters (one naming the training segment, one naming no
-segment), and ``predictions`` files of three model versions on the validation segment in the
-layout ``drivecast evaluate`` writes (``predictions/dataset_id=.../model=.../VERSION.parquet``),
-each off the true value by a known amount, so every MAE the pages show is known.
-
-Until ``predictions`` is declared in feature_store/schema.py the catalog has no view of it;
-``with_predictions`` adds one over those files to the pages' connection (a dependency
-override), and does nothing once the catalog has its own.
+segment), and the evaluations of three model versions on the validation segment, written into
+the store's ``predictions`` table as ``drivecast evaluate`` writes them
+(training.evaluate.write_predictions), each off the true value by a known amount, so every MAE
+the pages show is known.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-
-import duckdb
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 N_FRAMES = 20
 HISTORY, FUTURE = 10, 5
@@ -68,9 +60,12 @@ def build(root: Path) -> PagesWorld:
 
 
 def _write_predictions(store: str, segment: str) -> None:
-    """One file per model version: every window of the segment, horizons 1..5, both targets,
-    ``predicted = actual + offset`` (the offset's sign alternating by horizon)."""
+    """One evaluation per model version: every window of the segment, horizons 1..5, both
+    targets, ``predicted = actual + offset`` (the offset's sign alternating by horizon)."""
+    import numpy as np
+
     from feature_store import catalog
+    from training.evaluate import Evaluation, write_predictions
 
     with catalog.connect(store) as con:
         f = con.execute(
@@ -78,60 +73,24 @@ def _write_predictions(store: str, segment: str) -> None:
             "WHERE segment = ? ORDER BY frame_index",
             [segment],
         ).fetchnumpy()
+    last = np.arange(HISTORY - 1, N_FRAMES - FUTURE)  # (W,) each window's last observed frame
+    horizon = np.arange(1, FUTURE + 1)  # (P,)
+    true = np.stack([f[t][last[:, None] + horizon] for t in TARGETS], axis=2)  # (W, P, K)
+    sign = ((-1.0) ** horizon)[None, :, None]
     for model, versions in OFFSETS.items():
         for version, offset in versions.items():
-            rows: dict[str, list] = {k: [] for k in ("version", "segment", "timestamp_micros",
-                                                     "frame_index", "horizon", "target",
-                                                     "predicted", "actual")}  # fmt: skip
-            for last in range(HISTORY - 1, N_FRAMES - FUTURE):
-                for h in range(1, FUTURE + 1):
-                    for target in TARGETS:
-                        actual = float(f[target][last + h])
-                        rows["version"].append(version)
-                        rows["segment"].append(segment)
-                        rows["timestamp_micros"].append(int(f["timestamp_micros"][last]))
-                        rows["frame_index"].append(int(f["frame_index"][last]))
-                        rows["horizon"].append(h)
-                        rows["target"].append(target)
-                        rows["predicted"].append(actual + offset * (-1) ** h)
-                        rows["actual"].append(actual)
-            folder = Path(store, "predictions", "dataset_id=ds0", f"model={model}")
-            folder.mkdir(parents=True, exist_ok=True)
-            pq.write_table(pa.table(rows), folder / f"{version}.parquet")
-
-
-def add_predictions_view(con: duckdb.DuckDBPyConnection, store: str) -> None:
-    """A ``predictions`` view over the store's files, where the catalog has none yet."""
-    from serving.segments import has_view
-
-    if not has_view(con, "predictions"):
-        glob = os.path.join(store, "predictions", "**", "*.parquet")
-        con.execute(f"CREATE VIEW predictions AS SELECT * FROM read_parquet('{glob}', "
-                    "hive_partitioning = true, union_by_name = true)")  # fmt: skip
-
-
-def with_predictions(store: str) -> Callable[[], Iterator[duckdb.DuckDBPyConnection]]:
-    """An override of serving.routes.pages.store_connection that has ``predictions``."""
-    from feature_store import catalog
-
-    def connection() -> Iterator[duckdb.DuckDBPyConnection]:
-        con = catalog.connect(store)
-        add_predictions_view(con, store)
-        try:
-            yield con
-        finally:
-            con.close()
-
-    return connection
+            ev = Evaluation(model=model, version=version, dataset_id="ds0",
+                            target_names=list(TARGETS), pred=true + offset * sign, true=true,
+                            segment=np.full(len(last), segment, object),
+                            timestamp_micros=f["timestamp_micros"][last].astype(np.int64),
+                            frame_index=f["frame_index"][last].astype(np.int32))  # fmt: skip
+            write_predictions(store, ev)
 
 
 def pages_app(world: PagesWorld, **settings):
-    """The serving app of ``world``'s store (no model served), its pages seeing predictions."""
+    """The serving app of ``world``'s store (no model served)."""
     from serving.app import create_app
-    from serving.routes import pages
     from serving.settings import Settings
 
     s = Settings(store=world.store, models_dir=world.models, cache_dir=world.cache, **settings)
-    app = create_app(s)
-    app.dependency_overrides[pages.store_connection] = with_predictions(world.store)
-    return app
+    return create_app(s)

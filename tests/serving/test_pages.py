@@ -10,6 +10,7 @@ import io
 import json
 import os
 import re
+import shutil
 from html import unescape
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from video_frames import decode
 
 from feature_store import catalog
 from serving import video_cache
+from serving.app import create_app
 from serving.html import plotly_js
 from serving.settings import Settings
 
@@ -67,17 +69,16 @@ def test_index_lists_segments_with_the_newest_versions_mae(http, pages_world):
     assert "1 dead letter name no" in " ".join(html.split())
 
 
-def test_index_without_predictions_says_so(pages_world):
-    from serving.app import create_app
-
-    settings = Settings(store=pages_world.store, models_dir=pages_world.models,
-                        cache_dir=pages_world.cache)  # fmt: skip
-    with serving(create_app(settings)) as url:  # the catalog's own views, no override
+def test_index_without_predictions_says_so(pages_world, tmp_path):
+    """A store nothing was evaluated on (its copy without the predictions table's files)."""
+    store = str(tmp_path / "store")
+    shutil.copytree(pages_world.store, store, ignore=shutil.ignore_patterns("predictions"))
+    settings = Settings(store=store, models_dir=pages_world.models,
+                        cache_dir=str(tmp_path / "cache"))  # fmt: skip
+    with serving(create_app(settings)) as url:
         html = httpx.get(url + "/", timeout=60).text
-    if "No model predictions" not in html:  # the catalog has a predictions view of its own
-        assert ">lstm_12:v0002</th>" in html
-    else:
-        assert "lstm_12" not in html
+    assert "No model predictions in the store yet" in html
+    assert "lstm_12" not in html and f'href="/segments/{pages_world.test_segment}"' in html
 
 
 def test_segment_page_holds_the_videos_series_and_a_model_picker(http, pages_world):
