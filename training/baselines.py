@@ -8,7 +8,7 @@ the P*K accelerations, returned as (B, P, K) in m/s^2. One interface:
 - ``xgboost``: one ``XGBRegressor`` with a native multi-output target (one tree per output per
   round); early stopping on the validation split when one is given.
 - ``lightgbm``: one ``LGBMRegressor`` per output (LightGBM has no multi-output objective),
-  each early-stopped on its validation column; ``predict`` calls their boosters directly.
+  each early-stopped on its validation column.
 - ``stacked``: per output, a ``StackingRegressor`` of a Ridge and an ExtraTrees regressor under
   a linear (RidgeCV) meta-learner fitted on their out-of-fold predictions; the paper's
   "stacked linear regressor". It does its own cross-validation, so ``x_val`` is not used.
@@ -101,12 +101,6 @@ class TreeBaseline:
         x2 = self._flat_x(x)
         if self.name == "xgboost":
             out = self.models[0].predict(x2).reshape(len(x2), -1)  # (B, P*K)
-        elif self.name == "lightgbm":
-            # The boosters themselves: the same numbers as LGBMRegressor.predict (which calls
-            # them with its best iteration), without its per-call parameter introspection and
-            # input validation, ~85 % of a one-row prediction's time.
-            out = np.stack([m.booster_.predict(x2, num_threads=self.n_jobs) for m in self.models],
-                           axis=1)  # fmt: skip
         else:
             out = np.stack([m.predict(x2) for m in self.models], axis=1)  # (B, P*K)
         return out.astype(np.float32).reshape(len(x2), self.shape["n_pred"], -1)

@@ -70,19 +70,6 @@ def test_early_stopping_uses_the_validation_split(data):
     assert all(m.best_iteration_ < 400 for m in lgbm.models)
 
 
-def test_lightgbm_predicts_what_its_estimators_predict(data):
-    """``predict`` calls the boosters directly: the very numbers of the scikit-learn
-    estimators' own ``predict``, for an early-stopped model, one row and many."""
-    (x, y), (xv, yv) = data
-    lgbm = TreeBaseline("lightgbm", quick=True, n_jobs=1, n_estimators=400, learning_rate=0.5)
-    lgbm.fit(x, y, xv, yv)
-    assert any(m.best_iteration_ < 400 for m in lgbm.models)
-    for rows in (xv[:1], xv):
-        flat = rows.reshape(len(rows), -1)
-        want = np.stack([m.predict(flat) for m in lgbm.models], axis=1).astype(np.float32)
-        np.testing.assert_array_equal(lgbm.predict(rows), want.reshape(len(rows), P, K))
-
-
 def test_checks_inputs(data, fitted):
     (x, y), _ = data
     with pytest.raises(ValueError, match="unknown baseline"):
