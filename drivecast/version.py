@@ -12,16 +12,20 @@ from importlib.util import find_spec
 
 from drivecast import __version__
 
-# The modules whose source decides the frames, objects and images tables.
+# The modules whose source decides the frames, objects, images, calibrations and camera_boxes
+# tables (the embedding stage writes the images of the cameras it embeds).
 FEATURE_MODULES = (
+    "feature_store.camera",
     "feature_store.features",
     "feature_store.front_car",
     "feature_store.geometry",
     "feature_store.kinematics",
     "feature_store.schema",
+    "pipelines.embed_stage",
     "pipelines.embedding.decode",
     "pipelines.previews",
     "pipelines.segment_stage",
+    "pipelines.waymo.calibration",
     "pipelines.waymo.reader",
     "pipelines.waymo.records",
     "pipelines.waymo.tfrecord",

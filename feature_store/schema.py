@@ -288,7 +288,13 @@ CAMERA_BOXES = Table(
             for dim in ["width" if axis == "x" else "height"]
         ),
         *(
-            _f64(f"preview_{name}", f"box {edge} edge, image {axis}, preview image", "px")
+            _f64(
+                f"preview_{name}",
+                f"box {edge} edge, image {axis}, in the pixels of the images table's preview "
+                "(--preview-width wide); computed from that width also when no preview is "
+                "stored (--no-previews)",
+                "px",
+            )
             for name, edge, axis in _BOX_EDGES
         ),
     ),
@@ -338,12 +344,19 @@ LEDGER = Table(
         Column(
             "status",
             STRING,
-            "ok | partial (frames written, some records dead-lettered) | failed (no frame)",
+            "ok | partial (frames written, some records dead-lettered) | failed (no frame); "
+            "done only while every file in files is present: an embedded camera's images file "
+            "is written by the embedding stage, whose dead letters are its unit's",
         ),
         Column("n_records", INT64, "records read"),
         Column("n_frames", INT64, "frames written"),
         Column("n_objects", INT64, "labels written"),
-        Column("n_images", INT64, "camera images written as previews"),
+        Column(
+            "n_images",
+            INT64,
+            "camera images of the frames written, to be previewed (by this stage, or for an "
+            "embedded camera by the embedding stage)",
+        ),
         Column("n_dead_letters", INT64, "records rejected"),
         Column("code_version", STRING, "drivecast version and feature code hash"),
         Column("config_hash", STRING, "hash of the resolved ETL config"),
@@ -365,8 +378,10 @@ DEAD_LETTERS = Table(
             "stage",
             STRING,
             "list (an input that is not a readable tar, a truncated member) | read | parse "
-            "(not a Frame, a non-finite value, another segment's frame) | segment | images | "
-            "embed | conflict (a source of a segment already read from another source)",
+            "(not a Frame, a non-finite value, another segment's frame) | segment | images "
+            "(an image that does not decode) | calibration (a camera calibration that cannot "
+            "be used: that camera has no boxes) | embed (an image with a preview that cannot "
+            "be embedded) | conflict (a source of a segment already read from another source)",
         ),
         Column("reason", STRING, "what was wrong"),
     ),

@@ -34,6 +34,18 @@ def columns(table: schema.Table, rows: list[dict]) -> dict[str, list]:
     return {c.name: [r[c.name] for r in rows] for c in table.columns}
 
 
+def embed_letters_name(segment: str, model_id: str, camera: str) -> str:
+    """The dead-letter file name of one embedding unit under one model id: its images that
+    cannot be embedded (stage ``embed``), rewritten by every attempt of the unit."""
+    return f"{segment}.embed.{model_id}.{camera}"
+
+
+def images_letters_name(segment: str, camera: str) -> str:
+    """The dead-letter file name of the previews an embedding unit makes of one embedded
+    camera: its images that cannot be decoded (stage ``images``)."""
+    return f"{segment}.images.{camera}"
+
+
 def letters_file(store: str, name: str) -> str:
     """The dead-letter file of ``name`` (a segment, an embedding unit or an input file)."""
     return fs.segment_file(store, schema.DEAD_LETTERS, name)

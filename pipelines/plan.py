@@ -26,7 +26,7 @@ from typing import Any
 
 from drivecast.config import ETLConfig
 from feature_store import store as fs
-from pipelines.dead_letters import WHOLE_FILE, dead_letter
+from pipelines.dead_letters import WHOLE_FILE, dead_letter, embed_letters_name, read_letters
 from pipelines.units import EmbedUnit, SegmentWork, fallback_name, source_split
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.sources import InputListing, SegmentSource, scan_inputs
@@ -199,7 +199,12 @@ def is_done(cfg: ETLConfig, row: dict | None, source: SegmentSource, others: lis
 def missing_embedding_units(
     cfg: ETLConfig, model_id: str, done: dict[str, SegmentSource]
 ) -> list[EmbedUnit]:
-    """(segment, camera) units of processed segments whose images lack vectors under the id."""
+    """(segment, camera) units of processed segments whose images lack vectors under the id.
+
+    An image the unit's last attempt could not embed (a dead letter of stage ``embed`` in the
+    unit's letters file: bytes that do not decode) is not missing: it would fail again. An
+    attempt that failed for the environment wrote no letters, so its images still are.
+    """
     cameras = CAMERA_CHOICES[cfg.cameras]
     if not cameras or not done:
         return []
@@ -208,7 +213,7 @@ def missing_embedding_units(
     with connect(cfg.store) as con:
         rows = con.execute(
             """
-            SELECT i.segment, i.camera
+            SELECT i.segment, i.camera, count(*) - count(e.image_sha256) AS missing
             FROM images i
             LEFT JOIN (SELECT segment, camera, image_sha256 FROM embeddings WHERE model_id = ?) e
               ON i.segment = e.segment AND i.camera = e.camera
@@ -219,7 +224,17 @@ def missing_embedding_units(
             """,
             [model_id],
         ).fetchall()
-    return [EmbedUnit(done[seg], seg, cam) for seg, cam in rows if seg in done and cam in cameras]
+    return [
+        EmbedUnit(done[seg], seg, cam)
+        for seg, cam, missing in rows
+        if seg in done and cam in cameras and missing > _unembeddable(cfg.store, seg, model_id, cam)
+    ]
+
+
+def _unembeddable(store: str, segment: str, model_id: str, camera: str) -> int:
+    """Images of a unit its last attempt dead-lettered as not embeddable (one letter each)."""
+    letters = read_letters(store, embed_letters_name(segment, model_id, camera))
+    return sum(d["stage"] == "embed" for d in letters)
 
 
 def model_id_of(cfg: ETLConfig) -> str | None:

@@ -2,11 +2,18 @@
 
 ``process_segment`` is the whole stage as a plain function (the Beam DoFn in stages.py is a
 thin wrapper around it): read the records (CRC-checked, bad ones dead-lettered), put frames in
-time order, compute every feature with feature_store's pure functions, make the image previews,
-and commit the segment's files: every table file is written under a temporary name first and
-all are renamed into place together, then the dead letters, then the ledger row last. So an
-``ok`` or ``partial`` ledger row means the segment's files are complete, a crashed run resumes
-without duplicates, and a full disk leaves the previous files as they were.
+time order, compute every feature with feature_store's pure functions, project the labels into
+the cameras (``calibrations``, ``camera_boxes``), make the previews of the cameras that are not
+embedded, and commit the segment's files: every table file is written under a temporary name
+first and all are renamed into place together, then the dead letters, then the ledger row last.
+
+The previews of an embedded camera are made by the embedding stage (embed_stage.py), which
+decodes each of its images once for both; the stage hands it (segment, camera) units. Their
+``images`` files are in the ledger row's ``files`` all the same, so a segment is done only once
+the embedding stage has written them too: an ``ok`` or ``partial`` ledger row whose files are
+all present means the segment's tables are complete (``ok``/``partial`` judge the records this
+stage read; an image the embedding stage cannot decode is a dead letter of its unit). A crashed
+run resumes without duplicates, and a full disk leaves the previous files as they were.
 
 It never raises for one segment's problem. A problem of the data (no readable frame, a feature
 that cannot be computed) makes the segment ``failed``, recorded in the ledger and the dead
@@ -28,13 +35,20 @@ import numpy as np
 from feature_store import schema
 from feature_store import store as fs
 from feature_store.features import FeatureParams, segment_features
-from pipelines.dead_letters import WHOLE_FILE, dead_letter, stage_letters
+from pipelines.dead_letters import (
+    WHOLE_FILE,
+    clear_letters,
+    dead_letter,
+    images_letters_name,
+    stage_letters,
+)
 from pipelines.embedding.decode import ImageDecodeError, image_sha256
 from pipelines.failures import describe, is_environmental
-from pipelines.previews import Preview, make_preview
-from pipelines.units import SegmentWork, fallback_name, source_split
+from pipelines.previews import Preview, images_columns, make_preview
+from pipelines.units import EmbedUnit, SegmentWork, UnitImages, fallback_name, source_split
+from pipelines.waymo.calibration import camera_tables
 from pipelines.waymo.reader import read_frames
-from pipelines.waymo.records import SegmentRecords, camera_images, frames_to_records
+from pipelines.waymo.records import CAMERA_ENUM, SegmentRecords, frames_to_records
 from pipelines.waymo.sources import SegmentSource, truncation_reason
 from pipelines.waymo.tfrecord import RecordError
 
@@ -44,7 +58,15 @@ log = logging.getLogger("drivecast.etl")
 SEGMENT_FIELDS = ("context", "timestamp_micros", "pose", "images", "laser_labels")
 # The tables this stage writes one file per segment of; a table added to the stage is added
 # here too, so that a rerun removes the files it no longer writes.
-SEGMENT_TABLES = (schema.FRAMES, schema.OBJECTS, schema.IMAGES)
+SEGMENT_TABLES = (
+    schema.FRAMES,
+    schema.OBJECTS,
+    schema.IMAGES,
+    schema.CALIBRATIONS,
+    schema.CAMERA_BOXES,
+)
+# Every camera name (the enum wrapper is not iterable itself).
+CAMERAS = tuple(n for n in CAMERA_ENUM.keys() if n != "UNKNOWN")  # noqa: SIM118
 
 OK, PARTIAL, FAILED, RETRY = "ok", "partial", "failed", "retry"
 
@@ -60,7 +82,7 @@ class StageConfig:
     tolerance_m: float
     preview_width: int
     previews: bool  # every camera's images; else only those of embed_cameras
-    embed_cameras: tuple[str, ...]
+    embed_cameras: tuple[str, ...]  # their images are previewed by the embedding stage
     split: str | None
     config_hash: str
     code_version: str
@@ -70,7 +92,9 @@ class StageConfig:
 @dataclass
 class SegmentOutcome:
     """What the stage did with one segment. Its fields are named as the ledger's columns (the
-    ledger row is built from them), plus ``cameras`` (camera -> images written).
+    ledger row is built from them), plus ``cameras`` (camera -> images of the stored frames,
+    previewed here or handed to the embedding stage), ``embedded`` (the cameras handed to it)
+    and ``record_index`` (the record of each stored frame, in frame order).
 
     ``status``: ok | partial (some records dead-lettered) | failed (no frame) | retry (the
     environment failed: nothing recorded, the next run tries again).
@@ -91,6 +115,8 @@ class SegmentOutcome:
     error: str = ""
     finished_at: str = ""
     cameras: dict[str, int] = field(default_factory=dict)
+    embedded: list[str] = field(default_factory=list)
+    record_index: list[int] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -119,8 +145,14 @@ class _Read:
     segment: str | None
     indexed: list = field(default_factory=list)  # (record_index, Frame)
     images: list[ImageRow] = field(default_factory=list)
+    handed: list[tuple[int, str]] = field(default_factory=list)  # (record_index, camera)
     letters: list[dict] = field(default_factory=list)
     n_records: int = 0  # records read: good, bad and of other segments
+
+
+def file_metadata(cfg: StageConfig) -> dict[str, str]:
+    """The key-value metadata of every table file of a segment (both stages write it)."""
+    return {"config": cfg.config_json, "code_version": cfg.code_version}
 
 
 def ledger_row(cfg: StageConfig, outcome: SegmentOutcome) -> dict:
@@ -171,7 +203,7 @@ def process_segment(work: SegmentWork | SegmentSource, cfg: StageConfig) -> Segm
         own = [d for d in letters if d["source"] == source.display]
         outcome.error = own[0]["reason"] if own else "no frames"
         outcome.n_frames = outcome.n_objects = outcome.n_images = 0
-        outcome.cameras = {}
+        outcome.cameras, outcome.embedded, outcome.record_index = {}, [], []
     elif any(d["source"] == source.display for d in letters):
         outcome.status = PARTIAL
     for d in letters:
@@ -195,7 +227,6 @@ def _read(work: SegmentWork, cfg: StageConfig) -> _Read:
         out.letters.append(
             dead_letter(display, WHOLE_FILE, "read", truncation_reason(source), None)
         )
-    cameras = None if cfg.previews else cfg.embed_cameras
     for index, frame in read_frames(source, on_error="skip", report=report, fields=SEGMENT_FIELDS):
         out.n_records += 1
         name = frame.context.name
@@ -205,7 +236,14 @@ def _read(work: SegmentWork, cfg: StageConfig) -> _Read:
             reason = f"frame of segment {name!r} inside segment {out.segment!r}"
             out.letters.append(dead_letter(display, index, "parse", reason, None))
             continue
-        for camera, jpeg in camera_images(frame, cameras):
+        for image in frame.images:
+            camera = CAMERA_ENUM.Name(image.name)
+            if camera in cfg.embed_cameras:
+                out.handed.append((index, camera))  # the embedding stage previews it
+                continue
+            if not cfg.previews:
+                continue
+            jpeg = bytes(image.image)
             try:
                 preview = make_preview(jpeg, cfg.preview_width, f"{display} #{index} {camera}")
             except ImageDecodeError as exc:
@@ -230,7 +268,8 @@ def _tables(
     """The segment's table files (none when no frame can enter the store); fills the counts.
 
     A frame rejected by ``frames_to_records`` (a corrupt timestamp, a non-finite value) becomes
-    a letter, and its previews are left out with it.
+    a letter, and its previews are left out with it. A camera calibration that cannot be used
+    is a letter naming the record it was read from; that camera has no boxes.
     """
     if not read.indexed:
         return []
@@ -249,14 +288,62 @@ def _tables(
         ),
         TableFile(schema.OBJECTS, _objects_rows(segment, records), {"split": split}),
     ]
+    out.extend(_camera_tables(cfg, records, read, split, letters, display))
     by_camera = _images_rows(segment, records, read.images)
     for camera, rows in sorted(by_camera.items()):
         out.append(TableFile(schema.IMAGES, rows, {"split": split, "camera": camera}))
         outcome.cameras[camera] = len(rows["image_sha256"])
+    stored = {int(r) for r in records.record_index}
+    for index, camera in read.handed:
+        if index in stored:
+            outcome.cameras[camera] = outcome.cameras.get(camera, 0) + 1
+    outcome.embedded = sorted({camera for index, camera in read.handed if index in stored})
+    outcome.record_index = [int(r) for r in records.record_index]
     outcome.n_frames = records.inputs.n_frames
     outcome.n_objects = len(records.object_columns["object_id"])
     outcome.n_images = sum(outcome.cameras.values())
     return out
+
+
+def _camera_tables(
+    cfg: StageConfig,
+    records: SegmentRecords,
+    read: _Read,
+    split: str,
+    letters: list[dict],
+    display: str,
+) -> list[TableFile]:
+    """The ``calibrations`` and ``camera_boxes`` files (pipelines/waymo/calibration.py), from
+    the calibrations of the first record that carries any; preview pixels are those of
+    previews ``cfg.preview_width`` wide, also when none is stored (``--no-previews``)."""
+    first = next(((i, f) for i, f in read.indexed if f.context.camera_calibrations), None)
+    tables = camera_tables(records, [first[1]] if first else [], cfg.preview_width)
+    for camera, reason in tables.problems:
+        reason = f"camera calibration {camera}: {reason}; its camera has no boxes"
+        letters.append(dead_letter(display, first[0], "calibration", reason, None))
+    return [
+        TableFile(schema.CALIBRATIONS, tables.calibrations, {"split": split}),
+        TableFile(schema.CAMERA_BOXES, tables.camera_boxes, {"split": split}),
+    ]
+
+
+def embed_units(work: SegmentWork, outcome: SegmentOutcome, cfg: StageConfig) -> list[EmbedUnit]:
+    """The (segment, camera) units of ``outcome``'s embedded cameras that have images: each
+    embeds its camera's images and writes their previews (``UnitImages``)."""
+    if outcome.status not in (OK, PARTIAL):
+        return []
+    images = UnitImages(outcome.split, tuple(outcome.record_index), cfg.preview_width)
+    return [EmbedUnit(work.source, outcome.segment, c, images) for c in outcome.embedded]
+
+
+def embedded_images_files(cfg: StageConfig, outcome: SegmentOutcome) -> list[str]:
+    """The ``images`` files the embedding stage writes for ``outcome`` (absolute paths)."""
+    return [
+        fs.segment_file(
+            cfg.store, schema.IMAGES, outcome.segment, {"split": outcome.split, "camera": c}
+        )
+        for c in outcome.embedded
+    ]
 
 
 def frame_rows(segment: str, source: str, records: SegmentRecords, tolerance_m: float) -> dict:
@@ -309,15 +396,8 @@ def _images_rows(segment: str, records: SegmentRecords, images: list[ImageRow]) 
     for camera, rows in by_camera.items():
         rows.sort(key=lambda r: r[0])
         fi = np.array([i for i, _ in rows], dtype=np.int32)
-        cols = {
-            schema.SEGMENT.name: [segment] * len(rows),
-            schema.TIMESTAMP.name: ts[fi],
-            schema.FRAME_INDEX.name: fi,
-            schema.IMAGE_SHA256.name: [r.image_sha256 for _, r in rows],
-        }
-        for name in Preview._fields:
-            cols[name] = [getattr(r.preview, name) for _, r in rows]
-        out[camera] = cols
+        shas = [r.image_sha256 for _, r in rows]
+        out[camera] = images_columns(segment, fi, ts[fi], shas, [r.preview for _, r in rows])
     return out
 
 
@@ -326,11 +406,16 @@ def _commit(
 ) -> SegmentOutcome:
     """Stage every file, rename them all into place, remove stale ones, write the ledger row.
 
+    Stale files are every file of the segment's tables this stage did not write, the ``images``
+    files of embedded cameras among them (the embedding stage writes them anew, so an old one
+    never completes the new row), and the embedding stage's ``images`` letters. The ledger row
+    lists the files written here and the ``images`` files the embedding stage is to write.
+
     An environmental failure before the first rename leaves the store as it was; one after it
     removes the ledger row, so that the segment is pending again either way. Rows the schema
     refuses (a data problem) make the segment failed, with the reason as a letter.
     """
-    meta = {"config": cfg.config_json, "code_version": cfg.code_version}
+    meta = file_metadata(cfg)
     staged: list[fs.Staged] = []
     committed = False
     try:
@@ -348,8 +433,11 @@ def _commit(
             for path in fs.segment_files(cfg.store, table, outcome.segment):
                 if path not in written:
                     os.remove(path)
+        for camera in CAMERAS:
+            clear_letters(cfg.store, images_letters_name(outcome.segment, camera))
         if letters_file is not None:
             written.discard(letters_file.path)
+        written.update(embedded_images_files(cfg, outcome))
         outcome.files = sorted(os.path.relpath(p, cfg.store) for p in written)
         outcome.finished_at = datetime.now(UTC).isoformat(timespec="seconds")
         row = ledger_row(cfg, outcome)
@@ -361,7 +449,8 @@ def _commit(
         letter = dead_letter(outcome.source, WHOLE_FILE, "segment", describe(exc), outcome.segment)
         failed = dataclasses.replace(
             outcome, status=FAILED, error=letter["reason"], n_frames=0, n_objects=0,
-            n_images=0, n_dead_letters=len(letters) + 1, cameras={},
+            n_images=0, n_dead_letters=len(letters) + 1, cameras={}, embedded=[],
+            record_index=[],
         )  # fmt: skip
         return _commit(cfg, failed, [], [*letters, letter])
     return outcome

@@ -8,9 +8,11 @@
 camera to embed, the segment ParDo itself, which then has one output), and each consumer of
 the multi-output ParDo keeps only the elements of its own type: some runners
 (Beam's DaskRunner) compute only the last leaf, or hand a consumer every output whatever its
-tag. No DoFn raises for one segment's or one unit's problem. The summary of a run is read from
-the store afterwards, never from these outcomes or from Beam's metrics (counted here for the
-runner's own monitoring only).
+tag. The embedding units of the segments processed in the run also write those segments'
+``images`` files of the embedded cameras (each image decoded once, embed_stage.py); a segment
+is done once they are written. No DoFn raises for one segment's or one unit's problem. The
+summary of a run is read from the store afterwards, never from these outcomes or from Beam's
+metrics (counted here for the runner's own monitoring only).
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ from pipelines.segment_stage import (
     RETRY,
     SegmentOutcome,
     StageConfig,
+    embed_units,
+    file_metadata,
     process_segment,
 )
 from pipelines.units import EmbedUnit, SegmentWork, fallback_name
@@ -77,11 +81,9 @@ class SegmentDoFn(beam.DoFn):
             outcome.n_images, outcome.n_dead_letters, time.perf_counter() - start,
         )  # fmt: skip
         yield outcome
-        if outcome.status in (OK, PARTIAL):
-            for camera in self.cameras:
-                if outcome.cameras.get(camera):
-                    unit = EmbedUnit(work.source, outcome.segment, camera)
-                    yield beam.pvalue.TaggedOutput(EMBED, unit)
+        if self.cameras:
+            for unit in embed_units(work, outcome, self.stage):
+                yield beam.pvalue.TaggedOutput(EMBED, unit)
 
 
 class ExtractSegments(beam.PTransform):
@@ -102,14 +104,23 @@ class ExtractSegments(beam.PTransform):
 
 
 class EmbedDoFn(beam.DoFn):
-    """Thin: loads the model once per worker, embeds one unit, counts; never raises (a unit
-    that fails is an outcome with its error, and the next run's plan finds it again)."""
+    """Thin: loads the model once per worker, embeds one unit (and writes its previews),
+    counts; never raises (a unit that fails is an outcome with its error, and the next run's
+    plan finds it, or its segment, again). ``metadata``: of the images files it writes."""
 
-    def __init__(self, spec: dict, store: str, batch_size: int, expected: int = 0):
+    def __init__(
+        self,
+        spec: dict,
+        store: str,
+        batch_size: int,
+        expected: int = 0,
+        metadata: dict[str, str] | None = None,
+    ):
         self.spec = spec
         self.store = store
         self.batch_size = batch_size
         self.expected = expected  # units this run expects, for progress lines only
+        self.metadata = metadata
         self.done = 0
         self.embedded = Metrics.counter("etl", "images_embedded")
         self.failed = Metrics.counter("etl", "images_failed")
@@ -131,7 +142,7 @@ class EmbedDoFn(beam.DoFn):
             yield EmbedOutcome(unit.segment, unit.camera, error=self.error)
             return
         try:
-            outcome, _ = embed_unit(unit, self.embedder, self.store, self.known)
+            outcome, _ = embed_unit(unit, self.embedder, self.store, self.known, self.metadata)
         except Exception as exc:  # noqa: BLE001 (one unit's problem)
             log.warning("embedding %s %s failed: %s", unit.segment, unit.camera, describe(exc))
             yield EmbedOutcome(unit.segment, unit.camera, error=describe(exc))
@@ -143,24 +154,34 @@ class EmbedDoFn(beam.DoFn):
         self.done += 1
         of = f"/{self.expected}" if self.expected else ""
         log.info(
-            "[%d%s on this worker] embedded %s %s: %d new, %d cached (%.1f img/s)",
-            self.done, of, unit.segment, unit.camera, outcome.n_embedded, outcome.n_cached, rate,
+            "[%d%s on this worker] embedded %s %s: %d new, %d cached, %d previews (%.1f img/s)",
+            self.done, of, unit.segment, unit.camera, outcome.n_embedded, outcome.n_cached,
+            outcome.n_previews, rate,
         )  # fmt: skip
         yield outcome
 
 
 class EmbedImages(beam.PTransform):
-    """EmbedUnit → EmbedOutcome: references fan out, bytes are read where embedded."""
+    """EmbedUnit → EmbedOutcome: references fan out, bytes are read where embedded (and
+    previewed, for units with ``images``; ``metadata`` goes into those files)."""
 
-    def __init__(self, spec: dict, store: str, batch_size: int, expected: int = 0):
+    def __init__(
+        self,
+        spec: dict,
+        store: str,
+        batch_size: int,
+        expected: int = 0,
+        metadata: dict[str, str] | None = None,
+    ):
         super().__init__()
         self.spec = spec
         self.store = store
         self.batch_size = batch_size
         self.expected = expected
+        self.metadata = metadata
 
     def expand(self, units):
-        embed = EmbedDoFn(self.spec, self.store, self.batch_size, self.expected)
+        embed = EmbedDoFn(self.spec, self.store, self.batch_size, self.expected, self.metadata)
         return units | "Fan out images" >> beam.Reshuffle() | "Embed" >> beam.ParDo(embed)
 
 
@@ -196,8 +217,9 @@ class ETL(beam.PTransform):
         new = extracted[EMBED] | "Embedding units" >> beam.Filter(is_embed_unit)
         earlier = work.pipeline | "Embeddings missing" >> beam.Create(self.earlier)
         units = (new, earlier) | "All embedding units" >> beam.Flatten()
+        metadata = file_metadata(self.stage)
         embedded = units | "Embed images" >> EmbedImages(
-            self.spec, self.stage.store, self.batch_size, self.expected_units
+            self.spec, self.stage.store, self.batch_size, self.expected_units, metadata
         )
         everything = (outcomes, embedded) | "All outcomes" >> beam.Flatten()
         return everything | "Outcomes" >> beam.Map(_outcome)

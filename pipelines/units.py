@@ -38,9 +38,31 @@ class SegmentWork:
 
 
 @dataclass(frozen=True)
+class UnitImages:
+    """The ``images`` file an embedding unit writes besides its vectors: the previews of a
+    camera that is embedded are made where its images are decoded for the embedding.
+
+    ``split``: the segment's (the file's partition). ``records``: the record index (in the
+    source) of each frame of the segment the store holds, in frame order: a record rejected by
+    the segment stage is not among them, so its image is neither previewed nor embedded.
+    ``preview_width``: pixels.
+    """
+
+    split: str
+    records: tuple[int, ...]
+    preview_width: int
+
+
+@dataclass(frozen=True)
 class EmbedUnit:
-    """Embed one camera's images of one segment (a reference: no image bytes)."""
+    """Embed one camera's images of one segment (a reference: no image bytes).
+
+    ``images``: set for a segment the segment stage processed in the same run, whose images
+    file of this camera the unit writes; None for a segment done before, whose images file
+    is in the store (the unit embeds what lacks a vector).
+    """
 
     source: SegmentSource
     segment: str
     camera: str
+    images: UnitImages | None = None

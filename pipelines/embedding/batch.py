@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -35,12 +35,17 @@ class EmbedResult:
     """Outcome of ``Embedder.try_embed_jpegs``.
 
     ``vectors``: (M, D) float32, one row per image that decoded, in input order;
-    ``indices``: the input positions of those M images; ``errors``: one per image that did not.
+    ``indices``: the input positions of those M images; ``errors``: one per image that did not,
+    in input order.
     """
 
     vectors: np.ndarray
     indices: list[int]
     errors: list[ImageDecodeError] = field(default_factory=list)
+
+
+# (JPEG bytes, side in pixels, name) -> (side, side, 3) uint8 RGB, or ImageDecodeError.
+Decode = Callable[[bytes, int, str], np.ndarray]
 
 
 @dataclass
@@ -126,19 +131,29 @@ class Embedder:
         return result.vectors
 
     def try_embed_jpegs(
-        self, jpegs: Sequence[bytes], names: Sequence[str] | None = None
+        self,
+        jpegs: Sequence[bytes],
+        names: Sequence[str] | None = None,
+        decode: Decode | None = None,
     ) -> EmbedResult:
-        """Embed what decodes and report the rest, so one bad image does not sink a batch."""
-        return self._run(jpegs, names, strict=False)
+        """Embed what decodes and report the rest, so one bad image does not sink a batch.
 
-    def _decode(self, jpegs: Sequence[bytes], names: Sequence[str], idx: range) -> _Decoded:
+        ``decode``: the per-image decoder (default ``decode_image``); one that returns the same
+        pixels and does more with its decode (the ETL makes previews from it) runs on the
+        decode threads too.
+        """
+        return self._run(jpegs, names, strict=False, decode=decode or decode_image)
+
+    def _decode(
+        self, jpegs: Sequence[bytes], names: Sequence[str], idx: range, decode: Decode
+    ) -> _Decoded:
         ok: list[int] = []
         images: list[np.ndarray] = []
         errors: list[ImageDecodeError] = []
         size = self.spec.image_size
         for i in idx:
             try:
-                images.append(decode_image(jpegs[i], size, names[i]))
+                images.append(decode(jpegs[i], size, names[i]))
                 ok.append(i)
             except ImageDecodeError as exc:
                 errors.append(exc)
@@ -146,7 +161,11 @@ class Embedder:
         return _Decoded(ok, pixels.astype(np.float32, copy=False), errors)
 
     def _run(
-        self, jpegs: Sequence[bytes], names: Sequence[str] | None, strict: bool
+        self,
+        jpegs: Sequence[bytes],
+        names: Sequence[str] | None,
+        strict: bool,
+        decode: Decode = decode_image,
     ) -> EmbedResult:
         n = len(jpegs)
         if names is None:
@@ -164,7 +183,7 @@ class Embedder:
             def submit_next() -> None:
                 chunk = next(chunks, None)
                 if chunk is not None:
-                    pending.append(pool.submit(self._decode, jpegs, names, chunk))
+                    pending.append(pool.submit(self._decode, jpegs, names, chunk, decode))
 
             for _ in range(self.prefetch_batches):
                 submit_next()

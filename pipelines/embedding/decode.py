@@ -140,7 +140,13 @@ def decode_image(data: bytes, size: int, name: str = "<bytes>") -> np.ndarray:
     ``name`` identifies the image in the ``ImageDecodeError`` raised for bytes that are empty,
     not an image, or truncated (libjpeg would otherwise return a silently grey-filled frame).
     """
-    bgr = decode_reduced(data, size, size, name)
+    return embedding_input(decode_reduced(data, size, size, name), size)
+
+
+def embedding_input(bgr: np.ndarray, size: int) -> np.ndarray:
+    """``decode_image``'s last step: BGR pixels decoded by ``decode_reduced(data, size, size)``
+    → ``(size, size, 3)`` uint8 RGB (INTER_AREA resize). Callers that decode once for more than
+    the embedding (pipelines/previews.py) pass those pixels here, so the input is identical."""
     if bgr.shape[:2] != (size, size):
         bgr = cv2.resize(bgr, (size, size), interpolation=cv2.INTER_AREA)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

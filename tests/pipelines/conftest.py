@@ -101,12 +101,19 @@ def inputs() -> type[Inputs]:
     return Inputs
 
 
-def store_snapshot(store, tables=("frames", "objects", "images")) -> dict[str, list[tuple]]:
+SNAPSHOT_TABLES = ("frames", "objects", "images", "calibrations", "camera_boxes")
+
+
+def store_snapshot(store, tables=SNAPSHOT_TABLES) -> dict[str, list[tuple]]:
     """Every row of the tables, sorted: two stores with the same data compare equal."""
     from feature_store import schema
     from feature_store.catalog import connect
 
-    by_name = {t.name: t for t in (schema.FRAMES, schema.OBJECTS, schema.IMAGES)}
+    by_name = {
+        t.name: t
+        for t in (schema.FRAMES, schema.OBJECTS, schema.IMAGES, schema.CALIBRATIONS,
+                  schema.CAMERA_BOXES)
+    }  # fmt: skip
     out = {}
     with connect(str(store)) as con:
         for name in tables:

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import tarfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -22,8 +23,11 @@ from feature_store import store as fs
 from feature_store.catalog import connect
 from feature_store.features import FeatureParams, segment_features
 from pipelines import etl
+from pipelines.embedding.decode import decode_reduced, image_sha256
+from pipelines.units import source_split
+from pipelines.waymo.calibration import camera_tables
 from pipelines.waymo.reader import read_frames
-from pipelines.waymo.records import frames_to_records
+from pipelines.waymo.records import camera_images, frames_to_records
 from pipelines.waymo.sources import list_sources
 from pipelines.waymo.tfrecord import encode_record, iter_records
 
@@ -49,16 +53,32 @@ def table_rows(store, table: str, order: str) -> list[tuple]:
     return connect(str(store)).execute(f"SELECT {cols} FROM {table} ORDER BY {order}").fetchall()
 
 
+TABLES = (schema.FRAMES, schema.OBJECTS, schema.IMAGES, schema.EMBEDDINGS, schema.CALIBRATIONS,
+          schema.CAMERA_BOXES)  # fmt: skip
+# Rows that two stores of the same input hold alike (embeddings: compared with a tolerance).
+SAME_ROWS = (("frames", "segment, timestamp_micros"), ("objects", "1, 2, 5"),
+             ("calibrations", "1, 2"), ("camera_boxes", "1, 2, 5, 6"))  # fmt: skip
+
+
 def schema_of(name: str) -> schema.Table:
-    return {t.name: t for t in (schema.FRAMES, schema.OBJECTS, schema.IMAGES, schema.EMBEDDINGS)}[
-        name
-    ]
+    return {t.name: t for t in TABLES}[name]
 
 
 @pytest.fixture(scope="module")
 def etl_store(small_world, tmp_path_factory):
+    """The small world with FRONT embedded, and how often each image's bytes were decoded."""
     store = tmp_path_factory.mktemp("store")
-    summary = etl.run(config([small_world / "*.tar"], store))
+    decodes: Counter[str] = Counter()
+
+    def counted(data, *args, **kwargs):
+        decodes[image_sha256(data)] += 1
+        return decode_reduced(data, *args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as mp:  # the in-process runner decodes in this process
+        mp.setattr("pipelines.previews.decode_reduced", counted)
+        mp.setattr("pipelines.embedding.decode.decode_reduced", counted)
+        summary = etl.run(config([small_world / "*.tar"], store))
+    summary.decodes = decodes
     return store, summary
 
 
@@ -90,11 +110,30 @@ def test_run_fills_every_table(etl_store, small_world):
     assert con.execute("SELECT count(*) FROM dead_letters").fetchall()[0][0] == 0
     model_ids = {r[0] for r in con.execute("SELECT DISTINCT model_id FROM embeddings").fetchall()}
     assert model_ids == {summary.plan.model_id} and "random" in summary.plan.model_id
+    cals = con.execute("SELECT camera, count(*) FROM calibrations GROUP BY 1").fetchall()
+    assert sorted(cals) == [(c, 4) for c in sorted(etl.CAMERA_CHOICES["all"])]
+    boxes = con.execute("SELECT count(DISTINCT segment), count(*) FROM camera_boxes").fetchall()
+    assert boxes[0][0] == 4 and boxes[0][1] > 100
+
+
+def test_each_image_is_decoded_once(etl_store, small_world):
+    """An embedded image was decoded twice: for its preview, then for its embedding."""
+    _, summary = etl_store
+    jpegs = [
+        jpeg
+        for source in list_sources(str(small_world / "*.tar"))
+        for _, frame in read_frames(source)
+        for _, jpeg in camera_images(frame)
+    ]
+    assert len(jpegs) == 4 * 24 * 5
+    assert summary.decodes == Counter(image_sha256(j) for j in jpegs)
 
 
 def test_rerun_does_nothing_and_rewrites_nothing(etl_store, small_world):
     store, _ = etl_store
     before = store_files(store)
+    for table in ("calibrations", "camera_boxes", "images/split=training/camera=FRONT"):
+        assert sum(f.startswith(table + "/") for f in before) == 4 - 2 * ("FRONT" in table)
     rows = table_rows(store, "frames", "segment, timestamp_micros")
     summary = etl.run(config([small_world / "*.tar"], store))
     assert summary.plan.nothing_to_do
@@ -119,6 +158,22 @@ def test_pipeline_features_equal_the_pure_functions(etl_store, small_world):
             np.testing.assert_array_equal(got, values, err_msg=name)
         else:
             assert list(got) == list(values), name
+
+
+def test_pipeline_camera_tables_equal_the_function(etl_store, small_world):
+    store, _ = etl_store
+    for source in list_sources(str(small_world / "*.tar")):
+        indexed = list(read_frames(source))
+        segment = indexed[0][1].context.name
+        expected = camera_tables(frames_to_records(segment, indexed), [f for _, f in indexed], 224)
+        assert expected.problems == []
+        split = {"split": source_split(source, None)}
+        for table, cols in ((schema.CALIBRATIONS, expected.calibrations),
+                            (schema.CAMERA_BOXES, expected.camera_boxes)):  # fmt: skip
+            got = pq.read_table(fs.segment_file(str(store), table, segment, split)).to_pydict()
+            assert sorted(got) == sorted(cols), table.name
+            for name, values in cols.items():
+                assert got[name] == np.asarray(values).tolist(), f"{table.name}.{name}"
 
 
 def test_new_tar_processes_only_its_segments(world_copy, tmp_path):
@@ -208,27 +263,35 @@ def test_strict_exits_non_zero_on_dead_letters(tmp_path, world_copy):
     assert main([*args, "--strict", "--force"]) == 1
 
 
-def test_killed_run_resumes_to_the_same_store(small_world, tmp_path):
-    reference = tmp_path / "reference"
-    etl.run(config([small_world / "*.tar"], reference, cameras="none"))
+def test_killed_run_resumes_to_the_same_store(small_world, tmp_path, etl_store):
+    """Killed while embedding: segments whose embedded previews are not all written are
+    pending (their ledger rows exist), and the rerun makes the store an uninterrupted run's."""
+    reference, _ = etl_store
     store = tmp_path / "store"
     cmd = [sys.executable, "-m", "drivecast", "etl", "--input", str(small_world / "*.tar"),
-           "--store", str(store), "--cameras", "none"]  # fmt: skip
+           "--store", str(store), "--cameras", "FRONT", "--embedding-model", "resnet18",
+           "--weights", "random", "--batch-size", "8"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    ledger_dir = store / "ledger"
-    deadline = time.time() + 120
+    embeddings = store / "embeddings"
+    deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
-        if ledger_dir.is_dir() and any(p.suffix == ".parquet" for p in ledger_dir.iterdir()):
+        if embeddings.is_dir() and any(embeddings.rglob("*.parquet")):
             break
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    done_before = len(fs.read_ledger(str(store)))
+    cfg = config([small_world / "*.tar"], store)
+    done_before = len(etl.plan(cfg).done)
     assert done_before < 4, "the run finished before it could be killed"
-    summary = etl.run(config([small_world / "*.tar"], store, cameras="none"))
-    assert len(summary.plan.to_process) == 4 - done_before
-    for table, order in (("frames", "segment, timestamp_micros"), ("objects", "1, 2, 5")):
+    assert len(fs.read_ledger(str(store))) > done_before  # rows whose previews are missing
+    summary = etl.run(cfg)
+    assert summary.complete and len(summary.plan.to_process) == 4 - done_before
+    for table, order in (*SAME_ROWS, ("images", "segment, timestamp_micros, camera")):
         assert table_rows(store, table, order) == table_rows(reference, table, order), table
+    order = "segment, timestamp_micros, camera"
+    got, want = table_rows(store, "embeddings", order), table_rows(reference, "embeddings", order)
+    assert [r[:5] for r in got] == [r[:5] for r in want]
+    np.testing.assert_allclose([r[5] for r in got], [r[5] for r in want], atol=1e-5)
     assert not [p for p in store_files(store) if ".tmp-" in p]
 
 
@@ -238,7 +301,7 @@ def test_multi_process_runner_equals_in_process(small_world, tmp_path, etl_store
                  "--direct_num_workers=2"]  # fmt: skip
     etl.run(config([small_world / "*.tar"], store, cameras="none", beam_args=beam_args))
     reference, _ = etl_store
-    for table, order in (("frames", "segment, timestamp_micros"), ("objects", "1, 2, 5")):
+    for table, order in SAME_ROWS:
         assert table_rows(store, table, order) == table_rows(reference, table, order), table
 
 
@@ -294,7 +357,7 @@ def test_no_previews_touches_only_the_embedded_cameras_images(small_world, tmp_p
     images = "SELECT camera, count(*) FROM images GROUP BY 1"
     assert connect(str(numbers)).execute(images).fetchall() == []
     assert connect(str(front)).execute(images).fetchall() == [("FRONT", 96)]
-    for table, order in (("frames", "segment, timestamp_micros"), ("objects", "1, 2, 5")):
+    for table, order in SAME_ROWS:  # boxes in preview pixels also without previews
         assert table_rows(numbers, table, order) == table_rows(reference, table, order), table
     front_rows = "SELECT * FROM images WHERE camera = 'FRONT' ORDER BY segment, frame_index"
     assert (
@@ -305,6 +368,12 @@ def test_no_previews_touches_only_the_embedded_cameras_images(small_world, tmp_p
     summary = etl.run(config([small_world / "*.tar"], numbers, cameras="none"))
     assert len(summary.plan.to_process) == 4
     assert len(connect(str(numbers)).execute(images).fetchall()) == 5
+    # the segment stage's previews of a camera it does not embed are the embedding stage's
+    # of the same camera embedded, byte for byte
+    assert (
+        connect(str(numbers)).execute(front_rows).fetchall()
+        == connect(str(reference)).execute(front_rows).fetchall()
+    )
 
 
 def test_cli_flags_reach_the_config():
@@ -317,3 +386,53 @@ def test_cli_flags_reach_the_config():
     cfg = config_from_args(args)
     assert (cfg.previews, cfg.cameras, cfg.preview_width) == (False, "none", 96)
     assert config_from_args(build_parser("etl").parse_args(["etl", "--input", "x"])).previews
+
+
+def test_an_embedded_cameras_previews_are_part_of_the_segment(tiny_world, tmp_path, snapshot):
+    """The embedding stage writes them; deleting one makes its segment pending, and the rerun
+    makes the previews again without embedding anything again (the cache)."""
+    store = tmp_path / "store"
+    cfg = config([tiny_world / "*.tar"], store)
+    assert etl.run(cfg).complete
+    before = snapshot(store, ("frames", "images", "camera_boxes"))
+    n_embeddings = connect(str(store)).execute("SELECT count(*) FROM embeddings").fetchall()
+    segment = sorted(fs.read_ledger(str(store)))[0]
+    (front,) = fs.segment_files(str(store), schema.IMAGES, segment)
+    os.remove(front)
+    summary = etl.run(cfg)
+    assert [w.segment for w in summary.plan.work] == [segment]
+    assert summary.complete and summary.embedded == 0
+    assert snapshot(store, ("frames", "images", "camera_boxes")) == before
+    assert connect(str(store)).execute("SELECT count(*) FROM embeddings").fetchall() == n_embeddings
+
+
+def test_an_image_that_cannot_be_embedded_is_a_letter_not_a_failure_of_every_run(
+    tiny_world, tmp_path, monkeypatch, capsys
+):
+    """Its preview decoded, its embedding did not: the unit was missing and every run exited 1."""
+    from drivecast.cli import main
+    from pipelines.embedding.decode import ImageDecodeError, decode_image
+
+    store = tmp_path / "store"
+    args = ["etl", "--input", str(tiny_world / "training_0000.tar"), "--store", str(store)]
+    assert main([*args, "--cameras", "none"]) == 0  # FRONT previewed, not embedded
+    source = list_sources(str(tiny_world / "training_0000.tar"))[0]
+    bad = image_sha256(camera_images(list(read_frames(source))[4][1], ["FRONT"])[0][1])
+
+    def refuse(data, size, name="<bytes>"):
+        if image_sha256(data) == bad:
+            raise ImageDecodeError(name, "the decoder refuses it (test)")
+        return decode_image(data, size, name)
+
+    monkeypatch.setattr("pipelines.embedding.batch.decode_image", refuse)
+    embed = [*args, "--cameras", "FRONT", "--embedding-model", "resnet18", "--weights", "random"]
+    assert main(embed) == 0
+    assert "missing" not in capsys.readouterr().out
+    letters = (
+        connect(str(store))
+        .execute("SELECT source, record_index, stage FROM dead_letters")
+        .fetchall()
+    )
+    assert letters == [(source.display, 4, "embed")]
+    assert main(embed) == 0 and main([*embed, "--strict"]) == 0  # nothing to do: not judged
+    assert "embedding units still missing" not in capsys.readouterr().out

@@ -175,18 +175,20 @@ def test_a_cut_segment_is_partial_and_read_again_once_complete(tiny_world, input
     assert letters(store) == []  # the cut record's letter went with the cut file
 
 
-def test_a_deleted_table_file_makes_its_segment_pending(tiny_world, tmp_path):
+@pytest.mark.parametrize("table", [schema.FRAMES, schema.CAMERA_BOXES])
+def test_a_deleted_table_file_makes_its_segment_pending(tiny_world, tmp_path, snapshot, table):
     store = tmp_path / "store"
     cfg = config([tiny_world / "training_0000.tar"], store)
     etl.run(cfg)
+    before = snapshot(store)
     segment = sorted(frames_by_segment(store))[0]
-    (frames_file,) = fs.segment_files(str(store), schema.FRAMES, segment)
-    os.remove(frames_file)
+    (path,) = fs.segment_files(str(store), table, segment)
+    os.remove(path)
     out = io.StringIO()
     summary = etl.run(cfg)
     etl.print_summary(summary, cfg, out=out)
-    assert len(summary.plan.to_process) == 1
-    assert frames_by_segment(store)[segment] == 12
+    assert [w.segment for w in summary.plan.work] == [segment]
+    assert snapshot(store) == before
     in_table = sum(frames_by_segment(store).values())
     assert f"frames in store                 {in_table}" in out.getvalue()
 

@@ -11,7 +11,17 @@ from drivecast.config import ETLConfig
 from feature_store import schema
 from feature_store import store as fs
 from pipelines import etl
-from pipelines.segment_stage import FAILED, OK, PARTIAL, RETRY, ledger_row, process_segment
+from pipelines.plan import files_present
+from pipelines.segment_stage import (
+    FAILED,
+    OK,
+    PARTIAL,
+    RETRY,
+    SEGMENT_TABLES,
+    embed_units,
+    ledger_row,
+    process_segment,
+)
 from pipelines.units import SegmentWork
 from pipelines.waymo.sources import list_sources
 
@@ -31,9 +41,16 @@ def test_a_good_segment_commits_every_table_and_its_ledger_row(tiny_world, tmp_p
         f"frames/split=training/{outcome.segment}.parquet",
         f"objects/split=training/{outcome.segment}.parquet",
         f"images/split=training/camera=FRONT/{outcome.segment}.parquet",
+        f"calibrations/split=training/{outcome.segment}.parquet",
+        f"camera_boxes/split=training/{outcome.segment}.parquet",
     }
     assert set(outcome.files) == expect
-    assert pq.read_table(tmp_path / "store" / sorted(expect)[0]).num_rows == 12
+    assert (
+        pq.read_table(
+            tmp_path / "store" / f"frames/split=training/{outcome.segment}.parquet"
+        ).num_rows
+        == 12
+    )
     (row,) = fs.read_ledger(cfg.store).values()
     assert row == {**ledger_row(cfg, outcome)}
     assert not os.path.exists(tmp_path / "store" / "dead_letters")  # a clean segment: no file
@@ -66,7 +83,7 @@ def test_no_readable_frame_is_failed_and_removes_the_segments_old_files(
     path.write_bytes(b"\0" * 100)  # the file is replaced by garbage
     outcome = process_segment(SegmentWork(list_sources(str(path))[0], good.segment), cfg)
     assert outcome.status == FAILED and outcome.files == [] and "CRC" in outcome.error
-    for table in (schema.FRAMES, schema.OBJECTS, schema.IMAGES):
+    for table in SEGMENT_TABLES:
         assert fs.segment_files(cfg.store, table, good.segment) == []
     assert fs.read_ledger(cfg.store)[good.segment]["status"] == FAILED
 
@@ -133,3 +150,53 @@ def test_a_full_disk_mid_segment_leaves_the_previous_files_untouched(
     assert {f: (tmp_path / "store" / f).read_bytes() for f in old.files} == before
     assert fs.cleanup_temp(cfg.store) == []  # the staged frames file was discarded
     assert fs.read_ledger(cfg.store)[old.segment]["source_fingerprint"] == old.source_fingerprint
+
+
+def test_a_bad_calibration_is_a_letter_naming_the_record_and_costs_only_its_boxes(
+    small_world, inputs, tmp_path
+):
+    (_, data), _ = inputs.members(small_world / "training_0000.tar")
+    frames = inputs.frames(data)
+    for frame in frames:  # every frame repeats the context; the first one's is read
+        (cal,) = [c for c in frame.context.camera_calibrations if c.name == 2]  # FRONT_LEFT
+        del cal.intrinsic[8:]
+    (source,) = list_sources(str(inputs.segment_file(tmp_path / "in", "cal", frames)))
+    cfg = stage(tmp_path / "store")
+    outcome = process_segment(source, cfg)
+    assert outcome.status == PARTIAL and outcome.n_frames == 24
+    (letter,) = pq.read_table(
+        fs.segment_file(cfg.store, schema.DEAD_LETTERS, outcome.segment)
+    ).to_pylist()
+    assert (letter["source"], letter["record_index"], letter["stage"]) == (
+        source.display,
+        0,
+        "calibration",
+    )
+    assert "FRONT_LEFT" in letter["reason"] and "8 intrinsics" in letter["reason"]
+    split = {"split": outcome.split}
+    cams = pq.read_table(fs.segment_file(cfg.store, schema.CALIBRATIONS, outcome.segment, split))
+    boxes = pq.read_table(fs.segment_file(cfg.store, schema.CAMERA_BOXES, outcome.segment, split))
+    assert "FRONT_LEFT" not in cams.column("camera").to_pylist() and cams.num_rows == 4
+    assert "FRONT_LEFT" not in set(boxes.column("camera").to_pylist())
+    assert "FRONT" in set(boxes.column("camera").to_pylist())
+
+
+def test_an_embedded_cameras_images_are_left_to_the_embedding_stage(small_world, tmp_path):
+    source = list_sources(str(small_world / "training_0000.tar"))[0]
+    store = tmp_path / "store"
+    previews = process_segment(source, stage(store))  # every camera previewed here
+    front = fs.segment_file(str(store), schema.IMAGES, previews.segment,
+                            {"split": "training", "camera": "FRONT"})  # fmt: skip
+    assert os.path.exists(front)
+    cfg = etl.stage_config(ETLConfig(input=["x"], store=str(store), cameras="FRONT"))
+    outcome = process_segment(source, cfg)
+    assert outcome.status == OK and outcome.embedded == ["FRONT"]
+    assert outcome.n_images == 120 and outcome.cameras["FRONT"] == 24
+    # the old FRONT file is gone (an old file never completes the new row), yet it is listed:
+    # the segment is not done until the embedding stage writes it
+    assert not os.path.exists(front)
+    row = fs.read_ledger(str(store))[outcome.segment]
+    assert os.path.relpath(front, store) in row["files"] and not files_present(str(store), row)
+    (unit,) = embed_units(SegmentWork(source), outcome, cfg)
+    assert (unit.camera, unit.images.split, unit.images.preview_width) == ("FRONT", "training", 224)
+    assert unit.images.records == tuple(range(24))

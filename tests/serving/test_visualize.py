@@ -11,15 +11,9 @@ from video_frames import decode
 
 from drivecast.cli import main
 from drivecast.config import ETLConfig
-from feature_store import schema
-from feature_store import store as fs
 from feature_store.catalog import connect
 from pipelines import etl
 from pipelines.synthetic.writer import write_world
-from pipelines.waymo.calibration import camera_tables
-from pipelines.waymo.reader import read_frames
-from pipelines.waymo.records import frames_to_records, split_from_path
-from pipelines.waymo.sources import list_sources
 from serving import visualize as vz
 
 N_FRAMES = 20
@@ -32,21 +26,12 @@ def green(px: np.ndarray) -> bool:
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
-    """A one-camera store of two 20-frame segments, with its camera tables."""
+    """A one-camera store of two 20-frame segments (the ETL writes its camera tables)."""
     root = tmp_path_factory.mktemp("vis")
     write_world(root / "world", tars=1, segments_per_tar=1, frames=N_FRAMES, seed=4,
                 image_width=320, cameras="FRONT")  # fmt: skip
     out = root / "store"
     etl.run(ETLConfig(input=[str(root / "world" / "*.tar")], store=str(out), cameras="none"))
-    # The ETL does not write the camera tables yet; these are the rows it will write.
-    for source in list_sources(str(root / "world" / "*.tar")):
-        indexed = list(read_frames(source))
-        records = frames_to_records(indexed[0][1].context.name, indexed)
-        tables = camera_tables(records, [f for _, f in indexed], 224)
-        parts = {"split": split_from_path(source.path)}
-        for table, cols in [(schema.CALIBRATIONS, tables.calibrations),
-                            (schema.CAMERA_BOXES, tables.camera_boxes)]:  # fmt: skip
-            fs.write_table(str(out), table, records.segment, cols, parts)
     return out
 
 
