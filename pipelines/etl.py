@@ -32,6 +32,7 @@ from pipelines.dead_letters import (
     WHOLE_FILE,
     clear_letters,
     dead_letter,
+    images_letters_name,
     read_letters,
     write_letters,
 )
@@ -367,12 +368,18 @@ def dead_letter_count(store: str) -> int:
 
 
 def run_dead_letters(summary: RunSummary, cfg: ETLConfig) -> int:
-    """Dead letters of what this run processed: its segments' (ledger), their embedding units'
-    and its input files' (what ``--strict`` judges; older letters do not count)."""
+    """Dead letters of what this run processed: its segments' (ledger), the previews and
+    embeddings of their embedding units, and its input files' (what ``--strict`` judges;
+    older letters do not count)."""
     from feature_store.catalog import connect
 
     n = sum(r["n_dead_letters"] for r in summary.processed)
     n += sum(1 for p in summary.input_problems if not p.environmental)
+    n += sum(
+        len(read_letters(cfg.store, images_letters_name(r["segment"], camera)))
+        for r in summary.processed
+        for camera in CAMERA_CHOICES[cfg.cameras]
+    )
     segments = sorted(
         {r["segment"] for r in summary.processed} | {u.segment for u in summary.plan.to_embed}
     )

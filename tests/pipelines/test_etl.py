@@ -326,16 +326,27 @@ def test_a_changed_split_moves_the_segment_without_duplicates(world_copy, tmp_pa
     assert con.execute("SELECT DISTINCT split FROM objects").fetchall() == [("validation",)]
 
 
-def test_a_bad_record_is_one_dead_letter_even_when_images_are_embedded(world_copy, tmp_path):
+def test_a_bad_record_is_one_dead_letter_even_when_images_are_embedded(
+    world_copy, tmp_path, inputs
+):
     (name, data), _ = _member_bytes(world_copy / "training_0000.tar")
-    bad = tmp_path / name
-    bad.write_bytes(data[: len(data) - 10])  # the last record is truncated
+    frames = inputs.frames(data)
+    front = next(im for im in frames[3].images if im.name == 1)
+    front.image = front.image[:-500]  # an embedded camera's JPEG that does not decode
+    bad = inputs.segment_file(tmp_path, frames[0].context.name, frames)
+    bad.write_bytes(bad.read_bytes()[:-10])  # and the last record is truncated
     store = tmp_path / "store"
     cfg = config([bad], store)
     summary = etl.run(cfg)  # FRONT embedded with resnet18
-    assert etl.run_dead_letters(summary, cfg) == 1
-    assert etl.dead_letter_count(str(store)) == 1
-    assert summary.embedded == 23
+    assert etl.run_dead_letters(summary, cfg) == 2
+    assert etl.dead_letter_count(str(store)) == 2
+    letters = (
+        connect(str(store))
+        .execute("SELECT record_index, stage FROM dead_letters ORDER BY 1")
+        .fetchall()
+    )
+    assert letters == [(3, "images"), (23, "read")]
+    assert summary.embedded == 22 and summary.complete
     # a rerun after the same run finds nothing to do: the broken record is not re-queued
     assert etl.run(config([bad], store)).plan.nothing_to_do
 
