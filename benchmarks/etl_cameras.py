@@ -6,8 +6,10 @@ drivecast``) whose ``PYTHONPATH`` is the tree under test, so start-up and import
 user meets them. The baseline is the code of ``--against`` (a checkout, e.g. ``git worktree
 add /tmp/base <commit>``); run from the repository root. Repetitions alternate which leg goes
 first, so that load from other processes hits both alike; medians and the median of the
-per-repetition ratios are reported. Each run's summary must show the same frames and
-embeddings, and the two stores' frames are checked to agree.
+per-repetition ratios are reported, of wall time and of the run's CPU time (user + system of
+the child, from ``getrusage``: less sensitive to other processes' load than wall time). Each
+run's summary must show the same frames and embeddings, and the two stores' frames are checked
+to agree.
 
     .venv/bin/python benchmarks/etl_cameras.py --against /tmp/base       # 4 x 40 frames, 480 px
     .venv/bin/python benchmarks/etl_cameras.py --against /tmp/base --quick  # 4 x 8, 1 repeat
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import resource
 import shutil
 import statistics
 import subprocess
@@ -31,17 +34,22 @@ from etl import DEFAULT_CACHE, world_dir  # benchmarks/etl.py: the cached synthe
 HERE = str(Path(__file__).resolve().parent.parent)
 
 
-def run_etl(tree: str, inputs: list[str], store: str) -> tuple[float, dict[str, str]]:
-    """(wall seconds, summary rows) of one ETL run of ``tree``'s code into ``store``."""
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def run_etl(tree: str, inputs: list[str], store: str) -> tuple[float, float, dict[str, str]]:
+    """(wall seconds, CPU seconds, summary rows) of one ETL run of ``tree``'s code."""
     cmd = [sys.executable, "-m", "drivecast", "etl", "--input", *inputs, "--store", store,
            "--cameras", "all", "--embedding-model", "resnet18", "--weights", "random"]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": tree}
-    t0 = time.perf_counter()
+    c0, t0 = _children_cpu(), time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tree)
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, _children_cpu() - c0
     if proc.returncode != 0:
         raise RuntimeError(f"{tree}: etl exited {proc.returncode}:\n{proc.stderr[-3000:]}")
-    return seconds, dict(re.findall(r"^  (\S.*?)\s{2,}(\S+)$", proc.stdout, flags=re.M))
+    return seconds, cpu, dict(re.findall(r"^  (\S.*?)\s{2,}(\S+)$", proc.stdout, flags=re.M))
 
 
 def frames_of(store: str) -> list[tuple]:
@@ -68,14 +76,16 @@ def main(argv: list[str] | None = None) -> int:
     inputs = [str(world / "*.tar")]
     scratch = tempfile.mkdtemp(prefix="bench-etl-cameras-", dir=args.cache)
     times: dict[str, list[float]] = {leg: [] for leg in trees}
+    cpus: dict[str, list[float]] = {leg: [] for leg in trees}
     rows: dict[str, dict[str, str]] = {}
     try:
         for rep in range(args.repeats):
             order = list(trees) if rep % 2 == 0 else list(reversed(trees))
             for leg in order:
                 store = os.path.join(scratch, f"{leg}-{rep}")
-                seconds, rows[leg] = run_etl(trees[leg], inputs, store)
+                seconds, cpu, rows[leg] = run_etl(trees[leg], inputs, store)
                 times[leg].append(seconds)
+                cpus[leg].append(cpu)
             same = frames_of(os.path.join(scratch, f"after-{rep}")) == frames_of(
                 os.path.join(scratch, f"before-{rep}")
             )
@@ -96,13 +106,14 @@ def main(argv: list[str] | None = None) -> int:
         f"{images} images embedded with resnet18 random) | load average "
         f"{os.getloadavg()[0]:.2f} | {args.repeats} repetitions, alternating"
     )
-    for leg, tree in trees.items():
-        ts = times[leg]
-        print(f"  {leg:<7} {statistics.median(ts):7.2f} s median "
-              f"({' '.join(f'{t:.2f}' for t in ts)})  {tree}")  # fmt: skip
-    ratios = [a / b for a, b in zip(times["after"], times["before"], strict=True)]
-    print(f"  after / before  {statistics.median(ratios):.3f} (median of per-repetition ratios "
-          f"{' '.join(f'{r:.3f}' for r in ratios)})")  # fmt: skip
+    for what, values in (("wall", times), ("CPU", cpus)):
+        for leg, tree in trees.items():
+            ts = values[leg]
+            print(f"  {what:<4} {leg:<7} {statistics.median(ts):7.2f} s median "
+                  f"({' '.join(f'{t:.2f}' for t in ts)})  {tree}")  # fmt: skip
+        ratios = [a / b for a, b in zip(values["after"], values["before"], strict=True)]
+        print(f"  {what:<4} after / before  {statistics.median(ratios):.3f} (median of "
+              f"per-repetition ratios {' '.join(f'{r:.3f}' for r in ratios)})")  # fmt: skip
     return 0
 
 
