@@ -46,7 +46,7 @@ import pyarrow.compute as pc
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
-from feature_store.schema import DEAD_LETTERS, EMBEDDINGS, LEDGER, Table
+from feature_store.schema import DEAD_LETTERS, LEDGER, Table
 
 PARQUET = ".parquet"
 TMP_MARK = ".tmp-"
@@ -479,22 +479,6 @@ def write_dead_letters(
     the previous run's letters.
     """
     return write_table(store, DEAD_LETTERS, name, rows, metadata=metadata)
-
-
-# ------------------------------------------------------------------------------- embeddings
-
-
-def embedded_hashes(store: str, model_id: str) -> set[str]:
-    """Every ``image_sha256`` already embedded under ``model_id`` (reads only that column)."""
-    root = os.path.join(
-        table_dir(store, EMBEDDINGS), f"model_id={_path_part(model_id, 'model_id')}"
-    )
-    pattern = os.path.join(glob.escape(root), "**", "*" + PARQUET)
-    files = sorted(glob.glob(pattern, recursive=True))
-    if not files:
-        return set()
-    column = ds.dataset(files, format="parquet").to_table(columns=["image_sha256"]).column(0)
-    return set(pc.unique(column).to_pylist())
 
 
 # ------------------------------------------------------------------------------------ lock

@@ -24,10 +24,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.dataset as pds
 import pyarrow.parquet as pq
 
+from feature_store import embeddings as emb
 from feature_store import schema
 from feature_store import store as fs
 from pipelines.dead_letters import (
@@ -94,32 +93,6 @@ class CameraImage:
 def letters_name(unit: EmbedUnit, model_id: str) -> str:
     """The dead-letter file name of one embedding unit."""
     return embed_letters_name(unit.segment, model_id, unit.camera)
-
-
-def embeddings_file(store: str, model_id: str, unit: EmbedUnit) -> str:
-    return fs.segment_file(
-        store, schema.EMBEDDINGS, unit.segment, {"model_id": model_id, "camera": unit.camera}
-    )
-
-
-def existing_vectors(store: str, model_id: str, hashes: set[str]) -> dict[str, np.ndarray]:
-    """Vectors already in the store under ``model_id`` for any of ``hashes``."""
-    if not hashes:
-        return {}
-    root = os.path.join(fs.table_dir(store, schema.EMBEDDINGS), f"model_id={model_id}")
-    if not os.path.isdir(root):
-        return {}
-    dataset = pds.dataset(root, format="parquet", partitioning="hive")
-    wanted = pa.array(sorted(hashes), pa.string())
-    table = dataset.to_table(
-        columns=["image_sha256", "embedding"], filter=pds.field("image_sha256").isin(wanted)
-    )
-    out: dict[str, np.ndarray] = {}
-    for sha, vec in zip(
-        table.column("image_sha256").to_pylist(), table.column("embedding").to_pylist(), strict=True
-    ):
-        out.setdefault(sha, np.asarray(vec, np.float32))
-    return out
 
 
 def previewed(store: str, unit: EmbedUnit) -> set[tuple[int, str]] | None:
@@ -230,7 +203,7 @@ def embed_unit(
     """
     start = time.perf_counter()
     model_id = embedder.model_id
-    path = embeddings_file(store, model_id, unit)
+    path = emb.vector_file(store, model_id, unit.segment, unit.camera)
     have: dict[str, np.ndarray] = {}
     if os.path.exists(path):
         t = pq.read_table(path, columns=["image_sha256", "embedding"])
@@ -250,7 +223,7 @@ def embed_unit(
         outcome.seconds = time.perf_counter() - start
         return outcome, []
     if known:
-        have.update(existing_vectors(store, model_id, missing & known))
+        have.update(emb.known_vectors(store, model_id, missing & known))
     first: dict[str, CameraImage] = {}  # one decode and one embedding per content
     for im in images:
         first.setdefault(im.sha256, im)
@@ -284,14 +257,13 @@ def embed_unit(
     letters = list(embed_letters)
     if len(have) > from_file or not os.path.exists(path):
         rows = [im for im in images if im.sha256 in have and im.sha256 not in previews.bad]
-        table = {
-            "segment": [unit.segment] * len(rows),
+        vectors = {
             "timestamp_micros": [im.timestamp_micros for im in rows],
             "image_sha256": [im.sha256 for im in rows],
-            "embedding": pa.array([have[im.sha256] for im in rows], pa.list_(pa.float32())),
+            "embedding": [have[im.sha256] for im in rows],
         }
-        parts = {"model_id": model_id, "camera": unit.camera}
-        fs.write_table(store, schema.EMBEDDINGS, unit.segment, table, parts, embedder.describe())
+        emb.merge_vectors(store, model_id, unit.segment, unit.camera, vectors, embedder.describe(),
+                          keep_existing=False)  # fmt: skip
     if unit.images:
         letters += _write_images(unit, store, images, previews, metadata)
         outcome.n_previews = sum(im.sha256 in previews.made for im in images)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -208,26 +209,16 @@ def missing_embedding_units(
     cameras = CAMERA_CHOICES[cfg.cameras]
     if not cameras or not done:
         return []
-    from feature_store.catalog import connect  # DuckDB: light, no Beam, no torch
+    from feature_store.embeddings import missing_images  # DuckDB: light, no Beam, no torch
 
-    with connect(cfg.store) as con:
-        rows = con.execute(
-            """
-            SELECT i.segment, i.camera, count(*) - count(e.image_sha256) AS missing
-            FROM images i
-            LEFT JOIN (SELECT segment, camera, image_sha256 FROM embeddings WHERE model_id = ?) e
-              ON i.segment = e.segment AND i.camera = e.camera
-             AND i.image_sha256 = e.image_sha256
-            GROUP BY i.segment, i.camera
-            HAVING count(e.image_sha256) < count(*)
-            ORDER BY i.segment, i.camera
-            """,
-            [model_id],
-        ).fetchall()
+    t = missing_images(cfg.store, model_id, None, cameras)
+    missing = Counter(
+        zip(t.column("segment").to_pylist(), t.column("camera").to_pylist(), strict=True)
+    )
     return [
         EmbedUnit(done[seg], seg, cam)
-        for seg, cam, missing in rows
-        if seg in done and cam in cameras and missing > _unembeddable(cfg.store, seg, model_id, cam)
+        for (seg, cam), n in sorted(missing.items())
+        if seg in done and n > _unembeddable(cfg.store, seg, model_id, cam)
     ]
 
 

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 import apache_beam as beam
 from apache_beam.metrics import Metrics
 
-from feature_store import store as fs
+from feature_store import embeddings as emb
 from pipelines.embed_stage import EmbedOutcome, embed_unit
 from pipelines.failures import describe
 from pipelines.segment_stage import (
@@ -132,7 +132,7 @@ class EmbedDoFn(beam.DoFn):
         self.error = ""
         try:
             self.embedder = Embedder(EmbeddingSpec(**self.spec), batch_size=self.batch_size)
-            self.known = fs.embedded_hashes(self.store, self.embedder.model_id)
+            self.known = emb.known_hashes(self.store, self.embedder.model_id)
         except Exception as exc:  # noqa: BLE001 (reported per unit; the run goes on)
             self.error = f"the embedding model could not be loaded: {describe(exc)}"
             log.error("%s", self.error)

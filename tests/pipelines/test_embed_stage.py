@@ -16,9 +16,10 @@ from drivecast.config import ETLConfig
 from feature_store import schema
 from feature_store import store as fs
 from feature_store.catalog import connect
+from feature_store.embeddings import vector_file
 from pipelines import etl
 from pipelines.dead_letters import images_letters_name, read_letters
-from pipelines.embed_stage import embed_unit, embeddings_file, letters_name
+from pipelines.embed_stage import embed_unit, letters_name
 from pipelines.embedding import Embedder, EmbeddingSpec
 from pipelines.embedding.decode import ImageDecodeError, decode_reduced, image_sha256
 from pipelines.plan import files_present, missing_embedding_units
@@ -74,7 +75,7 @@ def test_embed_unit_writes_vectors_and_previews_then_serves_the_cache(
     # the same bytes the segment stage (and the server) makes of a camera it does not embed
     assert previews == [make_preview(j, 224).preview_jpeg for j in _front_jpegs(source)]
     # a unit of a segment done before embeds what lacks a vector: nothing, no file rewritten
-    path = embeddings_file(store, embedder.model_id, unit)
+    path = vector_file(store, embedder.model_id, unit.segment, unit.camera)
     mtime = os.stat(path).st_mtime_ns
     again, _ = embed_unit(EmbedUnit(source, unit.segment, "FRONT"), embedder, store)
     assert (again.n_embedded, again.n_cached) == (0, 12)
@@ -101,7 +102,7 @@ def test_each_image_is_decoded_once_for_its_preview_and_its_embedding(
     assert calls == Counter(image_sha256(j) for j in jpegs)  # once each
     # the vectors are those of the embedding's own decode path
     monkeypatch.undo()
-    t = pq.read_table(embeddings_file(store, embedder.model_id, unit))
+    t = pq.read_table(vector_file(store, embedder.model_id, unit.segment, unit.camera))
     np.testing.assert_allclose(
         np.array(t.column("embedding").to_pylist()), embedder.embed_jpegs(jpegs), atol=1e-5
     )
