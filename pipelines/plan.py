@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
 from drivecast.config import ETLConfig
 from feature_store import store as fs
-from pipelines.dead_letters import WHOLE_FILE, dead_letter
+from pipelines.dead_letters import WHOLE_FILE, dead_letter, embed_letters_name, read_letters
 from pipelines.units import EmbedUnit, SegmentWork, fallback_name, source_split
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.sources import InputListing, SegmentSource, scan_inputs
@@ -199,14 +200,32 @@ def is_done(cfg: ETLConfig, row: dict | None, source: SegmentSource, others: lis
 def missing_embedding_units(
     cfg: ETLConfig, model_id: str, done: dict[str, SegmentSource]
 ) -> list[EmbedUnit]:
-    """(segment, camera) units of processed segments whose images lack vectors under the id."""
+    """(segment, camera) units of processed segments whose images lack vectors under the id.
+
+    An image the unit's last attempt could not embed (a dead letter of stage ``embed`` in the
+    unit's letters file: bytes that do not decode) is not missing: it would fail again. An
+    attempt that failed for the environment wrote no letters, so its images still are.
+    """
     cameras = CAMERA_CHOICES[cfg.cameras]
     if not cameras or not done:
         return []
-    from feature_store.embeddings import missing_units  # DuckDB: light, no Beam, no torch
+    from feature_store.embeddings import missing_images  # DuckDB: light, no Beam, no torch
 
-    units = missing_units(cfg.store, model_id, cameras)
-    return [EmbedUnit(done[seg], seg, cam) for seg, cam in units if seg in done]
+    t = missing_images(cfg.store, model_id, None, cameras)
+    missing = Counter(
+        zip(t.column("segment").to_pylist(), t.column("camera").to_pylist(), strict=True)
+    )
+    return [
+        EmbedUnit(done[seg], seg, cam)
+        for (seg, cam), n in sorted(missing.items())
+        if seg in done and n > _unembeddable(cfg.store, seg, model_id, cam)
+    ]
+
+
+def _unembeddable(store: str, segment: str, model_id: str, camera: str) -> int:
+    """Images of a unit its last attempt dead-lettered as not embeddable (one letter each)."""
+    letters = read_letters(store, embed_letters_name(segment, model_id, camera))
+    return sum(d["stage"] == "embed" for d in letters)
 
 
 def model_id_of(cfg: ETLConfig) -> str | None:
