@@ -95,6 +95,21 @@ def store_problem(store_dir: str) -> str | None:
     return None
 
 
+def empty_store_note(store_dir: str) -> str | None:
+    """A one-line note when the folder ``store_dir`` holds no Parquet file at all (every view
+    is empty: an ETL never ran there, or failed before its first segment), else None. The
+    walk stops at the first file, so a filled store costs almost nothing."""
+    if "://" in store_dir:
+        return None
+    for _, _, files in os.walk(store_dir):
+        if any(name.endswith(".parquet") for name in files):
+            return None
+    return (
+        f"note: the store {store_dir!r} holds no tables yet, so every view is empty; fill it "
+        f"with `drivecast etl --input 'TARS' --store {store_dir}`"
+    )
+
+
 @dataclass
 class Settings:
     """How results are printed (the interactive session changes them with dot commands)."""
@@ -113,6 +128,9 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         print(problem, file=sys.stderr)
         return USAGE_ERROR
+    note = empty_store_note(args.store)
+    if note:
+        print(note, file=sys.stderr)
     settings = Settings(args.format, args.max_rows, args.max_width)
     if args.query is not None:
         return run_query(args.store, args.query, settings, sys.stdout, sys.stderr)

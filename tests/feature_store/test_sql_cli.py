@@ -277,6 +277,20 @@ def test_missing_store_is_an_error_naming_it_and_how_to_make_it(tmp_path, capsys
     assert len(err.strip().splitlines()) == 1
 
 
+def test_a_store_holding_no_tables_answers_with_a_note_saying_so(tmp_path, capsys):
+    """An empty folder (e.g. left by an ETL that failed before any segment) answers its
+    queries, but never silently: a count of 0 is not mistaken for an empty dataset."""
+    rc, out, err = sql(capsys, "SELECT count(*) AS n FROM frames", "--store", str(tmp_path))
+    assert rc == 0 and "0" in out
+    assert str(tmp_path) in err and "no tables" in err and "drivecast etl" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_a_store_with_tables_gets_no_empty_store_note(store_dir, capsys):
+    rc, _, err = sql(capsys, "SELECT count(*) FROM frames", "--store", store_dir)
+    assert rc == 0 and err == ""
+
+
 def test_store_naming_a_file_is_one_line(tmp_path, capsys):
     path = tmp_path / "file.txt"
     path.write_text("not a store")
