@@ -3,7 +3,8 @@
 - ``learning_curves``: train and validation loss per epoch of each torch model, integer epoch
   ticks (epochs counted from 1), a labelled line at the best epoch (the weights kept).
 - ``pred_vs_true``: predicted against true acceleration per model and target, all horizons,
-  axes scaled to the data (equal on both axes), the identity line, the panel's MAE written on it.
+  axes scaled to the data (equal on both axes), the identity line, the panel's MAE in its
+  title.
 - ``mae_by_horizon``: MAE against the horizon (1..P frames after the last observed one), one
   line per model, one panel per target.
 - ``time_plot``: the paper's figure: predicted and true acceleration against frame index for a
@@ -110,16 +111,9 @@ def pred_vs_true(evals: Sequence[tuple[str, Evaluation]], path: str) -> list[str
             ax.set_ylim(lim)
             ax.set_aspect("equal")
             mae = float(np.abs(pred - true).mean()) if true.size else float("nan")
-            ax.text(
-                0.04,
-                0.96,
-                f"MAE {mae:.3f} {UNIT}",
-                transform=ax.transAxes,
-                va="top",
-                fontsize=8,
-                bbox={"facecolor": "white", "alpha": 0.8, "lw": 0},
-            )
-            ax.set_title(f"{name}: {axis_label(target, j)}", fontsize=9)
+            # In the title, not inside the axes: a box there hid the points of a model
+            # whose predictions sit in that corner (zero on negative truths).
+            ax.set_title(f"{name}: {axis_label(target, j)}\nMAE {mae:.3f} {UNIT}", fontsize=9)
             ax.set_xlabel(f"true ({UNIT})")
             ax.set_ylabel(f"predicted ({UNIT})")
         for j in range(len(ev.target_names), k):
