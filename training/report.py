@@ -257,7 +257,7 @@ def mae_table(rows: list[Row], cis: dict[str, list[Interval]]):
     """``(md header, md body, csv header, csv body)`` of the MAE table."""
     axes = _axes(rows)
     paper = ["paper row", "paper MAE x", "paper MAE y"]
-    tail = ["RMSE x", "RMSE y", "test windows", "test segments"]
+    tail = [*[f"RMSE {a}" for a in axes], "test windows", "test segments"]
     md_h = ["model", "note", *paper, *[f"MAE {a} [95 % CI]" for a in axes], *tail,
             "embedding model"]  # fmt: skip
     csv_h = ["model", "version", "note", "quick", *paper,
@@ -278,8 +278,7 @@ def mae_table(rows: list[Row], cis: dict[str, list[Interval]]):
                 _fmt(px),
                 _fmt(py),
                 *[c.text() if c else "–" for c in ci],
-                _fmt(m.get("rmse_x")),
-                _fmt(m.get("rmse_y")),
+                *[_fmt(m.get(f"rmse_{a}")) for a in axes],
                 str(len(r.ev.pred)),
                 str(n_seg),
                 r.meta.get("embedding_model_id") or "",
@@ -299,8 +298,7 @@ def mae_table(rows: list[Row], cis: dict[str, list[Interval]]):
                     for c in ci
                     for v in ((c.value, c.low, c.high) if c else (None, None, None))
                 ],
-                _fmt(m.get("rmse_x")),
-                _fmt(m.get("rmse_y")),
+                *[_fmt(m.get(f"rmse_{a}")) for a in axes],
                 len(r.ev.pred),
                 n_seg,
                 r.ev.dataset_id,
