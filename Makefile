@@ -13,7 +13,7 @@ INPUT ?=
 SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth train serve sql test lint format proto bench bench-etl bench-sql clean
+.PHONY: setup etl synth train serve sql test test-fast lint format proto bench bench-etl bench-sql clean
 
 setup: $(STAMP)
 
@@ -60,8 +60,13 @@ serve: $(STAMP)
 sql: $(STAMP)
 	$(BIN)/drivecast sql --store $(STORE)
 
+# The whole suite (the slow tests run the ETL, train models, start servers and browsers).
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# Everything but the tests marked slow: under a minute on 2 cores, for the edit-test loop.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

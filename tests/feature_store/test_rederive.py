@@ -12,6 +12,8 @@ from feature_store.rederive import rederive
 from pipelines import etl
 from pipelines.synthetic.writer import write_world
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):

@@ -82,6 +82,7 @@ def etl_store(small_world, tmp_path_factory):
     return store, summary
 
 
+@pytest.mark.slow
 def test_run_fills_every_table(etl_store, small_world):
     store, summary = etl_store
     con = connect(str(store))
@@ -116,6 +117,7 @@ def test_run_fills_every_table(etl_store, small_world):
     assert boxes[0][0] == 4 and boxes[0][1] > 100
 
 
+@pytest.mark.slow
 def test_each_image_is_decoded_once(etl_store, small_world):
     """An embedded image was decoded twice: for its preview, then for its embedding."""
     _, summary = etl_store
@@ -129,6 +131,7 @@ def test_each_image_is_decoded_once(etl_store, small_world):
     assert summary.decodes == Counter(image_sha256(j) for j in jpegs)
 
 
+@pytest.mark.slow
 def test_rerun_does_nothing_and_rewrites_nothing(etl_store, small_world):
     store, _ = etl_store
     before = store_files(store)
@@ -142,6 +145,7 @@ def test_rerun_does_nothing_and_rewrites_nothing(etl_store, small_world):
     assert table_rows(store, "frames", "segment, timestamp_micros") == rows
 
 
+@pytest.mark.slow
 def test_pipeline_features_equal_the_pure_functions(etl_store, small_world):
     store, _ = etl_store
     source = list_sources(str(small_world / "training_0000.tar"))[0]
@@ -160,6 +164,7 @@ def test_pipeline_features_equal_the_pure_functions(etl_store, small_world):
             assert list(got) == list(values), name
 
 
+@pytest.mark.slow
 def test_pipeline_camera_tables_equal_the_function(etl_store, small_world):
     store, _ = etl_store
     for source in list_sources(str(small_world / "*.tar")):
@@ -176,6 +181,7 @@ def test_pipeline_camera_tables_equal_the_function(etl_store, small_world):
                 assert got[name] == np.asarray(values).tolist(), f"{table.name}.{name}"
 
 
+@pytest.mark.slow
 def test_new_tar_processes_only_its_segments(world_copy, tmp_path):
     store = tmp_path / "store"
     first = [world_copy / "training_0000.tar"]
@@ -187,6 +193,7 @@ def test_new_tar_processes_only_its_segments(world_copy, tmp_path):
     assert {k: v for k, v in after.items() if k in before} == before
 
 
+@pytest.mark.slow
 def test_a_moved_tar_is_not_reprocessed_and_a_segment_twice_is_read_once(world_copy, tmp_path):
     store = tmp_path / "store"
     etl.run(config([world_copy / "training_0000.tar"], store, cameras="none"))
@@ -214,6 +221,7 @@ def _member_bytes(tar_path: Path) -> list[tuple[str, bytes]]:
         return [(m.name, tar.extractfile(m).read()) for m in tar.getmembers()]
 
 
+@pytest.mark.slow
 def test_corrupt_and_truncated_inputs_land_in_dead_letters(world_copy, tmp_path):
     (name, data), (name2, data2) = _member_bytes(world_copy / "training_0000.tar")
     records = list(iter_records(io.BytesIO(data), name))
@@ -251,6 +259,7 @@ def _ctx(record: bytes) -> str:
     return Frame.FromString(record).context.name
 
 
+@pytest.mark.slow
 def test_strict_exits_non_zero_on_dead_letters(tmp_path, world_copy):
     from drivecast.cli import main
 
@@ -263,6 +272,7 @@ def test_strict_exits_non_zero_on_dead_letters(tmp_path, world_copy):
     assert main([*args, "--strict", "--force"]) == 1
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_the_same_store(small_world, tmp_path, etl_store):
     """Killed while embedding: segments whose embedded previews are not all written are
     pending (their ledger rows exist), and the rerun makes the store an uninterrupted run's."""
@@ -295,6 +305,7 @@ def test_killed_run_resumes_to_the_same_store(small_world, tmp_path, etl_store):
     assert not [p for p in store_files(store) if ".tmp-" in p]
 
 
+@pytest.mark.slow
 def test_multi_process_runner_equals_in_process(small_world, tmp_path, etl_store):
     store = tmp_path / "mp"
     beam_args = ["--runner=DirectRunner", "--direct_running_mode=multi_processing",
@@ -312,6 +323,7 @@ def test_a_second_run_on_a_busy_store_stops_at_once(small_world, tmp_path):
     assert not (store / "ledger").exists()
 
 
+@pytest.mark.slow
 def test_a_changed_split_moves_the_segment_without_duplicates(world_copy, tmp_path):
     (name, data), _ = _member_bytes(world_copy / "training_0000.tar")
     seg_file = tmp_path / name
@@ -326,6 +338,7 @@ def test_a_changed_split_moves_the_segment_without_duplicates(world_copy, tmp_pa
     assert con.execute("SELECT DISTINCT split FROM objects").fetchall() == [("validation",)]
 
 
+@pytest.mark.slow
 def test_a_bad_record_is_one_dead_letter_even_when_images_are_embedded(
     world_copy, tmp_path, inputs
 ):
@@ -359,6 +372,7 @@ def test_a_bad_setting_is_a_clear_error_naming_it(small_world, tmp_path, capsys)
     assert "split" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_no_previews_touches_only_the_embedded_cameras_images(small_world, tmp_path, etl_store):
     reference, _ = etl_store
     numbers = tmp_path / "numbers"
@@ -399,6 +413,7 @@ def test_cli_flags_reach_the_config():
     assert config_from_args(build_parser("etl").parse_args(["etl", "--input", "x"])).previews
 
 
+@pytest.mark.slow
 def test_an_embedded_cameras_previews_are_part_of_the_segment(tiny_world, tmp_path, snapshot):
     """The embedding stage writes them; deleting one makes its segment pending, and the rerun
     makes the previews again without embedding anything again (the cache)."""
@@ -417,6 +432,7 @@ def test_an_embedded_cameras_previews_are_part_of_the_segment(tiny_world, tmp_pa
     assert connect(str(store)).execute("SELECT count(*) FROM embeddings").fetchall() == n_embeddings
 
 
+@pytest.mark.slow
 def test_an_image_that_cannot_be_embedded_is_a_letter_not_a_failure_of_every_run(
     tiny_world, tmp_path, monkeypatch, capsys
 ):

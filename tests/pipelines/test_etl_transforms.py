@@ -7,6 +7,7 @@ import tarfile
 
 import apache_beam as beam
 import numpy as np
+import pytest
 from apache_beam.options.pipeline_options import PipelineOptions
 from apache_beam.testing.test_pipeline import TestPipeline as BeamTestPipeline
 from apache_beam.testing.util import assert_that, equal_to
@@ -20,6 +21,8 @@ from pipelines.units import EmbedUnit, SegmentWork
 from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Frame
 from pipelines.waymo.sources import list_sources
 from pipelines.waymo.tfrecord import TFRecordWriter, iter_records
+
+pytestmark = pytest.mark.slow
 
 IN_PROCESS = PipelineOptions(["--runner=FnApiRunner"])
 

@@ -8,6 +8,8 @@ from training.baselines import NAMES, TreeBaseline
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.models import Normalizer
 
+pytestmark = pytest.mark.slow
+
 torch.set_num_threads(1)
 T, F, P, K = 10, 4, 5, 2
 

@@ -72,6 +72,7 @@ def build(case: str, k: int = 2) -> torch.nn.Module:
     return build_model(case.removesuffix("_gru"), n_targets=k, **args)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", CASES)
 def test_loss_falls(case):
     model = build(case)

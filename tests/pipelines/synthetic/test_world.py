@@ -217,6 +217,7 @@ def test_brake_lights_come_on_before_the_deceleration() -> None:
     assert lit[first_lit] and first_decel - first_lit >= 1
 
 
+@pytest.mark.slow
 def test_red_light_stops_the_car_before_the_line() -> None:
     stopped_at_red = 0
     for seed in range(6):
