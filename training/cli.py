@@ -253,7 +253,10 @@ def config_from_args(args: argparse.Namespace):
     except ValidationError as exc:
         err = exc.errors()[0]
         field = ".".join(str(p) for p in err["loc"]) or "config"
-        raise UserError(f"{field}: {err['msg']} (got {err['input']!r})") from None
+        if overrides.get(field) is not None:  # the value came from a flag: name the flag
+            field = "--model" if field == "models" else "--" + field.replace("_", "-")
+        msg = err["msg"].removeprefix("Value error, ")  # pydantic's prefix of a validator's
+        raise UserError(f"{field}: {msg} (got {err['input']!r})") from None
     except (OSError, ValueError) as exc:  # a missing or broken --config file
         raise UserError(f"--config {args.config}: {exc}") from None
 

@@ -89,3 +89,18 @@ def test_config_values_and_flags(tmp_path):
                                                                 True, 3)  # fmt: skip
     assert TrainingConfig().model_names[:2] == ("persist", "zero")
     assert not TrainingConfig().embedding_given and TrainingConfig(seed=1).embedding_given
+
+
+def test_a_bad_flag_value_names_the_flag_in_plain_words(tmp_path, capsys):
+    """`--model nosuch` said "models: Value error, unknown model ..." (pydantic's field and
+    prefix); the user typed --model. A key of a --config file keeps the file's key name."""
+    (tmp_path / "frames").mkdir()
+    (tmp_path / "frames" / "x.parquet").write_bytes(b"")  # the store check only looks
+    code, _, err = run(["train", "--store", str(tmp_path), "--model", "nosuch"], capsys)
+    assert code == 2 and err.count("\n") == 1
+    assert err.startswith("drivecast train: --model: unknown model 'nosuch'; one of all, persist")
+    assert "Value error" not in err
+    cfg = tmp_path / "t.yaml"
+    cfg.write_text("models: [nosuch]\n")
+    code, _, err = run(["train", "--store", str(tmp_path), "--config", str(cfg)], capsys)
+    assert code == 2 and err.startswith("drivecast train: models: unknown model 'nosuch'")
