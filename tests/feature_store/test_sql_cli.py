@@ -406,6 +406,7 @@ def test_local_cli_may_still_export_outside_the_store_and_read_files(
 # -------------------------------------------------------------------------------- speed
 
 
+@pytest.mark.slow
 def test_a_query_imports_no_beam_torch_pandas_or_pyarrow(store_dir, tmp_path):
     code = (
         "import sys\n"
@@ -427,6 +428,7 @@ def test_a_query_imports_no_beam_torch_pandas_or_pyarrow(store_dir, tmp_path):
     assert proc.stdout.splitlines()[-1] == "[] 0"
 
 
+@pytest.mark.slow
 def test_version_and_closed_pipe(store_dir, tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "drivecast", "--version"],

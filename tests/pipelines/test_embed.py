@@ -80,6 +80,7 @@ def test_resnet18_vectors_shape_dtype_at_224():
     assert emb.embed_jpegs([]).shape == (0, 512)
 
 
+@pytest.mark.slow
 def test_same_seed_same_vectors_across_fresh_models_other_seed_differs():
     jpegs = [scene_jpeg(k=k) for k in range(3)]
     clear_model_cache()
@@ -99,6 +100,7 @@ def test_model_loaded_once_per_process():
     assert a.model is b.model  # image size is preprocessing, not weights
 
 
+@pytest.mark.slow
 def test_model_id_tracks_everything_and_is_partition_safe(tmp_path):
     path = tmp_path / "w.pt"
     torch.save(random_resnet18_state(0), path)
@@ -131,6 +133,7 @@ def test_imagenet_offline_raises_naming_alternatives(offline):
     assert isinstance(info.value.__cause__, urllib.error.URLError)
 
 
+@pytest.mark.slow
 def test_imagenet_loads_from_torch_cache_without_download(offline):
     # A user with the weights cached: the file torchvision expects, where it expects it.
     cached = imagenet_cache_path("resnet18")
@@ -144,6 +147,7 @@ def test_imagenet_loads_from_torch_cache_without_download(offline):
     assert pretrained.model_id != same_tensors.model_id
 
 
+@pytest.mark.slow
 def test_path_weights_load_state_dict(tmp_path):
     path = tmp_path / "resnet18.pt"
     torch.save(random_resnet18_state(3), path)

@@ -96,6 +96,7 @@ def test_roads_mix_straights_and_arcs_of_80_to_400_m() -> None:
     assert np.ptp(headings) > 1.0  # start headings vary
 
 
+@pytest.mark.slow
 def test_segment_shape_and_timestamps(segments: list[Segment]) -> None:
     for seg in segments:
         assert len(seg.frames) == N_FRAMES
@@ -112,6 +113,7 @@ def test_segment_shape_and_timestamps(segments: list[Segment]) -> None:
             assert arr.shape == (N_FRAMES,)
 
 
+@pytest.mark.slow
 def test_accelerations_within_8_mps2(segments: list[Segment]) -> None:
     for seg in segments:
         assert np.abs(seg.truth.accel_long_mps2).max() <= 8.0
@@ -122,6 +124,7 @@ def test_accelerations_within_8_mps2(segments: list[Segment]) -> None:
                 assert np.linalg.norm(a.accel) <= 8.0, (seg.context_name, a.id)
 
 
+@pytest.mark.slow
 def test_no_two_vehicles_overlap(segments: list[Segment]) -> None:
     for seg in segments:
         for f in seg.frames:
@@ -137,6 +140,7 @@ def test_no_two_vehicles_overlap(segments: list[Segment]) -> None:
                 assert not _intersect(boxes[i], boxes[j]), (seg.context_name, f.timestamp_micros)
 
 
+@pytest.mark.slow
 def test_ego_velocity_matches_pose_motion(segments: list[Segment]) -> None:
     seg = segments[0]
     poses = np.array([f.ego_pose for f in seg.frames])
@@ -157,6 +161,7 @@ def test_ego_velocity_matches_pose_motion(segments: list[Segment]) -> None:
     )
 
 
+@pytest.mark.slow
 def test_lead_is_ahead_in_the_ego_lane(segments: list[Segment]) -> None:
     n_with_lead = 0
     for seg in segments:
@@ -175,6 +180,7 @@ def test_lead_is_ahead_in_the_ego_lane(segments: list[Segment]) -> None:
     assert n_with_lead > 0.5 * len(segments) * N_FRAMES
 
 
+@pytest.mark.slow
 def test_cut_in_and_cut_out_change_the_lead(segments: list[Segment]) -> None:
     # A cut-in puts a new lead close in front; a cut-out reveals the car ahead of the lead.
     for seg in segments:
@@ -188,6 +194,7 @@ def test_cut_in_and_cut_out_change_the_lead(segments: list[Segment]) -> None:
             assert new_close, t.scenario
 
 
+@pytest.mark.slow
 def test_curved_roads_give_lateral_acceleration(segments: list[Segment]) -> None:
     curved = [s for s in segments if s.truth.on_curve.mean() > 0.3]
     assert curved

@@ -149,6 +149,7 @@ def test_label_noise_is_small_and_some_labels_go_missing() -> None:
     assert {TYPE_VEHICLE, TYPE_SIGN} <= types or {TYPE_VEHICLE, TYPE_PEDESTRIAN} <= types
 
 
+@pytest.mark.slow
 def test_write_world_layout_sidecar_and_byte_identical(tmp_path: Path) -> None:
     kwargs = dict(tars=2, segments_per_tar=2, frames=3, seed=5, image_width=64, render=flat_render)
     paths = write_world(tmp_path / "a", **kwargs)
