@@ -157,6 +157,7 @@ def test_path_weights_load_state_dict(tmp_path):
     np.testing.assert_array_equal(from_file.embed_jpegs(jpegs), seeded.embed_jpegs(jpegs))
 
 
+@pytest.mark.slow
 def test_path_weights_errors(tmp_path):
     with pytest.raises(WeightsUnavailable, match="neither"):
         model_id(EmbeddingSpec("resnet18", str(tmp_path / "missing.pt")))
@@ -208,6 +209,7 @@ def test_rgb_order_and_imagenet_normalisation():
     assert np.abs(pixels).max() < 0.01  # the ImageNet mean maps to ~0
 
 
+@pytest.mark.slow
 def test_batch_composition_does_not_change_vectors():
     jpegs = [scene_jpeg(k=k) for k in range(5)] + [scene_jpeg(480, 221, k=9)]
     spec = EmbeddingSpec("resnet18", "random", 0, SMALL)
