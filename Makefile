@@ -64,9 +64,11 @@ sql: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# Everything but the tests marked slow: under a minute on 2 cores, for the edit-test loop.
+# Everything but the tests marked slow, for the edit-test loop (about a minute on 2 cores).
+# No fast test uses the schemathesis, hypothesis or anyio pytest plugins; not loading them
+# saves their import and pytest's assertion rewriting of their ~250 modules.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow" -p no:schemathesis -p no:hypothesispytest -p no:anyio
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
