@@ -13,7 +13,7 @@ INPUT ?=
 SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth train serve sql test lint format proto bench bench-etl bench-sql clean
+.PHONY: setup etl synth train serve sql test test-fast lint format proto bench bench-etl bench-sql clean
 
 setup: $(STAMP)
 
@@ -65,8 +65,15 @@ serve: $(STAMP)
 sql: $(STAMP)
 	$(BIN)/drivecast sql --store $(STORE)
 
+# The whole suite (the slow tests run the ETL, train models, start servers and browsers).
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# Everything but the tests marked slow, for the edit-test loop (about a minute on 2 cores).
+# No fast test uses the schemathesis, hypothesis or anyio pytest plugins; not loading them
+# saves their import and pytest's assertion rewriting of their ~250 modules.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow" -p no:schemathesis -p no:hypothesispytest -p no:anyio
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
