@@ -332,6 +332,61 @@ PREDICTIONS = Table(
     ),
 )
 
+RUNS = Table(
+    name="runs",
+    description=(
+        "one row per retraining cycle (drivecast retrain, drivecast schedule): what arrived, "
+        "what was trained, how it scored on the frozen benchmark, and what was decided"
+    ),
+    key=("run_id",),
+    columns=(
+        Column("run_id", STRING, "the cycle's id: its UTC start time and a random suffix"),
+        Column("trigger", STRING, "manual (drivecast retrain) | schedule | new_data"),
+        Column("started_at", STRING, "UTC start of the cycle (ISO 8601)"),
+        Column(
+            "ended_at", STRING, "UTC end of the cycle; null while running or interrupted",
+            nullable=True,
+        ),  # fmt: skip
+        Column("seconds", pa.float64(), "wall time of the cycle", "s", nullable=True),
+        Column("segments_added", INT64, "segments the cycle's ETL wrote into the store"),
+        Column("frames_added", INT64, "frames the cycle's ETL wrote into the store"),
+        Column("embeddings_added", INT64, "image embeddings the cycle's ETL wrote"),
+        Column("dataset_id", STRING, "the dataset the challengers trained on (empty: none)"),
+        Column(
+            "challengers",
+            STRING,
+            "the challenger versions, NAME:VERSION, comma-separated (empty: none trained)",
+        ),
+        Column("champion_before", STRING, "NAME:VERSION of the champion at the start (or empty)"),
+        Column("champion_after", STRING, "NAME:VERSION of the champion at the end (or empty)"),
+        Column(
+            "champion_mae_mps2", pa.float64(),
+            "the champion's benchmark MAE, mean over targets and horizons", "m/s^2", nullable=True,
+        ),  # fmt: skip
+        Column(
+            "best_mae_mps2", pa.float64(),
+            "the best challenger's benchmark MAE, mean over targets and horizons", "m/s^2",
+            nullable=True,
+        ),  # fmt: skip
+        Column("decision", STRING, "promoted | rejected | skipped (empty when the cycle failed)"),
+        Column("reason", STRING, "why: every gate check of every challenger, in words"),
+        Column(
+            "status", STRING,
+            "ok | skipped | failed | running (a cycle in progress; one left running was killed, "
+            "and the next cycle marks it failed)",
+        ),  # fmt: skip
+        Column("error", STRING, "why the cycle failed (empty unless failed)"),
+        Column(
+            "metrics_json", STRING,
+            "JSON: each model's benchmark and new-segment MAEs with 95 % segment-bootstrap "
+            "intervals, paired differences to the champion, slices, the benchmark's segments",
+        ),  # fmt: skip
+        Column("steps_json", STRING, "JSON: seconds per step (etl, check, dataset, ...)"),
+        Column("config_json", STRING, "JSON: the resolved cycle config"),
+        Column("code_version", STRING, "drivecast version and training code hash"),
+    ),
+)
+
 LEDGER = Table(
     name="ledger",
     description="one row per segment processed: what was done, with which code and config",

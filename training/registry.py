@@ -15,6 +15,11 @@ Each version folder holds::
 per-model lock, so a reader (``versions``, the server, the retraining cycle) sees a complete
 folder or none, and a killed trainer leaves only a staging folder that no listing shows.
 
+**The frozen benchmark** of the retraining cycle (training/benchmark.py) is kept beside the
+aliases, in ``<root>/_benchmark/benchmark.json`` (``benchmark_record``, ``set_benchmark``),
+replaced atomically in the same way: the test segments every champion and challenger is
+compared on, fixed when first made, so scores compare across cycles.
+
 **Aliases** (``champion``) are JSON files ``<root>/_aliases/<alias>.json`` naming a model and a
 version, replaced atomically (written to a temporary file, then renamed over the old one), so a
 reader sees the old champion or the new one, never a torn file. ``promote`` sets one,
@@ -49,6 +54,7 @@ CHECKPOINT, META, METRICS = "checkpoint.pt", "meta.json", "metrics.json"
 PREDICTIONS = "predictions.npz"
 EVALUATIONS = "evaluations"
 ALIASES = "_aliases"
+BENCHMARK_DIR, BENCHMARK = "_benchmark", "benchmark.json"
 CHAMPION = "champion"
 _STAGING = ".staging-"
 _VERSION = re.compile(r"^v(\d{4,})$")
@@ -311,6 +317,25 @@ class Registry:
                       {"model": old["model"], "version": old["version"]}}  # fmt: skip
             write_json(self.alias_path(alias), record)
         return entry
+
+
+    # ------------------------------------------------------------------------- benchmark
+
+    def benchmark_path(self) -> str:
+        """The frozen benchmark's file (training/benchmark.py says what it holds)."""
+        return os.path.join(self.root, BENCHMARK_DIR, BENCHMARK)
+
+    def benchmark_record(self) -> dict[str, Any] | None:
+        """The frozen benchmark's record, or None before the first retraining cycle made it."""
+        try:
+            return read_json(self.benchmark_path())
+        except FileNotFoundError:
+            return None
+
+    def set_benchmark(self, record: dict[str, Any]) -> None:
+        """Replace the frozen benchmark's record atomically."""
+        os.makedirs(os.path.dirname(self.benchmark_path()), exist_ok=True)
+        write_json(self.benchmark_path(), record)
 
 
 @contextlib.contextmanager
