@@ -31,6 +31,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("training.cli", "evaluate registered models on their dataset's test split"),
     "report": ("training.cli", "write the MAE and training-time tables and plots"),
     "models": ("training.cli", "list the model registry"),
+    "retrain": ("training.cycle_cli", "one retraining cycle: new data, challengers, gate"),
+    "schedule": ("training.cycle_cli", "retraining cycles on a cron and on new data"),
+    "runs": ("training.cycle_cli", "the retraining cycles' runs table"),
     "visualize": ("serving.visualize", "write a segment's video: camera, front-car box, plots"),
     "serve": ("serving.cli", "serve the registry's models over HTTP (KServe-style API)"),
 }

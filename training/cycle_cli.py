@@ -1,0 +1,212 @@
+"""The retraining verbs: ``drivecast retrain | schedule | runs``.
+
+``retrain`` runs one cycle (training/cycle.py) and exits 0 when it ended ``ok`` or ``skipped``,
+1 when it failed (one line: the run and its error; the row in ``runs`` says the same), 2 for a
+user's mistake (a bad flag or config: one line), 75 (EX_TEMPFAIL: try again later) when another
+cycle holds the registry (the line names the running one). ``schedule`` runs cycles on a cron
+and, with ``--on-new-data``, when new input files appear (training/schedule.py), until SIGTERM
+or Ctrl-C. ``runs list`` prints the ``runs`` table, ``runs show RUN`` one run in full.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+from typing import Any
+
+VERBS = ("retrain", "schedule", "runs")
+BUSY = 75  # EX_TEMPFAIL
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    verb = parser.prog.split()[-1]
+    if verb not in VERBS:
+        raise ValueError(f"training.cycle_cli serves {VERBS}, not {verb!r}")
+    parser.set_defaults(_verb=verb)
+    if verb == "runs":
+        _configure_runs(parser)
+        return
+    _cycle_flags(parser)
+    if verb == "schedule":
+        add = parser.add_argument
+        add("--cron", default=None, help='crontab fields, e.g. "0 3 * * *" (default: config\'s)')
+        add("--no-cron", action="store_true", help="no timed runs (only --on-new-data)")
+        add("--on-new-data", action="store_true", default=None,
+            help="also run a cycle when new input files appear")  # fmt: skip
+        add("--poll", dest="poll_s", type=float, default=None, metavar="SECONDS",
+            help="seconds between checks for new input files (default 300)")  # fmt: skip
+        add("--timezone", default=None, help="the cron's time zone (default UTC)")
+
+
+def _cycle_flags(parser: argparse.ArgumentParser) -> None:
+    add = parser.add_argument
+    add("--config", default=None, help="YAML file of cycle settings (flags win)")
+    add("--input", action="append", default=None, metavar="GLOB",
+        help="tars, tfrecords, folders or globs (repeatable)")  # fmt: skip
+    add("--store", default=None, help="feature store (default data/store)")
+    add("--models", "--models-dir", dest="models_dir", default=None,
+        help="model registry (default data/models)")  # fmt: skip
+    add("--challengers", default=None, metavar="NAME,NAME",
+        help="models to train (default: the champion's model and lightgbm)")  # fmt: skip
+    add("--quick", action="store_true", default=None,
+        help="few epochs, small models: a smoke run (the registry marks it quick)")  # fmt: skip
+    add("--cameras", default=None, choices=["FRONT", "all", "none"],
+        help="ETL cameras to embed (default: the store's last ETL, else all)")  # fmt: skip
+    add("--threads", type=int, default=None, help="torch CPU threads")
+    add("--rebase-benchmark", action="store_true", default=None,
+        help="make every test segment of the new dataset the frozen benchmark")  # fmt: skip
+    add("--force", action="store_true", default=None,
+        help="train and judge even when nothing is new")  # fmt: skip
+
+
+def _configure_runs(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    ls = sub.add_parser("list", help="one line per retraining cycle, oldest first")
+    ls.add_argument("--last", type=int, default=None, help="only the last N runs")
+    show = sub.add_parser("show", help="one run in full: reasons, metrics, steps")
+    show.add_argument("run_id", metavar="RUN", help="a run id (or a unique prefix), or 'last'")
+    for p in (ls, show):
+        p.add_argument("--store", default="data/store", help="default: %(default)s")
+
+
+class UserError(Exception):
+    """A mistake of the command line: one line, exit 2."""
+
+
+def config_from_args(args: argparse.Namespace):
+    """The CycleConfig of ``--config`` and the flags; UserError naming a bad field."""
+    from pydantic import ValidationError
+
+    from drivecast.config import ConfigError, load_config
+    from training.cycle_config import CycleConfig
+
+    top = {k: getattr(args, k, None) for k in ("input", "store", "models_dir", "force",
+                                                 "rebase_benchmark")}  # fmt: skip
+    if args.challengers is not None:
+        top["challengers"] = [c.strip() for c in args.challengers.split(",") if c.strip()]
+    try:
+        base = load_config(CycleConfig, args.config, {})
+        data = base.model_dump(mode="json", exclude_unset=True)
+        data |= {k: v for k, v in top.items() if v is not None}
+        training = dict(data.get("training", {}))
+        training |= {k: v for k, v in (("quick", args.quick), ("threads", args.threads))
+                     if v is not None}  # fmt: skip
+        etl = dict(data.get("etl", {})) | ({"cameras": args.cameras} if args.cameras else {})
+        schedule = dict(data.get("schedule", {}))
+        if args._verb == "schedule":
+            schedule |= {k: getattr(args, k) for k in ("cron", "on_new_data", "poll_s",
+                                                        "timezone") if getattr(args, k) is not None}
+            if args.no_cron:
+                schedule["cron"] = None
+        data |= {"training": training, "etl": etl, "schedule": schedule}
+        return CycleConfig.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        field = ".".join(str(p) for p in err["loc"]) or "config"
+        raise UserError(f"{field}: {err['msg'].removeprefix('Value error, ')}") from None
+    except ConfigError as exc:
+        raise UserError(exc) from None
+
+
+def run(args: argparse.Namespace) -> int:
+    logger = logging.getLogger("drivecast")
+    if logger.level == logging.NOTSET:
+        logger.setLevel(logging.INFO)  # the progress lines
+    verb = args._verb
+    try:
+        return {"retrain": _retrain, "schedule": _schedule, "runs": _runs}[verb](args)
+    except UserError as exc:
+        if getattr(args, "debug", False):
+            raise
+        print(f"drivecast {verb}: {exc}", file=sys.stderr)
+        return 2
+
+
+def _check_inputs(cfg) -> None:
+    if not cfg.input:
+        raise UserError("name the inputs: --input GLOB (or input: in --config)")
+
+
+def _retrain(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    _check_inputs(cfg)
+    from training.cycle import StopFlag, run_cycle
+    from training.cycle_lock import CycleBusy
+    from training.runs import FAILED
+
+    stop = StopFlag()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set("SIGTERM"))
+    try:
+        run = run_cycle(cfg, "manual", stop)
+    except CycleBusy as exc:
+        print(f"drivecast retrain: {exc}", file=sys.stderr)
+        return BUSY
+    if run.status == FAILED:
+        print(f"drivecast retrain: run {run.run_id} failed: {run.error}", file=sys.stderr)
+        return 1
+    print(_summary(run))
+    return 0
+
+
+def _summary(run) -> str:
+    if run.decision == "skipped":
+        return f"run {run.run_id}: {run.reason}"
+    change = (f"champion {run.champion_before or 'none'} -> {run.champion_after}"
+              if run.champion_after != run.champion_before
+              else f"champion {run.champion_before or 'none'} stays")  # fmt: skip
+    return (f"run {run.run_id}: {run.decision}, {change} ({run.seconds:.1f} s; "
+            f"drivecast runs show {run.run_id} gives every reason)")  # fmt: skip
+
+
+def _schedule(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    _check_inputs(cfg)
+    if cfg.schedule.cron is None and not cfg.schedule.on_new_data:
+        raise UserError("nothing to schedule: give --cron or --on-new-data")
+    from training.schedule import serve_schedule
+
+    return serve_schedule(cfg)
+
+
+# ------------------------------------------------------------------------------------ runs
+
+RUN_COLUMNS = ("RUN", "TRIGGER", "STARTED", "SECONDS", "STATUS", "DECISION", "+SEGMENTS",
+               "CHAMPION BEFORE", "CHAMPION AFTER", "ERROR")  # fmt: skip
+
+
+def run_rows(runs) -> list[tuple[str, ...]]:
+    """One row of ``RUN_COLUMNS`` per run."""
+    return [(r.run_id, r.trigger, r.started_at, "-" if r.seconds is None else f"{r.seconds:.1f}",
+             r.status, r.decision or "-", str(r.segments_added), r.champion_before or "-",
+             r.champion_after or "-", (r.error[:60] + "...") if len(r.error) > 60
+             else r.error or "-") for r in runs]  # fmt: skip
+
+
+def _runs(args: argparse.Namespace) -> int:
+    from training.cli import format_table
+    from training.runs import read_runs
+
+    runs = read_runs(args.store)
+    if args.action == "list":
+        if not runs:
+            print(f"no runs in {args.store}: run drivecast retrain", file=sys.stderr)
+            return 0
+        print(format_table(RUN_COLUMNS, run_rows(runs[-args.last:] if args.last else runs)))
+        return 0
+    want = args.run_id
+    found = runs[-1:] if want == "last" else [r for r in runs if r.run_id.startswith(want)]
+    if len(found) != 1:
+        raise UserError(f"{'no' if not found else 'more than one'} run matches {want!r} in "
+                        f"{args.store}")  # fmt: skip
+    print(json.dumps(_shown(found[0]), indent=2, default=float))
+    return 0
+
+
+def _shown(run) -> dict[str, Any]:
+    row = run.row()
+    for k in ("metrics_json", "steps_json", "config_json"):
+        row[k.removesuffix("_json")] = json.loads(row.pop(k) or "{}")
+    return row
