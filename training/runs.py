@@ -25,8 +25,10 @@ PROMOTED, REJECTED = "promoted", "rejected"
 
 
 def new_run_id() -> str:
-    """``<UTC start, to the second>-<6 hex digits>``: sorts by start time, never repeats."""
-    return f"{datetime.now(UTC):%Y%m%dT%H%M%SZ}-{secrets.token_hex(3)}"
+    """``<UTC start, to the millisecond>Z-<6 hex digits>``: sorts by start time (two cycles
+    in one second too), never repeats."""
+    now = datetime.now(UTC)
+    return f"{now:%Y%m%dT%H%M%S}.{now.microsecond // 1000:03d}Z-{secrets.token_hex(3)}"
 
 
 @dataclass
@@ -107,7 +109,7 @@ def read_runs(store: str) -> list[Run]:
         except (OSError, ValueError):
             continue
         out.extend(Run.from_row(r) for r in rows)
-    return sorted(out, key=lambda r: (r.started_at, r.run_id))
+    return sorted(out, key=lambda r: r.run_id)
 
 
 def considered_datasets(runs: list[Run]) -> set[str]:
