@@ -96,9 +96,13 @@ class _Control:
     def __init__(self, run: Run, lock: CycleLock, stop: StopFlag) -> None:
         self.run, self.lock, self.stop = run, lock, stop
         self.current = "start"
-        points, _, seconds = os.environ.get(PAUSE_ENV, "").partition(":")
+        spec = os.environ.get(PAUSE_ENV, "")
+        points, _, seconds = spec.rpartition(":")
+        try:  # a point may hold a colon (trained:lstm_12): the seconds are a number
+            self.pause_s = float(seconds)
+        except ValueError:
+            points, self.pause_s = spec, PAUSE_DEFAULT_S
         self.pause_at = {p.strip() for p in points.split(",") if p.strip()}
-        self.pause_s = float(seconds) if seconds else PAUSE_DEFAULT_S
 
     def boundary(self, point: str) -> None:
         """Between steps: honour a stop request; pause here when the test hook asks."""
