@@ -106,6 +106,12 @@ def _poll() -> None:
         _RUNNER.poll()
 
 
+def jobstore_url(cfg: CycleConfig) -> str:
+    """The SQLAlchemy URL of the persistent job store (its folder is made)."""
+    os.makedirs(cycle_dir(cfg.models_dir), exist_ok=True)
+    return f"sqlite:///{os.path.abspath(os.path.join(cycle_dir(cfg.models_dir), JOBSTORE))}"
+
+
 def build_scheduler(cfg: CycleConfig, runner: Runner):
     """A started, paused scheduler with the jobs of ``cfg.schedule`` (module docstring)."""
     from apscheduler.events import EVENT_JOB_MAX_INSTANCES, EVENT_JOB_MISSED
@@ -117,12 +123,13 @@ def build_scheduler(cfg: CycleConfig, runner: Runner):
     from apscheduler.triggers.interval import IntervalTrigger
 
     global _RUNNER
+    # Its own lines for skipped and missed runs repeat ours (below); errors still show.
+    logging.getLogger("apscheduler.scheduler").setLevel(logging.ERROR)
     _RUNNER = runner
     s = cfg.schedule
-    os.makedirs(cycle_dir(cfg.models_dir), exist_ok=True)
-    url = f"sqlite:///{os.path.abspath(os.path.join(cycle_dir(cfg.models_dir), JOBSTORE))}"
     sched = BackgroundScheduler(
-        jobstores={"default": SQLAlchemyJobStore(url=url), "memory": MemoryJobStore()},
+        jobstores={"default": SQLAlchemyJobStore(url=jobstore_url(cfg)),
+                   "memory": MemoryJobStore()},  # fmt: skip
         executors={"default": ThreadPoolExecutor(2)},  # a poll beside a cycle: it coalesces
         job_defaults={"coalesce": True, "max_instances": 1,
                       "misfire_grace_time": int(s.misfire_grace_s)},  # fmt: skip
@@ -146,6 +153,10 @@ def build_scheduler(cfg: CycleConfig, runner: Runner):
     else:
         trigger = CronTrigger.from_crontab(s.cron, timezone=s.timezone)
         if stored is not None and str(stored.trigger) == str(trigger):
+            # The stored job keeps its next run time (a missed one runs now); the grace is
+            # this start's (a stored job carries the grace it was made with).
+            sched.modify_job(CRON_JOB, jobstore="default",
+                             misfire_grace_time=int(s.misfire_grace_s))  # fmt: skip
             log.info(f"{CRON_JOB}: kept from the job store (next run {stored.next_run_time})")
         else:
             sched.add_job("training.schedule:scheduled_cycle", trigger, args=["schedule"],

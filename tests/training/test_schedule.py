@@ -1,0 +1,110 @@
+"""``drivecast schedule`` (training/schedule.py) with the real APScheduler and job store: new
+data triggers a cycle (triggers meanwhile coalesced), a cron run missed while the scheduler was
+down runs once at start-up within the misfire grace and is skipped beyond it, SIGTERM stops it.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import subprocess
+import sys
+import threading
+import time
+from datetime import UTC, datetime, timedelta
+
+import pytest
+from cycle_world import config_file, cycle_config, new_tar
+
+from training.cycle import StopFlag
+from training.runs import read_runs
+from training.schedule import CRON_JOB, Runner, build_scheduler, jobstore_url, serve_schedule
+
+pytestmark = pytest.mark.slow
+
+
+def _schedule_until(cfg, done, timeout_s: float = 180.0) -> None:
+    """Run the scheduler in a thread until ``done()`` is true, then stop it."""
+    stop = StopFlag()
+    t = threading.Thread(target=serve_schedule, args=(cfg, stop), daemon=True)
+    t.start()
+    end = time.monotonic() + timeout_s
+    try:
+        while not done() and time.monotonic() < end:
+            time.sleep(0.1)
+    finally:
+        stop.set("test")
+        t.join(120)
+    assert not t.is_alive(), "the scheduler did not stop"
+    assert done(), "timed out"
+
+
+def _finished(store: str) -> list:
+    return [r for r in read_runs(store) if r.status != "running"]
+
+
+def _miss_cron(cfg, ago_s: float) -> None:
+    """As if the scheduler had been down: the stored cron job was due ``ago_s`` ago (set in
+    the job store itself, with no scheduler running)."""
+    from apscheduler.jobstores.sqlalchemy import SQLAlchemyJobStore
+    from apscheduler.schedulers.background import BackgroundScheduler
+
+    build_scheduler(cfg, Runner(cfg, StopFlag())).shutdown()  # stores the cron job
+    store = SQLAlchemyJobStore(url=jobstore_url(cfg))
+    store.start(BackgroundScheduler(), "default")
+    try:
+        job = store.lookup_job(CRON_JOB)
+        job._modify(next_run_time=datetime.now(UTC) - timedelta(seconds=ago_s))
+        store.update_job(job)
+    finally:
+        store.shutdown()
+
+
+def test_new_data_and_missed_cron_runs_trigger_cycles(tmp_path, caplog):
+    caplog.set_level(logging.INFO, logger="drivecast")
+    new_tar(tmp_path, 1)
+    store = str(tmp_path / "store")
+    poll = {"cron": None, "on_new_data": True, "poll_s": 0.5}
+    _schedule_until(cycle_config(tmp_path, challengers=["persist"], schedule=poll),
+                    lambda: len(_finished(store)) == 1)  # fmt: skip
+    (run,) = _finished(store)
+    assert (run.trigger, run.status, run.decision) == ("new_data", "ok", "promoted")
+    assert "coalesced into it" in caplog.text  # polls during the cycle
+    # The cron's run was missed 2 minutes ago: it runs once at start-up (nothing new now).
+    cron = cycle_config(tmp_path, challengers=["persist"], schedule={"cron": "0 3 * * *"})
+    _miss_cron(cron, 120)
+    _schedule_until(cron, lambda: len(_finished(store)) == 2)
+    run = _finished(store)[1]
+    assert (run.trigger, run.status) == ("schedule", "skipped")
+    assert "next runs: retrain-cron at" in caplog.text
+    # Missed by more than the grace: skipped, logged, no cycle.
+    late = cycle_config(tmp_path, challengers=["persist"],
+                        schedule={"cron": "0 3 * * *", "misfire_grace_s": 30})  # fmt: skip
+    _miss_cron(late, 3600)
+    _schedule_until(late, lambda: "missed by more than 30 s" in caplog.text, 60)
+    assert len(read_runs(store)) == 2
+
+
+def test_sigterm_stops_the_scheduler(tmp_path):
+    new_tar(tmp_path, 1)
+    cfg = config_file(tmp_path, challengers=["persist"])
+    cmd = [sys.executable, "-m", "drivecast", "schedule", "--config", str(cfg), "--no-cron",
+           "--on-new-data", "--poll", "60"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    lines = []
+    try:
+        for line in proc.stderr:
+            lines.append(line)
+            if "(new_data): champion" in line:  # the cycle's row is written: it runs
+                break
+        proc.send_signal(signal.SIGTERM)
+        _, rest = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out = "".join(lines) + rest
+    assert proc.returncode == 0, out[-2000:]
+    assert "stopping (SIGTERM)" in out and "scheduler stopped" in out
+    # The cycle it was running stopped at its next step, recorded as failed.
+    (run,) = read_runs(str(tmp_path / "store"))
+    assert run.status == "failed" and "stopped by SIGTERM" in run.error, run.error
