@@ -13,7 +13,7 @@ INPUT ?=
 SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth train serve sql test lint format proto bench bench-etl bench-sql clean
+.PHONY: setup etl synth train retrain serve sql test lint format proto bench bench-etl bench-sql clean
 
 setup: $(STAMP)
 
@@ -51,6 +51,14 @@ train: etl
 
 # An SQL session over the store: history, multi-line statements, .tables, .schema, .mode,
 # .maxrows; nothing it runs may write into the store.
+# One retraining cycle (README "Retraining") on the store `make etl` builds, with that ETL's
+# settings: the ETL of new tars, challengers, the gate, promotion; nothing new is a skip in
+# seconds. RETRAIN_ARGS='--quick' for a smoke run.
+RETRAIN_ARGS ?=
+RETRAIN_INPUT = $(if $(strip $(INPUT)),$(INPUT),'$(SYNTH)/*.tar')
+retrain: etl
+	$(BIN)/drivecast retrain --input $(RETRAIN_INPUT) --store $(STORE) --models $(DATA)/models $(RETRAIN_ARGS)
+
 # Serves the registry's models over HTTP (the champion unless SERVE_ARGS='--model lstm_12').
 MODELS ?= $(DATA)/models
 SERVE_ARGS ?=

@@ -2,6 +2,7 @@
 #
 #   docker-compose run --rm etl                  # the ETL on ./data/input -> ./data/store
 #   docker-compose up -d serve                   # the champion over HTTP on port 8000
+#   docker-compose up -d scheduler               # retraining: nightly and on new tars
 #   docker-compose --profile flink up -d jobmanager taskmanager beam-worker jobserver
 #   docker-compose --profile flink run --rm etl-flink   # the same pipeline on the Flink cluster
 #
@@ -37,6 +38,17 @@ services:
       timeout: 5s
       retries: 3
       start_period: 60s
+
+  # Retraining: a cycle at 03:00 UTC and whenever new tars appear in ./data/input (checked
+  # every 5 minutes); promotions move the champion alias that `serve` follows.
+  scheduler:
+    <<: *drivecast
+    command: ["drivecast", "schedule", "--input", "/data/input", "--store", "/data/store",
+              "--models", "/data/models", "--cron", "0 3 * * *", "--on-new-data",
+              "--poll", "300"]
+    restart: unless-stopped
+    stop_signal: SIGTERM
+    stop_grace_period: 10m  # SIGTERM ends the running cycle at its next step
 
   etl-flink:
     <<: *drivecast

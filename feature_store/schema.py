@@ -344,7 +344,9 @@ RUNS = Table(
         Column("trigger", STRING, "manual (drivecast retrain) | schedule | new_data"),
         Column("started_at", STRING, "UTC start of the cycle (ISO 8601)"),
         Column(
-            "ended_at", STRING, "UTC end of the cycle; null while running or interrupted",
+            "ended_at",
+            STRING,
+            "UTC end of the cycle; null while running or interrupted",
             nullable=True,
         ),  # fmt: skip
         Column("seconds", pa.float64(), "wall time of the cycle", "s", nullable=True),
@@ -360,24 +362,31 @@ RUNS = Table(
         Column("champion_before", STRING, "NAME:VERSION of the champion at the start (or empty)"),
         Column("champion_after", STRING, "NAME:VERSION of the champion at the end (or empty)"),
         Column(
-            "champion_mae_mps2", pa.float64(),
-            "the champion's benchmark MAE, mean over targets and horizons", "m/s^2", nullable=True,
+            "champion_mae_mps2",
+            pa.float64(),
+            "the champion's benchmark MAE, mean over targets and horizons",
+            "m/s^2",
+            nullable=True,
         ),  # fmt: skip
         Column(
-            "best_mae_mps2", pa.float64(),
-            "the best challenger's benchmark MAE, mean over targets and horizons", "m/s^2",
+            "best_mae_mps2",
+            pa.float64(),
+            "the best challenger's benchmark MAE, mean over targets and horizons",
+            "m/s^2",
             nullable=True,
         ),  # fmt: skip
         Column("decision", STRING, "promoted | rejected | skipped (empty when the cycle failed)"),
         Column("reason", STRING, "why: every gate check of every challenger, in words"),
         Column(
-            "status", STRING,
+            "status",
+            STRING,
             "ok | skipped | failed | running (a cycle in progress; one left running was killed, "
             "and the next cycle marks it failed)",
         ),  # fmt: skip
         Column("error", STRING, "why the cycle failed (empty unless failed)"),
         Column(
-            "metrics_json", STRING,
+            "metrics_json",
+            STRING,
             "JSON: each model's benchmark and new-segment MAEs with 95 % segment-bootstrap "
             "intervals, paired differences to the champion, slices, the benchmark's segments",
         ),  # fmt: skip

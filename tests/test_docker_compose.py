@@ -47,6 +47,7 @@ def test_compose_services_and_profiles():
     assert set(proc.stdout.split()) == {
         "etl",
         "serve",
+        "scheduler",
         "etl-flink",
         "jobmanager",
         "taskmanager",
@@ -74,7 +75,7 @@ def test_services_run_the_documented_commands():
     assert flink[:6] == services["etl"]["command"]
     assert "--runner=PortableRunner" in flink and "--job_endpoint=jobserver:8099" in flink
     # etl and serve need no profile; the Flink cluster and its client need --profile flink.
-    default = {"etl", "serve"}
+    default = {"etl", "serve", "scheduler"}
     assert all("profiles" not in services[name] for name in default)
     assert all(s["profiles"] == ["flink"] for name, s in services.items() if name not in default)
     assert services["jobmanager"]["image"] == services["taskmanager"]["image"] == "flink:1.19"
@@ -92,3 +93,15 @@ def test_serve_service_serves_the_champion_on_the_shared_volume():
                     "--host": "0.0.0.0", "--port": "8000"}  # fmt: skip
     assert "8000:8000" in serve["ports"]
     assert "/readyz" in " ".join(serve["healthcheck"]["test"])
+
+
+def test_scheduler_service_retrains_on_the_shared_volume():
+    with open(COMPOSE_FILE) as f:
+        services = yaml.safe_load(f)["services"]
+    sched, serve = services["scheduler"], services["serve"]
+    cmd = sched["command"]
+    assert cmd[:2] == ["drivecast", "schedule"] and "--on-new-data" in cmd
+    args = {a: b for a, b in zip(cmd, cmd[1:], strict=False) if a.startswith("--")}
+    assert args["--models"] == "/data/models" and args["--store"] == "/data/store"
+    assert args["--cron"] == "0 3 * * *"
+    assert sched["volumes"] == serve["volumes"] == ["./data:/data"]  # the alias serve follows

@@ -52,8 +52,17 @@ from training.cycle_config import DEFAULT_CHALLENGERS, CycleConfig
 from training.cycle_lock import CycleLock, cycle_dir
 from training.registry import Entry, Registry, code_version, read_json, utc_now, write_json
 from training.runs import (
-    FAILED, OK, PROMOTED, REJECTED, RUNNING, SKIPPED, Run, considered_datasets, new_run_id,
-    read_runs, write_run,
+    FAILED,
+    OK,
+    PROMOTED,
+    REJECTED,
+    RUNNING,
+    SKIPPED,
+    Run,
+    considered_datasets,
+    new_run_id,
+    read_runs,
+    write_run,
 )  # fmt: skip
 
 log = logging.getLogger("drivecast.retrain")
@@ -108,8 +117,9 @@ class _Control:
         """Between steps: honour a stop request; pause here when the test hook asks."""
         self._check(point)
         if point in self.pause_at:
-            print(f"drivecast retrain: test hook {PAUSE_ENV}: paused at {point} "
-                  f"(run {self.run.run_id}, pid {os.getpid()})", file=sys.stderr, flush=True)  # fmt: skip
+            where = f"(run {self.run.run_id}, pid {os.getpid()})"
+            print(f"drivecast retrain: test hook {PAUSE_ENV}: paused at {point} {where}",
+                  file=sys.stderr, flush=True)  # fmt: skip
             self.stop.wait(self.pause_s)
             self._check(point)
 

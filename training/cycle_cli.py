@@ -97,8 +97,11 @@ def config_from_args(args: argparse.Namespace):
         etl = dict(data.get("etl", {})) | ({"cameras": args.cameras} if args.cameras else {})
         schedule = dict(data.get("schedule", {}))
         if args._verb == "schedule":
-            schedule |= {k: getattr(args, k) for k in ("cron", "on_new_data", "poll_s",
-                                                        "timezone") if getattr(args, k) is not None}
+            schedule |= {
+                k: getattr(args, k)
+                for k in ("cron", "on_new_data", "poll_s", "timezone")
+                if getattr(args, k) is not None
+            }
             if args.no_cron:
                 schedule["cron"] = None
         data |= {"training": training, "etl": etl, "schedule": schedule}
@@ -194,7 +197,7 @@ def _runs(args: argparse.Namespace) -> int:
         if not runs:
             print(f"no runs in {args.store}: run drivecast retrain", file=sys.stderr)
             return 0
-        print(format_table(RUN_COLUMNS, run_rows(runs[-args.last:] if args.last else runs)))
+        print(format_table(RUN_COLUMNS, run_rows(runs[-args.last :] if args.last else runs)))
         return 0
     want = args.run_id
     found = runs[-1:] if want == "last" else [r for r in runs if r.run_id.startswith(want)]

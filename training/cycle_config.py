@@ -98,9 +98,7 @@ class CycleConfig(_Strict):
         False, description="the benchmark becomes every test segment of the new dataset"
     )
     etl: dict[str, Any] = Field(default_factory=dict, description="drivecast etl's settings")
-    training: dict[str, Any] = Field(
-        default_factory=dict, description="drivecast train's settings"
-    )
+    training: dict[str, Any] = Field(default_factory=dict, description="drivecast train's settings")
     gate: GateConfig = Field(default_factory=GateConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
 

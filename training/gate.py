@@ -173,9 +173,7 @@ def verdict(
         )
     small = [f"{s.dimension}={s.value}" for s in v.slices if not s.judged]
     if small:
-        v.reasons.append(
-            f"not judged, under {cfg.min_slice_windows} windows: {', '.join(small)}"
-        )
+        v.reasons.append(f"not judged, under {cfg.min_slice_windows} windows: {', '.join(small)}")
     if not worse and v.slices:
         v.reasons.append(
             f"no judged slice worse by more than {cfg.slice_bound_mps2:+.4f} m/s^2 "

@@ -318,7 +318,6 @@ class Registry:
             write_json(self.alias_path(alias), record)
         return entry
 
-
     # ------------------------------------------------------------------------- benchmark
 
     def benchmark_path(self) -> str:

@@ -89,7 +89,9 @@ def write_run(store: str, run: Run) -> str:
     while True:
         try:
             with fs.store_lock(store):
-                return fs.write_table(store, RUNS, run.run_id, {k: [v] for k, v in run.row().items()})
+                return fs.write_table(
+                    store, RUNS, run.run_id, {k: [v] for k, v in run.row().items()}
+                )
         except fs.StoreBusy:
             if time.monotonic() > deadline:
                 raise

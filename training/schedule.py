@@ -128,17 +128,24 @@ def build_scheduler(cfg: CycleConfig, runner: Runner):
     _RUNNER = runner
     s = cfg.schedule
     sched = BackgroundScheduler(
-        jobstores={"default": SQLAlchemyJobStore(url=jobstore_url(cfg)),
-                   "memory": MemoryJobStore()},  # fmt: skip
+        jobstores={
+            "default": SQLAlchemyJobStore(url=jobstore_url(cfg)),
+            "memory": MemoryJobStore(),
+        },  # fmt: skip
         executors={"default": ThreadPoolExecutor(2)},  # a poll beside a cycle: it coalesces
-        job_defaults={"coalesce": True, "max_instances": 1,
-                      "misfire_grace_time": int(s.misfire_grace_s)},  # fmt: skip
+        job_defaults={
+            "coalesce": True,
+            "max_instances": 1,
+            "misfire_grace_time": int(s.misfire_grace_s),
+        },  # fmt: skip
         timezone=s.timezone,
     )
 
     def missed(event) -> None:
-        log.warning(f"{event.job_id}: run of {event.scheduled_run_time} missed by more than "
-                    f"{s.misfire_grace_s:.0f} s (the scheduler was down or busy): skipped")  # fmt: skip
+        log.warning(
+            f"{event.job_id}: run of {event.scheduled_run_time} missed by more than "
+            f"{s.misfire_grace_s:.0f} s (the scheduler was down or busy): skipped"
+        )
 
     def max_instances(event) -> None:
         log.info(f"{event.job_id}: trigger while its previous run goes on: coalesced into it")
