@@ -38,12 +38,14 @@ def write(out: Path, tars: int, segments: int, frames: int, seed: int) -> None:
                 image_width=160, cameras="FRONT")  # fmt: skip
 
 
-def cycle(config: Path) -> float:
-    """Wall seconds of one ``drivecast retrain --config`` in a subprocess."""
+def cycle(config: Path, n: int) -> float:
+    """Wall seconds of one ``drivecast retrain --config`` in a subprocess (its log beside the
+    config, ``cycle-<n>.log``)."""
     cmd = [sys.executable, "-m", "drivecast", "retrain", "--config", str(config)]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     seconds = time.perf_counter() - t0
+    config.with_name(f"cycle-{n}.log").write_text(proc.stderr)
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
     return seconds
@@ -71,14 +73,16 @@ def main() -> int:
             "etl": {"cameras": "FRONT", "embedding_model": "resnet18", "weights": "random"},
             "training": {"quick": True, "threads": 1},
         }))  # fmt: skip
-        first = cycle(config)
+        first = cycle(config, 1)
         write(tmp / "in" / "w1", 1, args.segments_per_tar, args.frames, seed=1)  # the new tar
-        second = cycle(config)
-        third = cycle(config)
+        second = cycle(config, 2)
+        third = cycle(config, 3)
         runs = read_runs(str(tmp / "store"))
         load = os.getloadavg()[0]
     finally:
-        if not args.keep:
+        if args.keep:
+            print(f"kept {tmp}")
+        else:
             shutil.rmtree(tmp, ignore_errors=True)
     print(f"retraining cycles, {args.tars} tar(s) per split x {args.segments_per_tar} segments x "
           f"{args.frames} frames, then 1 new tar per split (FRONT resnet18 random, --quick "

@@ -11,11 +11,10 @@ import json
 import os
 from dataclasses import dataclass
 
-from training.registry import Entry, Registry
+from training.registry import ALIASES, CHAMPION, Entry, Registry
 
-CHAMPION = "champion"
-# Where the champion alias lives until the training registry keeps it itself.
-_ALIAS_FILE = os.path.join("aliases", f"{CHAMPION}.json")
+# The registry's champion alias (training/registry.py: ``Registry.promote`` writes it).
+_ALIAS_FILE = os.path.join(ALIASES, f"{CHAMPION}.json")
 
 
 class UnknownModel(LookupError):

@@ -214,7 +214,8 @@ def _cycle(cfg: CycleConfig, registry: Registry, run: Run, ctl: _Control, champi
     with ctl.step("gate"):
         from training.gate import judge
 
-        decision = judge(ev["challengers"], ev["champion"], ev["labels"], cfg.gate)
+        decision = judge(ev["challengers"], ev["champion"], ev["labels"], cfg.gate,
+                         servable=_servable(cfg, registry))  # fmt: skip
         for v in decision.verdicts:
             log.info(f"{v.ref}: {'passed' if v.passed else 'not passed'}: {'; '.join(v.reasons)}")
         run.metrics["challengers"] = [
@@ -236,6 +237,22 @@ def _cycle(cfg: CycleConfig, registry: Registry, run: Run, ctl: _Control, champi
     log.info(f"run {run.run_id}: {done.decision} {done.champion_after or ''} "
              f"({done.seconds:.1f} s)")  # fmt: skip
     return done
+
+
+def _servable(cfg: CycleConfig, registry: Registry):
+    """``ref`` → why ``drivecast serve`` cannot load that version (None: it can), asked of
+    the server's own loader."""
+
+    def problem(ref: str) -> str | None:
+        from serving.predictor import load_predictor
+
+        try:
+            load_predictor(registry.resolve(ref), cfg.store, registry)
+        except Exception as exc:  # noqa: BLE001 (any refusal or failure is the reason)
+            return f"{type(exc).__name__}: {exc}"
+        return None
+
+    return problem
 
 
 def _default_recipe() -> str:

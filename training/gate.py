@@ -12,6 +12,10 @@ a challenger passes when
    there exceeds the champion's by at most ``slice_bound_mps2``. Smaller slices are reported
    with their numbers but not judged (a handful of windows is noise).
 
+3. the server can load it (``servable``, e.g. serving/predictor.py's ``load_predictor``): a
+   champion that ``drivecast serve`` refuses would leave the old model serving while the
+   registry names another.
+
 Of the challengers that pass, the one with the lowest benchmark MAE is promoted. Each check
 of each challenger, passed or not, is a sentence in its ``reasons``.
 """
@@ -188,9 +192,18 @@ def judge(
     champion: tuple[str, Evaluation] | None,
     labels: Labels,
     cfg: GateConfig,
+    servable: Callable[[str], str | None] | None = None,
 ) -> Decision:
-    """Every challenger's verdict and the decision (module docstring)."""
+    """Every challenger's verdict and the decision (module docstring). ``servable(ref)``: why
+    the server cannot serve that version, or None when it can (asked only of those that pass
+    the other checks)."""
     verdicts = [verdict(ref, ev, champion, labels, cfg) for ref, ev in challengers]
+    for v in verdicts:
+        if v.passed and servable is not None:
+            problem = servable(v.ref)
+            if problem:
+                v.passed = False
+                v.reasons.append(f"not promotable: the server cannot serve it ({problem})")
     champ_mae = mae(champion[1]) if champion is not None and len(champion[1].pred) else None
     passed = sorted((v for v in verdicts if v.passed), key=lambda v: v.mae.value)
     each = "; ".join(f"{v.ref}: {'; '.join(v.reasons)}" for v in verdicts)

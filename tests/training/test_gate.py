@@ -118,3 +118,14 @@ def test_default_challengers_are_the_champions_kind_and_lightgbm(champion, given
 
     entry = None if champion is None else Entry(champion, "v0001", "/nowhere")
     assert challenger_names(CycleConfig(challengers=given), entry) == expected
+
+
+def test_a_challenger_the_server_cannot_load_is_not_promoted():
+    champ = evaluation("lstm_12", 0.5 + noise(1))
+    better = evaluation("persist", 0.2 + noise(2))
+    fine = evaluation("lightgbm", 0.3 + noise(3))
+    refused = {"persist:v0001": "AttributeError: no inputs"}
+    d = judge([("persist:v0001", better), ("lightgbm:v0001", fine)], ("lstm_12:v0001", champ),
+              labels, GateConfig(), servable=refused.get)  # fmt: skip
+    assert d.promote == "lightgbm:v0001"
+    assert "persist:v0001: " in d.reason and "the server cannot serve it" in d.reason

@@ -65,20 +65,20 @@ def test_new_data_and_missed_cron_runs_trigger_cycles(tmp_path, caplog):
     new_tar(tmp_path, 1)
     store = str(tmp_path / "store")
     poll = {"cron": None, "on_new_data": True, "poll_s": 0.5}
-    _schedule_until(cycle_config(tmp_path, challengers=["persist"], schedule=poll),
+    _schedule_until(cycle_config(tmp_path, challengers=["lightgbm"], schedule=poll),
                     lambda: len(_finished(store)) == 1)  # fmt: skip
     (run,) = _finished(store)
     assert (run.trigger, run.status, run.decision) == ("new_data", "ok", "promoted")
     assert "coalesced into it" in caplog.text  # polls during the cycle
     # The cron's run was missed 2 minutes ago: it runs once at start-up (nothing new now).
-    cron = cycle_config(tmp_path, challengers=["persist"], schedule={"cron": "0 3 * * *"})
+    cron = cycle_config(tmp_path, challengers=["lightgbm"], schedule={"cron": "0 3 * * *"})
     _miss_cron(cron, 120)
     _schedule_until(cron, lambda: len(_finished(store)) == 2)
     run = _finished(store)[1]
     assert (run.trigger, run.status) == ("schedule", "skipped")
     assert "next runs: retrain-cron at" in caplog.text
     # Missed by more than the grace: skipped, logged, no cycle.
-    late = cycle_config(tmp_path, challengers=["persist"],
+    late = cycle_config(tmp_path, challengers=["lightgbm"],
                         schedule={"cron": "0 3 * * *", "misfire_grace_s": 30})  # fmt: skip
     _miss_cron(late, 3600)
     _schedule_until(late, lambda: "missed by more than 30 s" in caplog.text, 60)
