@@ -11,8 +11,10 @@ trains the champion's kind and ``lightgbm`` on the whole new dataset (training i
 incremental: the model is refit) and judges them on the frozen benchmark. A third cycle
 finds nothing new. Printed: each cycle's wall time and steps, and the ratios to the first.
 
-    .venv/bin/python benchmarks/retrain.py            # 2 tars x 4 segments x 199 frames, + 1 tar
-    .venv/bin/python benchmarks/retrain.py --quick    # 1 tar x 3 segments x 40 frames, + 1 tar
+    .venv/bin/python benchmarks/retrain.py            # 4 tars x 4 segments x 199 frames, + 1 tar
+    .venv/bin/python benchmarks/retrain.py --quick    # 3 tars x 2 segments x 40 frames, + 1 tar
+
+(per split: each tar of the initial world and the new one is a training and a validation tar)
 """
 
 from __future__ import annotations
@@ -53,14 +55,14 @@ def cycle(config: Path, n: int) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="1 tar x 3 segments x 40 frames")
-    ap.add_argument("--tars", type=int, default=2, help="initial tars per split")
+    ap.add_argument("--quick", action="store_true", help="3 tars x 2 segments x 40 frames")
+    ap.add_argument("--tars", type=int, default=4, help="initial tars per split")
     ap.add_argument("--segments-per-tar", type=int, default=4)
     ap.add_argument("--frames", type=int, default=199)
     ap.add_argument("--keep", action="store_true", help="keep the temporary folder")
     args = ap.parse_args()
     if args.quick:
-        args.tars, args.segments_per_tar, args.frames = 1, 3, 40
+        args.tars, args.segments_per_tar, args.frames = 3, 2, 40
     from training.runs import read_runs
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-retrain-"))

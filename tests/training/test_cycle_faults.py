@@ -134,3 +134,20 @@ def test_kill_at_each_step_then_the_next_cycle_equals_an_uninterrupted_one(tmp_p
     assert _challenger_maes(done) == pytest.approx(_challenger_maes(reference), abs=1e-9)
     assert done.reason.replace(done.run_id, "") == reference.reason.replace(reference.run_id, "")
     assert not os.path.exists(os.path.join(cycle_dir(str(models)), COMMIT))
+
+
+def test_a_failed_cycle_is_recorded_and_exits_1_with_one_line(tmp_path, capsys):
+    store, models = tmp_path / "store", tmp_path / "models"
+    args = ["retrain", "--input", str(tmp_path / "nothing" / "*.tar"), "--store", str(store),
+            "--models", str(models), "--quick"]  # fmt: skip
+    handler = signal.getsignal(signal.SIGTERM)
+    try:
+        assert main(args) == 1
+    finally:
+        signal.signal(signal.SIGTERM, handler)
+    err = capsys.readouterr().err.strip().splitlines()
+    (run,) = read_runs(str(store))
+    assert err[-1] == f"drivecast retrain: run {run.run_id} failed: {run.error}"
+    assert "Traceback" not in "\n".join(err)
+    assert run.status == "failed" and run.error.startswith("etl: ") and run.ended_at
+    assert "nothing" in run.error and run.decision == ""
