@@ -172,7 +172,7 @@ def run_cycle(cfg: CycleConfig, trigger: str = "manual", stop: StopFlag | None =
 def _fail(cfg: CycleConfig, run: Run, error: str) -> None:
     run.error = error
     run.finish(FAILED)
-    log.error(f"run {run.run_id} failed: {error}")
+    log.debug(f"run {run.run_id} failed: {error}")  # the caller says it once
     write_run(cfg.store, run)
 
 
