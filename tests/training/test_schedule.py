@@ -108,3 +108,14 @@ def test_sigterm_stops_the_scheduler(tmp_path):
     # The cycle it was running stopped at its next step, recorded as failed.
     (run,) = read_runs(str(tmp_path / "store"))
     assert run.status == "failed" and "stopped by SIGTERM" in run.error, run.error
+
+
+def test_a_failed_cycle_is_recorded_and_the_scheduler_carries_on(tmp_path, caplog):
+    caplog.set_level(logging.INFO, logger="drivecast")
+    cfg = cycle_config(tmp_path, input=[str(tmp_path / "nothing" / "*.tar")])
+    runner = Runner(cfg, StopFlag())
+    runner.cycle("schedule")  # fails: no input matches
+    runner.cycle("schedule")  # the next trigger still runs a cycle
+    runs = read_runs(cfg.store)
+    assert [(r.trigger, r.status) for r in runs] == [("schedule", "failed")] * 2
+    assert "the scheduler carries on" in caplog.text
