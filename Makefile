@@ -13,7 +13,7 @@ INPUT ?=
 SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth train serve sql test test-fast lint format proto bench bench-etl bench-sql clean
+.PHONY: setup etl synth train retrain serve sql test test-fast lint format proto bench bench-etl bench-sql clean
 
 setup: $(STAMP)
 
@@ -48,6 +48,14 @@ TRAIN_ARGS ?=
 train: etl
 	$(BIN)/drivecast train --store $(STORE) --model all --threads 2 $(TRAIN_ARGS)
 	$(BIN)/drivecast report --store $(STORE)
+
+# One retraining cycle (README "Retraining") on the store `make etl` builds, with that ETL's
+# settings: the ETL of new tars, challengers, the gate, promotion; nothing new is a skip in
+# seconds. RETRAIN_ARGS='--quick' for a smoke run.
+RETRAIN_ARGS ?=
+RETRAIN_INPUT = $(if $(strip $(INPUT)),$(INPUT),'$(SYNTH)/*.tar')
+retrain: etl
+	$(BIN)/drivecast retrain --input $(RETRAIN_INPUT) --store $(STORE) --models $(DATA)/models $(RETRAIN_ARGS)
 
 # Serves the registry's champion over HTTP (SERVE_ARGS='--model lstm_12' serves one by name).
 # A registry with no champion yet (none marked in `models list`) gets CHAMPION's newest version
