@@ -46,11 +46,19 @@ class ETLConfig(_Strict):
     strict: bool = Field(False, description="exit non-zero when any record is dead-lettered")
     force: bool = Field(False, description="reprocess segments already in the ledger")
     beam_args: list[str] = Field(default_factory=list)
+    runner: Literal["local", "dask"] = Field(
+        "local", description="local: in-process (or -- --runner=...); dask: a dask cluster"
+    )
+    dask_address: str | None = Field(
+        None, description="tcp://HOST:PORT of a dask scheduler (none: start a local cluster)"
+    )
+    dask_workers: int = Field(2, ge=1, description="workers of the local cluster (no address)")
 
     # Fields that change no output: left out of the hash that keys the ledger.
     _RUN_ONLY: ClassVar[frozenset[str]] = frozenset(
-        {"input", "store", "strict", "force", "beam_args", "batch_size"}
-    )
+        {"input", "store", "strict", "force", "beam_args", "batch_size", "runner",
+         "dask_address", "dask_workers"}
+    )  # fmt: skip
 
     def output_dict(self) -> dict[str, Any]:
         """The fields that decide the contents of the store."""

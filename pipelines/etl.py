@@ -126,6 +126,21 @@ def pipeline_options(beam_args: Sequence[str]):
     return options
 
 
+def check_runner(cfg: ETLConfig) -> None:
+    """BeamOptionsError for ``--runner dask`` beside ``-- --runner=...`` or ``--dask-address``
+    without ``--runner dask`` (which of the two was meant cannot be told); ClusterError when
+    no dask scheduler answers at ``--dask-address``."""
+    named = [a for a in cfg.beam_args if a.startswith("--runner")]
+    if cfg.runner == "dask" and named:
+        raise BeamOptionsError(f"--runner dask and -- {named[0]}: give one runner")
+    if cfg.dask_address and cfg.runner != "dask":
+        raise BeamOptionsError("--dask-address needs --runner dask")
+    if cfg.dask_address:
+        from pipelines.runners import check_reachable
+
+        check_reachable(cfg.dask_address)  # ClusterError, before the store is touched
+
+
 def check_weights(cfg: ETLConfig) -> None:
     """Load the embedding weights once, before any segment is processed (WeightsError if not).
 
@@ -285,6 +300,7 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
     """
     start = time.perf_counter()
     check_store_path(cfg.store)
+    check_runner(cfg)
     if cfg.beam_args:
         pipeline_options(cfg.beam_args)  # refuse unknown options before any work
     if any("://" in spec for spec in cfg.input):
@@ -337,6 +353,7 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
 def _run_pipeline(cfg: ETLConfig, work: Plan, test_pipeline=None) -> None:
     import apache_beam as beam
 
+    from pipelines import runners
     from pipelines.stages import ETL
 
     cameras = CAMERA_CHOICES[cfg.cameras]
@@ -344,13 +361,15 @@ def _run_pipeline(cfg: ETLConfig, work: Plan, test_pipeline=None) -> None:
     old_tmp = tempfile.tempdir
     tempfile.tempdir = tmp
     try:
-        pipeline = test_pipeline or beam.Pipeline(options=pipeline_options(cfg.beam_args))
-        spec = embedding_spec(cfg) if cameras else None
-        expected = len(work.work) * len(cameras) + len(work.to_embed)
-        etl = ETL(stage_config(cfg), cameras, spec, cfg.batch_size, work.to_embed, expected)
-        _ = pipeline | "Segments to process" >> beam.Create(work.work) | "ETL" >> etl
-        result = pipeline.run()
-        result.wait_until_finish()
+        with runners.beam_args_for(
+            cfg.runner, cfg.beam_args, cfg.dask_address, cfg.dask_workers
+        ) as beam_args:
+            pipeline = test_pipeline or beam.Pipeline(options=pipeline_options(beam_args))
+            spec = embedding_spec(cfg) if cameras else None
+            expected = len(work.work) * len(cameras) + len(work.to_embed)
+            etl = ETL(stage_config(cfg), cameras, spec, cfg.batch_size, work.to_embed, expected)
+            _ = pipeline | "Segments to process" >> beam.Create(work.work) | "ETL" >> etl
+            runners.finish(pipeline.run())
     finally:
         tempfile.tempdir = old_tmp
         shutil.rmtree(tmp, ignore_errors=True)

@@ -49,6 +49,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default=None, help="split when the file name does not say")
     parser.add_argument("--strict", action="store_true", default=None, help="dead letters fail")
     parser.add_argument("--force", action="store_true", default=None, help="redo done segments")
+    parser.add_argument(
+        "--runner", choices=["local", "dask"], default=None,
+        help="local (in-process, the default) or dask (Beam's DaskRunner on a dask cluster)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--dask-address", default=None,
+        help="tcp://HOST:PORT of a dask scheduler (make cluster); none: a local cluster",
+    )  # fmt: skip
+    parser.add_argument("--dask-workers", type=int, default=None, help="local cluster's (2)")
     parser.add_argument("beam_args", nargs=argparse.REMAINDER, help="-- then Beam options")
 
 
@@ -69,6 +78,9 @@ def config_from_args(args: argparse.Namespace) -> ETLConfig:
         "strict": args.strict,
         "force": args.force,
         "beam_args": beam_args or None,
+        "runner": args.runner,
+        "dask_address": args.dask_address,
+        "dask_workers": args.dask_workers,
     }
     return load_config(ETLConfig, args.config, overrides)
 
@@ -105,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
 
     from drivecast.config import ConfigError
     from pipelines import etl
+    from pipelines.dask_cluster import ClusterError
     from pipelines.embedding.ids import WeightsUnavailable
     from pipelines.waymo.sources import MissingFilesystemError
 
@@ -125,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
         )  # fmt: skip
     mistakes = (
         WeightsUnavailable, etl.WeightsError, MissingFilesystemError, etl.StoreBusy,
-        etl.StoreError, etl.BeamOptionsError, FileNotFoundError,
+        etl.StoreError, etl.BeamOptionsError, FileNotFoundError, ClusterError,
     )  # fmt: skip
     try:
         summary = etl.run(cfg)
