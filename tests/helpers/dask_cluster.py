@@ -6,8 +6,6 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterator
 
-import pytest
-
 from pipelines.dask_cluster import LocalCluster
 
 # Ledger columns that say when, not what: two runs of the same input differ there.
@@ -32,9 +30,8 @@ def store_digests(store: str) -> dict[str, tuple[int, str]]:
     return out
 
 
-@pytest.fixture(scope="session")
-def dask_cluster(tmp_path_factory) -> Iterator[LocalCluster]:
-    """A scheduler and two single-thread workers, each its own process, for the session."""
+def two_workers(tmp_path_factory) -> Iterator[LocalCluster]:
+    """A scheduler and two single-thread workers, each its own process (a fixture's body)."""
     cluster = LocalCluster(workers=2, directory=str(tmp_path_factory.mktemp("dask")))
     with cluster:
         yield cluster

@@ -11,7 +11,7 @@ import re
 from pathlib import Path
 
 import pytest
-from dask_cluster import dask_cluster, store_digests  # noqa: F401 (fixture)
+from dask_cluster import store_digests, two_workers
 
 from drivecast.cli import main
 from drivecast.config import ETLConfig
@@ -23,6 +23,11 @@ pytestmark = pytest.mark.slow
 
 EMBED = dict(cameras="FRONT", embedding_model="resnet18", weights="random", batch_size=8)
 NUMBERS = dict(cameras="none", previews=False)
+
+
+@pytest.fixture(scope="module")
+def dask_cluster(tmp_path_factory):
+    yield from two_workers(tmp_path_factory)
 
 
 def run(world: Path, store: Path, **kw) -> etl.RunSummary:
@@ -49,7 +54,7 @@ def in_process(tiny_world, tmp_path_factory):
 
 def test_dask_store_equals_in_process_with_embeddings(
     tiny_world, tmp_path, in_process, dask_cluster
-):  # noqa: F811
+):
     before = segments_by_worker(dask_cluster)
     store = tmp_path / "store"
     summary = run(tiny_world, store, runner="dask", dask_address=dask_cluster.address, **EMBED)
@@ -64,7 +69,7 @@ def test_dask_store_equals_in_process_with_embeddings(
     assert set().union(*did.values()) == {r["segment"] for r in summary.processed}
 
 
-def test_numbers_only_on_dask_equals_in_process(tiny_world, tmp_path, dask_cluster):  # noqa: F811
+def test_numbers_only_on_dask_equals_in_process(tiny_world, tmp_path, dask_cluster):
     local, remote = tmp_path / "local", tmp_path / "dask"
     run(tiny_world, local, **NUMBERS)
     code = main(["etl", "--input", str(tiny_world / "*.tar"), "--store", str(remote),
@@ -76,7 +81,7 @@ def test_numbers_only_on_dask_equals_in_process(tiny_world, tmp_path, dask_clust
         assert con.execute("SELECT count(*) FROM frames").fetchone()[0] == 48
 
 
-def test_a_bad_file_on_dask_costs_only_itself(tiny_world, tmp_path, inputs, dask_cluster):  # noqa: F811
+def test_a_bad_file_on_dask_costs_only_itself(tiny_world, tmp_path, inputs, dask_cluster):
     world = tmp_path / "in"
     world.mkdir()
     (tar,) = tiny_world.glob("training_*.tar")
