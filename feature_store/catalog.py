@@ -33,7 +33,7 @@ import os
 import duckdb
 import pyarrow as pa
 
-from feature_store import schema, views
+from feature_store import fsio, schema, views
 from feature_store.schema import Column, Table
 from feature_store.sql_safety import QueryRefused, check_sandboxed
 from feature_store.views import (
@@ -161,6 +161,7 @@ def connect(store_dir: str, database: str = ":memory:") -> duckdb.DuckDBPyConnec
     """A DuckDB connection with the store's views (``frames``, ``objects``, ``images``, ...)."""
     con = duckdb.connect(database)
     try:
+        fsio.register(con, store_dir)  # a store on object storage: read through fsspec
         create_views(con, store_dir)
     except BaseException:
         con.close()

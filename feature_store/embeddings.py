@@ -19,8 +19,6 @@ Nothing here embeds anything or imports torch: callers bring vectors.
 
 from __future__ import annotations
 
-import glob
-import os
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -28,9 +26,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.dataset as pds
-import pyarrow.parquet as pq
 
-from feature_store import schema
+from feature_store import fsio, schema
 from feature_store import store as fs
 
 _ROW_COLUMNS = ("timestamp_micros", "image_sha256", "embedding")
@@ -40,7 +37,7 @@ def model_dir(store: str, model_id: str) -> str:
     """The folder of every vector of ``model_id`` (its hive partition, percent-encoded)."""
     # The parent of one camera's partition: store.py's one encoding rule for partition values.
     one_camera = fs.partition_dir(store, schema.EMBEDDINGS, {"model_id": model_id, "camera": "_"})
-    return os.path.dirname(one_camera)
+    return fsio.dirname(one_camera)
 
 
 def vector_file(store: str, model_id: str, segment: str, camera: str) -> str:
@@ -133,13 +130,10 @@ def model_ids(store: str) -> list[str]:
 
 def known_hashes(store: str, model_id: str) -> set[str]:
     """Every ``image_sha256`` already embedded under ``model_id`` (reads only that column)."""
-    files = sorted(
-        glob.glob(os.path.join(glob.escape(model_dir(store, model_id)), "**", "*" + fs.PARQUET),
-                  recursive=True)
-    )  # fmt: skip
+    files = fsio.glob(fsio.join(fsio.escape(model_dir(store, model_id)), "**", "*" + fs.PARQUET))
     if not files:
         return set()
-    column = pds.dataset(files, format="parquet").to_table(columns=["image_sha256"]).column(0)
+    column = fsio.dataset(files).to_table(columns=["image_sha256"]).column(0)
     return set(pc.unique(column).to_pylist())
 
 
@@ -150,12 +144,10 @@ def known_vectors(
     wherever they were stored): sha256 → (D,) float32."""
     root = model_dir(store, model_id)
     wanted = sorted(set(hashes))
-    files = sorted(
-        glob.glob(os.path.join(glob.escape(root), "**", "*" + fs.PARQUET), recursive=True)
-    )
+    files = fsio.glob(fsio.join(fsio.escape(root), "**", "*" + fs.PARQUET))
     if not wanted or not files:
         return {}
-    table = pds.dataset(files, format="parquet").to_table(
+    table = fsio.dataset(files).to_table(
         columns=["image_sha256", "embedding"],
         filter=pds.field("image_sha256").isin(pa.array(wanted, pa.string())),
     )
@@ -189,8 +181,8 @@ def merge_vectors(
         "embedding": pa.array(list(rows["embedding"]), pa.list_(pa.float32())),
     })  # fmt: skip
     path = vector_file(store, model_id, segment, camera)
-    if keep_existing and os.path.exists(path):
-        old = pq.read_table(path, columns=list(_ROW_COLUMNS)).cast(new.schema)
+    if keep_existing and fsio.exists(path):
+        old = fsio.read_table(path, columns=list(_ROW_COLUMNS)).cast(new.schema)
         fresh = set(new.column("timestamp_micros").to_pylist())
         keep = [i for i, ts in enumerate(old.column("timestamp_micros").to_pylist())
                 if ts not in fresh]  # fmt: skip

@@ -21,19 +21,23 @@ half-written one, and a crashed run leaves at most temporary files (``cleanup_te
 tables are all written before any is renamed into place: a full disk then leaves the previous
 files untouched. A rerun simply rewrites a segment's files.
 
-Paths are plain strings handled with ``os`` and pyarrow's local filesystem; the API is path-based
-so that an object-store backend can come later behind the same functions.
+Paths are plain strings. A local store is handled with ``os`` as described above; a store at a
+URL (``s3://bucket/prefix``) goes through feature_store/fsio.py (fsspec), where a staged file is
+its bytes in memory and ``commit`` uploads each in one PUT (object stores have no rename; an
+upload is seen whole or not at all), so the order of commits (tables, then the ledger row) is
+what keeps a killed run resumable, and nothing temporary is ever left in the bucket. The lock
+there is a lease object created conditionally (``store_lock``).
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
-import glob
 import hashlib
 import json
 import os
 import re
+import socket
 import time
 import uuid
 from collections.abc import Iterable, Iterator, Mapping
@@ -46,6 +50,7 @@ import pyarrow.compute as pc
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
+from feature_store import fsio
 from feature_store.schema import DEAD_LETTERS, LEDGER, Table
 
 PARQUET = ".parquet"
@@ -74,7 +79,7 @@ def _path_part(value: str, what: str) -> str:
 def table_dir(store: str, table: Table | str) -> str:
     """The folder holding all files of ``table`` (a Table or its name)."""
     name = table if isinstance(table, str) else table.name
-    return os.path.join(store, name)
+    return fsio.join(store, name)
 
 
 def partition_dir(store: str, table: Table, partitions: Mapping[str, str] | None = None) -> str:
@@ -92,7 +97,7 @@ def partition_dir(store: str, table: Table, partitions: Mapping[str, str] | None
         f"{col}={_path_part(partitions[col], f'partition {table.name}.{col}')}"
         for col in table.partition_by
     ]
-    return os.path.join(table_dir(store, table), *parts)
+    return fsio.join(table_dir(store, table), *parts)
 
 
 # A name kept as it is: short, plain ASCII, not hidden, never mistaken for a temporary file.
@@ -121,7 +126,7 @@ def segment_file(
     store: str, table: Table, segment: str, partitions: Mapping[str, str] | None = None
 ) -> str:
     """The path of ``segment``'s file of ``table`` in the partition ``partitions``."""
-    return os.path.join(partition_dir(store, table, partitions), file_stem(segment) + PARQUET)
+    return fsio.join(partition_dir(store, table, partitions), file_stem(segment) + PARQUET)
 
 
 def dead_letter_name(name: str) -> str:
@@ -136,8 +141,8 @@ def ledger_file(store: str, segment: str) -> str:
 
 def table_files(store: str, table: Table | str) -> list[str]:
     """Every committed Parquet file of ``table`` (temporary files excluded), sorted."""
-    pattern = os.path.join(glob.escape(table_dir(store, table)), "**", "*" + PARQUET)
-    return sorted(glob.glob(pattern, recursive=True))
+    pattern = fsio.join(fsio.escape(table_dir(store, table)), "**", "*" + PARQUET)
+    return fsio.glob(pattern)
 
 
 def segment_files(store: str, table: Table, segment: str) -> list[str]:
@@ -146,8 +151,8 @@ def segment_files(store: str, table: Table, segment: str) -> list[str]:
     The ETL uses it to remove files a rerun no longer writes (say, a partition that moved).
     """
     levels = ["*"] * len(table.partition_by)  # one folder level per partition column
-    pattern = os.path.join(glob.escape(table_dir(store, table)), *levels, file_stem(segment))
-    return sorted(glob.glob(pattern + PARQUET))
+    pattern = fsio.join(fsio.escape(table_dir(store, table)), *levels, file_stem(segment))
+    return fsio.glob(pattern + PARQUET)
 
 
 # ---------------------------------------------------------------------------------- validation
@@ -291,24 +296,35 @@ def _dictionary_columns(schema: pa.Schema) -> list[str]:
 
 @dataclass(frozen=True)
 class Staged:
-    """A table file written to its temporary name, not yet in place (``commit`` renames it)."""
+    """A table file written to its temporary name, not yet in place (``commit`` renames it);
+    for a remote store, its bytes (``data``), not yet uploaded (``commit`` uploads them)."""
 
     tmp: str
     path: str
+    data: bytes | None = None
+
+
+def _parquet(sink, schema: pa.Schema, tables: Iterable[pa.Table]) -> None:
+    with pq.ParquetWriter(
+        sink, schema, compression=COMPRESSION, use_dictionary=_dictionary_columns(schema)
+    ) as writer:
+        for t in tables:
+            writer.write_table(t.replace_schema_metadata(schema.metadata))
 
 
 def _stage(path: str, schema: pa.Schema, tables: Iterable[pa.Table]) -> Staged:
-    """Write ``tables`` (each one row group or more) to a temp file beside ``path``."""
+    """Write ``tables`` (each one row group or more) to a temp file beside ``path`` (remote:
+    into memory, uploaded whole by ``commit``)."""
+    if fsio.is_remote(path):
+        sink = pa.BufferOutputStream()
+        _parquet(sink, schema, tables)
+        return Staged("", path, sink.getvalue().to_pybytes())
     directory = os.path.dirname(path)
     os.makedirs(directory, exist_ok=True)
     tmp = f"{path}{TMP_MARK}{uuid.uuid4().hex}"
     try:
         with open(tmp, "wb") as sink:
-            with pq.ParquetWriter(
-                sink, schema, compression=COMPRESSION, use_dictionary=_dictionary_columns(schema)
-            ) as writer:
-                for t in tables:
-                    writer.write_table(t.replace_schema_metadata(schema.metadata))
+            _parquet(sink, schema, tables)
             sink.flush()
             os.fsync(sink.fileno())
     except BaseException:
@@ -318,10 +334,14 @@ def _stage(path: str, schema: pa.Schema, tables: Iterable[pa.Table]) -> Staged:
 
 
 def commit(staged: Iterable[Staged]) -> list[str]:
-    """Rename staged files into place (``os.replace``: needs no free space); their paths."""
+    """Rename staged files into place (``os.replace``: needs no free space), or upload each
+    remote one in one PUT; their paths."""
     done = []
     for s in staged:
-        os.replace(s.tmp, s.path)
+        if s.data is not None:
+            fsio.write_bytes(s.path, s.data)
+        else:
+            os.replace(s.tmp, s.path)
         done.append(s.path)
     return done
 
@@ -330,8 +350,9 @@ def discard(staged: Iterable[Staged]) -> None:
     """Remove staged files that will not be committed (best effort: a failed removal is left
     to ``cleanup_temp``)."""
     for s in staged:
-        with contextlib.suppress(OSError):
-            os.remove(s.tmp)
+        if s.data is None:
+            with contextlib.suppress(OSError):
+                os.remove(s.tmp)
 
 
 def stage_table(
@@ -395,10 +416,12 @@ def cleanup_temp(store: str, older_than_s: float | None = None) -> list[str]:
     With ``older_than_s`` only files not modified for that long are removed, so a cleanup may
     run beside live writers; without it, call it only when no writer is running.
     """
+    if fsio.is_remote(store):
+        return []  # nothing temporary is ever uploaded
     removed = []
     now = time.time()
-    pattern = os.path.join(glob.escape(store), "**", f"*{PARQUET}{TMP_MARK}*")
-    for path in glob.glob(pattern, recursive=True):
+    pattern = os.path.join(fsio.escape(store), "**", f"*{PARQUET}{TMP_MARK}*")
+    for path in fsio.glob(pattern):
         try:
             if older_than_s is not None and now - os.path.getmtime(path) < older_than_s:
                 continue
@@ -411,7 +434,11 @@ def cleanup_temp(store: str, older_than_s: float | None = None) -> list[str]:
 
 def read_metadata(path: str) -> dict[str, str]:
     """A store file's key-value metadata (table, key, and what the writer added), decoded."""
-    meta = pq.read_schema(path).metadata or {}
+    if fsio.is_remote(path):
+        with fsio.open_file(path) as f:
+            meta = pq.read_schema(f).metadata or {}
+    else:
+        meta = pq.read_schema(path).metadata or {}
     return {k.decode(): v.decode() for k, v in meta.items() if not k.startswith(b"ARROW:")}
 
 
@@ -435,7 +462,7 @@ def write_ledger_row(
 def remove_ledger_row(store: str, segment: str) -> bool:
     """Remove ``segment``'s ledger row (it becomes pending); whether there was one."""
     try:
-        os.remove(ledger_file(store, segment))
+        fsio.remove(ledger_file(store, segment))
     except FileNotFoundError:
         return False
     return True
@@ -451,13 +478,16 @@ def read_ledger(store: str) -> dict[str, dict[str, Any]]:
     if not files:
         return {}
     schema = LEDGER.arrow_schema()
+    filesystem, files = fsio.arrow(files)
     try:
-        rows = ds.dataset(files, format="parquet", schema=schema).to_table().to_pylist()
+        rows = ds.dataset(files, format="parquet", schema=schema, filesystem=filesystem)
+        rows = rows.to_table().to_pylist()
     except (OSError, pa.ArrowException):
         rows = []
         for path in files:
             try:
-                one = ds.dataset(path, format="parquet", schema=schema).to_table()
+                one = ds.dataset(path, format="parquet", schema=schema, filesystem=filesystem)
+                one = one.to_table()
             except (OSError, pa.ArrowException):
                 continue
             rows.extend(one.to_pylist())
@@ -488,10 +518,17 @@ class StoreBusy(RuntimeError):
     """Another writer (an ETL run, a trainer filling embeddings) holds the store."""
 
 
+LEASE = ".etl.lock"
+
+
 @contextlib.contextmanager
 def store_lock(store: str):
     """One writer per store at a time: the ETL's plan, temp-file cleanup and ledger assume it,
-    and the trainer's embedding writes take it too."""
+    and the trainer's embedding writes take it too. On object storage, a lease object."""
+    if fsio.is_remote(store):
+        with _lease(store):
+            yield
+        return
     os.makedirs(store, exist_ok=True)
     with open(os.path.join(store, ".etl.lock"), "a+") as f:
         try:
@@ -502,3 +539,53 @@ def store_lock(store: str):
             yield
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _lease_owner() -> dict[str, Any]:
+    return {"host": socket.gethostname(), "pid": os.getpid(), "since": time.time()}
+
+
+def _dead_here(owner: dict[str, Any]) -> bool:
+    """Whether the lease's writer was a process of this host that no longer runs."""
+    if owner.get("host") != socket.gethostname():
+        return False
+    try:
+        os.kill(int(owner["pid"]), 0)
+    except ProcessLookupError:
+        return True
+    except (PermissionError, KeyError, TypeError, ValueError):
+        return False
+    return False
+
+
+@contextlib.contextmanager
+def _lease(store: str):
+    """The lock of a remote store: ``.etl.lock`` created only where none exists (S3's
+    conditional PUT), removed on exit. A lease left by a killed writer of this host is taken
+    over; one of another host is StoreBusy naming the object to delete once no writer runs."""
+    path = fsio.join(store, LEASE)
+    mine = json.dumps(_lease_owner()).encode()
+    for _ in range(2):
+        try:
+            fsio.write_bytes(path, mine, exclusive=True)
+            break
+        except FileExistsError:
+            try:
+                owner = json.loads(fsio.read_bytes(path))
+            except (FileNotFoundError, ValueError):
+                continue  # released (or unreadable) meanwhile: try once more
+            if not _dead_here(owner):
+                raise StoreBusy(
+                    f"another drivecast etl (or a trainer) is writing {store} (lease {path}: "
+                    f"{owner.get('host')} pid {owner.get('pid')}; delete it if none runs)"
+                ) from None
+            with contextlib.suppress(FileNotFoundError):
+                fsio.remove(path)
+    else:
+        raise StoreBusy(f"could not take the lease {path} of {store}")
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            if fsio.read_bytes(path) == mine:
+                fsio.remove(path)

@@ -237,6 +237,10 @@ def connect_local(store_dir: str) -> duckdb.DuckDBPyConnection:
     ``execute_local``."""
     con = duckdb.connect(config={"python_enable_replacements": False})
     try:
+        if "://" in store_dir and not store_dir.startswith("file://"):
+            from feature_store import fsio  # fsspec only for a store on object storage
+
+            fsio.register(con, store_dir)
         create_views(con, store_dir)
         con.execute("SET allowed_configs = ?", [list(LOCAL_SETTINGS)])
         con.execute("SET lock_configuration = true")

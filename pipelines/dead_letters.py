@@ -8,11 +8,8 @@ unit, or per unreadable input file) by ``write_letters``.
 from __future__ import annotations
 
 import contextlib
-import os
 
-import pyarrow.parquet as pq
-
-from feature_store import schema
+from feature_store import fsio, schema
 from feature_store import store as fs
 
 WHOLE_FILE = -1  # record_index of a letter about a whole file (or member), not one record
@@ -53,7 +50,7 @@ def letters_file(store: str, name: str) -> str:
 
 def stage_letters(store: str, name: str, letters: list[dict]) -> fs.Staged | None:
     """Stage the dead letters of ``name`` (see ``write_letters``); None when nothing to write."""
-    if not letters and not os.path.exists(letters_file(store, name)):
+    if not letters and not fsio.exists(letters_file(store, name)):
         return None
     rows = columns(schema.DEAD_LETTERS, letters)
     return fs.stage_table(store, schema.DEAD_LETTERS, name, rows)
@@ -74,12 +71,12 @@ def write_letters(store: str, name: str, letters: list[dict]) -> None:
 def read_letters(store: str, name: str) -> list[dict]:
     """The dead letters of ``name`` now in the store ([] when it has no file)."""
     path = letters_file(store, name)
-    if not os.path.exists(path):
+    if not fsio.exists(path):
         return []
-    return pq.read_table(path).to_pylist()
+    return fsio.read_table(path).to_pylist()
 
 
 def clear_letters(store: str, name: str) -> None:
     """Remove the dead-letter file of ``name``, if any (its problem is gone)."""
     with contextlib.suppress(FileNotFoundError):
-        os.remove(letters_file(store, name))
+        fsio.remove(letters_file(store, name))

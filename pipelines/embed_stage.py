@@ -24,10 +24,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from feature_store import embeddings as emb
-from feature_store import schema
+from feature_store import fsio, schema
 from feature_store import store as fs
 from pipelines.dead_letters import (
     dead_letter,
@@ -99,13 +98,14 @@ def previewed(store: str, unit: EmbedUnit) -> set[tuple[int, str]] | None:
     """``(timestamp_micros, image_sha256)`` of the unit's rows in the ``images`` table: the
     images of frames that entered the store (a rejected frame's image is not embedded). None
     when the store has no images file of the unit (then every image of the source is)."""
-    mark = f"{os.sep}camera={unit.camera}{os.sep}"
+    sep = "/" if fsio.is_remote(store) else os.sep
+    mark = f"{sep}camera={unit.camera}{sep}"
     paths = [p for p in fs.segment_files(store, schema.IMAGES, unit.segment) if mark in p]
     if not paths:
         return None
     out: set[tuple[int, str]] = set()
     for path in paths:
-        t = pq.read_table(path, columns=[schema.TIMESTAMP.name, schema.IMAGE_SHA256.name])
+        t = fsio.read_table(path, columns=[schema.TIMESTAMP.name, schema.IMAGE_SHA256.name])
         out.update(zip(t.column(0).to_pylist(), t.column(1).to_pylist(), strict=True))
     return out
 
@@ -205,8 +205,8 @@ def embed_unit(
     model_id = embedder.model_id
     path = emb.vector_file(store, model_id, unit.segment, unit.camera)
     have: dict[str, np.ndarray] = {}
-    if os.path.exists(path):
-        t = pq.read_table(path, columns=["image_sha256", "embedding"])
+    if fsio.exists(path):
+        t = fsio.read_table(path, columns=["image_sha256", "embedding"])
         have = {
             s: np.asarray(v, np.float32)
             for s, v in zip(t.column(0).to_pylist(), t.column(1).to_pylist(), strict=True)
@@ -255,7 +255,7 @@ def embed_unit(
     outcome.n_cached = len(images) - len(todo)
     write_letters(store, letters_name(unit, model_id), embed_letters)
     letters = list(embed_letters)
-    if len(have) > from_file or not os.path.exists(path):
+    if len(have) > from_file or not fsio.exists(path):
         rows = [im for im in images if im.sha256 in have and im.sha256 not in previews.bad]
         vectors = {
             "timestamp_micros": [im.timestamp_micros for im in rows],

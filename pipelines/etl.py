@@ -25,7 +25,7 @@ from datetime import UTC, datetime
 
 from drivecast.config import ETLConfig
 from drivecast.version import feature_code_version
-from feature_store import schema
+from feature_store import fsio, schema
 from feature_store import store as fs
 from feature_store.store import StoreBusy, store_lock  # noqa: F401 (re-exported)
 from pipelines.dead_letters import (
@@ -222,6 +222,8 @@ class RunSummary:
 def remove_run_dirs(store: str) -> list[str]:
     """Remove the Beam temp folders of earlier runs that were killed (call under the lock)."""
     removed = []
+    if fsio.is_remote(store):
+        return removed  # Beam's temp folder of a remote store's run is local (_run_pipeline)
     for path in glob.glob(os.path.join(glob.escape(store), BEAM_TEMP_PREFIX + "*")):
         if os.path.isdir(path):
             shutil.rmtree(path, ignore_errors=True)
@@ -357,7 +359,10 @@ def _run_pipeline(cfg: ETLConfig, work: Plan, test_pipeline=None) -> None:
     from pipelines.stages import ETL
 
     cameras = CAMERA_CHOICES[cfg.cameras]
-    tmp = tempfile.mkdtemp(prefix=BEAM_TEMP_PREFIX, dir=cfg.store)  # Beam leaves temp files
+    # Beam leaves temp files: in the store (removed by the next run if this one is killed), or
+    # the local temp folder for a store on object storage.
+    local_dir = None if fsio.is_remote(cfg.store) else cfg.store
+    tmp = tempfile.mkdtemp(prefix=BEAM_TEMP_PREFIX, dir=local_dir)
     old_tmp = tempfile.tempdir
     tempfile.tempdir = tmp
     try:
@@ -402,7 +407,7 @@ def run_dead_letters(summary: RunSummary, cfg: ETLConfig) -> int:
     segments = sorted(
         {r["segment"] for r in summary.processed} | {u.segment for u in summary.plan.to_embed}
     )
-    if segments and summary.plan.model_id and os.path.isdir(cfg.store):
+    if segments and summary.plan.model_id and fsio.isdir(cfg.store):
         with connect(cfg.store) as con:
             n += con.execute(
                 "SELECT count(*) FROM dead_letters WHERE stage = 'embed' AND "
@@ -420,7 +425,7 @@ def print_summary(summary: RunSummary, cfg: ETLConfig, out=None) -> None:
 
     out = out or sys.stdout
     work = summary.plan
-    if not os.path.isdir(cfg.store):
+    if not fsio.isdir(cfg.store):
         print(f"drivecast etl → {cfg.store}: nothing written", file=out)
         return
     with connect(cfg.store) as con:
@@ -458,7 +463,7 @@ def print_summary(summary: RunSummary, cfg: ETLConfig, out=None) -> None:
         print(f"  model id: {work.model_id}", file=out)
     if dead:
         print(
-            f"  dead letters: {os.path.join(cfg.store, schema.DEAD_LETTERS.name)}/ "
+            f"  dead letters: {fsio.join(cfg.store, schema.DEAD_LETTERS.name)}/ "
             "(drivecast sql 'SELECT * FROM dead_letters')",
             file=out,
         )

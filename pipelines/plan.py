@@ -19,13 +19,13 @@ readable frame names its segment (one record read). Sources are then grouped by 
 from __future__ import annotations
 
 import hashlib
-import os
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
 from drivecast.config import ETLConfig
+from feature_store import fsio
 from feature_store import store as fs
 from pipelines.dead_letters import WHOLE_FILE, dead_letter, embed_letters_name, read_letters
 from pipelines.units import EmbedUnit, SegmentWork, fallback_name, source_split
@@ -182,7 +182,7 @@ def files_present(store: str, row: dict[str, Any]) -> bool:
     files = row.get("files")
     if files is None:  # a row from before the ledger listed its files
         return False
-    return all(os.path.exists(os.path.join(store, f)) for f in files)
+    return all(fsio.exists(fsio.join(store, f)) for f in files)
 
 
 def is_done(cfg: ETLConfig, row: dict | None, source: SegmentSource, others: list[str]) -> bool:
@@ -240,7 +240,7 @@ def model_id_of(cfg: ETLConfig) -> str | None:
 def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
     """Decide what to do with ``cfg.input`` (``listing``: already scanned) against the store."""
     listing = scan_inputs(cfg.input) if listing is None else listing
-    ledger = fs.read_ledger(cfg.store) if os.path.isdir(cfg.store) else {}
+    ledger = fs.read_ledger(cfg.store) if fsio.isdir(cfg.store) else {}
     name_of: dict[str, str | None] = {}  # fingerprint -> segment, from the ledger or a peek
     for segment, row in ledger.items():
         for fp in [row.get("source_fingerprint"), *(row.get("other_sources") or [])]:

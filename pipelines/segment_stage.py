@@ -26,13 +26,12 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
-import os
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
 import numpy as np
 
-from feature_store import schema
+from feature_store import fsio, schema
 from feature_store import store as fs
 from feature_store.features import FeatureParams, segment_features
 from pipelines.dead_letters import (
@@ -432,13 +431,13 @@ def _commit(
         for table in SEGMENT_TABLES:
             for path in fs.segment_files(cfg.store, table, outcome.segment):
                 if path not in written:
-                    os.remove(path)
+                    fsio.remove(path)
         for camera in CAMERAS:
             clear_letters(cfg.store, images_letters_name(outcome.segment, camera))
         if letters_file is not None:
             written.discard(letters_file.path)
         written.update(embedded_images_files(cfg, outcome))
-        outcome.files = sorted(os.path.relpath(p, cfg.store) for p in written)
+        outcome.files = sorted(fsio.relpath(p, cfg.store) for p in written)
         outcome.finished_at = datetime.now(UTC).isoformat(timespec="seconds")
         row = ledger_row(cfg, outcome)
         fs.write_ledger_row(cfg.store, row, metadata={"config": cfg.config_json})

@@ -1,0 +1,212 @@
+"""The store's filesystem: a local folder (``os``, exactly as before) or object storage (fsspec).
+
+A store path with a scheme (``s3://bucket/prefix``, ``gs://bucket/prefix``, ``memory://x``) is
+remote; anything else (``file://`` dropped) is a local path. Every function here takes full
+paths as strings and returns them in the same form (with the scheme for a remote store), so the
+modules above keep building paths by joining strings.
+
+Object stores have no rename and no directories: a remote file is written with one upload of
+its whole bytes (``write_bytes``: a single PUT, or a multipart upload that completes at once),
+which readers see all or nothing; that replaces the temporary-name-then-rename rule.
+
+Credentials and endpoint of ``s3://`` come from the standard variables as boto3 reads them
+(``AWS_ENDPOINT_URL`` or ``AWS_ENDPOINT_URL_S3``, ``AWS_ACCESS_KEY_ID``,
+``AWS_SECRET_ACCESS_KEY``, ``AWS_REGION``, profiles); ``gs://`` needs the ``gcsfs`` package.
+"""
+
+from __future__ import annotations
+
+import glob as _glob
+import os
+import posixpath
+from typing import IO, Any
+
+SCHEME = "://"
+
+
+class MissingBackend(RuntimeError):
+    """A store URL whose filesystem package is not installed (the message says which)."""
+
+
+def is_remote(path: str) -> bool:
+    """Whether ``path`` names object storage (a URL other than ``file://``)."""
+    return SCHEME in path and not path.startswith("file://")
+
+
+def local(path: str) -> str:
+    """``path`` without a ``file://`` scheme."""
+    return path[len("file://") :] if path.startswith("file://") else path
+
+
+def protocol(path: str) -> str:
+    return path.split(SCHEME, 1)[0]
+
+
+def filesystem(path: str):
+    """The fsspec filesystem of a remote ``path`` (one instance per process and scheme)."""
+    import fsspec
+
+    proto = protocol(path)
+    try:
+        # No listing cache: other processes (workers, the next command) write the store, and
+        # a cached listing would hide their files from the plan, the ledger and the views.
+        return fsspec.filesystem(proto, use_listings_cache=False)
+    except (ImportError, ValueError) as exc:
+        extra = {"s3": "s3fs", "gs": "gcsfs", "gcs": "gcsfs"}.get(proto, f"fsspec's {proto}")
+        raise MissingBackend(f"{path}: the {proto}:// store needs {extra} installed") from exc
+
+
+def _bare(path: str) -> str:
+    """A remote path as fsspec lists it: no scheme."""
+    return path.split(SCHEME, 1)[1]
+
+
+def _url(like: str, bare: str) -> str:
+    return f"{protocol(like)}{SCHEME}{bare}"
+
+
+def join(root: str, *parts: str) -> str:
+    """``os.path.join`` for a local path, ``/``-joined for a remote one."""
+    if is_remote(root):
+        return posixpath.join(root, *parts)
+    return os.path.join(root, *parts)
+
+
+def dirname(path: str) -> str:
+    return posixpath.dirname(path) if is_remote(path) else os.path.dirname(path)
+
+
+def relpath(path: str, root: str) -> str:
+    """``path`` relative to ``root``, ``/``-separated."""
+    if is_remote(root):
+        return posixpath.relpath(_bare(path), _bare(root.rstrip("/")))
+    return os.path.relpath(path, root).replace(os.sep, "/")
+
+
+def escape(path: str) -> str:
+    """``path`` with glob characters made literal (``glob.escape``; remote keys are plain)."""
+    return path if is_remote(path) else _glob.escape(path)
+
+
+def glob(pattern: str) -> list[str]:
+    """Every file matching ``pattern`` (``**`` spans folders), sorted."""
+    if not is_remote(pattern):
+        return sorted(_glob.glob(pattern, recursive=True))
+    fs = filesystem(pattern)
+    return sorted(_url(pattern, p) for p in fs.glob(_bare(pattern)) if fs.isfile(p))
+
+
+def find(root: str) -> list[str]:
+    """Every file under ``root`` (none when it does not exist), sorted."""
+    if not is_remote(root):
+        return sorted(os.path.join(d, f) for d, _, files in os.walk(root) for f in files)
+    return sorted(_url(root, p) for p in filesystem(root).find(_bare(root)))
+
+
+def exists(path: str) -> bool:
+    if not is_remote(path):
+        return os.path.exists(path)
+    return filesystem(path).exists(_bare(path))
+
+
+def isdir(path: str) -> bool:
+    """A local folder; a remote store ``isdir`` always (a prefix exists once written to)."""
+    return os.path.isdir(path) if not is_remote(path) else True
+
+
+def isfile(path: str) -> bool:
+    if not is_remote(path):
+        return os.path.isfile(path)
+    return filesystem(path).isfile(_bare(path))
+
+
+def listdir(path: str) -> list[str]:
+    """The names directly under ``path`` (empty when there is none)."""
+    if not is_remote(path):
+        return os.listdir(path) if os.path.isdir(path) else []
+    fs = filesystem(path)
+    try:
+        return [posixpath.basename(p.rstrip("/")) for p in fs.ls(_bare(path), detail=False)]
+    except FileNotFoundError:
+        return []
+
+
+def open_file(path: str, mode: str = "rb") -> IO[Any]:
+    """A file object for reading (remote: streamed from the object store)."""
+    if not is_remote(path):
+        return open(path, mode)
+    return filesystem(path).open(_bare(path), mode)
+
+
+def read_bytes(path: str) -> bytes:
+    with open_file(path) as f:
+        return f.read()
+
+
+def write_bytes(path: str, data: bytes, exclusive: bool = False) -> None:
+    """Write ``data`` at a remote ``path`` in one upload (readers see all of it or nothing).
+
+    ``exclusive``: only if no object is there (S3's ``If-None-Match: *``); FileExistsError
+    when one is.
+    """
+    fs = filesystem(path)
+    try:
+        fs.pipe_file(_bare(path), data, mode="create" if exclusive else "overwrite")
+    except OSError as exc:
+        if exclusive and ("PreconditionFailed" in repr(exc) or "412" in str(exc)):
+            raise FileExistsError(path) from exc
+        raise
+
+
+def remove(path: str) -> None:
+    """Remove a file; FileNotFoundError when there is none."""
+    if not is_remote(path):
+        os.remove(path)
+        return
+    fs = filesystem(path)
+    if not fs.exists(_bare(path)):
+        raise FileNotFoundError(path)
+    fs.rm_file(_bare(path))
+
+
+def stat(path: str) -> tuple[int, int]:
+    """(size in bytes, modification time in ns) of a file."""
+    if not is_remote(path):
+        st = os.stat(path)
+        return st.st_size, st.st_mtime_ns
+    info = filesystem(path).info(_bare(path))
+    modified = info.get("LastModified") or info.get("mtime") or info.get("updated")
+    ns = int(modified.timestamp() * 1e9) if hasattr(modified, "timestamp") else 0
+    return int(info["size"]), ns
+
+
+def arrow(paths: list[str]) -> tuple[Any, list[str]]:
+    """(pyarrow filesystem or None, paths as it names them) for reading ``paths``."""
+    if not paths or not is_remote(paths[0]):
+        return None, paths
+    from pyarrow.fs import FSSpecHandler, PyFileSystem
+
+    return PyFileSystem(FSSpecHandler(filesystem(paths[0]))), [_bare(p) for p in paths]
+
+
+def register(con, store: str) -> None:
+    """Let a DuckDB connection read a remote store through its fsspec filesystem (DuckDB's
+    own httpfs extension is not needed: it cannot be downloaded on a closed network)."""
+    if is_remote(store):
+        con.register_filesystem(filesystem(store))
+
+
+def read_table(path: str, **kwargs: Any):
+    """``pyarrow.parquet.read_table`` of one file, local or remote."""
+    import pyarrow.parquet as pq
+
+    filesystem, (name,) = arrow([path])
+    return pq.read_table(name, filesystem=filesystem, **kwargs)
+
+
+def dataset(paths: list[str], **kwargs: Any):
+    """``pyarrow.dataset.dataset`` of Parquet files, local or remote."""
+    import pyarrow.dataset as pds
+
+    filesystem, names = arrow(list(paths))
+    return pds.dataset(names, format="parquet", filesystem=filesystem, **kwargs)
