@@ -17,6 +17,7 @@ import os
 import sys
 from typing import TextIO
 
+from feature_store import fsio
 from feature_store.registry import DATASET_SPLITS, DEFAULT_RECIPE, RECIPES
 
 DEFAULT_STORE = "data/store"  # the ETL config's default store
@@ -44,6 +45,10 @@ def store_problem(store: str, frames: bool = True) -> str | None:
     """One line saying why ``store`` cannot be read (absent, not a folder, or with ``frames``
     holding no frames), and how to make it; None when it can."""
     make = f"drivecast etl --input 'TARS' --store {store} (make etl builds the synthetic sample)"
+    if fsio.is_remote(store):
+        if frames and not fsio.glob(fsio.join(store, "frames", "**", "*.parquet")):
+            return f"the store {store} holds no frames: fill it with {make}"
+        return None
     if not os.path.exists(store):
         return f"no store at {store}: create it with {make}"
     if not os.path.isdir(store):

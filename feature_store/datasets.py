@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import io
 import json
 import logging
 import os
@@ -49,7 +50,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from drivecast import __version__
-from feature_store import catalog, store
+from feature_store import catalog, fsio, store
 from feature_store.registry import DATASET_SPLITS, Recipe, Smoothing, assign_splits, get_recipe
 from feature_store.schema import FRAMES
 
@@ -143,9 +144,8 @@ def store_files(store_dir: str) -> list[dict[str, Any]]:
     """The frames files a build reads: path relative to the store, size (bytes), mtime (ns)."""
     out = []
     for path in store.table_files(store_dir, FRAMES):
-        st = os.stat(path)
-        rel = os.path.relpath(path, store_dir).replace(os.sep, "/")
-        out.append({"path": rel, "size": st.st_size, "mtime_ns": st.st_mtime_ns})
+        size, mtime_ns = fsio.stat(path)
+        out.append({"path": fsio.relpath(path, store_dir), "size": size, "mtime_ns": mtime_ns})
     return out
 
 
@@ -162,7 +162,7 @@ def dataset_id(recipe: Recipe, files: list[dict[str, Any]]) -> str:
 
 def default_out_dir(store_dir: str) -> str:
     """Where datasets of ``store_dir`` go unless told otherwise: ``<store>/datasets``."""
-    return os.path.join(store_dir, DATASETS)
+    return fsio.join(store_dir, DATASETS)
 
 
 # ---------------------------------------------------------------------------------- datasets
@@ -211,7 +211,11 @@ class BuiltDataset:
             raise KeyError(f"no split {split!r}; splits are {DATASET_SPLITS}")
         key = (split, name)
         if key not in self._arrays:
-            self._arrays[key] = np.load(os.path.join(self.path, split, f"{name}.npy"))
+            path = fsio.join(self.path, split, f"{name}.npy")
+            if fsio.is_remote(path):
+                self._arrays[key] = np.load(io.BytesIO(fsio.read_bytes(path)))
+            else:
+                self._arrays[key] = np.load(path)
         return self._arrays[key]
 
     def numpy(self, split: str) -> tuple[np.ndarray, np.ndarray]:
@@ -233,7 +237,7 @@ class BuiltDataset:
         """One row per frame: segment, timestamp_micros, frame_index, split, run_index,
         dataset_split."""
         if self._keys is None:
-            self._keys = pq.read_table(os.path.join(self.path, FRAME_KEYS))
+            self._keys = fsio.read_table(fsio.join(self.path, FRAME_KEYS))
         return self._keys
 
     def window_keys(self, split: str) -> dict[str, np.ndarray]:
@@ -327,8 +331,8 @@ def build_dataset(
     out_dir = out_dir or default_out_dir(store_dir)
     files = store_files(store_dir)
     did = dataset_id(rec, files)
-    final = os.path.join(out_dir, did)
-    if not force and os.path.exists(os.path.join(final, MANIFEST)):
+    final = fsio.join(out_dir, did)
+    if not force and fsio.exists(fsio.join(final, MANIFEST)):
         return load_dataset(final)
 
     p = plan(rec, _SNAPSHOT)
@@ -410,7 +414,7 @@ def build_dataset(
         "counts": counts,
         "excluded_segments": sorted(set(seg_splits) - set(assigned)),
         "non_finite_windows": non_finite,
-        "store": os.path.abspath(store_dir),
+        "store": store_dir if fsio.is_remote(store_dir) else os.path.abspath(store_dir),
         "store_files": files,
         "sql": snapshot + "\n" + p.sql.strip(),
         "arrays": {
@@ -433,7 +437,11 @@ def _write(
     keys: pa.Table,
     force: bool,
 ) -> None:
-    """Write the dataset folder under a temporary name, then rename it into place."""
+    """Write the dataset folder under a temporary name, then rename it into place (on object
+    storage: each file one upload, the manifest, which makes it a dataset, last)."""
+    if fsio.is_remote(final):
+        _upload(final, manifest, arrays, keys, force)
+        return
     parent = os.path.dirname(final)
     os.makedirs(parent, exist_ok=True)
     # Hidden, so list_datasets never sees a folder still being written.
@@ -462,33 +470,52 @@ def _write(
         raise
 
 
+def _upload(
+    final: str,
+    manifest: dict[str, Any],
+    arrays: dict[tuple[str, str], np.ndarray],
+    keys: pa.Table,
+    force: bool,
+) -> None:
+    manifest_path = fsio.join(final, MANIFEST)
+    if not force and fsio.exists(manifest_path):
+        return  # another build of the same id finished first: same content
+    for split in DATASET_SPLITS:
+        for a in ARRAYS:
+            buf = io.BytesIO()
+            np.save(buf, arrays[(split, a)])
+            fsio.write_bytes(fsio.join(final, split, f"{a}.npy"), buf.getvalue())
+    sink = pa.BufferOutputStream()
+    pq.write_table(keys, sink, compression=store.COMPRESSION)
+    fsio.write_bytes(fsio.join(final, FRAME_KEYS), sink.getvalue().to_pybytes())
+    text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
+    fsio.write_bytes(manifest_path, text.encode())
+
+
 def load_dataset(
     path_or_id: str, store_dir: str | None = None, out_dir: str | None = None
 ) -> BuiltDataset:
     """A built dataset from its folder, or from its id under ``out_dir`` (default
     ``<store>/datasets``). FileNotFoundError when there is none."""
     path = path_or_id
-    if not os.path.isfile(os.path.join(path, MANIFEST)):
+    if not fsio.isfile(fsio.join(path, MANIFEST)):
         parent = out_dir or (default_out_dir(store_dir) if store_dir else None)
         if parent is None:
             raise FileNotFoundError(f"no dataset at {path_or_id!r} (give store_dir for an id)")
-        path = os.path.join(parent, path_or_id)
-    manifest_path = os.path.join(path, MANIFEST)
-    if not os.path.isfile(manifest_path):
+        path = fsio.join(parent, path_or_id)
+    manifest_path = fsio.join(path, MANIFEST)
+    if not fsio.isfile(manifest_path):
         raise FileNotFoundError(f"no dataset manifest at {manifest_path!r}")
-    with open(manifest_path) as f:
-        manifest = json.load(f)
+    manifest = json.loads(fsio.read_bytes(manifest_path))
     return BuiltDataset(path, manifest, reused=True)
 
 
 def list_datasets(store_dir: str, out_dir: str | None = None) -> list[BuiltDataset]:
     """Every built dataset under ``out_dir`` (default ``<store>/datasets``), oldest first."""
     parent = out_dir or default_out_dir(store_dir)
-    if not os.path.isdir(parent):
-        return []
     found = [
-        load_dataset(os.path.join(parent, name))
-        for name in sorted(os.listdir(parent))
-        if not name.startswith(".") and os.path.isfile(os.path.join(parent, name, MANIFEST))
+        load_dataset(fsio.join(parent, name))
+        for name in sorted(fsio.listdir(parent))
+        if not name.startswith(".") and fsio.isfile(fsio.join(parent, name, MANIFEST))
     ]
     return sorted(found, key=lambda d: (d.manifest["created_at"], d.dataset_id))

@@ -1,0 +1,183 @@
+"""The store on object storage: every command on ``s3://`` against a real local S3 server
+(``moto_server``, its own process on a loopback port; the standard AWS variables point at it).
+
+ETL → sql → dataset build → train (predictions) on ``s3://bucket/store`` give what they give on
+a local folder; a killed ETL resumes without duplicates; the lock is a lease object; no query
+writes into the store.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from dask_cluster import store_digests
+from s3_server import moto_server
+
+from drivecast.cli import main
+from drivecast.config import ETLConfig
+from feature_store import fsio
+from feature_store import store as fs
+from feature_store.datasets import build_dataset, list_datasets
+from feature_store.registry import DATASET_SPLITS
+from pipelines import etl
+from pipelines.synthetic.writer import write_world
+
+pytestmark = pytest.mark.slow
+
+WORLD = dict(tars=1, segments_per_tar=2, frames=40, seed=5, image_width=64, cameras="FRONT")
+EMBED = dict(cameras="FRONT", embedding_model="resnet18", weights="random", batch_size=8)
+
+
+@pytest.fixture(scope="module")
+def s3(tmp_path_factory):
+    yield from moto_server(str(tmp_path_factory.mktemp("moto") / "moto.log"))
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """Four segments of 40 frames (windows of 10 → 5 fit) and a file that is not a tar."""
+    out = tmp_path_factory.mktemp("s3world")
+    write_world(out, **WORLD)
+    (out / "training_0009.tar").write_bytes(b"not a tar")
+    return out
+
+
+def etl_config(world, store, **kw) -> ETLConfig:
+    return ETLConfig(input=[str(world / "*.tar")], store=str(store), **kw)
+
+
+@pytest.fixture(scope="module")
+def stores(world, s3, tmp_path_factory):
+    """The same ETL (numbers and previews) into a local folder and into a bucket."""
+    local = str(tmp_path_factory.mktemp("local") / "store")
+    remote = s3.bucket() + "/stores/one"
+    for store in (local, remote):
+        summary = etl.run(etl_config(world, store, cameras="none"))
+        assert summary.complete and len(summary.processed) == 4
+    return local, remote
+
+
+def test_etl_on_s3_writes_what_it_writes_locally(stores, world):
+    local, remote = stores
+    digests = store_digests(remote)
+    assert digests == store_digests(local)
+    assert digests["frames"][0] == 160 and digests["dead_letters"][0] == 1  # the non-tar
+    assert not [p for p in fsio.find(remote) if fs.TMP_MARK in p or p.endswith(fs.LEASE)]
+    again = etl.run(etl_config(world, remote, cameras="none"))
+    assert again.plan.nothing_to_do  # the ledger on S3 says it is all done
+
+
+def test_sql_on_s3_answers_as_on_a_local_store(stores, capsys):
+    query = "SELECT segment, count(*) AS n, round(sum(speed_long_mps), 6) AS v FROM frames " \
+            "GROUP BY 1 ORDER BY 1"  # fmt: skip
+    answers = []
+    for store in stores:
+        assert main(["sql", "--store", store, "--format", "json", query]) == 0
+        answers.append(capsys.readouterr().out)
+    assert answers[0] == answers[1] and answers[0].count("segment") == 4
+
+
+def test_no_query_writes_into_the_s3_store(stores, capsys):
+    _, remote = stores
+    before = fsio.find(remote)
+    target = f"{remote}/frames/split=training/evil.parquet"
+    code = main(["sql", "--store", remote, f"COPY (SELECT 1 AS a) TO '{target}'"])
+    assert code != 0 and "refused" in capsys.readouterr().err.lower()
+    assert fsio.find(remote) == before
+
+
+def test_dataset_and_training_on_s3_equal_local(stores, tmp_path):
+    local, remote = stores
+    built = [build_dataset(store, "corrected") for store in stores]
+    for split in DATASET_SPLITS:
+        for a, b in zip(built[0].numpy(split), built[1].numpy(split), strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert built[0].counts == built[1].counts and built[0].counts["test"] > 0
+    assert built[1].path.startswith(remote + "/datasets/")
+    assert [d.dataset_id for d in list_datasets(remote)] == [built[1].dataset_id]
+    for i, store in enumerate(stores):
+        assert (
+            main(
+                [
+                    "train",
+                    "--store",
+                    store,
+                    "--model",
+                    "persist,lstm_12",
+                    "--quick",
+                    "--models-dir",
+                    str(tmp_path / f"models{i}"),
+                    "--threads",
+                    "1",
+                ]
+            )
+            == 0
+        )
+    query = "SELECT model, version, segment, timestamp_micros, horizon, target, " \
+            "round(predicted, 5), round(actual, 5) FROM predictions ORDER BY ALL"  # fmt: skip
+    from feature_store.catalog import query as sql
+
+    rows = [sql(store, query).to_pylist() for store in stores]
+    assert rows[0] == rows[1] and {r["model"] for r in rows[1]} == {"persist", "lstm_12"}
+    assert fsio.glob(f"{remote}/predictions/**/*.parquet")
+
+
+def embedded(world, store) -> ETLConfig:
+    """The training tar's two segments with FRONT embeddings (half the world: embedding is
+    the slow part)."""
+    return ETLConfig(input=[str(world / "training_0000.tar")], store=str(store), **EMBED)
+
+
+@pytest.fixture(scope="module")
+def embedded_local(world, tmp_path_factory):
+    store = str(tmp_path_factory.mktemp("emb") / "store")
+    assert etl.run(embedded(world, store)).complete
+    return store
+
+
+def test_killed_etl_on_s3_resumes_to_the_uninterrupted_store(world, s3, embedded_local):
+    remote = s3.bucket() + "/killed"
+    cmd = [sys.executable, "-m", "drivecast", "etl", "--input", str(world / "training_0000.tar"),
+           "--store", remote, "--cameras", "FRONT", "--embedding-model", "resnet18",
+           "--weights", "random", "--batch-size", "8"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        # The first ledger row: its segment's embedded previews are still to be written.
+        if fsio.glob(f"{remote}/ledger/*.parquet"):
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert fsio.exists(f"{remote}/{fs.LEASE}")  # a killed writer's lease stays ...
+    cfg = embedded(world, remote)
+    assert len(etl.plan(cfg).done) < 2, "the run finished before it could be killed"
+    summary = etl.run(cfg)  # ... and is taken over: its process is gone
+    assert summary.complete
+    assert store_digests(remote) == store_digests(embedded_local)
+    assert not fsio.exists(f"{remote}/{fs.LEASE}")
+
+
+def test_the_s3_lock_is_a_lease_object(s3):
+    store = s3.bucket() + "/locked"
+    lease = f"{store}/{fs.LEASE}"
+    with fs.store_lock(store):
+        assert json.loads(fsio.read_bytes(lease))["pid"] == os.getpid()
+        with pytest.raises(fs.StoreBusy, match="another drivecast etl"):
+            with fs.store_lock(store):
+                pass
+    assert not fsio.exists(lease)
+    other = {"host": "elsewhere-" + socket.gethostname(), "pid": 1, "since": 0}
+    fsio.write_bytes(lease, json.dumps(other).encode())
+    with pytest.raises(fs.StoreBusy, match="delete it if none runs"):
+        with fs.store_lock(store):
+            pass
+    assert json.loads(fsio.read_bytes(lease)) == other  # another host's lease is left alone
