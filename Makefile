@@ -13,7 +13,8 @@ INPUT ?=
 SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth train serve sql test lint format proto bench bench-etl bench-sql clean
+.PHONY: setup etl synth train serve sql test lint format proto bench bench-etl bench-sql clean \
+	cluster cluster-down
 
 setup: $(STAMP)
 
@@ -59,6 +60,18 @@ serve: $(STAMP)
 
 sql: $(STAMP)
 	$(BIN)/drivecast sql --store $(STORE)
+
+# A local dask.distributed cluster (a scheduler and WORKERS worker processes of this venv) that
+# stays up; its address is printed and kept in $(CLUSTER_DIR)/cluster.json, logs beside it.
+# Then: drivecast etl --input ... --store ... --runner dask --dask-address <that address>
+#   make etl ETL_ARGS="--runner dask --dask-address $$(make -s cluster)"
+WORKERS ?= 2
+CLUSTER_DIR ?= $(DATA)/cluster
+cluster: $(STAMP)
+	@$(BIN)/python -m pipelines.dask_cluster up --dir $(CLUSTER_DIR) --workers $(WORKERS)
+
+cluster-down: $(STAMP)
+	@$(BIN)/python -m pipelines.dask_cluster down --dir $(CLUSTER_DIR)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -2,6 +2,20 @@
 #
 #   docker-compose run --rm etl                  # the ETL on ./data/input -> ./data/store
 #   docker-compose up -d serve                   # the champion over HTTP on port 8000
+#
+# Scale-out (profile dask; the same images and commands as `make cluster`, which is tested):
+#   docker-compose --profile dask up -d --scale dask-worker=4 dask-scheduler dask-worker
+#   docker-compose --profile dask run --rm etl-dask      # the ETL on that cluster
+# Object storage (profile s3): a MinIO server and its bucket `drivecast`; the store at
+# s3://drivecast/store, every service reading AWS_ENDPOINT_URL and the keys from x-s3-env:
+#   docker-compose --profile s3 up -d minio minio-bucket
+#   docker-compose --profile dask --profile s3 run --rm etl-dask-s3
+#
+# UNTESTED: these machines have no Docker engine, so no service here has ever run; a test
+# validates the file with `docker-compose config`. The dask and S3 paths are tested without
+# Docker (a real scheduler, workers and moto_server as processes: tests/pipelines/test_dask_runner.py,
+# tests/feature_store/test_s3_store.py). The Flink profile is UNTESTED and unsupported: Beam's
+# Flink job server fetches a jar from a repository these machines cannot reach.
 #   docker-compose --profile flink up -d jobmanager taskmanager beam-worker jobserver
 #   docker-compose --profile flink run --rm etl-flink   # the same pipeline on the Flink cluster
 #
@@ -16,6 +30,13 @@ x-drivecast: &drivecast
   image: drivecast:latest
   volumes:
     - ./data:/data
+
+# The standard AWS variables (as boto3 reads them) for a store on the MinIO service.
+x-s3-env: &s3-env
+  AWS_ENDPOINT_URL: http://minio:9000
+  AWS_ACCESS_KEY_ID: drivecast
+  AWS_SECRET_ACCESS_KEY: drivecast-secret
+  AWS_REGION: us-east-1
 
 services:
   etl:
@@ -96,5 +117,63 @@ services:
     volumes:
       - beam-artifacts:/tmp/beam-artifact-staging
 
+  dask-scheduler:
+    <<: *drivecast
+    profiles: ["dask"]
+    command: ["dask", "scheduler", "--host", "0.0.0.0", "--port", "8786",
+              "--dashboard-address", ":8787"]
+    ports:
+      - "8786:8786"  # the address --dask-address names
+      - "8787:8787"  # the dashboard (bokeh)
+
+  dask-worker:
+    <<: *drivecast
+    profiles: ["dask"]
+    depends_on: [dask-scheduler]
+    # One thread per worker (a unit is CPU-bound Python); no nanny, as make cluster.
+    command: ["dask", "worker", "tcp://dask-scheduler:8786", "--nthreads", "1", "--no-nanny"]
+    environment:
+      <<: *s3-env
+      DASK_LOGGING__DRIVECAST: info
+
+  etl-dask:
+    <<: *drivecast
+    profiles: ["dask"]
+    depends_on: [dask-scheduler, dask-worker]
+    command: ["drivecast", "etl", "--input", "/data/input", "--store", "/data/store",
+              "--runner", "dask", "--dask-address", "tcp://dask-scheduler:8786"]
+
+  etl-dask-s3:
+    <<: *drivecast
+    profiles: ["dask", "s3"]
+    depends_on: [dask-scheduler, dask-worker, minio-bucket]
+    environment: *s3-env
+    command: ["drivecast", "etl", "--input", "/data/input", "--store", "s3://drivecast/store",
+              "--runner", "dask", "--dask-address", "tcp://dask-scheduler:8786"]
+
+  minio:
+    image: minio/minio:RELEASE.2025-09-07T16-13-09Z
+    profiles: ["s3"]
+    command: ["server", "/export", "--console-address", ":9001"]
+    environment:
+      MINIO_ROOT_USER: drivecast
+      MINIO_ROOT_PASSWORD: drivecast-secret
+    ports:
+      - "9000:9000"  # S3 API: AWS_ENDPOINT_URL=http://localhost:9000 from the host
+      - "9001:9001"  # console
+    volumes:
+      - minio-data:/export
+
+  minio-bucket:
+    image: minio/mc:RELEASE.2025-08-13T08-35-41Z
+    profiles: ["s3"]
+    depends_on: [minio]
+    entrypoint: ["/bin/sh", "-c"]
+    command:
+      - >-
+        until mc alias set local http://minio:9000 drivecast drivecast-secret; do sleep 1; done
+        && mc mb --ignore-existing local/drivecast
+
 volumes:
   beam-artifacts:
+  minio-data:

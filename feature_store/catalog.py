@@ -200,8 +200,12 @@ def connect_sandboxed(store_dir: str, timeout_s: float | None = None) -> duckdb.
     running longer (``max_execution_time``, locked with the rest; an ``InterruptException``,
     or an ``OSError`` saying INTERRUPT while rows stream).
     """
-    if "://" in store_dir:
-        raise ValueError(f"a sandboxed connection needs a local store, not {store_dir!r}")
+    if fsio.is_remote(store_dir):
+        # DuckDB's sandbox (no external access) would refuse the fsspec filesystem too.
+        raise QueryRefused(
+            f"SQL over HTTP needs a local store; {store_dir} is on object storage (use "
+            "drivecast sql --store there)"
+        )
     root = os.path.realpath(store_dir)
     con = duckdb.connect(
         config={

@@ -44,7 +44,6 @@ def worker_env() -> dict[str, str]:
     """The environment of the scheduler and workers: this one, with the ETL's log lines on."""
     env = dict(os.environ)
     env.setdefault("DASK_LOGGING__DRIVECAST", "info")
-    env.setdefault("DASK_DISTRIBUTED__WORKER__DAEMON", "False")  # workers may fork (Beam)
     return env
 
 

@@ -22,7 +22,7 @@ from urllib.parse import quote
 
 import duckdb
 
-from feature_store import schema
+from feature_store import fsio, schema
 from feature_store import store as fs
 from serving import visualize
 
@@ -49,8 +49,8 @@ def code_version() -> str:
 
 
 def _fingerprint(store: str, path: str) -> tuple[str, int, int]:
-    st = os.stat(path)
-    return os.path.relpath(path, store), st.st_size, st.st_mtime_ns
+    size, mtime_ns = fsio.stat(path)
+    return fsio.relpath(path, store), size, mtime_ns
 
 
 def prediction_files(store: str, model: str | None) -> list[str]:

@@ -42,20 +42,17 @@ def test_compose_config_is_valid():
 
 
 def test_compose_services_and_profiles():
-    proc = run_compose("--profile", "flink", "config", "--services")
+    proc = run_compose("--profile", "flink", "--profile", "dask", "--profile", "s3", "config",
+                       "--services")  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     assert set(proc.stdout.split()) == {
-        "etl",
-        "serve",
-        "etl-flink",
-        "jobmanager",
-        "taskmanager",
-        "beam-worker",
-        "jobserver",
-    }
+        "etl", "serve",
+        "etl-flink", "jobmanager", "taskmanager", "beam-worker", "jobserver",
+        "dask-scheduler", "dask-worker", "etl-dask", "etl-dask-s3", "minio", "minio-bucket",
+    }  # fmt: skip
     profiles = run_compose("config", "--profiles")
     assert profiles.returncode == 0, profiles.stderr
-    assert profiles.stdout.split() == ["flink"]
+    assert sorted(profiles.stdout.split()) == ["dask", "flink", "s3"]
 
 
 def test_services_run_the_documented_commands():
@@ -76,7 +73,8 @@ def test_services_run_the_documented_commands():
     # etl and serve need no profile; the Flink cluster and its client need --profile flink.
     default = {"etl", "serve"}
     assert all("profiles" not in services[name] for name in default)
-    assert all(s["profiles"] == ["flink"] for name, s in services.items() if name not in default)
+    flink = {"etl-flink", "jobmanager", "taskmanager", "beam-worker", "jobserver"}
+    assert all(services[name]["profiles"] == ["flink"] for name in flink)
     assert services["jobmanager"]["image"] == services["taskmanager"]["image"] == "flink:1.19"
     assert services["jobserver"]["image"] == "apache/beam_flink1.19_job_server:2.78.0"
     assert os.path.exists(os.path.join(REPO, "Dockerfile"))
@@ -92,3 +90,22 @@ def test_serve_service_serves_the_champion_on_the_shared_volume():
                     "--host": "0.0.0.0", "--port": "8000"}  # fmt: skip
     assert "8000:8000" in serve["ports"]
     assert "/readyz" in " ".join(serve["healthcheck"]["test"])
+
+
+def test_dask_services_run_the_cluster_and_the_etl_on_it():
+    with open(COMPOSE_FILE) as f:
+        services = yaml.safe_load(f)["services"]
+    scheduler, worker = services["dask-scheduler"]["command"], services["dask-worker"]["command"]
+    assert scheduler[:2] == ["dask", "scheduler"] and "8786" in scheduler
+    assert worker[:3] == ["dask", "worker", "tcp://dask-scheduler:8786"]
+    for name, store in (("etl-dask", "/data/store"), ("etl-dask-s3", "s3://drivecast/store")):
+        cmd = services[name]["command"]
+        args = dict(zip(cmd[2::2], cmd[3::2], strict=True))
+        assert cmd[:2] == ["drivecast", "etl"] and args["--store"] == store
+        assert args["--runner"] == "dask" and args["--dask-address"] == worker[2]
+    # Workers write the S3 store themselves: they and the client get the same endpoint.
+    endpoint = services["minio"]["ports"][0].split(":")[1]
+    for name in ("dask-worker", "etl-dask-s3"):
+        env = services[name]["environment"]
+        assert env["AWS_ENDPOINT_URL"] == f"http://minio:{endpoint}"
+    assert "mc mb" in services["minio-bucket"]["command"][0]

@@ -94,7 +94,7 @@ def test_no_query_writes_into_the_s3_store(stores, capsys):
     assert fsio.find(remote) == before
 
 
-def test_dataset_and_training_on_s3_equal_local(stores, tmp_path):
+def test_dataset_train_and_serve_on_s3(stores, tmp_path):
     local, remote = stores
     built = [build_dataset(store, "corrected") for store in stores]
     for split in DATASET_SPLITS:
@@ -128,6 +128,23 @@ def test_dataset_and_training_on_s3_equal_local(stores, tmp_path):
     rows = [sql(store, query).to_pylist() for store in stores]
     assert rows[0] == rows[1] and {r["model"] for r in rows[1]} == {"persist", "lstm_12"}
     assert fsio.glob(f"{remote}/predictions/**/*.parquet")
+    serve_from_s3(remote, str(tmp_path / "models1"))
+
+
+def serve_from_s3(store: str, models: str) -> None:
+    """A real uvicorn server on the S3 store: models load, pages read the store's ledger and
+    predictions there; SQL over HTTP (DuckDB's sandbox) is refused in one line."""
+    import httpx
+    from serving_server import running
+
+    from serving.settings import Settings
+
+    with running(Settings(store=store, models_dir=models, models=("lstm_12",))) as url:
+        assert httpx.get(f"{url}/readyz", timeout=60).status_code == 200
+        page = httpx.get(f"{url}/", timeout=60)
+        assert page.status_code == 200 and "lstm_12" in page.text
+        refused = httpx.get(f"{url}/sql", params={"q": "SELECT 1", "format": "json"}, timeout=60)
+        assert refused.status_code == 400 and "needs a local store" in refused.text
 
 
 def embedded(world, store) -> ETLConfig:

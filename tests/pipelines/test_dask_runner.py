@@ -116,3 +116,17 @@ def test_runner_dask_beside_a_beam_runner_is_refused(tiny_world, tmp_path, capsy
     code = main(["etl", "--input", str(tiny_world / "*.tar"), "--store", str(tmp_path / "s"),
                  "--runner", "dask", "--", "--runner=FnApiRunner"])  # fmt: skip
     assert code == 2 and "give one runner" in capsys.readouterr().err
+
+
+def test_make_cluster_starts_a_cluster_that_cluster_down_stops(tmp_path):
+    from pipelines import dask_cluster, runners
+
+    state = dask_cluster.up(str(tmp_path), workers=1)
+    try:
+        runners.check_reachable(state["address"])  # a scheduler with a worker answers
+        assert dask_cluster.up(str(tmp_path), workers=1) == state  # a second up reuses it
+    finally:
+        stopped = dask_cluster.down(str(tmp_path))
+    assert sorted(stopped) == sorted(state["pids"])
+    assert not any(dask_cluster._alive(pid) for pid in stopped)
+    assert dask_cluster.down(str(tmp_path)) == []
