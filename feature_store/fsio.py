@@ -92,8 +92,8 @@ def glob(pattern: str) -> list[str]:
     """Every file matching ``pattern`` (``**`` spans folders), sorted."""
     if not is_remote(pattern):
         return sorted(_glob.glob(pattern, recursive=True))
-    fs = filesystem(pattern)
-    return sorted(_url(pattern, p) for p in fs.glob(_bare(pattern)) if fs.isfile(p))
+    found = filesystem(pattern).glob(_bare(pattern), detail=True)  # one listing, no HEADs
+    return sorted(_url(pattern, p) for p, info in found.items() if info.get("type") == "file")
 
 
 def find(root: str) -> list[str]:
