@@ -5,8 +5,9 @@ ETL legs, each into a fresh local store, on the same synthetic world (cached und
 
 - ``in-process``: Beam's FnApiRunner in this process (the default runner);
 - ``dask 1 worker`` / ``dask 2 workers``: ``--runner dask`` against a cluster of a scheduler and
-  N single-thread worker processes started before the leg (its start-up is reported apart,
-  not in the leg's time: ``make cluster`` pays it once).
+  N single-thread worker processes started before the legs; its start-up and a first warm-up
+  run on one tar (the workers' imports) are reported apart, not in the legs' times:
+  ``make cluster`` pays them once.
 
 Figures: wall seconds (median over --repeats, legs alternated so that load from other
 processes hits all alike), frames/s, the ratio of each leg to in-process, and the
@@ -77,6 +78,18 @@ def etl_legs(world: Path, root: str, repeats: int, cameras: str) -> dict[str, li
         print(f"  cluster of {n} worker(s) started in {time.perf_counter() - t0:.1f} s",
               file=sys.stderr)  # fmt: skip
     try:
+        # A fresh worker's first unit imports Beam, pyarrow (and torch): paid once per cluster
+        # (make cluster), so it is reported apart and not in the legs.
+        first_tar = sorted(world.glob("*.tar"))[:1]
+        for n, cluster in clusters.items():
+            t0 = time.perf_counter()
+            warm = etl_config(world, tempfile.mkdtemp(prefix="warm-", dir=root), cameras,
+                              runner="dask", dask_address=cluster.address)  # fmt: skip
+            from pipelines import etl
+
+            etl.run(warm.model_copy(update={"input": [str(p) for p in first_tar]}))
+            print(f"  warm-up of the {n}-worker cluster ({first_tar[0].name}): "
+                  f"{time.perf_counter() - t0:.1f} s", file=sys.stderr)  # fmt: skip
         for r in range(repeats):
             for leg, n in (("in-process", 0), ("dask 1 worker", 1), ("dask 2 workers", 2)):
                 address = clusters[n].address if n else None
@@ -97,7 +110,7 @@ def query_legs(world: Path, root: str, repeats: int) -> dict[str, list[float]]:
 
     local = os.path.join(root, "query-store")
     etl.run(etl_config(world, local, "none", previews=False))
-    times: dict[str, list[float]] = {"local store": [], "s3 store (moto)": []}
+    times: dict[str, list[float]] = {}
     servers = moto_server(os.path.join(root, "moto.log"))
     server = next(servers)
     try:
@@ -105,12 +118,15 @@ def query_legs(world: Path, root: str, repeats: int) -> dict[str, list[float]]:
         etl.run(etl_config(world, remote, "none", previews=False))
         answers = {}
         for _ in range(repeats):
-            for leg, store in (("local store", local), ("s3 store (moto)", remote)):
+            for leg, store in (("local", local), ("s3 (moto)", remote)):
                 t0 = time.perf_counter()
                 with catalog.connect(store) as con:
+                    t1 = time.perf_counter()
                     answers[leg] = con.execute(QUERY).fetchall()
-                times[leg].append(time.perf_counter() - t0)
-        if answers["local store"] != answers["s3 store (moto)"]:
+                    t2 = time.perf_counter()
+                times.setdefault(f"{leg} connect (views)", []).append(t1 - t0)
+                times.setdefault(f"{leg} query", []).append(t2 - t1)
+        if answers["local"] != answers["s3 (moto)"]:
             raise SystemExit("the S3 store answers differently from the local one")
     finally:
         servers.close()
@@ -150,12 +166,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dask per-unit overhead (1 worker - in-process) / {units} units: "
               f"{(one - base) / units:.2f} s")  # fmt: skip
         q = query_legs(world, root, args.query_repeats)
-        lq = statistics.median(q["local store"])
-        print(f"DuckDB query (connect + grouped aggregate over frames), "
-              f"{args.query_repeats} repeats:")  # fmt: skip
+        print(f"DuckDB: connect (one view per table) and a grouped aggregate over frames, "
+              f"median of {args.query_repeats}:")  # fmt: skip
         for leg, ts in q.items():
             m = statistics.median(ts)
-            print(f"{leg:<16} {m * 1000:>9.1f} ms {m / lq:>6.2f}x local")
+            local = statistics.median(q[leg.replace("s3 (moto)", "local")])
+            print(f"{leg:<24} {m * 1000:>9.1f} ms {m / local:>6.2f}x local")
     finally:
         shutil.rmtree(root, ignore_errors=True)
     print(f"load average after: {os.getloadavg()[0]:.1f}")

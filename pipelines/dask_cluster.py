@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 START_TIMEOUT_S = 60.0
+STOP_TIMEOUT_S = 5.0  # a worker's graceful shutdown, then SIGKILL
 STATE_FILE = "cluster.json"
 
 
@@ -129,7 +130,7 @@ class LocalCluster:
                 proc.send_signal(signal.SIGTERM)
         for proc in reversed(self.processes):
             try:
-                proc.wait(timeout=10)
+                proc.wait(timeout=STOP_TIMEOUT_S)
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
@@ -171,7 +172,7 @@ def down(directory: str) -> list[int]:
         if _alive(pid):
             os.kill(pid, signal.SIGTERM)
             stopped.append(pid)
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + STOP_TIMEOUT_S
     while any(_alive(p) for p in stopped) and time.monotonic() < deadline:
         time.sleep(0.1)
     for pid in stopped:
