@@ -359,25 +359,26 @@ def _run_pipeline(cfg: ETLConfig, work: Plan, test_pipeline=None) -> None:
     from pipelines.stages import ETL
 
     cameras = CAMERA_CHOICES[cfg.cameras]
-    # Beam leaves temp files: in the store (removed by the next run if this one is killed), or
-    # the local temp folder for a store on object storage.
-    local_dir = None if fsio.is_remote(cfg.store) else cfg.store
-    tmp = tempfile.mkdtemp(prefix=BEAM_TEMP_PREFIX, dir=local_dir)
-    old_tmp = tempfile.tempdir
-    tempfile.tempdir = tmp
-    try:
-        with runners.beam_args_for(
-            cfg.runner, cfg.beam_args, cfg.dask_address, cfg.dask_workers
-        ) as beam_args:
+    # The run's own dask cluster (if any) first: its folders must not land in Beam's temp one.
+    with runners.beam_args_for(
+        cfg.runner, cfg.beam_args, cfg.dask_address, cfg.dask_workers
+    ) as beam_args:
+        # Beam leaves temp files: in the store (removed by the next run if this one is
+        # killed), or the local temp folder for a store on object storage.
+        local_dir = None if fsio.is_remote(cfg.store) else cfg.store
+        tmp = tempfile.mkdtemp(prefix=BEAM_TEMP_PREFIX, dir=local_dir)
+        old_tmp = tempfile.tempdir
+        tempfile.tempdir = tmp
+        try:
             pipeline = test_pipeline or beam.Pipeline(options=pipeline_options(beam_args))
             spec = embedding_spec(cfg) if cameras else None
             expected = len(work.work) * len(cameras) + len(work.to_embed)
             etl = ETL(stage_config(cfg), cameras, spec, cfg.batch_size, work.to_embed, expected)
             _ = pipeline | "Segments to process" >> beam.Create(work.work) | "ETL" >> etl
             runners.finish(pipeline.run())
-    finally:
-        tempfile.tempdir = old_tmp
-        shutil.rmtree(tmp, ignore_errors=True)
+        finally:
+            tempfile.tempdir = old_tmp
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 # ------------------------------------------------------------------------------ summary

@@ -17,7 +17,10 @@ the run (pipelines/dask_cluster.py). What the DaskRunner needs from us (Beam 2.7
 from __future__ import annotations
 
 import contextlib
+import logging
 from collections.abc import Iterator, Sequence
+
+log = logging.getLogger("drivecast.etl")
 
 DASK_RUNNER = "apache_beam.runners.dask.dask_runner.DaskRunner"
 
@@ -44,6 +47,8 @@ def beam_args_for(
         return
 
     with LocalCluster(workers=workers) as cluster:
+        log.info("a local dask cluster of %d workers at %s (logs in %s)", workers,
+                 cluster.address, cluster.directory)  # fmt: skip
         yield [*beam_args, *dask_beam_args(cluster.address)]
 
 

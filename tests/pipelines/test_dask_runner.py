@@ -130,3 +130,24 @@ def test_make_cluster_starts_a_cluster_that_cluster_down_stops(tmp_path):
     assert sorted(stopped) == sorted(state["pids"])
     assert not any(dask_cluster._alive(pid) for pid in stopped)
     assert dask_cluster.down(str(tmp_path)) == []
+
+
+def test_without_an_address_the_run_starts_and_stops_its_own_cluster(tiny_world, tmp_path):
+    from pipelines import dask_cluster
+
+    started = []
+    original = dask_cluster.LocalCluster.start
+
+    def start(self):
+        started.append(original(self))
+        return started[-1]
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(dask_cluster.LocalCluster, "start", start)
+        local, remote = tmp_path / "local", tmp_path / "dask"
+        run(tiny_world, local, **NUMBERS)
+        summary = run(tiny_world, remote, runner="dask", dask_workers=2, **NUMBERS)
+    assert summary.complete and store_digests(str(remote)) == store_digests(str(local))
+    (cluster,) = started
+    assert cluster.workers == 2 and not cluster.processes  # stopped after the run
+    assert any(segments_by_worker(cluster).values())  # its workers did the segments
