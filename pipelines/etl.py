@@ -25,7 +25,7 @@ from datetime import UTC, datetime
 
 from drivecast.config import ETLConfig
 from drivecast.version import feature_code_version
-from feature_store import schema
+from feature_store import fsio, schema
 from feature_store import store as fs
 from feature_store.store import StoreBusy, store_lock  # noqa: F401 (re-exported)
 from pipelines.dead_letters import (
@@ -126,6 +126,21 @@ def pipeline_options(beam_args: Sequence[str]):
     return options
 
 
+def check_runner(cfg: ETLConfig) -> None:
+    """BeamOptionsError for ``--runner dask`` beside ``-- --runner=...`` or ``--dask-address``
+    without ``--runner dask`` (which of the two was meant cannot be told); ClusterError when
+    no dask scheduler answers at ``--dask-address``."""
+    named = [a for a in cfg.beam_args if a.startswith("--runner")]
+    if cfg.runner == "dask" and named:
+        raise BeamOptionsError(f"--runner dask and -- {named[0]}: give one runner")
+    if cfg.dask_address and cfg.runner != "dask":
+        raise BeamOptionsError("--dask-address needs --runner dask")
+    if cfg.dask_address:
+        from pipelines.runners import check_reachable
+
+        check_reachable(cfg.dask_address)  # ClusterError, before the store is touched
+
+
 def check_weights(cfg: ETLConfig) -> None:
     """Load the embedding weights once, before any segment is processed (WeightsError if not).
 
@@ -207,6 +222,8 @@ class RunSummary:
 def remove_run_dirs(store: str) -> list[str]:
     """Remove the Beam temp folders of earlier runs that were killed (call under the lock)."""
     removed = []
+    if fsio.is_remote(store):
+        return removed  # Beam's temp folder of a remote store's run is local (_run_pipeline)
     for path in glob.glob(os.path.join(glob.escape(store), BEAM_TEMP_PREFIX + "*")):
         if os.path.isdir(path):
             shutil.rmtree(path, ignore_errors=True)
@@ -285,6 +302,7 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
     """
     start = time.perf_counter()
     check_store_path(cfg.store)
+    check_runner(cfg)
     if cfg.beam_args:
         pipeline_options(cfg.beam_args)  # refuse unknown options before any work
     if any("://" in spec for spec in cfg.input):
@@ -337,23 +355,30 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
 def _run_pipeline(cfg: ETLConfig, work: Plan, test_pipeline=None) -> None:
     import apache_beam as beam
 
+    from pipelines import runners
     from pipelines.stages import ETL
 
     cameras = CAMERA_CHOICES[cfg.cameras]
-    tmp = tempfile.mkdtemp(prefix=BEAM_TEMP_PREFIX, dir=cfg.store)  # Beam leaves temp files
-    old_tmp = tempfile.tempdir
-    tempfile.tempdir = tmp
-    try:
-        pipeline = test_pipeline or beam.Pipeline(options=pipeline_options(cfg.beam_args))
-        spec = embedding_spec(cfg) if cameras else None
-        expected = len(work.work) * len(cameras) + len(work.to_embed)
-        etl = ETL(stage_config(cfg), cameras, spec, cfg.batch_size, work.to_embed, expected)
-        _ = pipeline | "Segments to process" >> beam.Create(work.work) | "ETL" >> etl
-        result = pipeline.run()
-        result.wait_until_finish()
-    finally:
-        tempfile.tempdir = old_tmp
-        shutil.rmtree(tmp, ignore_errors=True)
+    # The run's own dask cluster (if any) first: its folders must not land in Beam's temp one.
+    with runners.beam_args_for(
+        cfg.runner, cfg.beam_args, cfg.dask_address, cfg.dask_workers
+    ) as beam_args:
+        # Beam leaves temp files: in the store (removed by the next run if this one is
+        # killed), or the local temp folder for a store on object storage.
+        local_dir = None if fsio.is_remote(cfg.store) else cfg.store
+        tmp = tempfile.mkdtemp(prefix=BEAM_TEMP_PREFIX, dir=local_dir)
+        old_tmp = tempfile.tempdir
+        tempfile.tempdir = tmp
+        try:
+            pipeline = test_pipeline or beam.Pipeline(options=pipeline_options(beam_args))
+            spec = embedding_spec(cfg) if cameras else None
+            expected = len(work.work) * len(cameras) + len(work.to_embed)
+            etl = ETL(stage_config(cfg), cameras, spec, cfg.batch_size, work.to_embed, expected)
+            _ = pipeline | "Segments to process" >> beam.Create(work.work) | "ETL" >> etl
+            runners.finish(pipeline.run())
+        finally:
+            tempfile.tempdir = old_tmp
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 # ------------------------------------------------------------------------------ summary
@@ -383,7 +408,7 @@ def run_dead_letters(summary: RunSummary, cfg: ETLConfig) -> int:
     segments = sorted(
         {r["segment"] for r in summary.processed} | {u.segment for u in summary.plan.to_embed}
     )
-    if segments and summary.plan.model_id and os.path.isdir(cfg.store):
+    if segments and summary.plan.model_id and fsio.isdir(cfg.store):
         with connect(cfg.store) as con:
             n += con.execute(
                 "SELECT count(*) FROM dead_letters WHERE stage = 'embed' AND "
@@ -401,7 +426,7 @@ def print_summary(summary: RunSummary, cfg: ETLConfig, out=None) -> None:
 
     out = out or sys.stdout
     work = summary.plan
-    if not os.path.isdir(cfg.store):
+    if not fsio.isdir(cfg.store):
         print(f"drivecast etl → {cfg.store}: nothing written", file=out)
         return
     with connect(cfg.store) as con:
@@ -439,7 +464,7 @@ def print_summary(summary: RunSummary, cfg: ETLConfig, out=None) -> None:
         print(f"  model id: {work.model_id}", file=out)
     if dead:
         print(
-            f"  dead letters: {os.path.join(cfg.store, schema.DEAD_LETTERS.name)}/ "
+            f"  dead letters: {fsio.join(cfg.store, schema.DEAD_LETTERS.name)}/ "
             "(drivecast sql 'SELECT * FROM dead_letters')",
             file=out,
         )
