@@ -288,10 +288,11 @@ def store_etl_settings(store: str) -> dict[str, Any]:
     """The ETL settings of the store's newest ledger row (empty for a fresh store)."""
     import json
 
+    from feature_store import fsio
     from feature_store import store as fs
 
     rows = [r for r in fs.read_ledger(store).values() if r.get("config_json")] \
-        if os.path.isdir(store) else []  # fmt: skip
+        if fsio.isdir(store) else []  # fmt: skip
     if not rows:
         return {}
     newest = max(rows, key=lambda r: (r.get("finished_at") or "", r["segment"]))

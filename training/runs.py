@@ -10,7 +10,6 @@ gone) rewrites it as ``failed``, naming the step it was in.
 from __future__ import annotations
 
 import json
-import os
 import secrets
 import time
 from dataclasses import asdict, dataclass, field
@@ -100,14 +99,13 @@ def write_run(store: str, run: Run) -> str:
 
 def read_runs(store: str) -> list[Run]:
     """Every run of the store, oldest first (an unreadable file is left out)."""
-    import pyarrow.parquet as pq
-
+    from feature_store import fsio
     from feature_store import store as fs
 
     out = []
-    for path in fs.table_files(store, RUNS) if os.path.isdir(store) else []:
+    for path in fs.table_files(store, RUNS) if fsio.isdir(store) else []:
         try:
-            rows = pq.read_table(path, schema=RUNS.arrow_schema()).to_pylist()
+            rows = fsio.read_table(path, schema=RUNS.arrow_schema()).to_pylist()
         except (OSError, ValueError):
             continue
         out.extend(Run.from_row(r) for r in rows)

@@ -198,3 +198,27 @@ def test_the_s3_lock_is_a_lease_object(s3):
         with fs.store_lock(store):
             pass
     assert json.loads(fsio.read_bytes(lease)) == other  # another host's lease is left alone
+
+
+def test_retraining_runs_rows_on_s3_read_back_and_answer_sql(s3, capsys):
+    from training.runs import Run, new_run_id, read_runs, write_run
+
+    store = s3.bucket() + "/stores/runs"
+    first = Run(new_run_id(), "manual", "2026-12-16T00:00:00+00:00", "{}", "test")
+    first.finish("skipped")
+    second = Run(new_run_id(), "schedule", "2026-12-16T03:00:00+00:00", "{}", "test",
+                 decision="rejected", reason="within noise", metrics={"lstm_12": {"mae": 0.2}})
+    for run in (first, second):
+        write_run(store, run)
+    second.finish("ok")
+    write_run(store, second)  # replaces its own row, as a cycle does at its end
+    back = read_runs(store)
+    assert [(r.run_id, r.status, r.metrics) for r in back] == sorted([
+        (first.run_id, "skipped", {}), (second.run_id, "ok", {"lstm_12": {"mae": 0.2}})
+    ])  # fmt: skip
+    assert not [p for p in fsio.find(store) if fs.TMP_MARK in p or p.endswith(fs.LEASE)]
+    query = "SELECT trigger, status, decision FROM runs ORDER BY trigger"
+    assert main(["sql", "--store", store, "--format", "csv", query]) == 0
+    assert capsys.readouterr().out.split() == [
+        "trigger,status,decision", "manual,skipped,", "schedule,ok,rejected"
+    ]  # fmt: skip
