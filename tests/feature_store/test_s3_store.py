@@ -206,8 +206,16 @@ def test_retraining_runs_rows_on_s3_read_back_and_answer_sql(s3, capsys):
     store = s3.bucket() + "/stores/runs"
     first = Run(new_run_id(), "manual", "2026-12-16T00:00:00+00:00", "{}", "test")
     first.finish("skipped")
-    second = Run(new_run_id(), "schedule", "2026-12-16T03:00:00+00:00", "{}", "test",
-                 decision="rejected", reason="within noise", metrics={"lstm_12": {"mae": 0.2}})
+    second = Run(
+        new_run_id(),
+        "schedule",
+        "2026-12-16T03:00:00+00:00",
+        "{}",
+        "test",
+        decision="rejected",
+        reason="within noise",
+        metrics={"lstm_12": {"mae": 0.2}},
+    )
     for run in (first, second):
         write_run(store, run)
     second.finish("ok")
