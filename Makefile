@@ -13,7 +13,8 @@ INPUT ?=
 SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth train serve sql test lint format proto bench bench-etl bench-sql clean
+.PHONY: setup etl synth train retrain serve sql test test-fast lint format proto bench bench-etl \
+	bench-sql clean cluster cluster-down
 
 setup: $(STAMP)
 
@@ -49,19 +50,51 @@ train: etl
 	$(BIN)/drivecast train --store $(STORE) --model all --threads 2 $(TRAIN_ARGS)
 	$(BIN)/drivecast report --store $(STORE)
 
-# An SQL session over the store: history, multi-line statements, .tables, .schema, .mode,
-# .maxrows; nothing it runs may write into the store.
-# Serves the registry's models over HTTP (the champion unless SERVE_ARGS='--model lstm_12').
+# One retraining cycle (README "Retraining") on the store `make etl` builds, with that ETL's
+# settings: the ETL of new tars, challengers, the gate, promotion; nothing new is a skip in
+# seconds. RETRAIN_ARGS='--quick' for a smoke run.
+RETRAIN_ARGS ?=
+RETRAIN_INPUT = $(if $(strip $(INPUT)),$(INPUT),'$(SYNTH)/*.tar')
+retrain: etl
+	$(BIN)/drivecast retrain --input $(RETRAIN_INPUT) --store $(STORE) --models $(DATA)/models $(RETRAIN_ARGS)
+
+# Serves the registry's champion over HTTP (SERVE_ARGS='--model lstm_12' serves one by name).
+# A registry with no champion yet (none marked in `models list`) gets CHAMPION's newest version
+# promoted first; an existing champion (e.g. one retraining promoted) is kept.
 MODELS ?= $(DATA)/models
+CHAMPION ?= lstm_12
 SERVE_ARGS ?=
 serve: $(STAMP)
+	@$(BIN)/drivecast models list --models-dir $(MODELS) | grep -qw champion \
+		|| $(BIN)/drivecast models promote $(CHAMPION) --models-dir $(MODELS)
 	$(BIN)/drivecast serve --store $(STORE) --models $(MODELS) $(SERVE_ARGS)
 
+# An SQL session over the store: history, multi-line statements, .tables, .schema, .mode,
+# .maxrows; nothing it runs may write into the store.
 sql: $(STAMP)
 	$(BIN)/drivecast sql --store $(STORE)
 
+# A local dask.distributed cluster (a scheduler and WORKERS worker processes of this venv) that
+# stays up; its address is printed and kept in $(CLUSTER_DIR)/cluster.json, logs beside it.
+# Then: drivecast etl --input ... --store ... --runner dask --dask-address <that address>
+#   make etl ETL_ARGS="--runner dask --dask-address $$(make -s cluster)"
+WORKERS ?= 2
+CLUSTER_DIR ?= $(DATA)/cluster
+cluster: $(STAMP)
+	@$(BIN)/python -m pipelines.dask_cluster up --dir $(CLUSTER_DIR) --workers $(WORKERS)
+
+cluster-down: $(STAMP)
+	@$(BIN)/python -m pipelines.dask_cluster down --dir $(CLUSTER_DIR)
+
+# The whole suite (the slow tests run the ETL, train models, start servers and browsers).
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# Everything but the tests marked slow, for the edit-test loop (about a minute on 2 cores).
+# No fast test uses the schemathesis, hypothesis or anyio pytest plugins; not loading them
+# saves their import and pytest's assertion rewriting of their ~250 modules.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow" -p no:schemathesis -p no:hypothesispytest -p no:anyio
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

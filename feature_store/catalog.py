@@ -33,7 +33,7 @@ import os
 import duckdb
 import pyarrow as pa
 
-from feature_store import schema, views
+from feature_store import fsio, schema, views
 from feature_store.schema import Column, Table
 from feature_store.sql_safety import QueryRefused, check_sandboxed
 from feature_store.views import (
@@ -161,6 +161,7 @@ def connect(store_dir: str, database: str = ":memory:") -> duckdb.DuckDBPyConnec
     """A DuckDB connection with the store's views (``frames``, ``objects``, ``images``, ...)."""
     con = duckdb.connect(database)
     try:
+        fsio.register(con, store_dir)  # a store on object storage: read through fsspec
         create_views(con, store_dir)
     except BaseException:
         con.close()
@@ -199,8 +200,12 @@ def connect_sandboxed(store_dir: str, timeout_s: float | None = None) -> duckdb.
     running longer (``max_execution_time``, locked with the rest; an ``InterruptException``,
     or an ``OSError`` saying INTERRUPT while rows stream).
     """
-    if "://" in store_dir:
-        raise ValueError(f"a sandboxed connection needs a local store, not {store_dir!r}")
+    if fsio.is_remote(store_dir):
+        # DuckDB's sandbox (no external access) would refuse the fsspec filesystem too.
+        raise QueryRefused(
+            f"SQL over HTTP needs a local store; {store_dir} is on object storage (use "
+            "drivecast sql --store there)"
+        )
     root = os.path.realpath(store_dir)
     con = duckdb.connect(
         config={

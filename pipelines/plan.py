@@ -19,14 +19,15 @@ readable frame names its segment (one record read). Sources are then grouped by 
 from __future__ import annotations
 
 import hashlib
-import os
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
 from drivecast.config import ETLConfig
+from feature_store import fsio
 from feature_store import store as fs
-from pipelines.dead_letters import WHOLE_FILE, dead_letter
+from pipelines.dead_letters import WHOLE_FILE, dead_letter, embed_letters_name, read_letters
 from pipelines.units import EmbedUnit, SegmentWork, fallback_name, source_split
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.sources import InputListing, SegmentSource, scan_inputs
@@ -181,7 +182,7 @@ def files_present(store: str, row: dict[str, Any]) -> bool:
     files = row.get("files")
     if files is None:  # a row from before the ledger listed its files
         return False
-    return all(os.path.exists(os.path.join(store, f)) for f in files)
+    return all(fsio.exists(fsio.join(store, f)) for f in files)
 
 
 def is_done(cfg: ETLConfig, row: dict | None, source: SegmentSource, others: list[str]) -> bool:
@@ -199,14 +200,32 @@ def is_done(cfg: ETLConfig, row: dict | None, source: SegmentSource, others: lis
 def missing_embedding_units(
     cfg: ETLConfig, model_id: str, done: dict[str, SegmentSource]
 ) -> list[EmbedUnit]:
-    """(segment, camera) units of processed segments whose images lack vectors under the id."""
+    """(segment, camera) units of processed segments whose images lack vectors under the id.
+
+    An image the unit's last attempt could not embed (a dead letter of stage ``embed`` in the
+    unit's letters file: bytes that do not decode) is not missing: it would fail again. An
+    attempt that failed for the environment wrote no letters, so its images still are.
+    """
     cameras = CAMERA_CHOICES[cfg.cameras]
     if not cameras or not done:
         return []
-    from feature_store.embeddings import missing_units  # DuckDB: light, no Beam, no torch
+    from feature_store.embeddings import missing_images  # DuckDB: light, no Beam, no torch
 
-    units = missing_units(cfg.store, model_id, cameras)
-    return [EmbedUnit(done[seg], seg, cam) for seg, cam in units if seg in done]
+    t = missing_images(cfg.store, model_id, None, cameras)
+    missing = Counter(
+        zip(t.column("segment").to_pylist(), t.column("camera").to_pylist(), strict=True)
+    )
+    return [
+        EmbedUnit(done[seg], seg, cam)
+        for (seg, cam), n in sorted(missing.items())
+        if seg in done and n > _unembeddable(cfg.store, seg, model_id, cam)
+    ]
+
+
+def _unembeddable(store: str, segment: str, model_id: str, camera: str) -> int:
+    """Images of a unit its last attempt dead-lettered as not embeddable (one letter each)."""
+    letters = read_letters(store, embed_letters_name(segment, model_id, camera))
+    return sum(d["stage"] == "embed" for d in letters)
 
 
 def model_id_of(cfg: ETLConfig) -> str | None:
@@ -221,7 +240,7 @@ def model_id_of(cfg: ETLConfig) -> str | None:
 def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
     """Decide what to do with ``cfg.input`` (``listing``: already scanned) against the store."""
     listing = scan_inputs(cfg.input) if listing is None else listing
-    ledger = fs.read_ledger(cfg.store) if os.path.isdir(cfg.store) else {}
+    ledger = fs.read_ledger(cfg.store) if fsio.isdir(cfg.store) else {}
     name_of: dict[str, str | None] = {}  # fingerprint -> segment, from the ledger or a peek
     for segment, row in ledger.items():
         for fp in [row.get("source_fingerprint"), *(row.get("other_sources") or [])]:

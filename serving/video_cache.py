@@ -22,13 +22,12 @@ from urllib.parse import quote
 
 import duckdb
 
-from feature_store import schema
+from feature_store import fsio, schema
 from feature_store import store as fs
 from serving import visualize
 
 # The per-segment tables serving.visualize.load_series reads.
 SEGMENT_TABLES = (schema.FRAMES, schema.IMAGES, schema.CALIBRATIONS, schema.CAMERA_BOXES)
-PREDICTIONS = "predictions"
 _locks: dict[str, threading.Lock] = {}
 _locks_guard = threading.Lock()
 
@@ -49,14 +48,14 @@ def code_version() -> str:
 
 
 def _fingerprint(store: str, path: str) -> tuple[str, int, int]:
-    st = os.stat(path)
-    return os.path.relpath(path, store), st.st_size, st.st_mtime_ns
+    size, mtime_ns = fsio.stat(path)
+    return fsio.relpath(path, store), size, mtime_ns
 
 
 def prediction_files(store: str, model: str | None) -> list[str]:
     """The ``predictions`` files holding ``model``'s rows (``NAME[:VERSION]``; all files when
     None, or when the table's layout does not show the model in its paths)."""
-    files = fs.table_files(store, PREDICTIONS)
+    files = fs.table_files(store, schema.PREDICTIONS.name)
     name, version = visualize.parse_model(model)
     if name is None:
         return files
