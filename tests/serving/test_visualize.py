@@ -29,7 +29,7 @@ def green(px: np.ndarray) -> bool:
 def store(tmp_path_factory):
     """A one-camera store of two 20-frame segments (the ETL writes its camera tables)."""
     root = tmp_path_factory.mktemp("vis")
-    write_world(root / "world", tars=1, segments_per_tar=1, frames=N_FRAMES, seed=4,
+    write_world(root / "world", tars=1, segments_per_tar=1, frames=N_FRAMES, seed=5,
                 image_width=320, cameras="FRONT")  # fmt: skip
     out = root / "store"
     etl.run(ETLConfig(input=[str(root / "world" / "*.tar")], store=str(out), cameras="none"))
