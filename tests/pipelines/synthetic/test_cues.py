@@ -135,11 +135,16 @@ def _reaction_frames(truth, flag: np.ndarray, name: str) -> list[tuple[int, int]
     return out
 
 
+# The light_change street needs its whole 20 s (199 frames) to show two stops; the other cue
+# scenarios show their events within 16 s.
+CUE_FRAMES = {"light_change": 199, "far_queue": 160, "cut_in": 160}
+
+
 @pytest.fixture(scope="module")
 def cue_segments():
     return {
-        scen: [simulate_segment(seed, 160, scenario=scen) for seed in range(4)]
-        for scen in ("light_change", "far_queue", "cut_in")
+        scen: [simulate_segment(seed, n, scenario=scen) for seed in range(4)]
+        for scen, n in CUE_FRAMES.items()
     }
 
 
@@ -197,13 +202,14 @@ def test_a_cutting_in_car_indicates_first_and_the_car_opens_the_gap(cue_segments
     assert events >= 2
 
 
-def test_a_street_of_lights_turns_for_the_car_again_and_stops_stay_human():
+def test_a_street_of_lights_turns_for_the_car_again_and_stops_stay_human(cue_segments):
     # The light_change street: after its first stop the car meets the next junctions, which
     # turn again; every stop stays within human braking (hard at worst, never an emergency
     # stop), also when the car is speeding up again.
     brakes = 0
-    for seed in range(4):
-        t = simulate_segment(seed, 199, scenario="light_change").truth
+    assert [len(seg.frames) for seg in cue_segments["light_change"]] == [199] * 4
+    for seg in cue_segments["light_change"]:
+        t = seg.truth
         react = np.array(t.policy_reacting_to) == policy.CUE_LIGHT
         brakes += int(react[0]) + int((react[1:] & ~react[:-1]).sum())
         assert min(t.accel_long_mps2[react], default=0.0) > -6.0
