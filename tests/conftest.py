@@ -45,8 +45,10 @@ def pytest_ignore_collect(collection_path: Path, config: pytest.Config) -> bool 
     if " ".join(config.option.markexpr.split()) != "not slow":
         return None
     name = collection_path.name
-    if collection_path.suffix == ".py" and name.startswith("test_") and module_is_slow(
-        collection_path
+    if (
+        collection_path.suffix == ".py"
+        and name.startswith("test_")
+        and module_is_slow(collection_path)
     ):
         return True
     return None

@@ -16,12 +16,33 @@ from pipelines.waymo.tfrecord import encode_record, iter_records
 SMALL_WORLD = dict(tars=1, segments_per_tar=2, frames=24, seed=7, image_width=160, cameras="all")
 
 
-@pytest.fixture(scope="session")
-def small_world(tmp_path_factory) -> Path:
-    """Two training and two validation segments of 24 frames, five 160-px cameras."""
-    out = tmp_path_factory.mktemp("world")
-    write_world(out, **SMALL_WORLD)
+def _training_split(tmp_path_factory, name: str, world: dict) -> Path:
+    out = tmp_path_factory.mktemp(name)
+    write_world(out, splits=("training",), **world)
     return out
+
+
+def _whole_world(training: Path, tmp_path_factory, name: str, world: dict) -> Path:
+    # Every segment is seeded by its own (seed, split, tar, index), so a split written alone is
+    # the same bytes as in the whole world (tests/pipelines/synthetic/test_writer.py): the
+    # training split is copied, not simulated and rendered a second time.
+    out = tmp_path_factory.mktemp(name)
+    shutil.copytree(training, out, dirs_exist_ok=True)
+    write_world(out, splits=("validation",), **world)
+    return out
+
+
+@pytest.fixture(scope="session")
+def small_training(tmp_path_factory) -> Path:
+    """The small world's training split alone: ``training_0000.tar`` (two segments of 24
+    frames, five 160-px cameras) and its truth, for tests that read one tar."""
+    return _training_split(tmp_path_factory, "world_training", SMALL_WORLD)
+
+
+@pytest.fixture(scope="session")
+def small_world(small_training, tmp_path_factory) -> Path:
+    """Two training and two validation segments of 24 frames, five 160-px cameras."""
+    return _whole_world(small_training, tmp_path_factory, "world", SMALL_WORLD)
 
 
 @pytest.fixture
@@ -38,11 +59,16 @@ TINY_WORLD = dict(tars=1, segments_per_tar=2, frames=12, seed=11, image_width=64
 
 
 @pytest.fixture(scope="session")
-def tiny_world(tmp_path_factory) -> Path:
+def tiny_training(tmp_path_factory) -> Path:
+    """The tiny world's training split alone: ``training_0000.tar`` (two segments of 12
+    frames, one 64-px camera) and its truth, for tests that read one tar."""
+    return _training_split(tmp_path_factory, "tiny_training", TINY_WORLD)
+
+
+@pytest.fixture(scope="session")
+def tiny_world(tiny_training, tmp_path_factory) -> Path:
     """Two training and two validation segments of 12 frames, one 64-px camera (FRONT)."""
-    out = tmp_path_factory.mktemp("tiny")
-    write_world(out, **TINY_WORLD)
-    return out
+    return _whole_world(tiny_training, tmp_path_factory, "tiny", TINY_WORLD)
 
 
 class Inputs:

@@ -53,9 +53,9 @@ def _front_jpegs(source) -> list[bytes]:
 
 
 def test_embed_unit_writes_vectors_and_previews_then_serves_the_cache(
-    tiny_world, tmp_path, embedder
+    tiny_training, tmp_path, embedder
 ):
-    source = list_sources(str(tiny_world / "training_0000.tar"))[0]
+    source = list_sources(str(tiny_training / "training_0000.tar"))[0]
     store = str(tmp_path / "store")
     outcome, (unit,) = _processed(source, store)
     row = fs.read_ledger(store)[outcome.segment]
@@ -83,9 +83,9 @@ def test_embed_unit_writes_vectors_and_previews_then_serves_the_cache(
 
 
 def test_each_image_is_decoded_once_for_its_preview_and_its_embedding(
-    tiny_world, tmp_path, embedder, monkeypatch
+    tiny_training, tmp_path, embedder, monkeypatch
 ):
-    source = list_sources(str(tiny_world / "training_0000.tar"))[0]
+    source = list_sources(str(tiny_training / "training_0000.tar"))[0]
     store = str(tmp_path / "store")
     _, (unit,) = _processed(source, store)
     calls: Counter[str] = Counter()
@@ -109,9 +109,9 @@ def test_each_image_is_decoded_once_for_its_preview_and_its_embedding(
 
 
 def test_images_of_rejected_frames_are_neither_embedded_nor_previewed(
-    tiny_world, inputs, tmp_path, embedder
+    tiny_training, inputs, tmp_path, embedder
 ):
-    (_, data), _ = inputs.members(tiny_world / "training_0000.tar")
+    (_, data), _ = inputs.members(tiny_training / "training_0000.tar")
     frames = inputs.frames(data)
     frames[2].pose.transform[0] = math.nan  # this frame never enters the store
     (source,) = list_sources(str(inputs.segment_file(tmp_path / "in", "s", frames)))
@@ -129,9 +129,9 @@ def test_images_of_rejected_frames_are_neither_embedded_nor_previewed(
 
 
 def test_an_undecodable_image_is_an_images_letter_and_costs_only_itself(
-    tiny_world, inputs, tmp_path, embedder
+    tiny_training, inputs, tmp_path, embedder
 ):
-    (_, data), _ = inputs.members(tiny_world / "training_0000.tar")
+    (_, data), _ = inputs.members(tiny_training / "training_0000.tar")
     frames = inputs.frames(data)
     frames[3].images[0].image = frames[3].images[0].image[:-300]  # a truncated JPEG
     (source,) = list_sources(str(inputs.segment_file(tmp_path / "in", "s", frames)))
@@ -166,10 +166,10 @@ def _failing_decode(bad: str, exc: Exception):
 
 
 def test_an_image_that_previews_but_cannot_be_embedded_is_not_retried_forever(
-    tiny_world, tmp_path, embedder, monkeypatch
+    tiny_training, tmp_path, embedder, monkeypatch
 ):
     """Its unit counted as missing on every run, and every run exited 1."""
-    source = list_sources(str(tiny_world / "training_0000.tar"))[0]
+    source = list_sources(str(tiny_training / "training_0000.tar"))[0]
     store = str(tmp_path / "store")
     outcome, _ = _processed(source, store, cameras="none")  # FRONT previewed, not embedded
     done = {outcome.segment: source}
@@ -185,8 +185,10 @@ def test_an_image_that_previews_but_cannot_be_embedded_is_not_retried_forever(
     assert missing_embedding_units(_cfg(store), embedder.model_id, done) == []
 
 
-def test_an_environmental_embedding_failure_is_retried(tiny_world, tmp_path, embedder, monkeypatch):
-    source = list_sources(str(tiny_world / "training_0000.tar"))[0]
+def test_an_environmental_embedding_failure_is_retried(
+    tiny_training, tmp_path, embedder, monkeypatch
+):
+    source = list_sources(str(tiny_training / "training_0000.tar"))[0]
     store = str(tmp_path / "store")
     outcome, _ = _processed(source, store, cameras="none")
     done = {outcome.segment: source}

@@ -316,10 +316,10 @@ def test_multi_process_runner_equals_in_process(small_world, tmp_path, etl_store
         assert table_rows(store, table, order) == table_rows(reference, table, order), table
 
 
-def test_a_second_run_on_a_busy_store_stops_at_once(small_world, tmp_path):
+def test_a_second_run_on_a_busy_store_stops_at_once(small_training, tmp_path):
     store = tmp_path / "store"
     with etl.store_lock(str(store)), pytest.raises(etl.StoreBusy, match="another drivecast etl"):
-        etl.run(config([small_world / "*.tar"], store, cameras="none"))
+        etl.run(config([small_training / "*.tar"], store, cameras="none"))
     assert not (store / "ledger").exists()
 
 
@@ -364,10 +364,10 @@ def test_a_bad_record_is_one_dead_letter_even_when_images_are_embedded(
     assert etl.run(config([bad], store)).plan.nothing_to_do
 
 
-def test_a_bad_setting_is_a_clear_error_naming_it(small_world, tmp_path, capsys):
+def test_a_bad_setting_is_a_clear_error_naming_it(small_training, tmp_path, capsys):
     from drivecast.cli import main
 
-    args = ["etl", "--input", str(small_world / "training_0000.tar"), "--store", str(tmp_path)]
+    args = ["etl", "--input", str(small_training / "training_0000.tar"), "--store", str(tmp_path)]
     assert main([*args, "--split", "val"]) == 2
     assert "split" in capsys.readouterr().err
 

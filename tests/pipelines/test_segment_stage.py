@@ -30,8 +30,8 @@ def stage(store, **kw):
     return etl.stage_config(ETLConfig(input=["x"], store=str(store), cameras="none", **kw))
 
 
-def test_a_good_segment_commits_every_table_and_its_ledger_row(tiny_world, tmp_path):
-    source = list_sources(str(tiny_world / "training_0000.tar"))[0]
+def test_a_good_segment_commits_every_table_and_its_ledger_row(tiny_training, tmp_path):
+    source = list_sources(str(tiny_training / "training_0000.tar"))[0]
     cfg = stage(tmp_path / "store")
     outcome = process_segment(source, cfg)
     assert outcome.status == OK and outcome.n_frames == 12 and outcome.n_records == 12
@@ -57,9 +57,9 @@ def test_a_good_segment_commits_every_table_and_its_ledger_row(tiny_world, tmp_p
 
 
 def test_frames_of_another_segment_are_letters_and_the_segment_partial(
-    tiny_world, inputs, tmp_path
+    tiny_training, inputs, tmp_path
 ):
-    (_, a), (_, b) = inputs.members(tiny_world / "training_0000.tar")
+    (_, a), (_, b) = inputs.members(tiny_training / "training_0000.tar")
     mixed = inputs.segment_file(tmp_path, "mixed", [*inputs.records(a)[:6], *inputs.records(b)[:2]])
     (source,) = list_sources(str(mixed))
     segment = inputs.frames(a)[0].context.name
@@ -73,9 +73,9 @@ def test_frames_of_another_segment_are_letters_and_the_segment_partial(
 
 
 def test_no_readable_frame_is_failed_and_removes_the_segments_old_files(
-    tiny_world, inputs, tmp_path
+    tiny_training, inputs, tmp_path
 ):
-    (member, data), _ = inputs.members(tiny_world / "training_0000.tar")
+    (member, data), _ = inputs.members(tiny_training / "training_0000.tar")
     path = tmp_path / member
     path.write_bytes(data)
     cfg = stage(tmp_path / "store")
@@ -88,16 +88,16 @@ def test_no_readable_frame_is_failed_and_removes_the_segments_old_files(
     assert fs.read_ledger(cfg.store)[good.segment]["status"] == FAILED
 
 
-def test_an_unwritable_store_is_retry_and_never_raises(tiny_world, tmp_path):
-    source = list_sources(str(tiny_world / "training_0000.tar"))[0]
+def test_an_unwritable_store_is_retry_and_never_raises(tiny_training, tmp_path):
+    source = list_sources(str(tiny_training / "training_0000.tar"))[0]
     blocker = tmp_path / "file"
     blocker.write_text("a file where the store's folders would go")
     outcome = process_segment(source, stage(blocker / "store"))  # ENOTDIR on every write
     assert outcome.status == RETRY and "NotADirectoryError" in outcome.error
 
 
-def test_a_vanished_source_is_retry(tiny_world, inputs, tmp_path):
-    (member, data), _ = inputs.members(tiny_world / "training_0000.tar")
+def test_a_vanished_source_is_retry(tiny_training, inputs, tmp_path):
+    (member, data), _ = inputs.members(tiny_training / "training_0000.tar")
     path = tmp_path / member
     path.write_bytes(data)
     (source,) = list_sources(str(path))
@@ -108,9 +108,9 @@ def test_a_vanished_source_is_retry(tiny_world, inputs, tmp_path):
 
 
 def test_an_io_error_while_reading_is_retry_and_keeps_the_old_row(
-    tiny_world, monkeypatch, tmp_path
+    tiny_training, monkeypatch, tmp_path
 ):
-    source = list_sources(str(tiny_world / "training_0000.tar"))[0]
+    source = list_sources(str(tiny_training / "training_0000.tar"))[0]
     cfg = stage(tmp_path / "store")
     first = process_segment(source, cfg)
     row = fs.read_ledger(cfg.store)[first.segment]
@@ -126,9 +126,9 @@ def test_an_io_error_while_reading_is_retry_and_keeps_the_old_row(
 
 
 def test_a_full_disk_mid_segment_leaves_the_previous_files_untouched(
-    tiny_world, inputs, monkeypatch, tmp_path
+    tiny_training, inputs, monkeypatch, tmp_path
 ):
-    (member, data), _ = inputs.members(tiny_world / "training_0000.tar")
+    (member, data), _ = inputs.members(tiny_training / "training_0000.tar")
     path = tmp_path / member
     path.write_bytes(data[: len(data) // 2])
     cfg = stage(tmp_path / "store")
@@ -153,9 +153,9 @@ def test_a_full_disk_mid_segment_leaves_the_previous_files_untouched(
 
 
 def test_a_bad_calibration_is_a_letter_naming_the_record_and_costs_only_its_boxes(
-    small_world, inputs, tmp_path
+    small_training, inputs, tmp_path
 ):
-    (_, data), _ = inputs.members(small_world / "training_0000.tar")
+    (_, data), _ = inputs.members(small_training / "training_0000.tar")
     frames = inputs.frames(data)
     for frame in frames:  # every frame repeats the context; the first one's is read
         (cal,) = [c for c in frame.context.camera_calibrations if c.name == 2]  # FRONT_LEFT
@@ -181,8 +181,8 @@ def test_a_bad_calibration_is_a_letter_naming_the_record_and_costs_only_its_boxe
     assert "FRONT" in set(boxes.column("camera").to_pylist())
 
 
-def test_an_embedded_cameras_images_are_left_to_the_embedding_stage(small_world, tmp_path):
-    source = list_sources(str(small_world / "training_0000.tar"))[0]
+def test_an_embedded_cameras_images_are_left_to_the_embedding_stage(small_training, tmp_path):
+    source = list_sources(str(small_training / "training_0000.tar"))[0]
     store = tmp_path / "store"
     previews = process_segment(source, stage(store))  # every camera previewed here
     front = fs.segment_file(str(store), schema.IMAGES, previews.segment,

@@ -20,8 +20,8 @@ PREVIEW_WIDTH = 64  # below the small world's 160 px, so previews are really dow
 
 
 @pytest.fixture(scope="module")
-def segment(small_world):
-    source = list_sources(str(small_world / "training_0000.tar"))[0]
+def segment(small_training):
+    source = list_sources(str(small_training / "training_0000.tar"))[0]
     indexed = list(read_frames(source))
     records = frames_to_records(indexed[0][1].context.name, indexed)
     return indexed, records
