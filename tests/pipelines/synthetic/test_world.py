@@ -207,10 +207,11 @@ def test_curved_roads_give_lateral_acceleration(segments: list[Segment]) -> None
         assert np.corrcoef(seg.truth.accel_lat_mps2[on], expected[on])[0, 1] > 0.9
 
 
-def test_brake_lights_come_on_before_the_deceleration() -> None:
+def test_brake_lights_come_on_before_the_deceleration(segments) -> None:
     # The lead's brake lights are lit at the first frame of each braking manoeuvre; its
     # deceleration passes 1 m/s^2 only frames later.
-    seg = simulate_segment(2, 199, scenario="hard_brake")
+    seg = segments[CASES.index((2, "hard_brake"))]
+    assert seg.truth.scenario == "hard_brake"
     lead = next(x for x in seg.truth.lead_id if x)
     lit, decel = [], []
     for f in seg.frames:
