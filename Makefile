@@ -86,15 +86,23 @@ cluster: $(STAMP)
 cluster-down: $(STAMP)
 	@$(BIN)/python -m pipelines.dask_cluster down --dir $(CLUSTER_DIR)
 
+# Both test targets run in TEST_WORKERS processes (pytest-xdist; auto: one per CPU core, 0 runs in
+# this process). --dist loadfile keeps each module's tests in one worker, so a module's
+# fixtures are built once; the tests use free ports and their own tmp folders.
+TEST_WORKERS ?= auto
+PYTEST_WORKERS = -n $(TEST_WORKERS) --dist loadfile
+
 # The whole suite (the slow tests run the ETL, train models, start servers and browsers).
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(PYTEST_WORKERS)
 
-# Everything but the tests marked slow, for the edit-test loop (about a minute on 2 cores).
-# No fast test uses the schemathesis, hypothesis or anyio pytest plugins; not loading them
-# saves their import and pytest's assertion rewriting of their ~250 modules.
+# Everything but the tests marked slow, for the edit-test loop (under a minute on 2 cores).
+# Modules marked slow as a whole are not even imported (tests/conftest.py). No fast test uses
+# the schemathesis, hypothesis or anyio pytest plugins; not loading them saves their import
+# and pytest's assertion rewriting of their ~250 modules.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow" -p no:schemathesis -p no:hypothesispytest -p no:anyio
+	$(BIN)/python -m pytest -q $(PYTEST_WORKERS) -m "not slow" \
+		-p no:schemathesis -p no:hypothesispytest -p no:anyio
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
