@@ -14,11 +14,46 @@ record can be skipped and reading go on.
 from __future__ import annotations
 
 import struct
+import sys
 from collections.abc import Callable, Iterator
 from typing import BinaryIO
 
-import crc32c
 
+def _load_crc32c() -> Callable[[bytes | memoryview], int]:
+    """The ``crc32c`` package's C function, loaded without running the package's ``__init__``.
+
+    That ``__init__`` looks its own version up with ``importlib.metadata`` and imports its
+    command line (argparse): ~0.1 s of ``drivecast inspect``'s start-up, for a version string
+    nobody reads. The extension module is loaded from the package's folder as the package
+    itself loads it; any other layout (another release of crc32c) takes the ordinary import.
+    """
+    if "crc32c" not in sys.modules:
+        import importlib.machinery
+        import importlib.util
+        import os.path
+
+        try:
+            spec = importlib.util.find_spec("crc32c")
+            folders = list(spec.submodule_search_locations or []) if spec else []
+        except (ImportError, ValueError):
+            folders = []
+        for folder in folders:
+            for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+                path = os.path.join(folder, "_crc32c" + suffix)
+                if not os.path.isfile(path):
+                    continue
+                ext = importlib.util.spec_from_file_location("crc32c._crc32c", path)
+                if ext is None or ext.loader is None:
+                    continue
+                module = importlib.util.module_from_spec(ext)
+                ext.loader.exec_module(module)
+                return module.crc32c
+    import crc32c
+
+    return crc32c.crc32c
+
+
+_crc32c = _load_crc32c()
 _MASK_DELTA = 0xA282EAD8
 _U64 = struct.Struct("<Q")
 _U32 = struct.Struct("<I")
@@ -60,7 +95,7 @@ class RecordError(ValueError):
 
 def crc32c_unmasked(data: bytes | memoryview) -> int:
     """The plain CRC-32C (Castagnoli) of ``data``, before TFRecord's masking."""
-    return crc32c.crc32c(data)
+    return _crc32c(data)
 
 
 def mask_crc(crc: int) -> int:
@@ -70,7 +105,7 @@ def mask_crc(crc: int) -> int:
 
 def masked_crc(data: bytes | memoryview) -> int:
     """The masked CRC-32C that TFRecord stores."""
-    return mask_crc(crc32c.crc32c(data))
+    return mask_crc(_crc32c(data))
 
 
 def encode_record(data: bytes) -> bytes:

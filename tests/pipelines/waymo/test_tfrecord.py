@@ -140,3 +140,28 @@ def test_record_error_pickles_whole():
         == str(err)
         == "gs://b/x.tar/seg.tfrecord: record 7 at byte 1234: data CRC mismatch"
     )
+
+
+@pytest.mark.parametrize("package_first", [False, True], ids=["extension alone", "package"])
+def test_crc32c_is_the_same_however_it_was_loaded(package_first):
+    """tfrecord loads crc32c's C function without the package's __init__ (start-up), or takes
+    the package's when it is already imported: the check value is the same either way."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        ("import crc32c\n" if package_first else "") + "import sys\n"
+        "from pipelines.waymo.tfrecord import crc32c_unmasked\n"
+        "print(hex(crc32c_unmasked(b'123456789')), 'importlib.metadata' in sys.modules)\n"
+    )
+    repo = str(Path(__file__).resolve().parents[3])
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": repo},
+        timeout=60,
+    )
+    assert proc.stdout.split() == ["0xe3069283", str(package_first)], proc.stderr
