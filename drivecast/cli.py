@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import logging
 import os
 import sys
 
@@ -37,9 +36,30 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "visualize": ("serving.visualize", "write a segment's video: camera, front-car box, plots"),
     "serve": ("serving.cli", "serve the registry's models over HTTP (KServe-style API)"),
 }
+# Verbs that neither log nor call anything that does: logging is not configured for them, so the
+# ``logging`` package (~15 ms of imports) is never loaded (``inspect``'s start-up, issue 9).
+UNLOGGED_VERBS = frozenset({"inspect"})
 INTERRUPTED = 130
 INTERNAL_ERROR = 1
 BROKEN_PIPE = 141  # 128 + SIGPIPE
+
+
+class _HelpFormatter(argparse.HelpFormatter):
+    """argparse's formatter, the terminal's width found as ``shutil.get_terminal_size`` finds it
+    but without importing ``shutil`` (with bz2 and lzma), which argparse does for the formatter
+    it makes for every argument added: a few ms of each start-up (issue 9)."""
+
+    def __init__(self, prog: str, indent_increment: int = 2, max_help_position: int = 24):
+        try:
+            columns = int(os.environ.get("COLUMNS", 0))
+        except ValueError:
+            columns = 0
+        if columns <= 0:
+            try:
+                columns = os.get_terminal_size(sys.__stdout__.fileno()).columns
+            except (AttributeError, ValueError, OSError):
+                columns = 0
+        super().__init__(prog, indent_increment, max_help_position, (columns or 80) - 2)
 
 
 def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
@@ -47,6 +67,7 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="drivecast",
         description="drivecast: Waymo driving logs into a feature store and car-following models.",
+        formatter_class=_HelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"drivecast {__version__}")
     parser.add_argument(
@@ -54,7 +75,9 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, (module_name, help_text) in COMMANDS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
+        p = sub.add_parser(
+            name, help=help_text, description=help_text, formatter_class=_HelpFormatter
+        )
         if name == verb:
             module = importlib.import_module(module_name)
             module.configure(p)
@@ -62,11 +85,16 @@ def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-class _QuietBeamImport(logging.Filter):
-    """Drops Beam's import-time notice that the optional GCP client libraries are absent."""
+def _configure_logging() -> None:
+    """Warnings and errors as ``LEVEL logger: message`` on stderr, without Beam's import-time
+    notice that the optional GCP client libraries are absent."""
+    import logging
 
-    def filter(self, record: logging.LogRecord) -> bool:
-        return "apitools not found" not in record.getMessage()
+    logging.basicConfig(format="%(levelname)s %(name)s: %(message)s")
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(
+            lambda record: "apitools not found" not in record.getMessage()  # Beam's notice
+        )
 
 
 def _silence_stdout() -> None:
@@ -80,13 +108,12 @@ def _silence_stdout() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(format="%(levelname)s %(name)s: %(message)s")
-    for handler in logging.getLogger().handlers:
-        handler.addFilter(_QuietBeamImport())
     argv = sys.argv[1:] if argv is None else list(argv)
+    verb = next((a for a in argv if not a.startswith("-")), None)
+    if verb not in UNLOGGED_VERBS:
+        _configure_logging()  # before the verb's module is imported: it may log on import
     debug = "--debug" in argv[: next((i for i, a in enumerate(argv) if a in COMMANDS), len(argv))]
     try:
-        verb = next((a for a in argv if not a.startswith("-")), None)
         args = build_parser(verb if verb in COMMANDS else None).parse_args(argv)
         code = int(args._module.run(args) or 0)
         sys.stdout.flush()  # a closed pipe shows here, inside the handler, not at exit
