@@ -20,10 +20,8 @@ import importlib.util
 import io
 import os.path
 import posixpath
-import tarfile
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import BinaryIO
+from typing import BinaryIO, NamedTuple
 
 # Schemes whose Beam filesystem needs an extra, and a module that the extra installs.
 _SCHEME_EXTRAS: dict[str, tuple[str, str]] = {
@@ -31,6 +29,9 @@ _SCHEME_EXTRAS: dict[str, tuple[str, str]] = {
     "s3": ("aws", "boto3"),
 }
 _GLOB_CHARS = frozenset("*?[")
+# tarfile.BLOCKSIZE: tarfile itself is imported only to list a tar (a plain .tfrecord, the
+# common input of ``drivecast inspect``, never needs it).
+_TAR_BLOCK = 512
 
 
 class MissingFilesystemError(ImportError):
@@ -38,8 +39,12 @@ class MissingFilesystemError(ImportError):
     not installed, or (s3://) credentials that are not configured."""
 
 
-@dataclass(frozen=True)
-class SegmentSource:
+# The records below are NamedTuples (immutable, hashable, picklable) rather than dataclasses:
+# ``dataclasses`` imports ``inspect`` and ``ast``, ~10-20 ms of ``drivecast inspect``'s start-up,
+# which imports this module to read one file.
+
+
+class SegmentSource(NamedTuple):
     """One segment file: a plain ``.tfrecord`` file, or one member of a ``.tar``.
 
     ``path`` is the file as FileSystems names it (local path or URL); ``member`` the member's
@@ -234,8 +239,7 @@ def _is_input_name(path: str) -> bool:
     return is_tar(path.rstrip("/")) or is_segment_name(path)
 
 
-@dataclass(frozen=True)
-class InputProblem:
+class InputProblem(NamedTuple):
     """A file, or part of one, that cannot be read as segments (a dead letter of the listing).
 
     ``source``: the file, or ``file/member``. ``environmental``: an I/O failure (permission,
@@ -247,7 +251,6 @@ class InputProblem:
     environmental: bool = False
 
 
-@dataclass
 class InputListing:
     """What the inputs hold: the segment sources, what could not be read, what was skipped.
 
@@ -256,10 +259,25 @@ class InputListing:
     files by name (``LICENSE``), as ``path/member``.
     """
 
-    sources: list[SegmentSource] = field(default_factory=list)
-    problems: list[InputProblem] = field(default_factory=list)
-    skipped: list[str] = field(default_factory=list)
-    files: list[str] = field(default_factory=list)
+    __slots__ = ("sources", "problems", "skipped", "files")
+
+    def __init__(
+        self,
+        sources: list[SegmentSource] | None = None,
+        problems: list[InputProblem] | None = None,
+        skipped: list[str] | None = None,
+        files: list[str] | None = None,
+    ):
+        self.sources = [] if sources is None else sources
+        self.problems = [] if problems is None else problems
+        self.skipped = [] if skipped is None else skipped
+        self.files = [] if files is None else files
+
+    def __repr__(self) -> str:
+        return (
+            f"InputListing(sources={self.sources!r}, problems={self.problems!r}, "
+            f"skipped={self.skipped!r}, files={self.files!r})"
+        )
 
     def extend(self, other: InputListing) -> None:
         self.sources.extend(other.sources)
@@ -270,12 +288,12 @@ class InputListing:
 
 def _blocks(size: int) -> int:
     """Bytes a member of ``size`` bytes occupies in a tar (whole 512-byte blocks)."""
-    return -(-size // tarfile.BLOCKSIZE) * tarfile.BLOCKSIZE
+    return -(-size // _TAR_BLOCK) * _TAR_BLOCK
 
 
 def _is_zero_block(stream: BinaryIO, offset: int) -> bool:
     stream.seek(offset)
-    return not stream.read(tarfile.BLOCKSIZE).strip(b"\0")
+    return not stream.read(_TAR_BLOCK).strip(b"\0")
 
 
 def _stream_size(stream: BinaryIO) -> int:
@@ -299,9 +317,11 @@ def list_tar_members(
     of the bytes present, with ``missing_bytes`` set). ``path`` names the tar in the sources
     and problems; ``size`` is its length in bytes (found by seeking when not given).
     """
+    import tarfile
+
     out = InputListing(files=[path])
     size = _stream_size(stream) if size is None else size
-    first = stream.read(tarfile.BLOCKSIZE)
+    first = stream.read(_TAR_BLOCK)
     if not first.strip(b"\0"):
         out.problems.append(InputProblem(path, "tar file holds no member files"))
         return out
