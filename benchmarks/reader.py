@@ -13,8 +13,9 @@ Legs, frames/s, each a full pass over the file, the same fields touched after pa
 - ``etl read``: ``read_frames(fields=SEGMENT_FIELDS)``, the ETL's read path;
 - ``etl read, tar member``: the same from the tar (target: within 5 % of the file);
 - ``inspect --json``: the whole ``drivecast inspect --json FILE > /dev/null`` in a fresh
-  interpreter, start-up included; its start-up alone is ``inspect`` on a 1-frame file, beside
-  ``python -c pass`` (the interpreter's own start, which no CLI can beat);
+  interpreter, start-up included; its start-up alone is ``inspect`` on a 1-frame file (and on
+  a tar of one 1-frame member), beside ``python -c pass`` (the interpreter's own start, which
+  no CLI can beat);
 - ``tf.data``: Waymo's tutorial path (``TFRecordDataset`` + ``ParseFromString``) when
   TensorFlow is importable, else reported as skipped.
 
@@ -24,6 +25,7 @@ comes and goes on a shared machine hits both alike).
 
     .venv/bin/python benchmarks/reader.py               # 60 frames, 7 repetitions
     .venv/bin/python benchmarks/reader.py --quick       # 8 frames, 3 repetitions
+    .venv/bin/python benchmarks/reader.py --startup-only --repeats 15  # start-up legs alone
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ RECORD_BYTES = 4_900_000
 LABELS = 50
 CAMERAS = (1, 2, 3, 4, 5)
 SEGMENT = "12345678901234567890_1000_000_1020_000"
-STARTUP_LEGS = ("inspect start-up", "python -c pass")
+STARTUP_LEGS = ("inspect start-up", "inspect start-up, tar", "python -c pass")
 
 
 def build_record(
@@ -89,13 +91,34 @@ def build_record(
     return head + b"".join(lasers)
 
 
-def write_inputs(folder: Path, frames: int) -> tuple[Path, Path, Path]:
-    """(segment file, tar holding it, a 1-frame file) under ``folder``."""
+def _write_tar(tar_path: Path, member: str, path: Path) -> None:
+    """A tar holding ``path`` as ``member``, written with large writes."""
+    info = tarfile.TarInfo(member)
+    info.size = path.stat().st_size
+    with open(tar_path, "wb") as out, open(path, "rb") as f:
+        out.write(info.tobuf(format=tarfile.GNU_FORMAT))
+        shutil.copyfileobj(f, out, 64 << 20)
+        out.write(b"\0" * ((-info.size) % tarfile.BLOCKSIZE + 2 * tarfile.BLOCKSIZE))
+
+
+def write_tiny(folder: Path, pool: bytes) -> tuple[Path, Path]:
+    """(a 1-frame file, a tar holding it) under ``folder``: the start-up legs' inputs."""
+    from pipelines.waymo.tfrecord import encode_record
+
+    folder.mkdir(parents=True, exist_ok=True)
+    tiny, tiny_tar = folder / "tiny.tfrecord", folder / "tiny.tar"
+    tiny.write_bytes(encode_record(build_record(0, pool, image_bytes=1000, record_bytes=0)))
+    _write_tar(tiny_tar, f"segment-{SEGMENT}_with_camera_labels.tfrecord", tiny)
+    return tiny, tiny_tar
+
+
+def write_inputs(folder: Path, frames: int) -> tuple[Path, Path, Path, Path]:
+    """(segment file, tar holding it, a 1-frame file, a tar of that) under ``folder``."""
     from pipelines.waymo.tfrecord import encode_record
 
     folder.mkdir(parents=True, exist_ok=True)
     member = f"segment-{SEGMENT}_with_camera_labels.tfrecord"
-    path, tar_path, tiny = folder / member, folder / "training_0000.tar", folder / "tiny.tfrecord"
+    path, tar_path = folder / member, folder / "training_0000.tar"
     pool = random.Random(0).randbytes(8_000_000)
     with open(path, "wb") as f:
         for i in range(frames):
@@ -103,14 +126,8 @@ def write_inputs(folder: Path, frames: int) -> tuple[Path, Path, Path]:
     # The tar is written with large writes, as the segment file is: the page cache keeps a
     # file written in 16 KB pieces (tarfile's copy buffer) in small folios, which read back
     # ~20-40 % slower whoever reads them, and that would be measured instead of the reader.
-    info = tarfile.TarInfo(member)
-    info.size = path.stat().st_size
-    with open(tar_path, "wb") as out, open(path, "rb") as f:
-        out.write(info.tobuf(format=tarfile.GNU_FORMAT))
-        shutil.copyfileobj(f, out, 64 << 20)
-        out.write(b"\0" * ((-info.size) % tarfile.BLOCKSIZE + 2 * tarfile.BLOCKSIZE))
-    tiny.write_bytes(encode_record(build_record(0, pool, image_bytes=1000, record_bytes=0)))
-    return path, tar_path, tiny
+    _write_tar(tar_path, member, path)
+    return (path, tar_path, *write_tiny(folder, pool))
 
 
 def touch(frame) -> int:
@@ -196,6 +213,47 @@ def _timed(fn, *args) -> tuple[float, int]:
     return time.perf_counter() - t0, n
 
 
+def _alternate(legs: dict, repeats: int, frames: int) -> dict[str, list[float]]:
+    """Each leg once to warm the page cache and the imports, then ``repeats`` repetitions in
+    alternating order; seconds per leg per repetition. A leg returns (seconds, frames read)."""
+    for fn in legs.values():
+        fn()
+    times: dict[str, list[float]] = {k: [] for k in legs}
+    names = list(legs)
+    for rep in range(repeats):
+        for name in names if rep % 2 == 0 else names[::-1]:
+            seconds, n = legs[name]()
+            want = 1 if name in STARTUP_LEGS else frames
+            if n != want:
+                raise SystemExit(f"{name} read {n} frames, not {want}")
+            times[name].append(seconds)
+    return times
+
+
+def _startup_legs(tiny: Path, tiny_tar: Path) -> dict:
+    return {
+        "inspect start-up": lambda: (inspect_cli(tiny), 1),
+        "inspect start-up, tar": lambda: (inspect_cli(tiny_tar), 1),
+        "python -c pass": lambda: (interpreter_start(), 1),
+    }
+
+
+def _print_startup(med: dict[str, float], steady: str) -> None:
+    print(
+        f"  inspect start-up (1 small frame, whole CLI) {med['inspect start-up']:.3f} s, from a "
+        f"tar {med['inspect start-up, tar']:.3f} s (target < 0.3; python -c pass "
+        f"{med['python -c pass']:.3f} s){steady}"
+    )
+
+
+def _print_runs(times: dict[str, list[float]]) -> None:
+    print(
+        "  all runs (s): "
+        + " | ".join(f"{k} " + " ".join(f"{x:.3f}" for x in v) for k, v in times.items())
+    )
+    print("load average (1, 5, 15 min) at end: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cache", default=DEFAULT_CACHE, help="where the input is written")
@@ -203,9 +261,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--keep", action="store_true", help="keep the input files")
     p.add_argument("--quick", action="store_true", help="smoke run: 8 frames, 3 repetitions")
+    p.add_argument(
+        "--startup-only",
+        action="store_true",
+        help="only the start-up legs (inspect on 1-frame inputs, python -c pass): no big file",
+    )
     args = p.parse_args(argv)
     if args.quick:
         args.frames, args.repeats = 8, 3
+
+    folder = Path(args.cache) / "reader"
+    if args.startup_only:
+        try:
+            legs = _startup_legs(*write_tiny(folder, random.Random(0).randbytes(100_000)))
+            times = _alternate(legs, args.repeats, 1)
+        finally:
+            if not args.keep:
+                shutil.rmtree(folder, ignore_errors=True)
+        print(
+            f"start-up only | median of {args.repeats} alternating runs | load average "
+            f"{os.getloadavg()[0]:.2f}"
+        )
+        _print_startup({k: statistics.median(v) for k, v in times.items()}, "")
+        _print_runs(times)
+        return 0
 
     from pipelines.waymo.sources import list_sources
 
@@ -216,12 +295,11 @@ def main(argv: list[str] | None = None) -> int:
     except ImportError:
         have_tf = False
 
-    folder = Path(args.cache) / "reader"
     print(
         f"writing {args.frames} records of ~{RECORD_BYTES / 1e6:.1f} MB to {folder} ...",
         file=sys.stderr,
     )
-    path, tar_path, tiny = write_inputs(folder, args.frames)
+    path, tar_path, tiny, tiny_tar = write_inputs(folder, args.frames)
     try:
         file_source = list_sources(str(path))[0]
         (tar_source,) = list_sources(str(tar_path))
@@ -230,21 +308,11 @@ def main(argv: list[str] | None = None) -> int:
             "etl read": lambda: _timed(etl_read, file_source),
             "etl read, tar member": lambda: _timed(etl_read, tar_source),
             "inspect --json (CLI)": lambda: (inspect_cli(path), args.frames),
-            "inspect start-up": lambda: (inspect_cli(tiny), 1),
-            "python -c pass": lambda: (interpreter_start(), 1),
+            **_startup_legs(tiny, tiny_tar),
         }
         if have_tf:
             legs["tf.data"] = lambda: _timed(tf_data, path)
-        for fn in legs.values():  # warm the page cache and the imports
-            fn()
-        times: dict[str, list[float]] = {k: [] for k in legs}
-        names = list(legs)
-        for rep in range(args.repeats):
-            for name in names if rep % 2 == 0 else names[::-1]:
-                seconds, n = legs[name]()
-                if n != (1 if name in STARTUP_LEGS else args.frames):
-                    raise SystemExit(f"{name} read {n} frames, not {args.frames}")
-                times[name].append(seconds)
+        times = _alternate(legs, args.repeats, args.frames)
         size = os.path.getsize(path)
     finally:
         if not args.keep:
@@ -266,27 +334,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {name:24s} {rate:8.1f} frames/s  {ratio(name, 'bare loop'):5.2f}x bare{vs_tf}")
     if not have_tf:
         print("  tf.data                  skipped: TensorFlow is not importable here")
-    startup = med["inspect start-up"]
-    work = med["inspect --json (CLI)"] - startup
+    work = med["inspect --json (CLI)"] - med["inspect start-up"]
     steady = (
         f"inspect without it {args.frames / work:.1f} frames/s, "
         f"{args.frames / work / fps['bare loop']:.2f}x bare"
         if work > 0
         else "the file is too small to tell inspect's reading from its start-up"
     )
-    print(
-        f"  inspect start-up (1 small frame, whole CLI) {startup:.3f} s (target < 0.3; "
-        f"python -c pass {med['python -c pass']:.3f} s); {steady}"
-    )
+    _print_startup(med, f"; {steady}")
     print(
         f"  tar member / plain file: {ratio('etl read, tar member', 'etl read'):.3f} "
         "(target within 5 %)"
     )
-    print(
-        "  all runs (s): "
-        + " | ".join(f"{k} " + " ".join(f"{x:.3f}" for x in v) for k, v in times.items())
-    )
-    print("load average (1, 5, 15 min) at end: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
+    _print_runs(times)
     return 0
 
 
