@@ -14,8 +14,10 @@ exit status 2; a fit that diverges is exit status 1.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import sys
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 VERBS = ("train", "evaluate", "report", "models")
@@ -32,11 +34,66 @@ def _positive_int(text: str) -> int:
     return n
 
 
-def configure(parser: argparse.ArgumentParser) -> None:
+class UserError(Exception):
+    """A mistake of the command line or of the data it names: one line, exit 2."""
+
+
+def bind_verb(parser: argparse.ArgumentParser, verbs: tuple[str, ...], module: str) -> str:
+    """The verb a subparser is for (the last word of its ``prog``), recorded in the parsed
+    arguments as ``_verb`` for ``dispatch``; ValueError if ``module`` does not serve it."""
     verb = parser.prog.split()[-1]
-    if verb not in VERBS:
-        raise ValueError(f"training.cli serves {VERBS}, not {verb!r}")
+    if verb not in verbs:
+        raise ValueError(f"{module} serves {verbs}, not {verb!r}")
     parser.set_defaults(_verb=verb)
+    return verb
+
+
+def dispatch(
+    args: argparse.Namespace, verbs: Mapping[str, Callable[[argparse.Namespace], int]]
+) -> int:
+    """Run ``verbs[args._verb](args)``, the ``drivecast`` logger's progress lines shown (INFO).
+
+    A ``UserError`` is one line on stderr, ``drivecast VERB: message``, and exit status 2;
+    with ``--debug`` it propagates (drivecast/cli.py prints its traceback).
+    """
+    logger = logging.getLogger("drivecast")
+    if logger.level == logging.NOTSET:
+        logger.setLevel(logging.INFO)  # the progress lines
+    verb = args._verb
+    try:
+        return verbs[verb](args)
+    except UserError as exc:
+        if getattr(args, "debug", False):
+            raise
+        print(f"drivecast {verb}: {exc}", file=sys.stderr)
+        return 2
+
+
+@contextlib.contextmanager
+def config_errors(flags: Mapping[str, str] | None = None) -> Iterator[None]:
+    """A config that cannot be built inside becomes a ``UserError`` of one line: the file's
+    own problem (``ConfigError``, which names the file), or pydantic's first error as
+    ``field: message (got value)``. ``flags`` maps a field set by a flag to the flag's name,
+    so that the user reads what they typed (``--model``, not ``models``)."""
+    from pydantic import ValidationError
+
+    from drivecast.config import ConfigError
+
+    try:
+        yield
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        field = ".".join(str(p) for p in err["loc"]) or "config"
+        msg = err["msg"].removeprefix("Value error, ")  # pydantic's prefix of a validator's
+        raise UserError(
+            f"{(flags or {}).get(field, field)}: {msg} (got {err['input']!r})"
+        ) from None
+    except ConfigError as exc:
+        raise UserError(exc) from None
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    verb = bind_verb(parser, VERBS, "training.cli")
     {
         "train": _configure_train,
         "evaluate": _configure_evaluate,
@@ -192,23 +249,9 @@ def _configure_models(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    logger = logging.getLogger("drivecast")
-    if logger.level == logging.NOTSET:
-        logger.setLevel(logging.INFO)  # the progress lines
-    verb = args._verb
-    try:
-        return {"train": _train, "evaluate": _evaluate, "report": _report, "models": _models}[verb](
-            args
-        )
-    except UserError as exc:
-        if getattr(args, "debug", False):
-            raise
-        print(f"drivecast {verb}: {exc}", file=sys.stderr)
-        return 2
-
-
-class UserError(Exception):
-    """A mistake of the command line or of the data it names: one line, exit 2."""
+    return dispatch(
+        args, {"train": _train, "evaluate": _evaluate, "report": _report, "models": _models}
+    )
 
 
 def _check_store(store: str, verb: str, frames: bool = True) -> None:
@@ -221,8 +264,6 @@ def _check_store(store: str, verb: str, frames: bool = True) -> None:
 
 def config_from_args(args: argparse.Namespace):
     """The TrainingConfig of ``--config`` and the flags; UserError naming a bad field."""
-    from pydantic import ValidationError
-
     from drivecast.config import load_config
     from training.config import TrainingConfig
 
@@ -248,17 +289,13 @@ def config_from_args(args: argparse.Namespace):
     }
     if args.model is not None:
         overrides["models"] = [m.strip() for m in args.model.split(",") if m.strip()]
-    try:
+    flags = {  # a value that came from a flag is named as the flag
+        k: "--model" if k == "models" else "--" + k.replace("_", "-")
+        for k, v in overrides.items()
+        if v is not None
+    }
+    with config_errors(flags):
         return load_config(TrainingConfig, args.config, overrides)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err["loc"]) or "config"
-        if overrides.get(field) is not None:  # the value came from a flag: name the flag
-            field = "--model" if field == "models" else "--" + field.replace("_", "-")
-        msg = err["msg"].removeprefix("Value error, ")  # pydantic's prefix of a validator's
-        raise UserError(f"{field}: {msg} (got {err['input']!r})") from None
-    except (OSError, ValueError) as exc:  # a missing or broken --config file
-        raise UserError(f"--config {args.config}: {exc}") from None
 
 
 def _train(args: argparse.Namespace) -> int:

@@ -12,20 +12,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import signal
 import sys
 from typing import Any
+
+from training.cli import UserError, bind_verb, config_errors, dispatch
 
 VERBS = ("retrain", "schedule", "runs")
 BUSY = 75  # EX_TEMPFAIL
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    verb = parser.prog.split()[-1]
-    if verb not in VERBS:
-        raise ValueError(f"training.cycle_cli serves {VERBS}, not {verb!r}")
-    parser.set_defaults(_verb=verb)
+    verb = bind_verb(parser, VERBS, "training.cycle_cli")
     if verb == "runs":
         _configure_runs(parser)
         return
@@ -72,22 +70,16 @@ def _configure_runs(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--store", default="data/store", help="default: %(default)s")
 
 
-class UserError(Exception):
-    """A mistake of the command line: one line, exit 2."""
-
-
 def config_from_args(args: argparse.Namespace):
     """The CycleConfig of ``--config`` and the flags; UserError naming a bad field."""
-    from pydantic import ValidationError
-
-    from drivecast.config import ConfigError, load_config
+    from drivecast.config import load_config
     from training.cycle_config import CycleConfig
 
     top = {k: getattr(args, k, None) for k in ("input", "store", "models_dir", "force",
                                                  "rebase_benchmark")}  # fmt: skip
     if args.challengers is not None:
         top["challengers"] = [c.strip() for c in args.challengers.split(",") if c.strip()]
-    try:
+    with config_errors():
         base = load_config(CycleConfig, args.config, {})
         data = base.model_dump(mode="json", exclude_unset=True)
         data |= {k: v for k, v in top.items() if v is not None}
@@ -106,26 +98,10 @@ def config_from_args(args: argparse.Namespace):
                 schedule["cron"] = None
         data |= {"training": training, "etl": etl, "schedule": schedule}
         return CycleConfig.model_validate(data)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err["loc"]) or "config"
-        raise UserError(f"{field}: {err['msg'].removeprefix('Value error, ')}") from None
-    except ConfigError as exc:
-        raise UserError(exc) from None
 
 
 def run(args: argparse.Namespace) -> int:
-    logger = logging.getLogger("drivecast")
-    if logger.level == logging.NOTSET:
-        logger.setLevel(logging.INFO)  # the progress lines
-    verb = args._verb
-    try:
-        return {"retrain": _retrain, "schedule": _schedule, "runs": _runs}[verb](args)
-    except UserError as exc:
-        if getattr(args, "debug", False):
-            raise
-        print(f"drivecast {verb}: {exc}", file=sys.stderr)
-        return 2
+    return dispatch(args, {"retrain": _retrain, "schedule": _schedule, "runs": _runs})
 
 
 def _check_inputs(cfg) -> None:
