@@ -130,22 +130,18 @@ class CycleConfig(_Strict):
     def _etl_keys(cls, v: dict[str, Any]) -> dict[str, Any]:
         from drivecast.config import ETLConfig
 
-        own = sorted(_ETL_OWN & set(v))
-        if own:
-            raise ValueError(f"{own[0]} is the cycle's own setting: give it at the top level")
-        _check(ETLConfig, v)
-        return v
+        return _section(
+            ETLConfig, v, _ETL_OWN, "is the cycle's own setting: give it at the top level"
+        )
 
     @field_validator("training")
     @classmethod
     def _training_keys(cls, v: dict[str, Any]) -> dict[str, Any]:
         from training.config import TrainingConfig
 
-        own = sorted(_TRAINING_OWN & set(v))
-        if own:
-            raise ValueError(f"{own[0]} is decided by the cycle, not a training setting here")
-        _check(TrainingConfig, v)
-        return v
+        return _section(
+            TrainingConfig, v, _TRAINING_OWN, "is decided by the cycle, not a training setting here"
+        )
 
     def etl_config(self, store_settings: dict[str, Any]):
         """The ETLConfig of this cycle: ETLConfig's defaults, then ``store_settings`` (the
@@ -171,8 +167,15 @@ class CycleConfig(_Strict):
         return json.dumps(self.model_dump(mode="json"), sort_keys=True)
 
 
-def _check(model: type[BaseModel], data: dict[str, Any]) -> None:
-    """ValueError naming the first bad key of ``data`` as a partial ``model``."""
+def _section(
+    model: type[BaseModel], data: dict[str, Any], own: frozenset[str], own_reason: str
+) -> dict[str, Any]:
+    """``data`` (a section of the cycle's config: the keys of a partial ``model``), checked:
+    ValueError naming the first key the cycle sets itself (``own``, with ``own_reason``), else
+    the first unknown key, else the first bad value."""
+    taken = sorted(own & set(data))
+    if taken:
+        raise ValueError(f"{taken[0]} {own_reason}")
     fields = model.model_fields
     unknown = sorted(set(data) - set(fields))
     if unknown:
@@ -183,3 +186,4 @@ def _check(model: type[BaseModel], data: dict[str, Any]) -> None:
         err = exc.errors()[0]
         where = ".".join(str(p) for p in err["loc"])
         raise ValueError(f"{where}: {err['msg']}") from None
+    return data
