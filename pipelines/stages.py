@@ -163,26 +163,15 @@ class EmbedDoFn(beam.DoFn):
 
 class EmbedImages(beam.PTransform):
     """EmbedUnit → EmbedOutcome: references fan out, bytes are read where embedded (and
-    previewed, for units with ``images``; ``metadata`` goes into those files)."""
+    previewed, for units with ``images``; ``metadata`` goes into those files). Takes
+    ``EmbedDoFn``'s arguments."""
 
-    def __init__(
-        self,
-        spec: dict,
-        store: str,
-        batch_size: int,
-        expected: int = 0,
-        metadata: dict[str, str] | None = None,
-    ):
+    def __init__(self, *args, **kwargs):
         super().__init__()
-        self.spec = spec
-        self.store = store
-        self.batch_size = batch_size
-        self.expected = expected
-        self.metadata = metadata
+        self.embed = EmbedDoFn(*args, **kwargs)
 
     def expand(self, units):
-        embed = EmbedDoFn(self.spec, self.store, self.batch_size, self.expected, self.metadata)
-        return units | "Fan out images" >> beam.Reshuffle() | "Embed" >> beam.ParDo(embed)
+        return units | "Fan out images" >> beam.Reshuffle() | "Embed" >> beam.ParDo(self.embed)
 
 
 class ETL(beam.PTransform):
