@@ -35,6 +35,7 @@ the same id, and a build whose manifest exists is skipped unless ``force``.
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import hashlib
 import io
 import json
@@ -42,8 +43,9 @@ import logging
 import os
 import shutil
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import pyarrow as pa
@@ -430,6 +432,22 @@ def build_dataset(
     return BuiltDataset(final, manifest, reused=False, _arrays=arrays, _keys=keys)
 
 
+def _dataset_files(
+    manifest: dict[str, Any], arrays: dict[tuple[str, str], np.ndarray], keys: pa.Table
+) -> list[tuple[tuple[str, ...], Callable[[BinaryIO], Any]]]:
+    """(path parts inside the dataset folder, a function writing the file to a binary stream)
+    of each file of a dataset, the manifest last: a folder with a manifest is a dataset."""
+    files: list[tuple[tuple[str, ...], Callable[[BinaryIO], Any]]] = [
+        ((split, f"{a}.npy"), functools.partial(np.save, arr=arrays[(split, a)]))
+        for split in DATASET_SPLITS
+        for a in ARRAYS
+    ]
+    text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
+    files.append(((FRAME_KEYS,), lambda f: pq.write_table(keys, f, compression=store.COMPRESSION)))
+    files.append(((MANIFEST,), lambda f: f.write(text.encode())))
+    return files
+
+
 def _write(
     final: str,
     manifest: dict[str, Any],
@@ -439,22 +457,25 @@ def _write(
 ) -> None:
     """Write the dataset folder under a temporary name, then rename it into place (on object
     storage: each file one upload, the manifest, which makes it a dataset, last)."""
+    files = _dataset_files(manifest, arrays, keys)
     if fsio.is_remote(final):
-        _upload(final, manifest, arrays, keys, force)
+        if not force and fsio.exists(fsio.join(final, MANIFEST)):
+            return  # another build of the same id finished first: same content
+        for parts, write in files:
+            buf = io.BytesIO()
+            write(buf)
+            fsio.write_bytes(fsio.join(final, *parts), buf.getvalue())
         return
     parent = os.path.dirname(final)
     os.makedirs(parent, exist_ok=True)
     # Hidden, so list_datasets never sees a folder still being written.
     tmp = os.path.join(parent, f".{os.path.basename(final)}{store.TMP_MARK}{uuid.uuid4().hex}")
     try:
-        for split in DATASET_SPLITS:
-            os.makedirs(os.path.join(tmp, split))
-            for a in ARRAYS:
-                np.save(os.path.join(tmp, split, f"{a}.npy"), arrays[(split, a)])
-        pq.write_table(keys, os.path.join(tmp, FRAME_KEYS), compression=store.COMPRESSION)
-        with open(os.path.join(tmp, MANIFEST), "w") as f:
-            json.dump(manifest, f, indent=2, sort_keys=True)
-            f.write("\n")
+        for parts, write in files:
+            path = os.path.join(tmp, *parts)
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            with open(path, "wb") as f:
+                write(f)
         old = None
         if os.path.exists(final):
             if not force and os.path.exists(os.path.join(final, MANIFEST)):
@@ -468,28 +489,6 @@ def _write(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-
-
-def _upload(
-    final: str,
-    manifest: dict[str, Any],
-    arrays: dict[tuple[str, str], np.ndarray],
-    keys: pa.Table,
-    force: bool,
-) -> None:
-    manifest_path = fsio.join(final, MANIFEST)
-    if not force and fsio.exists(manifest_path):
-        return  # another build of the same id finished first: same content
-    for split in DATASET_SPLITS:
-        for a in ARRAYS:
-            buf = io.BytesIO()
-            np.save(buf, arrays[(split, a)])
-            fsio.write_bytes(fsio.join(final, split, f"{a}.npy"), buf.getvalue())
-    sink = pa.BufferOutputStream()
-    pq.write_table(keys, sink, compression=store.COMPRESSION)
-    fsio.write_bytes(fsio.join(final, FRAME_KEYS), sink.getvalue().to_pybytes())
-    text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
-    fsio.write_bytes(manifest_path, text.encode())
 
 
 def load_dataset(
