@@ -46,6 +46,9 @@ def store_problem(store: str, frames: bool = True) -> str | None:
     holding no frames), and how to make it; None when it can."""
     make = f"drivecast etl --input 'TARS' --store {store} (make etl builds the synthetic sample)"
     if fsio.is_remote(store):
+        bucket = fsio.bucket_problem(store)
+        if bucket:
+            return bucket
         if frames and not fsio.glob(fsio.join(store, "frames", "**", "*.parquet")):
             return f"the store {store} holds no frames: fill it with {make}"
         return None

@@ -109,6 +109,20 @@ def exists(path: str) -> bool:
     return filesystem(path).exists(_bare(path))
 
 
+def bucket_problem(store: str) -> str | None:
+    """One line when ``store`` is on object storage in a bucket that does not exist (a typo,
+    or a bucket never made: a user's mistake, not the store's), naming it; else None."""
+    if not is_remote(store):
+        return None
+    bucket = _url(store, _bare(store).split("/", 1)[0])
+    if exists(bucket):
+        return None
+    return (
+        f"no bucket {bucket} for the store {store}: create the bucket (aws s3 mb {bucket}) "
+        "or name another store with --store"
+    )
+
+
 def isdir(path: str) -> bool:
     """A local folder; a remote store ``isdir`` always (a prefix exists once written to)."""
     return os.path.isdir(path) if not is_remote(path) else True

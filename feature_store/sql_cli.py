@@ -84,7 +84,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def store_problem(store_dir: str) -> str | None:
     """Why ``store_dir`` cannot be queried (one line), or None when it can."""
     if "://" in store_dir:
-        return None
+        from feature_store import fsio
+
+        bucket = fsio.bucket_problem(store_dir)
+        return f"error: {bucket}" if bucket else None
     if not os.path.exists(store_dir):
         return (
             f"error: store {store_dir!r} does not exist; create it with `make etl` or "
