@@ -19,38 +19,15 @@ from collections.abc import Iterable
 from typing import Any
 
 from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Frame, Label
+from pipelines.waymo.reader import image_sizes
 
 # Label.Type names without their "TYPE_" prefix: UNKNOWN, VEHICLE, PEDESTRIAN, SIGN, CYCLIST.
 LABEL_TYPES: dict[int, str] = {
     v.number: v.name.removeprefix("TYPE_") for v in Label.Type.DESCRIPTOR.values
 }
 
-
-_CAMERAS = {v.number: v.name for v in CameraName.Name.DESCRIPTOR.values}
 # The fields a summary reads; images are summarised from the record's bytes (image_sizes).
 SUMMARY_FIELDS = ("context", "timestamp_micros", "pose", "laser_labels")
-_IMAGES_FIELD = Frame.DESCRIPTOR.fields_by_name["images"].number
-
-
-def image_sizes(record: bytes | memoryview) -> list[tuple[str, int]]:
-    """``(camera name, JPEG size in bytes)`` of each image of a serialized Frame, read off the
-    wire (CameraImage ``name`` [1] and ``image`` [2]) without parsing or copying the JPEGs.
-    A camera code outside the enum reads as UNKNOWN, as protobuf parses it."""
-    from pipelines.waymo.reader import wire_fields
-
-    buf = memoryview(record)
-    out = []
-    for number, wire, _, value, end in wire_fields(buf):
-        if number != _IMAGES_FIELD or wire != 2:
-            continue
-        name, size = 0, 0
-        for inner, inner_wire, _, inner_value, inner_end in wire_fields(buf[value:end]):
-            if inner == 1 and inner_wire == 0:
-                name = inner_value
-            elif inner == 2 and inner_wire == 2:
-                size = inner_end - inner_value
-        out.append((_CAMERAS.get(name, "UNKNOWN"), size))
-    return out
 
 
 def frame_summary(frame: Frame, images: Iterable[tuple[str, int]] | None = None) -> dict[str, Any]:

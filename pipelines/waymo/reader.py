@@ -21,7 +21,7 @@ from typing import BinaryIO, Literal
 
 from google.protobuf.message import DecodeError
 
-from pipelines.waymo.protos.drivecast_waymo_pb2 import Frame
+from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Frame
 from pipelines.waymo.sources import SegmentSource
 from pipelines.waymo.tfrecord import RecordError, iter_indexed_records
 
@@ -31,6 +31,8 @@ Report = Callable[[RecordError], None]
 # Fields every parsed Frame must carry, and so every field selection keeps.
 _REQUIRED_FIELDS = frozenset({"context", "timestamp_micros"})
 _FRAME_FIELD_NUMBERS: dict[str, int] = {f.name: f.number for f in Frame.DESCRIPTOR.fields}
+_IMAGES_FIELD = _FRAME_FIELD_NUMBERS["images"]
+_CAMERAS = {v.number: v.name for v in CameraName.Name.DESCRIPTOR.values}
 
 
 def _check_frame(frame: Frame, path: str, index: int, offset: int | None) -> Frame:
@@ -113,6 +115,25 @@ def wire_fields(buf: memoryview) -> Iterator[tuple[int, int, int, int, int]]:
         if pos > size:
             raise DecodeError(f"field at byte {start} runs past the end of the message")
         yield key >> 3, wire_type, start, value, pos
+
+
+def image_sizes(record: bytes | memoryview) -> list[tuple[str, int]]:
+    """``(camera name, JPEG size in bytes)`` of each image of a serialized Frame, read off the
+    wire (CameraImage ``name`` [1] and ``image`` [2]) without parsing or copying the JPEGs.
+    A camera code outside the enum reads as UNKNOWN, as protobuf parses it."""
+    buf = memoryview(record)
+    out = []
+    for number, wire, _, value, end in wire_fields(buf):
+        if number != _IMAGES_FIELD or wire != 2:
+            continue
+        name, size = 0, 0
+        for inner, inner_wire, _, inner_value, inner_end in wire_fields(buf[value:end]):
+            if inner == 1 and inner_wire == 0:
+                name = inner_value
+            elif inner == 2 and inner_wire == 2:
+                size = inner_end - inner_value
+        out.append((_CAMERAS.get(name, "UNKNOWN"), size))
+    return out
 
 
 def kept_runs(data: bytes | memoryview, keep: frozenset[int]) -> list[memoryview]:
