@@ -372,7 +372,7 @@ def _run_pipeline(cfg: ETLConfig, work: Plan, test_pipeline=None) -> None:
         try:
             pipeline = test_pipeline or beam.Pipeline(options=pipeline_options(beam_args))
             spec = embedding_spec(cfg) if cameras else None
-            expected = len(work.work) * len(cameras) + len(work.to_embed)
+            expected = work.embedding_units(cameras)
             etl = ETL(stage_config(cfg), cameras, spec, cfg.batch_size, work.to_embed, expected)
             _ = pipeline | "Segments to process" >> beam.Create(work.work) | "ETL" >> etl
             runners.finish(pipeline.run())

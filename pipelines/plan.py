@@ -29,7 +29,7 @@ from feature_store import fsio
 from feature_store import store as fs
 from pipelines.dead_letters import WHOLE_FILE, dead_letter, embed_letters_name, read_letters
 from pipelines.units import EmbedUnit, SegmentWork, fallback_name, source_split
-from pipelines.waymo.reader import read_frames
+from pipelines.waymo.reader import image_sizes, read_frames
 from pipelines.waymo.sources import InputListing, SegmentSource, scan_inputs
 
 CAMERA_CHOICES = {
@@ -63,6 +63,8 @@ class Plan:
     conflicts: list[str] = field(default_factory=list)
     decided_before: list[str] = field(default_factory=list)
     model_id: str | None = None
+    # Source fingerprint -> the cameras of the first frame, for sources the plan peeked.
+    cameras_of: dict[str, frozenset[str]] = field(default_factory=dict)
 
     @property
     def sources(self) -> list[SegmentSource]:
@@ -76,19 +78,31 @@ class Plan:
     def nothing_to_do(self) -> bool:
         return not self.work and not self.to_embed
 
+    def embedding_units(self, cameras: tuple[str, ...]) -> int:
+        """How many (segment, camera) units a run embedding ``cameras`` will embed: each
+        segment to process for the cameras its first frame has (all of ``cameras`` for a
+        source the plan did not peek), and the units of segments processed before."""
+        want = frozenset(cameras)
+        return len(self.to_embed) + sum(
+            len(want & self.cameras_of.get(w.source.fingerprint, want)) for w in self.work
+        )
+
 
 def _ignore(_error) -> None:
     """Peeks and counts skip bad records silently: the segment stage dead-letters each."""
 
 
-def peek_segment(source: SegmentSource) -> str | None:
-    """The context name of the first readable frame of ``source`` (None: none is readable)."""
+def peek_segment(source: SegmentSource) -> tuple[str | None, frozenset[str]]:
+    """The context name of the first readable frame of ``source`` (None: none is readable),
+    and the cameras of its images (read off the wire: no JPEG is copied)."""
     try:
-        for _, frame in read_frames(source, "skip", _ignore, fields=_IDENTITY_FIELDS):
-            return frame.context.name
+        for _, frame, record in read_frames(
+            source, "skip", _ignore, fields=_IDENTITY_FIELDS, with_data=True
+        ):
+            return frame.context.name, frozenset(name for name, _ in image_sizes(record))
     except Exception:  # noqa: BLE001 (unreadable now: the stage reports it, naming the cause)
-        return None
-    return None
+        return None, frozenset()
+    return None, frozenset()
 
 
 def count_frames(source: SegmentSource, segment: str) -> int:
@@ -248,7 +262,8 @@ def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
                 name_of.setdefault(fp, segment)
     unknown = list({s.fingerprint: s for s in listing.sources if s.fingerprint not in name_of})
     by_fp = {s.fingerprint: s for s in listing.sources}
-    name_of.update(zip(unknown, _map(peek_segment, [by_fp[fp] for fp in unknown]), strict=True))
+    peeks = dict(zip(unknown, _map(peek_segment, [by_fp[fp] for fp in unknown]), strict=True))
+    name_of.update({fp: name for fp, (name, _) in peeks.items()})
     groups: dict[str, list[SegmentSource]] = {}
     named: set[str] = set()  # segments that a frame (not only a file name) named
     for src in listing.sources:
@@ -257,6 +272,7 @@ def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
         if name:
             named.add(name)
     out = Plan(listing, [], [], {}, 0, model_id=model_id_of(cfg))
+    out.cameras_of = {fp: cameras for fp, (name, cameras) in peeks.items() if name}
     for segment in sorted(groups):
         row = ledger.get(segment)
         group = _resolve(segment, groups[segment], row)
