@@ -8,7 +8,8 @@ The dispatcher (drivecast/cli.py) imports this one module for all four verbs and
 (a flag given wins over the file); the flags' choices come from the registries (recipes,
 models, embedding models) and ``--help`` shows each default. A user's mistake (no store, an
 empty store, a bad value, a model or dataset that does not exist) is one line on stderr and
-exit status 2; a fit that diverges is exit status 1.
+exit status 2; a fit that diverges is exit status 1. The retraining verbs (training/cycle_cli.py)
+share this module's ``dispatch``, ``bind_verb``, ``config_errors`` and ``UserError``.
 """
 
 from __future__ import annotations
