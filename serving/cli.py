@@ -40,6 +40,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="log every request (off by default: at a simulator's request rate it costs CPU)",
     )  # fmt: skip
     parser.add_argument(
+        "--loop", choices=("auto", "uvloop", "asyncio"), default=None,
+        help="event loop (default auto: uvloop where installed, else asyncio)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--http", choices=("auto", "httptools", "h11"), default=None,
+        help="HTTP parser (default auto: httptools where installed, else h11)",
+    )  # fmt: skip
+    parser.add_argument(
         "--preview-width", type=int, default=None,
         help="preview width of the store's ETL, for models on previews (default: the ledger's)",
     )  # fmt: skip
@@ -51,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     from serving.settings import Settings
 
     names = ("store", "models_dir", "host", "port", "reload_interval_s", "max_sessions",
-             "session_ttl_s", "preview_width")  # fmt: skip
+             "session_ttl_s", "preview_width", "loop", "http")  # fmt: skip
     overrides = {k: getattr(args, k) for k in names}
     overrides["models"] = tuple(args.model) if args.model else None
     try:
@@ -82,10 +90,13 @@ def run(args: argparse.Namespace) -> int:
     except (NotServable, NotRegistered, ValueError) as exc:
         print(f"drivecast serve: {exc}", file=sys.stderr)
         return 2
-    logging.getLogger("drivecast.serve").setLevel(logging.INFO)  # loads and swaps
+    log = logging.getLogger("drivecast.serve")
+    log.setLevel(logging.INFO)  # loads and swaps
     app = create_app(settings, state)
+    fast = settings.uvicorn_options()
+    log.info("uvicorn on the %s loop, the %s HTTP parser", fast["loop"], fast["http"])
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="info",
-                access_log=args.access_log)  # fmt: skip
+                access_log=args.access_log, **fast)  # fmt: skip
     return 0
 
 

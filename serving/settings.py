@@ -6,9 +6,10 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
@@ -39,6 +40,12 @@ class Settings(BaseModel):
     max_instances: int = Field(4096, ge=1, description="instances in one :predict request")
     max_sessions: int = Field(10_000, ge=1, description="open sessions at once")
     session_ttl_s: float = Field(300.0, gt=0, description="a session idle this long expires")
+    loop: Literal["auto", "uvloop", "asyncio"] = Field(
+        "auto", description="uvicorn's event loop; auto: uvloop where installed, else asyncio"
+    )
+    http: Literal["auto", "httptools", "h11"] = Field(
+        "auto", description="uvicorn's HTTP parser; auto: httptools where installed, else h11"
+    )
     torch_threads: int = Field(
         1, ge=1, description="torch CPU threads per forward (requests run on a thread pool)"
     )
@@ -65,6 +72,13 @@ class Settings(BaseModel):
             raise ValueError("serve at least one model")
         return v
 
+    @field_validator("loop", "http")
+    @classmethod
+    def _installed(cls, v: str) -> str:
+        if v not in ("auto", "asyncio", "h11") and importlib.util.find_spec(v) is None:
+            raise ValueError(f"{v} is not installed (pip install {v}, or leave it at auto)")
+        return v
+
     @field_validator("cache_dir")
     @classmethod
     def _cache_outside_store(cls, v: str | None, info: ValidationInfo) -> str | None:
@@ -72,6 +86,13 @@ class Settings(BaseModel):
         if os.path.commonpath([store, os.path.realpath(_cache_root(v))]) == store:
             raise ValueError(f"{_cache_root(v)!r} is inside the store {store!r}")
         return v
+
+    def uvicorn_options(self) -> dict[str, str]:
+        """uvicorn's ``loop`` and ``http``: the fast C implementations (uvloop, httptools) where
+        installed and not turned off, else asyncio and h11. Named, not left to uvicorn's own
+        "auto", so the server can say which it runs on."""
+        return {"loop": _pick(self.loop, "uvloop", "asyncio"),
+                "http": _pick(self.http, "httptools", "h11")}  # fmt: skip
 
     @property
     def cache_root(self) -> str:
@@ -93,6 +114,12 @@ class Settings(BaseModel):
             data[name] = value.split(",") if name == "models" else _env_value(value)
         data.update({k: v for k, v in overrides.items() if v is not None})
         return cls.model_validate(data)
+
+
+def _pick(choice: str, fast: str, fallback: str) -> str:
+    if choice != "auto":
+        return choice
+    return fast if importlib.util.find_spec(fast) is not None else fallback
 
 
 def _cache_root(cache_dir: str | None) -> str:

@@ -30,6 +30,28 @@ def test_settings_from_environment_and_overrides():
         Settings(surprise=1)
 
 
+def test_uvicorn_runs_on_uvloop_and_httptools_where_installed(monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    installed = {"uvloop": True, "httptools": True}
+
+    def find_spec(name, *args):
+        if name in installed:
+            return real("json") if installed[name] else None
+        return real(name, *args)
+
+    monkeypatch.setattr(importlib.util, "find_spec", find_spec)
+    assert Settings().uvicorn_options() == {"loop": "uvloop", "http": "httptools"}
+    assert Settings(loop="asyncio", http="h11").uvicorn_options() == {"loop": "asyncio",
+                                                                      "http": "h11"}  # fmt: skip
+    installed.update(uvloop=False, httptools=False)  # a plain install: asyncio and h11
+    assert Settings().uvicorn_options() == {"loop": "asyncio", "http": "h11"}
+    with pytest.raises(ValidationError, match="uvloop is not installed"):
+        Settings(loop="uvloop")
+    assert Settings.from_env({"DRIVECAST_SERVE_HTTP": "h11"}).uvicorn_options()["http"] == "h11"
+
+
 def test_served_names():
     assert parse_spec("lstm_12") == ModelSpec("lstm_12")
     assert parse_spec("lstm_12:v0003") == parse_spec("lstm_12:3") == ModelSpec("lstm_12", "v0003")
