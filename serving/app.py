@@ -146,7 +146,7 @@ def _openapi(app: FastAPI, state: State) -> dict[str, Any]:
 
     schema = get_openapi(title=app.title, version=app.version, description=app.description,
                          routes=app.routes)  # fmt: skip
-    # The bodies parsed by serving.deps.json_body: their schemas, as FastAPI writes its own.
+    # The bodies parsed by serving.deps.parse_json: their schemas, as FastAPI writes its own.
     components = schema.setdefault("components", {}).setdefault("schemas", {})
     for model in (PredictRequest,):
         js = model.model_json_schema(ref_template="#/components/schemas/{model}")
@@ -214,7 +214,7 @@ def create_app(settings: Settings, state: State | None = None) -> FastAPI:
         redoc_url=None,
     )
     app.state.drivecast = state
-    for r in (health.router, models.router, sessions.router, pages.router, sql.router,
+    for r in (models.router, health.router, sessions.router, pages.router, sql.router,
               docs.router):  # fmt: skip
         app.include_router(r)
     app.mount("/static/pages", StaticFiles(directory=STATIC), name="pages-static")

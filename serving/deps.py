@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Annotated, Any, TypeVar
 
@@ -13,7 +12,6 @@ from pydantic import BaseModel, ValidationError
 from serving.loader import ModelSet, Slot
 from serving.metrics import Metrics
 from serving.predictor import Predictor
-from serving.schemas import PredictRequest
 from serving.sessions import SessionStore
 from serving.settings import Settings
 
@@ -33,6 +31,10 @@ class State:
 # The dependencies are ``async`` (they never block): FastAPI runs a plain ``def`` dependency on
 # its thread pool, and each hop costs a thread wake-up, several ms on a busy machine.
 async def get_state(request: Request) -> State:
+    return state_of(request)
+
+
+def state_of(request: Request) -> State:
     return request.app.state.drivecast
 
 
@@ -75,28 +77,21 @@ ServedDep = Annotated[Served, Depends(get_served)]
 M = TypeVar("M", bound=BaseModel)
 
 
-def json_body(model: type[M]) -> Callable[[Request], Awaitable[M]]:
-    """A dependency parsing the request body as ``model`` straight from its bytes (pydantic's
-    JSON parser): for a 256-instance body 2-3x faster than FastAPI's ``json.loads`` followed by
-    validation of the Python objects. Errors are FastAPI's 422 items, located under ``body``.
-    The route documents the body itself (``openapi_extra``, serving/app.py fills the schema)."""
-
-    async def parse(request: Request) -> M:
-        body = await request.body()
-        try:
-            return model.model_validate_json(body)
-        except ValidationError as exc:
-            raise RequestValidationError(
-                [{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]
-            ) from None
-
-    return parse
+def parse_json(body: bytes, model: type[M]) -> M:
+    """``body`` validated as ``model`` straight from its bytes (pydantic's JSON parser): for a
+    256-instance body 2-3x faster than FastAPI's ``json.loads`` followed by validation of the
+    Python objects. Errors are FastAPI's 422 items (``RequestValidationError``), located under
+    ``body``. The route documents the body itself (``documented_body``; serving/app.py fills in
+    the schema)."""
+    try:
+        return model.model_validate_json(body)
+    except ValidationError as exc:
+        raise RequestValidationError(
+            [{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]
+        ) from None
 
 
 def documented_body(model: type[BaseModel]) -> dict[str, Any]:
-    """``openapi_extra`` declaring a ``json_body(model)`` route's JSON body."""
+    """``openapi_extra`` declaring the JSON body of a route that reads it with ``parse_json``."""
     ref = {"$ref": f"#/components/schemas/{model.__name__}"}
     return {"requestBody": {"required": True, "content": {"application/json": {"schema": ref}}}}
-
-
-PredictBody = Annotated[PredictRequest, Depends(json_body(PredictRequest))]

@@ -11,13 +11,14 @@ from fastapi import APIRouter, HTTPException, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from serving.deps import (
-    PredictBody,
     Served,
     ServedDep,
     State,
     StateDep,
     documented_body,
     find_slot,
+    parse_json,
+    state_of,
 )
 from serving.describe import model_info, model_ref, predictions
 from serving.inputs import Arrays, instances_to_arrays
@@ -81,26 +82,33 @@ def run_forward(state: State, served: Served, arrays: Arrays) -> np.ndarray:
     responses=_POST_ERRORS,
     openapi_extra=documented_body(PredictRequest),
 )
-async def predict(
-    body: PredictBody, served: ServedDep, state: StateDep, response: Response
-) -> PredictResponse:
+async def predict(name: str, request: Request) -> Response:
     """Predict the next frames' targets for each instance, all instances in one forward."""
+    # The hot path of a simulator's requests, so no injected dependencies and no response_model
+    # pass: FastAPI's resolution of four dependencies and its validation and serialisation of
+    # the returned model were a third of the app's own time on a one-instance request
+    # (benchmarks/README.md). The checks keep their order: the body (422), then the model (404).
+    # The response is the same typed PredictResponse, dumped once.
+    state = state_of(request)
+    body = parse_json(await request.body(), PredictRequest)
+    slot = find_slot(state.models, name)
+    served = Served(slot, slot.current)
     limit = state.settings.max_instances
     if len(body.instances) > limit:
         raise HTTPException(413, f"{len(body.instances)} instances; at most {limit} a request")
     p = served.predictor
 
-    def work() -> PredictResponse:
+    def work() -> Response:
         t0 = time.perf_counter()
         arrays = instances_to_arrays(body.instances, p, state.preview_width)
         t1 = time.perf_counter()
         out = run_forward(state, served, arrays)
         t2 = time.perf_counter()
+        typed = PredictResponse(predictions=predictions(p, out), model=model_ref(slot, p))
         # the inputs' checks and smoothing, and the forward (beside the app's total time)
-        response.headers["server-timing"] = (
-            f"inputs;dur={(t1 - t0) * 1e3:.3f}, model;dur={(t2 - t1) * 1e3:.3f}"
-        )
-        return PredictResponse(predictions=predictions(p, out), model=model_ref(served.slot, p))
+        timing = f"inputs;dur={(t1 - t0) * 1e3:.3f}, model;dur={(t2 - t1) * 1e3:.3f}"
+        return Response(typed.model_dump_json(), media_type="application/json",
+                        headers={"server-timing": timing})  # fmt: skip
 
     return await offload_if_large(work, len(body.instances), any(i.images for i in body.instances))
 
