@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import base64
 import binascii
+import itertools
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -66,6 +68,8 @@ def _names(p: Predictor) -> str:
 
 def check_features(present: set[str], p: Predictor, loc: tuple, errors: list) -> None:
     """Missing and unknown features of one instance (or one session frame)."""
+    if "x" in p.model_inputs and present == p.input_set:  # the usual request: one set compare
+        return
     label = f"{p.name}:{p.version}"
     if "x" not in p.model_inputs:
         for name in sorted(present):
@@ -74,7 +78,7 @@ def check_features(present: set[str], p: Predictor, loc: tuple, errors: list) ->
     for name in p.inputs:
         if name not in present:
             errors.append(problem((*loc, name), f"missing: {label} needs it", "missing"))
-    for name in sorted(present - set(p.inputs)):
+    for name in sorted(present - p.input_set):
         errors.append(
             problem((*loc, name), f"not an input of {label} (inputs: {_names(p)})",
                     "extra_forbidden")
@@ -88,6 +92,8 @@ def _series_length(values: list[list[float]], p: Predictor, loc: tuple, errors: 
         return 0
     length = len(values[0])
     lo, hi = p.past, p.history
+    if lo <= length <= hi and all(len(v) == length for v in values):
+        return length
     for name, v in zip(p.inputs, values, strict=True):
         n = len(v)
         if n != length:
@@ -111,6 +117,8 @@ def _camera_inputs(
     vectors: np.ndarray | None, jpegs: list[_Jpeg],
 ) -> None:  # fmt: skip
     """Check one instance's embeddings/images; fill ``vectors`` (past, C, D) or queue JPEGs."""
+    if not p.cameras and inst.embeddings is None and inst.images is None:
+        return
     emb = inst.embeddings or {}
     img = inst.images or {}
     label = f"{p.name}:{p.version}"
@@ -172,7 +180,7 @@ def instances_to_arrays(instances: list[Any], p: Predictor, preview_width: int |
     errors: list[dict[str, Any]] = []
     n = len(instances)
     groups: dict[int, list[int]] = {}
-    lengths = np.zeros(n, np.int64)
+    lengths = [0] * n
     emb = None
     if "emb" in p.model_inputs:
         emb = np.zeros((n, p.past, len(p.cameras), p.emb_dim), np.float32)
@@ -190,19 +198,22 @@ def instances_to_arrays(instances: list[Any], p: Predictor, preview_width: int |
         values = [fields[f] for f in p.inputs] if len(errors) == before and needs_x else []
         if values:
             lengths[i] = _series_length(values, p, loc, errors)
-            groups.setdefault(int(lengths[i]), []).append(i)
+            groups.setdefault(lengths[i], []).append(i)
         series.append(values)
-        _camera_inputs(inst, i, int(lengths[i]), p, loc, errors,
+        _camera_inputs(inst, i, lengths[i], p, loc, errors,
                        None if emb is None else emb[i], jpegs)  # fmt: skip
         if len(errors) >= MAX_ERRORS:
             break
     if errors:
         raise InputError(errors)
     x_raw = np.zeros((n, p.past, len(p.inputs)), np.float32)
-    for rows in groups.values():
-        # (n, F, L) -> (n, L, F): one smoothing call per history length
-        block = np.array([series[i] for i in rows], np.float64).transpose(0, 2, 1)
-        x_raw[rows] = smooth(block, p.recipe)
+    for length, rows in groups.items():
+        # (n, F, L) -> (n, L, F): one smoothing call per history length. fromiter over the
+        # flattened lists: no nested-list walk to find the shape, which np.array does.
+        flat = itertools.chain.from_iterable(itertools.chain.from_iterable(series[i] for i in rows))
+        shape = (len(rows), len(p.inputs), length)
+        block = np.fromiter(flat, np.float64, count=math.prod(shape)).reshape(shape)
+        x_raw[rows] = smooth(block.transpose(0, 2, 1), p.recipe)
     out = Arrays(x_raw, emb)
     if jpegs:
         _embed(jpegs, p, out, preview_width)

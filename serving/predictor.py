@@ -121,6 +121,10 @@ class Predictor:
         return tuple(self.trained.feature_names)
 
     @cached_property
+    def input_set(self) -> frozenset[str]:
+        return frozenset(self.inputs)
+
+    @cached_property
     def targets(self) -> tuple[str, ...]:
         return tuple(self.trained.target_names)
 
