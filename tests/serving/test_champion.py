@@ -45,6 +45,19 @@ def _wait_for(c: Client, version: tuple[str, str], timeout_s: float = 20.0) -> N
     raise AssertionError(f"the champion did not become {version}")
 
 
+def _wait_for_answer(results: list, entry, timeout_s: float = 30.0) -> None:
+    """Until ``results`` holds a 200 answer from ``entry``'s model."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        for status, body in list(results):
+            if status == 200 and (body["model"]["name"], body["model"]["version"]) == (
+                entry.name, entry.version
+            ):  # fmt: skip
+                return
+        time.sleep(0.02)
+    raise AssertionError(f"no answer from {entry.name}:{entry.version} under load")
+
+
 def test_champion_swaps_under_load_without_a_failed_request(world, instance):
     labels = ("lstm_12", "lstm_12_seed1", "lightgbm")
     expected = {k: _expected(world, k, instance) for k in labels}
@@ -71,12 +84,18 @@ def test_champion_swaps_under_load_without_a_failed_request(world, instance):
             for t in workers:
                 t.start()
             order = ("lstm_12_seed1", "lightgbm", "lstm_12", "lstm_12_seed1", "lstm_12")
+            served_by = "lstm_12"
             for label in order:
+                # Each champion serves the load a while: 0.3 s, and at least until one of
+                # the load's answers came from it (on a busy machine 0.3 s may hold none).
                 time.sleep(0.3)
+                _wait_for_answer(results, world.entries[served_by])
                 e = world.entries[label]
                 promote(world.models, e)
                 _wait_for(c, (e.name, e.version))
+                served_by = label
             time.sleep(0.3)
+            _wait_for_answer(results, world.entries[served_by])
             stop.set()
             for t in workers:
                 t.join()
