@@ -3,7 +3,8 @@
 Builds (once, under ``data/bench/serve/``) a synthetic store of 4 segments x 199 frames, numbers
 only, and full-size ``lstm_12`` and ``lightgbm`` models (5 epochs), unless ``--store`` and
 ``--models`` name existing ones. Starts ``drivecast serve --model lstm_12 --model lightgbm``
-in a subprocess on a free loopback port (torch 1 thread, the server's default) and measures,
+in a subprocess on a free loopback port (torch 1 thread, the server's default; uvloop and
+httptools where installed, as the server chooses, or ``--loop``/``--http``) and measures,
 per model:
 
 - the bare in-process predictor on a one-instance request: the recipe's smoothing and the
@@ -26,6 +27,7 @@ load-insensitive figure of the server's own cost.
 
     .venv/bin/python benchmarks/serve.py            # 400 requests per leg
     .venv/bin/python benchmarks/serve.py --quick    # 60 requests per leg, a smoke run
+    .venv/bin/python benchmarks/serve.py --loop asyncio --http h11   # uvicorn's pure-Python pair
 """
 
 from __future__ import annotations
@@ -170,6 +172,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch-requests", type=int, default=40, help="256-instance requests")
     ap.add_argument("--bare", type=int, default=300, help="bare predictor calls")
     ap.add_argument("--quick", action="store_true", help="60 requests per leg, 10 batches")
+    ap.add_argument("--loop", default="auto", choices=("auto", "uvloop", "asyncio"),
+                    help="the server's event loop (drivecast serve --loop)")  # fmt: skip
+    ap.add_argument("--http", default="auto", choices=("auto", "httptools", "h11"),
+                    help="the server's HTTP parser (drivecast serve --http)")  # fmt: skip
     ap.add_argument("--json", default=None, help="also write the figures here")
     args = ap.parse_args(argv)
     if args.quick:
@@ -184,11 +190,15 @@ def main(argv: list[str] | None = None) -> int:
         store, models = build(Path(args.cache))
 
     from serving.client import Client, store_instance
+    from serving.settings import Settings
+
+    uv = Settings(loop=args.loop, http=args.http).uvicorn_options()
 
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     cmd = [sys.executable, "-m", "drivecast", "serve", "--store", store, "--models", models,
-           "--port", str(port)] + [a for m in MODELS for a in ("--model", m)]  # fmt: skip
+           "--port", str(port), "--loop", uv["loop"], "--http", uv["http"]]  # fmt: skip
+    cmd += [a for m in MODELS for a in ("--model", m)]
     env = dict(os.environ, PYTHONPATH=str(REPO))
     server = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)  # fmt: skip
@@ -216,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
         server.terminate()
         server.wait(timeout=30)
 
-    print(f"drivecast serve on loopback, torch 1 thread | load average {os.getloadavg()[0]:.2f}")
+    print(f"drivecast serve on loopback, torch 1 thread, uvicorn on {uv['loop']} and "
+          f"{uv['http']} | load average {os.getloadavg()[0]:.2f}")  # fmt: skip
     print(f"{'model':10} {'leg':9} {'p50 ms':>8} {'p99 ms':>8} {'in app':>8} {'forward':>8} "
           f"{'CPU ms':>7} {'req/s':>7} {'inst/s':>7}")  # fmt: skip
     figures = {}
@@ -246,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
           f"after the load, peak {mem_end[1]:.0f} MiB")  # fmt: skip
     print("load average (1, 5, 15 min) at end: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
     if args.json:
-        out = {"results": results, "figures": figures,
+        out = {"results": results, "figures": figures, "uvicorn": uv,
                "memory_mib": {"rss_loaded": mem_start[0], "rss_end": mem_end[0],
                               "peak": mem_end[1]}}  # fmt: skip
         Path(args.json).write_text(json.dumps(out, indent=2))
