@@ -1,17 +1,23 @@
 """Linear probes of the store's embeddings for the camera-only cues: does an encoder's FRONT
 vector tell whether each cue is on?
 
-    python docs/experiments/cue_probe.py STORE WORLD [--folds 5]
+    python docs/experiments/cue_probe.py STORE WORLD [WORLD ...] [--models-dir M] [--folds 5]
 
 For every embedding model id in STORE (the ETL's, e.g. the seeded random ResNet18, full
-512-d; and ``storecnn-...``, the encoder ``lstm_front-cnnenc`` trained on the store, once it
-has been trained), it joins the FRONT vectors of the *non-test* segments (those of WORLD's
-``training`` tars) with the truth sidecar's per-frame flags (``cue_light``, ``cue_far_queue``,
-``cue_indicator``, ``cue_brake_light``) and fits, per cue, a logistic regression (standardised
-inputs, balanced classes) by grouped K-fold over the segments. It prints, per model and cue,
-the out-of-fold ROC AUC, the number of positive frames and the segments holding them. The
-store-trained encoder saw these segments in training, so its probe measures what it encodes,
-not how it generalises.
+512-d; and ``storecnn-...`` vectors if the store holds any) and, with ``--models-dir``, the
+latest store-trained encoder registered there (``cnn_encoder``, the body of the ``cnn`` model
+that ``lstm_front-cnnenc`` uses, run here on STORE's FRONT previews as the trainer runs it),
+it joins the FRONT vectors of the segments of the WORLDs' ``training`` tars with the truth
+sidecar's per-frame flags (``cue_light``, ``cue_far_queue``, ``cue_indicator``,
+``cue_brake_light``) and fits, per cue, a logistic regression (standardised inputs, balanced
+classes) by grouped K-fold over the segments. It prints, per model and cue, the out-of-fold
+ROC AUC (the mean over folds, and the pooled one), the number of positive frames and the
+segments holding them.
+
+A cue lives in few segments of a small world (a 24-segment world has one to three training
+segments per cue), too few for grouped folds, so the documented run probes a separate world
+(another seed, short segments, its training tars only): the encoder trained on the main store
+never saw it, so its probe measures what it encodes on new segments.
 """
 
 from __future__ import annotations
@@ -40,15 +46,44 @@ def vectors(store: str, model_id: str) -> tuple[list[str], np.ndarray, np.ndarra
     return seg, ts, vec
 
 
-def probe_auc(x: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: int) -> float:
-    """Out-of-fold ROC AUC of a balanced logistic regression on standardised ``x``."""
+def encoder_vectors(store: str, models_dir: Path) -> tuple[str, list[str], np.ndarray, np.ndarray]:
+    """(model id, segment, timestamp_micros, vector) of the latest ``cnn_encoder`` in
+    ``models_dir`` run on every FRONT preview of ``store``."""
+    from training.checkpoint import load_checkpoint
+    from training.encoder import StoreCNN
+    from training.registry import Registry
+    from training.specs import CNN_ENCODER
+
+    versions = Registry(str(models_dir)).versions(CNN_ENCODER)
+    if not versions:
+        raise SystemExit(f"no {CNN_ENCODER} in {models_dir}: train lstm_front-cnnenc first")
+    entry = versions[-1]
+    encoder, _, _ = load_checkpoint(entry.checkpoint)
+    model = StoreCNN(encoder, tuple(entry.meta()["image_hw"]))
+    t = catalog.query(
+        store,
+        "SELECT segment, timestamp_micros, preview_jpeg FROM images "
+        "WHERE camera = 'FRONT' ORDER BY segment, timestamp_micros",
+    )
+    vec = model.embed_jpegs(t.column("preview_jpeg").to_pylist())
+    seg = t.column("segment").to_pylist()
+    return model.model_id, seg, t.column("timestamp_micros").to_numpy(), vec
+
+
+def probe_auc(x: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: int) -> tuple:
+    """ROC AUC of a balanced logistic regression on standardised ``x``, grouped K-fold:
+    ``(mean over the folds whose held-out segments hold both classes, how many such folds,
+    AUC of the pooled out-of-fold scores)``. The fold mean is the figure to read: pooling
+    scores of differently fitted folds biases the AUC down when positives are few (Airola et
+    al. 2011, "An experimental comparison of cross-validation techniques for estimating the
+    area under the ROC curve"), below 0.5 for a cue held by a handful of segments."""
     from sklearn.linear_model import LogisticRegression
     from sklearn.metrics import roc_auc_score
     from sklearn.model_selection import GroupKFold
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
 
-    score = np.zeros(len(y))
+    score, per_fold = np.zeros(len(y)), []
     for fit, held in GroupKFold(n_splits=folds).split(x, y, groups):
         if y[fit].all() or not y[fit].any():
             score[held] = y[fit].mean()
@@ -58,16 +93,21 @@ def probe_auc(x: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: int) -> f
         )
         model.fit(x[fit], y[fit])
         score[held] = model.predict_proba(x[held])[:, 1]
-    return float(roc_auc_score(y, score))
+        if 0 < y[held].sum() < len(held):
+            per_fold.append(roc_auc_score(y[held], score[held]))
+    mean = float(np.mean(per_fold)) if per_fold else float("nan")
+    return mean, len(per_fold), float(roc_auc_score(y, score))
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("store")
-    ap.add_argument("world", type=Path)
+    ap.add_argument("world", type=Path, nargs="+", help="the worlds the store was built from")
+    ap.add_argument("--models-dir", type=Path, help="also probe its latest cnn_encoder")
     ap.add_argument("--folds", type=int, default=5)
     args = ap.parse_args(argv)
-    truth = read_truth(args.world).to_pydict()
+    parts = [read_truth(w).to_pydict() for w in args.world]
+    truth = {k: [v for p in parts for v in p[k]] for k in parts[0]}
     key = {
         (s, int(ts)): i
         for i, (s, ts) in enumerate(zip(truth["segment"], truth["timestamp_micros"], strict=True))
@@ -76,11 +116,14 @@ def main(argv: list[str] | None = None) -> int:
                 if sp == "training"}  # fmt: skip
     flags = {c: np.asarray(truth[f"cue_{c}"], bool) for c in CUES}
     ids = catalog.query(args.store, "SELECT DISTINCT model_id FROM embeddings ORDER BY 1")
-    heads = " | ".join(f"cue_{c} AUC (positive frames)" for c in CUES)
+    heads = " | ".join(f"cue_{c} AUC: fold mean, pooled (frames, segments)" for c in CUES)
     print(f"| embedding model | dims | frames | {heads} |")
     print("|---|---|---|" + "---|" * len(CUES))
-    for model_id in ids.column(0).to_pylist():
-        seg, ts, vec = vectors(args.store, model_id)
+    loads = [lambda m=m: (m, *vectors(args.store, m)) for m in ids.column(0).to_pylist()]
+    if args.models_dir is not None:
+        loads.append(lambda: encoder_vectors(args.store, args.models_dir))
+    for load in loads:
+        model_id, seg, ts, vec = load()
         keep = np.array(
             [s in non_test and (s, int(t)) in key for s, t in zip(seg, ts, strict=True)]
         )
@@ -89,11 +132,14 @@ def main(argv: list[str] | None = None) -> int:
         cells = []
         for c in CUES:
             y = flags[c][rows]
-            if not y.any():
-                cells.append("– (0)")
+            n_seg = len(set(groups[y]))
+            if n_seg < 2:  # a held-out fold would hold every positive frame: no probe
+                cells.append(f"– ({int(y.sum())}, {n_seg} seg)")
                 continue
-            auc = probe_auc(x, y, groups, args.folds)
-            cells.append(f"{auc:.3f} ({int(y.sum())}, {len(set(groups[y]))} seg)")
+            auc, n_folds, pooled = probe_auc(x, y, groups, args.folds)
+            cells.append(
+                f"{auc:.3f} over {n_folds} folds, pooled {pooled:.3f} ({int(y.sum())}, {n_seg} seg)"
+            )
         print(f"| {model_id} | {x.shape[1]} | {len(x)} | " + " | ".join(cells) + " |", flush=True)
     return 0
 
