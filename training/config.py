@@ -25,6 +25,14 @@ from training.specs import MODELS
 DEFAULT_WEIGHTS = "imagenet"  # the ETL's default (drivecast.config.ETLConfig)
 
 
+def known_recipe(name: str) -> str:
+    """``name`` if it is a shipped recipe (feature_store/registry.py), else ValueError listing
+    them: the check of every config that names a recipe (this one, the retraining cycle's)."""
+    if name not in RECIPES:
+        raise ValueError(f"unknown recipe {name!r}; one of {', '.join(RECIPES)}")
+    return name
+
+
 class TrainingConfig(BaseModel):
     """Everything a training session uses; ``quick`` shrinks models and epochs (smoke runs)."""
 
@@ -57,9 +65,7 @@ class TrainingConfig(BaseModel):
     @field_validator("recipe")
     @classmethod
     def _known_recipe(cls, v: str) -> str:
-        if v not in RECIPES:
-            raise ValueError(f"unknown recipe {v!r}; one of {', '.join(RECIPES)}")
-        return v
+        return known_recipe(v)
 
     @field_validator("models")
     @classmethod

@@ -105,11 +105,9 @@ class CycleConfig(_Strict):
     @field_validator("recipe")
     @classmethod
     def _known_recipe(cls, v: str | None) -> str | None:
-        from feature_store.registry import RECIPES
+        from training.config import known_recipe
 
-        if v is not None and v not in RECIPES:
-            raise ValueError(f"unknown recipe {v!r}; one of {', '.join(RECIPES)}")
-        return v
+        return v if v is None else known_recipe(v)
 
     @field_validator("challengers")
     @classmethod

@@ -28,3 +28,12 @@ def test_good_sections_are_kept_as_given():
     cfg = CycleConfig.model_validate({"etl": {"cameras": "none"}, "training": {"quick": True}})
     assert cfg.etl == {"cameras": "none"} and cfg.training == {"quick": True}
     assert cfg.training_config("corrected").quick
+
+
+def test_an_unknown_recipe_is_refused_alike_by_the_cycle_and_by_train():
+    from training.config import TrainingConfig
+
+    for config, key in ((CycleConfig, {}), (TrainingConfig, {"store": "s"})):
+        with pytest.raises(ValidationError, match="unknown recipe 'nope'; one of corrected, paper"):
+            config.model_validate({"recipe": "nope", **key})
+    assert CycleConfig.model_validate({}).recipe is None  # left out: the cycle decides
