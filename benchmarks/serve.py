@@ -8,17 +8,22 @@ httptools where installed, as the server chooses, or ``--loop``/``--http``) and 
 per model:
 
 - the bare in-process predictor on a one-instance request: the recipe's smoothing and the
-  forward (``serving.predictor``), p50 over ``--bare`` calls;
+  forward (``serving.predictor``), p50 over ``--bare`` calls, back to back and paced (the
+  calls ``c1 p50 - in-app p50`` apart, the idle time the server had between requests at
+  concurrency 1: an idle gap of a few ms makes the next forward ~2x slower on this machine);
 - one-instance ``:predict`` requests from a bounded async httpx load generator (a fixed number
   of requests, at most ``concurrency`` in flight; the body serialised once) at concurrency 1,
   8 and 32: p50 / p99 latency (client side, so it includes the client's own httpx cost) and
   requests/s;
 - 256-instance requests, sequential: p50 latency and instances/s;
 
-then prints the ratios the targets are about: server overhead at p50 over the bare p50 (target
-<= 2 ms), both as the client sees it (concurrency 1 HTTP p50) and inside the server (the
-``Server-Timing`` header the server sets on each response: from the request's arrival to its
-response, body reading, validation, smoothing, forward and serialisation included); 256-batch
+then prints the ratios the targets are about: the server's overhead over the bare predictor
+for a one-instance request at concurrency 1 (target <= 2 ms), three ways: within each request
+(the ``Server-Timing`` header the server sets on each response gives the app's time, from the
+request's arrival to its response, and the same request's smoothing and forward: the app's time
+less those two, p50 over the requests); the in-app p50 less the paced bare p50; and the in-app
+p50 (and the client's p50) less the back-to-back bare p50, which also counts the forward's
+slow-down after an idle gap as overhead; 256-batch
 instances/s over one-instance instances/s (target >= 20x); and the server process's memory
 (RSS after loading, after the load, and its peak, VmHWM). On a shared machine wall times
 carry other processes' load (every request wakes two processes); the server's CPU time per
@@ -103,6 +108,7 @@ async def load(url: str, name: str, body: bytes, n: int, concurrency: int) -> di
     lat: list[float] = []
     app: list[float] = []  # the server's own time (its Server-Timing header)
     model: list[float] = []  # of which the forward
+    own: list[float] = []  # of which neither the smoothing nor the forward: the overhead
     failed = 0
     async with AsyncClient(url, limits=limits) as c:
         queue = iter(range(n))
@@ -116,6 +122,8 @@ async def load(url: str, name: str, body: bytes, n: int, concurrency: int) -> di
                 timing = _timing(r.headers.get_list("server-timing"))
                 app.append(timing["app"])
                 model.append(timing.get("model", np.nan))
+                own.append(timing["app"] - timing.get("model", np.nan)
+                           - timing.get("smooth", np.nan))  # fmt: skip
                 failed += r.status_code != 200
 
         for _ in range(min(10, n)):  # warm connections and the model's first calls
@@ -125,12 +133,17 @@ async def load(url: str, name: str, body: bytes, n: int, concurrency: int) -> di
         wall = time.perf_counter() - start
     return {"p50_ms": percentile(lat, 50), "p99_ms": percentile(lat, 99),
             "server_p50_ms": percentile(app, 50), "model_p50_ms": percentile(model, 50),
+            "own_p50_ms": percentile(own, 50), "own_p99_ms": percentile(own, 99),
             "rps": n / wall, "failed": failed}  # fmt: skip
 
 
-def bare(store: str, models: str, name: str, instance: dict, n: int) -> tuple[float, float]:
+def bare(
+    store: str, models: str, name: str, instance: dict, n: int, gap_s: float = 0.0
+) -> tuple[float, float]:
     """(p50 ms, CPU ms per call) of the in-process predictor (smoothing + forward) on one
-    instance."""
+    instance: back to back, or ``gap_s`` idle between calls (as a server idles between one
+    client's requests: on this machine an idle gap of a few ms makes the next forward ~2x
+    slower than back to back, caches and the vCPU gone cold)."""
     import torch
 
     from serving.predictor import load_predictor, smooth
@@ -140,12 +153,17 @@ def bare(store: str, models: str, name: str, instance: dict, n: int) -> tuple[fl
     reg = Registry(models)
     p = load_predictor(reg.versions(name)[-1], store, reg)
     series = np.array([instance[f] for f in p.inputs], np.float64).T[None]  # (1, L, F)
-    times, cpu0 = [], time.process_time()
+    for _ in range(min(n, 200)):  # warm: a freshly loaded model's first calls run slower
+        p.forward(smooth(series, p.recipe))
+    times, cpu = [], 0.0
     for _ in range(n):
-        t0 = time.perf_counter()
+        if gap_s:
+            time.sleep(gap_s)
+        c0, t0 = time.process_time(), time.perf_counter()
         p.forward(smooth(series, p.recipe))
         times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times[10:]), (time.process_time() - cpu0) * 1e3 / n
+        cpu += time.process_time() - c0
+    return statistics.median(times), cpu * 1e3 / n
 
 
 def cpu_seconds(pid: int) -> float:
@@ -220,6 +238,10 @@ def main(argv: list[str] | None = None) -> int:
                 r[leg] = asyncio.run(load(url, m, body, n, conc))
                 # the server's CPU per request (warm-up requests included in the count)
                 r[leg]["cpu_ms"] = (cpu_seconds(server.pid) - cpu0) * 1e3 / (n + min(10, n))
+                if leg == "c1":  # the bare predictor paced as the server met those requests
+                    gap_s = max(0.0, r["c1"]["p50_ms"] - r["c1"]["server_p50_ms"]) / 1e3
+                    p50, cpu = bare(store, models, m, inst, args.bare, gap_s)
+                    r.update(paced_p50_ms=p50, paced_cpu_ms=cpu, paced_gap_ms=gap_s * 1e3)
             results[m] = r
         mem_end = memory(server.pid)
     finally:
@@ -229,29 +251,44 @@ def main(argv: list[str] | None = None) -> int:
     print(f"drivecast serve on loopback, torch 1 thread, uvicorn on {uv['loop']} and "
           f"{uv['http']} | load average {os.getloadavg()[0]:.2f}")  # fmt: skip
     print(f"{'model':10} {'leg':9} {'p50 ms':>8} {'p99 ms':>8} {'in app':>8} {'forward':>8} "
-          f"{'CPU ms':>7} {'req/s':>7} {'inst/s':>7}")  # fmt: skip
+          f"{'CPU ms':>7} {'req/s':>7} {'inst/s':>7} {'own':>6}")  # fmt: skip
     figures = {}
     for m, r in results.items():
-        print(f"{m:10} {'bare':9} {r['bare_p50_ms']:8.2f} {'':8} {'':8} {r['bare_cpu_ms']:7.2f}")
+        print(f"{m:10} {'bare':9} {r['bare_p50_ms']:8.2f} {'':8} {'':8} {'':8} "
+              f"{r['bare_cpu_ms']:7.2f}   (back to back)")  # fmt: skip
+        print(f"{m:10} {'bare':9} {r['paced_p50_ms']:8.2f} {'':8} {'':8} {'':8} "
+              f"{r['paced_cpu_ms']:7.2f}   (paced: {r['paced_gap_ms']:.2f} ms idle between "
+              "calls, as c1 left the server)")  # fmt: skip
         for leg in ("c1", "c8", "c32", "batch256"):
             x = r[leg]
             inst = x["rps"] * (256 if leg == "batch256" else 1)
             failed = f"  ({x['failed']} failed)" if x["failed"] else ""
             print(f"{m:10} {leg:9} {x['p50_ms']:8.2f} {x['p99_ms']:8.2f} {x['server_p50_ms']:8.2f} "
-                  f"{x['model_p50_ms']:8.2f} {x['cpu_ms']:7.2f} {x['rps']:7.1f} {inst:7.0f}"
-                  f"{failed}")  # fmt: skip
-        over_client = r["c1"]["p50_ms"] - r["bare_p50_ms"]
-        over_app = r["c1"]["server_p50_ms"] - r["bare_p50_ms"]
-        over_cpu = r["c1"]["cpu_ms"] - r["bare_cpu_ms"]
-        one_ips = 1e3 / r["c1"]["p50_ms"]
+                  f"{x['model_p50_ms']:8.2f} {x['cpu_ms']:7.2f} {x['rps']:7.1f} {inst:7.0f} "
+                  f"{x['own_p50_ms']:6.2f}{failed}")  # fmt: skip
+        c1 = r["c1"]
+        one_ips = 1e3 / c1["p50_ms"]
         batch_ips = 256e3 / r["batch256"]["p50_ms"]
         figures[m] = {
-            "overhead_client_p50_ms": over_client, "overhead_app_p50_ms": over_app,
-            "overhead_cpu_ms": over_cpu, "batch_over_one": batch_ips / one_ips,
+            "overhead_request_p50_ms": c1["own_p50_ms"],
+            "overhead_request_p99_ms": c1["own_p99_ms"],
+            "overhead_app_paced_p50_ms": c1["server_p50_ms"] - r["paced_p50_ms"],
+            "overhead_app_p50_ms": c1["server_p50_ms"] - r["bare_p50_ms"],
+            "overhead_cpu_paced_ms": c1["cpu_ms"] - r["paced_cpu_ms"],
+            "overhead_cpu_ms": c1["cpu_ms"] - r["bare_cpu_ms"],
+            "overhead_client_p50_ms": c1["p50_ms"] - r["bare_p50_ms"],
+            "batch_over_one": batch_ips / one_ips,
         }  # fmt: skip
-        print(f"{m:10} overhead over bare (target <= 2 ms): {over_app:.2f} ms at p50 in the app, "
-              f"{over_client:.2f} ms at p50 seen by the client, {over_cpu:.2f} ms of server CPU a "
-              f"request; 256-batch {batch_ips:.0f} inst/s = {batch_ips / one_ips:.1f}x "
+        f = figures[m]
+        print(f"{m:10} server overhead over the bare predictor, one instance, c1 (target <= 2 ms):"
+              f"\n{'':10}   {f['overhead_request_p50_ms']:.2f} ms at p50 within each request (in "
+              f"app less its own smoothing and forward; p99 {f['overhead_request_p99_ms']:.2f})"
+              f"\n{'':10}   {f['overhead_app_paced_p50_ms']:.2f} ms in app p50 - paced bare p50, "
+              f"{f['overhead_cpu_paced_ms']:.2f} ms of server CPU a request - paced bare CPU"
+              f"\n{'':10}   {f['overhead_app_p50_ms']:.2f} ms in app p50 - back-to-back bare p50, "
+              f"{f['overhead_cpu_ms']:.2f} ms CPU; {f['overhead_client_p50_ms']:.2f} ms client "
+              f"p50 - back-to-back bare"
+              f"\n{'':10}   256-batch {batch_ips:.0f} inst/s = {batch_ips / one_ips:.1f}x "
               f"one-instance {one_ips:.0f} (target >= 20x)")  # fmt: skip
     print(f"server process memory: RSS {mem_start[0]:.0f} MiB after loading, {mem_end[0]:.0f} MiB "
           f"after the load, peak {mem_end[1]:.0f} MiB")  # fmt: skip

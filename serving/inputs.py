@@ -12,6 +12,7 @@ import base64
 import binascii
 import itertools
 import math
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,6 +52,7 @@ class Arrays:
     x_raw: np.ndarray  # (N, past, F) smoothed float32
     emb: np.ndarray | None = None  # (N, past, C, D) raw vectors
     img: np.ndarray | None = None  # (N, 3, H, W) uint8
+    smooth_s: float = 0.0  # seconds spent in the recipe's smoothing (the predictor's own work)
 
 
 @dataclass
@@ -207,14 +209,17 @@ def instances_to_arrays(instances: list[Any], p: Predictor, preview_width: int |
     if errors:
         raise InputError(errors)
     x_raw = np.zeros((n, p.past, len(p.inputs)), np.float32)
+    smooth_s = 0.0
     for length, rows in groups.items():
         # (n, F, L) -> (n, L, F): one smoothing call per history length. fromiter over the
         # flattened lists: no nested-list walk to find the shape, which np.array does.
         flat = itertools.chain.from_iterable(itertools.chain.from_iterable(series[i] for i in rows))
         shape = (len(rows), len(p.inputs), length)
         block = np.fromiter(flat, np.float64, count=math.prod(shape)).reshape(shape)
+        t0 = time.perf_counter()
         x_raw[rows] = smooth(block.transpose(0, 2, 1), p.recipe)
-    out = Arrays(x_raw, emb)
+        smooth_s += time.perf_counter() - t0
+    out = Arrays(x_raw, emb, smooth_s=smooth_s)
     if jpegs:
         _embed(jpegs, p, out, preview_width)
     return out

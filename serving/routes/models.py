@@ -105,8 +105,12 @@ async def predict(name: str, request: Request) -> Response:
         out = run_forward(state, served, arrays)
         t2 = time.perf_counter()
         typed = PredictResponse(predictions=predictions(p, out), model=model_ref(slot, p))
-        # the inputs' checks and smoothing, and the forward (beside the app's total time)
-        timing = f"inputs;dur={(t1 - t0) * 1e3:.3f}, model;dur={(t2 - t1) * 1e3:.3f}"
+        # Beside the app's total time: the inputs' checks and smoothing, of which the
+        # smoothing, and the forward. Smoothing and forward are the bare predictor's work
+        # (serving.predictor), so the app's time less those two is this request's overhead,
+        # measured on the same request (benchmarks/serve.py).
+        timing = (f"inputs;dur={(t1 - t0) * 1e3:.3f}, smooth;dur={arrays.smooth_s * 1e3:.3f}, "
+                  f"model;dur={(t2 - t1) * 1e3:.3f}")  # fmt: skip
         return Response(typed.model_dump_json(), media_type="application/json",
                         headers={"server-timing": timing})  # fmt: skip
 

@@ -10,6 +10,7 @@ import math
 import shutil
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 from serving_server import pinned, running, settings_for
@@ -38,6 +39,23 @@ def test_served_equals_the_predictions_table_on_every_test_window(world, server,
     served = np.array([[p[t] for t in entry.meta()["target_names"]] for p in out.predictions])
     served = served.transpose(0, 2, 1)  # (W, K, P) -> (W, P, K)
     np.testing.assert_allclose(served, w.pred, rtol=0, atol=1e-5)
+
+
+def test_server_timing_splits_a_request_into_overhead_smoothing_and_forward(world, server):
+    """The figures benchmarks/serve.py takes the server's overhead from: the app's time, and
+    within it the inputs (checks and smoothing), the smoothing and the forward."""
+    entry = world.entries["lstm_12"]
+    w = table_windows(world.store, entry)
+    instance = store_instances(world.store, w, entry)[0]
+    r = httpx.post(f"{server}/v1/models/{entry.name}:predict", json={"instances": [instance]})
+    assert r.status_code == 200
+    timing = {}
+    for part in ",".join(r.headers.get_list("server-timing")).split(","):
+        name, _, dur = part.strip().partition(";dur=")
+        timing[name] = float(dur)
+    assert set(timing) == {"app", "inputs", "smooth", "model"}
+    assert 0 < timing["smooth"] < timing["inputs"]
+    assert 0 < timing["model"] and timing["inputs"] + timing["model"] < timing["app"]
 
 
 def _store_rows(store: str, segment: str) -> list[dict]:
