@@ -136,7 +136,8 @@ def _reaction_frames(truth, flag: np.ndarray, name: str) -> list[tuple[int, int]
 
 
 # The light_change street needs its whole 20 s (199 frames) to show two stops; the other cue
-# scenarios show their events within 16 s.
+# scenarios show their events within 16 s. Simulating the 12 segments costs 4-7 s of CPU, so
+# the tests that read them are slow (make test runs them, make test-fast does not).
 CUE_FRAMES = {"light_change": 199, "far_queue": 160, "cut_in": 160}
 
 
@@ -148,6 +149,7 @@ def cue_segments():
     }
 
 
+@pytest.mark.slow
 def test_a_turning_light_is_seen_20_to_80_m_away_and_braked_for_after_the_reaction_time(
     cue_segments,
 ):
@@ -167,6 +169,7 @@ def test_a_turning_light_is_seen_20_to_80_m_away_and_braked_for_after_the_reacti
     assert events >= 3
 
 
+@pytest.mark.slow
 def test_a_far_queue_is_flagged_beyond_label_range_and_eased_off_for(cue_segments):
     events = 0
     for seg in cue_segments["far_queue"]:
@@ -183,6 +186,7 @@ def test_a_far_queue_is_flagged_beyond_label_range_and_eased_off_for(cue_segment
     assert events >= 2
 
 
+@pytest.mark.slow
 def test_a_cutting_in_car_indicates_first_and_the_car_opens_the_gap(cue_segments):
     events = 0
     for seg in cue_segments["cut_in"]:
@@ -202,6 +206,7 @@ def test_a_cutting_in_car_indicates_first_and_the_car_opens_the_gap(cue_segments
     assert events >= 2
 
 
+@pytest.mark.slow
 def test_a_street_of_lights_turns_for_the_car_again_and_stops_stay_human(cue_segments):
     # The light_change street: after its first stop the car meets the next junctions, which
     # turn again; every stop stays within human braking (hard at worst, never an emergency
@@ -227,6 +232,7 @@ def _runs(mask: np.ndarray, join: int = 0) -> list[tuple[int, int]]:
     return list(zip(starts.tolist(), ends.tolist(), strict=True))
 
 
+@pytest.mark.slow
 def test_truth_flags_match_what_the_policy_does(cue_segments):
     # Every reaction to a delayed cue starts at least a reaction time (0.4 s at the least)
     # after that cue's flag came on, the flag still on within 1.0 s (two steps of margin)
@@ -262,6 +268,7 @@ def test_truth_flags_match_what_the_policy_does(cue_segments):
     assert checked >= 10
 
 
+@pytest.mark.slow
 def test_flags_and_reactions_are_consistent(cue_segments):
     for segs in cue_segments.values():
         for seg in segs:
