@@ -91,23 +91,17 @@ cluster-down: $(STAMP)
 # fixtures are built once; the tests use free ports and their own tmp folders.
 TEST_WORKERS ?= auto
 PYTEST_WORKERS = -n $(TEST_WORKERS) --dist loadfile
-# The tests keep Python's bytecode caches (__pycache__/, ignored by git) even where the
-# environment sets PYTHONDONTWRITEBYTECODE: without them every worker and every CLI test's
-# subprocess compiles the project again, and pytest rewrites the asserts of every test module
-# again in each worker (make test-fast: 55 s a run without, 43 s from the second run with, on
-# 2 quiet cores; benchmarks/README.md).
-PYTEST = PYTHONDONTWRITEBYTECODE= $(BIN)/python -m pytest
 
 # The whole suite (the slow tests run the ETL, train models, start servers and browsers).
 test: $(STAMP)
-	$(PYTEST) -q $(PYTEST_WORKERS)
+	$(BIN)/python -m pytest -q $(PYTEST_WORKERS)
 
-# Everything but the tests marked slow, for the edit-test loop (under a minute on 2 cores).
+# Everything but the tests marked slow, for the edit-test loop (about 1.5 min on 2 cores).
 # Modules marked slow as a whole are not even imported (tests/conftest.py). No fast test uses
 # the schemathesis, hypothesis or anyio pytest plugins; not loading them saves their import
 # and pytest's assertion rewriting of their ~250 modules.
 test-fast: $(STAMP)
-	$(PYTEST) -q $(PYTEST_WORKERS) -m "not slow" \
+	$(BIN)/python -m pytest -q $(PYTEST_WORKERS) -m "not slow" \
 		-p no:schemathesis -p no:hypothesispytest -p no:anyio
 
 lint: $(STAMP)
