@@ -11,6 +11,10 @@ import pytest
 from drivecast.cli import main
 from tests.helpers.s3_server import moto_server
 
+# It starts a local S3 server (moto_server, ~1.5 s of CPU and boto's imports): make test runs
+# it, make test-fast does not.
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def s3(tmp_path_factory):
