@@ -96,7 +96,7 @@ PYTEST_WORKERS = -n $(TEST_WORKERS) --dist loadfile
 test: $(STAMP)
 	$(BIN)/python -m pytest -q $(PYTEST_WORKERS)
 
-# Everything but the tests marked slow, for the edit-test loop (about 1.5 min on 2 cores).
+# Everything but the tests marked slow, for the edit-test loop (under a minute on 2 cores).
 # Modules marked slow as a whole are not even imported (tests/conftest.py). No fast test uses
 # the schemathesis, hypothesis or anyio pytest plugins; not loading them saves their import
 # and pytest's assertion rewriting of their ~250 modules.
