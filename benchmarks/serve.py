@@ -10,7 +10,7 @@ per model:
 - the bare in-process predictor on a one-instance request: the recipe's smoothing and the
   forward (``serving.predictor``), p50 over ``--bare`` calls, back to back and paced (the
   calls ``c1 p50 - in-app p50`` apart, the idle time the server had between requests at
-  concurrency 1: an idle gap of a few ms makes the next forward ~2x slower on this machine);
+  concurrency 1: an idle gap of a few ms makes the next call up to ~2x slower on this machine);
 - one-instance ``:predict`` requests from a bounded async httpx load generator (a fixed number
   of requests, at most ``concurrency`` in flight; the body serialised once) at concurrency 1,
   8 and 32: p50 / p99 latency (client side, so it includes the client's own httpx cost) and
@@ -142,8 +142,8 @@ def bare(
 ) -> tuple[float, float]:
     """(p50 ms, CPU ms per call) of the in-process predictor (smoothing + forward) on one
     instance: back to back, or ``gap_s`` idle between calls (as a server idles between one
-    client's requests: on this machine an idle gap of a few ms makes the next forward ~2x
-    slower than back to back, caches and the vCPU gone cold)."""
+    client's requests: on this machine an idle gap of a few ms makes the next call up to ~2x
+    slower than back to back, likely cold caches and an idle vCPU waking)."""
     import torch
 
     from serving.predictor import load_predictor, smooth
