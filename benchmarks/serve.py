@@ -84,16 +84,6 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _timing(headers: list[str]) -> dict[str, float]:
-    """``Server-Timing`` entries (``name;dur=ms``, comma-separated, several headers) by name."""
-    out = {}
-    for h in headers:
-        for part in h.split(","):
-            name, _, dur = part.strip().partition(";dur=")
-            out[name] = float(dur)
-    return out
-
-
 def percentile(xs: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(xs), q))
 
@@ -102,7 +92,7 @@ async def load(url: str, name: str, body: bytes, n: int, concurrency: int) -> di
     """``n`` requests with at most ``concurrency`` in flight; latencies in ms, requests/s."""
     import httpx
 
-    from serving.client import AsyncClient
+    from serving.client import AsyncClient, server_timing
 
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     lat: list[float] = []
@@ -119,7 +109,7 @@ async def load(url: str, name: str, body: bytes, n: int, concurrency: int) -> di
                 t0 = time.perf_counter()
                 r = await c.predict_raw(name, body)
                 lat.append((time.perf_counter() - t0) * 1e3)
-                timing = _timing(r.headers.get_list("server-timing"))
+                timing = server_timing(r)
                 app.append(timing["app"])
                 model.append(timing.get("model", np.nan))
                 own.append(timing["app"] - timing.get("model", np.nan)

@@ -57,6 +57,18 @@ def _check(r: httpx.Response) -> httpx.Response:
     raise ServingError(r.status_code, detail)
 
 
+def server_timing(r: httpx.Response) -> dict[str, float]:
+    """A response's ``Server-Timing`` entries (``name;dur=ms``, comma-separated, in one or more
+    headers) as name -> ms: ``app`` (arrival to response), and on ``:predict`` ``inputs`` (the
+    checks and smoothing), ``smooth`` and ``model`` (the forward)."""
+    out = {}
+    for h in r.headers.get_list("server-timing"):
+        for part in h.split(","):
+            name, _, dur = part.strip().partition(";dur=")
+            out[name] = float(dur)
+    return out
+
+
 def _frame_body(
     timestamp_micros: int, features: Mapping[str, Any], embeddings=None, images=None
 ) -> dict[str, Any]:

@@ -17,7 +17,7 @@ from serving_server import pinned, running, settings_for
 from serving_windows import observed_frames, store_instances, table_windows, window_sizes
 
 from feature_store import catalog
-from serving.client import Client
+from serving.client import Client, server_timing
 
 pytestmark = pytest.mark.slow
 
@@ -49,10 +49,7 @@ def test_server_timing_splits_a_request_into_overhead_smoothing_and_forward(worl
     instance = store_instances(world.store, w, entry)[0]
     r = httpx.post(f"{server}/v1/models/{entry.name}:predict", json={"instances": [instance]})
     assert r.status_code == 200
-    timing = {}
-    for part in ",".join(r.headers.get_list("server-timing")).split(","):
-        name, _, dur = part.strip().partition(";dur=")
-        timing[name] = float(dur)
+    timing = server_timing(r)
     assert set(timing) == {"app", "inputs", "smooth", "model"}
     assert 0 < timing["smooth"] < timing["inputs"]
     assert 0 < timing["model"] and timing["inputs"] + timing["model"] < timing["app"]
