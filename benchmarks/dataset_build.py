@@ -26,7 +26,7 @@ import pyarrow as pa
 
 from feature_store import catalog, kinematics, store
 from feature_store.datasets import build_dataset, source_columns
-from feature_store.registry import get_recipe
+from feature_store.recipes import get_recipe
 from feature_store.schema import FRAMES
 
 STEP_MICROS = 100_000

@@ -63,7 +63,7 @@ def main() -> int:
     args = ap.parse_args()
     if args.quick:
         args.tars, args.segments_per_tar, args.frames = 3, 2, 40
-    from training.runs import read_runs
+    from retraining.runs import read_runs
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-retrain-"))
     try:

@@ -64,7 +64,7 @@ def build(root: Path) -> tuple[str, str]:
     from pipelines import etl
     from pipelines.synthetic.writer import write_world
     from training.config import TrainingConfig
-    from training.jobs import Session
+    from training.session import TrainingSession
 
     write_world(root / "world", tars=1, segments_per_tar=2, frames=199, seed=5, image_width=160,
                 cameras="FRONT")  # fmt: skip
@@ -72,7 +72,7 @@ def build(root: Path) -> tuple[str, str]:
     etl.run(ETLConfig(input=tars, store=str(store), cameras="none", previews=False))
     # Full-size models (what latency depends on), a few epochs (what it does not).
     cfg = TrainingConfig(store=str(store), models_dir=str(models), epochs=5, threads=1)
-    session = Session(cfg)
+    session = TrainingSession(cfg)
     for name in MODELS:
         session.train(name)
     return str(store), str(models)

@@ -26,8 +26,8 @@ import torch  # noqa: E402
 
 from training.config import TrainingConfig  # noqa: E402
 from training.data import build_tensors, camera_list  # noqa: E402
-from training.jobs import Session  # noqa: E402
 from training.models import build_model  # noqa: E402
+from training.session import TrainingSession  # noqa: E402
 from training.train import FitConfig, fit  # noqa: E402
 from training.trainers import arch_for  # noqa: E402
 
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     tmp = tempfile.mkdtemp(prefix="bench-train-")
     o = TrainingConfig(store=args.store, models_dir=tmp, threads=args.threads)
-    session = Session(o)
+    session = TrainingSession(o)
     if args.kind == "cnnenc":
         session.train("cnn")
     cfg = FitConfig(epochs=args.epochs, patience=args.epochs + 1)

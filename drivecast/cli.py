@@ -22,7 +22,10 @@ from drivecast import __version__
 # verb -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("pipelines.synthetic.cli", "write a synthetic Waymo-format world (tars + sidecars)"),
-    "inspect": ("pipelines.waymo.inspect", "print one line per frame of a tar, tfrecord or glob"),
+    "inspect": (
+        "pipelines.waymo.inspect_cli",
+        "print one line per frame of a tar, tfrecord or glob",
+    ),
     "sql": ("feature_store.sql_cli", "query the feature store with DuckDB (no query: interactive)"),
     "dataset": ("feature_store.dataset_cli", "build training datasets from the store by recipe"),
     "etl": ("pipelines.etl_cli", "run the Beam ETL from Waymo tars into the feature store"),
@@ -30,9 +33,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("training.cli", "evaluate registered models on their dataset's test split"),
     "report": ("training.cli", "write the MAE and training-time tables and plots"),
     "models": ("training.cli", "list the model registry"),
-    "retrain": ("training.cycle_cli", "one retraining cycle: new data, challengers, gate"),
-    "schedule": ("training.cycle_cli", "retraining cycles on a cron and on new data"),
-    "runs": ("training.cycle_cli", "the retraining cycles' runs table"),
+    "retrain": ("retraining.cli", "one retraining cycle: new data, challengers, gate"),
+    "schedule": ("retraining.cli", "retraining cycles on a cron and on new data"),
+    "runs": ("retraining.cli", "the retraining cycles' runs table"),
     "visualize": ("serving.visualize", "write a segment's video: camera, front-car box, plots"),
     "serve": ("serving.cli", "serve the registry's models over HTTP (KServe-style API)"),
 }

@@ -18,7 +18,7 @@ import sys
 from typing import TextIO
 
 from feature_store import fsio
-from feature_store.registry import DATASET_SPLITS, DEFAULT_RECIPE, RECIPES
+from feature_store.recipes import DATASET_SPLITS, DEFAULT_RECIPE, RECIPES
 
 DEFAULT_STORE = "data/store"  # the ETL config's default store
 

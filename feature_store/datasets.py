@@ -53,7 +53,7 @@ import pyarrow.parquet as pq
 
 from drivecast import __version__
 from feature_store import catalog, fsio, store
-from feature_store.registry import DATASET_SPLITS, Recipe, Smoothing, assign_splits, get_recipe
+from feature_store.recipes import DATASET_SPLITS, Recipe, Smoothing, assign_splits, get_recipe
 from feature_store.schema import FRAMES
 
 # Bumped whenever the builder's output for the same recipe and store would change.

@@ -48,9 +48,9 @@ from pipelines.previews import (
     preview_from_pixels,
     shares_decode,
 )
-from pipelines.units import EmbedUnit
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import CAMERA_ENUM
+from pipelines.work_items import EmbedUnit
 
 EMBED_FIELDS = ("context", "timestamp_micros", "images")
 

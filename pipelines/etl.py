@@ -44,8 +44,8 @@ from pipelines.plan import (  # noqa: F401 (re-exported)
     plan,
 )
 from pipelines.segment_stage import StageConfig
-from pipelines.units import EmbedUnit, SegmentWork  # noqa: F401 (re-exported)
 from pipelines.waymo.sources import InputProblem, scan_inputs
+from pipelines.work_items import EmbedUnit, SegmentWork  # noqa: F401 (re-exported)
 
 log = logging.getLogger("drivecast.etl")
 BEAM_TEMP_PREFIX = "beam-"

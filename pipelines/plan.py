@@ -28,9 +28,9 @@ from drivecast.config import ETLConfig
 from feature_store import fsio
 from feature_store import store as fs
 from pipelines.dead_letters import WHOLE_FILE, dead_letter, embed_letters_name, read_letters
-from pipelines.units import EmbedUnit, SegmentWork, fallback_name, source_split
 from pipelines.waymo.reader import image_sizes, read_frames
 from pipelines.waymo.sources import InputListing, SegmentSource, scan_inputs
+from pipelines.work_items import EmbedUnit, SegmentWork, fallback_name, source_split
 
 CAMERA_CHOICES = {
     "none": (),

@@ -44,12 +44,12 @@ from pipelines.dead_letters import (
 from pipelines.embedding.decode import ImageDecodeError, image_sha256
 from pipelines.failures import describe, is_environmental
 from pipelines.previews import Preview, images_columns, make_preview
-from pipelines.units import EmbedUnit, SegmentWork, UnitImages, fallback_name, source_split
 from pipelines.waymo.calibration import camera_tables
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import CAMERA_ENUM, SegmentRecords, frames_to_records
 from pipelines.waymo.sources import SegmentSource, truncation_reason
 from pipelines.waymo.tfrecord import RecordError
+from pipelines.work_items import EmbedUnit, SegmentWork, UnitImages, fallback_name, source_split
 
 log = logging.getLogger("drivecast.etl")
 

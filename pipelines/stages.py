@@ -37,7 +37,7 @@ from pipelines.segment_stage import (
     file_metadata,
     process_segment,
 )
-from pipelines.units import EmbedUnit, SegmentWork, fallback_name
+from pipelines.work_items import EmbedUnit, SegmentWork, fallback_name
 
 log = logging.getLogger("drivecast.etl")
 EMBED = "embed"

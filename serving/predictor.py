@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from feature_store.registry import Recipe
+from feature_store.recipes import Recipe
 from feature_store.schema import FRAMES
 from feature_store.smoothing import centred_moving_average, trailing_moving_average
 from serving.images import Encode, ImagesUnavailable, camera_encoder

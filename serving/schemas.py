@@ -1,6 +1,6 @@
 """The API's typed request and response models, derived from feature_store/schema.py.
 
-An instance's fields are the registered ``frames`` features (feature_store/registry.py), each
+An instance's fields are the registered ``frames`` features (feature_store/recipes.py), each
 typed, described and unit-labelled from its schema column, so no column name is retyped here
 and an unknown field is a 422 naming it. Which of them a model needs, and how many frames, is
 the model's (``GET /v1/models/{name}``); the server checks that per request.
@@ -13,7 +13,7 @@ from typing import Annotated, Any, Literal
 import pyarrow as pa
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, create_model
 
-from feature_store.registry import CAMERAS, FEATURES
+from feature_store.recipes import CAMERAS, FEATURES
 from feature_store.schema import FRAMES
 
 # A finite number: NaN and inf are refused (422), as are strings and booleans (strict).

@@ -44,7 +44,7 @@ class Frame:
 
 
 @dataclass
-class Session:
+class VehicleSession:
     session_id: str
     served_as: str
     keep: int
@@ -99,7 +99,7 @@ class SessionStore:
         self, max_sessions: int, ttl_s: float, clock: Callable[[], float] = time.monotonic
     ) -> None:
         self.max_sessions, self.ttl_s, self.clock = max_sessions, ttl_s, clock
-        self._sessions: dict[str, Session] = {}
+        self._sessions: dict[str, VehicleSession] = {}
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
@@ -113,7 +113,7 @@ class SessionStore:
         for k in dead:
             del self._sessions[k]
 
-    def create(self, served_as: str, keep: int, embedding_model_id: str | None) -> Session:
+    def create(self, served_as: str, keep: int, embedding_model_id: str | None) -> VehicleSession:
         with self._lock:
             self._sweep()
             if len(self._sessions) >= self.max_sessions:
@@ -121,11 +121,11 @@ class SessionStore:
                     f"{self.max_sessions} sessions are open (the server's limit): close some "
                     f"(DELETE /v1/sessions/ID) or let idle ones expire ({self.ttl_s:g} s)"
                 )
-            s = Session(uuid.uuid4().hex, served_as, keep, embedding_model_id, self.clock())
+            s = VehicleSession(uuid.uuid4().hex, served_as, keep, embedding_model_id, self.clock())
             self._sessions[s.session_id] = s
             return s
 
-    def get(self, session_id: str) -> Session:
+    def get(self, session_id: str) -> VehicleSession:
         """The open session ``session_id`` (its idle clock restarts); ``SessionNotFound``."""
         with self._lock:
             s = self._sessions.get(session_id)

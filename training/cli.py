@@ -8,7 +8,7 @@ The dispatcher (drivecast/cli.py) imports this one module for all four verbs and
 (a flag given wins over the file); the flags' choices come from the registries (recipes,
 models, embedding models) and ``--help`` shows each default. A user's mistake (no store, an
 empty store, a bad value, a model or dataset that does not exist) is one line on stderr and
-exit status 2; a fit that diverges is exit status 1. The retraining verbs (training/cycle_cli.py)
+exit status 2; a fit that diverges is exit status 1. The retraining verbs (retraining/cli.py)
 share this module's ``dispatch``, ``bind_verb``, ``config_errors`` and ``UserError``.
 """
 
@@ -104,7 +104,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def _configure_train(parser: argparse.ArgumentParser) -> None:
-    from feature_store.registry import RECIPES
+    from feature_store.recipes import RECIPES
     from pipelines.embedding.ids import DEFAULT_EMBEDDING_MODEL, FEATURE_DIMS
     from training.config import DEFAULT_WEIGHTS, TrainingConfig
     from training.specs import MODELS
@@ -304,11 +304,11 @@ def _train(args: argparse.Namespace) -> int:
     _check_store(cfg.store, "train")
     from feature_store.store import StoreBusy
     from pipelines.embedding.ids import WeightsUnavailable
-    from training.jobs import Session
+    from training.session import TrainingSession
     from training.train import TrainingDiverged
 
     try:
-        session = Session(cfg)
+        session = TrainingSession(cfg)
         session.train_all()
     except TrainingDiverged as exc:
         print(f"drivecast train: {exc}", file=sys.stderr)
@@ -325,8 +325,8 @@ def _train(args: argparse.Namespace) -> int:
 
 def _evaluate(args: argparse.Namespace) -> int:
     _check_store(args.store, "evaluate")
-    from training.jobs import IncompatibleDataset, evaluate_entry
     from training.registry import NotRegistered, Registry
+    from training.session import IncompatibleDataset, evaluate_entry
     from training.specs import CNN_ENCODER
     from training.uncertainty import segment_bootstrap
 

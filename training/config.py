@@ -18,7 +18,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from feature_store.registry import DEFAULT_RECIPE, RECIPES
+from feature_store.recipes import DEFAULT_RECIPE, RECIPES
 from pipelines.embedding.ids import DEFAULT_EMBEDDING_MODEL, FEATURE_DIMS
 from training.specs import MODELS
 
@@ -26,7 +26,7 @@ DEFAULT_WEIGHTS = "imagenet"  # the ETL's default (drivecast.config.ETLConfig)
 
 
 def known_recipe(name: str) -> str:
-    """``name`` if it is a shipped recipe (feature_store/registry.py), else ValueError listing
+    """``name`` if it is a shipped recipe (feature_store/recipes.py), else ValueError listing
     them: the check of every config that names a recipe (this one, the retraining cycle's)."""
     if name not in RECIPES:
         raise ValueError(f"unknown recipe {name!r}; one of {', '.join(RECIPES)}")
@@ -41,7 +41,7 @@ class TrainingConfig(BaseModel):
     store: str = Field("data/store", description="feature store folder")
     models_dir: str = Field("data/models", description="model registry")
     datasets_dir: str | None = Field(None, description="default <store>/datasets")
-    recipe: str = Field(DEFAULT_RECIPE, description="a recipe of feature_store/registry.py")
+    recipe: str = Field(DEFAULT_RECIPE, description="a recipe of feature_store/recipes.py")
     models: list[str] = Field(["all"], description="model names, or all")
     quick: bool = Field(False, description="few epochs, small models: a smoke run")
     cell: Literal["lstm", "gru"] = "lstm"

@@ -15,7 +15,7 @@ Each version folder holds::
 per-model lock, so a reader (``versions``, the server, the retraining cycle) sees a complete
 folder or none, and a killed trainer leaves only a staging folder that no listing shows.
 
-**The frozen benchmark** of the retraining cycle (training/benchmark.py) is kept beside the
+**The frozen benchmark** of the retraining cycle (retraining/frozen_set.py) is kept beside the
 aliases, in ``<root>/_benchmark/benchmark.json`` (``benchmark_record``, ``set_benchmark``),
 replaced atomically in the same way: the test segments every champion and challenger is
 compared on, fixed when first made, so scores compare across cycles.
@@ -321,7 +321,7 @@ class Registry:
     # ------------------------------------------------------------------------- benchmark
 
     def benchmark_path(self) -> str:
-        """The frozen benchmark's file (training/benchmark.py says what it holds)."""
+        """The frozen benchmark's file (retraining/frozen_set.py says what it holds)."""
         return os.path.join(self.root, BENCHMARK_DIR, BENCHMARK)
 
     def benchmark_record(self) -> dict[str, Any] | None:

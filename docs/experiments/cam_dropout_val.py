@@ -15,8 +15,8 @@ import numpy as np
 import torch
 
 from training.config import TrainingConfig
-from training.jobs import Session
 from training.models import build_model
+from training.session import Session
 from training.train import fit, predict
 from training.trainers import arch_for
 

@@ -11,13 +11,15 @@
 import sys
 
 from training.config import TrainingConfig
-from training.jobs import Session
 from training.report import collect, differences
+from training.session import TrainingSession
 
 
 def main() -> None:
     store, models_dir, names = sys.argv[1], sys.argv[2], sys.argv[3].split(",")
-    session = Session(TrainingConfig(store=store, models_dir=models_dir, threads=2, tree_jobs=2))
+    session = TrainingSession(
+        TrainingConfig(store=store, models_dir=models_dir, threads=2, tree_jobs=2)
+    )
     if "--no-train" not in sys.argv:
         session.train_all(tuple(names))
     _, rows = collect(session.registry, session.dataset.dataset_id)

@@ -17,7 +17,7 @@ from serving.schemas import (
     SessionInfo,
     SessionUpdate,
 )
-from serving.sessions import Frame, Session, SessionConflict
+from serving.sessions import Frame, SessionConflict, VehicleSession
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"])
 _NOT_FOUND = {404: {"model": Problem, "description": "no open session with this id"}}
@@ -56,7 +56,7 @@ async def create_session(body: SessionCreate, state: StateDep) -> SessionInfo:
                        ttl_s=state.settings.session_ttl_s)  # fmt: skip
 
 
-def _frame(body: SessionFrame, s: Session, p: Predictor) -> Frame:
+def _frame(body: SessionFrame, s: VehicleSession, p: Predictor) -> Frame:
     """The frame's values and camera vectors, checked against the model (422 naming fields)."""
     errors: list = []
     present = {k for k in body.features.model_fields_set if getattr(body.features, k) is not None}
@@ -125,7 +125,7 @@ async def append_frame(session_id: str, body: SessionFrame, state: StateDep) -> 
     return await offload_if_large(lambda: _append(body, s, served, state), 1, bool(body.images))
 
 
-def _append(body: SessionFrame, s: Session, served: Served, state) -> SessionUpdate:
+def _append(body: SessionFrame, s: VehicleSession, served: Served, state) -> SessionUpdate:
     p = served.predictor
     with s.lock:
         frame = _frame(body, s, p)

@@ -13,7 +13,7 @@ import torch
 from feature_store import kinematics as kin
 from feature_store import store
 from feature_store.datasets import build_dataset, list_datasets, load_dataset
-from feature_store.registry import CORRECTED_RECIPE, PAPER_RECIPE, Recipe
+from feature_store.recipes import CORRECTED_RECIPE, PAPER_RECIPE, Recipe
 from feature_store.schema import FRAMES
 from feature_store.smoothing import centred_moving_average, trailing_moving_average
 

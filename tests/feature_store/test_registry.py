@@ -6,9 +6,9 @@ import dataclasses
 
 import pytest
 
-from feature_store import registry as reg
+from feature_store import recipes as reg
 from feature_store.features import PAPER_FEATURES, PAPER_TARGETS
-from feature_store.registry import (
+from feature_store.recipes import (
     CORRECTED_RECIPE,
     FEATURES,
     PAPER_RECIPE,
@@ -132,7 +132,7 @@ def test_segment_split_rule():
 
 
 def test_val_is_topped_up_to_a_fifth_of_the_training_segments():
-    from feature_store.registry import assign_splits, get_recipe, segment_fraction
+    from feature_store.recipes import assign_splits, get_recipe, segment_fraction
 
     recipe = get_recipe("corrected")
     # 18 training segments whose fractions all lie above val_fraction: the threshold draws none

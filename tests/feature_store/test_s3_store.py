@@ -26,7 +26,7 @@ from drivecast.config import ETLConfig
 from feature_store import fsio
 from feature_store import store as fs
 from feature_store.datasets import build_dataset, list_datasets
-from feature_store.registry import DATASET_SPLITS
+from feature_store.recipes import DATASET_SPLITS
 from pipelines import etl
 from pipelines.synthetic.writer import write_world
 
@@ -201,7 +201,7 @@ def test_the_s3_lock_is_a_lease_object(s3):
 
 
 def test_retraining_runs_rows_on_s3_read_back_and_answer_sql(s3, capsys):
-    from training.runs import Run, new_run_id, read_runs, write_run
+    from retraining.runs import Run, new_run_id, read_runs, write_run
 
     store = s3.bucket() + "/stores/runs"
     first = Run(new_run_id(), "manual", "2026-12-16T00:00:00+00:00", "{}", "test")

@@ -52,7 +52,7 @@ def test_an_existing_bucket_is_no_problem(s3):
 
 def test_a_dataset_on_s3_has_the_bytes_of_a_local_one(s3, tmp_path):
     from feature_store import datasets, fsio
-    from feature_store.registry import DATASET_SPLITS
+    from feature_store.recipes import DATASET_SPLITS
 
     rng = np.random.default_rng(0)
     arrays = {

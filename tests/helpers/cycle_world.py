@@ -1,4 +1,4 @@
-"""Tiny synthetic worlds and configs for the retraining-cycle tests (training/cycle.py).
+"""Tiny synthetic worlds and configs for the retraining-cycle tests (retraining/cycle.py).
 
 Each world's tar pair holds 3 training and 3 validation segments of 40 frames (FRONT camera,
 64 px; the cycle's ETL embeds nothing and writes no previews), so a cycle trains on ~130
@@ -31,7 +31,7 @@ def inputs(root: Path) -> list[str]:
 
 def cycle_config(root: Path, **kw):
     """The CycleConfig of a tiny world under ``root`` (store and models beside it)."""
-    from training.cycle_config import CycleConfig
+    from retraining.config import CycleConfig
 
     base = {"input": inputs(root), "store": str(root / "store"),
             "models_dir": str(root / "models"), "etl": ETL, "training": TRAINING}  # fmt: skip

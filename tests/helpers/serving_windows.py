@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from feature_store import catalog
-from feature_store.registry import RECIPES
+from feature_store.recipes import RECIPES
 
 
 @dataclass

@@ -25,10 +25,10 @@ from pipelines.embedding.decode import ImageDecodeError, decode_reduced, image_s
 from pipelines.plan import files_present, missing_embedding_units
 from pipelines.previews import make_preview
 from pipelines.segment_stage import embed_units, process_segment
-from pipelines.units import EmbedUnit, SegmentWork
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import camera_images
 from pipelines.waymo.sources import list_sources
+from pipelines.work_items import EmbedUnit, SegmentWork
 
 
 @pytest.fixture(scope="module")

@@ -24,12 +24,12 @@ from feature_store.catalog import connect
 from feature_store.features import FeatureParams, segment_features
 from pipelines import etl
 from pipelines.embedding.decode import decode_reduced, image_sha256
-from pipelines.units import source_split
 from pipelines.waymo.calibration import camera_tables
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import camera_images, frames_to_records
 from pipelines.waymo.sources import list_sources
 from pipelines.waymo.tfrecord import encode_record, iter_records
+from pipelines.work_items import source_split
 
 EMBED = dict(cameras="FRONT", embedding_model="resnet18", weights="random", batch_size=8)
 

@@ -17,10 +17,10 @@ from feature_store.catalog import connect
 from pipelines import etl
 from pipelines.stages import EmbedImages, ExtractSegments
 from pipelines.synthetic.writer import write_world
-from pipelines.units import EmbedUnit, SegmentWork
 from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Frame
 from pipelines.waymo.sources import list_sources
 from pipelines.waymo.tfrecord import TFRecordWriter, iter_records
+from pipelines.work_items import EmbedUnit, SegmentWork
 
 pytestmark = pytest.mark.slow
 

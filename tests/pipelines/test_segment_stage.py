@@ -22,8 +22,8 @@ from pipelines.segment_stage import (
     ledger_row,
     process_segment,
 )
-from pipelines.units import SegmentWork
 from pipelines.waymo.sources import list_sources
+from pipelines.work_items import SegmentWork
 
 
 def stage(store, **kw):

@@ -3,7 +3,7 @@
 One training and one validation (test) segment of 40 frames with a FRONT camera (160 px),
 embedded by the real ETL with a seeded random resnet18, so camera models use the ETL's vectors
 and the server can embed camera JPEGs with the same code. Quick models, trained with training's
-documented Python API (``Session(TrainingConfig(...)).train(name)``, what ``drivecast train
+documented Python API (``TrainingSession(TrainingConfig(...)).train(name)``, what ``drivecast train
 --quick`` runs), which also writes each one's test predictions into the store's
 ``predictions`` table: lstm_12 (twice, train seeds 0 and 1, for champion swaps), lightgbm, idm,
 persist (a trivial baseline), lstm_front, cnn (the FRONT image), and an lstm_12 of the paper
@@ -61,7 +61,7 @@ class World:
 def world(tmp_path_factory) -> World:
     from pipelines import etl
     from training.config import TrainingConfig
-    from training.jobs import Session
+    from training.session import TrainingSession
 
     root = tmp_path_factory.mktemp("serve")
     write_world(root / "world", tars=1, segments_per_tar=1, frames=40, seed=3, image_width=160,
@@ -75,11 +75,11 @@ def world(tmp_path_factory) -> World:
         return TrainingConfig(store=store, models_dir=models, quick=True, threads=1, **kw)
 
     # The paper model first: "lstm_12" (its newest version) is then a corrected one.
-    entries = {"paper": Session(options(recipe="paper")).train("lstm_12")}
-    s = Session(options())
+    entries = {"paper": TrainingSession(options(recipe="paper")).train("lstm_12")}
+    s = TrainingSession(options())
     names = ("lstm_12", "lightgbm", "idm", "persist", "lstm_front", "cnn")
     entries |= {n: s.train(n) for n in names}
-    entries["lstm_12_seed1"] = Session(options(train_seed=1)).train("lstm_12")
+    entries["lstm_12_seed1"] = TrainingSession(options(train_seed=1)).train("lstm_12")
     return World(root, store, models, entries)
 
 

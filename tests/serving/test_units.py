@@ -9,7 +9,7 @@ import pytest
 from pydantic import ValidationError
 
 from feature_store.datasets import smoothed_sql
-from feature_store.registry import CORRECTED_RECIPE, PAPER_RECIPE
+from feature_store.recipes import CORRECTED_RECIPE, PAPER_RECIPE
 from serving.metrics import Metrics
 from serving.predictor import smooth
 from serving.resolve import ModelSpec, parse_spec

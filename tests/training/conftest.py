@@ -40,8 +40,8 @@ def quick_options(store: str, tmp_path: Path, **kw):
 @pytest.fixture(scope="session")
 def trained(tiny_store, tmp_path_factory):
     """Every model of the table trained once in quick mode: ``(session, {name: entry})``."""
-    from training.jobs import Session
+    from training.session import TrainingSession
     from training.specs import MODELS
 
-    session = Session(quick_options(tiny_store, tmp_path_factory.mktemp("trained")))
+    session = TrainingSession(quick_options(tiny_store, tmp_path_factory.mktemp("trained")))
     return session, dict(zip(MODELS, session.train_all(tuple(MODELS)), strict=True))

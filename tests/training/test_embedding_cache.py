@@ -7,8 +7,8 @@ import torch
 
 from training import encoder as enc
 from training.data import build_tensors
-from training.jobs import Session
 from training.models import build_model
+from training.session import TrainingSession
 from training.train import FitConfig, fit
 
 from .conftest import quick_options
@@ -34,7 +34,7 @@ def make_encoder(seed: int = 0) -> Counting:
 
 
 def test_missing_embeddings_are_computed_once_and_cached(tiny_store, tmp_path):
-    session = Session(quick_options(tiny_store, tmp_path))
+    session = TrainingSession(quick_options(tiny_store, tmp_path))
     ds, cams = session.dataset, ("FRONT", "SIDE_LEFT")
     model = make_encoder(1)
     assert enc.coverage(tiny_store, ds, model.model_id, cams) == 0.0
@@ -51,7 +51,7 @@ def test_missing_embeddings_are_computed_once_and_cached(tiny_store, tmp_path):
 
 
 def test_training_reads_the_cache_and_never_runs_the_cnn(tiny_store, tmp_path):
-    session = Session(quick_options(tiny_store, tmp_path))
+    session = TrainingSession(quick_options(tiny_store, tmp_path))
     model = make_encoder(2)
     enc.ensure_embeddings(tiny_store, session.dataset, model, ("FRONT",))
     model.calls = 0
@@ -63,7 +63,7 @@ def test_training_reads_the_cache_and_never_runs_the_cnn(tiny_store, tmp_path):
 
 
 def test_no_cache_mode_embeds_per_batch_with_the_same_vectors(tiny_store, tmp_path):
-    session = Session(quick_options(tiny_store, tmp_path))
+    session = TrainingSession(quick_options(tiny_store, tmp_path))
     model = make_encoder(3)
     enc.ensure_embeddings(tiny_store, session.dataset, model, ("FRONT",))
     cached = build_tensors(session.dataset, tiny_store, model.model_id, n_cameras=1)

@@ -10,8 +10,8 @@ from feature_store import catalog
 from feature_store.datasets import build_dataset
 from training.data import decode_previews, load_embeddings, load_previews
 from training.evaluate import load_evaluation
-from training.jobs import IncompatibleDataset, evaluate_entry
 from training.predictor import load
+from training.session import IncompatibleDataset, evaluate_entry
 
 pytestmark = pytest.mark.slow
 

@@ -7,7 +7,7 @@ import torch
 
 from feature_store import catalog
 from training.checkpoint import load_checkpoint
-from training.jobs import Session, evaluate_entry
+from training.session import TrainingSession, evaluate_entry
 from training.specs import MODELS
 from training.train import predict
 
@@ -31,7 +31,7 @@ def test_every_model_is_registered_with_finite_metrics(trained):
 
 
 def test_torch_models_loss_falls(tiny_store, tmp_path):
-    session = Session(quick_options(tiny_store, tmp_path, epochs=6))
+    session = TrainingSession(quick_options(tiny_store, tmp_path, epochs=6))
     for name in TORCH_MODELS:
         meta = session.train(name).meta()
         loss = meta["history"]["train_loss"]
@@ -39,7 +39,7 @@ def test_torch_models_loss_falls(tiny_store, tmp_path):
 
 
 def test_gru_cell_trains(tiny_store, tmp_path):
-    session = Session(quick_options(tiny_store, tmp_path, cell="gru", epochs=4))
+    session = TrainingSession(quick_options(tiny_store, tmp_path, cell="gru", epochs=4))
     e = session.train("lstm_front")
     model, _, _ = load_checkpoint(e.checkpoint)
     assert isinstance(model.encoder, torch.nn.GRU)
@@ -126,7 +126,7 @@ def test_image_model_on_a_store_without_previews_says_why(tmp_path):
     tars = sorted(str(p) for p in Path(tmp_path / "w").glob("*.tar"))
     store = str(tmp_path / "store")
     etl.run(ETLConfig(input=tars, store=store, cameras="none", previews=False))
-    session = Session(quick_options(store, tmp_path, epochs=1))
+    session = TrainingSession(quick_options(store, tmp_path, epochs=1))
     session.train("lstm_12")  # numbers alone train
     with pytest.raises(ValueError, match="no FRONT previews"):
         session.train("cnn")
@@ -137,7 +137,7 @@ def test_progress_is_one_line_per_epoch(tiny_store, tmp_path, caplog):
     import re
 
     caplog.set_level(logging.INFO, logger="drivecast.train")
-    session = Session(quick_options(tiny_store, tmp_path, epochs=2))
+    session = TrainingSession(quick_options(tiny_store, tmp_path, epochs=2))
     session.train_all(("persist", "lstm_12"))
     lines = [r.getMessage() for r in caplog.records if r.name == "drivecast.train"]
     pattern = (r"model 2/2 lstm_12: epoch (\d)/2 train \d+\.\d{4} val \d+\.\d{4} best epoch \d "

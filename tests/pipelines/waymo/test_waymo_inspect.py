@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from drivecast.cli import main
-from pipelines.waymo.inspect import frame_summary
+from pipelines.waymo.inspect_cli import frame_summary
 from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Label
 
 REPO = str(Path(__file__).resolve().parents[3])
@@ -140,7 +140,7 @@ def test_json_has_null_for_non_finite_numbers(tmp_path, make_frame, make_records
 
 
 def test_image_sizes_from_the_wire_equal_the_parsed_ones(make_frame):
-    from pipelines.waymo.inspect import image_sizes
+    from pipelines.waymo.inspect_cli import image_sizes
 
     frame = make_frame(jpeg_bytes={"FRONT": 300_000, "SIDE_LEFT": 5, "FRONT_RIGHT": 128})
     frame.images.add().name = CameraName.FRONT  # a duplicate camera with no bytes

@@ -1,4 +1,4 @@
-"""``drivecast schedule`` (training/schedule.py) with the real APScheduler and job store: new
+"""``drivecast schedule`` (retraining/schedule.py) with the real APScheduler and job store: new
 data triggers a cycle (triggers meanwhile coalesced), a cron run missed while the scheduler was
 down runs once at start-up within the misfire grace and is skipped beyond it, SIGTERM stops it.
 """
@@ -16,9 +16,9 @@ from datetime import UTC, datetime, timedelta
 import pytest
 from cycle_world import config_file, cycle_config, new_tar
 
-from training.cycle import StopFlag
-from training.runs import read_runs
-from training.schedule import CRON_JOB, Runner, build_scheduler, jobstore_url, serve_schedule
+from retraining.cycle import StopFlag
+from retraining.runs import read_runs
+from retraining.schedule import CRON_JOB, Runner, build_scheduler, jobstore_url, serve_schedule
 
 pytestmark = pytest.mark.slow
 

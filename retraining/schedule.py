@@ -17,7 +17,7 @@ Two jobs on one APScheduler ``BackgroundScheduler``:
 **One cycle at a time**: a trigger while a cycle runs (the other job's, or a cycle of another
 process holding the registry's cycle lock) is coalesced into the running cycle and logged;
 new data seen then is seen again by the next poll. A failed cycle is recorded as ``failed``
-in ``runs`` (training/cycle.py) and the scheduler carries on. After every run the next run
+in ``runs`` (retraining/cycle.py) and the scheduler carries on. After every run the next run
 times are logged. **SIGTERM** (and Ctrl-C) stop the scheduler: no new cycle starts, a running
 cycle stops at its next step boundary (recorded as failed: "stopped by SIGTERM at ..."), and
 the process exits 0.
@@ -31,9 +31,9 @@ import signal
 import threading
 from typing import Any
 
-from training.cycle import StopFlag, run_cycle
-from training.cycle_config import CycleConfig
-from training.cycle_lock import CycleBusy, cycle_dir
+from retraining.config import CycleConfig
+from retraining.cycle import StopFlag, run_cycle
+from retraining.lock import CycleBusy, cycle_dir
 
 log = logging.getLogger("drivecast.schedule")
 JOBSTORE = "schedule.sqlite"
@@ -83,7 +83,7 @@ class Runner:
 def new_segment_files(cfg: CycleConfig) -> list[str]:
     """The input files (tar members) holding a segment the store's ledger lacks."""
     from pipelines.plan import plan
-    from training.cycle import store_etl_settings
+    from retraining.cycle import store_etl_settings
 
     try:
         work = plan(cfg.etl_config(store_etl_settings(cfg.store)))
@@ -166,7 +166,7 @@ def build_scheduler(cfg: CycleConfig, runner: Runner):
                              misfire_grace_time=int(s.misfire_grace_s))  # fmt: skip
             log.info(f"{CRON_JOB}: kept from the job store (next run {stored.next_run_time})")
         else:
-            sched.add_job("training.schedule:scheduled_cycle", trigger, args=["schedule"],
+            sched.add_job("retraining.schedule:scheduled_cycle", trigger, args=["schedule"],
                           id=CRON_JOB, name="retraining cycle (cron)", jobstore="default",
                           replace_existing=True)  # fmt: skip
     if s.on_new_data:

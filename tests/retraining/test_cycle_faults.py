@@ -20,10 +20,10 @@ import pytest
 from cycle_world import config_file, cycle_config, new_tar
 
 from drivecast.cli import main
-from training.cycle import COMMIT, PAUSE_ENV, run_cycle
-from training.cycle_lock import CycleBusy, cycle_dir
+from retraining.cycle import COMMIT, PAUSE_ENV, run_cycle
+from retraining.lock import CycleBusy, cycle_dir
+from retraining.runs import read_runs
 from training.registry import Registry, read_json
-from training.runs import read_runs
 
 pytestmark = pytest.mark.slow
 CHALLENGERS = ["lightgbm", "zero"]

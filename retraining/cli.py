@@ -1,10 +1,10 @@
 """The retraining verbs: ``drivecast retrain | schedule | runs``.
 
-``retrain`` runs one cycle (training/cycle.py) and exits 0 when it ended ``ok`` or ``skipped``,
+``retrain`` runs one cycle (retraining/cycle.py) and exits 0 when it ended ``ok`` or ``skipped``,
 1 when it failed (one line: the run and its error; the row in ``runs`` says the same), 2 for a
 user's mistake (a bad flag or config: one line), 75 (EX_TEMPFAIL: try again later) when another
 cycle holds the registry (the line names the running one). ``schedule`` runs cycles on a cron
-and, with ``--on-new-data``, when new input files appear (training/schedule.py), until SIGTERM
+and, with ``--on-new-data``, when new input files appear (retraining/schedule.py), until SIGTERM
 or Ctrl-C. ``runs list`` prints the ``runs`` table, ``runs show RUN`` one run in full.
 """
 
@@ -23,7 +23,7 @@ BUSY = 75  # EX_TEMPFAIL
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    verb = bind_verb(parser, VERBS, "training.cycle_cli")
+    verb = bind_verb(parser, VERBS, "retraining.cli")
     if verb == "runs":
         _configure_runs(parser)
         return
@@ -73,7 +73,7 @@ def _configure_runs(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace):
     """The CycleConfig of ``--config`` and the flags; UserError naming a bad field."""
     from drivecast.config import load_config
-    from training.cycle_config import CycleConfig
+    from retraining.config import CycleConfig
 
     top = {k: getattr(args, k, None) for k in ("input", "store", "models_dir", "force",
                                                  "rebase_benchmark")}  # fmt: skip
@@ -112,9 +112,9 @@ def _check_inputs(cfg) -> None:
 def _retrain(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     _check_inputs(cfg)
-    from training.cycle import StopFlag, run_cycle
-    from training.cycle_lock import CycleBusy
-    from training.runs import FAILED
+    from retraining.cycle import StopFlag, run_cycle
+    from retraining.lock import CycleBusy
+    from retraining.runs import FAILED
 
     stop = StopFlag()
     signal.signal(signal.SIGTERM, lambda *_: stop.set("SIGTERM"))
@@ -145,7 +145,7 @@ def _schedule(args: argparse.Namespace) -> int:
     _check_inputs(cfg)
     if cfg.schedule.cron is None and not cfg.schedule.on_new_data:
         raise UserError("nothing to schedule: give --cron or --on-new-data")
-    from training.schedule import serve_schedule
+    from retraining.schedule import serve_schedule
 
     return serve_schedule(cfg)
 
@@ -165,8 +165,8 @@ def run_rows(runs) -> list[tuple[str, ...]]:
 
 
 def _runs(args: argparse.Namespace) -> int:
+    from retraining.runs import read_runs
     from training.cli import format_table
-    from training.runs import read_runs
 
     runs = read_runs(args.store)
     if args.action == "list":

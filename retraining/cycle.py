@@ -1,23 +1,23 @@
 """One retraining cycle: incremental ETL → dataset → challengers → frozen benchmark → gate →
 promotion, recorded as one row of the store's ``runs`` table.
 
-``run_cycle(config, trigger)`` holds the registry's cycle lock (training/cycle_lock.py: a second
+``run_cycle(config, trigger)`` holds the registry's cycle lock (retraining/lock.py: a second
 cycle is refused with ``CycleBusy`` naming the running one) and runs, in order:
 
 1. ``etl``: the incremental ETL of the configured inputs (pipelines/etl.py: only segments the
    ledger lacks are read; a rerun reads nothing), with the store's own ETL settings unless the
-   config says otherwise (training/cycle_config.py);
+   config says otherwise (retraining/config.py);
 2. ``check``: when the store's frames would give a dataset that the champion was trained on, or
    that a finished cycle already judged, nothing is new: the cycle says "nothing new: champion
    NAME:VERSION stays" and ends (no torch import, no dataset built, nothing trained);
 3. ``dataset``: the recipe's dataset of the store (a new id: feature_store/datasets.py);
 4. ``train``: each challenger (default: the champion's model and ``lightgbm``), trained,
-   evaluated on the dataset's test split and registered (training/jobs.py). A version already
+   evaluated on the dataset's test split and registered (training/session.py). A version already
    registered for the same dataset with the same training settings (an interrupted cycle's) is
    reused rather than trained again, so a rerun after a kill gives the same versions;
 5. ``evaluate``: the champion on the new dataset; everyone's test windows split into the frozen
-   benchmark's (training/benchmark.py) and the newly arrived test segments', reported apart;
-6. ``gate``: training/gate.py, every reason recorded;
+   benchmark's (retraining/frozen_set.py) and the newly arrived test segments', reported apart;
+6. ``gate``: retraining/gate.py, every reason recorded;
 7. ``promote``: the decision is first written as a pending commit (``_retrain/commit.json``:
    the final row, the benchmark to keep, the version to promote), then applied: the benchmark
    record, the ``champion`` alias (replaced atomically: a server following it sees the old
@@ -48,10 +48,9 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-from training.cycle_config import DEFAULT_CHALLENGERS, CycleConfig
-from training.cycle_lock import CycleLock, cycle_dir
-from training.registry import Entry, Registry, code_version, read_json, utc_now, write_json
-from training.runs import (
+from retraining.config import DEFAULT_CHALLENGERS, CycleConfig
+from retraining.lock import CycleLock, cycle_dir
+from retraining.runs import (
     FAILED,
     OK,
     PROMOTED,
@@ -64,6 +63,7 @@ from training.runs import (
     read_runs,
     write_run,
 )  # fmt: skip
+from training.registry import Entry, Registry, code_version, read_json, utc_now, write_json
 
 log = logging.getLogger("drivecast.retrain")
 PAUSE_ENV = "DRIVECAST_CYCLE_PAUSE"
@@ -192,9 +192,9 @@ def _cycle(cfg: CycleConfig, registry: Registry, run: Run, ctl: _Control, champi
             write_run(cfg.store, run)
             return run
     with ctl.step("dataset"):
-        from training.jobs import Session
+        from training.session import TrainingSession
 
-        session = Session(cfg.training_config(recipe or _default_recipe()))
+        session = TrainingSession(cfg.training_config(recipe or _default_recipe()))
         ds = session.dataset
         run.dataset_id = ds.dataset_id
         if not ds.counts.get("test"):
@@ -212,7 +212,7 @@ def _cycle(cfg: CycleConfig, registry: Registry, run: Run, ctl: _Control, champi
     with ctl.step("evaluate"):
         ev = _evaluate(cfg, registry, run, ctl, ds, champion, entries)
     with ctl.step("gate"):
-        from training.gate import judge
+        from retraining.gate import judge
 
         decision = judge(ev["challengers"], ev["champion"], ev["labels"], cfg.gate,
                          servable=_servable(cfg, registry))  # fmt: skip
@@ -256,7 +256,7 @@ def _servable(cfg: CycleConfig, registry: Registry):
 
 
 def _default_recipe() -> str:
-    from feature_store.registry import DEFAULT_RECIPE
+    from feature_store.recipes import DEFAULT_RECIPE
 
     return DEFAULT_RECIPE
 
@@ -273,7 +273,7 @@ def challenger_names(cfg: CycleConfig, champion: Entry | None) -> list[str]:
 def current_dataset_id(cfg: CycleConfig, recipe: str | None) -> str:
     """The id the recipe's dataset of the store's frames has now (nothing is built)."""
     from feature_store.datasets import dataset_id, store_files
-    from feature_store.registry import get_recipe
+    from feature_store.recipes import get_recipe
 
     files = store_files(cfg.store)
     if not files:
@@ -339,10 +339,10 @@ def _challenger(session, registry: Registry, name: str, champion: Entry | None):
 
 def _evaluate(cfg, registry, run, ctl, ds, champion, entries) -> dict[str, Any]:
     """Everyone on the frozen benchmark (and on the new test segments, apart)."""
-    from training import benchmark as bm
+    from retraining import frozen_set as bm
+    from retraining.gate import mae, mae_by_target
     from training.evaluate import load_evaluation
-    from training.gate import mae, mae_by_target
-    from training.jobs import IncompatibleDataset, evaluate_entry
+    from training.session import IncompatibleDataset, evaluate_entry
 
     bench, keep = _benchmark(cfg, registry, run, ds, champion)
     current = bm.dataset_test_segments(ds)
@@ -394,7 +394,7 @@ def _ci(i) -> dict[str, float]:
 def _benchmark(cfg, registry: Registry, run: Run, ds, champion):
     """``(benchmark, record to keep or None)``: the registry's, or one made now (the first
     cycle's, or with ``rebase_benchmark``) which the commit step keeps."""
-    from training import benchmark as bm
+    from retraining import frozen_set as bm
 
     rec = registry.benchmark_record()
     old = bm.Benchmark.from_record(rec) if rec else None

@@ -1,14 +1,14 @@
-"""The promotion gate (training/gate.py) on constructed evaluations: pure, no store."""
+"""The promotion gate (retraining/gate.py) on constructed evaluations: pure, no store."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from training.cycle import challenger_names
-from training.cycle_config import CycleConfig, GateConfig
+from retraining.config import CycleConfig, GateConfig
+from retraining.cycle import challenger_names
+from retraining.gate import judge
 from training.evaluate import Evaluation
-from training.gate import judge
 
 N_SEG, PER_SEG = 8, 30  # 8 benchmark segments of 30 windows
 SEGMENTS = np.repeat([f"seg{i}" for i in range(N_SEG)], PER_SEG)

@@ -1,4 +1,4 @@
-"""The retraining cycle (training/cycle.py) on a tiny synthetic world, with the real ETL,
+"""The retraining cycle (retraining/cycle.py) on a tiny synthetic world, with the real ETL,
 dataset builder, trainers, registry, store and a real ``drivecast serve`` app on uvicorn: the
 first champion (the server switches to it), a new tar judged on the frozen benchmark, a slice
 bound that blocks, a better challenger promoted (the server switches under load), nothing new,
@@ -22,11 +22,11 @@ from serving_server import running
 from serving_windows import store_instances, table_windows
 
 from drivecast.cli import main
+from retraining.config import GateConfig
+from retraining.cycle import run_cycle
+from retraining.runs import read_runs
 from serving.settings import Settings
-from training.cycle import run_cycle
-from training.cycle_config import GateConfig
 from training.registry import Registry
-from training.runs import read_runs
 
 pytestmark = pytest.mark.slow
 

@@ -39,7 +39,7 @@ class _Strict(BaseModel):
 
 
 class GateConfig(_Strict):
-    """When a challenger replaces the champion (training/gate.py)."""
+    """When a challenger replaces the champion (retraining/gate.py)."""
 
     slice_bound_mps2: float = Field(
         0.05,
@@ -56,7 +56,7 @@ class GateConfig(_Strict):
 
 
 class ScheduleConfig(_Strict):
-    """When ``drivecast schedule`` runs a cycle (training/schedule.py)."""
+    """When ``drivecast schedule`` runs a cycle (retraining/schedule.py)."""
 
     cron: str | None = Field("0 3 * * *", description="crontab fields; None: no timed runs")
     timezone: str = Field("UTC", description="the cron's time zone")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from pydantic import ValidationError
 
-from training.cycle_config import CycleConfig
+from retraining.config import CycleConfig
 
 
 @pytest.mark.parametrize(

@@ -1,7 +1,7 @@
 """A training session: one dataset, its tensors, and the models trained, evaluated, registered.
 
-``Session(config)`` builds (or finds) the recipe's dataset once and builds each kind of tensors
-once; ``train(name)`` fits model ``name`` (training/specs.py) with the trainer of its kind
+``TrainingSession(config)`` builds (or finds) the recipe's dataset once and builds each kind of
+tensors once; ``train(name)`` fits model ``name`` (training/specs.py) with the trainer of its kind
 (training/trainers.py), predicts the test split through the same ``Predictor`` the server uses
 (training/predictor.py), registers the version (staged, renamed last: training/registry.py)
 and writes its predictions into the store's ``predictions`` table. ``evaluate_entry`` does the
@@ -48,7 +48,7 @@ class IncompatibleDataset(ValueError):
 
 
 @dataclass
-class Session:
+class TrainingSession:
     """One dataset, its tensors, and the models trained on it."""
 
     config: TrainingConfig
@@ -353,4 +353,4 @@ def evaluate_entry(
     return ev
 
 
-__all__ = ["MODELS", "Session", "TrainingConfig", "evaluate_entry", "dataset_for"]
+__all__ = ["MODELS", "TrainingSession", "TrainingConfig", "evaluate_entry", "dataset_for"]

@@ -1,6 +1,6 @@
 """The promotion gate: whether a challenger replaces the champion, and every reason why.
 
-Pure functions of evaluations on the frozen benchmark (training/benchmark.py); no I/O. The
+Pure functions of evaluations on the frozen benchmark (retraining/frozen_set.py); no I/O. The
 gate's number per model is the benchmark MAE averaged over targets and horizons (m/s^2), and
 a challenger passes when
 
@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from training.benchmark import pooled, subset
-from training.cycle_config import GateConfig
+from retraining.config import GateConfig
+from retraining.frozen_set import pooled, subset
 from training.evaluate import Evaluation
 from training.report import paired_difference
 from training.uncertainty import Interval, segment_bootstrap
