@@ -28,7 +28,7 @@ import torch
 from etl import DEFAULT_CACHE, world_dir  # benchmarks/etl.py: the cached synthetic input
 
 from feature_store import schema
-from feature_store import store as fs
+from feature_store import store as fstore
 from pipelines.embed_stage import EmbedUnit, camera_jpegs, embed_unit
 from pipelines.embedding import Embedder, EmbeddingSpec
 from pipelines.embedding.decode import preprocess_jpegs
@@ -57,7 +57,7 @@ def bench_model(name: str, units: list[EmbedUnit], args, scratch: str) -> dict[s
             batch = preprocess_jpegs(unit_jpegs[s : s + args.batch], args.image_size)
             ready.append(torch.from_numpy(batch).to(emb.device))
     store = os.path.join(scratch, f"store-{name}")
-    emb_dir = fs.table_dir(store, schema.EMBEDDINGS)
+    emb_dir = fstore.table_dir(store, schema.EMBEDDINGS)
 
     def forward_alone() -> None:
         with torch.inference_mode():

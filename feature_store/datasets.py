@@ -34,7 +34,6 @@ the same id, and a build whose manifest exists is skipped unless ``force``.
 
 from __future__ import annotations
 
-import datetime as _dt
 import functools
 import hashlib
 import io
@@ -306,10 +305,6 @@ def _finite_windows(
     return ok, dropped
 
 
-def _utc_now() -> str:
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
-
-
 def build_dataset(
     store_dir: str,
     recipe: Recipe | str,
@@ -426,7 +421,7 @@ def build_dataset(
         "frame_keys": FRAME_KEYS,
         "builder_version": BUILDER_VERSION,
         "drivecast_version": __version__,
-        "created_at": _utc_now(),
+        "created_at": fsio.utc_now(),
     }
     _write(final, manifest, arrays, keys, force)
     return BuiltDataset(final, manifest, reused=False, _arrays=arrays, _keys=keys)

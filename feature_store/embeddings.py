@@ -28,7 +28,7 @@ import pyarrow.compute as pc
 import pyarrow.dataset as pds
 
 from feature_store import fsio, schema
-from feature_store import store as fs
+from feature_store import store as fstore
 
 _ROW_COLUMNS = ("timestamp_micros", "image_sha256", "embedding")
 
@@ -36,13 +36,15 @@ _ROW_COLUMNS = ("timestamp_micros", "image_sha256", "embedding")
 def model_dir(store: str, model_id: str) -> str:
     """The folder of every vector of ``model_id`` (its hive partition, percent-encoded)."""
     # The parent of one camera's partition: store.py's one encoding rule for partition values.
-    one_camera = fs.partition_dir(store, schema.EMBEDDINGS, {"model_id": model_id, "camera": "_"})
+    one_camera = fstore.partition_dir(
+        store, schema.EMBEDDINGS, {"model_id": model_id, "camera": "_"}
+    )
     return fsio.dirname(one_camera)
 
 
 def vector_file(store: str, model_id: str, segment: str, camera: str) -> str:
     """The file of ``segment``'s ``camera`` vectors under ``model_id``."""
-    return fs.segment_file(
+    return fstore.segment_file(
         store, schema.EMBEDDINGS, segment, {"model_id": model_id, "camera": camera}
     )
 
@@ -130,7 +132,9 @@ def model_ids(store: str) -> list[str]:
 
 def known_hashes(store: str, model_id: str) -> set[str]:
     """Every ``image_sha256`` already embedded under ``model_id`` (reads only that column)."""
-    files = fsio.glob(fsio.join(fsio.escape(model_dir(store, model_id)), "**", "*" + fs.PARQUET))
+    files = fsio.glob(
+        fsio.join(fsio.escape(model_dir(store, model_id)), "**", "*" + fstore.PARQUET)
+    )
     if not files:
         return set()
     column = fsio.dataset(files).to_table(columns=["image_sha256"]).column(0)
@@ -144,7 +148,7 @@ def known_vectors(
     wherever they were stored): sha256 → (D,) float32."""
     root = model_dir(store, model_id)
     wanted = sorted(set(hashes))
-    files = fsio.glob(fsio.join(fsio.escape(root), "**", "*" + fs.PARQUET))
+    files = fsio.glob(fsio.join(fsio.escape(root), "**", "*" + fstore.PARQUET))
     if not wanted or not files:
         return {}
     table = fsio.dataset(files).to_table(
@@ -190,4 +194,4 @@ def merge_vectors(
     new = new.take(pc.sort_indices(new, [("timestamp_micros", "ascending")]))
     table = new.append_column("segment", pa.array([segment] * new.num_rows, pa.string()))
     parts = {"model_id": model_id, "camera": camera}
-    return fs.write_table(store, schema.EMBEDDINGS, segment, table, parts, metadata)
+    return fstore.write_table(store, schema.EMBEDDINGS, segment, table, parts, metadata)

@@ -16,9 +16,13 @@ Credentials and endpoint of ``s3://`` come from the standard variables as boto3 
 
 from __future__ import annotations
 
+import contextlib
+import datetime as _dt
 import glob as _glob
+import json
 import os
 import posixpath
+import uuid
 from typing import IO, Any
 
 SCHEME = "://"
@@ -224,3 +228,33 @@ def dataset(paths: list[str], **kwargs: Any):
 
     filesystem, names = arrow(list(paths))
     return pds.dataset(names, format="parquet", filesystem=filesystem, **kwargs)
+
+
+# ------------------------------------------------- local JSON records (registry, runs, locks)
+
+
+def utc_now() -> str:
+    """The current UTC time, ISO 8601 to the second."""
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+def read_json(path: str) -> dict[str, Any]:
+    """A JSON file's content."""
+    with open(path) as f:
+        return json.load(f)
+
+
+def write_json(path: str, data: dict[str, Any]) -> None:
+    """Write ``data`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    tmp = f"{path}.tmp-{uuid.uuid4().hex}"
+    try:
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=2, sort_keys=True, default=float)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(tmp)
+        raise

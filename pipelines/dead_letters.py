@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextlib
 
 from feature_store import fsio, schema
-from feature_store import store as fs
+from feature_store import store as fstore
 
 WHOLE_FILE = -1  # record_index of a letter about a whole file (or member), not one record
 
@@ -45,15 +45,15 @@ def images_letters_name(segment: str, camera: str) -> str:
 
 def letters_file(store: str, name: str) -> str:
     """The dead-letter file of ``name`` (a segment, an embedding unit or an input file)."""
-    return fs.segment_file(store, schema.DEAD_LETTERS, name)
+    return fstore.segment_file(store, schema.DEAD_LETTERS, name)
 
 
-def stage_letters(store: str, name: str, letters: list[dict]) -> fs.Staged | None:
+def stage_letters(store: str, name: str, letters: list[dict]) -> fstore.Staged | None:
     """Stage the dead letters of ``name`` (see ``write_letters``); None when nothing to write."""
     if not letters and not fsio.exists(letters_file(store, name)):
         return None
     rows = columns(schema.DEAD_LETTERS, letters)
-    return fs.stage_table(store, schema.DEAD_LETTERS, name, rows)
+    return fstore.stage_table(store, schema.DEAD_LETTERS, name, rows)
 
 
 def write_letters(store: str, name: str, letters: list[dict]) -> None:
@@ -62,9 +62,9 @@ def write_letters(store: str, name: str, letters: list[dict]) -> None:
     staged = stage_letters(store, name, letters)
     if staged is not None:
         try:
-            fs.commit([staged])
+            fstore.commit([staged])
         except BaseException:
-            fs.discard([staged])
+            fstore.discard([staged])
             raise
 
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from feature_store import embeddings as emb
 from feature_store import fsio, schema
-from feature_store import store as fs
+from feature_store import store as fstore
 from pipelines.dead_letters import (
     dead_letter,
     embed_letters_name,
@@ -100,7 +100,7 @@ def previewed(store: str, unit: EmbedUnit) -> set[tuple[int, str]] | None:
     when the store has no images file of the unit (then every image of the source is)."""
     sep = "/" if fsio.is_remote(store) else os.sep
     mark = f"{sep}camera={unit.camera}{sep}"
-    paths = [p for p in fs.segment_files(store, schema.IMAGES, unit.segment) if mark in p]
+    paths = [p for p in fstore.segment_files(store, schema.IMAGES, unit.segment) if mark in p]
     if not paths:
         return None
     out: set[tuple[int, str]] = set()
@@ -296,5 +296,5 @@ def _write_images(
         [previews.made[im.sha256] for im in rows],
     )
     parts = {"split": unit.images.split, "camera": unit.camera}
-    fs.write_table(store, schema.IMAGES, unit.segment, columns, parts, metadata)
+    fstore.write_table(store, schema.IMAGES, unit.segment, columns, parts, metadata)
     return letters

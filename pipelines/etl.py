@@ -26,7 +26,7 @@ from datetime import UTC, datetime
 from drivecast.config import ETLConfig
 from drivecast.version import feature_code_version
 from feature_store import fsio, schema
-from feature_store import store as fs
+from feature_store import store as fstore
 from feature_store.store import StoreBusy, store_lock  # noqa: F401 (re-exported)
 from pipelines.dead_letters import (
     WHOLE_FILE,
@@ -270,7 +270,7 @@ def _after(
     """Fill ``summary`` from the store as the run left it: a segment was written by this run
     when its ledger row changed or was finished since ``started`` (ISO 8601 UTC, as the
     ledger's ``finished_at``; a worker's clock may lag, a changed row says it all the same)."""
-    ledger = fs.read_ledger(cfg.store)
+    ledger = fstore.read_ledger(cfg.store)
     for w in work.work:
         segment = w.segment or w.source.fingerprint
         row = ledger.get(w.segment) if w.segment else _row_of(ledger, w.source.fingerprint)
@@ -324,7 +324,7 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
                     "left to do"
                 ) from exc
             return summary
-        fs.cleanup_temp(cfg.store)
+        fstore.cleanup_temp(cfg.store)
         remove_run_dirs(cfg.store)
         work = plan(cfg, listing)
         summary = RunSummary(work, 0.0, input_problems=list(listing.problems))
@@ -345,7 +345,7 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
         )  # fmt: skip
         before = _embedding_rows(cfg.store, work.model_id)
         started = datetime.now(UTC).replace(microsecond=0).isoformat()
-        rows_before = fs.read_ledger(cfg.store)
+        rows_before = fstore.read_ledger(cfg.store)
         _run_pipeline(cfg, work, test_pipeline)
         _after(cfg, work, summary, before, started, rows_before)
     summary.seconds = time.perf_counter() - start

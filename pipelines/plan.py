@@ -26,7 +26,7 @@ from typing import Any
 
 from drivecast.config import ETLConfig
 from feature_store import fsio
-from feature_store import store as fs
+from feature_store import store as fstore
 from pipelines.dead_letters import WHOLE_FILE, dead_letter, embed_letters_name, read_letters
 from pipelines.waymo.reader import image_sizes, read_frames
 from pipelines.waymo.sources import InputListing, SegmentSource, scan_inputs
@@ -254,7 +254,7 @@ def model_id_of(cfg: ETLConfig) -> str | None:
 def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
     """Decide what to do with ``cfg.input`` (``listing``: already scanned) against the store."""
     listing = scan_inputs(cfg.input) if listing is None else listing
-    ledger = fs.read_ledger(cfg.store) if fsio.isdir(cfg.store) else {}
+    ledger = fstore.read_ledger(cfg.store) if fsio.isdir(cfg.store) else {}
     name_of: dict[str, str | None] = {}  # fingerprint -> segment, from the ledger or a peek
     for segment, row in ledger.items():
         for fp in [row.get("source_fingerprint"), *(row.get("other_sources") or [])]:

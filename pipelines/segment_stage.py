@@ -27,12 +27,11 @@ import contextlib
 import dataclasses
 import logging
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 
 import numpy as np
 
 from feature_store import fsio, schema
-from feature_store import store as fs
+from feature_store import store as fstore
 from feature_store.features import FeatureParams, segment_features
 from pipelines.dead_letters import (
     WHOLE_FILE,
@@ -130,7 +129,7 @@ class ImageRow:
 
 @dataclass(frozen=True)
 class TableFile:
-    """The rows of one table file of a segment (what ``fs.stage_table`` takes)."""
+    """The rows of one table file of a segment (what ``fstore.stage_table`` takes)."""
 
     table: schema.Table
     rows: dict
@@ -338,7 +337,7 @@ def embed_units(work: SegmentWork, outcome: SegmentOutcome, cfg: StageConfig) ->
 def embedded_images_files(cfg: StageConfig, outcome: SegmentOutcome) -> list[str]:
     """The ``images`` files the embedding stage writes for ``outcome`` (absolute paths)."""
     return [
-        fs.segment_file(
+        fstore.segment_file(
             cfg.store, schema.IMAGES, outcome.segment, {"split": outcome.split, "camera": c}
         )
         for c in outcome.embedded
@@ -415,21 +414,21 @@ def _commit(
     refuses (a data problem) make the segment failed, with the reason as a letter.
     """
     meta = file_metadata(cfg)
-    staged: list[fs.Staged] = []
+    staged: list[fstore.Staged] = []
     committed = False
     try:
         for t in tables:
             staged.append(
-                fs.stage_table(cfg.store, t.table, outcome.segment, t.rows, t.partitions, meta)
+                fstore.stage_table(cfg.store, t.table, outcome.segment, t.rows, t.partitions, meta)
             )
         letters_file = stage_letters(cfg.store, outcome.segment, letters)
         if letters_file is not None:
             staged.append(letters_file)
         committed = True
-        written = set(fs.commit(staged))
+        written = set(fstore.commit(staged))
         staged = []
         for table in SEGMENT_TABLES:
-            for path in fs.segment_files(cfg.store, table, outcome.segment):
+            for path in fstore.segment_files(cfg.store, table, outcome.segment):
                 if path not in written:
                     fsio.remove(path)
         for camera in CAMERAS:
@@ -438,11 +437,11 @@ def _commit(
             written.discard(letters_file.path)
         written.update(embedded_images_files(cfg, outcome))
         outcome.files = sorted(fsio.relpath(p, cfg.store) for p in written)
-        outcome.finished_at = datetime.now(UTC).isoformat(timespec="seconds")
+        outcome.finished_at = fsio.utc_now()
         row = ledger_row(cfg, outcome)
-        fs.write_ledger_row(cfg.store, row, metadata={"config": cfg.config_json})
+        fstore.write_ledger_row(cfg.store, row, metadata={"config": cfg.config_json})
     except Exception as exc:  # noqa: BLE001 (one segment's files must not sink the run)
-        fs.discard(staged)
+        fstore.discard(staged)
         if is_environmental(exc) or not tables:
             return _retry(cfg, outcome, exc, committed)
         letter = dead_letter(outcome.source, WHOLE_FILE, "segment", describe(exc), outcome.segment)
@@ -464,7 +463,7 @@ def _retry(
     outcome.error = describe(exc)
     if committed:
         with contextlib.suppress(OSError):
-            fs.remove_ledger_row(cfg.store, outcome.segment)
+            fstore.remove_ledger_row(cfg.store, outcome.segment)
     log.warning(
         "segment %s: not written, retried by the next run: %s", outcome.segment, outcome.error
     )

@@ -48,6 +48,7 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+from feature_store.fsio import read_json, utc_now, write_json
 from retraining.config import DEFAULT_CHALLENGERS, CycleConfig
 from retraining.lock import CycleLock, cycle_dir
 from retraining.runs import (
@@ -63,7 +64,7 @@ from retraining.runs import (
     read_runs,
     write_run,
 )  # fmt: skip
-from training.registry import Entry, Registry, code_version, read_json, utc_now, write_json
+from training.registry import Entry, Registry, code_version
 
 log = logging.getLogger("drivecast.retrain")
 PAUSE_ENV = "DRIVECAST_CYCLE_PAUSE"
@@ -289,9 +290,9 @@ def store_etl_settings(store: str) -> dict[str, Any]:
     import json
 
     from feature_store import fsio
-    from feature_store import store as fs
+    from feature_store import store as fstore
 
-    rows = [r for r in fs.read_ledger(store).values() if r.get("config_json")] \
+    rows = [r for r in fstore.read_ledger(store).values() if r.get("config_json")] \
         if fsio.isdir(store) else []  # fmt: skip
     if not rows:
         return {}

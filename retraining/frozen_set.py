@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from feature_store.fsio import utc_now
 from training.evaluate import Evaluation
-from training.registry import utc_now
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ import socket
 import time
 from typing import Any
 
-from training.registry import read_json, utc_now, write_json
+from feature_store.fsio import read_json, utc_now, write_json
 
 CYCLE_DIR = "_retrain"
 LOCK, HOLDER = "cycle.lock", "holder.json"

@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
+from feature_store import fsio
 from feature_store.schema import RUNS
 
 LOCK_WAIT_S = 60.0  # how long a row's write waits for an ETL holding the store
@@ -75,23 +76,23 @@ class Run:
     def finish(self, status: str) -> None:
         """Set the status, the end time and the wall time."""
         self.status = status
-        self.ended_at = datetime.now(UTC).isoformat(timespec="seconds")
+        self.ended_at = fsio.utc_now()
         self.seconds = round(time.monotonic() - self._t0, 3)
 
 
 def write_run(store: str, run: Run) -> str:
     """Write (replace) the row of ``run``; waits up to ``LOCK_WAIT_S`` for an ETL holding the
     store (its start-up removes temporary files, a row's among them). Returns the file."""
-    from feature_store import store as fs
+    from feature_store import store as fstore
 
     deadline = time.monotonic() + LOCK_WAIT_S
     while True:
         try:
-            with fs.store_lock(store):
-                return fs.write_table(
+            with fstore.store_lock(store):
+                return fstore.write_table(
                     store, RUNS, run.run_id, {k: [v] for k, v in run.row().items()}
                 )
-        except fs.StoreBusy:
+        except fstore.StoreBusy:
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.5)
@@ -100,10 +101,10 @@ def write_run(store: str, run: Run) -> str:
 def read_runs(store: str) -> list[Run]:
     """Every run of the store, oldest first (an unreadable file is left out)."""
     from feature_store import fsio
-    from feature_store import store as fs
+    from feature_store import store as fstore
 
     out = []
-    for path in fs.table_files(store, RUNS) if fsio.isdir(store) else []:
+    for path in fstore.table_files(store, RUNS) if fsio.isdir(store) else []:
         try:
             rows = fsio.read_table(path, schema=RUNS.arrow_schema()).to_pylist()
         except (OSError, ValueError):

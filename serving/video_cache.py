@@ -23,7 +23,7 @@ from urllib.parse import quote
 import duckdb
 
 from feature_store import fsio, schema
-from feature_store import store as fs
+from feature_store import store as fstore
 from serving import visualize
 
 # The per-segment tables serving.visualize.load_series reads.
@@ -55,20 +55,20 @@ def _fingerprint(store: str, path: str) -> tuple[str, int, int]:
 def prediction_files(store: str, model: str | None) -> list[str]:
     """The ``predictions`` files holding ``model``'s rows (``NAME[:VERSION]``; all files when
     None, or when the table's layout does not show the model in its paths)."""
-    files = fs.table_files(store, schema.PREDICTIONS.name)
+    files = fstore.table_files(store, schema.PREDICTIONS.name)
     name, version = visualize.parse_model(model)
     if name is None:
         return files
     part = f"model={quote(name, safe='')}"
     mine = [p for p in files if part in Path(p).parts]
     if version is not None:
-        mine = [p for p in mine if Path(p).name == fs.file_stem(version) + fs.PARQUET]
+        mine = [p for p in mine if Path(p).name == fstore.file_stem(version) + fstore.PARQUET]
     return mine or files
 
 
 def video_key(store: str, segment: str, camera: str, model: str | None) -> str:
     """The cache key of the video of ``segment`` (see the module's docstring)."""
-    files = [f for t in SEGMENT_TABLES for f in fs.segment_files(store, t, segment)]
+    files = [f for t in SEGMENT_TABLES for f in fstore.segment_files(store, t, segment)]
     files += prediction_files(store, model)
     stats = []
     for f in files:
@@ -97,7 +97,7 @@ def cached_video(
     encoder is there."""
     key = video_key(store, segment, camera, model)
     folder = Path(cache_dir) / "videos"
-    path = folder / f"{fs.file_stem(segment)}-{key[:24]}.mp4"
+    path = folder / f"{fstore.file_stem(segment)}-{key[:24]}.mp4"
     if path.exists():
         return path
     with _lock(key):

@@ -30,7 +30,7 @@ import pyarrow as pa
 import torch
 
 from feature_store import embeddings as emb
-from feature_store import store as fs
+from feature_store import store as fstore
 from feature_store.datasets import BuiltDataset
 from training.data import IMG_HW, decode_previews
 from training.models import CNNEncoder
@@ -134,7 +134,7 @@ def ensure_embeddings(
         vectors.update(zip(todo, vecs, strict=True))
     report.computed = len(todo)
     report.copied = missing.num_rows - len(todo)  # rows served by identical image bytes
-    with fs.store_lock(store):
+    with fstore.store_lock(store):
         _write(store, model, missing, vectors)
     report.seconds = time.perf_counter() - start
     return report

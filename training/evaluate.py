@@ -29,7 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-from training.registry import METRICS, PREDICTIONS, read_json, write_json
+from feature_store.fsio import read_json, write_json
+from training.registry import METRICS, PREDICTIONS
 
 AXES = ("x", "y", "z")
 LOCK_WAIT_S = 60.0  # how long a predictions write waits for an ETL holding the store
@@ -187,20 +188,20 @@ def write_predictions(store: str, ev: Evaluation) -> str:
     earlier evaluation of the same version on the same dataset); returns the path. Waits up to
     ``LOCK_WAIT_S`` for an ETL that holds the store."""
     from feature_store import schema
-    from feature_store import store as fs
+    from feature_store import store as fstore
 
     deadline = time.monotonic() + LOCK_WAIT_S
     while True:
         try:
-            with fs.store_lock(store):
+            with fstore.store_lock(store):
                 parts = {"dataset_id": ev.dataset_id, "model": ev.model}
                 meta = {"model": ev.model, "version": ev.version, "dataset_id": ev.dataset_id}
-                return fs.write_table(
+                return fstore.write_table(
                     store, schema.PREDICTIONS, ev.version, ev.table(), parts, meta
                 )
-        except fs.StoreBusy:
+        except fstore.StoreBusy:
             if time.monotonic() > deadline:
-                raise fs.StoreBusy(
+                raise fstore.StoreBusy(
                     f"{store} stayed locked by another writer for {LOCK_WAIT_S:.0f} s; the "
                     f"model is registered: write its predictions later with drivecast evaluate "
                     f"--model {ev.model}:{ev.version}"

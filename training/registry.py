@@ -31,10 +31,8 @@ reader sees the old champion or the new one, never a torn file. ``promote`` sets
 from __future__ import annotations
 
 import contextlib
-import datetime as _dt
 import fcntl
 import hashlib
-import json
 import os
 import re
 import shutil
@@ -48,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from drivecast import __version__
+from feature_store.fsio import read_json, utc_now, write_json
 
 DEFAULT_ROOT = os.path.join("data", "models")
 CHECKPOINT, META, METRICS = "checkpoint.pt", "meta.json", "metrics.json"
@@ -75,33 +74,6 @@ def code_version() -> str:
     for p in sorted(Path(__file__).parent.glob("*.py")):
         h.update(p.name.encode() + p.read_bytes())
     return f"drivecast-{__version__}+{h.hexdigest()[:12]}"
-
-
-def utc_now() -> str:
-    """The current UTC time, ISO 8601 to the second."""
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
-
-
-def read_json(path: str) -> dict[str, Any]:
-    """A JSON file's content."""
-    with open(path) as f:
-        return json.load(f)
-
-
-def write_json(path: str, data: dict[str, Any]) -> None:
-    """Write ``data`` to ``path`` atomically (temporary file in the same folder, then rename)."""
-    tmp = f"{path}.tmp-{uuid.uuid4().hex}"
-    try:
-        with open(tmp, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True, default=float)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(tmp)
-        raise
 
 
 def normalise_version(version: str) -> str:

@@ -288,7 +288,8 @@ def _update_timing(entry: Entry, wall_s: float, register_s: float) -> None:
     """Add the wall time (known only once registered) to the committed ``meta.json``."""
     import os
 
-    from training.registry import META, write_json
+    from feature_store.fsio import write_json
+    from training.registry import META
 
     meta = entry.meta()
     meta["timing"] |= {"wall_seconds": wall_s, "register_seconds": register_s}

@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from feature_store import camera, schema
-from feature_store import store as fs
+from feature_store import store as fstore
 from feature_store.catalog import connect
 from feature_store.features import SegmentInputs
 from pipelines.previews import make_preview
@@ -175,7 +175,7 @@ def test_rows_fit_the_schema_and_the_store(tmp_path):
     cals = camera.calibration_columns("seg", cal)
     store = str(tmp_path)
     for table, cols in [(schema.CAMERA_BOXES, boxes), (schema.CALIBRATIONS, cals)]:
-        path = fs.write_table(store, table, "seg", cols, {"split": "training"})
+        path = fstore.write_table(store, table, "seg", cols, {"split": "training"})
         assert pq.read_table(path).num_rows == len(cols["segment"])
     with connect(store) as con:
         row = con.execute("SELECT camera, f_u, extrinsic[4], width FROM calibrations").fetchall()

@@ -24,7 +24,7 @@ from s3_server import moto_server
 from drivecast.cli import main
 from drivecast.config import ETLConfig
 from feature_store import fsio
-from feature_store import store as fs
+from feature_store import store as fstore
 from feature_store.datasets import build_dataset, list_datasets
 from feature_store.recipes import DATASET_SPLITS
 from pipelines import etl
@@ -70,7 +70,7 @@ def test_etl_on_s3_writes_what_it_writes_locally(stores, world):
     digests = store_digests(remote)
     assert digests == store_digests(local)
     assert digests["frames"][0] == 160 and digests["dead_letters"][0] == 1  # the non-tar
-    assert not [p for p in fsio.find(remote) if fs.TMP_MARK in p or p.endswith(fs.LEASE)]
+    assert not [p for p in fsio.find(remote) if fstore.TMP_MARK in p or p.endswith(fstore.LEASE)]
     again = etl.run(etl_config(world, remote, cameras="none"))
     assert again.plan.nothing_to_do  # the ledger on S3 says it is all done
 
@@ -174,28 +174,28 @@ def test_killed_etl_on_s3_resumes_to_the_uninterrupted_store(world, s3, embedded
         time.sleep(0.2)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert fsio.exists(f"{remote}/{fs.LEASE}")  # a killed writer's lease stays ...
+    assert fsio.exists(f"{remote}/{fstore.LEASE}")  # a killed writer's lease stays ...
     cfg = embedded(world, remote)
     assert len(etl.plan(cfg).done) < 2, "the run finished before it could be killed"
     summary = etl.run(cfg)  # ... and is taken over: its process is gone
     assert summary.complete
     assert store_digests(remote) == store_digests(embedded_local)
-    assert not fsio.exists(f"{remote}/{fs.LEASE}")
+    assert not fsio.exists(f"{remote}/{fstore.LEASE}")
 
 
 def test_the_s3_lock_is_a_lease_object(s3):
     store = s3.bucket() + "/locked"
-    lease = f"{store}/{fs.LEASE}"
-    with fs.store_lock(store):
+    lease = f"{store}/{fstore.LEASE}"
+    with fstore.store_lock(store):
         assert json.loads(fsio.read_bytes(lease))["pid"] == os.getpid()
-        with pytest.raises(fs.StoreBusy, match="another drivecast etl"):
-            with fs.store_lock(store):
+        with pytest.raises(fstore.StoreBusy, match="another drivecast etl"):
+            with fstore.store_lock(store):
                 pass
     assert not fsio.exists(lease)
     other = {"host": "elsewhere-" + socket.gethostname(), "pid": 1, "since": 0}
     fsio.write_bytes(lease, json.dumps(other).encode())
-    with pytest.raises(fs.StoreBusy, match="delete it if none runs"):
-        with fs.store_lock(store):
+    with pytest.raises(fstore.StoreBusy, match="delete it if none runs"):
+        with fstore.store_lock(store):
             pass
     assert json.loads(fsio.read_bytes(lease)) == other  # another host's lease is left alone
 
@@ -224,7 +224,7 @@ def test_retraining_runs_rows_on_s3_read_back_and_answer_sql(s3, capsys):
     assert [(r.run_id, r.status, r.metrics) for r in back] == sorted([
         (first.run_id, "skipped", {}), (second.run_id, "ok", {"lstm_12": {"mae": 0.2}})
     ])  # fmt: skip
-    assert not [p for p in fsio.find(store) if fs.TMP_MARK in p or p.endswith(fs.LEASE)]
+    assert not [p for p in fsio.find(store) if fstore.TMP_MARK in p or p.endswith(fstore.LEASE)]
     query = "SELECT trigger, status, decision FROM runs ORDER BY trigger"
     assert main(["sql", "--store", store, "--format", "csv", query]) == 0
     assert capsys.readouterr().out.split() == [

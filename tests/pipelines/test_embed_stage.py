@@ -14,7 +14,7 @@ import torch
 
 from drivecast.config import ETLConfig
 from feature_store import schema
-from feature_store import store as fs
+from feature_store import store as fstore
 from feature_store.catalog import connect
 from feature_store.embeddings import vector_file
 from pipelines import etl
@@ -58,7 +58,7 @@ def test_embed_unit_writes_vectors_and_previews_then_serves_the_cache(
     source = list_sources(str(tiny_training / "training_0000.tar"))[0]
     store = str(tmp_path / "store")
     outcome, (unit,) = _processed(source, store)
-    row = fs.read_ledger(store)[outcome.segment]
+    row = fstore.read_ledger(store)[outcome.segment]
     assert not files_present(store, row)  # the FRONT previews are the embedding stage's
     done, letters = embed_unit(unit, embedder, store)
     assert (done.n_images, done.n_embedded, done.n_cached, done.n_previews) == (12, 12, 0, 12)
@@ -145,7 +145,7 @@ def test_an_undecodable_image_is_an_images_letter_and_costs_only_itself(
     assert read_letters(store, images_letters_name(unit.segment, "FRONT")) == letters
     assert read_letters(store, letters_name(unit, embedder.model_id)) == []
     assert (result.n_embedded, result.n_previews) == (11, 11)
-    assert files_present(store, fs.read_ledger(store)[outcome.segment])
+    assert files_present(store, fstore.read_ledger(store)[outcome.segment])
     with connect(store) as con:
         assert con.execute("SELECT count(*) FROM images").fetchall() == [(11,)]
         assert con.execute("SELECT count(*) FROM embeddings").fetchall() == [(11,)]
@@ -199,5 +199,5 @@ def test_an_environmental_embedding_failure_is_retried(
     with pytest.raises(OSError):  # the DoFn makes it the unit's error, claiming nothing
         embed_unit(unit, embedder, store)
     assert missing_embedding_units(_cfg(store), embedder.model_id, done) == [unit]
-    assert not os.path.exists(fs.segment_file(store, schema.DEAD_LETTERS,
+    assert not os.path.exists(fstore.segment_file(store, schema.DEAD_LETTERS,
                                               letters_name(unit, embedder.model_id)))  # fmt: skip

@@ -19,7 +19,7 @@ import pytest
 
 from drivecast.config import ETLConfig
 from feature_store import schema
-from feature_store import store as fs
+from feature_store import store as fstore
 from feature_store.catalog import connect
 from feature_store.features import FeatureParams, segment_features
 from pipelines import etl
@@ -153,7 +153,7 @@ def test_pipeline_features_equal_the_pure_functions(etl_store, small_world):
     expected = segment_features(records.inputs, FeatureParams(tolerance_m=1.0))
     segment = next(read_frames(source))[1].context.name
     table = pq.read_table(
-        fs.segment_file(str(store), schema.FRAMES, segment, {"split": "training"})
+        fstore.segment_file(str(store), schema.FRAMES, segment, {"split": "training"})
     )
     assert table.num_rows == records.inputs.n_frames
     for name, values in expected.items():
@@ -175,7 +175,7 @@ def test_pipeline_camera_tables_equal_the_function(etl_store, small_world):
         split = {"split": source_split(source, None)}
         for table, cols in ((schema.CALIBRATIONS, expected.calibrations),
                             (schema.CAMERA_BOXES, expected.camera_boxes)):  # fmt: skip
-            got = pq.read_table(fs.segment_file(str(store), table, segment, split)).to_pydict()
+            got = pq.read_table(fstore.segment_file(str(store), table, segment, split)).to_pydict()
             assert sorted(got) == sorted(cols), table.name
             for name, values in cols.items():
                 assert got[name] == np.asarray(values).tolist(), f"{table.name}.{name}"
@@ -293,7 +293,7 @@ def test_killed_run_resumes_to_the_same_store(small_world, tmp_path, etl_store):
     cfg = config([small_world / "*.tar"], store)
     done_before = len(etl.plan(cfg).done)
     assert done_before < 4, "the run finished before it could be killed"
-    assert len(fs.read_ledger(str(store))) > done_before  # rows whose previews are missing
+    assert len(fstore.read_ledger(str(store))) > done_before  # rows whose previews are missing
     summary = etl.run(cfg)
     assert summary.complete and len(summary.plan.to_process) == 4 - done_before
     for table, order in (*SAME_ROWS, ("images", "segment, timestamp_micros, camera")):
@@ -422,8 +422,8 @@ def test_an_embedded_cameras_previews_are_part_of_the_segment(tiny_world, tmp_pa
     assert etl.run(cfg).complete
     before = snapshot(store, ("frames", "images", "camera_boxes"))
     n_embeddings = connect(str(store)).execute("SELECT count(*) FROM embeddings").fetchall()
-    segment = sorted(fs.read_ledger(str(store)))[0]
-    (front,) = fs.segment_files(str(store), schema.IMAGES, segment)
+    segment = sorted(fstore.read_ledger(str(store)))[0]
+    (front,) = fstore.segment_files(str(store), schema.IMAGES, segment)
     os.remove(front)
     summary = etl.run(cfg)
     assert [w.segment for w in summary.plan.work] == [segment]

@@ -18,7 +18,7 @@ import pytest
 
 from drivecast.config import ETLConfig
 from feature_store import schema
-from feature_store import store as fs
+from feature_store import store as fstore
 from feature_store.catalog import connect
 from feature_store.datasets import build_dataset
 from pipelines import etl
@@ -42,7 +42,7 @@ def letters(store) -> list[tuple]:
 
 
 def ledger_status(store) -> dict[str, str]:
-    return {seg: row["status"] for seg, row in fs.read_ledger(str(store)).items()}
+    return {seg: row["status"] for seg, row in fstore.read_ledger(str(store)).items()}
 
 
 def cli(args, capsys) -> tuple[int, str, str]:
@@ -123,7 +123,7 @@ def test_an_exact_copy_under_another_name_is_processed_once(tiny_world, inputs, 
     store = tmp_path / "store"
     summary = etl.run(config([folder], store))
     assert len(summary.plan.to_process) == 1
-    assert list(fs.read_ledger(str(store))) == [segment]
+    assert list(fstore.read_ledger(str(store))) == [segment]
     assert frames_by_segment(store) == {segment: 12}
     assert [line for line in summary.plan.same_sources if "an exact copy of" in line]
     assert letters(store) == []  # a copy is nothing bad
@@ -182,7 +182,7 @@ def test_a_deleted_table_file_makes_its_segment_pending(tiny_world, tmp_path, sn
     etl.run(cfg)
     before = snapshot(store)
     segment = sorted(frames_by_segment(store))[0]
-    (path,) = fs.segment_files(str(store), table, segment)
+    (path,) = fstore.segment_files(str(store), table, segment)
     os.remove(path)
     out = io.StringIO()
     summary = etl.run(cfg)
@@ -226,7 +226,7 @@ def test_a_full_disk_is_retried_by_the_next_run(tiny_world, tmp_path, mounts, ca
     code, out, err = cli(args, capsys)
     assert code == 1 and "Traceback" not in err
     assert "INCOMPLETE" in out or "incomplete" in err
-    ledger = fs.read_ledger(str(disk / "store"))
+    ledger = fstore.read_ledger(str(disk / "store"))
     assert len(ledger) < 4  # the disk could not hold every segment
     for row in ledger.values():  # what the ledger claims is all there
         assert all(os.path.exists(disk / "store" / f) for f in row["files"])
@@ -384,7 +384,7 @@ def test_garbage_weights_are_one_line_before_any_segment(tar, tmp_path, capsys):
             "resnet18", "--weights", weights]  # fmt: skip
     code, _, err = cli(args, capsys)
     assert code == 2 and str(weights) in one_clear_line(err)
-    assert fs.read_ledger(str(store)) == {}  # no segment was processed
+    assert fstore.read_ledger(str(store)) == {}  # no segment was processed
 
 
 def test_imagenet_offline_fails_before_any_segment_in_a_few_lines(
@@ -413,7 +413,7 @@ def test_imagenet_offline_fails_before_any_segment_in_a_few_lines(
     assert str(tmp_path / "torch" / "hub" / "checkpoints") in err
     assert "--weights random --seed N" in err and "--weights PATH" in err
     assert "--embedding-seed" not in err
-    assert fs.read_ledger(str(store)) == {}
+    assert fstore.read_ledger(str(store)) == {}
 
 
 def test_s3_input_without_credentials_is_one_line(tmp_path, capsys, monkeypatch):

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from drivecast.config import ETLConfig
-from feature_store import store as fs
+from feature_store import store as fstore
 from feature_store.catalog import connect
 from pipelines import etl
 from pipelines.synthetic.writer import write_world
@@ -241,7 +241,7 @@ def test_fuzzed_inputs_lose_nothing_good_and_name_every_bad_record(
         assert case.bad <= named, (case.kind, case.path, case.bad, named)
         assert named - {-1} <= case.bad, (case.kind, case.path)
         if case.bad:
-            assert fs.read_ledger(str(store))[case.segment]["status"] in ("partial", "failed")
+            assert fstore.read_ledger(str(store))[case.segment]["status"] in ("partial", "failed")
     # the world's own segments landed whole
     for tar in tiny_world.glob("*.tar"):
         for _, data in inputs.members(tar):

@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 
 from drivecast.config import ETLConfig
 from feature_store import schema
-from feature_store import store as fs
+from feature_store import store as fstore
 from pipelines import etl
 from pipelines.plan import files_present
 from pipelines.segment_stage import (
@@ -51,7 +51,7 @@ def test_a_good_segment_commits_every_table_and_its_ledger_row(tiny_training, tm
         ).num_rows
         == 12
     )
-    (row,) = fs.read_ledger(cfg.store).values()
+    (row,) = fstore.read_ledger(cfg.store).values()
     assert row == {**ledger_row(cfg, outcome)}
     assert not os.path.exists(tmp_path / "store" / "dead_letters")  # a clean segment: no file
 
@@ -66,7 +66,7 @@ def test_frames_of_another_segment_are_letters_and_the_segment_partial(
     outcome = process_segment(SegmentWork(source, segment), stage(tmp_path / "store"))
     assert (outcome.status, outcome.segment, outcome.n_frames) == (PARTIAL, segment, 6)
     letters = pq.read_table(
-        fs.segment_file(str(tmp_path / "store"), schema.DEAD_LETTERS, segment)
+        fstore.segment_file(str(tmp_path / "store"), schema.DEAD_LETTERS, segment)
     ).to_pylist()
     assert [(d["record_index"], d["stage"]) for d in letters] == [(6, "parse"), (7, "parse")]
     assert all("inside segment" in d["reason"] and d["segment"] == segment for d in letters)
@@ -84,8 +84,8 @@ def test_no_readable_frame_is_failed_and_removes_the_segments_old_files(
     outcome = process_segment(SegmentWork(list_sources(str(path))[0], good.segment), cfg)
     assert outcome.status == FAILED and outcome.files == [] and "CRC" in outcome.error
     for table in SEGMENT_TABLES:
-        assert fs.segment_files(cfg.store, table, good.segment) == []
-    assert fs.read_ledger(cfg.store)[good.segment]["status"] == FAILED
+        assert fstore.segment_files(cfg.store, table, good.segment) == []
+    assert fstore.read_ledger(cfg.store)[good.segment]["status"] == FAILED
 
 
 def test_an_unwritable_store_is_retry_and_never_raises(tiny_training, tmp_path):
@@ -104,7 +104,7 @@ def test_a_vanished_source_is_retry(tiny_training, inputs, tmp_path):
     os.remove(path)
     outcome = process_segment(source, stage(tmp_path / "store"))
     assert outcome.status == RETRY and "FileNotFoundError" in outcome.error
-    assert fs.read_ledger(str(tmp_path / "store")) == {}
+    assert fstore.read_ledger(str(tmp_path / "store")) == {}
 
 
 def test_an_io_error_while_reading_is_retry_and_keeps_the_old_row(
@@ -113,7 +113,7 @@ def test_an_io_error_while_reading_is_retry_and_keeps_the_old_row(
     source = list_sources(str(tiny_training / "training_0000.tar"))[0]
     cfg = stage(tmp_path / "store")
     first = process_segment(source, cfg)
-    row = fs.read_ledger(cfg.store)[first.segment]
+    row = fstore.read_ledger(cfg.store)[first.segment]
 
     def failing(*args, **kwargs):
         yield from ()
@@ -122,7 +122,7 @@ def test_an_io_error_while_reading_is_retry_and_keeps_the_old_row(
     monkeypatch.setattr("pipelines.segment_stage.read_frames", failing)
     outcome = process_segment(source, cfg)
     assert outcome.status == RETRY and "[EIO]" in outcome.error
-    assert fs.read_ledger(cfg.store)[first.segment] == row  # nothing claimed, nothing lost
+    assert fstore.read_ledger(cfg.store)[first.segment] == row  # nothing claimed, nothing lost
 
 
 def test_a_full_disk_mid_segment_leaves_the_previous_files_untouched(
@@ -135,7 +135,7 @@ def test_a_full_disk_mid_segment_leaves_the_previous_files_untouched(
     old = process_segment(list_sources(str(path))[0], cfg)
     before = {f: (tmp_path / "store" / f).read_bytes() for f in old.files}
     path.write_bytes(data)
-    real = fs.stage_table
+    real = fstore.stage_table
     calls = []
 
     def full_disk(*args, **kwargs):
@@ -144,12 +144,14 @@ def test_a_full_disk_mid_segment_leaves_the_previous_files_untouched(
             raise OSError(errno.ENOSPC, "No space left on device")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(fs, "stage_table", full_disk)
+    monkeypatch.setattr(fstore, "stage_table", full_disk)
     outcome = process_segment(list_sources(str(path))[0], cfg)
     assert outcome.status == RETRY and "ENOSPC" in outcome.error
     assert {f: (tmp_path / "store" / f).read_bytes() for f in old.files} == before
-    assert fs.cleanup_temp(cfg.store) == []  # the staged frames file was discarded
-    assert fs.read_ledger(cfg.store)[old.segment]["source_fingerprint"] == old.source_fingerprint
+    assert fstore.cleanup_temp(cfg.store) == []  # the staged frames file was discarded
+    assert (
+        fstore.read_ledger(cfg.store)[old.segment]["source_fingerprint"] == old.source_fingerprint
+    )
 
 
 def test_a_bad_calibration_is_a_letter_naming_the_record_and_costs_only_its_boxes(
@@ -165,7 +167,7 @@ def test_a_bad_calibration_is_a_letter_naming_the_record_and_costs_only_its_boxe
     outcome = process_segment(source, cfg)
     assert outcome.status == PARTIAL and outcome.n_frames == 24
     (letter,) = pq.read_table(
-        fs.segment_file(cfg.store, schema.DEAD_LETTERS, outcome.segment)
+        fstore.segment_file(cfg.store, schema.DEAD_LETTERS, outcome.segment)
     ).to_pylist()
     assert (letter["source"], letter["record_index"], letter["stage"]) == (
         source.display,
@@ -174,8 +176,12 @@ def test_a_bad_calibration_is_a_letter_naming_the_record_and_costs_only_its_boxe
     )
     assert "FRONT_LEFT" in letter["reason"] and "8 intrinsics" in letter["reason"]
     split = {"split": outcome.split}
-    cams = pq.read_table(fs.segment_file(cfg.store, schema.CALIBRATIONS, outcome.segment, split))
-    boxes = pq.read_table(fs.segment_file(cfg.store, schema.CAMERA_BOXES, outcome.segment, split))
+    cams = pq.read_table(
+        fstore.segment_file(cfg.store, schema.CALIBRATIONS, outcome.segment, split)
+    )
+    boxes = pq.read_table(
+        fstore.segment_file(cfg.store, schema.CAMERA_BOXES, outcome.segment, split)
+    )
     assert "FRONT_LEFT" not in cams.column("camera").to_pylist() and cams.num_rows == 4
     assert "FRONT_LEFT" not in set(boxes.column("camera").to_pylist())
     assert "FRONT" in set(boxes.column("camera").to_pylist())
@@ -185,7 +191,7 @@ def test_an_embedded_cameras_images_are_left_to_the_embedding_stage(small_traini
     source = list_sources(str(small_training / "training_0000.tar"))[0]
     store = tmp_path / "store"
     previews = process_segment(source, stage(store))  # every camera previewed here
-    front = fs.segment_file(str(store), schema.IMAGES, previews.segment,
+    front = fstore.segment_file(str(store), schema.IMAGES, previews.segment,
                             {"split": "training", "camera": "FRONT"})  # fmt: skip
     assert os.path.exists(front)
     cfg = etl.stage_config(ETLConfig(input=["x"], store=str(store), cameras="FRONT"))
@@ -195,7 +201,7 @@ def test_an_embedded_cameras_images_are_left_to_the_embedding_stage(small_traini
     # the old FRONT file is gone (an old file never completes the new row), yet it is listed:
     # the segment is not done until the embedding stage writes it
     assert not os.path.exists(front)
-    row = fs.read_ledger(str(store))[outcome.segment]
+    row = fstore.read_ledger(str(store))[outcome.segment]
     assert os.path.relpath(front, store) in row["files"] and not files_present(str(store), row)
     (unit,) = embed_units(SegmentWork(source), outcome, cfg)
     assert (unit.camera, unit.images.split, unit.images.preview_width) == ("FRONT", "training", 224)

@@ -20,10 +20,11 @@ import pytest
 from cycle_world import config_file, cycle_config, new_tar
 
 from drivecast.cli import main
+from feature_store.fsio import read_json
 from retraining.cycle import COMMIT, PAUSE_ENV, run_cycle
 from retraining.lock import CycleBusy, cycle_dir
 from retraining.runs import read_runs
-from training.registry import Registry, read_json
+from training.registry import Registry
 
 pytestmark = pytest.mark.slow
 CHALLENGERS = ["lightgbm", "zero"]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from feature_store import schema
-from feature_store import store as fs
+from feature_store import store as fstore
 from feature_store.catalog import connect
 from feature_store.features import FeatureParams, segment_features
 from pipelines.previews import make_preview
@@ -33,8 +33,8 @@ def test_rows_of_a_synthetic_segment(segment, tmp_path):
     assert tables.problems == []
     store = str(tmp_path)
     name = records.segment
-    fs.write_table(store, schema.CALIBRATIONS, name, tables.calibrations, {"split": "training"})
-    fs.write_table(store, schema.CAMERA_BOXES, name, tables.camera_boxes, {"split": "training"})
+    fstore.write_table(store, schema.CALIBRATIONS, name, tables.calibrations, {"split": "training"})
+    fstore.write_table(store, schema.CAMERA_BOXES, name, tables.camera_boxes, {"split": "training"})
     with connect(store) as con:
         cals = con.execute(
             "SELECT camera, f_u, c_u, c_v, width, height, extrinsic FROM calibrations"
