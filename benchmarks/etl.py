@@ -197,8 +197,8 @@ def plain_read(inputs: list[str]) -> tuple[int, int, int]:
 
 def run_etl(inputs: list[str], scratch: str, **overrides) -> tuple[float, int]:
     """(wall seconds, frames counted) of one ETL run into a fresh store under ``scratch``."""
-    from drivecast.config import ETLConfig
     from pipelines import etl
+    from pipelines.config import ETLConfig
 
     store = tempfile.mkdtemp(prefix="store-", dir=scratch)
     try:
@@ -213,8 +213,8 @@ def run_etl(inputs: list[str], scratch: str, **overrides) -> tuple[float, int]:
 
 def run_stage(inputs: list[str], scratch: str) -> float:
     """Wall seconds of ``process_segment`` (numbers only) over every source, no Beam."""
-    from drivecast.config import ETLConfig
     from pipelines import etl
+    from pipelines.config import ETLConfig
     from pipelines.segment_stage import process_segment
     from pipelines.waymo.sources import list_sources
 

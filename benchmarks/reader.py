@@ -167,7 +167,7 @@ def bare_loop(path: Path) -> int:
 
 
 def etl_read(source) -> int:
-    from pipelines.segment_stage import SEGMENT_FIELDS
+    from pipelines.segment_columns import SEGMENT_FIELDS
     from pipelines.waymo.reader import read_frames
 
     frames = 0

@@ -47,7 +47,7 @@ QUERY = (
 
 
 def etl_config(world: Path, store: str, cameras: str, **kw):
-    from drivecast.config import ETLConfig
+    from pipelines.config import ETLConfig
 
     embed = {"embedding_model": "resnet18", "weights": "random"} if cameras != "none" else {}
     return ETLConfig(input=[str(world / "*.tar")], store=store, cameras=cameras, **embed, **kw)

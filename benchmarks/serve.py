@@ -60,8 +60,8 @@ def build(root: Path) -> tuple[str, str]:
     store, models = root / "store", root / "models"
     if (models / "lightgbm").is_dir():
         return str(store), str(models)
-    from drivecast.config import ETLConfig
     from pipelines import etl
+    from pipelines.config import ETLConfig
     from pipelines.synthetic.writer import write_world
     from training.config import TrainingConfig
     from training.session import TrainingSession

@@ -24,6 +24,7 @@ FEATURE_MODULES = (
     "pipelines.embed_stage",
     "pipelines.embedding.decode",
     "pipelines.previews",
+    "pipelines.segment_columns",
     "pipelines.segment_stage",
     "pipelines.waymo.calibration",
     "pipelines.waymo.reader",

@@ -23,11 +23,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 
-from drivecast.config import ETLConfig
 from drivecast.version import feature_code_version
 from feature_store import fsio, schema
 from feature_store import store as fstore
 from feature_store.store import StoreBusy, store_lock  # noqa: F401 (re-exported)
+from pipelines.config import ETLConfig
 from pipelines.dead_letters import (
     WHOLE_FILE,
     clear_letters,

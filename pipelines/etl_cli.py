@@ -17,7 +17,8 @@ import argparse
 import logging
 import sys
 
-from drivecast.config import ETLConfig, load_config
+from drivecast.config import load_config
+from pipelines.config import ETLConfig
 
 log = logging.getLogger("drivecast.etl")
 

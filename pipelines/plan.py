@@ -24,9 +24,9 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
-from drivecast.config import ETLConfig
 from feature_store import fsio
 from feature_store import store as fstore
+from pipelines.config import ETLConfig
 from pipelines.dead_letters import WHOLE_FILE, dead_letter, embed_letters_name, read_letters
 from pipelines.waymo.reader import image_sizes, read_frames
 from pipelines.waymo.sources import InputListing, SegmentSource, scan_inputs

@@ -32,7 +32,6 @@ import numpy as np
 
 from feature_store import fsio, schema
 from feature_store import store as fstore
-from feature_store.features import FeatureParams, segment_features
 from pipelines.dead_letters import (
     WHOLE_FILE,
     clear_letters,
@@ -43,6 +42,7 @@ from pipelines.dead_letters import (
 from pipelines.embedding.decode import ImageDecodeError, image_sha256
 from pipelines.failures import describe, is_environmental
 from pipelines.previews import Preview, images_columns, make_preview
+from pipelines.segment_columns import SEGMENT_FIELDS, frame_rows
 from pipelines.waymo.calibration import camera_tables
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import CAMERA_ENUM, SegmentRecords, frames_to_records
@@ -52,8 +52,6 @@ from pipelines.work_items import EmbedUnit, SegmentWork, UnitImages, fallback_na
 
 log = logging.getLogger("drivecast.etl")
 
-# Top-level Frame fields the stage needs; lidar and the rest are cut before parsing.
-SEGMENT_FIELDS = ("context", "timestamp_micros", "pose", "images", "laser_labels")
 # The tables this stage writes one file per segment of; a table added to the stage is added
 # here too, so that a rerun removes the files it no longer writes.
 SEGMENT_TABLES = (
@@ -342,38 +340,6 @@ def embedded_images_files(cfg: StageConfig, outcome: SegmentOutcome) -> list[str
         )
         for c in outcome.embedded
     ]
-
-
-def frame_rows(segment: str, source: str, records: SegmentRecords, tolerance_m: float) -> dict:
-    """The ``frames`` table's columns (all but the ``split`` partition) of a segment's records,
-    in time order. The ETL writes these; the server computes the same for frames it is sent."""
-    t = records.inputs.n_frames
-    features = segment_features(records.inputs, FeatureParams(tolerance_m=tolerance_m))
-    rows = {
-        schema.SEGMENT.name: [segment] * t,
-        schema.TIMESTAMP.name: records.inputs.timestamp_micros,
-        schema.FRAME_INDEX.name: np.arange(t, dtype=np.int32),
-        schema.SOURCE.name: [source] * t,
-        **{k: [v] * t for k, v in records.context.items()},
-        **records.frame_columns,
-        **features,
-    }
-    rows["pose"] = list(rows["pose"])
-    return rows
-
-
-def frames_columns(
-    segment: str, indexed, tolerance_m: float, source: str
-) -> tuple[SegmentRecords, dict]:
-    """``(record_index, Frame)`` pairs of one segment → its records and ``frames`` columns.
-
-    Raises ValueError naming the record when a frame cannot enter the store (the ETL instead
-    dead-letters such frames, one by one)."""
-    records = frames_to_records(segment, indexed)
-    if records.rejected:
-        index, reason = min(records.rejected.items())
-        raise ValueError(f"record {index}: {reason}")
-    return records, frame_rows(segment, source, records, tolerance_m)
 
 
 def _objects_rows(segment: str, records: SegmentRecords) -> dict:

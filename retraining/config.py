@@ -12,7 +12,7 @@ job's config: unknown keys are errors, at every level::
     gate: {slice_bound_mps2: 0.05}
     schedule: {cron: "0 3 * * *", on_new_data: true, poll_s: 300}
 
-``etl`` takes the keys of ``drivecast.config.ETLConfig`` (not ``input``/``store``: those are the
+``etl`` takes the keys of ``pipelines.config.ETLConfig`` (not ``input``/``store``: those are the
 cycle's own). Left out, a key takes the value the store's ledger records for its last ETL, so
 a cycle processes new segments exactly as the old ones were (an ETL setting that changed would
 make the ETL redo, or re-embed, every old segment); a fresh store takes ETLConfig's defaults.
@@ -25,7 +25,9 @@ from __future__ import annotations
 import json
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator
+
+from drivecast.config import StrictConfig
 
 SLICES = ("time_of_day", "weather", "location", "front_car")
 TRIGGERS = ("manual", "schedule", "new_data")
@@ -34,11 +36,7 @@ _ETL_OWN = frozenset({"input", "store"})
 _TRAINING_OWN = frozenset({"store", "models_dir", "datasets_dir", "recipe", "models", "report_dir"})
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class GateConfig(_Strict):
+class GateConfig(StrictConfig):
     """When a challenger replaces the champion (retraining/gate.py)."""
 
     slice_bound_mps2: float = Field(
@@ -55,7 +53,7 @@ class GateConfig(_Strict):
     )
 
 
-class ScheduleConfig(_Strict):
+class ScheduleConfig(StrictConfig):
     """When ``drivecast schedule`` runs a cycle (retraining/schedule.py)."""
 
     cron: str | None = Field("0 3 * * *", description="crontab fields; None: no timed runs")
@@ -82,7 +80,7 @@ class ScheduleConfig(_Strict):
         return v
 
 
-class CycleConfig(_Strict):
+class CycleConfig(StrictConfig):
     """Everything one retraining cycle reads (module docstring)."""
 
     input: list[str] = Field(default_factory=list, description="tars, tfrecords, dirs or globs")
@@ -126,7 +124,7 @@ class CycleConfig(_Strict):
     @field_validator("etl")
     @classmethod
     def _etl_keys(cls, v: dict[str, Any]) -> dict[str, Any]:
-        from drivecast.config import ETLConfig
+        from pipelines.config import ETLConfig
 
         return _section(
             ETLConfig, v, _ETL_OWN, "is the cycle's own setting: give it at the top level"
@@ -144,7 +142,7 @@ class CycleConfig(_Strict):
     def etl_config(self, store_settings: dict[str, Any]):
         """The ETLConfig of this cycle: ETLConfig's defaults, then ``store_settings`` (the
         store's last ETL), then the ``etl`` keys given."""
-        from drivecast.config import ETLConfig
+        from pipelines.config import ETLConfig
 
         known = set(ETLConfig.model_fields) - _ETL_OWN
         base = {k: v for k, v in store_settings.items() if k in known}

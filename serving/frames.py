@@ -2,7 +2,7 @@
 
 The body is read with the project's reader (pipelines/waymo/reader.py, both CRCs checked) and
 turned into ``frames``-table columns by the ETL's own stage function
-(``pipelines.segment_stage.frames_columns``: records.py, then feature_store/features.py), so
+(``pipelines.segment_columns.frames_columns``: records.py, then feature_store/features.py), so
 the features of a whole segment file are exactly the ones ``drivecast etl`` stored for it. On a
 slice of a file, the first frames are a run's start to these functions (accelerations 0, as
 after any time break), as they would be for an ETL run over that slice.
@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from pipelines.segment_stage import SEGMENT_FIELDS, frames_columns
+from pipelines.segment_columns import SEGMENT_FIELDS, frames_columns
 from pipelines.waymo.reader import iter_frames
 from pipelines.waymo.records import SegmentRecords, camera_images
 from pipelines.waymo.tfrecord import RecordError

@@ -11,17 +11,16 @@ import json
 import os
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import Field, ValidationInfo, field_validator
 
+from drivecast.config import StrictConfig
 from training.registry import CHAMPION
 
 ENV_PREFIX = "DRIVECAST_SERVE_"
 
 
-class Settings(BaseModel):
+class Settings(StrictConfig):
     """Everything ``drivecast serve`` needs; sizes in bytes, times in seconds."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     store: str = Field("data/store", description="the feature store (for the ETL's settings)")
     models_dir: str = Field("data/models", description="the model registry")

@@ -16,13 +16,14 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import Field, field_validator
 
+from drivecast.config import StrictConfig
 from feature_store.recipes import DEFAULT_RECIPE, RECIPES
 from pipelines.embedding.ids import DEFAULT_EMBEDDING_MODEL, FEATURE_DIMS
 from training.specs import MODELS
 
-DEFAULT_WEIGHTS = "imagenet"  # the ETL's default (drivecast.config.ETLConfig)
+DEFAULT_WEIGHTS = "imagenet"  # the ETL's default (pipelines.config.ETLConfig)
 
 
 def known_recipe(name: str) -> str:
@@ -33,10 +34,8 @@ def known_recipe(name: str) -> str:
     return name
 
 
-class TrainingConfig(BaseModel):
+class TrainingConfig(StrictConfig):
     """Everything a training session uses; ``quick`` shrinks models and epochs (smoke runs)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     store: str = Field("data/store", description="feature store folder")
     models_dir: str = Field("data/models", description="model registry")

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivecast.config import ETLConfig
 from feature_store.catalog import connect
 from feature_store.features import FeatureParams
 from feature_store.rederive import rederive
 from pipelines import etl
+from pipelines.config import ETLConfig
 from pipelines.synthetic.writer import write_world
 
 pytestmark = pytest.mark.slow

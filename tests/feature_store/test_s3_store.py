@@ -22,12 +22,12 @@ from dask_cluster import store_digests
 from s3_server import moto_server
 
 from drivecast.cli import main
-from drivecast.config import ETLConfig
 from feature_store import fsio
 from feature_store import store as fstore
 from feature_store.datasets import build_dataset, list_datasets
 from feature_store.recipes import DATASET_SPLITS
 from pipelines import etl
+from pipelines.config import ETLConfig
 from pipelines.synthetic.writer import write_world
 
 pytestmark = pytest.mark.slow

@@ -35,10 +35,10 @@ class PagesWorld:
 
 def build(root: Path) -> PagesWorld:
     """Write the world's tars, run the ETL, add dead letters and predictions."""
-    from drivecast.config import ETLConfig
     from feature_store import catalog
     from feature_store import store as fstore
     from pipelines import etl
+    from pipelines.config import ETLConfig
     from pipelines.synthetic.writer import write_world
 
     write_world(root / "world", tars=1, segments_per_tar=1, frames=N_FRAMES, seed=7,

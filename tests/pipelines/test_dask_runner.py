@@ -14,9 +14,9 @@ import pytest
 from dask_cluster import store_digests, two_workers
 
 from drivecast.cli import main
-from drivecast.config import ETLConfig
 from feature_store.catalog import connect
 from pipelines import etl
+from pipelines.config import ETLConfig
 from pipelines.dask_cluster import LocalCluster
 
 pytestmark = pytest.mark.slow

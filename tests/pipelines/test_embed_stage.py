@@ -12,12 +12,12 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from drivecast.config import ETLConfig
 from feature_store import schema
 from feature_store import store as fstore
 from feature_store.catalog import connect
 from feature_store.embeddings import vector_file
 from pipelines import etl
+from pipelines.config import ETLConfig
 from pipelines.dead_letters import images_letters_name, read_letters
 from pipelines.embed_stage import embed_unit, letters_name
 from pipelines.embedding import Embedder, EmbeddingSpec

@@ -17,12 +17,12 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from drivecast.config import ETLConfig
 from feature_store import schema
 from feature_store import store as fstore
 from feature_store.catalog import connect
 from feature_store.features import FeatureParams, segment_features
 from pipelines import etl
+from pipelines.config import ETLConfig
 from pipelines.embedding.decode import decode_reduced, image_sha256
 from pipelines.waymo.calibration import camera_tables
 from pipelines.waymo.reader import read_frames

@@ -16,12 +16,12 @@ import sys
 
 import pytest
 
-from drivecast.config import ETLConfig
 from feature_store import schema
 from feature_store import store as fstore
 from feature_store.catalog import connect
 from feature_store.datasets import build_dataset
 from pipelines import etl
+from pipelines.config import ETLConfig
 
 pytestmark = pytest.mark.slow
 

@@ -24,10 +24,10 @@ import crc32c
 import numpy as np
 import pytest
 
-from drivecast.config import ETLConfig
 from feature_store import store as fstore
 from feature_store.catalog import connect
 from pipelines import etl
+from pipelines.config import ETLConfig
 from pipelines.synthetic.writer import write_world
 from pipelines.waymo.protos.drivecast_waymo_pb2 import Frame, Label
 

@@ -12,9 +12,9 @@ from apache_beam.options.pipeline_options import PipelineOptions
 from apache_beam.testing.test_pipeline import TestPipeline as BeamTestPipeline
 from apache_beam.testing.util import assert_that, equal_to
 
-from drivecast.config import ETLConfig
 from feature_store.catalog import connect
 from pipelines import etl
+from pipelines.config import ETLConfig
 from pipelines.stages import EmbedImages, ExtractSegments
 from pipelines.synthetic.writer import write_world
 from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Frame

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from drivecast.config import ETLConfig
+from pipelines.config import ETLConfig
 from pipelines.plan import CAMERA_CHOICES, plan
 from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Frame
 from pipelines.waymo.tfrecord import encode_record

@@ -7,10 +7,10 @@ import os
 
 import pyarrow.parquet as pq
 
-from drivecast.config import ETLConfig
 from feature_store import schema
 from feature_store import store as fstore
 from pipelines import etl
+from pipelines.config import ETLConfig
 from pipelines.plan import files_present
 from pipelines.segment_stage import (
     FAILED,

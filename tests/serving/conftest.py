@@ -22,7 +22,7 @@ import pytest
 import torch
 from serving_server import pinned, running, serving, settings_for
 
-from drivecast.config import ETLConfig
+from pipelines.config import ETLConfig
 from pipelines.synthetic.writer import write_world
 
 torch.set_num_threads(1)

@@ -10,9 +10,9 @@ import pytest
 from video_frames import decode
 
 from drivecast.cli import main
-from drivecast.config import ETLConfig
 from feature_store.catalog import connect
 from pipelines import etl
+from pipelines.config import ETLConfig
 from pipelines.synthetic.writer import write_world
 from serving import visualize as vz
 from training.evaluate import Evaluation, write_predictions

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from drivecast.config import ETLConfig
 from pipelines import etl
+from pipelines.config import ETLConfig
 from pipelines.synthetic.writer import write_world
 
 torch.set_num_threads(1)

@@ -118,8 +118,8 @@ def test_checkpoint_is_self_describing(trained):
 def test_image_model_on_a_store_without_previews_says_why(tmp_path):
     from pathlib import Path
 
-    from drivecast.config import ETLConfig
     from pipelines import etl
+    from pipelines.config import ETLConfig
     from pipelines.synthetic.writer import write_world
 
     write_world(tmp_path / "w", tars=1, segments_per_tar=1, frames=30, seed=4, image_width=64)

@@ -1,0 +1,72 @@
+"""The ETL's config: everything that decides what ``drivecast etl`` writes, and how it runs.
+
+Loaded with ``drivecast.config.load_config`` (a YAML file plus flags); the fields that decide
+the store's contents are written into every file's metadata and key the ledger.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Any, ClassVar, Literal
+
+from pydantic import Field
+
+from drivecast.config import StrictConfig
+from pipelines.embedding import ids
+
+
+class ETLConfig(StrictConfig):
+    """Everything that decides what ``drivecast etl`` writes, and how it runs."""
+
+    input: list[str] = Field(default_factory=list, description="tars, tfrecords, dirs or globs")
+    store: str = "data/store"
+    cameras: Literal["FRONT", "all", "none"] = "all"
+    embedding_model: Literal["resnet152", "resnet50", "resnet18"] = ids.DEFAULT_EMBEDDING_MODEL
+    weights: str = Field("imagenet", description="imagenet | random | PATH to a state dict")
+    seed: int = Field(0, description="seed of random weights")
+    batch_size: int = Field(16, ge=1)
+    tolerance_m: float = Field(
+        1.0, ge=0.0, allow_inf_nan=False, description="front-car lateral tolerance"
+    )
+    preview_width: int = Field(224, ge=16, description="width of the JPEG previews in `images`")
+    previews: bool = Field(
+        True,
+        description="previews of every camera in `images`; when off, only the embedded "
+        "cameras' images are read (with --cameras none, no image is touched)",
+    )
+    split: Literal["training", "validation", "testing"] | None = Field(
+        None, description="split when the file name does not tell"
+    )
+    strict: bool = Field(False, description="exit non-zero when any record is dead-lettered")
+    force: bool = Field(False, description="reprocess segments already in the ledger")
+    beam_args: list[str] = Field(default_factory=list)
+    runner: Literal["local", "dask"] = Field(
+        "local", description="local: in-process (or -- --runner=...); dask: a dask cluster"
+    )
+    dask_address: str | None = Field(
+        None, description="tcp://HOST:PORT of a dask scheduler (none: start a local cluster)"
+    )
+    dask_workers: int = Field(2, ge=1, description="workers of the local cluster (no address)")
+
+    # Fields that change no output: left out of the hash that keys the ledger.
+    _RUN_ONLY: ClassVar[frozenset[str]] = frozenset(
+        {"input", "store", "strict", "force", "beam_args", "batch_size", "runner",
+         "dask_address", "dask_workers"}
+    )  # fmt: skip
+
+    def output_dict(self) -> dict[str, Any]:
+        """The fields that decide the contents of the store."""
+        return {k: v for k, v in self.model_dump().items() if k not in self._RUN_ONLY}
+
+    # The fields that decide the frames, objects and images tables (embeddings have model ids).
+    # (The split is not here: the plan compares each segment's resolved split itself.)
+    _FEATURE_FIELDS: ClassVar[tuple[str, ...]] = ("tolerance_m", "preview_width", "previews")
+
+    def features_hash(self) -> str:
+        """A short stable hash of what decides a segment's non-embedding tables, with the code."""
+        from drivecast.version import feature_code_version
+
+        fields = {k: getattr(self, k) for k in self._FEATURE_FIELDS}
+        payload = {"version": feature_code_version(), **fields}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
