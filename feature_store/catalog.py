@@ -1,160 +1,75 @@
-"""A DuckDB catalog over a store: one view per table of schema.py, and SQL queries on them.
-
-Each view reads ``DIR/<table>/**/*.parquet`` with hive partitioning (partition values as
-strings, never auto-typed) and ``union_by_name``, and selects the schema's columns in the
-schema's order, cast to the schema's types; an enumerated column (``objects.type``) shows its
-names as a DuckDB ENUM, so ``WHERE type = 'CYCLIST'`` works. A table with no files yet gets a
-view over an empty relation of the same columns, so a query on a fresh store returns no rows
-instead of an error. A view is a snapshot of which tables had files when it was created: call
-``create_views`` again (or reconnect) after the first files of a table are written.
-
-Beside the tables, the view ``columns`` (table_name, column_name, type, unit, frame,
-description, nullable, is_partition) describes every column of every table, from schema.py.
-The SQL itself is built in feature_store.views, from ``describe_schema()``.
+"""Every DuckDB connection to a store, each with the store's views (feature_store.views).
 
 Three kinds of connection:
 
-- ``connect``: the views, nothing else (the project's own code);
-- ``connect_local`` (feature_store.views): for ``drivecast sql``; settings that name paths are
-  locked, and ``execute_local`` refuses any statement that could write inside the store
+- ``connect``: the views, nothing else (the project's own code; ``query`` and ``execute``);
+- ``connect_local``: for ``drivecast sql``; settings that name paths are locked, and
+  ``execute_local`` refuses any statement that could write inside the store
   (feature_store.sql_safety);
 - ``connect_sandboxed``: for queries over HTTP; reads nothing outside the store, writes
   nothing, loads no extension, changes no setting (``execute_sandboxed`` runs queries only and
   raises ``QueryRefused`` for the rest).
 
-This module does not import feature_store.store: that pulls in pyarrow.dataset and pandas;
-the two agree on the layout by test.
+Opening a connection imports neither pyarrow nor schema.py (``drivecast sql``'s start-up):
+pyarrow is imported by the functions that return Arrow tables. This module does not import
+feature_store.store, which pulls in pyarrow.dataset and pandas; the two agree on the layout by
+test.
 """
 
 from __future__ import annotations
 
 import os
+from typing import TYPE_CHECKING
 
 import duckdb
-import pyarrow as pa
 
-from feature_store import fsio, schema, views
-from feature_store.schema import Column, Table
-from feature_store.sql_safety import QueryRefused, check_sandboxed
-from feature_store.views import (
-    COLUMNS_VIEW,
-    connect_local,
-    execute_local,
-    statements,
-)
+from feature_store import fsio, views
+from feature_store.sql_safety import QueryRefused, check_local, check_sandboxed
 
-__all__ = ["COLUMNS_VIEW", "QueryRefused", "connect_local", "execute_local", "statements"]
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 SANDBOX_MEMORY_LIMIT = "2GB"
 
+# Settings a ``drivecast sql`` session may still change; every other one is locked, above all
+# those that name paths (temp_directory, home_directory, secret_directory, profiling_output),
+# which could make a write land in the store or make ~ and relative paths mean something other
+# than what sql_safety checks.
+LOCAL_SETTINGS = (
+    "Calendar", "TimeZone", "threads", "worker_threads", "memory_limit", "max_memory",
+    "preserve_insertion_order", "default_order", "default_null_order", "null_order",
+    "errors_as_json", "explain_output", "integer_division", "binary_as_string",
+    "max_expression_depth", "ordered_aggregate_threshold", "enable_optimizer",
+    "disabled_optimizers", "pivot_limit", "pivot_filter_threshold", "progress_bar_time",
+    "enable_progress_bar", "enable_progress_bar_print", "scalar_subquery_error_on_multiple_rows",
+    "order_by_non_integer_literal", "ieee_floating_point_ops", "max_execution_time",
+    "late_materialization_max_rows", "parquet_metadata_cache", "schema", "search_path",
+    "default_collation",
+)  # fmt: skip
 
-def tables() -> list[Table]:
-    """Every table declared in schema.py, in declaration order (each becomes a view)."""
-    found = {t.name: t for t in vars(schema).values() if isinstance(t, Table)}
-    return list(found.values())
-
-
-def view_names() -> list[str]:
-    """The names of every view a connection has: the tables, then ``columns``."""
-    return views.view_names(describe_schema())
-
-
-_ARROW_TO_DUCKDB = (
-    (pa.types.is_boolean, "BOOLEAN"),
-    (lambda t: t == pa.int8(), "TINYINT"),
-    (lambda t: t == pa.int16(), "SMALLINT"),
-    (lambda t: t == pa.int32(), "INTEGER"),
-    (lambda t: t == pa.int64(), "BIGINT"),
-    (lambda t: t == pa.uint8(), "UTINYINT"),
-    (lambda t: t == pa.uint16(), "USMALLINT"),
-    (lambda t: t == pa.uint32(), "UINTEGER"),
-    (lambda t: t == pa.uint64(), "UBIGINT"),
-    (lambda t: t == pa.float32(), "FLOAT"),
-    (lambda t: t == pa.float64(), "DOUBLE"),
-    (lambda t: pa.types.is_string(t) or pa.types.is_large_string(t), "VARCHAR"),
-    (lambda t: pa.types.is_binary(t) or pa.types.is_large_binary(t), "BLOB"),
+# Statements whose rows are their answer (an INSERT's or a COPY's row count is not shown).
+ROW_STATEMENTS = frozenset(
+    {
+        duckdb.StatementType.SELECT,
+        duckdb.StatementType.EXPLAIN,
+        duckdb.StatementType.CALL,
+        duckdb.StatementType.PRAGMA,
+        duckdb.StatementType.EXECUTE,
+    }
 )
-
-
-def arrow_to_duckdb(t: pa.DataType) -> str:
-    """The DuckDB type name DuckDB gives an Arrow type (the types schema.py uses)."""
-    if pa.types.is_fixed_size_list(t):
-        return f"{arrow_to_duckdb(t.value_type)}[{t.list_size}]"
-    if pa.types.is_list(t) or pa.types.is_large_list(t):
-        return f"{arrow_to_duckdb(t.value_type)}[]"
-    for test, name in _ARROW_TO_DUCKDB:
-        if test(t):
-            return name
-    raise TypeError(f"no DuckDB type known for Arrow type {t} (add it to catalog.py)")
-
-
-def view_type(column: Column) -> str:
-    """A column's type in the views: its Arrow type's DuckDB type, an ENUM for enum columns."""
-    return views.enum_type(column.enum) if column.enum else arrow_to_duckdb(column.type)
-
-
-def duckdb_types(table: Table) -> dict[str, str]:
-    """Each column's DuckDB type name in the view of ``table``."""
-    return {c.name: view_type(c) for c in table.columns}
-
-
-def table_info(table: Table) -> views.TableInfo:
-    """``table`` as the views show it."""
-    return views.TableInfo(
-        table.name,
-        table.description,
-        tuple(
-            views.ColumnInfo(
-                c.name,
-                view_type(c),
-                c.unit,
-                c.frame,
-                c.description,
-                c.nullable,
-                c.enum,
-                c.name in table.partition_by,
-            )
-            for c in table.columns
-        ),
-    )
-
-
-def describe_schema() -> list[views.TableInfo]:
-    """Every table of schema.py as the views show it (what feature_store.views caches)."""
-    return [table_info(t) for t in tables()]
-
-
-def table_glob(store_dir: str, table: Table) -> str:
-    """The glob of every committed file of ``table`` (absolute, for a local store)."""
-    return views.table_glob(store_dir, table.name)
-
-
-def view_sql(store_dir: str, table: Table, present: set[str] | None = None) -> str:
-    """The ``CREATE OR REPLACE VIEW`` statement of ``table`` (feature_store.views.view_sql)."""
-    return views.view_sql(store_dir, table_info(table), present)
-
-
-def columns_view_sql() -> str:
-    """The ``columns`` view: one row per column of every table of schema.py."""
-    return views.columns_view_sql(describe_schema())
-
-
-def create_views(con: duckdb.DuckDBPyConnection, store_dir: str) -> None:
-    """Create (or replace) one view per table of schema.py, and ``columns``, on ``con``."""
-    views.create_views(con, store_dir, describe_schema())
 
 
 def init_sql(store_dir: str) -> str:
     """Statements creating every view over the files now in ``store_dir``, one per line."""
     con = duckdb.connect()
     try:
-        create_views(con, store_dir)
+        views.create_views(con, store_dir, views.describe_schema())
         found = dict(
             con.execute("SELECT view_name, sql FROM duckdb_views() WHERE NOT internal").fetchall()
         )
     finally:
         con.close()
-    return "\n".join(found[name] for name in view_names()) + "\n"
+    return "\n".join(found[name] for name in views.view_names(views.describe())) + "\n"
 
 
 def connect(store_dir: str, database: str = ":memory:") -> duckdb.DuckDBPyConnection:
@@ -162,7 +77,7 @@ def connect(store_dir: str, database: str = ":memory:") -> duckdb.DuckDBPyConnec
     con = duckdb.connect(database)
     try:
         fsio.register(con, store_dir)  # a store on object storage: read through fsspec
-        create_views(con, store_dir)
+        views.create_views(con, store_dir, views.describe_schema())
     except BaseException:
         con.close()
         raise
@@ -176,6 +91,8 @@ def execute(con: duckdb.DuckDBPyConnection, sql: str) -> pa.Table:
     """
     rel = con.sql(sql)
     if rel is None:
+        import pyarrow as pa
+
         return pa.table({})
     return rel.to_arrow_table()
 
@@ -221,7 +138,7 @@ def connect_sandboxed(store_dir: str, timeout_s: float | None = None) -> duckdb.
         con.execute("SET allowed_directories = ?", [[root + os.sep]])
         con.execute("SET enable_external_access = false")
         con.execute("SET enable_progress_bar = false")  # a server's stderr is no terminal
-        create_views(con, root)
+        views.create_views(con, root, views.describe_schema())
         con.execute("SET lock_configuration = true")
     except BaseException:
         con.close()
@@ -231,6 +148,8 @@ def connect_sandboxed(store_dir: str, timeout_s: float | None = None) -> duckdb.
 
 def _rows(rel: duckdb.DuckDBPyRelation, max_rows: int | None) -> pa.Table:
     """A query's rows as Arrow, streamed and stopped after ``max_rows`` when given."""
+    import pyarrow as pa
+
     if max_rows is None:
         return rel.to_arrow_table()
     reader = rel.to_arrow_reader(max(1, min(max_rows, 10_000)))
@@ -256,6 +175,8 @@ def execute_sandboxed(
     DuckDB refuses (a file outside the store); other DuckDB errors (syntax, unknown column)
     propagate as ``duckdb.Error``. Every statement is checked before the first one runs.
     """
+    import pyarrow as pa
+
     parsed = statements(con, sql)
     for statement in parsed:
         check_sandboxed(statement)
@@ -267,3 +188,38 @@ def execute_sandboxed(
         except duckdb.PermissionException as e:
             raise QueryRefused(f"refused: only the store's files can be read here ({e})") from e
     return result
+
+
+# -------------------------------------------------------------------------- drivecast sql
+
+
+def connect_local(store_dir: str) -> duckdb.DuckDBPyConnection:
+    """A connection for ``drivecast sql``: the views, Python variables never scanned as
+    tables, and every setting outside ``LOCAL_SETTINGS`` locked. Run statements on it with
+    ``execute_local``."""
+    con = duckdb.connect(config={"python_enable_replacements": False})
+    try:
+        if "://" in store_dir and not store_dir.startswith("file://"):
+            fsio.register(con, store_dir)  # a store on object storage: read through fsspec
+        views.create_views(con, store_dir)
+        con.execute("SET allowed_configs = ?", [list(LOCAL_SETTINGS)])
+        con.execute("SET lock_configuration = true")
+    except BaseException:
+        con.close()
+        raise
+    return con
+
+
+def statements(con: duckdb.DuckDBPyConnection, sql: str) -> list[duckdb.Statement]:
+    """``sql`` split into statements by DuckDB's parser (a syntax error raises duckdb.Error)."""
+    return con.extract_statements(sql)
+
+
+def execute_local(
+    con: duckdb.DuckDBPyConnection, statement: duckdb.Statement, store_dir: str
+) -> bool:
+    """Run one statement of ``statements`` on ``con`` unless it could write inside the store
+    (``QueryRefused``); True when it has rows to show (fetch them from ``con``)."""
+    check_local(statement, store_dir)
+    con.execute(statement.query)
+    return statement.type in ROW_STATEMENTS and con.description is not None

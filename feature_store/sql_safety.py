@@ -12,7 +12,7 @@ Two rules, both applied to each statement as DuckDB's own parser splits and type
   ``..``). ``EXPLAIN`` and ``PREPARE`` are checked by the statement they wrap, and
   ``import_database`` (which runs the statements of files) is refused. Settings that name
   paths (``temp_directory``, ``home_directory``, ...) are locked by the connection itself
-  (feature_store.views.connect_local), so ``~`` and relative paths keep meaning what this
+  (feature_store.catalog.connect_local), so ``~`` and relative paths keep meaning what this
   check takes them to mean.
 - ``check_sandboxed`` (queries over HTTP): only queries (SELECT, DESCRIBE, SHOW, SUMMARIZE,
   and EXPLAIN of those). The sandboxed connection (``catalog.connect_sandboxed``) also turns

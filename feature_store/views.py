@@ -1,60 +1,43 @@
-"""The store's DuckDB views as SQL, built from a plain description of schema.py's tables.
+"""The store's DuckDB views: schema.py's tables described as the views show them, and the SQL.
 
-feature_store.catalog turns schema.py (Arrow types) into ``TableInfo`` descriptions and owns
-the connections the project's code uses. This module needs neither pyarrow nor schema.py at
-run time: ``describe()`` keeps the descriptions in a small JSON file in the user's cache,
-keyed by the source of schema.py, catalog.py and this module, so ``drivecast sql`` answers a
-query without importing pyarrow and numpy (half its run time on these machines); any change
-to those files gives a new key, and a missing or unreadable cache is rebuilt from schema.py.
+Each view reads ``DIR/<table>/**/*.parquet`` with hive partitioning (partition values as
+strings, never auto-typed) and ``union_by_name``, and selects the schema's columns in the
+schema's order, cast to the schema's types; an enumerated column (``objects.type``) shows its
+names as a DuckDB ENUM, so ``WHERE type = 'CYCLIST'`` works. A table with no files yet gets a
+view over an empty relation of the same columns, so a query on a fresh store returns no rows
+instead of an error. A view is a snapshot of which tables had files when it was created: call
+``create_views`` again (or reconnect) after the first files of a table are written. Beside the
+tables, the view ``columns`` (table_name, column_name, type, unit, frame, description,
+nullable, is_partition) describes every column of every table, from schema.py.
 
-``connect_local`` and ``execute_local`` are ``drivecast sql``'s connection and statement
-runner: the views, settings that name paths locked, and nothing that writes into the store
-(feature_store.sql_safety).
+``describe_schema()`` turns schema.py (Arrow types) into ``TableInfo`` descriptions. Opening a
+connection needs neither pyarrow nor schema.py: ``describe()`` keeps the descriptions in a
+small JSON file in the user's cache, keyed by the source of schema.py and this module, so
+``drivecast sql`` answers a query without importing pyarrow and numpy (half its run time on
+these machines); any change to those files gives a new key, and a missing or unreadable cache
+is rebuilt from schema.py. The connections themselves are feature_store.catalog's.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import tempfile
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 import duckdb
 
-from feature_store.sql_safety import QueryRefused, check_local
+if TYPE_CHECKING:
+    import pyarrow as pa
 
-__all__ = ["QueryRefused"]
+    from feature_store.schema import Column, Table
+
 
 PARQUET = ".parquet"
 COLUMNS_VIEW = "columns"
-_DESCRIBED_BY = ("feature_store.schema", "feature_store.catalog", "feature_store.views")
-
-# Settings a ``drivecast sql`` session may still change; every other one is locked, above all
-# those that name paths (temp_directory, home_directory, secret_directory, profiling_output),
-# which could make a write land in the store or make ~ and relative paths mean something other
-# than what sql_safety checks.
-LOCAL_SETTINGS = (
-    "Calendar", "TimeZone", "threads", "worker_threads", "memory_limit", "max_memory",
-    "preserve_insertion_order", "default_order", "default_null_order", "null_order",
-    "errors_as_json", "explain_output", "integer_division", "binary_as_string",
-    "max_expression_depth", "ordered_aggregate_threshold", "enable_optimizer",
-    "disabled_optimizers", "pivot_limit", "pivot_filter_threshold", "progress_bar_time",
-    "enable_progress_bar", "enable_progress_bar_print", "scalar_subquery_error_on_multiple_rows",
-    "order_by_non_integer_literal", "ieee_floating_point_ops", "max_execution_time",
-    "late_materialization_max_rows", "parquet_metadata_cache", "schema", "search_path",
-    "default_collation",
-)  # fmt: skip
-
-# Statements whose rows are their answer (an INSERT's or a COPY's row count is not shown).
-ROW_STATEMENTS = frozenset(
-    {
-        duckdb.StatementType.SELECT,
-        duckdb.StatementType.EXPLAIN,
-        duckdb.StatementType.CALL,
-        duckdb.StatementType.PRAGMA,
-        duckdb.StatementType.EXECUTE,
-    }
-)
+_DESCRIBED_BY = ("feature_store.schema", "feature_store.views")
 
 
 @dataclass(frozen=True)
@@ -107,9 +90,7 @@ def describe() -> list[TableInfo]:
             return _decode(json.load(f))
     except (OSError, ValueError, KeyError, TypeError):
         pass
-    from feature_store import catalog
-
-    infos = catalog.describe_schema()
+    infos = describe_schema()
     try:
         os.makedirs(os.path.dirname(path), exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
@@ -124,6 +105,88 @@ def describe() -> list[TableInfo]:
 def view_names(infos: list[TableInfo]) -> list[str]:
     """The names of every view a connection has: the tables, then ``columns``."""
     return [t.name for t in infos] + [COLUMNS_VIEW]
+
+
+# ------------------------------------------------------------------- schema.py, described
+
+
+def tables() -> list[Table]:
+    """Every table declared in schema.py, in declaration order (each becomes a view)."""
+    from feature_store import schema
+
+    found = {t.name: t for t in vars(schema).values() if isinstance(t, schema.Table)}
+    return list(found.values())
+
+
+@functools.cache
+def _arrow_to_duckdb() -> tuple:
+    import pyarrow as pa
+
+    return (
+        (pa.types.is_boolean, "BOOLEAN"),
+        (lambda t: t == pa.int8(), "TINYINT"),
+        (lambda t: t == pa.int16(), "SMALLINT"),
+        (lambda t: t == pa.int32(), "INTEGER"),
+        (lambda t: t == pa.int64(), "BIGINT"),
+        (lambda t: t == pa.uint8(), "UTINYINT"),
+        (lambda t: t == pa.uint16(), "USMALLINT"),
+        (lambda t: t == pa.uint32(), "UINTEGER"),
+        (lambda t: t == pa.uint64(), "UBIGINT"),
+        (lambda t: t == pa.float32(), "FLOAT"),
+        (lambda t: t == pa.float64(), "DOUBLE"),
+        (lambda t: pa.types.is_string(t) or pa.types.is_large_string(t), "VARCHAR"),
+        (lambda t: pa.types.is_binary(t) or pa.types.is_large_binary(t), "BLOB"),
+    )
+
+
+def arrow_to_duckdb(t: pa.DataType) -> str:
+    """The DuckDB type name DuckDB gives an Arrow type (the types schema.py uses)."""
+    import pyarrow as pa
+
+    if pa.types.is_fixed_size_list(t):
+        return f"{arrow_to_duckdb(t.value_type)}[{t.list_size}]"
+    if pa.types.is_list(t) or pa.types.is_large_list(t):
+        return f"{arrow_to_duckdb(t.value_type)}[]"
+    for test, name in _arrow_to_duckdb():
+        if test(t):
+            return name
+    raise TypeError(f"no DuckDB type known for Arrow type {t} (add it to views.py)")
+
+
+def view_type(column: Column) -> str:
+    """A column's type in the views: its Arrow type's DuckDB type, an ENUM for enum columns."""
+    return enum_type(column.enum) if column.enum else arrow_to_duckdb(column.type)
+
+
+def duckdb_types(table: Table) -> dict[str, str]:
+    """Each column's DuckDB type name in the view of ``table``."""
+    return {c.name: view_type(c) for c in table.columns}
+
+
+def table_info(table: Table) -> TableInfo:
+    """``table`` as the views show it."""
+    return TableInfo(
+        table.name,
+        table.description,
+        tuple(
+            ColumnInfo(
+                c.name,
+                view_type(c),
+                c.unit,
+                c.frame,
+                c.description,
+                c.nullable,
+                c.enum,
+                c.name in table.partition_by,
+            )
+            for c in table.columns
+        ),
+    )
+
+
+def describe_schema() -> list[TableInfo]:
+    """Every table of schema.py as the views show it (what ``describe`` caches)."""
+    return [table_info(t) for t in tables()]
 
 
 # ------------------------------------------------------------------------------------- SQL
@@ -226,40 +289,3 @@ def create_views(
     for t in infos:
         create_view(con, store_dir, t)
     con.execute(columns_view_sql(infos))
-
-
-# -------------------------------------------------------------------------- drivecast sql
-
-
-def connect_local(store_dir: str) -> duckdb.DuckDBPyConnection:
-    """A connection for ``drivecast sql``: the views, Python variables never scanned as
-    tables, and every setting outside ``LOCAL_SETTINGS`` locked. Run statements on it with
-    ``execute_local``."""
-    con = duckdb.connect(config={"python_enable_replacements": False})
-    try:
-        if "://" in store_dir and not store_dir.startswith("file://"):
-            from feature_store import fsio  # fsspec only for a store on object storage
-
-            fsio.register(con, store_dir)
-        create_views(con, store_dir)
-        con.execute("SET allowed_configs = ?", [list(LOCAL_SETTINGS)])
-        con.execute("SET lock_configuration = true")
-    except BaseException:
-        con.close()
-        raise
-    return con
-
-
-def statements(con: duckdb.DuckDBPyConnection, sql: str) -> list[duckdb.Statement]:
-    """``sql`` split into statements by DuckDB's parser (a syntax error raises duckdb.Error)."""
-    return con.extract_statements(sql)
-
-
-def execute_local(
-    con: duckdb.DuckDBPyConnection, statement: duckdb.Statement, store_dir: str
-) -> bool:
-    """Run one statement of ``statements`` on ``con`` unless it could write inside the store
-    (``QueryRefused``); True when it has rows to show (fetch them from ``con``)."""
-    check_local(statement, store_dir)
-    con.execute(statement.query)
-    return statement.type in ROW_STATEMENTS and con.description is not None

@@ -15,7 +15,7 @@ from urllib.parse import quote, urlencode
 import jinja2
 from fastapi.responses import HTMLResponse
 
-from feature_store.sql_cli import _cell
+from feature_store.sql_format import display_value
 
 TEMPLATES = Path(__file__).parent / "templates"
 STATIC = Path(__file__).parent / "static"
@@ -39,7 +39,7 @@ def _number(value: Any, digits: int = 3) -> str:
 
 def cell(value: Any) -> str:
     """A query result's value as short text (as ``drivecast sql`` shows it in a table)."""
-    return _cell(value, MAX_CELL)[0]
+    return display_value(value, MAX_CELL)[0]
 
 
 def sql_href(query: str) -> str:

@@ -1,4 +1,4 @@
-"""Query results as ``drivecast sql`` formats them (feature_store/sql_cli.py), from Arrow."""
+"""Query results as ``drivecast sql`` formats them (feature_store/sql_format.py), from Arrow."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from feature_store.sql_cli import Result, _plain
+from feature_store.sql_format import Result, json_value
 
 
 def result_of(table: pa.Table, total: int | None = None) -> Result:
@@ -20,4 +20,6 @@ def result_of(table: pa.Table, total: int | None = None) -> Result:
 def json_rows(result: Result) -> list[dict[str, Any]]:
     """One object per row (column name → value): binary as base64, NaN and infinities as null,
     as ``drivecast sql --format json``."""
-    return [{n: _plain(v) for n, v in zip(result.names, row, strict=True)} for row in result.rows]
+    return [
+        {n: json_value(v) for n, v in zip(result.names, row, strict=True)} for row in result.rows
+    ]

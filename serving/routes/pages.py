@@ -28,7 +28,7 @@ from fastapi import APIRouter, Depends, Query
 from fastapi.responses import FileResponse, HTMLResponse, Response
 
 from feature_store import catalog
-from feature_store.sql_cli import format_csv
+from feature_store.sql_format import format_csv
 from serving import segments as sg
 from serving import visualize as vz
 from serving.deps import State, StateDep

@@ -23,9 +23,9 @@ import duckdb
 from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse, Response
 
-from feature_store import catalog
-from feature_store.catalog import QueryRefused
-from feature_store.sql_cli import Result, format_csv
+from feature_store import catalog, views
+from feature_store.sql_format import Result, format_csv
+from feature_store.sql_safety import QueryRefused
 from serving.deps import StateDep
 from serving.html import page, sql_href
 from serving.sql_results import json_rows, result_of
@@ -116,5 +116,5 @@ def sql(
         "sql.html", status_code=status, title="SQL", q=q, error=error,
         result=result, truncated=truncated, max_rows=s.sql_max_rows, timeout_s=s.sql_timeout_s,
         csv_href=sql_href(q) + "&format=csv", json_href=sql_href(q) + "&format=json",
-        examples=EXAMPLES, help=catalog.describe_schema(),
+        examples=EXAMPLES, help=views.describe_schema(),
     )  # fmt: skip

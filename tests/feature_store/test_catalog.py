@@ -10,8 +10,9 @@ import pyarrow.parquet as pq
 import pytest
 from store_rows import example_rows
 
-from feature_store import catalog, store
+from feature_store import catalog, store, views
 from feature_store.schema import EMBEDDINGS, IMAGES, OBJECTS, Table
+from feature_store.sql_safety import QueryRefused
 
 
 def describe(con: duckdb.DuckDBPyConnection, view: str) -> list[tuple[str, str]]:
@@ -19,7 +20,7 @@ def describe(con: duckdb.DuckDBPyConnection, view: str) -> list[tuple[str, str]]
 
 
 def schema_columns(table: Table) -> list[tuple[str, str]]:
-    types = catalog.duckdb_types(table)
+    types = views.duckdb_types(table)
     return [(n, types[n]) for n in table.names]
 
 
@@ -32,7 +33,7 @@ def objects_store(tmp_path) -> str:
 
 
 def test_every_schema_table_is_a_view():
-    names = [t.name for t in catalog.tables()]
+    names = [t.name for t in views.tables()]
     assert {"objects", "images", "embeddings", "ledger", "dead_letters"} <= set(names)
     assert len(names) == len(set(names))
 
@@ -40,7 +41,7 @@ def test_every_schema_table_is_a_view():
 def test_empty_store_views_have_schema_columns(tmp_path):
     root = str(tmp_path / "nothing-here")
     with catalog.connect(root) as con:
-        for table in catalog.tables():
+        for table in views.tables():
             assert describe(con, table.name) == schema_columns(table)
             assert con.sql(f"SELECT count(*) FROM {table.name}").fetchall() == [(0,)]
     assert catalog.query(root, "SELECT * FROM embeddings").column_names == EMBEDDINGS.names
@@ -92,7 +93,7 @@ def test_multi_partition_table_and_refresh(tmp_path):
     for camera in ("FRONT", "SIDE_LEFT"):
         rows = example_rows(IMAGES, 2, split="validation", camera=camera)
         store.write_table(root, IMAGES, "s1", rows)
-    catalog.create_views(con, root)  # the first files of a table need fresh views
+    views.create_views(con, root)  # the first files of a table need fresh views
     got = con.sql(
         "SELECT camera, count(*), sum(octet_length(preview_jpeg)) FROM images "
         "WHERE split = 'validation' GROUP BY 1 ORDER BY 1"
@@ -145,16 +146,16 @@ def test_column_missing_from_older_files_is_null(objects_store):
 
 def test_duckdb_type_names_match_duckdbs_own_arrow_mapping():
     with duckdb.connect() as con:
-        for table in catalog.tables():
+        for table in views.tables():
             plain = [c for c in table.columns if not c.enum]
             empty = pa.schema([c.field() for c in plain]).empty_table()
             rel = con.from_arrow(empty)
-            assert [str(t) for t in rel.types] == [catalog.arrow_to_duckdb(c.type) for c in plain]
+            assert [str(t) for t in rel.types] == [views.arrow_to_duckdb(c.type) for c in plain]
 
 
 def test_catalog_glob_lists_the_files_store_writes(objects_store):
     with duckdb.connect() as con:
-        pattern = catalog.table_glob(objects_store, OBJECTS)
+        pattern = views.table_glob(objects_store, OBJECTS.name)
         globbed = sorted(
             r[0] for r in con.execute("SELECT file FROM glob(?)", [pattern]).fetchall()
         )
@@ -171,13 +172,13 @@ def test_columns_view_describes_every_schema_column(objects_store):
         (
             t.name,
             c.name,
-            catalog.view_type(c),
+            views.view_type(c),
             c.unit,
             c.frame,
             c.description,
             c.name in t.partition_by,
         )
-        for t in catalog.tables()
+        for t in views.tables()
         for c in t.columns
     ]
     assert rows == expected
@@ -223,13 +224,11 @@ def test_a_table_added_to_schema_gets_a_view(tmp_path, monkeypatch):
 
 
 def test_views_cache_is_current_and_rebuilt_when_damaged(tmp_path, monkeypatch):
-    from feature_store import views
-
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    assert views.describe() == catalog.describe_schema()
+    assert views.describe() == views.describe_schema()
     (cache,) = (tmp_path / "drivecast").glob("views-*.json")
     cache.write_text("{ not json")
-    assert views.describe() == catalog.describe_schema()
+    assert views.describe() == views.describe_schema()
     assert cache.read_text().startswith("[")
 
 
@@ -296,7 +295,7 @@ def test_sandbox_refuses_writes_reads_outside_and_changes(
     if not os.path.lexists(link):
         os.symlink(tmp_path, link)
     before = sorted(store.table_files(objects_store, OBJECTS))
-    with pytest.raises(catalog.QueryRefused, match="^refused: ") as info:
+    with pytest.raises(QueryRefused, match="^refused: ") as info:
         catalog.execute_sandboxed(sandbox, statement.format(store=objects_store, out=out))
     assert "\n" not in str(info.value)
     assert list(out.iterdir()) == []

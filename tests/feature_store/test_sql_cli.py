@@ -180,7 +180,7 @@ def test_shell_multiline_dot_commands_errors_and_eof(store_dir, tmp_path):
 
 
 def test_statement_complete():
-    from feature_store.sql_cli import statement_complete
+    from feature_store.sql_shell import statement_complete
 
     assert statement_complete("SELECT 1;")
     assert statement_complete("SELECT 1; -- done")

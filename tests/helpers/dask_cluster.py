@@ -18,11 +18,11 @@ def store_digests(store: str) -> dict[str, tuple[int, str]]:
     Every column of every table of schema.py except those of ``WHEN_COLUMNS``, so two stores
     with the same content (whatever wrote them, in whatever order) compare equal.
     """
-    from feature_store import catalog
+    from feature_store import catalog, views
 
     out = {}
     with catalog.connect(store) as con:
-        for table in catalog.tables():
+        for table in views.tables():
             cols = [c for c in table.names if c not in WHEN_COLUMNS.get(table.name, ())]
             rows = con.execute(f"SELECT {', '.join(cols)} FROM {table.name}").fetchall()
             lines = sorted(repr(r) for r in rows)
