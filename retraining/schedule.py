@@ -38,6 +38,8 @@ from retraining.lock import CycleBusy, cycle_dir
 log = logging.getLogger("drivecast.schedule")
 JOBSTORE = "schedule.sqlite"
 CRON_JOB, POLL_JOB = "retrain-cron", "retrain-poll"
+# The stored cron job names its function by this reference (the job store outlives a process).
+CYCLE_FUNC = "retraining.schedule:scheduled_cycle"
 
 
 class Runner:
@@ -153,7 +155,12 @@ def build_scheduler(cfg: CycleConfig, runner: Runner):
     sched.add_listener(missed, EVENT_JOB_MISSED)
     sched.add_listener(max_instances, EVENT_JOB_MAX_INSTANCES)
     sched.start(paused=True)
-    stored = sched.get_job(CRON_JOB, jobstore="default")
+    try:
+        stored = sched.get_job(CRON_JOB, jobstore="default")
+    except LookupError:  # stored by a drivecast whose cycle function had another home
+        log.info(f"{CRON_JOB}: the stored job names a function that moved: made anew")
+        sched.remove_job(CRON_JOB, jobstore="default")
+        stored = None
     if s.cron is None:
         if stored is not None:
             sched.remove_job(CRON_JOB, jobstore="default")
@@ -166,7 +173,7 @@ def build_scheduler(cfg: CycleConfig, runner: Runner):
                              misfire_grace_time=int(s.misfire_grace_s))  # fmt: skip
             log.info(f"{CRON_JOB}: kept from the job store (next run {stored.next_run_time})")
         else:
-            sched.add_job("retraining.schedule:scheduled_cycle", trigger, args=["schedule"],
+            sched.add_job(CYCLE_FUNC, trigger, args=["schedule"],
                           id=CRON_JOB, name="retraining cycle (cron)", jobstore="default",
                           replace_existing=True)  # fmt: skip
     if s.on_new_data:

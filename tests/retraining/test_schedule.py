@@ -119,3 +119,32 @@ def test_a_failed_cycle_is_recorded_and_the_scheduler_carries_on(tmp_path, caplo
     runs = read_runs(cfg.store)
     assert [(r.trigger, r.status) for r in runs] == [("schedule", "failed")] * 2
     assert "the scheduler carries on" in caplog.text
+
+
+def test_a_cron_job_stored_before_the_cycle_moved_is_made_anew(tmp_path, caplog):
+    """A job store written when the cycle's function was ``training.schedule``'s: the stored
+    job cannot be loaded, so it is replaced, and the scheduler starts."""
+    import pickle
+
+    import sqlalchemy
+
+    caplog.set_level(logging.INFO, logger="drivecast")
+    cfg = cycle_config(tmp_path, challengers=["lightgbm"], schedule={"cron": "0 3 * * *"})
+    build_scheduler(cfg, Runner(cfg, StopFlag())).shutdown()  # stores the cron job
+    engine = sqlalchemy.create_engine(jobstore_url(cfg))
+    with engine.begin() as con:
+        (state,) = con.execute(sqlalchemy.text("SELECT job_state FROM apscheduler_jobs")).one()
+        job = pickle.loads(state)
+        assert job["func"] == "retraining.schedule:scheduled_cycle"
+        job["func"] = "training.schedule:scheduled_cycle"  # the old home
+        con.execute(sqlalchemy.text("UPDATE apscheduler_jobs SET job_state = :s"),
+                    {"s": pickle.dumps(job)})  # fmt: skip
+    engine.dispose()
+    sched = build_scheduler(cfg, Runner(cfg, StopFlag()))
+    try:
+        assert sched.get_job(CRON_JOB, jobstore="default").func_ref == (
+            "retraining.schedule:scheduled_cycle"
+        )
+    finally:
+        sched.shutdown()
+    assert "names a function that moved: made anew" in caplog.text
