@@ -309,11 +309,11 @@ def test_api_docs_load_nothing_from_outside(http, page):
     assert not [p for p in http.get("/openapi.json").json()["paths"] if p.startswith("/segments")]
 
 
-def test_readme_browser_view_commands_work(pages_server):
+def test_viewer_page_browser_view_commands_work(pages_server):
     import subprocess
 
-    readme = Path(__file__).parents[2] / "README.md"
-    section = readme.read_text().split("## The browser view (`drivecast serve`)")[1]
+    page = Path(__file__).parents[2] / "docs" / "viewer.md"
+    section = page.read_text().split("## The browser view (`drivecast serve`)")[1]
     (block,) = re.findall(r"```bash\n(.*?)```", section.split("\n## ")[0], re.S)
     serve, *curls = block.split("\ncurl")
     assert serve.startswith(".venv/bin/drivecast serve")

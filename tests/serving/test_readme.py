@@ -1,6 +1,6 @@
-"""The README's serving section works as written: its ``drivecast models promote`` line run and
-its ``drivecast serve`` line started as real subprocesses, then its curl lines run by bash,
-with only the paths and the port replaced by the test world's."""
+"""docs/serving.md's "Running it" section works as written: its ``drivecast models promote`` line
+run and its ``drivecast serve`` line started as real subprocesses, then its curl lines run by
+bash, with only the paths and the port replaced by the test world's."""
 
 from __future__ import annotations
 
@@ -22,12 +22,12 @@ REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 
 def _blocks() -> list[str]:
-    text = open(os.path.join(REPO, "README.md")).read()
-    section = text.split("## Serving (`drivecast serve`")[1].split("\n## ")[0]
+    text = open(os.path.join(REPO, "docs", "serving.md")).read()
+    section = text.split("\n## Running it\n")[1].split("\n## ")[0]
     return re.findall(r"```bash\n(.*?)```", section, re.S)
 
 
-def test_readme_serving_examples_work_as_written(world, tmp_path):
+def test_serving_page_examples_work_as_written(world, tmp_path):
     serve_block, curl_block = _blocks()
     promote_line, serve_line = [shlex.split(ln.split("#")[0].rstrip(" &"))
                                 for ln in serve_block.splitlines() if ln.strip()]  # fmt: skip
