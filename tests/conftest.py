@@ -31,7 +31,8 @@ def pytest_ignore_collect(collection_path: Path, config: pytest.Config) -> bool 
 # pyarrow and the rest makes ~380,000 objects that Python's collector tracks, and it walks
 # them again and again while they are made, and once more at exit. Collection (the imports)
 # runs with the collector off, and what it made is frozen: later collections skip it.
-# Objects the tests make are collected as usual. Measured on make test-fast: README.md.
+# Objects the tests make are collected as usual. Measured on make test-fast:
+# benchmarks/HISTORY.md, "Test suite times".
 @pytest.hookimpl(wrapper=True)
 def pytest_collection(session: pytest.Session):
     gc.disable()
