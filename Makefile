@@ -50,7 +50,7 @@ train: etl
 	$(BIN)/drivecast train --store $(STORE) --model all --threads 2 $(TRAIN_ARGS)
 	$(BIN)/drivecast report --store $(STORE)
 
-# One retraining cycle (README "Retraining") on the store `make etl` builds, with that ETL's
+# One retraining cycle (docs/retraining.md) on the store `make etl` builds, with that ETL's
 # settings: the ETL of new tars, challengers, the gate, promotion; nothing new is a skip in
 # seconds. RETRAIN_ARGS='--quick' for a smoke run.
 RETRAIN_ARGS ?=

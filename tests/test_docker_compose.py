@@ -1,4 +1,5 @@
-"""docker-compose.yml: valid for Compose, and the services run what the README promises.
+"""docker-compose.yml: valid for Compose, and the services run what the docs promise
+(docs/serving.md, docs/retraining.md, docs/scale-out.md).
 
 No Docker engine is needed: ``config`` only parses and validates the file.
 """
