@@ -87,7 +87,7 @@ async def predict(name: str, request: Request) -> Response:
     # The hot path of a simulator's requests, so no injected dependencies and no response_model
     # pass: FastAPI's resolution of four dependencies and its validation and serialisation of
     # the returned model were a third of the app's own time on a one-instance request
-    # (benchmarks/README.md). The checks keep their order: the body (422), then the model (404).
+    # (benchmarks/HISTORY.md). The checks keep their order: the body (422), then the model (404).
     # The response is the same typed PredictResponse, dumped once.
     state = state_of(request)
     body = parse_json(await request.body(), PredictRequest)
