@@ -11,8 +11,8 @@ Responses come back as the API's own models (serving/schemas.py); a non-2xx answ
 ``ServingError`` with the status and the server's detail. Importing this module needs no torch.
 
 ``python -m serving.client example --store DIR --model NAME [--url URL]`` prints a
-``:predict`` request body built from the store's last frames of a test segment (what docs/serving.md's
-curl example sends).
+``:predict`` request body built from the store's last frames of a test segment (what the curl
+example of docs/serving.md sends).
 """
 
 from __future__ import annotations
