@@ -51,7 +51,7 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from feature_store import fsio
-from feature_store.schema import DEAD_LETTERS, LEDGER, Table
+from feature_store.schema import LEDGER, Table
 
 PARQUET = ".parquet"
 TMP_MARK = ".tmp-"
@@ -492,23 +492,6 @@ def read_ledger(store: str) -> dict[str, dict[str, Any]]:
                 continue
             rows.extend(one.to_pylist())
     return {r["segment"]: r for r in rows}
-
-
-# ------------------------------------------------------------------------------ dead letters
-
-
-def write_dead_letters(
-    store: str,
-    name: str,
-    rows: Rows | Iterable[Rows],
-    metadata: Mapping[str, Any] | None = None,
-) -> str:
-    """Write (overwrite) the dead letters of one segment or source ``name``; return the path.
-
-    Zero rows still write an (empty) file, so a rerun that no longer rejects anything clears
-    the previous run's letters.
-    """
-    return write_table(store, DEAD_LETTERS, name, rows, metadata=metadata)
 
 
 # ------------------------------------------------------------------------------------ lock

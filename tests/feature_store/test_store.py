@@ -12,7 +12,7 @@ import pytest
 from store_rows import example_rows
 
 from feature_store import store
-from feature_store.schema import DEAD_LETTERS, EMBEDDINGS, IMAGES, LEDGER, OBJECTS
+from feature_store.schema import EMBEDDINGS, IMAGES, LEDGER, OBJECTS
 from feature_store.store import SchemaError
 
 
@@ -170,26 +170,9 @@ def test_ledger_round_trip_and_overwrite(tmp_path):
     assert len(store.table_files(root, LEDGER)) == 1
 
 
-def test_dead_letters_round_trip(tmp_path):
-    root = str(tmp_path)
-    source = "gs://bucket/training_0000.tar"
-    rows = {
-        "source": [source, source],
-        "record_index": [3, -1],
-        "segment": ["seg1", None],
-        "stage": ["read", "parse"],
-        "reason": ["bad CRC", "truncated"],
-    }
-    path = store.write_dead_letters(root, source, rows)
-    name = os.path.basename(path)
-    assert name.startswith("gs___bucket_training_0000_tar~") and name.endswith(".parquet")
-    assert os.path.dirname(path) == os.path.join(root, "dead_letters")
-    assert pq.read_table(path).to_pydict() == rows
+def test_dead_letter_names_are_file_stems():
     assert store.dead_letter_name("seg1") == "seg1"
     assert store.dead_letter_name("a/b") != store.dead_letter_name("a_b")
-
-    store.write_dead_letters(root, source, {k: [] for k in DEAD_LETTERS.names})
-    assert pq.read_table(path).num_rows == 0  # a clean rerun clears the old letters
 
 
 def test_pandas_dataframe_input(tmp_path):

@@ -37,8 +37,8 @@ def build(root: Path) -> PagesWorld:
     """Write the world's tars, run the ETL, add dead letters and predictions."""
     from drivecast.config import ETLConfig
     from feature_store import catalog
-    from feature_store import store as fstore
     from pipelines import etl
+    from pipelines.dead_letters import write_letters
     from pipelines.synthetic.writer import write_world
 
     write_world(root / "world", tars=1, segments_per_tar=1, frames=N_FRAMES, seed=7,
@@ -54,7 +54,7 @@ def build(root: Path) -> PagesWorld:
     letters = [("training_0000.tar", 3, segments["training"], "parse", "not a Frame"),
                ("broken.tar", -1, None, "list", "not a readable tar")]  # fmt: skip
     for name, row in zip(("training-letters", "broken"), letters, strict=True):
-        fstore.write_dead_letters(store, name, {c: [v] for c, v in zip(cols, row, strict=True)})
+        write_letters(store, name, [dict(zip(cols, row, strict=True))])
     _write_predictions(store, segments["validation"])
     return PagesWorld(root, store, models, str(root / "cache"), segments)
 
