@@ -28,12 +28,7 @@ import numpy as np
 from feature_store import embeddings as emb
 from feature_store import fsio, schema
 from feature_store import store as fstore
-from pipelines.dead_letters import (
-    dead_letter,
-    embed_letters_name,
-    images_letters_name,
-    write_letters,
-)
+from pipelines.dead_letters import dead_letter, embed_letters_name, write_letters
 from pipelines.embedding.decode import (
     ImageDecodeError,
     decode_image,
@@ -41,6 +36,7 @@ from pipelines.embedding.decode import (
     image_sha256,
 )
 from pipelines.failures import describe, is_environmental
+from pipelines.ledger import write_embedded_images
 from pipelines.previews import (
     Preview,
     decode_for_preview,
@@ -278,15 +274,14 @@ def _write_images(
     previews: _Previews,
     metadata: Mapping[str, str] | None,
 ) -> list[dict]:
-    """Write the unit's ``images`` file (last: it completes the segment's ledger row) and its
-    letters; returns the letters."""
+    """Write the unit's ``images`` letters and file (ledger.write_embedded_images: the file
+    completes the segment's ledger row); returns the letters."""
     letters = [
         dead_letter(unit.source.display, im.record_index, "images", str(previews.bad[im.sha256]),
                     unit.segment)
         for im in images
         if im.sha256 in previews.bad
     ]  # fmt: skip
-    write_letters(store, images_letters_name(unit.segment, unit.camera), letters)
     rows = [im for im in images if im.sha256 in previews.made]
     columns = images_columns(
         unit.segment,
@@ -295,6 +290,7 @@ def _write_images(
         [im.sha256 for im in rows],
         [previews.made[im.sha256] for im in rows],
     )
-    parts = {"split": unit.images.split, "camera": unit.camera}
-    fstore.write_table(store, schema.IMAGES, unit.segment, columns, parts, metadata)
+    write_embedded_images(
+        store, unit.segment, unit.images.split, unit.camera, columns, letters, metadata
+    )
     return letters

@@ -36,16 +36,15 @@ from pipelines.dead_letters import (
     read_letters,
     write_letters,
 )
+from pipelines.ledger import FAILED, is_done
 from pipelines.plan import (  # noqa: F401 (re-exported)
     CAMERA_CHOICES,
     Plan,
-    is_done,
     missing_embedding_units,
     plan,
 )
-from pipelines.segment_stage import StageConfig
 from pipelines.waymo.sources import InputProblem, scan_inputs
-from pipelines.work_items import EmbedUnit, SegmentWork  # noqa: F401 (re-exported)
+from pipelines.work_items import EmbedUnit, SegmentWork, StageConfig  # noqa: F401 (re-exported)
 
 log = logging.getLogger("drivecast.etl")
 BEAM_TEMP_PREFIX = "beam-"
@@ -279,7 +278,7 @@ def _after(
         )
         if fresh and is_done(cfg, row, w.source, list(w.other_sources)):
             summary.processed.append(row)
-            if row["status"] != "failed":
+            if row["status"] != FAILED:
                 work.done[row["segment"]] = w.source
         else:
             log.debug("pending: %s", segment)

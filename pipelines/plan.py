@@ -7,7 +7,7 @@ tar matches, a changed file does not); a source the ledger does not know is *pee
 readable frame names its segment (one record read). Sources are then grouped by segment:
 
 - one source: processed unless the ledger already holds it, with this config, with every file
-  the ledger lists still present;
+  the ledger lists still present (ledger.is_done);
 - several sources of one segment (a copy under another name, a file holding another segment's
   frames): the source with the most frames of the segment is read (ties: the first by name), the
   others are not. They are named in the summary, a conflicting one (other bytes) also in the dead
@@ -22,15 +22,15 @@ import hashlib
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
 
 from drivecast.config import ETLConfig
 from feature_store import fsio
 from feature_store import store as fstore
 from pipelines.dead_letters import WHOLE_FILE, dead_letter, embed_letters_name, read_letters
+from pipelines.ledger import FAILED, is_done
 from pipelines.waymo.reader import image_sizes, read_frames
 from pipelines.waymo.sources import InputListing, SegmentSource, scan_inputs
-from pipelines.work_items import EmbedUnit, SegmentWork, fallback_name, source_split
+from pipelines.work_items import EmbedUnit, SegmentWork, fallback_name
 
 CAMERA_CHOICES = {
     "none": (),
@@ -191,26 +191,6 @@ def _describe(
     return group
 
 
-def files_present(store: str, row: dict[str, Any]) -> bool:
-    """Whether every table file the ledger row lists is still in the store."""
-    files = row.get("files")
-    if files is None:  # a row from before the ledger listed its files
-        return False
-    return all(fsio.exists(fsio.join(store, f)) for f in files)
-
-
-def is_done(cfg: ETLConfig, row: dict | None, source: SegmentSource, others: list[str]) -> bool:
-    """Whether the ledger row says ``source`` was processed as this run would process it."""
-    return (
-        row is not None
-        and row.get("source_fingerprint") == source.fingerprint
-        and set(others) <= set(row.get("other_sources") or [])
-        and row["config_hash"] == cfg.features_hash()
-        and row["split"] == source_split(source, cfg.split)
-        and files_present(cfg.store, row)
-    )
-
-
 def missing_embedding_units(
     cfg: ETLConfig, model_id: str, done: dict[str, SegmentSource]
 ) -> list[EmbedUnit]:
@@ -283,7 +263,7 @@ def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
             name = segment if segment in named else None
             letters = tuple(group.letters)
             out.work.append(SegmentWork(group.winner, name, tuple(group.others), letters))
-        elif row["status"] == "failed":
+        elif row["status"] == FAILED:
             out.failed_before.append(f"{group.winner.display}: {row['error']}")
             out.skipped += 1
         else:

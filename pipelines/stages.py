@@ -27,17 +27,9 @@ from apache_beam.metrics import Metrics
 from feature_store import embeddings as emb
 from pipelines.embed_stage import EmbedOutcome, embed_unit
 from pipelines.failures import describe
-from pipelines.segment_stage import (
-    OK,
-    PARTIAL,
-    RETRY,
-    SegmentOutcome,
-    StageConfig,
-    embed_units,
-    file_metadata,
-    process_segment,
-)
-from pipelines.work_items import EmbedUnit, SegmentWork, fallback_name
+from pipelines.ledger import OK, PARTIAL, RETRY, SegmentOutcome, file_metadata
+from pipelines.segment_stage import embed_units, process_segment
+from pipelines.work_items import EmbedUnit, SegmentWork, StageConfig, fallback_name
 
 log = logging.getLogger("drivecast.etl")
 EMBED = "embed"

@@ -1,4 +1,5 @@
-"""The units of work the ETL's stages pass along: references to bytes, never the bytes.
+"""The units of work the ETL's stages pass along: references to bytes, never the bytes, and
+the settings a worker processes them with.
 
 Plain, picklable dataclasses, importable without Beam or torch (the plan builds them).
 """
@@ -19,6 +20,24 @@ def source_split(source: SegmentSource, override: str | None) -> str:
 def fallback_name(source: SegmentSource) -> str:
     """The segment a source is taken for when none of its frames can be read: its file name's."""
     return segment_name_from_file(source.member or source.path) or source.display
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """What a worker needs to process segments (picklable; built from ETLConfig).
+
+    ``code_version``, ``config_hash`` and ``config_json`` are named as the ledger's columns.
+    """
+
+    store: str
+    tolerance_m: float
+    preview_width: int
+    previews: bool  # every camera's images; else only those of embed_cameras
+    embed_cameras: tuple[str, ...]  # their images are previewed by the embedding stage
+    split: str | None
+    config_hash: str
+    code_version: str
+    config_json: str
 
 
 @dataclass(frozen=True)

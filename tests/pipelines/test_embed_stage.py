@@ -22,7 +22,8 @@ from pipelines.dead_letters import images_letters_name, read_letters
 from pipelines.embed_stage import embed_unit, letters_name
 from pipelines.embedding import Embedder, EmbeddingSpec
 from pipelines.embedding.decode import ImageDecodeError, decode_reduced, image_sha256
-from pipelines.plan import files_present, missing_embedding_units
+from pipelines.ledger import files_present
+from pipelines.plan import missing_embedding_units
 from pipelines.previews import make_preview
 from pipelines.segment_stage import embed_units, process_segment
 from pipelines.waymo.reader import read_frames

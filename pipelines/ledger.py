@@ -1,0 +1,299 @@
+"""The ledger: the store's record of which segments are done, and the one rule that decides it.
+
+The store keeps one ledger row per segment (``DIR/ledger/<segment>.parquet``, read and written
+by feature_store/store.py like any table's file). A row says which source was read
+(``source_fingerprint``; ``other_sources``: the other sources of the segment the plan chose not
+to read), with which settings (``config_hash``, ``code_version``, ``config_json``), into which
+split, with which outcome (``status``), and which files hold the segment (``files``, relative
+to the store).
+
+Done (``is_done``): a segment is done when its row names this source and every other source of
+the segment the plan sets aside, this config's hash and this split, and every file the row
+lists is in the store. A done segment is not processed again, so a rerun does no work; any
+other segment (its row missing, unreadable, stale or incomplete) is pending, and the next run
+processes it.
+
+Written (``commit``), in this order, so that a row is only ever written over complete files:
+
+1. every table file of the segment and its dead letters are staged under temporary names;
+2. all are renamed into place together (``store.commit``);
+3. the files of the segment's tables this run did not write are removed (another split, a
+   camera no longer present, all of them for a failed segment), and so are the embedding
+   stage's ``images`` letters of the segment;
+4. the row, last. It lists the files written and the ``images`` files of the embedded cameras,
+   which the embedding stage writes afterwards (``write_embedded_images``): until they are
+   there, the segment is not done.
+
+Failure, with at most one more write:
+
+- of the environment (failures.is_environmental: a full disk, an I/O error, a permission): the
+  outcome is ``retry`` and no row claims the segment. Before step 2 the store is as it was;
+  after it the row is removed (``retry``). The next run processes the segment again.
+- of the data (rows the schema refuses): the segment is committed again as ``failed``, with no
+  table and the reason as one more letter. A failed row is done: the run reports it and later
+  runs skip it unless forced. Should that commit fail too, the outcome is ``retry``.
+
+So a run killed or failed at any point leaves every segment done as an uninterrupted run would
+leave it, or pending; the next run finishes the store as the uninterrupted run would have.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from drivecast.config import ETLConfig
+from feature_store import fsio, schema
+from feature_store import store as fstore
+from pipelines.dead_letters import (
+    WHOLE_FILE,
+    clear_letters,
+    dead_letter,
+    images_letters_name,
+    stage_letters,
+    write_letters,
+)
+from pipelines.failures import describe, is_environmental
+from pipelines.waymo.records import CAMERA_ENUM
+from pipelines.waymo.sources import SegmentSource
+from pipelines.work_items import StageConfig, source_split
+
+log = logging.getLogger("drivecast.etl")
+
+# A segment outcome's status; a ledger row holds one of the first three.
+OK = "ok"  # every record of the source entered the store
+PARTIAL = "partial"  # frames written, some records (or part of the file) dead-lettered
+FAILED = "failed"  # no frame could enter the store; the reason is the row's error
+RETRY = "retry"  # the environment failed: no row claims the segment, the next run retries
+
+# The tables a segment's stage writes one file per segment of; a table added to the stage is
+# added here too, so that a rerun removes the files it no longer writes.
+SEGMENT_TABLES = (
+    schema.FRAMES,
+    schema.OBJECTS,
+    schema.IMAGES,
+    schema.CALIBRATIONS,
+    schema.CAMERA_BOXES,
+)
+# Every camera name (the enum wrapper is not iterable itself).
+CAMERAS = tuple(n for n in CAMERA_ENUM.keys() if n != "UNKNOWN")  # noqa: SIM118
+
+
+@dataclass
+class SegmentOutcome:
+    """What the segment stage did with one segment. Its fields are named as the ledger's
+    columns (the row is built from them, ``ledger_row``), plus ``cameras`` (camera -> images
+    of the stored frames, previewed by the segment stage or handed to the embedding stage),
+    ``embedded`` (the cameras handed to it) and ``record_index`` (the record of each stored
+    frame, in frame order).
+
+    ``status``: OK, PARTIAL, FAILED or RETRY (see above).
+    """
+
+    segment: str
+    split: str
+    source: str
+    source_fingerprint: str
+    status: str = OK
+    other_sources: list[str] = field(default_factory=list)
+    files: list[str] = field(default_factory=list)  # relative to the store
+    n_records: int = 0
+    n_frames: int = 0
+    n_objects: int = 0
+    n_images: int = 0
+    n_dead_letters: int = 0
+    error: str = ""
+    finished_at: str = ""
+    cameras: dict[str, int] = field(default_factory=dict)
+    embedded: list[str] = field(default_factory=list)
+    record_index: list[int] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class TableFile:
+    """The rows of one table file of a segment (what ``fstore.stage_table`` takes)."""
+
+    table: schema.Table
+    rows: dict
+    partitions: dict[str, str]
+
+
+# ---------------------------------------------------------------------------------- done
+
+
+def files_present(store: str, row: Mapping[str, Any]) -> bool:
+    """Whether every table file the ledger row lists is still in the store."""
+    files = row.get("files")
+    if files is None:  # a row from before the ledger listed its files
+        return False
+    return all(fsio.exists(fsio.join(store, f)) for f in files)
+
+
+def is_done(
+    cfg: ETLConfig, row: Mapping[str, Any] | None, source: SegmentSource, others: list[str]
+) -> bool:
+    """Whether the ledger row says ``source`` was processed as this run would process it, with
+    ``others`` (fingerprints of the segment's other sources) set aside, and is complete."""
+    return (
+        row is not None
+        and row.get("source_fingerprint") == source.fingerprint
+        and set(others) <= set(row.get("other_sources") or [])
+        and row["config_hash"] == cfg.features_hash()
+        and row["split"] == source_split(source, cfg.split)
+        and files_present(cfg.store, row)
+    )
+
+
+# ------------------------------------------------------------------------------- the row
+
+
+def file_metadata(cfg: StageConfig) -> dict[str, str]:
+    """The key-value metadata of every table file of a segment (both stages write it)."""
+    return {"config": cfg.config_json, "code_version": cfg.code_version}
+
+
+def ledger_row(cfg: StageConfig, outcome: SegmentOutcome) -> dict:
+    """The ledger row of ``outcome``: every LEDGER column from the outcome or the config."""
+    values = {**dataclasses.asdict(cfg), **dataclasses.asdict(outcome)}
+    return {name: values[name] for name in schema.LEDGER.names}
+
+
+def _images_partitions(split: str, camera: str) -> dict[str, str]:
+    return {"split": split, "camera": camera}
+
+
+def embedded_images_files(cfg: StageConfig, outcome: SegmentOutcome) -> list[str]:
+    """The ``images`` files the embedding stage writes for ``outcome`` (absolute paths); the
+    row lists them, so the segment is done only once they are written."""
+    return [
+        fstore.segment_file(
+            cfg.store, schema.IMAGES, outcome.segment, _images_partitions(outcome.split, c)
+        )
+        for c in outcome.embedded
+    ]
+
+
+def write_embedded_images(
+    store: str,
+    segment: str,
+    split: str,
+    camera: str,
+    columns: dict,
+    letters: list[dict],
+    metadata: Mapping[str, str] | None,
+) -> str:
+    """The embedding stage's part of a segment's row: write the ``images`` letters of one
+    embedded camera, then its ``images`` file (last: it is one of the files the row lists, see
+    ``embedded_images_files``); return the file's path."""
+    write_letters(store, images_letters_name(segment, camera), letters)
+    parts = _images_partitions(split, camera)
+    return fstore.write_table(store, schema.IMAGES, segment, columns, parts, metadata)
+
+
+# ------------------------------------------------------------------------------- commit
+
+
+@dataclass
+class _Progress:
+    """How far a commit got: whether any file may have been renamed into place."""
+
+    renamed: bool = False
+
+
+def commit(
+    cfg: StageConfig, outcome: SegmentOutcome, tables: list[TableFile], letters: list[dict]
+) -> SegmentOutcome:
+    """Write the segment's ``tables`` and ``letters``, then its ledger row (see the module
+    docstring for the order); never raises for the segment's problem.
+
+    The outcome is ``outcome`` with its files, or, when the schema refuses its rows, the
+    segment recorded as failed; or RETRY when the environment failed (or recording the failure
+    did).
+    """
+    progress = _Progress()
+    try:
+        return _write(cfg, outcome, tables, letters, progress)
+    except Exception as exc:  # noqa: BLE001 (one segment's files must not sink the run)
+        if is_environmental(exc) or not tables:
+            return retry(cfg, outcome, exc, progress.renamed)
+        reason = describe(exc)
+    # The schema refused the rows: the segment is failed, with no table and the reason a letter.
+    letters = [
+        *letters,
+        dead_letter(outcome.source, WHOLE_FILE, "segment", reason, outcome.segment),
+    ]
+    failed = dataclasses.replace(as_failed(outcome, reason), n_dead_letters=len(letters))
+    progress = _Progress()
+    try:
+        return _write(cfg, failed, [], letters, progress)
+    except Exception as exc:  # noqa: BLE001 (as above)
+        return retry(cfg, failed, exc, progress.renamed)
+
+
+def _write(
+    cfg: StageConfig,
+    outcome: SegmentOutcome,
+    tables: list[TableFile],
+    letters: list[dict],
+    progress: _Progress,
+) -> SegmentOutcome:
+    """Steps 1 to 4 of the module docstring; raises what failed (staged files discarded)."""
+    meta = file_metadata(cfg)
+    staged: list[fstore.Staged] = []
+    try:
+        for t in tables:
+            staged.append(
+                fstore.stage_table(cfg.store, t.table, outcome.segment, t.rows, t.partitions, meta)
+            )
+        letters_file = stage_letters(cfg.store, outcome.segment, letters)
+        if letters_file is not None:
+            staged.append(letters_file)
+        progress.renamed = True
+        written = set(fstore.commit(staged))
+        staged = []
+    except Exception:
+        fstore.discard(staged)
+        raise
+    for table in SEGMENT_TABLES:
+        for path in fstore.segment_files(cfg.store, table, outcome.segment):
+            if path not in written:
+                fsio.remove(path)
+    for camera in CAMERAS:
+        clear_letters(cfg.store, images_letters_name(outcome.segment, camera))
+    if letters_file is not None:
+        written.discard(letters_file.path)
+    written.update(embedded_images_files(cfg, outcome))
+    outcome.files = sorted(fsio.relpath(p, cfg.store) for p in written)
+    outcome.finished_at = fsio.utc_now()
+    row = ledger_row(cfg, outcome)
+    fstore.write_ledger_row(cfg.store, row, metadata={"config": cfg.config_json})
+    return outcome
+
+
+def as_failed(outcome: SegmentOutcome, error: str) -> SegmentOutcome:
+    """``outcome`` as a failed segment: nothing of it enters the store, ``error`` says why."""
+    return dataclasses.replace(
+        outcome, status=FAILED, error=error, n_frames=0, n_objects=0, n_images=0, cameras={},
+        embedded=[], record_index=[],
+    )  # fmt: skip
+
+
+def retry(
+    cfg: StageConfig, outcome: SegmentOutcome, exc: BaseException, renamed: bool
+) -> SegmentOutcome:
+    """The outcome of a segment the environment failed: nothing claims it, the next run
+    processes it again (its ledger row is removed once any of its files may have changed:
+    ``renamed``)."""
+    outcome.status = RETRY
+    outcome.error = describe(exc)
+    if renamed:
+        with contextlib.suppress(OSError):
+            fstore.remove_ledger_row(cfg.store, outcome.segment)
+    log.warning(
+        "segment %s: not written, retried by the next run: %s", outcome.segment, outcome.error
+    )
+    return outcome
