@@ -221,14 +221,13 @@ def commit(
         if is_environmental(exc) or not tables:
             return retry(cfg, outcome, exc, progress.renamed)
         reason = describe(exc)
-    # The schema refused the rows: the segment is failed, with no table and the reason a letter.
+    # The data's problem (rows the schema refuses): the segment is failed, the reason a letter.
     letters = [
         *letters,
         dead_letter(outcome.source, WHOLE_FILE, "segment", reason, outcome.segment),
     ]
     failed = dataclasses.replace(as_failed(outcome, reason), n_dead_letters=len(letters))
-    progress = _Progress()
-    try:
+    try:  # ``progress`` carries on: files the first write renamed are the segment's now
         return _write(cfg, failed, [], letters, progress)
     except Exception as exc:  # noqa: BLE001 (as above)
         return retry(cfg, failed, exc, progress.renamed)

@@ -208,3 +208,30 @@ def test_rows_the_schema_refuses_make_the_segment_failed_with_the_reason(
     row = fstore.read_ledger(cfg.store)[outcome.segment]
     assert row == ledger_row(cfg, outcome) and row["status"] == FAILED
     assert fstore.cleanup_temp(cfg.store) == []  # the staged frames file was discarded
+
+
+def test_a_failure_after_the_renames_leaves_the_segment_pending_even_if_recording_it_fails(
+    tiny_training, monkeypatch, tmp_path
+):
+    """The files are renamed into place, the schema refuses the row (the data's problem), and
+    recording the failed segment then hits a full disk: the earlier row must not stay to claim
+    the new files."""
+    source = list_sources(str(tiny_training / "training_0000.tar"))[0]
+    cfg = stage(tmp_path / "store")
+    first = process_segment(source, cfg)
+    assert set(fstore.read_ledger(cfg.store)) == {first.segment}
+    real = fstore.stage_table
+
+    def refuse_row(*args, **kwargs):
+        raise fstore.SchemaError("column ledger.error: not convertible to string")
+
+    def full_disk_for_letters(store, table, *args, **kwargs):
+        if table is schema.DEAD_LETTERS:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(store, table, *args, **kwargs)
+
+    monkeypatch.setattr(fstore, "write_ledger_row", refuse_row)
+    monkeypatch.setattr(fstore, "stage_table", full_disk_for_letters)
+    outcome = process_segment(source, cfg)
+    assert outcome.status == RETRY and "ENOSPC" in outcome.error
+    assert fstore.read_ledger(cfg.store) == {}  # pending: the next run processes it again
