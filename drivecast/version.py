@@ -23,6 +23,7 @@ FEATURE_MODULES = (
     "feature_store.schema",
     "pipelines.embed_stage",
     "pipelines.embedding.decode",
+    "pipelines.ledger",
     "pipelines.previews",
     "pipelines.segment_columns",
     "pipelines.segment_stage",
