@@ -65,8 +65,8 @@ MODELS ?= $(DATA)/models
 CHAMPION ?= lstm_12
 SERVE_ARGS ?=
 serve: $(STAMP)
-	@$(BIN)/drivecast models list --models-dir $(MODELS) | grep -qw champion \
-		|| $(BIN)/drivecast models promote $(CHAMPION) --models-dir $(MODELS)
+	@$(BIN)/drivecast models list --models $(MODELS) | grep -qw champion \
+		|| $(BIN)/drivecast models promote $(CHAMPION) --models $(MODELS)
 	$(BIN)/drivecast serve --store $(STORE) --models $(MODELS) $(SERVE_ARGS)
 
 # An SQL session over the store: history, multi-line statements, .tables, .schema, .mode,

@@ -16,7 +16,7 @@ import signal
 import sys
 from typing import Any
 
-from training.cli import UserError, bind_verb, config_errors, dispatch
+from training.cli import MODELS_FLAGS, UserError, bind_verb, config_errors, dispatch
 
 VERBS = ("retrain", "schedule", "runs")
 BUSY = 75  # EX_TEMPFAIL
@@ -45,7 +45,7 @@ def _cycle_flags(parser: argparse.ArgumentParser) -> None:
     add("--input", action="append", default=None, metavar="GLOB",
         help="tars, tfrecords, folders or globs (repeatable)")  # fmt: skip
     add("--store", default=None, help="feature store (default data/store)")
-    add("--models", "--models-dir", dest="models_dir", default=None,
+    add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None,
         help="model registry (default data/models)")  # fmt: skip
     add("--challengers", default=None, metavar="NAME,NAME",
         help="models to train (default: the champion's model and lightgbm)")  # fmt: skip

@@ -14,9 +14,11 @@ import sys
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    from training.cli import MODELS_FLAGS
+
     parser.add_argument("--store", default=None, help="feature store (default data/store)")
     parser.add_argument(
-        "--models", "--models-dir", dest="models_dir", default=None,
+        *MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None,
         help="model registry (default data/models)",
     )  # fmt: skip
     parser.add_argument(

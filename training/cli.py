@@ -23,6 +23,8 @@ from typing import Any
 
 VERBS = ("train", "evaluate", "report", "models")
 DEFAULT_STORE, DEFAULT_MODELS = "data/store", "data/models"
+# The registry's flag on every verb that reads or writes it; --models-dir is its older name.
+MODELS_FLAGS = ("--models", "--models-dir")
 
 
 def _positive_int(text: str) -> int:
@@ -118,7 +120,8 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     add = parser.add_argument
     add("--config", default=None, help="YAML file of training settings (flags win)")
     add("--store", default=None, help=f"feature store folder (default: {d['store']})")
-    add("--models-dir", default=None, help=f"model registry (default: {d['models_dir']})")
+    add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None,
+        help=f"model registry (default: {d['models_dir']})")  # fmt: skip
     add("--datasets-dir", default=None, help="dataset folders (default: STORE/datasets)")
     add("--recipe", default=None, choices=sorted(RECIPES), help=f"default: {d['recipe']}")
     add(
@@ -191,7 +194,7 @@ def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--store", default=DEFAULT_STORE, help="feature store (default: %(default)s)"
     )
-    parser.add_argument("--models-dir", default=DEFAULT_MODELS, help="default: %(default)s")
+    _models_flag(parser)
     parser.add_argument(
         "--model",
         default="all",
@@ -212,7 +215,7 @@ def _configure_report(parser: argparse.ArgumentParser) -> None:
         "Write the MAE table (with 95 % segment-bootstrap intervals and the trivial baselines), "
         "the timing table and the figures for the models of one dataset."
     )
-    parser.add_argument("--models-dir", default=DEFAULT_MODELS, help="default: %(default)s")
+    _models_flag(parser)
     parser.add_argument(
         "--out", default="data/reports", help="report folder (default: %(default)s)"
     )
@@ -246,7 +249,12 @@ def _configure_models(parser: argparse.ArgumentParser) -> None:
     promote.add_argument("ref", metavar="NAME[:VERSION]", help="e.g. lstm_12 or lstm_12:v0003")
     promote.add_argument("--reason", default="", help="why (kept in the alias record)")
     for p in (ls, promote):
-        p.add_argument("--models-dir", default=DEFAULT_MODELS, help="default: %(default)s")
+        _models_flag(p)
+
+
+def _models_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=DEFAULT_MODELS,
+                        help="model registry (default: %(default)s)")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -291,7 +299,7 @@ def config_from_args(args: argparse.Namespace):
     if args.model is not None:
         overrides["models"] = [m.strip() for m in args.model.split(",") if m.strip()]
     flags = {  # a value that came from a flag is named as the flag
-        k: "--model" if k == "models" else "--" + k.replace("_", "-")
+        k: {"models": "--model", "models_dir": "--models"}.get(k, "--" + k.replace("_", "-"))
         for k, v in overrides.items()
         if v is not None
     }
