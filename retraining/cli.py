@@ -48,7 +48,8 @@ def _cycle_flags(parser: argparse.ArgumentParser) -> None:
     add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None,
         help="model registry (default data/models)")  # fmt: skip
     add("--challengers", default=None, metavar="NAME,NAME",
-        help="models to train (default: the champion's model and lightgbm)")  # fmt: skip
+        help="models to train, champion for the champion's model (default: the champion's "
+        "model and lightgbm)")  # fmt: skip
     add("--quick", action="store_true", default=None,
         help="few epochs, small models: a smoke run (the registry marks it quick)")  # fmt: skip
     add("--cameras", default=None, choices=["FRONT", "all", "none"],
@@ -109,9 +110,21 @@ def _check_inputs(cfg) -> None:
         raise UserError("name the inputs: --input GLOB (or input: in --config)")
 
 
+def _check_challengers(cfg) -> None:
+    """``champion`` among the challengers of a registry that has none: the user's mistake."""
+    from training.registry import CHAMPION, NotRegistered, Registry
+
+    if cfg.challengers and CHAMPION in cfg.challengers:
+        try:
+            Registry(cfg.models_dir).resolve(CHAMPION)
+        except NotRegistered as exc:
+            raise UserError(f"--challengers: {exc}") from None
+
+
 def _retrain(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     _check_inputs(cfg)
+    _check_challengers(cfg)
     from retraining.cycle import StopFlag, run_cycle
     from retraining.lock import CycleBusy
     from retraining.runs import FAILED
@@ -143,6 +156,7 @@ def _summary(run) -> str:
 def _schedule(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     _check_inputs(cfg)
+    _check_challengers(cfg)
     if cfg.schedule.cron is None and not cfg.schedule.on_new_data:
         raise UserError("nothing to schedule: give --cron or --on-new-data")
     from retraining.schedule import serve_schedule

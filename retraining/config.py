@@ -6,7 +6,8 @@ job's config: unknown keys are errors, at every level::
     input: ["data/incoming/*/*.tar"]
     store: data/store
     models_dir: data/models
-    challengers: [lstm_12, lightgbm]     # default: the champion's model and lightgbm
+    challengers: [lstm_12, lightgbm]     # default: the champion's model and lightgbm; the
+                                         # word champion names the champion's model
     etl: {cameras: none}                 # drivecast etl's settings; default: the store's own
     training: {quick: true, threads: 1}  # drivecast train's settings (training/config.py)
     gate: {slice_bound_mps2: 0.05}
@@ -112,15 +113,17 @@ class CycleConfig(_Strict):
     @field_validator("challengers")
     @classmethod
     def _known_challengers(cls, v: list[str] | None) -> list[str] | None:
+        from training.registry import CHAMPION, trained_ref
         from training.specs import CNN_ENCODER, MODELS
 
         if v is None:
             return v
         if not v:
             raise ValueError("name at least one challenger")
-        bad = [n for n in v if n not in MODELS or n == CNN_ENCODER]
+        v = [trained_ref(n).name for n in v]  # champion: the champion's model, each cycle
+        bad = [n for n in v if n != CHAMPION and (n not in MODELS or n == CNN_ENCODER)]
         if bad:
-            raise ValueError(f"unknown model {bad[0]!r}; one of {', '.join(MODELS)}")
+            raise ValueError(f"unknown model {bad[0]!r}; one of {CHAMPION}, {', '.join(MODELS)}")
         return list(dict.fromkeys(v))
 
     @field_validator("etl")

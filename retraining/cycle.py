@@ -64,7 +64,7 @@ from retraining.runs import (
     read_runs,
     write_run,
 )  # fmt: skip
-from training.registry import Entry, Registry, code_version
+from training.registry import CHAMPION, Entry, Registry, code_version
 
 log = logging.getLogger("drivecast.retrain")
 PAUSE_ENV = "DRIVECAST_CYCLE_PAUSE"
@@ -263,10 +263,13 @@ def _default_recipe() -> str:
 
 
 def challenger_names(cfg: CycleConfig, champion: Entry | None) -> list[str]:
-    """The configured challengers, else the champion's model and lightgbm (no champion:
-    lstm_12 and lightgbm)."""
+    """The configured challengers (``champion``: the champion's model, as this cycle finds
+    it), else the champion's model and lightgbm (no champion: lstm_12 and lightgbm)."""
     if cfg.challengers:
-        return list(cfg.challengers)
+        if CHAMPION in cfg.challengers and champion is None:
+            raise CycleError(f"the challengers name the {CHAMPION}, but {cfg.models_dir} has none")
+        named = [champion.name if n == CHAMPION else n for n in cfg.challengers]
+        return list(dict.fromkeys(named))
     first = [champion.name] if champion is not None else list(DEFAULT_CHALLENGERS[:1])
     return list(dict.fromkeys([*first, *DEFAULT_CHALLENGERS[1:]]))
 

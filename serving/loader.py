@@ -87,7 +87,7 @@ class ModelSet:
                 # Before resolving: a promotion in between then shows as a change next time.
                 self._alias_seen = self._alias_stamp()
             try:
-                entry = self.registry.resolve(label)
+                entry = self.registry.resolve(slot.spec)
                 label = entry.ref
                 cur = slot.current
                 if cur is not None and (cur.name, cur.version) == (entry.name, entry.version):

@@ -4,36 +4,21 @@ The registry decides (``training.registry.Registry.resolve``): ``NAME`` is the n
 the model, ``NAME:VERSION`` that version (``v0003``, ``v3`` or ``3``), ``champion`` the version
 the registry's champion alias points at (set with ``drivecast models promote``). The server
 resolves a pinned name once; ``champion`` again whenever its alias file changes.
+
+A served name is read by the registry's own parser (``training.registry.parse_ref``), the one
+every verb that names a model uses: ``ModelSpec`` is its ``ModelRef``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-from training.registry import CHAMPION, normalise_version
-
-
-@dataclass(frozen=True)
-class ModelSpec:
-    """A parsed served name: ``name`` with an optional ``version``, or the champion alias."""
-
-    name: str
-    version: str | None = None
-
-    @property
-    def champion(self) -> bool:
-        return self.name == CHAMPION
-
-    def __str__(self) -> str:
-        return f"{self.name}:{self.version}" if self.version else self.name
+from training.registry import ModelRef as ModelSpec
+from training.registry import parse_ref
 
 
 def parse_spec(text: str) -> ModelSpec:
-    """``NAME``, ``NAME:VERSION`` or ``champion`` → ``ModelSpec``; ValueError for a malformed
-    one (checked before any model is looked up)."""
-    name, sep, version = text.strip().partition(":")
-    if not name or (sep and not version):
-        raise ValueError(f"{text!r}: give NAME, NAME:VERSION or {CHAMPION}")
-    if name == CHAMPION and sep:
-        raise ValueError(f"{text!r}: the {CHAMPION} alias takes no version")
-    return ModelSpec(name, normalise_version(version) if version else None)
+    """``NAME``, ``NAME:VERSION`` or ``champion`` → ``ModelSpec``; ValueError (BadReference) for
+    a malformed one (checked before any model is looked up)."""
+    return parse_ref(text)
+
+
+__all__ = ["ModelSpec", "parse_spec"]

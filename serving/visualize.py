@@ -1,7 +1,7 @@
 """``drivecast visualize``: the paper's video of one segment, from the store alone.
 
-    drivecast visualize --segment S [--model NAME[:VERSION]] [--camera FRONT] [--store DIR]
-                        --out FILE.mp4 [--png SHEET.png]
+    drivecast visualize --segment S [--model NAME[:VERSION]|champion] [--models DIR]
+                        [--camera FRONT] [--store DIR] --out FILE.mp4 [--png SHEET.png]
 
 One video frame per segment frame at 10 fps (1280x720): the camera preview (the ``images``
 table) with the front car's box (``camera_boxes``) of the corrected detector in green and the
@@ -11,6 +11,11 @@ marked), the speed and the front gap below. Predictions are the store's ``predic
 horizon 1 (the frame after the last observed one); without any, the true values are drawn
 alone and the frame says so. The plots are drawn once per video with matplotlib; each frame
 only pastes the image and draws the boxes and the cursor with OpenCV.
+
+``--model`` is read by the registry's parser and looked up in the registry (``--models``), as
+``evaluate`` and ``serve`` do: a typo, or a version that does not exist, is one line and exit
+status 2; ``champion`` is the version its alias names; a bare ``NAME`` draws its newest
+version with predictions for the segment.
 """
 
 from __future__ import annotations
@@ -28,6 +33,17 @@ from matplotlib.figure import Figure
 
 from feature_store import catalog
 from serving.video import VideoError, VideoWriter, contact_sheet, write_png
+from training.cli import MODELS_FLAGS
+from training.registry import (
+    CHAMPION,
+    DEFAULT_ROOT,
+    BadReference,
+    ModelRef,
+    NotRegistered,
+    Registry,
+    normalise_version,
+    parse_ref,
+)
 
 DEFAULT_STORE = os.path.join("data", "store")
 FPS = 10.0
@@ -88,17 +104,47 @@ class SegmentSeries:
 
 
 def parse_model(spec: str | None) -> tuple[str | None, str | None]:
-    """``NAME[:VERSION]`` -> (name, version or None)."""
+    """``NAME[:VERSION]`` -> (name, version ``v0003`` or None), read by the registry's parser
+    (``training.registry.parse_ref``); VisualizeError for a malformed one."""
     if spec is None:
         return None, None
-    name, _, version = spec.partition(":")
-    if not name or (spec.count(":") and not version):
-        raise VisualizeError(f"--model must be NAME or NAME:VERSION, got {spec!r}")
-    return name, version or None
+    try:
+        ref = parse_ref(spec)
+    except BadReference as exc:
+        raise VisualizeError(
+            f"--model must be NAME or NAME:VERSION or {CHAMPION}, got {exc.text!r}: {exc.reason}"
+        ) from None
+    return ref.name, ref.version
+
+
+def registered_model(models_dir: str, spec: str) -> str:
+    """``--model`` looked up in the registry at ``models_dir``: a version or an alias
+    (``champion``) → the ``NAME:VERSION`` it names; a bare ``NAME`` → itself, once registered.
+    VisualizeError for a malformed reference or one that names nothing registered."""
+    name, version = parse_model(spec)
+    registry = Registry(models_dir)
+    try:
+        entry = registry.resolve(ModelRef(name, version))
+    except NotRegistered as exc:
+        hint = "" if os.path.isdir(models_dir) else " (no registry there: name it with --models)"
+        raise VisualizeError(f"{exc}{hint}") from None
+    return name if version is None and name not in registry.aliases() else entry.ref
+
+
+def _normal_version(version: str) -> str:
+    """``3``, ``v3`` and ``v0003`` alike as ``v0003`` (another text as it is)."""
+    try:
+        return normalise_version(version)
+    except ValueError:
+        return version
 
 
 def _version_key(version: str) -> tuple[int, int | str]:
-    return (0, int(version)) if version.isdigit() else (1, version)
+    """Versions in registry order: by number (``3``, ``v3``, ``v0003`` alike), others by text."""
+    try:
+        return (0, int(normalise_version(version)[1:]))
+    except ValueError:
+        return (1, version)
 
 
 def _predictions(
@@ -119,7 +165,9 @@ def _predictions(
     ).fetchall()
     found = sorted({(m, v) for m, v, *_ in rows}, key=lambda mv: (mv[0], _version_key(mv[1])))
     if model is not None:
-        found = [mv for mv in found if mv[0] == model and version in (None, mv[1])]
+        found = [
+            mv for mv in found if mv[0] == model and version in (None, _normal_version(mv[1]))
+        ]  # fmt: skip
     if not found:
         what = f"of {model}{':' + version if version else ''} " if model else ""
         return None, "", {}, f"no predictions {what}for this segment: true values only"
@@ -372,10 +420,15 @@ def write_video(s: SegmentSeries, out: str | None, png: str | None) -> int:
 def configure(parser: argparse.ArgumentParser) -> None:
     """Declare the verb's arguments."""
     parser.add_argument("--segment", required=True, help="the segment's context name")
-    parser.add_argument("--model", help="NAME[:VERSION] whose predictions to draw (default: "
-                        "the only model with predictions for the segment)")  # fmt: skip
+    parser.add_argument("--model", metavar="NAME[:VERSION]|champion",
+                        help="the registered model whose predictions to draw (a bare NAME: its "
+                        "newest version with predictions for the segment; default: the only "
+                        "model with predictions for the segment)")  # fmt: skip
     parser.add_argument("--camera", default="FRONT", help="camera (default: %(default)s)")
     parser.add_argument("--store", default=DEFAULT_STORE, help="store root (default: %(default)s)")
+    parser.add_argument(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=DEFAULT_ROOT,
+                        help="model registry, where --model is looked up (default: "
+                        "%(default)s)")  # fmt: skip
     parser.add_argument("--out", help="the video: FILE.mp4 (H.264) or FILE.webm (VP8)")
     parser.add_argument("--png", help="also (or only) a contact sheet of 12 frames: FILE.png")
 
@@ -389,8 +442,9 @@ def run(args: argparse.Namespace) -> int:
             raise VisualizeError(f"--out must end in .mp4 or .webm, got {args.out!r}")
         if not os.path.isdir(args.store):
             raise VisualizeError(f"store {args.store!r} does not exist (make it: drivecast etl)")
+        model = None if args.model is None else registered_model(args.models_dir, args.model)
         with catalog.connect(args.store) as con:
-            series = load_series(con, args.segment, args.camera, args.model)
+            series = load_series(con, args.segment, args.camera, model)
         for note in series.notes:
             print(f"note: {note}", file=sys.stderr)
         n = write_video(series, args.out, args.png)

@@ -128,7 +128,8 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         "--model",
         default=None,
         metavar="NAME[,NAME]",
-        help="all, or model names separated by commas (default: all)",
+        help="all, or model names separated by commas; champion: the champion's model "
+        "(default: all)",
     )
     add(
         "--quick",
@@ -275,6 +276,7 @@ def config_from_args(args: argparse.Namespace):
     """The TrainingConfig of ``--config`` and the flags; UserError naming a bad field."""
     from drivecast.config import load_config
     from training.config import TrainingConfig
+    from training.specs import MODELS
 
     overrides: dict[str, Any] = {
         k: getattr(args, k)
@@ -296,15 +298,33 @@ def config_from_args(args: argparse.Namespace):
             "report_dir",
         )
     }
-    if args.model is not None:
-        overrides["models"] = [m.strip() for m in args.model.split(",") if m.strip()]
     flags = {  # a value that came from a flag is named as the flag
-        k: {"models": "--model", "models_dir": "--models"}.get(k, "--" + k.replace("_", "-"))
+        k: {"models_dir": "--models"}.get(k, "--" + k.replace("_", "-"))
         for k, v in overrides.items()
         if v is not None
     }
+    if args.model is not None:
+        words = [m.strip() for m in args.model.split(",") if m.strip()]
+        if any(w not in ("all", *MODELS) for w in words):  # champion, or a typo to report
+            with config_errors(flags):
+                models_dir = load_config(TrainingConfig, args.config, overrides).models_dir
+            words = list(dict.fromkeys(w if w == "all" else _model_name(models_dir, w)
+                                       for w in words))  # fmt: skip
+        overrides["models"] = words
+        flags["models"] = "--model"
     with config_errors(flags):
         return load_config(TrainingConfig, args.config, overrides)
+
+
+def _model_name(models_dir: str, word: str) -> str:
+    """A ``--model`` word of ``train`` read by the registry's parser: a name, or ``champion``
+    (the champion's model); UserError for a version or an alias that is not set."""
+    from training.registry import NotRegistered, Registry
+
+    try:
+        return Registry(models_dir).model_name(word)
+    except (NotRegistered, ValueError) as exc:
+        raise UserError(f"--model: {exc}") from None
 
 
 def _train(args: argparse.Namespace) -> int:

@@ -24,6 +24,8 @@ compared on, fixed when first made, so scores compare across cycles.
 version, replaced atomically (written to a temporary file, then renamed over the old one), so a
 reader sees the old champion or the new one, never a torn file. ``promote`` sets one,
 ``alias`` reads it, ``resolve`` turns ``NAME``, ``NAME:VERSION`` or ``champion`` into an Entry.
+``parse_ref`` is the one reading of such a reference: every verb that names a model calls it
+(through ``resolve``, or ``model_name`` for the verbs that train a new version).
 
 ``root`` defaults to ``data/models`` under the working directory.
 """
@@ -82,6 +84,60 @@ def normalise_version(version: str) -> str:
     if not m:
         raise ValueError(f"version {version!r} is not v<number> (e.g. v0003)")
     return f"v{int(m.group(1)):04d}"
+
+
+class BadReference(ValueError):
+    """Text that is not ``NAME``, ``NAME:VERSION`` or ``champion``; ``reason`` says why."""
+
+    def __init__(self, text: str, reason: str) -> None:
+        super().__init__(f"{text!r} is not NAME, NAME:VERSION or {CHAMPION}: {reason}")
+        self.text, self.reason = text, reason
+
+
+@dataclass(frozen=True)
+class ModelRef:
+    """A parsed model reference: ``name`` with a normalised ``version`` (``v0003``) or None
+    (the newest version, or an alias such as ``champion``, which takes no version)."""
+
+    name: str
+    version: str | None = None
+
+    @property
+    def champion(self) -> bool:
+        return self.name == CHAMPION and self.version is None
+
+    def __str__(self) -> str:
+        return f"{self.name}:{self.version}" if self.version else self.name
+
+
+def parse_ref(text: str) -> ModelRef:
+    """``NAME``, ``NAME:VERSION`` (``v0003``, ``v3`` or ``3``) or ``champion`` → ModelRef: the
+    one reading of a model reference, for every verb that names a model. BadReference for a
+    malformed one, before any registry is looked at."""
+    name, sep, version = text.strip().partition(":")
+    if not name:
+        raise BadReference(text, "no model name")
+    if sep and not version.strip():
+        raise BadReference(text, "no version after ':'")
+    if name == CHAMPION and sep:
+        raise BadReference(text, f"the {CHAMPION} alias takes no version")
+    try:
+        return ModelRef(name, normalise_version(version) if sep else None)
+    except ValueError as exc:
+        raise BadReference(text, str(exc)) from None
+
+
+def trained_ref(text: str) -> ModelRef:
+    """A model named to be trained (``train --model``, the cycle's challengers): ``NAME`` or
+    an alias, read by ``parse_ref``; ValueError for a version (training makes a new one, it
+    does not pick one)."""
+    r = parse_ref(text)
+    if r.version is not None:
+        raise ValueError(
+            f"{text.strip()!r}: training makes a new version; name the model ({r.name}), "
+            "not a version"
+        )
+    return r
 
 
 @dataclass(frozen=True)
@@ -215,34 +271,43 @@ class Registry:
             if not n.startswith(("_", ".")) and self._version_dirs(n)
         )  # fmt: skip
 
-    def resolve(self, ref: str) -> Entry:
+    def resolve(self, ref: str | ModelRef) -> Entry:
         """``NAME`` (its newest version), ``NAME:VERSION`` (``v0003``, ``v3`` or ``3``) or an
-        alias (``champion``) → its Entry; NotRegistered says what is missing."""
-        if ref in self.aliases():
-            entry = self.alias(ref)
+        alias (``champion``) → its Entry (``parse_ref`` reads the text); NotRegistered says
+        what is missing, BadReference what is malformed."""
+        r = ref if isinstance(ref, ModelRef) else parse_ref(ref)
+        if r.version is None and r.name in self.aliases():
+            entry = self.alias(r.name)
             if entry is None:
-                raise NotRegistered(f"alias {ref!r} names a version that no longer exists")
+                raise NotRegistered(f"alias {r.name!r} names a version that no longer exists")
             return entry
-        name, _, version = ref.partition(":")
-        if not name:
-            raise NotRegistered(f"{ref!r} names no model (NAME or NAME:VERSION)")
-        if not version:
-            entry = self.latest(name)
+        if r.version is None:
+            entry = self.latest(r.name)
             if entry is None:
-                if ref == CHAMPION:
+                if r.champion:
                     raise NotRegistered(
                         f"no champion in {self.root}: promote one with "
                         "drivecast models promote NAME[:VERSION]"
                     )
                 known = ", ".join(self.names()) or "none"
-                raise NotRegistered(f"no model {name!r} in {self.root} (registered: {known})")
+                raise NotRegistered(f"no model {r.name!r} in {self.root} (registered: {known})")
             return entry
-        v = normalise_version(version)
-        path = os.path.join(self.root, name, v)
+        path = os.path.join(self.root, r.name, r.version)
         if not os.path.isdir(path):
-            have = ", ".join(e.version for e in self.versions(name)) or "none"
-            raise NotRegistered(f"no version {v} of {name!r} in {self.root} (versions: {have})")
-        return Entry(name, v, path)
+            have = ", ".join(e.version for e in self.versions(r.name)) or "none"
+            raise NotRegistered(
+                f"no version {r.version} of {r.name!r} in {self.root} (versions: {have})"
+            )
+        return Entry(r.name, r.version, path)
+
+    def model_name(self, text: str) -> str:
+        """The model a verb that trains names (``trained_ref``): ``NAME`` itself, or the
+        model of the version an alias (``champion``) points at; NotRegistered when the alias
+        is not set."""
+        r = trained_ref(text)
+        if r.champion or r.name in self.aliases():
+            return self.resolve(r).name
+        return r.name
 
     # --------------------------------------------------------------------------- aliases
 

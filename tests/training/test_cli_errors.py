@@ -144,3 +144,31 @@ def test_a_user_error_with_debug_shows_the_traceback(tmp_path):
 def test_runs_show_of_no_run_is_one_line(tmp_path, capsys):
     code, _, err = run(["runs", "show", "nosuch", "--store", str(tmp_path)], capsys)
     assert code == 2 and err == f"drivecast runs: no run matches 'nosuch' in {tmp_path}\n"
+
+
+def test_train_names_models_as_every_verb_does(tmp_path, capsys):
+    """``--model champion`` is the champion's model (it was "unknown model 'champion'"); a
+    version is refused in plain words, since training makes a new one."""
+    from drivecast.cli import build_parser
+    from training import cli
+    from training.registry import Registry
+
+    models = str(tmp_path / "models")
+    reg = Registry(models)
+    with reg.draft("lstm_12") as d:
+        reg.commit(d, {"dataset_id": "d1"})
+    reg.promote("lstm_12")
+    args = build_parser("train").parse_args(
+        ["train", "--models", models, "--model", "champion,persist"]
+    )
+    assert cli.config_from_args(args).models == ["lstm_12", "persist"]
+    for model, message in (("lstm_12:3", "--model: 'lstm_12:3': training makes a new version"),
+                           ("lstm_12:", "--model: 'lstm_12:' is not NAME, NAME:VERSION or "
+                            "champion: no version after ':'")):  # fmt: skip
+        code, _, err = run(["train", "--store", str(tmp_path), "--models", models, "--model",
+                            model], capsys)  # fmt: skip
+        assert code == 2 and err.count("\n") == 1 and message in err, err
+    empty = str(tmp_path / "none")
+    code, _, err = run(["train", "--store", str(tmp_path), "--models", empty, "--model",
+                        "champion"], capsys)  # fmt: skip
+    assert code == 2 and err.count("\n") == 1 and f"no champion in {empty}" in err

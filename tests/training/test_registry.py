@@ -7,7 +7,15 @@ import os
 import pytest
 
 from training import cli
-from training.registry import CHAMPION, NotRegistered, Registry
+from training.registry import (
+    CHAMPION,
+    BadReference,
+    ModelRef,
+    NotRegistered,
+    Registry,
+    parse_ref,
+    trained_ref,
+)
 
 
 def register(reg: Registry, name: str, dataset: str = "d1", **meta):
@@ -133,3 +141,47 @@ def test_promoting_an_unknown_model_is_one_line(tmp_path, capsys):
     assert run_cli(["models", "promote", "nope", "--models-dir", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no model 'nope'" in err
+
+
+def test_one_parser_reads_every_model_reference():
+    assert parse_ref("lstm_12") == ModelRef("lstm_12") and str(parse_ref(" lstm_12 ")) == "lstm_12"
+    assert parse_ref("lstm_12:3") == parse_ref("lstm_12:v3") == ModelRef("lstm_12", "v0003")
+    assert str(parse_ref("lstm_12:v0003")) == "lstm_12:v0003"
+    assert parse_ref(CHAMPION).champion and not parse_ref("lstm_12").champion
+    refused = {
+        "": "no model name",
+        ":v1": "no model name",
+        "lstm_12:": "no version after ':'",
+        "champion:v0001": "the champion alias takes no version",
+        "lstm_12:x": "is not v<number>",
+        "a:1:2": "is not v<number>",
+    }
+    for bad, reason in refused.items():
+        with pytest.raises(BadReference, match=reason) as exc:
+            parse_ref(bad)
+        assert str(exc.value).startswith(f"{bad!r} is not NAME, NAME:VERSION or champion: ")
+    with pytest.raises(ValueError, match="training makes a new version; name the model"):
+        trained_ref("lstm_12:3")
+
+
+def test_resolve_and_promote_refuse_an_empty_version(tmp_path, capsys):
+    """``lstm_12:`` was read as ``lstm_12`` (its newest version) by the registry, and refused
+    by the server: one parser now, which refuses it everywhere."""
+    reg = Registry(str(tmp_path))
+    register(reg, "lstm_12")
+    with pytest.raises(BadReference, match="no version after ':'"):
+        reg.resolve("lstm_12:")
+    assert run_cli(["models", "promote", "lstm_12:", "--models", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no version after ':'" in err and reg.alias() is None
+
+
+def test_a_model_to_train_is_a_name_or_the_champions_model(tmp_path):
+    reg = Registry(str(tmp_path))
+    register(reg, "lstm_12")
+    with pytest.raises(NotRegistered, match="no champion"):
+        reg.model_name(CHAMPION)
+    reg.promote("lstm_12")
+    assert reg.model_name(CHAMPION) == "lstm_12" and reg.model_name("nn") == "nn"
+    with pytest.raises(ValueError, match="training makes a new version"):
+        reg.model_name("lstm_12:1")
