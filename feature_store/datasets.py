@@ -411,7 +411,7 @@ def build_dataset(
         "counts": counts,
         "excluded_segments": sorted(set(seg_splits) - set(assigned)),
         "non_finite_windows": non_finite,
-        "store": store_dir if fsio.is_remote(store_dir) else os.path.abspath(store_dir),
+        "store": fsio.canonical(store_dir),
         "store_files": files,
         "sql": snapshot + "\n" + p.sql.strip(),
         "arrays": {
@@ -502,6 +502,63 @@ def load_dataset(
         raise FileNotFoundError(f"no dataset manifest at {manifest_path!r}")
     manifest = json.loads(fsio.read_bytes(manifest_path))
     return BuiltDataset(path, manifest, reused=True)
+
+
+# ------------------------------------------------------------------- naming a dataset later
+
+
+def dataset_record(ds: BuiltDataset, store_dir: str) -> dict[str, str]:
+    """What a user of ``ds`` (a registered model's ``meta.json``) records to find it again,
+    however the store is named then (another working directory, a symbolic link, a move):
+    ``dataset_id``, ``store`` (its canonical name: fsio.canonical) and ``dataset_dir`` (the
+    dataset's folder relative to the store; its canonical name when it lies outside)."""
+    return {
+        "dataset_id": ds.dataset_id,
+        "store": fsio.canonical(store_dir),
+        "dataset_dir": fsio.store_relative(ds.path, store_dir),
+    }
+
+
+def find_dataset(
+    record: dict[str, Any], store_dir: str, out_dir: str | None = None
+) -> BuiltDataset:
+    """The dataset a ``dataset_record`` names: its folder in ``store_dir`` as named now, then
+    in the store it recorded, then its id under ``out_dir`` (default ``<store>/datasets``).
+    A record of older code has ``dataset_path`` instead (relative to the working directory of
+    the run that wrote it), tried first. FileNotFoundError when there is none."""
+    if "dataset_dir" in record:
+        tries = [fsio.in_store(record["dataset_dir"], s) for s in (store_dir, record["store"])]
+    else:
+        tries = [record["dataset_path"]] if record.get("dataset_path") else []
+    for path in dict.fromkeys(tries):
+        if fsio.isfile(fsio.join(path, MANIFEST)):
+            ds = load_dataset(path)
+            if ds.dataset_id == record["dataset_id"]:
+                return ds
+    return load_dataset(record["dataset_id"], store_dir, out_dir)
+
+
+def of_store(record: dict[str, Any], store_dir: str) -> bool:
+    """Whether the dataset a ``dataset_record`` names is one of ``store_dir``'s: it was built
+    from that store (the canonical names compared, so any name of the store will do), or the
+    store holds a dataset of its id (a store moved or copied since; or a record of older code
+    whose ``dataset_path`` is relative to another working directory)."""
+    built_from = record.get("store") or _manifest_store(record.get("dataset_path"))
+    if built_from is not None and fsio.canonical(built_from) == fsio.canonical(store_dir):
+        return True
+    inside = [fsio.join(default_out_dir(store_dir), record["dataset_id"])]
+    where = record.get("dataset_dir")
+    if where and not (fsio.is_remote(where) or os.path.isabs(where)):
+        inside.append(fsio.in_store(where, store_dir))
+    return any(fsio.isfile(fsio.join(p, MANIFEST)) for p in dict.fromkeys(inside))
+
+
+def _manifest_store(path: str | None) -> str | None:
+    """The store a dataset folder's manifest names (None when there is no manifest there)."""
+    try:
+        return json.loads(fsio.read_bytes(fsio.join(path, MANIFEST)))["store"] if path else None
+    except (OSError, KeyError, ValueError):
+        return None
 
 
 def list_datasets(store_dir: str, out_dir: str | None = None) -> list[BuiltDataset]:

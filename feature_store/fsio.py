@@ -87,6 +87,38 @@ def relpath(path: str, root: str) -> str:
     return os.path.relpath(path, root).replace(os.sep, "/")
 
 
+def canonical(path: str) -> str:
+    """The one name of a store (or any folder in it), however it was named: a local path
+    absolute with every symbolic link resolved (``os.path.realpath``; ``file://`` dropped), so
+    ``store``, ``./store``, ``/abs/store`` and a link to it name the same store from any working
+    directory; a URL (``s3://``, ``gs://``) as given less a trailing ``/``, never taken for a
+    local folder."""
+    if is_remote(path):
+        return _url(path, _bare(path).rstrip("/"))
+    return os.path.realpath(local(path))
+
+
+def store_relative(path: str, store: str) -> str:
+    """Where ``path`` lies, recorded so that ``store`` may be named another way (or moved)
+    later: relative to the store (``/``-separated) when it lies inside it, else its canonical
+    name. ``in_store`` reads it back."""
+    root, target = canonical(store), canonical(path)
+    if is_remote(root) or is_remote(target):
+        inside = is_remote(root) and target.startswith(root.rstrip("/") + "/")
+        return target[len(root.rstrip("/")) + 1 :] if inside else target
+    if os.path.commonpath([root, target]) == root:
+        return os.path.relpath(target, root).replace(os.sep, "/")
+    return target
+
+
+def in_store(location: str, store: str) -> str:
+    """The path of a ``store_relative`` location under ``store`` as it is named now (an
+    absolute path or a URL stands alone)."""
+    if is_remote(location) or os.path.isabs(location):
+        return location
+    return join(store, *location.split("/"))
+
+
 def escape(path: str) -> str:
     """``path`` with glob characters made literal (``glob.escape``; remote keys are plain)."""
     return path if is_remote(path) else _glob.escape(path)

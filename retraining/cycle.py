@@ -48,7 +48,7 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-from feature_store.fsio import read_json, utc_now, write_json
+from feature_store.fsio import canonical, read_json, utc_now, write_json
 from retraining.config import DEFAULT_CHALLENGERS, CycleConfig
 from retraining.lock import CycleLock, cycle_dir
 from retraining.runs import (
@@ -70,8 +70,11 @@ log = logging.getLogger("drivecast.retrain")
 PAUSE_ENV = "DRIVECAST_CYCLE_PAUSE"
 PAUSE_DEFAULT_S = 300.0
 COMMIT = "commit.json"
-# Training settings that do not change what is trained (reuse ignores them).
-_RUN_ONLY_OPTIONS = frozenset({"models", "report_dir"})
+# Training settings that do not change what is trained (reuse ignores them): the registry is
+# this one and the dataset is pinned by its id, however their folders were named. The store is
+# compared by the canonical name the version recorded (``store`` in its meta.json), not as it
+# was typed relative to the working directory of the run that trained it.
+_RUN_ONLY_OPTIONS = frozenset({"models", "report_dir", "models_dir", "datasets_dir", "store"})
 
 
 class CycleError(RuntimeError):
@@ -230,7 +233,10 @@ def _cycle(cfg: CycleConfig, registry: Registry, run: Run, ctl: _Control, champi
         run.champion_after = decision.promote or run.champion_before
     with ctl.step("promote"):
         run.finish(OK)
-        pending = {"store": cfg.store, "run": run.row(), "benchmark": ev["benchmark_to_keep"],
+        # The store by its canonical name: a cycle started from another working directory
+        # (or through a link) may be the one that completes this commit.
+        pending = {"store": canonical(cfg.store), "run": run.row(),
+                   "benchmark": ev["benchmark_to_keep"],
                    "promote": decision.promote, "champion_before": run.champion_before}  # fmt: skip
         write_json(_commit_path(cfg.models_dir), pending)
         ctl.boundary("promote:pending")
@@ -322,8 +328,14 @@ def _etl(cfg: CycleConfig, run: Run) -> None:
 
 
 def _same_options(meta: dict[str, Any], options: dict[str, Any]) -> bool:
-    mine = {k: v for k, v in meta.get("options", {}).items() if k not in _RUN_ONLY_OPTIONS}
-    return mine == {k: v for k, v in options.items() if k not in _RUN_ONLY_OPTIONS}
+    def trained_with(o: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in o.items() if k not in _RUN_ONLY_OPTIONS}
+
+    mine = meta.get("options", {})
+    # A version registered by older code recorded no canonical store: the store as typed.
+    same_store = (meta["store"] == canonical(options["store"]) if "store" in meta
+                  else mine.get("store") == options["store"])  # fmt: skip
+    return same_store and trained_with(mine) == trained_with(options)
 
 
 def _challenger(session, registry: Registry, name: str, champion: Entry | None):

@@ -1,6 +1,7 @@
-"""One flag for the registry, one reading of ``NAME[:VERSION]`` (issue 19): the registry's
-parser and the registry itself decide what ``--model`` names, on every verb, from another
-working directory and through a symbolic link as in the folder where the models were trained.
+"""One name for a store, its datasets and its registry, one flag for the registry, one reading
+of ``NAME[:VERSION]`` (issue 19): every verb that names a store and a registry answers the same
+from another working directory, and through a symbolic link (either way round), as it does in
+the folder where the models were trained with relative names.
 
 The place: ``W/`` holds the tars, the store and the registry, trained in ``W`` as
 ``--store store --models models``; ``link`` is a symbolic link to ``W``; the verbs run in
@@ -11,12 +12,17 @@ relative to ``elsewhere``.
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import shutil
 from pathlib import Path
 
+import httpx
 import pytest
+from serving_server import running
 
 from drivecast.cli import build_parser, main
+from training.registry import Registry
 
 slow = pytest.mark.slow  # every test but the last runs the ETL and trains (the fixture)
 
@@ -67,6 +73,32 @@ def _copy_registry(place: Place, name: str) -> str:
 NAMES = ["absolute", "link", "relative", "relative link"]
 
 
+@slow
+@pytest.mark.parametrize("name", NAMES)
+def test_report_finds_the_models_of_the_store_named_any_way(elsewhere, name, tmp_path, capsys):
+    w = elsewhere.names()[name]
+    out = tmp_path / "report"
+    argv = ["report", "--store", f"{w}/store", "--models", f"{w}/models", "--out", str(out)]
+    assert main(argv) == 0, capsys.readouterr().err
+    assert (out / "report.md").exists() and "persist" in (out / "mae.csv").read_text()
+    # The store through the link, the registry by its real path: the same store still.
+    mixed = ["report", "--store", f"{elsewhere.link}/store", "--models-dir",
+             f"{elsewhere.real}/models", "--out", str(out)]  # fmt: skip
+    assert main(mixed) == 0, capsys.readouterr().err
+
+
+@slow
+@pytest.mark.parametrize("name", NAMES)
+def test_evaluate_and_models_list_from_elsewhere(elsewhere, name, capsys):
+    w = elsewhere.names()[name]
+    argv = ["evaluate", "--store", f"{w}/store", "--models", f"{w}/models", "--model", "persist:1"]
+    assert main(argv) == 0, capsys.readouterr().err
+    assert "persist:v0001 on corrected-" in capsys.readouterr().out
+    assert main(["models", "list", "--models", f"{w}/models"]) == 0
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("persist"))
+    assert row.split()[:2] == ["persist", "v0001"] and row.split()[-1] == "champion"
+
+
 def _test_segment(store: str) -> str:
     from feature_store.catalog import connect
 
@@ -109,6 +141,56 @@ def test_a_model_visualize_cannot_find_is_one_line_and_exit_2(elsewhere, model, 
 
 
 @slow
+@pytest.mark.parametrize("name", NAMES)
+def test_serve_loads_the_registry_named_any_way(elsewhere, name):
+    from serving.settings import Settings
+
+    w = elsewhere.names()[name]
+    settings = Settings(store=f"{w}/store", models_dir=f"{w}/models",
+                        models=("persist:1", "champion"))  # fmt: skip
+    with running(settings) as url, httpx.Client(base_url=url, timeout=30) as h:
+        for served in ("persist", "champion"):
+            r = h.get(f"/v1/models/{served}")
+            assert r.status_code == 200, r.text
+            assert (r.json()["name"], r.json()["version"]) == ("persist", "v0001")
+
+
+@slow
+def test_train_through_the_link_then_report_by_the_real_folder(elsewhere, tmp_path, capsys):
+    argv = ["train", "--store", "../link/store", "--models", "../link/models_zero", "--model",
+            "zero", "--quick", "--threads", "1"]  # fmt: skip
+    assert main(argv) == 0
+    capsys.readouterr()
+    out = tmp_path / "report"
+    for store in (elsewhere.real / "store", elsewhere.link / "store"):
+        argv = ["report", "--store", str(store), "--models", str(elsewhere.real / "models_zero"),
+                "--out", str(out)]  # fmt: skip
+        assert main(argv) == 0, capsys.readouterr().err
+    meta = Registry(str(elsewhere.real / "models_zero")).resolve("zero").meta()
+    assert meta["store"] == os.path.realpath(elsewhere.real / "store")
+    assert meta["dataset_dir"] == f"datasets/{meta['dataset_id']}"  # relative to the store
+
+
+@slow
+def test_a_registry_written_by_older_code_is_still_read(elsewhere, tmp_path, capsys):
+    """Older code recorded ``dataset_path`` relative to the training run's working directory
+    (``store/datasets/ID`` here, trained in ``W``) and neither ``store`` nor ``dataset_dir``."""
+    models = elsewhere.real / _copy_registry(elsewhere, "models_old")
+    meta_path = models / "persist" / "v0001" / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    for key in ("store", "dataset_dir"):
+        meta.pop(key, None)
+    meta["dataset_path"] = f"store/datasets/{meta['dataset_id']}"
+    meta_path.write_text(json.dumps(meta))
+    for w in elsewhere.names().values():
+        out = tmp_path / "report"
+        argv = ["report", "--store", f"{w}/store", "--models", str(models), "--out", str(out)]
+        assert main(argv) == 0, capsys.readouterr().err
+        argv = ["evaluate", "--store", f"{w}/store", "--models", str(models)]
+        assert main(argv) == 0, capsys.readouterr().err
+
+
+@slow
 def test_retrain_from_elsewhere_through_the_link_names_the_champion(elsewhere, capsys):
     models = _copy_registry(elsewhere, "models_retrain")
     argv = ["retrain", "--input", "../link/world/*.tar", "--store", "../link/store",
@@ -121,6 +203,48 @@ def test_retrain_from_elsewhere_through_the_link_names_the_champion(elsewhere, c
     assert run.status == "ok"
     assert {ref.split(":")[0] for ref in run.challengers.split(",")} == {"persist", "zero"}
     assert not (elsewhere.elsewhere / "store").exists()
+
+
+@slow
+def test_a_cycle_reuses_and_commits_across_names_of_the_store(place, monkeypatch):
+    """A cycle killed after writing its commit, started in ``W`` with relative names, then a
+    cycle from ``elsewhere`` through the link: the second completes the first's commit into
+    the store (not into a ``store`` folder of its own working directory) and reuses the
+    challenger the first trained on the same dataset with the same settings."""
+    from retraining import cycle
+    from retraining.config import CycleConfig
+    from retraining.runs import read_runs
+
+    models = _copy_registry(place, "models_cycle")
+
+    def config(w: str) -> CycleConfig:
+        return CycleConfig.model_validate(
+            {"input": [f"{w}/world/*.tar"], "store": f"{w}/store", "models_dir": f"{w}/{models}",
+             "challengers": ["zero"], "force": True, "training": {"quick": True, "threads": 1}}
+        )  # fmt: skip
+
+    class Killed(Exception):
+        pass
+
+    def killed(*args, **kwargs):
+        raise Killed("killed after writing its commit")
+
+    apply_commit = cycle.apply_commit
+    monkeypatch.chdir(place.real)
+    monkeypatch.setattr(cycle, "apply_commit", killed)
+    first = cycle.run_cycle(config("."))
+    assert first.status == "failed" and "killed after writing" in first.error
+    assert os.path.exists(place.real / models / "_retrain" / "commit.json")
+    monkeypatch.setattr(cycle, "apply_commit", apply_commit)
+    monkeypatch.chdir(place.elsewhere)
+    second = cycle.run_cycle(config("../link"))
+    assert second.status == "ok", second.error
+    assert not (place.elsewhere / "store").exists()
+    rows = {r.run_id: r for r in read_runs(str(place.real / "store"))}
+    assert rows[first.run_id].status == "ok"  # its commit completed, into the store
+    assert rows[first.run_id].decision == "rejected"  # zero loses to persist: champion stays
+    assert second.challengers == first.challengers == "zero:v0001"  # reused, not retrained
+    assert second.metrics["challengers"][0]["reused"] is True
 
 
 REGISTRY_VERBS = {"train": [], "evaluate": [], "report": [], "models": ["list"],

@@ -4,7 +4,8 @@ Each version folder holds::
 
     checkpoint.pt     self-describing (training/checkpoint.py): arch, recipe, features,
                       normalisation statistics fitted on the training split, provenance
-    meta.json         model, version, created_at, dataset id and path, recipe, features,
+    meta.json         model, version, created_at, dataset id, store and folder (relative to
+                      the store: feature_store.datasets.dataset_record), recipe, features,
                       targets, embedding model id, code version, options, timings, history
     metrics.json      test-split metrics on its own dataset (training/evaluate.py)
     predictions.npz   those test predictions and truth (W, P, K) with each window's keys

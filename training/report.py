@@ -99,24 +99,17 @@ def _fmt(v: Any, digits: int = 4) -> str:
     return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
 
 
-def _dataset_store(meta: dict[str, Any]) -> str | None:
-    import json
-
-    try:
-        with open(os.path.join(meta["dataset_path"], "manifest.json")) as f:
-            return json.load(f)["store"]
-    except (OSError, KeyError, ValueError):
-        return None
-
-
 def _candidates(registry: Registry, store: str | None) -> list[Entry]:
+    """Every version of a reported model (trained on a dataset of ``store``, when given: the
+    store named any way, feature_store.datasets.of_store)."""
+    from feature_store.datasets import of_store
+
     found = []
-    want = os.path.abspath(store) if store else None
     for name in registry.names():
         if name not in MODELS:
             continue
         for e in registry.versions(name):
-            if want is None or _dataset_store(e.meta()) == want:
+            if store is None or of_store(e.meta(), store):
                 found.append(e)
     return found
 

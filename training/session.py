@@ -27,7 +27,13 @@ from typing import Any
 
 import torch
 
-from feature_store.datasets import BuiltDataset, build_dataset, load_dataset
+from feature_store.datasets import (
+    BuiltDataset,
+    build_dataset,
+    dataset_record,
+    find_dataset,
+    load_dataset,
+)
 from training import encoder as enc
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.config import TrainingConfig
@@ -240,8 +246,9 @@ class TrainingSession:
         ds = self.dataset
         return {
             "kind": kind,
-            "dataset_id": ds.dataset_id,
-            "dataset_path": ds.path,
+            # the dataset by its store's canonical name and its folder there, not by a path
+            # relative to this run's working directory: any other name of the store finds it
+            **dataset_record(ds, self.config.store),
             "recipe": ds.recipe.name,
             "recipe_id": ds.recipe.recipe_id,
             "past": ds.manifest["params"]["past"],
@@ -269,7 +276,7 @@ class TrainingSession:
         e = build_model(CNN_ENCODER, **conv_arch(self.config))
         e.load_state_dict(cnn.encoder.state_dict())
         store_cnn = enc.StoreCNN(e)
-        keep = ("dataset_id", "dataset_path", "recipe", "train_segments", "val_segments")
+        keep = ("dataset_id", "store", "dataset_dir", "recipe", "train_segments", "val_segments")
         m = {k: meta[k] for k in keep} | {
             "embedding_model_id": store_cnn.model_id,
             "image_hw": list(meta["image_hw"]),
@@ -304,10 +311,7 @@ def dataset_for(
     differs from the model's."""
     meta = entry.meta()
     if dataset_id is None or dataset_id == meta["dataset_id"]:
-        try:
-            ds = load_dataset(meta["dataset_path"])
-        except FileNotFoundError:
-            ds = load_dataset(meta["dataset_id"], store, datasets_dir)
+        ds = find_dataset(meta, store, datasets_dir)
     else:
         ds = load_dataset(dataset_id, store, datasets_dir)
     if ds.recipe.recipe_id != meta["recipe_id"]:

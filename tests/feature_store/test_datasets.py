@@ -12,7 +12,14 @@ import torch
 
 from feature_store import kinematics as kin
 from feature_store import store
-from feature_store.datasets import build_dataset, list_datasets, load_dataset
+from feature_store.datasets import (
+    build_dataset,
+    dataset_record,
+    find_dataset,
+    list_datasets,
+    load_dataset,
+    of_store,
+)
 from feature_store.recipes import CORRECTED_RECIPE, PAPER_RECIPE, Recipe
 from feature_store.schema import FRAMES
 from feature_store.smoothing import centred_moving_average, trailing_moving_average
@@ -335,3 +342,32 @@ def test_empty_store_builds_empty_dataset(tmp_path):
     ds = build_dataset(str(tmp_path / "empty"), "corrected")
     assert ds.counts == {"train": 0, "val": 0, "test": 0}
     assert ds.numpy("test")[0].shape == (0, 10, 13)
+
+
+def test_a_dataset_is_found_again_by_its_store_named_any_way(tmp_path, monkeypatch):
+    """A record made where the store was ``store`` (relative) names the same dataset from
+    another working directory and through a symbolic link; so does an older record, whose
+    ``dataset_path`` is relative to the working directory of the run that wrote it."""
+    real = tmp_path / "W" / "store"
+    write_store(str(real), {k: SEGMENTS[k] for k in ("seg_a", "seg_v1")})
+    (tmp_path / "link").symlink_to(tmp_path / "W", target_is_directory=True)
+    other = tmp_path / "other"
+    write_store(str(other), {k: SEGMENTS[k] for k in ("seg_c", "seg_v2")})
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "link")  # trained through the link, with relative names
+    ds = build_dataset("store", "corrected")
+    record = dataset_record(ds, "store")
+    assert record == {"dataset_id": ds.dataset_id, "store": os.path.realpath(real),
+                      "dataset_dir": f"datasets/{ds.dataset_id}"}  # fmt: skip
+    assert ds.manifest["store"] == os.path.realpath(real)
+    older = {"dataset_id": ds.dataset_id, "dataset_path": f"store/datasets/{ds.dataset_id}"}
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    for name in (str(real), str(tmp_path / "link" / "store"), "../W/store", "../link/store"):
+        for rec in (record, older):
+            assert of_store(rec, name), (name, rec)
+            assert find_dataset(rec, name).dataset_id == ds.dataset_id
+        assert not of_store(record, str(other)) and not of_store(older, str(other))
+    moved = tmp_path / "moved"
+    os.rename(tmp_path / "W", moved)  # the store moved: its datasets are still its own
+    assert of_store(record, str(moved / "store"))
+    assert find_dataset(record, str(moved / "store")).dataset_id == ds.dataset_id
