@@ -23,6 +23,8 @@ from typing import Any
 
 VERBS = ("train", "evaluate", "report", "models")
 DEFAULT_STORE, DEFAULT_MODELS = "data/store", "data/models"
+# The registry's flag on every verb that reads or writes it; --models-dir is its older name.
+MODELS_FLAGS = ("--models", "--models-dir")
 
 
 def _positive_int(text: str) -> int:
@@ -118,14 +120,16 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     add = parser.add_argument
     add("--config", default=None, help="YAML file of training settings (flags win)")
     add("--store", default=None, help=f"feature store folder (default: {d['store']})")
-    add("--models-dir", default=None, help=f"model registry (default: {d['models_dir']})")
+    add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None,
+        help=f"model registry (default: {d['models_dir']})")  # fmt: skip
     add("--datasets-dir", default=None, help="dataset folders (default: STORE/datasets)")
     add("--recipe", default=None, choices=sorted(RECIPES), help=f"default: {d['recipe']}")
     add(
         "--model",
         default=None,
         metavar="NAME[,NAME]",
-        help="all, or model names separated by commas (default: all)",
+        help="all, or model names separated by commas; champion: the champion's model "
+        "(default: all)",
     )
     add(
         "--quick",
@@ -191,7 +195,7 @@ def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--store", default=DEFAULT_STORE, help="feature store (default: %(default)s)"
     )
-    parser.add_argument("--models-dir", default=DEFAULT_MODELS, help="default: %(default)s")
+    _models_flag(parser)
     parser.add_argument(
         "--model",
         default="all",
@@ -212,7 +216,7 @@ def _configure_report(parser: argparse.ArgumentParser) -> None:
         "Write the MAE table (with 95 % segment-bootstrap intervals and the trivial baselines), "
         "the timing table and the figures for the models of one dataset."
     )
-    parser.add_argument("--models-dir", default=DEFAULT_MODELS, help="default: %(default)s")
+    _models_flag(parser)
     parser.add_argument(
         "--out", default="data/reports", help="report folder (default: %(default)s)"
     )
@@ -246,7 +250,12 @@ def _configure_models(parser: argparse.ArgumentParser) -> None:
     promote.add_argument("ref", metavar="NAME[:VERSION]", help="e.g. lstm_12 or lstm_12:v0003")
     promote.add_argument("--reason", default="", help="why (kept in the alias record)")
     for p in (ls, promote):
-        p.add_argument("--models-dir", default=DEFAULT_MODELS, help="default: %(default)s")
+        _models_flag(p)
+
+
+def _models_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=DEFAULT_MODELS,
+                        help="model registry (default: %(default)s)")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -267,6 +276,7 @@ def config_from_args(args: argparse.Namespace):
     """The TrainingConfig of ``--config`` and the flags; UserError naming a bad field."""
     from drivecast.config import load_config
     from training.config import TrainingConfig
+    from training.specs import MODELS
 
     overrides: dict[str, Any] = {
         k: getattr(args, k)
@@ -288,15 +298,33 @@ def config_from_args(args: argparse.Namespace):
             "report_dir",
         )
     }
-    if args.model is not None:
-        overrides["models"] = [m.strip() for m in args.model.split(",") if m.strip()]
     flags = {  # a value that came from a flag is named as the flag
-        k: "--model" if k == "models" else "--" + k.replace("_", "-")
+        k: {"models_dir": "--models"}.get(k, "--" + k.replace("_", "-"))
         for k, v in overrides.items()
         if v is not None
     }
+    if args.model is not None:
+        words = [m.strip() for m in args.model.split(",") if m.strip()]
+        if any(w not in ("all", *MODELS) for w in words):  # champion, or a typo to report
+            with config_errors(flags):
+                models_dir = load_config(TrainingConfig, args.config, overrides).models_dir
+            words = list(dict.fromkeys(w if w == "all" else _model_name(models_dir, w)
+                                       for w in words))  # fmt: skip
+        overrides["models"] = words
+        flags["models"] = "--model"
     with config_errors(flags):
         return load_config(TrainingConfig, args.config, overrides)
+
+
+def _model_name(models_dir: str, word: str) -> str:
+    """A ``--model`` word of ``train`` read by the registry's parser: a name, or ``champion``
+    (the champion's model); UserError for a version or an alias that is not set."""
+    from training.registry import NotRegistered, Registry
+
+    try:
+        return Registry(models_dir).model_name(word)
+    except (NotRegistered, ValueError) as exc:
+        raise UserError(f"--model: {exc}") from None
 
 
 def _train(args: argparse.Namespace) -> int:
