@@ -48,6 +48,7 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+from drivecast.version import code_version
 from feature_store.fsio import read_json, utc_now, write_json
 from retraining.config import DEFAULT_CHALLENGERS, CycleConfig
 from retraining.lock import CycleLock, cycle_dir
@@ -64,7 +65,7 @@ from retraining.runs import (
     read_runs,
     write_run,
 )  # fmt: skip
-from training.registry import Entry, Registry, code_version
+from training.registry import TRAINING_CODE, Entry, Registry
 
 log = logging.getLogger("drivecast.retrain")
 PAUSE_ENV = "DRIVECAST_CYCLE_PAUSE"
@@ -147,7 +148,7 @@ def run_cycle(cfg: CycleConfig, trigger: str = "manual", stop: StopFlag | None =
     """Run one cycle (module docstring) and return its row. Raises CycleBusy when another
     cycle holds the registry; any failure inside the cycle is recorded in the row instead."""
     registry = Registry(cfg.models_dir)
-    run = Run(new_run_id(), trigger, utc_now(), cfg.to_json(), code_version())
+    run = Run(new_run_id(), trigger, utc_now(), cfg.to_json(), code_version(TRAINING_CODE))
     with CycleLock(cfg.models_dir, run.run_id) as lock:
         recover(cfg, registry, lock.previous, run.run_id)
         champion = registry.alias()

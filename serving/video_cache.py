@@ -28,6 +28,8 @@ from serving import visualize
 
 # The per-segment tables serving.visualize.load_series reads.
 SEGMENT_TABLES = (schema.FRAMES, schema.IMAGES, schema.CALIBRATIONS, schema.CAMERA_BOXES)
+# The modules whose source decides a video's pixels.
+DRAWING_MODULES = ("serving.visualize", "serving.video")
 _locks: dict[str, threading.Lock] = {}
 _locks_guard = threading.Lock()
 
@@ -39,12 +41,10 @@ def code_version() -> str:
     import imageio_ffmpeg
     import matplotlib
 
-    from drivecast import __version__
-    from drivecast.version import source_hash
+    from drivecast import version
 
-    code = source_hash(("serving.visualize", "serving.video"))
     libs = (cv2.__version__, matplotlib.__version__, imageio_ffmpeg.__version__)
-    return f"drivecast-{__version__}+{code} " + " ".join(libs)
+    return " ".join((version.code_version(DRAWING_MODULES), *libs))
 
 
 def _fingerprint(store: str, path: str) -> tuple[str, int, int]:

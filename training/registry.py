@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import os
 import re
 import shutil
@@ -40,12 +39,11 @@ import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from drivecast import __version__
+from drivecast.version import code_version
 from feature_store.fsio import read_json, utc_now, write_json
 
 DEFAULT_ROOT = os.path.join("data", "models")
@@ -55,6 +53,7 @@ EVALUATIONS = "evaluations"
 ALIASES = "_aliases"
 BENCHMARK_DIR, BENCHMARK = "_benchmark", "benchmark.json"
 CHAMPION = "champion"
+TRAINING_CODE = "training"  # the package whose source a model's code_version hashes
 _STAGING = ".staging-"
 _VERSION = re.compile(r"^v(\d{4,})$")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -66,14 +65,6 @@ class NotRegistered(LookupError):
 
     def __str__(self) -> str:  # LookupError's str() would quote the message
         return str(self.args[0]) if self.args else ""
-
-
-def code_version() -> str:
-    """``drivecast-<version>+<hash of the training package's sources>``."""
-    h = hashlib.sha256()
-    for p in sorted(Path(__file__).parent.glob("*.py")):
-        h.update(p.name.encode() + p.read_bytes())
-    return f"drivecast-{__version__}+{h.hexdigest()[:12]}"
 
 
 def normalise_version(version: str) -> str:
@@ -165,7 +156,7 @@ class Registry:
                     default=0) + 1  # fmt: skip
             version = f"v{n:04d}"
             full = {"model": draft.name, "version": version, "created_at": utc_now(),
-                    "code_version": code_version()} | meta  # fmt: skip
+                    "code_version": code_version(TRAINING_CODE)} | meta  # fmt: skip
             write_json(os.path.join(draft.path, META), full)
             final = os.path.join(base, version)
             os.rename(draft.path, final)  # under the lock: final cannot exist
