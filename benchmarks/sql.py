@@ -23,6 +23,8 @@ import subprocess
 import sys
 import time
 
+from feature_store.fsio import store_problem
+
 HEAVY = ("apache_beam", "torch", "pandas", "pyarrow", "numpy")
 QUERIES = {
     "frames": (
@@ -49,8 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--query", choices=sorted(QUERIES), default="frames")
     p.add_argument("--repeats", type=int, default=11)
     args = p.parse_args(argv)
-    if not os.path.isdir(args.store):
-        print(f"error: no store at {args.store!r}: run `make etl` or pass --store", file=sys.stderr)
+    problem = store_problem(args.store)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
         return 2
     store = os.path.abspath(args.store)
     ours, bare_sql = QUERIES[args.query]

@@ -12,13 +12,12 @@ prints one line per dataset: id, recipe, windows per split, creation time.
 from __future__ import annotations
 
 import argparse
-import glob
-import os
 import sys
 from typing import TextIO
 
 from feature_store import fsio
 from feature_store.recipes import DATASET_SPLITS, DEFAULT_RECIPE, RECIPES
+from feature_store.schema import FRAMES
 
 DEFAULT_STORE = "data/store"  # the ETL config's default store
 
@@ -41,27 +40,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
     ls.add_argument("--out", help="folder of dataset folders (default: STORE/datasets)")
 
 
-def store_problem(store: str, frames: bool = True) -> str | None:
-    """One line saying why ``store`` cannot be read (absent, not a folder, or with ``frames``
-    holding no frames), and how to make it; None when it can."""
-    make = f"drivecast etl --input 'TARS' --store {store} (make etl builds the synthetic sample)"
-    if fsio.is_remote(store):
-        bucket = fsio.bucket_problem(store)
-        if bucket:
-            return bucket
-        if frames and not fsio.glob(fsio.join(store, "frames", "**", "*.parquet")):
-            return f"the store {store} holds no frames: fill it with {make}"
-        return None
-    if not os.path.exists(store):
-        return f"no store at {store}: create it with {make}"
-    if not os.path.isdir(store):
-        return f"the store {store} is not a folder"
-    if frames and not glob.glob(os.path.join(glob.escape(store), "frames", "**", "*.parquet"),
-                                recursive=True):  # fmt: skip
-        return f"the store {store} holds no frames: fill it with {make}"
-    return None
-
-
 def _counts(counts: dict[str, int]) -> str:
     return " ".join(f"{s}={counts.get(s, 0)}" for s in DATASET_SPLITS)
 
@@ -73,7 +51,7 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
 
     out = out or sys.stdout
     err = err or sys.stderr
-    problem = store_problem(args.store, frames=args.action == "build")
+    problem = fsio.store_problem(args.store, FRAMES.name if args.action == "build" else None)
     if problem:
         print(f"drivecast dataset {args.action}: {problem}", file=err)
         return 2

@@ -127,6 +127,37 @@ def bucket_problem(store: str) -> str | None:
     )
 
 
+def store_problem(
+    store: str, table: str | None = None, *, create: bool = False, local_only: bool = False
+) -> str | None:
+    """One line saying why the store ``store`` cannot be opened, and how to make it; None when
+    it can. Every verb that opens a store asks this, so each mistake reads the same: the store
+    absent (fine with ``create``, for a verb that makes it), a file, in a bucket that does not
+    exist, on object storage for a verb that reads a local folder only (``local_only``), or,
+    with ``table``, holding no file of that table."""
+    make = f"drivecast etl --input 'TARS' --store {store} (make etl builds the synthetic sample)"
+    if is_remote(store):
+        if local_only:
+            return (f"the store {store} is on object storage, which this verb does not read: "
+                    "name a local store folder with --store")  # fmt: skip
+        if create:
+            return None
+        problem = bucket_problem(store)
+        if problem:
+            return problem
+    elif not os.path.exists(local(store)):
+        if create:
+            return None
+        return (f"no store at {store}: the folder does not exist, so there is no feature store "
+                f"to read; create it with {make}")  # fmt: skip
+    elif not os.path.isdir(local(store)):
+        return f"--store {store!r} is a file, not a store folder"
+    root = store if is_remote(store) else _glob.escape(local(store))  # a name may hold [ or *
+    if table and not glob(join(root, table, "**", "*.parquet")):
+        return f"the store {store} holds no {table}: fill it with {make}"
+    return None
+
+
 def isdir(path: str) -> bool:
     """A local folder; a remote store ``isdir`` always (a prefix exists once written to)."""
     return os.path.isdir(path) if not is_remote(path) else True

@@ -61,19 +61,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def store_problem(store_dir: str) -> str | None:
     """Why ``store_dir`` cannot be queried (one line), or None when it can."""
-    if "://" in store_dir:
-        from feature_store import fsio
+    from feature_store.fsio import store_problem
 
-        bucket = fsio.bucket_problem(store_dir)
-        return f"error: {bucket}" if bucket else None
-    if not os.path.exists(store_dir):
-        return (
-            f"error: store {store_dir!r} does not exist; create it with `make etl` or "
-            f"`drivecast etl --input 'TARS' --store {store_dir}`, or name another with --store"
-        )
-    if not os.path.isdir(store_dir):
-        return f"error: --store {store_dir!r} is a file, not a store folder"
-    return None
+    problem = store_problem(store_dir)
+    return f"error: {problem}" if problem else None
 
 
 def empty_store_note(store_dir: str) -> str | None:

@@ -89,8 +89,9 @@ def embedding_spec(cfg: ETLConfig) -> dict:
 
 def check_store_path(store: str) -> None:
     """StoreError when ``store`` names something that is not a directory."""
-    if os.path.exists(store) and not os.path.isdir(store):
-        raise StoreError(f"--store {store}: is a file, not a store directory")
+    problem = fsio.store_problem(store, create=True)
+    if problem:
+        raise StoreError(problem)
 
 
 def pipeline_options(beam_args: Sequence[str]):

@@ -105,8 +105,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check_inputs(cfg) -> None:
+    from feature_store.fsio import store_problem
+
     if not cfg.input:
         raise UserError("name the inputs: --input GLOB (or input: in --config)")
+    problem = store_problem(cfg.store, create=True)  # the cycle's ETL makes a missing one
+    if problem:
+        raise UserError(problem)
 
 
 def _retrain(args: argparse.Namespace) -> int:

@@ -67,13 +67,16 @@ def run(args: argparse.Namespace) -> int:
     except (ValidationError, ValueError) as exc:
         print(f"drivecast serve: {_first_line(exc)}", file=sys.stderr)
         return 2
-    for what, path, how in (
-        ("feature store", settings.store, "drivecast etl"),
-        ("model registry", settings.models_dir, "drivecast train"),
-    ):
-        if not os.path.isdir(path):
-            print(f"drivecast serve: no {what} at {path} (make one with {how})", file=sys.stderr)
-            return 2
+    from feature_store.fsio import store_problem
+
+    problem = store_problem(settings.store, local_only=True)
+    if problem:
+        print(f"drivecast serve: {problem}", file=sys.stderr)
+        return 2
+    if not os.path.isdir(settings.models_dir):
+        print(f"drivecast serve: no model registry at {settings.models_dir} (make one with "
+              "drivecast train)", file=sys.stderr)  # fmt: skip
+        return 2
     # Before torch (and LightGBM) load OpenMP: a request runs on a pool thread, and OpenMP's
     # default team per thread (all cores, spin-waiting) made a 2 ms forward take 5-11 ms there.
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):

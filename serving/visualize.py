@@ -26,7 +26,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from feature_store import catalog
+from feature_store import catalog, fsio
 from serving.video import VideoError, VideoWriter, contact_sheet, write_png
 
 DEFAULT_STORE = os.path.join("data", "store")
@@ -387,8 +387,9 @@ def run(args: argparse.Namespace) -> int:
             raise VisualizeError("give --out FILE.mp4 and/or --png FILE.png")
         if args.out is not None and os.path.splitext(args.out)[1].lower() not in (".mp4", ".webm"):
             raise VisualizeError(f"--out must end in .mp4 or .webm, got {args.out!r}")
-        if not os.path.isdir(args.store):
-            raise VisualizeError(f"store {args.store!r} does not exist (make it: drivecast etl)")
+        problem = fsio.store_problem(args.store, local_only=True)
+        if problem:
+            raise VisualizeError(problem)
         with catalog.connect(args.store) as con:
             series = load_series(con, args.segment, args.camera, args.model)
         for note in series.notes:

@@ -256,9 +256,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _check_store(store: str, verb: str, frames: bool = True) -> None:
-    from feature_store.dataset_cli import store_problem
+    from feature_store.fsio import store_problem
+    from feature_store.schema import FRAMES
 
-    problem = store_problem(store, frames)
+    problem = store_problem(store, FRAMES.name if frames else None)
     if problem:
         raise UserError(problem)
 

@@ -1,0 +1,66 @@
+"""Every verb that opens a store says what is wrong with it in the same words
+(feature_store.fsio.store_problem): one line on stderr, exit 2."""
+
+from __future__ import annotations
+
+import signal
+
+import pytest
+
+from drivecast.cli import main
+from feature_store.fsio import store_problem
+
+VERBS = {
+    "sql": ["sql", "SELECT 1"],
+    "dataset build": ["dataset", "build"],
+    "dataset list": ["dataset", "list"],
+    "train": ["train", "--quick"],
+    "evaluate": ["evaluate"],
+    "report": ["report"],
+    "serve": ["serve", "--port", "0"],
+    "visualize": ["visualize", "--segment", "s", "--out", "x.mp4"],
+    "retrain": ["retrain", "--input", "none/*.tar", "--quick"],
+}
+MAKES_ITS_STORE = {"retrain"}  # a missing store is made by the cycle's ETL
+
+
+def run(argv: list[str], capsys) -> tuple[int, str]:
+    handler = signal.getsignal(signal.SIGTERM)  # retrain sets its own
+    try:
+        code = main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, handler)
+    return code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("verb", sorted(VERBS))
+@pytest.mark.parametrize("what", ["missing", "a file"])
+def test_every_verb_names_a_bad_store_in_the_same_words(verb, what, tmp_path, capsys):
+    store = str(tmp_path / "store")
+    if what == "a file":
+        (tmp_path / "store").write_text("not a store")
+    elif verb in MAKES_ITS_STORE:
+        pytest.skip(f"{verb} makes a missing store")
+    argv = [*VERBS[verb], "--store", store]
+    if verb not in ("sql", "dataset build", "dataset list", "visualize"):
+        argv += ["--models-dir", str(tmp_path / "models")]
+    code, err = run(argv, capsys)
+    assert code == 2 and err.count("\n") == 1, err
+    assert store_problem(store) in err
+
+
+def test_the_problems():
+    assert store_problem("s3://bucket/store", local_only=True).startswith(
+        "the store s3://bucket/store is on object storage"
+    )
+    assert store_problem("s3://bucket/store", create=True) is None
+
+
+def test_a_table_holding_no_files_is_named(tmp_path):
+    store = tmp_path / "st[or]e"  # glob characters are taken as they are
+    (store / "frames" / "split=training").mkdir(parents=True)
+    assert "holds no frames" in store_problem(str(store), "frames")
+    (store / "frames" / "split=training" / "a.parquet").write_bytes(b"")
+    assert store_problem(str(store), "frames") is None
+    assert store_problem(f"file://{store}", "frames") is None
+    assert store_problem(str(tmp_path / "nothing"), create=True) is None
