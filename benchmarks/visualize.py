@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from feature_store import camera
+from feature_store.schema import CAMERAS
 from serving import visualize as vz
 from serving.video import VideoWriter
 
@@ -83,7 +84,7 @@ def rig() -> camera.Calibrations:
         np.cos(yaws), -np.sin(yaws), np.sin(yaws), np.cos(yaws))  # fmt: skip
     ext[:, :3, 3] = [1.5, 0.0, 2.1]
     intr = np.tile([2083.0, 2083.0, 957.0, 650.0, 0.045, -0.34, 0.0007, -0.0002, 0.0], (5, 1))
-    names = np.array(["FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT"], object)
+    names = np.array(CAMERAS, object)
     heights = np.array([1280, 1280, 1280, 886, 886])
     return camera.Calibrations(names, intr, ext, np.full(5, 1920), heights)
 

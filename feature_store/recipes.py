@@ -56,10 +56,7 @@ from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 from feature_store.features import PAPER_FEATURES, PAPER_TARGETS
-from feature_store.schema import EMBEDDINGS, FRAMES, Table
-
-# Camera names as in the Waymo CameraName enum (cameras are picked by name, never by position).
-CAMERAS = ("FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT")
+from feature_store.schema import CAMERAS, EMBEDDINGS, FRAMES, Table
 
 # Feature groups.
 PAPER, PAPER_TARGET = "paper", "paper_target"

@@ -84,6 +84,10 @@ def _vec(prefix: str, what: str, unit: str, frame: str, axes: str = "xyz") -> tu
 STRING, INT64, INT32, BOOL = pa.string(), pa.int64(), pa.int32(), pa.bool_()
 # Label.Type of the Waymo format (docs/waymo-format.md), without the TYPE_ prefix, by code.
 LABEL_TYPES = ("UNKNOWN", "VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST")
+# The cameras: CameraName.Name of the Waymo format without UNKNOWN, in the enum's order, the
+# names the ``camera`` columns hold. Typed here because the store imports no pipeline;
+# tests/pipelines/waymo/test_proto.py checks them against the proto's enum.
+CAMERAS = ("FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT")
 
 SEGMENT = Column("segment", STRING, "the segment's context name")
 TIMESTAMP = Column("timestamp_micros", INT64, "frame timestamp", "us")

@@ -58,7 +58,6 @@ from pipelines.dead_letters import (
     write_letters,
 )
 from pipelines.failures import describe, is_environmental
-from pipelines.waymo.records import CAMERA_ENUM
 from pipelines.waymo.sources import SegmentSource
 from pipelines.work_items import StageConfig, source_split
 
@@ -79,8 +78,6 @@ SEGMENT_TABLES = (
     schema.CALIBRATIONS,
     schema.CAMERA_BOXES,
 )
-# Every camera name (the enum wrapper is not iterable itself).
-CAMERAS = tuple(n for n in CAMERA_ENUM.keys() if n != "UNKNOWN")  # noqa: SIM118
 
 
 @dataclass
@@ -261,7 +258,7 @@ def _write(
         for path in fstore.segment_files(cfg.store, table, outcome.segment):
             if path not in written:
                 fsio.remove(path)
-    for camera in CAMERAS:
+    for camera in schema.CAMERAS:
         clear_letters(cfg.store, images_letters_name(outcome.segment, camera))
     if letters_file is not None:
         written.discard(letters_file.path)

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 from feature_store import fsio
 from feature_store import store as fstore
+from feature_store.schema import CAMERAS
 from pipelines.config import ETLConfig
 from pipelines.dead_letters import WHOLE_FILE, dead_letter, embed_letters_name, read_letters
 from pipelines.ledger import FAILED, is_done
@@ -35,7 +36,7 @@ from pipelines.work_items import EmbedUnit, SegmentWork, fallback_name
 CAMERA_CHOICES = {
     "none": (),
     "FRONT": ("FRONT",),
-    "all": ("FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT"),
+    "all": CAMERAS,
 }
 _IDENTITY_FIELDS = ("context", "timestamp_micros")
 _PEEK_THREADS = 8  # peeks are I/O (one record each, maybe in object storage)

@@ -13,8 +13,8 @@ from typing import Annotated, Any, Literal
 import pyarrow as pa
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, create_model
 
-from feature_store.recipes import CAMERAS, FEATURES
-from feature_store.schema import FRAMES
+from feature_store.recipes import FEATURES
+from feature_store.schema import CAMERAS, FRAMES
 
 # A finite number: NaN and inf are refused (422), as are strings and booleans (strict).
 Number = Annotated[float, Field(strict=True, allow_inf_nan=False)]

@@ -5,7 +5,7 @@ Everything an epoch reads lives in a few tensors built here, once:
 - per split: ``x`` (W, T, F) normalised inputs, ``y`` (W, P, K) targets in m/s^2 (unscaled),
   ``obs`` (W, T) int64 rows of the dataset's ``frame_keys`` of each window's observed frames;
 - per frame (rows of ``frame_keys``): ``emb`` (N, C, D) float32 embeddings of C cameras in the
-  fixed order of ``feature_store.recipes.CAMERAS`` (standardised with statistics of the
+  fixed order of ``feature_store.schema.CAMERAS`` (standardised with statistics of the
   training frames), and ``img`` (N, 3, H, W) uint8 FRONT previews resized to one size.
 
 Wide embeddings (a ResNet's 512 or 2048) are reduced once, here, to ``EMB_COMPONENTS``
@@ -37,7 +37,8 @@ from torch import Tensor
 
 from feature_store import catalog
 from feature_store.datasets import BuiltDataset
-from feature_store.recipes import CAMERAS, DATASET_SPLITS
+from feature_store.recipes import DATASET_SPLITS
+from feature_store.schema import CAMERAS
 from training.models import Normalizer
 
 EMB_COMPONENTS = 64  # embeddings wider than this are reduced to this many principal components

@@ -15,15 +15,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# Camera names and their enum values (CameraName.Name in the proto).
-CAMERA_NAMES: dict[int, str] = {
-    1: "FRONT",
-    2: "FRONT_LEFT",
-    3: "FRONT_RIGHT",
-    4: "SIDE_LEFT",
-    5: "SIDE_RIGHT",
-}
-CAMERA_IDS: dict[str, int] = {v: k for k, v in CAMERA_NAMES.items()}
+from feature_store.schema import CAMERAS
+from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName
+
+# Camera names and their enum values (CameraName.Name in the proto), in enum order.
+CAMERA_IDS: dict[str, int] = {name: CameraName.Name.Value(name) for name in CAMERAS}
+CAMERA_NAMES: dict[int, str] = {v: k for k, v in CAMERA_IDS.items()}
 
 FULL_WIDTH = 1920
 FULL_HEIGHT = {

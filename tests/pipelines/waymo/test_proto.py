@@ -12,6 +12,7 @@ from google.protobuf import descriptor_pb2, unknown_fields
 from google.protobuf.descriptor import FieldDescriptor
 from grpc_tools import protoc
 
+from feature_store.schema import CAMERAS
 from pipelines.waymo.protos import drivecast_waymo_pb2 as pb
 
 PROTOS = Path(pb.__file__).parent
@@ -335,6 +336,12 @@ def test_message_and_enum_references():
     for message_name, field_name in [("CameraImage", "name"), ("CameraCalibration", "name")]:
         field = _message(message_name).fields_by_name[field_name]
         assert field.enum_type.full_name == _PACKAGE + "CameraName.Name"
+
+
+def test_the_stores_camera_names_are_the_protos():
+    """feature_store imports no pipeline, so it types the names once: they must be the enum's."""
+    assert CAMERAS == tuple(v.name for v in pb.CameraName.Name.DESCRIPTOR.values[1:])
+    assert pb.CameraName.Name.DESCRIPTOR.values[0].name == "UNKNOWN"
 
 
 @pytest.mark.parametrize("enum_name", sorted(ENUMS))
