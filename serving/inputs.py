@@ -72,7 +72,7 @@ def check_features(present: set[str], p: Predictor, loc: tuple, errors: list) ->
     """Missing and unknown features of one instance (or one session frame)."""
     if "x" in p.model_inputs and present == p.input_set:  # the usual request: one set compare
         return
-    label = f"{p.name}:{p.version}"
+    label = _label(p)
     if "x" not in p.model_inputs:
         for name in sorted(present):
             errors.append(problem((*loc, name), f"{label} reads no features", "extra_forbidden"))
@@ -114,6 +114,60 @@ def _series_length(values: list[list[float]], p: Predictor, loc: tuple, errors: 
     return length
 
 
+def _label(p: Predictor) -> str:
+    return f"{p.name}:{p.version}"
+
+
+def camera_inputs(
+    emb: dict[str, Any] | None, img: dict[str, Any] | None, p: Predictor, loc: tuple,
+    errors: list,
+) -> list[tuple[int, str, str, Any]]:  # fmt: skip
+    """The camera inputs of one ``:predict`` instance or one session frame, checked against the
+    model: none for a model that reads no camera; only the cameras it reads, each as
+    embeddings or as images, not both; images only where this server can embed them; an image
+    model, images only. ``emb`` and ``img`` map a camera to what was given for it (None: the
+    field is absent). Returns ``(position in p.cameras, camera, field, given)`` for each camera
+    the model reads that was given as it can take it; every other problem goes to ``errors``."""
+    if not p.cameras:
+        for f, given in zip(CAMERA_FIELDS, (emb, img), strict=True):
+            if given is not None:
+                errors.append(problem((*loc, f), f"{_label(p)} takes no camera input"))
+        return []
+    emb, img = emb or {}, img or {}
+    for f, given in zip(CAMERA_FIELDS, (emb, img), strict=True):
+        for cam in sorted(set(given) - set(p.cameras)):
+            errors.append(problem((*loc, f, cam), f"{_label(p)} reads cameras {list(p.cameras)}"))
+    image_model = "img" in p.model_inputs
+    if image_model and emb:
+        errors.append(problem((*loc, "embeddings"), f"{_label(p)} reads the FRONT image: send "
+                              "images"))  # fmt: skip
+    out = []
+    for c, cam in enumerate(p.cameras):
+        if cam in emb and cam in img:
+            errors.append(problem((*loc, "images", cam), "give embeddings or images, not both"))
+            continue
+        field = "images" if cam in img or image_model else "embeddings"
+        given = img.get(cam) if field == "images" else emb.get(cam)
+        if given is None:
+            errors.append(problem((*loc, "embeddings", cam), f"missing: {_label(p)} reads camera "
+                                  f"{cam} (embeddings or images)", "missing"))  # fmt: skip
+        elif field == "images" and p.images_unavailable:
+            errors.append(problem((*loc, field, cam), f"this server cannot embed images for "
+                                  f"{_label(p)}: {p.images_unavailable}"))  # fmt: skip
+        else:
+            out.append((c, cam, field, given))
+    return out
+
+
+def check_vector(vector: list[float], p: Predictor, loc: tuple, errors: list) -> bool:
+    """Whether one raw camera vector has the width of the model's embedding model."""
+    if len(vector) == p.emb_dim:
+        return True
+    errors.append(problem(loc, f"{len(vector)} numbers; {_label(p)}'s embedding model gives "
+                          f"{p.emb_dim}", "wrong_length"))  # fmt: skip
+    return False
+
+
 def _camera_inputs(
     inst: Any, row: int, length: int, p: Predictor, loc: tuple, errors: list,
     vectors: np.ndarray | None, jpegs: list[_Jpeg],
@@ -121,35 +175,9 @@ def _camera_inputs(
     """Check one instance's embeddings/images; fill ``vectors`` (past, C, D) or queue JPEGs."""
     if not p.cameras and inst.embeddings is None and inst.images is None:
         return
-    emb = inst.embeddings or {}
-    img = inst.images or {}
-    label = f"{p.name}:{p.version}"
-    if not p.cameras:
-        for f in CAMERA_FIELDS:
-            if getattr(inst, f) is not None:
-                errors.append(problem((*loc, f), f"{label} takes no camera input"))
-        return
-    for f, given in (("embeddings", emb), ("images", img)):
-        for cam in sorted(set(given) - set(p.cameras)):
-            errors.append(problem((*loc, f, cam), f"{label} reads cameras {list(p.cameras)}"))
     image_model = "img" in p.model_inputs
-    if image_model and emb:
-        errors.append(problem((*loc, "embeddings"), f"{label} reads the FRONT image: send images"))
-    for c, cam in enumerate(p.cameras):
-        if cam in emb and cam in img:
-            errors.append(problem((*loc, "images", cam), "give embeddings or images, not both"))
-            continue
-        field = "images" if cam in img or image_model else "embeddings"
-        frames = img.get(cam) if field == "images" else emb.get(cam)
+    for c, cam, field, frames in camera_inputs(inst.embeddings, inst.images, p, loc, errors):
         where = (*loc, field, cam)
-        if frames is None:
-            errors.append(problem((*loc, "embeddings", cam), f"missing: {label} reads camera "
-                                  f"{cam} (embeddings or images)", "missing"))  # fmt: skip
-            continue
-        if field == "images" and p.images_unavailable:
-            errors.append(problem(where, f"this server cannot embed images for {label}: "
-                                  f"{p.images_unavailable}"))  # fmt: skip
-            continue
         want = 1 if image_model else p.past
         allowed = {want, length} if length and not image_model else {want}
         if len(frames) not in allowed and not (image_model and frames):
@@ -165,15 +193,7 @@ def _camera_inputs(
                 data = decode_b64(item, (*where, first + j), errors)
                 name = ".".join(map(str, (*where, first + j)))
                 jpegs.append(_Jpeg(row, c, j, data, name))
-            elif len(item) != p.emb_dim:
-                errors.append(
-                    problem(
-                        (*where, first + j),
-                        f"{len(item)} numbers; {label}'s embedding model gives {p.emb_dim}",
-                        "wrong_length",
-                    )
-                )
-            elif vectors is not None:
+            elif check_vector(item, p, (*where, first + j), errors) and vectors is not None:
                 vectors[j, c] = item
 
 

@@ -7,7 +7,15 @@ from fastapi import APIRouter, HTTPException, Response
 
 from serving.deps import Served, StateDep, find_slot
 from serving.describe import model_ref, predictions
-from serving.inputs import Arrays, InputError, check_features, decode_b64, problem
+from serving.inputs import (
+    Arrays,
+    InputError,
+    camera_inputs,
+    check_features,
+    check_vector,
+    decode_b64,
+    problem,
+)
 from serving.predictor import Predictor, smooth
 from serving.routes.models import offload_if_large, run_forward
 from serving.schemas import (
@@ -64,36 +72,19 @@ def _frame(body: SessionFrame, s: VehicleSession, p: Predictor) -> Frame:
     if p.embedding_model_id != s.embedding_model_id:
         raise SessionConflict("the served model now reads other camera vectors: open a new session")
     vectors: dict[str, np.ndarray] = {}
-    emb, img = body.embeddings or {}, body.images or {}
+    jpegs, names, cams = [], [], []
     if "img" in p.model_inputs:
         errors.append(problem(("body", "images"), f"{p.name} is an image model: use :predict"))
-    elif not p.cameras and (emb or img):
-        errors.append(problem(("body", "embeddings"), f"{p.name} takes no camera input"))
-    jpegs, names, cams = [], [], []
-    for cam in p.cameras if "emb" in p.model_inputs else ():
-        if cam in emb:
-            if len(emb[cam]) != p.emb_dim:
-                errors.append(
-                    problem(
-                        ("body", "embeddings", cam),
-                        f"{len(emb[cam])} numbers, not {p.emb_dim}",
-                        "wrong_length",
-                    )
-                )
-            vectors[cam] = np.asarray(emb[cam], np.float32)
-        elif cam in img and not p.images_unavailable:
-            jpegs.append(decode_b64(img[cam], ("body", "images", cam), errors))
-            names.append(f"body.images.{cam}")
-            cams.append(cam)
-        else:
-            errors.append(problem(("body", "embeddings", cam), f"missing: {p.name} reads {cam} "
-                                  f"({p.images_unavailable or 'embeddings or images'})",
-                                  "missing"))  # fmt: skip
-    for field, given in (("embeddings", emb), ("images", img)):
-        for cam in sorted(set(given) - set(p.cameras)):
-            errors.append(
-                problem(("body", field, cam), f"{p.name} reads cameras {list(p.cameras)}")
-            )
+    else:
+        for _, cam, field, given in camera_inputs(body.embeddings, body.images, p, ("body",),
+                                                  errors):  # fmt: skip
+            where = ("body", field, cam)
+            if field == "images":
+                jpegs.append(decode_b64(given, where, errors))
+                names.append(".".join(where))
+                cams.append(cam)
+            elif check_vector(given, p, where, errors):
+                vectors[cam] = np.asarray(given, np.float32)
     if errors:
         raise InputError(errors)
     if jpegs:

@@ -9,7 +9,7 @@ import httpx
 import numpy as np
 import pytest
 from serving_server import pinned, running, settings_for
-from serving_windows import table_windows
+from serving_windows import store_instances, table_windows
 
 from feature_store import catalog
 from serving.client import Client, ServingError
@@ -99,6 +99,40 @@ def test_time_order_gaps_and_bad_frames(world, server):
         with pytest.raises(ServingError) as err:
             c.append_frame("no-such-session", gap + 100_000, frames[4]["features"])
         assert err.value.status == 404
+
+
+def test_camera_mistakes_read_as_they_do_for_predict(world, server):
+    """A session frame's camera inputs are checked as a :predict instance's (one check): the
+    same mistake gets the same message, at the same field."""
+    entry = world.entries["lstm_front"]
+    meta = entry.meta()
+    w = table_windows(world.store, entry).take([0])
+    inst = store_instances(world.store, w, entry)[0]
+    f = _segment_frames(world.store, str(w.segment[0]), meta["feature_names"],
+                        meta["embedding_model_id"])[0]  # fmt: skip
+    vec, vectors = f["embeddings"]["FRONT"], inst["embeddings"]["FRONT"]
+    jpeg = "bm90IGEganBlZw=="
+    mistakes = {  # (session frame's embeddings, images), (instance's embeddings, images)
+        "short": (({"FRONT": vec[:-1]}, None), ({"FRONT": [*vectors[:-1], vec[:-1]]}, None)),
+        "both": (({"FRONT": vec}, {"FRONT": jpeg}), ({"FRONT": vectors}, {"FRONT": [jpeg]})),
+        "unread camera": (({"FRONT": vec, "SIDE_LEFT": vec}, None),
+                          ({"FRONT": vectors, "SIDE_LEFT": vectors}, None)),
+        "missing": ((None, None), (None, None)),
+    }  # fmt: skip
+    with Client(server) as c:
+        s = c.open_session(entry.name)
+        for what, ((emb, img), (inst_emb, inst_img)) in mistakes.items():
+            with pytest.raises(ServingError) as err:
+                c.append_frame(s.session_id, f["timestamp_micros"], f["features"], emb, img)
+            assert err.value.status == 422, what
+            session = [(d["loc"][1:], d["msg"]) for d in err.value.detail]
+            body = {k: v for k, v in inst.items() if k not in ("embeddings", "images")}
+            body |= {k: v for k, v in (("embeddings", inst_emb), ("images", inst_img)) if v}
+            r = httpx.post(f"{server}/v1/models/{entry.name}:predict",
+                           json={"instances": [body]}, timeout=60)  # fmt: skip
+            assert r.status_code == 422, (what, r.text)
+            predicted = [(d["loc"][3:6], d["msg"]) for d in r.json()["detail"]]
+            assert session == [(loc[:2], msg) for loc, msg in predicted], what
 
 
 def test_sessions_expire_and_are_bounded(world):
