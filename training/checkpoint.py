@@ -3,8 +3,8 @@
 A checkpoint is a ``torch.save`` dict, readable with ``torch.load(weights_only=True)``:
 
 - ``format`` / ``format_version``: ``"drivecast-checkpoint"`` / 1.
-- ``kind``: ``"torch"`` (a ``build_model`` model), ``"tree"`` (a ``TreeBaseline``), ``"idm"`` or
-  ``"trivial"`` (a ``TrivialBaseline``: persist or zero).
+- ``kind`` (training/kinds.py): ``"torch"`` (a ``build_model`` model), ``"tree"`` (a
+  ``TreeBaseline``), ``"idm"`` or ``"trivial"`` (a ``TrivialBaseline``: persist or zero).
 - ``arch``: the model's resolved constructor arguments, ``{"name": ..., ...}``; for torch
   models ``build_model(**arch)`` rebuilds the module, so no outside config is needed.
 - ``state``: torch: the ``state_dict``; tree: the joblib bytes as a uint8 tensor; idm: its
@@ -23,16 +23,12 @@ from collections.abc import Mapping
 from typing import Any
 
 import torch
-from torch import nn
 
-from training.baselines import TreeBaseline
-from training.idm import IDM
-from training.models import Normalizer, build_model
-from training.trivial import TrivialBaseline
+from training.kinds import BY_NAME, Model, kind_of
+from training.models import Normalizer
 
 FORMAT = "drivecast-checkpoint"
 FORMAT_VERSION = 1
-Model = nn.Module | TreeBaseline | IDM | TrivialBaseline
 Normalizers = Normalizer | Mapping[str, Normalizer] | None
 
 
@@ -55,19 +51,10 @@ def save_checkpoint(
         json.dumps(arch)
     except TypeError as exc:
         raise TypeError(f"arch and meta must be JSON-able: {exc}") from exc
-    if isinstance(model, nn.Module):
-        kind, state = "torch", model.state_dict()
-        _check_rebuilds(arch, state)
-    elif isinstance(model, TreeBaseline):
-        kind, state = "tree", torch.frombuffer(bytearray(model.to_bytes()), dtype=torch.uint8)
-    elif isinstance(model, IDM):
-        kind, state = "idm", model.state_dict()
-    elif isinstance(model, TrivialBaseline):
-        kind, state = "trivial", {}
-    else:
-        raise TypeError(f"cannot checkpoint a {type(model).__name__}")
+    kind = kind_of(model)
+    state = kind.state(model, arch)
     torch.save(
-        {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": kind, "arch": arch,
+        {"format": FORMAT, "format_version": FORMAT_VERSION, "kind": kind.name, "arch": arch,
          "state": state, "normalizer": _normalizer_state(normalizer), "meta": meta,
          "torch_version": str(torch.__version__)},
         path,
@@ -84,29 +71,10 @@ def load_checkpoint(
     if ckpt["format_version"] != FORMAT_VERSION:
         raise ValueError(f"{os.fspath(path)}: format version {ckpt['format_version']}, "
                          f"this code reads {FORMAT_VERSION}")  # fmt: skip
-    arch, state = dict(ckpt["arch"]), ckpt["state"]
-    if ckpt["kind"] == "torch":
-        model: Model = build_model(**arch)
-        model.load_state_dict(state)
-        model.eval()
-    elif ckpt["kind"] == "tree":
-        model = TreeBaseline.from_bytes(state.numpy().tobytes())
-    elif ckpt["kind"] == "idm":
-        model = IDM.from_state_dict(arch, state)
-    elif ckpt["kind"] == "trivial":
-        model = TrivialBaseline.from_arch(arch)
-    else:
+    if ckpt["kind"] not in BY_NAME:
         raise ValueError(f"{os.fspath(path)}: unknown model kind {ckpt['kind']!r}")
+    model = BY_NAME[ckpt["kind"]].rebuild(dict(ckpt["arch"]), ckpt["state"])
     return model, _normalizer_from_state(ckpt["normalizer"]), dict(ckpt["meta"])
-
-
-def _check_rebuilds(arch: dict[str, Any], state: Mapping[str, torch.Tensor]) -> None:
-    rebuilt = build_model(**arch).state_dict()
-    want = {k: tuple(v.shape) for k, v in state.items()}
-    got = {k: tuple(v.shape) for k, v in rebuilt.items()}
-    if want != got:
-        diff = sorted(set(want.items()) ^ set(got.items()))[:5]
-        raise ValueError(f"arch {arch} does not rebuild this model; first differences: {diff}")
 
 
 def _normalizer_state(normalizer: Normalizers) -> dict[str, Any] | None:

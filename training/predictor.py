@@ -28,12 +28,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from training.baselines import TreeBaseline
-from training.checkpoint import Model, load_checkpoint
+from training.checkpoint import load_checkpoint
 from training.data import EmbeddingPrep, Tensors
-from training.idm import IDM, idm_predict
+from training.kinds import Kind, Model, kind_of
 from training.models import Normalizer
-from training.trivial import TrivialBaseline
 
 _BATCH = 512
 
@@ -50,22 +48,18 @@ class Predictor:
     name: str = ""
     version: str = ""
     _inputs: tuple[str, ...] = field(default=(), init=False)
+    _kind: Kind = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._inputs = tuple(getattr(self.model, "inputs", ("x",)))
+        self._kind = kind_of(self.model)
 
     # ------------------------------------------------------------------------ description
 
     @property
     def kind(self) -> str:
-        """``torch`` | ``tree`` | ``idm`` | ``trivial``."""
-        if isinstance(self.model, TreeBaseline):
-            return "tree"
-        if isinstance(self.model, IDM):
-            return "idm"
-        if isinstance(self.model, TrivialBaseline):
-            return "trivial"
-        return "torch"
+        """``torch`` | ``tree`` | ``idm`` | ``trivial`` (training/kinds.py)."""
+        return self._kind.name
 
     @property
     def feature_names(self) -> list[str]:
@@ -134,8 +128,8 @@ class Predictor:
             raise ValueError(
                 f"x_raw must be (B, {self.past}, {len(self.feature_names)}), got {x_raw.shape}"
             )
-        if self.kind != "torch":
-            return self._numpy(x_raw)
+        if self._kind.predict is not None:
+            return self._kind.predict(self.model, x_raw, self.x_norm, self.meta)
         batch: dict[str, torch.Tensor] = {"x": torch.from_numpy(self.x_norm.transform(x_raw))}
         if "emb" in self.inputs:
             if emb is None:
@@ -150,20 +144,13 @@ class Predictor:
     def predict_split(self, t: Tensors, split: str) -> np.ndarray:
         """Predictions over ``split`` of tensors built with this predictor's normalisers."""
         s = t.splits[split]
-        if self.kind != "torch":
-            return self._numpy(s.x_raw)
+        if self._kind.predict is not None:
+            return self._kind.predict(self.model, s.x_raw, self.x_norm, self.meta)
         out = [np.zeros((0, self.future, len(self.target_names)), np.float32)]
         for start in range(0, len(s), _BATCH):
             idx = torch.arange(start, min(start + _BATCH, len(s)))
             out.append(self._forward(t.batch(split, idx, self.inputs)))
         return np.concatenate(out)
-
-    def _numpy(self, x_raw: np.ndarray) -> np.ndarray:
-        if isinstance(self.model, TrivialBaseline):
-            return self.model.predict(x_raw)
-        if isinstance(self.model, IDM):
-            return idm_predict(self.model, self.recipe, self.feature_names, x_raw)
-        return self.model.predict(self.x_norm.transform(x_raw))  # trees read normalised x
 
     def _forward(self, batch: dict[str, torch.Tensor]) -> np.ndarray:
         self.model.eval()
