@@ -30,11 +30,11 @@ Every cycle writes its row as ``running`` first; the next cycle marks a row left
 killed one ``failed``, naming the step it was in. A stop request (``StopFlag``, set by SIGTERM
 in the CLI and the scheduler) ends the cycle at the next step boundary, recorded as failed.
 
-Test hook: ``DRIVECAST_CYCLE_PAUSE=<point>[,<point>][:<seconds>]`` makes the cycle announce
-``paused at <point>`` on stderr and wait there (default 300 s, or until a stop request), so a
-test can kill it at a known point. Points: the steps above, ``trained:<model>`` after each
-challenger is registered, ``evaluated:champion``, ``promote:pending`` (the commit written, not
-yet applied).
+``run_cycle(..., on_boundary=f)`` calls ``f(point, run, stop)`` at every step boundary (a test
+pauses the cycle there to kill it at a known point: tests/helpers/paused_retrain.py). Points:
+the steps above, ``trained:<model>`` after each challenger is registered,
+``evaluated:champion``, ``promote:pending`` (the commit written, not yet applied). A stop
+request is honoured before and after it.
 """
 
 from __future__ import annotations
@@ -42,10 +42,9 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from drivecast.version import code_version
@@ -68,8 +67,6 @@ from retraining.runs import (
 from training.registry import TRAINING_CODE, Entry, Registry
 
 log = logging.getLogger("drivecast.retrain")
-PAUSE_ENV = "DRIVECAST_CYCLE_PAUSE"
-PAUSE_DEFAULT_S = 300.0
 COMMIT = "commit.json"
 # Training settings that do not change what is trained (reuse ignores them).
 _RUN_ONLY_OPTIONS = frozenset({"models", "report_dir"})
@@ -101,28 +98,25 @@ class StopFlag:
         return self._event.wait(timeout)
 
 
-class _Control:
-    """Step boundaries: timing, the holder's current step, stop requests and the test hook."""
+# Called at each step boundary with the point, the run and the stop flag (module docstring).
+OnBoundary = Callable[[str, Run, StopFlag], None]
 
-    def __init__(self, run: Run, lock: CycleLock, stop: StopFlag) -> None:
+
+class _Control:
+    """Step boundaries: timing, the holder's current step, stop requests, ``on_boundary``."""
+
+    def __init__(
+        self, run: Run, lock: CycleLock, stop: StopFlag, on_boundary: OnBoundary | None = None
+    ) -> None:
         self.run, self.lock, self.stop = run, lock, stop
+        self.on_boundary = on_boundary
         self.current = "start"
-        spec = os.environ.get(PAUSE_ENV, "")
-        points, _, seconds = spec.rpartition(":")
-        try:  # a point may hold a colon (trained:lstm_12): the seconds are a number
-            self.pause_s = float(seconds)
-        except ValueError:
-            points, self.pause_s = spec, PAUSE_DEFAULT_S
-        self.pause_at = {p.strip() for p in points.split(",") if p.strip()}
 
     def boundary(self, point: str) -> None:
-        """Between steps: honour a stop request; pause here when the test hook asks."""
+        """Between steps: honour a stop request; call ``on_boundary``."""
         self._check(point)
-        if point in self.pause_at:
-            where = f"(run {self.run.run_id}, pid {os.getpid()})"
-            print(f"drivecast retrain: test hook {PAUSE_ENV}: paused at {point} {where}",
-                  file=sys.stderr, flush=True)  # fmt: skip
-            self.stop.wait(self.pause_s)
+        if self.on_boundary is not None:
+            self.on_boundary(point, self.run, self.stop)
             self._check(point)
 
     def _check(self, point: str) -> None:
@@ -144,7 +138,10 @@ class _Control:
 # --------------------------------------------------------------------------------- the cycle
 
 
-def run_cycle(cfg: CycleConfig, trigger: str = "manual", stop: StopFlag | None = None) -> Run:
+def run_cycle(
+    cfg: CycleConfig, trigger: str = "manual", stop: StopFlag | None = None,
+    on_boundary: OnBoundary | None = None,
+) -> Run:  # fmt: skip
     """Run one cycle (module docstring) and return its row. Raises CycleBusy when another
     cycle holds the registry; any failure inside the cycle is recorded in the row instead."""
     registry = Registry(cfg.models_dir)
@@ -154,7 +151,7 @@ def run_cycle(cfg: CycleConfig, trigger: str = "manual", stop: StopFlag | None =
         champion = registry.alias()
         run.champion_before = run.champion_after = champion.ref if champion else ""
         write_run(cfg.store, run)
-        ctl = _Control(run, lock, stop or StopFlag())
+        ctl = _Control(run, lock, stop or StopFlag(), on_boundary)
         log.info(f"run {run.run_id} ({trigger}): champion {run.champion_before or 'none'}")
         try:
             return _cycle(cfg, registry, run, ctl, champion)

@@ -16,30 +16,32 @@ import sys
 import time
 from pathlib import Path
 
+import paused_retrain
 import pytest
 from cycle_world import config_file, cycle_config, new_tar
 
 from drivecast.cli import main
 from feature_store.fsio import read_json
-from retraining.cycle import COMMIT, PAUSE_ENV, run_cycle
+from retraining.cycle import COMMIT, run_cycle
 from retraining.lock import CycleBusy, cycle_dir
 from retraining.runs import read_runs
 from training.registry import Registry
 
 pytestmark = pytest.mark.slow
 CHALLENGERS = ["lightgbm", "zero"]
+PAUSED_RETRAIN = str(Path(paused_retrain.__file__))
 
 
 class Cycle:
-    """A ``drivecast retrain --config`` subprocess, its stderr in a file."""
+    """A ``drivecast retrain --config`` subprocess, its stderr in a file; with ``pause``, one
+    that pauses at those step boundaries (tests/helpers/paused_retrain.py)."""
 
     def __init__(self, root: Path, pause: str | None = None) -> None:
         self.log = root / f"retrain-{time.monotonic_ns()}.log"
-        env = dict(os.environ) | ({PAUSE_ENV: pause} if pause else {})
-        cmd = [sys.executable, "-m", "drivecast", "retrain", "--config",
-               str(config_file(root, challengers=CHALLENGERS))]  # fmt: skip
+        verb = [PAUSED_RETRAIN, pause] if pause else ["-m", "drivecast", "retrain"]
+        cmd = [sys.executable, *verb, "--config", str(config_file(root, challengers=CHALLENGERS))]
         with open(self.log, "w") as err:
-            self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env)
+            self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
 
     def text(self) -> str:
         return self.log.read_text()
