@@ -1,7 +1,7 @@
 """Linear probes of the store's embeddings for the camera-only cues: does an encoder's FRONT
 vector tell whether each cue is on?
 
-    python docs/experiments/cue_probe.py STORE WORLD [WORLD ...] [--models-dir M] [--folds 5]
+    python benchmarks/experiments/cue_probe.py STORE WORLD [WORLD ...] [--models-dir M] [--folds 5]
 
 For every embedding model id in STORE (the ETL's, e.g. the seeded random ResNet18, full
 512-d; and ``storecnn-...`` vectors if the store holds any) and, with ``--models-dir``, the

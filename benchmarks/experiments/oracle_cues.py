@@ -1,7 +1,7 @@
 """Oracle gain of the camera-only cues: LightGBM on the numeric window, with and without the
 truth's cue flags appended, by grouped K-fold CV over the non-test segments.
 
-    python docs/experiments/oracle_cues.py WORK [--tars 10] [--segments-per-tar 6] [--folds 4]
+    python benchmarks/experiments/oracle_cues.py WORK [--tars 10] [--segments-per-tar 6] [--folds 4]
 
 Builds the *training* tars of the world ``drivecast synth --seed S --tars N
 --segments-per-tar M`` would write (the same segments, byte for byte in everything but the

@@ -1,6 +1,6 @@
 """Camera-channel dropout against lstm_12, judged on the validation split only (never test).
 
-    python docs/experiments/cam_dropout_val.py STORE MODELS_DIR resnet,cnnenc 0,0.3,0.6 0,1,2
+    python benchmarks/experiments/cam_dropout_val.py STORE MODELS_DIR resnet,cnnenc 0,0.3,0.6 0,1,2
 
 For each seed: lstm_12, then lstm_front on each embedding kind at each dropout rate, trained
 with the trainer's own ``fit`` (early-stopped on val) and scored by ``predict`` on val. The
@@ -16,12 +16,12 @@ import torch
 
 from training.config import TrainingConfig
 from training.models import build_model
-from training.session import Session
+from training.session import TrainingSession
 from training.train import fit, predict
 from training.trainers import arch_for
 
 
-def val_mae(session: Session, base: str, t, seed: int, **over) -> str:
+def val_mae(session: TrainingSession, base: str, t, seed: int, **over) -> str:
     o = session.config.model_copy(update={"train_seed": seed, **over})
     torch.manual_seed(seed)
     model = build_model(base, **arch_for(base, t, o))
@@ -37,7 +37,7 @@ def val_mae(session: Session, base: str, t, seed: int, **over) -> str:
 
 def main() -> None:
     store, models_dir, kinds, rates, seeds = sys.argv[1:6]
-    session = Session(TrainingConfig(store=store, models_dir=models_dir, threads=2))
+    session = TrainingSession(TrainingConfig(store=store, models_dir=models_dir, threads=2))
     t12, _, _ = session.tensors(0)
     for seed in map(int, seeds.split(",")):
         print(f"lstm_12 seed {seed}:", val_mae(session, "lstm_12", t12, seed), flush=True)

@@ -2,8 +2,8 @@
 95 % segment-bootstrap CI (2,000 resamples of the test segments): the report's own statistics
 (training/report.py, training/uncertainty.py), printed for the models named.
 
-    python docs/experiments/final_table.py STORE MODELS_DIR lstm_12,lightgbm,lstm_front
-    python docs/experiments/final_table.py STORE MODELS_DIR lstm_12,lightgbm --no-train
+    python benchmarks/experiments/final_table.py STORE MODELS_DIR lstm_12,lightgbm,lstm_front
+    python benchmarks/experiments/final_table.py STORE MODELS_DIR lstm_12,lightgbm --no-train
 
 ``lstm_12`` must be among the models; ``--no-train`` reads the latest registered versions.
 """
