@@ -45,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivecast.version import code_version
 from feature_store.datasets import load_dataset
 from pipelines.synthetic.policy import CUES
 from pipelines.synthetic.writer import read_truth, write_world
@@ -72,13 +73,10 @@ def blank_render(frame, road, rig, time_of_day, weather) -> dict[str, bytes]:
 
 
 def world_key(tars: int, per_tar: int, seed: int) -> str:
-    """A key of everything the world's numbers depend on: its arguments and the source of
-    ``pipelines/synthetic`` (and of the Waymo writer it uses)."""
-    root = Path(__file__).resolve().parents[2]
-    h = hashlib.sha256(json.dumps([tars, per_tar, seed]).encode())
-    for path in sorted((root / "pipelines" / "synthetic").glob("*.py")):
-        h.update(path.name.encode() + path.read_bytes())
-    return h.hexdigest()[:12]
+    """A key of everything the world's numbers depend on: its arguments and the code version
+    of ``pipelines/synthetic`` (and of the Waymo writer it uses)."""
+    what = [tars, per_tar, seed, code_version("pipelines.synthetic")]
+    return hashlib.sha256(json.dumps(what).encode()).hexdigest()[:12]
 
 
 def build(work: Path, tars: int, per_tar: int, seed: int) -> tuple[str, Path]:
