@@ -183,7 +183,7 @@ def test_video_key_changes_with_its_inputs_only(pages_world, monkeypatch, tmp_pa
         assert video_cache.video_key(store, seg, "FRONT", "lstm_12:v0002") == key
         assert video_cache.prediction_files(store, "lstm_12:v0001") == [str(v1)]
         # A rewritten file of the segment changes it.
-        (frames,) = [f for f in video_cache.fs.segment_files(store, video_cache.schema.FRAMES, seg)]
+        (frames,) = video_cache.fstore.segment_files(store, video_cache.schema.FRAMES, seg)
         fst = os.stat(frames)
         os.utime(frames, ns=(fst.st_atime_ns, fst.st_mtime_ns + 10**9))
         assert video_cache.video_key(store, seg, "FRONT", "lstm_12:v0002") != key
