@@ -33,17 +33,22 @@ def run(argv: list[str], capsys) -> tuple[int, str]:
     return code, capsys.readouterr().err
 
 
-@pytest.mark.parametrize("verb", sorted(VERBS))
-@pytest.mark.parametrize("what", ["missing", "a file"])
+CASES = [
+    (verb, what)
+    for verb in sorted(VERBS)
+    for what in ("missing", "a file")
+    if not (what == "missing" and verb in MAKES_ITS_STORE)
+]
+
+
+@pytest.mark.parametrize(("verb", "what"), CASES)
 def test_every_verb_names_a_bad_store_in_the_same_words(verb, what, tmp_path, capsys):
     store = str(tmp_path / "store")
     if what == "a file":
         (tmp_path / "store").write_text("not a store")
-    elif verb in MAKES_ITS_STORE:
-        pytest.skip(f"{verb} makes a missing store")
     argv = [*VERBS[verb], "--store", store]
     if verb not in ("sql", "dataset build", "dataset list", "visualize"):
-        argv += ["--models-dir", str(tmp_path / "models")]
+        argv += ["--models", str(tmp_path / "models")]
     code, err = run(argv, capsys)
     assert code == 2 and err.count("\n") == 1, err
     assert store_problem(store) in err
