@@ -4,10 +4,11 @@ Each verb lives in its own module, which exposes ``configure(parser)`` and ``run
 and keeps heavy imports (Beam, torch) inside ``run`` so that ``drivecast --help`` and light
 verbs stay fast.
 
-Handled here once for every verb: a closed standard output (``drivecast inspect ... | head -1``)
-ends the command quietly; Ctrl-C exits 130 with one line; an error that escapes a verb prints
-one line (``--debug`` prints the traceback instead). A verb reports a user's mistake itself,
-with one line on stderr and exit status 2.
+Handled here once for every verb, each error as one line ``drivecast VERB: message`` on stderr
+(drivecast/errors.py): a user's mistake (argparse's refusal, or a verb's ``UsageError``) exits
+2; a verb's ``RunFailed``, or an error that escapes a verb, exits 1; Ctrl-C exits 130. With
+``--debug`` the traceback is shown instead. A closed standard output
+(``drivecast inspect ... | head -1``) ends the command quietly.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import os
 import sys
 
 from drivecast import __version__
+from drivecast.errors import FAILURE, INTERRUPTED, USAGE, CommandError, line
 
 # verb -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -42,8 +44,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
 # Verbs that neither log nor call anything that does: logging is not configured for them, so the
 # ``logging`` package (~15 ms of imports) is never loaded (``inspect``'s start-up, issue 9).
 UNLOGGED_VERBS = frozenset({"inspect"})
-INTERRUPTED = 130
-INTERNAL_ERROR = 1
 BROKEN_PIPE = 141  # 128 + SIGPIPE
 
 
@@ -65,9 +65,20 @@ class _HelpFormatter(argparse.HelpFormatter):
         super().__init__(prog, indent_increment, max_help_position, (columns or 80) - 2)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser whose refusal is the one error form, one line (the usage is in
+    ``--help``), exit 2; every verb's subparsers are made of this class too."""
+
+    def error(self, message: str):
+        words = self.prog.split()
+        help_hint = f" (see {self.prog} --help)"
+        print(line(words[1] if len(words) > 1 else None, message + help_hint), file=sys.stderr)
+        sys.exit(USAGE)
+
+
 def build_parser(verb: str | None = None) -> argparse.ArgumentParser:
     """The parser; only ``verb``'s module is imported and configured (the others stay unloaded)."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="drivecast",
         description="drivecast: Waymo driving logs into a feature store and car-following models.",
         formatter_class=_HelpFormatter,
@@ -116,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     if verb not in UNLOGGED_VERBS:
         _configure_logging()  # before the verb's module is imported: it may log on import
     debug = "--debug" in argv[: next((i for i, a in enumerate(argv) if a in COMMANDS), len(argv))]
+    name = verb if verb in COMMANDS else None
     try:
         args = build_parser(verb if verb in COMMANDS else None).parse_args(argv)
         code = int(args._module.run(args) or 0)
@@ -129,16 +141,19 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         if debug:
             raise
-        print("interrupted", file=sys.stderr)
+        print(line(name, "interrupted"), file=sys.stderr)
         return INTERRUPTED
+    except CommandError as exc:
+        if debug:
+            raise
+        print(line(name, exc), file=sys.stderr)
+        return exc.code
     except Exception as exc:
         if debug:
             raise
-        print(
-            f"error: {type(exc).__name__}: {exc} (drivecast --debug ... shows the traceback)",
-            file=sys.stderr,
-        )
-        return INTERNAL_ERROR
+        message = f"{type(exc).__name__}: {exc} (drivecast --debug ... shows the traceback)"
+        print(line(name, message), file=sys.stderr)
+        return FAILURE
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ import argparse
 import sys
 from typing import TextIO
 
+from drivecast.errors import RunFailed, UsageError, positive_int
 from feature_store import fsio
 from feature_store.recipes import DATASET_SPLITS, DEFAULT_RECIPE, RECIPES
 from feature_store.schema import FRAMES
@@ -30,9 +31,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     build.add_argument(
         "--recipe", choices=sorted(RECIPES), default=DEFAULT_RECIPE, help="default: %(default)s"
     )
-    build.add_argument("--past", type=int, help="observed frames per window (recipe: 10)")
-    build.add_argument("--future", type=int, help="predicted frames per window (recipe: 5)")
-    build.add_argument("--stride", type=int, help="frames between window starts (recipe: 1)")
+    build.add_argument("--past", type=positive_int, help="observed frames per window (recipe: 10)")
+    build.add_argument(
+        "--future", type=positive_int, help="predicted frames per window (recipe: 5)"
+    )
+    build.add_argument(
+        "--stride", type=positive_int, help="frames between window starts (recipe: 1)"
+    )
     build.add_argument("--out", help="folder of dataset folders (default: STORE/datasets)")
     build.add_argument("--force", action="store_true", help="rebuild even if already built")
     ls = sub.add_parser("list", help="list the built datasets")
@@ -45,16 +50,15 @@ def _counts(counts: dict[str, int]) -> str:
 
 
 def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None = None) -> int:
-    """Run ``build`` or ``list``; 0 on success, 2 when the store is missing (or, for ``build``,
-    holds no frames), 1 on a build error (message on stderr)."""
+    """Run ``build`` or ``list``; 0 on success. UsageError (exit 2) when the store is missing
+    (or, for ``build``, holds no frames), RunFailed (exit 1) on a build error."""
     from feature_store import datasets  # DuckDB and numpy only when the verb runs
 
     out = out or sys.stdout
     err = err or sys.stderr
     problem = fsio.store_problem(args.store, FRAMES.name if args.action == "build" else None)
     if problem:
-        print(f"drivecast dataset {args.action}: {problem}", file=err)
-        return 2
+        raise UsageError(problem)
     if args.action == "list":
         found = datasets.list_datasets(args.store, args.out)
         for d in found:
@@ -68,23 +72,11 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
         ds = datasets.build_dataset(
             args.store, args.recipe, args.past, args.future, args.stride, args.out, args.force
         )
-    except (ValueError, RuntimeError) as exc:
-        print(f"error: {exc}", file=err)
-        return 1
+    except (ValueError, RuntimeError) as exc:  # the store's data do not make the dataset
+        raise RunFailed(exc) from None
     print(f"dataset {ds.dataset_id}{'  (reused)' if ds.reused else ''}", file=out)
     print(f"path {ds.path}", file=out)
     for split in DATASET_SPLITS:
         c = ds.manifest["counts"][split]
         print(f"{split} {c['windows']} windows ({c['segments']} segments)", file=out)
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Run the verb on its own (``python -m feature_store.dataset_cli``)."""
-    parser = argparse.ArgumentParser(prog="drivecast dataset", description=__doc__.splitlines()[0])
-    configure(parser)
-    return run(parser.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

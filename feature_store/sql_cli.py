@@ -21,19 +21,12 @@ import os
 import sys
 from typing import TextIO
 
+from drivecast.errors import UsageError, count
 from feature_store import catalog
 from feature_store.sql_format import FORMATS, MAX_ROWS, MAX_WIDTH, Settings
 from feature_store.sql_shell import QUERY_ERROR, Shell, run_statements
 
 DEFAULT_STORE = os.path.join("data", "store")
-USAGE_ERROR = 2
-
-
-def _count(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, not {value}")
-    return value
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -45,14 +38,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--max-rows",
-        type=_count,
+        type=count,
         default=MAX_ROWS,
         metavar="N",
         help="table format: rows shown, 0 for all (default: %(default)s)",
     )
     parser.add_argument(
         "--max-width",
-        type=_count,
+        type=count,
         default=MAX_WIDTH,
         metavar="N",
         help="table format: characters of a value shown, 0 for all (default: %(default)s)",
@@ -64,7 +57,7 @@ def store_problem(store_dir: str) -> str | None:
     from feature_store.fsio import store_problem
 
     problem = store_problem(store_dir)
-    return f"error: {problem}" if problem else None
+    return problem
 
 
 def empty_store_note(store_dir: str) -> str | None:
@@ -87,8 +80,7 @@ def run(args: argparse.Namespace) -> int:
     statement or a store that is not there."""
     problem = store_problem(args.store)
     if problem:
-        print(problem, file=sys.stderr)
-        return USAGE_ERROR
+        raise UsageError(problem)
     note = empty_store_note(args.store)
     if note:
         print(note, file=sys.stderr)
@@ -106,14 +98,3 @@ def run_query(store_dir: str, sql: str, settings: Settings | str, out: TextIO, e
         settings = Settings(settings)
     with catalog.connect_local(store_dir) as con:
         return 0 if run_statements(con, store_dir, sql, settings, out, err) else QUERY_ERROR
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Run the verb on its own (``python -m feature_store.sql_cli``)."""
-    parser = argparse.ArgumentParser(prog="drivecast sql", description=__doc__.splitlines()[0])
-    configure(parser)
-    return run(parser.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

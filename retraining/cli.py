@@ -16,6 +16,7 @@ import signal
 import sys
 from typing import Any
 
+from drivecast.errors import CommandError, RunFailed, positive_int
 from training.cli import MODELS_FLAGS, UserError, bind_verb, config_errors, dispatch
 
 VERBS = ("retrain", "schedule", "runs")
@@ -64,7 +65,8 @@ def _cycle_flags(parser: argparse.ArgumentParser) -> None:
 def _configure_runs(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
     ls = sub.add_parser("list", help="one line per retraining cycle, oldest first")
-    ls.add_argument("--last", type=int, default=None, help="only the last N runs")
+    ls.add_argument("--last", type=positive_int, default=None, metavar="N",
+                    help="only the last N runs, N >= 1 (default: all)")  # fmt: skip
     show = sub.add_parser("show", help="one run in full: reasons, metrics, steps")
     show.add_argument("run_id", metavar="RUN", help="a run id (or a unique prefix), or 'last'")
     for p in (ls, show):
@@ -139,11 +141,9 @@ def _retrain(args: argparse.Namespace) -> int:
     try:
         run = run_cycle(cfg, "manual", stop)
     except CycleBusy as exc:
-        print(f"drivecast retrain: {exc}", file=sys.stderr)
-        return BUSY
+        raise CommandError(exc, BUSY) from None
     if run.status == FAILED:
-        print(f"drivecast retrain: run {run.run_id} failed: {run.error}", file=sys.stderr)
-        return 1
+        raise RunFailed(f"run {run.run_id} failed: {run.error}")
     print(_summary(run))
     return 0
 
@@ -184,9 +184,13 @@ def run_rows(runs) -> list[tuple[str, ...]]:
 
 
 def _runs(args: argparse.Namespace) -> int:
+    from feature_store.fsio import store_problem
     from retraining.runs import read_runs
     from training.cli import format_table
 
+    problem = store_problem(args.store)
+    if problem:
+        raise UserError(problem)
     runs = read_runs(args.store)
     if args.action == "list":
         if not runs:

@@ -31,6 +31,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from drivecast.errors import UsageError
 from feature_store import catalog, fsio
 from serving.video import VideoError, VideoWriter, contact_sheet, write_png
 from training.cli import MODELS_FLAGS
@@ -47,7 +48,6 @@ from training.registry import (
 
 DEFAULT_STORE = os.path.join("data", "store")
 FPS = 10.0
-USER_ERROR = 2
 SIZE = (1280, 720)  # video width, height (even, 16-aligned)
 CAMERA_RECT = (0, 0, 640, 427)  # x, y, width, height in video pixels
 PANELS = {  # panel -> (x, y, width, height) in video pixels
@@ -67,7 +67,7 @@ TRUE_BGR, PRED_BGR = (34, 34, 34), (14, 127, 255)
 TRUE_HEX, PRED_HEX = "#222222", "#ff7f0e"
 
 
-class VisualizeError(ValueError):
+class VisualizeError(UsageError, ValueError):
     """A user's mistake (unknown segment, camera, model spec): one line, exit 2."""
 
 
@@ -434,7 +434,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Write the video; 0 on success, 2 (one line on stderr) for a user's mistake."""
+    """Write the video; 0 on success, VisualizeError (a UsageError: one line, exit 2) for a
+    user's mistake."""
     try:
         if args.out is None and args.png is None:
             raise VisualizeError("give --out FILE.mp4 and/or --png FILE.png")
@@ -449,9 +450,8 @@ def run(args: argparse.Namespace) -> int:
         for note in series.notes:
             print(f"note: {note}", file=sys.stderr)
         n = write_video(series, args.out, args.png)
-    except (VisualizeError, VideoError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return USER_ERROR
+    except VideoError as exc:
+        raise VisualizeError(exc) from None
     wrote = " and ".join(p for p in (args.out, args.png) if p)
     print(f"wrote {wrote}: {n} frames of {args.segment} ({args.camera})", file=sys.stderr)
     return 0

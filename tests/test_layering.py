@@ -7,7 +7,8 @@ functions too: a lazy import is still a dependency), and the test fails on
   ``feature_store``; ``training`` uses ``feature_store`` and, of ``pipelines``, only the ETL's
   embedding code; ``serving`` may use ``training`` and ``pipelines``; ``retraining`` (an
   application) sits on all of them; nothing imports ``drivecast.cli``, the very top, but
-  ``drivecast.__main__``; ``drivecast``'s leaves (its ``__init__``, ``version``, ``config``)
+  ``drivecast.__main__``; ``drivecast``'s leaves (its ``__init__``, ``version``, ``config``,
+  ``errors``)
   import nothing of the project;
 - a cycle between modules;
 - an import of another package's private name (``from feature_store.x import _y``, or
@@ -23,7 +24,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("drivecast", "feature_store", "pipelines", "training", "serving", "retraining")
-LEAVES = frozenset({"drivecast", "drivecast.version", "drivecast.config"})
+LEAVES = frozenset({"drivecast", "drivecast.version", "drivecast.config", "drivecast.errors"})
 TOP = "drivecast.cli"
 
 # package -> the packages (or module prefixes) it may import, besides itself and the leaves.

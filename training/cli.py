@@ -17,9 +17,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import os
 import sys
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
+
+from drivecast.errors import RunFailed, UsageError, positive_int
 
 VERBS = ("train", "evaluate", "report", "models")
 DEFAULT_STORE, DEFAULT_MODELS = "data/store", "data/models"
@@ -27,18 +30,9 @@ DEFAULT_STORE, DEFAULT_MODELS = "data/store", "data/models"
 MODELS_FLAGS = ("--models", "--models-dir")
 
 
-def _positive_int(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
-    return n
-
-
-class UserError(Exception):
-    """A mistake of the command line or of the data it names: one line, exit 2."""
+# A mistake of the command line or of the data it names: drivecast/cli.py prints it as one
+# line, ``drivecast VERB: message``, and exits 2.
+UserError = UsageError
 
 
 def bind_verb(parser: argparse.ArgumentParser, verbs: tuple[str, ...], module: str) -> str:
@@ -56,20 +50,13 @@ def dispatch(
 ) -> int:
     """Run ``verbs[args._verb](args)``, the ``drivecast`` logger's progress lines shown (INFO).
 
-    A ``UserError`` is one line on stderr, ``drivecast VERB: message``, and exit status 2;
-    with ``--debug`` it propagates (drivecast/cli.py prints its traceback).
+    A ``UserError`` propagates: drivecast/cli.py prints it as ``drivecast VERB: message``
+    and exits 2.
     """
     logger = logging.getLogger("drivecast")
     if logger.level == logging.NOTSET:
         logger.setLevel(logging.INFO)  # the progress lines
-    verb = args._verb
-    try:
-        return verbs[verb](args)
-    except UserError as exc:
-        if getattr(args, "debug", False):
-            raise
-        print(f"drivecast {verb}: {exc}", file=sys.stderr)
-        return 2
+    return verbs[args._verb](args)
 
 
 @contextlib.contextmanager
@@ -140,7 +127,7 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     add("--cell", default=None, choices=["lstm", "gru"], help=f"default: {d['cell']}")
     add(
         "--epochs",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="maximum epochs, >= 1 (default: 150, --quick 3)",
     )
@@ -169,7 +156,7 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="seed of --weights random, as for drivecast etl (default: 0)",
     )
-    add("--threads", type=_positive_int, default=None, help="torch CPU threads")
+    add("--threads", type=positive_int, default=None, help="torch CPU threads")
     add(
         "--no-embedding-cache",
         dest="embedding_cache",
@@ -340,8 +327,7 @@ def _train(args: argparse.Namespace) -> int:
         session = TrainingSession(cfg)
         session.train_all()
     except TrainingDiverged as exc:
-        print(f"drivecast train: {exc}", file=sys.stderr)
-        return 1
+        raise RunFailed(exc) from None
     except (ValueError, FileNotFoundError, WeightsUnavailable, StoreBusy) as exc:
         raise UserError(exc) from None
     if cfg.report_dir:
@@ -405,6 +391,8 @@ def _models(args: argparse.Namespace) -> int:
             raise UserError(exc) from None
         print(f"{CHAMPION} -> {entry.ref}")
         return 0
+    if not os.path.isdir(args.models_dir):
+        raise UserError(f"no model registry at {args.models_dir} (make one with drivecast train)")
     rows = model_rows(reg)
     if not rows:
         print(f"no models in {args.models_dir}: run drivecast train", file=sys.stderr)

@@ -5,26 +5,24 @@ from __future__ import annotations
 import argparse
 import sys
 
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return value
+from drivecast.errors import UsageError, positive_int
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="directory to write into")
-    parser.add_argument("--tars", type=_positive, default=1, help="tars per split (default 1)")
+    parser.add_argument("--tars", type=positive_int, default=1, help="tars per split (default 1)")
     parser.add_argument(
-        "--segments-per-tar", type=_positive, default=2, help="segments in each tar (default 2)"
+        "--segments-per-tar", type=positive_int, default=2, help="segments in each tar (default 2)"
     )
     parser.add_argument(
-        "--frames", type=_positive, default=199, help="frames per segment at 10 Hz (default 199)"
+        "--frames", type=positive_int, default=199, help="frames per segment at 10 Hz (default 199)"
     )
     parser.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
     parser.add_argument(
-        "--image-width", type=_positive, default=480, help="rendered width in pixels (default 480)"
+        "--image-width",
+        type=positive_int,
+        default=480,
+        help="rendered width in pixels (default 480)",
     )
     parser.add_argument(
         "--cameras",
@@ -53,8 +51,7 @@ def run(args: argparse.Namespace) -> int:
         )
     except OSError as exc:  # an unwritable --out: one line, not a traceback
         where = exc.filename or args.out
-        print(f"drivecast synth: cannot write {where}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
+        raise UsageError(f"cannot write {where}: {exc.strerror or exc}") from None
     n_tars = sum(p.suffix == ".tar" for p in paths)
     n_segments = len(paths) - n_tars
     print(

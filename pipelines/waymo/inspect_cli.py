@@ -18,6 +18,7 @@ import sys
 from collections.abc import Iterable
 from typing import Any
 
+from drivecast.errors import UsageError, line, positive_int
 from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Frame, Label
 from pipelines.waymo.reader import image_sizes
 
@@ -80,13 +81,6 @@ def format_line(index: int, summary: dict[str, Any]) -> str:
     )
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, not {value}")
-    return value
-
-
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "path",
@@ -95,7 +89,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="a .tar, .tfrecord, directory or glob (local, gs:// or s3://)",
     )
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
-    parser.add_argument("--limit", type=_positive_int, metavar="N", help="stop after N frames")
+    parser.add_argument("--limit", type=positive_int, metavar="N", help="stop after N frames")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -108,23 +102,23 @@ def run(args: argparse.Namespace) -> int:
     try:
         listing = scan_inputs(args.path)
     except (FileNotFoundError, MissingFilesystemError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise UsageError(e) from None
     sources = listing.sources
 
     bad = 0
     for problem in listing.problems:  # a file that is not a tar, a damaged or cut tar
         bad += 1
-        print(f"error: {problem.source}: {problem.reason}", file=sys.stderr)
+        print(line("inspect", f"{problem.source}: {problem.reason}"), file=sys.stderr)
     for source in sources:
         if source.missing_bytes:  # its complete records are still printed below
             bad += 1
-            print(f"error: {source.display}: {truncation_reason(source)}", file=sys.stderr)
+            message = f"{source.display}: {truncation_reason(source)}"
+            print(line("inspect", message), file=sys.stderr)
 
     def report(error: Exception) -> None:
         nonlocal bad
         bad += 1
-        print(f"error: {error}", file=sys.stderr)
+        print(line("inspect", error), file=sys.stderr)
 
     printed = 0
     for source in sources:

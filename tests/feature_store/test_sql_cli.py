@@ -298,7 +298,7 @@ def test_store_naming_a_file_is_one_line(tmp_path, capsys):
     assert (
         rc == 2
         and out == ""
-        and err.strip() == f"error: --store {str(path)!r} is a file, not a store folder"
+        and err.strip() == f"drivecast sql: --store {str(path)!r} is a file, not a store folder"
     )
 
 
@@ -468,7 +468,7 @@ def test_unexpected_errors_are_one_line_unless_debug(store_dir, capsys, monkeypa
     assert main(["sql", "SELECT 1", "--store", store_dir]) == 1
     err = capsys.readouterr().err
     assert err.strip() == (
-        "error: RuntimeError: something broke (drivecast --debug ... shows the traceback)"
+        "drivecast sql: RuntimeError: something broke (drivecast --debug ... shows the traceback)"
     )
     with pytest.raises(RuntimeError):
         main(["--debug", "sql", "SELECT 1", "--store", store_dir])

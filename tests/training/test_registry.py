@@ -6,7 +6,6 @@ import os
 
 import pytest
 
-from training import cli
 from training.registry import (
     CHAMPION,
     BadReference,
@@ -103,13 +102,9 @@ def test_promotion_replaces_the_alias_file_atomically(tmp_path):
 
 
 def run_cli(argv):
-    import argparse
+    from drivecast.cli import main  # the dispatcher prints a verb's UsageError (exit 2)
 
-    parser = argparse.ArgumentParser(prog="drivecast")
-    sub = parser.add_subparsers(dest="command", required=True)
-    for verb in cli.VERBS:
-        cli.configure(sub.add_parser(verb))
-    return cli.run(parser.parse_args(argv))
+    return main(argv)
 
 
 def test_models_list_marks_the_champion_and_has_a_header(tmp_path, capsys):

@@ -97,7 +97,10 @@ def test_bad_records_are_reported_and_the_rest_printed(tmp_path, make_frames, ma
         frames[2].timestamp_micros,
     ]
     (line,) = err.splitlines()
-    assert line.startswith(f"error: {path}: record 1 at byte ") and "not a Waymo Frame" in line
+    assert (
+        line.startswith(f"drivecast inspect: {path}: record 1 at byte ")
+        and "not a Waymo Frame" in line
+    )
 
 
 def test_missing_path_exits_2(tmp_path, capsys):
@@ -242,4 +245,8 @@ def test_inspect_without_logging_still_reports_bad_records(tmp_path, make_frames
     assert proc.returncode == 1
     assert len(proc.stdout.splitlines()) == 1
     (line,) = proc.stderr.splitlines()
-    assert line.startswith("error: ") and str(path) in line and "Traceback" not in proc.stderr
+    assert (
+        line.startswith("drivecast inspect: ")
+        and str(path) in line
+        and "Traceback" not in proc.stderr
+    )

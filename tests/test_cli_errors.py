@@ -1,0 +1,100 @@
+"""One error form and one exit-code table for every verb (issue 20, items 8 and 9).
+
+The form is ``drivecast VERB: message``, one line on stderr; exit 2 for a user's mistake
+(argparse's refusals too), 1 for a failure of the run, 130 for an interrupt.
+"""
+
+import pytest
+
+from drivecast.cli import main
+from drivecast.errors import RunFailed
+
+
+def run(argv, capsys):
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse's refusals
+        code = exc.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.mark.parametrize(
+    "verb, argv",
+    [
+        ("sql", ["sql", "SELECT 1", "--store", "{missing}"]),
+        ("inspect", ["inspect", "{missing}/nothing-*.tar"]),
+        ("visualize", ["visualize", "--segment", "s", "--store", "{missing}", "--out", "x.mp4"]),
+        ("dataset", ["dataset", "build", "--store", "{missing}"]),
+        ("dataset", ["dataset", "list", "--store", "{missing}"]),
+        ("runs", ["runs", "list", "--store", "{missing}"]),
+        ("runs", ["runs", "show", "last", "--store", "{missing}"]),
+        ("models", ["models", "list", "--models", "{missing}"]),
+        ("train", ["train", "--store", "{missing}"]),
+        ("etl", ["etl", "--input", "{missing}/*.tar", "--store", "{missing}"]),
+    ],
+)
+def test_a_users_mistake_is_one_line_in_the_one_form_and_exit_2(verb, argv, tmp_path, capsys):
+    """sql, inspect, visualize and dataset build printed ``error: ...``; runs list and models
+    list on a path that does not exist exited 0."""
+    missing = str(tmp_path / "no-such")
+    code, out, err = run([a.format(missing=missing) for a in argv], capsys)
+    assert code == 2 and out == "", err
+    assert err.count("\n") == 1 and err.startswith(f"drivecast {verb}: "), err
+    assert missing in err
+
+
+@pytest.mark.parametrize(
+    "verb, argv",
+    [
+        ("dataset", ["dataset", "build", "--past", "0"]),  # exited 1
+        ("dataset", ["dataset", "build", "--future", "-3"]),
+        ("train", ["train", "--epochs", "0"]),
+        ("sql", ["sql", "--max-rows", "-1"]),
+        ("inspect", ["inspect", "x.tar", "--limit", "0"]),
+        ("synth", ["synth", "--out", "x", "--tars", "0"]),
+        ("runs", ["runs", "list", "--last", "0"]),  # item 9: showed every run
+        ("runs", ["runs", "list", "--last", "-1"]),  # item 9: showed all but the oldest
+        ("runs", ["runs", "list", "--last", "x"]),
+    ],
+)
+def test_a_bad_number_is_one_line_of_one_wording_and_exit_2(verb, argv, capsys):
+    """argparse's refusal was a usage block and ``drivecast VERB: error: ...``; the three
+    integer helpers said ``must be 0 or more``, ``must be at least 1`` and ``must be a
+    positive integer``."""
+    code, out, err = run(argv, capsys)
+    assert code == 2 and out == ""
+    assert err.count("\n") == 1 and err.startswith(f"drivecast {verb}: argument "), err
+    assert "must be a whole number, " in err and f"(see drivecast {verb}" in err
+
+
+def test_no_verb_is_one_line(capsys):
+    code, _, err = run([], capsys)
+    assert code == 2 and err.count("\n") == 1 and err.startswith("drivecast: "), err
+
+
+def test_the_exit_codes_of_a_failure_and_an_interrupt(monkeypatch, tmp_path, capsys):
+    from feature_store import sql_cli
+
+    def failed(args):
+        raise RunFailed("the disk is full")
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sql_cli, "run", failed)
+    assert run(["sql", "SELECT 1"], capsys)[::2] == (1, "drivecast sql: the disk is full\n")
+    monkeypatch.setattr(sql_cli, "run", interrupted)
+    assert run(["sql", "SELECT 1"], capsys)[::2] == (130, "drivecast sql: interrupted\n")
+
+
+def test_runs_list_last_n_shows_the_last_n(tmp_path, capsys):
+    """Item 9: ``--last N`` for N >= 1 is the last N runs (0 and negatives are refused)."""
+    from retraining.runs import Run, write_run
+
+    store = tmp_path / "store"
+    store.mkdir()
+    for k in range(3):
+        write_run(str(store), Run(f"r{k}", "manual", f"2026-01-0{k + 1}T00:00:00Z", "{}", "c"))
+    code, out, _ = run(["runs", "list", "--store", str(store), "--last", "2"], capsys)
+    assert code == 0 and [line.split()[0] for line in out.splitlines()] == ["RUN", "r1", "r2"]
