@@ -310,6 +310,13 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
 
         FileSystems.set_options(pipeline_options(cfg.beam_args))  # e.g. --s3_endpoint_url
     listing = scan_inputs(cfg.input)
+    cameras = CAMERA_CHOICES[cfg.cameras]
+    # A store that does not exist yet has everything to do: its weights are checked before
+    # the lock makes its folder, so a run that cannot start leaves nothing behind.
+    fresh = not fsio.is_remote(cfg.store) and not os.path.exists(cfg.store)
+    weights_checked = bool(cameras and listing.sources) and fresh
+    if weights_checked:
+        check_weights(cfg)
     with contextlib.ExitStack() as stack:
         try:
             stack.enter_context(store_lock(cfg.store))
@@ -332,8 +339,7 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
         if work.nothing_to_do:
             summary.seconds = time.perf_counter() - start
             return summary
-        cameras = CAMERA_CHOICES[cfg.cameras]
-        if cameras and (work.work or work.to_embed):
+        if cameras and (work.work or work.to_embed) and not weights_checked:
             check_weights(cfg)
         log.info(
             "%d segment files: %d to process, %d done before, %d embedding units of earlier "

@@ -15,9 +15,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
+import threading
 
 from drivecast.config import load_config
+from drivecast.errors import RunFailed, UsageError
 from pipelines.config import ETLConfig
 
 log = logging.getLogger("drivecast.etl")
@@ -108,9 +111,29 @@ def _log_progress() -> None:
     log.propagate = False
 
 
-def _error(message: str, code: int = 2) -> int:
-    print(f"drivecast etl: {message}", file=sys.stderr)
-    return code
+class _Interrupt:
+    """Ctrl-C during the run: Beam's worker threads see the interrupt too, log it (some 60
+    lines) and end the pipeline with a RuntimeError wrapping it. The handler silences Beam's
+    loggers first and the run's error is then read as the interrupt, so the user reads the
+    dispatcher's one line (exit 130) and reruns the same command to resume."""
+
+    def __init__(self) -> None:
+        self.seen = False
+        self._before = None
+
+    def __enter__(self) -> _Interrupt:
+        if threading.current_thread() is threading.main_thread():
+            self._before = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        if self._before is not None:
+            signal.signal(signal.SIGINT, self._before)
+
+    def _handle(self, _signum, _frame) -> None:
+        self.seen = True
+        logging.getLogger("apache_beam").setLevel(logging.CRITICAL + 1)
+        raise KeyboardInterrupt
 
 
 def run(args: argparse.Namespace) -> int:
@@ -126,12 +149,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = config_from_args(args)
     except ConfigError as exc:
-        return _error(str(exc))
+        raise UsageError(exc) from None
     except ValidationError as exc:
-        for err in exc.errors():
-            field = ".".join(str(p) for p in err["loc"])
-            _error(f"{field}: {err['msg']} (got {err['input']!r})")
-        return 2
+        raise UsageError("; ".join(
+            f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']} (got {err['input']!r})"
+            for err in exc.errors()
+        )) from None  # fmt: skip
     if cfg.weights == "random" and cfg.cameras != "none":
         log.warning(
             "embeddings use RANDOM %s weights (seed %d): labelled in the model id, never mixed "
@@ -142,13 +165,19 @@ def run(args: argparse.Namespace) -> int:
         etl.StoreError, etl.BeamOptionsError, FileNotFoundError, ClusterError,
     )  # fmt: skip
     try:
-        summary = etl.run(cfg)
+        with _Interrupt() as interrupt:
+            try:
+                summary = etl.run(cfg)
+            except Exception:
+                if interrupt.seen:
+                    raise KeyboardInterrupt from None
+                raise
     except mistakes as exc:
-        return _error(str(exc))
+        raise UsageError(exc) from None
     except etl.StoreNotWritable as exc:
-        return _error(str(exc), 1)
+        raise RunFailed(exc) from None
     except OSError as exc:  # the environment (e.g. the store's disk) failed outside a segment
-        return _error(f"the store is incomplete, rerun to finish it: {exc}", 1)
+        raise RunFailed(f"the store is incomplete, rerun to finish it: {exc}") from None
     if summary.read_only:
         n = len(summary.plan.sources)
         print(f"drivecast etl: nothing to do: the {n} segment files of the input are in "

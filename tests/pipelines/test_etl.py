@@ -463,3 +463,53 @@ def test_an_image_that_cannot_be_embedded_is_a_letter_not_a_failure_of_every_run
     assert letters == [(source.display, 4, "embed")]
     assert main(embed) == 0 and main([*embed, "--strict"]) == 0  # nothing to do: not judged
     assert "embedding units still missing" not in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_ctrl_c_while_embedding_is_one_line_and_130_and_the_rerun_resumes(
+    small_world, tmp_path, etl_store
+):
+    """Issue 20, item 10: a SIGINT during embedding printed Beam's log lines, a traceback and
+    ``error: RuntimeError: KeyboardInterrupt``, exit 1. Now one line, exit 130; the same
+    command then finishes the store as an uninterrupted run would have."""
+    reference, _ = etl_store
+    store = tmp_path / "store"
+    cmd = [sys.executable, "-m", "drivecast", "etl", "--input", str(small_world / "*.tar"),
+           "--store", str(store), "--cameras", "FRONT", "--embedding-model", "resnet18",
+           "--weights", "random", "--batch-size", "8"]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)  # fmt: skip
+    embeddings = store / "embeddings"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if embeddings.is_dir() and any(embeddings.rglob("*.parquet")):
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    cfg = config([small_world / "*.tar"], store)
+    assert len(etl.plan(cfg).done) < 4, "the run finished before it could be interrupted"
+    lines = [ln for ln in err.splitlines() if not ln.startswith("[drivecast etl]")]
+    assert proc.returncode == 130, err
+    assert lines == ["drivecast etl: interrupted"], err
+    summary = etl.run(cfg)
+    assert summary.complete
+    for table, order in SAME_ROWS:
+        assert table_rows(store, table, order) == table_rows(reference, table, order), table
+
+
+def test_weights_that_cannot_load_leave_no_store_folder(small_training, tmp_path, capsys):
+    """Issue 20, item 14: a run stopped by its weights left a store folder holding only
+    ``.etl.lock``; nothing is created before the run can start."""
+    from drivecast.cli import main
+
+    bad = tmp_path / "weights.pt"
+    bad.write_text("not a state dict")
+    store = tmp_path / "store"
+    args = ["etl", "--input", str(small_training / "*.tar"), "--store", str(store),
+            "--cameras", "FRONT", "--weights", str(bad)]  # fmt: skip
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith(f"drivecast etl: --weights {bad}: not a state dict"), err
+    assert not store.exists()
