@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import sys
+import socket
+
+from drivecast.errors import UsageError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -67,18 +69,15 @@ def run(args: argparse.Namespace) -> int:
     try:
         settings = Settings.from_env(**overrides)
     except (ValidationError, ValueError) as exc:
-        print(f"drivecast serve: {_first_line(exc)}", file=sys.stderr)
-        return 2
+        raise UsageError(_first_line(exc)) from None
     from feature_store.fsio import store_problem
 
-    problem = store_problem(settings.store, local_only=True)
+    problem = store_problem(settings.store, local_only=True) or _port_problem(settings)
     if problem:
-        print(f"drivecast serve: {problem}", file=sys.stderr)
-        return 2
+        raise UsageError(problem)
     if not os.path.isdir(settings.models_dir):
-        print(f"drivecast serve: no model registry at {settings.models_dir} (make one with "
-              "drivecast train)", file=sys.stderr)  # fmt: skip
-        return 2
+        raise UsageError(f"no model registry at {settings.models_dir} (make one with "
+                         "drivecast train)")  # fmt: skip
     # Before torch (and LightGBM) load OpenMP: a request runs on a pool thread, and OpenMP's
     # default team per thread (all cores, spin-waiting) made a 2 ms forward take 5-11 ms there.
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -93,8 +92,7 @@ def run(args: argparse.Namespace) -> int:
         state = build_state(settings)
         state.models.load_all(strict=True)
     except (NotServable, NotRegistered, ValueError) as exc:
-        print(f"drivecast serve: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(exc) from None
     log = logging.getLogger("drivecast.serve")
     log.setLevel(logging.INFO)  # loads and swaps
     app = create_app(settings, state)
@@ -103,6 +101,23 @@ def run(args: argparse.Namespace) -> int:
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="info",
                 access_log=args.access_log, **fast)  # fmt: skip
     return 0
+
+
+def _port_problem(settings) -> str | None:
+    """Why the server cannot listen on its host and port (one line), or None: asked before
+    uvicorn, whose own refusal is a logged ``[Errno 98]`` and exit 3. Bound as uvicorn binds
+    (``SO_REUSEADDR``), so a port only in TIME_WAIT is not refused."""
+    if not settings.port:
+        return None  # any free port
+    family = socket.AF_INET6 if ":" in settings.host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((settings.host, settings.port))
+        except OSError as exc:
+            return (f"cannot listen on {settings.host} port {settings.port}: "
+                    f"{exc.strerror or exc} (another server? pick one with --port)")  # fmt: skip
+    return None
 
 
 def _first_line(exc: Exception) -> str:

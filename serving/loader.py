@@ -74,13 +74,15 @@ class ModelSet:
         or ``NotRegistered``), else it stays empty with the reason."""
         for slot in self.slots.values():
             try:
-                self._load(slot)
+                # strict: the caller says why once (drivecast serve's one line), not the log too
+                self._load(slot, quiet=strict and not slot.spec.champion)
             except (NotServable, NotRegistered):
                 if strict and not slot.spec.champion:
                     raise
 
-    def _load(self, slot: Slot) -> bool:
-        """Resolve and (re)load ``slot``; True when it now serves another version."""
+    def _load(self, slot: Slot, quiet: bool = False) -> bool:
+        """Resolve and (re)load ``slot``; True when it now serves another version. ``quiet``:
+        a refusal is raised without being logged."""
         with self._load_lock:
             label = str(slot.spec)
             if slot.spec.champion:
@@ -95,7 +97,8 @@ class ModelSet:
                 new = load_predictor(entry, self.store, self.registry, self.preview_width)
             except (NotServable, NotRegistered) as exc:
                 if slot.error != str(exc):
-                    log.warning("%s: %s", slot.served_as, exc)
+                    if not quiet:
+                        log.warning("%s: %s", slot.served_as, exc)
                     if slot.current is not None or not isinstance(exc, NotRegistered):
                         self.metrics.reloads.inc(served_as=slot.served_as, outcome="refused")
                 slot.error = str(exc)
@@ -103,7 +106,8 @@ class ModelSet:
             except Exception as exc:  # noqa: BLE001 (a broken file must not stop the server)
                 msg = f"loading {label} failed: {type(exc).__name__}: {exc}"
                 if slot.error != msg:
-                    log.error("%s: %s", slot.served_as, msg)
+                    if not quiet:
+                        log.error("%s: %s", slot.served_as, msg)
                     self.metrics.reloads.inc(served_as=slot.served_as, outcome="failed")
                 slot.error = msg
                 raise NotServable(msg) from exc
