@@ -107,14 +107,22 @@ def run(args: argparse.Namespace) -> int:
     return dispatch(args, {"retrain": _retrain, "schedule": _schedule, "runs": _runs})
 
 
-def _check_inputs(cfg) -> None:
+def _check_inputs(cfg, exist: bool = False) -> None:
+    """The inputs named and the store usable; ``exist``: each input matches a file now (a
+    ``schedule`` may wait for its first files, a ``retrain`` has none to wait for)."""
     from feature_store.fsio import store_problem
+    from pipelines.waymo.sources import MissingFilesystemError, check_inputs
 
     if not cfg.input:
         raise UserError("name the inputs: --input GLOB (or input: in --config)")
     problem = store_problem(cfg.store, create=True)  # the cycle's ETL makes a missing one
     if problem:
         raise UserError(problem)
+    if exist:
+        try:
+            check_inputs(cfg.input)
+        except (FileNotFoundError, MissingFilesystemError) as exc:
+            raise UserError(f"--input {exc}") from None
 
 
 def _check_challengers(cfg) -> None:
@@ -130,7 +138,7 @@ def _check_challengers(cfg) -> None:
 
 def _retrain(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    _check_inputs(cfg)
+    _check_inputs(cfg, exist=True)
     _check_challengers(cfg)
     from retraining.cycle import StopFlag, run_cycle
     from retraining.lock import CycleBusy

@@ -98,3 +98,17 @@ def test_runs_list_last_n_shows_the_last_n(tmp_path, capsys):
         write_run(str(store), Run(f"r{k}", "manual", f"2026-01-0{k + 1}T00:00:00Z", "{}", "c"))
     code, out, _ = run(["runs", "list", "--store", str(store), "--last", "2"], capsys)
     assert code == 0 and [line.split()[0] for line in out.splitlines()] == ["RUN", "r1", "r2"]
+
+
+def test_retrain_on_inputs_that_match_nothing_is_a_users_mistake_with_no_run(tmp_path, capsys):
+    """Item 11: it was exit 1 and a ``failed`` row in ``runs`` (``etl: FileNotFoundError``)."""
+    from retraining.runs import read_runs
+
+    store = tmp_path / "store"
+    argv = ["retrain", "--input", str(tmp_path / "nosuch" / "*.tar"), "--store", str(store),
+            "--models", str(tmp_path / "models")]  # fmt: skip
+    code, out, err = run(argv, capsys)
+    assert code == 2 and out == "", err
+    assert err.count("\n") == 1 and err.startswith("drivecast retrain: --input "), err
+    assert "no files match" in err
+    assert not store.exists() or read_runs(str(store)) == []

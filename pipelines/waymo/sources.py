@@ -440,6 +440,15 @@ def _expand_dir(directory: str) -> list[tuple[str, int, int]]:
     return files
 
 
+def check_inputs(inputs: Sequence[str]) -> None:
+    """Raise what ``scan_inputs`` raises for inputs that match nothing, reading no file: only
+    the listings (a caller that must refuse a typo before it starts any work)."""
+    if not inputs:
+        raise FileNotFoundError("no inputs given")
+    for spec in inputs:
+        _expand(spec)
+
+
 def scan_inputs(inputs: str | Sequence[str]) -> InputListing:
     """Expand inputs into segment sources, sorted by file path, tar members in archive order.
 
