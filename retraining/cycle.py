@@ -205,12 +205,13 @@ def _cycle(cfg: CycleConfig, registry: Registry, run: Run, ctl: _Control, champi
                 "validation or testing tar to judge a model on"
             )
     names = challenger_names(cfg, champion)
-    entries: list[tuple[Entry, bool]] = []
     with ctl.step("train"):
-        for name in names:
-            entries.append(_challenger(session, registry, name, champion))
+
+        def trained(name: str, entries: list[tuple[Entry, bool]]) -> None:
             run.challengers = ",".join(e.ref for e, _ in entries)
             ctl.boundary(f"trained:{name}")
+
+        entries = train_challengers(session, registry, names, champion, trained)
     with ctl.step("evaluate"):
         ev = _evaluate(cfg, registry, run, ctl, ds, champion, entries)
     with ctl.step("gate"):
@@ -239,9 +240,17 @@ def _cycle(cfg: CycleConfig, registry: Registry, run: Run, ctl: _Control, champi
         write_json(_commit_path(cfg.models_dir), pending)
         ctl.boundary("promote:pending")
         done = apply_commit(registry, pending)
-    log.info(f"run {run.run_id}: {done.decision} {done.champion_after or ''} "
-             f"({done.seconds:.1f} s)")  # fmt: skip
+    log.info(f"run {run.run_id}: {outcome(done)} ({done.seconds:.1f} s)")
     return done
+
+
+def outcome(run: Run) -> str:
+    """What a judged cycle decided, naming the versions it was about: the one promoted, or the
+    challengers rejected and the champion that stays."""
+    if run.decision == PROMOTED:
+        return f"promoted {run.champion_after} (champion was {run.champion_before or 'none'})"
+    return (f"{run.decision} {run.challengers.replace(',', ', ') or 'no challenger'}: champion "
+            f"{run.champion_after or 'none'} stays")  # fmt: skip
 
 
 def _servable(cfg: CycleConfig, registry: Registry):
@@ -325,6 +334,19 @@ def _etl(cfg: CycleConfig, run: Run) -> None:
         )
 
 
+def train_challengers(
+    session, registry: Registry, names: list[str], champion: Entry | None,
+    after_each: Callable[[str, list[tuple[Entry, bool]]], None],
+) -> list[tuple[Entry, bool]]:  # fmt: skip
+    """``(entry, reused)`` of each challenger in order, each logged as ``model k/n`` counted
+    over all of them; ``after_each(name, entries so far)`` after each."""
+    entries: list[tuple[Entry, bool]] = []
+    for k, name in enumerate(names, 1):
+        entries.append(_challenger(session, registry, name, champion, (k, len(names))))
+        after_each(name, entries)
+    return entries
+
+
 def _same_options(meta: dict[str, Any], options: dict[str, Any]) -> bool:
     def trained_with(o: dict[str, Any]) -> dict[str, Any]:
         return {k: v for k, v in o.items() if k not in _RUN_ONLY_OPTIONS}
@@ -336,9 +358,13 @@ def _same_options(meta: dict[str, Any], options: dict[str, Any]) -> bool:
     return same_store and trained_with(mine) == trained_with(options)
 
 
-def _challenger(session, registry: Registry, name: str, champion: Entry | None):
+def _challenger(
+    session, registry: Registry, name: str, champion: Entry | None,
+    position: tuple[int, int] = (1, 1),
+):  # fmt: skip
     """``(entry, reused)``: a version of ``name`` trained on the session's dataset with its
-    settings (an interrupted cycle's, not the champion), else a newly trained one."""
+    settings (an interrupted cycle's, not the champion), else a newly trained one, logged as
+    challenger ``position`` (k of n)."""
     options = session.config.model_dump(mode="json")
     did = session.dataset.dataset_id
     for e in reversed(registry.versions(name)):
@@ -348,7 +374,7 @@ def _challenger(session, registry: Registry, name: str, champion: Entry | None):
         if meta.get("dataset_id") == did and _same_options(meta, options):
             log.info(f"{e.ref}: reused (trained on {did} with these settings before)")
             return e, True
-    return session.train(name), False
+    return session.train(name, position), False
 
 
 def _evaluate(cfg, registry, run, ctl, ds, champion, entries) -> dict[str, Any]:
