@@ -2,9 +2,11 @@
 
 OpenCV's own FFmpeg (opencv-python-headless) has no H.264 encoder, so ``.mp4`` is written by
 the static ffmpeg that the ``imageio-ffmpeg`` package ships (libx264, yuv420p, ``+faststart``
-so a browser starts playing before the whole file has arrived); ``.webm`` (VP8) needs nothing
-beyond OpenCV. Every file is written under a temporary name and renamed when complete, so a
-half-written video never carries the asked-for name.
+so a browser starts playing before the whole file has arrived); ``.webm`` by the same ffmpeg
+(libvpx, VP8): OpenCV's writer makes a valid WebM too, but prints FFmpeg's complaint that the
+WebM muxer takes no ``VP80`` tag, which no argument silences. Every file is written under a
+temporary name and renamed when complete, so a half-written video never carries the
+asked-for name.
 """
 
 from __future__ import annotations
@@ -46,50 +48,42 @@ class VideoWriter:
             raise VideoError(f"{self.path}: write a {' or '.join(FORMATS)} file, not {ext!r}")
         if size[0] % 2 or size[1] % 2:
             raise VideoError(f"frame size {size} must be even")
-        if ext == ".mp4":
-            try:
-                import imageio_ffmpeg
-            except ImportError:
-                raise VideoError(
-                    "writing H.264 .mp4 needs the imageio-ffmpeg package "
-                    "(pip install imageio-ffmpeg); or write a .webm"
-                ) from None
-            self._ffmpeg = imageio_ffmpeg
+        try:
+            import imageio_ffmpeg
+        except ImportError:
+            raise VideoError(
+                f"writing {ext} needs the imageio-ffmpeg package (pip install imageio-ffmpeg)"
+            ) from None
+        self._ffmpeg = imageio_ffmpeg
         self._tmp = _partial(self.path)
         self._gen = None
-        self._cv = None
 
     def __enter__(self) -> VideoWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.path.suffix.lower() == ".mp4":
-            self._gen = self._ffmpeg.write_frames(
-                str(self._tmp),
-                self.size,
-                pix_fmt_in="bgr24",
-                pix_fmt_out="yuv420p",
-                fps=self.fps,
-                codec="libx264",
-                macro_block_size=1,
-                ffmpeg_log_level="error",
-                output_params=["-crf", "23", "-preset", "veryfast", "-movflags", "+faststart"],
-            )
-            self._gen.send(None)
+            codec = "libx264"
+            params = ["-crf", "23", "-preset", "veryfast", "-movflags", "+faststart"]
         else:
-            self._cv = cv2.VideoWriter(
-                str(self._tmp), cv2.VideoWriter_fourcc(*"VP80"), self.fps, self.size
-            )
-            if not self._cv.isOpened():
-                raise VideoError("OpenCV cannot write VP8 WebM here; write an .mp4")
+            codec, params = "libvpx", ["-crf", "10", "-b:v", "2M"]  # VP8: quality-bounded
+        self._gen = self._ffmpeg.write_frames(
+            str(self._tmp),
+            self.size,
+            pix_fmt_in="bgr24",
+            pix_fmt_out="yuv420p",
+            fps=self.fps,
+            codec=codec,
+            macro_block_size=1,
+            ffmpeg_log_level="error",
+            output_params=params,
+        )
+        self._gen.send(None)
         return self
 
     def write(self, frame: np.ndarray) -> None:
         """Append one BGR frame of the writer's size."""
         if frame.shape != (self.size[1], self.size[0], 3) or frame.dtype != np.uint8:
             raise ValueError(f"frame {frame.shape} {frame.dtype} is not {self.size} uint8 BGR")
-        if self._gen is not None:
-            self._gen.send(np.ascontiguousarray(frame))
-        else:
-            self._cv.write(frame)
+        self._gen.send(np.ascontiguousarray(frame))
         self.frames += 1
 
     def __exit__(
@@ -101,8 +95,6 @@ class VideoWriter:
         try:
             if self._gen is not None:
                 self._gen.close()
-            if self._cv is not None:
-                self._cv.release()
         finally:
             if exc_type is None:
                 os.replace(self._tmp, self.path)

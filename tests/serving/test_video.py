@@ -56,6 +56,18 @@ def test_mp4_is_h264_for_browsers(tmp_path):
     assert data.index(b"moov") < data.index(b"mdat")
 
 
+def test_webm_is_vp8_written_without_a_word_on_stderr(tmp_path, capfd):
+    """Issue 20, item 15: OpenCV's writer printed FFmpeg's ``tag 0x30385056/'VP80' is not
+    supported`` on every valid WebM it wrote."""
+    path = tmp_path / "v.webm"
+    with VideoWriter(path, SIZE) as video:
+        for f in frames(3):
+            video.write(f)
+    assert capfd.readouterr().err == ""
+    capture = cv2.VideoCapture(str(path))
+    assert int(capture.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little") == b"VP80"
+
+
 def test_a_failed_write_leaves_no_file(tmp_path):
     path = tmp_path / "v.webm"
     with pytest.raises(ValueError, match="not"):
