@@ -140,8 +140,12 @@ def test_kill_at_each_step_then_the_next_cycle_equals_an_uninterrupted_one(tmp_p
 
 
 def test_a_failed_cycle_is_recorded_and_exits_1_with_one_line(tmp_path, capsys):
+    """Inputs that exist but hold no segment (a glob matching nothing is the user's mistake,
+    exit 2 before any cycle: tests/test_cli_errors.py)."""
     store, models = tmp_path / "store", tmp_path / "models"
-    args = ["retrain", "--input", str(tmp_path / "nothing" / "*.tar"), "--store", str(store),
+    (tmp_path / "input").mkdir()
+    (tmp_path / "input" / "broken.tar").write_bytes(b"not a tar")
+    args = ["retrain", "--input", str(tmp_path / "input" / "*.tar"), "--store", str(store),
             "--models", str(models), "--quick"]  # fmt: skip
     handler = signal.getsignal(signal.SIGTERM)
     try:
@@ -152,5 +156,6 @@ def test_a_failed_cycle_is_recorded_and_exits_1_with_one_line(tmp_path, capsys):
     (run,) = read_runs(str(store))
     assert err[-1] == f"drivecast retrain: run {run.run_id} failed: {run.error}"
     assert "Traceback" not in "\n".join(err)
-    assert run.status == "failed" and run.error.startswith("etl: ") and run.ended_at
+    assert run.status == "failed" and run.error.startswith("check: ") and run.ended_at
+    assert "holds no frames" in run.error
     assert "nothing" in run.error and run.decision == ""
