@@ -16,6 +16,7 @@ import signal
 import sys
 from typing import Any
 
+from drivecast.errors import CommandError, RunFailed, positive_int
 from training.cli import MODELS_FLAGS, UserError, bind_verb, config_errors, dispatch
 
 VERBS = ("retrain", "schedule", "runs")
@@ -64,7 +65,8 @@ def _cycle_flags(parser: argparse.ArgumentParser) -> None:
 def _configure_runs(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
     ls = sub.add_parser("list", help="one line per retraining cycle, oldest first")
-    ls.add_argument("--last", type=int, default=None, help="only the last N runs")
+    ls.add_argument("--last", type=positive_int, default=None, metavar="N",
+                    help="only the last N runs, N >= 1 (default: all)")  # fmt: skip
     show = sub.add_parser("show", help="one run in full: reasons, metrics, steps")
     show.add_argument("run_id", metavar="RUN", help="a run id (or a unique prefix), or 'last'")
     for p in (ls, show):
@@ -105,14 +107,22 @@ def run(args: argparse.Namespace) -> int:
     return dispatch(args, {"retrain": _retrain, "schedule": _schedule, "runs": _runs})
 
 
-def _check_inputs(cfg) -> None:
+def _check_inputs(cfg, exist: bool = False) -> None:
+    """The inputs named and the store usable; ``exist``: each input matches a file now (a
+    ``schedule`` may wait for its first files, a ``retrain`` has none to wait for)."""
     from feature_store.fsio import store_problem
+    from pipelines.waymo.sources import MissingFilesystemError, check_inputs
 
     if not cfg.input:
         raise UserError("name the inputs: --input GLOB (or input: in --config)")
     problem = store_problem(cfg.store, create=True)  # the cycle's ETL makes a missing one
     if problem:
         raise UserError(problem)
+    if exist:
+        try:
+            check_inputs(cfg.input)
+        except (FileNotFoundError, MissingFilesystemError) as exc:
+            raise UserError(f"--input {exc}") from None
 
 
 def _check_challengers(cfg) -> None:
@@ -128,7 +138,7 @@ def _check_challengers(cfg) -> None:
 
 def _retrain(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    _check_inputs(cfg)
+    _check_inputs(cfg, exist=True)
     _check_challengers(cfg)
     from retraining.cycle import StopFlag, run_cycle
     from retraining.lock import CycleBusy
@@ -139,11 +149,9 @@ def _retrain(args: argparse.Namespace) -> int:
     try:
         run = run_cycle(cfg, "manual", stop)
     except CycleBusy as exc:
-        print(f"drivecast retrain: {exc}", file=sys.stderr)
-        return BUSY
+        raise CommandError(exc, BUSY) from None
     if run.status == FAILED:
-        print(f"drivecast retrain: run {run.run_id} failed: {run.error}", file=sys.stderr)
-        return 1
+        raise RunFailed(f"run {run.run_id} failed: {run.error}")
     print(_summary(run))
     return 0
 
@@ -184,9 +192,13 @@ def run_rows(runs) -> list[tuple[str, ...]]:
 
 
 def _runs(args: argparse.Namespace) -> int:
+    from feature_store.fsio import store_problem
     from retraining.runs import read_runs
     from training.cli import format_table
 
+    problem = store_problem(args.store)
+    if problem:
+        raise UserError(problem)
     runs = read_runs(args.store)
     if args.action == "list":
         if not runs:
