@@ -145,7 +145,7 @@ def build_scheduler(cfg: CycleConfig, runner: Runner):
 
     def missed(event) -> None:
         log.warning(
-            f"{event.job_id}: run of {event.scheduled_run_time} missed by more than "
+            f"{event.job_id}: run of {when(event.scheduled_run_time)} missed by more than "
             f"{s.misfire_grace_s:.0f} s (the scheduler was down or busy): skipped"
         )
 
@@ -171,7 +171,7 @@ def build_scheduler(cfg: CycleConfig, runner: Runner):
             # this start's (a stored job carries the grace it was made with).
             sched.modify_job(CRON_JOB, jobstore="default",
                              misfire_grace_time=int(s.misfire_grace_s))  # fmt: skip
-            log.info(f"{CRON_JOB}: kept from the job store (next run {stored.next_run_time})")
+            log.info(f"{CRON_JOB}: kept from the job store (next run {when(stored.next_run_time)})")
         else:
             sched.add_job(CYCLE_FUNC, trigger, args=["schedule"],
                           id=CRON_JOB, name="retraining cycle (cron)", jobstore="default",
@@ -190,10 +190,19 @@ def _now(tz: str):
     return datetime.now(ZoneInfo(tz))
 
 
+def when(moment) -> str:
+    """A time as the log writes it: ISO 8601 in UTC, to the second (``2026-12-23T16:05:01Z``)."""
+    from datetime import UTC
+
+    return (
+        "none (paused)" if moment is None else moment.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+    )
+
+
 def next_runs(sched) -> str:
     """The jobs' next run times, in words."""
     jobs = sched.get_jobs()
-    return ", ".join(f"{j.id} at {j.next_run_time}" for j in jobs) or "none"
+    return ", ".join(f"{j.id} at {when(j.next_run_time)}" for j in jobs) or "none"
 
 
 def serve_schedule(cfg: CycleConfig, stop: StopFlag | None = None) -> int:
@@ -209,8 +218,13 @@ def serve_schedule(cfg: CycleConfig, stop: StopFlag | None = None) -> int:
              f"{f'every {s.poll_s:g} s' if s.on_new_data else 'off'}, misfire grace "
              f"{s.misfire_grace_s:.0f} s; inputs {', '.join(cfg.input)}")  # fmt: skip
 
+    cycles_logged = [0]  # the runner's cycles when the next runs were last logged
+
     def after_job(event) -> None:
-        if event.job_id == CRON_JOB and not stop.is_set():
+        # After every cycle, the cron's or a poll's that found new data (not after every poll).
+        ran = len(runner.runs) > cycles_logged[0]
+        if (event.job_id == CRON_JOB or ran) and not stop.is_set():
+            cycles_logged[0] = len(runner.runs)
             log.info(f"next runs: {next_runs(sched)}")
 
     from apscheduler.events import EVENT_JOB_ERROR, EVENT_JOB_EXECUTED

@@ -6,6 +6,7 @@ down runs once at start-up within the misfire grace and is skipped beyond it, SI
 from __future__ import annotations
 
 import logging
+import re
 import signal
 import subprocess
 import sys
@@ -65,11 +66,16 @@ def test_new_data_and_missed_cron_runs_trigger_cycles(tmp_path, caplog):
     new_tar(tmp_path, 1)
     store = str(tmp_path / "store")
     poll = {"cron": None, "on_new_data": True, "poll_s": 0.5}
+    # Done once the cycle's row is written and the next runs are logged after it.
+    logged = lambda: caplog.text.count("next runs:")  # noqa: E731
     _schedule_until(cycle_config(tmp_path, challengers=["lightgbm"], schedule=poll),
-                    lambda: len(_finished(store)) == 1)  # fmt: skip
+                    lambda: len(_finished(store)) == 1 and logged() >= 2)  # fmt: skip
     (run,) = _finished(store)
     assert (run.trigger, run.status, run.decision) == ("new_data", "ok", "promoted")
     assert "coalesced into it" in caplog.text  # polls during the cycle
+    # The next runs are logged at start-up and after the new-data cycle, not after each poll.
+    assert len(re.findall(r"next runs: retrain-poll at \d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ\n",
+                          caplog.text)) == 2  # fmt: skip
     # The cron's run was missed 2 minutes ago: it runs once at start-up (nothing new now).
     cron = cycle_config(tmp_path, challengers=["lightgbm"], schedule={"cron": "0 3 * * *"})
     _miss_cron(cron, 120)
@@ -148,3 +154,13 @@ def test_a_cron_job_stored_before_the_cycle_moved_is_made_anew(tmp_path, caplog)
     finally:
         sched.shutdown()
     assert "names a function that moved: made anew" in caplog.text
+
+
+def test_times_are_logged_in_iso_8601_utc_to_the_second():
+    from zoneinfo import ZoneInfo
+
+    from retraining.schedule import when
+
+    moment = datetime(2026, 12, 23, 17, 5, 1, 260421, tzinfo=ZoneInfo("Europe/Berlin"))
+    assert when(moment) == "2026-12-23T16:05:01Z"
+    assert when(None) == "none (paused)"
