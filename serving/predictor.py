@@ -14,7 +14,7 @@ for the corrected recipe), oldest first. Fewer, down to ``past``, means the run 
 (a segment's first frames, or the first after a time break), which is what the builder does
 at a run's start. The recipe is the checkpoint's own definition; one whose input smoothing
 reads frames after the one predicted (the paper's centred average) cannot be served online:
-``NotServable`` says so.
+``NotServable`` says so (training/servable.py: the rule ``models promote`` applies too).
 """
 
 from __future__ import annotations
@@ -32,10 +32,8 @@ from feature_store.smoothing import centred_moving_average, trailing_moving_aver
 from serving.images import Encode, ImagesUnavailable, camera_encoder
 from training import predictor as trained
 from training.registry import Entry, Registry
-
-
-class NotServable(ValueError):
-    """A registered model this server refuses to serve; the message says why."""
+from training.servable import NotServable as NotServable  # the server catches it as its own
+from training.servable import servable_recipe
 
 
 @dataclass(frozen=True)
@@ -63,24 +61,6 @@ def smooth(series: np.ndarray, recipe: Recipe) -> np.ndarray:
     else:
         out = centred_moving_average(by_time, s.window)
     return np.moveaxis(out[-recipe.past :], 0, 1).astype(np.float32)  # (N, past, F)
-
-
-def recipe_of(meta: dict[str, Any], label: str) -> Recipe:
-    """The exact recipe a model was trained on, from its checkpoint's definition;
-    ``NotServable`` when the checkpoint has none or it does not give the model's recipe id."""
-    definition = meta.get("recipe_definition")
-    if definition is None:
-        raise NotServable(
-            f"{label}'s checkpoint carries no recipe definition (an older drivecast trained "
-            "it): retrain it with drivecast train"
-        )
-    recipe = Recipe.from_definition(definition)
-    if recipe.recipe_id != meta.get("recipe_id"):
-        raise NotServable(
-            f"{label}'s recipe definition gives id {recipe.recipe_id}, not its recorded "
-            f"{meta.get('recipe_id')!r}: the checkpoint does not describe its own recipe"
-        )
-    return recipe
 
 
 @dataclass
@@ -194,23 +174,9 @@ def load_predictor(
     ``Predictor``; ``NotServable`` for a model that must not or cannot be served (a recipe
     that reads the future, inputs this server cannot give)."""
     core = trained.load(entry)
-    meta = core.meta
     label = entry.ref
-    if "feature_names" not in meta:
-        raise NotServable(f"{label} is not a prediction model (no input features)")
-    recipe = recipe_of(meta, label)
-    if not recipe.causal:
-        s = recipe.smoothing
-        raise NotServable(
-            f"{label} cannot be served online: its recipe {recipe.name!r} smooths the inputs "
-            f"with a {s.kind} {s.window}-point average, which reads {s.following} frames after "
-            "the last observed one, frames the model must predict (future information leaks "
-            "into its inputs). Serve a model of a causal recipe, e.g. 'corrected'."
-        )
+    recipe = servable_recipe(core, label)  # the rule models promote applies too
     ins = core.inputs
-    unknown = sorted(set(ins) - {"x", "emb", "img"})
-    if unknown or (core.kind == "torch" and "x" not in ins and "img" not in ins):
-        raise NotServable(f"{label} reads inputs this server cannot give it: {list(ins)}")
     p = Predictor(entry, core, recipe)
     try:
         p.metrics = entry.metrics()

@@ -245,10 +245,15 @@ def _configure_models(parser: argparse.ArgumentParser) -> None:
         help="point the champion alias at NAME[:VERSION] (atomically)",
         description="Point the champion alias at a registered version (NAME alone: its "
         "newest). The alias file is replaced atomically, so a server following it sees the "
-        "old champion or the new one.",
+        "old champion or the new one. A version drivecast serve would refuse (a recipe that "
+        "reads the future, e.g. paper) is refused here too; a --quick smoke model needs "
+        "--force.",
     )
     promote.add_argument("ref", metavar="NAME[:VERSION]", help="e.g. lstm_12 or lstm_12:v0003")
     promote.add_argument("--reason", default="", help="why (kept in the alias record)")
+    promote.add_argument(
+        "--force", action="store_true", help="promote a --quick smoke model all the same"
+    )
     for p in (ls, promote):
         _models_flag(p)
 
@@ -400,6 +405,7 @@ def _models(args: argparse.Namespace) -> int:
     reg = Registry(args.models_dir)
     if args.action == "promote":
         try:
+            _check_promotable(reg.resolve(args.ref), args.force)
             entry = reg.promote(args.ref, reason=args.reason)
         except (NotRegistered, ValueError) as exc:
             raise UserError(exc) from None
@@ -411,6 +417,32 @@ def _models(args: argparse.Namespace) -> int:
         return 0
     print(format_table(MODEL_COLUMNS, rows))
     return 0
+
+
+def _check_promotable(entry, force: bool) -> None:
+    """ValueError when ``entry`` must not become the champion: the server's own rule
+    (training/servable.py), and a ``--quick`` smoke model unless ``force``."""
+    from training.predictor import load
+    from training.servable import servable_recipe
+
+    if _is_quick(entry.meta()) and not force:
+        raise ValueError(
+            f"{entry.ref} is a --quick smoke model (few epochs, small model): pass --force to "
+            "make it the champion all the same"
+        )
+    try:
+        core = load(entry)
+    except Exception as exc:  # noqa: BLE001 (a checkpoint the server could not load either)
+        raise ValueError(
+            f"{entry.ref}: its checkpoint cannot be loaded ({type(exc).__name__}: {exc})"
+        ) from None
+    servable_recipe(core, entry.ref)
+
+
+def _is_quick(meta: dict[str, Any]) -> bool | None:
+    """Whether a version was a ``--quick`` smoke run (None: not said, or a trivial baseline,
+    which has no size or epochs for --quick to shrink)."""
+    return meta.get("options", {}).get("quick") if meta.get("kind") != "trivial" else None
 
 
 MODEL_COLUMNS = (
@@ -443,7 +475,7 @@ def model_rows(reg) -> list[tuple[str, ...]]:
             maes = [
                 f"{m[k]:.4f}" if isinstance(m.get(k), float) else "-" for k in ("mae_x", "mae_y")
             ]
-            quick = meta.get("options", {}).get("quick") if meta.get("kind") != "trivial" else None
+            quick = _is_quick(meta)
             rows.append(
                 (
                     name,

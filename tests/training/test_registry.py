@@ -118,8 +118,7 @@ def test_models_list_marks_the_champion_and_has_a_header(tmp_path, capsys):
     e = register(reg, "lstm_12")
     with open(os.path.join(e.path, "metrics.json"), "w") as f:
         json.dump({"mae_x": 0.25, "mae_y": 0.125}, f)
-    assert run_cli(["models", "promote", "lstm_12", "--models-dir", str(tmp_path)]) == 0
-    assert "champion -> lstm_12:v0001" in capsys.readouterr().out
+    reg.promote("lstm_12")  # the verb's checks: tests/training/test_train_cli.py
     assert run_cli(["models", "list", "--models-dir", str(tmp_path)]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].split()[:5] == ["MODEL", "VERSION", "CREATED", "DATASET", "QUICK"]

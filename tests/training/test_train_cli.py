@@ -51,3 +51,31 @@ def test_paper_recipe_with_gru(tiny_store, tmp_path):  # noqa: F811
 
     text = open(write_report(Registry(models), str(tmp_path / "r"))).read()
     assert "MAE z [95 % CI]" in text and "z (az)" in text
+
+
+def test_promote_refuses_what_the_server_refuses_and_a_quick_model_without_force(
+    tiny_store, tmp_path, capsys  # noqa: F811
+):
+    """``models promote`` checked nothing: a paper-recipe model that serve refuses, and a
+    --quick smoke model, both became the champion without a word."""
+    from training.registry import Registry
+
+    models = str(tmp_path / "models")
+    assert run(["train", "--store", tiny_store, "--model", "lstm_12", "--quick",
+                "--models", models, "--threads", "1"]) == 0  # fmt: skip
+    assert run(["train", "--store", tiny_store, "--recipe", "paper", "--model", "persist",
+                "--models", models, "--threads", "1"]) == 0  # fmt: skip
+    capsys.readouterr()
+    reg = Registry(models)
+    assert run(["models", "promote", "persist", "--models", models]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "cannot be served online: its recipe 'paper'" in err
+    assert run(["models", "promote", "lstm_12", "--models", models]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--quick smoke model" in err and "--force" in err
+    assert reg.alias() is None
+    assert run(["models", "promote", "lstm_12", "--force", "--models", models]) == 0
+    assert "champion -> lstm_12:v0001" in capsys.readouterr().out
+    assert run(["models", "list", "--models", models]) == 0
+    row = next(r for r in capsys.readouterr().out.splitlines() if r.startswith("lstm_12"))
+    assert " yes " in row and row.endswith("champion")
