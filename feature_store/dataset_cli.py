@@ -46,7 +46,8 @@ def _counts(counts: dict[str, int]) -> str:
 
 def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None = None) -> int:
     """Run ``build`` or ``list``; 0 on success, 2 when the store is missing (or, for ``build``,
-    holds no frames), 1 on a build error (message on stderr)."""
+    holds no frames, or the recipe yields no window from them), 1 on a build error (message
+    on stderr)."""
     from feature_store import datasets  # DuckDB and numpy only when the verb runs
 
     out = out or sys.stdout
@@ -68,6 +69,9 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
         ds = datasets.build_dataset(
             args.store, args.recipe, args.past, args.future, args.stride, args.out, args.force
         )
+    except datasets.NoWindows as exc:  # the recipe asks for more than the store has
+        print(f"drivecast dataset build: {exc}", file=err)
+        return 2
     except (ValueError, RuntimeError) as exc:
         print(f"error: {exc}", file=err)
         return 1

@@ -66,6 +66,10 @@ _SNAPSHOT = "_dataset_frames"
 log = logging.getLogger("drivecast.dataset")
 
 
+class NoWindows(ValueError):
+    """A recipe that yields no window over the store; the message says why."""
+
+
 def _ident(name: str) -> str:
     return '"' + name.replace('"', '""') + '"'
 
@@ -320,7 +324,8 @@ def build_dataset(
     dataset folders (default ``<store>/datasets``). A window holding a non-finite value (NaN,
     inf, or NULL in the store) is left out, never filled: the manifest's
     ``non_finite_windows`` names each such segment with its count and columns, and a warning is
-    logged. Raises ValueError when a segment sits under two store splits, RuntimeError when the
+    logged. Raises ValueError when a segment sits under two store splits, ``NoWindows`` (a
+    ValueError) naming why when the recipe yields no window at all, RuntimeError when the
     frames files change while the build reads them.
     """
     base = get_recipe(recipe) if isinstance(recipe, str) else recipe
@@ -378,6 +383,8 @@ def build_dataset(
             "segments": sum(1 for s in assigned.values() if s == split),
             "frames": int(np.count_nonzero(split_code == k)),
         }
+    if not any(c["windows"] for c in counts.values()):
+        raise NoWindows(_why_no_window(rec, table, len(starts_all)))
     for seg, entry in sorted(non_finite.items()):
         log.warning(
             "segment %s: %d windows left out, non-finite (NaN, inf or NULL) values in %s",
@@ -425,6 +432,24 @@ def build_dataset(
     }
     _write(final, manifest, arrays, keys, force)
     return BuiltDataset(final, manifest, reused=False, _arrays=arrays, _keys=keys)
+
+
+def _why_no_window(rec: Recipe, table: pa.Table, starts: int) -> str:
+    """Why ``rec`` yields no window over the frames of ``table`` (the builder's query result):
+    no frames, runs shorter than a window, or every window non-finite."""
+    what = f"recipe {rec.name!r} with past {rec.past}, future {rec.future} yields no window"
+    if table.num_rows == 0:
+        return f"{what}: the store has no frames of a segment the recipe's splits take"
+    if starts == 0:
+        runs = table.group_by(["segment", "run_index"]).aggregate([("frame_index", "count")])
+        lengths = runs.column("frame_index_count").to_numpy()
+        i = int(np.argmax(lengths))
+        return (
+            f"{what}: a window is {rec.past + rec.future} consecutive frames of one run, and "
+            f"the longest run in the store has {int(lengths[i])} frames (segment "
+            f"{runs.column('segment')[i].as_py()}); ask for fewer frames (--past, --future)"
+        )
+    return f"{what}: each of its {starts} windows holds a non-finite value (NaN, inf or NULL)"
 
 
 def _dataset_files(

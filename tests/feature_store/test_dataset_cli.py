@@ -119,3 +119,12 @@ def test_a_missing_or_empty_store_exits_2_saying_how_to_fill_it(capsys, tmp_path
     os.mkdir(missing)
     rc, _, err = cli(capsys, "build", "--store", missing)
     assert rc == 2 and "holds no frames" in err and err.count("\n") == 1
+
+
+def test_a_recipe_that_yields_no_window_exits_2_naming_why(capsys, store_dir):
+    """Issue 20: ``--future 100`` exited 0 and listed a dataset of 0 windows in every split."""
+    rc, out, err = cli(capsys, "build", "--store", store_dir, "--future", "100")
+    assert rc == 2 and out == "" and err.count("\n") == 1
+    assert "yields no window" in err and "longest run in the store has 20 frames" in err
+    rc, _, err = cli(capsys, "list", "--store", store_dir)
+    assert rc == 0 and "no datasets" in err

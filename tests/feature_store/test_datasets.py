@@ -13,6 +13,7 @@ import torch
 from feature_store import kinematics as kin
 from feature_store import store
 from feature_store.datasets import (
+    NoWindows,
     build_dataset,
     dataset_record,
     find_dataset,
@@ -338,10 +339,17 @@ def test_mixed_splits_are_an_error(tmp_path):
         build_dataset(mixed, "paper")
 
 
-def test_empty_store_builds_empty_dataset(tmp_path):
-    ds = build_dataset(str(tmp_path / "empty"), "corrected")
-    assert ds.counts == {"train": 0, "val": 0, "test": 0}
-    assert ds.numpy("test")[0].shape == (0, 10, 13)
+def test_a_recipe_that_yields_no_window_is_an_error_naming_why(tmp_path):
+    """Issue 20: an empty store, or windows longer than any run, built an empty dataset (0
+    windows in every split) and said nothing."""
+    empty = str(tmp_path / "empty")
+    with pytest.raises(NoWindows, match="no frames"):
+        build_dataset(empty, "corrected")
+    root = str(tmp_path / "s")
+    write_store(root, {k: SEGMENTS[k] for k in ("seg_a", "seg_v1")})
+    with pytest.raises(NoWindows, match=r"future 100 yields no window: .* longest run .* has"):
+        build_dataset(root, "corrected", future=100)
+    assert not os.path.exists(os.path.join(root, "datasets"))  # nothing written
 
 
 def test_a_dataset_is_found_again_by_its_store_named_any_way(tmp_path, monkeypatch):
