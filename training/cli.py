@@ -349,11 +349,17 @@ def _train(args: argparse.Namespace) -> int:
         return 1
     except (ValueError, FileNotFoundError, WeightsUnavailable, StoreBusy) as exc:
         raise UserError(exc) from None
-    if cfg.report_dir:
+    if cfg.report_dir and len(session.skipped) < len(cfg.model_names):
         from training.registry import Registry
         from training.report import write_report
 
         print(write_report(Registry(cfg.models_dir), cfg.report_dir, session.dataset.dataset_id))
+    if session.skipped and "all" not in cfg.models:
+        # Named models the store cannot feed: the others trained, but the user asked for these.
+        raise UserError(
+            f"could not train {', '.join(session.skipped)}: the store has no images of "
+            f"{', '.join(sorted(set().union(*session.skipped.values())))} (see above)"
+        )
     return 0
 
 

@@ -240,6 +240,17 @@ def load_embeddings(
     return emb, present
 
 
+def store_cameras(store: str, dataset: BuiltDataset) -> frozenset[str]:
+    """The cameras whose images of ``dataset``'s segments the store holds (an ETL with
+    ``--cameras FRONT --no-previews`` keeps only FRONT's): a camera model can read only these."""
+    segments = sorted(set(dataset.frame_keys().column("segment").to_pylist()))
+    with catalog.connect(store) as con:
+        rows = con.execute(
+            "SELECT DISTINCT camera FROM images WHERE list_contains(?, segment)", [segments]
+        ).fetchall()
+    return frozenset(r[0] for r in rows)
+
+
 def load_previews(
     store: str, dataset: BuiltDataset, cameras: Sequence[str], rows: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -37,7 +37,7 @@ from feature_store.datasets import (
 from training import encoder as enc
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.config import TrainingConfig
-from training.data import Tensors, build_tensors, camera_list
+from training.data import Tensors, build_tensors, camera_list, store_cameras
 from training.evaluate import Evaluation, check_disjoint, write_predictions
 from training.models import build_model
 from training.predictor import Predictor, load
@@ -63,6 +63,9 @@ class TrainingSession:
     _tensors: dict[tuple, tuple[Tensors, float]] = field(default_factory=dict, init=False)
     embedding_reports: list[enc.CacheReport] = field(default_factory=list, init=False)
     dataset_seconds: float = field(default=0.0, init=False)
+    # model -> the cameras it needs that the store has no images of (train_all skipped it)
+    skipped: dict[str, tuple[str, ...]] = field(default_factory=dict, init=False)
+    _store_cameras: frozenset[str] | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         c = self.config
@@ -112,6 +115,24 @@ class TrainingSession:
         store_cnn = enc.StoreCNN(model, tuple(entry.meta()["image_hw"]))
         return store_cnn.model_id, store_cnn
 
+    def missing_cameras(self, name: str) -> tuple[str, ...]:
+        """The cameras model ``name`` reads whose images the store lacks (empty: it can be
+        trained); image models and ``-cnnenc`` models read FRONT's previews."""
+        spec = get_spec(name)
+        need = list(camera_list(spec.cameras)) if spec.cameras else []
+        if (spec.images or spec.embedding == "cnnenc") and "FRONT" not in need:
+            need.insert(0, "FRONT")
+        if not need:
+            return ()
+        if self._store_cameras is None:
+            self._store_cameras = store_cameras(self.config.store, self.dataset)
+        return tuple(c for c in need if c not in self._store_cameras)
+
+    def _check_cameras(self, name: str) -> None:
+        missing = self.missing_cameras(name)
+        if missing:
+            raise ValueError(_cameras_line(name, missing))
+
     def tensors(self, n_cameras: int = 0, images: bool = False, kind: str = "resnet"):
         """``(Tensors, embedding seconds, data seconds)``, built once per kind of input (both
         seconds are 0 when the tensors were built before)."""
@@ -160,13 +181,25 @@ class TrainingSession:
         return names
 
     def train_all(self, names: tuple[str, ...] | None = None) -> list[Entry]:
-        """Train ``names`` (default: the config's) in ``plan`` order; their Entries."""
-        todo = self.plan(names)
+        """Train ``names`` (default: the config's) in ``plan`` order; their Entries. A model
+        whose cameras the store has no images of is skipped with one logged line and
+        recorded in ``skipped``; the others train."""
+        names = tuple(names or self.config.model_names)
+        feedable = []
+        for n in names:
+            missing = self.missing_cameras(n)
+            if missing:
+                self.skipped[n] = missing
+                log.warning(f"skipped {_cameras_line(n, missing)}")
+            else:
+                feedable.append(n)
+        todo = self.plan(tuple(feedable)) if feedable else ()
         return [self.train(n, (k, len(todo))) for k, n in enumerate(todo, 1)]
 
     def train(self, name: str, position: tuple[int, int] = (1, 1)) -> Entry:
         """Train, evaluate on test, and register model ``name``; returns its registry Entry."""
         spec = get_spec(name)
+        self._check_cameras(name)
         if spec.embedding == "cnnenc" and self.plan((name,)) != (name,):
             self.train("cnn", position)
         where = f"model {position[0]}/{position[1]} {name}"
@@ -289,6 +322,14 @@ class TrainingSession:
         log.info(
             f"registered {CNN_ENCODER} {entry.version} as embedding model {store_cnn.model_id}"
         )
+
+
+def _cameras_line(name: str, missing: tuple[str, ...]) -> str:
+    return (
+        f"{name}: the store has no images of camera{'s' if len(missing) > 1 else ''} "
+        f"{', '.join(missing)}, which it reads (drivecast etl kept only the embedded cameras' "
+        "images: run it with --cameras all, or without --no-previews)"
+    )
 
 
 def _update_timing(entry: Entry, wall_s: float, register_s: float) -> None:
