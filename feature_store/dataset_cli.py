@@ -1,8 +1,8 @@
 """``drivecast dataset``: build training datasets from the store by recipe, list them.
 
     drivecast dataset build [--store DIR] [--recipe corrected|paper] [--past 10] [--future 5]
-                            [--stride S] [--out DIR] [--force]
-    drivecast dataset list  [--store DIR] [--out DIR]
+                            [--stride S] [--datasets DIR] [--force]
+    drivecast dataset list  [--store DIR] [--datasets DIR]
 
 ``build`` prints the dataset id, its folder and the windows per split (``reused`` when the
 same recipe over the same store files was built before and the build was skipped). ``list``
@@ -20,6 +20,8 @@ from feature_store.recipes import DATASET_SPLITS, DEFAULT_RECIPE, RECIPES
 from feature_store.schema import FRAMES
 
 DEFAULT_STORE = "data/store"  # the ETL config's default store
+# The datasets folder's flag, as train and evaluate spell it; --out was its name here.
+DATASETS_FLAGS = ("--datasets", "--datasets-dir", "--out")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -33,11 +35,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
     build.add_argument("--past", type=int, help="observed frames per window (recipe: 10)")
     build.add_argument("--future", type=int, help="predicted frames per window (recipe: 5)")
     build.add_argument("--stride", type=int, help="frames between window starts (recipe: 1)")
-    build.add_argument("--out", help="folder of dataset folders (default: STORE/datasets)")
+    _datasets_flag(build)
     build.add_argument("--force", action="store_true", help="rebuild even if already built")
     ls = sub.add_parser("list", help="list the built datasets")
     ls.add_argument("--store", default=DEFAULT_STORE, help="store root (default: %(default)s)")
-    ls.add_argument("--out", help="folder of dataset folders (default: STORE/datasets)")
+    _datasets_flag(ls)
+
+
+def _datasets_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
+                        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
 
 
 def _counts(counts: dict[str, int]) -> str:
@@ -57,17 +64,26 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
         print(f"drivecast dataset {args.action}: {problem}", file=err)
         return 2
     if args.action == "list":
-        found = datasets.list_datasets(args.store, args.out)
+        found = datasets.list_datasets(args.store, args.datasets_dir)
         for d in found:
             m = d.manifest
             print(f"{d.dataset_id}  {m['recipe']['name']} v{m['recipe']['version']}  "
                   f"{_counts(d.counts)}  {m['created_at']}", file=out)  # fmt: skip
         if not found:
-            print(f"no datasets under {args.out or datasets.default_out_dir(args.store)}", file=err)
+            print(
+                f"no datasets under {args.datasets_dir or datasets.default_out_dir(args.store)}",
+                file=err,
+            )
         return 0
     try:
         ds = datasets.build_dataset(
-            args.store, args.recipe, args.past, args.future, args.stride, args.out, args.force
+            args.store,
+            args.recipe,
+            args.past,
+            args.future,
+            args.stride,
+            args.datasets_dir,
+            args.force,
         )
     except datasets.NoWindows as exc:  # the recipe asks for more than the store has
         print(f"drivecast dataset build: {exc}", file=err)

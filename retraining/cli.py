@@ -16,7 +16,14 @@ import signal
 import sys
 from typing import Any
 
-from training.cli import MODELS_FLAGS, UserError, bind_verb, config_errors, dispatch
+from training.cli import (
+    DATASETS_FLAGS,
+    MODELS_FLAGS,
+    UserError,
+    bind_verb,
+    config_errors,
+    dispatch,
+)
 
 VERBS = ("retrain", "schedule", "runs")
 BUSY = 75  # EX_TEMPFAIL
@@ -47,6 +54,10 @@ def _cycle_flags(parser: argparse.ArgumentParser) -> None:
     add("--store", default=None, help="feature store (default data/store)")
     add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None,
         help="model registry (default data/models)")  # fmt: skip
+    add(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
+        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
+    add("--recipe", default=None,
+        help="the challengers' recipe (default: the champion's, else corrected)")  # fmt: skip
     add("--challengers", default=None, metavar="NAME,NAME",
         help="models to train, champion for the champion's model (default: the champion's "
         "model and lightgbm)")  # fmt: skip
@@ -76,8 +87,9 @@ def config_from_args(args: argparse.Namespace):
     from drivecast.config import load_config
     from retraining.config import CycleConfig
 
-    top = {k: getattr(args, k, None) for k in ("input", "store", "models_dir", "force",
-                                                 "rebase_benchmark")}  # fmt: skip
+    top_keys = ("input", "store", "models_dir", "datasets_dir", "recipe", "force",
+                "rebase_benchmark")  # fmt: skip
+    top = {k: getattr(args, k, None) for k in top_keys}
     if args.challengers is not None:
         top["challengers"] = [c.strip() for c in args.challengers.split(",") if c.strip()]
     with config_errors():

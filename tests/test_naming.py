@@ -272,3 +272,26 @@ def test_every_verb_that_names_the_registry_takes_models():
     parser = build_parser("models")
     assert _registry_flag(parser, ["models", "promote"]).option_strings[0] == "--models"
     assert parser.parse_args(["models", "promote", "x", "--models", "M"]).models_dir == "M"
+
+
+DATASETS_VERBS = {"dataset": [["build"], ["list"]], "train": [[]], "evaluate": [[]],
+                  "retrain": [[]], "schedule": [[]]}  # fmt: skip
+
+
+def test_every_verb_that_names_the_datasets_folder_takes_datasets():
+    """Issue 20: the datasets folder was ``--out`` on dataset build and list but
+    ``--datasets-dir`` on train and evaluate (and retrain had no flag): ``--datasets``
+    everywhere now, the old spellings kept as aliases, one destination."""
+    for verb, paths in DATASETS_VERBS.items():
+        parser = build_parser(verb)
+        for sub in paths:
+            p = parser
+            for word in [verb, *sub]:
+                action = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+                p = action.choices[word]
+            flag = next(a for a in p._actions if a.dest == "datasets_dir")
+            assert flag.option_strings[:2] == ["--datasets", "--datasets-dir"], (verb, sub)
+            old = "--out" if verb == "dataset" else "--datasets-dir"
+            for spelling in ("--datasets", old):
+                args = parser.parse_args([verb, *sub, spelling, "D"])
+                assert args.datasets_dir == "D", (verb, sub, spelling)

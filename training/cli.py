@@ -25,6 +25,9 @@ VERBS = ("train", "evaluate", "report", "models")
 DEFAULT_STORE, DEFAULT_MODELS = "data/store", "data/models"
 # The registry's flag on every verb that reads or writes it; --models-dir is its older name.
 MODELS_FLAGS = ("--models", "--models-dir")
+# The datasets folder's flag on every verb that reads or writes datasets (dataset build and
+# list take --out too, their older name); --datasets-dir is its older name here.
+DATASETS_FLAGS = ("--datasets", "--datasets-dir")
 
 
 def _positive_int(text: str) -> int:
@@ -122,7 +125,8 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     add("--store", default=None, help=f"feature store folder (default: {d['store']})")
     add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None,
         help=f"model registry (default: {d['models_dir']})")  # fmt: skip
-    add("--datasets-dir", default=None, help="dataset folders (default: STORE/datasets)")
+    add(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
+        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
     add("--recipe", default=None, choices=sorted(RECIPES), help=f"default: {d['recipe']}")
     add(
         "--model",
@@ -208,7 +212,8 @@ def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
         metavar="ID",
         help="a built dataset of the same recipe (default: the model's own)",
     )
-    parser.add_argument("--datasets-dir", default=None, help="default: STORE/datasets")
+    parser.add_argument(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
+                        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
 
 
 def _configure_report(parser: argparse.ArgumentParser) -> None:
