@@ -38,7 +38,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=None, help="seed of --weights random")
     parser.add_argument("--batch-size", type=int, default=None)
-    parser.add_argument("--tolerance", type=float, default=None, help="front-car tolerance (m)")
+    parser.add_argument("--tolerance", "--tolerance-m", dest="tolerance_m", type=float,
+                        default=None, help="front-car tolerance (m)")  # fmt: skip
     parser.add_argument("--preview-width", type=int, default=None)
     parser.add_argument(
         "--no-previews",
@@ -72,7 +73,7 @@ def config_from_args(args: argparse.Namespace) -> ETLConfig:
         "weights": args.weights,
         "seed": args.seed,
         "batch_size": args.batch_size,
-        "tolerance_m": args.tolerance,
+        "tolerance_m": args.tolerance_m,
         "preview_width": args.preview_width,
         "previews": args.previews,
         "split": args.split,

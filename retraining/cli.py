@@ -41,7 +41,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         add("--no-cron", action="store_true", help="no timed runs (only --on-new-data)")
         add("--on-new-data", action="store_true", default=None,
             help="also run a cycle when new input files appear")  # fmt: skip
-        add("--poll", dest="poll_s", type=float, default=None, metavar="SECONDS",
+        add("--poll", "--poll-s", dest="poll_s", type=float, default=None, metavar="SECONDS",
             help="seconds between checks for new input files (default 300)")  # fmt: skip
         add("--timezone", default=None, help="the cron's time zone (default UTC)")
 

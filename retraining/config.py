@@ -34,7 +34,9 @@ SLICES = ("time_of_day", "weather", "location", "front_car")
 TRIGGERS = ("manual", "schedule", "new_data")
 DEFAULT_CHALLENGERS = ("lstm_12", "lightgbm")  # when there is no champion yet
 _ETL_OWN = frozenset({"input", "store"})
-_TRAINING_OWN = frozenset({"store", "models_dir", "datasets_dir", "recipe", "models", "report_dir"})
+_TRAINING_OWN = frozenset(
+    {"store", "models_dir", "datasets_dir", "recipe", "model", "models", "report_dir"}
+)
 
 
 class GateConfig(StrictConfig):

@@ -174,6 +174,12 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         help="seed of --weights random, as for drivecast etl (default: 0)",
     )
     add("--threads", type=_positive_int, default=None, help="torch CPU threads")
+    add("--tree-jobs", type=_positive_int, default=None,
+        help=f"XGBoost / LightGBM / scikit-learn threads (default: {d['tree_jobs']})")  # fmt: skip
+    add("--image-size", type=int, default=None,
+        help=f"embedding model input side, px (default: {d['image_size']})")  # fmt: skip
+    add("--max-batches", type=_positive_int, default=None,
+        help="at most this many batches per epoch (benchmarks; default: all)")  # fmt: skip
     add(
         "--no-embedding-cache",
         dest="embedding_cache",
@@ -289,30 +295,17 @@ def config_from_args(args: argparse.Namespace):
     from training.config import TrainingConfig
     from training.specs import MODELS
 
+    # Each flag's destination is its config key (one to one: docs/training.md), --model's
+    # words read below.
     overrides: dict[str, Any] = {
         k: getattr(args, k)
-        for k in (
-            "store",
-            "models_dir",
-            "datasets_dir",
-            "recipe",
-            "quick",
-            "cell",
-            "epochs",
-            "train_seed",
-            "embedding_model",
-            "weights",
-            "seed",
-            "threads",
-            "embedding_cache",
-            "cam_dropout",
-            "report_dir",
-        )
+        for k in TrainingConfig.model_fields
+        if k != "model" and hasattr(args, k)
     }
+    named = {"models_dir": "--models", "datasets_dir": "--datasets",
+             "embedding_cache": "--no-embedding-cache"}  # fmt: skip
     flags = {  # a value that came from a flag is named as the flag
-        k: {"models_dir": "--models"}.get(k, "--" + k.replace("_", "-"))
-        for k, v in overrides.items()
-        if v is not None
+        k: named.get(k, "--" + k.replace("_", "-")) for k, v in overrides.items() if v is not None
     }
     if args.model is not None:
         words = [m.strip() for m in args.model.split(",") if m.strip()]
@@ -321,8 +314,8 @@ def config_from_args(args: argparse.Namespace):
                 models_dir = load_config(TrainingConfig, args.config, overrides).models_dir
             words = list(dict.fromkeys(w if w == "all" else _model_name(models_dir, w)
                                        for w in words))  # fmt: skip
-        overrides["models"] = words
-        flags["models"] = "--model"
+        overrides["model"] = words
+        flags["model"] = "--model"
     with config_errors(flags):
         return load_config(TrainingConfig, args.config, overrides)
 
@@ -359,7 +352,7 @@ def _train(args: argparse.Namespace) -> int:
         from training.report import write_report
 
         print(write_report(Registry(cfg.models_dir), cfg.report_dir, session.dataset.dataset_id))
-    if session.skipped and "all" not in cfg.models:
+    if session.skipped and "all" not in cfg.model:
         # Named models the store cannot feed: the others trained, but the user asked for these.
         raise UserError(
             f"could not train {', '.join(session.skipped)}: the store has no images of "

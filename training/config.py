@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import AliasChoices, Field, field_validator
 
 from drivecast.config import StrictConfig
 from feature_store.recipes import DEFAULT_RECIPE, RECIPES
@@ -41,7 +41,13 @@ class TrainingConfig(StrictConfig):
     models_dir: str = Field("data/models", description="model registry")
     datasets_dir: str | None = Field(None, description="default <store>/datasets")
     recipe: str = Field(DEFAULT_RECIPE, description="a recipe of feature_store/recipes.py")
-    models: list[str] = Field(["all"], description="model names, or all")
+    # The key of --model (one to one with the flags: tests/training/test_config_flags.py);
+    # ``models``, its older name, still reads. A string is read as the flag's NAME,NAME.
+    model: list[str] = Field(
+        ["all"],
+        validation_alias=AliasChoices("model", "models"),
+        description="model names, or all",
+    )
     quick: bool = Field(False, description="few epochs, small models: a smoke run")
     cell: Literal["lstm", "gru"] = "lstm"
     epochs: int | None = Field(None, ge=1, description="maximum epochs (default 150; quick 3)")
@@ -66,7 +72,12 @@ class TrainingConfig(StrictConfig):
     def _known_recipe(cls, v: str) -> str:
         return known_recipe(v)
 
-    @field_validator("models")
+    @field_validator("model", mode="before")
+    @classmethod
+    def _comma_separated(cls, v: Any) -> Any:
+        return [w.strip() for w in v.split(",") if w.strip()] if isinstance(v, str) else v
+
+    @field_validator("model")
     @classmethod
     def _known_models(cls, v: list[str]) -> list[str]:
         bad = [n for n in v if n != "all" and n not in MODELS]
@@ -86,7 +97,7 @@ class TrainingConfig(StrictConfig):
     @property
     def model_names(self) -> tuple[str, ...]:
         """The models to train, in the registry's order for ``all``."""
-        return tuple(MODELS) if "all" in self.models else tuple(self.models)
+        return tuple(MODELS) if "all" in self.model else tuple(self.model)
 
     @property
     def embedding_given(self) -> bool:

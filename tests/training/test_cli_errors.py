@@ -161,7 +161,7 @@ def test_train_names_models_as_every_verb_does(tmp_path, capsys):
     args = build_parser("train").parse_args(
         ["train", "--models", models, "--model", "champion,persist"]
     )
-    assert cli.config_from_args(args).models == ["lstm_12", "persist"]
+    assert cli.config_from_args(args).model == ["lstm_12", "persist"]
     for model, message in (("lstm_12:3", "--model: 'lstm_12:3': training makes a new version"),
                            ("lstm_12:", "--model: 'lstm_12:' is not NAME, NAME:VERSION or "
                             "champion: no version after ':'")):  # fmt: skip
