@@ -134,11 +134,29 @@ def collect(
                 rows.append(Row(name, e, e.meta(), load_evaluation(e, dataset_id)))
                 break
     if not rows:
+        known = sorted({d for e in entries for d in (e.meta().get("dataset_id"),
+                                                     *e.evaluated_datasets()) if d})  # fmt: skip
+        if dataset_id not in known and not _built(store, dataset_id):
+            raise NoModels(
+                f"no dataset {dataset_id!r}: no model in {where} was trained or evaluated on "
+                f"it (theirs: {', '.join(known) or 'none'}; drivecast dataset list shows a "
+                "store's)"
+            )
         raise NoModels(
             f"no model in {where} is evaluated on dataset {dataset_id}: "
             f"run drivecast evaluate --dataset {dataset_id}"
         )
     return dataset_id, rows
+
+
+def _built(store: str | None, dataset_id: str) -> bool:
+    """Whether ``store`` (None: unknown) holds a built dataset ``dataset_id``."""
+    if store is None:
+        return False
+    from feature_store import fsio
+    from feature_store.datasets import MANIFEST, default_out_dir
+
+    return fsio.isfile(fsio.join(default_out_dir(store), dataset_id, MANIFEST))
 
 
 # ---------------------------------------------------------------------------- statistics

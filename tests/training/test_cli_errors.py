@@ -172,3 +172,22 @@ def test_train_names_models_as_every_verb_does(tmp_path, capsys):
     code, _, err = run(["train", "--store", str(tmp_path), "--models", empty, "--model",
                         "champion"], capsys)  # fmt: skip
     assert code == 2 and err.count("\n") == 1 and f"no champion in {empty}" in err
+
+
+def test_report_on_a_dataset_that_does_not_exist_says_so(tmp_path, capsys):
+    """Issue 20: ``report --dataset nosuch`` suggested ``drivecast evaluate --dataset nosuch``
+    instead of saying that no such dataset exists."""
+    from training.registry import Registry
+
+    reg = Registry(str(tmp_path / "models"))
+    with reg.draft("lstm_12") as d:
+        open(d.checkpoint, "wb").close()
+        reg.commit(d, {"dataset_id": "corrected-abc", "options": {}})
+    code, _, err = run(["report", "--models", reg.root, "--dataset", "nosuch",
+                        "--out", str(tmp_path / "r")], capsys)  # fmt: skip
+    assert code == 2 and err.count("\n") == 1
+    assert "no dataset 'nosuch'" in err and "corrected-abc" in err and "drivecast evaluate" not in err
+    # The models' own dataset exists: evaluating on it is the way to a report.
+    code, _, err = run(["report", "--models", reg.root, "--dataset", "corrected-abc",
+                        "--out", str(tmp_path / "r")], capsys)  # fmt: skip
+    assert code == 2 and "run drivecast evaluate --dataset corrected-abc" in err
