@@ -186,7 +186,9 @@ def test_report_on_a_dataset_that_does_not_exist_says_so(tmp_path, capsys):
     code, _, err = run(["report", "--models", reg.root, "--dataset", "nosuch",
                         "--out", str(tmp_path / "r")], capsys)  # fmt: skip
     assert code == 2 and err.count("\n") == 1
-    assert "no dataset 'nosuch'" in err and "corrected-abc" in err and "drivecast evaluate" not in err
+    assert (
+        "no dataset 'nosuch'" in err and "corrected-abc" in err and "drivecast evaluate" not in err
+    )
     # The models' own dataset exists: evaluating on it is the way to a report.
     code, _, err = run(["report", "--models", reg.root, "--dataset", "corrected-abc",
                         "--out", str(tmp_path / "r")], capsys)  # fmt: skip
