@@ -6,9 +6,11 @@
   axes scaled to the data (equal on both axes), the identity line, the panel's MAE in its
   title.
 - ``mae_by_horizon``: MAE against the horizon (1..P frames after the last observed one), one
-  line per model, one panel per target.
+  line per model, one panel per target; a model far above the others is drawn off scale
+  (marked, its range in the legend), the legend beside the panel.
 - ``time_plot``: the paper's figure: predicted and true acceleration against frame index for a
-  few test segments, the y axis fixed to [-2, 2] m/s^2 as in the paper.
+  few test segments, the y axis [-2, 2] m/s^2 as in the paper when the data fit, widened (and
+  saying so) when they do not.
 
 ``plot_time_series(ax, ...)`` draws one panel of the time plot on any matplotlib Axes and
 ``segment_series`` extracts its arrays from an Evaluation, so other figures (the browser's
@@ -122,23 +124,52 @@ def pred_vs_true(evals: Sequence[tuple[str, Evaluation]], path: str) -> list[str
     return save(fig, path)
 
 
+OFF_SCALE = 3.0  # a curve whose peak is this many times the next one's is drawn off scale
+
+
+def off_scale(peaks: Sequence[float]) -> set[int]:
+    """Indices of the curves drawn off scale: from the highest peak down, one whose peak is
+    more than ``OFF_SCALE`` times the next highest (at least one curve stays on scale)."""
+    order = sorted(range(len(peaks)), key=lambda i: -peaks[i])
+    out: set[int] = set()
+    for a, b in zip(order, order[1:], strict=False):
+        if not peaks[a] > OFF_SCALE * peaks[b]:
+            break
+        out.add(a)
+    return out
+
+
 def mae_by_horizon(evals: Sequence[tuple[str, Evaluation]], path: str) -> list[str]:
-    """MAE against horizon (1..P), a line per model, a panel per target."""
+    """MAE against horizon (1..P), a line per model, a panel per target. A model far above
+    the others (``off_scale``) would squeeze them into the bottom band: the axis is clipped
+    above the others, its curve drawn at the top edge with ``^`` markers and its range in
+    the legend. The legend sits beside the panel, never over a curve."""
     plt = _plt()
     targets = max((ev.target_names for _, ev in evals), key=len)
-    fig, axes = plt.subplots(1, len(targets), figsize=(4.5 * len(targets), 3.5), squeeze=False)
+    fig, axes = plt.subplots(1, len(targets), figsize=(6.0 * len(targets), 3.5), squeeze=False)
     for j, target in enumerate(targets):
         ax = axes[0, j]
-        for i, (name, ev) in enumerate(evals):
-            if j >= len(ev.target_names):
-                continue
-            per = np.abs(ev.pred[..., j] - ev.true[..., j]).mean(axis=0)  # (P,)
-            ax.plot(np.arange(1, len(per) + 1), per, ms=3, label=name, **style(i))
-        ax.set_xticks(np.arange(1, ev.pred.shape[1] + 1))
+        curves = [(i, name, np.abs(ev.pred[..., j] - ev.true[..., j]).mean(axis=0))  # (P,)
+                  for i, (name, ev) in enumerate(evals) if j < len(ev.target_names)]  # fmt: skip
+        peaks = [float(np.nanmax(c)) if np.isfinite(c).any() else 0.0 for _, _, c in curves]
+        far = off_scale(peaks)
+        top = 1.15 * max(p for k, p in enumerate(peaks) if k not in far) if far else None
+        for k, (i, name, per) in enumerate(curves):
+            h = np.arange(1, len(per) + 1)
+            if k in far:
+                label = f"{name} (off scale: {np.nanmin(per):.3g} to {peaks[k]:.3g})"
+                ax.plot(h, np.minimum(per, 0.98 * top), ms=5, label=label,
+                        **(style(i) | {"marker": "^"}))  # fmt: skip
+            else:
+                ax.plot(h, per, ms=3, label=name, **style(i))
+        if top is not None:
+            ax.set_ylim(0.0, top)
+        ax.set_xticks(np.arange(1, max(len(c) for _, _, c in curves) + 1))
         ax.set_xlabel("horizon (frames after the last observed, 0.1 s each)")
         ax.set_ylabel(f"test MAE ({UNIT})")
-        ax.set_title(axis_label(target, j), fontsize=9)
-        ax.legend(fontsize=7, ncol=2)
+        clipped = f", axis clipped at {top:.3g}: ^ off scale" if top is not None else ""
+        ax.set_title(axis_label(target, j) + clipped, fontsize=9)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     return save(fig, path)
 
@@ -165,11 +196,22 @@ def plot_time_series(
     label: str = "predicted",
 ) -> None:
     """One panel of the paper's time plot on ``ax``: true and predicted acceleration (m/s^2)
-    against frame index."""
+    against frame index. The y axis is ``ylim`` (the paper's ±2 m/s^2) when the data fit in
+    it; values beyond it widen the axis to hold them, and the title says so."""
     ax.plot(frames, true, color="black", lw=1.2, label="true")
     ax.plot(frames, pred, color="tab:red", lw=1.0, ls="--", label=label)
     if ylim is not None:
-        ax.set_ylim(*ylim)
+        values = np.concatenate([np.ravel(true), np.ravel(pred)])
+        values = values[np.isfinite(values)]
+        lo, hi = ylim
+        if len(values) and (values.min() < lo or values.max() > hi):
+            pad = 0.05 * (max(hi, values.max()) - min(lo, values.min()))
+            lo, hi = min(lo, values.min() - pad), max(hi, values.max() + pad)
+            title = (f"{title}: " if title else "") + (
+                f"y widened to [{lo:.1f}, {hi:.1f}] (the paper's {ylim[0]:g} to {ylim[1]:g} "
+                "would clip the data)"
+            )
+        ax.set_ylim(lo, hi)
     ax.set_xlabel("frame index")
     ax.set_ylabel(f"{ylabel} ({UNIT})")
     if title:

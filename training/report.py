@@ -232,17 +232,40 @@ def orderings(rows: list[Row], diffs: dict[str, dict[str, list[Interval]]]) -> l
         )
     elif vs_persist:
         lines.append("Every learned model beats persistence on every target.")
-    lines += ["", "### The paper's orderings", ""]
     by = {r.model: r for r in rows}
-    for a, b in PAPER_CLAIMS:
-        if a in by and b in by:
-            d = paired_difference(by[a].ev, by[b].ev)
-            for k, iv in enumerate(d):
-                lines.append(
-                    f"- {figures.axis_label(targets[k], k)}: {ordering(a, b, iv)}"
-                    f" (the paper: {a} beats {b})"
-                )
+    claims = [(a, b) for a, b in PAPER_CLAIMS if a in by and b in by]
+    if not claims:  # no heading over nothing: say which models the paper's claims compare
+        pairs = ", ".join(f"{a} vs {b}" for a, b in PAPER_CLAIMS)
+        return lines + ["", f"The paper's orderings compare {pairs}: no pair is in this report."]
+    lines += ["", "### The paper's orderings", ""]
+    for a, b in claims:
+        d = paired_difference(by[a].ev, by[b].ev)
+        for k, iv in enumerate(d):
+            lines.append(
+                f"- {figures.axis_label(targets[k], k)}: {ordering(a, b, iv)}"
+                f" (the paper: {a} beats {b})"
+            )
     return lines
+
+
+def quick_note(rows: list[Row]) -> str:
+    """The report's top line when a learned model was a ``--quick`` smoke run ("" if none).
+    Counted among the learned models: the trivial baselines are not trained at all."""
+    quick = [r.model for r in rows if r.quick]
+    if not quick:
+        return ""
+    learned = [r for r in rows if r.learned]
+    if len(quick) == len(learned) == 1:
+        who = f"The one learned model, {quick[0]}, was"
+    elif len(quick) == len(learned):
+        who = f"All {len(learned)} learned models ({', '.join(quick)}) were"
+    else:
+        was = "was" if len(quick) == 1 else "were"
+        who = f"{len(quick)} of the {len(learned)} learned models ({', '.join(quick)}) {was}"
+    return (
+        f"> **{QUICK}.** {who} trained with `--quick` (a few epochs, small models). Their "
+        "figures test the pipeline, not the models."
+    )
 
 
 # ---------------------------------------------------------------------------- tables
@@ -434,16 +457,10 @@ def write_report(
         figures.time_plot(shown.model, shown.ev, os.path.join(out_dir, "time_plot.png"))
         figs.append((f"time plot ({shown.model})", "time_plot.png"))
 
-    quick = [r.model for r in rows if r.quick]
     targets = rows[0].ev.target_names
     lines = ["# drivecast: the paper's table, rerun", ""]
-    if quick:
-        lines += [
-            f"> **{QUICK}.** {len(quick)} of {len(rows)} models were trained with "
-            f"`--quick` (a few epochs, small models): {', '.join(quick)}. Their figures "
-            "test the pipeline, not the models.",
-            "",
-        ]
+    if quick_note(rows):
+        lines += [quick_note(rows), ""]
     lines += [
         f"Dataset {dataset_id} (recipe {rows[0].meta.get('recipe')}; targets "
         f"{', '.join(figures.axis_label(t, k) for k, t in enumerate(targets))}). **The data "

@@ -39,3 +39,63 @@ def test_pred_vs_true_mae_label_hides_no_point(tmp_path, monkeypatch):
         box = text.get_window_extent(renderer).expanded(1.05, 1.2)
         assert not any(box.contains(x, y) for x, y in points), text.get_text()
     assert "MAE 0.290 m/s²" in ax.get_title()
+
+
+def _shown(monkeypatch) -> list:
+    shown: list = []
+    monkeypatch.setattr(figures, "save", lambda fig, path: shown.append(fig) or [path])
+    return shown
+
+
+def test_one_far_model_does_not_squeeze_the_others_and_the_legend_hides_nothing(monkeypatch):
+    """Issue 20: a quick ``stacked`` (~12 m/s²) squeezed every other curve of
+    mae_by_horizon into the bottom band, and the legend sat over points."""
+    shown = _shown(monkeypatch)
+    rng = np.random.default_rng(0)
+    true = rng.normal(size=200)
+    evals = [(f"m{i}", _evaluation(f"m{i}", true, true + 0.2 + 0.05 * i)) for i in range(6)]
+    evals.append(("stacked", _evaluation("stacked", true, true + 12.0)))
+    figures.mae_by_horizon(evals, "x.png")
+    (fig,) = shown
+    fig.canvas.draw()
+    (ax, *_) = fig.axes
+    low, high = ax.get_ylim()
+    assert high < 2 * 0.45  # the others' peak is 0.45: they fill the axis
+    labels = ax.get_legend_handles_labels()[1]
+    assert "stacked (off scale: 12 to 12)" in labels
+    assert max(line.get_ydata().max() for line in ax.get_lines()) < high  # drawn on the axis
+    legend = ax.get_legend().get_window_extent(fig.canvas.get_renderer())
+    for line in ax.get_lines():
+        for x, y in ax.transData.transform(line.get_xydata()):
+            assert not legend.contains(x, y), line.get_label()
+
+
+def test_close_models_keep_an_unclipped_axis(monkeypatch):
+    shown = _shown(monkeypatch)
+    true = np.linspace(-1, 1, 50)
+    evals = [("a", _evaluation("a", true, true + 0.3)), ("b", _evaluation("b", true, true + 0.6))]
+    figures.mae_by_horizon(evals, "x.png")
+    (ax,) = shown[0].axes
+    assert "off scale" not in " ".join(ax.get_legend_handles_labels()[1])
+    assert ax.get_ylim()[1] >= 0.6 and "clipped" not in ax.get_title()
+
+
+def test_the_time_plot_keeps_the_papers_axis_when_the_data_fit_and_widens_it_when_not():
+    """Issue 20: the world's braking (often below -2 m/s²) was clipped at the paper's fixed
+    ±2 m/s²."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    frames = np.arange(30)
+    fit = np.sin(frames / 5.0)
+    fig, (a, b) = plt.subplots(1, 2)
+    figures.plot_time_series(a, frames, fit, 0.9 * fit, "x", "lstm_12, s")
+    assert a.get_ylim() == (-2.0, 2.0) and "widened" not in a.get_title()
+    braking = fit.copy()
+    braking[10] = -3.4
+    figures.plot_time_series(b, frames, braking, fit, "x", "lstm_12, s")
+    low, high = b.get_ylim()
+    assert low < -3.4 and high >= 2.0 and "widened" in b.get_title()
+    plt.close(fig)

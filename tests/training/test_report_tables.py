@@ -6,10 +6,10 @@ import numpy as np
 
 from training.evaluate import Evaluation
 from training.registry import Entry
-from training.report import Row, mae_table
+from training.report import Row, differences, mae_table, orderings, quick_note
 
 
-def _row(model: str, k: int) -> Row:
+def _row(model: str, k: int, **meta) -> Row:
     rng = np.random.default_rng(0)
     true = rng.normal(size=(6, 5, k)).astype(np.float32)
     ev = Evaluation(
@@ -23,7 +23,7 @@ def _row(model: str, k: int) -> Row:
         timestamp_micros=np.arange(6, dtype=np.int64),
         frame_index=np.arange(6, dtype=np.int32),
     )
-    return Row(model, Entry(model, "v0001", "/nowhere"), {}, ev)
+    return Row(model, Entry(model, "v0001", "/nowhere"), meta, ev)
 
 
 def test_a_third_target_gets_its_rmse_column_too():
@@ -39,3 +39,21 @@ def test_a_third_target_gets_its_rmse_column_too():
 def test_two_targets_have_no_z_column():
     md_h, _, csv_h, _ = mae_table([_row("zero", 2)], {"zero": [None, None]})
     assert "RMSE z" not in md_h and "RMSE z" not in csv_h and "RMSE y" in md_h
+
+
+def test_with_persist_and_lstm_12_only_no_empty_heading_and_a_true_count():
+    """Issue 20: with only persist and lstm_12, report.md had an empty "### The paper's
+    orderings" heading, and said "1 of 2 models were trained" (with --quick), counting
+    persist, which is not trained at all."""
+    rows = [_row("persist", 2), _row("lstm_12", 2, options={"quick": True})]
+    text = "\n".join(orderings(rows, differences(rows)))
+    assert "### The paper's orderings" not in text
+    assert "no pair is in this report" in text and "lstm_all vs lstm_12" in text
+    note = quick_note(rows)
+    assert "The one learned model, lstm_12, was trained with `--quick`" in note
+    assert "of 2" not in note
+    rows.append(_row("nn", 2, options={"quick": False}))
+    assert "1 of the 2 learned models (lstm_12) was trained" in quick_note(rows)
+    text = "\n".join(orderings(rows, differences(rows)))
+    assert "### The paper's orderings" in text and "(the paper: lstm_12 beats nn)" in text
+    assert quick_note([_row("persist", 2), _row("nn", 2, options={})]) == ""
