@@ -1,8 +1,8 @@
 """``drivecast dataset``: build training datasets from the store by recipe, list them.
 
     drivecast dataset build [--store DIR] [--recipe corrected|paper] [--past 10] [--future 5]
-                            [--stride S] [--out DIR] [--force]
-    drivecast dataset list  [--store DIR] [--out DIR]
+                            [--stride S] [--datasets DIR] [--force]
+    drivecast dataset list  [--store DIR] [--datasets DIR]
 
 ``build`` prints the dataset id, its folder and the windows per split (``reused`` when the
 same recipe over the same store files was built before and the build was skipped). ``list``
@@ -21,6 +21,8 @@ from feature_store.recipes import DATASET_SPLITS, DEFAULT_RECIPE, RECIPES
 from feature_store.schema import FRAMES
 
 DEFAULT_STORE = "data/store"  # the ETL config's default store
+# The datasets folder's flag, as train and evaluate spell it; --out was its name here.
+DATASETS_FLAGS = ("--datasets", "--datasets-dir", "--out")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -38,11 +40,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
     build.add_argument(
         "--stride", type=positive_int, help="frames between window starts (recipe: 1)"
     )
-    build.add_argument("--out", help="folder of dataset folders (default: STORE/datasets)")
+    _datasets_flag(build)
     build.add_argument("--force", action="store_true", help="rebuild even if already built")
     ls = sub.add_parser("list", help="list the built datasets")
     ls.add_argument("--store", default=DEFAULT_STORE, help="store root (default: %(default)s)")
-    ls.add_argument("--out", help="folder of dataset folders (default: STORE/datasets)")
+    _datasets_flag(ls)
+
+
+def _datasets_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
+                        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
 
 
 def _counts(counts: dict[str, int]) -> str:
@@ -51,7 +58,8 @@ def _counts(counts: dict[str, int]) -> str:
 
 def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None = None) -> int:
     """Run ``build`` or ``list``; 0 on success. UsageError (exit 2) when the store is missing
-    (or, for ``build``, holds no frames), RunFailed (exit 1) on a build error."""
+    (or, for ``build``, holds no frames, or the recipe yields no window from them), RunFailed
+    (exit 1) on a build error."""
     from feature_store import datasets  # DuckDB and numpy only when the verb runs
 
     out = out or sys.stdout
@@ -60,18 +68,29 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
     if problem:
         raise UsageError(problem)
     if args.action == "list":
-        found = datasets.list_datasets(args.store, args.out)
+        found = datasets.list_datasets(args.store, args.datasets_dir)
         for d in found:
             m = d.manifest
             print(f"{d.dataset_id}  {m['recipe']['name']} v{m['recipe']['version']}  "
                   f"{_counts(d.counts)}  {m['created_at']}", file=out)  # fmt: skip
         if not found:
-            print(f"no datasets under {args.out or datasets.default_out_dir(args.store)}", file=err)
+            print(
+                f"no datasets under {args.datasets_dir or datasets.default_out_dir(args.store)}",
+                file=err,
+            )
         return 0
     try:
         ds = datasets.build_dataset(
-            args.store, args.recipe, args.past, args.future, args.stride, args.out, args.force
+            args.store,
+            args.recipe,
+            args.past,
+            args.future,
+            args.stride,
+            args.datasets_dir,
+            args.force,
         )
+    except datasets.NoWindows as exc:  # the recipe asks for more than the store has
+        raise UsageError(exc) from None
     except (ValueError, RuntimeError) as exc:  # the store's data do not make the dataset
         raise RunFailed(exc) from None
     print(f"dataset {ds.dataset_id}{'  (reused)' if ds.reused else ''}", file=out)

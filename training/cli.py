@@ -28,6 +28,9 @@ VERBS = ("train", "evaluate", "report", "models")
 DEFAULT_STORE, DEFAULT_MODELS = "data/store", "data/models"
 # The registry's flag on every verb that reads or writes it; --models-dir is its older name.
 MODELS_FLAGS = ("--models", "--models-dir")
+# The datasets folder's flag on every verb that reads or writes datasets (dataset build and
+# list take --out too, their older name); --datasets-dir is its older name here.
+DATASETS_FLAGS = ("--datasets", "--datasets-dir")
 
 
 # A mistake of the command line or of the data it names: drivecast/cli.py prints it as one
@@ -109,7 +112,8 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     add("--store", default=None, help=f"feature store folder (default: {d['store']})")
     add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None,
         help=f"model registry (default: {d['models_dir']})")  # fmt: skip
-    add("--datasets-dir", default=None, help="dataset folders (default: STORE/datasets)")
+    add(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
+        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
     add("--recipe", default=None, choices=sorted(RECIPES), help=f"default: {d['recipe']}")
     add(
         "--model",
@@ -157,6 +161,12 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         help="seed of --weights random, as for drivecast etl (default: 0)",
     )
     add("--threads", type=positive_int, default=None, help="torch CPU threads")
+    add("--tree-jobs", type=positive_int, default=None,
+        help=f"XGBoost / LightGBM / scikit-learn threads (default: {d['tree_jobs']})")  # fmt: skip
+    add("--image-size", type=int, default=None,
+        help=f"embedding model input side, px (default: {d['image_size']})")  # fmt: skip
+    add("--max-batches", type=positive_int, default=None,
+        help="at most this many batches per epoch (benchmarks; default: all)")  # fmt: skip
     add(
         "--no-embedding-cache",
         dest="embedding_cache",
@@ -195,7 +205,8 @@ def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
         metavar="ID",
         help="a built dataset of the same recipe (default: the model's own)",
     )
-    parser.add_argument("--datasets-dir", default=None, help="default: STORE/datasets")
+    parser.add_argument(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
+                        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
 
 
 def _configure_report(parser: argparse.ArgumentParser) -> None:
@@ -232,10 +243,15 @@ def _configure_models(parser: argparse.ArgumentParser) -> None:
         help="point the champion alias at NAME[:VERSION] (atomically)",
         description="Point the champion alias at a registered version (NAME alone: its "
         "newest). The alias file is replaced atomically, so a server following it sees the "
-        "old champion or the new one.",
+        "old champion or the new one. A version drivecast serve would refuse (a recipe that "
+        "reads the future, e.g. paper) is refused here too; a --quick smoke model needs "
+        "--force.",
     )
     promote.add_argument("ref", metavar="NAME[:VERSION]", help="e.g. lstm_12 or lstm_12:v0003")
     promote.add_argument("--reason", default="", help="why (kept in the alias record)")
+    promote.add_argument(
+        "--force", action="store_true", help="promote a --quick smoke model all the same"
+    )
     for p in (ls, promote):
         _models_flag(p)
 
@@ -266,30 +282,17 @@ def config_from_args(args: argparse.Namespace):
     from training.config import TrainingConfig
     from training.specs import MODELS
 
+    # Each flag's destination is its config key (one to one: docs/training.md), --model's
+    # words read below.
     overrides: dict[str, Any] = {
         k: getattr(args, k)
-        for k in (
-            "store",
-            "models_dir",
-            "datasets_dir",
-            "recipe",
-            "quick",
-            "cell",
-            "epochs",
-            "train_seed",
-            "embedding_model",
-            "weights",
-            "seed",
-            "threads",
-            "embedding_cache",
-            "cam_dropout",
-            "report_dir",
-        )
+        for k in TrainingConfig.model_fields
+        if k != "model" and hasattr(args, k)
     }
+    named = {"models_dir": "--models", "datasets_dir": "--datasets",
+             "embedding_cache": "--no-embedding-cache"}  # fmt: skip
     flags = {  # a value that came from a flag is named as the flag
-        k: {"models_dir": "--models"}.get(k, "--" + k.replace("_", "-"))
-        for k, v in overrides.items()
-        if v is not None
+        k: named.get(k, "--" + k.replace("_", "-")) for k, v in overrides.items() if v is not None
     }
     if args.model is not None:
         words = [m.strip() for m in args.model.split(",") if m.strip()]
@@ -298,8 +301,8 @@ def config_from_args(args: argparse.Namespace):
                 models_dir = load_config(TrainingConfig, args.config, overrides).models_dir
             words = list(dict.fromkeys(w if w == "all" else _model_name(models_dir, w)
                                        for w in words))  # fmt: skip
-        overrides["models"] = words
-        flags["models"] = "--model"
+        overrides["model"] = words
+        flags["model"] = "--model"
     with config_errors(flags):
         return load_config(TrainingConfig, args.config, overrides)
 
@@ -330,11 +333,17 @@ def _train(args: argparse.Namespace) -> int:
         raise RunFailed(exc) from None
     except (ValueError, FileNotFoundError, WeightsUnavailable, StoreBusy) as exc:
         raise UserError(exc) from None
-    if cfg.report_dir:
+    if cfg.report_dir and len(session.skipped) < len(cfg.model_names):
         from training.registry import Registry
         from training.report import write_report
 
         print(write_report(Registry(cfg.models_dir), cfg.report_dir, session.dataset.dataset_id))
+    if session.skipped and "all" not in cfg.model:
+        # Named models the store cannot feed: the others trained, but the user asked for these.
+        raise UserError(
+            f"could not train {', '.join(session.skipped)}: the store has no images of "
+            f"{', '.join(sorted(set().union(*session.skipped.values())))} (see above)"
+        )
     return 0
 
 
@@ -386,6 +395,7 @@ def _models(args: argparse.Namespace) -> int:
     reg = Registry(args.models_dir)
     if args.action == "promote":
         try:
+            _check_promotable(reg.resolve(args.ref), args.force)
             entry = reg.promote(args.ref, reason=args.reason)
         except (NotRegistered, ValueError) as exc:
             raise UserError(exc) from None
@@ -399,6 +409,32 @@ def _models(args: argparse.Namespace) -> int:
         return 0
     print(format_table(MODEL_COLUMNS, rows))
     return 0
+
+
+def _check_promotable(entry, force: bool) -> None:
+    """ValueError when ``entry`` must not become the champion: the server's own rule
+    (training/servable.py), and a ``--quick`` smoke model unless ``force``."""
+    from training.predictor import load
+    from training.servable import servable_recipe
+
+    if _is_quick(entry.meta()) and not force:
+        raise ValueError(
+            f"{entry.ref} is a --quick smoke model (few epochs, small model): pass --force to "
+            "make it the champion all the same"
+        )
+    try:
+        core = load(entry)
+    except Exception as exc:  # noqa: BLE001 (a checkpoint the server could not load either)
+        raise ValueError(
+            f"{entry.ref}: its checkpoint cannot be loaded ({type(exc).__name__}: {exc})"
+        ) from None
+    servable_recipe(core, entry.ref)
+
+
+def _is_quick(meta: dict[str, Any]) -> bool | None:
+    """Whether a version was a ``--quick`` smoke run (None: not said, or a trivial baseline,
+    which has no size or epochs for --quick to shrink)."""
+    return meta.get("options", {}).get("quick") if meta.get("kind") != "trivial" else None
 
 
 MODEL_COLUMNS = (
@@ -431,7 +467,7 @@ def model_rows(reg) -> list[tuple[str, ...]]:
             maes = [
                 f"{m[k]:.4f}" if isinstance(m.get(k), float) else "-" for k in ("mae_x", "mae_y")
             ]
-            quick = meta.get("options", {}).get("quick") if meta.get("kind") != "trivial" else None
+            quick = _is_quick(meta)
             rows.append(
                 (
                     name,
