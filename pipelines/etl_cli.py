@@ -26,24 +26,38 @@ from pipelines.config import ETLConfig
 log = logging.getLogger("drivecast.etl")
 
 
+def _default(key: str) -> str:
+    """``(default: X)`` of ETLConfig's field ``key``: the help says what the config decides."""
+    return f"(default: {ETLConfig.model_fields[key].default})"
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--input", nargs="+", required=True, help="tars, tfrecords, dirs, globs")
-    parser.add_argument("--store", default=None, help="feature store directory (data/store)")
-    parser.add_argument("--config", default=None, help="YAML file of ETL settings")
-    parser.add_argument("--cameras", choices=["FRONT", "all", "none"], default=None)
+    parser.add_argument("--store", default=None, help=f"feature store folder {_default('store')}")
+    parser.add_argument("--config", default=None, help="YAML file of ETL settings (flags win)")
+    parser.add_argument("--cameras", choices=["FRONT", "all", "none"], default=None,
+                        help=f"the cameras to embed {_default('cameras')}")  # fmt: skip
     parser.add_argument(
-        "--embedding-model", choices=["resnet152", "resnet50", "resnet18"], default=None
-    )
+        "--embedding-model", choices=["resnet152", "resnet50", "resnet18"], default=None,
+        help=f"the frozen ResNet of the embeddings {_default('embedding_model')}",
+    )  # fmt: skip
     parser.add_argument(
         "--weights",
         default=None,
-        help="imagenet (torchvision's pretrained), random (seeded, labelled) or a state-dict PATH",
+        help="imagenet (torchvision's pretrained), random (seeded, labelled) or a state-dict "
+        f"PATH {_default('weights')}",
     )
-    parser.add_argument("--seed", type=int, default=None, help="seed of --weights random")
-    parser.add_argument("--batch-size", type=int, default=None)
+    parser.add_argument("--seed", type=int, default=None,
+                        help=f"seed of --weights random {_default('seed')}")  # fmt: skip
+    parser.add_argument("--batch-size", type=int, default=None,
+                        help=f"images per embedding batch {_default('batch_size')}")  # fmt: skip
     parser.add_argument("--tolerance", "--tolerance-m", dest="tolerance_m", type=float,
-                        default=None, help="front-car tolerance (m)")  # fmt: skip
-    parser.add_argument("--preview-width", type=int, default=None)
+                        default=None, help=f"front-car lateral tolerance, m "
+                        f"{_default('tolerance_m')}")  # fmt: skip
+    parser.add_argument(
+        "--preview-width", type=int, default=None,
+        help=f"width of the JPEG previews, px {_default('preview_width')}",
+    )  # fmt: skip
     parser.add_argument(
         "--no-previews",
         dest="previews",
@@ -51,7 +65,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="previews only of the embedded cameras (with --cameras none: no image work)",
     )
-    parser.add_argument("--split", default=None, help="split when the file name does not say")
+    parser.add_argument(
+        "--split", default=None, help="split when the file name does not say (default: unknown)"
+    )
     parser.add_argument("--strict", action="store_true", default=None, help="dead letters fail")
     parser.add_argument("--force", action="store_true", default=None, help="redo done segments")
     parser.add_argument(
@@ -60,9 +76,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument(
         "--dask-address", default=None,
-        help="tcp://HOST:PORT of a dask scheduler (make cluster); none: a local cluster",
+        help="tcp://HOST:PORT of a dask scheduler (make cluster) (default: none, a local cluster)",
     )  # fmt: skip
-    parser.add_argument("--dask-workers", type=int, default=None, help="local cluster's (2)")
+    parser.add_argument(
+        "--dask-workers", type=int, default=None,
+        help=f"workers of the local cluster {_default('dask_workers')}",
+    )  # fmt: skip
     parser.add_argument("beam_args", nargs=argparse.REMAINDER, help="-- then Beam options")
 
 

@@ -17,6 +17,7 @@ import sys
 from typing import Any
 
 from drivecast.errors import CommandError, RunFailed, positive_int
+from retraining.config import DEFAULT_CHALLENGERS
 from training.cli import (
     DATASETS_FLAGS,
     MODELS_FLAGS,
@@ -59,14 +60,17 @@ def _cycle_flags(parser: argparse.ArgumentParser) -> None:
         help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
     add("--recipe", default=None,
         help="the challengers' recipe (default: the champion's, else corrected)")  # fmt: skip
+    _, *rest = DEFAULT_CHALLENGERS
     add("--challengers", default=None, metavar="NAME,NAME",
         help="models to train, champion for the champion's model (default: the champion's "
-        "model and lightgbm)")  # fmt: skip
+        f"model and {', '.join(rest)}; before the first champion "
+        f"{','.join(DEFAULT_CHALLENGERS)})")  # fmt: skip
     add("--quick", action="store_true", default=None,
         help="few epochs, small models: a smoke run (the registry marks it quick)")  # fmt: skip
     add("--cameras", default=None, choices=["FRONT", "all", "none"],
         help="ETL cameras to embed (default: the store's last ETL, else all)")  # fmt: skip
-    add("--threads", type=int, default=None, help="torch CPU threads")
+    add("--threads", type=int, default=None,
+        help="torch CPU threads (default: torch's own, one per core)")  # fmt: skip
     add("--rebase-benchmark", action="store_true", default=None,
         help="make every test segment of the new dataset the frozen benchmark")  # fmt: skip
     add("--force", action="store_true", default=None,

@@ -34,7 +34,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--reload-interval", dest="reload_interval_s", type=float, default=None,
         help="seconds between checks of the champion alias (default 2)",
     )  # fmt: skip
-    parser.add_argument("--max-sessions", type=int, default=None, help="open sessions at most")
+    parser.add_argument("--max-sessions", type=int, default=None,
+                        help="open sessions at most (default 10000)")  # fmt: skip
     parser.add_argument(
         "--session-ttl", dest="session_ttl_s", type=float, default=None,
         help="seconds an idle session lives (default 300)",

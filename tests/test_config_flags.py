@@ -102,3 +102,65 @@ def test_train_config_takes_the_flags_key_model(tmp_path):
         path = tmp_path / f"t{i}.yaml"
         path.write_text(text)
         assert load_config(TrainingConfig, str(path), {}).model_names == names, text
+
+
+# ------------------------------------------------------------------ defaults in --help
+
+NO_DEFAULT = {"--input"}  # required, or the inputs of a cycle: nothing to default to
+
+
+def _configs(verb: str) -> list:
+    from pipelines.config import ETLConfig
+    from retraining.config import CycleConfig, ScheduleConfig
+    from serving.settings import Settings
+    from training.config import TrainingConfig
+
+    return {
+        "etl": [ETLConfig],
+        "train": [TrainingConfig],
+        "retrain": [CycleConfig, TrainingConfig, ETLConfig],
+        "schedule": [CycleConfig, TrainingConfig, ETLConfig, ScheduleConfig],
+        "serve": [Settings],
+    }[verb]
+
+
+def _config_default(verb: str, key: str):
+    for model in _configs(verb):
+        if key in model.model_fields:
+            return model.model_fields[key].get_default(call_default_factory=True)
+    return None
+
+
+def _shown(value) -> list[str]:
+    """How a help text may write a default value."""
+    if isinstance(value, float):
+        return [f"{value:g}", str(value)]
+    return [str(value)]
+
+
+@pytest.mark.parametrize("verb", ["etl", "train", "retrain", "schedule", "serve"])
+def test_every_help_says_its_default_and_it_is_the_configs(verb):
+    """etl --help showed no default for --cameras, --embedding-model, --weights, --batch-size,
+    --tolerance or --preview-width, retrain --help not the challengers before the first
+    champion. Every option that takes a value says its default, and where its typed config
+    has a plain default, the help names that value."""
+    missing, wrong = [], []
+    for a in flags(verb):
+        if a.nargs == 0 or not a.option_strings or a.option_strings[0] in NO_DEFAULT:
+            continue  # a switch says what it turns on or off; a positional has no default
+        text = " ".join((a.help or "").split())
+        if "default" not in text:
+            missing.append(a.option_strings[0])
+            continue
+        value = _config_default(verb, key_of(a))
+        if isinstance(value, str | int | float) and not isinstance(value, bool):
+            if not any(s in text for s in _shown(value)):
+                wrong.append((a.option_strings[0], value, text))
+    assert missing == [] and wrong == []
+
+
+def test_retrain_help_names_the_challengers_before_the_first_champion():
+    from retraining.config import DEFAULT_CHALLENGERS
+
+    (challengers,) = [a for a in flags("retrain") if "--challengers" in a.option_strings]
+    assert f"before the first champion {','.join(DEFAULT_CHALLENGERS)}" in challengers.help

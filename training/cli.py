@@ -160,7 +160,8 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="seed of --weights random, as for drivecast etl (default: 0)",
     )
-    add("--threads", type=positive_int, default=None, help="torch CPU threads")
+    add("--threads", type=positive_int, default=None,
+        help="torch CPU threads (default: torch's own, one per core)")  # fmt: skip
     add("--tree-jobs", type=positive_int, default=None,
         help=f"XGBoost / LightGBM / scikit-learn threads (default: {d['tree_jobs']})")  # fmt: skip
     add("--image-size", type=int, default=None,
@@ -181,7 +182,7 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         help=f"dropout on the camera models' embeddings (default: {d['cam_dropout']}, chosen "
         "on validation)",
     )
-    add("--report-dir", default=None, help="also write the report here")
+    add("--report-dir", default=None, help="also write the report here (default: none)")
 
 
 def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
