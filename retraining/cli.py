@@ -25,6 +25,7 @@ from training.cli import (
     bind_verb,
     config_errors,
     dispatch,
+    models_root,
 )
 
 VERBS = ("retrain", "schedule", "runs")
@@ -54,7 +55,7 @@ def _cycle_flags(parser: argparse.ArgumentParser) -> None:
     add("--input", action="append", default=None, metavar="GLOB",
         help="tars, tfrecords, folders or globs (repeatable)")  # fmt: skip
     add("--store", default=None, help="feature store (default data/store)")
-    add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None,
+    add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None, type=models_root,
         help="model registry (default data/models)")  # fmt: skip
     add(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
         help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip

@@ -29,6 +29,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field, ValidationError, field_validator
 
 from drivecast.config import StrictConfig
+from training.registry import RegistryRoot
 
 SLICES = ("time_of_day", "weather", "location", "front_car")
 TRIGGERS = ("manual", "schedule", "new_data")
@@ -88,7 +89,7 @@ class CycleConfig(StrictConfig):
 
     input: list[str] = Field(default_factory=list, description="tars, tfrecords, dirs or globs")
     store: str = "data/store"
-    models_dir: str = "data/models"
+    models_dir: RegistryRoot = "data/models"
     datasets_dir: str | None = Field(None, description="default <store>/datasets")
     recipe: str | None = Field(None, description="default: the champion's, else corrected")
     challengers: list[str] | None = Field(

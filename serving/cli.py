@@ -16,11 +16,11 @@ from drivecast.errors import UsageError
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from training.cli import MODELS_FLAGS
+    from training.cli import MODELS_FLAGS, models_root
 
     parser.add_argument("--store", default=None, help="feature store (default data/store)")
     parser.add_argument(
-        *MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None,
+        *MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None, type=models_root,
         help="model registry (default data/models)",
     )  # fmt: skip
     parser.add_argument(

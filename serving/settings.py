@@ -14,7 +14,7 @@ from typing import Any, Literal
 from pydantic import Field, ValidationInfo, field_validator
 
 from drivecast.config import StrictConfig
-from training.registry import CHAMPION
+from training.registry import CHAMPION, RegistryRoot
 
 ENV_PREFIX = "DRIVECAST_SERVE_"
 
@@ -23,7 +23,7 @@ class Settings(StrictConfig):
     """Everything ``drivecast serve`` needs; sizes in bytes, times in seconds."""
 
     store: str = Field("data/store", description="the feature store (for the ETL's settings)")
-    models_dir: str = Field("data/models", description="the model registry")
+    models_dir: RegistryRoot = Field("data/models", description="the model registry")
     models: tuple[str, ...] = Field(
         (CHAMPION,), description="what to serve: NAME, NAME:VERSION or champion (the alias)"
     )

@@ -34,7 +34,7 @@ from matplotlib.figure import Figure
 from drivecast.errors import UsageError
 from feature_store import catalog, fsio
 from serving.video import VideoError, VideoWriter, contact_sheet, write_png
-from training.cli import MODELS_FLAGS
+from training.cli import MODELS_FLAGS, models_root
 from training.registry import (
     CHAMPION,
     DEFAULT_ROOT,
@@ -426,9 +426,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "model with predictions for the segment)")  # fmt: skip
     parser.add_argument("--camera", default="FRONT", help="camera (default: %(default)s)")
     parser.add_argument("--store", default=DEFAULT_STORE, help="store root (default: %(default)s)")
-    parser.add_argument(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=DEFAULT_ROOT,
-                        help="model registry, where --model is looked up (default: "
-                        "%(default)s)")  # fmt: skip
+    parser.add_argument(
+        *MODELS_FLAGS, dest="models_dir", metavar="DIR", default=DEFAULT_ROOT, type=models_root,
+        help="model registry, where --model is looked up (default: %(default)s)",
+    )  # fmt: skip
     parser.add_argument("--out", help="the video: FILE.mp4 (H.264) or FILE.webm (VP8)")
     parser.add_argument("--png", help="also (or only) a contact sheet of 12 frames: FILE.png")
 

@@ -112,3 +112,36 @@ def test_retrain_on_inputs_that_match_nothing_is_a_users_mistake_with_no_run(tmp
     assert err.count("\n") == 1 and err.startswith("drivecast retrain: --input "), err
     assert "no files match" in err
     assert not store.exists() or read_runs(str(store)) == []
+
+
+REGISTRY_VERBS = [
+    ["train", "--model", "persist"],
+    ["evaluate"],
+    ["report"],
+    ["models", "list"],
+    ["models", "promote", "persist"],
+    ["serve"],
+    ["visualize", "--segment", "s", "--out", "x.mp4"],
+    ["retrain", "--input", "x/*.tar"],
+]
+
+
+@pytest.mark.parametrize("argv", REGISTRY_VERBS, ids=lambda a: " ".join(a[:2]))
+@pytest.mark.parametrize("url", ["s3://nobucket/reg", "gs://b/reg"])
+def test_a_registry_on_object_storage_is_refused_not_made_a_local_folder(
+    argv, url, tmp_path, capsys, monkeypatch
+):
+    """``train --models s3://nobucket/reg`` exited 0 with a local folder ./s3:/nobucket/reg:
+    the registry is a local folder, and a path with a scheme is never taken for one."""
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run([*argv, "--store", str(tmp_path / "store"), "--models", url], capsys)
+    assert code == 2 and err.count("\n") == 1 and f"{url} names object storage" in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_registry_on_object_storage_in_a_config_file_is_refused(tmp_path, capsys):
+    config = tmp_path / "train.yaml"
+    config.write_text("models_dir: s3://nobucket/reg\nmodel: persist\n")
+    code, _, err = run(["train", "--config", str(config)], capsys)
+    assert code == 2 and "s3://nobucket/reg names object storage" in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["train.yaml"]

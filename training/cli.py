@@ -28,6 +28,18 @@ VERBS = ("train", "evaluate", "report", "models")
 DEFAULT_STORE, DEFAULT_MODELS = "data/store", "data/models"
 # The registry's flag on every verb that reads or writes it; --models-dir is its older name.
 MODELS_FLAGS = ("--models", "--models-dir")
+
+
+def models_root(text: str) -> str:
+    """argparse ``type`` of MODELS_FLAGS: a local registry folder (training.registry.local_root)."""
+    from training.registry import local_root
+
+    try:
+        return local_root(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 # The datasets folder's flag on every verb that reads or writes datasets (dataset build and
 # list take --out too, their older name); --datasets-dir is its older name here.
 DATASETS_FLAGS = ("--datasets", "--datasets-dir")
@@ -110,7 +122,7 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     add = parser.add_argument
     add("--config", default=None, help="YAML file of training settings (flags win)")
     add("--store", default=None, help=f"feature store folder (default: {d['store']})")
-    add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None,
+    add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None, type=models_root,
         help=f"model registry (default: {d['models_dir']})")  # fmt: skip
     add(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
         help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
@@ -259,7 +271,7 @@ def _configure_models(parser: argparse.ArgumentParser) -> None:
 
 def _models_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=DEFAULT_MODELS,
-                        help="model registry (default: %(default)s)")  # fmt: skip
+                        type=models_root, help="model registry (default: %(default)s)")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:

@@ -21,6 +21,7 @@ from pydantic import AliasChoices, Field, field_validator
 from drivecast.config import StrictConfig
 from feature_store.recipes import DEFAULT_RECIPE, RECIPES
 from pipelines.embedding.ids import DEFAULT_EMBEDDING_MODEL, FEATURE_DIMS
+from training.registry import RegistryRoot
 from training.specs import MODELS
 
 DEFAULT_WEIGHTS = "imagenet"  # the ETL's default (pipelines.config.ETLConfig)
@@ -38,7 +39,7 @@ class TrainingConfig(StrictConfig):
     """Everything a training session uses; ``quick`` shrinks models and epochs (smoke runs)."""
 
     store: str = Field("data/store", description="feature store folder")
-    models_dir: str = Field("data/models", description="model registry")
+    models_dir: RegistryRoot = Field("data/models", description="model registry")
     datasets_dir: str | None = Field(None, description="default <store>/datasets")
     recipe: str = Field(DEFAULT_RECIPE, description="a recipe of feature_store/recipes.py")
     # The key of --model (one to one with the flags: tests/training/test_config_flags.py);

@@ -42,12 +42,13 @@ import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import AfterValidator
 
 from drivecast.version import code_version
-from feature_store.fsio import read_json, utc_now, write_json
+from feature_store.fsio import is_remote, local, read_json, utc_now, write_json
 
 DEFAULT_ROOT = os.path.join("data", "models")
 CHECKPOINT, META, METRICS = "checkpoint.pt", "meta.json", "metrics.json"
@@ -68,6 +69,22 @@ class NotRegistered(LookupError):
 
     def __str__(self) -> str:  # LookupError's str() would quote the message
         return str(self.args[0]) if self.args else ""
+
+
+def local_root(root: str) -> str:
+    """``root``, a registry's folder (``file://`` dropped); ValueError for a path with a scheme
+    (``s3://``, ``gs://``): the registry's atomic renames and locks are a local filesystem's,
+    and a URL must never be taken for a local folder named ``s3:``."""
+    if is_remote(root):
+        raise ValueError(
+            f"{root} names object storage: the model registry is a local folder for now "
+            "(--models DIR)"
+        )
+    return local(root)
+
+
+# A config's registry field: local_root checks it as the config is read.
+RegistryRoot = Annotated[str, AfterValidator(local_root)]
 
 
 def normalise_version(version: str) -> str:
@@ -179,7 +196,7 @@ class Registry:
     """Model versions and aliases under ``root`` (see the module docstring)."""
 
     def __init__(self, root: str = DEFAULT_ROOT) -> None:
-        self.root = root
+        self.root = local_root(root)
 
     # ------------------------------------------------------------------------ registering
 
