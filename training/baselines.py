@@ -13,7 +13,9 @@ the P*K accelerations, returned as (B, P, K) in m/s^2. One interface:
   a linear (RidgeCV) meta-learner fitted on their out-of-fold predictions; the paper's
   "stacked linear regressor". It does its own cross-validation, so ``x_val`` is not used.
 
-``quick=True`` shrinks every ensemble for smoke runs and tests.
+``quick=True`` shrinks every ensemble for smoke runs and tests. ``loss`` is what the trees fit
+and early-stop on: ``mse`` (the paper's), ``l1`` (the report's MAE) or ``huber`` (delta one
+training standard deviation of the output); ``stacked`` (Ridge) fits ``mse`` only.
 """
 
 from __future__ import annotations
@@ -28,6 +30,11 @@ import numpy as np
 NAMES = ("xgboost", "lightgbm", "stacked")
 _FORMAT = "drivecast-tree-baseline"
 _EARLY_STOPPING_ROUNDS = 30
+LOSSES = ("mse", "l1", "huber")
+STACKED_LOSSES = ("mse",)
+_LGB_OBJECTIVE = {"mse": "l2", "l1": "l1", "huber": "huber"}
+_XGB_OBJECTIVE = {"mse": "reg:squarederror", "l1": "reg:absoluteerror",
+                  "huber": "reg:pseudohubererror"}  # fmt: skip
 
 # name -> (full defaults, quick overrides); keys are the estimator's own parameter names,
 # except "stacked", whose keys are documented in _stacked.
@@ -58,16 +65,26 @@ class TreeBaseline:
     """
 
     def __init__(
-        self, name: str, quick: bool = False, seed: int = 0, n_jobs: int = 2, **params: Any
+        self,
+        name: str,
+        quick: bool = False,
+        seed: int = 0,
+        n_jobs: int = 2,
+        loss: str = "mse",
+        **params: Any,
     ) -> None:
         if name not in NAMES:
             raise ValueError(f"unknown baseline {name!r}; one of {list(NAMES)}")
+        if loss not in (STACKED_LOSSES if name == "stacked" else LOSSES):
+            ok = STACKED_LOSSES if name == "stacked" else LOSSES
+            raise ValueError(f"{name} cannot fit loss {loss!r}; one of {', '.join(ok)}")
         full, quick_overrides = _DEFAULTS[name]
         if name == "stacked" and set(params) - set(full):
             raise ValueError(f"unknown stacked parameters {sorted(set(params) - set(full))}")
-        self.name, self.seed, self.n_jobs = name, seed, n_jobs
+        self.name, self.seed, self.n_jobs, self.loss = name, seed, n_jobs, loss
         self.params = full | (quick_overrides if quick else {}) | params
-        self.arch = {"name": name, "quick": quick, "seed": seed, "n_jobs": n_jobs} | params
+        self.arch = {"name": name, "quick": quick, "seed": seed, "n_jobs": n_jobs, "loss": loss}
+        self.arch |= params
         self.models: list[Any] = []  # one estimator (xgboost) or one per output
         self.shape: dict[str, int] = {}  # n_obs, n_features, n_pred, n_targets once fitted
 
@@ -115,8 +132,10 @@ class TreeBaseline:
     def _fit_xgboost(self, x, y, val) -> None:
         import xgboost
 
+        extra = {"huber_slope": float(y.std())} if self.loss == "huber" else {}
         model = xgboost.XGBRegressor(
-            **self.params, random_state=self.seed, n_jobs=self.n_jobs,
+            **self.params, **extra, objective=_XGB_OBJECTIVE[self.loss],
+            random_state=self.seed, n_jobs=self.n_jobs,
             early_stopping_rounds=_EARLY_STOPPING_ROUNDS if val else None,
         )  # fmt: skip
         model.fit(x, y, eval_set=[val] if val else None, verbose=False)
@@ -127,11 +146,13 @@ class TreeBaseline:
 
         self.models = []
         for j in range(y.shape[1]):
-            model = lightgbm.LGBMRegressor(
-                **self.params, random_state=self.seed, n_jobs=self.n_jobs, verbose=-1
-            )
             # Contiguous columns: LightGBM copies (and warns about) strided slices.
             target = np.ascontiguousarray(y[:, j])
+            extra = {"alpha": float(target.std()) or 1.0} if self.loss == "huber" else {}
+            model = lightgbm.LGBMRegressor(
+                **self.params, **extra, objective=_LGB_OBJECTIVE[self.loss],
+                random_state=self.seed, n_jobs=self.n_jobs, verbose=-1,
+            )  # fmt: skip
             if val:
                 stop = lightgbm.early_stopping(_EARLY_STOPPING_ROUNDS, verbose=False)
                 val_y = np.ascontiguousarray(val[1][:, j])

@@ -2,7 +2,8 @@
 
 One loop serves every torch model: a batch is ``Tensors.batch(split, idx, model.inputs)`` (pure
 indexing into tensors built once), the model is called with the inputs it names and predicts
-standardised targets ``(B, P, K)``; the loss is their mean squared error. After every epoch the
+standardised targets ``(B, P, K)``; the loss is ``FitConfig.loss`` of them (``mse``, the paper's;
+``l1``, the report's MAE; ``huber`` with delta 1 standard deviation). After every epoch the
 validation loss decides early stopping (``patience`` epochs without improvement of at least
 ``min_delta``), and the weights of the best epoch are restored at the end. The test split is
 never read here.
@@ -32,6 +33,13 @@ from training.models import Normalizer
 
 log = logging.getLogger("drivecast.train")
 
+# The torch losses of standardised targets: Huber's delta is 1 (one training standard deviation).
+LOSSES = {
+    "mse": nn.functional.mse_loss,
+    "l1": nn.functional.l1_loss,
+    "huber": lambda pred, y: nn.functional.huber_loss(pred, y, delta=1.0),
+}
+
 
 class TrainingDiverged(RuntimeError):
     """A training or validation loss became NaN or infinite."""
@@ -49,6 +57,11 @@ class FitConfig:
     min_delta: float = 1e-4
     seed: int = 0
     max_batches: int | None = None  # per epoch; None: all (the benchmark caps no-cache runs)
+    loss: str = "mse"  # one of LOSSES, on standardised targets
+
+    def __post_init__(self) -> None:
+        if self.loss not in LOSSES:
+            raise ValueError(f"unknown loss {self.loss!r}; one of {', '.join(LOSSES)}")
 
     @classmethod
     def quick(cls, **kw) -> FitConfig:
@@ -57,7 +70,7 @@ class FitConfig:
 
 @dataclass
 class History:
-    """Per-epoch losses (MSE of standardised targets) and wall seconds. ``best_epoch`` is
+    """Per-epoch losses (the fit's loss of standardised targets) and wall seconds. ``best_epoch`` is
     0-based (-1 before the first epoch); ``val_loss`` holds None for every epoch when there is
     no validation split (``validation`` False). ``max_epochs`` is the configured limit."""
 
@@ -96,19 +109,20 @@ def predict(
     return torch.cat(out).numpy()
 
 
-def _loss(model: nn.Module, b: dict[str, Tensor], y_norm: Normalizer) -> Tensor:
+def _loss(model: nn.Module, b: dict[str, Tensor], y_norm: Normalizer, loss: str) -> Tensor:
     pred = model(**{k: b[k] for k in model.inputs})  # (B, P, K) standardised
-    return nn.functional.mse_loss(pred, y_norm.transform(b["y"]))
+    return LOSSES[loss](pred, y_norm.transform(b["y"]))
 
 
-def _val_loss(model: nn.Module, t: Tensors, y_norm: Normalizer) -> float:
+def _val_loss(model: nn.Module, t: Tensors, y_norm: Normalizer, loss: str) -> float:
     n = len(t.splits["val"])
     model.eval()
     total = 0.0
     with torch.no_grad():
         for s in range(0, n, 512):
             idx = torch.arange(s, min(s + 512, n))
-            total += _loss(model, t.batch("val", idx, model.inputs), y_norm).item() * len(idx)
+            b = t.batch("val", idx, model.inputs)
+            total += _loss(model, b, y_norm, loss).item() * len(idx)
     return total / n
 
 
@@ -140,13 +154,13 @@ def fit(
             if cfg.max_batches is not None and i >= cfg.max_batches:
                 break
             idx = perm[s : s + cfg.batch_size]
-            loss = _loss(model, t.batch("train", idx, model.inputs), y_norm)
+            loss = _loss(model, t.batch("train", idx, model.inputs), y_norm, cfg.loss)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             total, seen = total + loss.item() * len(idx), seen + len(idx)
         hist.train_loss.append(total / max(seen, 1))
-        val = _val_loss(model, t, y_norm) if hist.validation else None
+        val = _val_loss(model, t, y_norm, cfg.loss) if hist.validation else None
         hist.val_loss.append(val)
         hist.epoch_seconds.append(time.perf_counter() - t0)
         score = hist.train_loss[-1] if val is None else val
