@@ -129,6 +129,14 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         help="few epochs, small models: a smoke run, marked QUICK in every report",
     )
     add("--cell", default=None, choices=["lstm", "gru"], help=f"default: {d['cell']}")
+    add("--target", default=None, choices=["search", "absolute", "residual"],
+        help="what learned models predict: the accelerations (absolute, the paper's), their "
+        "change over persistence (residual), or whichever is better on validation (search; "
+        f"quick runs: absolute) (default: {d['target']})")  # fmt: skip
+    add("--loss", default=None, choices=["search", "mse", "l1", "huber"],
+        help="the loss learned models fit (mse: the paper's; l1: the report's MAE), or "
+        "whichever is better on validation (search; quick runs: mse) "
+        f"(default: {d['loss']})")  # fmt: skip
     add(
         "--epochs",
         type=positive_int,

@@ -61,6 +61,14 @@ class TrainingConfig(StrictConfig):
     # validation split of a 36-segment world (docs/EXPERIMENTS.md): without it the camera
     # channels memorised the training segments and lost to lstm_12.
     cam_dropout: float = Field(0.6, ge=0.0, lt=1.0)
+    # What learned models predict and the loss they fit (training/forms.py): "search" tries
+    # each on validation and keeps the best; --target absolute --loss mse is the paper's form.
+    target: Literal["search", "absolute", "residual"] = Field(
+        "search", description="absolute | residual (over persistence) | search (on validation)"
+    )
+    loss: Literal["search", "mse", "l1", "huber"] = Field(
+        "search", description="mse | l1 | huber | search (on validation)"
+    )
     threads: int | None = Field(None, ge=1, description="torch CPU threads")
     # OpenMP threads busy-wait: on a shared 2-core machine one tree thread was 5-10x faster.
     tree_jobs: int = Field(1, ge=1, description="XGBoost / LightGBM / scikit-learn threads")

@@ -16,7 +16,9 @@ builder makes them from the store (smoothed as the recipe says, unnormalised):
 - ``img`` (B, 3, H, W) uint8 RGB, the last observed frame's FRONT preview resized to
   ``image_hw`` with ``training.data.decode_previews`` (image models only);
 
-and returns (B, P, K) float32 accelerations in m/s^2 (``target_names``, P = ``future``).
+and returns (B, P, K) float32 accelerations in m/s^2 (``target_names``, P = ``future``). A
+model whose checkpoint says ``target_form: residual`` (training/forms.py) predicts the change
+over persistence; the Predictor adds persistence back, so every caller gets m/s^2.
 ``predict_split(tensors, split)`` is the same computation over a built dataset's split.
 """
 
@@ -32,6 +34,7 @@ from training.checkpoint import load_checkpoint
 from training.data import EmbeddingPrep, Tensors
 from training.kinds import Kind, Model, kind_of
 from training.models import Normalizer
+from training.trivial import persistence
 
 _BATCH = 512
 
@@ -95,6 +98,12 @@ class Predictor:
         return tuple(hw) if hw else None
 
     @property
+    def target_form(self) -> str:
+        """``absolute`` (the model predicts the accelerations) | ``residual`` (their change over
+        persistence); checkpoints older than the choice are absolute."""
+        return self.meta.get("target_form", "absolute")
+
+    @property
     def inputs(self) -> tuple[str, ...]:
         """What ``predict`` needs besides ``x_raw``: a subset of ``("x", "emb", "img")``."""
         return self._inputs
@@ -115,6 +124,7 @@ class Predictor:
             "cameras": self.cameras,
             "embedding_model_id": self.embedding_model_id,
             "image_hw": list(self.image_hw) if self.image_hw else None,
+            "target_form": self.target_form,
         }
 
     # ------------------------------------------------------------------------ predicting
@@ -129,7 +139,9 @@ class Predictor:
                 f"x_raw must be (B, {self.past}, {len(self.feature_names)}), got {x_raw.shape}"
             )
         if self._kind.predict is not None:
-            return self._kind.predict(self.model, x_raw, self.x_norm, self.meta)
+            return self._add_base(
+                self._kind.predict(self.model, x_raw, self.x_norm, self.meta), x_raw
+            )
         batch: dict[str, torch.Tensor] = {"x": torch.from_numpy(self.x_norm.transform(x_raw))}
         if "emb" in self.inputs:
             if emb is None:
@@ -139,18 +151,28 @@ class Predictor:
             if img is None:
                 raise ValueError(f"{self.name} reads the FRONT image: pass img")
             batch["img"] = torch.as_tensor(np.asarray(img))
-        return self._forward(batch)
+        return self._add_base(self._forward(batch), x_raw)
 
     def predict_split(self, t: Tensors, split: str) -> np.ndarray:
         """Predictions over ``split`` of tensors built with this predictor's normalisers."""
         s = t.splits[split]
         if self._kind.predict is not None:
-            return self._kind.predict(self.model, s.x_raw, self.x_norm, self.meta)
-        out = [np.zeros((0, self.future, len(self.target_names)), np.float32)]
+            out = self._kind.predict(self.model, s.x_raw, self.x_norm, self.meta)
+            return self._add_base(out, s.x_raw)
+        parts = [np.zeros((0, self.future, len(self.target_names)), np.float32)]
         for start in range(0, len(s), _BATCH):
             idx = torch.arange(start, min(start + _BATCH, len(s)))
-            out.append(self._forward(t.batch(split, idx, self.inputs)))
-        return np.concatenate(out)
+            parts.append(self._forward(t.batch(split, idx, self.inputs)))
+        return self._add_base(np.concatenate(parts), s.x_raw)
+
+    def _add_base(self, out: np.ndarray, x_raw: np.ndarray) -> np.ndarray:
+        """The model's output (B, P, K) in m/s^2: persistence added back to a residual."""
+        if self.target_form == "absolute":
+            return out
+        if self.target_form != "residual":
+            raise ValueError(f"{self.name}: unknown target_form {self.target_form!r}")
+        base = persistence(self.feature_names, self.target_names, self.future, x_raw)
+        return (out + base).astype(np.float32)
 
     def _forward(self, batch: dict[str, torch.Tensor]) -> np.ndarray:
         self.model.eval()

@@ -12,13 +12,18 @@ parameters). Kinds (training/specs.py):
 - ``torch``: every ``build_model`` model (training/models.py) through the one loop of
   training/train.py.
 
+The learned kinds (tree, torch) are fitted in each candidate ``Form`` (training/forms.py:
+absolute or residual targets, and the loss) and the one with the lowest validation MAE is kept;
+its form and every candidate's validation MAE go into the metadata.
+
 The test split is never read here: the session evaluates a Fitted through its Predictor.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Protocol
 
 import torch
@@ -26,14 +31,17 @@ import torch
 from training.baselines import TreeBaseline
 from training.config import TrainingConfig
 from training.data import IMG_HW, Tensors
+from training.forms import Form, candidates, residual_tensors
 from training.idm import IDM, idm_inputs
 from training.models import Normalizer, build_model
+from training.predictor import Predictor
 from training.specs import IDM as IDM_KIND
 from training.specs import TORCH, TREE, TRIVIAL, ModelSpec
 from training.train import History, fit
 from training.trivial import TrivialBaseline
 
 OnEpoch = Callable[[History], None]
+log = logging.getLogger("drivecast.train")
 
 
 @dataclass
@@ -103,8 +111,10 @@ class IDMTrainer:
 
 
 class TreeTrainer:
-    def fit(self, spec, t, cfg, on_epoch=None) -> Fitted:
-        model = TreeBaseline(spec.base, quick=cfg.quick, seed=cfg.train_seed, n_jobs=cfg.tree_jobs)
+    def fit(self, spec, t, cfg, on_epoch=None, loss: str = "mse") -> Fitted:
+        model = TreeBaseline(
+            spec.base, quick=cfg.quick, seed=cfg.train_seed, n_jobs=cfg.tree_jobs, loss=loss
+        )
         tr, va = t.splits["train"], t.splits["val"]
         val = (va.x.numpy(), va.y.numpy()) if len(va) else (None, None)
         model.fit(tr.x.numpy(), tr.y.numpy(), *val)
@@ -112,10 +122,10 @@ class TreeTrainer:
 
 
 class TorchTrainer:
-    def fit(self, spec, t, cfg, on_epoch=None) -> Fitted:
+    def fit(self, spec, t, cfg, on_epoch=None, loss: str = "mse") -> Fitted:
         torch.manual_seed(cfg.train_seed)
         model = build_model(spec.base, **arch_for(spec.base, t, cfg))
-        fit_cfg = cfg.fit_config()
+        fit_cfg = replace(cfg.fit_config(), loss=loss)
         y_norm, history = fit(model, t, fit_cfg, on_epoch)
         meta: dict[str, Any] = {"train_config": asdict(fit_cfg), "history": history.to_dict()}
         if spec.images:
@@ -123,11 +133,61 @@ class TorchTrainer:
         return Fitted(model, {"x": t.x_norm, "y": y_norm}, meta, history)
 
 
+class FormSearch:
+    """A learned kind's trainer run in each candidate Form (training/forms.py); keeps the fit
+    with the lowest validation MAE and records the choice."""
+
+    def __init__(self, inner: TreeTrainer | TorchTrainer) -> None:
+        self.inner = inner
+
+    def fit(self, spec, t, cfg, on_epoch=None) -> Fitted:
+        forms = candidates(spec, cfg)
+        if len(forms) > 1 and not len(t.splits["val"]):
+            raise ValueError(f"{spec.name}: no validation windows to choose target and loss on")
+        best: tuple[float, Form, Fitted] | None = None
+        tried = []
+        for form in forms:
+            fitted = self.fit_form(spec, t, cfg, form, on_epoch)
+            if len(forms) == 1:
+                best = (float("nan"), form, fitted)
+                break
+            mae, mae_x = validation_mae(fitted, t, form)
+            tried.append({"target_form": form.target, "loss": form.loss,
+                          "val_mae": mae, "val_mae_x": mae_x})  # fmt: skip
+            log.info(f"{spec.name} {form.label}: validation MAE {mae:.4f} (x {mae_x:.4f}) m/s^2")
+            if best is None or mae < best[0]:
+                best = (mae, form, fitted)
+        assert best is not None
+        _, form, fitted = best
+        fitted.meta |= {"target_form": form.target, "loss": form.loss,
+                        "form_search": tried or None}  # fmt: skip
+        if tried:
+            log.info(f"{spec.name}: chose {form.label} on validation")
+        return fitted
+
+    def fit_form(self, spec, t, cfg, form: Form, on_epoch=None) -> Fitted:
+        """``spec`` fitted in ``form`` (its targets residual or absolute, its loss)."""
+        tt = residual_tensors(t) if form.target == "residual" else t
+        return self.inner.fit(spec, tt, cfg, on_epoch, loss=form.loss)
+
+
+def validation_mae(fitted: Fitted, t: Tensors, form: Form) -> tuple[float, float]:
+    """``(MAE over all targets, MAE of the first target)`` in m/s^2 of ``fitted`` on ``t``'s
+    validation split, predicted through the Predictor the evaluation and the server use."""
+    meta = {"feature_names": t.feature_names, "target_names": t.target_names,
+            "past": t.splits["val"].x.shape[1], "future": t.splits["val"].y.shape[1],
+            "target_form": form.target}  # fmt: skip
+    p = Predictor(fitted.model, meta, x_norm=fitted.norms.get("x"),
+                  y_norm=fitted.norms.get("y"), emb_prep=t.emb_prep)  # fmt: skip
+    err = abs(p.predict_split(t, "val") - t.splits["val"].y.numpy())  # (W, P, K)
+    return float(err.mean()), float(err[..., 0].mean())
+
+
 TRAINERS: dict[str, Trainer] = {
     TRIVIAL: TrivialTrainer(),
     IDM_KIND: IDMTrainer(),
-    TREE: TreeTrainer(),
-    TORCH: TorchTrainer(),
+    TREE: FormSearch(TreeTrainer()),
+    TORCH: FormSearch(TorchTrainer()),
 }
 
 

@@ -74,3 +74,11 @@ class TrivialBaseline:
     @classmethod
     def from_arch(cls, arch: dict[str, Any]) -> TrivialBaseline:
         return cls(arch["name"], arch["n_pred"], arch["target_index"])
+
+
+def persistence(
+    feature_names: Sequence[str], target_names: Sequence[str], n_pred: int, x_raw: np.ndarray
+) -> np.ndarray:
+    """``persist``'s prediction (B, P, K) float32, m/s^2, of raw windows ``x_raw`` (B, T, F):
+    what a residual model's output is added to (training/forms.py)."""
+    return TrivialBaseline.for_recipe("persist", feature_names, target_names, n_pred).predict(x_raw)

@@ -77,8 +77,11 @@ def world(tmp_path_factory) -> World:
     # The paper model first: "lstm_12" (its newest version) is then a corrected one.
     entries = {"paper": TrainingSession(options(recipe="paper")).train("lstm_12")}
     s = TrainingSession(options())
-    names = ("lstm_12", "lightgbm", "idm", "persist", "lstm_front", "cnn")
-    entries |= {n: s.train(n) for n in names}
+    entries |= {n: s.train(n) for n in ("lstm_12", "idm", "persist", "cnn")}
+    # A tree and a torch camera model predict the change over persistence (training/forms.py):
+    # the server must add persistence back exactly as the evaluation did.
+    r = TrainingSession(options(target="residual", loss="l1"))
+    entries |= {n: r.train(n) for n in ("lightgbm", "lstm_front")}
     entries["lstm_12_seed1"] = TrainingSession(options(train_seed=1)).train("lstm_12")
     return World(root, store, models, entries)
 

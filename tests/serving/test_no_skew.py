@@ -41,6 +41,15 @@ def test_served_equals_the_predictions_table_on_every_test_window(world, server,
     np.testing.assert_allclose(served, w.pred, rtol=0, atol=1e-5)
 
 
+def test_the_served_tree_and_camera_model_are_residual_models(world):
+    """The no-skew test above covers a residual tree and a residual camera model: the server
+    adds persistence back exactly as the evaluation did (training/forms.py)."""
+    for label in ("lightgbm", "lstm_front"):
+        meta = world.entries[label].meta()
+        assert (meta["target_form"], meta["loss"]) == ("residual", "l1")
+    assert world.entries["lstm_12"].meta()["target_form"] == "absolute"
+
+
 def test_server_timing_splits_a_request_into_overhead_smoothing_and_forward(world, server):
     """The figures benchmarks/serve.py takes the server's overhead from: the app's time, and
     within it the inputs (checks and smoothing), the smoothing and the forward."""
