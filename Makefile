@@ -46,8 +46,11 @@ endif
 # reference on the store that `make etl` builds, then writes data/reports/ for that store's
 # models. TRAIN_ARGS='--quick' for a smoke run (the report then says QUICK on every such row).
 TRAIN_ARGS ?=
+# The paper's form (absolute targets, MSE) keeps `make train` at its time; TRAIN_FORM= lets each
+# learned model choose target form and loss on validation (six fits each: docs/training.md).
+TRAIN_FORM ?= --target absolute --loss mse
 train: etl
-	$(BIN)/drivecast train --store $(STORE) --model all --threads 2 $(TRAIN_ARGS)
+	$(BIN)/drivecast train --store $(STORE) --model all --threads 2 $(TRAIN_FORM) $(TRAIN_ARGS)
 	$(BIN)/drivecast report --store $(STORE)
 
 # One retraining cycle (docs/retraining.md) on the store `make etl` builds, with that ETL's
