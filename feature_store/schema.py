@@ -32,6 +32,9 @@ class Column:
     # Names of the integer codes 0, 1, ... of an enumerated column: files keep the codes, SQL
     # views show the names (an ENUM), so queries can say ``type = 'CYCLIST'``.
     enum: tuple[str, ...] = ()
+    # (lowest, highest) value a physical quantity can take, inclusive and in ``unit``: declared
+    # for every column a serving request carries (the server refuses a value outside, 422).
+    bounds: tuple[float, float] | None = None
 
     def field(self) -> pa.Field:
         meta = {"description": self.description, "unit": self.unit, "frame": self.frame}
@@ -73,12 +76,39 @@ class Table:
         return pa.schema([c.field() for c in self.file_columns()], metadata=meta)
 
 
-def _f64(name: str, description: str, unit: str = "", frame: str = "") -> Column:
-    return Column(name, pa.float64(), description, unit, frame)
+def _f64(name: str, description: str, unit: str = "", frame: str = "", bounds=None) -> Column:
+    return Column(name, pa.float64(), description, unit, frame, bounds=bounds)
 
 
-def _vec(prefix: str, what: str, unit: str, frame: str, axes: str = "xyz") -> tuple[Column, ...]:
-    return tuple(_f64(f"{prefix}{a}", f"{what}, {a} component", unit, frame) for a in axes)
+def _vec(
+    prefix: str, what: str, unit: str, frame: str, axes: str = "xyz", bounds=None
+) -> tuple[Column, ...]:
+    return tuple(_f64(f"{prefix}{a}", f"{what}, {a} component", unit, frame, bounds) for a in axes)
+
+
+# Physical bounds of the quantities a request carries: wide enough for any road vehicle's log
+# and every feature the ETL derives from one, narrow enough to refuse what no sensor reports
+# (1e308 m/s, a flag of 2). A speed beyond 150 m/s (540 km/h) is no road vehicle's; a
+# difference of two speeds is at most twice that. Accelerations are velocity differences over
+# ~0.1 s (feature_store.kinematics), so noisy: 200 m/s^2 (20 g) is far beyond braking, a kerb or
+# a label's metadata noise, twice that for a difference of two. The paper's ``af*`` differences
+# a relative velocity that jumps at every change of front car (docs/PAPER.md): the whole
+# relative-speed range within 0.06 s. Distances: labels reach ~80 m, the corridor less.
+# Timestamps: the epoch to 2**53 us (the year 2255), so differences cannot overflow int64 and
+# float64 holds each exactly; a real segment is ~1.5e15 us, beyond this a value is corrupt.
+MAX_TIMESTAMP_MICROS = 2**53
+SPEED_MPS = (-150.0, 150.0)
+REL_SPEED_MPS = (-300.0, 300.0)
+ACCEL_MPS2 = (-200.0, 200.0)
+REL_ACCEL_MPS2 = (-400.0, 400.0)
+JUMP_ACCEL_MPS2 = (-10_000.0, 10_000.0)
+DISTANCE_M = (-500.0, 500.0)
+GAP_M = (-50.0, 500.0)  # the corridor's distance less the car's front offset
+# Yaw rate: Velocity.w_z, else a pose difference (at most pi over a 0.1 s step, 31 rad/s).
+YAW_RATE_RPS = (-50.0, 50.0)
+CURVATURE_PER_M = (-1.0, 1.0)  # feature_store.kinematics clamps it to 0.1
+FLAG = (0.0, 1.0)  # booleans: true, false, 0 or 1
+LABEL_COUNT = (0.0, 10_000.0)
 
 
 STRING, INT64, INT32, BOOL = pa.string(), pa.int64(), pa.int32(), pa.bool_()
@@ -86,7 +116,9 @@ STRING, INT64, INT32, BOOL = pa.string(), pa.int64(), pa.int32(), pa.bool_()
 LABEL_TYPES = ("UNKNOWN", "VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST")
 
 SEGMENT = Column("segment", STRING, "the segment's context name")
-TIMESTAMP = Column("timestamp_micros", INT64, "frame timestamp", "us")
+TIMESTAMP = Column(
+    "timestamp_micros", INT64, "frame timestamp", "us", bounds=(0, MAX_TIMESTAMP_MICROS - 1)
+)
 FRAME_INDEX = Column("frame_index", INT32, "0-based position of the frame in time order")
 SPLIT = Column("split", STRING, "training | validation | testing | unknown (from the tar name)")
 CAMERA = Column("camera", STRING, "camera name as in the CameraName enum, e.g. FRONT")
@@ -104,7 +136,7 @@ MODEL_ID = Column(
 
 
 def _flag(name: str, description: str) -> Column:
-    return Column(name, BOOL, description)
+    return Column(name, BOOL, description, bounds=FLAG)
 
 
 FRAMES = Table(
@@ -137,47 +169,118 @@ FRAMES = Table(
         _flag("run_start", "first frame of an evenly sampled run (frame 0 or after a break)"),
         Column("run_index", INT32, "index of the evenly sampled run; windows never cross runs"),
         # own motion
-        *_vec("v", "own velocity (FRONT camera Velocity; the paper's vx vy vz)", "m/s", GLOBAL),
         *_vec(
-            "a", "own acceleration by velocity difference (the paper's targets)", "m/s^2", GLOBAL
+            "v",
+            "own velocity (FRONT camera Velocity; the paper's vx vy vz)",
+            "m/s",
+            GLOBAL,
+            bounds=SPEED_MPS,
         ),
-        _f64("speed_long_mps", "own velocity along the car's heading", "m/s", VEHICLE),
-        _f64("speed_lat_mps", "own velocity to the car's left", "m/s", VEHICLE),
-        _f64("accel_long_mps2", "own acceleration along the car's heading", "m/s^2", VEHICLE),
-        _f64("accel_lat_mps2", "own acceleration to the car's left", "m/s^2", VEHICLE),
-        _f64("yaw_rate_rps", "yaw rate (Velocity.w_z, else from poses)", "rad/s"),
-        _f64("path_curvature_per_m", "curvature of the car's path, left positive", "1/m"),
+        *_vec(
+            "a",
+            "own acceleration by velocity difference (the paper's targets)",
+            "m/s^2",
+            GLOBAL,
+            bounds=ACCEL_MPS2,
+        ),
+        _f64("speed_long_mps", "own velocity along the car's heading", "m/s", VEHICLE, SPEED_MPS),
+        _f64("speed_lat_mps", "own velocity to the car's left", "m/s", VEHICLE, SPEED_MPS),
+        _f64(
+            "accel_long_mps2",
+            "own acceleration along the car's heading",
+            "m/s^2",
+            VEHICLE,
+            ACCEL_MPS2,
+        ),
+        _f64("accel_lat_mps2", "own acceleration to the car's left", "m/s^2", VEHICLE, ACCEL_MPS2),
+        _f64(
+            "yaw_rate_rps", "yaw rate (Velocity.w_z, else from poses)", "rad/s", bounds=YAW_RATE_RPS
+        ),
+        _f64(
+            "path_curvature_per_m",
+            "curvature of the car's path, left positive",
+            "1/m",
+            bounds=CURVATURE_PER_M,
+        ),
         # the paper's front car (straight ray, its mixed frames kept on purpose)
-        _f64("dx", "paper: front box centre x", "m", VEHICLE),
-        _f64("dy", "paper: front box centre y", "m", VEHICLE),
-        *_vec("vf", "paper: front car velocity minus own velocity", "m/s", GLOBAL),
-        *_vec("af", "paper: finite difference of the relative velocity", "m/s^2", GLOBAL),
-        Column("num_v_labels", INT32, "paper: vehicle labels in the frame"),
+        _f64("dx", "paper: front box centre x", "m", VEHICLE, DISTANCE_M),
+        _f64("dy", "paper: front box centre y", "m", VEHICLE, DISTANCE_M),
+        *_vec(
+            "vf",
+            "paper: front car velocity minus own velocity",
+            "m/s",
+            GLOBAL,
+            bounds=REL_SPEED_MPS,
+        ),
+        *_vec(
+            "af",
+            "paper: finite difference of the relative velocity",
+            "m/s^2",
+            GLOBAL,
+            bounds=JUMP_ACCEL_MPS2,
+        ),
+        Column("num_v_labels", INT32, "paper: vehicle labels in the frame", bounds=LABEL_COUNT),
         _flag("paper_front_found", "paper: the straight ray hit a vehicle"),
         Column("paper_front_id", STRING, "paper: Label.id of the front car, empty when none"),
         # the corrected front car (corridor along the car's path)
         _flag("front_found", "corrected: the path corridor hit a vehicle"),
         Column("front_id", STRING, "corrected: Label.id of the front car, empty when none"),
-        _f64("front_dx_m", "corrected: front box centre x", "m", VEHICLE),
-        _f64("front_dy_m", "corrected: front box centre y", "m", VEHICLE),
-        _f64("front_gap_m", "corrected: path distance to the front car's footprint", "m"),
+        _f64("front_dx_m", "corrected: front box centre x", "m", VEHICLE, DISTANCE_M),
+        _f64("front_dy_m", "corrected: front box centre y", "m", VEHICLE, DISTANCE_M),
         _f64(
-            "front_speed_long_mps", "corrected: front car speed along own heading", "m/s", VEHICLE
+            "front_gap_m",
+            "corrected: path distance to the front car's footprint",
+            "m",
+            bounds=GAP_M,
         ),
-        _f64("front_speed_lat_mps", "corrected: front car speed to own left", "m/s", VEHICLE),
         _f64(
-            "front_rel_speed_long_mps", "corrected: front minus own speed, forward", "m/s", VEHICLE
+            "front_speed_long_mps",
+            "corrected: front car speed along own heading",
+            "m/s",
+            VEHICLE,
+            SPEED_MPS,
         ),
-        _f64("front_rel_speed_lat_mps", "corrected: front minus own speed, left", "m/s", VEHICLE),
         _f64(
-            "front_accel_long_mps2", "corrected: front car acceleration, forward", "m/s^2", VEHICLE
+            "front_speed_lat_mps",
+            "corrected: front car speed to own left",
+            "m/s",
+            VEHICLE,
+            SPEED_MPS,
         ),
-        _f64("front_accel_lat_mps2", "corrected: front car acceleration, left", "m/s^2", VEHICLE),
+        _f64(
+            "front_rel_speed_long_mps",
+            "corrected: front minus own speed, forward",
+            "m/s",
+            VEHICLE,
+            REL_SPEED_MPS,
+        ),
+        _f64(
+            "front_rel_speed_lat_mps",
+            "corrected: front minus own speed, left",
+            "m/s",
+            VEHICLE,
+            REL_SPEED_MPS,
+        ),
+        _f64(
+            "front_accel_long_mps2",
+            "corrected: front car acceleration, forward",
+            "m/s^2",
+            VEHICLE,
+            ACCEL_MPS2,
+        ),
+        _f64(
+            "front_accel_lat_mps2",
+            "corrected: front car acceleration, left",
+            "m/s^2",
+            VEHICLE,
+            ACCEL_MPS2,
+        ),
         _f64(
             "front_rel_accel_long_mps2",
             "corrected: front minus own acceleration, forward",
             "m/s^2",
             VEHICLE,
+            REL_ACCEL_MPS2,
         ),
     ),
 )

@@ -11,16 +11,30 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 import pyarrow as pa
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, create_model
+from pydantic import BaseModel, ConfigDict, Field, PlainValidator, WithJsonSchema, create_model
+from pydantic_core import PydanticCustomError
 
 from feature_store.recipes import CAMERAS, FEATURES
-from feature_store.schema import FRAMES
+from feature_store.schema import FRAMES, TIMESTAMP
 
 # A finite number: NaN and inf are refused (422), as are strings and booleans (strict).
 Number = Annotated[float, Field(strict=True, allow_inf_nan=False)]
-Flag = StrictBool | Number  # boolean columns also take 0 / 1
 Camera = Literal[CAMERAS]  # type: ignore[valid-type]
 Vector = list[Number]
+
+
+def _flag(value: Any) -> float:
+    """A boolean column's value: true, false, 0 or 1 (as a number, what the model reads)."""
+    if isinstance(value, bool) or (type(value) in (int, float) and value in (0, 1)):
+        return float(value)
+    raise PydanticCustomError("flag", "Input should be true, false, 0 or 1 (a boolean)")
+
+
+Flag = Annotated[
+    float,
+    PlainValidator(_flag),
+    WithJsonSchema({"anyOf": [{"type": "boolean"}, {"type": "number", "enum": [0, 1]}]}),
+]
 
 
 class _Strict(BaseModel):
@@ -43,10 +57,19 @@ def _is_flag(name: str) -> bool:
     return pa.types.is_boolean(FRAMES.column(name).type)
 
 
+def _value(name: str) -> Any:
+    """The type of one value of feature ``name``: a flag, or a finite number within the
+    column's physical bounds (schema.py), a value outside being a 422 naming the bound."""
+    if _is_flag(name):
+        return Flag
+    lo, hi = FRAMES.column(name).bounds
+    return Annotated[float, Field(strict=True, allow_inf_nan=False, ge=lo, le=hi)]
+
+
 def _feature_fields(series: bool) -> dict[str, Any]:
     fields: dict[str, Any] = {}
     for name in frames_features():
-        value = Flag if _is_flag(name) else Number
+        value = _value(name)
         typ = list[value] if series else value  # type: ignore[valid-type]
         what = "values, oldest first" if series else "value"
         fields[name] = (typ, Field(None, description=f"{_describe(name)}: raw {what}"))
@@ -169,7 +192,10 @@ class SessionInfo(BaseModel):
 
 
 class SessionFrame(_Strict):
-    timestamp_micros: int = Field(ge=0, strict=True)
+    timestamp_micros: int = Field(
+        ge=TIMESTAMP.bounds[0], le=TIMESTAMP.bounds[1], strict=True,
+        description="the frame's time [us]: the store's range, the epoch to 2**53",
+    )  # fmt: skip
     features: FrameFeatures  # type: ignore[valid-type]
     embeddings: dict[Camera, Vector] = Field(None, description="camera -> raw vector")
     images: dict[Camera, str] = Field(None, description="camera -> base64 camera JPEG")

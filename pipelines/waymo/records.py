@@ -23,15 +23,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from feature_store.features import SegmentInputs
+from feature_store.schema import MAX_TIMESTAMP_MICROS  # the store's bound (schema.py says why)
 from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Frame
 
 CAMERA_ENUM = CameraName.Name
 FRONT = CAMERA_ENUM.Value("FRONT")
 _MEMBER_RE = re.compile(r"^segment-(?P<name>.+?)(_with_camera_labels)?\.tfrecord$")
 _SPLITS = ("training", "validation", "testing")
-# Timestamps from the epoch up to 2**53 us (the year 2255): differences cannot overflow int64
-# and float64 holds each exactly. A real segment is ~1.5e15 us; beyond this, a value is corrupt.
-MAX_TIMESTAMP_MICROS = 2**53
 _VELOCITY_FIELDS = ("v_x", "v_y", "v_z")
 # The label fields of frames_to_records' numeric columns 3..15, as named in a reason.
 _LABEL_FIELDS = (
