@@ -62,7 +62,11 @@ def build_state(settings: Settings) -> State:
     return State(
         settings=settings,
         models=model_set,
-        sessions=SessionStore(settings.max_sessions, settings.session_ttl_s),
+        sessions=SessionStore(
+            settings.max_sessions,
+            settings.session_ttl_s,
+            max_per_client=settings.max_sessions_per_client,
+        ),
         metrics=metrics,
         tolerance_m=FeatureParams().tolerance_m if tolerance is None else float(tolerance),
         preview_width=width,

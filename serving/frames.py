@@ -131,9 +131,7 @@ def frames_arrays(
     """The windows to predict from parsed frames, as the predictor's arrays."""
     rows = windows(parsed, p.past, p.history, every)
     if not rows:
-        raise FramesError(
-            f"{parsed.n_frames} frames in the last run: {p.name} needs at least {p.past}"
-        )
+        raise FramesError(_too_short(np.asarray(parsed.columns["run_index"]), every, p))
     cols = parsed.columns
     series = np.stack([np.asarray(cols[n], np.float64) for n in p.inputs], axis=1)  # (T, F)
     for r in rows:
@@ -152,6 +150,22 @@ def frames_arrays(
     if p.cameras:
         arrays = _frames_cameras(parsed, p, rows, arrays, preview_width)
     return rows, arrays
+
+
+def _too_short(run: np.ndarray, every: bool, p: Predictor) -> str:
+    """Why no window could be predicted: the frames of the last run (or, with ``every``, of the
+    longest), against the whole request's frames and runs (a time gap or a repeated timestamp
+    starts a run, feature_store.kinematics)."""
+    _, sizes = np.unique(run, return_counts=True)
+    which, n = (
+        ("the longest run", int(sizes.max()))
+        if every
+        else ("the last run", int((run == run[-1]).sum()))
+    )
+    return (
+        f"{which} has {n} frame{'' if n == 1 else 's'} (of the request's {len(run)} frames, in "
+        f"{len(sizes)} run{'' if len(sizes) == 1 else 's'}): {p.name} needs at least {p.past}"
+    )
 
 
 def _frames_cameras(

@@ -1,9 +1,11 @@
 """Per-vehicle online history: a client appends one frame at a time, the server keeps the last
 ``history`` frames and predicts once there are enough.
 
-Bounded three ways: at most ``max_sessions`` open (a new one beyond is refused, never evicting
-a live vehicle's history), a session idle for ``ttl_s`` expires (then 404, as an unknown id),
-and each keeps at most ``keep`` frames. Frames must come in time order (409 otherwise); a time
+Bounded four ways: at most ``max_sessions`` open, and at most ``max_per_client`` of them opened
+from one client address (a new one beyond either is refused, never evicting a live vehicle's
+history, so one client cannot take every session), a session whose last accepted frame is
+``ttl_s`` old expires (then 404, as an unknown id; a refused frame does not keep it alive), and
+each keeps at most ``keep`` frames. Frames must come in time order (409 otherwise); a time
 gap (feature_store.kinematics' rule, as the ETL flags it) starts a new run, as the dataset
 builder never lets a window or an average cross one.
 """
@@ -13,7 +15,7 @@ from __future__ import annotations
 import threading
 import time
 import uuid
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -31,7 +33,7 @@ class SessionConflict(ValueError):
 
 
 class TooManySessions(RuntimeError):
-    """``max_sessions`` are open."""
+    """``max_sessions`` are open, or ``max_per_client`` of one client's."""
 
 
 @dataclass
@@ -49,7 +51,8 @@ class VehicleSession:
     served_as: str
     keep: int
     embedding_model_id: str | None
-    last_used: float
+    last_used: float  # the clock at its opening or its last accepted frame
+    client: str = ""
     frames: deque[Frame] = field(default_factory=deque)
     last_timestamp: int | None = None
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
@@ -96,10 +99,14 @@ class SessionStore:
     """Open sessions, bounded by count and idle time (see the module docstring)."""
 
     def __init__(
-        self, max_sessions: int, ttl_s: float, clock: Callable[[], float] = time.monotonic
-    ) -> None:
+        self, max_sessions: int, ttl_s: float, clock: Callable[[], float] = time.monotonic,
+        max_per_client: int | None = None,
+    ) -> None:  # fmt: skip
         self.max_sessions, self.ttl_s, self.clock = max_sessions, ttl_s, clock
+        # A quarter of the total by default: at least four clients always find room.
+        self.max_per_client = max_per_client or max(1, max_sessions // 4)
         self._sessions: dict[str, VehicleSession] = {}
+        self._per_client: Counter[str] = Counter()
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
@@ -111,35 +118,56 @@ class SessionStore:
         now = self.clock()
         dead = [k for k, s in self._sessions.items() if now - s.last_used > self.ttl_s]
         for k in dead:
-            del self._sessions[k]
+            self._drop(k)
 
-    def create(self, served_as: str, keep: int, embedding_model_id: str | None) -> VehicleSession:
+    def _drop(self, session_id: str) -> None:
+        s = self._sessions.pop(session_id, None)
+        if s is not None:
+            self._per_client[s.client] -= 1
+            if self._per_client[s.client] <= 0:
+                del self._per_client[s.client]
+
+    def create(
+        self, served_as: str, keep: int, embedding_model_id: str | None, client: str = ""
+    ) -> VehicleSession:
+        """A new session for ``client`` (its address); ``TooManySessions`` beyond a limit."""
         with self._lock:
             self._sweep()
+            how = f"close some (DELETE /v1/sessions/ID) or let idle ones expire ({self.ttl_s:g} s)"
+            if self._per_client[client] >= self.max_per_client:
+                raise TooManySessions(
+                    f"client {client or '?'} has {self.max_per_client} sessions open (the "
+                    f"server's limit per client address): {how}"
+                )
             if len(self._sessions) >= self.max_sessions:
                 raise TooManySessions(
-                    f"{self.max_sessions} sessions are open (the server's limit): close some "
-                    f"(DELETE /v1/sessions/ID) or let idle ones expire ({self.ttl_s:g} s)"
+                    f"{self.max_sessions} sessions are open (the server's limit): {how}"
                 )
-            s = VehicleSession(uuid.uuid4().hex, served_as, keep, embedding_model_id, self.clock())
+            s = VehicleSession(uuid.uuid4().hex, served_as, keep, embedding_model_id,
+                               self.clock(), client)  # fmt: skip
             self._sessions[s.session_id] = s
+            self._per_client[client] += 1
             return s
 
     def get(self, session_id: str) -> VehicleSession:
-        """The open session ``session_id`` (its idle clock restarts); ``SessionNotFound``."""
+        """The open session ``session_id``; ``SessionNotFound``. Its idle clock runs on: only
+        ``touch`` (an accepted frame) restarts it."""
         with self._lock:
             s = self._sessions.get(session_id)
-            now = self.clock()
-            if s is None or now - s.last_used > self.ttl_s:
-                self._sessions.pop(session_id, None)
+            if s is None or self.clock() - s.last_used > self.ttl_s:
+                self._drop(session_id)
                 raise SessionNotFound(
                     f"no open session {session_id!r} (unknown, closed, or idle for more than "
                     f"{self.ttl_s:g} s): open one with POST /v1/sessions"
                 )
-            s.last_used = now
             return s
+
+    def touch(self, session: VehicleSession) -> None:
+        """Restart ``session``'s idle clock (it took a frame)."""
+        with self._lock:
+            session.last_used = self.clock()
 
     def delete(self, session_id: str) -> None:
         self.get(session_id)
         with self._lock:
-            self._sessions.pop(session_id, None)
+            self._drop(session_id)

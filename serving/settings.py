@@ -11,7 +11,7 @@ import json
 import os
 from typing import Any, Literal
 
-from pydantic import Field, ValidationInfo, field_validator
+from pydantic import Field, SecretStr, ValidationInfo, field_validator
 
 from drivecast.config import StrictConfig
 from training.registry import CHAMPION
@@ -38,6 +38,9 @@ class Settings(StrictConfig):
     )
     max_instances: int = Field(4096, ge=1, description="instances in one :predict request")
     max_sessions: int = Field(10_000, ge=1, description="open sessions at once")
+    max_sessions_per_client: int | None = Field(
+        None, ge=1, description="open sessions of one client address; None: max_sessions / 4"
+    )
     session_ttl_s: float = Field(300.0, gt=0, description="a session idle this long expires")
     loop: Literal["auto", "uvloop", "asyncio"] = Field(
         "auto", description="uvicorn's event loop; auto: uvloop where installed, else asyncio"
@@ -63,6 +66,22 @@ class Settings(StrictConfig):
     )
     sql_max_rows: int = Field(2000, ge=1, le=100_000, description="rows of one /sql answer")
     sql_timeout_s: float = Field(10.0, gt=0, description="a /sql query is stopped after this")
+    # Who may call, and what (serving/security.py, serving/sql_pool.py).
+    sql: bool = Field(True, description="the browser view and /sql; False: the API only")
+    sql_max_bytes: int = Field(
+        16 << 20, ge=4096, description="bytes of one /sql answer (the rows that fit, saying so)"
+    )
+    sql_memory_bytes: int = Field(
+        1 << 30, ge=128 << 20, description="memory one /sql query may take (in its own process)"
+    )
+    sql_workers: int = Field(2, ge=1, le=16, description="/sql queries running at once")
+    sql_queue: int = Field(8, ge=0, description="/sql queries waiting for one; beyond, 503")
+    allowed_hosts: tuple[str, ...] = Field(
+        (), description="Host names answered besides localhost and the bind address ('*': any)"
+    )
+    token: SecretStr | None = Field(
+        None, description="a bearer token every request but /healthz must carry"
+    )
 
     @field_validator("models")
     @classmethod
@@ -100,7 +119,7 @@ class Settings(StrictConfig):
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None, **overrides: Any) -> Settings:
-        """Settings from ``DRIVECAST_SERVE_<FIELD>`` variables (``MODELS`` comma-separated),
+        """Settings from ``DRIVECAST_SERVE_<FIELD>`` variables (lists comma-separated),
         then ``overrides`` (None values are skipped); unknown variables are errors."""
         env = os.environ if environ is None else environ
         data: dict[str, Any] = {}
@@ -110,9 +129,12 @@ class Settings(StrictConfig):
             name = key[len(ENV_PREFIX) :].lower()
             if name not in cls.model_fields:
                 raise ValueError(f"{key}: no such setting; known: {sorted(cls.model_fields)}")
-            data[name] = value.split(",") if name == "models" else _env_value(value)
+            data[name] = value.split(",") if name in _LISTS else _env_value(value)
         data.update({k: v for k, v in overrides.items() if v is not None})
         return cls.model_validate(data)
+
+
+_LISTS = ("models", "allowed_hosts")  # comma-separated in the environment
 
 
 def _pick(choice: str, fast: str, fallback: str) -> str:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Response
+from fastapi import APIRouter, HTTPException, Request, Response
 
 from serving.deps import Served, StateDep, find_slot
 from serving.describe import model_ref, predictions
@@ -41,7 +41,7 @@ def _served(state, served_as: str) -> Served:
         503: {"model": Problem, "description": "the served name has no model loaded yet"},
     },
 )
-async def create_session(body: SessionCreate, state: StateDep) -> SessionInfo:
+async def create_session(body: SessionCreate, state: StateDep, request: Request) -> SessionInfo:
     """Open a session for one vehicle on a served model (default: the only one served)."""
     name = body.model
     if name is None:
@@ -50,7 +50,8 @@ async def create_session(body: SessionCreate, state: StateDep) -> SessionInfo:
         name = next(iter(state.models.slots))
     served = _served(state, name)
     p = served.predictor
-    s = state.sessions.create(served.slot.served_as, p.history, p.embedding_model_id)
+    client = request.client.host if request.client else ""
+    s = state.sessions.create(served.slot.served_as, p.history, p.embedding_model_id, client)
     return SessionInfo(session_id=s.session_id, model=model_ref(served.slot, p),
                        history=p.history, min_history=p.past,
                        ttl_s=state.settings.session_ttl_s)  # fmt: skip
@@ -130,6 +131,7 @@ def _append(body: SessionFrame, s: VehicleSession, served: Served, state) -> Ses
     with s.lock:
         frame = _frame(body, s, p)
         restarted = s.append(frame)
+        state.sessions.touch(s)  # only an accepted frame keeps the session alive
         ready = len(s.frames) >= p.past
         arrays = None
         if ready:
