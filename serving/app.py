@@ -4,21 +4,26 @@ Nothing is loaded at import time: the factory builds the state, the lifespan loa
 and starts the champion watcher, and the routers (serving/routes/) only read the state through
 typed dependencies (serving/deps.py). Client mistakes never become a 5xx: validation errors are
 422 with the field's location, over-limit bodies 413 (checked while the body streams in), an
-undecodable Frame 400, an unknown model or session 404, a timestamp going backwards 409.
+undecodable Frame 400, an unknown model or session 404, a timestamp going backwards 409; a
+foreign Host, a missing token or a wrong content type 400, 401, 415 (serving/security.py); a
+client that closes its connection before the answer is a log line at info level, counted as
+status 499 (nginx's "client closed request").
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import time
 from collections import Counter
 from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import FastAPI, HTTPException, Request
+from fastapi import APIRouter, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.requests import ClientDisconnect
 
 from drivecast import __version__
 from feature_store.features import FeatureParams
@@ -29,11 +34,14 @@ from serving.loader import ModelSet
 from serving.metrics import Metrics
 from serving.routes import docs, health, models, pages, sessions, sql
 from serving.schemas import PredictRequest
+from serving.security import Guard
 from serving.sessions import SessionConflict, SessionNotFound, SessionStore, TooManySessions
 from serving.settings import Settings
 from training.registry import Registry
 
 FRAMES_SUFFIX = ":predict_frames"
+CLIENT_CLOSED = 499  # nginx's status for a request whose client went away before the answer
+log = logging.getLogger("drivecast.serve")
 
 
 def etl_settings(store: str) -> tuple[float | None, int | None]:
@@ -111,7 +119,12 @@ def _over(size: int, limit: int) -> str:
 class RequestMetrics:
     """ASGI middleware: requests by method, route template and status; latency by route; and
     each response's own time in the app as a ``Server-Timing: app;dur=<ms>`` header (what
-    the benchmark reads to tell the server's time from the network's and the client's)."""
+    the benchmark reads to tell the server's time from the network's and the client's).
+
+    A client that disconnects before the answer starts (say, halfway through its body) is
+    counted as status 499 and logged at info level, whatever the app made of it (Starlette's
+    ``ClientDisconnect``, or FastAPI's 400 for a body it could not read), never as a 500.
+    """
 
     def __init__(self, app: Any, metrics: Metrics) -> None:
         self.app, self.metrics = app, metrics
@@ -120,22 +133,37 @@ class RequestMetrics:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         start = time.perf_counter()
-        status = 500
+        status, started, gone = 500, False, False
+
+        async def watched_receive() -> dict:
+            nonlocal gone
+            message = await receive()
+            if message["type"] == "http.disconnect" and not started:
+                gone = True
+            return message
 
         async def send_status(message: dict) -> None:
-            nonlocal status
+            nonlocal status, started
             if message["type"] == "http.response.start":
-                status = message["status"]
+                status, started = message["status"], True
                 ms = (time.perf_counter() - start) * 1e3
                 timing = (b"server-timing", f"app;dur={ms:.3f}".encode())
                 message = {**message, "headers": [*message.get("headers", []), timing]}
             await send(message)
 
         try:
-            await self.app(scope, receive, send_status)
+            await self.app(scope, watched_receive, send_status)
+        except ClientDisconnect:
+            gone = True
         finally:
             route = getattr(scope.get("route"), "path", "unmatched")
             method = scope["method"]
+            if gone:
+                status = CLIENT_CLOSED
+                peer = scope.get("client")
+                client = f"{peer[0]}:{peer[1]}" if peer else "a client"
+                log.info("%s closed the connection before the answer to %s %s", client, method,
+                         scope["path"])  # fmt: skip
             self.metrics.requests.inc(method=method, route=route, status=str(status))
             self.metrics.latency.observe(time.perf_counter() - start, method=method, route=route)
 
@@ -218,10 +246,11 @@ def create_app(settings: Settings, state: State | None = None) -> FastAPI:
         redoc_url=None,
     )
     app.state.drivecast = state
-    for r in (models.router, health.router, sessions.router, pages.router, sql.router,
-              docs.router):  # fmt: skip
+    browser = (pages.router, sql.router) if settings.sql else (_turned_off(),)
+    for r in (models.router, health.router, sessions.router, *browser, docs.router):
         app.include_router(r)
-    app.mount("/static/pages", StaticFiles(directory=STATIC), name="pages-static")
+    if settings.sql:
+        app.mount("/static/pages", StaticFiles(directory=STATIC), name="pages-static")
     if docs.assets() is not None:
         app.mount(docs.STATIC_URL, StaticFiles(directory=docs.assets()), name="docs-static")
 
@@ -247,5 +276,21 @@ def create_app(settings: Settings, state: State | None = None) -> FastAPI:
 
     app.openapi = lambda: _openapi(app, state)
     app.add_middleware(BodyLimit, settings=settings)
+    app.add_middleware(Guard, settings=settings)
     app.add_middleware(RequestMetrics, metrics=state.metrics)
     return app
+
+
+def _turned_off() -> APIRouter:
+    """What answers the browser view's and /sql's paths on a server started with --no-sql."""
+    router = APIRouter(include_in_schema=False)
+    off = "the browser view and /sql are turned off on this server (drivecast serve --no-sql)"
+
+    @router.api_route("/", methods=["GET"])
+    @router.api_route("/sql", methods=["GET", "POST"])
+    @router.api_route("/segments/{rest:path}", methods=["GET"])
+    @router.api_route("/static/pages/{rest:path}", methods=["GET"])
+    async def turned_off() -> JSONResponse:
+        return _problem(404, off)
+
+    return router

@@ -249,8 +249,12 @@ def test_too_short_a_last_run_counts_the_last_run(http, world):
                   headers={"content-type": "application/x-tfrecord"})  # fmt: skip
     assert r.status_code == 400, r.text
     detail = r.json()["detail"]
-    assert detail.startswith("the last run has 2 frames"), detail
-    assert "needs at least 10" in detail and "80 frames" in detail
+    # Each timestamp twice: every repeat starts a run, the last run is the last frame's repeat.
+    assert detail.startswith("the last run has 1 frame (of the request's 80 frames, in 41 runs)")
+    assert detail.endswith("lstm_12 needs at least 10"), detail
+    r = http.post("/v1/models/lstm_12:predict_frames?every=true", content=whole + whole,
+                  headers={"content-type": "application/x-tfrecord"})  # fmt: skip
+    assert r.json()["detail"].startswith("the longest run has 2 frames"), r.text
 
 
 # ------------------------------------------------------------------------- 4: SQL beside
