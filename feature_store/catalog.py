@@ -106,16 +106,22 @@ def query(store_dir: str, sql: str) -> pa.Table:
 # ---------------------------------------------------------------------- queries over HTTP
 
 
-def connect_sandboxed(store_dir: str, timeout_s: float | None = None) -> duckdb.DuckDBPyConnection:
+def connect_sandboxed(
+    store_dir: str, timeout_s: float | None = None, memory_limit: str = SANDBOX_MEMORY_LIMIT,
+    threads: int | None = None,
+) -> duckdb.DuckDBPyConnection:  # fmt: skip
     """A connection for queries over HTTP: the store's views and nothing else.
 
     DuckDB itself refuses any file outside the store (``enable_external_access = false``,
     the store the only allowed directory, symlinks out of it refused), extension installs
     and loads, Python-variable scans, and any change of setting (``lock_configuration``).
-    Because DuckDB's allowed directory permits writes too, statements must go through
-    ``execute_sandboxed``, which runs queries only. ``timeout_s``: DuckDB stops any query
-    running longer (``max_execution_time``, locked with the rest; an ``InterruptException``,
-    or an ``OSError`` saying INTERRUPT while rows stream).
+    Nothing spills to disk (no temp directory, ``max_temp_directory_size`` 0): a query needing
+    more than ``memory_limit`` fails. Because DuckDB's allowed directory permits writes too,
+    statements must go through ``execute_sandboxed``, which runs queries only. ``timeout_s``:
+    DuckDB stops any query running longer (``max_execution_time``, locked with the rest; an
+    ``InterruptException``, or an ``OSError`` saying INTERRUPT while rows stream), though not
+    inside one long scalar call (``repeat`` of a huge count): a server needing a hard bound
+    runs the connection in a process it can end (serving/sql_pool.py).
     """
     if fsio.is_remote(store_dir):
         # DuckDB's sandbox (no external access) would refuse the fsspec filesystem too.
@@ -130,7 +136,10 @@ def connect_sandboxed(store_dir: str, timeout_s: float | None = None) -> duckdb.
             "autoinstall_known_extensions": False,
             "autoload_known_extensions": False,
             "allow_community_extensions": False,
-            "memory_limit": SANDBOX_MEMORY_LIMIT,
+            "memory_limit": memory_limit,
+            "temp_directory": "",
+            "max_temp_directory_size": "0B",
+            **({"threads": threads} if threads else {}),
             **({"max_execution_time": max(1, round(timeout_s * 1000))} if timeout_s else {}),
         }
     )
@@ -146,30 +155,56 @@ def connect_sandboxed(store_dir: str, timeout_s: float | None = None) -> duckdb.
     return con
 
 
-def _rows(rel: duckdb.DuckDBPyRelation, max_rows: int | None) -> pa.Table:
-    """A query's rows as Arrow, streamed and stopped after ``max_rows`` when given."""
+def _rows(
+    rel: duckdb.DuckDBPyRelation, max_rows: int | None, max_bytes: int | None = None
+) -> pa.Table:
+    """A query's rows as Arrow, streamed and stopped after ``max_rows`` when given, and after
+    the rows whose Arrow data first passes ``max_bytes`` (the table then holds those rows: one
+    more than fit, so the caller can tell that not all did)."""
     import pyarrow as pa
 
-    if max_rows is None:
+    if max_rows is None and max_bytes is None:
         return rel.to_arrow_table()
-    reader = rel.to_arrow_reader(max(1, min(max_rows, 10_000)))
-    batches, n = [], 0
+    # Small batches under a byte cap: a batch is materialised whole before it can be measured.
+    size = 100 if max_bytes is not None else 10_000
+    reader = rel.to_arrow_reader(max(1, min(max_rows or size, size)))
+    batches, n, nbytes = [], 0, 0
     try:
         for batch in reader:
-            if n >= max_rows:
+            if (max_rows is not None and n >= max_rows) or (
+                max_bytes is not None and nbytes > max_bytes
+            ):
                 break
+            if max_bytes is not None and nbytes + batch.nbytes > max_bytes:
+                batch = batch.slice(0, _rows_within(batch, max_bytes - nbytes) + 1)
             batches.append(batch)
             n += batch.num_rows
+            nbytes += batch.nbytes
     finally:
         reader.close()
-    return pa.Table.from_batches(batches, schema=reader.schema).slice(0, max_rows)
+    table = pa.Table.from_batches(batches, schema=reader.schema)
+    return table.slice(0, max_rows) if max_rows is not None else table
+
+
+def _rows_within(batch: pa.RecordBatch, budget: int) -> int:
+    """How many of ``batch``'s first rows take at most ``budget`` bytes (bisection)."""
+    lo, hi = 0, batch.num_rows
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if batch.slice(0, mid).nbytes <= budget:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
 
 
 def execute_sandboxed(
-    con: duckdb.DuckDBPyConnection, sql: str, max_rows: int | None = None
-) -> pa.Table:
+    con: duckdb.DuckDBPyConnection, sql: str, max_rows: int | None = None,
+    max_bytes: int | None = None,
+) -> pa.Table:  # fmt: skip
     """Run the queries of ``sql`` on a ``connect_sandboxed`` connection; the last one's rows
-    (at most ``max_rows``: ask for one more to know whether there are more).
+    (at most ``max_rows``: ask for one more to know whether there are more; and the rows whose
+    Arrow data first passes ``max_bytes``, see ``_rows``).
 
     Raises ``QueryRefused`` (one line) for any statement that is not a query, and for a query
     DuckDB refuses (a file outside the store); other DuckDB errors (syntax, unknown column)
@@ -184,7 +219,7 @@ def execute_sandboxed(
     for statement in parsed:
         try:
             rel = con.sql(statement.query)
-            result = _rows(rel, max_rows) if rel is not None else pa.table({})
+            result = _rows(rel, max_rows, max_bytes) if rel is not None else pa.table({})
         except duckdb.PermissionException as e:
             raise QueryRefused(f"refused: only the store's files can be read here ({e})") from e
     return result

@@ -15,9 +15,17 @@ Two rules, both applied to each statement as DuckDB's own parser splits and type
   (feature_store.catalog.connect_local), so ``~`` and relative paths keep meaning what this
   check takes them to mean.
 - ``check_sandboxed`` (queries over HTTP): only queries (SELECT, DESCRIBE, SHOW, SUMMARIZE,
-  and EXPLAIN of those). The sandboxed connection (``catalog.connect_sandboxed``) also turns
-  off DuckDB's file access outside the store, extensions and configuration changes, so a
-  query that gets past this check still cannot read ``/etc/passwd``.
+  and EXPLAIN of those), none naming a function or catalog that shows the server's settings,
+  paths or files (``SERVER_DETAILS``: ``current_setting``, ``duckdb_settings``, ``glob``,
+  ``read_blob``, the views' definitions with the store's absolute path, ``query`` which runs
+  SQL text unchecked, ...; refused as a name anywhere in the statement, quoted or not, so no
+  alias or qualification reaches them), nor ``EXPLAIN ANALYZE`` (its plan names the files
+  read). The sandboxed connection (``catalog.connect_sandboxed``) also turns off DuckDB's file
+  access outside the store, extensions and configuration changes, so a query that gets past
+  this check still cannot read ``/etc/passwd``. What stays readable: the views' rows and
+  columns, the store's files by a path inside it (which the caller must already know), and
+  DuckDB's catalogs of tables, columns, types and functions and its version: none of them
+  holds a path or a setting.
 
 A refused statement raises ``QueryRefused``, whose message is one line naming the statement
 and why; a web layer answers it with a 400.
@@ -37,6 +45,35 @@ _TYPE_PREFIX = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*:(?!//)")
 # Statements a sandboxed connection runs: queries only.
 _QUERY_TYPES = frozenset({duckdb.StatementType.SELECT})
 _RUNS_FILES = frozenset({"import_database"})
+# Names a query over HTTP may not mention, and why (module docstring).
+SERVER_DETAILS = {
+    "current_setting": "shows the server's settings (its paths among them)",
+    "duckdb_settings": "shows the server's settings (its paths among them)",
+    "glob": "lists files by path",
+    "read_blob": "lists files by their absolute paths",
+    "read_text": "lists files by their absolute paths",
+    "parquet_metadata": "names files by their absolute paths",
+    "parquet_file_metadata": "names files by their absolute paths",
+    "parquet_kv_metadata": "names files by their absolute paths",
+    "parquet_schema": "names files by their absolute paths",
+    "parquet_bloom_probe": "names files by their absolute paths",
+    "duckdb_external_file_cache": "names files by their absolute paths",
+    "duckdb_temporary_files": "names files by their absolute paths",
+    "duckdb_views": "shows the views' definitions, with the store's absolute path",
+    "sqlite_master": "shows the views' definitions, with the store's absolute path",
+    "sqlite_schema": "shows the views' definitions, with the store's absolute path",
+    "sqlite_temp_master": "shows the views' definitions, with the store's absolute path",
+    "sqlite_temp_schema": "shows the views' definitions, with the store's absolute path",
+    "pg_views": "shows the views' definitions, with the store's absolute path",
+    "duckdb_extensions": "shows where extensions are installed (the server's home folder)",
+    "duckdb_secrets": "reads the server's secrets folder",
+    "which_secret": "reads the server's secrets folder",
+    "duckdb_logs": "may hold the server's paths",
+    "duckdb_log_contexts": "may hold the server's paths",
+    "query": "runs SQL text that cannot be checked first",
+    "query_table": "reads tables named in text that cannot be checked first",
+    "json_execute_serialized_sql": "runs SQL that cannot be checked first",
+}
 
 
 class QueryRefused(Exception):
@@ -253,13 +290,50 @@ def check_local(statement: duckdb.Statement, store_dir: str) -> None:
             )
 
 
+def _names(sql: str) -> list[str]:
+    """Every name (identifier or keyword) of ``sql``, lower case, a quoted one unquoted."""
+    out = []
+    for text, kind in _tokens(sql):
+        if kind in (_TT.keyword, _TT.identifier):
+            if len(text) >= 2 and text[0] == text[-1] == '"':
+                text = text[1:-1].replace('""', '"')
+            out.append(text.lower())
+    return out
+
+
+def check_server_details(sql: str) -> None:
+    """Raise ``QueryRefused`` when ``sql`` names a function or catalog of ``SERVER_DETAILS``
+    (or ``information_schema.views``)."""
+    names = _names(sql)
+    for name in names:
+        if name in SERVER_DETAILS:
+            raise QueryRefused(
+                f"refused: {name} {SERVER_DETAILS[name]}, which a query over HTTP may not see: "
+                f"{_short(sql)}"
+            )
+    if "information_schema" in names and "views" in names:
+        raise QueryRefused(
+            "refused: information_schema.views shows the views' definitions, with the store's "
+            f"absolute path, which a query over HTTP may not see: {_short(sql)}"
+        )
+
+
 def check_sandboxed(statement: duckdb.Statement) -> None:
-    """Raise ``QueryRefused`` unless ``statement`` is a query (or an EXPLAIN of queries)."""
+    """Raise ``QueryRefused`` unless ``statement`` is a query (or an EXPLAIN of queries) that
+    names none of ``SERVER_DETAILS``."""
     if statement.type == duckdb.StatementType.EXPLAIN:
+        tokens = _tokens(statement.query)
+        if len(tokens) > 1 and _word(tokens[1]) == "analyze":
+            raise QueryRefused(
+                "refused: EXPLAIN ANALYZE names the files it read (the store's absolute paths); "
+                f"EXPLAIN alone shows the plan: {_short(statement.query)}"
+            )
         inner = _wrapped(statement)
         if inner and all(s.type in _QUERY_TYPES for s in inner):
+            check_server_details(statement.query)
             return
     elif statement.type in _QUERY_TYPES:
+        check_server_details(statement.query)
         return
     words = statement.query.split(None, 1)
     kind = words[0].upper() if words else str(statement.type).rsplit(".", 1)[-1]

@@ -236,6 +236,8 @@ def create_app(settings: Settings, state: State | None = None) -> FastAPI:
             yield
         finally:
             state.models.stop()
+            if state.sql_pool is not None:
+                await state.sql_pool.close()
 
     app = FastAPI(
         title="drivecast serving",

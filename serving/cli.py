@@ -12,6 +12,8 @@ import logging
 import os
 import sys
 
+TOKEN_VARIABLE = "DRIVECAST_TOKEN"
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--store", default=None, help="feature store (default data/store)")
@@ -51,6 +53,24 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--preview-width", type=int, default=None,
         help="preview width of the store's ETL, for models on previews (default: the ledger's)",
     )  # fmt: skip
+    parser.add_argument(
+        "--max-sessions-per-client", dest="max_sessions_per_client", type=int, default=None,
+        help="open sessions of one client address (default: a quarter of --max-sessions)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--allowed-hosts", action="append", default=None, metavar="NAME[,NAME]",
+        help="Host names to answer besides localhost and the bind address, e.g. the machine's "
+        "name behind --host 0.0.0.0 ('*': any; repeat or comma-separate)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--token", default=None,
+        help="require 'Authorization: Bearer TOKEN' on every request but /healthz (better: "
+        f"set {TOKEN_VARIABLE}, which no process list shows)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--no-sql", dest="sql", action="store_false", default=None,
+        help="turn off the browser view and /sql (the API only)",
+    )  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,9 +79,15 @@ def run(args: argparse.Namespace) -> int:
     from serving.settings import Settings
 
     names = ("store", "models_dir", "host", "port", "reload_interval_s", "max_sessions",
-             "session_ttl_s", "preview_width", "loop", "http")  # fmt: skip
+             "session_ttl_s", "preview_width", "loop", "http", "max_sessions_per_client",
+             "sql")  # fmt: skip
     overrides = {k: getattr(args, k) for k in names}
     overrides["models"] = tuple(args.model) if args.model else None
+    if args.allowed_hosts:
+        overrides["allowed_hosts"] = tuple(
+            h.strip() for arg in args.allowed_hosts for h in arg.split(",") if h.strip()
+        )
+    overrides["token"] = args.token or os.environ.get(TOKEN_VARIABLE) or None
     try:
         settings = Settings.from_env(**overrides)
     except (ValidationError, ValueError) as exc:
@@ -80,6 +106,7 @@ def run(args: argparse.Namespace) -> int:
         os.environ.setdefault(var, str(settings.torch_threads))
     import uvicorn
 
+    from serving import protocols
     from serving.app import build_state, create_app
     from serving.predictor import NotServable
     from training.registry import NotRegistered
@@ -95,8 +122,9 @@ def run(args: argparse.Namespace) -> int:
     app = create_app(settings, state)
     fast = settings.uvicorn_options()
     log.info("uvicorn on the %s loop, the %s HTTP parser", fast["loop"], fast["http"])
+    options = {**fast, **protocols.uvicorn_options(fast["http"])}
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="info",
-                access_log=args.access_log, **fast)  # fmt: skip
+                access_log=args.access_log, **options)  # fmt: skip
     return 0
 
 

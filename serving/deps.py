@@ -14,6 +14,7 @@ from serving.metrics import Metrics
 from serving.predictor import Predictor
 from serving.sessions import SessionStore
 from serving.settings import Settings
+from serving.sql_pool import QueryPool
 
 
 @dataclass
@@ -26,6 +27,7 @@ class State:
     metrics: Metrics
     tolerance_m: float
     preview_width: int | None
+    sql_pool: QueryPool | None = None  # /sql's query processes, made on the first query
 
 
 # The dependencies are ``async`` (they never block): FastAPI runs a plain ``def`` dependency on

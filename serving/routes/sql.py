@@ -3,36 +3,41 @@
     GET /sql                          the query box, examples and the ``columns`` view as help
     GET /sql?q=QUERY                  the page with the result as a table
     GET /sql?q=QUERY&format=json      {"columns": [{"name", "type"}], "rows": [{...}],
-                                       "truncated": bool, "max_rows": N}
-    GET /sql?q=QUERY&format=csv       the rows as CSV (header ``x-drivecast-truncated``)
+                                       "truncated": bool, "truncated_by": null | "rows" |
+                                       "bytes", "max_rows": N, "max_bytes": N}
+    GET /sql?q=QUERY&format=csv       the rows as CSV (headers ``x-drivecast-truncated`` and
+                                       ``x-drivecast-truncated-by``)
+    POST /sql  {"q": QUERY, "format": "json"}   the same, for a query too long for a URL
 
-Each request gets its own sandboxed connection (feature_store.catalog.connect_sandboxed): it
-reads only the store's files and writes nothing, and ``execute_sandboxed`` runs queries only.
-A refused statement (``COPY ... TO``, ``ATTACH``, ``INSTALL``, ``SET``, ``read_text`` of a file
-outside the store, ...), a query error or a query stopped by the timeout is a 400 whose message
-is one line. At most ``Settings.sql_max_rows`` rows are answered; queries run
-``MAX_CONCURRENT`` at a time (each may use DuckDB's sandbox memory limit).
+Every query runs in a process of its own (serving/sql_pool.py, serving/sql_worker.py) on a
+sandboxed connection (feature_store.catalog.connect_sandboxed): it reads only the store's
+files, writes nothing, runs queries only, and sees none of the server's settings or paths.
+Each is bounded: ``sql_timeout_s`` of wall-clock time (the process is ended, so a long scalar
+call is too), ``sql_memory_bytes`` of memory (the process's own limit), ``sql_max_rows`` rows
+and ``sql_max_bytes`` of answer in every format (the rows that fit, saying so), and 1 MiB of
+query text (413). ``sql_workers`` run at once and ``sql_queue`` more wait, without holding a
+thread; beyond, a 503 at once. A refused statement, a query error or a query stopped by a
+limit is a 400 whose message is one line, naming the limit.
 """
 
 from __future__ import annotations
 
-import threading
 from typing import Annotated, Literal
 
-import duckdb
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel, ConfigDict, Field
 
-from feature_store import catalog, views
-from feature_store.sql_format import Result, format_csv
-from feature_store.sql_safety import QueryRefused
-from serving.deps import StateDep
+from feature_store import views
+from serving.deps import State, StateDep, parse_json, state_of
 from serving.html import page, sql_href
-from serving.sql_results import json_rows, result_of
+from serving.sql_pool import Answer, QueryFailed, QueryPool
+from serving.sql_results import csv_answer, html_rows, json_answer, result_of
+from serving.sql_worker import mib
 
 router = APIRouter(include_in_schema=False)
-MAX_CONCURRENT = 2
-_running = threading.BoundedSemaphore(MAX_CONCURRENT)
+MAX_QUERY_BYTES = 1 << 20
+Format = Literal["html", "json", "csv"]
 EXAMPLES = (
     ("frames by split", "SELECT split, count(*) AS frames, count(DISTINCT segment) AS segments "
      "FROM frames GROUP BY 1 ORDER BY 1"),
@@ -45,76 +50,80 @@ EXAMPLES = (
 )  # fmt: skip
 
 
-class QueryFailed(Exception):
-    """A query that gives no rows: refused, wrong, or stopped; the message is one line."""
+class SqlRequest(BaseModel):
+    """``POST /sql``'s body."""
 
-    status = 400
-
-
-class Busy(QueryFailed):
-    """Every query slot stayed taken for the timeout."""
-
-    status = 503
+    model_config = ConfigDict(extra="forbid")
+    q: str = Field(description="the query (statements separated by ';')")
+    format: Format = "html"
 
 
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
-
-
-def run_query(store: str, sql: str, max_rows: int, timeout_s: float) -> tuple[Result, bool]:
-    """(the rows of ``sql``'s last statement, at most ``max_rows``; whether there were more).
-    Raises QueryFailed."""
-    if not _running.acquire(timeout=timeout_s):
-        raise Busy(f"the server is busy with {MAX_CONCURRENT} queries; try again")
-    try:
-        con = catalog.connect_sandboxed(store, timeout_s=timeout_s)
-        try:
-            table = catalog.execute_sandboxed(con, sql, max_rows=max_rows + 1)
-        finally:
-            con.close()
-    except QueryRefused as exc:
-        raise QueryFailed(_first_line(exc)) from exc
-    except (duckdb.Error, OSError) as exc:  # OSError: an error while rows stream (Arrow's)
-        if "INTERRUPT" in str(exc):
-            raise QueryFailed(f"the query was stopped after {timeout_s:g} s") from exc
-        raise QueryFailed(_first_line(exc)) from exc
-    finally:
-        _running.release()
-    truncated = table.num_rows > max_rows
-    return result_of(table.slice(0, max_rows)), truncated
+def query_pool(state: State) -> QueryPool:
+    """The app's query processes (made on the first query)."""
+    if state.sql_pool is None:
+        s = state.settings
+        state.sql_pool = QueryPool(s.store, s.sql_workers, s.sql_queue, s.sql_timeout_s,
+                                   s.sql_memory_bytes)  # fmt: skip
+    return state.sql_pool
 
 
 @router.get("/sql")
-def sql(
+async def sql(
     state: StateDep,
     q: Annotated[str, Query(description="the query (statements separated by ';')")] = "",
-    format: Annotated[Literal["html", "json", "csv"], Query()] = "html",
+    format: Annotated[Format, Query()] = "html",
 ) -> Response:
+    return await answer(state, q, format)
+
+
+@router.post("/sql")
+async def sql_post(request: Request) -> Response:
+    body = parse_json(await request.body(), SqlRequest)
+    return await answer(state_of(request), body.q, body.format)
+
+
+async def answer(state: State, q: str, fmt: str) -> Response:
     s = state.settings
-    if not q.strip() and format != "html":
+    size = len(q.encode())
+    if size > MAX_QUERY_BYTES:
+        detail = (f"q: the query is {size} bytes, over the limit of {MAX_QUERY_BYTES} bytes "
+                  f"({mib(MAX_QUERY_BYTES)})")  # fmt: skip
+        return JSONResponse({"detail": detail}, status_code=413)
+    if not q.strip() and fmt != "html":
         return JSONResponse({"detail": "q: give a query, e.g. ?q=SELECT 1"}, status_code=422)
-    result, truncated, error, status = None, False, None, 200
+    result: Answer | None = None
+    error, status, headers = None, 200, {}
     if q.strip():
         try:
-            result, truncated = run_query(s.store, q, s.sql_max_rows, s.sql_timeout_s)
+            result = await query_pool(state).run(q, s.sql_max_rows, s.sql_max_bytes)
         except QueryFailed as exc:
             error, status = str(exc), exc.status
-    if format == "json":
+            headers = {"retry-after": "2"} if status == 503 else {}
+    if fmt == "json":
         if error is not None:
-            return JSONResponse({"detail": error}, status_code=status)
-        columns = [{"name": n, "type": t} for n, t in zip(result.names, result.types, strict=True)]
-        return JSONResponse({"columns": columns, "rows": json_rows(result),
-                             "truncated": truncated, "max_rows": s.sql_max_rows})  # fmt: skip
-    if format == "csv":
+            return JSONResponse({"detail": error}, status_code=status, headers=headers)
+        body, _ = json_answer(result_of(result.table), result.truncated, s.sql_max_rows,
+                              s.sql_max_bytes)  # fmt: skip
+        return Response(body, media_type="application/json")
+    if fmt == "csv":
         if error is not None:
-            return Response(error + "\n", status_code=status, media_type="text/plain")
+            return Response(error + "\n", status_code=status, media_type="text/plain",
+                            headers=headers)  # fmt: skip
+        body, truncated = csv_answer(result_of(result.table), result.truncated, s.sql_max_bytes)
         headers = {"content-disposition": 'attachment; filename="query.csv"',
-                   "x-drivecast-truncated": str(truncated).lower()}  # fmt: skip
-        return Response(format_csv(result), media_type="text/csv", headers=headers)
-    return page(
+                   "x-drivecast-truncated": str(truncated is not None).lower(),
+                   "x-drivecast-truncated-by": truncated or ""}  # fmt: skip
+        return Response(body, media_type="text/csv", headers=headers)
+    rows, truncated = None, None
+    if result is not None:
+        rows = result_of(result.table)
+        shown, truncated = html_rows(rows, result.truncated, s.sql_max_bytes)
+        rows.rows = rows.rows[:shown]
+    response = page(
         "sql.html", status_code=status, title="SQL", q=q, error=error,
-        result=result, truncated=truncated, max_rows=s.sql_max_rows, timeout_s=s.sql_timeout_s,
-        csv_href=sql_href(q) + "&format=csv", json_href=sql_href(q) + "&format=json",
-        examples=EXAMPLES, help=views.describe_schema(),
+        result=rows, truncated=truncated, max_rows=s.sql_max_rows, timeout_s=s.sql_timeout_s,
+        max_bytes=mib(s.sql_max_bytes), csv_href=sql_href(q) + "&format=csv",
+        json_href=sql_href(q) + "&format=json", examples=EXAMPLES, help=views.describe_schema(),
     )  # fmt: skip
+    response.headers.update(headers)
+    return response

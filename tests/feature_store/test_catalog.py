@@ -300,7 +300,7 @@ def test_sandbox_refuses_writes_reads_outside_and_changes(
     assert "\n" not in str(info.value)
     assert list(out.iterdir()) == []
     assert sorted(store.table_files(objects_store, OBJECTS)) == before
-    assert catalog.execute_sandboxed(sandbox, "SELECT current_setting('threads') AS t").num_rows
+    assert catalog.execute_sandboxed(sandbox, "SELECT 1 AS still_open").num_rows
 
 
 def test_sandbox_lets_sql_errors_through_as_duckdb_errors(sandbox):

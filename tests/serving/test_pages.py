@@ -11,6 +11,7 @@ import json
 import os
 import re
 import shutil
+import time
 from html import unescape
 from pathlib import Path
 
@@ -235,7 +236,8 @@ def test_sql_caps_rows(pages_world):
         ("COPY (SELECT 42) TO '{tmp}/out.csv'", "not COPY"),
         ("COPY (SELECT 42) TO '{store}/frames/x.parquet'", "not COPY"),
         ("ATTACH '{tmp}/x.db'", "not ATTACH"),
-        ("SELECT * FROM read_text('/etc/passwd')", "only the store's files can be read here"),
+        ("SELECT * FROM read_csv('/etc/passwd')", "only the store's files can be read here"),
+        ("SELECT * FROM read_text('/etc/passwd')", "refused: read_text lists files"),
         ("SELECT * FROM read_csv('{tmp}/../x.csv')", "only the store's files can be read here"),
         ("INSTALL httpfs", "not INSTALL"),
         ("SET enable_external_access = true", "not SET"),
@@ -263,22 +265,27 @@ def test_sql_query_is_stopped_after_the_timeout(pages_world):
         r = httpx.get(url + "/sql", params={"q": "SELECT count(*) FROM range(10000000000000)",
                                             "format": "json"}, timeout=60)  # fmt: skip
         ok = httpx.get(url + "/sql", params={"q": "SELECT 1 AS one", "format": "json"})
-    assert r.status_code == 400 and r.json()["detail"] == "the query was stopped after 0.5 s"
+    assert r.status_code == 400
+    assert r.json()["detail"] == "the query was stopped after 0.5 s, the time limit of a query here"
     assert ok.json()["rows"] == [{"one": 1}]
 
 
-def test_sql_is_503_while_every_query_slot_stays_taken(pages_world):
-    from serving.routes import sql
+def test_sql_is_503_while_every_query_process_is_taken(pages_world):
+    import threading
 
-    with serving(pages_app(pages_world, sql_timeout_s=0.3)) as url:
-        taken = [sql._running.acquire(timeout=30) for _ in range(sql.MAX_CONCURRENT)]
-        try:
-            r = httpx.get(url + "/sql", params={"q": "SELECT 1", "format": "json"}, timeout=60)
-        finally:
-            for _ in taken:
-                sql._running.release()
+    slow = "SELECT count(*) FROM range(100000) a, range(100000) b"
+    app = pages_app(pages_world, sql_timeout_s=3.0, sql_workers=1, sql_queue=0)
+    with serving(app) as url:
+        httpx.get(url + "/sql", params={"q": "SELECT 1", "format": "json"}, timeout=60)
+        running = threading.Thread(target=httpx.get, args=(url + "/sql",),
+                                   kwargs={"params": {"q": slow}, "timeout": 60})  # fmt: skip
+        running.start()
+        time.sleep(0.5)
+        r = httpx.get(url + "/sql", params={"q": "SELECT 1", "format": "json"}, timeout=60)
+        running.join()
         ok = httpx.get(url + "/sql", params={"q": "SELECT 1 AS one", "format": "json"})
-    assert r.status_code == 503 and "busy" in r.json()["detail"]
+    assert r.status_code == 503 and r.headers["retry-after"] == "2"
+    assert "running 1 queries and 0 more wait" in r.json()["detail"]
     assert ok.json()["rows"] == [{"one": 1}]
 
 

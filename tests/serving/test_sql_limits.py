@@ -44,6 +44,11 @@ def fast_limit(pages_world):
         yield url
 
 
+@pytest.fixture(scope="module")
+def http_pages(pages_server):
+    return pages_server
+
+
 def test_a_long_scalar_is_stopped_at_the_time_limit(fast_limit):
     t0 = time.monotonic()
     r = _sql(fast_limit, LONG_SCALAR)
@@ -86,7 +91,8 @@ def test_wide_results_stop_at_the_byte_cap_in_every_format(pages_world):
     assert body["max_bytes"] == 16 * MiB and 100 < len(body["rows"]) < 168
     assert all(row["s"] == "x" * 100000 for row in body["rows"])
     assert csv.status_code == 200 and len(csv.content) <= 16 * MiB
-    assert csv.headers["x-drivecast-truncated"] == "bytes"
+    assert csv.headers["x-drivecast-truncated"] == "true"
+    assert csv.headers["x-drivecast-truncated-by"] == "bytes"
     lines = csv.text.splitlines()
     assert lines[0] == "s" and all(ln == "x" * 100000 for ln in lines[1:]) and len(lines) > 100
     assert html.status_code == 200 and len(html.content) <= 16 * MiB
@@ -180,11 +186,6 @@ def test_what_stays_readable(http_pages):
               "EXPLAIN SELECT * FROM frames"):  # fmt: skip
         r = _sql(http_pages, q)
         assert r.status_code == 200, (q, r.text)
-
-
-@pytest.fixture(scope="module")
-def http_pages(pages_server):
-    return pages_server
 
 
 def _raw_get(url: str, target: bytes) -> bytes:
