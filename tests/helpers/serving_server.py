@@ -32,9 +32,15 @@ def serving(app) -> Iterator[str]:
     it afterwards."""
     import uvicorn
 
+    from serving import protocols
+
     sock = free_socket()
     port = sock.getsockname()[1]
-    config = uvicorn.Config(app, log_level="warning", lifespan="on")
+    # The protocols drivecast serve runs on (serving/protocols.py), for the app's own choice.
+    settings = getattr(getattr(app.state, "drivecast", None), "settings", None)
+    http = settings.uvicorn_options()["http"] if settings is not None else "httptools"
+    config = uvicorn.Config(app, log_level="warning", lifespan="on",
+                            **protocols.uvicorn_options(http))  # fmt: skip
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
