@@ -11,9 +11,12 @@ import os
 import socket
 import time
 from html import unescape
+from urllib.parse import quote
 
 import httpx
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from pages_store import pages_app
 from serving_server import serving
 
@@ -215,3 +218,25 @@ def test_a_query_too_long_for_a_url_names_the_limit_and_post_takes_it(http_pages
     assert r.status_code == 413 and "1048576" in r.json()["detail"], r.text
     r = httpx.post(http_pages + "/sql", json={"q": "SELECT 1", "nope": 1}, timeout=60)
     assert r.status_code == 422
+
+
+@settings(max_examples=20, deadline=None, derandomize=True,
+          suppress_health_check=list(HealthCheck))  # fmt: skip
+@given(
+    q=st.one_of(st.text(max_size=200), st.sampled_from(
+        ["SELECT 1", "SELECT * FROM frames", "SELECT 9223372036854775807 + 1",
+         "SELECT 1e308 * 10", "SELECT [1, 2][10]", "SELECT repeat('x', -1)", "SELECT 1/0",
+         "SELECT * FROM range(-1)", "SELECT '\\x00'", "SELECT chr(0)", ";;;", "--", "/*"])),
+    fmt=st.sampled_from(["json", "csv", "html"]),
+    name=st.text(max_size=40),
+)  # fmt: skip
+def test_no_query_or_page_path_is_a_5xx(http_pages, q, fmt, name):
+    """A property-based run over the routes the OpenAPI leaves out (tests/serving/test_fuzz.py
+    runs schemathesis over the rest): any query text, GET and POST, any segment and table."""
+    with httpx.Client(base_url=http_pages, timeout=60) as c:
+        for r in (c.get("/sql", params={"q": q, "format": fmt}),
+                  c.post("/sql", json={"q": q, "format": fmt}),
+                  c.get(f"/segments/{quote(name, safe='')}"),
+                  c.get(f"/segments/{quote(name, safe='')}/rows/{quote(name, safe='')}.csv"),
+                  c.get(f"/segments/{quote(name, safe='')}/video.mp4")):  # fmt: skip
+            assert r.status_code < 500, (r.request.url, r.text[:300])
