@@ -1,7 +1,8 @@
 # drivecast under Docker Compose.
 #
+#   echo "DRIVECAST_TOKEN=$(openssl rand -hex 32)" > .env   # once: the server's token
 #   docker-compose run --rm etl                  # the ETL on ./data/input -> ./data/store
-#   docker-compose up -d serve                   # the champion over HTTP on port 8000
+#   docker-compose up -d serve                   # the champion over HTTP on 127.0.0.1:8000
 #   docker-compose up -d scheduler               # retraining: nightly and on new tars
 #
 # Scale-out (profile dask; the same images and commands as `make cluster`, which is tested):
@@ -44,17 +45,24 @@ services:
     <<: *drivecast
     command: ["drivecast", "etl", "--input", "/data/input", "--store", "/data/store"]
 
+  # Every request but /healthz carries the token (Authorization: Bearer $DRIVECAST_TOKEN, or
+  # the token as the password a browser asks for); Compose refuses to start without one (.env,
+  # above). Published on the host's loopback only: to serve other machines, publish
+  # "8000:8000" and add "--allowed-hosts", "<the name they use>" to the command.
   serve:
     <<: *drivecast
     command: ["drivecast", "serve", "--store", "/data/store", "--models", "/data/models",
               "--model", "champion", "--host", "0.0.0.0", "--port", "8000"]
+    environment:
+      DRIVECAST_TOKEN: ${DRIVECAST_TOKEN:?set DRIVECAST_TOKEN in .env, the token serve requires}
     ports:
-      - "8000:8000"
+      - "127.0.0.1:8000:8000"
     restart: unless-stopped
     healthcheck:
       # ready = a model is loaded (503 before the first promotion)
       test: ["CMD", "python", "-c",
-             "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz')"]
+             "import os, urllib.request as u; u.urlopen(u.Request('http://127.0.0.1:8000/readyz',
+             headers={'Authorization': 'Bearer ' + os.environ['DRIVECAST_TOKEN']}))"]
       interval: 10s
       timeout: 5s
       retries: 3

@@ -33,9 +33,11 @@ def run_compose(*args: str) -> subprocess.CompletedProcess:
     cmd = compose_command()
     if cmd is None:
         pytest.skip("neither docker-compose nor the docker compose plugin is installed")
+    env = dict(os.environ, DRIVECAST_TOKEN="compose-test-token")  # serve's (the file needs one)
     return subprocess.run(
-        [*cmd, "-f", COMPOSE_FILE, *args], capture_output=True, text=True, cwd=REPO, timeout=120
-    )
+        [*cmd, "-f", COMPOSE_FILE, *args], capture_output=True, text=True, cwd=REPO, timeout=120,
+        env=env,
+    )  # fmt: skip
 
 
 def test_compose_config_is_valid():
@@ -90,8 +92,11 @@ def test_serve_service_serves_the_champion_on_the_shared_volume():
     args = dict(zip(cmd[2::2], cmd[3::2], strict=True))
     assert args == {"--store": "/data/store", "--models": "/data/models", "--model": "champion",
                     "--host": "0.0.0.0", "--port": "8000"}  # fmt: skip
-    assert "8000:8000" in serve["ports"]
-    assert "/readyz" in " ".join(serve["healthcheck"]["test"])
+    # Only the host's loopback, and a token it cannot start without (issue 21).
+    assert serve["ports"] == ["127.0.0.1:8000:8000"]
+    assert serve["environment"]["DRIVECAST_TOKEN"].startswith("${DRIVECAST_TOKEN:?")
+    check = " ".join(serve["healthcheck"]["test"])
+    assert "/readyz" in check and "'Bearer ' + os.environ['DRIVECAST_TOKEN']" in check
 
 
 def test_scheduler_service_retrains_on_the_shared_volume():
