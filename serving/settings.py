@@ -72,7 +72,7 @@ class Settings(StrictConfig):
         16 << 20, ge=4096, description="bytes of one /sql answer (the rows that fit, saying so)"
     )
     sql_memory_bytes: int = Field(
-        1 << 30, ge=128 << 20, description="memory one /sql query may take (in its own process)"
+        2 << 30, ge=128 << 20, description="memory one /sql query may take (in its own process)"
     )
     sql_workers: int = Field(2, ge=1, le=16, description="/sql queries running at once")
     sql_queue: int = Field(8, ge=0, description="/sql queries waiting for one; beyond, 503")

@@ -10,9 +10,10 @@ stream, or ``{"ok": false, "error": "<one line>"}``.
 Each query runs on a fresh sandboxed connection (``feature_store.catalog.connect_sandboxed``:
 the store's files only, queries only, no setting or path shown), one DuckDB thread. The
 process bounds itself: a low CPU priority (nice 10, so queries yield the cores to predictions),
-and an address space of its size when ready plus ``memory_bytes`` (``RLIMIT_AS``), so that no
-allocation beyond succeeds, DuckDB's, Arrow's or one huge string's; DuckDB's own memory limit is
-three quarters of that, so its operators stop first with a clean error. Of the rows it sends at
+and an address space of its size when ready (after a first query) plus ``memory_bytes``
+(``RLIMIT_AS``), so that no allocation beyond succeeds, DuckDB's, Arrow's or one huge string's;
+DuckDB's own memory limit is three quarters of that, so its operators stop first with a clean
+error. Of the rows it sends at
 most ``max_rows`` and the first ones within ``max_bytes`` of Arrow data. Errors never show the
 server's paths (``scrub``). The pool ends the process at the time limit, which bounds a scalar
 call that DuckDB cannot interrupt, and the process ends with the server (stdin closed; on Linux
@@ -158,13 +159,10 @@ def main() -> int:
     import duckdb  # noqa: F401  (loaded before the address space is bounded)
     import pyarrow.ipc  # noqa: F401
 
-    from feature_store import catalog
-
-    try:  # the views' code loaded too; a store it cannot open is each query's error
-        catalog.connect_sandboxed(config["store"], threads=1).close()
-    except Exception:  # noqa: BLE001
-        pass
     runner = Runner(config["store"], int(config["memory_bytes"]))
+    # One query before the bound: the address space DuckDB reserves on its first query (~1 GB
+    # of it never touched) is then part of the size the bound adds to, not of the budget.
+    runner.run({"sql": "SELECT 1", "max_rows": 1, "max_bytes": 1 << 20, "timeout_s": 60})
     limit = _address_space() + runner.memory_bytes
     resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
     out.write(frame({"ready": True, "pid": os.getpid()}))

@@ -73,33 +73,38 @@ def test_a_query_over_the_memory_limit_is_stopped_and_the_server_stays_small(pag
         ok = _sql(url, "SELECT 1 AS one")
     assert r.status_code == 400, r.text
     detail = r.json()["detail"]
-    assert "memory" in detail and "1 GiB" in detail, detail
+    assert "memory" in detail and "2 GiB" in detail, detail
     assert took < 8.0, f"answered after {took:.1f} s"
     assert grew < 300, f"the server's peak memory grew by {grew:.0f} MB"
     assert ok.json()["rows"] == [{"one": 1}]
 
 
 def test_wide_results_stop_at_the_byte_cap_in_every_format(pages_world):
-    q = "SELECT repeat('x', 100000) AS s FROM range(2000)"  # 200 MB of rows
+    """The issue's query: 1,000 rows of 1 MB (a 1,000 MB json body before, 2.9 GB of RSS)."""
+    q, n = "SELECT repeat('x', 1000000) AS s FROM range(1000)", 1000000
     with serving(pages_app(pages_world)) as url:
         _sql(url, "SELECT 1")
         before = _hwm_mb()
         r = _sql(url, q)
         csv = _sql(url, q, "csv")
         html = _sql(url, q, "html")
+        # 2,000 rows: DuckDB's first vector of them alone (2,048 rows, 2 GB) is over the memory
+        # limit, which stops it first.
+        wider = _sql(url, q.replace("1000)", "2000)"))
         grew = _hwm_mb() - before
     assert r.status_code == 200 and len(r.content) <= 16 * MiB, len(r.content)
     body = r.json()
     assert body["truncated"] is True and body["truncated_by"] == "bytes"
-    assert body["max_bytes"] == 16 * MiB and 100 < len(body["rows"]) < 168
-    assert all(row["s"] == "x" * 100000 for row in body["rows"])
+    assert body["max_bytes"] == 16 * MiB and 10 <= len(body["rows"]) <= 16
+    assert all(row["s"] == "x" * n for row in body["rows"])
     assert csv.status_code == 200 and len(csv.content) <= 16 * MiB
     assert csv.headers["x-drivecast-truncated"] == "true"
     assert csv.headers["x-drivecast-truncated-by"] == "bytes"
     lines = csv.text.splitlines()
-    assert lines[0] == "s" and all(ln == "x" * 100000 for ln in lines[1:]) and len(lines) > 100
+    assert lines[0] == "s" and all(ln == "x" * n for ln in lines[1:]) and len(lines) > 10
     assert html.status_code == 200 and len(html.content) <= 16 * MiB
     assert "stops at 16 MiB" in html.text
+    assert wider.status_code == 400 and "2 GiB" in wider.json()["detail"], wider.text
     assert grew < 300, f"the server's peak memory grew by {grew:.0f} MB"
 
 
