@@ -87,6 +87,38 @@ def relpath(path: str, root: str) -> str:
     return os.path.relpath(path, root).replace(os.sep, "/")
 
 
+def canonical(path: str) -> str:
+    """The one name of a store (or any folder in it), however it was named: a local path
+    absolute with every symbolic link resolved (``os.path.realpath``; ``file://`` dropped), so
+    ``store``, ``./store``, ``/abs/store`` and a link to it name the same store from any working
+    directory; a URL (``s3://``, ``gs://``) as given less a trailing ``/``, never taken for a
+    local folder."""
+    if is_remote(path):
+        return _url(path, _bare(path).rstrip("/"))
+    return os.path.realpath(local(path))
+
+
+def store_relative(path: str, store: str) -> str:
+    """Where ``path`` lies, recorded so that ``store`` may be named another way (or moved)
+    later: relative to the store (``/``-separated) when it lies inside it, else its canonical
+    name. ``in_store`` reads it back."""
+    root, target = canonical(store), canonical(path)
+    if is_remote(root) or is_remote(target):
+        inside = is_remote(root) and target.startswith(root.rstrip("/") + "/")
+        return target[len(root.rstrip("/")) + 1 :] if inside else target
+    if os.path.commonpath([root, target]) == root:
+        return os.path.relpath(target, root).replace(os.sep, "/")
+    return target
+
+
+def in_store(location: str, store: str) -> str:
+    """The path of a ``store_relative`` location under ``store`` as it is named now (an
+    absolute path or a URL stands alone)."""
+    if is_remote(location) or os.path.isabs(location):
+        return location
+    return join(store, *location.split("/"))
+
+
 def escape(path: str) -> str:
     """``path`` with glob characters made literal (``glob.escape``; remote keys are plain)."""
     return path if is_remote(path) else _glob.escape(path)
@@ -125,6 +157,37 @@ def bucket_problem(store: str) -> str | None:
         f"no bucket {bucket} for the store {store}: create the bucket (aws s3 mb {bucket}) "
         "or name another store with --store"
     )
+
+
+def store_problem(
+    store: str, table: str | None = None, *, create: bool = False, local_only: bool = False
+) -> str | None:
+    """One line saying why the store ``store`` cannot be opened, and how to make it; None when
+    it can. Every verb that opens a store asks this, so each mistake reads the same: the store
+    absent (fine with ``create``, for a verb that makes it), a file, in a bucket that does not
+    exist, on object storage for a verb that reads a local folder only (``local_only``), or,
+    with ``table``, holding no file of that table."""
+    make = f"drivecast etl --input 'TARS' --store {store} (make etl builds the synthetic sample)"
+    if is_remote(store):
+        if local_only:
+            return (f"the store {store} is on object storage, which this verb does not read: "
+                    "name a local store folder with --store")  # fmt: skip
+        if create:
+            return None
+        problem = bucket_problem(store)
+        if problem:
+            return problem
+    elif not os.path.exists(local(store)):
+        if create:
+            return None
+        return (f"no store at {store}: the folder does not exist, so there is no feature store "
+                f"to read; create it with {make}")  # fmt: skip
+    elif not os.path.isdir(local(store)):
+        return f"--store {store!r} is a file, not a store folder"
+    root = store if is_remote(store) else _glob.escape(local(store))  # a name may hold [ or *
+    if table and not glob(join(root, table, "**", "*.parquet")):
+        return f"the store {store} holds no {table}: fill it with {make}"
+    return None
 
 
 def isdir(path: str) -> bool:

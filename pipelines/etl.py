@@ -36,16 +36,15 @@ from pipelines.dead_letters import (
     read_letters,
     write_letters,
 )
+from pipelines.ledger import FAILED, is_done
 from pipelines.plan import (  # noqa: F401 (re-exported)
     CAMERA_CHOICES,
     Plan,
-    is_done,
     missing_embedding_units,
     plan,
 )
-from pipelines.segment_stage import StageConfig
 from pipelines.waymo.sources import InputProblem, scan_inputs
-from pipelines.work_items import EmbedUnit, SegmentWork  # noqa: F401 (re-exported)
+from pipelines.work_items import EmbedUnit, SegmentWork, StageConfig  # noqa: F401 (re-exported)
 
 log = logging.getLogger("drivecast.etl")
 BEAM_TEMP_PREFIX = "beam-"
@@ -90,8 +89,9 @@ def embedding_spec(cfg: ETLConfig) -> dict:
 
 def check_store_path(store: str) -> None:
     """StoreError when ``store`` names something that is not a directory."""
-    if os.path.exists(store) and not os.path.isdir(store):
-        raise StoreError(f"--store {store}: is a file, not a store directory")
+    problem = fsio.store_problem(store, create=True)
+    if problem:
+        raise StoreError(problem)
 
 
 def pipeline_options(beam_args: Sequence[str]):
@@ -279,7 +279,7 @@ def _after(
         )
         if fresh and is_done(cfg, row, w.source, list(w.other_sources)):
             summary.processed.append(row)
-            if row["status"] != "failed":
+            if row["status"] != FAILED:
                 work.done[row["segment"]] = w.source
         else:
             log.debug("pending: %s", segment)

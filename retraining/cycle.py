@@ -30,11 +30,11 @@ Every cycle writes its row as ``running`` first; the next cycle marks a row left
 killed one ``failed``, naming the step it was in. A stop request (``StopFlag``, set by SIGTERM
 in the CLI and the scheduler) ends the cycle at the next step boundary, recorded as failed.
 
-Test hook: ``DRIVECAST_CYCLE_PAUSE=<point>[,<point>][:<seconds>]`` makes the cycle announce
-``paused at <point>`` on stderr and wait there (default 300 s, or until a stop request), so a
-test can kill it at a known point. Points: the steps above, ``trained:<model>`` after each
-challenger is registered, ``evaluated:champion``, ``promote:pending`` (the commit written, not
-yet applied).
+``run_cycle(..., on_boundary=f)`` calls ``f(point, run, stop)`` at every step boundary (a test
+pauses the cycle there to kill it at a known point: tests/helpers/paused_retrain.py). Points:
+the steps above, ``trained:<model>`` after each challenger is registered,
+``evaluated:champion``, ``promote:pending`` (the commit written, not yet applied). A stop
+request is honoured before and after it.
 """
 
 from __future__ import annotations
@@ -42,13 +42,13 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
-from feature_store.fsio import read_json, utc_now, write_json
+from drivecast.version import code_version
+from feature_store.fsio import canonical, read_json, utc_now, write_json
 from retraining.config import DEFAULT_CHALLENGERS, CycleConfig
 from retraining.lock import CycleLock, cycle_dir
 from retraining.runs import (
@@ -64,14 +64,15 @@ from retraining.runs import (
     read_runs,
     write_run,
 )  # fmt: skip
-from training.registry import Entry, Registry, code_version
+from training.registry import CHAMPION, TRAINING_CODE, Entry, Registry
 
 log = logging.getLogger("drivecast.retrain")
-PAUSE_ENV = "DRIVECAST_CYCLE_PAUSE"
-PAUSE_DEFAULT_S = 300.0
 COMMIT = "commit.json"
-# Training settings that do not change what is trained (reuse ignores them).
-_RUN_ONLY_OPTIONS = frozenset({"models", "report_dir"})
+# Training settings that do not change what is trained (reuse ignores them): the registry is
+# this one and the dataset is pinned by its id, however their folders were named. The store is
+# compared by the canonical name the version recorded (``store`` in its meta.json), not as it
+# was typed relative to the working directory of the run that trained it.
+_RUN_ONLY_OPTIONS = frozenset({"models", "report_dir", "models_dir", "datasets_dir", "store"})
 
 
 class CycleError(RuntimeError):
@@ -100,28 +101,25 @@ class StopFlag:
         return self._event.wait(timeout)
 
 
-class _Control:
-    """Step boundaries: timing, the holder's current step, stop requests and the test hook."""
+# Called at each step boundary with the point, the run and the stop flag (module docstring).
+OnBoundary = Callable[[str, Run, StopFlag], None]
 
-    def __init__(self, run: Run, lock: CycleLock, stop: StopFlag) -> None:
+
+class _Control:
+    """Step boundaries: timing, the holder's current step, stop requests, ``on_boundary``."""
+
+    def __init__(
+        self, run: Run, lock: CycleLock, stop: StopFlag, on_boundary: OnBoundary | None = None
+    ) -> None:
         self.run, self.lock, self.stop = run, lock, stop
+        self.on_boundary = on_boundary
         self.current = "start"
-        spec = os.environ.get(PAUSE_ENV, "")
-        points, _, seconds = spec.rpartition(":")
-        try:  # a point may hold a colon (trained:lstm_12): the seconds are a number
-            self.pause_s = float(seconds)
-        except ValueError:
-            points, self.pause_s = spec, PAUSE_DEFAULT_S
-        self.pause_at = {p.strip() for p in points.split(",") if p.strip()}
 
     def boundary(self, point: str) -> None:
-        """Between steps: honour a stop request; pause here when the test hook asks."""
+        """Between steps: honour a stop request; call ``on_boundary``."""
         self._check(point)
-        if point in self.pause_at:
-            where = f"(run {self.run.run_id}, pid {os.getpid()})"
-            print(f"drivecast retrain: test hook {PAUSE_ENV}: paused at {point} {where}",
-                  file=sys.stderr, flush=True)  # fmt: skip
-            self.stop.wait(self.pause_s)
+        if self.on_boundary is not None:
+            self.on_boundary(point, self.run, self.stop)
             self._check(point)
 
     def _check(self, point: str) -> None:
@@ -143,17 +141,20 @@ class _Control:
 # --------------------------------------------------------------------------------- the cycle
 
 
-def run_cycle(cfg: CycleConfig, trigger: str = "manual", stop: StopFlag | None = None) -> Run:
+def run_cycle(
+    cfg: CycleConfig, trigger: str = "manual", stop: StopFlag | None = None,
+    on_boundary: OnBoundary | None = None,
+) -> Run:  # fmt: skip
     """Run one cycle (module docstring) and return its row. Raises CycleBusy when another
     cycle holds the registry; any failure inside the cycle is recorded in the row instead."""
     registry = Registry(cfg.models_dir)
-    run = Run(new_run_id(), trigger, utc_now(), cfg.to_json(), code_version())
+    run = Run(new_run_id(), trigger, utc_now(), cfg.to_json(), code_version(TRAINING_CODE))
     with CycleLock(cfg.models_dir, run.run_id) as lock:
         recover(cfg, registry, lock.previous, run.run_id)
         champion = registry.alias()
         run.champion_before = run.champion_after = champion.ref if champion else ""
         write_run(cfg.store, run)
-        ctl = _Control(run, lock, stop or StopFlag())
+        ctl = _Control(run, lock, stop or StopFlag(), on_boundary)
         log.info(f"run {run.run_id} ({trigger}): champion {run.champion_before or 'none'}")
         try:
             return _cycle(cfg, registry, run, ctl, champion)
@@ -230,7 +231,10 @@ def _cycle(cfg: CycleConfig, registry: Registry, run: Run, ctl: _Control, champi
         run.champion_after = decision.promote or run.champion_before
     with ctl.step("promote"):
         run.finish(OK)
-        pending = {"store": cfg.store, "run": run.row(), "benchmark": ev["benchmark_to_keep"],
+        # The store by its canonical name: a cycle started from another working directory
+        # (or through a link) may be the one that completes this commit.
+        pending = {"store": canonical(cfg.store), "run": run.row(),
+                   "benchmark": ev["benchmark_to_keep"],
                    "promote": decision.promote, "champion_before": run.champion_before}  # fmt: skip
         write_json(_commit_path(cfg.models_dir), pending)
         ctl.boundary("promote:pending")
@@ -263,10 +267,13 @@ def _default_recipe() -> str:
 
 
 def challenger_names(cfg: CycleConfig, champion: Entry | None) -> list[str]:
-    """The configured challengers, else the champion's model and lightgbm (no champion:
-    lstm_12 and lightgbm)."""
+    """The configured challengers (``champion``: the champion's model, as this cycle finds
+    it), else the champion's model and lightgbm (no champion: lstm_12 and lightgbm)."""
     if cfg.challengers:
-        return list(cfg.challengers)
+        if CHAMPION in cfg.challengers and champion is None:
+            raise CycleError(f"the challengers name the {CHAMPION}, but {cfg.models_dir} has none")
+        named = [champion.name if n == CHAMPION else n for n in cfg.challengers]
+        return list(dict.fromkeys(named))
     first = [champion.name] if champion is not None else list(DEFAULT_CHALLENGERS[:1])
     return list(dict.fromkeys([*first, *DEFAULT_CHALLENGERS[1:]]))
 
@@ -319,8 +326,14 @@ def _etl(cfg: CycleConfig, run: Run) -> None:
 
 
 def _same_options(meta: dict[str, Any], options: dict[str, Any]) -> bool:
-    mine = {k: v for k, v in meta.get("options", {}).items() if k not in _RUN_ONLY_OPTIONS}
-    return mine == {k: v for k, v in options.items() if k not in _RUN_ONLY_OPTIONS}
+    def trained_with(o: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in o.items() if k not in _RUN_ONLY_OPTIONS}
+
+    mine = meta.get("options", {})
+    # A version registered by older code recorded no canonical store: the store as typed.
+    same_store = (meta["store"] == canonical(options["store"]) if "store" in meta
+                  else mine.get("store") == options["store"])  # fmt: skip
+    return same_store and trained_with(mine) == trained_with(options)
 
 
 def _challenger(session, registry: Registry, name: str, champion: Entry | None):

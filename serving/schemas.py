@@ -14,8 +14,8 @@ import pyarrow as pa
 from pydantic import BaseModel, ConfigDict, Field, PlainValidator, WithJsonSchema, create_model
 from pydantic_core import PydanticCustomError
 
-from feature_store.recipes import CAMERAS, FEATURES
-from feature_store.schema import FRAMES, TIMESTAMP
+from feature_store.recipes import FEATURES
+from feature_store.schema import CAMERAS, FRAMES, TIMESTAMP
 
 # A finite number: NaN and inf are refused (422), as are strings and booleans (strict).
 Number = Annotated[float, Field(strict=True, allow_inf_nan=False)]

@@ -184,7 +184,7 @@ def test_video_key_changes_with_its_inputs_only(pages_world, monkeypatch, tmp_pa
         assert video_cache.video_key(store, seg, "FRONT", "lstm_12:v0002") == key
         assert video_cache.prediction_files(store, "lstm_12:v0001") == [str(v1)]
         # A rewritten file of the segment changes it.
-        (frames,) = [f for f in video_cache.fs.segment_files(store, video_cache.schema.FRAMES, seg)]
+        (frames,) = video_cache.fstore.segment_files(store, video_cache.schema.FRAMES, seg)
         fst = os.stat(frames)
         os.utime(frames, ns=(fst.st_atime_ns, fst.st_mtime_ns + 10**9))
         assert video_cache.video_key(store, seg, "FRONT", "lstm_12:v0002") != key
@@ -316,11 +316,11 @@ def test_api_docs_load_nothing_from_outside(http, page):
     assert not [p for p in http.get("/openapi.json").json()["paths"] if p.startswith("/segments")]
 
 
-def test_readme_browser_view_commands_work(pages_server):
+def test_viewer_page_browser_view_commands_work(pages_server):
     import subprocess
 
-    readme = Path(__file__).parents[2] / "README.md"
-    section = readme.read_text().split("## The browser view (`drivecast serve`)")[1]
+    page = Path(__file__).parents[2] / "docs" / "viewer.md"
+    section = page.read_text().split("## The browser view (`drivecast serve`)")[1]
     (block,) = re.findall(r"```bash\n(.*?)```", section.split("\n## ")[0], re.S)
     serve, *curls = block.split("\ncurl")
     assert serve.startswith(".venv/bin/drivecast serve")
