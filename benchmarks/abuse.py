@@ -164,8 +164,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="of the SQL load")
     ap.add_argument("--quick", action="store_true", help="20 clients for 6 s")
     ap.add_argument("--json", default=None, help="also write the figures here")
+    ap.add_argument(
+        "--code",
+        default=str(REPO),
+        help="the checkout whose server to run (another one's: its figures)",
+    )
+    ap.add_argument("--rows", default="1000,2000", help="rows of the wide queries")
+    # The load generator's own process (this script, run again by itself).
     ap.add_argument("--load", nargs=4, metavar=("URL", "CLIENTS", "SECONDS", "QUERY"),
-                    help=argparse.SUPPRESS)  # fmt: skip (the load generator's own process)
+                    help=argparse.SUPPRESS)  # fmt: skip
     args = ap.parse_args(argv)
     if args.load:
         url, clients, seconds, query = args.load
@@ -184,8 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     url = f"http://127.0.0.1:{port}"
     cmd = [sys.executable, "-m", "drivecast", "serve", "--store", store, "--models", models,
            "--model", "lstm_12", "--port", str(port)]  # fmt: skip
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    server = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=subprocess.DEVNULL,
+    env = dict(os.environ, PYTHONPATH=args.code)
+    server = subprocess.Popen(cmd, env=env, cwd=args.code, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)  # fmt: skip
     out: dict = {}
     try:
@@ -212,7 +219,8 @@ def main(argv: list[str] | None = None) -> int:
         out["load_memory_mib"] = {"server_peak": sampler.server_peak,
                                   "workers_peak": sampler.children_peak}  # fmt: skip
         out["wide"] = {f"{n} rows {fmt}": wide(url, server.pid, n, fmt)
-                       for n in (1000, 2000) for fmt in ("json", "csv", "html")}  # fmt: skip
+                       for n in map(int, args.rows.split(","))
+                       for fmt in ("json", "csv", "html")}  # fmt: skip
         sampler = Sampler(server.pid)
         sampler.start()
         t0 = time.perf_counter()
@@ -229,8 +237,11 @@ def main(argv: list[str] | None = None) -> int:
         server.wait(timeout=30)
 
     b, u = out["baseline"], out["load"]
-    print(f"drivecast serve lstm_12 on loopback | load average {os.getloadavg()[0]:.2f} | "
-          f"{args.clients} clients looping a heavy cross join for {args.seconds:g} s")
+    print(
+        f"drivecast serve lstm_12 ({args.code}) on loopback | load average "
+        f"{os.getloadavg()[0]:.2f} | {args.clients} clients looping a heavy cross join for "
+        f"{args.seconds:g} s"
+    )
     print(f"{'request':22} {'idle p50':>9} {'idle p99':>9} {'load p50':>9} {'load p99':>9} "
           f"{'load max':>9} {'p99 ratio':>9}")  # fmt: skip
     for k, name in (("healthz", "/healthz"), ("predict", ":predict, 17 instances")):
@@ -238,8 +249,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{u[k]['p99']:9.1f} {u[k]['max']:9.1f} {u[k]['p99'] / b[k]['p99']:8.1f}x "
               f"(ms; target p99 < 100 under load)")  # fmt: skip
     m = out["load_memory_mib"]
-    print(f"SQL answers under the load: {out['load_sql_answers']}; peak RSS: server "
-          f"{m['server_peak']:.0f} MiB, query processes {m['workers_peak']:.0f} MiB together")
+    print(
+        f"SQL answers under the load: {out['load_sql_answers']}; peak RSS: server "
+        f"{m['server_peak']:.0f} MiB, query processes {m['workers_peak']:.0f} MiB together"
+    )
     print(f"{'wide query':16} {'status':>6} {'MB':>7} {'s':>6} {'RSS before':>10} "
           f"{'RSS peak':>9} {'ratio':>6} {'queries':>8} truncated")  # fmt: skip
     for k, w in out["wide"].items():
