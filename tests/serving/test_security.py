@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import base64
 import os
+import re
+import shlex
 import subprocess
 import sys
 import time
@@ -112,6 +114,18 @@ def test_no_sql_turns_off_sql_and_the_pages_but_not_the_api(pages_world):
         assert c.get("/v1/models").status_code == 200 and c.get("/healthz").status_code == 200
 
 
+def _wait_healthy(server: subprocess.Popen, url: str) -> None:
+    end = time.monotonic() + 120
+    while True:
+        assert server.poll() is None, server.stderr.read()
+        assert time.monotonic() < end, "the server did not start"
+        try:
+            if httpx.get(url + "/healthz").status_code == 200:
+                return
+        except httpx.TransportError:
+            time.sleep(0.2)
+
+
 def test_the_command_line_takes_token_hosts_and_no_sql(pages_world, tmp_path):
     sock = free_socket()
     port = sock.getsockname()[1]
@@ -124,15 +138,7 @@ def test_the_command_line_takes_token_hosts_and_no_sql(pages_world, tmp_path):
                               stderr=subprocess.PIPE, text=True)  # fmt: skip
     url = f"http://127.0.0.1:{port}"
     try:
-        end = time.monotonic() + 120
-        while True:
-            assert server.poll() is None, server.stderr.read()
-            assert time.monotonic() < end, "the server did not start"
-            try:
-                if httpx.get(url + "/healthz").status_code == 200:
-                    break
-            except httpx.TransportError:
-                time.sleep(0.2)
+        _wait_healthy(server, url)
         auth = {"authorization": "Bearer from-env"}
         with httpx.Client(base_url=url, timeout=60) as c:
             assert c.get("/v1/models").status_code == 401
@@ -144,3 +150,33 @@ def test_the_command_line_takes_token_hosts_and_no_sql(pages_world, tmp_path):
     finally:
         server.terminate()
         server.wait(timeout=30)
+
+
+def test_the_serving_pages_token_example_works_as_written(pages_world, tmp_path):
+    """docs/serving.md's "Who may call it" block: its serve line started as a real process
+    (the store, registry and port the test world's), its curl lines run by bash."""
+    text = open(os.path.join(REPO, "docs", "serving.md")).read()
+    section = text.split("\n## Who may call it\n")[1].split("\n## ")[0]
+    (block,) = re.findall(r"```bash\n(.*?)```", section, re.S)
+    export, serve, *curls = block.strip().splitlines()
+    assert export.startswith("export DRIVECAST_TOKEN=")
+    serve_args = shlex.split(serve.rstrip(" &"))
+    assert serve_args[:2] == [".venv/bin/drivecast", "serve"]
+    sock = free_socket()
+    port = sock.getsockname()[1]
+    sock.close()
+    env = dict(os.environ, PYTHONPATH=REPO, DRIVECAST_TOKEN="doc-example-token")
+    cmd = [sys.executable, "-m", "drivecast", *serve_args[1:], "--store", pages_world.store,
+           "--models", pages_world.models, "--port", str(port)]  # fmt: skip
+    server = subprocess.Popen(cmd, env=env, cwd=tmp_path, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        _wait_healthy(server, f"http://127.0.0.1:{port}")
+        script = "\n".join(curls).replace("localhost:8000", f"127.0.0.1:{port}")
+        r = subprocess.run(["bash", "-euo", "pipefail", "-c", script], env=env,
+                           capture_output=True, text=True, timeout=120)  # fmt: skip
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["[]", "401", "400", "200"], r.stdout
