@@ -189,6 +189,12 @@ def _openapi(app: FastAPI, state: State) -> dict[str, Any]:
             for param in op.get("parameters", []):
                 if param["name"] == "name" and param["in"] == "path":
                     param["schema"]["examples"] = list(state.models.slots)
+    for path in schema["paths"].values():  # serving/security.py answers these before a route
+        if "post" in path:
+            path["post"]["responses"].setdefault("415", {
+                "description": "the body's Content-Type is not the route's",
+                "content": {"application/json": {"schema": {"$ref": _PROBLEM}}},
+            })  # fmt: skip
     loaded = {k: s.current for k, s in state.models.slots.items() if s.current is not None}
     body = schema["paths"]["/v1/models/{name}:predict"]["post"]["requestBody"]
     body["content"]["application/json"]["examples"] = {
@@ -198,6 +204,9 @@ def _openapi(app: FastAPI, state: State) -> dict[str, Any]:
     if len(loaded) == len(state.models.slots):  # complete: keep it
         app.openapi_schema = schema
     return schema
+
+
+_PROBLEM = "#/components/schemas/Problem"
 
 
 def example_request(p) -> dict[str, Any]:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -80,11 +81,21 @@ def _frame_body(
     return body
 
 
-class Client:
-    """Synchronous client; ``transport`` for tests (e.g. an ASGI transport)."""
+def _auth(token: str | None, kw: dict[str, Any]) -> dict[str, Any]:
+    """httpx's arguments with the server's bearer token (``drivecast serve --token``) added."""
+    if token is None:
+        return kw
+    return {**kw, "headers": {**dict(kw.get("headers") or {}), "authorization": f"Bearer {token}"}}
 
-    def __init__(self, base_url: str, timeout: float = 60.0, **kw: Any) -> None:
-        self.http = httpx.Client(base_url=base_url, timeout=timeout, **kw)
+
+class Client:
+    """Synchronous client; ``token``: the server's (``DRIVECAST_TOKEN``); ``transport`` for
+    tests (e.g. an ASGI transport)."""
+
+    def __init__(
+        self, base_url: str, timeout: float = 60.0, token: str | None = None, **kw: Any
+    ) -> None:
+        self.http = httpx.Client(base_url=base_url, timeout=timeout, **_auth(token, kw))
 
     def __enter__(self) -> Client:
         return self
@@ -156,8 +167,10 @@ class Client:
 class AsyncClient:
     """The same calls, awaitable (the benchmark's load generator uses it)."""
 
-    def __init__(self, base_url: str, timeout: float = 60.0, **kw: Any) -> None:
-        self.http = httpx.AsyncClient(base_url=base_url, timeout=timeout, **kw)
+    def __init__(
+        self, base_url: str, timeout: float = 60.0, token: str | None = None, **kw: Any
+    ) -> None:
+        self.http = httpx.AsyncClient(base_url=base_url, timeout=timeout, **_auth(token, kw))
 
     async def __aenter__(self) -> AsyncClient:
         return self
@@ -236,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     ex.add_argument("--segment", default=None, help="default: a test-split segment")
     args = parser.parse_args(argv)
     try:
-        with Client(args.url) as c:
+        with Client(args.url, token=os.environ.get("DRIVECAST_TOKEN")) as c:
             info = c.model(args.model)
         body = {"instances": [store_instance(args.store, info, args.segment)]}
     except (ServingError, httpx.TransportError, ValueError) as exc:

@@ -19,6 +19,8 @@ import pytest
 from pages_store import pages_app
 from serving_server import free_socket, serving
 
+from serving.client import Client, ServingError
+
 pytestmark = pytest.mark.slow
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -43,6 +45,13 @@ def test_json_posts_refuse_any_other_content_type(http, content_type):
         r = http.post(path, content=body, headers=headers)
         assert r.status_code == 415, (path, r.text)
         assert "application/json" in r.json()["detail"]
+
+
+def test_the_openapi_documents_the_415_of_every_post(http):
+    paths = http.get("/openapi.json").json()["paths"]
+    posts = [op for path in paths.values() for method, op in path.items() if method == "post"]
+    assert len(posts) == 4
+    assert all("415" in op["responses"] for op in posts)
 
 
 def test_json_posts_take_json_with_or_without_a_charset(http):
@@ -103,6 +112,11 @@ def test_a_token_guards_everything_but_healthz(pages_world):
                     assert r.status_code in (200, 503), (path, right, r.text)  # 503: /readyz
             r = c.post("/v1/sessions", json={})
             assert r.status_code == 401  # before any other check
+        with Client(url, token="s3cret-token") as client:
+            assert client.models() == []
+        with Client(url) as client, pytest.raises(ServingError) as err:
+            client.models()
+        assert err.value.status == 401
 
 
 def test_no_sql_turns_off_sql_and_the_pages_but_not_the_api(pages_world):
