@@ -85,7 +85,7 @@ def csv_answer(result: Result, truncated: str | None, max_bytes: int) -> tuple[b
 def html_rows(result: Result, truncated: str | None, max_bytes: int) -> tuple[int, str | None]:
     """How many rows of ``result`` an /sql page can show within ``max_bytes`` (each cell as
     the page writes it: shortened, escaped), and what truncated them."""
-    budget, size = max_bytes - PAGE_RESERVE, 0
+    budget, size = max(max_bytes - PAGE_RESERVE, max_bytes // 2), 0
     for i, row in enumerate(result.rows):
         size += 10 + sum(len(escape(cell(v))) + 9 for v in row)  # <tr>...</tr>, <td></td>
         if size > budget:
