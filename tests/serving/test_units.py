@@ -89,7 +89,7 @@ def test_smooth_equals_the_dataset_builders_sql(recipe, end):
 
 def test_sessions_bounded_expiring_and_in_time_order():
     now = [0.0]
-    store = SessionStore(max_sessions=2, ttl_s=10, clock=lambda: now[0])
+    store = SessionStore(max_sessions=2, ttl_s=10, clock=lambda: now[0], max_per_client=2)
     a = store.create("m", keep=3, embedding_model_id=None)
     store.create("m", keep=3, embedding_model_id=None)
     with pytest.raises(TooManySessions):
@@ -104,13 +104,31 @@ def test_sessions_bounded_expiring_and_in_time_order():
     with pytest.raises(SessionConflict, match="needs 'w'"):
         s.series(("v", "w"))
     now[0] = 9.0
-    store.get(a.session_id)  # use restarts the idle clock
+    store.touch(store.get(a.session_id))  # an accepted frame restarts the idle clock
     now[0] = 15.0
     assert len(store) == 1  # the other one expired
     store.create("m", keep=3, embedding_model_id=None)
     now[0] = 30.0
     with pytest.raises(SessionNotFound):
         store.get(a.session_id)
+
+
+def test_only_a_touch_keeps_a_session_alive_and_one_client_holds_a_quarter():
+    now = [0.0]
+    store = SessionStore(max_sessions=8, ttl_s=10, clock=lambda: now[0])
+    a = store.create("m", 3, None, client="10.0.0.1")
+    store.create("m", 3, None, client="10.0.0.1")
+    with pytest.raises(TooManySessions, match="client 10.0.0.1 has 2 sessions open"):
+        store.create("m", 3, None, client="10.0.0.1")
+    b = store.create("m", 3, None, client="10.0.0.2")
+    now[0] = 8.0
+    store.get(a.session_id)  # a look (a refused frame) does not restart the idle clock
+    store.touch(store.get(b.session_id))
+    now[0] = 12.0
+    with pytest.raises(SessionNotFound):
+        store.get(a.session_id)
+    assert store.get(b.session_id) is b
+    store.create("m", 3, None, client="10.0.0.1")  # its expired ones no longer count
 
 
 def test_metrics_exposition():
