@@ -136,8 +136,9 @@ class SessionStore:
             how = f"close some (DELETE /v1/sessions/ID) or let idle ones expire ({self.ttl_s:g} s)"
             if self._per_client[client] >= self.max_per_client:
                 raise TooManySessions(
-                    f"client {client or '?'} has {self.max_per_client} sessions open (the "
-                    f"server's limit per client address): {how}"
+                    f"client {client or '?'} has {self.max_per_client} "
+                    f"session{'' if self.max_per_client == 1 else 's'} open (the server's limit "
+                    f"per client address): {how}"
                 )
             if len(self._sessions) >= self.max_sessions:
                 raise TooManySessions(

@@ -136,7 +136,13 @@ def test_camera_mistakes_read_as_they_do_for_predict(world, server):
 
 
 def test_sessions_expire_and_are_bounded(world):
-    settings = settings_for(world, pinned(world, "lstm_12"), session_ttl_s=0.5, max_sessions=2)
+    settings = settings_for(
+        world,
+        pinned(world, "lstm_12"),
+        session_ttl_s=0.5,
+        max_sessions=2,
+        max_sessions_per_client=2,
+    )  # the total's limit, from one client
     meta = world.entries["lstm_12"].meta()
     seg = str(table_windows(world.store, world.entries["lstm_12"]).segment[0])
     f = _segment_frames(world.store, seg, meta["feature_names"])[0]
