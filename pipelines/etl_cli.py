@@ -15,31 +15,49 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
+import threading
 
 from drivecast.config import load_config
+from drivecast.errors import RunFailed, UsageError
 from pipelines.config import ETLConfig
 
 log = logging.getLogger("drivecast.etl")
 
 
+def _default(key: str) -> str:
+    """``(default: X)`` of ETLConfig's field ``key``: the help says what the config decides."""
+    return f"(default: {ETLConfig.model_fields[key].default})"
+
+
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--input", nargs="+", required=True, help="tars, tfrecords, dirs, globs")
-    parser.add_argument("--store", default=None, help="feature store directory (data/store)")
-    parser.add_argument("--config", default=None, help="YAML file of ETL settings")
-    parser.add_argument("--cameras", choices=["FRONT", "all", "none"], default=None)
+    parser.add_argument("--store", default=None, help=f"feature store folder {_default('store')}")
+    parser.add_argument("--config", default=None, help="YAML file of ETL settings (flags win)")
+    parser.add_argument("--cameras", choices=["FRONT", "all", "none"], default=None,
+                        help=f"the cameras to embed {_default('cameras')}")  # fmt: skip
     parser.add_argument(
-        "--embedding-model", choices=["resnet152", "resnet50", "resnet18"], default=None
-    )
+        "--embedding-model", choices=["resnet152", "resnet50", "resnet18"], default=None,
+        help=f"the frozen ResNet of the embeddings {_default('embedding_model')}",
+    )  # fmt: skip
     parser.add_argument(
         "--weights",
         default=None,
-        help="imagenet (torchvision's pretrained), random (seeded, labelled) or a state-dict PATH",
+        help="imagenet (torchvision's pretrained), random (seeded, labelled) or a state-dict "
+        f"PATH {_default('weights')}",
     )
-    parser.add_argument("--seed", type=int, default=None, help="seed of --weights random")
-    parser.add_argument("--batch-size", type=int, default=None)
-    parser.add_argument("--tolerance", type=float, default=None, help="front-car tolerance (m)")
-    parser.add_argument("--preview-width", type=int, default=None)
+    parser.add_argument("--seed", type=int, default=None,
+                        help=f"seed of --weights random {_default('seed')}")  # fmt: skip
+    parser.add_argument("--batch-size", type=int, default=None,
+                        help=f"images per embedding batch {_default('batch_size')}")  # fmt: skip
+    parser.add_argument("--tolerance", "--tolerance-m", dest="tolerance_m", type=float,
+                        default=None, help=f"front-car lateral tolerance, m "
+                        f"{_default('tolerance_m')}")  # fmt: skip
+    parser.add_argument(
+        "--preview-width", type=int, default=None,
+        help=f"width of the JPEG previews, px {_default('preview_width')}",
+    )  # fmt: skip
     parser.add_argument(
         "--no-previews",
         dest="previews",
@@ -47,7 +65,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="previews only of the embedded cameras (with --cameras none: no image work)",
     )
-    parser.add_argument("--split", default=None, help="split when the file name does not say")
+    parser.add_argument(
+        "--split", default=None, help="split when the file name does not say (default: unknown)"
+    )
     parser.add_argument("--strict", action="store_true", default=None, help="dead letters fail")
     parser.add_argument("--force", action="store_true", default=None, help="redo done segments")
     parser.add_argument(
@@ -56,9 +76,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument(
         "--dask-address", default=None,
-        help="tcp://HOST:PORT of a dask scheduler (make cluster); none: a local cluster",
+        help="tcp://HOST:PORT of a dask scheduler (make cluster) (default: none, a local cluster)",
     )  # fmt: skip
-    parser.add_argument("--dask-workers", type=int, default=None, help="local cluster's (2)")
+    parser.add_argument(
+        "--dask-workers", type=int, default=None,
+        help=f"workers of the local cluster {_default('dask_workers')}",
+    )  # fmt: skip
     parser.add_argument("beam_args", nargs=argparse.REMAINDER, help="-- then Beam options")
 
 
@@ -72,7 +95,7 @@ def config_from_args(args: argparse.Namespace) -> ETLConfig:
         "weights": args.weights,
         "seed": args.seed,
         "batch_size": args.batch_size,
-        "tolerance_m": args.tolerance,
+        "tolerance_m": args.tolerance_m,
         "preview_width": args.preview_width,
         "previews": args.previews,
         "split": args.split,
@@ -108,9 +131,29 @@ def _log_progress() -> None:
     log.propagate = False
 
 
-def _error(message: str, code: int = 2) -> int:
-    print(f"drivecast etl: {message}", file=sys.stderr)
-    return code
+class _Interrupt:
+    """Ctrl-C during the run: Beam's worker threads see the interrupt too, log it (some 60
+    lines) and end the pipeline with a RuntimeError wrapping it. The handler silences Beam's
+    loggers first and the run's error is then read as the interrupt, so the user reads the
+    dispatcher's one line (exit 130) and reruns the same command to resume."""
+
+    def __init__(self) -> None:
+        self.seen = False
+        self._before = None
+
+    def __enter__(self) -> _Interrupt:
+        if threading.current_thread() is threading.main_thread():
+            self._before = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        if self._before is not None:
+            signal.signal(signal.SIGINT, self._before)
+
+    def _handle(self, _signum, _frame) -> None:
+        self.seen = True
+        logging.getLogger("apache_beam").setLevel(logging.CRITICAL + 1)
+        raise KeyboardInterrupt
 
 
 def run(args: argparse.Namespace) -> int:
@@ -126,12 +169,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = config_from_args(args)
     except ConfigError as exc:
-        return _error(str(exc))
+        raise UsageError(exc) from None
     except ValidationError as exc:
-        for err in exc.errors():
-            field = ".".join(str(p) for p in err["loc"])
-            _error(f"{field}: {err['msg']} (got {err['input']!r})")
-        return 2
+        raise UsageError("; ".join(
+            f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']} (got {err['input']!r})"
+            for err in exc.errors()
+        )) from None  # fmt: skip
     if cfg.weights == "random" and cfg.cameras != "none":
         log.warning(
             "embeddings use RANDOM %s weights (seed %d): labelled in the model id, never mixed "
@@ -142,13 +185,19 @@ def run(args: argparse.Namespace) -> int:
         etl.StoreError, etl.BeamOptionsError, FileNotFoundError, ClusterError,
     )  # fmt: skip
     try:
-        summary = etl.run(cfg)
+        with _Interrupt() as interrupt:
+            try:
+                summary = etl.run(cfg)
+            except Exception:
+                if interrupt.seen:
+                    raise KeyboardInterrupt from None
+                raise
     except mistakes as exc:
-        return _error(str(exc))
+        raise UsageError(exc) from None
     except etl.StoreNotWritable as exc:
-        return _error(str(exc), 1)
+        raise RunFailed(exc) from None
     except OSError as exc:  # the environment (e.g. the store's disk) failed outside a segment
-        return _error(f"the store is incomplete, rerun to finish it: {exc}", 1)
+        raise RunFailed(f"the store is incomplete, rerun to finish it: {exc}") from None
     if summary.read_only:
         n = len(summary.plan.sources)
         print(f"drivecast etl: nothing to do: the {n} segment files of the input are in "

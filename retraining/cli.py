@@ -16,7 +16,17 @@ import signal
 import sys
 from typing import Any
 
-from training.cli import MODELS_FLAGS, UserError, bind_verb, config_errors, dispatch
+from drivecast.errors import CommandError, RunFailed, positive_int
+from retraining.config import DEFAULT_CHALLENGERS
+from training.cli import (
+    DATASETS_FLAGS,
+    MODELS_FLAGS,
+    UserError,
+    bind_verb,
+    config_errors,
+    dispatch,
+    models_root,
+)
 
 VERBS = ("retrain", "schedule", "runs")
 BUSY = 75  # EX_TEMPFAIL
@@ -34,7 +44,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         add("--no-cron", action="store_true", help="no timed runs (only --on-new-data)")
         add("--on-new-data", action="store_true", default=None,
             help="also run a cycle when new input files appear")  # fmt: skip
-        add("--poll", dest="poll_s", type=float, default=None, metavar="SECONDS",
+        add("--poll", "--poll-s", dest="poll_s", type=float, default=None, metavar="SECONDS",
             help="seconds between checks for new input files (default 300)")  # fmt: skip
         add("--timezone", default=None, help="the cron's time zone (default UTC)")
 
@@ -45,16 +55,23 @@ def _cycle_flags(parser: argparse.ArgumentParser) -> None:
     add("--input", action="append", default=None, metavar="GLOB",
         help="tars, tfrecords, folders or globs (repeatable)")  # fmt: skip
     add("--store", default=None, help="feature store (default data/store)")
-    add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None,
+    add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None, type=models_root,
         help="model registry (default data/models)")  # fmt: skip
+    add(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
+        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
+    add("--recipe", default=None,
+        help="the challengers' recipe (default: the champion's, else corrected)")  # fmt: skip
+    _, *rest = DEFAULT_CHALLENGERS
     add("--challengers", default=None, metavar="NAME,NAME",
         help="models to train, champion for the champion's model (default: the champion's "
-        "model and lightgbm)")  # fmt: skip
+        f"model and {', '.join(rest)}; before the first champion "
+        f"{','.join(DEFAULT_CHALLENGERS)})")  # fmt: skip
     add("--quick", action="store_true", default=None,
         help="few epochs, small models: a smoke run (the registry marks it quick)")  # fmt: skip
     add("--cameras", default=None, choices=["FRONT", "all", "none"],
         help="ETL cameras to embed (default: the store's last ETL, else all)")  # fmt: skip
-    add("--threads", type=int, default=None, help="torch CPU threads")
+    add("--threads", type=int, default=None,
+        help="torch CPU threads (default: torch's own, one per core)")  # fmt: skip
     add("--rebase-benchmark", action="store_true", default=None,
         help="make every test segment of the new dataset the frozen benchmark")  # fmt: skip
     add("--force", action="store_true", default=None,
@@ -64,7 +81,8 @@ def _cycle_flags(parser: argparse.ArgumentParser) -> None:
 def _configure_runs(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
     ls = sub.add_parser("list", help="one line per retraining cycle, oldest first")
-    ls.add_argument("--last", type=int, default=None, help="only the last N runs")
+    ls.add_argument("--last", type=positive_int, default=None, metavar="N",
+                    help="only the last N runs, N >= 1 (default: all)")  # fmt: skip
     show = sub.add_parser("show", help="one run in full: reasons, metrics, steps")
     show.add_argument("run_id", metavar="RUN", help="a run id (or a unique prefix), or 'last'")
     for p in (ls, show):
@@ -76,8 +94,9 @@ def config_from_args(args: argparse.Namespace):
     from drivecast.config import load_config
     from retraining.config import CycleConfig
 
-    top = {k: getattr(args, k, None) for k in ("input", "store", "models_dir", "force",
-                                                 "rebase_benchmark")}  # fmt: skip
+    top_keys = ("input", "store", "models_dir", "datasets_dir", "recipe", "force",
+                "rebase_benchmark")  # fmt: skip
+    top = {k: getattr(args, k, None) for k in top_keys}
     if args.challengers is not None:
         top["challengers"] = [c.strip() for c in args.challengers.split(",") if c.strip()]
     with config_errors():
@@ -105,14 +124,22 @@ def run(args: argparse.Namespace) -> int:
     return dispatch(args, {"retrain": _retrain, "schedule": _schedule, "runs": _runs})
 
 
-def _check_inputs(cfg) -> None:
+def _check_inputs(cfg, exist: bool = False) -> None:
+    """The inputs named and the store usable; ``exist``: each input matches a file now (a
+    ``schedule`` may wait for its first files, a ``retrain`` has none to wait for)."""
     from feature_store.fsio import store_problem
+    from pipelines.waymo.sources import MissingFilesystemError, check_inputs
 
     if not cfg.input:
         raise UserError("name the inputs: --input GLOB (or input: in --config)")
     problem = store_problem(cfg.store, create=True)  # the cycle's ETL makes a missing one
     if problem:
         raise UserError(problem)
+    if exist:
+        try:
+            check_inputs(cfg.input)
+        except (FileNotFoundError, MissingFilesystemError) as exc:
+            raise UserError(f"--input {exc}") from None
 
 
 def _check_challengers(cfg) -> None:
@@ -128,7 +155,7 @@ def _check_challengers(cfg) -> None:
 
 def _retrain(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    _check_inputs(cfg)
+    _check_inputs(cfg, exist=True)
     _check_challengers(cfg)
     from retraining.cycle import StopFlag, run_cycle
     from retraining.lock import CycleBusy
@@ -139,11 +166,9 @@ def _retrain(args: argparse.Namespace) -> int:
     try:
         run = run_cycle(cfg, "manual", stop)
     except CycleBusy as exc:
-        print(f"drivecast retrain: {exc}", file=sys.stderr)
-        return BUSY
+        raise CommandError(exc, BUSY) from None
     if run.status == FAILED:
-        print(f"drivecast retrain: run {run.run_id} failed: {run.error}", file=sys.stderr)
-        return 1
+        raise RunFailed(f"run {run.run_id} failed: {run.error}")
     print(_summary(run))
     return 0
 
@@ -184,9 +209,13 @@ def run_rows(runs) -> list[tuple[str, ...]]:
 
 
 def _runs(args: argparse.Namespace) -> int:
+    from feature_store.fsio import store_problem
     from retraining.runs import read_runs
     from training.cli import format_table
 
+    problem = store_problem(args.store)
+    if problem:
+        raise UserError(problem)
     runs = read_runs(args.store)
     if args.action == "list":
         if not runs:

@@ -29,12 +29,15 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field, ValidationError, field_validator
 
 from drivecast.config import StrictConfig
+from training.registry import RegistryRoot
 
 SLICES = ("time_of_day", "weather", "location", "front_car")
 TRIGGERS = ("manual", "schedule", "new_data")
 DEFAULT_CHALLENGERS = ("lstm_12", "lightgbm")  # when there is no champion yet
 _ETL_OWN = frozenset({"input", "store"})
-_TRAINING_OWN = frozenset({"store", "models_dir", "datasets_dir", "recipe", "models", "report_dir"})
+_TRAINING_OWN = frozenset(
+    {"store", "models_dir", "datasets_dir", "recipe", "model", "models", "report_dir"}
+)
 
 
 class GateConfig(StrictConfig):
@@ -86,7 +89,7 @@ class CycleConfig(StrictConfig):
 
     input: list[str] = Field(default_factory=list, description="tars, tfrecords, dirs or globs")
     store: str = "data/store"
-    models_dir: str = "data/models"
+    models_dir: RegistryRoot = "data/models"
     datasets_dir: str | None = Field(None, description="default <store>/datasets")
     recipe: str | None = Field(None, description="default: the champion's, else corrected")
     challengers: list[str] | None = Field(

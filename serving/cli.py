@@ -10,17 +10,19 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import sys
+import socket
+
+from drivecast.errors import UsageError
 
 TOKEN_VARIABLE = "DRIVECAST_TOKEN"
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from training.cli import MODELS_FLAGS
+    from training.cli import MODELS_FLAGS, models_root
 
     parser.add_argument("--store", default=None, help="feature store (default data/store)")
     parser.add_argument(
-        *MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None,
+        *MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None, type=models_root,
         help="model registry (default data/models)",
     )  # fmt: skip
     parser.add_argument(
@@ -34,7 +36,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--reload-interval", dest="reload_interval_s", type=float, default=None,
         help="seconds between checks of the champion alias (default 2)",
     )  # fmt: skip
-    parser.add_argument("--max-sessions", type=int, default=None, help="open sessions at most")
+    parser.add_argument("--max-sessions", type=int, default=None,
+                        help="open sessions at most (default 10000)")  # fmt: skip
     parser.add_argument(
         "--session-ttl", dest="session_ttl_s", type=float, default=None,
         help="seconds an idle session lives (default 300)",
@@ -93,18 +96,15 @@ def run(args: argparse.Namespace) -> int:
     try:
         settings = Settings.from_env(**overrides)
     except (ValidationError, ValueError) as exc:
-        print(f"drivecast serve: {_first_line(exc)}", file=sys.stderr)
-        return 2
+        raise UsageError(_first_line(exc)) from None
     from feature_store.fsio import store_problem
 
-    problem = store_problem(settings.store, local_only=True)
+    problem = store_problem(settings.store, local_only=True) or _port_problem(settings)
     if problem:
-        print(f"drivecast serve: {problem}", file=sys.stderr)
-        return 2
+        raise UsageError(problem)
     if not os.path.isdir(settings.models_dir):
-        print(f"drivecast serve: no model registry at {settings.models_dir} (make one with "
-              "drivecast train)", file=sys.stderr)  # fmt: skip
-        return 2
+        raise UsageError(f"no model registry at {settings.models_dir} (make one with "
+                         "drivecast train)")  # fmt: skip
     # Before torch (and LightGBM) load OpenMP: a request runs on a pool thread, and OpenMP's
     # default team per thread (all cores, spin-waiting) made a 2 ms forward take 5-11 ms there.
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -120,8 +120,7 @@ def run(args: argparse.Namespace) -> int:
         state = build_state(settings)
         state.models.load_all(strict=True)
     except (NotServable, NotRegistered, ValueError) as exc:
-        print(f"drivecast serve: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(exc) from None
     log = logging.getLogger("drivecast.serve")
     log.setLevel(logging.INFO)  # loads and swaps
     app = create_app(settings, state)
@@ -131,6 +130,23 @@ def run(args: argparse.Namespace) -> int:
     uvicorn.run(app, host=settings.host, port=settings.port, log_level="info",
                 access_log=args.access_log, **options)  # fmt: skip
     return 0
+
+
+def _port_problem(settings) -> str | None:
+    """Why the server cannot listen on its host and port (one line), or None: asked before
+    uvicorn, whose own refusal is a logged ``[Errno 98]`` and exit 3. Bound as uvicorn binds
+    (``SO_REUSEADDR``), so a port only in TIME_WAIT is not refused."""
+    if not settings.port:
+        return None  # any free port
+    family = socket.AF_INET6 if ":" in settings.host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((settings.host, settings.port))
+        except OSError as exc:
+            return (f"cannot listen on {settings.host} port {settings.port}: "
+                    f"{exc.strerror or exc} (another server? pick one with --port)")  # fmt: skip
+    return None
 
 
 def _first_line(exc: Exception) -> str:

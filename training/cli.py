@@ -17,9 +17,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import os
 import sys
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
+
+from drivecast.errors import RunFailed, UsageError, positive_int
 
 VERBS = ("train", "evaluate", "report", "models")
 DEFAULT_STORE, DEFAULT_MODELS = "data/store", "data/models"
@@ -27,18 +30,24 @@ DEFAULT_STORE, DEFAULT_MODELS = "data/store", "data/models"
 MODELS_FLAGS = ("--models", "--models-dir")
 
 
-def _positive_int(text: str) -> int:
+def models_root(text: str) -> str:
+    """argparse ``type`` of MODELS_FLAGS: a local registry folder (training.registry.local_root)."""
+    from training.registry import local_root
+
     try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
-    return n
+        return local_root(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-class UserError(Exception):
-    """A mistake of the command line or of the data it names: one line, exit 2."""
+# The datasets folder's flag on every verb that reads or writes datasets (dataset build and
+# list take --out too, their older name); --datasets-dir is its older name here.
+DATASETS_FLAGS = ("--datasets", "--datasets-dir")
+
+
+# A mistake of the command line or of the data it names: drivecast/cli.py prints it as one
+# line, ``drivecast VERB: message``, and exits 2.
+UserError = UsageError
 
 
 def bind_verb(parser: argparse.ArgumentParser, verbs: tuple[str, ...], module: str) -> str:
@@ -56,20 +65,13 @@ def dispatch(
 ) -> int:
     """Run ``verbs[args._verb](args)``, the ``drivecast`` logger's progress lines shown (INFO).
 
-    A ``UserError`` is one line on stderr, ``drivecast VERB: message``, and exit status 2;
-    with ``--debug`` it propagates (drivecast/cli.py prints its traceback).
+    A ``UserError`` propagates: drivecast/cli.py prints it as ``drivecast VERB: message``
+    and exits 2.
     """
     logger = logging.getLogger("drivecast")
     if logger.level == logging.NOTSET:
         logger.setLevel(logging.INFO)  # the progress lines
-    verb = args._verb
-    try:
-        return verbs[verb](args)
-    except UserError as exc:
-        if getattr(args, "debug", False):
-            raise
-        print(f"drivecast {verb}: {exc}", file=sys.stderr)
-        return 2
+    return verbs[args._verb](args)
 
 
 @contextlib.contextmanager
@@ -120,9 +122,10 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     add = parser.add_argument
     add("--config", default=None, help="YAML file of training settings (flags win)")
     add("--store", default=None, help=f"feature store folder (default: {d['store']})")
-    add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None,
+    add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None, type=models_root,
         help=f"model registry (default: {d['models_dir']})")  # fmt: skip
-    add("--datasets-dir", default=None, help="dataset folders (default: STORE/datasets)")
+    add(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
+        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
     add("--recipe", default=None, choices=sorted(RECIPES), help=f"default: {d['recipe']}")
     add(
         "--model",
@@ -140,7 +143,7 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     add("--cell", default=None, choices=["lstm", "gru"], help=f"default: {d['cell']}")
     add(
         "--epochs",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="maximum epochs, >= 1 (default: 150, --quick 3)",
     )
@@ -169,7 +172,14 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="seed of --weights random, as for drivecast etl (default: 0)",
     )
-    add("--threads", type=_positive_int, default=None, help="torch CPU threads")
+    add("--threads", type=positive_int, default=None,
+        help="torch CPU threads (default: torch's own, one per core)")  # fmt: skip
+    add("--tree-jobs", type=positive_int, default=None,
+        help=f"XGBoost / LightGBM / scikit-learn threads (default: {d['tree_jobs']})")  # fmt: skip
+    add("--image-size", type=int, default=None,
+        help=f"embedding model input side, px (default: {d['image_size']})")  # fmt: skip
+    add("--max-batches", type=positive_int, default=None,
+        help="at most this many batches per epoch (benchmarks; default: all)")  # fmt: skip
     add(
         "--no-embedding-cache",
         dest="embedding_cache",
@@ -184,7 +194,7 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         help=f"dropout on the camera models' embeddings (default: {d['cam_dropout']}, chosen "
         "on validation)",
     )
-    add("--report-dir", default=None, help="also write the report here")
+    add("--report-dir", default=None, help="also write the report here (default: none)")
 
 
 def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
@@ -208,7 +218,8 @@ def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
         metavar="ID",
         help="a built dataset of the same recipe (default: the model's own)",
     )
-    parser.add_argument("--datasets-dir", default=None, help="default: STORE/datasets")
+    parser.add_argument(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
+                        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
 
 
 def _configure_report(parser: argparse.ArgumentParser) -> None:
@@ -245,17 +256,22 @@ def _configure_models(parser: argparse.ArgumentParser) -> None:
         help="point the champion alias at NAME[:VERSION] (atomically)",
         description="Point the champion alias at a registered version (NAME alone: its "
         "newest). The alias file is replaced atomically, so a server following it sees the "
-        "old champion or the new one.",
+        "old champion or the new one. A version drivecast serve would refuse (a recipe that "
+        "reads the future, e.g. paper) is refused here too; a --quick smoke model needs "
+        "--force.",
     )
     promote.add_argument("ref", metavar="NAME[:VERSION]", help="e.g. lstm_12 or lstm_12:v0003")
     promote.add_argument("--reason", default="", help="why (kept in the alias record)")
+    promote.add_argument(
+        "--force", action="store_true", help="promote a --quick smoke model all the same"
+    )
     for p in (ls, promote):
         _models_flag(p)
 
 
 def _models_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=DEFAULT_MODELS,
-                        help="model registry (default: %(default)s)")  # fmt: skip
+                        type=models_root, help="model registry (default: %(default)s)")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -279,30 +295,17 @@ def config_from_args(args: argparse.Namespace):
     from training.config import TrainingConfig
     from training.specs import MODELS
 
+    # Each flag's destination is its config key (one to one: docs/training.md), --model's
+    # words read below.
     overrides: dict[str, Any] = {
         k: getattr(args, k)
-        for k in (
-            "store",
-            "models_dir",
-            "datasets_dir",
-            "recipe",
-            "quick",
-            "cell",
-            "epochs",
-            "train_seed",
-            "embedding_model",
-            "weights",
-            "seed",
-            "threads",
-            "embedding_cache",
-            "cam_dropout",
-            "report_dir",
-        )
+        for k in TrainingConfig.model_fields
+        if k != "model" and hasattr(args, k)
     }
+    named = {"models_dir": "--models", "datasets_dir": "--datasets",
+             "embedding_cache": "--no-embedding-cache"}  # fmt: skip
     flags = {  # a value that came from a flag is named as the flag
-        k: {"models_dir": "--models"}.get(k, "--" + k.replace("_", "-"))
-        for k, v in overrides.items()
-        if v is not None
+        k: named.get(k, "--" + k.replace("_", "-")) for k, v in overrides.items() if v is not None
     }
     if args.model is not None:
         words = [m.strip() for m in args.model.split(",") if m.strip()]
@@ -311,8 +314,8 @@ def config_from_args(args: argparse.Namespace):
                 models_dir = load_config(TrainingConfig, args.config, overrides).models_dir
             words = list(dict.fromkeys(w if w == "all" else _model_name(models_dir, w)
                                        for w in words))  # fmt: skip
-        overrides["models"] = words
-        flags["models"] = "--model"
+        overrides["model"] = words
+        flags["model"] = "--model"
     with config_errors(flags):
         return load_config(TrainingConfig, args.config, overrides)
 
@@ -340,15 +343,20 @@ def _train(args: argparse.Namespace) -> int:
         session = TrainingSession(cfg)
         session.train_all()
     except TrainingDiverged as exc:
-        print(f"drivecast train: {exc}", file=sys.stderr)
-        return 1
+        raise RunFailed(exc) from None
     except (ValueError, FileNotFoundError, WeightsUnavailable, StoreBusy) as exc:
         raise UserError(exc) from None
-    if cfg.report_dir:
+    if cfg.report_dir and len(session.skipped) < len(cfg.model_names):
         from training.registry import Registry
         from training.report import write_report
 
         print(write_report(Registry(cfg.models_dir), cfg.report_dir, session.dataset.dataset_id))
+    if session.skipped and "all" not in cfg.model:
+        # Named models the store cannot feed: the others trained, but the user asked for these.
+        raise UserError(
+            f"could not train {', '.join(session.skipped)}: the store has no images of "
+            f"{', '.join(sorted(set().union(*session.skipped.values())))} (see above)"
+        )
     return 0
 
 
@@ -400,17 +408,46 @@ def _models(args: argparse.Namespace) -> int:
     reg = Registry(args.models_dir)
     if args.action == "promote":
         try:
+            _check_promotable(reg.resolve(args.ref), args.force)
             entry = reg.promote(args.ref, reason=args.reason)
         except (NotRegistered, ValueError) as exc:
             raise UserError(exc) from None
         print(f"{CHAMPION} -> {entry.ref}")
         return 0
+    if not os.path.isdir(args.models_dir):
+        raise UserError(f"no model registry at {args.models_dir} (make one with drivecast train)")
     rows = model_rows(reg)
     if not rows:
         print(f"no models in {args.models_dir}: run drivecast train", file=sys.stderr)
         return 0
     print(format_table(MODEL_COLUMNS, rows))
     return 0
+
+
+def _check_promotable(entry, force: bool) -> None:
+    """ValueError when ``entry`` must not become the champion: the server's own rule
+    (training/servable.py), and a ``--quick`` smoke model unless ``force``."""
+    from training.predictor import load
+    from training.servable import servable_recipe
+
+    if _is_quick(entry.meta()) and not force:
+        raise ValueError(
+            f"{entry.ref} is a --quick smoke model (few epochs, small model): pass --force to "
+            "make it the champion all the same"
+        )
+    try:
+        core = load(entry)
+    except Exception as exc:  # noqa: BLE001 (a checkpoint the server could not load either)
+        raise ValueError(
+            f"{entry.ref}: its checkpoint cannot be loaded ({type(exc).__name__}: {exc})"
+        ) from None
+    servable_recipe(core, entry.ref)
+
+
+def _is_quick(meta: dict[str, Any]) -> bool | None:
+    """Whether a version was a ``--quick`` smoke run (None: not said, or a trivial baseline,
+    which has no size or epochs for --quick to shrink)."""
+    return meta.get("options", {}).get("quick") if meta.get("kind") != "trivial" else None
 
 
 MODEL_COLUMNS = (
@@ -443,7 +480,7 @@ def model_rows(reg) -> list[tuple[str, ...]]:
             maes = [
                 f"{m[k]:.4f}" if isinstance(m.get(k), float) else "-" for k in ("mae_x", "mae_y")
             ]
-            quick = meta.get("options", {}).get("quick") if meta.get("kind") != "trivial" else None
+            quick = _is_quick(meta)
             rows.append(
                 (
                     name,

@@ -6,7 +6,6 @@ import os
 
 import pytest
 
-from training import cli
 from training.registry import (
     CHAMPION,
     BadReference,
@@ -103,13 +102,9 @@ def test_promotion_replaces_the_alias_file_atomically(tmp_path):
 
 
 def run_cli(argv):
-    import argparse
+    from drivecast.cli import main  # the dispatcher prints a verb's UsageError (exit 2)
 
-    parser = argparse.ArgumentParser(prog="drivecast")
-    sub = parser.add_subparsers(dest="command", required=True)
-    for verb in cli.VERBS:
-        cli.configure(sub.add_parser(verb))
-    return cli.run(parser.parse_args(argv))
+    return main(argv)
 
 
 def test_models_list_marks_the_champion_and_has_a_header(tmp_path, capsys):
@@ -118,8 +113,7 @@ def test_models_list_marks_the_champion_and_has_a_header(tmp_path, capsys):
     e = register(reg, "lstm_12")
     with open(os.path.join(e.path, "metrics.json"), "w") as f:
         json.dump({"mae_x": 0.25, "mae_y": 0.125}, f)
-    assert run_cli(["models", "promote", "lstm_12", "--models-dir", str(tmp_path)]) == 0
-    assert "champion -> lstm_12:v0001" in capsys.readouterr().out
+    reg.promote("lstm_12")  # the verb's checks: tests/training/test_train_cli.py
     assert run_cli(["models", "list", "--models-dir", str(tmp_path)]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].split()[:5] == ["MODEL", "VERSION", "CREATED", "DATASET", "QUICK"]
