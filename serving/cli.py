@@ -65,12 +65,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--allowed-hosts", action="append", default=None, metavar="NAME[,NAME]",
         help="Host names to answer besides localhost and the bind address, e.g. the machine's "
-        "name behind --host 0.0.0.0 ('*': any; repeat or comma-separate)",
+        "name behind --host 0.0.0.0 ('*': any; repeat or comma-separate; default: none)",
     )  # fmt: skip
     parser.add_argument(
         "--token", default=None,
-        help="require 'Authorization: Bearer TOKEN' on every request but /healthz (better: "
-        f"set {TOKEN_VARIABLE}, which no process list shows)",
+        help="require 'Authorization: Bearer TOKEN' on every request but /healthz (default: "
+        f"${TOKEN_VARIABLE}, better than this flag, which process lists show; unset: none)",
     )  # fmt: skip
     parser.add_argument(
         "--no-sql", dest="sql", action="store_false", default=None,
