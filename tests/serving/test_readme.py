@@ -39,7 +39,8 @@ def test_serving_page_examples_work_as_written(world, tmp_path):
     sock.close()
     drivecast = [sys.executable, "-m", "drivecast"]
     try:
-        promote = [*drivecast, *promote_line[1:], "--models-dir", world.models]
+        # The test world's models are --quick smoke models, which promote takes with --force.
+        promote = [*drivecast, *promote_line[1:], "--models-dir", world.models, "--force"]
         r = subprocess.run(promote, env=env, cwd=tmp_path, capture_output=True, text=True,
                            timeout=120)  # fmt: skip
         assert r.returncode == 0, r.stderr

@@ -128,7 +128,7 @@ def test_image_model_on_a_store_without_previews_says_why(tmp_path):
     etl.run(ETLConfig(input=tars, store=store, cameras="none", previews=False))
     session = TrainingSession(quick_options(store, tmp_path, epochs=1))
     session.train("lstm_12")  # numbers alone train
-    with pytest.raises(ValueError, match="no FRONT previews"):
+    with pytest.raises(ValueError, match="no images of camera FRONT"):
         session.train("cnn")
 
 

@@ -1,10 +1,8 @@
 """The training verbs end to end through their argument parsers."""
 
-import argparse
-
 import pytest
 
-from training import cli
+from drivecast.cli import main
 
 from .conftest import tiny_store  # noqa: F401 (fixture)
 
@@ -12,11 +10,12 @@ pytestmark = pytest.mark.slow
 
 
 def run(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="drivecast")
-    sub = parser.add_subparsers(dest="command", required=True)
-    for verb in cli.VERBS:
-        cli.configure(sub.add_parser(verb))
-    return cli.run(parser.parse_args(argv))
+    """The verb through the dispatcher, as a user runs it (it prints a verb's error and turns
+    it into the exit status)."""
+    try:
+        return main(argv)
+    except SystemExit as exc:  # argparse's own refusals
+        return exc.code
 
 
 def test_train_evaluate_report_and_list(tiny_store, tmp_path, capsys):  # noqa: F811
