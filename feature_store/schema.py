@@ -342,6 +342,38 @@ PREDICTIONS = Table(
     ),
 )
 
+ROLLOUTS = Table(
+    name="rollouts",
+    description=(
+        "closed-loop replays (drivecast simulate): one row per model version, event and step; "
+        "the leader as logged, the follower driven by the model along its logged path"
+    ),
+    key=("dataset_id", "model", "version", "event", "step"),
+    partition_by=("dataset_id", "model"),
+    columns=(
+        Column("model", STRING, "registered model name, e.g. lstm_12"),
+        Column("version", STRING, "registered model version, e.g. v0003"),
+        Column("dataset_id", STRING, "the dataset whose test segments the events come from"),
+        Column("event", INT32, "the event's number in the run (0-based, in segment order)"),
+        SEGMENT,
+        Column("step", INT32, "steps since the follower's start (0: the logged start state)"),
+        TIMESTAMP,
+        _f64("position_m", "simulated follower's arc length along its logged path, from the "
+             "event's first frame", "m"),
+        _f64("speed_mps", "simulated follower's longitudinal speed", "m/s", VEHICLE),
+        _f64("accel_mps2", "simulated follower's applied longitudinal acceleration",
+             "m/s^2", VEHICLE),
+        _f64("gap_m", "simulated bumper-to-bumper gap to the logged leader, along the path",
+             "m"),
+        _f64("logged_position_m", "the log's follower: arc length along its path (the "
+             "integral of its logged speed)", "m"),
+        _f64("logged_speed_mps", "the log's follower: speed_long_mps", "m/s", VEHICLE),
+        _f64("logged_accel_mps2", "the log's follower: accel_long_mps2", "m/s^2", VEHICLE),
+        _f64("logged_gap_m", "the log's bumper-to-bumper gap: front_gap_m minus the ego's "
+             "front offset", "m"),
+    ),
+)  # fmt: skip
+
 RUNS = Table(
     name="runs",
     description=(

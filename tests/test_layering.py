@@ -5,11 +5,10 @@ functions too: a lazy import is still a dependency), and the test fails on
 
 - an import against the layering: ``feature_store`` uses no other package; ``pipelines`` uses
   ``feature_store``; ``training`` uses ``feature_store`` and, of ``pipelines``, only the ETL's
-  embedding code; ``serving`` may use ``training`` and ``pipelines``; ``retraining`` (an
-  application) sits on all of them; nothing imports ``drivecast.cli``, the very top, but
-  ``drivecast.__main__``; ``drivecast``'s leaves (its ``__init__``, ``version``, ``config``,
-  ``errors``)
-  import nothing of the project;
+  embedding code; ``serving`` may use ``training`` and ``pipelines``; ``retraining`` and
+  ``simulation`` (applications) sit on all of them, and neither on the other; nothing
+  imports ``drivecast.cli``, the very top, but ``drivecast.__main__``; ``drivecast``'s leaves
+  (its ``__init__``, ``version``, ``config``, ``errors``) import nothing of the project;
 - a cycle between modules;
 - an import of another package's private name (``from feature_store.x import _y``, or
   ``mod._y`` on a module of another package).
@@ -23,7 +22,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("drivecast", "feature_store", "pipelines", "training", "serving", "retraining")
+PACKAGES = ("drivecast", "feature_store", "pipelines", "training", "serving", "retraining",
+            "simulation")  # fmt: skip
 LEAVES = frozenset({"drivecast", "drivecast.version", "drivecast.config", "drivecast.errors"})
 TOP = "drivecast.cli"
 
@@ -34,6 +34,7 @@ ALLOWED: dict[str, tuple[str, ...]] = {
     "training": ("feature_store", "pipelines.embedding"),
     "serving": ("feature_store", "pipelines", "training"),
     "retraining": ("feature_store", "pipelines", "training", "serving"),
+    "simulation": ("feature_store", "pipelines", "training", "serving"),
     "drivecast": (),  # the leaves; drivecast.cli dispatches by name (importlib), checked below
 }
 

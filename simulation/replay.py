@@ -1,0 +1,202 @@
+"""The replay: every event's leader moves as logged, a registered model drives its follower.
+
+All events step together: at each step the windows of every event still running go through
+one batched forward (``serving.predictor.Predictor.forward``, the server's own). Per event:
+
+- The first ``history`` frames (the model's 10 observed frames plus the 4 its trailing average
+  reads before them) are the log's: the follower starts at its logged state at the last of
+  them (step 0).
+- At step k the model sees the window of its *simulated* history, smoothed with the recipe's
+  causal average (``serving.predictor.smooth``, the server's function), and the first predicted
+  step's ``accel_long_mps2`` is applied over the log's real dt to frame k + 1, clipped to
+  ``ACCEL_BOUNDS_MPS2``; speed never goes below 0 (the applied acceleration is the speed
+  change actually made).
+- Motion is along the follower's logged path (arc length s, m): ``s_{k+1} = s_k + (v_k +
+  v_{k+1}) / 2 * dt`` (the trapezoid), and the logged position is the same integral of the
+  logged speed. The leader stays where the log has it on that path (logged position + logged
+  gap), so the simulated gap is ``logged gap + logged position - simulated position``.
+- The follower's simulated columns are the ones its motion changes, computed as the ETL
+  computes them (feature_store/features.py): ``speed_long_mps`` (own speed),
+  ``accel_long_mps2`` (the velocity difference over dt), ``front_gap_m`` (path gap) and
+  ``front_rel_speed_long_mps`` (the front car's logged speed minus the simulated one). Every
+  other input (lateral speed and acceleration, yaw rate, curvature, the front car's lateral
+  offset, speeds and acceleration, the traffic count) is the log's at the same step.
+- An event ends at its last frame, at a collision (the bumper-to-bumper gap ``gap - ego
+  front`` reaches 0: the step is kept and the follower stops there), or when the model
+  returns a non-finite acceleration (a failure: the steps before it are kept).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from serving.predictor import Predictor, smooth
+from simulation.events import Event
+
+SPEED, ACCEL, GAP, REL_SPEED = (
+    "speed_long_mps", "accel_long_mps2", "front_gap_m", "front_rel_speed_long_mps",
+)  # fmt: skip
+LEAD_SPEED = "front_speed_long_mps"
+TARGET = "accel_long_mps2"
+# Braking near a dry road's grip (about 0.9 g) and a strong car's full throttle.
+ACCEL_BOUNDS_MPS2 = (-9.0, 5.0)
+# Columns the replay reads from the log besides the model's inputs.
+LOGGED_COLUMNS = (SPEED, ACCEL, GAP, LEAD_SPEED)
+
+
+@dataclass(frozen=True)
+class EventData:
+    """One event's logged frames: ``timestamp_micros`` ``(n,)`` int64, ``dt_s`` ``(n,)`` s
+    since the previous frame, and ``columns``: frames column name → ``(n,)`` float64 raw
+    values as the store holds them (vehicle frame of each frame)."""
+
+    event: Event
+    timestamp_micros: np.ndarray
+    dt_s: np.ndarray
+    columns: dict[str, np.ndarray]
+
+    @property
+    def n(self) -> int:
+        return len(self.timestamp_micros)
+
+    def logged_position_m(self) -> np.ndarray:
+        """``(n,)`` m along the follower's path from the event's first frame: the trapezoid
+        integral of the logged ``speed_long_mps``."""
+        v, dt = self.columns[SPEED], self.dt_s
+        steps = np.zeros(self.n)
+        steps[1:] = (v[1:] + v[:-1]) / 2 * dt[1:]
+        return np.cumsum(steps)
+
+
+@dataclass
+class Rollout:
+    """One event driven by one model: rows from step 0 (the start state, the log's) to the
+    event's end; every array ``(steps,)``. Positions m along the path, speeds m/s,
+    accelerations m/s^2, gaps m bumper to bumper."""
+
+    event: Event
+    timestamp_micros: np.ndarray
+    dt_s: np.ndarray
+    position_m: np.ndarray
+    speed_mps: np.ndarray
+    accel_mps2: np.ndarray
+    gap_m: np.ndarray
+    logged_position_m: np.ndarray
+    logged_speed_mps: np.ndarray
+    logged_accel_mps2: np.ndarray
+    logged_gap_m: np.ndarray
+    leader_speed_mps: np.ndarray
+    collided: bool = False
+    failed: bool = False
+
+    @property
+    def steps(self) -> int:
+        return len(self.timestamp_micros)
+
+
+@dataclass
+class Replay:
+    """The rollouts of one model, in the events' order; ``windows`` (when kept) are the
+    smoothed windows of each step's batched forward, for the benchmark."""
+
+    rollouts: list[Rollout]
+    follower_steps: int
+    windows: list[np.ndarray] = field(default_factory=list)
+
+
+def replay(
+    model: Predictor,
+    events: list[EventData],
+    ego_front_m: float,
+    bounds: tuple[float, float] = ACCEL_BOUNDS_MPS2,
+    keep_windows: bool = False,
+    start: int | None = None,
+) -> Replay:
+    """Drive every event's follower with ``model`` (module docstring). ``ego_front_m``: the
+    follower's front bumper ahead of its vehicle-frame origin (m), which ``front_gap_m``
+    measures from. ``start`` (at least, and by default, ``model.history``): the logged frames
+    before the first simulated one, the same for every model of a comparison. Events need more
+    frames than ``start``."""
+    h = model.history
+    first = max(h, start or h)
+    names = list(model.inputs)
+    if TARGET not in model.targets:
+        raise ValueError(f"{model.name} predicts {list(model.targets)}, not {TARGET}")
+    it = list(model.targets).index(TARGET)
+    short = [d.event for d in events if d.n <= first]
+    if short:
+        raise ValueError(f"{len(short)} events have no more than the {first} logged frames")
+    e_count, width = len(events), max(d.n for d in events)
+    n = np.array([d.n for d in events])
+
+    def padded(get) -> np.ndarray:
+        out = np.zeros((e_count, width))
+        for i, d in enumerate(events):
+            out[i, : d.n] = get(d)
+        return out
+
+    x = np.zeros((e_count, width, len(names)))  # (E, L, F) raw inputs, simulated in place
+    for i, d in enumerate(events):
+        x[i, : d.n] = np.stack([d.columns[c] for c in names], axis=1)
+    col = {c: names.index(c) for c in (SPEED, ACCEL, GAP, REL_SPEED) if c in names}
+    dt = padded(lambda d: d.dt_s)
+    pos_log = padded(EventData.logged_position_m)
+    v_log, a_log = padded(lambda d: d.columns[SPEED]), padded(lambda d: d.columns[ACCEL])
+    gap_log, lead = padded(lambda d: d.columns[GAP]), padded(lambda d: d.columns[LEAD_SPEED])
+    pos, v, a, gap = pos_log.copy(), v_log.copy(), a_log.copy(), gap_log.copy()
+    end = np.full(e_count, first - 1)  # last local index each event has reached
+    done = np.zeros(e_count, bool)
+    failed = np.zeros(e_count, bool)
+    collided = np.zeros(e_count, bool)
+    windows: list[np.ndarray] = []
+    steps = 0
+    lo, hi = bounds
+    for k in range(first - 1, width - 1):
+        idx = np.flatnonzero(~done & (k + 1 < n))
+        if idx.size == 0:
+            break
+        xs = smooth(x[idx, k - h + 1 : k + 1], model.recipe)  # (N, past, F) float32
+        if keep_windows:
+            windows.append(xs)
+        pred = model.forward(xs)[:, 0, it].astype(np.float64)  # (N,) m/s^2
+        bad = ~np.isfinite(pred)
+        failed[idx[bad]] = done[idx[bad]] = True
+        idx, pred = idx[~bad], pred[~bad]
+        steps += idx.size
+        step_dt = dt[idx, k + 1]
+        v_new = np.maximum(v[idx, k] + np.clip(pred, lo, hi) * step_dt, 0.0)
+        a[idx, k + 1] = (v_new - v[idx, k]) / step_dt
+        pos[idx, k + 1] = pos[idx, k] + (v[idx, k] + v_new) / 2 * step_dt
+        v[idx, k + 1] = v_new
+        gap[idx, k + 1] = gap_log[idx, k + 1] + pos_log[idx, k + 1] - pos[idx, k + 1]
+        for name, values in ((SPEED, v_new), (ACCEL, a[idx, k + 1]), (GAP, gap[idx, k + 1]),
+                             (REL_SPEED, lead[idx, k + 1] - v_new)):  # fmt: skip
+            if name in col:
+                x[idx, k + 1, col[name]] = values
+        end[idx] = k + 1
+        hit = gap[idx, k + 1] - ego_front_m <= 0
+        collided[idx[hit]] = done[idx[hit]] = True
+    out = []
+    for i, d in enumerate(events):
+        s = slice(first - 1, end[i] + 1)
+        out.append(
+            Rollout(
+                d.event,
+                d.timestamp_micros[s],
+                d.dt_s[s],
+                pos[i, s],
+                v[i, s],
+                a[i, s],
+                gap[i, s] - ego_front_m,
+                pos_log[i, s],
+                v_log[i, s],
+                a_log[i, s],
+                gap_log[i, s] - ego_front_m,
+                lead[i, s],
+                bool(collided[i]),
+                bool(failed[i]),
+            )  # fmt: skip
+        )
+    return Replay(out, steps, windows)
