@@ -11,7 +11,7 @@ import pyarrow as pa
 from feature_store import catalog, schema
 from feature_store import store as fstore
 from feature_store.views import ident, literal
-from simulation.events import Event, find_events
+from simulation.events import Event, dropouts, find_events
 from simulation.replay import LOGGED_COLUMNS, EventData, Rollout
 
 LOCK_WAIT_S = 60.0  # how long a rollouts write waits for an ETL holding the store
@@ -46,14 +46,30 @@ def load_events(
         )  # fmt: skip
         for e in events:
             s = slice(e.first, e.last + 1)
+            cols = {c: np.asarray(d[c][s], np.float64) for c in values}
             out.append(
                 EventData(
                     e,
                     np.asarray(d["timestamp_micros"][s], np.int64),
                     np.asarray(d["dt_s"][s], np.float64),
-                    {c: np.asarray(d[c][s], np.float64) for c in values},
+                    bridge(cols, dropouts(d["front_found"], d["front_id"], e)),
                 )
             )
+    return out
+
+
+def bridge(columns: dict[str, np.ndarray], lost: np.ndarray) -> dict[str, np.ndarray]:
+    """``columns`` with the front car's (``front_*``) linearly interpolated over the frames
+    ``lost`` ``(n,)`` where the detector dropped it, and ``front_found`` 1 there."""
+    if not lost.any():
+        return columns
+    out = dict(columns)
+    at, known = np.flatnonzero(lost), np.flatnonzero(~lost)
+    for c, v in columns.items():
+        if c.startswith("front_"):
+            v = v.copy()
+            v[at] = 1.0 if c == "front_found" else np.interp(at, known, v[known])
+            out[c] = v
     return out
 
 
