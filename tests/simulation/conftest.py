@@ -3,7 +3,8 @@ models trained on it by the real trainer, in one registry.
 
 Three training and three validation segments of 199 frames (20 s, the synthetic world's
 default length), FRONT previews only, no embeddings; ``persist``, ``zero``, ``idm`` and
-``lstm_12`` of the corrected recipe and a ``persist`` of the paper recipe.
+``lstm_12`` of the corrected recipe, the camera model ``cnn``, and an ``nn`` of the paper
+recipe.
 """
 
 from __future__ import annotations
@@ -40,9 +41,11 @@ def sim_models(sim_store, tmp_path_factory) -> str:
     from training.session import TrainingSession
 
     models = str(tmp_path_factory.mktemp("sim_models"))
-    for recipe, names in (("corrected", ("persist", "zero", "idm", "lstm_12")),
-                          ("paper", ("persist",))):  # fmt: skip
+    for recipe, names in (("corrected", ("persist", "zero", "idm", "lstm_12", "cnn")),
+                          ("paper", ("nn",))):  # fmt: skip
+        # cnn reads the FRONT preview, here through a small random ResNet (no download).
         cfg = TrainingConfig(store=sim_store, models_dir=models, quick=True, threads=1,
-                             recipe=recipe)  # fmt: skip
+                             recipe=recipe, embedding_model="resnet18", weights="random",
+                             image_size=32)  # fmt: skip
         TrainingSession(cfg).train_all(names)
     return models

@@ -1,0 +1,69 @@
+"""``drivecast simulate`` end to end on the small world: the table, the rollouts table through
+SQL, the outputs; and each bad input is one line and exit 2."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from drivecast.cli import main
+from feature_store import catalog, schema
+from tests.simulation.conftest import MIN_EVENT_S
+
+pytestmark = pytest.mark.slow
+MODELS = ("idm", "zero", "persist", "lstm_12")
+
+
+def _argv(store, models, out, *more):
+    return ["simulate", "--store", store, "--models", models, "--out", str(out),
+            "--min-event-s", str(MIN_EVENT_S), *more]  # fmt: skip
+
+
+def test_simulate_prints_the_table_and_writes_the_rollouts(sim_store, sim_models, tmp_path,
+                                                           capsys):  # fmt: skip
+    argv = _argv(sim_store, sim_models, tmp_path)
+    for m in MODELS:
+        argv += ["--model", m]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    print(out)  # the replay table, for the report
+    first = out.splitlines()[0]
+    assert " events, " in first and "test segments of dataset" in first
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert set(summary["models"]) == {f"{m}:v0001" for m in MODELS}
+    n = summary["events"]
+    assert n >= 3 and all(s["events"] == n for s in summary["models"].values())
+    assert summary["models"]["idm:v0001"]["collisions"] == 0
+    assert "paired differences" in out
+    rows = catalog.query(
+        sim_store, "SELECT model, count(DISTINCT event) AS events, min(step) AS s0, "
+        "max(abs(position_m + gap_m - logged_position_m - logged_gap_m)) AS leader_m "
+        "FROM rollouts GROUP BY model ORDER BY model",
+    ).to_pylist()  # fmt: skip
+    assert [r["model"] for r in rows] == sorted(MODELS)
+    assert all(r["events"] == n and r["s0"] == 0 and r["leader_m"] < 1e-9 for r in rows)
+    cols = catalog.query(sim_store, "SELECT * FROM rollouts LIMIT 1").column_names
+    assert sorted(cols) == sorted(schema.ROLLOUTS.names)
+    events_csv = (tmp_path / "events.csv").read_text().splitlines()
+    assert len(events_csv) == 1 + n * len(MODELS)
+
+
+@pytest.mark.parametrize(
+    ("model", "more", "message"),
+    [
+        ("no_such_model", [], "no_such_model"),
+        ("nn", [], "cannot be served online: its recipe 'paper'"),  # nn: the paper recipe's
+        ("cnn", [], "reads camera inputs"),
+        ("idm", ["--min-event-s", "1000"], "no events in"),
+        ("idm", ["--dataset", "corrected-0000000000000000"], "dataset not found"),
+        ("idm", ["--min-event-s", "0"], "--min-event-s must be above 0"),
+    ],
+)
+def test_a_bad_input_is_one_line_and_exit_2(sim_store, sim_models, tmp_path, capsys, model,
+                                            more, message):  # fmt: skip
+    code = main([*_argv(sim_store, sim_models, tmp_path), "--model", model, *more])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.startswith("drivecast simulate: ") and err.count("\n") == 1, err
+    assert message in err
