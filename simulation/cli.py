@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 from typing import Any
 
@@ -102,8 +103,6 @@ def _segments(args: argparse.Namespace, registry, first) -> tuple[str, list[str]
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from simulation import metrics as m
     from simulation.replay import replay
     from simulation.store_io import load_events, rollout_rows, write_rollouts
@@ -183,8 +182,20 @@ def run(args: argparse.Namespace) -> int:
         "pairs": pairs,
     }
     with open(os.path.join(args.out, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1, default=lambda x: None if not np.isfinite(x) else x)
+        json.dump(_finite(summary), f, indent=1, allow_nan=False)
     return 0
+
+
+def _finite(x: Any) -> Any:
+    """``x`` with every non-finite float (a minimum TTC of an event never closing in, an
+    interval that one event cannot give) as None: strict JSON has no inf or NaN."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
 
 
 def _summary_json(s) -> dict[str, Any]:
