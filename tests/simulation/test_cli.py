@@ -67,3 +67,24 @@ def test_a_bad_input_is_one_line_and_exit_2(sim_store, sim_models, tmp_path, cap
     assert code == 2
     assert err.startswith("drivecast simulate: ") and err.count("\n") == 1, err
     assert message in err
+
+
+def test_the_frozen_benchmark_gives_the_segments_when_there_is_one(sim_store, sim_models,
+                                                                   tmp_path, capsys):  # fmt: skip
+    import shutil
+
+    from training.registry import Registry
+
+    models = str(tmp_path / "models")
+    shutil.copytree(sim_models, models)
+    assert main([*_argv(sim_store, models, tmp_path / "a"), "--model", "idm", "--no-store"]) == 0
+    every = json.loads((tmp_path / "a" / "summary.json").read_text())
+    one = every["segments"][-1]
+    Registry(models).set_benchmark({"recipe": "corrected", "recipe_id": "r", "segments": [one],
+                                    "made_at": "", "made_by": "test", "dataset_id": "bench-1",
+                                    "history": []})  # fmt: skip
+    capsys.readouterr()
+    assert main([*_argv(sim_store, models, tmp_path / "b"), "--model", "idm", "--no-store"]) == 0
+    assert "of the frozen benchmark" in capsys.readouterr().out.splitlines()[0]
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["segments"] == [one] and summary["dataset_id"] == "bench-1"
