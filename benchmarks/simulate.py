@@ -10,7 +10,8 @@ times at once, so the batch is events x copies followers: a larger simulation's 
 - the replay: best of ``--repeat`` runs, follower-steps per second (a follower-step: one
   follower moved one frame by the model);
 - the bare forward: the replay's own smoothed windows of every step (kept by the replay)
-  through ``Predictor.forward`` in the same batches, best of ``--repeat``;
+  through ``Predictor.forward`` in the same batches, best of ``--repeat`` (the two legs
+  alternate);
 - the ratio replay time / bare forward time: the replay's overhead (the smoothing, the
   gathers, the kinematics, the bookkeeping).
 
@@ -21,6 +22,7 @@ times at once, so the batch is events x copies followers: a larger simulation's 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -89,13 +91,11 @@ def main(argv: list[str] | None = None) -> None:
         events = load_events(store, tests, list(p.inputs), args.min_event_s, p.history + 1)
         for k in copies:
             batch = events * k
-            best, out = float("inf"), None
-            for _ in range(args.repeat):
+            best = bare = float("inf")
+            for _ in range(args.repeat):  # the legs alternate, so load hits both alike
                 t0 = time.perf_counter()
                 out = replay(p, batch, 2.6, keep_windows=True)
                 best = min(best, time.perf_counter() - t0)
-            bare = float("inf")
-            for _ in range(args.repeat):
                 t0 = time.perf_counter()
                 for xs in out.windows:
                     p.forward(xs)
@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> None:
                 f"in {len(sizes)} batched forwards (mean batch {np.mean(sizes):.1f}): replay "
                 f"{out.follower_steps / best:,.0f} steps/s ({best * 1e3:.1f} ms), bare forward "
                 f"{out.follower_steps / bare:,.0f} steps/s ({bare * 1e3:.1f} ms), "
-                f"ratio {best / bare:.2f}x"
+                f"ratio {best / bare:.2f}x; load {os.getloadavg()[0]:.1f}"
             )
 
 
