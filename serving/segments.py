@@ -19,6 +19,9 @@ from feature_store import schema
 from serving.visualize import TARGETS
 
 PREDICTIONS = schema.PREDICTIONS.name
+ROLLOUTS = schema.ROLLOUTS.name
+# What a segment page overlays of each rollout (drivecast simulate): simulated and logged.
+ROLLOUT_SERIES = ("speed_mps", "logged_speed_mps", "gap_m", "logged_gap_m")
 # The objects table of a segment page: (column, heading, unit).
 OBJECT_COLUMNS = (
     ("object_id", "id", ""),
@@ -175,6 +178,30 @@ def _plain(value: Any) -> Any:
     if isinstance(value, float):
         return round(value, 2) if math.isfinite(value) else None
     return value
+
+
+def rollouts(con: duckdb.DuckDBPyConnection, segment: str) -> list[dict[str, Any]]:
+    """The closed-loop replays of ``segment``'s events (the ``rollouts`` table, written by
+    ``drivecast simulate``): one entry per model version, dataset and event, its steps' frame
+    indices and ``ROLLOUT_SERIES`` (m/s, m bumper to bumper; NaN as None), by model."""
+    cols = ", ".join(f"r.{c}" for c in ROLLOUT_SERIES)
+    rows = con.execute(
+        f"SELECT r.model, CAST(r.version AS VARCHAR), r.dataset_id, r.event, f.frame_index, "
+        f"{cols} FROM {ROLLOUTS} r JOIN frames f ON f.segment = r.segment AND "
+        "f.timestamp_micros = r.timestamp_micros WHERE r.segment = ? "
+        "ORDER BY r.model, r.version, r.dataset_id, r.event, r.step",
+        [segment],
+    ).fetchall()
+    out: dict[tuple, dict[str, Any]] = {}
+    for model, version, dataset_id, event, frame, *values in rows:
+        key = (model, version, dataset_id, event)
+        entry = out.setdefault(key, {"model": f"{model}:{version}", "dataset_id": dataset_id,
+                                     "event": event, "frame_index": [],
+                                     **{c: [] for c in ROLLOUT_SERIES}})  # fmt: skip
+        entry["frame_index"].append(frame)
+        for c, v in zip(ROLLOUT_SERIES, values, strict=True):
+            entry[c].append(v if v is not None and math.isfinite(v) else None)
+    return list(out.values())
 
 
 def segment_tables(con: duckdb.DuckDBPyConnection) -> list[str]:

@@ -137,6 +137,7 @@ def segment_page(
     models, model, cameras = chosen
     series = vz.load_series(con, segment, camera, model)
     data = page_data(series, sg.objects_by_frame(con, segment, camera))
+    data["rollouts"] = sg.rollouts(con, segment)
     query = {"camera": camera, **({"model": model} if model else {})}
     video_url = f"/segments/{_quote(segment)}/video.mp4?{urlencode(query)}"
     return page("segment.html", title=segment, seg=seg, models=models, model=model,

@@ -39,6 +39,42 @@
   };
   Plotly.newPlot(plot, traces, layout, { responsive: true, displaylogo: false });
 
+  // drivecast simulate's rollouts of this segment: simulated speed and gap over the logged.
+  const rolloutBox = document.getElementById("rollouts");
+  if (rolloutBox && data.rollouts && data.rollouts.length) {
+    const colours = ["#ff7f0e", "#1f77b4", "#2ca02c", "#d62728", "#9467bd", "#8c564b"];
+    const models = [...new Set(data.rollouts.map((r) => r.model))];
+    const rt = [];
+    const drawn = new Set();  // the logged lines: once per event, whichever models drove it
+    const named = new Set();  // one legend entry per model
+    data.rollouts.forEach((r) => {
+      const colour = colours[models.indexOf(r.model) % colours.length];
+      const key = `${r.dataset_id}/${r.event}`;
+      if (!drawn.has(key)) {
+        rt.push({ x: r.frame_index, y: r.logged_speed_mps, name: "logged", yaxis: "y",
+                  mode: "lines", line: { color: TRUE, width: 1.5 }, showlegend: !drawn.size });
+        rt.push({ x: r.frame_index, y: r.logged_gap_m, name: "logged", yaxis: "y2",
+                  mode: "lines", line: { color: TRUE, width: 1.5 }, showlegend: false });
+        drawn.add(key);
+      }
+      const first = !named.has(r.model);
+      named.add(r.model);
+      rt.push({ x: r.frame_index, y: r.speed_mps, name: r.model, yaxis: "y", mode: "lines",
+                line: { color: colour, width: 1.5 }, showlegend: first });
+      rt.push({ x: r.frame_index, y: r.gap_m, name: r.model, yaxis: "y2", mode: "lines",
+                line: { color: colour, width: 1.5 }, showlegend: false });
+    });
+    Plotly.newPlot(rolloutBox, rt, {
+      grid: { rows: 2, columns: 1, pattern: "coupled", roworder: "top to bottom" },
+      margin: { l: 60, r: 10, t: 40, b: 40 },
+      legend: { orientation: "h", x: 0, y: 1.02, yanchor: "bottom" },
+      xaxis: { title: { text: "frame index" }, range: [-0.5, Math.max(n - 0.5, 0.5)] },
+      yaxis: { title: { text: "speed (m/s)" } },
+      yaxis2: { title: { text: "gap (m)" } },
+      hovermode: "x",
+    }, { responsive: true, displaylogo: false });
+  }
+
   const label = document.getElementById("frame-label");
   const objectsFrame = document.getElementById("objects-frame");
   const tbody = document.querySelector("#objects tbody");

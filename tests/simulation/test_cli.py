@@ -88,3 +88,38 @@ def test_the_frozen_benchmark_gives_the_segments_when_there_is_one(sim_store, si
     assert "of the frozen benchmark" in capsys.readouterr().out.splitlines()[0]
     summary = json.loads((tmp_path / "b" / "summary.json").read_text())
     assert summary["segments"] == [one] and summary["dataset_id"] == "bench-1"
+
+
+def test_the_segment_page_overlays_the_rollouts_on_the_log(sim_store, sim_models, tmp_path,
+                                                           capsys):  # fmt: skip
+    """The browser's segment page carries each rollout of the segment (the rollouts table's
+    simulated and logged speed and gap), and draws them (#rollouts)."""
+    import re
+
+    import httpx
+
+    from serving.app import create_app
+    from serving.settings import Settings
+    from tests.helpers.serving_server import serving
+
+    assert main([*_argv(sim_store, sim_models, tmp_path), "--model", "idm"]) == 0
+    capsys.readouterr()
+    want = catalog.query(
+        sim_store, "SELECT segment, event, list(gap_m ORDER BY step) AS gap, "
+        "list(logged_speed_mps ORDER BY step) AS logged FROM rollouts WHERE model = 'idm' "
+        "GROUP BY ALL ORDER BY event",
+    ).to_pylist()  # fmt: skip
+    seg = want[0]["segment"]
+    app = create_app(Settings(store=sim_store, models_dir=sim_models,
+                              cache_dir=str(tmp_path / "cache")))  # fmt: skip
+    with serving(app) as url:
+        html = httpx.get(f"{url}/segments/{seg}", timeout=120).text
+    m = re.search(r'<script id="segment-data" type="application/json">(.*?)</script>', html, re.S)
+    data = json.loads(m.group(1))
+    mine = [r for r in data["rollouts"] if r["model"] == "idm:v0001"]
+    expected = [w for w in want if w["segment"] == seg]
+    assert [r["event"] for r in mine] == [w["event"] for w in expected]
+    for r, w in zip(mine, expected, strict=True):
+        assert r["gap_m"] == pytest.approx(w["gap"]) and r["logged_speed_mps"] == w["logged"]
+        assert r["frame_index"] == sorted(r["frame_index"])
+    assert 'id="rollouts"' in html and "Closed-loop rollouts" in html
