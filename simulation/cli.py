@@ -56,6 +56,7 @@ def _models(args: argparse.Namespace):
     """The registry's entries of ``--model``, loaded as the server loads them; UsageError for
     one that is unknown, malformed, not servable (a paper-recipe model) or reads cameras."""
     from serving.predictor import NotServable, load_predictor
+    from simulation.replay import TARGET
     from training.registry import BadReference, NotRegistered, Registry
 
     if not os.path.isdir(args.models_dir):
@@ -74,6 +75,11 @@ def _models(args: argparse.Namespace):
                 "follower away from where the logged camera saw the scene, so the logged "
                 "image would show another gap than the simulated one; simulate a model "
                 "without cameras"
+            )
+        if TARGET not in p.targets:
+            raise UsageError(
+                f"{entry.ref} predicts {list(p.targets)}, not {TARGET}: the "
+                "replay drives the follower with its longitudinal acceleration"
             )
         if any(f"{q.name}:{q.version}" == entry.ref for q in out):
             raise UsageError(f"{entry.ref} is named twice; name each model once")

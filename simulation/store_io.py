@@ -11,7 +11,7 @@ import pyarrow as pa
 from feature_store import catalog, schema
 from feature_store import store as fstore
 from feature_store.views import ident, literal
-from simulation.events import Event, dropouts, find_events
+from simulation.events import dropouts, find_events
 from simulation.replay import LOGGED_COLUMNS, EventData, Rollout
 
 LOCK_WAIT_S = 60.0  # how long a rollouts write waits for an ETL holding the store
@@ -105,6 +105,3 @@ def write_rollouts(store: str, rows: pa.Table, model: str, version: str, dataset
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.5)
-
-
-__all__ = ["Event", "load_events", "rollout_rows", "write_rollouts"]

@@ -248,7 +248,10 @@ def test_a_cycle_reuses_and_commits_across_names_of_the_store(place, monkeypatch
 
 
 REGISTRY_VERBS = {"train": [], "evaluate": [], "report": [], "models": ["list"],
-                  "serve": [], "visualize": [], "retrain": [], "schedule": []}  # fmt: skip
+                  "serve": [], "visualize": [], "retrain": [], "schedule": [],
+                  "simulate": []}  # fmt: skip
+# What a verb needs besides the flag under test to parse at all.
+REQUIRED = {"visualize": ["--segment", "s"], "simulate": ["--model", "m"]}
 
 
 def _registry_flag(parser: argparse.ArgumentParser, path: list[str]) -> argparse.Action:
@@ -265,7 +268,7 @@ def test_every_verb_that_names_the_registry_takes_models():
     only as an abbreviation argparse allows; visualize took neither.)"""
     for verb, sub in REGISTRY_VERBS.items():
         parser = build_parser(verb)
-        more = ["--segment", "s"] if verb == "visualize" else []
+        more = REQUIRED.get(verb, [])
         assert _registry_flag(parser, [verb, *sub]).option_strings == ["--models", "--models-dir"]
         assert parser.parse_args([verb, *sub, "--models", "M", *more]).models_dir == "M", verb
         assert parser.parse_args([verb, *sub, "--models-dir", "N", *more]).models_dir == "N"
@@ -275,7 +278,7 @@ def test_every_verb_that_names_the_registry_takes_models():
 
 
 DATASETS_VERBS = {"dataset": [["build"], ["list"]], "train": [[]], "evaluate": [[]],
-                  "retrain": [[]], "schedule": [[]]}  # fmt: skip
+                  "retrain": [[]], "schedule": [[]], "simulate": [[]]}  # fmt: skip
 
 
 def test_every_verb_that_names_the_datasets_folder_takes_datasets():
@@ -293,5 +296,5 @@ def test_every_verb_that_names_the_datasets_folder_takes_datasets():
             assert flag.option_strings[:2] == ["--datasets", "--datasets-dir"], (verb, sub)
             old = "--out" if verb == "dataset" else "--datasets-dir"
             for spelling in ("--datasets", old):
-                args = parser.parse_args([verb, *sub, spelling, "D"])
+                args = parser.parse_args([verb, *sub, spelling, "D", *REQUIRED.get(verb, [])])
                 assert args.datasets_dir == "D", (verb, sub, spelling)
