@@ -32,6 +32,8 @@ def run(argv, capsys):
         ("models", ["models", "list", "--models", "{missing}"]),
         ("train", ["train", "--store", "{missing}"]),
         ("etl", ["etl", "--input", "{missing}/*.tar", "--store", "{missing}"]),
+        ("simulate", ["simulate", "--model", "idm", "--store", "{missing}"]),
+        ("simulate", ["simulate", "--model", "idm", "--store", ".", "--models", "{missing}"]),
     ],
 )
 def test_a_users_mistake_is_one_line_in_the_one_form_and_exit_2(verb, argv, tmp_path, capsys):
