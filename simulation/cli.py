@@ -4,7 +4,8 @@ Each ``--model`` drives the follower of every event (simulation/replay.py); the 
 how many events and seconds it found, then one row per model with 95 % event-bootstrap
 intervals and the paired differences between the models (an order stated only where the
 interval excludes zero). The rollouts go into the store's ``rollouts`` table (one file per
-model version and dataset), the per-event figures and the summary into ``--out``.
+model version and dataset); the per-event figures, the summary and the plots
+(simulation/figures.py) into ``--out``.
 """
 
 from __future__ import annotations
@@ -110,6 +111,7 @@ def _segments(args: argparse.Namespace, registry, first) -> tuple[str, list[str]
 
 def run(args: argparse.Namespace) -> int:
     from simulation import metrics as m
+    from simulation.figures import write_figures
     from simulation.replay import replay
     from simulation.store_io import load_events, rollout_rows, write_rollouts
 
@@ -133,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
           f"of {len(segments)} test segments of {origin}")  # fmt: skip
     w = m.draws(len(events))
     per_model: dict[str, list[m.EventMetrics]] = {}
+    rollouts = {}
     summaries: list[m.Summary] = []
     os.makedirs(args.out, exist_ok=True)
     rows_out: list[dict[str, Any]] = []
@@ -142,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
         result = replay(p, events, args.ego_front_m, start=history)
         ev = [m.event_metrics(r) for r in result.rollouts]
         per_model[label] = ev
+        rollouts[label] = result.rollouts
         summaries.append(m.summarise(label, ev, w))
         for i, (r, e) in enumerate(zip(result.rollouts, ev, strict=True)):
             rows_out.append({"model": label, "event": i, "segment": r.event.segment,
@@ -187,6 +191,7 @@ def run(args: argparse.Namespace) -> int:
         "models": {s.label: _summary_json(s) for s in summaries},
         "pairs": pairs,
     }
+    write_figures(rollouts, args.out)
     with open(os.path.join(args.out, "summary.json"), "w") as f:
         json.dump(_finite(summary), f, indent=1, allow_nan=False)
     return 0

@@ -45,6 +45,8 @@ def test_simulate_prints_the_table_and_writes_the_rollouts(sim_store, sim_models
     assert all(r["events"] == n and r["s0"] == 0 and r["leader_m"] < 1e-9 for r in rows)
     cols = catalog.query(sim_store, "SELECT * FROM rollouts LIMIT 1").column_names
     assert sorted(cols) == sorted(schema.ROLLOUTS.names)
+    for name in ("gap.png", "spacing_error.png", "ttc.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     events_csv = (tmp_path / "events.csv").read_text().splitlines()
     assert len(events_csv) == 1 + n * len(MODELS)
 

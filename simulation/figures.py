@@ -1,0 +1,96 @@
+"""The replay's figures, written into ``drivecast simulate --out`` (PNG, matplotlib Agg):
+
+- ``gap.png``: simulated bumper-to-bumper gap against the logged one over time, one panel per
+  event for the first ``N_EVENTS`` events, one line per model;
+- ``spacing_error.png``: simulated minus logged gap against time since the follower's start,
+  every event, one colour per model (how the error compounds);
+- ``ttc.png``: histogram of the steps' time-to-collision under ``TTC_MAX_S`` per model and for
+  the log, the 1.5 s threshold marked.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from simulation.metrics import TTC_THRESHOLD_S, ttc_s
+from simulation.replay import Rollout
+
+N_EVENTS = 4
+TTC_MAX_S = 10.0
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _time_s(r: Rollout) -> np.ndarray:
+    return (r.timestamp_micros - r.timestamp_micros[0]) * 1e-6
+
+
+def write_figures(by_model: dict[str, list[Rollout]], out_dir: str) -> list[str]:
+    """The three figures of ``by_model`` (label → rollouts, the same events in the same order
+    for every model) into ``out_dir``; their paths."""
+    plt = _plt()
+    labels = list(by_model)
+    first = by_model[labels[0]]
+    paths = []
+
+    n = min(N_EVENTS, len(first))
+    fig, axes = plt.subplots(n, 1, figsize=(8, 2.4 * n), squeeze=False)
+    for i, ax in enumerate(axes[:, 0]):
+        r0 = max((by_model[label][i] for label in labels), key=lambda r: r.steps)
+        ax.plot(_time_s(r0), r0.logged_gap_m, color="black", lw=1.5, label="log")
+        for label in labels:
+            r = by_model[label][i]
+            ax.plot(_time_s(r), r.gap_m, lw=1.2, label=label)
+        ax.axhline(0, color="red", lw=0.8)
+        ax.set_ylabel("gap (m)")
+        ax.set_title(f"event {i}: {r0.event.segment[:24]}…", fontsize=9)
+    axes[-1, 0].set_xlabel("time since the follower's start (s)")
+    axes[0, 0].legend(fontsize=8, ncol=len(labels) + 1)
+    paths.append(_save(fig, out_dir, "gap.png"))
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for k, label in enumerate(labels):
+        colour = f"C{k}"
+        for j, r in enumerate(by_model[label]):
+            ax.plot(_time_s(r), r.gap_m - r.logged_gap_m, color=colour, lw=0.8, alpha=0.7,
+                    label=label if j == 0 else None)  # fmt: skip
+    ax.axhline(0, color="black", lw=0.8)
+    ax.set_xlabel("time since the follower's start (s)")
+    ax.set_ylabel("simulated - logged gap (m)")
+    ax.legend(fontsize=8)
+    paths.append(_save(fig, out_dir, "spacing_error.png"))
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    bins = np.linspace(0, TTC_MAX_S, 41)
+    # The log over each event's longest rollout (a collision or a failure cuts one short).
+    longest = [max(rs, key=lambda r: r.steps) for rs in zip(*by_model.values(), strict=True)]
+    log = np.concatenate([ttc_s(r.logged_gap_m[1:], r.logged_speed_mps[1:],
+                                r.leader_speed_mps[1:]) for r in longest])  # fmt: skip
+    ax.hist(log[log < TTC_MAX_S], bins=bins, histtype="step", color="black", lw=1.5, label="log")
+    for label in labels:
+        ttc = np.concatenate([ttc_s(r.gap_m[1:], r.speed_mps[1:], r.leader_speed_mps[1:])
+                              for r in by_model[label]])  # fmt: skip
+        ax.hist(ttc[ttc < TTC_MAX_S], bins=bins, histtype="step", lw=1.2, label=label)
+    ax.axvline(TTC_THRESHOLD_S, color="red", lw=0.8)
+    ax.set_xlabel(f"time-to-collision while closing (s, under {TTC_MAX_S:g})")
+    ax.set_ylabel("steps")
+    ax.legend(fontsize=8)
+    paths.append(_save(fig, out_dir, "ttc.png"))
+    return paths
+
+
+def _save(fig, out_dir: str, name: str) -> str:
+    path = os.path.join(out_dir, name)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    _plt().close(fig)
+    return path
