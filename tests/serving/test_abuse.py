@@ -27,7 +27,9 @@ from serving.app import build_state
 from serving.sessions import SessionStore
 
 pytestmark = pytest.mark.slow
-LOAD = os.path.join(os.path.dirname(os.path.dirname(__file__)), "helpers", "sql_load.py")
+# The load generator of the abuse benchmark, run as its own process (its own interpreter lock).
+LOAD = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(__file__))), "benchmarks",
+                    "abuse.py")  # fmt: skip
 # The store's bound on timestamps: the epoch to 2**53 us (pipelines/waymo/records.py).
 STORE_MAX_MICROS = 2**53
 
@@ -270,7 +272,7 @@ def test_heavy_sql_load_leaves_predictions_pages_and_health_responsive(world, go
     body = {"instances": [good] * 17}
     with running(settings) as url, httpx.Client(base_url=url, timeout=60) as c:
         c.get("/sql", params={"q": "SELECT 1", "format": "json"})
-        load = subprocess.Popen([sys.executable, LOAD, url, "45", "9", heavy],
+        load = subprocess.Popen([sys.executable, LOAD, "--load", url, "45", "9", heavy],
                                 stdout=subprocess.PIPE, text=True)  # fmt: skip
         try:
             time.sleep(2.0)
