@@ -42,6 +42,25 @@ def local(path: str) -> str:
     return path[len("file://") :] if path.startswith("file://") else path
 
 
+def local_output(path: str) -> str:
+    """``path`` (``file://`` dropped) for a verb that writes local files only (a report, a
+    video, figures, a synthetic world); ValueError for a URL, which is never taken for a local
+    folder named ``s3:``."""
+    if is_remote(path):
+        raise ValueError(f"{path} names object storage: this writes local files (name a folder)")
+    return local(path)
+
+
+def local_output_arg(text: str) -> str:
+    """argparse ``type`` of such a path: ``local_output``, its refusal one line (exit 2)."""
+    import argparse
+
+    try:
+        return local_output(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def protocol(path: str) -> str:
     return path.split(SCHEME, 1)[0]
 

@@ -33,6 +33,7 @@ from matplotlib.figure import Figure
 
 from drivecast.errors import UsageError
 from feature_store import catalog, fsio
+from feature_store.fsio import local_output_arg
 from serving.video import VideoError, VideoWriter, contact_sheet, write_png
 from training.cli import MODELS_FLAGS, models_root
 from training.registry import (
@@ -430,8 +431,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
         *MODELS_FLAGS, dest="models_dir", metavar="DIR", default=DEFAULT_ROOT, type=models_root,
         help="model registry, where --model is looked up (default: %(default)s)",
     )  # fmt: skip
-    parser.add_argument("--out", help="the video: FILE.mp4 (H.264) or FILE.webm (VP8)")
-    parser.add_argument("--png", help="also (or only) a contact sheet of 12 frames: FILE.png")
+    parser.add_argument("--out", type=local_output_arg,
+                        help="the video: FILE.mp4 (H.264) or FILE.webm (VP8)")  # fmt: skip
+    parser.add_argument("--png", type=local_output_arg,
+                        help="also (or only) a contact sheet of 12 frames: FILE.png")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:

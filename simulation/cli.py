@@ -18,6 +18,7 @@ import os
 from typing import Any
 
 from drivecast.errors import UsageError
+from feature_store.fsio import local_output_arg
 from simulation.events import DEFAULT_MIN_EVENT_S, MAX_GAP_M
 from training.cli import DATASETS_FLAGS, MODELS_FLAGS
 
@@ -47,8 +48,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="the follower's front bumper ahead of its vehicle-frame origin, which "
              "front_gap_m is measured from (default: %(default)s, the synthetic world's ego; "
              "give the real car's for Waymo logs)")  # fmt: skip
-    add("--out", default=DEFAULT_OUT, help="folder of the summary and per-event figures "
-        "(default: %(default)s)")  # fmt: skip
+    add("--out", default=DEFAULT_OUT, type=local_output_arg,
+        help="folder of the summary and per-event figures (default: %(default)s)")  # fmt: skip
     add("--no-store", action="store_true",
         help="do not write the rollouts table (default: write it)")  # fmt: skip
 

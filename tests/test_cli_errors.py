@@ -147,3 +147,25 @@ def test_a_registry_on_object_storage_in_a_config_file_is_refused(tmp_path, caps
     code, _, err = run(["train", "--config", str(config)], capsys)
     assert code == 2 and "s3://nobucket/reg names object storage" in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["train.yaml"]
+
+
+LOCAL_OUTPUT_VERBS = [
+    ["report", "--out", "{url}"],
+    ["visualize", "--segment", "s", "--out", "{url}/x.mp4"],
+    ["visualize", "--segment", "s", "--png", "{url}/x.png"],
+    ["simulate", "--model", "persist", "--out", "{url}"],
+    ["synth", "--out", "{url}"],
+]
+
+
+@pytest.mark.parametrize("argv", LOCAL_OUTPUT_VERBS, ids=lambda a: " ".join(a[:1] + a[-2:-1]))
+def test_a_url_for_local_output_is_refused_not_made_a_local_folder(argv, tmp_path, capsys,
+                                                                    monkeypatch):  # fmt: skip
+    """``report --out s3://b/rep`` wrote its figures into a local folder ./s3:/b/rep, and
+    ``synth --out s3://b/w`` made ./s3:/b/w before failing: what writes local files refuses a
+    URL (one line, exit 2) and never takes it for a folder."""
+    monkeypatch.chdir(tmp_path)
+    url = "s3://bucket/out"
+    code, out, err = run([a.format(url=url) for a in argv], capsys)
+    assert code == 2 and err.count("\n") == 1 and "names object storage" in err, err
+    assert list(tmp_path.iterdir()) == []

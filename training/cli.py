@@ -23,6 +23,7 @@ from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 from drivecast.errors import RunFailed, UsageError, positive_int
+from feature_store.fsio import local_output_arg
 
 VERBS = ("train", "evaluate", "report", "models")
 DEFAULT_STORE, DEFAULT_MODELS = "data/store", "data/models"
@@ -237,7 +238,10 @@ def _configure_report(parser: argparse.ArgumentParser) -> None:
     )
     _models_flag(parser)
     parser.add_argument(
-        "--out", default="data/reports", help="report folder (default: %(default)s)"
+        "--out",
+        default="data/reports",
+        type=local_output_arg,
+        help="report folder (default: %(default)s)",
     )
     parser.add_argument(
         "--dataset",

@@ -6,10 +6,13 @@ import argparse
 import sys
 
 from drivecast.errors import UsageError, positive_int
+from feature_store.fsio import local_output_arg
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", required=True, help="directory to write into")
+    parser.add_argument(
+        "--out", required=True, type=local_output_arg, help="directory to write into"
+    )
     parser.add_argument("--tars", type=positive_int, default=1, help="tars per split (default 1)")
     parser.add_argument(
         "--segments-per-tar", type=positive_int, default=2, help="segments in each tar (default 2)"
