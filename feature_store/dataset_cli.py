@@ -21,8 +21,9 @@ from feature_store.recipes import DATASET_SPLITS, DEFAULT_RECIPE, RECIPES
 from feature_store.schema import FRAMES
 
 DEFAULT_STORE = "data/store"  # the ETL config's default store
-# The datasets folder's flag, as train and evaluate spell it; --out was its name here.
-DATASETS_FLAGS = ("--datasets", "--datasets-dir", "--out")
+# The datasets folder's flag on every verb that reads or writes datasets; --datasets-dir is
+# its older name (and --out on dataset build and list).
+DATASETS_FLAGS = ("--datasets", "--datasets-dir")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -40,16 +41,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
     build.add_argument(
         "--stride", type=positive_int, help="frames between window starts (recipe: 1)"
     )
-    _datasets_flag(build)
+    datasets_flag(build, "--out")
     build.add_argument("--force", action="store_true", help="rebuild even if already built")
     ls = sub.add_parser("list", help="list the built datasets")
     ls.add_argument("--store", default=DEFAULT_STORE, help="store root (default: %(default)s)")
-    _datasets_flag(ls)
+    datasets_flag(ls, "--out")
 
 
-def _datasets_flag(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
-                        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
+def datasets_flag(parser: argparse.ArgumentParser, *older: str) -> None:
+    """The datasets folder's flag (DATASETS_FLAGS, and a verb's ``older`` spellings)."""
+    parser.add_argument(
+        *DATASETS_FLAGS, *older, dest="datasets_dir", metavar="DIR", default=None,
+        help="folder of dataset folders (default: STORE/datasets)",
+    )  # fmt: skip
 
 
 def _counts(counts: dict[str, int]) -> str:

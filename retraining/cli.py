@@ -19,13 +19,11 @@ from typing import Any
 from drivecast.errors import CommandError, RunFailed, positive_int
 from retraining.config import DEFAULT_CHALLENGERS
 from training.cli import (
-    DATASETS_FLAGS,
-    MODELS_FLAGS,
     UserError,
     bind_verb,
     config_errors,
     dispatch,
-    models_root,
+    models_flag,
 )
 
 VERBS = ("retrain", "schedule", "runs")
@@ -50,15 +48,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def _cycle_flags(parser: argparse.ArgumentParser) -> None:
+    from feature_store.dataset_cli import datasets_flag
+
     add = parser.add_argument
     add("--config", default=None, help="YAML file of cycle settings (flags win)")
     add("--input", action="append", default=None, metavar="GLOB",
         help="tars, tfrecords, folders or globs (repeatable)")  # fmt: skip
     add("--store", default=None, help="feature store (default data/store)")
-    add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None, type=models_root,
-        help="model registry (default data/models)")  # fmt: skip
-    add(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
-        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
+    models_flag(parser)
+    datasets_flag(parser)
     add("--recipe", default=None,
         help="the challengers' recipe (default: the champion's, else corrected)")  # fmt: skip
     _, *rest = DEFAULT_CHALLENGERS

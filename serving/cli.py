@@ -18,13 +18,10 @@ TOKEN_VARIABLE = "DRIVECAST_TOKEN"
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from training.cli import MODELS_FLAGS, models_root
+    from training.cli import models_flag
 
     parser.add_argument("--store", default=None, help="feature store (default data/store)")
-    parser.add_argument(
-        *MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None, type=models_root,
-        help="model registry (default data/models)",
-    )  # fmt: skip
+    models_flag(parser)
     parser.add_argument(
         "--model", action="append", default=None, metavar="NAME[:VERSION]|champion",
         help="what to serve (repeat to serve several); default champion, which follows the "

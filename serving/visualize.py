@@ -35,7 +35,7 @@ from drivecast.errors import UsageError
 from feature_store import catalog, fsio
 from feature_store.fsio import local_output_arg
 from serving.video import VideoError, VideoWriter, contact_sheet, write_png
-from training.cli import MODELS_FLAGS, models_root
+from training.cli import models_flag
 from training.registry import (
     CHAMPION,
     DEFAULT_ROOT,
@@ -427,10 +427,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         "model with predictions for the segment)")  # fmt: skip
     parser.add_argument("--camera", default="FRONT", help="camera (default: %(default)s)")
     parser.add_argument("--store", default=DEFAULT_STORE, help="store root (default: %(default)s)")
-    parser.add_argument(
-        *MODELS_FLAGS, dest="models_dir", metavar="DIR", default=DEFAULT_ROOT, type=models_root,
-        help="model registry, where --model is looked up (default: %(default)s)",
-    )  # fmt: skip
+    models_flag(
+        parser, DEFAULT_ROOT, "model registry, where --model is looked up (default: %(default)s)"
+    )
     parser.add_argument("--out", type=local_output_arg,
                         help="the video: FILE.mp4 (H.264) or FILE.webm (VP8)")  # fmt: skip
     parser.add_argument("--png", type=local_output_arg,

@@ -20,7 +20,7 @@ from typing import Any
 from drivecast.errors import UsageError
 from feature_store.fsio import local_output_arg
 from simulation.events import DEFAULT_MIN_EVENT_S, MAX_GAP_M
-from training.cli import DATASETS_FLAGS, MODELS_FLAGS
+from training.cli import models_flag
 
 DEFAULT_STORE = os.path.join("data", "store")
 DEFAULT_MODELS = os.path.join("data", "models")
@@ -30,14 +30,14 @@ DEFAULT_EGO_FRONT_M = 2.6
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    from feature_store.dataset_cli import datasets_flag
+
     add = parser.add_argument
     add("--model", action="append", required=True, metavar="NAME[:VERSION]|champion",
         help="a registered model to drive the follower (repeatable; no default)")  # fmt: skip
     add("--store", default=DEFAULT_STORE, help="feature store (default: %(default)s)")
-    add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=DEFAULT_MODELS,
-        help="model registry (default: %(default)s)")  # fmt: skip
-    add(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
-        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
+    models_flag(parser, DEFAULT_MODELS)
+    datasets_flag(parser)
     add("--dataset", default=None, metavar="ID",
         help="the dataset whose test segments give the events (default: the retraining's "
              "frozen benchmark when one exists, else the first model's own dataset)")  # fmt: skip

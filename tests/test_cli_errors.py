@@ -125,6 +125,7 @@ REGISTRY_VERBS = [
     ["serve"],
     ["visualize", "--segment", "s", "--out", "x.mp4"],
     ["retrain", "--input", "x/*.tar"],
+    ["simulate", "--model", "persist"],
 ]
 
 

@@ -41,9 +41,14 @@ def models_root(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-# The datasets folder's flag on every verb that reads or writes datasets (dataset build and
-# list take --out too, their older name); --datasets-dir is its older name here.
-DATASETS_FLAGS = ("--datasets", "--datasets-dir")
+def models_flag(
+    parser: argparse.ArgumentParser,
+    default: str | None = None,
+    help: str = f"model registry (default: {DEFAULT_MODELS})",
+) -> None:
+    """The registry's flag (MODELS_FLAGS), a local folder (``models_root``), on every verb."""
+    parser.add_argument(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=default,
+                        type=models_root, help=help)  # fmt: skip
 
 
 # A mistake of the command line or of the data it names: drivecast/cli.py prints it as one
@@ -109,6 +114,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def _configure_train(parser: argparse.ArgumentParser) -> None:
+    from feature_store.dataset_cli import datasets_flag
     from feature_store.recipes import RECIPES
     from pipelines.embedding.ids import DEFAULT_EMBEDDING_MODEL, FEATURE_DIMS
     from training.config import DEFAULT_WEIGHTS, TrainingConfig
@@ -123,10 +129,8 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     add = parser.add_argument
     add("--config", default=None, help="YAML file of training settings (flags win)")
     add("--store", default=None, help=f"feature store folder (default: {d['store']})")
-    add(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=None, type=models_root,
-        help=f"model registry (default: {d['models_dir']})")  # fmt: skip
-    add(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
-        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
+    models_flag(parser, help=f"model registry (default: {d['models_dir']})")
+    datasets_flag(parser)
     add("--recipe", default=None, choices=sorted(RECIPES), help=f"default: {d['recipe']}")
     add(
         "--model",
@@ -207,6 +211,8 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
 
 
 def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
+    from feature_store.dataset_cli import datasets_flag
+
     parser.description = (
         "Evaluate registered versions on the test split of their own or another compatible "
         "dataset; the predictions go into the store's predictions table."
@@ -227,8 +233,7 @@ def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
         metavar="ID",
         help="a built dataset of the same recipe (default: the model's own)",
     )
-    parser.add_argument(*DATASETS_FLAGS, dest="datasets_dir", metavar="DIR", default=None,
-                        help="folder of dataset folders (default: STORE/datasets)")  # fmt: skip
+    datasets_flag(parser)
 
 
 def _configure_report(parser: argparse.ArgumentParser) -> None:
@@ -282,8 +287,7 @@ def _configure_models(parser: argparse.ArgumentParser) -> None:
 
 
 def _models_flag(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=DEFAULT_MODELS,
-                        type=models_root, help="model registry (default: %(default)s)")  # fmt: skip
+    models_flag(parser, DEFAULT_MODELS)
 
 
 def run(args: argparse.Namespace) -> int:
