@@ -22,7 +22,7 @@ import sys
 from typing import TextIO
 
 from drivecast.errors import UsageError, count
-from feature_store import catalog
+from feature_store import catalog, fsio
 from feature_store.sql_format import FORMATS, MAX_ROWS, MAX_WIDTH, Settings
 from feature_store.sql_shell import QUERY_ERROR, Shell, run_statements
 
@@ -52,14 +52,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def store_problem(store_dir: str) -> str | None:
-    """Why ``store_dir`` cannot be queried (one line), or None when it can."""
-    from feature_store.fsio import store_problem
-
-    problem = store_problem(store_dir)
-    return problem
-
-
 def empty_store_note(store_dir: str) -> str | None:
     """A one-line note when the folder ``store_dir`` holds no Parquet file at all (every view
     is empty: an ETL never ran there, or failed before its first segment), else None. The
@@ -78,7 +70,7 @@ def empty_store_note(store_dir: str) -> str | None:
 def run(args: argparse.Namespace) -> int:
     """Run the query (or the interactive session); 0 on success, 2 on a refused or failed
     statement or a store that is not there."""
-    problem = store_problem(args.store)
+    problem = fsio.store_problem(args.store)
     if problem:
         raise UsageError(problem)
     note = empty_store_note(args.store)

@@ -16,10 +16,9 @@ import signal
 import sys
 from typing import Any
 
-from drivecast.errors import CommandError, RunFailed, positive_int
+from drivecast.errors import CommandError, RunFailed, UsageError, positive_int
 from retraining.config import DEFAULT_CHALLENGERS
 from training.cli import (
-    UserError,
     bind_verb,
     config_errors,
     dispatch,
@@ -88,7 +87,7 @@ def _configure_runs(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace):
-    """The CycleConfig of ``--config`` and the flags; UserError naming a bad field."""
+    """The CycleConfig of ``--config`` and the flags; UsageError naming a bad field."""
     from drivecast.config import load_config
     from retraining.config import CycleConfig
 
@@ -129,15 +128,15 @@ def _check_inputs(cfg, exist: bool = False) -> None:
     from pipelines.waymo.sources import MissingFilesystemError, check_inputs
 
     if not cfg.input:
-        raise UserError("name the inputs: --input GLOB (or input: in --config)")
+        raise UsageError("name the inputs: --input GLOB (or input: in --config)")
     problem = store_problem(cfg.store, create=True)  # the cycle's ETL makes a missing one
     if problem:
-        raise UserError(problem)
+        raise UsageError(problem)
     if exist:
         try:
             check_inputs(cfg.input)
         except (FileNotFoundError, MissingFilesystemError) as exc:
-            raise UserError(f"--input {exc}") from None
+            raise UsageError(f"--input {exc}") from None
 
 
 def _check_challengers(cfg) -> None:
@@ -148,7 +147,7 @@ def _check_challengers(cfg) -> None:
         try:
             Registry(cfg.models_dir).resolve(CHAMPION)
         except NotRegistered as exc:
-            raise UserError(f"--challengers: {exc}") from None
+            raise UsageError(f"--challengers: {exc}") from None
 
 
 def _retrain(args: argparse.Namespace) -> int:
@@ -186,7 +185,7 @@ def _schedule(args: argparse.Namespace) -> int:
     _check_inputs(cfg)
     _check_challengers(cfg)
     if cfg.schedule.cron is None and not cfg.schedule.on_new_data:
-        raise UserError("nothing to schedule: give --cron or --on-new-data")
+        raise UsageError("nothing to schedule: give --cron or --on-new-data")
     from retraining.schedule import serve_schedule
 
     return serve_schedule(cfg)
@@ -213,7 +212,7 @@ def _runs(args: argparse.Namespace) -> int:
 
     problem = store_problem(args.store)
     if problem:
-        raise UserError(problem)
+        raise UsageError(problem)
     runs = read_runs(args.store)
     if args.action == "list":
         if not runs:
@@ -224,7 +223,7 @@ def _runs(args: argparse.Namespace) -> int:
     want = args.run_id
     found = runs[-1:] if want == "last" else [r for r in runs if r.run_id.startswith(want)]
     if len(found) != 1:
-        raise UserError(f"{'no' if not found else 'more than one'} run matches {want!r} in "
+        raise UsageError(f"{'no' if not found else 'more than one'} run matches {want!r} in "
                         f"{args.store}")  # fmt: skip
     print(json.dumps(_shown(found[0]), indent=2, default=float))
     return 0

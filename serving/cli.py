@@ -110,8 +110,8 @@ def run(args: argparse.Namespace) -> int:
 
     from serving import protocols
     from serving.app import build_state, create_app
-    from serving.predictor import NotServable
     from training.registry import NotRegistered
+    from training.servable import NotServable
 
     try:
         state = build_state(settings)

@@ -18,9 +18,10 @@ import threading
 from dataclasses import dataclass, field
 
 from serving.metrics import Metrics
-from serving.predictor import NotServable, Predictor, load_predictor
+from serving.predictor import Predictor, load_predictor
 from serving.resolve import ModelSpec, parse_spec
 from training.registry import CHAMPION, NotRegistered, Registry
+from training.servable import NotServable
 
 log = logging.getLogger("drivecast.serve")
 

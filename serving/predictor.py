@@ -32,7 +32,6 @@ from feature_store.smoothing import centred_moving_average, trailing_moving_aver
 from serving.images import Encode, ImagesUnavailable, camera_encoder
 from training import predictor as trained
 from training.registry import Entry, Registry
-from training.servable import NotServable as NotServable  # the server catches it as its own
 from training.servable import servable_recipe
 
 

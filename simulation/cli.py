@@ -57,9 +57,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def _models(args: argparse.Namespace):
     """The registry's entries of ``--model``, loaded as the server loads them; UsageError for
     one that is unknown, malformed, not servable (a paper-recipe model) or reads cameras."""
-    from serving.predictor import NotServable, load_predictor
+    from serving.predictor import load_predictor
     from simulation.replay import TARGET
     from training.registry import BadReference, NotRegistered, Registry
+    from training.servable import NotServable
 
     if not os.path.isdir(args.models_dir):
         raise UsageError(f"no model registry at {args.models_dir} (train with drivecast train)")

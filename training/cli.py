@@ -9,7 +9,7 @@ The dispatcher (drivecast/cli.py) imports this one module for all four verbs and
 models, embedding models) and ``--help`` shows each default. A user's mistake (no store, an
 empty store, a bad value, a model or dataset that does not exist) is one line on stderr and
 exit status 2; a fit that diverges is exit status 1. The retraining verbs (retraining/cli.py)
-share this module's ``dispatch``, ``bind_verb``, ``config_errors`` and ``UserError``.
+share this module's ``dispatch``, ``bind_verb``, ``config_errors`` and ``UsageError``.
 """
 
 from __future__ import annotations
@@ -51,11 +51,6 @@ def models_flag(
                         type=models_root, help=help)  # fmt: skip
 
 
-# A mistake of the command line or of the data it names: drivecast/cli.py prints it as one
-# line, ``drivecast VERB: message``, and exits 2.
-UserError = UsageError
-
-
 def bind_verb(parser: argparse.ArgumentParser, verbs: tuple[str, ...], module: str) -> str:
     """The verb a subparser is for (the last word of its ``prog``), recorded in the parsed
     arguments as ``_verb`` for ``dispatch``; ValueError if ``module`` does not serve it."""
@@ -71,7 +66,7 @@ def dispatch(
 ) -> int:
     """Run ``verbs[args._verb](args)``, the ``drivecast`` logger's progress lines shown (INFO).
 
-    A ``UserError`` propagates: drivecast/cli.py prints it as ``drivecast VERB: message``
+    A ``UsageError`` propagates: drivecast/cli.py prints it as ``drivecast VERB: message``
     and exits 2.
     """
     logger = logging.getLogger("drivecast")
@@ -82,7 +77,7 @@ def dispatch(
 
 @contextlib.contextmanager
 def config_errors(flags: Mapping[str, str] | None = None) -> Iterator[None]:
-    """A config that cannot be built inside becomes a ``UserError`` of one line: the file's
+    """A config that cannot be built inside becomes a ``UsageError`` of one line: the file's
     own problem (``ConfigError``, which names the file), or pydantic's first error as
     ``field: message (got value)``. ``flags`` maps a field set by a flag to the flag's name,
     so that the user reads what they typed (``--model``, not ``models``)."""
@@ -96,11 +91,11 @@ def config_errors(flags: Mapping[str, str] | None = None) -> Iterator[None]:
         err = exc.errors()[0]
         field = ".".join(str(p) for p in err["loc"]) or "config"
         msg = err["msg"].removeprefix("Value error, ")  # pydantic's prefix of a validator's
-        raise UserError(
+        raise UsageError(
             f"{(flags or {}).get(field, field)}: {msg} (got {err['input']!r})"
         ) from None
     except ConfigError as exc:
-        raise UserError(exc) from None
+        raise UsageError(exc) from None
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -302,11 +297,11 @@ def _check_store(store: str, verb: str, frames: bool = True) -> None:
 
     problem = store_problem(store, FRAMES.name if frames else None)
     if problem:
-        raise UserError(problem)
+        raise UsageError(problem)
 
 
 def config_from_args(args: argparse.Namespace):
-    """The TrainingConfig of ``--config`` and the flags; UserError naming a bad field."""
+    """The TrainingConfig of ``--config`` and the flags; UsageError naming a bad field."""
     from drivecast.config import load_config
     from training.config import TrainingConfig
     from training.specs import MODELS
@@ -338,13 +333,13 @@ def config_from_args(args: argparse.Namespace):
 
 def _model_name(models_dir: str, word: str) -> str:
     """A ``--model`` word of ``train`` read by the registry's parser: a name, or ``champion``
-    (the champion's model); UserError for a version or an alias that is not set."""
+    (the champion's model); UsageError for a version or an alias that is not set."""
     from training.registry import NotRegistered, Registry
 
     try:
         return Registry(models_dir).model_name(word)
     except (NotRegistered, ValueError) as exc:
-        raise UserError(f"--model: {exc}") from None
+        raise UsageError(f"--model: {exc}") from None
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -361,7 +356,7 @@ def _train(args: argparse.Namespace) -> int:
     except TrainingDiverged as exc:
         raise RunFailed(exc) from None
     except (ValueError, FileNotFoundError, WeightsUnavailable, StoreBusy) as exc:
-        raise UserError(exc) from None
+        raise UsageError(exc) from None
     if cfg.report_dir and len(session.skipped) < len(cfg.model_names):
         from training.registry import Registry
         from training.report import write_report
@@ -369,7 +364,7 @@ def _train(args: argparse.Namespace) -> int:
         print(write_report(Registry(cfg.models_dir), cfg.report_dir, session.dataset.dataset_id))
     if session.skipped and "all" not in cfg.model:
         # Named models the store cannot feed: the others trained, but the user asked for these.
-        raise UserError(
+        raise UsageError(
             f"could not train {', '.join(session.skipped)}: the store has no images of "
             f"{', '.join(sorted(set().union(*session.skipped.values())))} (see above)"
         )
@@ -388,7 +383,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         if args.model == "all":
             entries = [reg.latest(n) for n in reg.names() if n != CNN_ENCODER]
             if not entries:
-                raise UserError(f"no models in {args.models_dir}: run drivecast train")
+                raise UsageError(f"no models in {args.models_dir}: run drivecast train")
         else:
             entries = [reg.resolve(args.model)]
         for entry in entries:
@@ -401,7 +396,7 @@ def _evaluate(args: argparse.Namespace) -> int:
                 f"{len(set(ev.segment.tolist()))} segments)"
             )
     except (NotRegistered, IncompatibleDataset, FileNotFoundError, ValueError) as exc:
-        raise UserError(exc) from None
+        raise UsageError(exc) from None
     return 0
 
 
@@ -414,7 +409,7 @@ def _report(args: argparse.Namespace) -> int:
     try:
         print(write_report(Registry(args.models_dir), args.out, args.dataset, args.store))
     except (NoModels, ValueError, FileNotFoundError) as exc:
-        raise UserError(exc) from None
+        raise UsageError(exc) from None
     return 0
 
 
@@ -427,11 +422,11 @@ def _models(args: argparse.Namespace) -> int:
             _check_promotable(reg.resolve(args.ref), args.force)
             entry = reg.promote(args.ref, reason=args.reason)
         except (NotRegistered, ValueError) as exc:
-            raise UserError(exc) from None
+            raise UsageError(exc) from None
         print(f"{CHAMPION} -> {entry.ref}")
         return 0
     if not os.path.isdir(args.models_dir):
-        raise UserError(f"no model registry at {args.models_dir} (make one with drivecast train)")
+        raise UsageError(f"no model registry at {args.models_dir} (make one with drivecast train)")
     rows = model_rows(reg)
     if not rows:
         print(f"no models in {args.models_dir}: run drivecast train", file=sys.stderr)

@@ -135,9 +135,9 @@ def test_a_bad_value_in_a_config_file_is_one_line_naming_the_field(verb, tmp_pat
 
 
 def test_a_user_error_with_debug_shows_the_traceback(tmp_path):
-    from training.cli import UserError
+    from drivecast.errors import UsageError
 
-    with pytest.raises(UserError, match="no run matches"):
+    with pytest.raises(UsageError, match="no run matches"):
         main(["--debug", "runs", "show", "nosuch", "--store", str(tmp_path)])
 
 
