@@ -272,22 +272,30 @@ def test_strict_exits_non_zero_on_dead_letters(tmp_path, world_copy):
     assert main([*args, "--strict", "--force"]) == 1
 
 
-@pytest.mark.slow
-def test_killed_run_resumes_to_the_same_store(small_world, tmp_path, etl_store):
-    """Killed while embedding: segments whose embedded previews are not all written are
-    pending (their ledger rows exist), and the rerun makes the store an uninterrupted run's."""
-    reference, _ = etl_store
-    store = tmp_path / "store"
-    cmd = [sys.executable, "-m", "drivecast", "etl", "--input", str(small_world / "*.tar"),
+def _etl_until_embedding(world: Path, store: Path, **popen) -> subprocess.Popen:
+    """``drivecast etl`` of ``world`` (FRONT embedded) in a process of its own, returned once
+    its first embeddings file is written (or it ended, or 240 s passed), to be stopped then."""
+    cmd = [sys.executable, "-m", "drivecast", "etl", "--input", str(world / "*.tar"),
            "--store", str(store), "--cameras", "FRONT", "--embedding-model", "resnet18",
            "--weights", "random", "--batch-size", "8"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(cmd, **popen)
     embeddings = store / "embeddings"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
         if embeddings.is_dir() and any(embeddings.rglob("*.parquet")):
             break
         time.sleep(0.02)
+    return proc
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_to_the_same_store(small_world, tmp_path, etl_store):
+    """Killed while embedding: segments whose embedded previews are not all written are
+    pending (their ledger rows exist), and the rerun makes the store an uninterrupted run's."""
+    reference, _ = etl_store
+    store = tmp_path / "store"
+    proc = _etl_until_embedding(small_world, store, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)  # fmt: skip
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     cfg = config([small_world / "*.tar"], store)
@@ -474,18 +482,9 @@ def test_ctrl_c_while_embedding_is_one_line_and_130_and_the_rerun_resumes(
     command then finishes the store as an uninterrupted run would have."""
     reference, _ = etl_store
     store = tmp_path / "store"
-    cmd = [sys.executable, "-m", "drivecast", "etl", "--input", str(small_world / "*.tar"),
-           "--store", str(store), "--cameras", "FRONT", "--embedding-model", "resnet18",
-           "--weights", "random", "--batch-size", "8"]  # fmt: skip
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[2]))
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=env)  # fmt: skip
-    embeddings = store / "embeddings"
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        if embeddings.is_dir() and any(embeddings.rglob("*.parquet")):
-            break
-        time.sleep(0.02)
+    proc = _etl_until_embedding(small_world, store, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, env=env)  # fmt: skip
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     cfg = config([small_world / "*.tar"], store)
