@@ -112,6 +112,7 @@ def _segments(args: argparse.Namespace, registry, first) -> tuple[str, list[str]
 
 
 def run(args: argparse.Namespace) -> int:
+    from feature_store import fsio
     from simulation import metrics as m
     from simulation.figures import write_figures
     from simulation.replay import replay
@@ -119,8 +120,9 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.min_event_s > 0:
         raise UsageError(f"--min-event-s must be above 0, not {args.min_event_s:g}")
-    if not os.path.isdir(args.store):
-        raise UsageError(f"no feature store at {args.store} (run drivecast etl first)")
+    problem = fsio.store_problem(args.store, local_only=True)
+    if problem:
+        raise UsageError(problem)
     registry, models = _models(args)
     dataset_id, segments, origin = _segments(args, registry, models[0])
     inputs = sorted({c for p in models for c in p.inputs})

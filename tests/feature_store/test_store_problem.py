@@ -20,6 +20,7 @@ VERBS = {
     "serve": ["serve", "--port", "0"],
     "visualize": ["visualize", "--segment", "s", "--out", "x.mp4"],
     "retrain": ["retrain", "--input", "none/*.tar", "--quick"],
+    "simulate": ["simulate", "--model", "idm"],
 }
 MAKES_ITS_STORE = {"retrain"}  # a missing store is made by the cycle's ETL
 
