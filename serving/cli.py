@@ -95,13 +95,14 @@ def run(args: argparse.Namespace) -> int:
     except (ValidationError, ValueError) as exc:
         raise UsageError(_first_line(exc)) from None
     from feature_store.fsio import store_problem
+    from training.registry import registry_problem
 
     problem = store_problem(settings.store, local_only=True) or _port_problem(settings)
     if problem:
         raise UsageError(problem)
-    if not os.path.isdir(settings.models_dir):
-        raise UsageError(f"no model registry at {settings.models_dir} (make one with "
-                         "drivecast train)")  # fmt: skip
+    problem = registry_problem(settings.models_dir)
+    if problem:
+        raise UsageError(problem)
     # Before torch (and LightGBM) load OpenMP: a request runs on a pool thread, and OpenMP's
     # default team per thread (all cores, spin-waiting) made a 2 ms forward take 5-11 ms there.
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):

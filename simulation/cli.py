@@ -59,11 +59,12 @@ def _models(args: argparse.Namespace):
     one that is unknown, malformed, not servable (a paper-recipe model) or reads cameras."""
     from serving.predictor import load_predictor
     from simulation.replay import TARGET
-    from training.registry import BadReference, NotRegistered, Registry
+    from training.registry import BadReference, NotRegistered, Registry, registry_problem
     from training.servable import NotServable
 
-    if not os.path.isdir(args.models_dir):
-        raise UsageError(f"no model registry at {args.models_dir} (train with drivecast train)")
+    problem = registry_problem(args.models_dir)
+    if problem:
+        raise UsageError(problem)
     registry = Registry(args.models_dir)
     out = []
     for text in args.model:

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import os
 import sys
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
@@ -414,7 +413,7 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _models(args: argparse.Namespace) -> int:
-    from training.registry import CHAMPION, NotRegistered, Registry
+    from training.registry import CHAMPION, NotRegistered, Registry, registry_problem
 
     reg = Registry(args.models_dir)
     if args.action == "promote":
@@ -425,8 +424,9 @@ def _models(args: argparse.Namespace) -> int:
             raise UsageError(exc) from None
         print(f"{CHAMPION} -> {entry.ref}")
         return 0
-    if not os.path.isdir(args.models_dir):
-        raise UsageError(f"no model registry at {args.models_dir} (make one with drivecast train)")
+    problem = registry_problem(args.models_dir)
+    if problem:
+        raise UsageError(problem)
     rows = model_rows(reg)
     if not rows:
         print(f"no models in {args.models_dir}: run drivecast train", file=sys.stderr)

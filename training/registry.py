@@ -83,6 +83,14 @@ def local_root(root: str) -> str:
     return local(root)
 
 
+def registry_problem(root: str) -> str | None:
+    """One line saying why no registry is at ``root`` (for a verb that reads one), or None: every
+    such verb says it in these words."""
+    if not os.path.isdir(root):
+        return f"no model registry at {root} (make one with drivecast train)"
+    return None
+
+
 # A config's registry field: local_root checks it as the config is read.
 RegistryRoot = Annotated[str, AfterValidator(local_root)]
 
