@@ -9,9 +9,11 @@ the P*K accelerations, returned as (B, P, K) in m/s^2. One interface:
   round); early stopping on the validation split when one is given.
 - ``lightgbm``: one ``LGBMRegressor`` per output (LightGBM has no multi-output objective),
   each early-stopped on its validation column.
-- ``stacked``: per output, a ``StackingRegressor`` of a Ridge and an ExtraTrees regressor under
-  a linear (RidgeCV) meta-learner fitted on their out-of-fold predictions; the paper's
-  "stacked linear regressor". It does its own cross-validation, so ``x_val`` is not used.
+- ``stacked``: a Ridge and an ExtraTrees regressor under a linear (RidgeCV) meta-learner per
+  output fitted on their out-of-fold predictions (``Stack``); the paper's "stacked linear
+  regressor". It does its own cross-validation, so ``x_val`` is not used for fitting; its
+  trees, features per split and folds are chosen on validation by the trainer
+  (training/trainers.py ``SETTINGS``).
 
 ``quick=True`` shrinks every ensemble for smoke runs and tests. ``loss`` is what the trees fit
 and early-stop on: ``mse`` (the paper's), ``l1`` (the report's MAE) or ``huber`` (delta one
@@ -50,8 +52,9 @@ _DEFAULTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {"n_estimators": 40, "learning_rate": 0.3, "num_leaves": 15},
     ),
     "stacked": (
-        {"ridge_alpha": 1.0, "n_estimators": 300, "min_samples_leaf": 5, "cv": 5},
-        {"n_estimators": 20, "cv": 3},
+        {"ridge_alpha": 1.0, "n_estimators": 100, "min_samples_leaf": 5, "max_features": 0.3,
+         "cv": 3},
+        {"n_estimators": 20},
     ),
 }  # fmt: skip
 
@@ -60,8 +63,8 @@ class TreeBaseline:
     """A tree/linear baseline on flattened windows; see the module docstring for the names.
 
     ``params`` override the defaults (estimator parameter names for xgboost and lightgbm;
-    ``ridge_alpha``, ``n_estimators``, ``min_samples_leaf``, ``cv`` for stacked). ``arch``
-    records everything needed to rebuild the unfitted estimator.
+    ``ridge_alpha``, ``n_estimators``, ``min_samples_leaf``, ``max_features``, ``cv`` for
+    stacked). ``arch`` records everything needed to rebuild the unfitted estimator.
     """
 
     def __init__(
@@ -116,9 +119,9 @@ class TreeBaseline:
         if not self.models:
             raise RuntimeError(f"{self.name} baseline is not fitted")
         x2 = self._flat_x(x)
-        if self.name == "xgboost":
+        if self.name == "xgboost" or isinstance(self.models[0], Stack):
             out = self.models[0].predict(x2).reshape(len(x2), -1)  # (B, P*K)
-        else:
+        else:  # one estimator per output (lightgbm; stacked models of before Stack)
             out = np.stack([m.predict(x2) for m in self.models], axis=1)  # (B, P*K)
         return out.astype(np.float32).reshape(len(x2), self.shape["n_pred"], -1)
 
@@ -162,21 +165,10 @@ class TreeBaseline:
             self.models.append(model)
 
     def _fit_stacked(self, x, y, val) -> None:
-        from sklearn.ensemble import ExtraTreesRegressor, StackingRegressor
-        from sklearn.linear_model import Ridge, RidgeCV
-
         p = self.params
-        self.models = []
-        for j in range(y.shape[1]):
-            trees = ExtraTreesRegressor(
-                n_estimators=p["n_estimators"], min_samples_leaf=p["min_samples_leaf"],
-                random_state=self.seed, n_jobs=self.n_jobs,
-            )  # fmt: skip
-            model = StackingRegressor(
-                [("ridge", Ridge(alpha=p["ridge_alpha"])), ("trees", trees)],
-                final_estimator=RidgeCV(), cv=p["cv"],
-            )  # fmt: skip
-            self.models.append(model.fit(x, y[:, j]))
+        stack = Stack(p["ridge_alpha"], p["n_estimators"], p["min_samples_leaf"],
+                      p["max_features"], p["cv"], self.seed, self.n_jobs)  # fmt: skip
+        self.models = [stack.fit(x, y)]
 
     def to_bytes(self) -> bytes:
         """The fitted estimators and shapes, serialised with joblib (what ``save`` writes)."""
@@ -206,6 +198,50 @@ class TreeBaseline:
         """Read a baseline written by ``save``."""
         with open(path, "rb") as f:
             return cls.from_bytes(f.read())
+
+
+class Stack:
+    """The paper's stacked linear regressor over every output at once: a Ridge and an
+    ExtraTrees forest (both multi-output: one fit serves all P*K outputs) and, per output, a
+    linear meta-learner (RidgeCV) on their out-of-fold predictions of that output.
+
+    scikit-learn's ``StackingRegressor`` is single-output, so the paper's recipe through it
+    fitted ``cv + 1`` forests per output: 10 outputs x 6 forests x 300 trees took 1,119 s on
+    3,885 windows (one thread). The folds are ``KFold(cv)`` without shuffling, as the
+    ``StackingRegressor`` default: consecutive windows, so a fold holds whole stretches of
+    segments rather than neighbours of the windows it predicts.
+    """
+
+    def __init__(self, ridge_alpha: float, n_estimators: int, min_samples_leaf: int,
+                 max_features: float, cv: int, seed: int, n_jobs: int) -> None:  # fmt: skip
+        from sklearn.ensemble import ExtraTreesRegressor
+        from sklearn.linear_model import Ridge
+
+        self.cv = cv
+        self.ridge = Ridge(alpha=ridge_alpha)
+        self.trees = ExtraTreesRegressor(
+            n_estimators=n_estimators, min_samples_leaf=min_samples_leaf,
+            max_features=max_features, random_state=seed, n_jobs=n_jobs,
+        )  # fmt: skip
+        self.meta: list[Any] = []
+
+    def fit(self, x: np.ndarray, y: np.ndarray) -> Stack:
+        from sklearn.linear_model import RidgeCV
+        from sklearn.model_selection import KFold, cross_val_predict
+
+        folds = KFold(self.cv)
+        oof = [cross_val_predict(m, x, y, cv=folds) for m in (self.ridge, self.trees)]
+        self.ridge.fit(x, y)
+        self.trees.fit(x, y)
+        self.meta = [RidgeCV().fit(np.column_stack([o[:, j] for o in oof]), y[:, j])
+                     for j in range(y.shape[1])]  # fmt: skip
+        return self
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        """(B, T*F) → (B, P*K)."""
+        base = [self.ridge.predict(x), self.trees.predict(x)]
+        return np.column_stack([m.predict(np.column_stack([b[:, j] for b in base]))
+                                for j, m in enumerate(self.meta)])  # fmt: skip
 
 
 def _flat(a: np.ndarray, name: str) -> np.ndarray:

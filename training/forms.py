@@ -1,6 +1,6 @@
 """What a learned model is fitted to predict, and with which loss: chosen on validation.
 
-A ``Form`` is a target and a loss:
+A ``Form`` is a target, a loss and, for the torch models that have one, a linear highway:
 
 - ``target``: ``absolute`` (the accelerations themselves, the paper's) or ``residual`` (their
   change over persistence: each target minus its last observed value as the recipe feeds it
@@ -9,7 +9,15 @@ A ``Form`` is a target and a loss:
   m/s^2 either way, and the server, which predicts through the same Predictor, agrees;
 - ``loss``: ``mse`` (the paper's), ``l1`` (the metric the report gives: MAE) or ``huber``, for
   the torch models (training/train.py) and the trees (training/baselines.py; ``stacked`` fits
-  ``mse`` only: its Ridge and meta-learner are least squares).
+  ``mse`` only: its Ridge and meta-learner are least squares);
+- ``highway``: the torch models ``nn`` and the LSTMs (``HIGHWAY_BASES``) carry a linear map of
+  the whole window beside the network (``training.models.Highway``, LSTNet's), started at the
+  ridge solution with the network's output at zero (training/trainers.py), in every form but
+  the paper's. The paper's form is the paper's model: no highway. On the 60-segment world of
+  docs/EXPERIMENTS.md the highway took ``nn``'s validation MAE x from 0.235 (residual/l1, the
+  last frame's MLP) to 0.137 and the LSTM's from 0.178 to 0.144: without it, every torch fit
+  overfitted the 24 training segments before it matched a linear extrapolation of the lagged
+  accelerations.
 
 ``TrainingConfig.target`` / ``loss`` name one, or ``search``: ``candidates`` is then every
 combination the model can fit, each fitted on the training split and early-stopped on
@@ -17,13 +25,14 @@ validation, and the trainer keeps the one with the lowest validation MAE (m/s^2,
 all horizons; the paper's form first, so it wins ties). ``--target absolute --loss mse`` is the
 paper-faithful form. A ``quick`` smoke run does not search: ``search`` means the paper's form.
 The chosen form and every candidate's validation MAE are recorded in the checkpoint and the
-registry's meta (``target_form``, ``loss``, ``form_search``).
+registry's meta (``target_form``, ``loss``, ``highway``, ``form_search``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
+from typing import Any
 
 import torch
 
@@ -35,21 +44,30 @@ from training.trivial import persistence
 
 SEARCH = "search"
 TARGETS = ("absolute", "residual")
+HIGHWAY_BASES = ("nn", "lstm_12", "lstm_front", "lstm_all")
 
 
 @dataclass(frozen=True)
 class Form:
-    """A target form (``absolute`` | ``residual``) and a loss (``mse`` | ``l1`` | ``huber``)."""
+    """A target form (``absolute`` | ``residual``), a loss (``mse`` | ``l1`` | ``huber``) and
+    whether the torch model carries a linear highway."""
 
     target: str
     loss: str
+    highway: bool = False
 
     @property
     def label(self) -> str:
-        return f"{self.target}/{self.loss}"
+        return f"{self.target}/{self.loss}" + ("+highway" if self.highway else "")
 
 
 PAPER = Form("absolute", "mse")
+
+
+def with_highway(spec: ModelSpec, target: str, loss: str) -> Form:
+    """The form ``(target, loss)`` of ``spec``: with a highway for ``HIGHWAY_BASES`` unless it
+    is the paper's form."""
+    return Form(target, loss, spec.base in HIGHWAY_BASES and (target, loss) != astuple(PAPER)[:2])
 
 
 def losses_for(spec: ModelSpec) -> tuple[str, ...]:
@@ -71,7 +89,29 @@ def candidates(spec: ModelSpec, cfg: TrainingConfig) -> list[Form]:
         raise ValueError(
             f"{spec.name} cannot fit loss {bad[0]!r}; one of {', '.join(losses_for(spec))}"
         )
-    return [Form(t, loss) for t in targets for loss in losses]
+    return [with_highway(spec, t, loss) for t in targets for loss in losses]
+
+
+# The second stage of a searched fit (training/trainers.py ``FormSearch``): once target, loss and
+# highway are chosen, the chosen form is refitted in each of these alternatives to the model's
+# defaults (keys of the tree's estimator, ``TreeBaseline`` params, the torch model's
+# architecture or ``FitConfig``), and the best on validation is kept. Small on purpose: one
+# step more or less capacity and regularisation each, at a cost of one or two fits.
+SETTINGS: dict[str, tuple[dict[str, Any], ...]] = {
+    "lightgbm": ({"num_leaves": 15, "min_child_samples": 50},
+                 {"num_leaves": 7, "min_child_samples": 100}),
+    "xgboost": ({"max_depth": 4, "min_child_weight": 20},),
+    "stacked": ({"max_features": 1.0}, {"cv": 5}),
+    "nn": ({"hidden": (32, 16)}, {"weight_decay": 1e-4}),
+    "lstm_12": ({"hidden": 64}, {"weight_decay": 1e-4}),
+    "lstm_front": ({"weight_decay": 1e-4},),
+    "lstm_all": ({"weight_decay": 1e-4},),
+}  # fmt: skip
+
+
+def settings_for(spec: ModelSpec) -> tuple[dict[str, Any], ...]:
+    """The alternative settings the second stage of a search tries for ``spec``."""
+    return SETTINGS.get(spec.base, ())
 
 
 def residual_tensors(t: Tensors) -> Tensors:

@@ -102,6 +102,40 @@ def _as_numpy(x: np.ndarray | Tensor) -> np.ndarray:
     return x.detach().cpu().numpy() if isinstance(x, Tensor) else np.asarray(x)
 
 
+class Highway(nn.Module):
+    """A linear map of the whole observed window to every output, added to a network's own.
+
+    The autoregressive "highway" of LSTNet (Lai et al. 2018, "Modeling long- and short-term
+    temporal patterns with deep neural networks"): ``(B, T, F)`` flattened frame-major →
+    ``(B, P, K)``. It carries what a linear model does well here, extrapolating the recent
+    trend of the (lagged, trailing-smoothed) accelerations, so the network only learns what is
+    left. ``init_ridge`` sets it to the ridge-regression solution of the training windows and
+    the trainer zeroes the network's output layer (training/trainers.py), so a fit starts from
+    the linear model and early stopping can only keep or improve on it.
+    """
+
+    def __init__(self, n_obs: int, n_features: int, n_pred: int, n_targets: int) -> None:
+        super().__init__()
+        self.n_pred, self.n_targets = n_pred, n_targets
+        self.linear = nn.Linear(n_obs * n_features, n_pred * n_targets)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.linear(x.flatten(1)).view(-1, self.n_pred, self.n_targets)
+
+    @torch.no_grad()
+    def init_ridge(self, x: Tensor, y: Tensor, alpha: float = 1.0) -> None:
+        """Set the weights to the ridge solution of ``x`` (W, T, F) → ``y`` (W, P, K) (the
+        intercept unpenalised): ``(X'X + alpha I) w = X'y`` on centred data, in float64."""
+        xf = x.flatten(1).double()
+        yf = y.flatten(1).double()
+        xm, ym = xf.mean(0), yf.mean(0)
+        xc, yc = xf - xm, yf - ym
+        gram = xc.T @ xc + alpha * torch.eye(xc.shape[1], dtype=xc.dtype)
+        w = torch.linalg.solve(gram, xc.T @ yc)  # (T*F, P*K)
+        self.linear.weight.copy_(w.T.float())
+        self.linear.bias.copy_((ym - xm @ w).float())
+
+
 def _final_hidden(rnn: nn.RNNBase, seq: Tensor) -> Tensor:
     """Run ``rnn`` over ``seq`` (B, T, I) and return the last layer's final hidden state (B, H)."""
     _, state = rnn(seq)
@@ -156,6 +190,8 @@ class Seq2Seq(nn.Module):
         cam_hidden: int = 64,
         n_pred: int = N_PRED,
         cam_dropout: float = 0.0,
+        highway: bool = False,
+        n_obs: int = N_OBS,
     ) -> None:
         super().__init__()
         if cell not in _CELLS:
@@ -169,6 +205,8 @@ class Seq2Seq(nn.Module):
         )
         self.decoder = _CELLS[cell](hidden + n_cameras * cam_hidden, hidden, batch_first=True)
         self.head = nn.Linear(hidden, n_targets)
+        self.n_obs = n_obs
+        self.highway = Highway(n_obs, n_features, n_pred, n_targets) if highway else None
 
     @property
     def inputs(self) -> tuple[str, ...]:
@@ -193,14 +231,15 @@ class Seq2Seq(nn.Module):
         z = torch.cat(codes, dim=-1)  # (B, H + C*Hc)
         z = z.unsqueeze(1).expand(-1, self.n_pred, -1)  # (B, P, H + C*Hc)
         out, _ = self.decoder(z)  # (B, P, H)
-        return self.head(out)  # (B, P, K)
+        return _add_highway(self.head(out), self.highway, x)  # (B, P, K)
 
 
 class DenseNN(nn.Module):
     """The paper's NN baseline: the last observed frame's F features → 8 → 4 → P*K.
 
     ``window=True`` flattens all T observed frames (T*F inputs) instead; the paper's NN read one
-    frame's 12 features, hence the default.
+    frame's 12 features, hence the default. ``highway=True`` adds a ``Highway`` over the
+    ``n_obs`` observed frames beside the last frame's MLP.
     """
 
     inputs = ("x",)
@@ -213,12 +252,14 @@ class DenseNN(nn.Module):
         window: bool = False,
         n_obs: int = N_OBS,
         n_pred: int = N_PRED,
+        highway: bool = False,
     ) -> None:
         super().__init__()
         self.n_features, self.n_targets, self.n_pred = n_features, n_targets, n_pred
         self.window, self.n_obs = window, n_obs
         self.body = _mlp(n_obs * n_features if window else n_features, hidden)
         self.head = nn.Linear(hidden[-1], n_pred * n_targets)
+        self.highway = Highway(n_obs, n_features, n_pred, n_targets) if highway else None
 
     def features(self, x: Tensor) -> Tensor:
         """``x`` (B, T, F) → last hidden layer (B, hidden[-1])."""
@@ -230,7 +271,8 @@ class DenseNN(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """``x`` (B, T, F) → (B, P, K)."""
-        return self.head(self.features(x)).view(-1, self.n_pred, self.n_targets)
+        out = self.head(self.features(x)).view(-1, self.n_pred, self.n_targets)
+        return _add_highway(out, self.highway, x)
 
 
 class _AvgMaxPool(nn.Module):
@@ -353,6 +395,14 @@ class NNCNN(nn.Module):
         """``x`` (B, T, F), ``img`` (B, 3, H, W) → (B, P, K)."""
         h = torch.cat([self.nn.features(x), self.encoder(img)], dim=-1)  # (B, hidden[-1] + D)
         return self.head(h).view(-1, self.n_pred, self.n_targets)
+
+
+def _add_highway(out: Tensor, highway: Highway | None, x: Tensor) -> Tensor:
+    """``out`` plus the highway's linear map of ``x`` (which must hold the model's ``n_obs``
+    frames) when the model has one."""
+    if highway is None:
+        return out
+    return out + highway(x)
 
 
 def _check_last(t: Tensor, dim: int, size: int, name: str) -> None:

@@ -131,13 +131,18 @@ def fit(
     t: Tensors,
     cfg: FitConfig,
     on_epoch: Callable[[History], None] | None = None,
+    init: Callable[[nn.Module, Tensors, Normalizer], None] | None = None,
 ) -> tuple[Normalizer, History]:
     """Train ``model`` on ``t``'s train split, early-stopped on val; returns the target
     normaliser (fitted on train targets) and the history. The model ends with its best
-    validation weights (the best training-loss epoch's when there is no validation split)."""
+    validation weights (the best training-loss epoch's when there is no validation split).
+    ``init(model, t, y_norm)``, when given, sets the starting weights once the target
+    normaliser is known (the highway's ridge start, training/trainers.py)."""
     torch.manual_seed(cfg.seed)
     g = torch.Generator().manual_seed(cfg.seed)
     y_norm = Normalizer().fit(t.splits["train"].y.numpy())
+    if init is not None:
+        init(model, t, y_norm)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     hist = History(validation=len(t.splits["val"]) > 0, max_epochs=cfg.epochs)
     if not hist.validation:

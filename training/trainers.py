@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, Protocol
 
 import torch
@@ -31,16 +31,19 @@ import torch
 from training.baselines import TreeBaseline
 from training.config import TrainingConfig
 from training.data import IMG_HW, Tensors
-from training.forms import Form, candidates, residual_tensors
+from training.forms import Form, candidates, residual_tensors, settings_for
 from training.idm import IDM, idm_inputs
 from training.models import Normalizer, build_model
 from training.predictor import Predictor
 from training.specs import IDM as IDM_KIND
 from training.specs import TORCH, TREE, TRIVIAL, ModelSpec
-from training.train import History, fit
+from training.train import FitConfig, History, fit
 from training.trivial import TrivialBaseline
 
 OnEpoch = Callable[[History], None]
+# The highway's ridge penalty on standardised inputs and targets: 1 beat 10 and 100 on the
+# validation split of the 60-segment world (docs/EXPERIMENTS.md).
+RIDGE_ALPHA = 1.0
 log = logging.getLogger("drivecast.train")
 
 
@@ -111,9 +114,14 @@ class IDMTrainer:
 
 
 class TreeTrainer:
-    def fit(self, spec, t, cfg, on_epoch=None, loss: str = "mse") -> Fitted:
+    def fit(self, spec, t, cfg, on_epoch=None, loss="mse", highway=False, settings=None):
         model = TreeBaseline(
-            spec.base, quick=cfg.quick, seed=cfg.train_seed, n_jobs=cfg.tree_jobs, loss=loss
+            spec.base,
+            quick=cfg.quick,
+            seed=cfg.train_seed,
+            n_jobs=cfg.tree_jobs,
+            loss=loss,
+            **(settings or {}),
         )
         tr, va = t.splits["train"], t.splits["val"]
         val = (va.x.numpy(), va.y.numpy()) if len(va) else (None, None)
@@ -121,12 +129,31 @@ class TreeTrainer:
         return Fitted(model, {"x": t.x_norm}, {"validation": bool(len(va))})
 
 
+def start_linear(model: torch.nn.Module, t: Tensors, y_norm: Normalizer) -> None:
+    """Start a model with a highway at the ridge solution of the training windows
+    (standardised targets), its network's output layer at zero: the fit begins as the linear
+    model (training.models.Highway)."""
+    tr = t.splits["train"]
+    model.highway.init_ridge(tr.x, torch.as_tensor(y_norm.transform(tr.y)), RIDGE_ALPHA)
+    with torch.no_grad():
+        model.head.weight.zero_()
+        model.head.bias.zero_()
+
+
 class TorchTrainer:
-    def fit(self, spec, t, cfg, on_epoch=None, loss: str = "mse") -> Fitted:
+    def fit(self, spec, t, cfg, on_epoch=None, loss="mse", highway=False, settings=None):
+        """``settings`` override the architecture (``arch_for``) or the optimisation
+        (``FitConfig``: weight_decay, patience, ...), whichever names the key."""
         torch.manual_seed(cfg.train_seed)
-        model = build_model(spec.base, **arch_for(spec.base, t, cfg))
-        fit_cfg = replace(cfg.fit_config(), loss=loss)
-        y_norm, history = fit(model, t, fit_cfg, on_epoch)
+        fit_keys = {f.name for f in fields(FitConfig)}
+        settings = settings or {}
+        arch = arch_for(spec.base, t, cfg) | ({"highway": True} if highway else {})
+        arch |= {k: v for k, v in settings.items() if k not in fit_keys}
+        model = build_model(spec.base, **arch)
+        fit_cfg = replace(cfg.fit_config(), loss=loss,
+                          **{k: v for k, v in settings.items() if k in fit_keys})  # fmt: skip
+        init = start_linear if highway else None
+        y_norm, history = fit(model, t, fit_cfg, on_epoch, init=init)
         meta: dict[str, Any] = {"train_config": asdict(fit_cfg), "history": history.to_dict()}
         if spec.images:
             meta["image_hw"] = list(IMG_HW)
@@ -134,41 +161,51 @@ class TorchTrainer:
 
 
 class FormSearch:
-    """A learned kind's trainer run in each candidate Form (training/forms.py); keeps the fit
-    with the lowest validation MAE and records the choice."""
+    """A learned kind's trainer run in each candidate Form (training/forms.py), then the chosen
+    form in each of its base's alternative settings (``forms.SETTINGS``) when the form was
+    searched; keeps the fit with the lowest validation MAE and records every try."""
 
     def __init__(self, inner: TreeTrainer | TorchTrainer) -> None:
         self.inner = inner
 
     def fit(self, spec, t, cfg, on_epoch=None) -> Fitted:
         forms = candidates(spec, cfg)
-        if len(forms) > 1 and not len(t.splits["val"]):
+        if len(forms) == 1:
+            return self.record(self.fit_form(spec, t, cfg, forms[0], {}, on_epoch), forms[0], {})
+        if not len(t.splits["val"]):
             raise ValueError(f"{spec.name}: no validation windows to choose target and loss on")
-        best: tuple[float, Form, Fitted] | None = None
-        tried = []
-        for form in forms:
-            fitted = self.fit_form(spec, t, cfg, form, on_epoch)
-            if len(forms) == 1:
-                best = (float("nan"), form, fitted)
-                break
+        tried: list[dict[str, Any]] = []
+        best: tuple[float, Form, dict[str, Any], Fitted] | None = None
+        tries = [(form, {}) for form in forms]
+        while tries:
+            form, settings = tries.pop(0)
+            fitted = self.fit_form(spec, t, cfg, form, settings, on_epoch)
             mae, mae_x = validation_mae(fitted, t, form)
-            tried.append({"target_form": form.target, "loss": form.loss,
-                          "val_mae": mae, "val_mae_x": mae_x})  # fmt: skip
-            log.info(f"{spec.name} {form.label}: validation MAE {mae:.4f} (x {mae_x:.4f}) m/s^2")
+            tried.append({"target_form": form.target, "loss": form.loss, "highway": form.highway,
+                          "settings": settings, "val_mae": mae, "val_mae_x": mae_x})  # fmt: skip
+            what = form.label + "".join(f" {k}={v}" for k, v in settings.items())
+            log.info(f"{spec.name} {what}: validation MAE {mae:.4f} (x {mae_x:.4f}) m/s^2")
             if best is None or mae < best[0]:
-                best = (mae, form, fitted)
+                best = (mae, form, settings, fitted)
+            if not tries and not settings and len(tried) == len(forms):
+                tries = [(best[1], alt) for alt in settings_for(spec)]  # the second stage
         assert best is not None
-        _, form, fitted = best
-        fitted.meta |= {"target_form": form.target, "loss": form.loss,
-                        "form_search": tried or None}  # fmt: skip
-        if tried:
-            log.info(f"{spec.name}: chose {form.label} on validation")
+        _, form, settings, fitted = best
+        log.info(f"{spec.name}: chose {form.label} {settings or 'default settings'} on validation")
+        return self.record(fitted, form, settings, tried)
+
+    @staticmethod
+    def record(fitted: Fitted, form: Form, settings: dict[str, Any], tried=None) -> Fitted:
+        fitted.meta |= {"target_form": form.target, "loss": form.loss, "highway": form.highway,
+                        "settings": settings, "form_search": tried}  # fmt: skip
         return fitted
 
-    def fit_form(self, spec, t, cfg, form: Form, on_epoch=None) -> Fitted:
-        """``spec`` fitted in ``form`` (its targets residual or absolute, its loss)."""
+    def fit_form(self, spec, t, cfg, form: Form, settings: dict[str, Any], on_epoch=None):
+        """``spec`` fitted in ``form`` (its targets residual or absolute, its loss, its
+        highway) with ``settings`` over its defaults."""
         tt = residual_tensors(t) if form.target == "residual" else t
-        return self.inner.fit(spec, tt, cfg, on_epoch, loss=form.loss)
+        return self.inner.fit(spec, tt, cfg, on_epoch, loss=form.loss, highway=form.highway,
+                              settings=settings)  # fmt: skip
 
 
 def validation_mae(fitted: Fitted, t: Tensors, form: Form) -> tuple[float, float]:

@@ -103,6 +103,69 @@ def test_search_tries_every_form_a_model_can_fit_paper_form_first():
     # a smoke run does not search: the paper's form, unless one is named
     assert candidates(get_spec("nn"), TrainingConfig(quick=True)) == [PAPER]
     named = TrainingConfig(quick=True, target="residual", loss="huber")
-    assert candidates(get_spec("nn"), named) == [Form("residual", "huber")]
+    assert candidates(get_spec("nn"), named) == [Form("residual", "huber", highway=True)]
+    # the torch models carry a highway in every form but the paper's; trees never do
+    nn_forms = candidates(get_spec("lstm_12"), full)
+    assert nn_forms[0] == PAPER and all(f.highway for f in nn_forms[1:]) and len(nn_forms) == 6
+    assert not any(f.highway for f in forms)
+    paper = TrainingConfig(target="absolute", loss="mse")
+    assert candidates(get_spec("nn"), paper) == [PAPER]
     with pytest.raises(ValueError, match="stacked cannot fit loss 'l1'"):
         candidates(get_spec("stacked"), TrainingConfig(loss="l1"))
+
+
+def test_a_highway_starts_at_the_ridge_solution_and_the_network_at_zero():
+    """The highway's ridge start (training.models.Highway.init_ridge) solves the normal
+    equations: on noiseless linear data it recovers the map, and the trainer's start
+    (trainers.start_linear) makes the whole model that linear model before the first step."""
+    from training.models import Highway, Normalizer, build_model
+    from training.trainers import start_linear
+
+    rng = np.random.default_rng(0)
+    x = torch.from_numpy(rng.normal(size=(500, 4, 3)).astype(np.float32))
+    w = rng.normal(size=(12, 6)).astype(np.float32)
+    y = (x.flatten(1) @ torch.from_numpy(w) + 0.5).view(-1, 3, 2)
+    h = Highway(4, 3, 3, 2)
+    h.init_ridge(x, y, alpha=1e-6)
+    np.testing.assert_allclose(h(x).detach().numpy(), y.numpy(), atol=1e-3)
+
+    class T:  # the two attributes start_linear reads
+        splits = {"train": type("S", (), {"x": x, "y": y})()}
+
+    for name, arch in (("nn", {}), ("lstm_12", {"hidden": 8})):
+        model = build_model(name, n_features=3, n_targets=2, n_obs=4, n_pred=3, highway=True,
+                            **arch)  # fmt: skip
+        norm = Normalizer().fit(y.numpy())
+        start_linear(model, T, norm)
+        with torch.no_grad():
+            pred = norm.inverse_transform(model(x))
+        np.testing.assert_allclose(pred.numpy(), y.numpy(), atol=0.05)
+        assert model.arch["highway"] is True
+
+
+def test_a_model_without_a_highway_is_unchanged_and_old_checkpoints_have_none(tmp_path):
+    from training.models import build_model
+
+    model = build_model("lstm_12", n_features=3, n_targets=2, hidden=8)
+    assert model.highway is None and model.arch["highway"] is False
+    arch = dict(model.arch)
+    del arch["highway"], arch["n_obs"]  # a checkpoint written before the highway existed
+    rebuilt = build_model(**arch)
+    assert rebuilt.highway is None
+
+
+def test_stacked_is_ridge_and_trees_under_a_linear_meta_learner_on_every_output():
+    """Stack: a linear target is predicted almost exactly (the Ridge carries it and the
+    meta-learner weights it), one fitted forest serves every output, and it survives the
+    checkpoint."""
+    from training.baselines import Stack
+
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(300, 3, 2)).astype(np.float32)
+    y = np.stack([x[:, -1, :1] * 2.0 + 1.0, x[:, -2, 1:] - x[:, -1, :1]], axis=2)  # (B, 1, 2)
+    y = np.repeat(y, 2, axis=1)  # P = 2, K = 2
+    m = TreeBaseline("stacked", n_jobs=1, n_estimators=10).fit(x, y)
+    assert len(m.models) == 1 and isinstance(m.models[0], Stack)
+    assert len(m.models[0].meta) == 4 and m.models[0].trees.n_outputs_ == 4
+    np.testing.assert_allclose(m.predict(x), y, atol=0.05)
+    assert m.predict(x).shape == (300, 2, 2)

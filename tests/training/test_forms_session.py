@@ -57,9 +57,18 @@ def test_the_search_keeps_the_form_with_the_lowest_validation_mae(residual, monk
     t, _, _ = session.tensors()
     fitted = trainers.trainer_for(get_spec("nn")).fit(get_spec("nn"), t, session.config)
     tried = fitted.meta["form_search"]
-    assert [(c["target_form"], c["loss"]) for c in tried] == [(f.target, f.loss) for f in forms]
+    # first every form in its defaults, then the best of them in each alternative setting
+    n = len(forms)
+    assert [(c["target_form"], c["loss"]) for c in tried[:n]] == [(f.target, f.loss) for f in forms]
+    assert all(c["settings"] == {} for c in tried[:n])
+    first = min(tried[:n], key=lambda c: c["val_mae"])
+    alternatives = trainers.settings_for(get_spec("nn"))
+    assert len(alternatives) >= 1 and [c["settings"] for c in tried[n:]] == list(alternatives)
+    assert all((c["target_form"], c["loss"]) == (first["target_form"], first["loss"])
+               for c in tried[n:])  # fmt: skip
     best = min(tried, key=lambda c: c["val_mae"])
-    assert (fitted.meta["target_form"], fitted.meta["loss"]) == (best["target_form"],
-                                                                 best["loss"])  # fmt: skip
+    meta = fitted.meta
+    assert (meta["target_form"], meta["loss"], meta["settings"]) == (
+        best["target_form"], best["loss"], best["settings"])  # fmt: skip
     again = trainers.validation_mae(fitted, t, Form(best["target_form"], best["loss"]))
     assert again[0] == pytest.approx(best["val_mae"])
