@@ -13,7 +13,7 @@ INPUT ?=
 SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth train retrain serve sql test test-fast lint format proto bench bench-etl \
+.PHONY: setup etl synth train train-large retrain serve sql test test-fast lint format proto bench bench-etl \
 	bench-sql clean cluster cluster-down
 
 setup: $(STAMP)
@@ -52,6 +52,24 @@ TRAIN_FORM ?= --target absolute --loss mse
 train: etl
 	$(BIN)/drivecast train --store $(STORE) --model all --threads 2 $(TRAIN_FORM) $(TRAIN_ARGS)
 	$(BIN)/drivecast report --store $(STORE)
+
+# The documented larger world of docs/EXPERIMENTS.md (204 segments, 102 for training, numbers
+# only): synthesised and ETL'd once, then every numeric model trained choosing its form and
+# settings on validation, and reported (about 25 minutes on 2 cores; the README's results table).
+LARGE ?= $(DATA)/large
+LARGE_SYNTH_ARGS ?= --tars 17 --segments-per-tar 6 --frames 199 --seed 2204 --cameras FRONT \
+	--image-width 160
+LARGE_MODELS ?= persist,zero,idm,lightgbm,nn,lstm_12,stacked
+$(LARGE)/synthetic/.done: | $(STAMP)
+	$(BIN)/drivecast synth --out $(LARGE)/synthetic $(LARGE_SYNTH_ARGS)
+	@touch $@
+
+train-large: $(LARGE)/synthetic/.done
+	$(BIN)/drivecast etl --input '$(LARGE)/synthetic/*.tar' --store $(LARGE)/store --cameras none \
+		--no-previews
+	$(BIN)/drivecast train --store $(LARGE)/store --models $(LARGE)/models --model $(LARGE_MODELS) \
+		--threads 2 $(TRAIN_ARGS)
+	$(BIN)/drivecast report --store $(LARGE)/store --models $(LARGE)/models --out $(LARGE)/reports
 
 # One retraining cycle (docs/retraining.md) on the store `make etl` builds, with that ETL's
 # settings: the ETL of new tars, challengers, the gate, promotion; nothing new is a skip in

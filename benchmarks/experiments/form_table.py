@@ -28,11 +28,11 @@ def main() -> None:
             meta, ev = entry.meta(), load_evaluation(entry)
             mae = segment_bootstrap(ev.window_errors(), ev.segment)[0]
             form = f"{meta.get('target_form', '–')} / {meta.get('loss', '–')}"
+            form += (" + highway" if meta.get("highway") else "") + _settings(meta.get("settings"))
             search = meta.get("form_search")
             if search:
-                chosen = next(c for c in search if (c["target_form"], c["loss"]) ==
-                              (meta["target_form"], meta["loss"]))  # fmt: skip
-                how, val = f"validation ({len(search)} forms)", f"{chosen['val_mae_x']:.3f}"
+                chosen = min(search, key=lambda c: c["val_mae"])  # what the search kept
+                how, val = f"validation ({len(search)} fits)", f"{chosen['val_mae_x']:.3f}"
             else:
                 how, val = ("given" if "target_form" in meta else "–"), "–"
             diff = "–"
@@ -43,8 +43,14 @@ def main() -> None:
     for name in names:
         for entry in registry.versions(name):
             for c in entry.meta().get("form_search") or []:
-                print(f"{name} {entry.version} {c['target_form']}/{c['loss']}: "
+                hw = "+highway" if c.get("highway") else ""
+                print(f"{name} {entry.version} {c['target_form']}/{c['loss']}{hw}"
+                      f"{_settings(c.get('settings'))}: "
                       f"val MAE {c['val_mae']:.4f}, x {c['val_mae_x']:.4f}")  # fmt: skip
+
+
+def _settings(settings: dict | None) -> str:
+    return "".join(f" {k}={v}" for k, v in (settings or {}).items())
 
 
 if __name__ == "__main__":
