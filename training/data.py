@@ -25,7 +25,8 @@ image is dropped, and the count is kept in ``Tensors.dropped`` (never zero-fille
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import dataclasses
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -369,3 +370,36 @@ def build_tensors(
                 emb_prep = EmbeddingPrep.fit(sample)
             t.emb_prep, t.jpegs, t.embed_fn = emb_prep, jpegs, embed_fn
     return t
+
+
+def restrict_train(t: Tensors, segments: Collection[str]) -> Tensors:
+    """``t`` with its train split cut to the windows of ``segments`` (a learning curve's
+    subset) and the input normaliser refitted on those windows, as ``build_tensors`` fits it on
+    the whole train split: every split's ``x`` is normalised again with it, so a model fitted
+    on the subset has seen no statistic of the left-out training segments. The other splits
+    keep all their windows (their targets and frame rows shared, not copied).
+
+    ValueError when a segment has no train window, and for camera tensors, whose embedding
+    preparation was fitted on every training frame (rebuild them instead)."""
+    if t.emb_prep is not None:
+        raise ValueError(
+            "camera tensors: their embedding preparation was fitted on the whole train split; "
+            "build tensors of the subset instead"
+        )
+    tr = t.splits["train"]
+    wanted = set(segments)
+    if not wanted:
+        raise ValueError("name at least one training segment")
+    missing = sorted(wanted - set(tr.segment.tolist()))
+    if missing:
+        raise ValueError(f"no train window of segment(s) {', '.join(missing[:5])}")
+    idx = np.flatnonzero(np.isin(tr.segment, list(wanted)))
+    x_raw = np.ascontiguousarray(tr.x_raw[idx])
+    x_norm = Normalizer().fit(x_raw)
+    keep = torch.from_numpy(idx)
+    splits = dict(t.splits)  # the same order of splits
+    splits["train"] = Split(x=tr.x, y=tr.y[keep], obs=tr.obs[keep], segment=tr.segment[idx],
+                            x_raw=x_raw)  # fmt: skip
+    for name, s in splits.items():
+        splits[name] = dataclasses.replace(s, x=torch.from_numpy(x_norm.transform(s.x_raw)))
+    return dataclasses.replace(t, splits=splits, x_norm=x_norm)
