@@ -26,6 +26,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Protocol
 
+import numpy as np
 import torch
 
 from training.baselines import TreeBaseline
@@ -171,15 +172,21 @@ class FormSearch:
         return self.inner.fit(spec, tt, cfg, on_epoch, loss=form.loss)
 
 
-def validation_mae(fitted: Fitted, t: Tensors, form: Form) -> tuple[float, float]:
-    """``(MAE over all targets, MAE of the first target)`` in m/s^2 of ``fitted`` on ``t``'s
-    validation split, predicted through the Predictor the evaluation and the server use."""
+def validation_predictions(fitted: Fitted, t: Tensors, form: Form) -> np.ndarray:
+    """(W, P, K) m/s^2 predictions of ``fitted`` (fitted in ``form``) on ``t``'s validation
+    split, through the Predictor the evaluation and the server use."""
     meta = {"feature_names": t.feature_names, "target_names": t.target_names,
             "past": t.splits["val"].x.shape[1], "future": t.splits["val"].y.shape[1],
             "target_form": form.target}  # fmt: skip
     p = Predictor(fitted.model, meta, x_norm=fitted.norms.get("x"),
                   y_norm=fitted.norms.get("y"), emb_prep=t.emb_prep)  # fmt: skip
-    err = abs(p.predict_split(t, "val") - t.splits["val"].y.numpy())  # (W, P, K)
+    return p.predict_split(t, "val")
+
+
+def validation_mae(fitted: Fitted, t: Tensors, form: Form) -> tuple[float, float]:
+    """``(MAE over all targets, MAE of the first target)`` in m/s^2 of ``fitted`` on ``t``'s
+    validation split (``validation_predictions``)."""
+    err = abs(validation_predictions(fitted, t, form) - t.splits["val"].y.numpy())  # (W, P, K)
     return float(err.mean()), float(err[..., 0].mean())
 
 
