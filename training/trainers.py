@@ -174,10 +174,11 @@ class FormSearch:
 
 def validation_predictions(fitted: Fitted, t: Tensors, form: Form) -> np.ndarray:
     """(W, P, K) m/s^2 predictions of ``fitted`` (fitted in ``form``) on ``t``'s validation
-    split, through the Predictor the evaluation and the server use."""
+    split, through the Predictor the evaluation and the server use (any kind: the IDM's reads
+    the recipe's name)."""
     meta = {"feature_names": t.feature_names, "target_names": t.target_names,
             "past": t.splits["val"].x.shape[1], "future": t.splits["val"].y.shape[1],
-            "target_form": form.target}  # fmt: skip
+            "target_form": form.target, "recipe": t.dataset.recipe.name}  # fmt: skip
     p = Predictor(fitted.model, meta, x_norm=fitted.norms.get("x"),
                   y_norm=fitted.norms.get("y"), emb_prep=t.emb_prep)  # fmt: skip
     return p.predict_split(t, "val")
