@@ -39,6 +39,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
+from training.uncertainty import Interval  # noqa: E402
+
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_OUT = REPO / "data" / "bench" / "learning_curve"
 DEFAULT_MODELS = "persist,zero,idm,lightgbm,nn,lstm_12,stacked"
@@ -60,8 +62,8 @@ class Point:
     model: str
     segments: tuple[str, ...]
     train_windows: int
-    mae: object  # training.uncertainty.Interval of MAE x
-    delta: object | None  # Interval of MAE x - persist's; None for persist itself
+    mae: Interval  # of MAE x
+    delta: Interval | None  # of MAE x - persist's; None for persist itself
     fit_seconds: float
     target_form: str
     loss: str
@@ -295,10 +297,8 @@ def main(argv: list[str] | None = None) -> int:
     for n in counts:
         t = restrict_train(full, order[:n])
         say(f"N = {n}: {len(t.splits['train']):,} train windows")
-        ref, ref_ev = fit_point(REFERENCE, n, t, cfg, None)
-        for name in [REFERENCE] + [m for m in names if m != REFERENCE]:
-            if name not in names:
-                continue
+        ref, ref_ev = fit_point(REFERENCE, n, t, cfg, None)  # the differences' reference
+        for name in sorted(names, key=lambda m: m != REFERENCE):  # persist first, if named
             if name == REFERENCE:
                 p = ref
             else:
