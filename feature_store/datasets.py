@@ -211,6 +211,11 @@ class BuiltDataset:
         """Windows per split."""
         return {s: c["windows"] for s, c in self.manifest["counts"].items()}
 
+    @property
+    def segment_counts(self) -> dict[str, int]:
+        """Segments assigned to each split (``train`` without the validation ones)."""
+        return {s: c["segments"] for s, c in self.manifest["counts"].items()}
+
     def _array(self, split: str, name: str) -> np.ndarray:
         if split not in DATASET_SPLITS:
             raise KeyError(f"no split {split!r}; splits are {DATASET_SPLITS}")

@@ -92,6 +92,11 @@ class Evaluation:
         """(W, K) each window's MAE over its predicted frames, per target (m/s^2)."""
         return np.abs(self.pred.astype(np.float64) - self.true).mean(axis=1)
 
+    def horizon_errors(self, target: int = 0) -> np.ndarray:
+        """(W, P) each window's absolute error at each predicted frame (horizon 1..P) of target
+        ``target`` (m/s^2); its mean over the windows is ``metrics``' ``mae_by_step``."""
+        return np.abs(self.pred[..., target].astype(np.float64) - self.true[..., target])
+
     def save(self, folder: str) -> None:
         """``predictions.npz`` (arrays and keys) and ``metrics.json`` into ``folder``, each
         written to a temporary file and renamed (a reader never sees half a file)."""

@@ -6,7 +6,8 @@ segments with replacement (as many as there are) and recomputes the statistic ov
 of the drawn segments. The interval is the 2.5th and 97.5th percentile of the draws.
 
 Differences are paired: both models' errors on the same windows (joined by their keys), so the
-segment-to-segment spread they share cancels. ``ordering`` states an order only when the
+segment-to-segment spread they share cancels. ``Interval.sign`` is the one reading of such an
+interval (-1 below zero, 1 above, 0 holding zero); ``ordering`` states an order only when the
 difference's interval excludes zero, and says "within noise" otherwise.
 
 Implementation: per-segment sums of the window errors and window counts, then one matrix
@@ -35,6 +36,12 @@ class Interval:
     @property
     def excludes_zero(self) -> bool:
         return self.low > 0 or self.high < 0
+
+    @property
+    def sign(self) -> int:
+        """-1 when the whole interval is below zero, 1 when above, 0 when it holds zero (or is
+        NaN): of an error difference a - b, -1 reads "a beats b", 0 "within noise"."""
+        return -1 if self.high < 0 else 1 if self.low > 0 else 0
 
     def text(self, digits: int = 4, signed: bool = False) -> str:
         f = f"{{:{'+' if signed else ''}.{digits}f}}"
@@ -79,7 +86,7 @@ def ordering(name_a: str, name_b: str, diff: Interval, what: str = "MAE") -> str
     """A sentence about ``diff`` = a - b of an error (lower is better), claiming an order only
     when its interval excludes zero."""
     d = diff.text(signed=True)
-    if not diff.excludes_zero:
+    if diff.sign == 0:
         return f"{name_a} vs {name_b}: within noise ({what} difference {d} m/s^2)"
-    better, worse = (name_a, name_b) if diff.high < 0 else (name_b, name_a)
+    better, worse = (name_a, name_b) if diff.sign < 0 else (name_b, name_a)
     return f"{better} beats {worse} ({what} {name_a} - {name_b}: {d} m/s^2)"

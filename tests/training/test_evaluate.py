@@ -53,3 +53,18 @@ def test_stored_metrics_are_those_of_the_stored_predictions(trained):
     m = e.metrics()
     assert m["mae_x"] == pytest.approx(np.abs(pred[..., 0] - true[..., 0]).mean())
     assert m["mae_y"] == pytest.approx(np.abs(pred[..., 1] - true[..., 1]).mean())
+
+
+def test_horizon_errors_average_to_the_mae_by_step():
+    from training.evaluate import Evaluation
+
+    rng = np.random.default_rng(0)
+    true = rng.normal(size=(8, 5, 2)).astype(np.float32)
+    pred = (true + rng.normal(size=true.shape)).astype(np.float32)
+    keys = {"segment": np.array(["a"] * 8), "timestamp_micros": np.arange(8),
+            "frame_index": np.arange(8, dtype=np.int32)}  # fmt: skip
+    ev = Evaluation("m", "v0001", "d", ["ax", "ay"], pred, true, **keys)
+    assert ev.horizon_errors(1).shape == (8, 5)
+    for k, axis in enumerate(("x", "y")):
+        by_step = ev.horizon_errors(k).mean(axis=0)
+        assert by_step == pytest.approx(metrics(pred, true)[f"mae_by_step_{axis}"], abs=1e-9)

@@ -39,3 +39,12 @@ def test_ordering_is_stated_only_outside_the_noise():
     assert "within noise" in ordering("a", "b", Interval(-0.01, -0.03, 0.01))
     assert ordering("a", "b", Interval(-0.02, -0.03, -0.01)).startswith("a beats b")
     assert ordering("a", "b", Interval(0.02, 0.01, 0.03)).startswith("b beats a")
+
+
+def test_sign_reads_an_interval_as_ordering_does():
+    nan = float("nan")
+    assert Interval(-0.02, -0.03, -0.01).sign == -1
+    assert Interval(0.02, 0.01, 0.03).sign == 1
+    assert Interval(-0.01, -0.03, 0.01).sign == 0
+    assert Interval(0.0, 0.0, 0.0).sign == 0  # identical errors: no order
+    assert Interval(nan, nan, nan).sign == 0  # no window: no order either
