@@ -6,8 +6,11 @@
   axes scaled to the data (equal on both axes), the identity line, the panel's MAE in its
   title.
 - ``mae_by_horizon``: MAE against the horizon (1..P frames after the last observed one), one
-  line per model, one panel per target; a model far above the others is drawn off scale
-  (marked, its range in the legend), the legend beside the panel.
+  line per model with its 95 % band, one panel per target, persist black and dashed; a model
+  far above the others is drawn off scale (marked, its range in the legend), the legend beside
+  the panel.
+- ``learning_curve``: test MAE against the number of training segments (log axis) of datasets
+  of one recipe, one line per model with 95 % error bars, persist black and dashed.
 - ``time_plot``: the paper's figure: predicted and true acceleration against frame index for a
   few test segments, the y axis [-2, 2] m/s^2 as in the paper when the data fit, widened (and
   saying so) when they do not.
@@ -20,11 +23,12 @@ video) draw the same thing.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from training.evaluate import Evaluation
+from training.uncertainty import Interval
 
 DPI = 150
 TIME_PLOT_YLIM = (-2.0, 2.0)  # m/s^2, the paper's time plot only
@@ -125,6 +129,9 @@ def pred_vs_true(evals: Sequence[tuple[str, Evaluation]], path: str) -> list[str
 
 
 OFF_SCALE = 3.0  # a curve whose peak is this many times the next one's is drawn off scale
+REFERENCE = "persist"  # the baseline every model is read against: drawn black and dashed
+REFERENCE_STYLE = {"color": "black", "ls": "--", "marker": "s", "lw": 1.6, "zorder": 3}
+BAND_ALPHA = 0.15
 
 
 def off_scale(peaks: Sequence[float]) -> set[int]:
@@ -139,37 +146,118 @@ def off_scale(peaks: Sequence[float]) -> set[int]:
     return out
 
 
-def mae_by_horizon(evals: Sequence[tuple[str, Evaluation]], path: str) -> list[str]:
-    """MAE against horizon (1..P), a line per model, a panel per target. A model far above
-    the others (``off_scale``) would squeeze them into the bottom band: the axis is clipped
-    above the others, its curve drawn at the top edge with ``^`` markers and its range in
-    the legend. The legend sits beside the panel, never over a curve."""
+def _line_style(i: int, name: str) -> dict:
+    """The i-th model's style; the reference (persist) black and dashed whatever its place."""
+    return dict(REFERENCE_STYLE) if name == REFERENCE else style(i)
+
+
+def _draw_curves(ax, curves: Sequence[tuple[int, str, np.ndarray, np.ndarray | None, np.ndarray]],
+                 bands: bool) -> float | None:  # fmt: skip
+    """Draw ``(i, name, x, y, (2, n) interval or None)`` curves on ``ax``, a band (or error
+    bars: ``bands`` False) per interval. A curve whose peak is ``off_scale`` is drawn at the
+    clipped axis's top edge with ``^`` markers, its range in the legend, and no interval.
+    The reference (persist) is never drawn off scale, nor any curve below it: the axis holds
+    what every model is read against. Returns the axis top when clipped (None when not)."""
+    peaks = [float(np.nanmax(y)) if np.isfinite(y).any() else 0.0 for _, _, _, y, _ in curves]
+    ref = [peaks[k] for k, c in enumerate(curves) if c[1] == REFERENCE]
+    far = {k for k in off_scale(peaks) if not ref or peaks[k] > ref[0]}
+    top = None
+    if far:
+        highs = [max(peaks[k], float(np.nanmax(ci[1])) if ci is not None else 0.0)
+                 for k, (_, _, _, _, ci) in enumerate(curves) if k not in far]  # fmt: skip
+        top = 1.15 * max(highs)
+    for k, (i, name, x, y, ci) in enumerate(curves):
+        st = _line_style(i, name)
+        if k in far:
+            label = f"{name} (off scale: {np.nanmin(y):.3g} to {peaks[k]:.3g})"
+            ax.plot(x, np.minimum(y, 0.98 * top), ms=5, label=label, **(st | {"marker": "^"}))
+            continue
+        if ci is not None and bands:
+            ax.fill_between(x, ci[0], ci[1], color=st["color"], alpha=BAND_ALPHA, lw=0)
+        if ci is not None and not bands:
+            yerr = np.abs(np.vstack([y - ci[0], ci[1] - y]))
+            ax.errorbar(x, y, yerr=yerr, ms=4, capsize=3, label=name, **st)
+        else:
+            ax.plot(x, y, ms=3, label=name, **st)
+    if top is not None:
+        ax.set_ylim(0.0, top)
+    return top
+
+
+def _interval_array(intervals: Sequence[Interval]) -> np.ndarray:
+    """(2, n) low and high of a sequence of Intervals."""
+    return np.array([[c.low for c in intervals], [c.high for c in intervals]], np.float64)
+
+
+def mae_by_horizon(
+    evals: Sequence[tuple[str, Evaluation]],
+    path: str,
+    cis: Mapping[str, Sequence[Sequence[Interval]]] | None = None,
+) -> list[str]:
+    """MAE against horizon (1..P), a line per model, a panel per target. ``cis`` (model ->
+    per target a list of P Intervals, training/uncertainty.py) draws each model's 95 % band;
+    persist (``REFERENCE``) is drawn black and dashed so every model reads against it. A model
+    far above the others (``off_scale``) would squeeze them into the bottom band: the axis is
+    clipped above the others, its curve drawn at the top edge with ``^`` markers and its range
+    in the legend. The legend sits beside the panel, never over a curve."""
     plt = _plt()
     targets = max((ev.target_names for _, ev in evals), key=len)
     fig, axes = plt.subplots(1, len(targets), figsize=(6.0 * len(targets), 3.5), squeeze=False)
     for j, target in enumerate(targets):
         ax = axes[0, j]
-        curves = [(i, name, np.abs(ev.pred[..., j] - ev.true[..., j]).mean(axis=0))  # (P,)
-                  for i, (name, ev) in enumerate(evals) if j < len(ev.target_names)]  # fmt: skip
-        peaks = [float(np.nanmax(c)) if np.isfinite(c).any() else 0.0 for _, _, c in curves]
-        far = off_scale(peaks)
-        top = 1.15 * max(p for k, p in enumerate(peaks) if k not in far) if far else None
-        for k, (i, name, per) in enumerate(curves):
-            h = np.arange(1, len(per) + 1)
-            if k in far:
-                label = f"{name} (off scale: {np.nanmin(per):.3g} to {peaks[k]:.3g})"
-                ax.plot(h, np.minimum(per, 0.98 * top), ms=5, label=label,
-                        **(style(i) | {"marker": "^"}))  # fmt: skip
-            else:
-                ax.plot(h, per, ms=3, label=name, **style(i))
-        if top is not None:
-            ax.set_ylim(0.0, top)
-        ax.set_xticks(np.arange(1, max(len(c) for _, _, c in curves) + 1))
+        curves = []
+        for i, (name, ev) in enumerate(evals):
+            if j >= len(ev.target_names):
+                continue
+            per = ev.horizon_errors(j).mean(axis=0)  # (P,)
+            ci = _interval_array(cis[name][j]) if cis and name in cis else None
+            curves.append((i, name, np.arange(1, len(per) + 1), per, ci))
+        top = _draw_curves(ax, curves, bands=True)
+        ax.set_xticks(np.arange(1, max(len(c[2]) for c in curves) + 1))
         ax.set_xlabel("horizon (frames after the last observed, 0.1 s each)")
         ax.set_ylabel(f"test MAE ({UNIT})")
         clipped = f", axis clipped at {top:.3g}: ^ off scale" if top is not None else ""
-        ax.set_title(axis_label(target, j) + clipped, fontsize=9)
+        bands = "; bands: 95 % segment bootstrap" if cis else ""
+        ax.set_title(axis_label(target, j) + clipped + bands, fontsize=9)
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+    fig.tight_layout()
+    return save(fig, path)
+
+
+DODGE = 0.012  # decades between neighbouring models' points on the learning curve's log axis
+
+
+def learning_curve(
+    curves: Sequence[tuple[str, Sequence[tuple[int, Interval]]]], path: str, target: str
+) -> list[str]:
+    """Test MAE of ``target`` against the number of training segments (log axis): ``curves``
+    holds (model, [(training segments, Interval), ...]) per model, a line with 95 % error
+    bars each, persist (``REFERENCE``) black and dashed. The models' points are dodged
+    sideways by ``DODGE`` decades each so their bars do not hide one another; the ticks are
+    the datasets' segment counts. A model far above the others is drawn off scale as in
+    ``mae_by_horizon``."""
+    from matplotlib.ticker import NullFormatter, NullLocator
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 4.0))
+    drawn = []
+    for i, (name, points) in enumerate(curves):
+        pts = sorted(points, key=lambda p: p[0])
+        shift = 10 ** (DODGE * (i - (len(curves) - 1) / 2))
+        x = np.array([n for n, _ in pts], np.float64) * shift
+        y = np.array([c.value for _, c in pts], np.float64)
+        drawn.append((i, name, x, y, _interval_array([c for _, c in pts])))
+    top = _draw_curves(ax, drawn, bands=False)
+    ax.set_xscale("log")
+    ticks = sorted({n for _, pts in curves for n, _ in pts})
+    ax.xaxis.set_minor_locator(NullLocator())
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.set_xticks(ticks, [str(n) for n in ticks])
+    ax.set_xlabel("training segments (log scale; points dodged sideways)")
+    ax.set_ylabel(f"test MAE ({UNIT})")
+    clipped = f"; axis clipped at {top:.3g}: ^ off scale" if top is not None else ""
+    ax.set_title(f"{target}: 95 % segment-bootstrap intervals{clipped}", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     return save(fig, path)
 

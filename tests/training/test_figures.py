@@ -99,3 +99,57 @@ def test_the_time_plot_keeps_the_papers_axis_when_the_data_fit_and_widens_it_whe
     low, high = b.get_ylim()
     assert low < -3.4 and high >= 2.0 and "widened" in b.get_title()
     plt.close(fig)
+
+
+def _bootstrap_bands(evals) -> dict:
+    from training.uncertainty import segment_bootstrap
+
+    return {name: [segment_bootstrap(ev.horizon_errors(0), ev.segment)] for name, ev in evals}
+
+
+def test_persist_is_drawn_black_and_dashed_with_every_model_banded(monkeypatch):
+    """Issue 22: every model of mae_by_horizon reads against persist, each with its interval."""
+    shown = _shown(monkeypatch)
+    rng = np.random.default_rng(1)
+    true = rng.normal(size=120)
+    evals = [(name, _evaluation(name, true, true + rng.normal(scale=s, size=120)))
+             for name, s in (("nn", 0.5), ("persist", 0.4), ("lstm_12", 0.2))]  # fmt: skip
+    for _, ev in evals:
+        ev.segment = np.repeat([f"s{g}" for g in range(12)], 10)
+    figures.mae_by_horizon(evals, "x.png", _bootstrap_bands(evals))
+    (ax,) = shown[0].axes
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    assert lines["persist"].get_color() == "black" and lines["persist"].get_linestyle() == "--"
+    assert all(lines[m].get_linestyle() == "-" for m in ("nn", "lstm_12"))
+    assert len(ax.collections) == 3  # one band per model
+    assert "95 %" in ax.get_title()
+
+
+def test_persist_stays_on_scale_when_a_model_is_far_below_it(monkeypatch):
+    """A good model three times below persist must not push persist (the reference) off
+    scale: only curves above persist are clipped."""
+    shown = _shown(monkeypatch)
+    true = np.linspace(-1, 1, 50)
+    evals = [("persist", _evaluation("persist", true, true + 0.9)),
+             ("lstm_12", _evaluation("lstm_12", true, true + 0.1))]  # fmt: skip
+    figures.mae_by_horizon(evals, "x.png")
+    (ax,) = shown[0].axes
+    assert "off scale" not in " ".join(ax.get_legend_handles_labels()[1])
+    assert ax.get_ylim()[1] >= 0.9
+
+
+def test_the_learning_curve_has_a_log_axis_ticked_at_the_datasets(monkeypatch):
+    from training.uncertainty import Interval
+
+    shown = _shown(monkeypatch)
+    curves = [
+        ("persist", [(10, Interval(0.3, 0.28, 0.32)), (100, Interval(0.3, 0.29, 0.31))]),
+        ("lstm_12", [(10, Interval(0.4, 0.35, 0.45)), (100, Interval(0.2, 0.18, 0.22))]),
+    ]
+    figures.learning_curve(curves, "x.png", "x (accel_long_mps2)")
+    (ax,) = shown[0].axes
+    assert ax.get_xscale() == "log"
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["10", "100"]
+    persist = next(c for c in ax.containers if c.get_label() == "persist")
+    line = persist.lines[0]
+    assert line.get_color() == "black" and line.get_linestyle() == "--"
