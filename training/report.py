@@ -8,9 +8,28 @@ writes to ``out_dir`` (default ``data/reports``)::
     mae.csv              test MAE per target with its 95 % segment-bootstrap interval, RMSE,
                          the paper's figures beside; the trivial baselines first
     differences.csv      each model's MAE difference to persist and to lstm_12, with intervals
+    mae_by_horizon.csv   each model's MAE x at each horizon 1..P with its interval, and its
+                         paired difference to persist there with its interval
     timing.csv           wall time and what it is made of: data preparation, embedding, fit
                          (in epochs and outside them), evaluation and registration
-    *.png + *.pdf        learning curves, predicted vs true, MAE by horizon, the time plot
+    learning_curve.csv   only when models of the report's recipe are on two datasets or more:
+                         test MAE x per dataset (its training segments) and model
+    *.png + *.pdf        learning curves (loss per epoch), predicted vs true, MAE by horizon
+                         (persist black and dashed, every model with its band), the time plot;
+                         learning_curve (MAE x against training segments) with its CSV
+
+**MAE x by horizon** (``horizon_table``): the first target's MAE at each predicted frame, and
+each model's paired difference to persist there (``paired_difference`` over
+``x_by_horizon``); below it, at which horizons each learned model beats persist, is within
+noise or is worse (``horizon_orderings``, ``Interval.sign``).
+
+**The learning curve** (``learning_curve``): every dataset of the report's recipe (its
+``recipe_id``) that models of the registry (of ``store``'s datasets, when given) were trained
+and evaluated on; per dataset, the newest version of each model trained on it, its MAE x on
+that dataset's own test split with the interval, against the dataset manifest's count of
+training segments. Drawn, tabled and written only with two datasets or more (an earlier
+report's learning_curve files are removed otherwise); a dataset whose manifest is not found is
+named, not drawn.
 
 Honest by construction: ``persist`` and ``zero`` are rows like any other; every MAE has a
 segment-bootstrap interval (training/uncertainty.py) and every difference is paired on the
@@ -23,11 +42,13 @@ from __future__ import annotations
 
 import csv
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from feature_store.kinematics import NOMINAL_DT_S
 from training import figures
 from training.evaluate import Evaluation, load_evaluation, metrics
 from training.registry import PREDICTIONS, Entry, Registry
@@ -36,7 +57,10 @@ from training.uncertainty import Interval, ordering, segment_bootstrap
 
 DEFAULT_OUT = os.path.join("data", "reports")
 QUICK = "QUICK: smoke run, not a result"
-REFERENCES = ("persist", "lstm_12")
+PERSIST = "persist"
+REFERENCES = (PERSIST, "lstm_12")
+NO_PERSIST = "persist is not in this report: train it (drivecast train --model persist)"
+LEARNING_CURVE = "learning_curve"  # .png, .pdf, .csv: written only with >= 2 datasets
 # our model name -> (the paper's row label, paper MAE x, paper MAE y, paper training hours)
 PAPER_ROWS: dict[str, tuple[str, float | None, float | None, float | None]] = {
     "persist": ("persistence (not in the paper)", None, None, None),
@@ -166,18 +190,52 @@ def _keys(ev: Evaluation) -> np.ndarray:
     return np.char.add(np.char.add(ev.segment.astype(str), "\x00"), ev.timestamp_micros.astype(str))
 
 
-def paired_difference(a: Evaluation, b: Evaluation) -> list[Interval]:
-    """MAE(a) - MAE(b) per target on the windows both predicted, with the interval."""
+def paired_difference(
+    a: Evaluation,
+    b: Evaluation,
+    errors: Callable[[Evaluation], np.ndarray] = Evaluation.window_errors,
+) -> list[Interval]:
+    """MAE(a) - MAE(b) on the windows both predicted, with the interval, per column of
+    ``errors(ev)`` (W, C): per target by default, per horizon with ``x_by_horizon``."""
     ia, ib = np.intersect1d(_keys(a), _keys(b), return_indices=True)[1:]
     if len(ia) == 0:
         raise ValueError(f"{a.model} and {b.model} share no test window")
-    diff = a.window_errors()[ia] - b.window_errors()[ib]  # (W', K)
+    diff = errors(a)[ia] - errors(b)[ib]  # (W', C)
     return segment_bootstrap(diff, a.segment[ia])
+
+
+def x_by_horizon(ev: Evaluation) -> np.ndarray:
+    """(W, P) each window's absolute error of the first target (x) at each horizon."""
+    return ev.horizon_errors(0)
 
 
 def intervals(rows: list[Row]) -> dict[str, list[Interval]]:
     """Each model's MAE per target with its interval."""
     return {r.model: segment_bootstrap(r.ev.window_errors(), r.ev.segment) for r in rows}
+
+
+def horizon_intervals(rows: list[Row]) -> dict[str, list[list[Interval]]]:
+    """Each model's MAE per target (outer list) and horizon 1..P (inner) with its interval."""
+    return {
+        r.model: [
+            segment_bootstrap(r.ev.horizon_errors(k), r.ev.segment)
+            for k in range(len(r.ev.target_names))
+        ]
+        for r in rows
+    }
+
+
+def horizon_differences(rows: list[Row]) -> dict[str, list[Interval]]:
+    """Each model's paired MAE x difference to persist per horizon ({} without persist)."""
+    by = {r.model: r for r in rows}
+    if PERSIST not in by:
+        return {}
+    ref = by[PERSIST].ev
+    return {
+        r.model: paired_difference(r.ev, ref, x_by_horizon)
+        for r in rows
+        if r.model != PERSIST and r.ev.pred.shape[1] == ref.pred.shape[1]
+    }
 
 
 def differences(rows: list[Row]) -> dict[str, dict[str, list[Interval]]]:
@@ -213,16 +271,16 @@ def orderings(rows: list[Row], diffs: dict[str, dict[str, list[Interval]]]) -> l
             lines.append(
                 f"- {figures.axis_label(targets[k], k)}: {ordering(r.model, 'persist', d)}"
             )
-            if r.learned and not d.high < 0:
+            if r.learned and d.sign >= 0:
                 not_beating.append(
                     (
                         r.model,
                         figures.axis_label(targets[k], k),
-                        "worse" if d.low > 0 else "within noise",
+                        "worse" if d.sign > 0 else "within noise",
                     )
                 )
-    if "persist" not in {r.model for r in rows}:
-        lines.append("- persist is not in this report: train it (drivecast train --model persist)")
+    if PERSIST not in {r.model for r in rows}:
+        lines.append(f"- {NO_PERSIST}")
     lines.append("")
     if not_beating:
         lines.append(
@@ -359,10 +417,75 @@ def difference_table(rows: list[Row], diffs: dict[str, dict[str, list[Interval]]
             for k in range(len(axes)):
                 iv = d[k] if d and k < len(d) else None
                 cells.append(iv.text(signed=True) if iv else "–")
-                raw += [_fmt(v) for v in ((iv.value, iv.low, iv.high) if iv else (None,) * 3)]
+                raw += _csv_cells([iv])
         md_b.append([r.model + (" (QUICK)" if r.quick else ""), *cells])
         csv_b.append([r.model, *raw])
     return md_h, md_b, csv_h, csv_b
+
+
+def _horizon_labels(rows: list[Row]) -> list[str]:
+    """``h1 (0.1 s)`` .. ``hP``: the horizons, frames after the last observed one."""
+    p = max(r.ev.pred.shape[1] for r in rows)
+    return [f"h{h} ({h * NOMINAL_DT_S:.1f} s)" for h in range(1, p + 1)]
+
+
+def horizon_table(
+    rows: list[Row], hcis: dict[str, list[list[Interval]]], hdiffs: dict[str, list[Interval]]
+):
+    """``(md header, md body, Δ md header, Δ md body, csv header, csv body)`` of the "MAE x by
+    horizon" section: each model's MAE x at each horizon with its interval, and each model's
+    paired difference to persist there (the Δ table: every model but persist)."""
+    labels = _horizon_labels(rows)
+    md_h = ["model", *labels]
+    dmd_h = ["model", *[f"Δ {h} vs persist" for h in labels]]
+    steps = [f"h{h}" for h in range(1, len(labels) + 1)]
+    csv_h = [
+        "model",
+        "version",
+        "quick",
+        *[f"MAE x {h}{c}" for h in steps for c in ("", " low", " high")],
+        *[f"{c} x {h} vs persist" for h in steps for c in ("diff", "low", "high")],
+    ]
+    md_b, dmd_b, csv_b = [], [], []
+    for r in rows:
+        name = r.model + (" (QUICK)" if r.quick else "")
+        mae = (hcis[r.model][0] + [None] * len(labels))[: len(labels)]
+        diff = (hdiffs.get(r.model, []) + [None] * len(labels))[: len(labels)]
+        md_b.append([name, *[c.text() if c else "–" for c in mae]])
+        if r.model in hdiffs:
+            dmd_b.append([name, *[c.text(signed=True) if c else "–" for c in diff]])
+        csv_b.append([r.model, r.entry.version, r.quick, *_csv_cells(mae), *_csv_cells(diff)])
+    return md_h, md_b, dmd_h, dmd_b, csv_h, csv_b
+
+
+def _csv_cells(cis: list[Interval | None]) -> list[str]:
+    """value, low, high of each interval ("–" for none), as the CSVs write them."""
+    return [_fmt(v) for c in cis for v in ((c.value, c.low, c.high) if c else (None,) * 3)]
+
+
+def _horizon_list(steps: list[int]) -> str:
+    return ", ".join(f"h{h}" for h in steps)
+
+
+def horizon_orderings(rows: list[Row], hdiffs: dict[str, list[Interval]]) -> list[str]:
+    """The lines below the horizon tables: at which horizons each learned model beats persist
+    (the interval of the paired difference below zero), is worse, or is within noise."""
+    if PERSIST not in {r.model for r in rows}:
+        return [f"- {NO_PERSIST}"]
+    lines = []
+    for r in rows:
+        if not r.learned or r.model not in hdiffs:
+            continue
+        at: dict[int, list[int]] = {-1: [], 0: [], 1: []}
+        for h, d in enumerate(hdiffs[r.model], start=1):
+            at[d.sign].append(h)
+        parts = [f"beats persist at {_horizon_list(at[-1]) if at[-1] else 'no horizon'}"]
+        if at[0]:
+            parts.append(f"within noise at {_horizon_list(at[0])}")
+        if at[1]:
+            parts.append(f"worse than persist at {_horizon_list(at[1])}")
+        lines.append(f"- {r.model}{' (QUICK)' if r.quick else ''} " + "; ".join(parts) + ".")
+    return lines or ["No learned model is in this report beside persist."]
 
 
 def timing_table(rows: list[Row]):
@@ -419,6 +542,100 @@ def timing_table(rows: list[Row]):
     return header, body
 
 
+# ---------------------------------------------------------------------------- learning curve
+
+
+@dataclass(frozen=True)
+class CurvePoint:
+    """One point of the learning curve: the newest version of ``model`` trained on dataset
+    ``dataset_id``, its test MAE x on that dataset's own test split with the interval."""
+
+    dataset_id: str
+    train_segments: int
+    test_segments: int
+    model: str
+    version: str
+    quick: bool
+    mae_x: Interval
+
+
+def learning_curve(
+    registry: Registry, recipe_id: str, store: str | None = None
+) -> tuple[list[CurvePoint], list[str]]:
+    """``(points, datasets left out)`` of recipe ``recipe_id`` over every dataset that models
+    of the registry (of ``store``'s datasets, when given) were trained and evaluated on: per
+    dataset, the newest version of each model trained on it, with its own evaluation. The
+    training segments are the dataset manifest's (feature_store.datasets); a dataset whose
+    manifest is not found (a store moved or deleted) is left out, named in the second list."""
+    from feature_store.datasets import find_dataset
+
+    newest: dict[str, dict[str, Entry]] = {}  # dataset id -> model -> its newest version there
+    for e in _candidates(registry, store):  # each model's versions oldest first
+        meta = e.meta()
+        if meta.get("recipe_id") == recipe_id and os.path.exists(os.path.join(e.path, PREDICTIONS)):
+            newest.setdefault(meta["dataset_id"], {})[e.name] = e
+    points, left_out = [], []
+    for did, entries in sorted(newest.items()):
+        meta = next(iter(entries.values())).meta()
+        try:
+            ds = find_dataset(meta, store or meta.get("store") or os.curdir)
+        except FileNotFoundError:
+            left_out.append(did)
+            continue
+        rows = [Row(m, e, e.meta(), load_evaluation(e)) for m, e in entries.items()]
+        cis = intervals(rows)
+        points += [
+            CurvePoint(
+                dataset_id=did,
+                train_segments=ds.segment_counts["train"],
+                test_segments=len(set(r.ev.segment.tolist())),
+                model=r.model,
+                version=r.entry.version,
+                quick=r.quick,
+                mae_x=cis[r.model][0],
+            )
+            for r in rows
+        ]
+    order = {m: i for i, m in enumerate(MODELS)}
+    points.sort(key=lambda p: (p.train_segments, p.dataset_id, order[p.model]))
+    return points, left_out
+
+
+def learning_curve_section(
+    points: list[CurvePoint], left_out: list[str], recipe: str, target: str
+) -> list[str]:
+    """The report's learning-curve section: what a point is, a table of MAE x per model
+    (rows) and dataset (columns, fewest training segments first), the datasets left out."""
+    datasets = list(dict.fromkeys((p.dataset_id, p.train_segments) for p in points))
+    cell = {(p.model, p.dataset_id): p for p in points}
+    header = ["model", *[f"{n} train segments ({did})" for did, n in datasets]]
+    body = []
+    for m in [m for m in MODELS if any(p.model == m for p in points)]:
+        mine = [cell.get((m, did)) for did, _ in datasets]
+        name = m + (" (QUICK)" if any(p.quick for p in mine if p) else "")
+        body.append([name, *[p.mae_x.text() if p else "–" for p in mine]])
+    lines = [
+        "## Learning curve: test MAE x against training segments (m/s²)",
+        "",
+        f"Recipe {recipe}, {len(datasets)} datasets. Each cell is the newest version of the "
+        f"model trained on that dataset, its MAE of {target} on that dataset's own test "
+        "split with the 95 % segment-bootstrap interval; training segments are the dataset "
+        "manifest's train split (validation segments not counted). The test segments differ "
+        "from dataset to dataset, so a step along a row mixes more training data with another "
+        "test set: compare a model with persist within a column.",
+        "",
+        *_table(header, body),
+        "",
+    ]
+    if left_out:
+        lines += [
+            f"Left out (their dataset's manifest is not found, so their training segments are "
+            f"unknown): {', '.join(left_out)}.",
+            "",
+        ]
+    return lines
+
+
 # ---------------------------------------------------------------------------- the report
 
 
@@ -436,9 +653,12 @@ def write_report(
     diffs = differences(rows)
     md_h, md_b, csv_h, csv_b = mae_table(rows, cis)
     dmd_h, dmd_b, dcsv_h, dcsv_b = difference_table(rows, diffs)
+    hcis, hdiffs = horizon_intervals(rows), horizon_differences(rows)
+    hmd_h, hmd_b, hdmd_h, hdmd_b, hcsv_h, hcsv_b = horizon_table(rows, hcis, hdiffs)
     time_h, time_b = timing_table(rows)
     _write_csv(os.path.join(out_dir, "mae.csv"), csv_h, csv_b)
     _write_csv(os.path.join(out_dir, "differences.csv"), dcsv_h, dcsv_b)
+    _write_csv(os.path.join(out_dir, "mae_by_horizon.csv"), hcsv_h, hcsv_b)
     _write_csv(os.path.join(out_dir, "timing.csv"), time_h, time_b)
     evals = [(r.model, r.ev) for r in rows]
     curves = [(r.model, r.meta["history"]) for r in rows if r.meta.get("history")]
@@ -447,7 +667,7 @@ def write_report(
         figures.learning_curves(curves, os.path.join(out_dir, "learning_curves.png"))
         figs.append(("learning curves", "learning_curves.png"))
     figures.pred_vs_true(evals, os.path.join(out_dir, "pred_vs_true.png"))
-    figures.mae_by_horizon(evals, os.path.join(out_dir, "mae_by_horizon.png"))
+    figures.mae_by_horizon(evals, os.path.join(out_dir, "mae_by_horizon.png"), hcis)
     figs += [
         ("predicted against true", "pred_vs_true.png"),
         ("MAE by horizon", "mae_by_horizon.png"),
@@ -456,8 +676,13 @@ def write_report(
     if shown is not None:
         figures.time_plot(shown.model, shown.ev, os.path.join(out_dir, "time_plot.png"))
         figs.append((f"time plot ({shown.model})", "time_plot.png"))
-
     targets = rows[0].ev.target_names
+    curve_lines = _learning_curve_files(registry, rows, store, out_dir)
+    if curve_lines:
+        figs.append(
+            ("learning curve: test MAE x against training segments", LEARNING_CURVE + ".png")
+        )
+
     lines = ["# drivecast: the paper's table, rerun", ""]
     if quick_note(rows):
         lines += [quick_note(rows), ""]
@@ -483,10 +708,26 @@ def write_report(
         "",
         *_table(dmd_h, dmd_b),
         "",
+        "## MAE x by horizon (m/s²)",
+        "",
+        f"Test MAE of {figures.axis_label(targets[0], 0)} at each predicted frame (horizon h "
+        f"frames, h × {NOMINAL_DT_S:g} s, after the last observed one) with its 95 % "
+        "segment-bootstrap interval; below, each model's paired difference to persist at "
+        "that horizon (negative: lower error than persist). Also in mae_by_horizon.csv.",
+        "",
+        *_table(hmd_h, hmd_b),
+        "",
+        *(_table(hdmd_h, hdmd_b) + [""] if hdmd_b else []),
+        "Against persistence by horizon, an order stated only where the interval of the paired "
+        "difference excludes zero:",
+        "",
+        *horizon_orderings(rows, hdiffs),
+        "",
         "## Orderings",
         "",
         *orderings(rows, diffs),
         "",
+        *curve_lines,
         "## Training time",
         "",
         "Seconds of wall time per model and what they are made of: data prep (the join of the "
@@ -523,6 +764,43 @@ def write_report(
     with open(path, "w") as f:
         f.write("\n".join(lines))
     return path
+
+
+def _learning_curve_files(
+    registry: Registry, rows: list[Row], store: str | None, out_dir: str
+) -> list[str]:
+    """Write learning_curve.png, .pdf and .csv when models of the report's recipe are on two
+    datasets or more, and return the report's section; an earlier report's files are removed
+    otherwise, and the section is [] (or one line when datasets were left out)."""
+    for ext in (".png", ".pdf", ".csv"):
+        stale = os.path.join(out_dir, LEARNING_CURVE + ext)
+        if os.path.exists(stale):
+            os.remove(stale)
+    recipe_id = rows[0].meta.get("recipe_id")
+    points, left_out = learning_curve(registry, recipe_id, store) if recipe_id else ([], [])
+    found = len({p.dataset_id for p in points})
+    recipe = f"{rows[0].meta.get('recipe')} ({recipe_id})"
+    if found < 2:
+        if found + len(left_out) < 2:
+            return []
+        return [
+            "## Learning curve",
+            "",
+            f"Not drawn: models of recipe {recipe} are on {found + len(left_out)} datasets, but "
+            f"the manifests of {', '.join(left_out)} are not found (a store moved or deleted), "
+            "so fewer than two have a count of training segments.",
+            "",
+        ]
+    target = figures.axis_label(rows[0].ev.target_names[0], 0)
+    curves = [(m, [(p.train_segments, p.mae_x) for p in points if p.model == m])
+              for m in MODELS if any(p.model == m for p in points)]  # fmt: skip
+    figures.learning_curve(curves, os.path.join(out_dir, LEARNING_CURVE + ".png"), target)
+    header = ["dataset", "train segments", "test segments", "model", "version", "quick",
+              "MAE x", "MAE x low", "MAE x high"]  # fmt: skip
+    body = [[p.dataset_id, p.train_segments, p.test_segments, p.model, p.version, p.quick,
+             *_csv_cells([p.mae_x])] for p in points]  # fmt: skip
+    _write_csv(os.path.join(out_dir, LEARNING_CURVE + ".csv"), header, body)
+    return learning_curve_section(points, left_out, recipe, target)
 
 
 def _time_plot_model(rows: list[Row], cis: dict[str, list[Interval]]) -> Row | None:
