@@ -1,4 +1,4 @@
-"""The Intelligent Driver Model (Treiber et al. 2000), fitted by bounded least squares.
+"""The Intelligent Driver Model (Treiber et al. 2000), fitted by bounded, robust least squares.
 
     a = a_max [1 - (v / v0)^delta - (s* / s)^2],  s* = s0 + v T + v dv / (2 sqrt(a_max b))
 
@@ -7,14 +7,31 @@ closing speed (m/s, positive when approaching). Without a front car only the fre
 ``a_max [1 - (v / v0)^delta]`` applies. Gap and speed are whatever the recipe measures (the
 paper's dx is centre to centre, so a fitted s0 absorbs the car lengths).
 
-Fitting: each training window gives one sample, the state at the last observed frame and the
-first future longitudinal acceleration ``y[:, 0, 0]`` (a_{t+1} = (v_{t+1} - v_t) / dt drives
-the car from frame t to t+1). ``delta`` is fixed (4, the usual value) unless ``fit_delta``: it
-is poorly identified from car-following data.
-
 Prediction: the IDM is rolled forward P steps of ``dt`` from the last observed state, the lead
 car keeping its last speed; speed never goes below 0 (a stopped car does not reverse), so the
 reported acceleration is the speed change actually applied. Lateral (and vertical) = 0.
+
+Fitting: bounded ``scipy.optimize.least_squares`` of the predicted minus the true longitudinal
+acceleration ``y[..., 0]`` (a_{t+1} = (v_{t+1} - v_t) / dt drives the car from frame t to
+t+1), in one of the named ``FITS``, each a ``Fit`` of three choices:
+
+- ``loss``: ``linear`` (plain least squares) or ``soft_l1`` (robust: quadratic below
+  ``f_scale`` m/s^2, linear above), so that the large errors of what the IDM cannot see (a
+  red light, a queue beyond the labels, a lead's brake lights, the pedal's lag behind the
+  command) do not dominate the fit;
+- ``windows``: ``all`` the training windows, or only ``front`` those with a front car at the
+  last observed frame (the ones the interaction term explains);
+- ``horizon``: ``first`` future step only, or ``rollout``: all P steps of the rollout
+  ``predict`` makes, so the fit is judged as the IDM is used.
+
+``delta`` is fixed (4, the usual value) unless ``fit_delta``: it is poorly identified from
+car-following data. The trainer (training/trainers.py, ``IDMTrainer``) fits every one of
+``FITS`` on the training split and keeps the one with the lowest validation MAE, as the learned
+models choose their form (training/forms.py); the first, ``linear/all/first`` (the textbook
+fit), wins ties and is the one fitted when there is no validation split. ``report`` records
+the chosen fit, its parameters and which sit at a bound; the trainer adds every candidate's
+validation MAE and parameters, and the IDM's and zero's validation MAE over all windows and
+over those with a front car (``val_mae_front``).
 """
 
 from __future__ import annotations
@@ -30,6 +47,34 @@ _NAMES = ("a_max", "v0", "time_headway", "s0", "b", "delta")
 _BOUNDS = {"a_max": (0.05, 10.0), "v0": (0.5, 70.0), "time_headway": (0.05, 10.0),
            "s0": (0.0, 20.0), "b": (0.05, 15.0), "delta": (1.0, 10.0)}  # fmt: skip
 _START = {"a_max": 1.0, "v0": 20.0, "time_headway": 1.5, "s0": 2.0, "b": 2.0, "delta": 4.0}
+LOSSES = ("linear", "soft_l1")
+WINDOWS = ("all", "front")
+HORIZONS = ("first", "rollout")
+F_SCALE_MPS2 = 0.5  # where soft_l1 turns from quadratic to linear (m/s^2)
+
+
+@dataclass(frozen=True)
+class Fit:
+    """How the IDM is fitted: ``loss`` (``LOSSES``), ``windows`` (``WINDOWS``), ``horizon``
+    (``HORIZONS``); see the module docstring."""
+
+    loss: str = "linear"
+    windows: str = "all"
+    horizon: str = "first"
+
+    def __post_init__(self) -> None:
+        for value, known in ((self.loss, LOSSES), (self.windows, WINDOWS),
+                             (self.horizon, HORIZONS)):  # fmt: skip
+            if value not in known:
+                raise ValueError(f"unknown IDM fit {value!r}; one of {', '.join(known)}")
+
+    @property
+    def label(self) -> str:
+        return f"{self.loss}/{self.windows}/{self.horizon}"
+
+
+# The candidates the trainer chooses among on validation; the textbook fit first (wins ties).
+FITS = tuple(Fit(loss, w, h) for loss in LOSSES for w in WINDOWS for h in HORIZONS)
 
 
 @dataclass(frozen=True)
@@ -74,11 +119,21 @@ class IDM:
     """
 
     def __init__(
-        self, dt: float = 0.1, delta: float = 4.0, fit_delta: bool = False, min_gap_m: float = 0.5
+        self,
+        dt: float = 0.1,
+        delta: float = 4.0,
+        fit_delta: bool = False,
+        min_gap_m: float = 0.5,
+        loss: str = "linear",
+        windows: str = "all",
+        horizon: str = "first",
+        f_scale: float = F_SCALE_MPS2,
     ) -> None:
         self.dt, self.delta, self.fit_delta, self.min_gap_m = dt, delta, fit_delta, min_gap_m
+        self.how, self.f_scale = Fit(loss, windows, horizon), f_scale
         self.arch = {"name": "idm", "dt": dt, "delta": delta, "fit_delta": fit_delta,
-                     "min_gap_m": min_gap_m}  # fmt: skip
+                     "min_gap_m": min_gap_m, "loss": loss, "windows": windows,
+                     "horizon": horizon, "f_scale": f_scale}  # fmt: skip
         self.params: IDMParams | None = None
         self.shape: dict[str, int] = {}  # n_pred, n_targets once fitted
         self.report: dict[str, Any] = {}
@@ -90,28 +145,49 @@ class IDM:
         values = dict(zip(self._free(), theta.tolist(), strict=True))
         return IDMParams(**({"delta": self.delta} | values))
 
+    @classmethod
+    def for_fit(cls, how: Fit, **kw: Any) -> IDM:
+        """An unfitted IDM that ``fit`` fits as ``how`` says."""
+        return cls(loss=how.loss, windows=how.windows, horizon=how.horizon, **kw)
+
     def fit(self, speed, gap, closing, front_found, y: np.ndarray) -> IDM:
-        """Least-squares fit of the IDM parameters; sets ``params`` and ``report``."""
+        """Bounded least-squares fit of the IDM parameters as ``self.how`` says (module
+        docstring); sets ``params`` and ``report``. ValueError when a ``front`` fit has no
+        window with a front car."""
         v, s, dv, found = (a[:, -1] for a in _check(speed, gap, closing, front_found))
         y = np.asarray(y, np.float64)
         if y.ndim != 3 or len(y) != len(v):
             raise ValueError(f"y must be (B={len(v)}, P, K), got {y.shape}")
-        target = y[:, 0, 0]  # (B,) the acceleration the last observed state drives
+        how = self.how
+        use = found if how.windows == "front" else np.ones(len(v), bool)
+        if not use.any():
+            raise ValueError("no training window has a front car: the IDM cannot fit on them")
+        steps = y.shape[1] if how.horizon == "rollout" else 1
+        target = y[use, :steps, 0]  # (B', steps) longitudinal accelerations, m/s^2
+        state = (v[use], s[use], dv[use], found[use])
 
-        def residuals(theta: np.ndarray) -> np.ndarray:  # (B,)
-            return idm_acceleration(self._params(theta), v, s, dv, found, self.min_gap_m) - target
+        def residuals(theta: np.ndarray) -> np.ndarray:  # (B' * steps,)
+            return (self._rollout(self._params(theta), *state, steps) - target).ravel()
 
         names = self._free()
         lower, upper = (np.array([_BOUNDS[n][i] for n in names]) for i in (0, 1))
         start = np.array([self.delta if n == "delta" else _START[n] for n in names])
         sol = least_squares(residuals, np.clip(start, lower, upper), bounds=(lower, upper),
-                            x_scale="jac")  # fmt: skip
+                            x_scale="jac", loss=how.loss, f_scale=self.f_scale)  # fmt: skip
         self.params = self._params(sol.x)
         self.shape = {"n_pred": y.shape[1], "n_targets": y.shape[2]}
         self.report = {
+            "fit": how.label,
+            "loss": how.loss,
+            "windows": how.windows,
+            "horizon": how.horizon,
+            "f_scale_mps2": self.f_scale if how.loss != "linear" else None,
             "params": asdict(self.params),
+            # the fit's own residuals (its windows and steps), whatever the loss weighted
             "rmse_mps2": float(np.sqrt(np.mean(sol.fun**2))),
+            "mae_mps2": float(np.mean(np.abs(sol.fun))),
             "n_windows": int(len(v)),
+            "n_fit_windows": int(use.sum()),
             "n_free_road": int((~found).sum()),
             "n_gap_below_min": int((found & (s < self.min_gap_m)).sum()),
             "at_bound": [n for n, x, lo, hi in zip(names, sol.x, lower, upper, strict=True)
@@ -125,13 +201,20 @@ class IDM:
         """Roll the IDM P steps from the last observed state → (B, P, K) float32, m/s^2."""
         if self.params is None:
             raise RuntimeError("IDM is not fitted")
-        v, s, dv, found = (a[:, -1].copy() for a in _check(speed, gap, closing, front_found))
-        v_lead = v - dv  # constant lead speed (m/s)
+        v, s, dv, found = (a[:, -1] for a in _check(speed, gap, closing, front_found))
         out = np.zeros((len(v), self.shape["n_pred"], self.shape["n_targets"]), np.float32)
-        for step in range(self.shape["n_pred"]):
-            a = idm_acceleration(self.params, v, s, v - v_lead, found, self.min_gap_m)
+        out[..., 0] = self._rollout(self.params, v, s, dv, found, self.shape["n_pred"])
+        return out
+
+    def _rollout(self, p: IDMParams, v, s, dv, found, steps: int) -> np.ndarray:
+        """(B, steps) float64 accelerations (m/s^2) of ``steps`` steps of ``dt`` from speed
+        ``v``, gap ``s`` and closing speed ``dv`` (each (B,)), the lead keeping its speed."""
+        v_lead = v - dv  # constant lead speed (m/s)
+        out = np.zeros((len(v), steps))
+        for step in range(steps):
+            a = idm_acceleration(p, v, s, v - v_lead, found, self.min_gap_m)
             v_next = np.maximum(v + a * self.dt, 0.0)
-            out[:, step, 0] = (v_next - v) / self.dt
+            out[:, step] = (v_next - v) / self.dt
             # Constant acceleration over the step: the car covers dt (v + v_next) / 2.
             s = s - self.dt * ((v + v_next) / 2.0 - v_lead)
             v = v_next

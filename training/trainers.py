@@ -6,8 +6,9 @@ models) and what the kind adds to the registry's metadata (history, fit settings
 parameters). Kinds (training/specs.py):
 
 - ``trivial``: persist / zero (training/trivial.py), nothing to fit;
-- ``idm``: the IDM's least squares on the last observed state (training/idm.py), its inputs
-  taken by the recipe's own mapping;
+- ``idm``: the IDM's bounded least squares (training/idm.py), its inputs taken by the recipe's
+  own mapping, in each named fit (``training.idm.FITS``: loss, windows, horizon); the one with
+  the lowest validation MAE is kept and every candidate recorded, as for the learned kinds;
 - ``tree``: XGBoost, LightGBM, stacked (training/baselines.py), early-stopped on validation;
 - ``torch``: every ``build_model`` model (training/models.py) through the one loop of
   training/train.py.
@@ -32,7 +33,7 @@ from training.baselines import TreeBaseline
 from training.config import TrainingConfig
 from training.data import IMG_HW, Tensors
 from training.forms import Form, candidates, residual_tensors
-from training.idm import IDM, idm_inputs
+from training.idm import FITS, IDM, idm_inputs
 from training.models import Normalizer, build_model
 from training.predictor import Predictor
 from training.specs import IDM as IDM_KIND
@@ -103,11 +104,62 @@ class TrivialTrainer:
 
 
 class IDMTrainer:
+    """The IDM in each of ``training.idm.FITS`` on the training split; keeps the one with the
+    lowest validation MAE (all targets, all horizons, through ``validation_mae``: the Predictor)
+    and records every candidate, and the IDM's and zero's validation MAE over all windows and
+    over those with a front car at the last observed frame (``val_mae_front``)."""
+
+    ABSOLUTE = Form("absolute", "mse")  # the IDM predicts accelerations (validation_mae's form)
+
     def fit(self, spec, t, cfg, on_epoch=None) -> Fitted:
-        tr = t.splits["train"]
+        tr, va = t.splits["train"], t.splits["val"]
         inputs = idm_inputs(t.dataset.recipe.name, t.feature_names, tr.x_raw)
-        model = IDM().fit(*inputs, tr.y.numpy())
-        return Fitted(model, {"x": t.x_norm}, {"idm": model.report})
+        fits = [f for f in FITS if f.windows == "all" or inputs[3][:, -1].any()]
+        if not len(va):
+            log.warning(f"{spec.name}: no validation windows: fitted {fits[0].label}, not chosen")
+            fits = fits[:1]
+        best: tuple[float, Fitted] | None = None
+        tried = []
+        for how in fits:
+            fitted = Fitted(IDM.for_fit(how).fit(*inputs, tr.y.numpy()), {"x": t.x_norm})
+            if len(fits) == 1:
+                best = (float("nan"), fitted)
+                break
+            mae, mae_x = validation_mae(fitted, t, self.ABSOLUTE)
+            r = fitted.model.report
+            tried.append({"fit": how.label, "val_mae": mae, "val_mae_x": mae_x,
+                          "params": r["params"], "at_bound": r["at_bound"]})  # fmt: skip
+            log.info(f"{spec.name} {how.label}: validation MAE {mae:.4f} (x {mae_x:.4f}) m/s^2")
+            if best is None or mae < best[0]:
+                best = (mae, fitted)
+        assert best is not None
+        fitted = best[1]
+        model = fitted.model
+        model.report["fit_search"] = tried or None
+        if len(va):
+            model.report |= self.against_zero(fitted, t)
+            log.info(f"{spec.name}: chose {model.report['fit']} on validation")
+        fitted.meta = {"idm": model.report}
+        return fitted
+
+    def against_zero(self, fitted: Fitted, t: Tensors) -> dict[str, Any]:
+        """Validation MAE (all targets, and x) of the IDM and of zero, over every window and
+        over those with a front car at the last observed frame (None where there is none)."""
+        va = t.splits["val"]
+        zero = TrivialBaseline.for_recipe("zero", t.feature_names, t.target_names, va.y.shape[1])
+        models = {"idm": fitted, "zero": Fitted(zero, {"x": t.x_norm})}
+        front = idm_inputs(t.dataset.recipe.name, t.feature_names, va.x_raw)[3][:, -1]
+        sel = torch.from_numpy(front)
+        tf = replace(t, splits={"val": replace(va, x=va.x[sel], y=va.y[sel], obs=va.obs[sel],
+                                               segment=va.segment[front],
+                                               x_raw=va.x_raw[front])})  # fmt: skip
+        out: dict[str, Any] = {"val_windows": len(va), "val_front_windows": int(front.sum())}
+        for key, tt in (("val_mae", t), ("val_mae_front", tf)):
+            maes = {n: validation_mae(f, tt, self.ABSOLUTE) if len(tt.splits["val"]) else
+                    (None, None) for n, f in models.items()}  # fmt: skip
+            out[key] = {n: m[0] for n, m in maes.items()}
+            out[f"{key}_x"] = {n: m[1] for n, m in maes.items()}
+        return out
 
 
 class TreeTrainer:
@@ -176,7 +228,7 @@ def validation_mae(fitted: Fitted, t: Tensors, form: Form) -> tuple[float, float
     validation split, predicted through the Predictor the evaluation and the server use."""
     meta = {"feature_names": t.feature_names, "target_names": t.target_names,
             "past": t.splits["val"].x.shape[1], "future": t.splits["val"].y.shape[1],
-            "target_form": form.target}  # fmt: skip
+            "recipe": t.dataset.recipe.name, "target_form": form.target}  # fmt: skip
     p = Predictor(fitted.model, meta, x_norm=fitted.norms.get("x"),
                   y_norm=fitted.norms.get("y"), emb_prep=t.emb_prep)  # fmt: skip
     err = abs(p.predict_split(t, "val") - t.splits["val"].y.numpy())  # (W, P, K)

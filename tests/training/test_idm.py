@@ -1,4 +1,5 @@
-"""IDM: parameters of a known IDM are recovered from its windows and its rollouts reproduced."""
+"""IDM: parameters of a known IDM are recovered from its windows (robustly, despite outliers, in
+each named fit) and its rollouts reproduced."""
 
 import math
 
@@ -6,7 +7,7 @@ import numpy as np
 import pytest
 
 from training.checkpoint import load_checkpoint, save_checkpoint
-from training.idm import IDM, IDMParams, idm_acceleration
+from training.idm import FITS, IDM, Fit, IDMParams, idm_acceleration
 
 T, P, K, DT = 10, 5, 2, 0.1
 TRUE = {"a_max": 1.4, "v0": 28.0, "time_headway": 1.3, "s0": 3.0, "b": 2.2}
@@ -104,3 +105,56 @@ def test_checks_inputs():
     bad[arrays[3]] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         IDM().fit(arrays[0], bad, *arrays[2:], y)
+
+
+def with_outliers(y: np.ndarray, seed: int, frac: float = 0.05, size: float = -6.0) -> np.ndarray:
+    """``y`` with a few windows braking hard for what the IDM cannot see (a red light, a queue
+    beyond the labels): ``size`` m/s^2 added to every step of ``frac`` of the windows."""
+    rng = np.random.default_rng(seed)
+    out = y.copy()
+    out[rng.choice(len(y), int(frac * len(y)), replace=False), :, 0] += size
+    return out
+
+
+def worst_relative_error(model: IDM) -> float:
+    return max(abs(getattr(model.params, n) / true - 1) for n, true in TRUE.items())
+
+
+@pytest.mark.parametrize("horizon", ["first", "rollout"])
+def test_a_robust_fit_recovers_known_parameters_despite_outliers(horizon):
+    arrays, _, y_noisy = make_windows(1500, 0)
+    y = with_outliers(y_noisy, 7)
+    plain = IDM(dt=DT, horizon=horizon).fit(*arrays, y)
+    robust = IDM(dt=DT, loss="soft_l1", horizon=horizon).fit(*arrays, y)
+    assert worst_relative_error(robust) < 0.05, robust.params
+    assert worst_relative_error(plain) > 0.1, plain.params  # the outliers pull it off
+    assert worst_relative_error(robust) < worst_relative_error(plain) / 4
+    assert robust.report["fit"] == f"soft_l1/all/{horizon}" and robust.report["at_bound"] == []
+    assert robust.report["f_scale_mps2"] == 0.5 and plain.report["f_scale_mps2"] is None
+
+
+def test_a_front_fit_reads_only_windows_with_a_front_car():
+    arrays, _, y_noisy = make_windows(1500, 0)
+    model = IDM.for_fit(Fit("soft_l1", "front", "rollout"), dt=DT).fit(*arrays, y_noisy)
+    found = arrays[3][:, -1]
+    assert model.report["n_fit_windows"] == found.sum() < model.report["n_windows"] == 1500
+    for name, true in TRUE.items():  # v0 too: the free term acts behind a lead as well
+        assert getattr(model.params, name) == pytest.approx(true, rel=0.1), name
+    with pytest.raises(ValueError, match="no training window has a front car"):
+        IDM(windows="front").fit(*arrays[:3], np.zeros_like(arrays[3]), y_noisy)
+
+
+def test_the_named_fits():
+    assert FITS[0] == Fit() and FITS[0].label == "linear/all/first"  # the textbook fit first
+    assert len({f.label for f in FITS}) == len(FITS) == 8
+    with pytest.raises(ValueError, match="unknown IDM fit 'l2'"):
+        Fit(loss="l2")
+
+
+def test_a_checkpoint_from_before_the_fits_loads_as_the_textbook_fit(fitted):
+    arch = {"name": "idm", "dt": DT, "delta": 4.0, "fit_delta": False, "min_gap_m": 0.5}
+    state = fitted.state_dict()
+    old = IDM.from_state_dict(arch, state)
+    assert old.how == Fit() and old.params == fitted.params
+    arrays, _, _ = make_windows(20, 2)
+    np.testing.assert_array_equal(old.predict(*arrays), fitted.predict(*arrays))
