@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import logging
 import sys
 from collections.abc import Callable, Iterator, Mapping
@@ -272,11 +273,23 @@ def _configure_models(parser: argparse.ArgumentParser) -> None:
         "--force.",
     )
     promote.add_argument("ref", metavar="NAME[:VERSION]", help="e.g. lstm_12 or lstm_12:v0003")
+    show = sub.add_parser(
+        "show",
+        help="one version's provenance, test MAE and what was fitted (IDM: its parameters)",
+        description="Show one registered version (NAME alone: its newest; an alias such as "
+        "champion): its dataset, recipe, test MAE, the form a learned model chose on "
+        "validation and every candidate's validation MAE; for the IDM the fit chosen on "
+        "validation, its fitted parameters (those at a bound marked), every candidate fit's "
+        "validation MAE, and its and zero's validation MAE over all windows and over those "
+        "with a front car. --json prints the whole meta.json instead.",
+    )
+    show.add_argument("ref", metavar="NAME[:VERSION]", help="e.g. idm or idm:v0002")
+    show.add_argument("--json", action="store_true", help="print the version's meta.json")
     promote.add_argument("--reason", default="", help="why (kept in the alias record)")
     promote.add_argument(
         "--force", action="store_true", help="promote a --quick smoke model all the same"
     )
-    for p in (ls, promote):
+    for p in (ls, promote, show):
         _models_flag(p)
 
 
@@ -427,6 +440,14 @@ def _models(args: argparse.Namespace) -> int:
     problem = registry_problem(args.models_dir)
     if problem:
         raise UsageError(problem)
+    if args.action == "show":
+        try:
+            entry = reg.resolve(args.ref)
+        except (NotRegistered, ValueError) as exc:
+            raise UsageError(exc) from None
+        meta = entry.meta()
+        print(json.dumps(meta, indent=2, sort_keys=True) if args.json else describe(entry))
+        return 0
     rows = model_rows(reg)
     if not rows:
         print(f"no models in {args.models_dir}: run drivecast train", file=sys.stderr)
@@ -504,6 +525,64 @@ def model_rows(reg) -> list[tuple[str, ...]]:
                 )
             )
     return rows
+
+
+def _num(v: Any, digits: int = 4) -> str:
+    return f"{v:.{digits}f}" if isinstance(v, float) else "-" if v is None else str(v)
+
+
+# The IDM's parameters in IDMParams order, with their units.
+IDM_UNITS = {"a_max": "m/s^2", "v0": "m/s", "time_headway": "s", "s0": "m", "b": "m/s^2",
+             "delta": ""}  # fmt: skip
+
+
+def idm_lines(r: dict[str, Any]) -> list[str]:
+    """What ``models show`` says of an IDM's report (its meta's ``idm``)."""
+    at_bound = set(r.get("at_bound") or [])
+    lines = [f"IDM fit: {r.get('fit', 'linear/all/first')}"
+             + (" (chosen on validation)" if r.get("fit_search") else ""),
+             "fitted parameters:"]  # fmt: skip
+    params = r["params"]
+    for name in sorted(params, key=lambda n: list(IDM_UNITS).index(n) if n in IDM_UNITS else 99):
+        value = params[name]
+        note = " (at its bound)" if name in at_bound else ""
+        lines.append(f"  {name:<13} {_num(float(value))} {IDM_UNITS.get(name, '')}{note}".rstrip())
+    if "val_mae" in r:
+        n, n_front = r.get("val_windows", "-"), r.get("val_front_windows", "-")
+        rows = [(f"{what} ({count} windows)", _num(r[key]["idm"]), _num(r[key]["zero"]))
+                for what, count, key in (("all", n, "val_mae"), ("all, x", n, "val_mae_x"),
+                                         ("front car", n_front, "val_mae_front"),
+                                         ("front car, x", n_front, "val_mae_front_x"))]  # fmt: skip
+        table = format_table(("VALIDATION MAE (m/s^2)", "IDM", "ZERO"), rows)
+        lines += ["", *table.splitlines()]
+    if r.get("fit_search"):
+        rows = [(c["fit"], _num(c["val_mae"]), _num(c["val_mae_x"]),
+                 ",".join(c.get("at_bound") or []) or "-") for c in r["fit_search"]]  # fmt: skip
+        table = format_table(("FIT", "VAL MAE", "VAL MAE X", "AT BOUND"), rows)
+        lines += ["", *table.splitlines()]
+    return lines
+
+
+def describe(entry) -> str:
+    """``models show``: one version's provenance, test MAE and what its kind fitted."""
+    meta = entry.meta()
+    try:
+        m = entry.metrics()
+    except FileNotFoundError:
+        m = {}
+    maes = " ".join(f"{a} {_num(m[f'mae_{a}'])}" for a in "xyz" if f"mae_{a}" in m) or "-"
+    lines = [f"{entry.ref}: kind {meta.get('kind', '-')}, created {meta.get('created_at', '-')}",
+             f"dataset {meta.get('dataset_id', '-')} (recipe {meta.get('recipe', '-')})",
+             f"test MAE (m/s^2): {maes}"]  # fmt: skip
+    if "target_form" in meta:
+        lines.append(f"target form / loss: {meta['target_form']} / {meta.get('loss', '-')}")
+    if meta.get("form_search"):
+        rows = [(f"{c['target_form']}/{c['loss']}", _num(c["val_mae"]), _num(c["val_mae_x"]))
+                for c in meta["form_search"]]  # fmt: skip
+        lines += ["", *format_table(("FORM", "VAL MAE", "VAL MAE X"), rows).splitlines()]
+    if isinstance(meta.get("idm"), dict) and "params" in meta["idm"]:
+        lines += ["", *idm_lines(meta["idm"])]
+    return "\n".join(lines)
 
 
 def format_table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> str:

@@ -3,6 +3,7 @@ validation MAE (through the Predictor, as the learned models choose their form) 
 the choice, every candidate, and the IDM's and zero's validation MAE with and without a front
 car; the test split is never read (these tensors have none)."""
 
+import json
 from types import SimpleNamespace
 
 import numpy as np
@@ -110,3 +111,30 @@ def test_without_validation_the_textbook_fit_is_kept_unchosen():
     t.splits["val"] = Split(va.x[:0], va.y[:0], va.obs[:0], va.segment[:0], va.x_raw[:0])
     r = train(t).meta["idm"]
     assert r["fit"] == FITS[0].label and r["fit_search"] is None and "val_mae" not in r
+
+
+def test_models_show_prints_the_fit_its_parameters_and_the_validation_maes(chosen, tmp_path,
+                                                                          capsys):  # fmt: skip
+    from drivecast.cli import main
+    from training.registry import Registry
+
+    from .test_registry import register
+
+    _, fitted = chosen
+    r = fitted.meta["idm"]
+    reg = Registry(str(tmp_path))
+    register(reg, "idm", kind="idm", recipe="corrected", **fitted.meta)
+    assert main(["models", "show", "idm", "--models", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("idm:v0001: kind idm")
+    assert f"IDM fit: {r['fit']} (chosen on validation)" in out
+    for name, value in r["params"].items():
+        assert any(line.split()[:2] == [name, f"{value:.4f}"] for line in out.splitlines()), name
+    front = next(line for line in out.splitlines() if line.startswith("front car ("))
+    assert front.split()[-2:] == [f"{r['val_mae_front'][k]:.4f}" for k in ("idm", "zero")]
+    assert all(f"{c['fit']}  " in out for c in r["fit_search"])
+    assert main(["models", "show", "idm:1", "--json", "--models", str(tmp_path)]) == 0
+    assert json.loads(capsys.readouterr().out)["idm"]["params"] == r["params"]
+    assert main(["models", "show", "nope", "--models", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no model 'nope'" in err
