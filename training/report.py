@@ -487,6 +487,7 @@ def write_report(
         "",
         *orderings(rows, diffs),
         "",
+        *idm_section(rows),
         "## Training time",
         "",
         "Seconds of wall time per model and what they are made of: data prep (the join of the "
@@ -523,6 +524,42 @@ def write_report(
     with open(path, "w") as f:
         f.write("\n".join(lines))
     return path
+
+
+# The IDM's parameters in IDMParams order with their units (training/idm.py).
+_IDM_UNITS = {"a_max": "m/s²", "v0": "m/s", "time_headway": "s", "s0": "m", "b": "m/s²",
+              "delta": ""}  # fmt: skip
+
+
+def idm_section(rows: list[Row]) -> list[str]:
+    """The IDM's fitted parameters, the fit chosen on validation and its validation MAE against
+    zero's, over all windows and those with a front car ([] without an IDM row)."""
+    row = next((r for r in rows if r.model == "idm"), None)
+    report = (row.meta.get("idm") or {}) if row else {}
+    if "params" not in report:
+        return []
+    at_bound = set(report.get("at_bound") or [])
+    params = ", ".join(
+        f"{n} {report['params'][n]:.3g}{' ' + u if u else ''}"
+        + (" (at its bound)" if n in at_bound else "")
+        for n, u in _IDM_UNITS.items()
+        if n in report["params"]
+    )
+    fit = report.get("fit", "linear/all/first")
+    tried = report.get("fit_search") or []
+    chosen = (f" (the lowest validation MAE of {len(tried)} fits; each one's: `drivecast models "
+              "show idm`)") if tried else ""  # fmt: skip
+    lines = ["## The IDM's fit", "", f"Fit `{fit}`{chosen}; parameters: {params}.", ""]
+    if "val_mae" in report:
+        v, f = report["val_mae"], report["val_mae_front"]
+        lines += [
+            f"Validation MAE (m/s², all targets): idm {_fmt(v['idm'])}, zero {_fmt(v['zero'])} "
+            f"over all {report['val_windows']} windows; idm {_fmt(f['idm'])}, zero "
+            f"{_fmt(f['zero'])} over the {report['val_front_windows']} with a front car at the "
+            "last observed frame (the IDM sees no lights or queues beyond the labels).",
+            "",
+        ]
+    return lines
 
 
 def _time_plot_model(rows: list[Row], cis: dict[str, list[Interval]]) -> Row | None:

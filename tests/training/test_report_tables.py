@@ -6,7 +6,7 @@ import numpy as np
 
 from training.evaluate import Evaluation
 from training.registry import Entry
-from training.report import Row, differences, mae_table, orderings, quick_note
+from training.report import Row, differences, idm_section, mae_table, orderings, quick_note
 
 
 def _row(model: str, k: int, **meta) -> Row:
@@ -57,3 +57,22 @@ def test_with_persist_and_lstm_12_only_no_empty_heading_and_a_true_count():
     text = "\n".join(orderings(rows, differences(rows)))
     assert "### The paper's orderings" in text and "(the paper: lstm_12 beats nn)" in text
     assert quick_note([_row("persist", 2), _row("nn", 2, options={})]) == ""
+
+
+def test_the_idm_section_gives_its_fit_parameters_and_validation_against_zero():
+    params = {"a_max": 1.2, "v0": 14.0, "time_headway": 1.5, "s0": 20.0, "b": 2.0, "delta": 4.0}
+    idm = {"fit": "soft_l1/all/rollout", "params": params, "at_bound": ["s0"],
+           "fit_search": [{"fit": "linear/all/first", "val_mae": 0.5},
+                          {"fit": "soft_l1/all/rollout", "val_mae": 0.4}],
+           "val_windows": 10, "val_front_windows": 4, "val_mae": {"idm": 0.4, "zero": 0.45},
+           "val_mae_front": {"idm": 0.25, "zero": 0.3}}  # fmt: skip
+    text = "\n".join(idm_section([_row("zero", 2), _row("idm", 2, idm=idm)]))
+    assert text.startswith("## The IDM's fit") and "`soft_l1/all/rollout`" in text
+    assert "lowest validation MAE of 2 fits" in text
+    assert "a_max 1.2 m/s², v0 14 m/s, time_headway 1.5 s, s0 20 m (at its bound)" in text
+    assert "idm 0.4000, zero 0.4500 over all 10 windows" in text
+    assert "idm 0.2500, zero 0.3000 over the 4 with a front car" in text
+    assert idm_section([_row("zero", 2)]) == []
+    # a version from before the named fits: the textbook fit, no validation line
+    old = idm_section([_row("idm", 2, idm={"params": params, "at_bound": []})])
+    assert "Fit `linear/all/first`;" in old[2] and not any("Validation" in x for x in old)
