@@ -50,6 +50,18 @@ def models_flag(
                         type=models_root, help=help)  # fmt: skip
 
 
+def simulations_flag(parser: argparse.ArgumentParser, *older: str) -> None:
+    """The flag of drivecast simulate's results folder (one folder per dataset:
+    training/closed_loop.py), on the verb that writes it and the report that reads it."""
+    from training.closed_loop import DEFAULT_SIMULATIONS
+
+    parser.add_argument(
+        "--simulations", *older, dest="simulations_dir", metavar="DIR",
+        default=DEFAULT_SIMULATIONS, type=local_output_arg,
+        help="closed-loop results, one folder per dataset id (default: %(default)s)",
+    )  # fmt: skip
+
+
 def bind_verb(parser: argparse.ArgumentParser, verbs: tuple[str, ...], module: str) -> str:
     """The verb a subparser is for (the last word of its ``prog``), recorded in the parsed
     arguments as ``_verb`` for ``dispatch``; ValueError if ``module`` does not serve it."""
@@ -233,7 +245,8 @@ def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
 def _configure_report(parser: argparse.ArgumentParser) -> None:
     parser.description = (
         "Write the MAE table (with 95 % segment-bootstrap intervals and the trivial baselines), "
-        "the timing table and the figures for the models of one dataset."
+        "the timing table and the figures for the models of one dataset, and the closed-loop "
+        "section of drivecast simulate's latest results on it."
     )
     _models_flag(parser)
     parser.add_argument(
@@ -251,6 +264,7 @@ def _configure_report(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--store", default=None, help="only models trained on datasets of this store"
     )
+    simulations_flag(parser)
 
 
 def _configure_models(parser: argparse.ArgumentParser) -> None:
@@ -406,7 +420,8 @@ def _report(args: argparse.Namespace) -> int:
     from training.report import NoModels, write_report
 
     try:
-        print(write_report(Registry(args.models_dir), args.out, args.dataset, args.store))
+        print(write_report(Registry(args.models_dir), args.out, args.dataset, args.store,
+                           args.simulations_dir))  # fmt: skip
     except (NoModels, ValueError, FileNotFoundError) as exc:
         raise UsageError(exc) from None
     return 0

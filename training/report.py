@@ -17,6 +17,8 @@ writes to ``out_dir`` (default ``data/reports``)::
     *.png + *.pdf        learning curves (loss per epoch), predicted vs true, MAE by horizon
                          (persist black and dashed, every model with its band), the time plot;
                          learning_curve (MAE x against training segments) with its CSV
+    closed_loop_*.png    only when drivecast simulate has results for the report's dataset:
+                         its figures, copied (training/closed_loop.py)
 
 **MAE x by horizon** (``horizon_table``): the first target's MAE at each predicted frame, and
 each model's paired difference to persist there (``paired_difference`` over
@@ -30,6 +32,11 @@ that dataset's own test split with the interval, against the dataset manifest's 
 training segments. Drawn, tabled and written only with two datasets or more (an earlier
 report's learning_curve files are removed otherwise); a dataset whose manifest is not found is
 named, not drawn.
+
+**Closed loop** (training/closed_loop.py): the latest ``drivecast simulate`` results on the
+report's dataset, found in ``simulations`` by dataset id: its table and figures as it wrote
+them (nothing recomputed), the command and its time, the versions that are not the report's;
+without results, one line saying how to produce them.
 
 Honest by construction: ``persist`` and ``zero`` are rows like any other; every MAE has a
 segment-bootstrap interval (training/uncertainty.py) and every difference is paired on the
@@ -49,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from feature_store.kinematics import NOMINAL_DT_S
-from training import figures
+from training import closed_loop, figures
 from training.evaluate import Evaluation, load_evaluation, metrics
 from training.registry import PREDICTIONS, Entry, Registry
 from training.specs import MODELS, TRIVIAL
@@ -644,9 +651,10 @@ def write_report(
     out_dir: str = DEFAULT_OUT,
     dataset_id: str | None = None,
     store: str | None = None,
+    simulations: str = closed_loop.DEFAULT_SIMULATIONS,
 ) -> str:
     """Write the report files to ``out_dir``; returns the markdown path. NoModels when there
-    is nothing to report."""
+    is nothing to report. ``simulations``: the folder of drivecast simulate's results."""
     dataset_id, rows = collect(registry, dataset_id, store)
     os.makedirs(out_dir, exist_ok=True)
     cis = intervals(rows)
@@ -682,6 +690,9 @@ def write_report(
         figs.append(
             ("learning curve: test MAE x against training segments", LEARNING_CURVE + ".png")
         )
+    versions = {r.model: r.entry.version for r in rows}
+    loop_lines = closed_loop.section(versions, rows[0].meta, dataset_id, registry, store,
+                                     simulations, out_dir)  # fmt: skip
 
     lines = ["# drivecast: the paper's table, rerun", ""]
     if quick_note(rows):
@@ -728,6 +739,7 @@ def write_report(
         *orderings(rows, diffs),
         "",
         *curve_lines,
+        *loop_lines,
         "## Training time",
         "",
         "Seconds of wall time per model and what they are made of: data prep (the join of the "

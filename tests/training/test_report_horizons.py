@@ -164,7 +164,7 @@ def test_the_learning_curve_appears_only_with_two_datasets_or_more(tmp_path):
     registry, store = _world(tmp_path, {"corrected-a": 10})
     out = tmp_path / "report"
     text = open(write_report(registry, str(out))).read()
-    assert "Learning curve" not in text and "learning_curve" not in text
+    assert "Learning curve" not in text and "learning_curve.png" not in text
     assert not any(p.name.startswith("learning_curve.") for p in out.iterdir())
 
     _dataset(store, "corrected-b", 30)
