@@ -2,7 +2,8 @@
 
 Each verb lives in its own module, which exposes ``configure(parser)`` and ``run(args) -> int``
 and keeps heavy imports (Beam, torch) inside ``run`` so that ``drivecast --help`` and light
-verbs stay fast.
+verbs stay fast. ``run`` finds the command line as typed in ``args.command_line`` (for a verb
+that records what produced its outputs: simulate's summary).
 
 Handled here once for every verb, each error as one line ``drivecast VERB: message`` on stderr
 (drivecast/errors.py): a user's mistake (argparse's refusal, or a verb's ``UsageError``) exits
@@ -16,6 +17,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import shlex
 import sys
 
 from drivecast import __version__
@@ -131,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     name = verb if verb in COMMANDS else None
     try:
         args = build_parser(verb if verb in COMMANDS else None).parse_args(argv)
+        args.command_line = shlex.join(["drivecast", *argv])
         code = int(args._module.run(args) or 0)
         sys.stdout.flush()  # a closed pipe shows here, inside the handler, not at exit
         return code

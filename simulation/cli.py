@@ -5,7 +5,8 @@ how many events and seconds it found, then one row per model with 95 % event-boo
 intervals and the paired differences between the models (an order stated only where the
 interval excludes zero). The rollouts go into the store's ``rollouts`` table (one file per
 model version and dataset); the per-event figures, the summary and the plots
-(simulation/figures.py) into ``--out``.
+(simulation/figures.py) into ``--simulations``'s folder of the dataset
+(training/closed_loop.py), where ``drivecast report`` finds them.
 """
 
 from __future__ import annotations
@@ -15,16 +16,15 @@ import csv
 import json
 import math
 import os
+import time
 from typing import Any
 
 from drivecast.errors import UsageError
-from feature_store.fsio import local_output_arg
 from simulation.events import DEFAULT_MIN_EVENT_S, MAX_GAP_M
-from training.cli import models_flag
+from training.cli import models_flag, simulations_flag
 
 DEFAULT_STORE = os.path.join("data", "store")
 DEFAULT_MODELS = os.path.join("data", "models")
-DEFAULT_OUT = os.path.join("data", "simulations")
 # The synthetic world's ego: its pose (vehicle-frame origin) is the box centre, 5.2 m long.
 DEFAULT_EGO_FRONT_M = 2.6
 
@@ -48,8 +48,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="the follower's front bumper ahead of its vehicle-frame origin, which "
              "front_gap_m is measured from (default: %(default)s, the synthetic world's ego; "
              "give the real car's for Waymo logs)")  # fmt: skip
-    add("--out", default=DEFAULT_OUT, type=local_output_arg,
-        help="folder of the summary and per-event figures (default: %(default)s)")  # fmt: skip
+    simulations_flag(parser, "--out")  # the results go into its folder of the dataset
     add("--no-store", action="store_true",
         help="do not write the rollouts table (default: write it)")  # fmt: skip
 
@@ -115,10 +114,12 @@ def _segments(args: argparse.Namespace, registry, first) -> tuple[str, list[str]
 def run(args: argparse.Namespace) -> int:
     from feature_store import fsio
     from simulation import metrics as m
-    from simulation.figures import write_figures
+    from simulation.figures import TITLES, write_figures
     from simulation.replay import replay
     from simulation.store_io import load_events, rollout_rows, write_rollouts
+    from training.closed_loop import results_dir
 
+    started = time.monotonic()
     if not args.min_event_s > 0:
         raise UsageError(f"--min-event-s must be above 0, not {args.min_event_s:g}")
     problem = fsio.store_problem(args.store, local_only=True)
@@ -142,7 +143,8 @@ def run(args: argparse.Namespace) -> int:
     per_model: dict[str, list[m.EventMetrics]] = {}
     rollouts = {}
     summaries: list[m.Summary] = []
-    os.makedirs(args.out, exist_ok=True)
+    out = results_dir(args.simulations_dir, dataset_id)
+    os.makedirs(out, exist_ok=True)
     rows_out: list[dict[str, Any]] = []
     for p in models:
         label = f"{p.name}:{p.version}"
@@ -179,9 +181,9 @@ def run(args: argparse.Namespace) -> int:
     if pairs:
         print("paired differences (95 % event-bootstrap):")
         print("\n".join(f"  {line}" for line in pairs))
-    with open(os.path.join(args.out, "table.md"), "w") as f:
+    with open(os.path.join(out, "table.md"), "w") as f:
         f.write("\n".join(lines + [""] + [f"- {x}" for x in pairs]) + "\n")
-    with open(os.path.join(args.out, "events.csv"), "w", newline="") as f:
+    with open(os.path.join(out, "events.csv"), "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows_out[0]))
         writer.writeheader()
         writer.writerows(rows_out)
@@ -195,10 +197,16 @@ def run(args: argparse.Namespace) -> int:
         "min_event_s": args.min_event_s,
         "models": {s.label: _summary_json(s) for s in summaries},
         "pairs": pairs,
+        "table": lines,
     }
-    write_figures(rollouts, args.out)
-    with open(os.path.join(args.out, "summary.json"), "w") as f:
+    paths = write_figures(rollouts, out)
+    # What drivecast report shows (training/closed_loop.py): the figures, what ran and when.
+    summary |= {"figures": {n: TITLES[n] for n in map(os.path.basename, paths)},
+                "command": getattr(args, "command_line", None), "created_at": fsio.utc_now(),
+                "wall_s": time.monotonic() - started}  # fmt: skip
+    with open(os.path.join(out, "summary.json"), "w") as f:
         json.dump(_finite(summary), f, indent=1, allow_nan=False)
+    print(f"results: {out}")
     return 0
 
 

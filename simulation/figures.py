@@ -1,4 +1,4 @@
-"""The replay's figures, written into ``drivecast simulate --out`` (PNG, matplotlib Agg):
+"""The replay's figures, written into the replay's results folder (PNG, matplotlib Agg):
 
 - ``gap.png``: simulated bumper-to-bumper gap against the logged one over time, one panel per
   event for the first ``N_EVENTS`` events, one line per model;
@@ -19,6 +19,13 @@ from simulation.replay import Rollout
 
 N_EVENTS = 4
 TTC_MAX_S = 10.0
+# Each figure's file and what it shows (its title in drivecast report's closed-loop section).
+TITLES = {
+    "gap.png": f"simulated against logged gap, the first {N_EVENTS} events",
+    "spacing_error.png": "spacing error (simulated minus logged gap) against time, every event",
+    "ttc.png": "time-to-collision per model and for the log, the "
+    f"{TTC_THRESHOLD_S:g} s threshold marked",
+}
 
 
 def _plt():

@@ -20,6 +20,15 @@ def _argv(store, models, out, *more):
             "--min-event-s", str(MIN_EVENT_S), *more]  # fmt: skip
 
 
+def _results(out):
+    """The one results folder under ``out`` (``--out``'s folder of the replay's dataset) and
+    its summary."""
+    (path,) = out.glob("*/summary.json")
+    summary = json.loads(path.read_text())
+    assert path.parent.name == summary["dataset_id"]
+    return path.parent, summary
+
+
 def test_simulate_prints_the_table_and_writes_the_rollouts(sim_store, sim_models, tmp_path,
                                                            capsys):  # fmt: skip
     argv = _argv(sim_store, sim_models, tmp_path)
@@ -30,8 +39,11 @@ def test_simulate_prints_the_table_and_writes_the_rollouts(sim_store, sim_models
     print(out)  # the replay table, for the report
     first = out.splitlines()[0]
     assert " events, " in first and "test segments of dataset" in first
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    folder, summary = _results(tmp_path)
     assert set(summary["models"]) == {f"{m}:v0001" for m in MODELS}
+    assert summary["command"].startswith("drivecast simulate --store ")
+    assert summary["table"] == (folder / "table.md").read_text().split("\n\n")[0].splitlines()
+    assert set(summary["figures"]) == {"gap.png", "spacing_error.png", "ttc.png"}
     n = summary["events"]
     assert n >= 3 and all(s["events"] == n for s in summary["models"].values())
     assert summary["models"]["idm:v0001"]["collisions"] == 0
@@ -46,8 +58,8 @@ def test_simulate_prints_the_table_and_writes_the_rollouts(sim_store, sim_models
     cols = catalog.query(sim_store, "SELECT * FROM rollouts LIMIT 1").column_names
     assert sorted(cols) == sorted(schema.ROLLOUTS.names)
     for name in ("gap.png", "spacing_error.png", "ttc.png"):
-        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    events_csv = (tmp_path / "events.csv").read_text().splitlines()
+        assert (folder / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    events_csv = (folder / "events.csv").read_text().splitlines()
     assert len(events_csv) == 1 + n * len(MODELS)
 
 
@@ -80,7 +92,7 @@ def test_the_frozen_benchmark_gives_the_segments_when_there_is_one(sim_store, si
     models = str(tmp_path / "models")
     shutil.copytree(sim_models, models)
     assert main([*_argv(sim_store, models, tmp_path / "a"), "--model", "idm", "--no-store"]) == 0
-    every = json.loads((tmp_path / "a" / "summary.json").read_text())
+    _, every = _results(tmp_path / "a")
     one = every["segments"][-1]
     Registry(models).set_benchmark({"recipe": "corrected", "recipe_id": "r", "segments": [one],
                                     "made_at": "", "made_by": "test", "dataset_id": "bench-1",
@@ -88,7 +100,7 @@ def test_the_frozen_benchmark_gives_the_segments_when_there_is_one(sim_store, si
     capsys.readouterr()
     assert main([*_argv(sim_store, models, tmp_path / "b"), "--model", "idm", "--no-store"]) == 0
     assert "of the frozen benchmark" in capsys.readouterr().out.splitlines()[0]
-    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    _, summary = _results(tmp_path / "b")
     assert summary["segments"] == [one] and summary["dataset_id"] == "bench-1"
 
 
