@@ -58,7 +58,7 @@ def _models(args: argparse.Namespace):
     """The registry's entries of ``--model``, loaded as the server loads them; UsageError for
     one that is unknown, malformed, not servable (a paper-recipe model) or reads cameras."""
     from serving.predictor import load_predictor
-    from simulation.replay import TARGET
+    from simulation.policy import Policy
     from training.registry import BadReference, NotRegistered, Registry, registry_problem
     from training.servable import NotServable
 
@@ -80,11 +80,10 @@ def _models(args: argparse.Namespace):
                 "image would show another gap than the simulated one; simulate a model "
                 "without cameras"
             )
-        if TARGET not in p.targets:
-            raise UsageError(
-                f"{entry.ref} predicts {list(p.targets)}, not {TARGET}: the "
-                "replay drives the follower with its longitudinal acceleration"
-            )
+        try:
+            Policy(p)  # the rule of what can drive a car is the policy's
+        except ValueError as exc:
+            raise UsageError(exc) from None
         if any(f"{q.name}:{q.version}" == entry.ref for q in out):
             raise UsageError(f"{entry.ref} is named twice; name each model once")
         out.append(p)

@@ -6,10 +6,10 @@ one batched forward (``serving.predictor.Predictor.forward``, the server's own).
 - The first ``history`` frames (the model's 10 observed frames plus the 4 its trailing average
   reads before them) are the log's: the follower starts at its logged state at the last of
   them (step 0).
-- At step k the model sees the window of its *simulated* history, smoothed with the recipe's
-  causal average (``serving.predictor.smooth``, the server's function), and the first predicted
-  step's ``accel_long_mps2`` is applied over the log's real dt to frame k + 1, clipped to
-  ``ACCEL_BOUNDS_MPS2``; speed never goes below 0 (the applied acceleration is the speed
+- At step k the model sees the window of its *simulated* history and drives through
+  ``simulation.policy.Policy``: the recipe's causal smoothing, one batched forward, the first
+  predicted step's ``accel_long_mps2`` applied over the log's real dt to frame k + 1, clipped
+  to ``ACCEL_BOUNDS_MPS2``; speed never goes below 0 (the applied acceleration is the speed
   change actually made).
 - Motion is along the follower's logged path (arc length s, m): ``s_{k+1} = s_k + (v_k +
   v_{k+1}) / 2 * dt`` (the trapezoid), and the logged position is the same integral of the
@@ -32,16 +32,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from serving.predictor import Predictor, smooth
+from serving.predictor import Predictor
 from simulation.events import Event
+from simulation.policy import ACCEL, ACCEL_BOUNDS_MPS2, GAP, REL_SPEED, SPEED, Policy
 
-SPEED, ACCEL, GAP, REL_SPEED = (
-    "speed_long_mps", "accel_long_mps2", "front_gap_m", "front_rel_speed_long_mps",
-)  # fmt: skip
 LEAD_SPEED = "front_speed_long_mps"
-TARGET = "accel_long_mps2"
-# Braking near a dry road's grip (about 0.9 g) and a strong car's full throttle.
-ACCEL_BOUNDS_MPS2 = (-9.0, 5.0)
 # Columns the replay reads from the log besides the model's inputs.
 LOGGED_COLUMNS = (SPEED, ACCEL, GAP, LEAD_SPEED)
 
@@ -119,12 +114,10 @@ def replay(
     measures from. ``start`` (at least, and by default, ``model.history``): the logged frames
     before the first simulated one, the same for every model of a comparison. Events need more
     frames than ``start``."""
-    h = model.history
+    policy = Policy(model, bounds)
+    h = policy.history
     first = max(h, start or h)
-    names = list(model.inputs)
-    if TARGET not in model.targets:
-        raise ValueError(f"{model.name} predicts {list(model.targets)}, not {TARGET}")
-    it = list(model.targets).index(TARGET)
+    names = list(policy.inputs)
     short = [d.event for d in events if d.n <= first]
     if short:
         raise ValueError(f"{len(short)} events have no more than the {first} logged frames")
@@ -152,22 +145,19 @@ def replay(
     collided = np.zeros(e_count, bool)
     windows: list[np.ndarray] = []
     steps = 0
-    lo, hi = bounds
     for k in range(first - 1, width - 1):
         idx = np.flatnonzero(~done & (k + 1 < n))
         if idx.size == 0:
             break
-        xs = smooth(x[idx, k - h + 1 : k + 1], model.recipe)  # (N, past, F) float32
+        act = policy.step(x[idx, k - h + 1 : k + 1], v[idx, k], dt[idx, k + 1])
         if keep_windows:
-            windows.append(xs)
-        pred = model.forward(xs)[:, 0, it].astype(np.float64)  # (N,) m/s^2
-        bad = ~np.isfinite(pred)
+            windows.append(act.inputs)
+        bad = act.failed
         failed[idx[bad]] = done[idx[bad]] = True
-        idx, pred = idx[~bad], pred[~bad]
+        idx, v_new = idx[~bad], act.speed_mps[~bad]
         steps += idx.size
         step_dt = dt[idx, k + 1]
-        v_new = np.maximum(v[idx, k] + np.clip(pred, lo, hi) * step_dt, 0.0)
-        a[idx, k + 1] = (v_new - v[idx, k]) / step_dt
+        a[idx, k + 1] = act.accel_mps2[~bad]
         pos[idx, k + 1] = pos[idx, k] + (v[idx, k] + v_new) / 2 * step_dt
         v[idx, k + 1] = v_new
         gap[idx, k + 1] = gap_log[idx, k + 1] + pos_log[idx, k + 1] - pos[idx, k + 1]
