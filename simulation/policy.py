@@ -24,10 +24,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from serving.predictor import Predictor, smooth
+if TYPE_CHECKING:  # the server's code loads torch: imported where a policy is made or steps
+    from serving.predictor import Predictor
 
 SPEED, ACCEL, GAP, REL_SPEED = (
     "speed_long_mps", "accel_long_mps2", "front_gap_m", "front_rel_speed_long_mps",
@@ -118,6 +120,8 @@ class Policy:
         """Every vehicle's action (module docstring): ``window`` ``(N, L, F)`` raw in
         ``inputs`` order (``L`` at least ``past``; the last ``history`` frames are read),
         ``speed_mps`` ``(N,)`` its speed now, ``dt_s`` the step (s, scalar or ``(N,)``)."""
+        from serving.predictor import smooth
+
         xs = smooth(window[:, -self.history :], self.model.recipe)  # (N, past, F) float32
         pred = self.model.forward(xs)[:, 0, self._target].astype(np.float64)  # (N,) m/s^2
         lo, hi = self.bounds
