@@ -6,6 +6,13 @@ intervals and the paired differences between the models (an order stated only wh
 interval excludes zero). The rollouts go into the store's ``rollouts`` table (one file per
 model version and dataset); the per-event figures, the summary and the plots
 (simulation/figures.py) into ``--out``.
+
+``--platoon N`` runs platoons instead (simulation/platoon.py): a scripted leader and N followers
+each driven by the model from its own simulated state, per ``--perturbation``; the command
+prints per model and perturbation each vehicle's peak speed deviation, the amplification ratios,
+collisions and the string-stability verdict, and writes ``platoon.md``, ``platoon.json`` and a
+time-space diagram per run into ``--out``. Platoons are not logged events: nothing goes into
+the store.
 """
 
 from __future__ import annotations
@@ -17,9 +24,10 @@ import math
 import os
 from typing import Any
 
-from drivecast.errors import UsageError
+from drivecast.errors import UsageError, positive_int
 from feature_store.fsio import local_output_arg
 from simulation.events import DEFAULT_MIN_EVENT_S, MAX_GAP_M
+from simulation.platoon import DEFAULT_FOLLOWERS, PERTURBATIONS
 from training.cli import models_flag
 
 DEFAULT_STORE = os.path.join("data", "store")
@@ -52,6 +60,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="folder of the summary and per-event figures (default: %(default)s)")  # fmt: skip
     add("--no-store", action="store_true",
         help="do not write the rollouts table (default: write it)")  # fmt: skip
+    add("--platoon", nargs="?", const=DEFAULT_FOLLOWERS, type=positive_int, metavar="N",
+        help="instead of the replays: a scripted leader and N followers (N: "
+             f"{DEFAULT_FOLLOWERS} when not given) each driven by the model on a straight "
+             "road; string stability (nothing is read from or written to the store)")  # fmt: skip
+    add("--perturbation", action="append", choices=PERTURBATIONS,
+        help="with --platoon, the leader's: a dip to 10 m/s and back, a brake to a stop, a "
+             "sine of 15 +- 2 m/s (repeatable; default: all three)")  # fmt: skip
 
 
 def _models(args: argparse.Namespace):
@@ -77,8 +92,8 @@ def _models(args: argparse.Namespace):
             raise UsageError(
                 f"{entry.ref} reads camera inputs {list(p.cameras)}: a replay moves the "
                 "follower away from where the logged camera saw the scene, so the logged "
-                "image would show another gap than the simulated one; simulate a model "
-                "without cameras"
+                "image would show another gap than the simulated one (and a platoon has no "
+                "image at all); simulate a model without cameras"
             )
         try:
             Policy(p)  # the rule of what can drive a car is the policy's
@@ -118,6 +133,10 @@ def run(args: argparse.Namespace) -> int:
     from simulation.replay import replay
     from simulation.store_io import load_events, rollout_rows, write_rollouts
 
+    if args.perturbation and args.platoon is None:
+        raise UsageError("--perturbation is the platoon's leader: give --platoon N too")
+    if args.platoon is not None:
+        return _platoons(args, _models(args)[1])
     if not args.min_event_s > 0:
         raise UsageError(f"--min-event-s must be above 0, not {args.min_event_s:g}")
     problem = fsio.store_problem(args.store, local_only=True)
@@ -240,5 +259,169 @@ def table_lines(summaries) -> list[str]:
             f"{f['ttc_under_share'].text(3)} | {s.min_ttc_s:.2f} | "
             f"{f['rms_jerk_mps3'].text(2)} | {f['log_ttc_under_share'].value:.3f} | "
             f"{s.log_min_ttc_s:.2f} | {f['log_rms_jerk_mps3'].value:.2f} |"
+        )
+    return out
+
+
+def _platoons(args: argparse.Namespace, models) -> int:
+    """``--platoon``: per model a warm-up, then one platoon per perturbation, every follower of
+    every perturbation in one batch per step (simulation/platoon.py); prints and writes the
+    tables, the JSON and the time-space diagrams."""
+    from simulation import platoon as pl
+    from simulation.figures import write_time_space
+    from simulation.policy import STRAIGHT_ROAD, Policy
+
+    perturbations = list(dict.fromkeys(args.perturbation or PERTURBATIONS))
+    time_s = pl.run_time_s()
+    os.makedirs(args.out, exist_ok=True)
+    summary_rows: list[dict[str, Any]] = []
+    detail: list[str] = []
+    out_models: dict[str, Any] = {}
+    for p in models:
+        policy = Policy(p)
+        warm = pl.warm_up(policy, args.ego_front_m)
+        runs = [] if warm.problem else pl.drive(policy, perturbations, args.platoon, warm.start,
+                                                 args.ego_front_m, time_s)  # fmt: skip
+        head = f"{policy.label}: warm-up {_warm_text(warm)}"
+        print(head)
+        detail += ["", f"### {policy.label}", "", head]
+        per: dict[str, Any] = {}
+        for k, name in enumerate(perturbations):
+            run = runs[k] if runs else None
+            stable, why = pl.verdict(warm, run)
+            row = _platoon_row(policy.label, name, warm, run, stable, why)
+            summary_rows.append(row)
+            per[name] = row
+            if run is None:
+                print(f"  {name}: {why}")
+                continue
+            lines = platoon_lines(run)
+            print(f"{policy.label}, {name}: string stable: {why}")
+            print("\n".join(lines))
+            detail += ["", f"{name}: string stable: {why}", "", *lines]
+            figure = write_time_space(run, policy.label, args.out, note=f"string stable: {why}")
+            row["figure"] = os.path.basename(figure)
+            row["vehicles"] = _vehicles_json(run)
+        out_models[policy.label] = {"warmup": _warm_json(warm), "perturbations": per}
+    lines = summary_lines(summary_rows)
+    print("\n".join(lines))
+    settings = {
+        "followers": args.platoon,
+        "perturbations": perturbations,
+        "dt_s": pl.DT_S,
+        "cruise_mps": pl.CRUISE_MPS,
+        "car_length_m": pl.CAR_LENGTH_M,
+        "ego_front_m": args.ego_front_m,
+        "warmup_s": pl.WARMUP_S,
+        "start_gap_m": pl.START_GAP_M,
+        "lead_in_s": pl.LEAD_IN_S,
+        "run_s": pl.RUN_S,
+        "straight_road_inputs": dict(STRAIGHT_ROAD),
+        "models": [f"{p.name}:{p.version}" for p in models],
+        "registry": args.models_dir,
+    }
+    with open(os.path.join(args.out, "platoon.md"), "w") as f:
+        f.write("\n".join([f"{args.platoon} followers, {', '.join(perturbations)}; cruise "
+                           f"{pl.CRUISE_MPS:g} m/s, dt {pl.DT_S:g} s, cars "
+                           f"{pl.CAR_LENGTH_M:g} m; registry {args.models_dir}", "",
+                           *lines, *detail]) + "\n")  # fmt: skip
+    with open(os.path.join(args.out, "platoon.json"), "w") as f:
+        json.dump(_finite({"settings": settings, "models": out_models}), f, indent=1,
+                  allow_nan=False)  # fmt: skip
+    return 0
+
+
+def _warm_text(w) -> str:
+    from simulation import platoon as pl
+
+    if w.problem:
+        return w.problem
+    state = "settled" if w.settled else "did not settle"
+    return (f"{state} at a gap of {w.gap_m:.2f} m and {w.speed_mps:.2f} m/s (last "
+            f"{pl.SETTLE_S:g} s: gap range {w.gap_range_m:.2f} m, speed within "
+            f"{w.speed_off_mps:.2f} m/s of the cruise)")  # fmt: skip
+
+
+def _warm_json(w) -> dict[str, Any]:
+    return {"gap_m": w.gap_m, "speed_mps": w.speed_mps, "gap_range_m": w.gap_range_m,
+            "speed_off_mps": w.speed_off_mps, "settled": w.settled, "collided_s": w.collided_s,
+            "failed_s": w.failed_s, "problem": w.problem or None}  # fmt: skip
+
+
+def _platoon_row(label, name, warm, run, stable, why) -> dict[str, Any]:
+    """One (model, perturbation)'s summary: the verdict, collisions, failure, peaks."""
+    from simulation.platoon import stability
+
+    row: dict[str, Any] = {"model": label, "perturbation": name, "string_stable": stable,
+                           "verdict": why, "warmup_gap_m": warm.gap_m,
+                           "settled": warm.settled}  # fmt: skip
+    if run is None:
+        return row | {"collisions": None, "failed": warm.failed_s is not None}
+    s = stability(run)
+    return row | {
+        "collisions": s.collisions,
+        "failed": run.failed,
+        "failed_at_s": float(run.time_s[run.failed_at]) if run.failed else None,
+        "leader_peak_mps": float(s.peak_mps[0]),
+        "last_peak_mps": float(s.peak_mps[-1]),
+        "largest_ratio": s.largest_ratio,
+    }
+
+
+def _vehicles_json(run) -> list[dict[str, Any]]:
+    from simulation.platoon import stability
+
+    s = stability(run)
+    out = [{"vehicle": 0, "peak_deviation_mps": float(s.peak_mps[0])}]
+    for i in range(run.followers):
+        e = int(run.end[i + 1])
+        out.append(
+            {
+                "vehicle": i + 1,
+                "peak_deviation_mps": float(s.peak_mps[i + 1]),
+                "ratio": float(s.ratios[i]),
+                "min_gap_m": float(s.min_gap_m[i]),
+                "collided": bool(run.collided[i]),
+                "collided_at_s": float(run.time_s[e]) if run.collided[i] else None,
+            }
+        )
+    return out
+
+
+def platoon_lines(run) -> list[str]:
+    """One platoon's table: a markdown row per vehicle (the leader first)."""
+    from simulation.platoon import CRUISE_MPS, stability
+
+    s = stability(run)
+    out = [f"| vehicle | peak abs(v - {CRUISE_MPS:g}) m/s | ratio to predecessor | "
+           "min gap m | collision |", "|---|---|---|---|---|",
+           f"| leader | {s.peak_mps[0]:.3f} | | | |"]  # fmt: skip
+    for i in range(run.followers):
+        hit = f"at {run.time_s[run.end[i + 1]]:.1f} s" if run.collided[i] else ""
+        out.append(f"| {i + 1} | {s.peak_mps[i + 1]:.3f} | {_ratio(s.ratios[i])} | "
+                   f"{s.min_gap_m[i]:.2f} | {hit} |")  # fmt: skip
+    return out
+
+
+def _ratio(r: float) -> str:
+    return "-" if math.isnan(r) else f"{r:.3f}"
+
+
+def summary_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """The platoons' table: a markdown row per model and perturbation."""
+    out = ["| model | perturbation | warm-up gap m | settled | leader peak m/s | last follower "
+           "peak m/s | largest ratio | string stable | collisions | failed |",
+           "|" + "---|" * 10]  # fmt: skip
+    for r in rows:
+        if r["collisions"] is None:  # no platoon: the warm-up collided or failed
+            out.append(f"| {r['model']} | {r['perturbation']} | | | | | | {r['verdict']} | | "
+                       f"{'yes' if r['failed'] else ''} |")  # fmt: skip
+            continue
+        stable = {True: "yes", False: "no", None: "not judged"}[r["string_stable"]]
+        out.append(
+            f"| {r['model']} | {r['perturbation']} | {r['warmup_gap_m']:.2f} | "
+            f"{'yes' if r['settled'] else 'no'} | {r['leader_peak_mps']:.2f} | "
+            f"{r['last_peak_mps']:.2f} | {_ratio(r['largest_ratio'])} | {stable} | "
+            f"{r['collisions']} | {'yes' if r['failed'] else ''} |"
         )
     return out

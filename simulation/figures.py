@@ -6,6 +6,11 @@
   every event, one colour per model (how the error compounds);
 - ``ttc.png``: histogram of the steps' time-to-collision under ``TTC_MAX_S`` per model and for
   the log, the 1.5 s threshold marked.
+
+A platoon run (``drivecast simulate --platoon``) gets its time-space diagram,
+``timespace_<model>-<version>_<perturbation>.png`` (``write_time_space``): position against
+time, one line per vehicle (the leader's black-edged), coloured by speed, the perturbation's
+start dashed and each collision marked.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import os
 import numpy as np
 
 from simulation.metrics import TTC_THRESHOLD_S, ttc_s
+from simulation.platoon import CRUISE_MPS, Platoon
 from simulation.replay import Rollout
 
 N_EVENTS = 4
@@ -86,6 +92,45 @@ def write_figures(by_model: dict[str, list[Rollout]], out_dir: str) -> list[str]
     ax.legend(fontsize=8)
     paths.append(_save(fig, out_dir, "ttc.png"))
     return paths
+
+
+def time_space_name(label: str, perturbation: str) -> str:
+    """The file name of ``label``'s (``NAME:VERSION``) time-space diagram."""
+    return f"timespace_{label.replace(':', '-')}_{perturbation}.png"
+
+
+def write_time_space(p: Platoon, label: str, out_dir: str, note: str = "") -> str:
+    """``p``'s time-space diagram (module docstring) into ``out_dir``; its path. ``note``:
+    a line under the title (the warm-up's state, the verdict)."""
+    from matplotlib.collections import LineCollection
+    from matplotlib.colors import Normalize
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(9, 5))
+    top = max(2 * CRUISE_MPS, float(np.nanmax(p.speed_mps)))
+    norm = Normalize(0.0, top)
+    for i in range(p.followers + 1):
+        keep = ~np.isnan(p.position_m[i])
+        pts = np.stack([p.time_s[keep], p.position_m[i][keep]], axis=1)
+        if i == 0:  # the leader: a black edge under its colours
+            ax.plot(pts[:, 0], pts[:, 1], color="black", lw=3.2)
+        segs = LineCollection(np.stack([pts[:-1], pts[1:]], axis=1), cmap="viridis", norm=norm,
+                              lw=1.6)  # fmt: skip
+        segs.set_array(p.speed_mps[i][keep][:-1])
+        ax.add_collection(segs)
+        if i and p.collided[i - 1]:
+            ax.plot(*pts[-1], marker="x", color="red", ms=9, mew=2,
+                    label="collision" if not p.collided[: i - 1].any() else None)  # fmt: skip
+    ax.axvline(0, color="grey", ls="--", lw=0.8)
+    ax.autoscale_view()
+    fig.colorbar(segs, ax=ax, label="speed (m/s)")
+    ax.set_xlabel("time since the perturbation's start (s)")
+    ax.set_ylabel("position (m, front bumper)")
+    ax.set_title(f"{label}, {p.perturbation}: leader + {p.followers} followers"
+                 + (f"\n{note}" if note else ""), fontsize=9)  # fmt: skip
+    if p.collided.any():
+        ax.legend(fontsize=8, loc="upper left")
+    return _save(fig, out_dir, time_space_name(label, p.perturbation))
 
 
 def _save(fig, out_dir: str, name: str) -> str:

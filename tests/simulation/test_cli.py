@@ -125,3 +125,81 @@ def test_the_segment_page_overlays_the_rollouts_on_the_log(sim_store, sim_models
         assert r["gap_m"] == pytest.approx(w["gap"]) and r["logged_speed_mps"] == w["logged"]
         assert r["frame_index"] == sorted(r["frame_index"])
     assert 'id="rollouts"' in html and "Closed-loop rollouts" in html
+
+
+def _platoon_argv(store, models, out, *more):
+    return ["simulate", "--store", store, "--models", models, "--out", str(out), *more]
+
+
+def test_simulate_platoon_prints_the_tables_writes_the_outputs_and_not_the_store(
+    sim_store, sim_models, tmp_path, capsys, monkeypatch
+):
+    """``--platoon 3``: zero keeps its speed and collides under the brake (a finding, exit 0);
+    a model returning NaN behind a braking car fails that platoon only; nothing is written
+    into the store."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from serving.predictor import Predictor
+
+    before = sorted((p, p.stat().st_mtime_ns) for p in Path(sim_store).rglob("*"))
+    forward = Predictor.forward
+
+    def nan_behind_a_brake(self, x_raw, emb=None, img=None):  # persist: NaN at -3 m/s^2 ahead
+        out = forward(self, x_raw, emb, img)
+        if self.name == "persist":
+            lead = x_raw[:, -1, list(self.inputs).index("front_accel_long_mps2")]
+            out[lead < -3] = np.nan
+        return out
+
+    monkeypatch.setattr(Predictor, "forward", nan_behind_a_brake)
+    argv = _platoon_argv(sim_store, sim_models, tmp_path, "--platoon", "3", "--perturbation",
+                         "brake", "--perturbation", "sine")  # fmt: skip
+    for m in ("zero", "persist", "idm", "lstm_12"):
+        argv += ["--model", m]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    print(out)  # the platoon tables, for the report
+    assert "zero:v0001, brake: string stable: no: 3 of 3 followers collided" in out
+    assert "| model | perturbation |" in out
+    doc = json.loads((tmp_path / "platoon.json").read_text())
+    assert doc["settings"]["followers"] == 3
+    assert doc["settings"]["perturbations"] == ["brake", "sine"]
+    zero = doc["models"]["zero:v0001"]
+    assert zero["warmup"]["settled"] and zero["warmup"]["gap_m"] == 30.0
+    brake = zero["perturbations"]["brake"]
+    assert brake["collisions"] == 3 and brake["string_stable"] is False and not brake["failed"]
+    assert [v["peak_deviation_mps"] for v in brake["vehicles"]] == [15.0, 0.0, 0.0, 0.0]
+    assert all(v["collided"] and v["min_gap_m"] <= 0 for v in brake["vehicles"][1:])
+    persist = doc["models"]["persist:v0001"]["perturbations"]
+    assert persist["brake"]["failed"] and persist["brake"]["string_stable"] is False
+    assert not persist["sine"]["failed"]
+    assert set(doc["models"]) == {f"{m}:v0001" for m in ("zero", "persist", "idm", "lstm_12")}
+    for label, model in doc["models"].items():
+        for name, row in model["perturbations"].items():
+            if "figure" in row:
+                png = tmp_path / row["figure"]
+                assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+                assert png.name == f"timespace_{label.replace(':', '-')}_{name}.png"
+    assert (tmp_path / "platoon.md").read_text().count("| model | perturbation |") == 1
+    after = sorted((p, p.stat().st_mtime_ns) for p in Path(sim_store).rglob("*"))
+    assert after == before
+
+
+@pytest.mark.parametrize(
+    ("model", "message"),
+    [
+        ("no_such_model", "no_such_model"),
+        ("nn", "cannot be served online: its recipe 'paper'"),
+        ("cnn", "reads camera inputs"),
+    ],
+)
+def test_a_bad_platoon_model_is_one_line_and_exit_2(sim_store, sim_models, tmp_path, capsys,
+                                                    model, message):  # fmt: skip
+    argv = _platoon_argv(sim_store, sim_models, tmp_path, "--platoon", "--model", model)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("drivecast simulate: ") and err.count("\n") == 1, err
+    assert message in err
+    assert not (tmp_path / "platoon.json").exists()
