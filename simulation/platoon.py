@@ -151,9 +151,8 @@ def drive(
     a = np.zeros((P, N + 1, H))
     x = np.zeros((P, N + 1, H))
     gap, rel, lead_a = (np.zeros((P, N, H)) for _ in range(3))
-    # The leader: its script; before the run it cruises.
+    # The leader: its script (the frames before the run are the followers' history only).
     v[:, 0, f:] = np.stack([leader_speed(p, time_s) for p in perturbations])
-    v[:, 0, :f] = v[:, 0, f : f + 1]
     a[:, 0, f + 1 :] = np.diff(v[:, 0, f:], axis=1) / dt
     x[:, 0, f + 1 :] = np.cumsum((v[:, 0, f + 1 :] + v[:, 0, f:-1]) / 2 * dt, axis=1)
     for given, arr in ((start.speed, v[:, 1:]), (start.accel, a[:, 1:]), (start.gap, gap),
