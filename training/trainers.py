@@ -229,9 +229,9 @@ class FormSearch:
             raise ValueError(f"{spec.name}: no validation windows to choose target and loss on")
         tried: list[dict[str, Any]] = []
         best: tuple[float, Form, dict[str, Any], Fitted] | None = None
-        tries = [(form, {}) for form in forms]
-        while tries:
-            form, settings = tries.pop(0)
+
+        def attempt(form: Form, settings: dict[str, Any]) -> None:
+            nonlocal best
             fitted = self.fit_form(spec, t, cfg, form, settings, on_epoch)
             mae, mae_x = validation_mae(fitted, t, form)
             tried.append({"target_form": form.target, "loss": form.loss, "highway": form.highway,
@@ -240,8 +240,12 @@ class FormSearch:
             log.info(f"{spec.name} {what}: validation MAE {mae:.4f} (x {mae_x:.4f}) m/s^2")
             if best is None or mae < best[0]:
                 best = (mae, form, settings, fitted)
-            if not tries and not settings and len(tried) == len(forms):
-                tries = [(best[1], alt) for alt in settings_for(spec)]  # the second stage
+
+        for form in forms:  # the first stage: every form in the model's defaults
+            attempt(form, {})
+        assert best is not None
+        for alternative in settings_for(spec):  # the second: the chosen form's alternatives
+            attempt(best[1], alternative)
         assert best is not None
         _, form, settings, fitted = best
         log.info(f"{spec.name}: chose {form.label} {settings or 'default settings'} on validation")
