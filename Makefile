@@ -68,7 +68,7 @@ train-large: $(LARGE)/synthetic/.done
 	$(BIN)/drivecast etl --input '$(LARGE)/synthetic/*.tar' --store $(LARGE)/store --cameras none \
 		--no-previews
 	$(BIN)/drivecast train --store $(LARGE)/store --models $(LARGE)/models --model $(LARGE_MODELS) \
-		--threads 2 $(TRAIN_ARGS)
+		--threads 1 $(TRAIN_ARGS)
 	$(BIN)/drivecast report --store $(LARGE)/store --models $(LARGE)/models --out $(LARGE)/reports
 
 # One retraining cycle (docs/retraining.md) on the store `make etl` builds, with that ETL's
