@@ -52,48 +52,63 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--min-event-s", type=float, default=DEFAULT_MIN_EVENT_S, metavar="SECONDS",
         help="shortest event: the same front car, gap under "
              f"{MAX_GAP_M:g} m (default: %(default)s)")  # fmt: skip
-    add("--ego-front-m", type=float, default=DEFAULT_EGO_FRONT_M, metavar="M",
-        help="the follower's front bumper ahead of its vehicle-frame origin, which "
-             "front_gap_m is measured from (default: %(default)s, the synthetic world's ego; "
-             "give the real car's for Waymo logs)")  # fmt: skip
+    ego_front_flag(parser)
     add("--out", default=DEFAULT_OUT, type=local_output_arg,
         help="folder of the summary and per-event figures (default: %(default)s)")  # fmt: skip
     add("--no-store", action="store_true",
         help="do not write the rollouts table (default: write it)")  # fmt: skip
+    platoon_flags(parser, "instead of the replays: a scripted leader and N followers (N: "
+                          f"{DEFAULT_FOLLOWERS} when not given) each driven by the model on a "
+                          "straight road; string stability (nothing is read from or written to "
+                          "the store)", "with --platoon, the leader's")  # fmt: skip
+
+
+def ego_front_flag(parser: argparse.ArgumentParser) -> None:
+    """``--ego-front-m``, on every verb where a model drives a car."""
+    parser.add_argument("--ego-front-m", type=float, default=DEFAULT_EGO_FRONT_M, metavar="M",
+                        help="the follower's front bumper ahead of its vehicle-frame origin, "
+                             "which front_gap_m is measured from (default: %(default)s, the "
+                             "synthetic world's ego; give the real car's for Waymo "
+                             "logs)")  # fmt: skip
+
+
+def platoon_flags(parser: argparse.ArgumentParser, platoon_help: str, leader: str) -> None:
+    """``--platoon [N]`` (``platoon_help``) and ``--perturbation`` (``leader``: whose), on every
+    verb that drives a platoon (simulation/platoon.py)."""
+    add = parser.add_argument
     add("--platoon", nargs="?", const=DEFAULT_FOLLOWERS, type=positive_int, metavar="N",
-        help="instead of the replays: a scripted leader and N followers (N: "
-             f"{DEFAULT_FOLLOWERS} when not given) each driven by the model on a straight "
-             "road; string stability (nothing is read from or written to the store)")  # fmt: skip
+        help=platoon_help)  # fmt: skip
     add("--perturbation", action="append", choices=PERTURBATIONS,
-        help="with --platoon, the leader's: a dip to 10 m/s and back, a brake to a stop, a "
-             "sine of 15 +- 2 m/s (repeatable; default: all three)")  # fmt: skip
+        help=f"{leader}: a dip to 10 m/s and back, a brake to a stop, a sine of 15 +- 2 m/s "
+             "(repeatable; default: all three)")  # fmt: skip
 
 
-def _models(args: argparse.Namespace):
-    """The registry's entries of ``--model``, loaded as the server loads them; UsageError for
-    one that is unknown, malformed, not servable (a paper-recipe model) or reads cameras."""
+def load_models(models_dir: str, store: str, refs: list[str]):
+    """``(registry, predictors)``: the registry's entries of ``refs`` (``--model``), loaded as
+    the server loads them; UsageError for one that is unknown, malformed, not servable (a
+    paper-recipe model), that cannot drive a car or reads cameras, or is named twice."""
     from serving.predictor import load_predictor
     from simulation.policy import Policy
     from training.registry import BadReference, NotRegistered, Registry, registry_problem
     from training.servable import NotServable
 
-    problem = registry_problem(args.models_dir)
+    problem = registry_problem(models_dir)
     if problem:
         raise UsageError(problem)
-    registry = Registry(args.models_dir)
+    registry = Registry(models_dir)
     out = []
-    for text in args.model:
+    for text in refs:
         try:
             entry = registry.resolve(text)
-            p = load_predictor(entry, args.store, registry)
+            p = load_predictor(entry, store, registry)
         except (BadReference, NotRegistered, NotServable) as exc:
             raise UsageError(exc) from None
         if set(p.model_inputs) - {"x"}:
             raise UsageError(
                 f"{entry.ref} reads camera inputs {list(p.cameras)}: a replay moves the "
                 "follower away from where the logged camera saw the scene, so the logged "
-                "image would show another gap than the simulated one (and a platoon has no "
-                "image at all); simulate a model without cameras"
+                "image would show another gap than the simulated one (and a platoon or a SUMO "
+                "scenario has no image at all); simulate a model without cameras"
             )
         try:
             Policy(p)  # the rule of what can drive a car is the policy's
@@ -136,13 +151,13 @@ def run(args: argparse.Namespace) -> int:
     if args.perturbation and args.platoon is None:
         raise UsageError("--perturbation is the platoon's leader: give --platoon N too")
     if args.platoon is not None:
-        return _platoons(args, _models(args)[1])
+        return _platoons(args, load_models(args.models_dir, args.store, args.model)[1])
     if not args.min_event_s > 0:
         raise UsageError(f"--min-event-s must be above 0, not {args.min_event_s:g}")
     problem = fsio.store_problem(args.store, local_only=True)
     if problem:
         raise UsageError(problem)
-    registry, models = _models(args)
+    registry, models = load_models(args.models_dir, args.store, args.model)
     dataset_id, segments, origin = _segments(args, registry, models[0])
     inputs = sorted({c for p in models for c in p.inputs})
     history = max(p.history for p in models)
@@ -216,17 +231,17 @@ def run(args: argparse.Namespace) -> int:
     }
     write_figures(rollouts, args.out)
     with open(os.path.join(args.out, "summary.json"), "w") as f:
-        json.dump(_finite(summary), f, indent=1, allow_nan=False)
+        json.dump(finite(summary), f, indent=1, allow_nan=False)
     return 0
 
 
-def _finite(x: Any) -> Any:
+def finite(x: Any) -> Any:
     """``x`` with every non-finite float (a minimum TTC of an event never closing in, an
     interval that one event cannot give) as None: strict JSON has no inf or NaN."""
     if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
+        return {k: finite(v) for k, v in x.items()}
     if isinstance(x, list):
-        return [_finite(v) for v in x]
+        return [finite(v) for v in x]
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return x
@@ -282,7 +297,7 @@ def _platoons(args: argparse.Namespace, models) -> int:
         warm = pl.warm_up(policy, args.ego_front_m)
         runs = [] if warm.problem else pl.drive(policy, perturbations, args.platoon, warm.start,
                                                  args.ego_front_m, time_s)  # fmt: skip
-        head = f"{policy.label}: warm-up {_warm_text(warm)}"
+        head = f"{policy.label}: warm-up {warm_text(warm)}"
         print(head)
         detail += ["", f"### {policy.label}", "", head]
         per: dict[str, Any] = {}
@@ -302,7 +317,7 @@ def _platoons(args: argparse.Namespace, models) -> int:
             figure = write_time_space(run, policy.label, args.out, note=f"string stable: {why}")
             row["figure"] = os.path.basename(figure)
             row["vehicles"] = _vehicles_json(run)
-        out_models[policy.label] = {"warmup": _warm_json(warm), "perturbations": per}
+        out_models[policy.label] = {"warmup": warm_json(warm), "perturbations": per}
     lines = summary_lines(summary_rows)
     print("\n".join(lines))
     settings = {
@@ -326,12 +341,12 @@ def _platoons(args: argparse.Namespace, models) -> int:
                            f"{pl.CAR_LENGTH_M:g} m; registry {args.models_dir}", "",
                            *lines, *detail]) + "\n")  # fmt: skip
     with open(os.path.join(args.out, "platoon.json"), "w") as f:
-        json.dump(_finite({"settings": settings, "models": out_models}), f, indent=1,
+        json.dump(finite({"settings": settings, "models": out_models}), f, indent=1,
                   allow_nan=False)  # fmt: skip
     return 0
 
 
-def _warm_text(w) -> str:
+def warm_text(w) -> str:
     from simulation import platoon as pl
 
     if w.problem:
@@ -342,7 +357,7 @@ def _warm_text(w) -> str:
             f"{w.speed_off_mps:.2f} m/s of the cruise)")  # fmt: skip
 
 
-def _warm_json(w) -> dict[str, Any]:
+def warm_json(w) -> dict[str, Any]:
     return {"gap_m": w.gap_m, "speed_mps": w.speed_mps, "gap_range_m": w.gap_range_m,
             "speed_off_mps": w.speed_off_mps, "settled": w.settled, "collided_s": w.collided_s,
             "failed_s": w.failed_s, "problem": w.problem or None}  # fmt: skip

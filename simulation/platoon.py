@@ -238,6 +238,13 @@ def warm_up(policy: Policy, ego_front_m: float, warmup_s: float = WARMUP_S) -> W
     """One follower behind a cruising leader for ``warmup_s`` from ``START_GAP_M``."""
     h = policy.history
     (p,) = drive(policy, [CRUISE], 1, Start.at_rest(h), ego_front_m, run_time_s(warmup_s, 0.0))
+    return settle(p, h, warmup_s)
+
+
+def settle(p: Platoon, h: int, warmup_s: float = WARMUP_S) -> Warmup:
+    """The warm-up's end from its run ``p`` (one follower behind a cruising leader, ``time_s``
+    from ``-warmup_s`` to 0): the last ``h`` frames as the start history; also the end of a
+    warm-up driven elsewhere (drivecast sumo's SUMO-IDM, in SUMO)."""
     e = int(p.end[1])
     at = float(p.time_s[e] + warmup_s)
     v, acc, g = p.speed_mps[1, : e + 1], p.accel_mps2[1, : e + 1], p.gap_m[0, : e + 1]
