@@ -18,18 +18,24 @@ Each step, after SUMO's:
    within ``LOOKAHEAD_M`` (the corrected front-car detector's range): the bumper-to-bumper gap
    is ``getLeader``'s distance plus the vehicle's minGap (getLeader measures from the front
    bumper plus minGap), the leader's speed and acceleration;
-3. the driver returns the speed each of its vehicles reaches at the end of the next step, set
+3. collisions new this step (a collider and victim pair first seen) are recorded, and a
+   controlled vehicle that drove into another is a wreck: no longer driven, it stops where it
+   hit (speed 0, speed mode 32) and stays there for the cars behind, as a platoon's collided
+   follower does (simulation/platoon.py); without that, ``warn`` lets it drive on through the
+   victim and every gap around it stops meaning anything;
+4. the driver returns the speed each of its vehicles reaches at the end of the next step, set
    with ``vehicle.setSpeed`` (the policy: all vehicles in one batched forward); a vehicle whose
    model returned a non-finite acceleration is a failure and handed back to SUMO;
-4. the scripted leader is set to its next speed; collisions new this step (a collider and
-   victim pair first seen) are recorded.
+5. the scripted leader is set to its next speed.
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import os
 import subprocess
+import sys
 import warnings
 from collections import deque
 from collections.abc import Sequence
@@ -82,7 +88,8 @@ class Track:
 
 @dataclass(frozen=True)
 class Collision:
-    """A collision first seen after step ``step``: ``collider`` drove into ``victim``."""
+    """A collision first seen at step ``step`` (SUMO's time ``time_s``, its floating car data's
+    timestep): ``collider`` drove into ``victim``."""
 
     step: int
     time_s: float
@@ -214,23 +221,28 @@ def _libsumo():
     return libsumo
 
 
-def _start(cmd: list[str], err_path: str, backend: str | None):
-    """Start SUMO with ``cmd``; the module of the connection (libsumo or traci).
-    ScenarioError with SUMO's own first error line if the configuration does not load."""
+def _start(cmd: list[str], err_path: str, backend: str | None, sumocfg: str):
+    """Start SUMO with ``cmd``; the module of the connection (libsumo or traci). What SUMO
+    writes to its standard error while it loads goes to ``err_path``'s ``.stderr``, not to the
+    terminal; ScenarioError with SUMO's own first error line if the configuration does not
+    load (libsumo's exception says only "Process Error" for some), naming ``sumocfg``."""
     lib = _libsumo() if backend in (None, "libsumo") else None
     if backend == "libsumo" and lib is None:
         raise RuntimeError("libsumo is not installed")
+    stderr_path = err_path.removesuffix(".log") + ".stderr"
     if lib is not None:
         try:
-            lib.start(cmd)
+            with _fd2_to(stderr_path):
+                lib.start(cmd)
         except lib.TraCIException as exc:
-            raise ScenarioError(_one_line(str(exc))) from None
+            why = _first_error(stderr_path) or str(exc)
+            raise ScenarioError(f"{sumocfg} does not load: {why}") from None
         return lib
     import traci
     from sumolib.miscutils import getFreeSocketPort
 
     port = getFreeSocketPort()
-    with open(err_path + ".stderr", "w") as err:
+    with open(stderr_path, "w") as err:
         proc = subprocess.Popen([*cmd, "--remote-port", str(port)], stdout=subprocess.DEVNULL,
                                 stderr=err)  # fmt: skip
     try:
@@ -240,17 +252,47 @@ def _start(cmd: list[str], err_path: str, backend: str | None):
     except (traci.TraCIException, traci.FatalTraCIError):
         proc.kill()
         proc.wait()
-        with open(err_path + ".stderr") as f:
-            text = f.read()
-        raise ScenarioError(_one_line(text) or "SUMO did not start") from None
+        why = _first_error(stderr_path) or "SUMO did not start"
+        raise ScenarioError(f"{sumocfg} does not load: {why}") from None
     return traci
 
 
+@contextlib.contextmanager
+def _fd2_to(path: str):
+    """The process's file descriptor 2 (where libsumo's C++ writes) into ``path`` meanwhile."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(path, "w") as f:
+            os.dup2(f.fileno(), 2)
+        yield
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def _first_error(path: str) -> str:
+    """SUMO's first error line in the file ``path``, without its ``Error: `` prefix; "" for
+    none."""
+    try:
+        with open(path) as f:
+            text = f.read()
+    except FileNotFoundError:
+        return ""
+    return _one_line(text)
+
+
 def _one_line(text: str) -> str:
-    """SUMO's first error line, without its ``Error: `` prefix."""
+    """SUMO's first error line of ``text``, without its ``Error: `` prefix (with the next
+    line when that is the first's continuation, SUMO's ``(At line/column ...)``)."""
     lines = [x.strip() for x in text.splitlines() if x.strip()]
-    errors = [x for x in lines if x.startswith("Error:")] or lines
-    return errors[0].removeprefix("Error:").strip() if errors else ""
+    at = next((i for i, x in enumerate(lines) if x.startswith("Error:")), None)
+    if at is None:
+        return ""
+    first = lines[at].removeprefix("Error:").strip()
+    more = lines[at + 1].removeprefix("Error:").strip() if at + 1 < len(lines) else ""
+    return f"{first} {more}" if more.startswith("(At line") else first
 
 
 def run_sumo(
@@ -278,7 +320,7 @@ def run_sumo(
            "--collision-output", files["collisions"], "--error-log", files["log"]]  # fmt: skip
     if additional:
         cmd += ["--additional-files", ",".join(additional)]
-    sim = _start(cmd, files["log"], backend)
+    sim = _start(cmd, files["log"], backend, sumocfg)
     try:
         _check_vtype(sim, sumocfg, vtype)
         if driver is None and IDM_VTYPE not in sim.vehicletype.getIDList():
@@ -297,7 +339,7 @@ def probe(sumocfg: str, vtype: str, log_path: str, backend: str | None = None) -
     from simulation.sumo_scenario import config_files, vtype_attributes
 
     sim = _start([binary("sumo"), "-c", sumocfg, *OPTIONS, "--error-log", log_path], log_path,
-                 backend)  # fmt: skip
+                 backend, sumocfg)  # fmt: skip
     try:
         _check_vtype(sim, sumocfg, vtype)
         return Probe(vtype_attributes(sim, vtype), config_files(sim, sumocfg))
@@ -348,9 +390,16 @@ def _loop(sim, vtype: str, driver, leader, run: SumoRun) -> None:
         for c in sim.simulation.getCollisions():
             if (c.collider, c.victim) not in seen:
                 seen.add((c.collider, c.victim))
-                run.collisions.append(Collision(k, (k + 1) * STEP_S, c.collider, c.victim,
+                run.collisions.append(Collision(k, k * STEP_S, c.collider, c.victim,
                                                 c.colliderSpeed, c.victimSpeed))  # fmt: skip
-        ours = [i for i, veh in enumerate(state.vehicles) if veh != lead_id]
+            if c.collider in driving:  # a wreck: it stops where it hit, for the cars behind
+                driving.remove(c.collider)
+                if driver is not None:
+                    driver.forget(c.collider)
+                v.setSpeedMode(c.collider, SPEED_MODE_OFF)
+                v.setPreviousSpeed(c.collider, 0.0)  # no half-step roll on (ballistic)
+                v.setSpeed(c.collider, 0.0)
+        ours = [i for i, veh in enumerate(state.vehicles) if veh in driving]
         if driver is not None and ours:
             sub = state.subset(ours)
             for veh, speed in zip(sub.vehicles, driver.act(sub, STEP_S), strict=True):

@@ -1,11 +1,11 @@
 """The figures of a ``drivecast sumo`` run, from what SUMO recorded (simulation/sumo_loop.py).
 
 Per run (the policy's, and SUMO-IDM's in its place), over each controlled vehicle's steps up to
-its first collision as the collider (after it the cars drive through each other, SUMO only
-warning; its floating car data still has them):
+its collision (where it became a wreck, simulation/sumo_loop.py) or its last:
 
-- ``collisions``: the collisions a controlled vehicle drove into (a collider and victim pair
-  counts once, at the step SUMO first reports it), and the failures (a non-finite prediction);
+- ``collisions``: the controlled vehicles that drove into another car (every collider and
+  victim pair SUMO reported, a car that hits a wreck included, is in ``collision_list`` and
+  in SUMO's collision output), and the failures (a non-finite prediction);
 - TTC (``simulation.metrics.ttc_s``: bumper gap over closing speed while closing): the
   smallest, and the share of vehicle-steps under ``TTC_THRESHOLD_S``; the smallest gap.
 
@@ -25,27 +25,28 @@ import numpy as np
 
 from simulation.metrics import TTC_THRESHOLD_S, ttc_s
 from simulation.platoon import Platoon
-from simulation.sumo_loop import SumoRun
+from simulation.sumo_loop import Collision, SumoRun
 from simulation.sumo_scenario import Scenario
 
 
-def ends(run: SumoRun) -> dict[str, int]:
-    """Each controlled vehicle's last counted step (module docstring): its first collision as
-    the collider, else its last step in the network."""
-    first: dict[str, int] = {}
-    for c in run.collisions:
+def ends(run: SumoRun) -> tuple[dict[str, int], list[Collision]]:
+    """``(last, counted)``: each controlled vehicle's last counted step (its first collision as
+    the collider, where it became a wreck, else its last step in the network) and the
+    collisions counted (each such first one)."""
+    counted: dict[str, Collision] = {}
+    for c in run.collisions:  # in the order SUMO reported them
         if c.collider in run.controlled:
-            first.setdefault(c.collider, c.step)
-    out = {}
+            counted.setdefault(c.collider, c)
+    last = {}
     for veh in run.controlled:
         steps = run.tracks[veh].step
-        out[veh] = first.get(veh, steps[-1] if steps else -1)
-    return out
+        last[veh] = counted[veh].step if veh in counted else (steps[-1] if steps else -1)
+    return last, list(counted.values())
 
 
 def safety(run: SumoRun) -> dict[str, Any]:
     """The run's safety figures (module docstring)."""
-    last = ends(run)
+    last, counted = ends(run)
     ttc, gaps = [], []
     for veh in run.controlled:
         t = run.tracks[veh]
@@ -58,11 +59,10 @@ def safety(run: SumoRun) -> dict[str, Any]:
         gaps.append(gap[has])
     all_ttc = np.concatenate(ttc) if ttc else np.zeros(0)
     all_gaps = np.concatenate(gaps) if gaps else np.zeros(0)
-    ours = [c for c in run.collisions if c.collider in run.controlled]
     return {
         "vehicles": len(run.controlled),
         "vehicle_steps": int(all_ttc.size),
-        "collisions": len(ours),
+        "collisions": len(counted),
         "failures": len(run.failures),
         "min_ttc_s": float(all_ttc.min()) if all_ttc.size else math.inf,
         "ttc_under_share": float(np.mean(all_ttc < TTC_THRESHOLD_S)) if all_ttc.size else 0.0,
@@ -91,12 +91,12 @@ def as_platoon(run: SumoRun, scenario: Scenario, perturbation: str, time_s: np.n
             gap[i - 1, at] = t.array("gap_m")
     pos -= pos[0, 0]
     end = np.full(n + 1, frames - 1)
-    last = ends(run)
-    collided = np.zeros(n, bool)
+    last, counted = ends(run)
+    colliders = {c.collider for c in counted}
+    collided = np.array([veh in colliders for veh in scenario.followers], bool)
     for i, veh in enumerate(scenario.followers):
         if veh in last:
             end[i + 1] = last[veh]
-        collided[i] = any(c.collider == veh for c in run.collisions)
     failed_at = min(run.failures.values(), default=-1)
     if failed_at >= 0:
         end[1:] = np.minimum(end[1:], failed_at)
