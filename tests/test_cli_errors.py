@@ -126,6 +126,7 @@ REGISTRY_VERBS = [
     ["visualize", "--segment", "s", "--out", "x.mp4"],
     ["retrain", "--input", "x/*.tar"],
     ["simulate", "--model", "persist"],
+    ["sumo", "--model", "persist"],
 ]
 
 
@@ -155,6 +156,7 @@ LOCAL_OUTPUT_VERBS = [
     ["visualize", "--segment", "s", "--out", "{url}/x.mp4"],
     ["visualize", "--segment", "s", "--png", "{url}/x.png"],
     ["simulate", "--model", "persist", "--out", "{url}"],
+    ["sumo", "--model", "persist", "--out", "{url}"],
     ["synth", "--out", "{url}"],
 ]
 

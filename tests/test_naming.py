@@ -249,9 +249,9 @@ def test_a_cycle_reuses_and_commits_across_names_of_the_store(place, monkeypatch
 
 REGISTRY_VERBS = {"train": [], "evaluate": [], "report": [], "models": ["list"],
                   "serve": [], "visualize": [], "retrain": [], "schedule": [],
-                  "simulate": []}  # fmt: skip
+                  "simulate": [], "sumo": []}  # fmt: skip
 # What a verb needs besides the flag under test to parse at all.
-REQUIRED = {"visualize": ["--segment", "s"], "simulate": ["--model", "m"]}
+REQUIRED = {"visualize": ["--segment", "s"], "simulate": ["--model", "m"], "sumo": ["--model", "m"]}
 
 
 def _registry_flag(parser: argparse.ArgumentParser, path: list[str]) -> argparse.Action:
@@ -298,3 +298,21 @@ def test_every_verb_that_names_the_datasets_folder_takes_datasets():
             for spelling in ("--datasets", old):
                 args = parser.parse_args([verb, *sub, spelling, "D", *REQUIRED.get(verb, [])])
                 assert args.datasets_dir == "D", (verb, sub, spelling)
+
+
+def test_simulate_and_sumo_take_the_same_flags_for_the_same_things():
+    """drivecast sumo drives a car as drivecast simulate does: the model, the store, the
+    registry, the ego's front, the platoon and its leader's perturbations are one flag each,
+    defined once (type, count, choices, default; only the help may name the verb's own)."""
+
+    def actions(verb):
+        parser = build_parser(verb)
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        return {a.dest: a for a in sub.choices[verb]._actions}
+
+    simulate, sumo = actions("simulate"), actions("sumo")
+    for dest in ("store", "models_dir", "ego_front_m", "platoon", "perturbation"):
+        a, b = simulate[dest], sumo[dest]
+        same = ("option_strings", "type", "nargs", "const", "default", "choices", "metavar")
+        assert [getattr(a, k) for k in same] == [getattr(b, k) for k in same], dest
+    assert sumo["model"].metavar == simulate["model"].metavar == "NAME[:VERSION]|champion"
