@@ -93,6 +93,7 @@ def test_the_generated_road_loads(tmp_path):
     assert loaded.additional_files == []
 
 
+@pytest.mark.slow  # about a second of CPU
 def test_speed_mode_32_and_the_gap_is_getleader_plus_mingap_in_one_forward(tmp_path):
     stub = Stub(follow)
     policy = Recording(Policy(stub))
@@ -146,6 +147,7 @@ def test_a_car_that_hits_another_is_counted_once_and_stays_where_it_hit(tmp_path
     assert ET.parse(run.files["collisions"]).getroot().find("collision") is not None
 
 
+@pytest.mark.slow  # starts a SUMO process and talks to it over a socket
 def test_traci_drives_as_libsumo_does(tmp_path):
     policy = Policy(Stub(follow))
     sc = _scenario(tmp_path)
