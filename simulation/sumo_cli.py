@@ -30,18 +30,20 @@ from simulation.cli import (
     finite,
     platoon_flags,
 )
-from simulation.platoon import DEFAULT_FOLLOWERS, DT_S, LEAD_IN_S, PERTURBATIONS, RUN_S
+from simulation.platoon import DEFAULT_FOLLOWERS, DT_S, LEAD_IN_S, PERTURBATIONS, RUN_S, run_time_s
 from training.cli import models_flag
 
 # The platoon's lead-in and run (simulation/platoon.py), one SUMO step per frame.
-DEFAULT_STEPS = round((LEAD_IN_S + RUN_S) / DT_S) + 1
+DEFAULT_STEPS = len(run_time_s())
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     add = parser.add_argument
     add("--model", required=True, metavar="NAME[:VERSION]|champion",
         help="the registered model that drives the vehicles (no default)")  # fmt: skip
-    add("--store", default=DEFAULT_STORE, help="feature store (default: %(default)s)")
+    add("--store", default=DEFAULT_STORE,
+        help="feature store, as simulate's (nothing here reads it; default: "
+             "%(default)s)")  # fmt: skip
     models_flag(parser, DEFAULT_MODELS)
     add("--sumocfg", metavar="FILE",
         help="a SUMO configuration of your own, with --vtype (default: the generated platoon "
@@ -52,8 +54,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--steps", type=positive_int, default=DEFAULT_STEPS, metavar="N",
         help=f"SUMO steps of {DT_S:g} s per run (default: %(default)s, the platoon's "
              f"{LEAD_IN_S:g} s cruise and {RUN_S:g} s run)")  # fmt: skip
-    platoon_flags(parser, "the generated scenario's followers behind the scripted leader (N: "
-                          f"{DEFAULT_FOLLOWERS} when not given; default: {DEFAULT_FOLLOWERS})",
+    platoon_flags(parser, "the generated scenario's followers behind the scripted leader "
+                          f"(default, and N when not given: {DEFAULT_FOLLOWERS})",
                   "the generated platoon's leader")  # fmt: skip
     ego_front_flag(parser)
     add("--out", default=os.path.join(DEFAULT_OUT, "sumo"), type=local_output_arg,

@@ -216,6 +216,19 @@ def test_a_vtype_no_vehicle_has_is_one_line_and_exit_2(sim_store, sim_models, tm
     assert err.startswith("drivecast sumo: no vehicle of vType 'bus' departed in 20 steps")
 
 
+def test_without_sumo_the_command_names_the_extra(tmp_path, capsys, monkeypatch):
+    from simulation import sumo_scenario
+
+    def missing():
+        raise sumo_scenario.SumoMissing(f"SUMO is not installed: {sumo_scenario.INSTALL}")
+
+    monkeypatch.setattr(sumo_scenario, "sumo_home", missing)
+    code = main(_argv(tmp_path / "no_registry", tmp_path / "out", "--model", "zero"))
+    err = capsys.readouterr().err
+    assert code == 2 and err == "drivecast sumo: SUMO is not installed: pip install " \
+                                "'drivecast[sumo]'\n", err  # fmt: skip
+
+
 @pytest.mark.parametrize(("case", "message"), [
     ("garbage", "does not load: invalid document structure"),
     ("no_net", "does not load: File "),
