@@ -44,6 +44,7 @@ from pipelines.previews import (
     preview_from_pixels,
     shares_decode,
 )
+from pipelines.waymo import v2
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import CAMERA_ENUM
 from pipelines.work_items import EmbedUnit
@@ -114,6 +115,16 @@ def unit_images(
     want = CAMERA_ENUM.Value(unit.camera)
     frame_of = {r: i for i, r in enumerate(unit.images.records)} if unit.images else None
     out = []
+    if isinstance(unit.source, v2.ComponentSource):
+        for index, ts, _, data in v2.camera_images(unit.source, unit.camera):
+            if frame_of is not None and index not in frame_of:
+                continue
+            fi = frame_of[index] if frame_of is not None else -1
+            im = CameraImage(index, fi, ts, image_sha256(data), data)
+            if keep is None or (im.timestamp_micros, im.sha256) in keep:
+                out.append(im)
+        out.sort(key=lambda im: (im.frame_index, im.timestamp_micros))
+        return out
     for index, frame in read_frames(
         unit.source, on_error="skip", report=report, fields=EMBED_FIELDS
     ):

@@ -29,6 +29,7 @@ from feature_store.schema import CAMERAS
 from pipelines.config import ETLConfig
 from pipelines.dead_letters import WHOLE_FILE, dead_letter, embed_letters_name, read_letters
 from pipelines.ledger import FAILED, is_done
+from pipelines.waymo import v2
 from pipelines.waymo.reader import image_sizes, read_frames
 from pipelines.waymo.sources import InputListing, SegmentSource, scan_inputs
 from pipelines.work_items import EmbedUnit, SegmentWork, fallback_name
@@ -96,6 +97,8 @@ def _ignore(_error) -> None:
 def peek_segment(source: SegmentSource) -> tuple[str | None, frozenset[str]]:
     """The context name of the first readable frame of ``source`` (None: none is readable),
     and the cameras of its images (read off the wire: no JPEG is copied)."""
+    if isinstance(source, v2.ComponentSource):
+        return v2.peek(source)
     try:
         for _, frame, record in read_frames(
             source, "skip", _ignore, fields=_IDENTITY_FIELDS, with_data=True
@@ -108,6 +111,8 @@ def peek_segment(source: SegmentSource) -> tuple[str | None, frozenset[str]]:
 
 def count_frames(source: SegmentSource, segment: str) -> int:
     """How many distinct frames (timestamps) of ``segment`` ``source`` holds."""
+    if isinstance(source, v2.ComponentSource):
+        return v2.count_frames(source, segment)
     seen: set[int] = set()
     try:
         for _, frame in read_frames(source, "skip", _ignore, fields=_IDENTITY_FIELDS):
@@ -120,6 +125,8 @@ def count_frames(source: SegmentSource, segment: str) -> int:
 
 def content_sha256(source: SegmentSource) -> str:
     """sha256 of a source's bytes (only for two sources of one segment of the same size)."""
+    if isinstance(source, v2.ComponentSource):
+        return v2.content_sha256(source)
     h = hashlib.sha256()
     with source.open() as stream:
         for chunk in iter(lambda: stream.read(1 << 20), b""):

@@ -42,9 +42,10 @@ from pipelines.ledger import (
 )
 from pipelines.previews import Preview, images_columns, make_preview
 from pipelines.segment_columns import SEGMENT_FIELDS, frame_rows
-from pipelines.waymo.calibration import camera_tables
+from pipelines.waymo import v2
+from pipelines.waymo.calibration import calibration_values, camera_tables_of
 from pipelines.waymo.reader import read_frames
-from pipelines.waymo.records import CAMERA_ENUM, SegmentRecords, frames_to_records
+from pipelines.waymo.records import CAMERA_ENUM, SegmentRecords, frame_values, values_to_records
 from pipelines.waymo.sources import SegmentSource, truncation_reason
 from pipelines.waymo.tfrecord import RecordError
 from pipelines.work_items import (
@@ -74,7 +75,9 @@ class _Read:
     """What reading a source gave: its segment's frames, previews and rejected records."""
 
     segment: str | None
-    indexed: list = field(default_factory=list)  # (record_index, Frame)
+    indexed: list = field(default_factory=list)  # (record_index, FrameValues)
+    # (record_index, CalibrationValues of the first record that carries any), or None
+    calibrations: tuple[int, list] | None = None
     images: list[ImageRow] = field(default_factory=list)
     handed: list[tuple[int, str]] = field(default_factory=list)  # (record_index, camera)
     letters: list[dict] = field(default_factory=list)
@@ -133,6 +136,8 @@ def process_segment(work: SegmentWork | SegmentSource, cfg: StageConfig) -> Segm
 def _read(work: SegmentWork, cfg: StageConfig) -> _Read:
     """Read the segment's frames and previews; every rejected record becomes a letter."""
     source = work.source
+    if isinstance(source, v2.ComponentSource):
+        return _read_v2(work, cfg)
     display = source.display
     out = _Read(work.segment)
 
@@ -154,28 +159,50 @@ def _read(work: SegmentWork, cfg: StageConfig) -> _Read:
             out.letters.append(dead_letter(display, index, "parse", reason, None))
             continue
         for image in frame.images:
-            camera = CAMERA_ENUM.Name(image.name)
-            if camera in cfg.embed_cameras:
-                out.handed.append((index, camera))  # the embedding stage previews it
-                continue
-            if not cfg.previews:
-                continue
-            jpeg = bytes(image.image)
-            try:
-                preview = make_preview(jpeg, cfg.preview_width, f"{display} #{index} {camera}")
-            except ImageDecodeError as exc:
-                out.letters.append(dead_letter(display, index, "images", str(exc), None))
-                continue
-            except Exception as exc:  # noqa: BLE001 (an odd image costs only itself)
-                if is_environmental(exc):
-                    raise
-                reason = f"{camera}: {describe(exc)}"
-                out.letters.append(dead_letter(display, index, "images", reason, None))
-                continue
-            out.images.append(ImageRow(index, camera, image_sha256(jpeg), preview))
-        for image in frame.images:  # the bytes are in the preview now; embedding rereads
-            image.ClearField("image")
-        out.indexed.append((index, frame))
+            _image(out, cfg, display, index, CAMERA_ENUM.Name(image.name), image.image)
+        if out.calibrations is None and frame.context.camera_calibrations:
+            cals = [calibration_values(c) for c in frame.context.camera_calibrations]
+            out.calibrations = (index, cals)
+        out.indexed.append((index, frame_values(frame)))
+    return out
+
+
+def _image(out: _Read, cfg: StageConfig, display: str, index: int, camera: str, jpeg) -> None:
+    """One camera image of record ``index``: handed to the embedding stage (an embedded
+    camera), previewed, or left (``--no-previews``); one that does not decode is a letter."""
+    if camera in cfg.embed_cameras:
+        out.handed.append((index, camera))  # the embedding stage previews it
+        return
+    if not cfg.previews:
+        return
+    jpeg = bytes(jpeg)
+    try:
+        preview = make_preview(jpeg, cfg.preview_width, f"{display} #{index} {camera}")
+    except ImageDecodeError as exc:
+        out.letters.append(dead_letter(display, index, "images", str(exc), None))
+        return
+    except Exception as exc:  # noqa: BLE001 (an odd image costs only itself)
+        if is_environmental(exc):
+            raise
+        reason = f"{camera}: {describe(exc)}"
+        out.letters.append(dead_letter(display, index, "images", reason, None))
+        return
+    out.images.append(ImageRow(index, camera, image_sha256(jpeg), preview))
+
+
+def _read_v2(work: SegmentWork, cfg: StageConfig) -> _Read:
+    """``_read`` of a v2 segment (component files joined on their keys, pipelines/waymo/v2.py):
+    a component's problem is a letter naming it; without ``vehicle_pose`` no frame is read."""
+    source = work.source
+    display = source.display
+    read = v2.read_segment(source)
+    out = _Read(work.segment or read.segment, n_records=read.n_records)
+    out.letters.extend(dead_letter(display, i, stage, r, None) for i, stage, r in read.problems)
+    out.indexed = list(read.frames)
+    out.calibrations = (WHOLE_FILE, read.calibrations) if read.calibrations else None
+    if cfg.previews or cfg.embed_cameras:
+        for index, camera, jpeg in v2.camera_jpegs(source, stored=None):
+            _image(out, cfg, display, index, camera, jpeg)
     return out
 
 
@@ -184,13 +211,13 @@ def _tables(
 ) -> list[TableFile]:
     """The segment's table files (none when no frame can enter the store); fills the counts.
 
-    A frame rejected by ``frames_to_records`` (a corrupt timestamp, a non-finite value) becomes
+    A frame rejected by ``values_to_records`` (a corrupt timestamp, a non-finite value) becomes
     a letter, and its previews are left out with it. A camera calibration that cannot be used
     is a letter naming the record it was read from; that camera has no boxes.
     """
     if not read.indexed:
         return []
-    records = frames_to_records(outcome.segment, read.indexed)
+    records = values_to_records(outcome.segment, read.indexed)
     display = outcome.source
     for index, reason in sorted(records.rejected.items()):
         letters.append(dead_letter(display, index, "parse", reason, None))
@@ -233,11 +260,11 @@ def _camera_tables(
     """The ``calibrations`` and ``camera_boxes`` files (pipelines/waymo/calibration.py), from
     the calibrations of the first record that carries any; preview pixels are those of
     previews ``cfg.preview_width`` wide, also when none is stored (``--no-previews``)."""
-    first = next(((i, f) for i, f in read.indexed if f.context.camera_calibrations), None)
-    tables = camera_tables(records, [first[1]] if first else [], cfg.preview_width)
+    index, values = read.calibrations or (WHOLE_FILE, [])
+    tables = camera_tables_of(records, values, cfg.preview_width)
     for camera, reason in tables.problems:
         reason = f"camera calibration {camera}: {reason}; its camera has no boxes"
-        letters.append(dead_letter(display, first[0], "calibration", reason, None))
+        letters.append(dead_letter(display, index, "calibration", reason, None))
     return [
         TableFile(schema.CALIBRATIONS, tables.calibrations, {"split": split}),
         TableFile(schema.CAMERA_BOXES, tables.camera_boxes, {"split": split}),

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from pipelines.waymo import v2
 from pipelines.waymo.records import segment_name_from_file, split_from_path
 from pipelines.waymo.sources import SegmentSource
 
@@ -19,6 +20,8 @@ def source_split(source: SegmentSource, override: str | None) -> str:
 
 def fallback_name(source: SegmentSource) -> str:
     """The segment a source is taken for when none of its frames can be read: its file name's."""
+    if isinstance(source, v2.ComponentSource):
+        return source.context
     return segment_name_from_file(source.member or source.path) or source.display
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -18,16 +19,36 @@ from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraCalibration, Camera
 from pipelines.waymo.records import SegmentRecords
 
 
-def _problem(cal: CameraCalibration, seen: set[int]) -> str:
+class CalibrationValues(NamedTuple):
+    """One camera's calibration as plain values (a v1 ``CameraCalibration`` message, or a row
+    of v2's ``camera_calibration`` component): the camera enum code, the 9 intrinsics
+    (f_u, f_v, c_u, c_v, k1, k2, p1, p2, k3), the 16 extrinsic values (camera to vehicle,
+    row-major) and the image size in pixels."""
+
+    name: int
+    intrinsic: tuple[float, ...]
+    extrinsic: tuple[float, ...]
+    width: int
+    height: int
+
+
+def calibration_values(cal: CameraCalibration) -> CalibrationValues:
+    """A v1 ``CameraCalibration`` message as plain values."""
+    return CalibrationValues(
+        cal.name, tuple(cal.intrinsic), tuple(cal.extrinsic.transform), cal.width, cal.height
+    )
+
+
+def _problem(cal: CalibrationValues, seen: set[int]) -> str:
     if cal.name in seen:
         return "camera calibrated twice (the first is kept)"
     if len(cal.intrinsic) != 9:
         return f"{len(cal.intrinsic)} intrinsics (expected 9)"
-    if len(cal.extrinsic.transform) != 16:
-        return f"{len(cal.extrinsic.transform)} extrinsic values (expected 16)"
+    if len(cal.extrinsic) != 16:
+        return f"{len(cal.extrinsic)} extrinsic values (expected 16)"
     if cal.width <= 0 or cal.height <= 0:
         return f"image size {cal.width}x{cal.height}"
-    values = np.array([*cal.intrinsic, *cal.extrinsic.transform])
+    values = np.array([*cal.intrinsic, *cal.extrinsic])
     if not np.all(np.isfinite(values)):
         return "non-finite intrinsic or extrinsic"
     if abs(np.linalg.det(values[9:].reshape(4, 4))) < 1e-9:
@@ -38,11 +59,18 @@ def _problem(cal: CameraCalibration, seen: set[int]) -> str:
 def calibrations_from_messages(
     messages: Iterable[CameraCalibration],
 ) -> tuple[Calibrations, list[tuple[str, str]]]:
+    """``calibrations_from_values`` of v1 messages."""
+    return calibrations_from_values([calibration_values(m) for m in messages])
+
+
+def calibrations_from_values(
+    values: Iterable[CalibrationValues],
+) -> tuple[Calibrations, list[tuple[str, str]]]:
     """The usable calibrations, in camera enum order, and ``(camera name, reason)`` for each
     one left out."""
-    kept: dict[int, CameraCalibration] = {}
+    kept: dict[int, CalibrationValues] = {}
     problems = []
-    for cal in messages:
+    for cal in values:
         known = cal.name in CameraName.Name.values() and cal.name != CameraName.UNKNOWN
         name = CameraName.Name.Name(cal.name) if known else ""
         reason = _problem(cal, set(kept)) if name else f"unknown camera enum {cal.name}"
@@ -51,7 +79,7 @@ def calibrations_from_messages(
             continue
         kept[cal.name] = cal
     cams = [kept[k] for k in sorted(kept)]
-    extrinsic = np.array([list(c.extrinsic.transform) for c in cams], dtype=float)
+    extrinsic = np.array([list(c.extrinsic) for c in cams], dtype=float)
     calibrations = Calibrations(
         camera=np.array([CameraName.Name.Name(c.name) for c in cams], dtype=object),
         intrinsic=np.array([list(c.intrinsic) for c in cams], dtype=float).reshape(-1, 9),
@@ -86,7 +114,18 @@ def camera_tables(
     """The camera tables of one segment: its calibrations (from ``frames``' context) and every
     laser label of ``records`` projected into every camera it is visible in, with boxes also
     in the pixels of previews ``preview_width`` wide (as the ``images`` table's)."""
-    calibrations, problems = segment_calibrations(frames)
+    for frame in frames:
+        if frame.context.camera_calibrations:
+            values = [calibration_values(c) for c in frame.context.camera_calibrations]
+            return camera_tables_of(records, values, preview_width)
+    return camera_tables_of(records, [], preview_width)
+
+
+def camera_tables_of(
+    records: SegmentRecords, values: Iterable[CalibrationValues], preview_width: int
+) -> CameraTables:
+    """``camera_tables`` from a segment's calibrations as plain values."""
+    calibrations, problems = calibrations_from_values(values)
     return CameraTables(
         calibrations=calibration_columns(records.segment, calibrations),
         camera_boxes=camera_box_columns(

@@ -19,6 +19,7 @@ import posixpath
 import re
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -74,36 +75,89 @@ class SegmentRecords:
     rejected: dict[int, str] = field(default_factory=dict)
 
 
-def _velocity(frame: Frame) -> tuple[np.ndarray, float, str | None]:
-    """The car's velocity (global frame) and yaw rate from the FRONT image, else any camera,
-    and the first non-finite field of that velocity (None when all are finite).
+class FrameValues(NamedTuple):
+    """One frame as plain values: the point where a reader's own layout ends (a v1 ``Frame``
+    message, v2 component rows) and the store's one conversion begins (``values_to_records``).
+
+    ``pose``: the 16 numbers of the vehicle-to-global transform, row-major (empty when not
+    given). ``velocity``: the car's velocity (global frame, m/s; NaN when absent), ``yaw_rate``
+    (rad/s; NaN when absent), ``bad_velocity``: the first non-finite field given in the file
+    (None when all are finite). ``labels``: one tuple per laser label, ``(type,
+    num_lidar_points_in_box, center x/y/z, length, width, height, heading, speed x/y/z, accel
+    x/y/z)``, its id in ``label_ids``. ``context``: time_of_day, weather, location.
+    """
+
+    timestamp_micros: int
+    pose: Sequence[float]
+    velocity: np.ndarray
+    yaw_rate: float
+    bad_velocity: str | None
+    label_ids: Sequence[str]
+    labels: Sequence[tuple]
+    num_images: int
+    context: dict[str, str]
+
+
+def pick_velocity(
+    candidates: Sequence[tuple[int, Sequence[float], float | None]],
+) -> tuple[np.ndarray, float, str | None]:
+    """The car's velocity (global frame) and yaw rate from the FRONT camera, else the first
+    camera, of ``(camera code, (v_x, v_y, v_z), w_z or None)`` (the cameras that carry a
+    velocity, in file order), and the first non-finite field of that velocity (None when all
+    are finite).
 
     Cameras are picked by name, never by list position (a defect of the paper's code). An absent
     velocity or yaw rate is NaN (not a bad value); a NaN or infinity given in the file is.
     """
-    chosen = None
-    for image in frame.images:
-        if not image.HasField("velocity"):
-            continue
-        if image.name == FRONT:
-            chosen = image
-            break
-        if chosen is None:
-            chosen = image
-    if chosen is None or not chosen.HasField("velocity"):
+    chosen = next((c for c in candidates if c[0] == FRONT), candidates[0] if candidates else None)
+    if chosen is None:
         return np.full(3, np.nan), np.nan, None
-    v = chosen.velocity
-    given = [(name, getattr(v, name)) for name in _VELOCITY_FIELDS]
-    if v.HasField("w_z"):
-        given.append(("w_z", v.w_z))
+    camera, v, w_z = chosen
+    given = list(zip(_VELOCITY_FIELDS, v, strict=True))
+    if w_z is not None:
+        given.append(("w_z", w_z))
     bad = next((f"{n} = {x}" for n, x in given if not np.isfinite(x)), None)
     if bad is not None:
-        bad = f"images[{CAMERA_ENUM.Name(chosen.name)}].velocity.{bad}"
-    w_z = v.w_z if v.HasField("w_z") else np.nan
-    return np.array([v.v_x, v.v_y, v.v_z], dtype=float), float(w_z), bad
+        bad = f"images[{CAMERA_ENUM.Name(camera)}].velocity.{bad}"
+    return np.array(v, dtype=float), float(np.nan if w_z is None else w_z), bad
 
 
-def _rejections(frames: Sequence[Frame], record_index: Sequence[int], ts, pose, given_pose,
+def _velocity(frame: Frame) -> tuple[np.ndarray, float, str | None]:
+    """``pick_velocity`` of a v1 frame's images."""
+    candidates = []
+    for image in frame.images:
+        if image.HasField("velocity"):
+            v = image.velocity
+            w_z = v.w_z if v.HasField("w_z") else None
+            candidates.append((image.name, (v.v_x, v.v_y, v.v_z), w_z))
+    return pick_velocity(candidates)
+
+
+def frame_values(frame: Frame) -> FrameValues:
+    """A v1 ``Frame`` as plain values (its images' bytes are not read)."""
+    vel, w_z, bad = _velocity(frame)
+    ids: list[str] = []
+    labels = []
+    # One tuple per label, converted once (a real frame has ~50 labels: this loop is the
+    # stage's hottest Python).
+    for lab in frame.laser_labels:
+        b, m = lab.box, lab.metadata
+        ids.append(lab.id)
+        labels.append(
+            (lab.type, lab.num_lidar_points_in_box,
+             b.center_x, b.center_y, b.center_z, b.length, b.width, b.height, b.heading,
+             m.speed_x, m.speed_y, m.speed_z, m.accel_x, m.accel_y, m.accel_z)
+        )  # fmt: skip
+    stats = frame.context.stats
+    context = {"time_of_day": stats.time_of_day, "weather": stats.weather,
+               "location": stats.location}  # fmt: skip
+    pose = tuple(frame.pose.transform)
+    return FrameValues(
+        frame.timestamp_micros, pose, vel, w_z, bad, ids, labels, len(frame.images), context
+    )
+
+
+def _rejections(frames: Sequence[FrameValues], record_index: Sequence[int], ts, pose, given_pose,
                 bad_velocity, num, n_labels) -> dict[int, str]:  # fmt: skip
     """record index -> the first bad field of each frame that cannot enter the store."""
     out: dict[int, str] = {}
@@ -133,7 +187,15 @@ def _rejections(frames: Sequence[Frame], record_index: Sequence[int], ts, pose, 
 
 
 def frames_to_records(segment: str, indexed: Sequence[tuple[int, Frame]]) -> SegmentRecords:
-    """Convert one segment's ``(record_index, Frame)`` pairs into arrays and columns.
+    """Convert one segment's ``(record_index, Frame)`` pairs into arrays and columns
+    (``values_to_records`` of their ``frame_values``)."""
+    return values_to_records(segment, [(i, frame_values(f)) for i, f in indexed])
+
+
+def values_to_records(
+    segment: str, indexed: Sequence[tuple[int, FrameValues]]
+) -> SegmentRecords:
+    """Convert one segment's ``(record_index, FrameValues)`` pairs into arrays and columns.
 
     Frames are sorted by timestamp (stable, so duplicates keep file order). A frame that cannot
     enter the store (see the module docstring) is left out and named in ``rejected``.
@@ -143,39 +205,24 @@ def frames_to_records(segment: str, indexed: Sequence[tuple[int, Frame]]) -> Seg
     t_count = len(frames)
     ts = np.array([f.timestamp_micros for f in frames], dtype=np.int64)
     nan_pose = [np.nan] * 16
-    given_pose = np.array([len(f.pose.transform) == 16 for f in frames], dtype=bool)
+    given_pose = np.array([len(f.pose) == 16 for f in frames], dtype=bool)
     pose = np.array(
-        [list(f.pose.transform) if len(f.pose.transform) == 16 else nan_pose for f in frames],
-        dtype=float,
+        [list(f.pose) if len(f.pose) == 16 else nan_pose for f in frames], dtype=float
     ).reshape(t_count, 4, 4)
-    vel = np.empty((t_count, 3))
-    yaw_rate = np.empty(t_count)
-    bad_velocity = []
-    for i, f in enumerate(frames):
-        vel[i], yaw_rate[i], bad = _velocity(f)
-        bad_velocity.append(bad)
-
-    # One tuple per label, converted once (a real frame has ~50 labels: this loop is the
-    # stage's hottest Python). Columns: frame, type, points, box (7), speed (3), accel (3).
-    lab_id: list[str] = []
-    numeric = []
-    for i, f in enumerate(frames):
-        for lab in f.laser_labels:
-            b, m = lab.box, lab.metadata
-            lab_id.append(lab.id)
-            numeric.append(
-                (i, lab.type, lab.num_lidar_points_in_box,
-                 b.center_x, b.center_y, b.center_z, b.length, b.width, b.height, b.heading,
-                 m.speed_x, m.speed_y, m.speed_z, m.accel_x, m.accel_y, m.accel_z)
-            )  # fmt: skip
+    vel = np.array([f.velocity for f in frames], dtype=float).reshape(t_count, 3)
+    yaw_rate = np.array([f.yaw_rate for f in frames], dtype=float)
+    bad_velocity = [f.bad_velocity for f in frames]
+    # Columns: frame, type, points, box (7), speed (3), accel (3).
+    lab_id: list[str] = [i for f in frames for i in f.label_ids]
+    numeric = [(i, *lab) for i, f in enumerate(frames) for lab in f.labels]
     n = len(lab_id)
     num = np.array(numeric, dtype=float).reshape(n, 16)
     records = [indexed[i][0] for i in order]
-    n_labels = np.array([len(f.laser_labels) for f in frames], dtype=np.int64)
+    n_labels = np.array([len(f.labels) for f in frames], dtype=np.int64)
     rejected = _rejections(frames, records, ts, pose, given_pose, bad_velocity, num, n_labels)
     if rejected:  # rare: convert again without the rejected frames
         kept = [(r, f) for r, f in indexed if r not in rejected]
-        out = frames_to_records(segment, kept)
+        out = values_to_records(segment, kept)
         return dataclasses.replace(out, rejected={**rejected, **out.rejected})
     lab_frame, lab_type, lab_pts = (num[:, k].astype(np.int64) for k in range(3))
     box_a, spd_a, acc_a = num[:, 3:10], num[:, 10:13], num[:, 13:16]
@@ -193,19 +240,15 @@ def frames_to_records(segment: str, indexed: Sequence[tuple[int, Frame]]) -> Seg
         label_accel=acc_a,
         yaw_rate=yaw_rate,
     )
-    stats = frames[0].context.stats if frames else None
-    context = {
-        "time_of_day": stats.time_of_day if stats else "",
-        "weather": stats.weather if stats else "",
-        "location": stats.location if stats else "",
-    }
+    empty = {"time_of_day": "", "weather": "", "location": ""}
+    context = dict(frames[0].context) if frames else empty
     frame_columns = {
         "pose": pose.reshape(t_count, 16),
         "position_x_m": pose[:, 0, 3],
         "position_y_m": pose[:, 1, 3],
         "position_z_m": pose[:, 2, 3],
         "yaw_rad": np.arctan2(pose[:, 1, 0], pose[:, 0, 0]),
-        "num_images": np.array([len(f.images) for f in frames], dtype=np.int32),
+        "num_images": np.array([f.num_images for f in frames], dtype=np.int32),
     }
     object_columns = {
         "timestamp_micros": ts[inputs.label_frame] if n else np.zeros(0, np.int64),

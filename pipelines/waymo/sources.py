@@ -1,7 +1,8 @@
 """Where segment files are: expand inputs into one ``SegmentSource`` per segment file.
 
 Inputs are a ``.tar`` of ``.tfrecord`` members (the perception v1 distribution), a single
-``.tfrecord`` file, a directory holding either, or a glob. Local paths are read with plain
+``.tfrecord`` file, a directory holding either, or a glob; or a directory of perception v2
+component folders (pipelines/waymo/v2.py: one ``ComponentSource`` per segment). Local paths are read with plain
 ``open``/``glob``; only URLs (``gs://``, ``s3://``, ...) go through Beam's ``FileSystems``, which
 is imported on first use, so reading a local file never pays for importing Beam (~1.5 s).
 
@@ -440,13 +441,27 @@ def _expand_dir(directory: str) -> list[tuple[str, int, int]]:
     return files
 
 
+def _is_v2_root(spec: str) -> bool:
+    from pipelines.waymo import v2
+
+    return _is_local_dir(spec) and v2.is_component_root(spec)
+
+
+def _list_v2(directory: str) -> InputListing:
+    from pipelines.waymo import v2
+
+    sources, problems, files = v2.list_components(directory)
+    return InputListing(sources, [InputProblem(f, r) for f, r in problems], [], files)
+
+
 def check_inputs(inputs: Sequence[str]) -> None:
     """Raise what ``scan_inputs`` raises for inputs that match nothing, reading no file: only
     the listings (a caller that must refuse a typo before it starts any work)."""
     if not inputs:
         raise FileNotFoundError("no inputs given")
     for spec in inputs:
-        _expand(spec)
+        if not _is_v2_root(spec):
+            _expand(spec)
 
 
 def scan_inputs(inputs: str | Sequence[str]) -> InputListing:
@@ -463,9 +478,12 @@ def scan_inputs(inputs: str | Sequence[str]) -> InputListing:
     if not specs:
         raise FileNotFoundError("no inputs given")
     files: dict[str, tuple[int, int]] = {}
-    for spec in specs:
-        files.update({path: (size, mtime) for path, size, mtime in _expand(spec)})
     out = InputListing()
+    for spec in specs:
+        if _is_v2_root(spec):  # perception v2 (Parquet): component folders, pipelines/waymo/v2.py
+            out.extend(_list_v2(spec))
+            continue
+        files.update({path: (size, mtime) for path, size, mtime in _expand(spec)})
     for path in sorted(files):
         size, mtime_ns = files[path]
         if not is_tar(path):
