@@ -1,4 +1,5 @@
-"""``drivecast synth``: write a synthetic Waymo-format world (tars + ground-truth sidecars)."""
+"""``drivecast synth``: write a synthetic Waymo-format world (tars + ground-truth sidecars;
+``--format v2``: perception v2 Parquet components instead of tars)."""
 
 from __future__ import annotations
 
@@ -33,10 +34,29 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default="all",
         help="render all five cameras or only FRONT (default all)",
     )
+    parser.add_argument(
+        "--format",
+        choices=FORMATS,
+        default="v1",
+        help="v1: tars of segment tfrecords (default); v2: perception v2 Parquet components "
+        "under OUT/<split>/<component>/",
+    )
+
+
+# Layouts synth writes: name -> (module, function), each with write_world's arguments.
+FORMATS = {
+    "v1": ("pipelines.synthetic.writer", "write_world"),
+    "v2": ("pipelines.synthetic.v2_writer", "write_world_v2"),
+}
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipelines.synthetic.writer import TRUTH_DIR, write_world
+    import importlib
+
+    from pipelines.synthetic.writer import TRUTH_DIR
+
+    module, function = FORMATS[getattr(args, "format", "v1")]
+    write_world = getattr(importlib.import_module(module), function)
 
     def progress(line: str) -> None:
         print(f"synth: {line}", file=sys.stderr, flush=True)
@@ -55,6 +75,14 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:  # an unwritable --out: one line, not a traceback
         where = exc.filename or args.out
         raise UsageError(f"cannot write {where}: {exc.strerror or exc}") from None
+    if getattr(args, "format", "v1") == "v2":
+        n_segments = len({p.stem for p in paths if p.parent.name != TRUTH_DIR})
+        print(
+            f"wrote {n_segments} segments of {args.frames} frames as v2 components "
+            f"({args.cameras} cameras, {args.image_width} px wide) to {args.out}/training and "
+            f"{args.out}/validation, truth sidecars in {args.out}/{TRUTH_DIR}"
+        )
+        return 0
     n_tars = sum(p.suffix == ".tar" for p in paths)
     n_segments = len(paths) - n_tars
     print(

@@ -442,9 +442,11 @@ def _expand_dir(directory: str) -> list[tuple[str, int, int]]:
 
 
 def _is_v2_root(spec: str) -> bool:
+    if not _is_local_dir(spec):  # a file or a glob: never v2 (nor its imports)
+        return False
     from pipelines.waymo import v2
 
-    return _is_local_dir(spec) and v2.is_component_root(spec)
+    return v2.is_component_root(spec)
 
 
 def _list_v2(directory: str) -> InputListing:

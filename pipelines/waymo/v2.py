@@ -14,7 +14,8 @@ in v1: FRONT, else the first camera) and ``camera_calibration`` rows, keyed by c
 the segment's calibrations; ``stats`` the context. Only ``vehicle_pose`` is required: without
 it the segment is a dead letter naming the component. Without ``lidar_box`` a frame has no
 labels; without ``camera_image`` (or its velocity columns) the car's velocity and yaw rate
-come from differences of the poses over the real time steps.
+come from differences of the poses over the real time steps (the yaw rate, absent, then
+comes from the poses as for any v1 frame without one).
 
 Real files differ from the declared types, and both are read: a transform stored as float32
 (declared double), ``key.camera_name`` as a string ('FRONT') or as the int code. A value
@@ -375,9 +376,10 @@ def _calibrations(source, out: V2Segment) -> list[CalibrationValues]:
 def velocity_from_poses(
     rows: Sequence[int], ts: dict[int, int], pose: dict[int, tuple]
 ) -> dict[int, tuple[np.ndarray, float]]:
-    """record index -> (global velocity, yaw rate) from differences of the poses over the real
-    time steps (central differences inside, one-sided at the ends; NaN for a segment of one
-    timestamp). Frames of one timestamp share its first frame's pose."""
+    """record index -> (global velocity, yaw rate) from differences of the poses' positions
+    over the real time steps (central differences inside, one-sided at the ends; NaN for a
+    segment of one timestamp). Frames of one timestamp share its first frame's pose. The yaw
+    rate is NaN (absent), which feature_store derives from the poses itself, as for v1."""
     first: dict[int, int] = {}
     for i in sorted(rows, key=lambda r: (ts[r], r)):
         first.setdefault(ts[i], i)
@@ -389,10 +391,8 @@ def velocity_from_poses(
                   for t in times], dtype=float).reshape(-1, 4, 4)  # fmt: skip
     seconds = (np.array(times, dtype=np.int64) - times[0]) * 1e-6
     vel = np.gradient(m[:, :3, 3], seconds, axis=0)
-    yaw = np.unwrap(np.arctan2(m[:, 1, 0], m[:, 0, 0]))
-    yaw_rate = np.gradient(yaw, seconds)
     at = {t: k for k, t in enumerate(times)}
-    return {i: (vel[at[ts[i]]], float(yaw_rate[at[ts[i]]])) for i in rows}
+    return {i: (vel[at[ts[i]]], np.nan) for i in rows}
 
 
 def camera_jpegs(
