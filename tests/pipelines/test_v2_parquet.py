@@ -64,7 +64,7 @@ def assert_same_rows(a: list[tuple], b: list[tuple], table: str) -> None:
         for x, y in zip(ra, rb, strict=True):
             if isinstance(x, float) or isinstance(y, float):
                 assert x == pytest.approx(y, rel=RTOL, abs=ATOL, nan_ok=True), (table, ra, rb)
-            elif isinstance(x, list):
+            elif isinstance(x, (list, tuple)):
                 np.testing.assert_allclose(np.array(x, float), np.array(y, float), RTOL, ATOL)
             else:
                 assert x == y, (table, ra, rb)
@@ -177,7 +177,7 @@ def assert_float32_close(a, b, table):
         for x, y in zip(ra, rb, strict=True):
             if isinstance(x, float):
                 assert x == pytest.approx(y, rel=1e-4, abs=1e-3, nan_ok=True), (table, ra, rb)
-            elif isinstance(x, list):
+            elif isinstance(x, (list, tuple)):
                 np.testing.assert_allclose(np.array(x, float), np.array(y, float), 1e-4, 1e-3)
             else:
                 assert x == y, (table, ra, rb)
@@ -190,15 +190,12 @@ def test_a_segment_without_vehicle_pose_is_a_dead_letter_naming_it(v2_copy, tmp_
     first, second = list_sources([str(v2_copy)])
     os.remove(first.file(v2.VEHICLE_POSE))
     summary = run([v2_copy], tmp_path / "store")
-    ok = {r["segment"]: r["status"] for r in summary.processed}
-    assert ok == {second.context: "ok"}
+    status = {r["segment"]: r["status"] for r in summary.processed}
+    assert status == {first.context: "failed", second.context: "ok"}
     (letter,) = [d for d in letters(tmp_path / "store") if first.context in d["source"]]
     assert "vehicle_pose" in letter["reason"] and letter["record_index"] == -1
-    with connect(str(tmp_path / "store")) as con:
-        status = con.execute(
-            "SELECT status FROM ledger WHERE segment = ?", [first.context]
-        ).fetchone()
-    assert status == ("failed",)
+    assert letter["source"] == first.display
+    assert run([v2_copy], tmp_path / "store").plan.nothing_to_do  # failed: not retried
 
 
 def test_without_camera_image_the_velocity_comes_from_the_poses(v2_copy, tmp_path):
