@@ -45,26 +45,32 @@ def component_schemas() -> dict[str, pa.Schema]:
     fields = {
         v2.VEHICLE_POSE: [*_keys(), (col(v2.VEHICLE_POSE, v2.POSE_FIELD), _MATRIX)],
         v2.LIDAR_BOX: [
-            *_keys(), (v2.OBJECT_KEY, pa.string()), *box,
+            *_keys(),
+            (v2.OBJECT_KEY, pa.string()),
+            *box,
             (col(v2.LIDAR_BOX, "type"), pa.int8()),
             (col(v2.LIDAR_BOX, "num_lidar_points_in_box"), pa.int64()),
         ],  # fmt: skip
         v2.CAMERA_IMAGE: [
-            *_keys(), *cam, (col(v2.CAMERA_IMAGE, "image"), pa.binary()),
+            *_keys(),
+            *cam,
+            (col(v2.CAMERA_IMAGE, "image"), pa.binary()),
             (col(v2.CAMERA_IMAGE, "pose.transform"), _MATRIX),
             *[(col(v2.CAMERA_IMAGE, f), _F32) for f in v2.VELOCITY_FIELDS],
             *[(col(v2.CAMERA_IMAGE, f"velocity.angular_velocity.{a}"), _F64) for a in "xyz"],
             (col(v2.CAMERA_IMAGE, "pose_timestamp"), _F64),
         ],  # fmt: skip
         v2.CAMERA_CALIBRATION: [
-            *_keys(with_time=False), *cam,
+            *_keys(with_time=False),
+            *cam,
             *[(col(v2.CAMERA_CALIBRATION, f), _F64) for f in v2.INTRINSIC_FIELDS],
             (col(v2.CAMERA_CALIBRATION, "extrinsic.transform"), _MATRIX),
             (col(v2.CAMERA_CALIBRATION, "width"), pa.int32()),
             (col(v2.CAMERA_CALIBRATION, "height"), pa.int32()),
         ],  # fmt: skip
         v2.STATS: [
-            *_keys(), *[(col(v2.STATS, f), pa.string()) for f in v2.STATS_FIELDS],
+            *_keys(),
+            *[(col(v2.STATS, f), pa.string()) for f in v2.STATS_FIELDS],
         ],  # fmt: skip
     }
     return {c: pa.schema(f) for c, f in fields.items()}

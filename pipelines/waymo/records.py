@@ -192,9 +192,7 @@ def frames_to_records(segment: str, indexed: Sequence[tuple[int, Frame]]) -> Seg
     return values_to_records(segment, [(i, frame_values(f)) for i, f in indexed])
 
 
-def values_to_records(
-    segment: str, indexed: Sequence[tuple[int, FrameValues]]
-) -> SegmentRecords:
+def values_to_records(segment: str, indexed: Sequence[tuple[int, FrameValues]]) -> SegmentRecords:
     """Convert one segment's ``(record_index, FrameValues)`` pairs into arrays and columns.
 
     Frames are sorted by timestamp (stable, so duplicates keep file order). A frame that cannot

@@ -2,9 +2,10 @@
 
 Inputs are a ``.tar`` of ``.tfrecord`` members (the perception v1 distribution), a single
 ``.tfrecord`` file, a directory holding either, or a glob; or a directory of perception v2
-component folders (pipelines/waymo/v2.py: one ``ComponentSource`` per segment). Local paths are read with plain
-``open``/``glob``; only URLs (``gs://``, ``s3://``, ...) go through Beam's ``FileSystems``, which
-is imported on first use, so reading a local file never pays for importing Beam (~1.5 s).
+component folders (pipelines/waymo/v2.py: one ``ComponentSource`` per segment). Local paths are
+read with plain ``open``/``glob``; only URLs (``gs://``, ``s3://``, ...) go through Beam's
+``FileSystems``, which is imported on first use, so reading a local file never pays for importing
+Beam (~1.5 s).
 
 A segment file is the unit of work: a tar is listed by reading its 512-byte member headers and
 *seeking* over member data (a real tar is ~25 GB, often in object storage), and each member is
@@ -437,7 +438,9 @@ def _expand_dir(directory: str) -> list[tuple[str, int, int]]:
         f for f in _match(_join(prefix, "*")) if _is_input_name(f[0]) and not _is_local_dir(f[0])
     ]
     if not files:
-        raise FileNotFoundError(f"{directory}: directory holds no .tar or .tfrecord files")
+        raise FileNotFoundError(
+            f"{directory}: directory holds no .tar or .tfrecord files (nor v2 component folders)"
+        )
     return files
 
 
@@ -446,14 +449,17 @@ def _is_v2_root(spec: str) -> bool:
         return False
     from pipelines.waymo import v2
 
-    return v2.is_component_root(spec)
+    return bool(v2.component_roots(spec))
 
 
 def _list_v2(directory: str) -> InputListing:
     from pipelines.waymo import v2
 
-    sources, problems, files = v2.list_components(directory)
-    return InputListing(sources, [InputProblem(f, r) for f, r in problems], [], files)
+    out = InputListing()
+    for root in v2.component_roots(directory):
+        sources, problems, files = v2.list_components(root)
+        out.extend(InputListing(sources, [InputProblem(f, r) for f, r in problems], [], files))
+    return out
 
 
 def check_inputs(inputs: Sequence[str]) -> None:

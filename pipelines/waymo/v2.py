@@ -145,6 +145,22 @@ def is_component_root(directory: str) -> bool:
     return False
 
 
+def component_roots(directory: str) -> list[str]:
+    """The v2 folders an input names: ``directory`` itself when it holds component folders,
+    else those of its sub-folders that do (the release's ``<split>/`` folders), sorted."""
+    if is_component_root(directory):
+        return [directory]
+    if not os.path.isdir(directory):
+        return []
+    subs = (os.path.join(directory, n) for n in sorted(os.listdir(directory)))
+    return [d for d in subs if n_components(d) and is_component_root(d)]
+
+
+def n_components(directory: str) -> int:
+    """How many of COMPONENTS are folders of ``directory`` (by name only: a cheap first look)."""
+    return sum(os.path.isdir(os.path.join(directory, c)) for c in COMPONENTS)
+
+
 def list_components(
     directory: str,
 ) -> tuple[list[ComponentSource], list[tuple[str, str]], list[str]]:
@@ -166,8 +182,9 @@ def list_components(
             st = os.stat(path)
             context = name[: -len(SUFFIX)]
             by_context.setdefault(context, []).append((component, st.st_size, st.st_mtime_ns))
+    order = COMPONENTS.index
     sources = [
-        ComponentSource(directory, context, tuple(sorted(comps, key=lambda c: COMPONENTS.index(c[0]))))
+        ComponentSource(directory, context, tuple(sorted(comps, key=lambda c: order(c[0]))))
         for context, comps in sorted(by_context.items())
     ]
     return sources, problems, files
@@ -241,8 +258,11 @@ def _own_rows(cols: dict, component: str, segment: str, out: V2Segment) -> list[
     rows = [i for i, n in enumerate(names) if n == segment]
     if len(rows) < len(names):
         other = next(n for n in names if n != segment)
-        out.problems.append((-1, "parse", f"{component}: {len(names) - len(rows)} rows of "
-                             f"segment {other!r} inside segment {segment!r}: left out"))  # fmt: skip
+        reason = (
+            f"{component}: {len(names) - len(rows)} rows of segment {other!r} inside segment "
+            f"{segment!r}: left out"
+        )
+        out.problems.append((-1, "parse", reason))
     return rows
 
 

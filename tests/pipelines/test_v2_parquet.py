@@ -73,7 +73,8 @@ def assert_same_rows(a: list[tuple], b: list[tuple], table: str) -> None:
 def letters(store) -> list[dict]:
     with connect(str(store)) as con:
         cur = con.execute("SELECT source, record_index, stage, reason FROM dead_letters")
-        return [dict(zip(("source", "record_index", "stage", "reason"), r)) for r in cur.fetchall()]
+        keys = ("source", "record_index", "stage", "reason")
+        return [dict(zip(keys, r, strict=True)) for r in cur.fetchall()]
 
 
 def rewrite(path: Path, fn) -> None:
@@ -137,14 +138,19 @@ def _real_file_quirks(folder: Path) -> None:
     ``key.camera_name`` as the camera's name."""
     col = v2.column_name(v2.VEHICLE_POSE, v2.POSE_FIELD)
     for path in (folder / v2.VEHICLE_POSE).glob("*.parquet"):
-        rewrite(path, lambda t: t.set_column(
-            t.schema.get_field_index(col), col, t.column(col).cast(pa.list_(pa.float32()))))
+        rewrite(
+            path,
+            lambda t: t.set_column(
+                t.schema.get_field_index(col), col, t.column(col).cast(pa.list_(pa.float32()))
+            ),
+        )
     names = {1: "FRONT", 2: "FRONT_LEFT", 3: "FRONT_RIGHT", 4: "SIDE_LEFT", 5: "SIDE_RIGHT"}
 
     def as_names(t):
         i = t.schema.get_field_index(v2.CAMERA_KEY)
-        return t.set_column(i, v2.CAMERA_KEY, pa.array(
-            [names[c] for c in t.column(i).to_pylist()], pa.string()))
+        return t.set_column(
+            i, v2.CAMERA_KEY, pa.array([names[c] for c in t.column(i).to_pylist()], pa.string())
+        )
 
     for component in (v2.CAMERA_IMAGE, v2.CAMERA_CALIBRATION):
         for path in (folder / component).glob("*.parquet"):
@@ -205,10 +211,12 @@ def test_without_camera_image_the_velocity_comes_from_the_poses(v2_copy, tmp_pat
     with connect(str(tmp_path / "store")) as con:
         t = con.execute(
             "SELECT timestamp_micros, position_x_m, position_y_m, vx, vy, num_images FROM frames "
-            "WHERE segment = ? ORDER BY timestamp_micros", [source.context]
+            "WHERE segment = ? ORDER BY timestamp_micros",
+            [source.context],
         ).fetchnumpy()
         n_images = con.execute(
-            "SELECT count(*) FROM images WHERE segment = ?", [source.context]).fetchone()[0]
+            "SELECT count(*) FROM images WHERE segment = ?", [source.context]
+        ).fetchone()[0]
     seconds = (t["timestamp_micros"] - t["timestamp_micros"][0]) * 1e-6
     for axis, v in (("position_x_m", "vx"), ("position_y_m", "vy")):
         np.testing.assert_allclose(t[v], np.gradient(t[axis], seconds), rtol=1e-9, atol=1e-9)
@@ -222,12 +230,14 @@ def test_without_lidar_box_no_objects_and_no_front_car(v2_copy, tmp_path):
     run([v2_copy], tmp_path / "store")
     with connect(str(tmp_path / "store")) as con:
         n_objects = con.execute(
-            "SELECT count(*) FROM objects WHERE segment = ?", [source.context]).fetchone()[0]
+            "SELECT count(*) FROM objects WHERE segment = ?", [source.context]
+        ).fetchone()[0]
         fronts = con.execute(
             "SELECT count(*) FROM frames WHERE segment = ? AND front_id <> ''", [source.context]
         ).fetchone()[0]
         n_frames = con.execute(
-            "SELECT count(*) FROM frames WHERE segment = ?", [source.context]).fetchone()[0]
+            "SELECT count(*) FROM frames WHERE segment = ?", [source.context]
+        ).fetchone()[0]
     assert n_objects == 0 and fronts == 0 and n_frames == TINY_WORLD["frames"]
 
 
@@ -264,9 +274,13 @@ def test_rerun_does_no_work_and_a_changed_component_is_pending_again(v2_copy, tm
     # a component file that changed makes its segment (only) pending again
     source = list_sources([str(v2_copy)])[0]
     path = Path(source.file(v2.STATS))
-    rewrite(path, lambda t: t.set_column(
-        t.schema.get_field_index(v2.column_name(v2.STATS, "weather")),
-        v2.column_name(v2.STATS, "weather"), pc.utf8_upper(t.column(
-            v2.column_name(v2.STATS, "weather")))))
+    rewrite(
+        path,
+        lambda t: t.set_column(
+            t.schema.get_field_index(v2.column_name(v2.STATS, "weather")),
+            v2.column_name(v2.STATS, "weather"),
+            pc.utf8_upper(t.column(v2.column_name(v2.STATS, "weather"))),
+        ),
+    )
     changed = run([v2_copy], store)
     assert [r["segment"] for r in changed.processed] == [source.context]
