@@ -47,7 +47,8 @@ def v2_copy(v2_training, tmp_path) -> Path:
 
 
 def run(inputs, store, **kw):
-    cfg = ETLConfig(input=[str(p) for p in inputs], store=str(store), cameras="none", **kw)
+    kw = {"cameras": "none", **kw}
+    cfg = ETLConfig(input=[str(p) for p in inputs], store=str(store), **kw)
     return etl.run(cfg)
 
 
@@ -122,7 +123,11 @@ def test_the_join_gives_the_v1_frames_plain_values(tiny_training, v2_training):
         assert read.calibrations[0].intrinsic == tuple(cals[0].intrinsic)
 
 
+EMBED = dict(cameras="FRONT", embedding_model="resnet18", weights="random", batch_size=8)
+
+
 def test_the_same_world_through_v1_and_v2_gives_the_same_rows(tiny_training, v2_training, tmp_path):
+    """frames, objects, camera_boxes (and calibrations, images) as v1's, within RTOL/ATOL."""
     s1 = run([tiny_training / "*.tar"], tmp_path / "v1")
     s2 = run([v2_training], tmp_path / "v2")
     assert len(s1.processed) == len(s2.processed) == 2
@@ -130,6 +135,23 @@ def test_the_same_world_through_v1_and_v2_gives_the_same_rows(tiny_training, v2_
         a, b = rows(tmp_path / "v1", table), rows(tmp_path / "v2", table)
         assert a, table.name
         assert_same_rows(a, b, table.name)
+    assert letters(tmp_path / "v2") == []
+
+
+@pytest.mark.slow
+def test_the_same_world_embedded_through_v1_and_v2(tiny_training, v2_training, tmp_path):
+    """FRONT embedded: the v2 images go through the embedding stage (its previews and vectors)
+    as the v1 ones do."""
+    s1 = run([tiny_training / "*.tar"], tmp_path / "v1", **EMBED)
+    s2 = run([v2_training], tmp_path / "v2", **EMBED)
+    assert len(s1.processed) == len(s2.processed) == 2
+    assert_same_rows(rows(tmp_path / "v1", schema.IMAGES), rows(tmp_path / "v2", schema.IMAGES),
+                     "images")  # fmt: skip
+    q = "SELECT image_sha256, embedding FROM embeddings ORDER BY image_sha256"
+    with connect(str(tmp_path / "v1")) as c1, connect(str(tmp_path / "v2")) as c2:
+        e1, e2 = c1.execute(q).fetchall(), c2.execute(q).fetchall()
+    assert [r[0] for r in e1] == [r[0] for r in e2] and len(e1) == 2 * TINY_WORLD["frames"]
+    np.testing.assert_allclose([r[1] for r in e1], [r[1] for r in e2], rtol=1e-5, atol=1e-5)
     assert letters(tmp_path / "v2") == []
 
 
@@ -284,3 +306,32 @@ def test_rerun_does_no_work_and_a_changed_component_is_pending_again(v2_copy, tm
     )
     changed = run([v2_copy], store)
     assert [r["segment"] for r in changed.processed] == [source.context]
+
+
+def test_a_component_file_that_is_not_parquet_costs_only_itself(v2_copy, tmp_path):
+    source = list_sources([str(v2_copy)])[0]
+    Path(source.file(v2.LIDAR_BOX)).write_bytes(b"not parquet at all")
+    summary = run([v2_copy], tmp_path / "store")
+    assert sorted(r["status"] for r in summary.processed) == ["ok", "ok"]
+    (letter,) = letters(tmp_path / "store")
+    assert letter["source"] == source.file(v2.LIDAR_BOX) and "lidar_box" in letter["reason"]
+    with connect(str(tmp_path / "store")) as con:
+        n = con.execute("SELECT count(*) FROM objects WHERE segment = ?", [source.context])
+        assert n.fetchone()[0] == 0
+
+
+def test_synth_format_v2_then_etl_over_its_split_folders(tmp_path, capsys):
+    from drivecast.cli import main
+
+    out = tmp_path / "world"
+    argv = ["synth", "--out", str(out), "--format", "v2", "--segments-per-tar", "1",
+            "--frames", "3", "--image-width", "32", "--cameras", "FRONT"]  # fmt: skip
+    assert main(argv) == 0
+    assert "2 segments" in capsys.readouterr().out
+    assert {p.name for p in (out / "training").iterdir()} == set(v2.COMPONENTS)
+    store = tmp_path / "store"
+    argv = ["etl", "--input", str(out), "--store", str(store), "--cameras", "none"]
+    assert main(argv) == 0
+    with connect(str(store)) as con:
+        splits = con.execute("SELECT split, count(*) FROM frames GROUP BY 1 ORDER BY 1")
+        assert splits.fetchall() == [("training", 3), ("validation", 3)]
