@@ -96,7 +96,12 @@ def run(args: argparse.Namespace) -> int:
     from google.protobuf.message import DecodeError
 
     from pipelines.waymo.reader import read_frames
-    from pipelines.waymo.sources import MissingFilesystemError, scan_inputs, truncation_reason
+    from pipelines.waymo.sources import (
+        MissingFilesystemError,
+        SegmentSource,
+        scan_inputs,
+        truncation_reason,
+    )
     from pipelines.waymo.tfrecord import RecordError
 
     try:
@@ -104,6 +109,12 @@ def run(args: argparse.Namespace) -> int:
     except (FileNotFoundError, MissingFilesystemError, ValueError) as e:
         raise UsageError(e) from None
     sources = listing.sources
+    v2 = next((s for s in sources if not isinstance(s, SegmentSource)), None)
+    if v2 is not None:  # a perception v2 folder (pipelines/waymo/v2.py)
+        raise UsageError(
+            f"{v2.path}: perception v2 Parquet components; inspect reads v1 tars and "
+            "tfrecords (drivecast etl reads v2, then drivecast sql)"
+        )
 
     bad = 0
     for problem in listing.problems:  # a file that is not a tar, a damaged or cut tar

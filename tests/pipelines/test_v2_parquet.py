@@ -335,3 +335,11 @@ def test_synth_format_v2_then_etl_over_its_split_folders(tmp_path, capsys):
     with connect(str(store)) as con:
         splits = con.execute("SELECT split, count(*) FROM frames GROUP BY 1 ORDER BY 1")
         assert splits.fetchall() == [("training", 3), ("validation", 3)]
+
+
+def test_inspect_refuses_a_v2_folder_in_one_line(v2_training, capsys):
+    from drivecast.cli import main
+
+    assert main(["inspect", str(v2_training)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "perception v2" in err[0]
