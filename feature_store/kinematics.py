@@ -126,6 +126,25 @@ def yaw_rate_from_pose(t_micros: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return _fill_from_neighbours(rate, valid)
 
 
+def velocity_from_pose(t_micros: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Velocity ``(T, 3)`` (m/s, global frame) from successive pose positions / dt, for frames
+    that carry no measured velocity (a v2 segment without camera images).
+
+    Backward difference over the real dt, as ``yaw_rate_from_pose``: frame 0 and duplicate
+    timestamps (dt = 0) take the nearest valid neighbour's value; NaN for fewer than two
+    distinct timestamps (nothing to difference).
+    """
+    position = np.asarray(pose, dtype=float)[:, :3, 3]
+    dt = dt_seconds(t_micros)
+    valid = dt > 0
+    if not np.any(valid):
+        return np.full(position.shape, np.nan)
+    step = np.zeros_like(position)
+    step[1:] = position[1:] - position[:-1]
+    v = step / np.where(valid, dt, 1.0)[:, None]
+    return np.stack([_fill_from_neighbours(v[:, k], valid) for k in range(3)], axis=1)
+
+
 def resolve_yaw_rate(
     t_micros: np.ndarray, pose: np.ndarray, yaw_rate_rps: np.ndarray | None = None
 ) -> np.ndarray:

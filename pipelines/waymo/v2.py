@@ -14,8 +14,9 @@ in v1: FRONT, else the first camera) and ``camera_calibration`` rows, keyed by c
 the segment's calibrations; ``stats`` the context. Only ``vehicle_pose`` is required: without
 it the segment is a dead letter naming the component. Without ``lidar_box`` a frame has no
 labels; without ``camera_image`` (or its velocity columns) the car's velocity and yaw rate
-come from differences of the poses over the real time steps (the yaw rate, absent, then
-comes from the poses as for any v1 frame without one).
+come from differences of the poses over the real time steps
+(feature_store.kinematics.velocity_from_pose; the yaw rate, absent, then comes from the poses as
+for any v1 frame without one).
 
 Real files differ from the declared types, and both are read: a transform stored as float32
 (declared double), ``key.camera_name`` as a string ('FRONT') or as the int code. A value
@@ -32,6 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from feature_store import kinematics
 from pipelines.waymo.calibration import CalibrationValues
 from pipelines.waymo.records import CAMERA_ENUM, FrameValues, pick_velocity
 
@@ -397,22 +399,17 @@ def velocity_from_poses(
     rows: Sequence[int], ts: dict[int, int], pose: dict[int, tuple]
 ) -> dict[int, tuple[np.ndarray, float]]:
     """record index -> (global velocity, yaw rate) from differences of the poses' positions
-    over the real time steps (central differences inside, one-sided at the ends; NaN for a
-    segment of one timestamp). Frames of one timestamp share its first frame's pose. The yaw
-    rate is NaN (absent), which feature_store derives from the poses itself, as for v1."""
-    first: dict[int, int] = {}
-    for i in sorted(rows, key=lambda r: (ts[r], r)):
-        first.setdefault(ts[i], i)
-    times = sorted(first)
-    nan = (np.full(3, np.nan), np.nan)
-    if len(times) < 2:
-        return {i: nan for i in rows}
-    m = np.array([pose[first[t]] if len(pose[first[t]]) == 16 else [np.nan] * 16
-                  for t in times], dtype=float).reshape(-1, 4, 4)  # fmt: skip
-    seconds = (np.array(times, dtype=np.int64) - times[0]) * 1e-6
-    vel = np.gradient(m[:, :3, 3], seconds, axis=0)
-    at = {t: k for k, t in enumerate(times)}
-    return {i: (vel[at[ts[i]]], np.nan) for i in rows}
+    over the real time steps (feature_store.kinematics.velocity_from_pose, in time order). The
+    yaw rate is NaN (absent): feature_store derives it from the poses, as for any v1 frame
+    without one."""
+    order = sorted(rows, key=lambda r: (ts[r], r))
+    if not order:
+        return {}
+    nan_pose = (np.nan,) * 16
+    m = np.array([pose[i] if len(pose[i]) == 16 else nan_pose for i in order], dtype=float)
+    t = np.array([ts[i] for i in order], dtype=np.int64)
+    vel = kinematics.velocity_from_pose(t, m.reshape(-1, 4, 4))
+    return {i: (vel[k], np.nan) for k, i in enumerate(order)}
 
 
 def camera_jpegs(

@@ -74,3 +74,13 @@ def test_path_curvature_guards_low_speed_and_clamps():
         np.array([10.0, 0.5, -5.0, 2.0, 20.0]), np.array([0.1, 0.3, 0.2, 1.0, -0.4])
     )
     np.testing.assert_allclose(kappa, [0.01, 0.0, 0.0, 0.1, -0.02])
+
+
+def test_velocity_from_pose_over_the_real_dt_fills_frame_0_and_duplicates():
+    t = np.array([0, 100_000, 100_000, 300_000])
+    pose = np.tile(np.eye(4), (4, 1, 1))
+    pose[:, 0, 3] = [0.0, 1.0, 1.0, 2.0]
+    v = k.velocity_from_pose(t, pose)
+    np.testing.assert_allclose(v[:, 0], [10.0, 10.0, 10.0, 5.0])  # 1 m in 0.1 s, 1 m in 0.2 s
+    np.testing.assert_allclose(v[:, 1:], 0.0)
+    assert np.isnan(k.velocity_from_pose(np.array([0]), pose[:1])).all()

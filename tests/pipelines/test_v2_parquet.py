@@ -13,7 +13,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 
-from feature_store import schema
+from feature_store import kinematics, schema
 from feature_store.catalog import connect
 from pipelines import etl
 from pipelines.config import ETLConfig
@@ -228,21 +228,27 @@ def test_a_segment_without_vehicle_pose_is_a_dead_letter_naming_it(v2_copy, tmp_
 
 def test_without_camera_image_the_velocity_comes_from_the_poses(v2_copy, tmp_path):
     source = list_sources([str(v2_copy)])[0]
+    read = v2.read_segment(source)
+    camera = {f.timestamp_micros: f.velocity for _, f in read.frames}
     os.remove(source.file(v2.CAMERA_IMAGE))
     run([v2_copy], tmp_path / "store")
+    q = ("SELECT timestamp_micros, pose, vx, vy, vz, num_images FROM frames WHERE segment = ? "
+         "ORDER BY timestamp_micros")  # fmt: skip
     with connect(str(tmp_path / "store")) as con:
-        t = con.execute(
-            "SELECT timestamp_micros, position_x_m, position_y_m, vx, vy, num_images FROM frames "
-            "WHERE segment = ? ORDER BY timestamp_micros",
-            [source.context],
-        ).fetchnumpy()
+        t = con.execute(q, [source.context]).fetchall()
         n_images = con.execute(
             "SELECT count(*) FROM images WHERE segment = ?", [source.context]
         ).fetchone()[0]
-    seconds = (t["timestamp_micros"] - t["timestamp_micros"][0]) * 1e-6
-    for axis, v in (("position_x_m", "vx"), ("position_y_m", "vy")):
-        np.testing.assert_allclose(t[v], np.gradient(t[axis], seconds), rtol=1e-9, atol=1e-9)
-    assert np.isfinite(t["vx"]).all() and (t["num_images"] == 0).all() and n_images == 0
+    ts = np.array([r[0] for r in t])
+    pose = np.array([r[1] for r in t], dtype=float).reshape(-1, 4, 4)
+    v = np.array([r[2:5] for r in t])
+    np.testing.assert_allclose(v, kinematics.velocity_from_pose(ts, pose), rtol=1e-12)
+    # position differences over the real steps (backward: dt = 0.1 s; the synthetic cars
+    # accelerate at a few m/s^2) are the cameras' velocity to within a few tenths of a m/s
+    step = (ts[1:] - ts[:-1]) * 1e-6
+    np.testing.assert_allclose(v[1:, :2], (pose[1:, :2, 3] - pose[:-1, :2, 3]) / step[:, None])
+    assert np.abs(v - np.array([camera[x] for x in ts])).max() < 0.5
+    assert all(r[5] == 0 for r in t) and n_images == 0
     assert letters(tmp_path / "store") == []
 
 
