@@ -1,6 +1,8 @@
 """Waymo ``Frame`` messages of one segment → the arrays and rows the feature store keeps.
 
-Pure conversion, no I/O: the Beam pipeline, tests and the server all use it. Frames are put in
+Pure conversion, no I/O: the Beam pipeline, tests and the server all use it. A reader makes
+each frame plain values (``FrameValues``: ``frame_values`` of a v1 ``Frame``, pipelines/waymo/v2.py
+of v2 component rows), and ``values_to_records`` is the one conversion from there. Frames are put in
 time order here (file order is never trusted); duplicate timestamps and gaps are kept and
 flagged later by feature_store.kinematics.
 
