@@ -116,7 +116,7 @@ def unit_images(
     frame_of = {r: i for i, r in enumerate(unit.images.records)} if unit.images else None
     out = []
     if isinstance(unit.source, v2.ComponentSource):
-        for index, ts, _, data in v2.camera_images(unit.source, unit.camera):
+        for index, ts, _, data in v2.camera_images(unit.source, (unit.camera,)):
             if frame_of is not None and index not in frame_of:
                 continue
             fi = frame_of[index] if frame_of is not None else -1

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from feature_store import schema
+from feature_store.schema import CAMERAS
 from pipelines.dead_letters import WHOLE_FILE, dead_letter
 from pipelines.embedding.decode import ImageDecodeError, image_sha256
 from pipelines.failures import describe, is_environmental
@@ -200,9 +201,20 @@ def _read_v2(work: SegmentWork, cfg: StageConfig) -> _Read:
     out.letters.extend(dead_letter(display, i, stage, r, None) for i, stage, r in read.problems)
     out.indexed = list(read.frames)
     out.calibrations = (WHOLE_FILE, read.calibrations) if read.calibrations else None
-    if cfg.previews or cfg.embed_cameras:
-        for index, camera, jpeg in v2.camera_jpegs(source, stored=None):
-            _image(out, cfg, display, index, camera, jpeg)
+    try:
+        # The embedded cameras' images are the embedding stage's to read: their keys only.
+        if cfg.embed_cameras:
+            embedded = v2.camera_images(source, cfg.embed_cameras, with_bytes=False)
+            out.handed.extend((index, camera) for index, _, camera, _ in embedded)
+        others = [c for c in CAMERAS if c not in cfg.embed_cameras]
+        if cfg.previews and others:
+            for index, _, camera, jpeg in v2.camera_images(source, others):
+                _image(out, cfg, display, index, camera, jpeg)
+    except Exception as exc:  # noqa: BLE001 (a bad camera_image file costs only its images)
+        if is_environmental(exc):
+            raise
+        reason = f"camera_image {source.file(v2.CAMERA_IMAGE)}: {describe(exc)}"
+        out.letters.append(dead_letter(display, WHOLE_FILE, "images", reason, None))
     return out
 
 

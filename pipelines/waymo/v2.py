@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -412,20 +412,13 @@ def velocity_from_poses(
     return {i: (vel[k], np.nan) for k, i in enumerate(order)}
 
 
-def camera_jpegs(
-    source: ComponentSource, camera: str | None = None, stored=None
-) -> Iterator[tuple[int, str, bytes]]:
-    """``(record_index, camera name, JPEG bytes)`` of the segment's images (of ``camera``
-    only, when given), in file order, streamed batch by batch; an image at a timestamp with no
-    ``vehicle_pose`` row has no record and is left out. ``stored``: unused, reserved."""
-    for index, _, name, jpeg in camera_images(source, camera):
-        yield index, name, jpeg
-
-
 def camera_images(
-    source: ComponentSource, camera: str | None = None
+    source: ComponentSource, cameras: Collection[str] | None = None, with_bytes: bool = True
 ) -> Iterator[tuple[int, int, str, bytes]]:
-    """``(record_index, timestamp_micros, camera name, JPEG bytes)``, as ``camera_jpegs``."""
+    """``(record_index, timestamp_micros, camera name, JPEG bytes)`` of the segment's images
+    (of ``cameras`` only, when given), in file order, streamed batch by batch (the bytes are
+    b"" with ``with_bytes=False``: the image column is then not read); an image at a timestamp
+    with no ``vehicle_pose`` row has no record and is left out."""
     import pyarrow.parquet as pq
 
     path, poses = source.file(CAMERA_IMAGE), source.file(VEHICLE_POSE)
@@ -439,18 +432,21 @@ def camera_images(
             frame_of.setdefault(t, i)
     names = pq.read_schema(path).names
     image = _find(names, "image")
-    columns = [SEGMENT_KEY, TIMESTAMP_KEY, CAMERA_KEY, image]
+    columns = [SEGMENT_KEY, TIMESTAMP_KEY, CAMERA_KEY, *([image] if with_bytes else [])]
     if image is None or any(c not in names for c in columns):
         return
     for batch in pq.ParquetFile(path).iter_batches(batch_size=64, columns=columns):
         cols = [batch.column(k).to_pylist() for k in range(3)]
-        jpegs = batch.column(3)
         for k, (name, t, cam) in enumerate(zip(*cols, strict=True)):
             code = camera_code(cam)
             cam_name = CAMERA_ENUM.Name(code) if code in CAMERA_ENUM.values() else "UNKNOWN"
-            if name != segment or t not in frame_of or (camera and cam_name != camera):
+            if (
+                name != segment
+                or t not in frame_of
+                or (cameras is not None and cam_name not in cameras)
+            ):
                 continue
-            data = jpegs[k].as_py()
+            data = batch.column(3)[k].as_py() if with_bytes else b""
             if data is not None:
                 yield frame_of[t], int(t), cam_name, data
 

@@ -188,7 +188,7 @@ def test_float32_transforms_and_camera_names_as_strings_are_read(tiny_training, 
     assert read.problems == []
     assert [c.name for c in read.calibrations] == [1]  # FRONT, from the string
     assert all(f.num_images == 1 and np.isfinite(f.velocity).all() for _, f in read.frames)
-    assert {cam for _, cam, _ in v2.camera_jpegs(source)} == {"FRONT"}
+    assert {cam for _, _, cam, _ in v2.camera_images(source)} == {"FRONT"}
     run([tiny_training / "*.tar"], tmp_path / "v1")
     run([v2_copy], tmp_path / "v2")
     assert letters(tmp_path / "v2") == []
