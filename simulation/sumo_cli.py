@@ -24,7 +24,6 @@ from drivecast.errors import UsageError, positive_int
 from feature_store.fsio import local_output_arg
 from simulation.cli import (
     DEFAULT_MODELS,
-    DEFAULT_OUT,
     DEFAULT_STORE,
     ego_front_flag,
     finite,
@@ -32,6 +31,7 @@ from simulation.cli import (
 )
 from simulation.platoon import DEFAULT_FOLLOWERS, DT_S, LEAD_IN_S, PERTURBATIONS, RUN_S, run_time_s
 from training.cli import models_flag
+from training.closed_loop import DEFAULT_SIMULATIONS
 
 # The platoon's lead-in and run (simulation/platoon.py), one SUMO step per frame.
 DEFAULT_STEPS = len(run_time_s())
@@ -58,7 +58,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                           f"(default, and N when not given: {DEFAULT_FOLLOWERS})",
                   "the generated platoon's leader")  # fmt: skip
     ego_front_flag(parser)
-    add("--out", default=os.path.join(DEFAULT_OUT, "sumo"), type=local_output_arg,
+    add("--out", default=os.path.join(DEFAULT_SIMULATIONS, "sumo"), type=local_output_arg,
         help="folder of SUMO's outputs and the figures (default: %(default)s)")  # fmt: skip
 
 
