@@ -42,9 +42,10 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
-_NAMES = ("a_max", "v0", "time_headway", "s0", "b", "delta")
-# Physically plausible ranges: (lower, upper) per parameter, units as in IDMParams.
-_BOUNDS = {"a_max": (0.05, 10.0), "v0": (0.5, 70.0), "time_headway": (0.05, 10.0),
+PARAM_NAMES = ("a_max", "v0", "time_headway", "s0", "b", "delta")
+# Physically plausible ranges: (lower, upper) per parameter, units as in IDMParams; every fit
+# of the IDM (this one, the closed-loop calibration of simulation/calibrate.py) keeps to them.
+BOUNDS = {"a_max": (0.05, 10.0), "v0": (0.5, 70.0), "time_headway": (0.05, 10.0),
            "s0": (0.0, 20.0), "b": (0.05, 15.0), "delta": (1.0, 10.0)}  # fmt: skip
 _START = {"a_max": 1.0, "v0": 20.0, "time_headway": 1.5, "s0": 2.0, "b": 2.0, "delta": 4.0}
 LOSSES = ("linear", "soft_l1")
@@ -88,6 +89,13 @@ class IDMParams:
     s0: float
     b: float
     delta: float = 4.0
+
+
+def at_bounds(p: IDMParams, names: tuple[str, ...] = PARAM_NAMES[:-1]) -> list[str]:
+    """The parameters among ``names`` that sit at (or within rounding of) a bound of
+    ``BOUNDS``: a fit that ends there says the data pushed it out of the plausible range."""
+    values = asdict(p)
+    return [n for n in names if any(np.isclose(values[n], b) for b in BOUNDS[n])]
 
 
 def idm_acceleration(
@@ -139,7 +147,7 @@ class IDM:
         self.report: dict[str, Any] = {}
 
     def _free(self) -> tuple[str, ...]:
-        return _NAMES if self.fit_delta else _NAMES[:-1]
+        return PARAM_NAMES if self.fit_delta else PARAM_NAMES[:-1]
 
     def _params(self, theta: np.ndarray) -> IDMParams:
         values = dict(zip(self._free(), theta.tolist(), strict=True))
@@ -170,7 +178,7 @@ class IDM:
             return (self._rollout(self._params(theta), *state, steps) - target).ravel()
 
         names = self._free()
-        lower, upper = (np.array([_BOUNDS[n][i] for n in names]) for i in (0, 1))
+        lower, upper = (np.array([BOUNDS[n][i] for n in names]) for i in (0, 1))
         start = np.array([self.delta if n == "delta" else _START[n] for n in names])
         sol = least_squares(residuals, np.clip(start, lower, upper), bounds=(lower, upper),
                             x_scale="jac", loss=how.loss, f_scale=self.f_scale)  # fmt: skip
@@ -190,8 +198,7 @@ class IDM:
             "n_fit_windows": int(use.sum()),
             "n_free_road": int((~found).sum()),
             "n_gap_below_min": int((found & (s < self.min_gap_m)).sum()),
-            "at_bound": [n for n, x, lo, hi in zip(names, sol.x, lower, upper, strict=True)
-                         if np.isclose(x, lo) or np.isclose(x, hi)],
+            "at_bound": at_bounds(self.params, names),
             "success": bool(sol.success),
             "message": str(sol.message),
         }  # fmt: skip
