@@ -250,6 +250,16 @@ class BuiltDataset:
             self._keys = fsio.read_table(fsio.join(self.path, FRAME_KEYS))
         return self._keys
 
+    def split_segments(self, split: str) -> list[str]:
+        """The segments whose frames the dataset assigned to ``split`` (one of
+        ``DATASET_SPLITS``: ``train`` without the validation ones), sorted."""
+        if split not in DATASET_SPLITS:
+            raise KeyError(f"no split {split!r}; splits are {DATASET_SPLITS}")
+        keys = self.frame_keys()
+        pairs = zip(keys.column("segment").to_pylist(),
+                    keys.column("dataset_split").to_pylist(), strict=True)  # fmt: skip
+        return sorted({s for s, d in pairs if d == split})
+
     def window_keys(self, split: str) -> dict[str, np.ndarray]:
         """Each window's keys: ``segment`` ``(W,)`` and ``timestamp_micros``, ``frame_index``
         ``(W, past + future)`` (the first ``past`` columns are the observed frames)."""

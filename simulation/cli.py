@@ -105,25 +105,25 @@ def _models(args: argparse.Namespace):
     return registry, out
 
 
-def _segments(args: argparse.Namespace, registry, first) -> tuple[str, list[str], str]:
-    """``(dataset id, test segments, where they came from)``."""
+def _dataset(args: argparse.Namespace, first):
+    """``--dataset``, else the dataset ``first`` (a loaded model) was trained on."""
     from feature_store.datasets import find_dataset, load_dataset
 
+    try:
+        if args.dataset:
+            return load_dataset(args.dataset, args.store, args.datasets_dir)
+        return find_dataset(first.entry.meta(), args.store, args.datasets_dir)
+    except FileNotFoundError as exc:
+        raise UsageError(f"dataset not found: {exc}") from None
+
+
+def _segments(args: argparse.Namespace, registry, first) -> tuple[str, list[str], str]:
+    """``(dataset id, test segments, where they came from)``."""
     record = None if args.dataset else registry.benchmark_record()
     if record is not None:
         return record["dataset_id"], list(record["segments"]), "the frozen benchmark"
-    try:
-        if args.dataset:
-            ds = load_dataset(args.dataset, args.store, args.datasets_dir)
-        else:
-            ds = find_dataset(first.entry.meta(), args.store, args.datasets_dir)
-    except FileNotFoundError as exc:
-        raise UsageError(f"dataset not found: {exc}") from None
-    keys = ds.frame_keys()
-    split = keys.column("dataset_split").to_pylist()
-    seg = keys.column("segment").to_pylist()
-    tests = sorted({s for s, d in zip(seg, split, strict=True) if d == "test"})
-    return ds.dataset_id, tests, f"dataset {ds.dataset_id}'s test split"
+    ds = _dataset(args, first)
+    return ds.dataset_id, ds.split_segments("test"), f"dataset {ds.dataset_id}'s test split"
 
 
 def run(args: argparse.Namespace) -> int:

@@ -111,12 +111,9 @@ def test_window_count_equals_hand_count(built):
     paper_train = sum(hand_count(RUN_LENGTHS[s]) for s in train_val)
 
     # The paper recipe carves its validation part from the training tars' segments.
-    def val_segments(ds):
-        k = ds.frame_keys().to_pydict()
-        return {s for s, d in zip(k["segment"], k["dataset_split"], strict=True) if d == "val"}
-
-    val = val_segments(paper)
-    assert val and val < set(train_val) and val == val_segments(corrected) & set(train_val)
+    val = set(paper.split_segments("val"))
+    assert val and val < set(train_val)
+    assert val == set(corrected.split_segments("val")) & set(train_val)
     assert paper.counts["train"] + paper.counts["val"] == paper_train == 16 + (6 + 4) + 2 + 0
     assert paper.counts["test"] == hand_count([22]) + hand_count([17]) == 11
     everything = sum(hand_count(v) for v in RUN_LENGTHS.values())
@@ -246,6 +243,11 @@ def test_split_rules(built):
     assert "val" in training and "train" in training and "test" not in training
     assert "seg_u" in corr
     assert corrected.manifest["counts"]["val"]["segments"] >= 1
+    for ds, split_of in ((paper, paper_split), (corrected, corr)):
+        for split in ("train", "val", "test"):  # split_segments: the frames' assignment
+            assert ds.split_segments(split) == sorted(s for s, v in split_of.items() if v == split)
+    with pytest.raises(KeyError, match="no split 'validation'"):
+        corrected.split_segments("validation")
 
 
 def test_ids_stable_rebuild_skipped_and_change_with_store(tmp_path):
