@@ -133,6 +133,12 @@ def _figure(name: str, events: list[EventMetrics], weights: np.ndarray) -> np.nd
     return FIGURES[name][1](weights @ sums, weights.sum(axis=-1))
 
 
+def pooled(name: str, events: list[EventMetrics]) -> float:
+    """Figure ``name`` pooled over ``events`` (no interval): the value ``summarise`` reports,
+    for a caller that needs it many times (the IDM's calibration, simulation/calibrate.py)."""
+    return float(_figure(name, events, np.ones(len(events))))
+
+
 @dataclass(frozen=True)
 class Summary:
     """One model's figures (``FIGURES``) with intervals, and its counts."""
@@ -148,11 +154,9 @@ class Summary:
 
 def summarise(label: str, events: list[EventMetrics], w: np.ndarray) -> Summary:
     """The figures of one model over its events; ``w`` the draws (``draws(len(events))``)."""
-    ones = np.ones(len(events))
     if len(events) < MIN_EVENTS:
         w = np.full((1, len(events)), np.nan)
-    figs = {n: _interval(float(_figure(n, events, ones)), _figure(n, events, w))
-            for n in FIGURES}  # fmt: skip
+    figs = {n: _interval(pooled(n, events), _figure(n, events, w)) for n in FIGURES}
     return Summary(
         label, len(events), figs,
         int(sum(e.value("collided") for e in events)),
