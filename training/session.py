@@ -372,8 +372,16 @@ def evaluate_entry(
     is saved in the registry entry and written to the store's ``predictions`` table."""
     predictor = load(entry)
     ds = dataset_for(entry, store, dataset_id, datasets_dir)
-    meta = predictor.meta
-    t = build_tensors(
+    ev = test_evaluation(predictor, predictor_tensors(predictor, ds, store))
+    ev.save(entry.evaluation_dir(ds.dataset_id))
+    write_predictions(store, ev)
+    return ev
+
+
+def predictor_tensors(predictor: Predictor, ds: BuiltDataset, store: str) -> Tensors:
+    """``ds``'s tensors as ``predictor`` reads them: its embedding model, cameras and images,
+    and its own normalisers and embedding preparation (fitted on its training split)."""
+    return build_tensors(
         ds,
         store,
         predictor.embedding_model_id,
@@ -382,21 +390,27 @@ def evaluate_entry(
         emb_prep=predictor.emb_prep,
         x_norm=predictor.x_norm,
     )
+
+
+def test_evaluation(predictor: Predictor, t: Tensors) -> Evaluation:
+    """``predictor``'s predictions of ``t``'s test split (built by ``predictor_tensors``) as an
+    Evaluation of its name and version; ValueError when a test segment is one the model was
+    trained or validated on (its checkpoint's ``train_segments``, ``val_segments``)."""
+    meta = predictor.meta
     check_disjoint(
         t.splits["test"].segment, set(meta["train_segments"]) | set(meta["val_segments"])
     )
+    ds_id = t.dataset.dataset_id
     if t.dropped.get("test"):
         log.warning(
-            f"{entry.ref} on {ds.dataset_id}: {t.dropped['test']} test windows lack embeddings "
-            f"or images under {predictor.embedding_model_id}: left out"
+            f"{predictor.name}:{predictor.version} on {ds_id}: {t.dropped['test']} test "
+            f"windows lack embeddings or images under {predictor.embedding_model_id}: left out"
         )
     seg, ts, fi = t.window_keys("test")
-    ev = Evaluation(entry.name, entry.version, ds.dataset_id, predictor.target_names,
-                    pred=predictor.predict_split(t, "test"), true=t.splits["test"].y.numpy(),
-                    segment=seg, timestamp_micros=ts, frame_index=fi)  # fmt: skip
-    ev.save(entry.evaluation_dir(ds.dataset_id))
-    write_predictions(store, ev)
-    return ev
+    return Evaluation(predictor.name, predictor.version, ds_id, predictor.target_names,
+                      pred=predictor.predict_split(t, "test"), true=t.splits["test"].y.numpy(),
+                      segment=seg, timestamp_micros=ts, frame_index=fi)  # fmt: skip
 
 
-__all__ = ["MODELS", "TrainingSession", "TrainingConfig", "evaluate_entry", "dataset_for"]
+__all__ = ["MODELS", "TrainingSession", "TrainingConfig", "evaluate_entry", "dataset_for",
+           "predictor_tensors", "test_evaluation"]  # fmt: skip
