@@ -67,6 +67,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--perturbation", action="append", choices=PERTURBATIONS,
         help="with --platoon, the leader's: a dip to 10 m/s and back, a brake to a stop, a "
              "sine of 15 +- 2 m/s (repeatable; default: all three)")  # fmt: skip
+    add("--calibrate-idm", action="store_true",
+        help="instead of the replays: calibrate the one --model, an IDM, in closed loop on the "
+             "dataset's training events (spacing RMSE; chosen on its validation events) and "
+             "register the result as a new version of it (simulation/calibrate.py)")  # fmt: skip
 
 
 def _models(args: argparse.Namespace):
@@ -136,6 +140,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.perturbation and args.platoon is None:
         raise UsageError("--perturbation is the platoon's leader: give --platoon N too")
+    if args.calibrate_idm and args.platoon is not None:
+        raise UsageError("--calibrate-idm replays logged events, --platoon drives a road: give one")
     if args.platoon is not None:
         return _platoons(args, _models(args)[1])
     started = time.monotonic()
@@ -145,6 +151,10 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         raise UsageError(problem)
     registry, models = _models(args)
+    if args.calibrate_idm:
+        from simulation.calibrate import calibrate_command
+
+        return calibrate_command(args, registry, models, _dataset(args, models[0]))
     dataset_id, segments, origin = _segments(args, registry, models[0])
     inputs = sorted({c for p in models for c in p.inputs})
     history = max(p.history for p in models)

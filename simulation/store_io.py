@@ -105,3 +105,19 @@ def write_rollouts(store: str, rows: pa.Table, model: str, version: str, dataset
             if time.monotonic() > deadline:
                 raise
             time.sleep(0.5)
+
+
+def free_road_speeds(store: str, segments: list[str]) -> np.ndarray:
+    """``(n,)`` float64 logged ``speed_long_mps`` (m/s) of ``segments``' frames with no front car
+    (``front_found`` false): where a car drives at the speed it wants (the IDM's ``v0``); every
+    frame's speed when the segments have no such frame."""
+    if not segments:
+        return np.zeros(0)
+    where = ", ".join(literal(s) for s in sorted(segments))
+    table = catalog.query(
+        store, f"SELECT speed_long_mps AS v, front_found AS f FROM frames WHERE segment IN "
+        f"({where}) AND speed_long_mps IS NOT NULL",
+    )  # fmt: skip
+    v = table.column("v").to_numpy(zero_copy_only=False).astype(np.float64)
+    free = ~table.column("f").to_numpy(zero_copy_only=False).astype(bool)
+    return v[free] if free.any() else v

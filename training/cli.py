@@ -575,6 +575,42 @@ def idm_lines(r: dict[str, Any]) -> list[str]:
                  ",".join(c.get("at_bound") or []) or "-") for c in r["fit_search"]]  # fmt: skip
         table = format_table(("FIT", "VAL MAE", "VAL MAE X", "AT BOUND"), rows)
         lines += ["", *table.splitlines()]
+    if isinstance(r.get("calibration"), dict):
+        lines += ["", *calibration_lines(r)]
+    return lines
+
+
+def calibration_lines(r: dict[str, Any]) -> list[str]:
+    """What ``models show`` says of an IDM calibrated in closed loop (``drivecast simulate
+    --calibrate-idm``, simulation/calibrate.py): where from, on what, every start's best point
+    and the one chosen on validation."""
+    c, base = r["calibration"], r.get("calibrated_from") or {}
+    ev = c["events"]
+    chosen = c["chosen"]
+    lines = [f"closed-loop calibration of {base.get('model', '-')} (its fit "
+             f"{base.get('fit') or 'linear/all/first'}, validation MAE "
+             f"{_num(base.get('val_mae'))} m/s^2) on dataset {c['dataset_id']}",
+             f"objective: {c['objective']}",
+             f"optimiser: {c['optimiser']}"]  # fmt: skip
+    for split, word in (("train", "training"), ("val", "validation")):
+        e = ev[split]
+        lines.append(f"{word} events: {len(e['events'])} ({e['seconds']:.1f} s) in "
+                     f"{len({x['segment'] for x in e['events']})} of {len(e['segments'])} "
+                     f"segments")  # fmt: skip
+    rows = [(s["label"], str(s["replays"]), s["stopped"],
+             f"{_num(s['checks'][0]['train']['spacing_rmse_m'], 3)} / "
+             f"{_num(s['checks'][0]['val']['spacing_rmse_m'], 3)}",
+             str(s["best"]["iteration"]), _num(s["best"]["train"]["spacing_rmse_m"], 3),
+             _num(s["best"]["val"]["spacing_rmse_m"], 3),
+             f"{s['best']['train']['collisions']} / {s['best']['val']['collisions']}")
+            for s in c["searches"]]  # fmt: skip
+    header = ("START", "REPLAYS", "STOPPED", "AT START TRAIN / VAL", "BEST AT", "TRAIN",
+              "VAL", "COLLISIONS TRAIN / VAL")  # fmt: skip
+    lines += ["", "spacing RMSE (m) at each start and at its best point on validation:"]
+    lines += [*format_table(header, rows).splitlines(), "",
+              f"chosen on validation: {chosen['start']}, iteration {chosen['iteration']}: "
+              f"spacing RMSE training {_num(chosen['train']['spacing_rmse_m'], 3)} m, "
+              f"validation {_num(chosen['val']['spacing_rmse_m'], 3)} m"]  # fmt: skip
     return lines
 
 
