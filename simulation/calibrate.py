@@ -53,12 +53,12 @@ from simulation import metrics as m
 from simulation.events import MAX_GAP_M
 from simulation.replay import EventData, replay
 from simulation.store_io import free_road_speeds, load_events
-from training.idm import BOUNDS, IDM, IDMParams, at_bounds
+from training.idm import BOUNDS, IDM, PARAM_NAMES, IDMParams, at_bounds
 
 if TYPE_CHECKING:  # the server's code loads torch
     from serving.predictor import Predictor
 
-FREE = ("a_max", "v0", "time_headway", "s0", "b")  # delta stays the model's
+FREE = PARAM_NAMES[:-1]  # a_max, v0, time_headway, s0, b; delta stays the model's
 OBJECTIVE = "spacing_rmse_m"  # simulation/metrics.py's figure
 FIT_LABEL = "closed-loop/spacing_rmse"  # the report's ``fit`` (models show prints it)
 # A collided or failed event adds this times its share of the events: a wall, not a trade.
