@@ -61,6 +61,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                           f"{DEFAULT_FOLLOWERS} when not given) each driven by the model on a "
                           "straight road; string stability (nothing is read from or written to "
                           "the store)", "with --platoon, the leader's")  # fmt: skip
+    add("--calibrate-idm", action="store_true",
+        help="instead of the replays: calibrate the one --model, an IDM, in closed loop on the "
+             "dataset's training events (spacing RMSE; chosen on its validation events) and "
+             "register the result as a new version of it (simulation/calibrate.py)")  # fmt: skip
 
 
 def ego_front_flag(parser: argparse.ArgumentParser) -> None:
@@ -120,25 +124,25 @@ def load_models(models_dir: str, store: str, refs: list[str]):
     return registry, out
 
 
-def _segments(args: argparse.Namespace, registry, first) -> tuple[str, list[str], str]:
-    """``(dataset id, test segments, where they came from)``."""
+def _dataset(args: argparse.Namespace, first):
+    """``--dataset``, else the dataset ``first`` (a loaded model) was trained on."""
     from feature_store.datasets import find_dataset, load_dataset
 
+    try:
+        if args.dataset:
+            return load_dataset(args.dataset, args.store, args.datasets_dir)
+        return find_dataset(first.entry.meta(), args.store, args.datasets_dir)
+    except FileNotFoundError as exc:
+        raise UsageError(f"dataset not found: {exc}") from None
+
+
+def _segments(args: argparse.Namespace, registry, first) -> tuple[str, list[str], str]:
+    """``(dataset id, test segments, where they came from)``."""
     record = None if args.dataset else registry.benchmark_record()
     if record is not None:
         return record["dataset_id"], list(record["segments"]), "the frozen benchmark"
-    try:
-        if args.dataset:
-            ds = load_dataset(args.dataset, args.store, args.datasets_dir)
-        else:
-            ds = find_dataset(first.entry.meta(), args.store, args.datasets_dir)
-    except FileNotFoundError as exc:
-        raise UsageError(f"dataset not found: {exc}") from None
-    keys = ds.frame_keys()
-    split = keys.column("dataset_split").to_pylist()
-    seg = keys.column("segment").to_pylist()
-    tests = sorted({s for s, d in zip(seg, split, strict=True) if d == "test"})
-    return ds.dataset_id, tests, f"dataset {ds.dataset_id}'s test split"
+    ds = _dataset(args, first)
+    return ds.dataset_id, ds.split_segments("test"), f"dataset {ds.dataset_id}'s test split"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -151,6 +155,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.perturbation and args.platoon is None:
         raise UsageError("--perturbation is the platoon's leader: give --platoon N too")
+    if args.calibrate_idm and args.platoon is not None:
+        raise UsageError("--calibrate-idm replays logged events, --platoon drives a road: give one")
     if args.platoon is not None:
         return _platoons(args, load_models(args.models_dir, args.store, args.model)[1])
     started = time.monotonic()
@@ -160,6 +166,10 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         raise UsageError(problem)
     registry, models = load_models(args.models_dir, args.store, args.model)
+    if args.calibrate_idm:
+        from simulation.calibrate import calibrate_command
+
+        return calibrate_command(args, registry, models, _dataset(args, models[0]))
     dataset_id, segments, origin = _segments(args, registry, models[0])
     inputs = sorted({c for p in models for c in p.inputs})
     history = max(p.history for p in models)
