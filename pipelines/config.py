@@ -48,11 +48,15 @@ class ETLConfig(StrictConfig):
         None, description="tcp://HOST:PORT of a dask scheduler (none: start a local cluster)"
     )
     dask_workers: int = Field(2, ge=1, description="workers of the local cluster (no address)")
+    # The input layout (pipelines/waymo/layouts.py): auto recognises each file by its content.
+    format: Literal["auto", "v1", "womd"] = Field(
+        "auto", description="input layout: auto (by content), v1 (perception), womd (motion)"
+    )
 
     # Fields that change no output: left out of the hash that keys the ledger.
     _RUN_ONLY: ClassVar[frozenset[str]] = frozenset(
         {"input", "store", "strict", "force", "beam_args", "batch_size", "runner",
-         "dask_address", "dask_workers"}
+         "dask_address", "dask_workers", "format"}
     )  # fmt: skip
 
     def output_dict(self) -> dict[str, Any]:

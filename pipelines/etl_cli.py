@@ -18,6 +18,7 @@ import logging
 import signal
 import sys
 import threading
+import typing
 
 from drivecast.config import load_config
 from drivecast.errors import RunFailed, UsageError
@@ -82,6 +83,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--dask-workers", type=int, default=None,
         help=f"workers of the local cluster {_default('dask_workers')}",
     )  # fmt: skip
+    # The input layout (pipelines/waymo/layouts.py); choices from ETLConfig's field.
+    parser.add_argument(
+        "--format", dest="format", default=None,
+        choices=list(typing.get_args(ETLConfig.model_fields["format"].annotation)),
+        help="input layout: auto (each file by its content), v1 (perception Frames), womd "
+        f"(motion dataset Scenarios) {_default('format')}",
+    )  # fmt: skip
     parser.add_argument("beam_args", nargs=argparse.REMAINDER, help="-- then Beam options")
 
 
@@ -105,6 +113,7 @@ def config_from_args(args: argparse.Namespace) -> ETLConfig:
         "runner": args.runner,
         "dask_address": args.dask_address,
         "dask_workers": args.dask_workers,
+        "format": args.format,
     }
     return load_config(ETLConfig, args.config, overrides)
 

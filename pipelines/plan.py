@@ -29,7 +29,9 @@ from feature_store.schema import CAMERAS
 from pipelines.config import ETLConfig
 from pipelines.dead_letters import WHOLE_FILE, dead_letter, embed_letters_name, read_letters
 from pipelines.ledger import FAILED, is_done
+from pipelines.waymo.layouts import expand_layouts
 from pipelines.waymo.reader import image_sizes, read_frames
+from pipelines.waymo.scenarios import read_scenario
 from pipelines.waymo.sources import InputListing, SegmentSource, scan_inputs
 from pipelines.work_items import EmbedUnit, SegmentWork, fallback_name
 
@@ -95,7 +97,10 @@ def _ignore(_error) -> None:
 
 def peek_segment(source: SegmentSource) -> tuple[str | None, frozenset[str]]:
     """The context name of the first readable frame of ``source`` (None: none is readable),
-    and the cameras of its images (read off the wire: no JPEG is copied)."""
+    and the cameras of its images (read off the wire: no JPEG is copied). A motion scenario's
+    segment is its ``scenario_id``; it has no cameras."""
+    if source.scenario_record is not None:
+        return scenario_id(source), frozenset()
     try:
         for _, frame, record in read_frames(
             source, "skip", _ignore, fields=_IDENTITY_FIELDS, with_data=True
@@ -107,7 +112,12 @@ def peek_segment(source: SegmentSource) -> tuple[str | None, frozenset[str]]:
 
 
 def count_frames(source: SegmentSource, segment: str) -> int:
-    """How many distinct frames (timestamps) of ``segment`` ``source`` holds."""
+    """How many distinct frames (timestamps) of ``segment`` ``source`` holds (a scenario:
+    its steps)."""
+    if source.scenario_record is not None:
+        read = read_scenario(source, _ignore)
+        ok = read is not None and read[1].scenario_id == segment
+        return len(read[1].timestamps_seconds) if ok else 0
     seen: set[int] = set()
     try:
         for _, frame in read_frames(source, "skip", _ignore, fields=_IDENTITY_FIELDS):
@@ -116,6 +126,15 @@ def count_frames(source: SegmentSource, segment: str) -> int:
     except Exception:  # noqa: BLE001 (what was read so far counts)
         pass
     return len(seen)
+
+
+def scenario_id(source: SegmentSource) -> str | None:
+    """The scenario id of a one-record motion source (None: the record is not a Scenario)."""
+    try:
+        read = read_scenario(source, _ignore)
+    except Exception:  # noqa: BLE001 (unreadable now: the stage reports it, naming the cause)
+        return None
+    return None if read is None else read[1].scenario_id
 
 
 def content_sha256(source: SegmentSource) -> str:
@@ -241,6 +260,7 @@ def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
         for fp in [row.get("source_fingerprint"), *(row.get("other_sources") or [])]:
             if fp:
                 name_of.setdefault(fp, segment)
+    expand_layouts(listing, cfg.format, name_of.keys())  # motion shards: a source per scenario
     unknown = list({s.fingerprint: s for s in listing.sources if s.fingerprint not in name_of})
     by_fp = {s.fingerprint: s for s in listing.sources}
     peeks = dict(zip(unknown, _map(peek_segment, [by_fp[fp] for fp in unknown]), strict=True))

@@ -45,6 +45,7 @@ from pipelines.segment_columns import SEGMENT_FIELDS, frame_rows
 from pipelines.waymo.calibration import camera_tables
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import CAMERA_ENUM, SegmentRecords, frames_to_records
+from pipelines.waymo.scenarios import read_scenario, scenario_to_records
 from pipelines.waymo.sources import SegmentSource, truncation_reason
 from pipelines.waymo.tfrecord import RecordError
 from pipelines.work_items import (
@@ -79,6 +80,7 @@ class _Read:
     handed: list[tuple[int, str]] = field(default_factory=list)  # (record_index, camera)
     letters: list[dict] = field(default_factory=list)
     n_records: int = 0  # records read: good, bad and of other segments
+    records: SegmentRecords | None = None  # a motion scenario's, converted as it was read
 
 
 def process_segment(work: SegmentWork | SegmentSource, cfg: StageConfig) -> SegmentOutcome:
@@ -100,7 +102,7 @@ def process_segment(work: SegmentWork | SegmentSource, cfg: StageConfig) -> Segm
         other_sources=sorted(work.other_sources),
     )
     try:
-        read = _read(work, cfg)
+        read = _read_scenario(work) if source.scenario_record is not None else _read(work, cfg)
     except Exception as exc:  # noqa: BLE001 (one bad segment must not sink the run)
         outcome.segment = outcome.segment or fallback_name(source)
         if is_environmental(exc):
@@ -179,6 +181,22 @@ def _read(work: SegmentWork, cfg: StageConfig) -> _Read:
     return out
 
 
+def _read_scenario(work: SegmentWork) -> _Read:
+    """Read a motion scenario (one record of its shard) as its segment's records."""
+    source = work.source
+    out = _Read(work.segment, n_records=1)
+
+    def report(err: RecordError) -> None:
+        out.letters.append(dead_letter(source.display, err.index, "read", err.reason, None))
+
+    read = read_scenario(source, report)
+    if read is not None:
+        index, scenario = read
+        out.segment = scenario.scenario_id
+        out.records = scenario_to_records(scenario.scenario_id, index, scenario)
+    return out
+
+
 def _tables(
     cfg: StageConfig, outcome: SegmentOutcome, read: _Read, letters: list[dict]
 ) -> list[TableFile]:
@@ -188,9 +206,13 @@ def _tables(
     a letter, and its previews are left out with it. A camera calibration that cannot be used
     is a letter naming the record it was read from; that camera has no boxes.
     """
-    if not read.indexed:
+    if not read.indexed and read.records is None:
         return []
-    records = frames_to_records(outcome.segment, read.indexed)
+    records = (
+        read.records
+        if read.records is not None
+        else frames_to_records(outcome.segment, read.indexed)
+    )
     display = outcome.source
     for index, reason in sorted(records.rejected.items()):
         letters.append(dead_letter(display, index, "parse", reason, None))
@@ -205,7 +227,8 @@ def _tables(
         ),
         TableFile(schema.OBJECTS, _objects_rows(segment, records), {"split": split}),
     ]
-    out.extend(_camera_tables(cfg, records, read, split, letters, display))
+    if read.records is None:  # a motion scenario has no cameras: no camera tables
+        out.extend(_camera_tables(cfg, records, read, split, letters, display))
     by_camera = _images_rows(segment, records, read.images)
     for camera, rows in sorted(by_camera.items()):
         out.append(TableFile(schema.IMAGES, rows, {"split": split, "camera": camera}))

@@ -6,6 +6,7 @@ Plain, picklable dataclasses, importable without Beam or torch (the plan builds 
 
 from __future__ import annotations
 
+import posixpath
 from dataclasses import dataclass
 
 from pipelines.waymo.records import segment_name_from_file, split_from_path
@@ -18,7 +19,10 @@ def source_split(source: SegmentSource, override: str | None) -> str:
 
 
 def fallback_name(source: SegmentSource) -> str:
-    """The segment a source is taken for when none of its frames can be read: its file name's."""
+    """The segment a source is taken for when none of its frames can be read: its file name's
+    (a motion scenario's: its shard's and record's, ``training.tfrecord-00000-of-01000#12``)."""
+    if source.scenario_record is not None:
+        return f"{posixpath.basename(source.path)}#{source.scenario_record}"
     return segment_name_from_file(source.member or source.path) or source.display
 
 

@@ -33,6 +33,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default="all",
         help="render all five cameras or only FRONT (default all)",
     )
+    parser.add_argument(
+        "--format", choices=("v1", "womd"), default="v1",
+        help="v1: perception tars of Frames (default); womd: motion dataset shards of "
+        "Scenario records, the same drives and truth, no images",
+    )  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,14 +56,16 @@ def run(args: argparse.Namespace) -> int:
             image_width=args.image_width,
             cameras=args.cameras,
             progress=progress,
+            layout=args.format,
         )
     except OSError as exc:  # an unwritable --out: one line, not a traceback
         where = exc.filename or args.out
         raise UsageError(f"cannot write {where}: {exc.strerror or exc}") from None
-    n_tars = sum(p.suffix == ".tar" for p in paths)
+    n_tars = sum(p.parent.name != TRUTH_DIR for p in paths)
     n_segments = len(paths) - n_tars
+    kind = "motion shards" if args.format == "womd" else "tars"
     print(
-        f"wrote {n_tars} tars ({args.tars} training, {args.tars} validation), "
+        f"wrote {n_tars} {kind} ({args.tars} training, {args.tars} validation), "
         f"{n_segments} segments of {args.frames} frames ({args.cameras} cameras, "
         f"{args.image_width} px wide) to {args.out}, truth sidecars in {args.out}/{TRUTH_DIR}"
     )

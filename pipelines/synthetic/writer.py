@@ -10,6 +10,7 @@ carry fixed times and owners, and nothing depends on the clock or on dict order.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tarfile
@@ -23,10 +24,12 @@ import pyarrow.parquet as pq
 from pipelines.synthetic.cameras import camera_rig
 from pipelines.synthetic.labels import RenderFn, segment_frames
 from pipelines.synthetic.scene import Segment
+from pipelines.synthetic.womd import no_images, scenario_from_frames, shard_name
 from pipelines.synthetic.world import simulate_segment
 from pipelines.waymo.tfrecord import TFRecordWriter
 
 SPLITS = ("training", "validation")
+LAYOUTS = ("v1", "womd")  # perception tars; motion dataset Scenario shards
 TRUTH_DIR = "truth"
 
 # The sidecar's columns: (name, Arrow type, meaning). The Parquet schema derives from this.
@@ -141,6 +144,7 @@ def write_world(
     render: RenderFn | None = None,
     progress: Callable[[str], None] | None = None,
     splits: tuple[str, ...] = SPLITS,
+    layout: str = "v1",
 ) -> list[Path]:
     """Write ``tars`` tars per split of ``segments_per_tar`` segments of ``frames`` frames.
 
@@ -149,7 +153,12 @@ def write_world(
     ``pipelines.synthetic.render.render_frame``; ``progress`` receives one line per segment.
     ``splits`` (a subset of ``SPLITS``) skips the others; a split's files are the same bytes
     either way, since every segment is seeded by its own (seed, split, tar, index).
+    ``layout="womd"`` writes each tar's segments as one motion dataset shard of Scenario
+    records instead (``training.tfrecord-00000-of-00001``; pipelines/synthetic/womd.py), with
+    the same drives and truth sidecars; no image is rendered.
     """
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     if unknown := set(splits) - set(SPLITS):
         raise ValueError(f"splits must be among {SPLITS}, got {sorted(unknown)}")
     for name, value in (
@@ -180,16 +189,29 @@ def write_world(
     done = 0
     for split in (s for s in SPLITS if s in splits):
         for t in range(tars):
-            tar_path = out / f"{split}_{t:04d}.tar"
+            womd = layout == "womd"
+            name = shard_name(split, t, tars) if womd else f"{split}_{t:04d}.tar"
+            tar_path = out / name
             partial = tar_path.with_name(tar_path.name + ".partial")
-            with tarfile.open(partial, "w", format=tarfile.USTAR_FORMAT) as tar:
+            with contextlib.ExitStack() as stack:
+                if womd:
+                    shard = TFRecordWriter(stack.enter_context(open(partial, "wb")))
+                else:
+                    tar = stack.enter_context(
+                        tarfile.open(partial, "w", format=tarfile.USTAR_FORMAT)
+                    )
                 for i in range(segments_per_tar):
                     sim_seed, label_seed = segment_seed(seed, split, t, i).spawn(2)
                     segment = simulate_segment(sim_seed, frames)
                     if segment.context_name in seen:
                         raise RuntimeError(f"context name drawn twice: {segment.context_name}")
                     seen.add(segment.context_name)
-                    _add_segment(tar, out, segment, rig, render, np.random.default_rng(label_seed))
+                    rng = np.random.default_rng(label_seed)
+                    if womd:
+                        drive = segment_frames(segment, rig, no_images, rng)
+                        shard.write(scenario_from_frames(drive).SerializeToString())
+                    else:
+                        _add_segment(tar, out, segment, rig, render, rng)
                     truth_path = out / TRUTH_DIR / f"{segment.context_name}.parquet"
                     table = truth_table(segment, split).replace_schema_metadata(
                         {"drivecast.synth.config": config}

@@ -199,37 +199,60 @@ def frames_to_records(segment: str, indexed: Sequence[tuple[int, Frame]]) -> Seg
         "weather": stats.weather if stats else "",
         "location": stats.location if stats else "",
     }
+    num_images = np.array([len(f.images) for f in frames], dtype=np.int32)
+    return records_from_inputs(
+        segment, np.array(records, dtype=np.int64), inputs, lab_pts, context, num_images
+    )
+
+
+def records_from_inputs(
+    segment: str,
+    record_index: np.ndarray,
+    inputs: SegmentInputs,
+    lidar_points: np.ndarray,
+    context: dict[str, str],
+    num_images: np.ndarray,
+) -> SegmentRecords:
+    """A segment's ``SegmentRecords`` from its feature inputs, whatever layout they were read
+    from (a Frame per frame here, a Scenario in scenarios.py): the one place the ``frames``
+    and ``objects`` columns are laid out. ``lidar_points`` ``(N,)``: each label's lidar points;
+    ``num_images`` ``(T,)``: each frame's camera images."""
+    ts, pose = inputs.timestamp_micros, inputs.pose
+    n = len(inputs.label_id)
     frame_columns = {
-        "pose": pose.reshape(t_count, 16),
+        "pose": pose.reshape(inputs.n_frames, 16),
         "position_x_m": pose[:, 0, 3],
         "position_y_m": pose[:, 1, 3],
         "position_z_m": pose[:, 2, 3],
         "yaw_rad": np.arctan2(pose[:, 1, 0], pose[:, 0, 0]),
-        "num_images": np.array([len(f.images) for f in frames], dtype=np.int32),
+        "num_images": np.asarray(num_images, dtype=np.int32),
     }
+    box_c, box_s, spd_a, acc_a = (
+        inputs.box_center, inputs.box_size, inputs.label_speed, inputs.label_accel
+    )  # fmt: skip
     object_columns = {
         "timestamp_micros": ts[inputs.label_frame] if n else np.zeros(0, np.int64),
         "frame_index": inputs.label_frame.astype(np.int32),
         "object_id": inputs.label_id,
         "type": inputs.label_type.astype(np.int32),
-        "center_x_m": box_a[:, 0],
-        "center_y_m": box_a[:, 1],
-        "center_z_m": box_a[:, 2],
-        "length_m": box_a[:, 3],
-        "width_m": box_a[:, 4],
-        "height_m": box_a[:, 5],
-        "heading_rad": box_a[:, 6],
+        "center_x_m": box_c[:, 0],
+        "center_y_m": box_c[:, 1],
+        "center_z_m": box_c[:, 2],
+        "length_m": box_s[:, 0],
+        "width_m": box_s[:, 1],
+        "height_m": box_s[:, 2],
+        "heading_rad": inputs.box_heading,
         "speed_x_mps": spd_a[:, 0],
         "speed_y_mps": spd_a[:, 1],
         "speed_z_mps": spd_a[:, 2],
         "accel_x_mps2": acc_a[:, 0],
         "accel_y_mps2": acc_a[:, 1],
         "accel_z_mps2": acc_a[:, 2],
-        "num_lidar_points_in_box": lab_pts.astype(np.int32),
+        "num_lidar_points_in_box": np.asarray(lidar_points).astype(np.int32),
     }
     return SegmentRecords(
         segment=segment,
-        record_index=np.array([indexed[i][0] for i in order], dtype=np.int64),
+        record_index=np.asarray(record_index, dtype=np.int64),
         inputs=inputs,
         context=context,
         frame_columns=frame_columns,

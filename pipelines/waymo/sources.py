@@ -53,6 +53,9 @@ class SegmentSource(NamedTuple):
     ``mtime_ns`` is the file's modification time (ns since the epoch; 0 when unknown).
     ``missing_bytes`` > 0 says the tar ends inside this member: ``size`` bytes are present, that
     many more were declared in its header.
+    ``scenario_record``: set for one record of a motion dataset (WOMD) shard, whose index in
+    the shard it is (the source's bytes are that one record, framed): one scenario is one
+    segment (pipelines/waymo/layouts.py lists a shard's records); None for a segment file.
     """
 
     path: str
@@ -61,6 +64,7 @@ class SegmentSource(NamedTuple):
     size: int
     mtime_ns: int = 0
     missing_bytes: int = 0
+    scenario_record: int | None = None
 
     @property
     def display(self) -> str:

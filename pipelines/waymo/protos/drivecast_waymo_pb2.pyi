@@ -228,3 +228,88 @@ class Frame(_message.Message):
     camera_labels: _containers.RepeatedCompositeFieldContainer[CameraLabels]
     projected_lidar_labels: _containers.RepeatedCompositeFieldContainer[CameraLabels]
     def __init__(self, context: _Optional[_Union[Context, _Mapping]] = ..., timestamp_micros: _Optional[int] = ..., pose: _Optional[_Union[Transform, _Mapping]] = ..., images: _Optional[_Iterable[_Union[CameraImage, _Mapping]]] = ..., laser_labels: _Optional[_Iterable[_Union[Label, _Mapping]]] = ..., camera_labels: _Optional[_Iterable[_Union[CameraLabels, _Mapping]]] = ..., projected_lidar_labels: _Optional[_Iterable[_Union[CameraLabels, _Mapping]]] = ...) -> None: ...
+
+class ObjectState(_message.Message):
+    __slots__ = ("center_x", "center_y", "center_z", "length", "width", "height", "heading", "velocity_x", "velocity_y", "valid")
+    CENTER_X_FIELD_NUMBER: _ClassVar[int]
+    CENTER_Y_FIELD_NUMBER: _ClassVar[int]
+    CENTER_Z_FIELD_NUMBER: _ClassVar[int]
+    LENGTH_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    HEADING_FIELD_NUMBER: _ClassVar[int]
+    VELOCITY_X_FIELD_NUMBER: _ClassVar[int]
+    VELOCITY_Y_FIELD_NUMBER: _ClassVar[int]
+    VALID_FIELD_NUMBER: _ClassVar[int]
+    center_x: float
+    center_y: float
+    center_z: float
+    length: float
+    width: float
+    height: float
+    heading: float
+    velocity_x: float
+    velocity_y: float
+    valid: bool
+    def __init__(self, center_x: _Optional[float] = ..., center_y: _Optional[float] = ..., center_z: _Optional[float] = ..., length: _Optional[float] = ..., width: _Optional[float] = ..., height: _Optional[float] = ..., heading: _Optional[float] = ..., velocity_x: _Optional[float] = ..., velocity_y: _Optional[float] = ..., valid: _Optional[bool] = ...) -> None: ...
+
+class Track(_message.Message):
+    __slots__ = ("id", "object_type", "states")
+    class ObjectType(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        TYPE_UNSET: _ClassVar[Track.ObjectType]
+        TYPE_VEHICLE: _ClassVar[Track.ObjectType]
+        TYPE_PEDESTRIAN: _ClassVar[Track.ObjectType]
+        TYPE_CYCLIST: _ClassVar[Track.ObjectType]
+        TYPE_OTHER: _ClassVar[Track.ObjectType]
+    TYPE_UNSET: Track.ObjectType
+    TYPE_VEHICLE: Track.ObjectType
+    TYPE_PEDESTRIAN: Track.ObjectType
+    TYPE_CYCLIST: Track.ObjectType
+    TYPE_OTHER: Track.ObjectType
+    ID_FIELD_NUMBER: _ClassVar[int]
+    OBJECT_TYPE_FIELD_NUMBER: _ClassVar[int]
+    STATES_FIELD_NUMBER: _ClassVar[int]
+    id: int
+    object_type: Track.ObjectType
+    states: _containers.RepeatedCompositeFieldContainer[ObjectState]
+    def __init__(self, id: _Optional[int] = ..., object_type: _Optional[_Union[Track.ObjectType, str]] = ..., states: _Optional[_Iterable[_Union[ObjectState, _Mapping]]] = ...) -> None: ...
+
+class Scenario(_message.Message):
+    __slots__ = ("timestamps_seconds", "tracks", "objects_of_interest", "scenario_id", "sdc_track_index", "current_time_index")
+    TIMESTAMPS_SECONDS_FIELD_NUMBER: _ClassVar[int]
+    TRACKS_FIELD_NUMBER: _ClassVar[int]
+    OBJECTS_OF_INTEREST_FIELD_NUMBER: _ClassVar[int]
+    SCENARIO_ID_FIELD_NUMBER: _ClassVar[int]
+    SDC_TRACK_INDEX_FIELD_NUMBER: _ClassVar[int]
+    CURRENT_TIME_INDEX_FIELD_NUMBER: _ClassVar[int]
+    timestamps_seconds: _containers.RepeatedScalarFieldContainer[float]
+    tracks: _containers.RepeatedCompositeFieldContainer[Track]
+    objects_of_interest: _containers.RepeatedScalarFieldContainer[int]
+    scenario_id: str
+    sdc_track_index: int
+    current_time_index: int
+    def __init__(self, timestamps_seconds: _Optional[_Iterable[float]] = ..., tracks: _Optional[_Iterable[_Union[Track, _Mapping]]] = ..., objects_of_interest: _Optional[_Iterable[int]] = ..., scenario_id: _Optional[str] = ..., sdc_track_index: _Optional[int] = ..., current_time_index: _Optional[int] = ...) -> None: ...
+
+class ExampleFeature(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class ExampleFeatures(_message.Message):
+    __slots__ = ("feature",)
+    class FeatureEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: ExampleFeature
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[ExampleFeature, _Mapping]] = ...) -> None: ...
+    FEATURE_FIELD_NUMBER: _ClassVar[int]
+    feature: _containers.MessageMap[str, ExampleFeature]
+    def __init__(self, feature: _Optional[_Mapping[str, ExampleFeature]] = ...) -> None: ...
+
+class Example(_message.Message):
+    __slots__ = ("features",)
+    FEATURES_FIELD_NUMBER: _ClassVar[int]
+    features: ExampleFeatures
+    def __init__(self, features: _Optional[_Union[ExampleFeatures, _Mapping]] = ...) -> None: ...

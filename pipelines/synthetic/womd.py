@@ -1,0 +1,100 @@
+"""The synthetic world's drives as Waymo Motion dataset ``Scenario`` records.
+
+``drivecast synth --format womd`` writes the same segments as the perception layout (the same
+seeds, the same drive, the same noisy labels and truth sidecars), each as one ``Scenario``:
+
+- ``scenario_id`` is the segment's context name; ``timestamps_seconds`` its frames'
+  ``timestamp_micros`` / 1e6 (exact to the microsecond);
+- the car is the track at ``sdc_track_index`` (0), one valid state per frame: its centre is
+  the origin of the perception vehicle frame (``Frame.pose``), so that both layouts carry the
+  same vehicle frame (a real WOMD car's centre is its box centre), its heading the pose's
+  yaw, its velocity the FRONT camera's (global);
+- every labelled object is a track (ids 1, 2, ... in order of first appearance), valid where
+  it was labelled: its box and its metadata speed taken into the global frame; the label's
+  acceleration is not written (the layout has none); perception types map to WOMD's
+  (``TYPE_TO_WOMD``: a sign is OTHER).
+
+Images are never rendered for this layout (the labels' noise is drawn from its own generator,
+so they are those of the perception files all the same).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import numpy as np
+
+from pipelines.synthetic.ego import EGO_HEIGHT_M, EGO_LENGTH_M, EGO_WIDTH_M
+from pipelines.waymo.protos import drivecast_waymo_pb2 as wpb
+
+SDC_TRACK_INDEX = 0
+CURRENT_TIME_INDEX = 10  # WOMD: 1 s of history (11 states) before the current one
+# perception Label.Type -> WOMD Track.ObjectType
+TYPE_TO_WOMD = {
+    wpb.Label.TYPE_UNKNOWN: wpb.Track.TYPE_UNSET,
+    wpb.Label.TYPE_VEHICLE: wpb.Track.TYPE_VEHICLE,
+    wpb.Label.TYPE_PEDESTRIAN: wpb.Track.TYPE_PEDESTRIAN,
+    wpb.Label.TYPE_SIGN: wpb.Track.TYPE_OTHER,
+    wpb.Label.TYPE_CYCLIST: wpb.Track.TYPE_CYCLIST,
+}
+
+
+def _front_velocity(frame: wpb.Frame) -> wpb.Velocity:
+    for image in frame.images:
+        if image.name == wpb.CameraName.FRONT and image.HasField("velocity"):
+            return image.velocity
+    return next((i.velocity for i in frame.images if i.HasField("velocity")), wpb.Velocity())
+
+
+def scenario_from_frames(frames: Iterable[wpb.Frame]) -> wpb.Scenario:
+    """One segment's perception ``Frame``s (in time order) as one ``Scenario``."""
+    frames = list(frames)
+    n = len(frames)
+    scenario = wpb.Scenario(
+        scenario_id=frames[0].context.name if frames else "",
+        timestamps_seconds=[f.timestamp_micros / 1e6 for f in frames],
+        sdc_track_index=SDC_TRACK_INDEX,
+        current_time_index=min(CURRENT_TIME_INDEX, max(n - 1, 0)),
+    )
+    sdc = scenario.tracks.add(id=0, object_type=wpb.Track.TYPE_VEHICLE)
+    tracks: dict[str, wpb.Track] = {}
+    for k, frame in enumerate(frames):
+        pose = np.array(frame.pose.transform, dtype=float).reshape(4, 4)
+        rot, origin = pose[:3, :3], pose[:3, 3]
+        yaw = math.atan2(pose[1, 0], pose[0, 0])
+        v = _front_velocity(frame)
+        sdc.states.add(
+            center_x=origin[0], center_y=origin[1], center_z=origin[2],
+            length=EGO_LENGTH_M, width=EGO_WIDTH_M, height=EGO_HEIGHT_M,
+            heading=yaw, velocity_x=v.v_x, velocity_y=v.v_y, valid=True,
+        )  # fmt: skip
+        for label in frame.laser_labels:
+            track = tracks.get(label.id)
+            if track is None:
+                track = tracks[label.id] = scenario.tracks.add(
+                    id=len(tracks) + 1, object_type=TYPE_TO_WOMD.get(label.type, 0)
+                )
+                track.states.extend(wpb.ObjectState() for _ in range(n))
+            b, m = label.box, label.metadata
+            centre = rot @ np.array([b.center_x, b.center_y, b.center_z]) + origin
+            speed = rot @ np.array([m.speed_x, m.speed_y, m.speed_z])
+            heading = (b.heading + yaw + math.pi) % (2 * math.pi) - math.pi
+            track.states[k].CopyFrom(
+                wpb.ObjectState(
+                    center_x=centre[0], center_y=centre[1], center_z=centre[2],
+                    length=b.length, width=b.width, height=b.height, heading=heading,
+                    velocity_x=speed[0], velocity_y=speed[1], valid=True,
+                )
+            )  # fmt: skip
+    return scenario
+
+
+def shard_name(split: str, index: int, count: int) -> str:
+    """A motion shard's file name, as in the release: ``training.tfrecord-00000-of-00002``."""
+    return f"{split}.tfrecord-{index:05d}-of-{count:05d}"
+
+
+def no_images(_frame, _road, rig, _time_of_day, _weather) -> dict[str, bytes]:
+    """A renderer that draws nothing (the motion layout has no images)."""
+    return {c.name: b"" for c in rig}
