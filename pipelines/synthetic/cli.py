@@ -63,10 +63,13 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"cannot write {where}: {exc.strerror or exc}") from None
     n_tars = sum(p.parent.name != TRUTH_DIR for p in paths)
     n_segments = len(paths) - n_tars
-    kind = "motion shards" if args.format == "womd" else "tars"
+    if args.format == "womd":
+        kind, what = "motion shards", "Scenario records, no images"
+    else:
+        kind, what = "tars", f"{args.cameras} cameras, {args.image_width} px wide"
     print(
         f"wrote {n_tars} {kind} ({args.tars} training, {args.tars} validation), "
-        f"{n_segments} segments of {args.frames} frames ({args.cameras} cameras, "
-        f"{args.image_width} px wide) to {args.out}, truth sidecars in {args.out}/{TRUTH_DIR}"
+        f"{n_segments} segments of {args.frames} frames ({what}) to {args.out}, truth "
+        f"sidecars in {args.out}/{TRUTH_DIR}"
     )
     return 0
