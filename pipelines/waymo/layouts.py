@@ -82,9 +82,10 @@ def list_shard(source: SegmentSource) -> list[SegmentSource]:
             stream.seek(offset)
             header = stream.read(HEADER_BYTES)
             rest = source.size - offset
-            intact = len(header) == HEADER_BYTES and masked_crc(header[:8]) == struct.unpack(
-                "<I", header[8:]
-            )[0]
+            intact = (
+                len(header) == HEADER_BYTES
+                and masked_crc(header[:8]) == struct.unpack("<I", header[8:])[0]
+            )
             size = HEADER_BYTES + struct.unpack("<Q", header[:8])[0] + FOOTER_BYTES if intact else 0
             if not intact or size > rest:
                 out.append(source._replace(offset=offset, size=rest, scenario_record=index))
@@ -123,4 +124,3 @@ def expand_layouts(listing: InputListing, fmt: str = AUTO, known: Collection[str
         else:
             sources.append(source)
     listing.sources[:] = sources
-

@@ -132,7 +132,9 @@ def read_scenario(
             for i, offset, data in records:
                 index = base + i
                 try:
-                    return index, parse_scenario(data, source.display, index, source.offset + offset)
+                    return index, parse_scenario(
+                        data, source.display, index, source.offset + offset
+                    )
                 except RecordError as e:
                     report(e)
                     return None
@@ -172,8 +174,7 @@ def scenario_to_records(segment: str, record_index: int, scenario: Scenario) -> 
         for k in np.flatnonzero(ok & ~np.isfinite(values).all(axis=1)):
             col = int(np.flatnonzero(~np.isfinite(values[k]))[0])
             reasons.append(
-                f"non-finite value: tracks[{t}].states[{k}].{_STATE_FIELDS[col]} = "
-                f"{values[k, col]}"
+                f"non-finite value: tracks[{t}].states[{k}].{_STATE_FIELDS[col]} = {values[k, col]}"
             )
             ok[k] = False
         return ok

@@ -38,13 +38,17 @@ ATOL, RTOL = 1e-4, 1e-5
 # Columns the layouts cannot share: context stats and images (WOMD has none), the source file,
 # and the front car's own acceleration (v1: Label.Metadata accel; WOMD has no such field, so it
 # is the difference of the track's velocities).
-NOT_COMPARED = {"source", "time_of_day", "weather", "location", "num_images",
-                "front_accel_long_mps2", "front_accel_lat_mps2", "front_rel_accel_long_mps2"}  # fmt: skip
+NOT_COMPARED = {
+    "source", "time_of_day", "weather", "location", "num_images",
+    "front_accel_long_mps2", "front_accel_lat_mps2", "front_rel_accel_long_mps2",
+}  # fmt: skip
 IDS = ("front_id", "paper_front_id")
 
 
 def run(inputs, store, **kw):
-    return etl.run(ETLConfig(input=[str(p) for p in inputs], store=str(store), **{**NUMBERS_ONLY, **kw}))
+    return etl.run(
+        ETLConfig(input=[str(p) for p in inputs], store=str(store), **{**NUMBERS_ONLY, **kw})
+    )
 
 
 def rows(store, sql: str) -> list[tuple]:
@@ -161,7 +165,9 @@ def test_bad_records_of_a_shard_cost_only_themselves(scenarios, tmp_path):
     summary = run([path], tmp_path / "store")
     ok = sorted(r["segment"] for r in summary.processed if r["status"] == "ok")
     assert ok == sorted(s.scenario_id for s in scenarios)
-    letters = rows(tmp_path / "store", "SELECT source, record_index, reason FROM dead_letters ORDER BY 2")
+    letters = rows(
+        tmp_path / "store", "SELECT source, record_index, reason FROM dead_letters ORDER BY 2"
+    )
     assert [(s, i) for s, i, _ in letters] == [(str(path), i) for i in (1, 2, 3, 4)]
     reasons = [r for _, _, r in letters]
     assert "neither a Frame nor a Scenario" in reasons[0]
@@ -219,14 +225,18 @@ def _scenario() -> wpb.Scenario:
     s = wpb.Scenario(scenario_id="hand", timestamps_seconds=t, sdc_track_index=1)
     speeds = [10.0, 10.5, 11.0, 0.0, 12.0, 12.4]
     ahead = s.tracks.add(id=7, object_type=WOMD_TYPES["VEHICLE"])
-    ahead.states.extend(_state(20.0 + 8 * k, 0.0, 0.0, 8.0 + k, 0.0, valid=k != 1) for k in range(6))
+    ahead.states.extend(
+        _state(20.0 + 8 * k, 0.0, 0.0, 8.0 + k, 0.0, valid=k != 1) for k in range(6)
+    )
     sdc = s.tracks.add(id=3, object_type=WOMD_TYPES["VEHICLE"])
     sdc.states.extend(
         _state(sum(speeds[:k]) * 0.1, 0.0, 0.0, v, 0.0, valid=k != 3) for k, v in enumerate(speeds)
     )
-    for name, code in WOMD_TYPES.items():
+    for code in WOMD_TYPES.values():
         other = s.tracks.add(id=100 + code, object_type=code)
-        other.states.extend(_state(-30.0, 5.0 * code, 0.5, 1.0, 0.0, valid=k == 0) for k in range(6))
+        other.states.extend(
+            _state(-30.0, 5.0 * code, 0.5, 1.0, 0.0, valid=k == 0) for k in range(6)
+        )
     return s
 
 
