@@ -260,7 +260,10 @@ def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
         for fp in [row.get("source_fingerprint"), *(row.get("other_sources") or [])]:
             if fp:
                 name_of.setdefault(fp, segment)
-    expand_layouts(listing, cfg.format, name_of.keys())  # motion shards: a source per scenario
+    # Motion shards become a source per scenario. A file the ledger holds as read (not failed:
+    # an earlier --format v1 run of a shard) is a perception file, not read to be recognised.
+    read_before = {fp for fp, seg in name_of.items() if ledger[seg]["status"] != FAILED}
+    expand_layouts(listing, cfg.format, read_before)
     unknown = list({s.fingerprint: s for s in listing.sources if s.fingerprint not in name_of})
     by_fp = {s.fingerprint: s for s in listing.sources}
     peeks = dict(zip(unknown, _map(peek_segment, [by_fp[fp] for fp in unknown]), strict=True))

@@ -125,6 +125,21 @@ def test_a_shard_is_one_segment_per_scenario_and_a_rerun_does_nothing(shard, sce
     assert store_files(store) == before
 
 
+def test_a_copy_of_a_shard_is_read_once_and_a_forced_v1_run_does_not_stick(shard, tmp_path):
+    folder = tmp_path / "in"
+    folder.mkdir()
+    (folder / shard.name).write_bytes(shard.read_bytes())
+    (folder / "training.tfrecord-00000-of-00001.copy").write_bytes(shard.read_bytes())
+    store = tmp_path / "store"
+    run([folder / "*"], store, format="v1")  # every record a dead letter: not a Frame
+    assert rows(store, "SELECT DISTINCT status FROM ledger") == [("failed",)]
+    summary = run([folder / "*"], store)
+    assert sorted(summary.plan.same_sources)[0].endswith(f"an exact copy of {folder / shard.name}")
+    assert len(summary.processed) == 2
+    assert rows(store, "SELECT count(DISTINCT segment) FROM frames") == [(2,)]
+    assert run([folder / "*"], store).plan.nothing_to_do
+
+
 def test_layouts_are_recognised_by_content_not_by_name(scenarios, tmp_path):
     # A shard's bytes under a perception segment file's name, and Frames under a shard's name.
     womd = write_records(
