@@ -34,6 +34,7 @@ FEATURE_MODULES = (
     "pipelines.waymo.calibration",
     "pipelines.waymo.reader",
     "pipelines.waymo.records",
+    "pipelines.waymo.scenarios",
     "pipelines.waymo.tfrecord",
 )
 
