@@ -22,8 +22,8 @@ from collections.abc import Collection
 from pipelines.waymo.scenarios import (
     TF_EXAMPLE_LAYOUT,
     is_frame,
+    is_scenario,
     is_tf_example,
-    parse_scenario,
 )
 from pipelines.waymo.sources import InputListing, InputProblem, SegmentSource, open_file
 from pipelines.waymo.tfrecord import (
@@ -46,11 +46,8 @@ def record_layout(data: bytes | memoryview) -> str:
     """The layout of one record: V1 (a Frame), WOMD (a Scenario), TF_EXAMPLE or UNKNOWN."""
     if is_frame(data):
         return V1
-    try:
-        parse_scenario(data, "", 0)
+    if is_scenario(data):
         return WOMD
-    except RecordError:
-        pass
     return TF_EXAMPLE if is_tf_example(data) else UNKNOWN
 
 

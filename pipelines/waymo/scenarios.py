@@ -78,6 +78,15 @@ def is_tf_example(data: bytes | memoryview) -> bool:
     return any(key.startswith(_TF_EXAMPLE_PREFIXES) for key in example.features.feature)
 
 
+def is_scenario(data: bytes | memoryview) -> bool:
+    """Whether a record is a ``Scenario`` (an id and timestamps), usable or not."""
+    try:
+        scenario = Scenario.FromString(data)
+    except DecodeError:
+        return False
+    return bool(scenario.scenario_id) and bool(scenario.timestamps_seconds)
+
+
 def scenario_problem(scenario: Scenario) -> str | None:
     """Why a parsed message is not a usable Scenario (None: it is one)."""
     if not scenario.scenario_id:
@@ -104,7 +113,9 @@ def parse_scenario(
         problem = f"undecodable protobuf ({e})"
     if problem is None:
         return scenario
-    if is_frame(data):
+    if is_scenario(data):
+        reason = f"a Scenario that cannot be read: {problem}"
+    elif is_frame(data):
         reason = "a perception v1 Frame inside a motion dataset shard, not a Scenario"
     elif is_tf_example(data):
         reason = f"a tf.Example record: {TF_EXAMPLE_LAYOUT}"

@@ -171,9 +171,11 @@ def test_bad_records_of_a_shard_cost_only_themselves(scenarios, tmp_path):
     good = [s.SerializeToString() for s in scenarios]
     crc_bad = bytearray(encode_record(good[1]))
     crc_bad[-1] ^= 0xFF  # the data's CRC
+    no_sdc = wpb.Scenario(scenario_id="broken", timestamps_seconds=[0.0], sdc_track_index=3)
+    no_sdc = no_sdc.SerializeToString()
     payloads = [encode_record(good[0]), encode_record(b"\x08\x96\x01garbage"),
                 encode_record(example_record()), encode_record(frame_record()), bytes(crc_bad),
-                encode_record(good[1])]  # fmt: skip
+                encode_record(good[1]), encode_record(no_sdc)]  # fmt: skip
     path = tmp_path / "in" / "validation.tfrecord-00000-of-00001"
     path.parent.mkdir()
     path.write_bytes(b"".join(payloads))
@@ -183,12 +185,13 @@ def test_bad_records_of_a_shard_cost_only_themselves(scenarios, tmp_path):
     letters = rows(
         tmp_path / "store", "SELECT source, record_index, reason FROM dead_letters ORDER BY 2"
     )
-    assert [(s, i) for s, i, _ in letters] == [(str(path), i) for i in (1, 2, 3, 4)]
+    assert [(s, i) for s, i, _ in letters] == [(str(path), i) for i in (1, 2, 3, 4, 6)]
     reasons = [r for _, _, r in letters]
     assert "neither a Frame nor a Scenario" in reasons[0]
     assert "tf.Example" in reasons[1]
     assert "Frame" in reasons[2] and "not a Scenario" in reasons[2]
     assert "CRC" in reasons[3]
+    assert "a Scenario that cannot be read: sdc_track_index 3" in reasons[4]
     splits = rows(tmp_path / "store", "SELECT DISTINCT split FROM frames")
     assert splits == [("validation",)]
     # The rerun reads none of them again, the bad records included.
