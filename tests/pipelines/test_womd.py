@@ -20,8 +20,10 @@ from feature_store.features import FeatureParams, segment_features
 from pipelines import etl
 from pipelines.config import ETLConfig
 from pipelines.synthetic.writer import write_world
+from pipelines.waymo.layouts import TF_EXAMPLE, UNKNOWN, V1, WOMD, file_layout
 from pipelines.waymo.protos import drivecast_waymo_pb2 as wpb
 from pipelines.waymo.scenarios import scenario_to_records
+from pipelines.waymo.sources import list_sources
 from pipelines.waymo.tfrecord import TFRecordWriter, encode_record, iter_records
 
 WORLD = dict(tars=1, segments_per_tar=2, frames=12, seed=11, image_width=64, cameras="FRONT")
@@ -385,3 +387,16 @@ def test_one_world_gives_the_same_frames_through_v1_and_womd(tiny_training, shar
     assert compared == len(a.columns) - len(NOT_COMPARED) - len(IDS)
     # The front car's own acceleration (not compared): differenced, finite.
     assert np.isfinite(b["front_accel_long_mps2"]).all()
+
+
+def test_a_files_layout_is_its_first_readable_record(scenarios, tmp_path):
+    garbage = b"\x08\x96\x01garbage"
+    cases = {
+        "a": ([garbage, scenarios[0].SerializeToString()], WOMD),
+        "b": ([example_record()], TF_EXAMPLE),
+        "c": ([garbage, frame_record()], V1),
+        "d": ([garbage] * 5 + [frame_record()], UNKNOWN),  # the v1 reader names each record
+    }
+    for name, (payloads, layout) in cases.items():
+        (source,) = list_sources(str(write_records(tmp_path / f"{name}.tfrecord", payloads)))
+        assert file_layout(source) == layout, name
