@@ -115,7 +115,10 @@ def count_frames(source: SegmentSource, segment: str) -> int:
     """How many distinct frames (timestamps) of ``segment`` ``source`` holds (a scenario:
     its steps)."""
     if source.scenario_record is not None:
-        read = read_scenario(source, _ignore)
+        try:
+            read = read_scenario(source, _ignore)
+        except Exception:  # noqa: BLE001 (unreadable now: nothing of it counts)
+            return 0
         ok = read is not None and read[1].scenario_id == segment
         return len(read[1].timestamps_seconds) if ok else 0
     seen: set[int] = set()

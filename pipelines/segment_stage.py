@@ -193,7 +193,12 @@ def _read_scenario(work: SegmentWork) -> _Read:
     if read is not None:
         index, scenario = read
         out.segment = scenario.scenario_id
-        out.records = scenario_to_records(scenario.scenario_id, index, scenario)
+        try:
+            out.records = scenario_to_records(scenario.scenario_id, index, scenario)
+        except Exception as exc:  # noqa: BLE001 (an odd scenario costs only its record)
+            if is_environmental(exc):
+                raise
+            out.letters.append(dead_letter(source.display, index, "parse", describe(exc), None))
     return out
 
 
