@@ -49,8 +49,10 @@ class ETLConfig(StrictConfig):
     )
     dask_workers: int = Field(2, ge=1, description="workers of the local cluster (no address)")
     # The input layout (pipelines/waymo/layouts.py): auto recognises each file by its content.
-    format: Literal["auto", "v1", "womd"] = Field(
-        "auto", description="input layout: auto (by content), v1 (perception), womd (motion)"
+    format: Literal["auto", "v1", "womd", "v2"] = Field(
+        "auto",
+        description="input layout: auto (by content), v1 (perception), womd (motion), "
+        "v2 (perception Parquet folders only)",
     )
 
     # Fields that change no output: left out of the hash that keys the ledger.

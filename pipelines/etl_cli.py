@@ -87,8 +87,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--format", dest="format", default=None,
         choices=list(typing.get_args(ETLConfig.model_fields["format"].annotation)),
-        help="input layout: auto (each file by its content), v1 (perception Frames), womd "
-        f"(motion dataset Scenarios) {_default('format')}",
+        help="input layout: auto (each file or folder by its content), v1 (perception Frames), "
+        "womd (motion dataset Scenarios), v2 (only perception v2 Parquet component folders) "
+        f"{_default('format')}",
     )  # fmt: skip
     parser.add_argument("beam_args", nargs=argparse.REMAINDER, help="-- then Beam options")
 

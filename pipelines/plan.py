@@ -29,6 +29,7 @@ from feature_store.schema import CAMERAS
 from pipelines.config import ETLConfig
 from pipelines.dead_letters import WHOLE_FILE, dead_letter, embed_letters_name, read_letters
 from pipelines.ledger import FAILED, is_done
+from pipelines.waymo import v2
 from pipelines.waymo.layouts import expand_layouts
 from pipelines.waymo.reader import image_sizes, read_frames
 from pipelines.waymo.scenarios import read_scenario
@@ -98,7 +99,9 @@ def _ignore(_error) -> None:
 def peek_segment(source: SegmentSource) -> tuple[str | None, frozenset[str]]:
     """The context name of the first readable frame of ``source`` (None: none is readable),
     and the cameras of its images (read off the wire: no JPEG is copied). A motion scenario's
-    segment is its ``scenario_id``; it has no cameras."""
+    segment is its ``scenario_id``; it has no cameras. A v2 segment's: v2.peek."""
+    if isinstance(source, v2.ComponentSource):
+        return v2.peek(source)
     if source.scenario_record is not None:
         return scenario_id(source), frozenset()
     try:
@@ -114,6 +117,8 @@ def peek_segment(source: SegmentSource) -> tuple[str | None, frozenset[str]]:
 def count_frames(source: SegmentSource, segment: str) -> int:
     """How many distinct frames (timestamps) of ``segment`` ``source`` holds (a scenario:
     its steps)."""
+    if isinstance(source, v2.ComponentSource):
+        return v2.count_frames(source, segment)
     if source.scenario_record is not None:
         try:
             read = read_scenario(source, _ignore)
@@ -142,6 +147,8 @@ def scenario_id(source: SegmentSource) -> str | None:
 
 def content_sha256(source: SegmentSource) -> str:
     """sha256 of a source's bytes (only for two sources of one segment of the same size)."""
+    if isinstance(source, v2.ComponentSource):
+        return v2.content_sha256(source)
     h = hashlib.sha256()
     with source.open() as stream:
         for chunk in iter(lambda: stream.read(1 << 20), b""):

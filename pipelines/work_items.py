@@ -9,6 +9,7 @@ from __future__ import annotations
 import posixpath
 from dataclasses import dataclass
 
+from pipelines.waymo import v2
 from pipelines.waymo.records import segment_name_from_file, split_from_path
 from pipelines.waymo.sources import SegmentSource
 
@@ -20,7 +21,10 @@ def source_split(source: SegmentSource, override: str | None) -> str:
 
 def fallback_name(source: SegmentSource) -> str:
     """The segment a source is taken for when none of its frames can be read: its file name's
-    (a motion scenario's: its shard's and record's, ``training.tfrecord-00000-of-01000#12``)."""
+    (a motion scenario's: its shard's and record's, ``training.tfrecord-00000-of-01000#12``;
+    a v2 segment's: its context name)."""
+    if isinstance(source, v2.ComponentSource):
+        return source.context
     if source.scenario_record is not None:
         return f"{posixpath.basename(source.path)}#{source.scenario_record}"
     return segment_name_from_file(source.member or source.path) or source.display

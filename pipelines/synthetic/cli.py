@@ -1,4 +1,6 @@
-"""``drivecast synth``: write a synthetic Waymo-format world (tars + ground-truth sidecars)."""
+"""``drivecast synth``: write a synthetic Waymo-format world (tars + ground-truth sidecars;
+``--format womd``: motion dataset shards of Scenarios; ``--format v2``: perception v2 Parquet
+components instead of tars)."""
 
 from __future__ import annotations
 
@@ -34,14 +36,32 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="render all five cameras or only FRONT (default all)",
     )
     parser.add_argument(
-        "--format", choices=("v1", "womd"), default="v1",
-        help="v1: perception tars of Frames (default); womd: motion dataset shards of "
-        "Scenario records, the same drives and truth, no images",
-    )  # fmt: skip
+        "--format",
+        choices=FORMATS,
+        default="v1",
+        help="v1: tars of segment tfrecords (default); womd: motion dataset shards of Scenario "
+        "records, the same drives and truth, no images; v2: perception v2 Parquet components "
+        "under OUT/<split>/<component>/",
+    )
+
+
+# Layouts synth writes: name -> (module, function, keyword arguments), each function with
+# write_world's arguments.
+FORMATS = {
+    "v1": ("pipelines.synthetic.writer", "write_world", {}),
+    "womd": ("pipelines.synthetic.writer", "write_world", {"layout": "womd"}),
+    "v2": ("pipelines.synthetic.v2_writer", "write_world_v2", {}),
+}
 
 
 def run(args: argparse.Namespace) -> int:
-    from pipelines.synthetic.writer import TRUTH_DIR, write_world
+    import importlib
+
+    from pipelines.synthetic.writer import TRUTH_DIR
+
+    fmt = getattr(args, "format", "v1")
+    module, function, layout = FORMATS[fmt]
+    write_world = getattr(importlib.import_module(module), function)
 
     def progress(line: str) -> None:
         print(f"synth: {line}", file=sys.stderr, flush=True)
@@ -56,14 +76,22 @@ def run(args: argparse.Namespace) -> int:
             image_width=args.image_width,
             cameras=args.cameras,
             progress=progress,
-            layout=args.format,
+            **layout,
         )
     except OSError as exc:  # an unwritable --out: one line, not a traceback
         where = exc.filename or args.out
         raise UsageError(f"cannot write {where}: {exc.strerror or exc}") from None
+    if fmt == "v2":
+        n_segments = len({p.stem for p in paths if p.parent.name != TRUTH_DIR})
+        print(
+            f"wrote {n_segments} segments of {args.frames} frames as v2 components "
+            f"({args.cameras} cameras, {args.image_width} px wide) to {args.out}/training and "
+            f"{args.out}/validation, truth sidecars in {args.out}/{TRUTH_DIR}"
+        )
+        return 0
     n_tars = sum(p.parent.name != TRUTH_DIR for p in paths)
     n_segments = len(paths) - n_tars
-    if args.format == "womd":
+    if fmt == "womd":
         kind, what = "motion shards", "Scenario records, no images"
     else:
         kind, what = "tars", f"{args.cameras} cameras, {args.image_width} px wide"

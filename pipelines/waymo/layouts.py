@@ -5,7 +5,15 @@ segment per file), Waymo Motion dataset shards (``Scenario`` records, one scenar
 many per file: ``training.tfrecord-00000-of-01000``) and the motion dataset's other layout,
 ``tf.Example`` records of fixed-size tensors (``state/past/x`` ...), which drivecast does not
 read. A file's layout is that of its first readable record, never its name; ``--format``
-forces one (``FORMATS``: auto, the default, v1, womd).
+forces one (``FORMATS``: auto, the default, v1, womd, v2).
+
+Perception v2 is not a TFRecord layout but folders of Parquet components, recognised by their
+content when the inputs are listed (``sources.scan_inputs``: a component folder holding a
+Parquet file with a ``key.segment_context_name`` column), one ``v2.ComponentSource`` per
+segment. ``--format v2`` cannot make other files v2: it reads only those segments, and every
+TFRecord file or tar among the inputs is a listing problem naming the format; ``--format v1``
+or ``womd`` likewise leaves v2 segments unread (a listing problem each). With ``auto`` all
+three layouts are read side by side.
 
 ``expand_layouts`` is the one dispatch point between listing and plan: it turns every plain
 file that is a motion shard into one source per record (``SegmentSource.scenario_record``; one
@@ -33,9 +41,10 @@ from pipelines.waymo.tfrecord import (
     iter_indexed_records,
     masked_crc,
 )
+from pipelines.waymo.v2 import ComponentSource
 
-AUTO, V1, WOMD = "auto", "v1", "womd"
-FORMATS = (AUTO, V1, WOMD)  # the etl CLI's --format choices
+AUTO, V1, WOMD, V2 = "auto", "v1", "womd", "v2"
+FORMATS = (AUTO, V1, WOMD, V2)  # the etl CLI's --format choices (ETLConfig.format)
 TF_EXAMPLE = "tf_example"
 UNKNOWN = "unknown"
 # Records tried before a file whose records are all unreadable is left to the v1 reader.
@@ -101,6 +110,22 @@ def expand_layouts(listing: InputListing, fmt: str = AUTO, known: Collection[str
         raise ValueError(f"format must be one of {FORMATS}, not {fmt!r}")
     sources: list[SegmentSource] = []
     for source in listing.sources:
+        if isinstance(source, ComponentSource) or fmt == V2:
+            if isinstance(source, ComponentSource) == (fmt in (AUTO, V2)):
+                sources.append(source)
+            elif fmt == V2:
+                reason = (
+                    "not read: --format v2 reads only perception v2 component folders "
+                    "(DIR/<component>/<context>.parquet), not TFRecord files or tars"
+                )
+                listing.problems.append(InputProblem(source.display, reason))
+            else:
+                reason = (
+                    f"not read: perception v2 Parquet components, but --format {fmt} "
+                    "(auto or v2 reads them)"
+                )
+                listing.problems.append(InputProblem(source.display, reason))
+            continue
         if source.member is not None or source.scenario_record is not None or fmt == V1:
             sources.append(source)
             continue

@@ -1,9 +1,11 @@
 """Where segment files are: expand inputs into one ``SegmentSource`` per segment file.
 
 Inputs are a ``.tar`` of ``.tfrecord`` members (the perception v1 distribution), a single
-``.tfrecord`` file, a directory holding either, or a glob. Local paths are read with plain
-``open``/``glob``; only URLs (``gs://``, ``s3://``, ...) go through Beam's ``FileSystems``, which
-is imported on first use, so reading a local file never pays for importing Beam (~1.5 s).
+``.tfrecord`` file, a directory holding either, or a glob; or a directory of perception v2
+component folders (pipelines/waymo/v2.py: one ``ComponentSource`` per segment). Local paths are
+read with plain ``open``/``glob``; only URLs (``gs://``, ``s3://``, ...) go through Beam's
+``FileSystems``, which is imported on first use, so reading a local file never pays for importing
+Beam (~1.5 s).
 
 A segment file is the unit of work: a tar is listed by reading its 512-byte member headers and
 *seeking* over member data (a real tar is ~25 GB, often in object storage), and each member is
@@ -440,8 +442,28 @@ def _expand_dir(directory: str) -> list[tuple[str, int, int]]:
         f for f in _match(_join(prefix, "*")) if _is_input_name(f[0]) and not _is_local_dir(f[0])
     ]
     if not files:
-        raise FileNotFoundError(f"{directory}: directory holds no .tar or .tfrecord files")
+        raise FileNotFoundError(
+            f"{directory}: directory holds no .tar or .tfrecord files (nor v2 component folders)"
+        )
     return files
+
+
+def _is_v2_root(spec: str) -> bool:
+    if not _is_local_dir(spec):  # a file or a glob: never v2 (nor its imports)
+        return False
+    from pipelines.waymo import v2
+
+    return bool(v2.component_roots(spec))
+
+
+def _list_v2(directory: str) -> InputListing:
+    from pipelines.waymo import v2
+
+    out = InputListing()
+    for root in v2.component_roots(directory):
+        sources, problems, files = v2.list_components(root)
+        out.extend(InputListing(sources, [InputProblem(f, r) for f, r in problems], [], files))
+    return out
 
 
 def check_inputs(inputs: Sequence[str]) -> None:
@@ -450,7 +472,8 @@ def check_inputs(inputs: Sequence[str]) -> None:
     if not inputs:
         raise FileNotFoundError("no inputs given")
     for spec in inputs:
-        _expand(spec)
+        if not _is_v2_root(spec):
+            _expand(spec)
 
 
 def scan_inputs(inputs: str | Sequence[str]) -> InputListing:
@@ -467,9 +490,12 @@ def scan_inputs(inputs: str | Sequence[str]) -> InputListing:
     if not specs:
         raise FileNotFoundError("no inputs given")
     files: dict[str, tuple[int, int]] = {}
-    for spec in specs:
-        files.update({path: (size, mtime) for path, size, mtime in _expand(spec)})
     out = InputListing()
+    for spec in specs:
+        if _is_v2_root(spec):  # perception v2 (Parquet): component folders, pipelines/waymo/v2.py
+            out.extend(_list_v2(spec))
+            continue
+        files.update({path: (size, mtime) for path, size, mtime in _expand(spec)})
     for path in sorted(files):
         size, mtime_ns = files[path]
         if not is_tar(path):
