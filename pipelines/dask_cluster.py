@@ -178,6 +178,10 @@ def down(directory: str) -> list[int]:
     for pid in stopped:
         if _alive(pid):
             os.kill(pid, signal.SIGKILL)
+    # SIGKILL is delivered asynchronously: wait (briefly) until the killed are gone.
+    deadline = time.monotonic() + STOP_TIMEOUT_S
+    while any(_alive(p) for p in stopped) and time.monotonic() < deadline:
+        time.sleep(0.05)
     os.remove(state_path)
     return stopped
 

@@ -47,6 +47,7 @@ from pipelines.waymo import v2
 from pipelines.waymo.calibration import calibration_values, camera_tables_of
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import CAMERA_ENUM, SegmentRecords, frame_values, values_to_records
+from pipelines.waymo.scenarios import read_scenario, scenario_to_records
 from pipelines.waymo.sources import SegmentSource, truncation_reason
 from pipelines.waymo.tfrecord import RecordError
 from pipelines.work_items import (
@@ -83,6 +84,7 @@ class _Read:
     handed: list[tuple[int, str]] = field(default_factory=list)  # (record_index, camera)
     letters: list[dict] = field(default_factory=list)
     n_records: int = 0  # records read: good, bad and of other segments
+    records: SegmentRecords | None = None  # a motion scenario's, converted as it was read
 
 
 def process_segment(work: SegmentWork | SegmentSource, cfg: StageConfig) -> SegmentOutcome:
@@ -139,6 +141,8 @@ def _read(work: SegmentWork, cfg: StageConfig) -> _Read:
     source = work.source
     if isinstance(source, v2.ComponentSource):
         return _read_v2(work, cfg)
+    if source.scenario_record is not None:
+        return _read_scenario(work)
     display = source.display
     out = _Read(work.segment)
 
@@ -218,6 +222,27 @@ def _read_v2(work: SegmentWork, cfg: StageConfig) -> _Read:
     return out
 
 
+def _read_scenario(work: SegmentWork) -> _Read:
+    """Read a motion scenario (one record of its shard) as its segment's records."""
+    source = work.source
+    out = _Read(work.segment, n_records=1)
+
+    def report(err: RecordError) -> None:
+        out.letters.append(dead_letter(source.display, err.index, "read", err.reason, None))
+
+    read = read_scenario(source, report)
+    if read is not None:
+        index, scenario = read
+        out.segment = scenario.scenario_id
+        try:
+            out.records = scenario_to_records(scenario.scenario_id, index, scenario)
+        except Exception as exc:  # noqa: BLE001 (an odd scenario costs only its record)
+            if is_environmental(exc):
+                raise
+            out.letters.append(dead_letter(source.display, index, "parse", describe(exc), None))
+    return out
+
+
 def _tables(
     cfg: StageConfig, outcome: SegmentOutcome, read: _Read, letters: list[dict]
 ) -> list[TableFile]:
@@ -227,9 +252,14 @@ def _tables(
     a letter, and its previews are left out with it. A camera calibration that cannot be used
     is a letter naming the record it was read from; that camera has no boxes.
     """
-    if not read.indexed:
+    if not read.indexed and read.records is None:
         return []
-    records = values_to_records(outcome.segment, read.indexed)
+    # A scenario's records are made whole (scenarios.py); v1 and v2 frames' values here.
+    records = (
+        read.records
+        if read.records is not None
+        else values_to_records(outcome.segment, read.indexed)
+    )
     display = outcome.source
     for index, reason in sorted(records.rejected.items()):
         letters.append(dead_letter(display, index, "parse", reason, None))
@@ -244,7 +274,8 @@ def _tables(
         ),
         TableFile(schema.OBJECTS, _objects_rows(segment, records), {"split": split}),
     ]
-    out.extend(_camera_tables(cfg, records, read, split, letters, display))
+    if read.records is None:  # a motion scenario has no cameras: no camera tables
+        out.extend(_camera_tables(cfg, records, read, split, letters, display))
     by_camera = _images_rows(segment, records, read.images)
     for camera, rows in sorted(by_camera.items()):
         out.append(TableFile(schema.IMAGES, rows, {"split": split, "camera": camera}))

@@ -1,5 +1,6 @@
 """``drivecast synth``: write a synthetic Waymo-format world (tars + ground-truth sidecars;
-``--format v2``: perception v2 Parquet components instead of tars)."""
+``--format womd``: motion dataset shards of Scenarios; ``--format v2``: perception v2 Parquet
+components instead of tars)."""
 
 from __future__ import annotations
 
@@ -38,15 +39,18 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--format",
         choices=FORMATS,
         default="v1",
-        help="v1: tars of segment tfrecords (default); v2: perception v2 Parquet components "
+        help="v1: tars of segment tfrecords (default); womd: motion dataset shards of Scenario "
+        "records, the same drives and truth, no images; v2: perception v2 Parquet components "
         "under OUT/<split>/<component>/",
     )
 
 
-# Layouts synth writes: name -> (module, function), each with write_world's arguments.
+# Layouts synth writes: name -> (module, function, keyword arguments), each function with
+# write_world's arguments.
 FORMATS = {
-    "v1": ("pipelines.synthetic.writer", "write_world"),
-    "v2": ("pipelines.synthetic.v2_writer", "write_world_v2"),
+    "v1": ("pipelines.synthetic.writer", "write_world", {}),
+    "womd": ("pipelines.synthetic.writer", "write_world", {"layout": "womd"}),
+    "v2": ("pipelines.synthetic.v2_writer", "write_world_v2", {}),
 }
 
 
@@ -55,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
 
     from pipelines.synthetic.writer import TRUTH_DIR
 
-    module, function = FORMATS[getattr(args, "format", "v1")]
+    fmt = getattr(args, "format", "v1")
+    module, function, layout = FORMATS[fmt]
     write_world = getattr(importlib.import_module(module), function)
 
     def progress(line: str) -> None:
@@ -71,11 +76,12 @@ def run(args: argparse.Namespace) -> int:
             image_width=args.image_width,
             cameras=args.cameras,
             progress=progress,
+            **layout,
         )
     except OSError as exc:  # an unwritable --out: one line, not a traceback
         where = exc.filename or args.out
         raise UsageError(f"cannot write {where}: {exc.strerror or exc}") from None
-    if getattr(args, "format", "v1") == "v2":
+    if fmt == "v2":
         n_segments = len({p.stem for p in paths if p.parent.name != TRUTH_DIR})
         print(
             f"wrote {n_segments} segments of {args.frames} frames as v2 components "
@@ -83,11 +89,15 @@ def run(args: argparse.Namespace) -> int:
             f"{args.out}/validation, truth sidecars in {args.out}/{TRUTH_DIR}"
         )
         return 0
-    n_tars = sum(p.suffix == ".tar" for p in paths)
+    n_tars = sum(p.parent.name != TRUTH_DIR for p in paths)
     n_segments = len(paths) - n_tars
+    if fmt == "womd":
+        kind, what = "motion shards", "Scenario records, no images"
+    else:
+        kind, what = "tars", f"{args.cameras} cameras, {args.image_width} px wide"
     print(
-        f"wrote {n_tars} tars ({args.tars} training, {args.tars} validation), "
-        f"{n_segments} segments of {args.frames} frames ({args.cameras} cameras, "
-        f"{args.image_width} px wide) to {args.out}, truth sidecars in {args.out}/{TRUTH_DIR}"
+        f"wrote {n_tars} {kind} ({args.tars} training, {args.tars} validation), "
+        f"{n_segments} segments of {args.frames} frames ({what}) to {args.out}, truth "
+        f"sidecars in {args.out}/{TRUTH_DIR}"
     )
     return 0

@@ -1,10 +1,14 @@
 """Waymo ``Frame`` messages of one segment → the arrays and rows the feature store keeps.
 
-Pure conversion, no I/O: the Beam pipeline, tests and the server all use it. A reader makes
-each frame plain values (``FrameValues``: ``frame_values`` of a v1 ``Frame``, pipelines/waymo/v2.py
-of v2 component rows), and ``values_to_records`` is the one conversion from there. Frames are put in
-time order here (file order is never trusted); duplicate timestamps and gaps are kept and
-flagged later by feature_store.kinematics.
+Pure conversion, no I/O: the Beam pipeline, tests and the server all use it. A per-frame
+reader makes each frame plain values (``FrameValues``: ``frame_values`` of a v1 ``Frame``,
+pipelines/waymo/v2.py of v2 component rows), and ``values_to_records`` is the one conversion
+from there to ``SegmentInputs``; ``records_from_inputs`` lays out the store's columns from
+those inputs, for it and for the WOMD reader (pipelines/waymo/scenarios.py, which builds a
+whole scenario's inputs at once: its labels' accelerations come from each track's own
+velocities, not from a per-frame value). Frames are put in time order here (file order is
+never trusted); duplicate timestamps and gaps are kept and flagged later by
+feature_store.kinematics.
 
 Values are checked where they enter the store: a frame whose timestamp lies outside
 ``[0, MAX_TIMESTAMP_MICROS)`` or that carries a NaN or infinite number in a field the store
@@ -242,37 +246,60 @@ def values_to_records(segment: str, indexed: Sequence[tuple[int, FrameValues]]) 
     )
     empty = {"time_of_day": "", "weather": "", "location": ""}
     context = dict(frames[0].context) if frames else empty
+    num_images = np.array([f.num_images for f in frames], dtype=np.int32)
+    return records_from_inputs(
+        segment, np.array(records, dtype=np.int64), inputs, lab_pts, context, num_images
+    )
+
+
+def records_from_inputs(
+    segment: str,
+    record_index: np.ndarray,
+    inputs: SegmentInputs,
+    lidar_points: np.ndarray,
+    context: dict[str, str],
+    num_images: np.ndarray,
+) -> SegmentRecords:
+    """A segment's ``SegmentRecords`` from its feature inputs, whatever layout they were read
+    from (``values_to_records`` of per-frame values here, a whole Scenario in scenarios.py):
+    the one place the ``frames`` and ``objects`` columns are laid out. ``lidar_points``
+    ``(N,)``: each label's lidar points; ``num_images`` ``(T,)``: each frame's camera images."""
+    ts, pose = inputs.timestamp_micros, inputs.pose
+    n = len(inputs.label_id)
     frame_columns = {
-        "pose": pose.reshape(t_count, 16),
+        "pose": pose.reshape(inputs.n_frames, 16),
         "position_x_m": pose[:, 0, 3],
         "position_y_m": pose[:, 1, 3],
         "position_z_m": pose[:, 2, 3],
         "yaw_rad": np.arctan2(pose[:, 1, 0], pose[:, 0, 0]),
-        "num_images": np.array([f.num_images for f in frames], dtype=np.int32),
+        "num_images": np.asarray(num_images, dtype=np.int32),
     }
+    box_c, box_s, spd_a, acc_a = (
+        inputs.box_center, inputs.box_size, inputs.label_speed, inputs.label_accel
+    )  # fmt: skip
     object_columns = {
         "timestamp_micros": ts[inputs.label_frame] if n else np.zeros(0, np.int64),
         "frame_index": inputs.label_frame.astype(np.int32),
         "object_id": inputs.label_id,
         "type": inputs.label_type.astype(np.int32),
-        "center_x_m": box_a[:, 0],
-        "center_y_m": box_a[:, 1],
-        "center_z_m": box_a[:, 2],
-        "length_m": box_a[:, 3],
-        "width_m": box_a[:, 4],
-        "height_m": box_a[:, 5],
-        "heading_rad": box_a[:, 6],
+        "center_x_m": box_c[:, 0],
+        "center_y_m": box_c[:, 1],
+        "center_z_m": box_c[:, 2],
+        "length_m": box_s[:, 0],
+        "width_m": box_s[:, 1],
+        "height_m": box_s[:, 2],
+        "heading_rad": inputs.box_heading,
         "speed_x_mps": spd_a[:, 0],
         "speed_y_mps": spd_a[:, 1],
         "speed_z_mps": spd_a[:, 2],
         "accel_x_mps2": acc_a[:, 0],
         "accel_y_mps2": acc_a[:, 1],
         "accel_z_mps2": acc_a[:, 2],
-        "num_lidar_points_in_box": lab_pts.astype(np.int32),
+        "num_lidar_points_in_box": np.asarray(lidar_points).astype(np.int32),
     }
     return SegmentRecords(
         segment=segment,
-        record_index=np.array([indexed[i][0] for i in order], dtype=np.int64),
+        record_index=np.asarray(record_index, dtype=np.int64),
         inputs=inputs,
         context=context,
         frame_columns=frame_columns,

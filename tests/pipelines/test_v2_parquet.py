@@ -349,3 +349,28 @@ def test_inspect_refuses_a_v2_folder_in_one_line(v2_training, capsys):
     assert main(["inspect", str(v2_training)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "perception v2" in err[0]
+
+
+def test_one_run_reads_v1_womd_and_v2_and_format_restricts_it(v2_training, tmp_path):
+    from pipelines.synthetic.writer import TRUTH_DIR, write_world
+
+    # Other seeds: other segment names (one world in two layouts is one segment's two sources).
+    v1_world = write_world(tmp_path / "v1", **dict(TINY_WORLD, seed=21))
+    v1_tar = [p for p in v1_world if p.parent.name != TRUTH_DIR][0]
+    womd = write_world(tmp_path / "womd", layout="womd", **dict(TINY_WORLD, seed=31))
+    shard = [p for p in womd if p.parent.name != TRUTH_DIR][0]
+    n_v2 = len(list_sources([str(v2_training)]))
+    # auto: each input by its content, all three layouts into one store.
+    summary = run([v2_training, v1_tar, shard], tmp_path / "auto")
+    statuses = [r["status"] for r in summary.processed]
+    assert statuses == ["ok"] * (n_v2 + 2 + 2) and not letters(tmp_path / "auto")
+    # v2: only the v2 segments; each TFRecord input is a letter naming the format.
+    summary = run([v2_training, v1_tar, shard], tmp_path / "v2", format="v2")
+    assert [r["status"] for r in summary.processed] == ["ok"] * n_v2
+    reasons = {d["source"]: d["reason"] for d in letters(tmp_path / "v2")}
+    assert len(reasons) == 1 + 2 and all("--format v2" in r for r in reasons.values())
+    # v1: a v2 segment is not read, a letter each naming the format.
+    summary = run([v2_training], tmp_path / "v1", format="v1")
+    assert not [r for r in summary.processed if r["status"] == "ok"]
+    got = letters(tmp_path / "v1")
+    assert len(got) == n_v2 and all("--format v1" in d["reason"] for d in got)
