@@ -168,10 +168,10 @@ def plot(points: list[Point], path: str, quick: bool) -> list[str]:
     per model (the report's colours, training/figures.py), persist in black dashes."""
     from matplotlib.ticker import FixedLocator, NullLocator
 
-    from training.figures import UNIT, _plt, save, style
+    from training.figures import UNIT, pyplot, save, style
     from training.specs import MODEL_NAMES
 
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11.0, 4.0))
     names = list(dict.fromkeys(p.model for p in points))
     ns = sorted({p.n for p in points})

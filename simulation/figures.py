@@ -22,6 +22,7 @@ import numpy as np
 from simulation.metrics import TTC_THRESHOLD_S, ttc_s
 from simulation.platoon import CRUISE_MPS, Platoon
 from simulation.replay import Rollout
+from training.figures import pyplot
 
 N_EVENTS = 4
 TTC_MAX_S = 10.0
@@ -34,15 +35,6 @@ TITLES = {
 }
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _time_s(r: Rollout) -> np.ndarray:
     return (r.timestamp_micros - r.timestamp_micros[0]) * 1e-6
 
@@ -50,7 +42,7 @@ def _time_s(r: Rollout) -> np.ndarray:
 def write_figures(by_model: dict[str, list[Rollout]], out_dir: str) -> list[str]:
     """The three figures of ``by_model`` (label → rollouts, the same events in the same order
     for every model) into ``out_dir``; their paths."""
-    plt = _plt()
+    plt = pyplot()
     labels = list(by_model)
     first = by_model[labels[0]]
     paths = []
@@ -112,7 +104,7 @@ def write_time_space(p: Platoon, label: str, out_dir: str, note: str = "") -> st
     from matplotlib.collections import LineCollection
     from matplotlib.colors import Normalize
 
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(9, 5))
     top = max(2 * CRUISE_MPS, float(np.nanmax(p.speed_mps)))
     norm = Normalize(0.0, top)
@@ -144,5 +136,5 @@ def _save(fig, out_dir: str, name: str) -> str:
     path = os.path.join(out_dir, name)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    _plt().close(fig)
+    pyplot().close(fig)
     return path

@@ -35,7 +35,9 @@ TIME_PLOT_YLIM = (-2.0, 2.0)  # m/s^2, the paper's time plot only
 UNIT = "m/s²"
 
 
-def _plt():
+def pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (no display here or in CI): every
+    figure of the project, the report's, the simulations' and the benchmarks', is drawn with it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -56,7 +58,7 @@ def save(fig, path_png: str) -> list[str]:
     pdf = os.path.splitext(path_png)[0] + ".pdf"
     fig.savefig(path_png, dpi=DPI, bbox_inches="tight")
     fig.savefig(pdf, bbox_inches="tight")
-    _plt().close(fig)
+    pyplot().close(fig)
     return [path_png, pdf]
 
 
@@ -66,7 +68,7 @@ def axis_label(target: str, index: int) -> str:
 
 
 def _grid(n: int, cols: int, w: float, h: float):
-    plt = _plt()
+    plt = pyplot()
     cols = max(1, min(n, cols))
     rows = max(1, (n + cols - 1) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(w * cols, h * rows), squeeze=False)
@@ -100,7 +102,7 @@ def learning_curves(curves: Sequence[tuple[str, dict]], path: str) -> list[str]:
 
 def pred_vs_true(evals: Sequence[tuple[str, Evaluation]], path: str) -> list[str]:
     """Predicted against true per model (rows) and target (columns), every horizon."""
-    plt = _plt()
+    plt = pyplot()
     k = max(len(ev.target_names) for _, ev in evals)
     fig, axes = plt.subplots(len(evals), k, figsize=(3.4 * k, 3.2 * len(evals)), squeeze=False)
     for i, (name, ev) in enumerate(evals):
@@ -200,7 +202,7 @@ def mae_by_horizon(
     far above the others (``off_scale``) would squeeze them into the bottom band: the axis is
     clipped above the others, its curve drawn at the top edge with ``^`` markers and its range
     in the legend. The legend sits beside the panel, never over a curve."""
-    plt = _plt()
+    plt = pyplot()
     targets = max((ev.target_names for _, ev in evals), key=len)
     fig, axes = plt.subplots(1, len(targets), figsize=(6.0 * len(targets), 3.5), squeeze=False)
     for j, target in enumerate(targets):
@@ -238,7 +240,7 @@ def learning_curve(
     ``mae_by_horizon``."""
     from matplotlib.ticker import NullFormatter, NullLocator
 
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 4.0))
     drawn = []
     for i, (name, points) in enumerate(curves):
@@ -312,7 +314,7 @@ def time_plot(
 ) -> list[str]:
     """The paper's time plot of model ``name``: ``n_segments`` test segments (the ones with
     the most windows) × the first two targets (x and y)."""
-    plt = _plt()
+    plt = pyplot()
     segs, counts = np.unique(ev.segment.astype(str), return_counts=True)
     chosen = [segs[i] for i in np.argsort(-counts, kind="stable")[:n_segments]]
     k = min(2, len(ev.target_names))
