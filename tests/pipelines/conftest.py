@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import os
 import shutil
 import tarfile
 from pathlib import Path
@@ -125,6 +126,17 @@ class Inputs:
 @pytest.fixture
 def inputs() -> type[Inputs]:
     return Inputs
+
+
+def store_files(store) -> dict[str, int]:
+    """Every committed file of a store and its mtime (ns): a rerun that rewrites nothing leaves
+    it equal."""
+    out = {}
+    for root, _, files in os.walk(store):
+        for f in files:
+            p = os.path.join(root, f)
+            out[os.path.relpath(p, store)] = os.stat(p).st_mtime_ns
+    return out
 
 
 SNAPSHOT_TABLES = ("frames", "objects", "images", "calibrations", "camera_boxes")

@@ -30,22 +30,13 @@ from pipelines.waymo.records import camera_images, frames_to_records
 from pipelines.waymo.sources import list_sources
 from pipelines.waymo.tfrecord import encode_record, iter_records
 from pipelines.work_items import source_split
+from tests.pipelines.conftest import store_files
 
 EMBED = dict(cameras="FRONT", embedding_model="resnet18", weights="random", batch_size=8)
 
 
 def config(inputs, store, **kw) -> ETLConfig:
     return ETLConfig(input=[str(p) for p in inputs], store=str(store), **{**EMBED, **kw})
-
-
-def store_files(store) -> dict[str, int]:
-    """Every committed file of a store and its mtime (ns)."""
-    out = {}
-    for root, _, files in os.walk(store):
-        for f in files:
-            p = os.path.join(root, f)
-            out[os.path.relpath(p, store)] = os.stat(p).st_mtime_ns
-    return out
 
 
 def table_rows(store, table: str, order: str) -> list[tuple]:

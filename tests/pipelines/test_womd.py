@@ -8,7 +8,6 @@ both layouts giving the same ``frames`` features.
 from __future__ import annotations
 
 import io
-import os
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +24,7 @@ from pipelines.waymo.protos import drivecast_waymo_pb2 as wpb
 from pipelines.waymo.scenarios import scenario_to_records
 from pipelines.waymo.sources import list_sources
 from pipelines.waymo.tfrecord import TFRecordWriter, encode_record, iter_records
+from tests.pipelines.conftest import store_files
 
 WORLD = dict(tars=1, segments_per_tar=2, frames=12, seed=11, image_width=64, cameras="FRONT")
 NUMBERS_ONLY = dict(cameras="none", previews=False)
@@ -56,15 +56,6 @@ def run(inputs, store, **kw):
 def rows(store, sql: str) -> list[tuple]:
     with connect(str(store)) as con:
         return con.execute(sql).fetchall()
-
-
-def store_files(store) -> dict[str, int]:
-    out = {}
-    for root, _, files in os.walk(store):
-        for f in files:
-            p = os.path.join(root, f)
-            out[os.path.relpath(p, store)] = os.stat(p).st_mtime_ns
-    return out
 
 
 def shard_records(path: Path) -> list[bytes]:
