@@ -10,14 +10,14 @@ A ``Form`` is a target, a loss and, for the torch models that have one, a linear
 - ``loss``: ``mse`` (the paper's), ``l1`` (the metric the report gives: MAE) or ``huber``, for
   the torch models (training/train.py) and the trees (training/baselines.py; ``stacked`` fits
   ``mse`` only: its Ridge and meta-learner are least squares);
-- ``highway``: the torch models ``nn`` and the LSTMs (``HIGHWAY_BASES``) carry a linear map of
-  the whole window beside the network (``training.models.Highway``, LSTNet's), started at the
-  ridge solution with the network's output at zero (training/trainers.py), in every form but
-  the paper's. The paper's form is the paper's model: no highway. On the 60-segment world of
-  docs/EXPERIMENTS.md the highway took ``nn``'s validation MAE x from 0.235 (residual/l1, the
-  last frame's MLP) to 0.137 and the LSTM's from 0.178 to 0.144: without it, every torch fit
-  overfitted the 24 training segments before it matched a linear extrapolation of the lagged
-  accelerations.
+- ``highway``: the torch models that can (``nn`` and the LSTMs: ``training.models.has_highway``)
+  carry a linear map of the whole window beside the network (``training.models.Highway``,
+  LSTNet's), started at the ridge solution with the network's output at zero
+  (training/trainers.py), in every form but the paper's. The paper's form is the paper's
+  model: no highway. On the 60-segment world of docs/EXPERIMENTS.md the highway took ``nn``'s
+  validation MAE x from 0.235 (residual/l1, the last frame's MLP) to 0.137 and the LSTM's from
+  0.178 to 0.144: without it, every torch fit overfitted the 24 training segments before it
+  matched a linear extrapolation of the lagged accelerations.
 
 ``TrainingConfig.target`` / ``loss`` name one, or ``search``: ``candidates`` is then every
 combination the model can fit, each fitted on the training split and early-stopped on
@@ -31,7 +31,7 @@ registry's meta (``target_form``, ``loss``, ``highway``, ``form_search``).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import astuple, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -39,12 +39,12 @@ import torch
 from training.baselines import LOSSES, STACKED_LOSSES
 from training.config import TrainingConfig
 from training.data import Tensors
+from training.models import has_highway
 from training.specs import ModelSpec
 from training.trivial import persistence
 
 SEARCH = "search"
 TARGETS = ("absolute", "residual")
-HIGHWAY_BASES = ("nn", "lstm_12", "lstm_front", "lstm_all")
 
 
 @dataclass(frozen=True)
@@ -65,9 +65,10 @@ PAPER = Form("absolute", "mse")
 
 
 def with_highway(spec: ModelSpec, target: str, loss: str) -> Form:
-    """The form ``(target, loss)`` of ``spec``: with a highway for ``HIGHWAY_BASES`` unless it
-    is the paper's form."""
-    return Form(target, loss, spec.base in HIGHWAY_BASES and (target, loss) != astuple(PAPER)[:2])
+    """The form ``(target, loss)`` of ``spec``: with a highway when its model can carry one
+    (``has_highway``), unless it is the paper's form."""
+    paper = (target, loss) == (PAPER.target, PAPER.loss)
+    return Form(target, loss, has_highway(spec.base) and not paper)
 
 
 def losses_for(spec: ModelSpec) -> tuple[str, ...]:

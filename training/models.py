@@ -422,6 +422,12 @@ MODELS: dict[str, tuple[type[nn.Module], dict[str, Any]]] = {
 }
 
 
+def has_highway(name: str) -> bool:
+    """Whether model ``name`` can carry a ``Highway`` (its class takes ``highway``); False for
+    a name that is not a torch model."""
+    return name in MODELS and "highway" in inspect.signature(MODELS[name][0]).parameters
+
+
 def build_model(name: str, **arch_args: Any) -> nn.Module:
     """Build model ``name`` (a key of ``MODELS``) with ``arch_args`` overriding its defaults.
 
