@@ -47,7 +47,9 @@ _DEFAULTS: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {
         {"n_estimators": 40, "max_depth": 3, "learning_rate": 0.3},
     ),
     "lightgbm": (
-        {"n_estimators": 1000, "learning_rate": 0.05, "num_leaves": 31, "subsample": 0.8,
+        # Learning rate 0.1: on the 204-segment world's validation, MAE x 0.1863 against 0.05's
+        # 0.1860 in 56 % of the time (early stopping halves the trees).
+        {"n_estimators": 1000, "learning_rate": 0.1, "num_leaves": 31, "subsample": 0.8,
          "subsample_freq": 1, "colsample_bytree": 0.8},
         {"n_estimators": 40, "learning_rate": 0.3, "num_leaves": 15},
     ),

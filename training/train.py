@@ -41,6 +41,17 @@ LOSSES = {
 }
 
 
+SCHEDULES = ("constant", "cosine")
+
+
+def learning_rate(cfg: FitConfig, epoch: int) -> float:
+    """The learning rate of ``epoch`` (0-based) under ``cfg.schedule``."""
+    if cfg.schedule == "constant" or cfg.epochs == 1:
+        return cfg.lr
+    floor = cfg.lr / 100
+    return floor + (cfg.lr - floor) * 0.5 * (1 + math.cos(math.pi * epoch / (cfg.epochs - 1)))
+
+
 class TrainingDiverged(RuntimeError):
     """A training or validation loss became NaN or infinite."""
 
@@ -58,10 +69,15 @@ class FitConfig:
     seed: int = 0
     max_batches: int | None = None  # per epoch; None: all (the benchmark caps no-cache runs)
     loss: str = "mse"  # one of LOSSES, on standardised targets
+    # "constant" (the paper's Adam), or "cosine": the learning rate falls from ``lr`` to
+    # ``lr`` / 100 along a half cosine over ``epochs``.
+    schedule: str = "constant"
 
     def __post_init__(self) -> None:
         if self.loss not in LOSSES:
             raise ValueError(f"unknown loss {self.loss!r}; one of {', '.join(LOSSES)}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"unknown schedule {self.schedule!r}; one of {', '.join(SCHEDULES)}")
 
     @classmethod
     def quick(cls, **kw) -> FitConfig:
@@ -152,6 +168,8 @@ def fit(
     start = time.perf_counter()
     for epoch in range(cfg.epochs):
         t0 = time.perf_counter()
+        for group in opt.param_groups:
+            group["lr"] = learning_rate(cfg, epoch)
         model.train()
         perm = torch.randperm(n, generator=g)
         total, seen = 0.0, 0

@@ -190,3 +190,37 @@ def test_a_diverging_fit_stops_and_registers_nothing(trained):
     session, _ = trained
     with pytest.raises(TrainingDiverged, match="training loss is nan at epoch 1"):
         fit(NaNModel(), session.tensors()[0], FitConfig.quick())
+
+
+def test_the_cosine_schedule_falls_from_lr_to_a_hundredth():
+    from training.train import FitConfig, learning_rate
+
+    cfg = FitConfig(epochs=30, lr=1e-3, schedule="cosine")
+    rates = [learning_rate(cfg, e) for e in range(cfg.epochs)]
+    assert rates[0] == pytest.approx(1e-3) and rates[-1] == pytest.approx(1e-5)
+    assert all(a > b for a, b in zip(rates, rates[1:], strict=False))
+    assert learning_rate(FitConfig(lr=1e-3), 17) == 1e-3  # constant: the paper's Adam
+    with pytest.raises(ValueError, match="unknown schedule 'step'"):
+        FitConfig(schedule="step")
+
+
+def test_the_lstms_train_a_cosine_schedule_unless_told_otherwise():
+    from training.config import TrainingConfig
+    from training.trainers import LSTM_EPOCHS, fit_defaults
+
+    full = TrainingConfig()
+    assert fit_defaults("lstm_12", full) == {"schedule": "cosine", "epochs": LSTM_EPOCHS}
+    assert fit_defaults("lstm_front", TrainingConfig(epochs=7)) == {"schedule": "cosine"}
+    assert fit_defaults("nn", full) == {}
+    assert fit_defaults("lstm_12", TrainingConfig(quick=True)) == {}
+
+
+def test_a_cosine_fit_records_its_schedule(tiny_store, tmp_path):
+    """The schedule reaches the fit: a 2-epoch LSTM fit outside quick mode records it."""
+    from training.config import TrainingConfig
+
+    cfg = TrainingConfig(store=tiny_store, models_dir=str(tmp_path / "models"), threads=1,
+                         epochs=2, target="absolute", loss="l1")  # fmt: skip
+    entry = TrainingSession(cfg).train_all(("lstm_12",))[0]
+    fit = entry.meta()["train_config"]
+    assert (fit["schedule"], fit["epochs"], fit["loss"]) == ("cosine", 2, "l1")
