@@ -55,20 +55,27 @@ train: etl
 
 # The documented larger world of docs/EXPERIMENTS.md (204 segments, 102 for training, numbers
 # only): synthesised and ETL'd once, then every numeric model trained choosing its form and
-# settings on validation, and reported (about 25 minutes on 2 cores; the README's results table).
+# settings on validation, and reported (the README's results table). Two trainers run side by
+# side on one thread each (the machine has 2 cores): lstm_12, whose search is the longest, and
+# the other models; the dataset is built first so that they share it.
 LARGE ?= $(DATA)/large
 LARGE_SYNTH_ARGS ?= --tars 17 --segments-per-tar 6 --frames 199 --seed 2204 --cameras FRONT \
 	--image-width 160
-LARGE_MODELS ?= persist,zero,idm,lightgbm,nn,lstm_12,stacked
+LARGE_MODELS_1 ?= lstm_12
+LARGE_MODELS_2 ?= persist,zero,idm,lightgbm,nn,stacked
 $(LARGE)/synthetic/.done: | $(STAMP)
-	$(BIN)/drivecast synth --out $(LARGE)/synthetic $(LARGE_SYNTH_ARGS)
+	$(BIN)/drivecast synth --out $(LARGE)/synthetic $(LARGE_SYNTH_ARGS) --workers 2
 	@touch $@
 
 train-large: $(LARGE)/synthetic/.done
 	$(BIN)/drivecast etl --input '$(LARGE)/synthetic/*.tar' --store $(LARGE)/store --cameras none \
 		--no-previews
-	$(BIN)/drivecast train --store $(LARGE)/store --models $(LARGE)/models --model $(LARGE_MODELS) \
-		--threads 1 $(TRAIN_ARGS)
+	$(BIN)/drivecast dataset build --store $(LARGE)/store
+	$(BIN)/drivecast train --store $(LARGE)/store --models $(LARGE)/models \
+		--model $(LARGE_MODELS_1) --threads 1 $(TRAIN_ARGS) & first=$$!; \
+	$(BIN)/drivecast train --store $(LARGE)/store --models $(LARGE)/models \
+		--model $(LARGE_MODELS_2) --threads 1 $(TRAIN_ARGS); rc=$$?; \
+	wait $$first && exit $$rc
 	$(BIN)/drivecast report --store $(LARGE)/store --models $(LARGE)/models --out $(LARGE)/reports
 
 # One retraining cycle (docs/retraining.md) on the store `make etl` builds, with that ETL's

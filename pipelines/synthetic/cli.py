@@ -36,6 +36,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="render all five cameras or only FRONT (default all)",
     )
     parser.add_argument(
+        "--workers",
+        type=positive_int,
+        default=1,
+        help="processes writing tars side by side; the same files either way (default 1)",
+    )
+    parser.add_argument(
         "--format",
         choices=FORMATS,
         default="v1",
@@ -63,6 +69,10 @@ def run(args: argparse.Namespace) -> int:
     module, function, layout = FORMATS[fmt]
     write_world = getattr(importlib.import_module(module), function)
 
+    if fmt == "v2" and args.workers > 1:
+        raise UsageError("--workers applies to --format v1 and womd (v2 is written in one process)")
+    workers = {} if fmt == "v2" else {"workers": args.workers}
+
     def progress(line: str) -> None:
         print(f"synth: {line}", file=sys.stderr, flush=True)
 
@@ -77,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
             cameras=args.cameras,
             progress=progress,
             **layout,
+            **workers,
         )
     except OSError as exc:  # an unwritable --out: one line, not a traceback
         where = exc.filename or args.out

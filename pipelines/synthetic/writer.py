@@ -15,7 +15,9 @@ import json
 import os
 import tarfile
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -145,6 +147,7 @@ def write_world(
     progress: Callable[[str], None] | None = None,
     splits: tuple[str, ...] = SPLITS,
     layout: str = "v1",
+    workers: int = 1,
 ) -> list[Path]:
     """Write ``tars`` tars per split of ``segments_per_tar`` segments of ``frames`` frames.
 
@@ -155,7 +158,8 @@ def write_world(
     either way, since every segment is seeded by its own (seed, split, tar, index).
     ``layout="womd"`` writes each tar's segments as one motion dataset shard of Scenario
     records instead (``training.tfrecord-00000-of-00001``; pipelines/synthetic/womd.py), with
-    the same drives and truth sidecars; no image is rendered.
+    the same drives and truth sidecars; no image is rendered. ``workers`` > 1 writes tars in
+    that many processes (spawned; ``render`` must then pickle), with the same bytes and paths.
     """
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
@@ -183,50 +187,100 @@ def write_world(
         ),
         sort_keys=True,
     )
+    jobs = [
+        _TarJob(out, split, t, tars, segments_per_tar, frames, seed, rig, render, layout, config)
+        for split in (s for s in SPLITS if s in splits)
+        for t in range(tars)
+    ]
+    total, done = len(jobs) * segments_per_tar, 0
     tar_paths, truth_paths = [], []
     seen: set[str] = set()
-    total = len(splits) * tars * segments_per_tar
-    done = 0
-    for split in (s for s in SPLITS if s in splits):
-        for t in range(tars):
-            womd = layout == "womd"
-            name = shard_name(split, t, tars) if womd else f"{split}_{t:04d}.tar"
-            tar_path = out / name
-            partial = tar_path.with_name(tar_path.name + ".partial")
-            with contextlib.ExitStack() as stack:
-                if womd:
-                    shard = TFRecordWriter(stack.enter_context(open(partial, "wb")))
-                else:
-                    tar = stack.enter_context(
-                        tarfile.open(partial, "w", format=tarfile.USTAR_FORMAT)
-                    )
-                for i in range(segments_per_tar):
-                    sim_seed, label_seed = segment_seed(seed, split, t, i).spawn(2)
-                    segment = simulate_segment(sim_seed, frames)
-                    if segment.context_name in seen:
-                        raise RuntimeError(f"context name drawn twice: {segment.context_name}")
-                    seen.add(segment.context_name)
-                    rng = np.random.default_rng(label_seed)
-                    if womd:
-                        drive = segment_frames(segment, rig, no_images, rng)
-                        shard.write(scenario_from_frames(drive).SerializeToString())
-                    else:
-                        _add_segment(tar, out, segment, rig, render, rng)
-                    truth_path = out / TRUTH_DIR / f"{segment.context_name}.parquet"
-                    table = truth_table(segment, split).replace_schema_metadata(
-                        {"drivecast.synth.config": config}
-                    )
-                    pq.write_table(table, truth_path)
-                    truth_paths.append(truth_path)
-                    done += 1
-                    if progress is not None:
-                        progress(
-                            f"segment {done}/{total}: {tar_path.name} {segment.context_name} "
-                            f"({frames} frames, {segment.truth.scenario}, {segment.time_of_day})"
-                        )
-            os.replace(partial, tar_path)
-            tar_paths.append(tar_path)
+
+    def emit(line: str) -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(f"segment {done}/{total}: {line}")
+
+    def finished(tar_path: Path, truths: list[Path], lines: list[str]) -> None:
+        for path in truths:
+            if path.stem in seen:
+                raise RuntimeError(f"context name drawn twice: {path.stem}")
+            seen.add(path.stem)
+        tar_paths.append(tar_path)
+        truth_paths.extend(truths)
+        for line in lines:
+            emit(line)
+
+    if workers <= 1 or len(jobs) == 1:
+        for job in jobs:  # each segment's progress line as it is written
+            finished(*_write_tar(job, emit))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        ctx = multiprocessing.get_context("spawn")  # no forked copy of a parent's threads
+        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx) as pool:
+            for result in pool.map(_write_tar, jobs):  # in order: the same list as one process
+                finished(*result)
     return tar_paths + truth_paths
+
+
+@dataclass(frozen=True)
+class _TarJob:
+    """One tar (or motion shard) of the world: what a worker process needs to write it."""
+
+    out: Path
+    split: str
+    index: int
+    tars: int
+    segments_per_tar: int
+    frames: int
+    seed: int
+    rig: Any
+    render: RenderFn | None
+    layout: str
+    config: str
+
+
+def _write_tar(job: _TarJob, live: Callable[[str], None] | None = None):
+    """Write ``job``'s tar under a temporary name, renamed when complete, and its segments'
+    truth sidecars; returns ``(tar path, truth paths, one progress line per segment)``, the
+    lines also given to ``live`` as each segment is written (then not returned)."""
+    womd = job.layout == "womd"
+    tar_path = job.out / (
+        shard_name(job.split, job.index, job.tars) if womd else f"{job.split}_{job.index:04d}.tar"
+    )
+    partial = tar_path.with_name(tar_path.name + ".partial")
+    truths, lines = [], []
+    with contextlib.ExitStack() as stack:
+        if womd:
+            shard = TFRecordWriter(stack.enter_context(open(partial, "wb")))
+        else:
+            tar = stack.enter_context(tarfile.open(partial, "w", format=tarfile.USTAR_FORMAT))
+        for i in range(job.segments_per_tar):
+            sim_seed, label_seed = segment_seed(job.seed, job.split, job.index, i).spawn(2)
+            segment = simulate_segment(sim_seed, job.frames)
+            rng = np.random.default_rng(label_seed)
+            if womd:
+                drive = segment_frames(segment, job.rig, no_images, rng)
+                shard.write(scenario_from_frames(drive).SerializeToString())
+            else:
+                _add_segment(tar, job.out, segment, job.rig, job.render, rng)
+            truth_path = job.out / TRUTH_DIR / f"{segment.context_name}.parquet"
+            table = truth_table(segment, job.split).replace_schema_metadata(
+                {"drivecast.synth.config": job.config}
+            )
+            pq.write_table(table, truth_path)
+            truths.append(truth_path)
+            line = (f"{tar_path.name} {segment.context_name} ({job.frames} frames, "
+                    f"{segment.truth.scenario}, {segment.time_of_day})")  # fmt: skip
+            if live is not None:
+                live(line)
+            else:
+                lines.append(line)
+    os.replace(partial, tar_path)
+    return tar_path, truths, lines
 
 
 def _add_segment(

@@ -274,3 +274,19 @@ def test_one_split_only_writes_the_same_bytes_as_the_whole_world(tmp_path: Path)
     assert len(whole) == 6
     with pytest.raises(ValueError, match="splits"):
         write_world(tmp_path / "x", splits=("testing",), **kwargs)
+
+
+def test_worker_processes_write_the_same_world(tmp_path: Path) -> None:
+    """--workers 2 writes the same files, byte for byte, in the same order as one process, and
+    still reports one progress line per segment."""
+    kwargs = dict(tars=2, segments_per_tar=2, frames=3, seed=5, image_width=64, cameras="FRONT",
+                  render=flat_render)  # fmt: skip
+    lines: list[str] = []
+    one = write_world(tmp_path / "a", **kwargs)
+    two = write_world(tmp_path / "b", workers=2, progress=lines.append, **kwargs)
+    assert [p.relative_to(tmp_path / "b") for p in two] == [
+        p.relative_to(tmp_path / "a") for p in one
+    ]
+    for p, q in zip(one, two, strict=True):
+        assert p.read_bytes() == q.read_bytes(), p.name
+    assert [line.split(":")[0] for line in lines] == [f"segment {i}/8" for i in range(1, 9)]
