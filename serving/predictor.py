@@ -53,13 +53,26 @@ class Column:
 def smooth(series: np.ndarray, recipe: Recipe) -> np.ndarray:
     """``series`` (N, L, F) raw → (N, past, F) float32: the recipe's input smoothing over the
     L frames (axis 1), then the last ``past`` frames."""
+    return _smoothed(series, recipe).astype(np.float32)
+
+
+def smoothing_weights(length: int, recipe: Recipe) -> np.ndarray:
+    """``smooth`` of ``length`` frames as a matrix ``(past, length)`` float64: ``smooth(series)
+    == weights @ series`` (to rounding) for any ``series`` (N, length, F), numpy or torch.
+    A moving average is linear along time, so its weights are the smoothing of the identity:
+    computed by ``smooth``'s own code, not a second copy of the rule (closed-loop fine-tuning
+    smooths torch tensors with it, simulation/finetune.py)."""
+    return _smoothed(np.eye(length)[None], recipe)[0]  # row p: the frames' weights in frame p
+
+
+def _smoothed(series: np.ndarray, recipe: Recipe) -> np.ndarray:
     s = recipe.smoothing
     by_time = np.moveaxis(np.asarray(series, np.float64), 1, 0)  # (L, N, F)
     if s.kind == "trailing":
         out = trailing_moving_average(by_time, s.window)
     else:
         out = centred_moving_average(by_time, s.window)
-    return np.moveaxis(out[-recipe.past :], 0, 1).astype(np.float32)  # (N, past, F)
+    return np.moveaxis(out[-recipe.past :], 0, 1)  # (N, past, F) float64
 
 
 @dataclass

@@ -15,6 +15,12 @@ carries its recent history: ``policy.history`` frames (the recipe's 10 observed 
    (speed never goes below 0): the result is the acceleration actually applied, with the
    speed it reaches. A non-finite prediction stays NaN there (the caller's failure).
 
+``policy.step_tensor(window, speed, dt)`` is the same step on torch tensors, differentiable
+(closed-loop fine-tuning backpropagates through it, simulation/finetune.py): the smoothing as
+``serving.predictor.smoothing_weights`` (the same smoothing's code, as a matrix), training's
+``Predictor.differentiable`` (the same normalisers, model and persistence), and the same
+``applied`` rule (4.), which takes numpy arrays and torch tensors alike.
+
 ``policy.window(columns)`` builds the raw ``(N, L, F)`` window in the model's input order from
 per-vehicle column histories, each input not given taken from ``fill``; ``STRAIGHT_ROAD`` is
 the fill for a car on a straight single-lane road behind one front car (docs/simulation.md).
@@ -72,6 +78,16 @@ class Action:
         return ~np.isfinite(self.accel_mps2)
 
 
+def applied(pred, speed_mps, dt_s, bounds: tuple[float, float] = ACCEL_BOUNDS_MPS2):
+    """``(accel applied, speed after dt)`` of the predicted acceleration ``pred`` (m/s²) of
+    vehicles at ``speed_mps`` over ``dt_s``: clipped to ``bounds``, and no harder than stops
+    the car (speed never below 0), so the acceleration is the speed change actually made; NaN
+    stays NaN. Numpy arrays or torch tensors alike (autograd follows the tensors)."""
+    lo, hi = bounds
+    v_new = (speed_mps + pred.clip(lo, hi) * dt_s).clip(min=0.0)
+    return (v_new - speed_mps) / dt_s, v_new
+
+
 class Policy:
     """A registered model (a serving ``Predictor``) as a longitudinal controller (module
     docstring). ValueError for a model that does not predict ``accel_long_mps2``."""
@@ -85,6 +101,7 @@ class Policy:
         self.model = model
         self.bounds = bounds
         self._target = list(model.targets).index(TARGET)
+        self._weights = None  # step_tensor's smoothing matrix (torch), made on its first call
 
     @property
     def label(self) -> str:
@@ -124,6 +141,22 @@ class Policy:
 
         xs = smooth(window[:, -self.history :], self.model.recipe)  # (N, past, F) float32
         pred = self.model.forward(xs)[:, 0, self._target].astype(np.float64)  # (N,) m/s^2
-        lo, hi = self.bounds
-        v_new = np.maximum(speed_mps + np.clip(pred, lo, hi) * dt_s, 0.0)  # NaN stays NaN
-        return Action((v_new - speed_mps) / dt_s, v_new, xs)
+        accel, v_new = applied(pred, np.asarray(speed_mps, np.float64), dt_s, self.bounds)
+        return Action(accel, v_new, xs)
+
+    def step_tensor(self, window, speed_mps, dt_s):
+        """``step`` on torch tensors, differentiable (module docstring): ``window`` ``(N, L,
+        F)`` float64 raw in ``inputs`` order, ``speed_mps`` ``(N,)`` float64, ``dt_s`` ``(N,)``
+        → ``(accel applied, speed after dt)``, ``(N,)`` float64 tensors each. ValueError for a
+        model without a differentiable forward (training/predictor.py says which)."""
+        import torch
+
+        from serving.predictor import smoothing_weights
+
+        w = window[:, -self.history :]
+        n = w.shape[1]
+        if self._weights is None or self._weights.shape[1] != n:
+            self._weights = torch.from_numpy(smoothing_weights(n, self.model.recipe))
+        xs = (self._weights.to(w.dtype) @ w).float()  # (N, past, F), as smooth's float32
+        pred = self.model.trained.differentiable(xs)[:, 0, self._target].double()
+        return applied(pred, speed_mps, dt_s, self.bounds)

@@ -21,6 +21,9 @@ one batched forward (``serving.predictor.Predictor.forward``, the server's own).
   ``front_rel_speed_long_mps`` (the front car's logged speed minus the simulated one). Every
   other input (lateral speed and acceleration, yaw rate, curvature, the front car's lateral
   offset, speeds and acceleration, the traffic count) is the log's at the same step.
+- ``moved`` is that step's rule (the trapezoid, the path gap, the relative speed) and
+  ``SIMULATED`` the columns it changes, on numpy arrays or torch tensors alike: closed-loop
+  fine-tuning (simulation/finetune.py) rolls the same rule out differentiably.
 - An event ends at its last frame, at a collision (the bumper-to-bumper gap ``gap - ego
   front`` reaches 0: the step is kept and the follower stops there), or when the model
   returns a non-finite acceleration (a failure: the steps before it are kept).
@@ -39,6 +42,19 @@ from simulation.policy import ACCEL, ACCEL_BOUNDS_MPS2, GAP, REL_SPEED, SPEED, P
 LEAD_SPEED = "front_speed_long_mps"
 # Columns the replay reads from the log besides the model's inputs.
 LOGGED_COLUMNS = (SPEED, ACCEL, GAP, LEAD_SPEED)
+# The inputs the follower's motion changes: own speed, own acceleration, gap, relative speed.
+SIMULATED = (SPEED, ACCEL, GAP, REL_SPEED)
+
+
+def moved(position_m, speed_mps, new_speed_mps, dt_s, logged_gap_m, logged_position_m,
+          lead_speed_mps):  # fmt: skip
+    """The follower's next ``(position, gap, relative speed)`` once it goes from
+    ``speed_mps`` to ``new_speed_mps`` over ``dt_s`` (module docstring): the trapezoid along
+    its path, the leader where the log has it (``logged_gap_m + logged_position_m`` at the new
+    frame; the path gap from the vehicle-frame origin, as ``front_gap_m``) and the front car's
+    logged speed minus the new one. Numpy arrays or torch tensors alike."""
+    position = position_m + (speed_mps + new_speed_mps) / 2 * dt_s
+    return position, logged_gap_m + logged_position_m - position, lead_speed_mps - new_speed_mps
 
 
 @dataclass(frozen=True)
@@ -133,7 +149,7 @@ def replay(
     x = np.zeros((e_count, width, len(names)))  # (E, L, F) raw inputs, simulated in place
     for i, d in enumerate(events):
         x[i, : d.n] = np.stack([d.columns[c] for c in names], axis=1)
-    col = {c: names.index(c) for c in (SPEED, ACCEL, GAP, REL_SPEED) if c in names}
+    col = {c: names.index(c) for c in SIMULATED if c in names}
     dt = padded(lambda d: d.dt_s)
     pos_log = padded(EventData.logged_position_m)
     v_log, a_log = padded(lambda d: d.columns[SPEED]), padded(lambda d: d.columns[ACCEL])
@@ -158,11 +174,13 @@ def replay(
         steps += idx.size
         step_dt = dt[idx, k + 1]
         a[idx, k + 1] = act.accel_mps2[~bad]
-        pos[idx, k + 1] = pos[idx, k] + (v[idx, k] + v_new) / 2 * step_dt
+        pos[idx, k + 1], gap[idx, k + 1], rel = moved(
+            pos[idx, k], v[idx, k], v_new, step_dt, gap_log[idx, k + 1], pos_log[idx, k + 1],
+            lead[idx, k + 1],
+        )  # fmt: skip
         v[idx, k + 1] = v_new
-        gap[idx, k + 1] = gap_log[idx, k + 1] + pos_log[idx, k + 1] - pos[idx, k + 1]
-        for name, values in ((SPEED, v_new), (ACCEL, a[idx, k + 1]), (GAP, gap[idx, k + 1]),
-                             (REL_SPEED, lead[idx, k + 1] - v_new)):  # fmt: skip
+        for name, values in zip(SIMULATED, (v_new, a[idx, k + 1], gap[idx, k + 1], rel),
+                                strict=True):  # fmt: skip
             if name in col:
                 x[idx, k + 1, col[name]] = values
         end[idx] = k + 1

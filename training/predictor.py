@@ -19,7 +19,9 @@ builder makes them from the store (smoothed as the recipe says, unnormalised):
 and returns (B, P, K) float32 accelerations in m/s^2 (``target_names``, P = ``future``). A
 model whose checkpoint says ``target_form: residual`` (training/forms.py) predicts the change
 over persistence; the Predictor adds persistence back, so every caller gets m/s^2.
-``predict_split(tensors, split)`` is the same computation over a built dataset's split.
+``predict_split(tensors, split)`` is the same computation over a built dataset's split, and
+``differentiable(x_raw)`` the same again on a torch tensor, with autograd (torch models that
+read ``x`` only): what closed-loop fine-tuning backpropagates through (simulation/finetune.py).
 """
 
 from __future__ import annotations
@@ -165,20 +167,35 @@ class Predictor:
             parts.append(self._forward(t.batch(split, idx, self.inputs)))
         return self._add_base(np.concatenate(parts), s.x_raw)
 
-    def _add_base(self, out: np.ndarray, x_raw: np.ndarray) -> np.ndarray:
-        """The model's output (B, P, K) in m/s^2: persistence added back to a residual."""
+    def differentiable(self, x_raw: torch.Tensor) -> torch.Tensor:
+        """``predict`` on a torch tensor, with autograd: ``x_raw`` (B, T, F) float32 raw
+        windows → (B, P, K) float32 m/s^2, the same normalisers, model and persistence as
+        ``predict``. ValueError for a model that is not torch or reads more than ``x``."""
+        if self.kind != "torch" or self.inputs != ("x",):
+            raise ValueError(
+                f"{self.name}:{self.version} is a {self.kind} model reading {list(self.inputs)}: "
+                "only a torch model that reads x alone has a differentiable forward"
+            )
+        return self._add_base(self._model_out({"x": self.x_norm.transform(x_raw)}), x_raw)
+
+    def _add_base(self, out, x_raw):
+        """The model's output (B, P, K) in m/s^2: persistence added back to a residual (numpy
+        arrays give float32; torch tensors stay tensors)."""
         if self.target_form == "absolute":
             return out
         if self.target_form != "residual":
             raise ValueError(f"{self.name}: unknown target_form {self.target_form!r}")
-        base = persistence(self.feature_names, self.target_names, self.future, x_raw)
-        return (out + base).astype(np.float32)
+        total = out + persistence(self.feature_names, self.target_names, self.future, x_raw)
+        return total.astype(np.float32) if isinstance(total, np.ndarray) else total
+
+    def _model_out(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The torch model's output (B, P, K) in m/s^2 (its y normaliser inverted)."""
+        return self.y_norm.inverse_transform(self.model(**{k: batch[k] for k in self.inputs}))
 
     def _forward(self, batch: dict[str, torch.Tensor]) -> np.ndarray:
         self.model.eval()
         with torch.no_grad():
-            out = self.model(**{k: batch[k] for k in self.inputs})  # (B, P, K) standardised
-        return self.y_norm.inverse_transform(out).numpy()
+            return self._model_out(batch).numpy()
 
 
 def load(entry) -> Predictor:

@@ -365,16 +365,22 @@ def dataset_for(
 
 
 def evaluate_entry(
-    entry: Entry, store: str, dataset_id: str | None = None, datasets_dir: str | None = None
+    entry: Entry,
+    store: str,
+    dataset_id: str | None = None,
+    datasets_dir: str | None = None,
+    write_store: bool = True,
 ) -> Evaluation:
     """Evaluate a registered version from its checkpoint alone (plus the store, for embeddings
     and images) on the test split of ``dataset_id`` (default: its own dataset); the evaluation
-    is saved in the registry entry and written to the store's ``predictions`` table."""
+    is saved in the registry entry and (unless ``write_store`` is False) written to the store's
+    ``predictions`` table."""
     predictor = load(entry)
     ds = dataset_for(entry, store, dataset_id, datasets_dir)
     ev = test_evaluation(predictor, predictor_tensors(predictor, ds, store))
     ev.save(entry.evaluation_dir(ds.dataset_id))
-    write_predictions(store, ev)
+    if write_store:
+        write_predictions(store, ev)
     return ev
 
 

@@ -8,6 +8,9 @@
 
 Both read the raw (unnormalised) window ``x_raw`` (B, T, F) and return (B, P, K) float32 in
 m/s^2; ``fit`` only checks and records shapes. ``arch`` rebuilds a fitted one (checkpoint.py).
+``persistence`` (what a residual model's output is added to) takes a numpy array or a torch
+tensor alike, so the differentiable forward of closed-loop fine-tuning (simulation/finetune.py)
+adds back the same persistence as every prediction.
 """
 
 from __future__ import annotations
@@ -68,17 +71,24 @@ class TrivialBaseline:
         b, k = len(x_raw), len(self.target_index)
         if self.name == "zero":
             return np.zeros((b, self.n_pred, k), np.float32)
-        last = x_raw[:, -1, self.target_index].astype(np.float32)  # (B, K)
-        return np.repeat(last[:, None, :], self.n_pred, axis=1)  # (B, P, K)
+        return self.held(x_raw).astype(np.float32)
+
+    def held(self, x_raw):
+        """Each target's last observed value held for the P frames: ``x_raw`` (B, T, F), a
+        numpy array or a torch tensor (autograd follows) → (B, P, K) of the same kind and
+        dtype (pure indexing, which both understand alike)."""
+        return x_raw[:, [-1] * self.n_pred][..., self.target_index]
 
     @classmethod
     def from_arch(cls, arch: dict[str, Any]) -> TrivialBaseline:
         return cls(arch["name"], arch["n_pred"], arch["target_index"])
 
 
-def persistence(
-    feature_names: Sequence[str], target_names: Sequence[str], n_pred: int, x_raw: np.ndarray
-) -> np.ndarray:
-    """``persist``'s prediction (B, P, K) float32, m/s^2, of raw windows ``x_raw`` (B, T, F):
-    what a residual model's output is added to (training/forms.py)."""
-    return TrivialBaseline.for_recipe("persist", feature_names, target_names, n_pred).predict(x_raw)
+def persistence(feature_names: Sequence[str], target_names: Sequence[str], n_pred: int, x_raw):
+    """``persist``'s prediction (B, P, K), m/s^2, of raw windows ``x_raw`` (B, T, F): what a
+    residual model's output is added to (training/forms.py). A numpy array gives float32 (as
+    ``persist`` predicts); a torch tensor gives a tensor of its dtype, differentiable."""
+    base = TrivialBaseline.for_recipe("persist", feature_names, target_names, n_pred)
+    if isinstance(x_raw, np.ndarray):
+        return base.predict(x_raw)
+    return base.held(x_raw)
