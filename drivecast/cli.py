@@ -44,6 +44,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("serving.cli", "serve the registry's models over HTTP (KServe-style API)"),
     "simulate": ("simulation.cli", "closed-loop replays: a model drives behind logged leaders"),
     "sumo": ("simulation.sumo_cli", "a model drives vehicles inside SUMO (the sumo extra)"),
+    "finetune": (
+        "simulation.finetune_cli",
+        "closed-loop fine-tuning: a torch model trained through the replay",
+    ),
 }
 # Verbs that neither log nor call anything that does: logging is not configured for them, so the
 # ``logging`` package (~15 ms of imports) is never loaded (``inspect``'s start-up, issue 9).

@@ -35,6 +35,8 @@ def run(argv, capsys):
         ("etl", ["etl", "--input", "{missing}/*.tar", "--store", "{missing}"]),
         ("simulate", ["simulate", "--model", "idm", "--store", "{missing}"]),
         ("simulate", ["simulate", "--model", "idm", "--store", ".", "--models", "{missing}"]),
+        ("finetune", ["finetune", "--model", "lstm_12", "--store", "{missing}"]),
+        ("finetune", ["finetune", "--model", "lstm_12", "--store", ".", "--models", "{missing}"]),
     ],
 )
 def test_a_users_mistake_is_one_line_in_the_one_form_and_exit_2(verb, argv, tmp_path, capsys):
@@ -59,6 +61,7 @@ def test_a_users_mistake_is_one_line_in_the_one_form_and_exit_2(verb, argv, tmp_
         ("runs", ["runs", "list", "--last", "0"]),  # item 9: showed every run
         ("runs", ["runs", "list", "--last", "-1"]),  # item 9: showed all but the oldest
         ("runs", ["runs", "list", "--last", "x"]),
+        ("finetune", ["finetune", "--model", "lstm_12", "--epochs", "0"]),
     ],
 )
 def test_a_bad_number_is_one_line_of_one_wording_and_exit_2(verb, argv, capsys):
@@ -129,6 +132,7 @@ REGISTRY_VERBS = [
     ["retrain", "--input", "x/*.tar"],
     ["simulate", "--model", "persist"],
     ["sumo", "--model", "persist"],
+    ["finetune", "--model", "lstm_12"],
 ]
 
 

@@ -249,9 +249,10 @@ def test_a_cycle_reuses_and_commits_across_names_of_the_store(place, monkeypatch
 
 REGISTRY_VERBS = {"train": [], "evaluate": [], "report": [], "models": ["list"],
                   "serve": [], "visualize": [], "retrain": [], "schedule": [],
-                  "simulate": [], "sumo": []}  # fmt: skip
+                  "simulate": [], "sumo": [], "finetune": []}  # fmt: skip
 # What a verb needs besides the flag under test to parse at all.
-REQUIRED = {"visualize": ["--segment", "s"], "simulate": ["--model", "m"], "sumo": ["--model", "m"]}
+REQUIRED = {"visualize": ["--segment", "s"], "simulate": ["--model", "m"],
+            "sumo": ["--model", "m"], "finetune": ["--model", "m"]}  # fmt: skip
 
 
 def _registry_flag(parser: argparse.ArgumentParser, path: list[str]) -> argparse.Action:
@@ -278,7 +279,8 @@ def test_every_verb_that_names_the_registry_takes_models():
 
 
 DATASETS_VERBS = {"dataset": [["build"], ["list"]], "train": [[]], "evaluate": [[]],
-                  "retrain": [[]], "schedule": [[]], "simulate": [[]]}  # fmt: skip
+                  "retrain": [[]], "schedule": [[]], "simulate": [[]],
+                  "finetune": [[]]}  # fmt: skip
 
 
 def test_every_verb_that_names_the_datasets_folder_takes_datasets():
