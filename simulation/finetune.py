@@ -20,8 +20,16 @@ reproduces the numpy replay's trajectory.
 
 **Samples** (``starts``): every ``stride``-th frame ``s`` of a training event that has the
 policy's ``history`` frames up to it and ``steps`` frames after it; the follower starts there
-in its logged state (the window before it is the log's) and drives ``steps`` steps (the
-horizon). An epoch is every sample once, in shuffled batches.
+and drives ``steps`` steps (the horizon). An epoch is every sample once, in shuffled batches.
+**Perturbed starts** (``draw_offsets``, ``perturbed``): each sample of each epoch starts off
+its logged state by a fresh normal draw of speed (s.d. ``perturb_speed_mps``) and position
+(s.d. ``perturb_gap_m``), cut at two s.d.: as if it had driven that much faster all through
+its history (its speed, gap and relative speed in the window changed to match; acceleration
+and the rest as logged) and were that far ahead now, while the leader and the targets stay the
+log's, so the loss teaches it to come back to the logged gap: the drift a logged follower never
+shows. A draw whose history would drive backwards or come within ``MIN_START_GAP_M`` of the
+leader is not applied. Without it the fine-tuning overfitted the few training events and never
+beat the base on validation (docs/simulation.md).
 
 **The loss** of a batch, means over its samples and steps (``FinetuneConfig``): the Huber loss
 of the simulated gap minus the logged gap (delta ``gap_delta_m``), plus ``speed_weight`` times
@@ -31,10 +39,13 @@ closing speed)`` (capped at the log's own gap, which the model is not punished f
 a barrier as the gap approaches 0 or the time-to-collision 1.5 s. Adam, the gradient's norm
 clipped to ``grad_clip``.
 
-**Validation and the choice of epoch**: after every epoch the numpy replay itself
-(``simulation.replay.replay``, what ``drivecast simulate`` runs) drives the **validation**
-events from the frame simulate starts at; the epoch kept is the best by (collisions and
-failures, then steps under 1.5 s TTC beyond the log's own, then the pooled spacing RMSE), and
+**Validation and the choice of epoch** (``validate``): after every epoch the numpy replay
+itself (``simulation.replay.replay``, what ``drivecast simulate`` runs) drives the
+**validation** events from the frame simulate starts at, and ``stress`` drives each of them
+all through again from the ``STRESS`` starts (2 m/s faster and 5 m ahead, 3 m/s and 8 m,
+2 m/s slower and 5 m behind: the drifts the replay shows), counting the runs that collide; the
+epoch kept is the best by (replay collisions and failures, then stress collisions, then steps
+under 1.5 s TTC beyond the log's own, then the pooled spacing RMSE: ``selection_key``), and
 training stops after ``patience`` epochs without a better one. Epoch 0 is the base model, so
 the result is never worse than the base on validation by that order; the test events are never
 read here.
@@ -61,12 +72,12 @@ from simulation.replay import LEAD_SPEED, SIMULATED, EventData, moved, replay
 class FinetuneConfig:
     """The fine-tuning's settings (module docstring)."""
 
-    epochs: int = 30
-    horizon_s: float = 4.0
-    stride: int = 1
+    epochs: int = 20
+    horizon_s: float = 6.0
+    stride: int = 2
     batch_size: int = 32
     lr: float = 1e-4
-    patience: int = 8
+    patience: int = 6
     seed: int = 0
     gap_delta_m: float = 1.0
     speed_weight: float = 1.0
@@ -75,8 +86,8 @@ class FinetuneConfig:
     safe_gap_m: float = 2.0
     safe_ttc_s: float = m.TTC_THRESHOLD_S
     grad_clip: float = 1.0
-    perturb_speed_mps: float = 0.0
-    perturb_gap_m: float = 0.0
+    perturb_speed_mps: float = 3.0
+    perturb_gap_m: float = 8.0
 
 
 @dataclass(frozen=True)
@@ -217,9 +228,15 @@ def draw_offsets(
     draw = rng.standard_normal((2, len(s))).clip(-2, 2)
     dv = torch.from_numpy(draw[0] * cfg.perturb_speed_mps)
     ds = torch.from_numpy(draw[1] * cfg.perturb_gap_m)
-    gap = s.gap[:, :history] - ego_front_m - (ds[:, None] - dv[:, None] * _to_last(s, history))
-    ok = ((s.speed[:, :history] + dv[:, None]) >= 0).all(1) & (gap >= MIN_START_GAP_M).all(1)
+    ok = _possible(s, history, ego_front_m, dv, ds)
     return dv * ok, ds * ok
+
+
+def _possible(s: Starts, history: int, ego_front_m: float, dv: Tensor, ds: Tensor) -> Tensor:
+    """``(S,)`` bool: the history perturbed by ``dv``, ``ds`` (``perturbed``) never drives
+    backwards and keeps ``MIN_START_GAP_M`` to the leader."""
+    gap = s.gap[:, :history] - ego_front_m - (ds[:, None] - dv[:, None] * _to_last(s, history))
+    return ((s.speed[:, :history] + dv[:, None]) >= 0).all(1) & (gap >= MIN_START_GAP_M).all(1)
 
 
 def loss_terms(
@@ -239,10 +256,15 @@ def loss_terms(
     return {"loss": total, "gap": gap, "speed": speed, "safety": safety}
 
 
+# The stress starts of the validation: the follower (m/s, m) faster and ahead of its logged
+# state at each validation event's first simulated frame, much more so, and slower and behind.
+STRESS = ((2.0, 5.0), (3.0, 8.0), (-2.0, -5.0))
+
+
 def validate(policy: Policy, events: list[EventData], ego_front_m: float) -> dict[str, Any]:
     """The numpy replay of ``events`` from the frame ``drivecast simulate`` starts at: pooled
     spacing and speed RMSE, collisions, failures, steps under the TTC threshold (and the
-    log's over the same steps)."""
+    log's over the same steps); and ``stress``'s runs and collisions."""
     result = replay(policy.model, events, ego_front_m, start=policy.history)
     ev = [m.event_metrics(r) for r in result.rollouts]
     s = m.summarise("validation", ev, np.ones((1, len(ev))))
@@ -254,21 +276,48 @@ def validate(policy: Policy, events: list[EventData], ego_front_m: float) -> dic
         "ttc_under_steps": int(sum(e.value("ttc_under") for e in ev)),
         "log_ttc_under_steps": int(sum(e.value("log_ttc_under") for e in ev)),
         "steps": int(sum(e.value("steps") for e in ev)),
-    }
+    } | stress(policy, events, ego_front_m)
 
 
-def selection_key(v: dict[str, Any]) -> tuple[float, float, float]:
-    """The order epochs are chosen by (lower first): collisions and failures, then steps under
-    the TTC threshold beyond the log's own, then the spacing RMSE (NaN last)."""
+def stress(
+    policy: Policy, events: list[EventData], ego_front_m: float, offsets=STRESS
+) -> dict[str, Any]:
+    """Each event driven all through (from the replay's first simulated frame) from each start
+    of ``offsets`` (``(speed, position)`` off the logged state, ``rollout``) that its history
+    allows (``_possible``): ``stress_runs``, ``stress_collisions`` (runs whose bumper gap
+    reached 0) and ``stress_min_gap_m`` (the smallest bumper gap of any run)."""
+    h, runs, hits, low = policy.history, 0, 0, float("inf")
+    dv = torch.tensor([o[0] for o in offsets], dtype=torch.float64)
+    ds = torch.tensor([o[1] for o in offsets], dtype=torch.float64)
+    for d in events:
+        one = starts([d], policy.inputs, h, d.n - h)
+        s = one.take(np.zeros(len(offsets), int))
+        ok = _possible(s, h, ego_front_m, dv, ds)
+        if not ok.any():
+            continue
+        with torch.no_grad():
+            bumper = rollout(policy, s.take(np.flatnonzero(ok.numpy())), dv[ok], ds[ok]).gap
+        bumper = bumper - ego_front_m
+        runs += int(ok.sum())
+        hits += int((bumper <= 0).any(1).sum())
+        low = min(low, float(bumper.min()))
+    return {"stress_runs": runs, "stress_collisions": hits, "stress_min_gap_m": low}
+
+
+def selection_key(v: dict[str, Any]) -> tuple[float, ...]:
+    """The order epochs are chosen by (lower first): collisions and failures, then stress
+    collisions, then steps under the TTC threshold beyond the log's own, then the spacing RMSE
+    (NaN last)."""
     rmse = v["spacing_rmse_m"]
-    return (v["collisions"] + v["failures"],
+    return (v["collisions"] + v["failures"], v["stress_collisions"],
             max(0, v["ttc_under_steps"] - v["log_ttc_under_steps"]),
             rmse if np.isfinite(rmse) else float("inf"))  # fmt: skip
 
 
 SELECTION = (
-    "fewest collisions and failures, then fewest steps under 1.5 s TTC beyond the log's own, "
-    "then the lowest pooled spacing RMSE, on the validation events"
+    "on the validation events: fewest collisions and failures, then fewest collisions from "
+    "the stress starts, then fewest steps under 1.5 s TTC beyond the log's own, then the "
+    "lowest pooled spacing RMSE"
 )
 
 

@@ -196,8 +196,9 @@ def _finetune(args: argparse.Namespace) -> int:
         log.info(f"{ref} epoch {done}/{cfg.epochs}: {train}validation spacing RMSE "
                  f"{v['spacing_rmse_m']:.3f} m, speed RMSE {v['speed_rmse_mps']:.3f} m/s, "
                  f"{v['collisions']} collisions, {v['ttc_under_steps']} steps under "
-                 f"{ft.m.TTC_THRESHOLD_S:g} s TTC (log {v['log_ttc_under_steps']}); best epoch "
-                 f"{out.best_epoch}; {r['seconds']:.1f} s{eta}")  # fmt: skip
+                 f"{ft.m.TTC_THRESHOLD_S:g} s TTC (log {v['log_ttc_under_steps']}), "
+                 f"{v['stress_collisions']} of {v['stress_runs']} stress starts collided; "
+                 f"best epoch {out.best_epoch}; {r['seconds']:.1f} s{eta}")  # fmt: skip
 
     try:
         result = ft.finetune(policy, events["train"], events["val"], args.ego_front_m, cfg,
@@ -228,7 +229,9 @@ def _finetune(args: argparse.Namespace) -> int:
     print(f"{entry.ref}: fine-tuned from {ref}, epoch {result.best_epoch} of "
           f"{len(result.history) - 1} kept; validation spacing RMSE "
           f"{result.base['spacing_rmse_m']:.3f} -> {result.best['spacing_rmse_m']:.3f} m, "
-          f"collisions {result.base['collisions']} -> {result.best['collisions']} "
+          f"collisions {result.base['collisions']} -> {result.best['collisions']}, stress "
+          f"collisions {result.base['stress_collisions']} -> "
+          f"{result.best['stress_collisions']} of {result.best['stress_runs']} "
           f"({time.perf_counter() - started:.0f} s)", flush=True)  # fmt: skip
     _evaluate(entry, p.entry, args)
     return 0

@@ -174,6 +174,20 @@ def test_gradients_reach_every_layer_and_offsets_change_the_start(sim_store, tun
     assert torch.allclose(x[:, -1, gap], s.x[:, policy.history - 1, gap] - 2.0)
 
 
+def test_stress_starts_from_the_logged_state_collide_as_the_replay_does(sim_store, tuned):
+    policy, events = _policy_and_events(sim_store, tuned, "val")
+    replayed = replay(policy.model, events, EGO_FRONT_M, start=policy.history).rollouts
+    got = ft.stress(policy, events, EGO_FRONT_M, offsets=((0.0, 0.0),))
+    assert got["stress_runs"] == len(events)
+    assert got["stress_collisions"] == sum(r.collided for r in replayed)
+    low = min(r.gap_m.min() for r in replayed)  # the replay stops at a collision
+    assert got["stress_min_gap_m"] <= low + 1e-4
+    if not got["stress_collisions"]:
+        assert got["stress_min_gap_m"] == pytest.approx(low, abs=1e-4)
+    v = tuned["entry"].meta()["finetune"]["history"][0]["validation"]
+    assert v["stress_runs"] > 0 and v["stress_runs"] <= len(ft.STRESS) * len(events)
+
+
 def test_the_finetuned_version_is_simulated_served_and_shown(sim_store, tuned, tmp_path, capsys):
     models = tuned["models"]
     argv = ["simulate", "--store", sim_store, "--models", models, "--out", str(tmp_path),
