@@ -64,3 +64,24 @@ def positive_int(text: str) -> int:
 def count(text: str) -> int:
     """argparse ``type``: a whole number of 0 or more."""
     return _integer(text, 0)
+
+
+def _number(text: str, positive: bool) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 if positive else value >= 0):  # NaN fails both
+        more = "above 0" if positive else "0 or more"
+        raise argparse.ArgumentTypeError(f"must be a number {more}, not {text!r}")
+    return value
+
+
+def positive_number(text: str) -> float:
+    """argparse ``type``: a number above 0."""
+    return _number(text, True)
+
+
+def non_negative_number(text: str) -> float:
+    """argparse ``type``: a number of 0 or more."""
+    return _number(text, False)

@@ -25,7 +25,13 @@ import os
 import time
 from typing import Any
 
-from drivecast.errors import RunFailed, UsageError, positive_int
+from drivecast.errors import (
+    RunFailed,
+    UsageError,
+    non_negative_number,
+    positive_int,
+    positive_number,
+)
 from simulation.cli import DEFAULT_MODELS, DEFAULT_STORE, ego_front_flag
 from simulation.events import DEFAULT_MIN_EVENT_S, MAX_GAP_M
 from simulation.finetune import FinetuneConfig
@@ -33,26 +39,6 @@ from training.cli import bind_verb, dispatch, models_flag
 
 log = logging.getLogger("drivecast.finetune")
 _D = FinetuneConfig()
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be a number above 0, not {text!r}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"must be a number, 0 or more, not {text!r}")
-    return value
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -68,7 +54,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--dataset", default=None, metavar="ID",
         help="the dataset whose training and validation segments give the events (default: "
              "the model's own)")  # fmt: skip
-    add("--min-event-s", type=_positive, default=DEFAULT_MIN_EVENT_S, metavar="SECONDS",
+    add("--min-event-s", type=positive_number, default=DEFAULT_MIN_EVENT_S, metavar="SECONDS",
         help="shortest event: the same front car, gap under "
              f"{MAX_GAP_M:g} m (default: %(default)s)")  # fmt: skip
     ego_front_flag(parser)  # simulate's own definition
@@ -77,24 +63,26 @@ def configure(parser: argparse.ArgumentParser) -> None:
     add("--patience", type=positive_int, default=_D.patience,
         help="stop after this many epochs without a better validation (default: "
              "%(default)s)")  # fmt: skip
-    add("--horizon-s", type=_positive, default=_D.horizon_s, metavar="SECONDS",
+    add("--horizon-s", type=positive_number, default=_D.horizon_s, metavar="SECONDS",
         help="each rollout's length (default: %(default)s)")  # fmt: skip
     add("--stride", type=positive_int, default=_D.stride, metavar="FRAMES",
         help="a rollout starts every this many frames of an event "
              "(default: %(default)s)")  # fmt: skip
     add("--batch-size", type=positive_int, default=_D.batch_size,
         help="rollouts per step (default: %(default)s)")  # fmt: skip
-    add("--lr", type=_positive, default=_D.lr, help="Adam's learning rate (default: %(default)s)")
-    add("--speed-weight", type=_non_negative, default=_D.speed_weight,
+    add("--lr", type=positive_number, default=_D.lr,
+        help="Adam's learning rate (default: %(default)s)")  # fmt: skip
+    add("--speed-weight", type=non_negative_number, default=_D.speed_weight,
         help="the speed error's weight beside the gap error's 1 "
              "(default: %(default)s)")  # fmt: skip
-    add("--safety-weight", type=_non_negative, default=_D.safety_weight,
+    add("--safety-weight", type=non_negative_number, default=_D.safety_weight,
         help="the weight of the barrier as the gap approaches 0 or the TTC "
              f"{_D.safe_ttc_s:g} s (default: %(default)s)")  # fmt: skip
-    add("--perturb-speed-mps", type=_non_negative, default=_D.perturb_speed_mps, metavar="MPS",
+    add("--perturb-speed-mps", type=non_negative_number, default=_D.perturb_speed_mps,
+        metavar="MPS",
         help="standard deviation of each rollout's start speed off the log's (default: "
              "%(default)s)")  # fmt: skip
-    add("--perturb-gap-m", type=_non_negative, default=_D.perturb_gap_m, metavar="M",
+    add("--perturb-gap-m", type=non_negative_number, default=_D.perturb_gap_m, metavar="M",
         help="standard deviation of each rollout's start position off the log's (default: "
              "%(default)s)")  # fmt: skip
     add("--seed", type=int, default=_D.seed, help="seed of the sampling (default: %(default)s)")

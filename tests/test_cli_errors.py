@@ -74,6 +74,22 @@ def test_a_bad_number_is_one_line_of_one_wording_and_exit_2(verb, argv, capsys):
     assert "must be a whole number, " in err and f"(see drivecast {verb}" in err
 
 
+@pytest.mark.parametrize(
+    "argv, wording",
+    [
+        (["finetune", "--model", "m", "--lr", "0"], "a number above 0"),
+        (["finetune", "--model", "m", "--horizon-s", "x"], "a number above 0"),
+        (["finetune", "--model", "m", "--perturb-gap-m", "-1"], "a number 0 or more"),
+        (["finetune", "--model", "m", "--speed-weight", "nan"], "a number 0 or more"),
+    ],
+)
+def test_a_bad_real_number_is_one_line_and_exit_2(argv, wording, capsys):
+    code, out, err = run(argv, capsys)
+    assert code == 2 and out == ""
+    assert err.count("\n") == 1 and err.startswith("drivecast finetune: argument "), err
+    assert f"must be {wording}, not " in err
+
+
 def test_no_verb_is_one_line(capsys):
     code, _, err = run([], capsys)
     assert code == 2 and err.count("\n") == 1 and err.startswith("drivecast: "), err
