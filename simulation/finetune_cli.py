@@ -230,7 +230,9 @@ def _evaluate(entry, base, args: argparse.Namespace) -> None:
     its test MAE beside the base's."""
     from training.session import evaluate_entry
 
-    ev = evaluate_entry(entry, args.store, write_store=not args.no_store)
+    ev = evaluate_entry(
+        entry, args.store, datasets_dir=args.datasets_dir, write_store=not args.no_store
+    )
     new = ev.metrics()
     try:
         old = base.metrics()
