@@ -22,6 +22,11 @@ printed as they come (progress on stderr); ``learning_curve.csv``, ``.md`` and `
     .venv/bin/python benchmarks/learning_curve.py --store data/store
     .venv/bin/python benchmarks/learning_curve.py --store S --quick --segments 5,10,20 \\
         --model persist,zero,lightgbm,nn
+    # two runs side by side, one per core, then one curve of both:
+    .venv/bin/python benchmarks/learning_curve.py --model persist,lstm_12 --out A ... &
+    .venv/bin/python benchmarks/learning_curve.py --model persist,nn,lightgbm --out B ...
+    .venv/bin/python benchmarks/learning_curve.py --merge A/learning_curve.csv \\
+        B/learning_curve.csv --out C
 """
 
 from __future__ import annotations
@@ -112,6 +117,51 @@ def fit_point(name: str, n: int, t, cfg, persist_ev):
     segments = tuple(sorted(set(tr.segment.tolist())))
     point = Point(n, name, segments, len(tr), mae, delta, fit_s, *chosen)
     return point, ev
+
+
+def read_csv(path: str) -> tuple[list[Point], bool]:
+    """The points of a ``learning_curve.csv`` and whether its run was a smoke run."""
+    points, quick = [], False
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            num = {k: float(r[k]) for k in ("val_mae_x", "val_mae_x_low", "val_mae_x_high")}
+            delta = None
+            if r["delta_persist_x"] != "":
+                delta = Interval(float(r["delta_persist_x"]), float(r["delta_persist_x_low"]),
+                                 float(r["delta_persist_x_high"]))  # fmt: skip
+            points.append(Point(
+                int(r["n_segments"]), r["model"], tuple(r["train_segments"].split(";")),
+                int(r["train_windows"]), Interval(num["val_mae_x"], num["val_mae_x_low"],
+                num["val_mae_x_high"]), delta, float(r["fit_seconds"]), r["target_form"],
+                r["loss"],
+            ))  # fmt: skip
+            quick = quick or r["quick"] == "True"
+    return points, quick
+
+
+def merge(csvs: list[str], out: str) -> list[Point]:
+    """One curve from runs that fitted different models on the same store, seed and N (run
+    side by side, one per core): each (N, model) once, persist the same in every run (it
+    fits nothing; a mismatch means the runs are not of one curve: ValueError)."""
+    got: dict[tuple[int, str], Point] = {}
+    quick = False
+    for path in csvs:
+        points, q = read_csv(path)
+        quick = quick or q
+        for p in points:
+            old = got.setdefault((p.n, p.model), p)
+            if old is not p and (old.model != REFERENCE or old.mae != p.mae):
+                raise ValueError(f"{path}: N = {p.n} {p.model} is in another run too")
+    points = sorted(got.values(), key=lambda p: (p.n, p.model != REFERENCE))
+    os.makedirs(out, exist_ok=True)
+    stem = os.path.join(out, NAME)
+    with open(csvs[0], newline="") as f:  # the first run's seeds and flags, as merged
+        first = next(csv.DictReader(f))
+    args = argparse.Namespace(seed=first["seed"], train_seed=first["train_seed"], quick=quick)
+    write_csv(points, stem + ".csv", args)
+    write_md(points, stem + ".md", [f"merged from {', '.join(csvs)}"], quick)
+    plot(points, stem + ".png", quick)
+    return points
 
 
 def row_text(p: Point) -> str:
@@ -225,7 +275,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=local_output_arg, default=str(DEFAULT_OUT))
     ap.add_argument("--threads", type=int, default=1, help="torch and tree threads (default 1)")
     ap.add_argument("--quick", action="store_true", help="smoke run: small models, few epochs")
+    ap.add_argument("--merge", nargs="+", metavar="CSV", default=None,
+                    help="fit nothing: one curve (csv, md, png in --out) from the learning_curve"
+                    ".csv of runs of other models on the same store and seed")  # fmt: skip
     args = ap.parse_args(argv)
+    if args.merge:
+        try:
+            points = merge(args.merge, args.out)
+        except (OSError, ValueError, KeyError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(HEADER + "\n" + "\n".join(row_text(p) for p in points))
+        return 0
 
     from training.specs import MODELS
 

@@ -144,3 +144,26 @@ def test_counts_above_the_training_segments_are_left_out(run, store, tmp_path, c
         assert [r["n_segments"] for r in csv.DictReader(f)] == ["1"]
     with pytest.raises(SystemExit):
         bench.main(["--store", store, "--model", "lstm_front", "--out", str(tmp_path)])
+
+
+def test_runs_of_other_models_merge_into_one_curve(run, tmp_path):
+    """Two runs side by side (persist + zero, persist + the others) merge into the one run's
+    rows; a model in both runs is refused with one line."""
+    bench, out, rows = run
+    fields = list(rows[0])
+    parts = {"a": ("persist", "zero"), "b": tuple(m for m in MODELS if m != "zero")}
+    for name, models in parts.items():
+        with open(tmp_path / f"{name}.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fields)
+            w.writeheader()
+            w.writerows(r for r in rows if r["model"] in models)
+    csvs = [str(tmp_path / "a.csv"), str(tmp_path / "b.csv")]
+    assert bench.main(["--merge", *csvs, "--out", str(tmp_path / "m")]) == 0
+    with open(tmp_path / "m" / "learning_curve.csv") as f:
+        merged = list(csv.DictReader(f))
+    key = lambda r: (int(r["n_segments"]), r["model"])  # noqa: E731
+    assert sorted(map(key, merged)) == sorted(map(key, rows))
+    by = {key(r): r for r in rows}
+    assert all(r["val_mae_x"] == by[key(r)]["val_mae_x"] for r in merged)
+    assert (tmp_path / "m" / "learning_curve.png").stat().st_size > 1000
+    assert bench.main(["--merge", csvs[1], csvs[1], "--out", str(tmp_path / "x")]) == 2
