@@ -24,6 +24,7 @@ from typing import Any
 
 from drivecast.errors import RunFailed, UsageError, positive_int
 from feature_store.fsio import local_output_arg
+from training.tracking import tracking_flag
 
 VERBS = ("train", "evaluate", "report", "models")
 DEFAULT_STORE, DEFAULT_MODELS = "data/store", "data/models"
@@ -215,6 +216,7 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         "on validation)",
     )
     add("--report-dir", default=None, help="also write the report here (default: none)")
+    tracking_flag(parser)
 
 
 def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
@@ -303,6 +305,7 @@ def _configure_models(parser: argparse.ArgumentParser) -> None:
     promote.add_argument(
         "--force", action="store_true", help="promote a --quick smoke model all the same"
     )
+    tracking_flag(promote)  # the champion alias in MLflow too
     for p in (ls, promote, show):
         _models_flag(p)
 
@@ -374,20 +377,26 @@ def _train(args: argparse.Namespace) -> int:
     from feature_store.store import StoreBusy
     from pipelines.embedding.ids import WeightsUnavailable
     from training.session import TrainingSession
+    from training.tracking import open_tracking
     from training.train import TrainingDiverged
 
+    tracking = open_tracking(cfg.tracking, cfg.models_dir)  # a mistake here costs no training
     try:
         session = TrainingSession(cfg)
-        session.train_all()
+        entries = session.train_all()
     except TrainingDiverged as exc:
         raise RunFailed(exc) from None
     except (ValueError, FileNotFoundError, WeightsUnavailable, StoreBusy) as exc:
         raise UsageError(exc) from None
+    report_dir = None
     if cfg.report_dir and len(session.skipped) < len(cfg.model_names):
         from training.registry import Registry
         from training.report import write_report
 
         print(write_report(Registry(cfg.models_dir), cfg.report_dir, session.dataset.dataset_id))
+        report_dir = cfg.report_dir
+    if tracking is not None:
+        _track_train(tracking, args, cfg, session.dataset.dataset_id, entries, report_dir)
     if session.skipped and "all" not in cfg.model:
         # Named models the store cannot feed: the others trained, but the user asked for these.
         raise UsageError(
@@ -395,6 +404,23 @@ def _train(args: argparse.Namespace) -> int:
             f"{', '.join(sorted(set().union(*session.skipped.values())))} (see above)"
         )
     return 0
+
+
+def _track_train(tracking, args, cfg, dataset_id: str, entries, report_dir) -> None:
+    """Log a finished ``train`` to MLflow (training/tracking.py); RunFailed when MLflow fails,
+    naming the versions that are registered all the same."""
+    from drivecast.version import code_version
+    from training.registry import TRAINING_CODE
+    from training.tracking import TrackingFailed
+
+    tags = {"dataset_id": dataset_id, "code_version": code_version(TRAINING_CODE),
+            "drivecast.command": args.command_line}  # fmt: skip
+    try:
+        tracking.log_verb("train", cfg.model_dump(mode="json"), tags, entries,
+                          report_dir=report_dir)  # fmt: skip
+    except TrackingFailed as exc:
+        done = ", ".join(e.ref for e in entries) or "nothing"
+        raise RunFailed(f"{exc} (trained and registered: {done})") from None
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -445,12 +471,21 @@ def _models(args: argparse.Namespace) -> int:
 
     reg = Registry(args.models_dir)
     if args.action == "promote":
+        from training.tracking import TrackingFailed, open_tracking
+
+        tracking = open_tracking(args.tracking, args.models_dir)
         try:
             _check_promotable(reg.resolve(args.ref), args.force)
             entry = reg.promote(args.ref, reason=args.reason)
         except (NotRegistered, ValueError) as exc:
             raise UsageError(exc) from None
         print(f"{CHAMPION} -> {entry.ref}")
+        if tracking is not None:
+            try:
+                tracking.sync_champion()
+            except TrackingFailed as exc:
+                raise RunFailed(f"{exc} ({CHAMPION} is {entry.ref} in {args.models_dir} all "
+                                "the same)") from None  # fmt: skip
         return 0
     problem = registry_problem(args.models_dir)
     if problem:

@@ -75,6 +75,9 @@ class TrainingConfig(StrictConfig):
     tree_jobs: int = Field(1, ge=1, description="XGBoost / LightGBM / scikit-learn threads")
     max_batches: int | None = Field(None, ge=1, description="per epoch (benchmarks)")
     report_dir: str | None = Field(None, description="also write the report here")
+    # MLflow experiment tracking (training/tracking.py); None: mlflow when MLFLOW_TRACKING_URI
+    # is set, else none. It changes nothing that is trained.
+    tracking: Literal["none", "mlflow"] | None = Field(None, description="none | mlflow")
 
     @field_validator("recipe")
     @classmethod
