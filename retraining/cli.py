@@ -24,6 +24,7 @@ from training.cli import (
     dispatch,
     models_flag,
 )
+from training.tracking import tracking_flag
 
 VERBS = ("retrain", "schedule", "runs")
 BUSY = 75  # EX_TEMPFAIL
@@ -73,6 +74,7 @@ def _cycle_flags(parser: argparse.ArgumentParser) -> None:
         help="make every test segment of the new dataset the frozen benchmark")  # fmt: skip
     add("--force", action="store_true", default=None,
         help="train and judge even when nothing is new")  # fmt: skip
+    tracking_flag(parser)  # each cycle a run in MLflow (training/tracking.py)
 
 
 def _configure_runs(parser: argparse.ArgumentParser) -> None:
@@ -101,8 +103,8 @@ def config_from_args(args: argparse.Namespace):
         data = base.model_dump(mode="json", exclude_unset=True)
         data |= {k: v for k, v in top.items() if v is not None}
         training = dict(data.get("training", {}))
-        training |= {k: v for k, v in (("quick", args.quick), ("threads", args.threads))
-                     if v is not None}  # fmt: skip
+        training |= {k: v for k, v in (("quick", args.quick), ("threads", args.threads),
+                                       ("tracking", args.tracking)) if v is not None}  # fmt: skip
         etl = dict(data.get("etl", {})) | ({"cameras": args.cameras} if args.cameras else {})
         schedule = dict(data.get("schedule", {}))
         if args._verb == "schedule":
@@ -157,13 +159,23 @@ def _retrain(args: argparse.Namespace) -> int:
     from retraining.cycle import StopFlag, run_cycle
     from retraining.lock import CycleBusy
     from retraining.runs import FAILED
+    from training.tracking import TrackingFailed, open_tracking
 
+    tracking = open_tracking(cfg.training.get("tracking"), cfg.models_dir)
     stop = StopFlag()
     signal.signal(signal.SIGTERM, lambda *_: stop.set("SIGTERM"))
     try:
         run = run_cycle(cfg, "manual", stop)
     except CycleBusy as exc:
         raise CommandError(exc, BUSY) from None
+    if tracking is not None:
+        from retraining.cycle import track_cycle
+
+        try:
+            track_cycle(tracking, run)
+        except TrackingFailed as exc:
+            raise RunFailed(f"{exc} (run {run.run_id} {run.status} all the same: "
+                            f"drivecast runs show {run.run_id})") from None  # fmt: skip
     if run.status == FAILED:
         raise RunFailed(f"run {run.run_id} failed: {run.error}")
     print(_summary(run))
@@ -187,8 +199,10 @@ def _schedule(args: argparse.Namespace) -> int:
     if cfg.schedule.cron is None and not cfg.schedule.on_new_data:
         raise UsageError("nothing to schedule: give --cron or --on-new-data")
     from retraining.schedule import serve_schedule
+    from training.tracking import open_tracking
 
-    return serve_schedule(cfg)
+    return serve_schedule(cfg, tracking=open_tracking(cfg.training.get("tracking"),
+                                                      cfg.models_dir))  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------ runs

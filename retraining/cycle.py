@@ -40,6 +40,7 @@ request is honoured before and after it.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import threading
@@ -69,10 +70,13 @@ from training.registry import CHAMPION, TRAINING_CODE, Entry, Registry
 log = logging.getLogger("drivecast.retrain")
 COMMIT = "commit.json"
 # Training settings that do not change what is trained (reuse ignores them): the registry is
-# this one and the dataset is pinned by its id, however their folders were named. The store is
+# this one and the dataset is pinned by its id, however their folders were named; whether
+# MLflow tracked the run (training/tracking.py) is no property of the model. The store is
 # compared by the canonical name the version recorded (``store`` in its meta.json), not as it
 # was typed relative to the working directory of the run that trained it.
-_RUN_ONLY_OPTIONS = frozenset({"models", "report_dir", "models_dir", "datasets_dir", "store"})
+_RUN_ONLY_OPTIONS = frozenset(
+    {"models", "report_dir", "models_dir", "datasets_dir", "store", "tracking"}
+)
 
 
 class CycleError(RuntimeError):
@@ -251,6 +255,33 @@ def outcome(run: Run) -> str:
         return f"promoted {run.champion_after} (champion was {run.champion_before or 'none'})"
     return (f"{run.decision} {run.challengers.replace(',', ', ') or 'no challenger'}: champion "
             f"{run.champion_after or 'none'} stays")  # fmt: skip
+
+
+def track_cycle(tracking, run: Run) -> str:
+    """Log a finished cycle to MLflow (training/tracking.py's ``log_verb``): the row's config
+    as params (each section as JSON), its outcome as tags and metrics, each challenger version
+    as a nested run and a registered model version, and the champion alias as it now stands.
+    Returns the MLflow run id; TrackingFailed when MLflow fails."""
+    from training.registry import NotRegistered
+
+    entries = []
+    for ref in filter(None, run.challengers.split(",")):
+        try:
+            entries.append(tracking.registry.resolve(ref))
+        except NotRegistered:  # removed by hand since: nothing to log of it
+            log.warning(f"run {run.run_id}: challenger {ref} is gone: not tracked")
+    tags = {"dataset_id": run.dataset_id or None, "code_version": run.code_version,
+            "drivecast.run_id": run.run_id, "drivecast.trigger": run.trigger,
+            "drivecast.status": run.status, "drivecast.decision": run.decision or None,
+            "drivecast.reason": run.reason[:5000] or None,
+            "drivecast.champion_before": run.champion_before or None,
+            "drivecast.champion_after": run.champion_after or None,
+            "drivecast.error": run.error[:5000] or None}  # fmt: skip
+    metrics = {"champion_mae_mps2": run.champion_mae_mps2, "best_mae_mps2": run.best_mae_mps2,
+               "seconds": run.seconds, "segments_added": run.segments_added,
+               "frames_added": run.frames_added}  # fmt: skip
+    return tracking.log_verb("retrain", json.loads(run.config_json), tags, entries, metrics,
+                             run_name=run.run_id, failed=run.status == FAILED)  # fmt: skip
 
 
 def _servable(cfg: CycleConfig, registry: Registry):

@@ -45,8 +45,9 @@ CYCLE_FUNC = "retraining.schedule:scheduled_cycle"
 class Runner:
     """Runs the cycles of one scheduler, one at a time (module docstring)."""
 
-    def __init__(self, cfg: CycleConfig, stop: StopFlag) -> None:
+    def __init__(self, cfg: CycleConfig, stop: StopFlag, tracking=None) -> None:
         self.cfg, self.stop = cfg, stop
+        self.tracking = tracking  # training/tracking.py's MlflowTracking, or None
         self._busy = threading.Lock()
         self.current = ""  # the trigger of the running cycle
         self.runs: list[Any] = []  # the rows of the cycles this scheduler ran
@@ -62,6 +63,8 @@ class Runner:
             self.current = trigger
             run = run_cycle(self.cfg, trigger, self.stop)
             self.runs.append(run)
+            if self.tracking is not None:
+                self._track(run)
             if run.status == "failed":
                 log.error(f"run {run.run_id} failed ({run.error}); the scheduler carries on")
         except CycleBusy as exc:
@@ -71,6 +74,17 @@ class Runner:
         finally:
             self.current = ""
             self._busy.release()
+
+    def _track(self, run) -> None:
+        """Log the cycle to MLflow; a failure there is logged and the scheduler carries on
+        (the cycle's own outcome stands, in ``runs`` and the registry)."""
+        from retraining.cycle import track_cycle
+        from training.tracking import TrackingFailed
+
+        try:
+            track_cycle(self.tracking, run)
+        except TrackingFailed as exc:
+            log.error(f"run {run.run_id}: {exc}; the scheduler carries on")
 
     def poll(self) -> None:
         """Run a ``new_data`` cycle when an input file holds a segment the store lacks."""
@@ -205,10 +219,11 @@ def next_runs(sched) -> str:
     return ", ".join(f"{j.id} at {when(j.next_run_time)}" for j in jobs) or "none"
 
 
-def serve_schedule(cfg: CycleConfig, stop: StopFlag | None = None) -> int:
-    """Run the scheduler until ``stop`` is set (SIGTERM, SIGINT in the main thread); 0."""
+def serve_schedule(cfg: CycleConfig, stop: StopFlag | None = None, tracking=None) -> int:
+    """Run the scheduler until ``stop`` is set (SIGTERM, SIGINT in the main thread); 0. With
+    ``tracking`` (training/tracking.py) each cycle is logged to MLflow as it ends."""
     stop = stop or StopFlag()
-    runner = Runner(cfg, stop)
+    runner = Runner(cfg, stop, tracking)
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda n, _f: stop.set(signal.Signals(n).name))
