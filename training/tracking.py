@@ -84,8 +84,8 @@ def tracking_flag(parser) -> None:
     """``--tracking``, the same flag on every verb that tracks (its key: ``tracking``)."""
     parser.add_argument(
         "--tracking", default=None, choices=MODES,
-        help=f"log the run to MLflow (the {EXTRA.split()[-1]} extra) or not (default: mlflow "
-        f"when {URI_ENV} is set, else none)",
+        help=f"log the run to MLflow (needs the [mlflow] extra) or not (default: mlflow when "
+        f"{URI_ENV} is set, else none)",
     )  # fmt: skip
 
 
