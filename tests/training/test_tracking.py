@@ -201,3 +201,31 @@ def test_the_variable_alone_without_the_extra_is_a_warning_and_no_tracking(
     assert "MLFLOW_TRACKING_URI is set but MLflow is not installed" in caplog.text
     with pytest.raises(Exception, match="needs the mlflow extra"):
         open_tracking("mlflow", str(tmp_path / "models"))
+
+
+def test_mlflow_failing_after_training_is_exit_1_naming_what_is_registered(
+    tiny_store, tmp_path, tracking_env, capsys  # noqa: F811
+):  # fmt: skip
+    from mlflow import MlflowClient
+
+    def down(*args, **kwargs):
+        raise ConnectionError("the tracking server went away")
+
+    tracking_env.setenv(URI_ENV, (tmp_path / "mlruns").as_uri())
+    tracking_env.setattr(MlflowClient, "create_run", down)
+    models = str(tmp_path / "models")
+    assert run(["train", "--store", tiny_store, "--models", models, "--model", "persist"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("drivecast train: MLflow tracking at "), err
+    assert "the tracking server went away" in err and "registered: persist:v0001" in err
+    assert Registry(models).resolve("persist").version == "v0001"
+
+
+def test_a_cycle_reuses_a_version_trained_without_tracking():
+    """Whether MLflow tracked a run is no property of the model it trained."""
+    from retraining.cycle import _same_options
+
+    options = {"store": "/s", "quick": True, "tracking": None}
+    meta = {"store": "/s", "options": {"store": "/s", "quick": True}}  # before the key existed
+    assert _same_options(meta, options | {"tracking": "mlflow"})
+    assert not _same_options(meta, options | {"quick": False})
