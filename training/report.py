@@ -197,6 +197,14 @@ def _keys(ev: Evaluation) -> np.ndarray:
     return np.char.add(np.char.add(ev.segment.astype(str), "\x00"), ev.timestamp_micros.astype(str))
 
 
+def shared_windows(a: Evaluation, b: Evaluation) -> tuple[np.ndarray, np.ndarray]:
+    """Indices into ``a`` and ``b`` of the windows both predicted (same segment and time)."""
+    ia, ib = np.intersect1d(_keys(a), _keys(b), return_indices=True)[1:]
+    if len(ia) == 0:
+        raise ValueError(f"{a.model} and {b.model} share no test window")
+    return ia, ib
+
+
 def paired_difference(
     a: Evaluation,
     b: Evaluation,
@@ -204,9 +212,7 @@ def paired_difference(
 ) -> list[Interval]:
     """MAE(a) - MAE(b) on the windows both predicted, with the interval, per column of
     ``errors(ev)`` (W, C): per target by default, per horizon with ``x_by_horizon``."""
-    ia, ib = np.intersect1d(_keys(a), _keys(b), return_indices=True)[1:]
-    if len(ia) == 0:
-        raise ValueError(f"{a.model} and {b.model} share no test window")
+    ia, ib = shared_windows(a, b)
     diff = errors(a)[ia] - errors(b)[ib]  # (W', C)
     return segment_bootstrap(diff, a.segment[ia])
 

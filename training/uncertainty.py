@@ -82,6 +82,27 @@ def segment_bootstrap(
     return [Interval(float(m), float(a), float(b)) for m, a, b in zip(mean, lo, hi, strict=True)]
 
 
+def segment_bootstrap_ratio(
+    a: np.ndarray, b: np.ndarray, segments: np.ndarray, n_boot: int = N_BOOT, seed: int = SEED
+) -> list[Interval]:
+    """mean(``a``) / mean(``b``) per column, ``a`` and ``b`` (W, K) of the same windows (one
+    model's errors over another's), with the interval of the ratio under the segment bootstrap
+    (the same resamples for both)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape or len(a) != len(segments):
+        raise ValueError(f"{a.shape} and {b.shape} errors for {len(segments)} windows")
+    names, index = np.unique(np.asarray(segments, dtype=str), return_inverse=True)
+    sums = [np.zeros((len(names), a.shape[1])) for _ in (a, b)]
+    np.add.at(sums[0], index, a)
+    np.add.at(sums[1], index, b)
+    draws = _draws(len(names), n_boot, seed)  # (B, G)
+    boot = (draws @ sums[0]) / (draws @ sums[1])  # (B, K)
+    tail = (1 - LEVEL) / 2 * 100
+    lo, hi = np.percentile(boot, [tail, 100 - tail], axis=0)
+    ratio = a.sum(axis=0) / b.sum(axis=0)
+    return [Interval(float(r), float(x), float(y)) for r, x, y in zip(ratio, lo, hi, strict=True)]
+
+
 def ordering(name_a: str, name_b: str, diff: Interval, what: str = "MAE") -> str:
     """A sentence about ``diff`` = a - b of an error (lower is better), claiming an order only
     when its interval excludes zero."""

@@ -48,3 +48,22 @@ def test_sign_reads_an_interval_as_ordering_does():
     assert Interval(-0.01, -0.03, 0.01).sign == 0
     assert Interval(0.0, 0.0, 0.0).sign == 0  # identical errors: no order
     assert Interval(nan, nan, nan).sign == 0  # no window: no order either
+
+
+def test_the_ratio_of_two_error_means_and_its_interval():
+    """Twice the errors is a ratio of exactly 2 in every resample; a noisy ratio's interval
+    holds its point value and narrows with more segments."""
+    from training.uncertainty import segment_bootstrap_ratio
+
+    rng = np.random.default_rng(0)
+    b = rng.uniform(0.1, 1.0, (400, 2))
+    seg = np.repeat(np.arange(40), 10).astype(str)
+    exact = segment_bootstrap_ratio(2 * b, b, seg)
+    assert all(i.value == pytest.approx(2) and i.low == pytest.approx(2) for i in exact)
+    a = b * rng.uniform(0.3, 0.9, b.shape)
+    (r, _) = segment_bootstrap_ratio(a, b, seg)
+    assert r.low < r.value < r.high and r.value == pytest.approx(a[:, 0].sum() / b[:, 0].sum())
+    few = segment_bootstrap_ratio(a[:40], b[:40], seg[:40])[0]
+    assert few.high - few.low > r.high - r.low
+    with pytest.raises(ValueError):
+        segment_bootstrap_ratio(a, b[:10], seg)
