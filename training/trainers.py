@@ -98,17 +98,20 @@ def arch_for(base: str, t: Tensors, cfg: TrainingConfig) -> dict[str, Any]:
     raise ValueError(f"{base!r} is not a torch model")
 
 
-# The LSTMs' optimisation (FitConfig overrides) outside quick runs: a cosine schedule over
-# LSTM_EPOCHS. Chosen on the validation split of the 204-segment world (docs/EXPERIMENTS.md):
-# lstm_12 residual/l1 reached MAE x 0.130 in 30 epochs against 0.132 in 73 at a constant rate,
-# at 40 % of the time. ``nn`` keeps the constant rate: 100 cosine epochs gave it 0.136 against
-# 0.132 at a constant rate, for an epoch ten times cheaper than the LSTM's.
+# The LSTMs' optimisation (FitConfig overrides) in every form but the paper's (those with a
+# highway, training/forms.py) outside quick runs: a cosine schedule over LSTM_EPOCHS. Chosen on
+# the validation split of the 204-segment world (docs/EXPERIMENTS.md): lstm_12 residual/l1
+# reached MAE x 0.130 in 30 epochs against 0.132 in 73 at a constant rate, at 40 % of the time.
+# ``nn`` keeps the constant rate: 100 cosine epochs gave it 0.136 against 0.132 at a constant
+# rate, for an epoch ten times cheaper than the LSTM's. The paper's form keeps the constant rate
+# and up to 150 epochs, so ``make train`` (the paper's form) keeps its models and its time.
 LSTM_EPOCHS = 30
 
 
-def fit_defaults(base: str, cfg: TrainingConfig) -> dict[str, Any]:
-    """``FitConfig`` overrides of torch model ``base`` under ``cfg`` (--epochs wins)."""
-    if cfg.quick or not base.startswith("lstm_"):
+def fit_defaults(base: str, cfg: TrainingConfig, highway: bool) -> dict[str, Any]:
+    """``FitConfig`` overrides of torch model ``base`` with(out) a highway under ``cfg``
+    (--epochs wins)."""
+    if cfg.quick or not highway or not base.startswith("lstm_"):
         return {}
     return {"schedule": "cosine"} | ({"epochs": LSTM_EPOCHS} if cfg.epochs is None else {})
 
@@ -218,7 +221,7 @@ class TorchTrainer:
         arch = arch_for(spec.base, t, cfg) | ({"highway": True} if highway else {})
         arch |= {k: v for k, v in settings.items() if k not in fit_keys}
         model = build_model(spec.base, **arch)
-        fit_cfg = replace(cfg.fit_config(), loss=loss, **fit_defaults(spec.base, cfg)
+        fit_cfg = replace(cfg.fit_config(), loss=loss, **fit_defaults(spec.base, cfg, highway)
                           | {k: v for k, v in settings.items() if k in fit_keys})  # fmt: skip
         init = start_linear if highway else None
         y_norm, history = fit(model, t, fit_cfg, on_epoch, init=init)

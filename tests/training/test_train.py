@@ -209,10 +209,11 @@ def test_the_lstms_train_a_cosine_schedule_unless_told_otherwise():
     from training.trainers import LSTM_EPOCHS, fit_defaults
 
     full = TrainingConfig()
-    assert fit_defaults("lstm_12", full) == {"schedule": "cosine", "epochs": LSTM_EPOCHS}
-    assert fit_defaults("lstm_front", TrainingConfig(epochs=7)) == {"schedule": "cosine"}
-    assert fit_defaults("nn", full) == {}
-    assert fit_defaults("lstm_12", TrainingConfig(quick=True)) == {}
+    assert fit_defaults("lstm_12", full, True) == {"schedule": "cosine", "epochs": LSTM_EPOCHS}
+    assert fit_defaults("lstm_front", TrainingConfig(epochs=7), True) == {"schedule": "cosine"}
+    assert fit_defaults("lstm_12", full, False) == {}  # the paper's form: no highway
+    assert fit_defaults("nn", full, True) == {}
+    assert fit_defaults("lstm_12", TrainingConfig(quick=True), True) == {}
 
 
 def test_a_cosine_fit_records_its_schedule(tiny_store, tmp_path):
@@ -220,7 +221,7 @@ def test_a_cosine_fit_records_its_schedule(tiny_store, tmp_path):
     from training.config import TrainingConfig
 
     cfg = TrainingConfig(store=tiny_store, models_dir=str(tmp_path / "models"), threads=1,
-                         epochs=2, target="absolute", loss="l1")  # fmt: skip
+                         epochs=2, target="residual", loss="l1")  # fmt: skip
     entry = TrainingSession(cfg).train_all(("lstm_12",))[0]
     fit = entry.meta()["train_config"]
     assert (fit["schedule"], fit["epochs"], fit["loss"]) == ("cosine", 2, "l1")
