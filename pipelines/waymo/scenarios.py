@@ -24,6 +24,7 @@ named in ``SegmentRecords.rejected`` (keyed by the scenario's record index).
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Callable
 
 import numpy as np
@@ -41,7 +42,7 @@ from feature_store.schema import MAX_TIMESTAMP_MICROS
 from pipelines.waymo.protos.drivecast_waymo_pb2 import Example, Frame, Scenario, Track
 from pipelines.waymo.records import SegmentRecords, records_from_inputs
 from pipelines.waymo.sources import SegmentSource
-from pipelines.waymo.tfrecord import RecordError, iter_indexed_records
+from pipelines.waymo.tfrecord import BufferStream, RecordError, iter_indexed_records
 
 # WOMD Track.ObjectType -> the perception Label.Type the store's ``type`` column holds.
 TYPE_MAP = {
@@ -136,35 +137,63 @@ def read_scenario(
         return RecordError(source.display, base + e.index, e.reason, offset, e.fatal)
 
     try:
-        with source.open() as stream:
-            records = iter_indexed_records(
-                stream, source.display, size=source.size, on_bad_data=lambda e: report(shifted(e))
-            )
-            for i, offset, data in records:
-                index = base + i
-                try:
-                    return index, parse_scenario(
-                        data, source.display, index, source.offset + offset
-                    )
-                except RecordError as e:
-                    report(e)
-                    return None
+        # The record in one read, framed in memory: the same checks as over a stream.
+        stream = BufferStream(source.read_all())
+        records = iter_indexed_records(
+            stream, source.display, size=source.size, on_bad_data=lambda e: report(shifted(e))
+        )
+        for i, offset, data in records:
+            index = base + i
+            try:
+                return index, parse_scenario(data, source.display, index, source.offset + offset)
+            except RecordError as e:
+                report(e)
+                return None
     except RecordError as e:
         report(shifted(e))
         return None
     return None
 
 
-def _state_array(track: Track, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(n_steps, 9)`` of ``_STATE_FIELDS`` and ``(n_steps,)`` valid, of one track (missing
-    states are invalid)."""
-    values = np.zeros((n_steps, len(_STATE_FIELDS)))
-    valid = np.zeros(n_steps, dtype=bool)
-    for k, s in enumerate(track.states[:n_steps]):
-        valid[k] = s.valid
-        values[k] = (s.center_x, s.center_y, s.center_z, s.length, s.width, s.height,
-                     s.heading, s.velocity_x, s.velocity_y)  # fmt: skip
-    return values, valid
+_STATE_GETTER = operator.attrgetter(*_STATE_FIELDS, "valid")
+
+
+def _track_accelerations(micros: np.ndarray, track: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Accelerations ``(N, 3)`` of states sorted by track then time: each track's velocity
+    differences over its own real time steps (kinematics), never across two tracks.
+
+    All tracks are differenced as one series whose k-th track is shifted by k times the
+    scenario's span plus a gap, so that each track starts a run (acceleration 0, as at its
+    first state); one call instead of one per track. A span too long for int64 (timestamps
+    years apart) takes one call per track."""
+    if not len(micros):
+        return np.zeros((0, 3))
+    base = int(micros.min())
+    spacing = int(micros.max()) - base + 10**6
+    if spacing * (int(track.max()) + 1) < 2**62:
+        return kin.acceleration_from_velocity(micros - base + track * spacing, v)
+    starts = np.flatnonzero(np.diff(track, prepend=-1))
+    parts = np.split(np.arange(len(track)), starts[1:])
+    return np.concatenate([kin.acceleration_from_velocity(micros[i], v[i]) for i in parts])
+
+
+def _state_arrays(tracks, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(n_tracks, n_steps, 9)`` of ``_STATE_FIELDS`` and ``(n_tracks, n_steps)`` valid, of all
+    tracks (missing states are invalid, their values 0).
+
+    One ``attrgetter`` tuple per state and one array of them all: a scenario holds thousands of
+    states, and a numpy call per track or an assignment per state was most of its reading."""
+    counts = [min(len(t.states), n_steps) for t in tracks]
+    rows = [
+        _STATE_GETTER(s)
+        for t, c in zip(tracks, counts, strict=True)
+        for s in (t.states if c == len(t.states) else t.states[:c])
+    ]
+    flat = np.array(rows, dtype=float).reshape(-1, len(_STATE_FIELDS) + 1)
+    out = np.zeros((len(tracks), n_steps, len(_STATE_FIELDS) + 1))
+    mask = np.arange(n_steps)[None, :] < np.array(counts, dtype=np.int64).reshape(-1, 1)
+    out[mask] = flat
+    return out[..., :-1], out[..., -1] != 0
 
 
 def scenario_to_records(segment: str, record_index: int, scenario: Scenario) -> SegmentRecords:
@@ -180,20 +209,21 @@ def scenario_to_records(segment: str, record_index: int, scenario: Scenario) -> 
         reasons.append(f"timestamps_seconds[{k}] = {seconds[k]} is not a time in [0, 2**53) us")
     micros = np.where(good_time, micros_f, 0).astype(np.int64)
 
-    def usable(t: int, values: np.ndarray, valid: np.ndarray) -> np.ndarray:
-        ok = valid & good_time
-        for k in np.flatnonzero(ok & ~np.isfinite(values).all(axis=1)):
-            col = int(np.flatnonzero(~np.isfinite(values[k]))[0])
-            reasons.append(
-                f"non-finite value: tracks[{t}].states[{k}].{_STATE_FIELDS[col]} = {values[k, col]}"
-            )
-            ok[k] = False
-        return ok
-
+    tracks = scenario.tracks
+    values, valid = _state_arrays(tracks, n_steps)  # (K, S, 9), (K, S)
+    ok = valid & good_time[None, :]
+    finite = np.isfinite(values).all(axis=2)
+    bad = np.argwhere(ok & ~finite)  # by track, then step; the SDC's first
     sdc = scenario.sdc_track_index
-    ego, ego_valid = _state_array(scenario.tracks[sdc], n_steps)
-    ego_ok = usable(sdc, ego, ego_valid)
-    steps = np.flatnonzero(ego_ok)
+    for t, k in bad[np.argsort(bad[:, 0] != sdc, kind="stable")]:
+        col = int(np.flatnonzero(~np.isfinite(values[t, k]))[0])
+        reasons.append(
+            f"non-finite value: tracks[{t}].states[{k}].{_STATE_FIELDS[col]} = {values[t, k, col]}"
+        )
+    ok &= finite
+
+    ego = values[sdc]
+    steps = np.flatnonzero(ok[sdc])
     steps = steps[np.argsort(micros[steps], kind="stable")]
     frame_of_step = np.full(n_steps, -1, dtype=np.int64)
     frame_of_step[steps] = np.arange(len(steps))
@@ -202,50 +232,34 @@ def scenario_to_records(segment: str, record_index: int, scenario: Scenario) -> 
     pose = pose_from_yaw(ego[steps, 6], np.stack([ego[steps, 0], ego[steps, 1], ego[steps, 2]], 1))
     velocity = np.stack([ego[steps, 7], ego[steps, 8], zeros], axis=1)
 
-    frames_l, ids_l, types_l, centre_l, size_l, heading_l, speed_l, accel_l = ([] for _ in range(8))
-    for t, track in enumerate(scenario.tracks):
-        if t == sdc:
-            continue
-        values, valid = _state_array(track, n_steps)
-        ok = usable(t, values, valid)
-        own = np.flatnonzero(ok)  # this track's own measurements, for its accelerations
-        own = own[np.argsort(micros[own], kind="stable")]
-        if not len(own):
-            continue
-        v_global = np.stack([values[own, 7], values[own, 8], np.zeros(len(own))], axis=1)
-        a_global = kin.acceleration_from_velocity(micros[own], v_global)
-        seen = ok[own] & (frame_of_step[own] >= 0)  # states at a frame of the car
-        if not seen.any():
-            continue
-        at, fr = own[seen], frame_of_step[own[seen]]
-        p = pose[fr]
-        centre = np.stack([values[at, 0], values[at, 1], values[at, 2]], axis=1)
-        frames_l.append(fr)
-        ids_l.append(np.full(len(at), str(track.id), dtype=object))
-        types_l.append(np.full(len(at), TYPE_MAP.get(track.object_type, 0), dtype=np.int64))
-        centre_l.append(global_to_vehicle_point(p, centre))
-        size_l.append(values[at, 3:6])
-        heading_l.append(wrap_angle(values[at, 6] - ego[steps[fr], 6]))
-        speed_l.append(global_to_vehicle_direction(p, v_global[seen]))
-        accel_l.append(global_to_vehicle_direction(p, a_global[seen]))
-
-    def cat(parts: list, shape: tuple, dtype=float) -> np.ndarray:
-        return np.concatenate(parts) if parts else np.zeros(shape, dtype=dtype)
-
-    label_frame = cat(frames_l, (0,), np.int64)
-    order = np.argsort(label_frame, kind="stable")  # labels grouped by frame, as v1's
+    # Every other track's own measurements, by track then time: its accelerations are the
+    # differences of its own velocities, never across another track or an invalid state.
+    ok[sdc] = False
+    track, step = np.nonzero(ok)
+    order = np.lexsort((micros[step], track))
+    track, step = track[order], step[order]
+    v_global = np.stack([values[track, step, 7], values[track, step, 8], np.zeros(len(step))], 1)
+    a_global = _track_accelerations(micros[step], track, v_global)
+    seen = frame_of_step[step] >= 0  # states at a frame of the car
+    track, step, v_global, a_global = track[seen], step[seen], v_global[seen], a_global[seen]
+    fr = frame_of_step[step]
+    p = pose[fr]
+    state = values[track, step]
+    ids = np.array([str(t.id) for t in tracks], dtype=object)
+    types = np.array([TYPE_MAP.get(t.object_type, 0) for t in tracks], dtype=np.int64)
+    order = np.argsort(fr, kind="stable")  # labels grouped by frame, as v1's
     inputs = SegmentInputs(
         timestamp_micros=ts,
         pose=pose,
         velocity_global=velocity,
-        label_frame=label_frame[order],
-        label_id=cat(ids_l, (0,), object)[order],
-        label_type=cat(types_l, (0,), np.int64)[order],
-        box_center=cat(centre_l, (0, 3))[order],
-        box_size=cat(size_l, (0, 3))[order],
-        box_heading=cat(heading_l, (0,))[order],
-        label_speed=cat(speed_l, (0, 3))[order],
-        label_accel=cat(accel_l, (0, 3))[order],
+        label_frame=fr[order],
+        label_id=ids[track][order] if len(track) else np.zeros(0, dtype=object),
+        label_type=types[track][order] if len(track) else np.zeros(0, dtype=np.int64),
+        box_center=global_to_vehicle_point(p, state[:, 0:3])[order].reshape(-1, 3),
+        box_size=state[order, 3:6].reshape(-1, 3),
+        box_heading=wrap_angle(state[:, 6] - ego[steps[fr], 6])[order],
+        label_speed=global_to_vehicle_direction(p, v_global)[order].reshape(-1, 3),
+        label_accel=global_to_vehicle_direction(p, a_global)[order].reshape(-1, 3),
         yaw_rate=np.full(len(ts), np.nan),
     )
     context = {"time_of_day": "", "weather": "", "location": ""}
@@ -261,3 +275,4 @@ def scenario_to_records(segment: str, record_index: int, scenario: Scenario) -> 
         more = f" (and {len(reasons) - 1} more such states)" if len(reasons) > 1 else ""
         records.rejected[record_index] = f"{reasons[0]}: the state is left out{more}"
     return records
+

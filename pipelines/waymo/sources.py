@@ -83,6 +83,18 @@ class SegmentSource(NamedTuple):
         name = self.member if self.member is not None else posixpath.basename(self.path)
         return f"{name}@{self.offset}+{self.size}:{self.mtime_ns}"
 
+    def read_all(self) -> bytes:
+        """This source's bytes in one read (fewer if the file is shorter than ``size``).
+
+        For a motion scenario, one record of ~0.1-5 MB: a local file is read with one
+        ``pread``, without the buffered stream and the two framing reads that ``open`` costs
+        per record (a scenario parses in ~0.2 ms, so those were a tenth of its read)."""
+        if _scheme(self.path) is None:
+            with open(self.path, "rb", buffering=0) as f:
+                return os.pread(f.fileno(), self.size, self.offset)
+        with self.open() as stream:
+            return stream.read()
+
     def open(self) -> BinaryIO:
         """A binary stream over exactly this segment's bytes (seekable within them)."""
         stream = open_file(self.path)

@@ -130,6 +130,24 @@ def _read_exact(stream: BinaryIO, n: int) -> bytes:
     return b"".join(parts)
 
 
+class BufferStream:
+    """A stream over bytes already in memory whose reads are views into them, not copies.
+
+    ``iter_indexed_records`` over it frames records held in memory (a motion scenario read in
+    one piece: ``SegmentSource.read_all``) with the same checks as over a file, and the data
+    it yields is a view of the one buffer."""
+
+    def __init__(self, data: bytes | memoryview):
+        self._view = memoryview(data)
+        self._pos = 0
+
+    def read(self, n: int = -1) -> memoryview:
+        end = len(self._view) if n < 0 else min(self._pos + n, len(self._view))
+        out = self._view[self._pos : end]
+        self._pos = end
+        return out
+
+
 def _unread_note(size: int | None, offset: int) -> str:
     if size is None:
         return "cannot resynchronise; the rest of the file is unread"

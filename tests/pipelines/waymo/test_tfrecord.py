@@ -10,6 +10,7 @@ import pytest
 
 from pipelines.waymo.tfrecord import (
     HEADER_BYTES,
+    BufferStream,
     RecordError,
     TFRecordWriter,
     crc32c_unmasked,
@@ -123,6 +124,20 @@ def test_truncation_is_an_error_with_or_without_known_size(cut):
             list(iter_indexed_records(io.BytesIO(truncated), "t", size=size))
         assert info.value.index == 1 and info.value.fatal
         assert "truncated" in info.value.reason
+
+
+def test_records_in_memory_are_framed_as_from_a_file_and_are_views_of_the_buffer():
+    blob = bytearray(encode_record(b"first") + encode_record(b"second") + encode_record(b"3"))
+    blob[len(encode_record(b"first")) + HEADER_BYTES] ^= 1  # the data of record 1: its CRC fails
+    seen: list[RecordError] = []
+    got = list(iter_indexed_records(BufferStream(bytes(blob)), "m", on_bad_data=seen.append))
+    want = list(iter_indexed_records(io.BytesIO(bytes(blob)), "m", on_bad_data=[].append))
+    assert [(i, o, bytes(d)) for i, o, d in got] == [(i, o, bytes(d)) for i, o, d in want]
+    assert [bytes(d) for _, _, d in got] == [b"first", b"3"] and [e.index for e in seen] == [1]
+    assert all(isinstance(d.obj, bytes) for _, _, d in got)  # slices of the one buffer
+    with pytest.raises(RecordError) as info:  # cut inside record 2
+        list(iter_indexed_records(BufferStream(bytes(blob[:-2])), "m", on_bad_data=[].append))
+    assert info.value.index == 2 and "truncated" in info.value.reason
 
 
 def test_record_error_pickles_whole():

@@ -1,0 +1,221 @@
+"""Reading a Waymo Motion dataset (WOMD) shard: drivecast's reader against a bare loop, same run.
+
+Input: one shard of ``--scenarios`` synthetic Scenario records (default 500 of 91 steps, WOMD's
+9.1 s; ``drivecast synth --format womd``'s writer, numbers only: the layout has no images),
+written once under ``--cache`` and reused (``--rebuild`` writes it again, as after a change to
+the synthetic writer).
+
+Legs, scenarios/s, each a full pass over the shard, the same fields touched after parsing
+(scenario id, SDC index, number of tracks):
+
+- ``bare loop``: ``open``, ``struct``, ``crc32c`` of both CRCs, ``Scenario.FromString``, over
+  the file in one pass: the least any reader of the shard must do (the baseline);
+- ``etl read``: what the ETL does to get a scenario: ``layouts.list_shard`` (one source per
+  record from the 12-byte headers), then ``scenarios.read_scenario`` on each source (opens
+  the shard, seeks, frames, both CRCs, parses, checks it is a Scenario). Target >= 0.9x;
+- ``etl read + records``: the same, then ``scenario_to_records``: the SDC's frames and the
+  other tracks' labels as the ``SegmentRecords`` every feature is computed from (the numbers
+  path up to the features). No target: it does strictly more than the loop; printed so that
+  the conversion's share is seen.
+
+Repetitions alternate the legs' order; rates are medians over repetitions, a ratio the median
+of per-repetition ratios. ``--etl N`` then runs the ETL (numbers only, in-process) on the first
+N scenarios into a fresh store and prints the store's bytes per scenario (every file under the
+store, ledger included) and the run's time.
+
+    .venv/bin/python benchmarks/womd_read.py               # 500 scenarios, 7 repetitions, --etl 500
+    .venv/bin/python benchmarks/womd_read.py --quick       # 40 scenarios, 3 repetitions
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import statistics
+import struct
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import crc32c
+
+DEFAULT_CACHE = "data/bench"
+STEPS = 91  # a WOMD scenario: 9.1 s at 10 Hz
+
+
+def write_shard(folder: Path, scenarios: int, seed: int) -> Path:
+    """The synthetic world's training split as one motion shard of ``scenarios`` records."""
+    from pipelines.synthetic.writer import write_world
+
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    paths = write_world(
+        folder,
+        tars=1,
+        segments_per_tar=scenarios,
+        frames=STEPS,
+        seed=seed,
+        image_width=64,
+        cameras="FRONT",
+        splits=("training",),
+        layout="womd",
+    )
+    return paths[0]
+
+
+def touch(scenario) -> int:
+    return len(scenario.scenario_id) + scenario.sdc_track_index + len(scenario.tracks)
+
+
+def _masked(crc: int) -> int:
+    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
+
+def bare_loop(path: Path) -> int:
+    """open, struct, crc32c of both CRCs, Scenario.FromString, touch."""
+    from pipelines.waymo.protos.drivecast_waymo_pb2 import Scenario
+
+    n = 0
+    with open(path, "rb") as f:
+        while header := f.read(12):
+            (length,) = struct.unpack("<Q", header[:8])
+            if _masked(crc32c.crc32c(header[:8])) != struct.unpack("<I", header[8:])[0]:
+                raise ValueError("length CRC")
+            data = f.read(length)
+            (data_crc,) = struct.unpack("<I", f.read(4))
+            if _masked(crc32c.crc32c(data)) != data_crc:
+                raise ValueError("data CRC")
+            touch(Scenario.FromString(data))
+            n += 1
+    return n
+
+
+def _raise(e):
+    raise e
+
+
+def etl_read(shard_source, records: bool = False) -> int:
+    from pipelines.waymo.layouts import list_shard
+    from pipelines.waymo.scenarios import read_scenario, scenario_to_records
+
+    n = 0
+    for source in list_shard(shard_source):
+        index, scenario = read_scenario(source, _raise)
+        touch(scenario)
+        if records:
+            scenario_to_records(scenario.scenario_id, index, scenario)
+        n += 1
+    return n
+
+
+def _timed(fn, *args) -> tuple[float, int]:
+    t0 = time.perf_counter()
+    n = fn(*args)
+    return time.perf_counter() - t0, n
+
+
+def _alternate(legs: dict, repeats: int, want: int) -> dict[str, list[float]]:
+    """Each leg once to warm the page cache and imports, then ``repeats`` alternating
+    repetitions; seconds per leg per repetition."""
+    for fn in legs.values():
+        fn()
+    times: dict[str, list[float]] = {k: [] for k in legs}
+    names = list(legs)
+    for rep in range(repeats):
+        for name in names if rep % 2 == 0 else names[::-1]:
+            seconds, n = legs[name]()
+            if n != want:
+                raise SystemExit(f"{name} read {n} scenarios, not {want}")
+            times[name].append(seconds)
+    return times
+
+
+def store_bytes(shard: Path, n: int) -> tuple[int, int, float]:
+    """ETL (numbers only, in-process) of the shard's first ``n`` scenarios into a fresh store:
+    (bytes of every file under the store, files, seconds)."""
+    from pipelines import etl
+    from pipelines.config import ETLConfig
+    from pipelines.waymo.tfrecord import TFRecordWriter, iter_records
+
+    with tempfile.TemporaryDirectory(dir=shard.parent) as tmp:
+        part = Path(tmp) / shard.name
+        with open(shard, "rb") as src, open(part, "wb") as dst:
+            writer = TFRecordWriter(dst)
+            for i, data in enumerate(iter_records(src, str(shard))):
+                if i >= n:
+                    break
+                writer.write(bytes(data))
+        store = Path(tmp) / "store"
+        t0 = time.perf_counter()
+        summary = etl.run(
+            ETLConfig(input=[str(part)], store=str(store), cameras="none", previews=False)
+        )
+        seconds = time.perf_counter() - t0
+        if len(summary.processed) != n:
+            raise SystemExit(f"the ETL processed {len(summary.processed)} scenarios, not {n}")
+        files = [Path(r) / f for r, _, fs in os.walk(store) for f in fs]
+        return sum(f.stat().st_size for f in files), len(files), seconds
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--cache", default=DEFAULT_CACHE, help="where the shard is written")
+    p.add_argument("--scenarios", type=int, default=500, help="scenarios in the shard")
+    p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--etl", type=int, default=None, help="scenarios to ETL (default: all)")
+    p.add_argument("--rebuild", action="store_true", help="write the shard again")
+    p.add_argument("--quick", action="store_true", help="smoke run: 40 scenarios, 3 repetitions")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.scenarios, args.repeats = 40, 3
+    n_etl = args.scenarios if args.etl is None else min(args.etl, args.scenarios)
+
+    folder = Path(args.cache) / f"womd_read_{args.scenarios}x{STEPS}_seed{args.seed}"
+    shard = folder / "training.tfrecord-00000-of-00001"
+    if args.rebuild or not shard.exists():
+        print(f"writing {args.scenarios} x {STEPS}-step scenarios to {folder}", file=sys.stderr)
+        shard = write_shard(folder, args.scenarios, args.seed)
+
+    from pipelines.waymo.sources import list_sources
+
+    (shard_source,) = list_sources(str(shard))
+    legs = {
+        "bare loop": lambda: _timed(bare_loop, shard),
+        "etl read": lambda: _timed(etl_read, shard_source),
+        "etl read + records": lambda: _timed(etl_read, shard_source, True),
+    }
+    times = _alternate(legs, args.repeats, args.scenarios)
+    size = shard.stat().st_size
+
+    def ratio(leg: str) -> float:
+        return statistics.median(b / x for x, b in zip(times[leg], times["bare loop"], strict=True))
+
+    print(
+        f"{args.scenarios} scenarios of {STEPS} steps, {size / args.scenarios / 1e3:.1f} KB each "
+        f"| median of {args.repeats} alternating runs | load average {os.getloadavg()[0]:.2f}"
+    )
+    for name, seconds in times.items():
+        rate = args.scenarios / statistics.median(seconds)
+        target = " (target >= 0.9)" if name == "etl read" else ""
+        print(f"  {name:20s} {rate:8.1f} scenarios/s  {ratio(name):5.3f}x bare{target}")
+    print(
+        "  all runs (s): "
+        + " | ".join(f"{k} " + " ".join(f"{x:.3f}" for x in v) for k, v in times.items())
+    )
+    if n_etl > 0:
+        total, files, seconds = store_bytes(shard, n_etl)
+        print(
+            f"store after the ETL of {n_etl} scenarios (numbers only, in-process, "
+            f"{seconds:.1f} s): "
+            f"{total:,} bytes in {files} files, {total / n_etl:,.0f} bytes per scenario "
+            f"(the shard: {size / args.scenarios:,.0f})"
+        )
+    print("load average (1, 5, 15 min) at end: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
