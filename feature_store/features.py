@@ -10,6 +10,8 @@ feature cannot mean two things. Three groups of columns, each a dict of name →
   error is not copied.
 - ``corrected_features``: the front car from the path-following detector, everything in the
   car's vehicle frame at that frame.
+- ``signal_features``: the traffic signal ahead on the car's lane, from a map's lanes and its
+  signals' states (Motion dataset scenarios only; NaN, stored as NULL, without one).
 
 Where no front car is found, every front-car quantity is 0 and ``*_found`` False (the paper's
 convention); ``*_id`` is "". Frames of reference: "global" is the segment's world frame,
@@ -24,7 +26,12 @@ import numpy as np
 
 from feature_store import front_car as fc
 from feature_store import kinematics as kin
-from feature_store.geometry import global_to_vehicle_direction, vehicle_to_global_direction
+from feature_store import signals as sg
+from feature_store.geometry import (
+    global_to_vehicle_direction,
+    vehicle_to_global_direction,
+    yaw_from_pose,
+)
 
 PAPER_FEATURES = (
     "vx", "vy", "vz", "dx", "dy", "vfx", "vfy", "vfz", "afx", "afy", "afz", "num_v_labels",
@@ -314,3 +321,32 @@ def segment_features(
     """
     k = kinematic_columns(inputs, params)
     return {**k, **paper_features(inputs, params), **corrected_features(inputs, params, k)}
+
+
+SIGNAL_FEATURES = ("signal_ahead_state", "signal_ahead_dist_m")
+
+
+def signal_features(
+    inputs: SegmentInputs, signals: sg.SignalInputs | None
+) -> dict[str, np.ndarray]:
+    """The traffic signal ahead on the car's lane (feature_store/signals.py), ``(T,)`` float
+    each, NaN for NULL.
+
+    - ``signal_ahead_state``: ``signals.STOP_LEVEL`` of the first controlled stop point on the
+      car's lane ahead within ``signals.RANGE_M``: 0 go, 1 caution, 2 stop; 0 when there is
+      none within range (nothing to stop for); NaN when its state is UNKNOWN. A level rather
+      than the state's code: the codes (ARROW_STOP 1 ... GO 6) are names, not an order a
+      model could use; the state itself is the ``signals`` table's.
+    - ``signal_ahead_dist_m`` m: its distance along the lanes from the car's position;
+      ``RANGE_M`` when none is within range.
+    ``signals`` None (a segment without a map: perception v1 and v2): both NaN everywhere.
+    """
+    t = inputs.n_frames
+    if signals is None:
+        return {name: np.full(t, np.nan) for name in SIGNAL_FEATURES}
+    xy = inputs.pose[:, :2, 3]
+    code, dist = sg.signal_ahead(signals, inputs.timestamp_micros, xy, yaw_from_pose(inputs.pose))
+    return {
+        "signal_ahead_state": sg.stop_level(code),
+        "signal_ahead_dist_m": np.where(code == -1, sg.RANGE_M, dist),
+    }

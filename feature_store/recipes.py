@@ -6,7 +6,7 @@ the store into a training set: input features, targets, smoothing, window length
 split rule and front-car detector. Its ``recipe_id`` hashes the whole definition, the resolved
 features (with their versions) included, so any change to what a recipe means changes its id.
 
-Two recipes ship (docs/PAPER.md, docs/DESIGN.md):
+Three recipes ship (docs/PAPER.md, docs/DESIGN.md):
 
 ``paper``
     The seed paper's recipe as its authors computed it: the 12 features plus the 3 past
@@ -24,6 +24,12 @@ Two recipes ship (docs/PAPER.md, docs/DESIGN.md):
     Smoothing restarts at a time break (a gap or duplicate timestamp): averaging across missing
     frames mixes unrelated instants. Real Waymo segments are evenly sampled, so on the
     authors' data this is their whole-segment average.
+
+``womd``
+    The corrected recipe with the two signal features added (``signal_ahead_state``,
+    ``signal_ahead_dist_m``): in the perception data a light sits only in the camera's pixels;
+    in the Motion dataset it is data (its map's lanes and signal states). Segments without a
+    map (v1, v2) have them NULL, so this recipe's windows come from Motion dataset scenarios.
 
 ``corrected`` (the default)
     Vehicle-frame inputs from the path-following detector, a *trailing* 5-point average
@@ -55,14 +61,15 @@ import json
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
-from feature_store.features import PAPER_FEATURES, PAPER_TARGETS
+from feature_store.features import PAPER_FEATURES, PAPER_TARGETS, SIGNAL_FEATURES
 from feature_store.schema import CAMERAS, EMBEDDINGS, FRAMES, Table
 
 # Feature groups.
 PAPER, PAPER_TARGET = "paper", "paper_target"
 CORRECTED, CORRECTED_TARGET = "corrected", "corrected_target"
 EMBEDDING = "embedding"
-GROUPS = (PAPER, PAPER_TARGET, CORRECTED, CORRECTED_TARGET, EMBEDDING)
+SIGNAL = "signal"  # the traffic signal ahead, from a Motion dataset map (features.py)
+GROUPS = (PAPER, PAPER_TARGET, CORRECTED, CORRECTED_TARGET, EMBEDDING, SIGNAL)
 
 SMOOTHING_KINDS = ("centred", "trailing")
 SPLIT_RULES = ("tar", "segment")
@@ -153,6 +160,7 @@ def _build_features() -> dict[str, Feature]:
         det = "corrected" if name.startswith("front_") else ""
         feats.append(_frames_feature(name, CORRECTED, detector=det))
     feats += [_frames_feature(n, CORRECTED_TARGET) for n in CORRECTED_TARGETS]
+    feats += [_frames_feature(n, SIGNAL) for n in SIGNAL_FEATURES]
     emb = EMBEDDINGS.column("embedding")
     for cam in CAMERAS:
         feats.append(
@@ -360,7 +368,18 @@ CORRECTED_RECIPE = Recipe(
     ),
 )
 
-RECIPES: dict[str, Recipe] = {r.name: r for r in (CORRECTED_RECIPE, PAPER_RECIPE)}
+WOMD_RECIPE = replace(
+    CORRECTED_RECIPE,
+    name="womd",
+    inputs=CORRECTED_FEATURES + SIGNAL_FEATURES,
+    description=(
+        "the corrected recipe plus the traffic signal ahead on the car's lane (its stop level "
+        "and distance), which only Motion dataset scenarios carry: a window of a segment "
+        "without a map holds NULLs and is left out"
+    ),
+)
+
+RECIPES: dict[str, Recipe] = {r.name: r for r in (CORRECTED_RECIPE, PAPER_RECIPE, WOMD_RECIPE)}
 DEFAULT_RECIPE = CORRECTED_RECIPE.name
 
 

@@ -118,6 +118,13 @@ LABEL_TYPES = ("UNKNOWN", "VEHICLE", "PEDESTRIAN", "SIGN", "CYCLIST")
 # names the ``camera`` columns hold. Typed here because the store imports no pipeline;
 # tests/pipelines/waymo/test_proto.py checks them against the proto's enum.
 CAMERAS = ("FRONT", "FRONT_LEFT", "FRONT_RIGHT", "SIDE_LEFT", "SIDE_RIGHT")
+# A Motion dataset traffic signal's lane state (TrafficSignalLaneState.State without the
+# LANE_STATE_ prefix), by code; tests/pipelines/waymo/test_proto.py checks them against the
+# proto's enum.
+SIGNAL_STATES = (
+    "UNKNOWN", "ARROW_STOP", "ARROW_CAUTION", "ARROW_GO", "STOP", "CAUTION", "GO",
+    "FLASHING_STOP", "FLASHING_CAUTION",
+)  # fmt: skip
 
 SEGMENT = Column("segment", STRING, "the segment's context name")
 TIMESTAMP = Column(
@@ -286,6 +293,27 @@ FRAMES = Table(
             VEHICLE,
             REL_ACCEL_MPS2,
         ),
+        # the traffic signal ahead on the car's lane (feature_store/signals.py): data only in
+        # the Motion dataset's maps, NULL for perception (v1, v2) segments
+        Column(
+            "signal_ahead_state",
+            INT32,
+            "the first controlled stop point on the car's lane ahead (150 m): 0 go (GO, "
+            "ARROW_GO, or none within range), 1 caution, 2 stop (arrows and flashing lights as "
+            "their kind); NULL when its state is UNKNOWN or the segment has no map; the state "
+            "by name is the signals table's",
+            nullable=True,
+            bounds=(0.0, 2.0),
+        ),
+        Column(
+            "signal_ahead_dist_m",
+            pa.float64(),
+            "distance along the lanes from the car's position to that stop point; 150 (the "
+            "range) when none is within it; NULL when the segment has no map",
+            "m",
+            nullable=True,
+            bounds=(0.0, 150.0),
+        ),
     ),
 )
 
@@ -315,6 +343,26 @@ OBJECTS = Table(
         _f64("accel_y_mps2", "metadata acceleration y", "m/s^2", VEHICLE),
         _f64("accel_z_mps2", "metadata acceleration z", "m/s^2", VEHICLE),
         Column("num_lidar_points_in_box", INT32, "lidar points inside the box"),
+    ),
+)
+
+SIGNALS = Table(
+    name="signals",
+    description=(
+        "one row per controlled lane per step of a Motion dataset scenario "
+        "(Scenario.dynamic_map_states): the signal's state and its stop point"
+    ),
+    key=("segment", "timestamp_micros", "lane_id"),
+    partition_by=("split",),
+    columns=(
+        SEGMENT,
+        TIMESTAMP,
+        SPLIT,
+        Column("lane_id", INT64, "the controlled lane's map feature id"),
+        Column("state", INT32, "the signal's state for that lane", enum=SIGNAL_STATES),
+        _f64("stop_point_x_m", "where a car of that lane stops, x", "m", GLOBAL),
+        _f64("stop_point_y_m", "where a car of that lane stops, y", "m", GLOBAL),
+        _f64("stop_point_z_m", "where a car of that lane stops, z", "m", GLOBAL),
     ),
 )
 

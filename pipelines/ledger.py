@@ -77,6 +77,7 @@ SEGMENT_TABLES = (
     schema.IMAGES,
     schema.CALIBRATIONS,
     schema.CAMERA_BOXES,
+    schema.SIGNALS,
 )
 
 

@@ -8,9 +8,10 @@ records.py decodes the frames, feature_store/features.py computes every feature.
 from __future__ import annotations
 
 import numpy as np
+import pyarrow as pa
 
 from feature_store import schema
-from feature_store.features import FeatureParams, segment_features
+from feature_store.features import FeatureParams, segment_features, signal_features
 from pipelines.waymo.records import SegmentRecords, frames_to_records
 
 # Top-level Frame fields a segment's columns need; lidar and the rest are cut before parsing.
@@ -30,9 +31,41 @@ def frame_rows(segment: str, source: str, records: SegmentRecords, tolerance_m: 
         **{k: [v] * t for k, v in records.context.items()},
         **records.frame_columns,
         **features,
+        **{
+            name: _nullable(values, pa.types.is_integer(schema.FRAMES.column(name).type))
+            for name, values in signal_features(records.inputs, records.signals).items()
+        },
     }
     rows["pose"] = list(rows["pose"])
     return rows
+
+
+def signal_rows(segment: str, records: SegmentRecords) -> dict:
+    """The ``signals`` table's columns (all but ``split``) of a motion scenario's records."""
+    sig = records.signals
+    n = 0 if sig is None else len(sig.lane_id)
+    point = np.zeros((0, 3)) if sig is None else np.asarray(sig.stop_point, dtype=float)
+    empty = np.zeros(0, dtype=np.int64)
+    return {
+        schema.SEGMENT.name: [segment] * n,
+        schema.TIMESTAMP.name: empty if sig is None else sig.timestamp_micros,
+        "lane_id": empty if sig is None else sig.lane_id,
+        "state": (empty if sig is None else sig.state).astype(np.int32),
+        "stop_point_x_m": point[:, 0],
+        "stop_point_y_m": point[:, 1],
+        "stop_point_z_m": point[:, 2],
+    }
+
+
+def _nullable(values: np.ndarray, integer: bool) -> np.ndarray:
+    """A feature's NaNs as None, so that the store writes NULL (a quantity that does not
+    exist, never a number); an object array, which the server's JSON also reads as null."""
+    values = np.asarray(values, dtype=float)
+    missing = np.isnan(values)
+    filled = np.where(missing, 0.0, values)
+    out = (filled.astype(np.int64) if integer else filled).astype(object)
+    out[missing] = None
+    return out
 
 
 def frames_columns(

@@ -42,7 +42,7 @@ from pipelines.ledger import (
     retry,
 )
 from pipelines.previews import Preview, images_columns, make_preview
-from pipelines.segment_columns import SEGMENT_FIELDS, frame_rows
+from pipelines.segment_columns import SEGMENT_FIELDS, frame_rows, signal_rows
 from pipelines.waymo import v2
 from pipelines.waymo.calibration import calibration_values, camera_tables_of
 from pipelines.waymo.reader import read_frames
@@ -276,6 +276,8 @@ def _tables(
     ]
     if read.records is None:  # a motion scenario has no cameras: no camera tables
         out.extend(_camera_tables(cfg, records, read, split, letters, display))
+    else:  # and a perception segment has no signals
+        out.append(TableFile(schema.SIGNALS, signal_rows(segment, records), {"split": split}))
     by_camera = _images_rows(segment, records, read.images)
     for camera, rows in sorted(by_camera.items()):
         out.append(TableFile(schema.IMAGES, rows, {"split": split, "camera": camera}))

@@ -127,3 +127,7 @@ class Segment:
     road: Road
     frames: list[SceneFrame]
     truth: GroundTruth
+    # The junctions' lights as they ran (signals.Signal, actuated ones with their change
+    # times; not typed here: signals.py imports this module); each frame's ``lights`` are
+    # their heads, one per lane of the car's direction, in this order.
+    signals: list = field(default_factory=list)

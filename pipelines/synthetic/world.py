@@ -163,4 +163,5 @@ def simulate_segment(
         road=road,
         frames=frames,
         truth=truth,
+        signals=list(sim.signals),
     )

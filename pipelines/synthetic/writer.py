@@ -26,7 +26,7 @@ import pyarrow.parquet as pq
 from pipelines.synthetic.cameras import camera_rig
 from pipelines.synthetic.labels import RenderFn, segment_frames
 from pipelines.synthetic.scene import Segment
-from pipelines.synthetic.womd import no_images, scenario_from_frames, shard_name
+from pipelines.synthetic.womd import add_map, no_images, scenario_from_frames, shard_name
 from pipelines.synthetic.world import simulate_segment
 from pipelines.waymo.tfrecord import TFRecordWriter
 
@@ -264,7 +264,9 @@ def _write_tar(job: _TarJob, live: Callable[[str], None] | None = None):
             rng = np.random.default_rng(label_seed)
             if womd:
                 drive = segment_frames(segment, job.rig, no_images, rng)
-                shard.write(scenario_from_frames(drive).SerializeToString())
+                scenario = scenario_from_frames(drive)
+                add_map(scenario, segment)
+                shard.write(scenario.SerializeToString())
             else:
                 _add_segment(tar, job.out, segment, job.rig, job.render, rng)
             truth_path = job.out / TRUTH_DIR / f"{segment.context_name}.parquet"

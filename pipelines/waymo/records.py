@@ -31,6 +31,7 @@ import numpy as np
 
 from feature_store.features import SegmentInputs
 from feature_store.schema import MAX_TIMESTAMP_MICROS  # the store's bound (schema.py says why)
+from feature_store.signals import SignalInputs
 from pipelines.waymo.protos.drivecast_waymo_pb2 import CameraName, Frame
 
 CAMERA_ENUM = CameraName.Name
@@ -79,6 +80,9 @@ class SegmentRecords:
     object_columns: dict[str, np.ndarray]  # the objects table's per-label columns
     # record index -> why that frame was left out (a bad timestamp, a non-finite value)
     rejected: dict[int, str] = field(default_factory=dict)
+    # A motion scenario's lanes and signal states (the signals table and the signal features);
+    # None for a perception segment, which has no map.
+    signals: SignalInputs | None = None
 
 
 class FrameValues(NamedTuple):

@@ -18,12 +18,20 @@ differences of its own velocities over its valid states (the same kinematics fun
 rotated into the vehicle frame; ``object_id`` is the track id. No lidar points, no images, no
 context stats (time of day, weather, location are empty).
 
-A state holding a NaN or infinite value in a kept field is left out like an invalid one and
-named in ``SegmentRecords.rejected`` (keyed by the scenario's record index).
+The traffic signals' lane states (``dynamic_map_states``, one per step) and the map's lanes
+(their polylines and exit lanes) become ``SegmentRecords.signals``: the ``signals`` table and
+the signal-ahead features (feature_store/signals.py). The map is read only when some signal
+state is there to place on it.
+
+A state holding a NaN or infinite value in a kept field (or a stop point holding one) is left
+out like an invalid one and named in ``SegmentRecords.rejected`` (keyed by the scenario's
+record index).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import operator
 from collections.abc import Callable
 
@@ -39,6 +47,7 @@ from feature_store.geometry import (
     wrap_angle,
 )
 from feature_store.schema import MAX_TIMESTAMP_MICROS
+from feature_store.signals import LaneGraph, SignalInputs
 from pipelines.waymo.protos.drivecast_waymo_pb2 import Example, Frame, Scenario, Track
 from pipelines.waymo.records import SegmentRecords, records_from_inputs
 from pipelines.waymo.sources import SegmentSource
@@ -262,6 +271,7 @@ def scenario_to_records(segment: str, record_index: int, scenario: Scenario) -> 
         label_accel=global_to_vehicle_direction(p, a_global)[order].reshape(-1, 3),
         yaw_rate=np.full(len(ts), np.nan),
     )
+    signals = scenario_signals(scenario, micros, good_time, reasons)
     context = {"time_of_day": "", "weather": "", "location": ""}
     records = records_from_inputs(
         segment,
@@ -271,8 +281,55 @@ def scenario_to_records(segment: str, record_index: int, scenario: Scenario) -> 
         context,
         np.zeros(len(ts), dtype=np.int32),
     )
+    records = dataclasses.replace(records, signals=signals)
     if reasons:
         more = f" (and {len(reasons) - 1} more such states)" if len(reasons) > 1 else ""
         records.rejected[record_index] = f"{reasons[0]}: the state is left out{more}"
     return records
 
+
+_XY = operator.attrgetter("x", "y")
+
+
+def lane_graph(scenario: Scenario) -> LaneGraph:
+    """The scenario map's lanes: id, centre polyline (x, y) and exit lanes of each."""
+    features = scenario.map_features
+    lanes = [(f.id, f.lane) for f in features if f.WhichOneof("feature_data") == "lane"]
+    return LaneGraph(
+        ids=np.array([i for i, _ in lanes], dtype=np.int64),
+        polylines=tuple(
+            np.array([_XY(p) for p in lane.polyline], dtype=float).reshape(-1, 2)
+            for _, lane in lanes
+        ),
+        exits=tuple(tuple(lane.exit_lanes) for _, lane in lanes),
+    )
+
+
+def scenario_signals(
+    scenario: Scenario, micros: np.ndarray, good_time: np.ndarray, reasons: list[str]
+) -> SignalInputs:
+    """The scenario's signal lane states, one row per controlled lane per step (steps of a
+    bad timestamp left out), and its lanes. The map is read only when some signal state is
+    there to place on it (a scenario without signals has no stop point ahead whatever its
+    lanes). A stop point with a non-finite coordinate is left out, its reason in ``reasons``."""
+    rows = []
+    for k, dms in enumerate(scenario.dynamic_map_states[: len(micros)]):
+        if not good_time[k]:
+            continue
+        for j, ls in enumerate(dms.lane_states):
+            p = ls.stop_point
+            if not (math.isfinite(p.x) and math.isfinite(p.y) and math.isfinite(p.z)):
+                reasons.append(
+                    f"non-finite value: dynamic_map_states[{k}].lane_states[{j}].stop_point"
+                )
+                continue
+            rows.append((int(micros[k]), ls.lane, int(ls.state), p.x, p.y, p.z))
+    if not rows:
+        empty = LaneGraph(np.zeros(0, dtype=np.int64), (), ())
+        return SignalInputs(
+            empty, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64),
+            np.zeros((0, 3)),
+        )  # fmt: skip
+    ts, lane, state = (np.array([r[i] for r in rows], dtype=np.int64) for i in range(3))
+    point = np.array([r[3:] for r in rows], dtype=float)
+    return SignalInputs(lane_graph(scenario), ts, lane, state, point)

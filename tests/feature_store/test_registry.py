@@ -67,6 +67,18 @@ def test_corrected_recipe_is_causal_vehicle_frame():
         assert FEATURES[name].frame in ("vehicle", ""), name
 
 
+def test_the_womd_recipe_is_the_corrected_one_with_the_signal_ahead():
+    womd, corrected = get_recipe("womd"), get_recipe("corrected")
+    assert womd.inputs == corrected.inputs + ("signal_ahead_state", "signal_ahead_dist_m")
+    same = dataclasses.replace(womd, name="corrected", inputs=corrected.inputs)
+    assert dataclasses.replace(same, description=corrected.description) == corrected
+    assert [f.name for f in reg.features_in(reg.SIGNAL)] == list(womd.inputs[-2:])
+    assert FEATURES["signal_ahead_dist_m"].unit == "m"
+    assert womd.recipe_id != corrected.recipe_id
+    # The corrected recipe does not change: its inputs hold no signal feature.
+    assert not {"signal_ahead_state", "signal_ahead_dist_m"} & set(corrected.input_names)
+
+
 def test_recipe_ids_stable_and_sensitive():
     assert CORRECTED_RECIPE.recipe_id == get_recipe("corrected").recipe_id
     assert CORRECTED_RECIPE.recipe_id != PAPER_RECIPE.recipe_id
@@ -75,7 +87,7 @@ def test_recipe_ids_stable_and_sensitive():
     other = dataclasses.replace(CORRECTED_RECIPE, smoothing=Smoothing("trailing", 3))
     assert other.recipe_id != CORRECTED_RECIPE.recipe_id
     assert Recipe.from_definition(PAPER_RECIPE.definition()) == PAPER_RECIPE
-    assert set(RECIPES) == {"paper", "corrected"}
+    assert set(RECIPES) == {"paper", "corrected", "womd"}
     with pytest.raises(KeyError, match="no recipe"):
         get_recipe("nope")
 

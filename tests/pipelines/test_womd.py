@@ -8,6 +8,7 @@ both layouts giving the same ``frames`` features.
 from __future__ import annotations
 
 import io
+import math
 from pathlib import Path
 
 import numpy as np
@@ -40,9 +41,11 @@ ATOL, RTOL = 1e-4, 1e-5
 # Columns the layouts cannot share: context stats and images (WOMD has none), the source file,
 # and the front car's own acceleration (v1: Label.Metadata accel; WOMD has no such field, so it
 # is the difference of the track's velocities).
+# The signal ahead: only WOMD has a map (NULL through v1; checked apart, below).
 NOT_COMPARED = {
     "source", "time_of_day", "weather", "location", "num_images",
     "front_accel_long_mps2", "front_accel_lat_mps2", "front_rel_accel_long_mps2",
+    "signal_ahead_state", "signal_ahead_dist_m",
 }  # fmt: skip
 IDS = ("front_id", "paper_front_id")
 
@@ -378,6 +381,134 @@ def test_one_world_gives_the_same_frames_through_v1_and_womd(tiny_training, shar
     assert compared == len(a.columns) - len(NOT_COMPARED) - len(IDS)
     # The front car's own acceleration (not compared): differenced, finite.
     assert np.isfinite(b["front_accel_long_mps2"]).all()
+    # The signal ahead: NULL without a map, a value for every frame of a scenario.
+    assert a["signal_ahead_state"].isna().all() and a["signal_ahead_dist_m"].isna().all()
+    assert b["signal_ahead_dist_m"].notna().all()
+    assert rows(tmp_path / "store_v1", "SELECT count(*) FROM signals") == [(0,)]
+
+
+# --------------------------------------------------------------------- lanes and signals
+
+# A world whose drives come up to lights (one segment of seed 5 has a light change ahead).
+SIGNAL_WORLD = dict(tars=1, segments_per_tar=4, frames=80, seed=5, image_width=64, cameras="FRONT")
+
+
+@pytest.fixture(scope="module")
+def signal_world(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("womd_signals")
+    write_world(out, splits=("training",), layout="womd", **SIGNAL_WORLD)
+    return out
+
+
+@pytest.fixture(scope="module")
+def signal_store(signal_world, tmp_path_factory) -> Path:
+    store = tmp_path_factory.mktemp("womd_signals_store") / "store"
+    run([signal_world / "training.tfrecord-00000-of-00001"], store)
+    return store
+
+
+def _on_polyline(point, polyline) -> float:
+    """Distance (m) from ``point`` to the nearest vertex of ``polyline``."""
+    return min(math.hypot(point.x - p.x, point.y - p.y) for p in polyline)
+
+
+def test_synth_writes_lane_polylines_and_the_lights_states(signal_world):
+    (shard,) = signal_world.glob("training.tfrecord-*")
+    scenarios = [wpb.Scenario.FromString(r) for r in shard_records(shard)]
+    lit = 0
+    for s in scenarios:
+        lanes = {f.id: f.lane for f in s.map_features if f.WhichOneof("feature_data") == "lane"}
+        assert lanes and all(len(lane.polyline) >= 2 for lane in lanes.values())
+        assert all(e in lanes for lane in lanes.values() for e in lane.exit_lanes)
+        # The car drives on a lane of the map: its first position is on some polyline.
+        sdc = s.tracks[s.sdc_track_index].states[0]
+        nearest = min(
+            _on_polyline(wpb.MapPoint(x=sdc.center_x, y=sdc.center_y), lane.polyline)
+            for lane in lanes.values()
+        )
+        assert nearest < 2.0
+        assert len(s.dynamic_map_states) == len(s.timestamps_seconds)
+        for step in s.dynamic_map_states:
+            for ls in step.lane_states:
+                lit += 1
+                # A controlled lane crosses a junction; its stop point is where it starts.
+                assert ls.lane in lanes
+                first = lanes[ls.lane].polyline[0]
+                assert math.hypot(ls.stop_point.x - first.x, ls.stop_point.y - first.y) < 1e-6
+                assert ls.state in (
+                    wpb.TrafficSignalLaneState.LANE_STATE_GO,
+                    wpb.TrafficSignalLaneState.LANE_STATE_CAUTION,
+                    wpb.TrafficSignalLaneState.LANE_STATE_STOP,
+                )
+    assert lit > 0
+
+
+def test_the_signals_table_holds_every_lane_state(signal_world, signal_store):
+    (shard,) = signal_world.glob("training.tfrecord-*")
+    want = []
+    for s in (wpb.Scenario.FromString(r) for r in shard_records(shard)):
+        for t, step in zip(s.timestamps_seconds, s.dynamic_map_states, strict=True):
+            names = wpb.TrafficSignalLaneState.State
+            want += [(s.scenario_id, round(t * 1e6), ls.lane,
+                      names.Name(ls.state).removeprefix("LANE_STATE_"),
+                      ls.stop_point.x, ls.stop_point.y) for ls in step.lane_states]  # fmt: skip
+    got = rows(
+        signal_store,
+        "SELECT segment, timestamp_micros, lane_id, CAST(state AS VARCHAR), stop_point_x_m, "
+        "stop_point_y_m FROM signals ORDER BY ALL",
+    )
+    assert got == sorted(want) and got
+    assert rows(signal_store, "SELECT DISTINCT split FROM signals") == [("training",)]
+
+
+def test_the_signal_ahead_is_the_worlds_light(signal_world, signal_store):
+    """``signal_ahead_*`` against the simulator's truth: the light ahead's state and the
+    distance of its stop line from the car's front bumper. The features measure from the
+    vehicle frame's origin (under the rear axle), ``EGO_LENGTH_M / 2 + EGO_CENTER_AHEAD_M``
+    behind the bumper (stretched by the lane's curvature: well under the tolerance here)."""
+    import pyarrow.parquet as pq
+
+    from feature_store.signals import RANGE_M
+    from pipelines.synthetic.ego import EGO_CENTER_AHEAD_M, EGO_LENGTH_M
+
+    bumper = EGO_LENGTH_M / 2 + EGO_CENTER_AHEAD_M
+    level = {"green": 0, "yellow": 1, "red": 2}
+    got = rows(
+        signal_store,
+        "SELECT segment, frame_index, signal_ahead_state, signal_ahead_dist_m FROM frames",
+    )
+    truth = {p.stem: pq.read_table(p).to_pylist() for p in (signal_world / "truth").glob("*")}
+    compared = stopped = 0
+    for segment, index, state, dist in got:
+        t = truth[segment][index]
+        want = t["light_distance_m"] + bumper
+        if math.isnan(t["light_distance_m"]):
+            # No light within 150 m of the bumper, so none within 150 m of the origin, but
+            # the one the bumper has just passed and the origin not yet.
+            assert (state, dist) == (0, RANGE_M) or dist < bumper + 0.5, (segment, index)
+            continue
+        if want >= RANGE_M - 0.5 or dist < bumper + 0.5:
+            continue  # at either end of the range the two measures see different lights
+        assert dist == pytest.approx(want, abs=0.5), (segment, index)
+        assert state == level[t["light_state_ahead"]], (segment, index)
+        compared += 1
+        stopped += state == 2
+    assert compared >= 50 and stopped > 0
+
+
+def test_the_womd_recipe_adds_the_signal_to_the_corrected_one(signal_store):
+    from feature_store.datasets import build_dataset
+    from feature_store.recipes import get_recipe
+
+    womd, corrected = get_recipe("womd"), get_recipe("corrected")
+    assert womd.inputs == corrected.inputs + ("signal_ahead_state", "signal_ahead_dist_m")
+    built = build_dataset(str(signal_store), "womd", out_dir=str(signal_store.parent / "ds"))
+    names = built.feature_names
+    assert names[: len(womd.inputs)] == list(womd.inputs)
+    x, _ = built.numpy("train")
+    assert len(x) and np.isfinite(x).all()
+    dist = x[:, :, names.index("signal_ahead_dist_m")]
+    assert dist.max() <= 150.0 and dist.min() < 150.0  # some window sees a light
 
 
 def test_a_files_layout_is_its_first_readable_record(scenarios, tmp_path):

@@ -275,21 +275,105 @@ class Track(_message.Message):
     states: _containers.RepeatedCompositeFieldContainer[ObjectState]
     def __init__(self, id: _Optional[int] = ..., object_type: _Optional[_Union[Track.ObjectType, str]] = ..., states: _Optional[_Iterable[_Union[ObjectState, _Mapping]]] = ...) -> None: ...
 
+class MapPoint(_message.Message):
+    __slots__ = ("x", "y", "z")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    x: float
+    y: float
+    z: float
+    def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ...) -> None: ...
+
+class LaneCenter(_message.Message):
+    __slots__ = ("speed_limit_mph", "type", "interpolating", "polyline", "entry_lanes", "exit_lanes")
+    class LaneType(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        TYPE_UNDEFINED: _ClassVar[LaneCenter.LaneType]
+        TYPE_FREEWAY: _ClassVar[LaneCenter.LaneType]
+        TYPE_SURFACE_STREET: _ClassVar[LaneCenter.LaneType]
+        TYPE_BIKE_LANE: _ClassVar[LaneCenter.LaneType]
+    TYPE_UNDEFINED: LaneCenter.LaneType
+    TYPE_FREEWAY: LaneCenter.LaneType
+    TYPE_SURFACE_STREET: LaneCenter.LaneType
+    TYPE_BIKE_LANE: LaneCenter.LaneType
+    SPEED_LIMIT_MPH_FIELD_NUMBER: _ClassVar[int]
+    TYPE_FIELD_NUMBER: _ClassVar[int]
+    INTERPOLATING_FIELD_NUMBER: _ClassVar[int]
+    POLYLINE_FIELD_NUMBER: _ClassVar[int]
+    ENTRY_LANES_FIELD_NUMBER: _ClassVar[int]
+    EXIT_LANES_FIELD_NUMBER: _ClassVar[int]
+    speed_limit_mph: float
+    type: LaneCenter.LaneType
+    interpolating: bool
+    polyline: _containers.RepeatedCompositeFieldContainer[MapPoint]
+    entry_lanes: _containers.RepeatedScalarFieldContainer[int]
+    exit_lanes: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, speed_limit_mph: _Optional[float] = ..., type: _Optional[_Union[LaneCenter.LaneType, str]] = ..., interpolating: _Optional[bool] = ..., polyline: _Optional[_Iterable[_Union[MapPoint, _Mapping]]] = ..., entry_lanes: _Optional[_Iterable[int]] = ..., exit_lanes: _Optional[_Iterable[int]] = ...) -> None: ...
+
+class MapFeature(_message.Message):
+    __slots__ = ("id", "lane")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    LANE_FIELD_NUMBER: _ClassVar[int]
+    id: int
+    lane: LaneCenter
+    def __init__(self, id: _Optional[int] = ..., lane: _Optional[_Union[LaneCenter, _Mapping]] = ...) -> None: ...
+
+class TrafficSignalLaneState(_message.Message):
+    __slots__ = ("lane", "state", "stop_point")
+    class State(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        LANE_STATE_UNKNOWN: _ClassVar[TrafficSignalLaneState.State]
+        LANE_STATE_ARROW_STOP: _ClassVar[TrafficSignalLaneState.State]
+        LANE_STATE_ARROW_CAUTION: _ClassVar[TrafficSignalLaneState.State]
+        LANE_STATE_ARROW_GO: _ClassVar[TrafficSignalLaneState.State]
+        LANE_STATE_STOP: _ClassVar[TrafficSignalLaneState.State]
+        LANE_STATE_CAUTION: _ClassVar[TrafficSignalLaneState.State]
+        LANE_STATE_GO: _ClassVar[TrafficSignalLaneState.State]
+        LANE_STATE_FLASHING_STOP: _ClassVar[TrafficSignalLaneState.State]
+        LANE_STATE_FLASHING_CAUTION: _ClassVar[TrafficSignalLaneState.State]
+    LANE_STATE_UNKNOWN: TrafficSignalLaneState.State
+    LANE_STATE_ARROW_STOP: TrafficSignalLaneState.State
+    LANE_STATE_ARROW_CAUTION: TrafficSignalLaneState.State
+    LANE_STATE_ARROW_GO: TrafficSignalLaneState.State
+    LANE_STATE_STOP: TrafficSignalLaneState.State
+    LANE_STATE_CAUTION: TrafficSignalLaneState.State
+    LANE_STATE_GO: TrafficSignalLaneState.State
+    LANE_STATE_FLASHING_STOP: TrafficSignalLaneState.State
+    LANE_STATE_FLASHING_CAUTION: TrafficSignalLaneState.State
+    LANE_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    STOP_POINT_FIELD_NUMBER: _ClassVar[int]
+    lane: int
+    state: TrafficSignalLaneState.State
+    stop_point: MapPoint
+    def __init__(self, lane: _Optional[int] = ..., state: _Optional[_Union[TrafficSignalLaneState.State, str]] = ..., stop_point: _Optional[_Union[MapPoint, _Mapping]] = ...) -> None: ...
+
+class DynamicMapState(_message.Message):
+    __slots__ = ("lane_states",)
+    LANE_STATES_FIELD_NUMBER: _ClassVar[int]
+    lane_states: _containers.RepeatedCompositeFieldContainer[TrafficSignalLaneState]
+    def __init__(self, lane_states: _Optional[_Iterable[_Union[TrafficSignalLaneState, _Mapping]]] = ...) -> None: ...
+
 class Scenario(_message.Message):
-    __slots__ = ("timestamps_seconds", "tracks", "objects_of_interest", "scenario_id", "sdc_track_index", "current_time_index")
+    __slots__ = ("timestamps_seconds", "tracks", "objects_of_interest", "scenario_id", "sdc_track_index", "dynamic_map_states", "map_features", "current_time_index")
     TIMESTAMPS_SECONDS_FIELD_NUMBER: _ClassVar[int]
     TRACKS_FIELD_NUMBER: _ClassVar[int]
     OBJECTS_OF_INTEREST_FIELD_NUMBER: _ClassVar[int]
     SCENARIO_ID_FIELD_NUMBER: _ClassVar[int]
     SDC_TRACK_INDEX_FIELD_NUMBER: _ClassVar[int]
+    DYNAMIC_MAP_STATES_FIELD_NUMBER: _ClassVar[int]
+    MAP_FEATURES_FIELD_NUMBER: _ClassVar[int]
     CURRENT_TIME_INDEX_FIELD_NUMBER: _ClassVar[int]
     timestamps_seconds: _containers.RepeatedScalarFieldContainer[float]
     tracks: _containers.RepeatedCompositeFieldContainer[Track]
     objects_of_interest: _containers.RepeatedScalarFieldContainer[int]
     scenario_id: str
     sdc_track_index: int
+    dynamic_map_states: _containers.RepeatedCompositeFieldContainer[DynamicMapState]
+    map_features: _containers.RepeatedCompositeFieldContainer[MapFeature]
     current_time_index: int
-    def __init__(self, timestamps_seconds: _Optional[_Iterable[float]] = ..., tracks: _Optional[_Iterable[_Union[Track, _Mapping]]] = ..., objects_of_interest: _Optional[_Iterable[int]] = ..., scenario_id: _Optional[str] = ..., sdc_track_index: _Optional[int] = ..., current_time_index: _Optional[int] = ...) -> None: ...
+    def __init__(self, timestamps_seconds: _Optional[_Iterable[float]] = ..., tracks: _Optional[_Iterable[_Union[Track, _Mapping]]] = ..., objects_of_interest: _Optional[_Iterable[int]] = ..., scenario_id: _Optional[str] = ..., sdc_track_index: _Optional[int] = ..., dynamic_map_states: _Optional[_Iterable[_Union[DynamicMapState, _Mapping]]] = ..., map_features: _Optional[_Iterable[_Union[MapFeature, _Mapping]]] = ..., current_time_index: _Optional[int] = ...) -> None: ...
 
 class ExampleFeature(_message.Message):
     __slots__ = ()

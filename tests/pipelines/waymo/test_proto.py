@@ -12,7 +12,7 @@ from google.protobuf import descriptor_pb2, unknown_fields
 from google.protobuf.descriptor import FieldDescriptor
 from grpc_tools import protoc
 
-from feature_store.schema import CAMERAS
+from feature_store.schema import CAMERAS, SIGNAL_STATES
 from pipelines.waymo.protos import drivecast_waymo_pb2 as pb
 
 PROTOS = Path(pb.__file__).parent
@@ -264,6 +264,24 @@ FORMAT: dict[str, dict[str, tuple[int, str, bool]]] = {
             ["speed_x", "speed_y", "accel_x", "accel_y", "speed_z", "accel_z"], 1
         )
     },
+    # The Motion dataset's map and signals (waymo-format.md's WOMD table): of MapFeature's
+    # oneof only the lane is declared.
+    "MapPoint": {"x": (1, _D, False), "y": (2, _D, False), "z": (3, _D, False)},
+    "LaneCenter": {
+        "speed_limit_mph": (1, _D, False),
+        "type": (2, _E, False),
+        "interpolating": (3, "bool", False),
+        "polyline": (8, _M, True),
+        "entry_lanes": (9, _I64, True),
+        "exit_lanes": (10, _I64, True),
+    },
+    "MapFeature": {"id": (1, _I64, False), "lane": (3, _M, False)},
+    "DynamicMapState": {"lane_states": (1, _M, True)},
+    "TrafficSignalLaneState": {
+        "lane": (1, _I64, False),
+        "state": (2, _E, False),
+        "stop_point": (3, _M, False),
+    },
 }
 OMITTED = {("Frame", "lasers"), ("Context", "laser_calibrations")}
 ENUMS = {
@@ -293,6 +311,7 @@ _TYPE_NAMES = {
     FieldDescriptor.TYPE_BYTES: _B,
     FieldDescriptor.TYPE_ENUM: _E,
     FieldDescriptor.TYPE_MESSAGE: _M,
+    FieldDescriptor.TYPE_BOOL: "bool",
 }
 _PACKAGE = pb.DESCRIPTOR.package + "."
 
@@ -336,6 +355,14 @@ def test_message_and_enum_references():
     for message_name, field_name in [("CameraImage", "name"), ("CameraCalibration", "name")]:
         field = _message(message_name).fields_by_name[field_name]
         assert field.enum_type.full_name == _PACKAGE + "CameraName.Name"
+
+
+def test_the_stores_signal_states_are_the_protos():
+    """The signals table's state names (schema.SIGNAL_STATES) are the enum's, by code."""
+    enum = pb.TrafficSignalLaneState.State.DESCRIPTOR
+    assert SIGNAL_STATES == tuple(v.name.removeprefix("LANE_STATE_") for v in enum.values)
+    assert [v.number for v in enum.values] == list(range(len(SIGNAL_STATES)))
+    assert SIGNAL_STATES[4] == "STOP" and SIGNAL_STATES[6] == "GO"  # waymo-format.md
 
 
 def test_the_stores_camera_names_are_the_protos():
