@@ -45,6 +45,8 @@ class MissingFilesystemError(ImportError):
 # ``dataclasses`` imports ``inspect`` and ``ast``, ~10-20 ms of ``drivecast inspect``'s start-up,
 # which imports this module to read one file.
 
+_READ_FLAGS = os.O_RDONLY | getattr(os, "O_BINARY", 0)  # O_BINARY: Windows only
+
 
 class SegmentSource(NamedTuple):
     """One segment file: a plain ``.tfrecord`` file, or one member of a ``.tar``.
@@ -87,11 +89,15 @@ class SegmentSource(NamedTuple):
         """This source's bytes in one read (fewer if the file is shorter than ``size``).
 
         For a motion scenario, one record of ~0.1-5 MB: a local file is read with one
-        ``pread``, without the buffered stream and the two framing reads that ``open`` costs
-        per record (a scenario parses in ~0.2 ms, so those were a tenth of its read)."""
+        ``pread`` on a bare descriptor, without the file object, the buffered stream and the
+        two framing reads that ``open`` costs per record (a small scenario parses in ~0.2 ms:
+        those were a fifth of its read, the file object alone ~17 us)."""
         if _scheme(self.path) is None:
-            with open(self.path, "rb", buffering=0) as f:
-                return os.pread(f.fileno(), self.size, self.offset)
+            fd = os.open(self.path, _READ_FLAGS)
+            try:
+                return os.pread(fd, self.size, self.offset)
+            finally:
+                os.close(fd)
         with self.open() as stream:
             return stream.read()
 
