@@ -41,6 +41,10 @@ from pathlib import Path
 
 import crc32c
 
+# The checkout this script is in, first: run as a script, its folder would be sys.path[0], and
+# the shared virtual environment's editable install would supply another checkout's packages.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 DEFAULT_CACHE = "data/bench"
 STEPS = 91  # a WOMD scenario: 9.1 s at 10 Hz
 
@@ -132,9 +136,9 @@ def _alternate(legs: dict, repeats: int, want: int) -> dict[str, list[float]]:
     return times
 
 
-def store_bytes(shard: Path, n: int) -> tuple[int, int, float]:
+def store_bytes(shard: Path, n: int) -> tuple[dict[str, list[int]], float]:
     """ETL (numbers only, in-process) of the shard's first ``n`` scenarios into a fresh store:
-    (bytes of every file under the store, files, seconds)."""
+    ({table folder: [bytes, files]} of every file under the store, seconds)."""
     from pipelines import etl
     from pipelines.config import ETLConfig
     from pipelines.waymo.tfrecord import TFRecordWriter, iter_records
@@ -156,7 +160,13 @@ def store_bytes(shard: Path, n: int) -> tuple[int, int, float]:
         if len(summary.processed) != n:
             raise SystemExit(f"the ETL processed {len(summary.processed)} scenarios, not {n}")
         files = [Path(r) / f for r, _, fs in os.walk(store) for f in fs]
-        return sum(f.stat().st_size for f in files), len(files), seconds
+        by_table: dict[str, list[int]] = {}
+        for f in files:
+            table = f.relative_to(store).parts[0]
+            by_table.setdefault(table, [0, 0])
+            by_table[table][0] += f.stat().st_size
+            by_table[table][1] += 1
+        return by_table, seconds
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -206,13 +216,16 @@ def main(argv: list[str] | None = None) -> int:
         + " | ".join(f"{k} " + " ".join(f"{x:.3f}" for x in v) for k, v in times.items())
     )
     if n_etl > 0:
-        total, files, seconds = store_bytes(shard, n_etl)
+        by_table, seconds = store_bytes(shard, n_etl)
+        total = sum(b for b, _ in by_table.values())
+        files = sum(n for _, n in by_table.values())
         print(
             f"store after the ETL of {n_etl} scenarios (numbers only, in-process, "
-            f"{seconds:.1f} s): "
-            f"{total:,} bytes in {files} files, {total / n_etl:,.0f} bytes per scenario "
-            f"(the shard: {size / args.scenarios:,.0f})"
+            f"{seconds:.1f} s): {total:,} bytes in {files} files, {total / n_etl:,.0f} bytes "
+            f"per scenario (the shard: {size / args.scenarios:,.0f})"
         )
+        for table, (nbytes, nfiles) in sorted(by_table.items(), key=lambda kv: -kv[1][0]):
+            print(f"    {table:14s} {nbytes / n_etl:9,.0f} bytes per scenario in {nfiles} files")
     print("load average (1, 5, 15 min) at end: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
     return 0
 
