@@ -74,9 +74,11 @@ def filesystem(path: str):
         # No listing cache: other processes (workers, the next command) write the store, and
         # a cached listing would hide their files from the plan, the ledger and the views.
         return fsspec.filesystem(proto, use_listings_cache=False)
-    except (ImportError, ValueError) as exc:
+    except ImportError as exc:
         extra = {"s3": "s3fs", "gs": "gcsfs", "gcs": "gcsfs"}.get(proto, f"fsspec's {proto}")
-        raise MissingBackend(f"{path}: the {proto}:// store needs {extra} installed") from exc
+        raise MissingBackend(f"{path}: {proto}:// needs {extra} installed") from exc
+    except ValueError as exc:  # fsspec's "Protocol not known"
+        raise MissingBackend(f"{path}: {proto}:// is no filesystem fsspec knows") from exc
 
 
 def _bare(path: str) -> str:
@@ -164,17 +166,25 @@ def exists(path: str) -> bool:
     return filesystem(path).exists(_bare(path))
 
 
-def bucket_problem(store: str) -> str | None:
-    """One line when ``store`` is on object storage in a bucket that does not exist (a typo,
-    or a bucket never made: a user's mistake, not the store's), naming it; else None."""
+def bucket_problem(store: str, flag: str = "--store", what: str = "the store") -> str | None:
+    """One line when ``store`` is on object storage that cannot be reached as named: a
+    filesystem fsspec does not know or whose package is missing (``MissingBackend``), a bucket
+    that does not exist (a typo, or a bucket never made: a user's mistake, not the store's),
+    or credentials the server refuses; else None. ``flag`` and ``what`` name the path in the
+    line (``--models``, ``the model registry``), so every flag that takes a URL says it alike."""
     if not is_remote(store):
         return None
     bucket = _url(store, _bare(store).split("/", 1)[0])
-    if exists(bucket):
-        return None
+    try:
+        if exists(bucket):
+            return None
+    except MissingBackend as exc:
+        return f"{exc} (or name a local folder with {flag})"
+    except PermissionError as exc:  # botocore's NoCredentials / AccessDenied, as fsspec maps it
+        return f"no access to {bucket} for {what} {store} ({exc}): check the credentials"
     return (
-        f"no bucket {bucket} for the store {store}: create the bucket (aws s3 mb {bucket}) "
-        "or name another store with --store"
+        f"no bucket {bucket} for {what} {store}: create the bucket (aws s3 mb {bucket}) "
+        f"or name another with {flag}"
     )
 
 
@@ -243,19 +253,127 @@ def read_bytes(path: str) -> bytes:
         return f.read()
 
 
-def write_bytes(path: str, data: bytes, exclusive: bool = False) -> None:
+def write_bytes(
+    path: str, data: bytes, exclusive: bool = False, if_match: str | None = None
+) -> None:
     """Write ``data`` at a remote ``path`` in one upload (readers see all of it or nothing).
 
-    ``exclusive``: only if no object is there (S3's ``If-None-Match: *``); FileExistsError
-    when one is.
+    ``exclusive``: only if no object is there (S3's ``If-None-Match: *``, gcsfs's
+    ``ifGenerationMatch=0``); FileExistsError when one is. ``if_match``: only if the object is
+    still the one whose ``version_token`` that is (S3's ``If-Match``); ``Conflict`` when it
+    changed or went. Together they are a
+    compare-and-swap, which object storage offers where it has no lock and no rename.
     """
     fs = filesystem(path)
+    if if_match is not None:
+        _replace_if(fs, path, data, if_match)
+        return
     try:
         fs.pipe_file(_bare(path), data, mode="create" if exclusive else "overwrite")
     except OSError as exc:
-        if exclusive and ("PreconditionFailed" in repr(exc) or "412" in str(exc)):
+        if exclusive and _precondition_failed(exc):
             raise FileExistsError(path) from exc
         raise
+
+
+class Conflict(RuntimeError):
+    """A conditional write whose object changed since it was read (someone else wrote it)."""
+
+
+def _precondition_failed(exc: BaseException) -> bool:
+    """Whether a write failed on its precondition (HTTP 412): s3fs maps botocore's error to an
+    OSError whose text varies, so the cause is asked too."""
+    for e in (exc, exc.__cause__):
+        if e is not None and ("PreconditionFailed" in repr(e) or "412" in str(e)):
+            return True
+    return False
+
+
+def _replace_if(fs, path: str, data: bytes, token: str) -> None:
+    bucket, _, key = _bare(path).partition("/")
+    try:
+        if protocol(path) == "s3":
+            fs.call_s3("put_object", Bucket=bucket, Key=key, Body=data, IfMatch=token)
+        else:
+            # gs:// has the same precondition (ifGenerationMatch=<generation>), which gcsfs does not
+            # pass through yet: a refusal, never an unconditional overwrite
+            raise MissingBackend(f"{path}: a conditional replace on {protocol(path)}:// is not "
+                                 "implemented (s3:// only)")
+    except OSError as exc:  # FileNotFoundError too: the object went since it was read
+        if _precondition_failed(exc) or isinstance(exc, FileNotFoundError):
+            raise Conflict(f"{path} changed since it was read") from exc
+        raise
+    finally:
+        fs.invalidate_cache(_bare(path))
+
+
+def version_token(path: str) -> str | None:
+    """What identifies the object at ``path`` as it is now (S3's ETag, GCS's generation; a local
+    file's inode and mtime), None when there is none: it changes whenever the file is written,
+    so a watcher compares it, and ``write_bytes(if_match=)`` takes it."""
+    if not is_remote(path):
+        try:
+            st = os.stat(path)
+        except FileNotFoundError:
+            return None
+        return f"{st.st_ino}:{st.st_mtime_ns}"
+    try:
+        info = filesystem(path).info(_bare(path))
+    except FileNotFoundError:
+        return None
+    token = info.get("ETag") or info.get("generation")
+    return None if token is None else str(token)
+
+
+def read_versioned(path: str) -> tuple[bytes, str] | None:
+    """``(content, version_token)`` of the file at ``path``, None when there is none. The token
+    is read first: should the file change in between, a write ``if_match`` it fails (a
+    ``Conflict``) rather than replace content this caller never saw."""
+    token = version_token(path)
+    if token is None:
+        return None
+    try:
+        return read_bytes(path), token
+    except FileNotFoundError:
+        return None
+
+
+def upload(local_path: str, path: str) -> None:
+    """Copy the local file ``local_path`` to the remote ``path`` (one upload)."""
+    with open(local_path, "rb") as f:
+        write_bytes(path, f.read())
+
+
+def cached_copy(path: str, cache_root: str) -> str:
+    """A local copy of the remote file ``path`` under ``cache_root`` (for a reader that needs a
+    local file: ``torch.load`` of a checkpoint), downloaded once. Keyed by the URL and the
+    object's version token, so a replaced object is never read from a stale copy."""
+    import hashlib
+
+    token = version_token(path)
+    if token is None:
+        raise FileNotFoundError(path)
+    key = hashlib.sha256(f"{path}\0{token}".encode()).hexdigest()[:24]
+    target = os.path.join(cache_root, key, posixpath.basename(path))
+    if os.path.exists(target):
+        return target
+    os.makedirs(os.path.dirname(target), exist_ok=True)
+    tmp = f"{target}.tmp-{uuid.uuid4().hex}"
+    try:
+        with open(tmp, "wb") as f:
+            f.write(read_bytes(path))
+        os.replace(tmp, target)  # two readers racing write the same bytes
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(tmp)
+    return target
+
+
+def cache_root(*parts: str) -> str:
+    """The user's cache folder for drivecast (``$XDG_CACHE_HOME/drivecast``, else
+    ``~/.cache/drivecast``), joined with ``parts``: never inside a store or a registry."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "drivecast", *parts)
 
 
 def remove(path: str) -> None:
@@ -312,7 +430,7 @@ def dataset(paths: list[str], **kwargs: Any):
     return pds.dataset(names, format="parquet", filesystem=filesystem, **kwargs)
 
 
-# ------------------------------------------------- local JSON records (registry, runs, locks)
+# ----------------------------------------- JSON records (registry, runs, locks), local or remote
 
 
 def utc_now() -> str:
@@ -320,19 +438,29 @@ def utc_now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
+def json_bytes(data: dict[str, Any]) -> bytes:
+    """``data`` as the JSON every record is written in (sorted keys, indented, a newline)."""
+    return (json.dumps(data, indent=2, sort_keys=True, default=float) + "\n").encode()
+
+
 def read_json(path: str) -> dict[str, Any]:
-    """A JSON file's content."""
+    """A JSON file's content (FileNotFoundError when there is none)."""
+    if is_remote(path):
+        return json.loads(read_bytes(path))
     with open(path) as f:
         return json.load(f)
 
 
 def write_json(path: str, data: dict[str, Any]) -> None:
-    """Write ``data`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    """Write ``data`` to ``path`` atomically: locally a temporary file in the same folder, then
+    a rename; remotely one upload."""
+    if is_remote(path):
+        write_bytes(path, json_bytes(data))
+        return
     tmp = f"{path}.tmp-{uuid.uuid4().hex}"
     try:
-        with open(tmp, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True, default=float)
-            f.write("\n")
+        with open(tmp, "wb") as f:
+            f.write(json_bytes(data))
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
