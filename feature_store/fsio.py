@@ -297,8 +297,10 @@ def _replace_if(fs, path: str, data: bytes, token: str) -> None:
         else:
             # gs:// has the same precondition (ifGenerationMatch=<generation>), which gcsfs does not
             # pass through yet: a refusal, never an unconditional overwrite
-            raise MissingBackend(f"{path}: a conditional replace on {protocol(path)}:// is not "
-                                 "implemented (s3:// only)")
+            raise MissingBackend(
+                f"{path}: a conditional replace on {protocol(path)}:// is not "
+                "implemented (s3:// only)"
+            )
     except OSError as exc:  # FileNotFoundError too: the object went since it was read
         if _precondition_failed(exc) or isinstance(exc, FileNotFoundError):
             raise Conflict(f"{path} changed since it was read") from exc

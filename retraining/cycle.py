@@ -65,7 +65,7 @@ from retraining.runs import (
     read_runs,
     write_run,
 )  # fmt: skip
-from training.registry import CHAMPION, TRAINING_CODE, Entry, Registry
+from training.registry import CHAMPION, TRAINING_CODE, AliasMoved, Entry, Registry
 
 log = logging.getLogger("drivecast.retrain")
 COMMIT = "commit.json"
@@ -530,9 +530,13 @@ def apply_commit(registry: Registry, pending: dict[str, Any]) -> Run:
         cur = registry.alias()
         cur_ref = cur.ref if cur else ""
         if cur_ref == pending["champion_before"]:
-            registry.promote(target, reason=f"retraining run {run.run_id}: the gate passed")
-            log.info(f"promoted {target} (champion was {cur_ref or 'none'})")
-        elif cur_ref != target:
+            try:
+                registry.promote(target, reason=f"retraining run {run.run_id}: the gate passed")
+                log.info(f"promoted {target} (champion was {cur_ref or 'none'})")
+            except AliasMoved:  # another host promoted between the read and the write
+                cur = registry.alias()
+                cur_ref = cur.ref if cur else ""
+        if cur_ref not in (pending["champion_before"], target):
             run.decision, run.champion_after = REJECTED, cur_ref
             run.reason += (f" Not promoted: the champion was changed to {cur_ref or 'none'} "
                            "while the commit was pending.")  # fmt: skip

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import hashlib
 import os
 import socket
 import time
 from typing import Any
 
-from feature_store.fsio import read_json, utc_now, write_json
+from feature_store.fsio import cache_root, canonical, is_remote, read_json, utc_now, write_json
 
 CYCLE_DIR = "_retrain"
 LOCK, HOLDER = "cycle.lock", "holder.json"
@@ -40,7 +41,13 @@ class CycleBusy(RuntimeError):
 
 
 def cycle_dir(models_dir: str) -> str:
-    """The folder of the cycle's lock, holder and pending-commit files."""
+    """The folder of the cycle's lock, holder and pending-commit files: inside a local registry;
+    for one on object storage (which has no ``flock``) a local folder in the user's cache named
+    by the registry's URL, so the lock is one per host there, and across hosts the champion's
+    compare-and-swap (training/registry.py) keeps two cycles from both promoting."""
+    if is_remote(models_dir):
+        key = hashlib.sha256(canonical(models_dir).encode()).hexdigest()[:24]
+        return cache_root("registries", key, CYCLE_DIR)
     return os.path.join(models_dir, CYCLE_DIR)
 
 

@@ -5,15 +5,14 @@ uses that object to the end, so a swap (one reference assignment, after the new 
 been loaded completely) never changes a model under a request in flight, and no request sees a
 half-loaded one. A pinned name (``NAME`` or ``NAME:VERSION``) is resolved once. For ``champion``
 a watcher thread looks at the registry's alias file every ``reload_interval_s`` (one ``stat``:
-``promote`` replaces the file, so its inode and mtime change) and resolves the alias again only
-when the file changed; a new target that fails to load (or must not be served) is logged and
-counted while the old one keeps serving.
+``promote`` replaces the file, so its inode and mtime change; on object storage one ``HEAD``:
+its ETag changes) and resolves the alias again only when the file changed; a new target that
+fails to load (or must not be served) is logged and counted while the old one keeps serving.
 """
 
 from __future__ import annotations
 
 import logging
-import os
 import threading
 from dataclasses import dataclass, field
 
@@ -51,7 +50,7 @@ class ModelSet:
     _stop: threading.Event = field(default_factory=threading.Event)
     _watcher: threading.Thread | None = None
     _load_lock: threading.Lock = field(default_factory=threading.Lock)
-    _alias_seen: tuple[int, int] | None = None  # the alias file's (inode, mtime) last resolved
+    _alias_seen: str | None = None  # the alias's stamp (Registry.alias_stamp) last resolved
 
     @classmethod
     def from_names(
@@ -122,13 +121,14 @@ class ModelSet:
             log.info("%s serves %s:%s%s", slot.served_as, new.name, new.version, was)
             return True
 
-    def _alias_stamp(self) -> tuple[int, int] | None:
-        """``(inode, mtime_ns)`` of the champion alias file, None while there is none."""
+    def _alias_stamp(self) -> str | None:
+        """The champion alias's stamp, None while there is none; a registry on object storage
+        that cannot be reached this once reads as unchanged (the old model keeps serving)."""
         try:
-            st = os.stat(self.registry.alias_path(CHAMPION))
-        except FileNotFoundError:
-            return None
-        return st.st_ino, st.st_mtime_ns
+            return self.registry.alias_stamp(CHAMPION)
+        except OSError as exc:
+            log.warning("champion: cannot read the alias (%s); still serving the last", exc)
+            return self._alias_seen
 
     def check_champion(self) -> None:
         """Reload the champion slot when its alias file changed (the watcher's one step)."""

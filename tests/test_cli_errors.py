@@ -152,24 +152,34 @@ REGISTRY_VERBS = [
 ]
 
 
+# Why each URL cannot be a registry here: no bucket (no S3 server is reachable, or it has none),
+# no gcsfs installed, a scheme fsspec does not know.
+UNREACHABLE = {"s3://nobucket/reg": "no bucket s3://nobucket", "gs://b/reg": "needs gcsfs",
+               "foo://b/reg": "foo:// is no filesystem fsspec knows"}  # fmt: skip
+
+
 @pytest.mark.parametrize("argv", REGISTRY_VERBS, ids=lambda a: " ".join(a[:2]))
-@pytest.mark.parametrize("url", ["s3://nobucket/reg", "gs://b/reg"])
-def test_a_registry_on_object_storage_is_refused_not_made_a_local_folder(
+@pytest.mark.parametrize("url", list(UNREACHABLE))
+def test_a_registry_that_cannot_be_reached_is_one_line_not_a_local_folder(
     argv, url, tmp_path, capsys, monkeypatch
 ):
-    """``train --models s3://nobucket/reg`` exited 0 with a local folder ./s3:/nobucket/reg:
-    the registry is a local folder, and a path with a scheme is never taken for one."""
+    """``train --models s3://nobucket/reg`` exited 0 with a local folder ./s3:/nobucket/reg. A
+    registry may live on object storage now, but one that cannot be reached as named (a missing
+    bucket, a missing filesystem package, an unknown scheme) is one line and exit 2 for every
+    verb, before anything is written, and a URL is never taken for a local folder."""
     monkeypatch.chdir(tmp_path)
     code, out, err = run([*argv, "--store", str(tmp_path / "store"), "--models", url], capsys)
-    assert code == 2 and err.count("\n") == 1 and f"{url} names object storage" in err, err
+    assert code == 2 and err.count("\n") == 1 and UNREACHABLE[url] in err, err
+    assert "--models" in err and "Traceback" not in err
     assert list(tmp_path.iterdir()) == []
 
 
-def test_a_registry_on_object_storage_in_a_config_file_is_refused(tmp_path, capsys):
+def test_a_registry_that_cannot_be_reached_in_a_config_file_is_refused(tmp_path, capsys):
     config = tmp_path / "train.yaml"
     config.write_text("models_dir: s3://nobucket/reg\nmodel: persist\n")
     code, _, err = run(["train", "--config", str(config)], capsys)
-    assert code == 2 and "s3://nobucket/reg names object storage" in err, err
+    assert code == 2 and "no bucket s3://nobucket for the model registry" in err, err
+    assert err.count("\n") == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["train.yaml"]
 
 

@@ -33,11 +33,12 @@ MODELS_FLAGS = ("--models", "--models-dir")
 
 
 def models_root(text: str) -> str:
-    """argparse ``type`` of MODELS_FLAGS: a local registry folder (training.registry.local_root)."""
-    from training.registry import local_root
+    """argparse ``type`` of MODELS_FLAGS: a local folder or an object-storage URL, checked by
+    training.registry.registry_location (an unknown scheme, a missing bucket: one line)."""
+    from training.registry import registry_location
 
     try:
-        return local_root(text)
+        return registry_location(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -47,8 +48,8 @@ def models_flag(
     default: str | None = None,
     help: str = f"model registry (default: {DEFAULT_MODELS})",
 ) -> None:
-    """The registry's flag (MODELS_FLAGS), a local folder (``models_root``), on every verb."""
-    parser.add_argument(*MODELS_FLAGS, dest="models_dir", metavar="DIR", default=default,
+    """The registry's flag (MODELS_FLAGS), a folder or a URL (``models_root``), on every verb."""
+    parser.add_argument(*MODELS_FLAGS, dest="models_dir", metavar="DIR|URL", default=default,
                         type=models_root, help=help)  # fmt: skip
 
 

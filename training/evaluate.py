@@ -20,6 +20,7 @@ nothing with the segments the model was trained or early-stopped on.
 
 from __future__ import annotations
 
+import io
 import os
 import time
 import uuid
@@ -29,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
+from feature_store import fsio
 from feature_store.fsio import read_json, write_json
 from training.registry import METRICS, PREDICTIONS
 
@@ -99,24 +101,31 @@ class Evaluation:
 
     def save(self, folder: str) -> None:
         """``predictions.npz`` (arrays and keys) and ``metrics.json`` into ``folder``, each
-        written to a temporary file and renamed (a reader never sees half a file)."""
+        written to a temporary file and renamed (a reader never sees half a file); a folder on
+        object storage (a registry there) gets each in one upload, which is as whole."""
+        buf = io.BytesIO()
+        np.savez_compressed(
+            buf,
+            pred=self.pred,
+            true=self.true,
+            segment=self.segment.astype(str),
+            timestamp_micros=self.timestamp_micros.astype(np.int64),
+            frame_index=self.frame_index.astype(np.int32),
+            target_names=np.asarray(self.target_names, str),
+            model=np.asarray(self.model),
+            version=np.asarray(self.version),
+            dataset_id=np.asarray(self.dataset_id),
+        )
+        if fsio.is_remote(folder):
+            fsio.write_bytes(fsio.join(folder, PREDICTIONS), buf.getvalue())
+            write_json(fsio.join(folder, METRICS), self.metrics())
+            return
         os.makedirs(folder, exist_ok=True)
         path = os.path.join(folder, PREDICTIONS)
         tmp = f"{path}.tmp-{uuid.uuid4().hex}"
         try:
             with open(tmp, "wb") as f:
-                np.savez_compressed(
-                    f,
-                    pred=self.pred,
-                    true=self.true,
-                    segment=self.segment.astype(str),
-                    timestamp_micros=self.timestamp_micros.astype(np.int64),
-                    frame_index=self.frame_index.astype(np.int32),
-                    target_names=np.asarray(self.target_names, str),
-                    model=np.asarray(self.model),
-                    version=np.asarray(self.version),
-                    dataset_id=np.asarray(self.dataset_id),
-                )
+                f.write(buf.getvalue())
             os.replace(tmp, path)
         except BaseException:
             if os.path.exists(tmp):
@@ -128,8 +137,8 @@ class Evaluation:
     def load(cls, folder: str, version: str | None = None) -> Evaluation:
         """Read what ``save`` wrote; ``version`` overrides the stored one (an evaluation saved
         into a draft before its version number was known)."""
-        path = os.path.join(folder, PREDICTIONS)
-        with np.load(path) as z:
+        path = fsio.join(folder, PREDICTIONS)
+        with fsio.open_file(path) as f, np.load(io.BytesIO(f.read())) as z:
             if "segment" not in z:
                 raise ValueError(
                     f"{path} has no window keys (written by an older drivecast): "
@@ -175,7 +184,7 @@ class Evaluation:
 def load_evaluation(entry, dataset_id: str | None = None) -> Evaluation:
     """The stored evaluation of a registry Entry on ``dataset_id`` (default: its own)."""
     folder = entry.evaluation_dir(dataset_id)
-    if not os.path.exists(os.path.join(folder, PREDICTIONS)):
+    if not fsio.exists(fsio.join(folder, PREDICTIONS)):
         raise FileNotFoundError(
             f"{entry.ref} has no evaluation on {dataset_id or 'its dataset'}: "
             f"run drivecast evaluate --model {entry.ref}"
@@ -185,7 +194,7 @@ def load_evaluation(entry, dataset_id: str | None = None) -> Evaluation:
 
 def stored_metrics(entry, dataset_id: str | None = None) -> dict:
     """The metrics.json of ``entry``'s evaluation on ``dataset_id`` (default: its own)."""
-    return read_json(os.path.join(entry.evaluation_dir(dataset_id), METRICS))
+    return read_json(fsio.join(entry.evaluation_dir(dataset_id), METRICS))
 
 
 def write_predictions(store: str, ev: Evaluation) -> str:

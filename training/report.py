@@ -55,6 +55,7 @@ from typing import Any
 
 import numpy as np
 
+from feature_store import fsio
 from feature_store.kinematics import NOMINAL_DT_S
 from training import closed_loop, figures
 from training.evaluate import Evaluation, load_evaluation, metrics
@@ -161,7 +162,7 @@ def collect(
     for name in MODELS:
         for e in reversed([e for e in entries if e.name == name]):
             folder = e.evaluation_dir(dataset_id)
-            if os.path.exists(os.path.join(folder, PREDICTIONS)):
+            if fsio.exists(fsio.join(folder, PREDICTIONS)):
                 rows.append(Row(name, e, e.meta(), load_evaluation(e, dataset_id)))
                 break
     if not rows:
@@ -585,7 +586,7 @@ def learning_curve(
     newest: dict[str, dict[str, Entry]] = {}  # dataset id -> model -> its newest version there
     for e in _candidates(registry, store):  # each model's versions oldest first
         meta = e.meta()
-        if meta.get("recipe_id") == recipe_id and os.path.exists(os.path.join(e.path, PREDICTIONS)):
+        if meta.get("recipe_id") == recipe_id and fsio.exists(fsio.join(e.path, PREDICTIONS)):
             newest.setdefault(meta["dataset_id"], {})[e.name] = e
     points, left_out = [], []
     for did, entries in sorted(newest.items()):
