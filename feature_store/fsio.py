@@ -335,6 +335,8 @@ def read_versioned(path: str) -> tuple[bytes, str] | None:
     if token is None:
         return None
     try:
+        if is_remote(path):  # one GET, without s3fs's own ETag check (the token is ours to check)
+            return filesystem(path).cat_file(_bare(path)), token
         return read_bytes(path), token
     except FileNotFoundError:
         return None

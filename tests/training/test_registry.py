@@ -1,13 +1,20 @@
-"""The registry: versions appear whole or not at all, references resolve, the champion alias."""
+"""The registry: versions appear whole or not at all, references resolve, the champion alias.
 
-import json
+Every test that takes ``root`` runs twice, from the same code: on a local folder and on a
+bucket of a real local S3 server (``moto_server``, its own process: tests/helpers/s3_server.py).
+"""
+
 import multiprocessing as mp
 import os
+import threading
 
 import pytest
+from s3_server import moto_server
 
+from feature_store import fsio
 from training.registry import (
     CHAMPION,
+    AliasMoved,
     BadReference,
     ModelRef,
     NotRegistered,
@@ -17,6 +24,24 @@ from training.registry import (
 )
 
 
+@pytest.fixture(scope="module")
+def s3(tmp_path_factory):
+    yield from moto_server(str(tmp_path_factory.mktemp("moto") / "moto.log"))
+
+
+# The S3 runs start a server (~1.5 s of CPU and boto's imports): make test-fast skips them.
+@pytest.fixture(params=["local", pytest.param("s3", marks=pytest.mark.slow)])
+def root(request, tmp_path) -> str:
+    """A registry's root: a local folder, or a prefix in a new bucket."""
+    if request.param == "local":
+        return str(tmp_path / "models")
+    return request.getfixturevalue("s3").bucket() + "/models"
+
+
+def listing(path: str) -> set[str]:
+    return set(fsio.listdir(path))
+
+
 def register(reg: Registry, name: str, dataset: str = "d1", **meta):
     with reg.draft(name) as d:
         with open(d.checkpoint, "wb") as f:
@@ -24,51 +49,85 @@ def register(reg: Registry, name: str, dataset: str = "d1", **meta):
         return reg.commit(d, {"dataset_id": dataset, "options": {"quick": True}} | meta)
 
 
-def test_a_draft_is_invisible_until_committed(tmp_path):
-    reg = Registry(str(tmp_path))
+def test_a_draft_is_invisible_until_committed(root):
+    reg = Registry(root)
     with reg.draft("nn") as d:
         open(d.checkpoint, "wb").close()
         assert reg.versions("nn") == [] and reg.names() == []
         e = reg.commit(d, {"dataset_id": "d1"})
-    assert [v.version for v in reg.versions("nn")] == ["v0001"]
+    assert [v.version for v in reg.versions("nn")] == ["v0001"] and reg.names() == ["nn"]
     meta = e.meta()
     assert meta["version"] == "v0001" and meta["model"] == "nn" and meta["created_at"]
-    assert set(os.listdir(tmp_path / "nn")) == {"v0001", ".lock"}  # no staging folder left
+    assert not os.path.exists(d.path)  # no staging folder left (local, or the upload's)
+    assert not [n for n in listing(fsio.join(root, "nn")) if n.startswith(".staging-")]
+    assert open(e.checkpoint, "rb").read() == b""  # a local path (remote: a cached copy)
 
 
-def test_a_failed_registration_leaves_nothing(tmp_path):
-    reg = Registry(str(tmp_path))
+def test_a_failed_registration_leaves_nothing(root):
+    reg = Registry(root)
     with pytest.raises(RuntimeError):
         with reg.draft("nn") as d:
             open(d.checkpoint, "wb").close()
             raise RuntimeError("killed while writing")
     assert reg.versions("nn") == []
-    assert [p for p in os.listdir(tmp_path / "nn") if not p.startswith(".lock")] == []
+    assert [p for p in listing(fsio.join(root, "nn")) if not p.startswith(".lock")] == []
+
+
+def test_a_half_uploaded_version_is_invisible_and_its_number_skipped(s3, monkeypatch):
+    """A trainer killed mid-upload (here: its second upload fails) leaves a claimed number and
+    some files, but no marker: no listing, no reference and no champion sees that version."""
+    root = s3.bucket() + "/models"
+    reg = Registry(root)
+    first = register(reg, "nn")
+    uploads, real = [], fsio.upload
+
+    def dies_after_one(src: str, dst: str) -> None:
+        if uploads:
+            raise ConnectionError("killed mid-upload")
+        uploads.append(dst)
+        real(src, dst)
+
+    monkeypatch.setattr(fsio, "upload", dies_after_one)
+    with pytest.raises(ConnectionError):
+        with reg.draft("nn") as d:
+            for name in ("checkpoint.pt", "predictions.npz"):
+                open(os.path.join(d.path, name), "wb").close()
+            reg.commit(d, {"dataset_id": "d1"})
+    monkeypatch.setattr(fsio, "upload", real)
+    assert fsio.exists(uploads[0]) and "/nn/v0002/" in uploads[0]  # half of v0002 is there
+    assert reg.versions("nn") == [first] and reg.resolve("nn") == first
+    with pytest.raises(NotRegistered, match="no version v0002"):
+        reg.resolve("nn:2")
+    third = register(reg, "nn")
+    assert third.version == "v0003" and [e.version for e in reg.versions("nn")] == [
+        "v0001", "v0003"
+    ]  # fmt: skip
 
 
 def _commit_many(root: str, n: int) -> None:
+    import s3fs
+
+    s3fs.S3FileSystem.clear_instance_cache()  # the parent's client is not the child's to use
     reg = Registry(root)
     for _ in range(n):
         register(reg, "lstm_12")
 
 
-def test_concurrent_trainers_get_distinct_versions(tmp_path):
+def test_concurrent_trainers_get_distinct_versions(root):
     ctx = mp.get_context("fork")
-    procs = [ctx.Process(target=_commit_many, args=(str(tmp_path), 5)) for _ in range(3)]
+    procs = [ctx.Process(target=_commit_many, args=(root, 5)) for _ in range(3)]
     for p in procs:
         p.start()
     for p in procs:
         p.join()
     assert [p.exitcode for p in procs] == [0, 0, 0]
-    versions = [e.version for e in Registry(str(tmp_path)).versions("lstm_12")]
+    versions = [e.version for e in Registry(root).versions("lstm_12")]
     assert versions == [f"v{i:04d}" for i in range(1, 16)]
-    assert sorted(e.meta()["version"] for e in Registry(str(tmp_path)).versions("lstm_12")) == (
-        versions
-    )
+    assert sorted(e.meta()["version"] for e in Registry(root).versions("lstm_12")) == versions
 
 
-def test_resolve_name_version_and_champion(tmp_path):
-    reg = Registry(str(tmp_path))
+def test_resolve_name_version_and_champion(root):
+    reg = Registry(root)
     a, b = register(reg, "nn"), register(reg, "nn", "d2")
     assert reg.resolve("nn") == b
     assert reg.resolve("nn:v0001") == reg.resolve("nn:1") == reg.resolve("nn:v1") == a
@@ -88,17 +147,74 @@ def test_resolve_name_version_and_champion(tmp_path):
         reg.promote(CHAMPION)
 
 
-def test_promotion_replaces_the_alias_file_atomically(tmp_path):
-    reg = Registry(str(tmp_path))
+def test_promotion_replaces_the_alias_file_atomically(root):
+    reg = Registry(root)
     register(reg, "nn")
     reg.promote("nn")
-    before = os.stat(reg.alias_path()).st_ino
+    before = reg.alias_stamp()
     register(reg, "nn")
     reg.promote("nn")
-    assert os.stat(reg.alias_path()).st_ino != before  # a new file renamed over, not rewritten
-    assert json.load(open(reg.alias_path()))["version"] == "v0002"
-    leftovers = [f for f in os.listdir(os.path.dirname(reg.alias_path())) if ".tmp-" in f]
-    assert leftovers == []
+    # A new file renamed over (a new inode), or a new object (a new ETag): never rewritten.
+    assert reg.alias_stamp() not in (before, None)
+    assert fsio.read_json(reg.alias_path())["version"] == "v0002"
+    assert [f for f in listing(fsio.dirname(reg.alias_path())) if ".tmp-" in f] == []
+
+
+def test_of_two_concurrent_promoters_one_wins_and_the_other_is_told(root):
+    """Both read the champion (v0001); the other promoter writes first. The first's write then
+    fails (AliasMoved, naming the new champion) instead of replacing a promotion it never saw."""
+    mine, theirs = Registry(root), Registry(root)
+    for _ in range(3):
+        register(mine, "nn")
+    mine.promote("nn:1")
+    real = Registry._read_alias
+
+    def read_then_lose_the_race(self, alias):
+        seen = real(self, alias)
+        theirs.promote("nn:3", reason="the other promoter")  # between the read and the write
+        return seen
+
+    mine._read_alias = read_then_lose_the_race.__get__(mine)
+    told = r"champion was promoted by someone else meanwhile \(now nn:v0003\), so nn:v0002 was not"
+    with pytest.raises(AliasMoved, match=told):
+        mine.promote("nn:2")
+    rec = theirs.alias_record()
+    assert (rec["version"], rec["previous"]["version"]) == ("v0003", "v0001")
+    assert rec["reason"] == "the other promoter"
+
+
+def test_racing_promoters_never_both_replace_the_same_champion(root):
+    """Eight threads promote at once, from one starting champion: each winner's record names,
+    as its previous, a champion that no other winner also replaced (no lost promotion)."""
+    reg = Registry(root)
+    for _ in range(8):
+        register(reg, "nn")
+    reg.promote("nn:1")
+    start, won, lost = threading.Barrier(8), [], []
+    real = Registry._replace_alias
+
+    def replace(self, alias, record, token, entry):
+        real(self, alias, record, token, entry)
+        won.append(record)  # only a write that succeeded
+
+    def promoter(k: int) -> None:
+        r = Registry(root)
+        r._replace_alias = replace.__get__(r)
+        start.wait()
+        try:
+            r.promote(f"nn:{k + 1}")
+        except AliasMoved:
+            lost.append(k)
+
+    threads = [threading.Thread(target=promoter, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert won and len(won) + len(lost) == 8
+    replaced = [(r["previous"]["model"], r["previous"]["version"]) for r in won]
+    assert len(set(replaced)) == len(replaced), replaced  # no champion replaced twice
+    assert reg.alias_record()["version"] in {r["version"] for r in won}
 
 
 def run_cli(argv):
@@ -107,14 +223,13 @@ def run_cli(argv):
     return main(argv)
 
 
-def test_models_list_marks_the_champion_and_has_a_header(tmp_path, capsys):
-    reg = Registry(str(tmp_path))
+def test_models_list_marks_the_champion_and_has_a_header(root, capsys):
+    reg = Registry(root)
     register(reg, "nn")
     e = register(reg, "lstm_12")
-    with open(os.path.join(e.path, "metrics.json"), "w") as f:
-        json.dump({"mae_x": 0.25, "mae_y": 0.125}, f)
+    fsio.write_json(fsio.join(e.path, "metrics.json"), {"mae_x": 0.25, "mae_y": 0.125})
     reg.promote("lstm_12")  # the verb's checks: tests/training/test_train_cli.py
-    assert run_cli(["models", "list", "--models-dir", str(tmp_path)]) == 0
+    assert run_cli(["models", "list", "--models-dir", root]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].split()[:5] == ["MODEL", "VERSION", "CREATED", "DATASET", "QUICK"]
     row = next(line for line in lines if line.startswith("lstm_12"))
@@ -131,8 +246,8 @@ def test_models_list_help_is_its_own(capsys):
     assert out.startswith("usage: drivecast models list") and "champion" in out
 
 
-def test_promoting_an_unknown_model_is_one_line(tmp_path, capsys):
-    assert run_cli(["models", "promote", "nope", "--models-dir", str(tmp_path)]) == 2
+def test_promoting_an_unknown_model_is_one_line(root, capsys):
+    assert run_cli(["models", "promote", "nope", "--models-dir", root]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no model 'nope'" in err
 
@@ -158,20 +273,20 @@ def test_one_parser_reads_every_model_reference():
         trained_ref("lstm_12:3")
 
 
-def test_resolve_and_promote_refuse_an_empty_version(tmp_path, capsys):
+def test_resolve_and_promote_refuse_an_empty_version(root, capsys):
     """``lstm_12:`` was read as ``lstm_12`` (its newest version) by the registry, and refused
     by the server: one parser now, which refuses it everywhere."""
-    reg = Registry(str(tmp_path))
+    reg = Registry(root)
     register(reg, "lstm_12")
     with pytest.raises(BadReference, match="no version after ':'"):
         reg.resolve("lstm_12:")
-    assert run_cli(["models", "promote", "lstm_12:", "--models", str(tmp_path)]) == 2
+    assert run_cli(["models", "promote", "lstm_12:", "--models", root]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no version after ':'" in err and reg.alias() is None
 
 
-def test_a_model_to_train_is_a_name_or_the_champions_model(tmp_path):
-    reg = Registry(str(tmp_path))
+def test_a_model_to_train_is_a_name_or_the_champions_model(root):
+    reg = Registry(root)
     register(reg, "lstm_12")
     with pytest.raises(NotRegistered, match="no champion"):
         reg.model_name(CHAMPION)
