@@ -45,6 +45,7 @@ from training.registry import (
     Registry,
     normalise_version,
     parse_ref,
+    registry_problem,
 )
 
 DEFAULT_STORE = os.path.join("data", "store")
@@ -127,7 +128,11 @@ def registered_model(models_dir: str, spec: str) -> str:
     try:
         entry = registry.resolve(ModelRef(name, version))
     except NotRegistered as exc:
-        hint = "" if os.path.isdir(models_dir) else " (no registry there: name it with --models)"
+        hint = (
+            ""
+            if registry_problem(models_dir) is None
+            else " (no registry there: name it with --models)"
+        )
         raise VisualizeError(f"{exc}{hint}") from None
     return name if version is None and name not in registry.aliases() else entry.ref
 

@@ -137,3 +137,21 @@ def test_train_into_a_missing_bucket_is_one_line_on_a_live_server(s3, tiny_store
     assert code == 2 and err.count("\n") == 1, err
     assert "no bucket s3://nobucket for the model registry s3://nobucket/reg" in err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_simulate_and_visualize_read_the_champion_on_s3(trained, tiny_store, tmp_path, capsys,
+                                                       monkeypatch):  # fmt: skip
+    from feature_store.catalog import query
+
+    monkeypatch.chdir(tmp_path)
+    Registry(trained).promote("lstm_12:1")
+    sim = ["simulate", "--store", tiny_store, "--models", trained, "--model", "champion",
+           "--out", str(tmp_path / "sim"), "--min-event-s", "1", "--no-store"]  # fmt: skip
+    code, out, err = run(sim, capsys)
+    assert code == 0, err
+    seg = query(tiny_store, "SELECT min(segment) AS s FROM frames").to_pylist()[0]["s"]
+    vis = ["visualize", "--segment", seg, "--store", tiny_store, "--models", trained,
+           "--model", "champion", "--out", str(tmp_path / "v.mp4")]  # fmt: skip
+    code, out, err = run(vis, capsys)
+    assert code == 0, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sim", "v.mp4"]
