@@ -249,6 +249,9 @@ def open_file(path: str, mode: str = "rb") -> IO[Any]:
 
 
 def read_bytes(path: str) -> bytes:
+    """A file's whole content (remote: one GET, where opening a file costs a HEAD first)."""
+    if is_remote(path):
+        return filesystem(path).cat_file(_bare(path))
     with open_file(path) as f:
         return f.read()
 
@@ -334,9 +337,7 @@ def read_versioned(path: str) -> tuple[bytes, str] | None:
     token = version_token(path)
     if token is None:
         return None
-    try:
-        if is_remote(path):  # one GET, without s3fs's own ETag check (the token is ours to check)
-            return filesystem(path).cat_file(_bare(path)), token
+    try:  # (remote: a plain GET, without s3fs's own ETag check: the token is ours to check)
         return read_bytes(path), token
     except FileNotFoundError:
         return None
