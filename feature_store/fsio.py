@@ -176,12 +176,22 @@ def bucket_problem(store: str, flag: str = "--store", what: str = "the store") -
         return None
     bucket = _url(store, _bare(store).split("/", 1)[0])
     try:
-        if exists(bucket):
-            return None
+        filesystem(bucket).info(_bare(bucket))
+        return None
     except MissingBackend as exc:
         return f"{exc} (or name a local folder with {flag})"
-    except PermissionError as exc:  # botocore's NoCredentials / AccessDenied, as fsspec maps it
+    except FileNotFoundError:
+        pass
+    except PermissionError as exc:  # AccessDenied, as fsspec maps it
         return f"no access to {bucket} for {what} {store} ({exc}): check the credentials"
+    except Exception as exc:  # noqa: BLE001 (botocore's NoCredentialsError is no OSError)
+        if "credentials" not in str(exc).lower():
+            raise
+        return (
+            f"no credentials for {bucket} ({what} {store}): set AWS_ACCESS_KEY_ID and "
+            "AWS_SECRET_ACCESS_KEY (or a profile), and AWS_ENDPOINT_URL for a server that is "
+            "not AWS"
+        )
     return (
         f"no bucket {bucket} for {what} {store}: create the bucket (aws s3 mb {bucket}) "
         f"or name another with {flag}"
@@ -201,10 +211,8 @@ def store_problem(
         if local_only:
             return (f"the store {store} is on object storage, which this verb does not read: "
                     "name a local store folder with --store")  # fmt: skip
-        if create:
-            return None
-        problem = bucket_problem(store)
-        if problem:
+        problem = bucket_problem(store)  # a verb may make the store, never its bucket
+        if problem or create:
             return problem
     elif not os.path.exists(local(store)):
         if create:

@@ -4,6 +4,8 @@ The form is ``drivecast VERB: message``, one line on stderr; exit 2 for a user's
 (argparse's refusals too), 1 for a failure of the run, 130 for an interrupt.
 """
 
+import re
+
 import pytest
 
 from drivecast.cli import main
@@ -152,10 +154,13 @@ REGISTRY_VERBS = [
 ]
 
 
-# Why each URL cannot be a registry here: no bucket (no S3 server is reachable, or it has none),
-# no gcsfs installed, a scheme fsspec does not know.
-UNREACHABLE = {"s3://nobucket/reg": "no bucket s3://nobucket", "gs://b/reg": "needs gcsfs",
-               "foo://b/reg": "foo:// is no filesystem fsspec knows"}  # fmt: skip
+# Why each URL cannot be a registry here: no credentials (none set: no S3 server is named), or
+# where some are, no bucket or no access; no gcsfs installed; a scheme fsspec does not know.
+UNREACHABLE = {
+    "s3://nobucket/reg": r"(no credentials for|no bucket|no access to) s3://nobucket",
+    "gs://b/reg": "needs gcsfs",
+    "foo://b/reg": "foo:// is no filesystem fsspec knows",
+}
 
 
 @pytest.mark.parametrize("argv", REGISTRY_VERBS, ids=lambda a: " ".join(a[:2]))
@@ -169,7 +174,7 @@ def test_a_registry_that_cannot_be_reached_is_one_line_not_a_local_folder(
     verb, before anything is written, and a URL is never taken for a local folder."""
     monkeypatch.chdir(tmp_path)
     code, out, err = run([*argv, "--store", str(tmp_path / "store"), "--models", url], capsys)
-    assert code == 2 and err.count("\n") == 1 and UNREACHABLE[url] in err, err
+    assert code == 2 and err.count("\n") == 1 and re.search(UNREACHABLE[url], err), err
     assert "--models" in err and "Traceback" not in err
     assert list(tmp_path.iterdir()) == []
 
@@ -178,7 +183,8 @@ def test_a_registry_that_cannot_be_reached_in_a_config_file_is_refused(tmp_path,
     config = tmp_path / "train.yaml"
     config.write_text("models_dir: s3://nobucket/reg\nmodel: persist\n")
     code, _, err = run(["train", "--config", str(config)], capsys)
-    assert code == 2 and "no bucket s3://nobucket for the model registry" in err, err
+    assert code == 2 and re.search(UNREACHABLE["s3://nobucket/reg"], err), err
+    assert "the model registry s3://nobucket/reg" in err
     assert err.count("\n") == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["train.yaml"]
 
