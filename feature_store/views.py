@@ -66,9 +66,9 @@ class TableInfo:
 
 def _cache_file() -> str:
     from drivecast.version import source_hash
+    from feature_store.fsio import cache_root
 
-    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(root, "drivecast", f"views-{source_hash(_DESCRIBED_BY)}.json")
+    return cache_root(f"views-{source_hash(_DESCRIBED_BY)}.json")
 
 
 def _decode(data: list[dict]) -> list[TableInfo]:

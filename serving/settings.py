@@ -14,6 +14,7 @@ from typing import Any, Literal
 from pydantic import Field, SecretStr, ValidationInfo, field_validator
 
 from drivecast.config import StrictConfig
+from feature_store.fsio import cache_root
 from training.registry import CHAMPION, RegistryRoot
 
 ENV_PREFIX = "DRIVECAST_SERVE_"
@@ -144,10 +145,7 @@ def _pick(choice: str, fast: str, fallback: str) -> str:
 
 
 def _cache_root(cache_dir: str | None) -> str:
-    if cache_dir is not None:
-        return cache_dir
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "drivecast")
+    return cache_dir if cache_dir is not None else cache_root()
 
 
 def _env_value(text: str) -> Any:
