@@ -190,7 +190,7 @@ def test_racing_promoters_never_both_replace_the_same_champion(root):
     for _ in range(8):
         register(reg, "nn")
     reg.promote("nn:1")
-    start, won, lost = threading.Barrier(8), [], []
+    start, won, lost = threading.Barrier(8, timeout=60), [], []
     real = Registry._replace_alias
 
     def replace(self, alias, record, token, entry):
