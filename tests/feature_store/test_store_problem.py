@@ -8,7 +8,7 @@ import signal
 import pytest
 
 from drivecast.cli import main
-from feature_store.fsio import store_problem
+from feature_store.fsio import bucket_problem, store_problem
 
 VERBS = {
     "sql": ["sql", "SELECT 1"],
@@ -59,7 +59,10 @@ def test_the_problems():
     assert store_problem("s3://bucket/store", local_only=True).startswith(
         "the store s3://bucket/store is on object storage"
     )
-    assert store_problem("s3://bucket/store", create=True) is None
+    # A verb that makes the store (etl) makes its prefix, never its bucket: here no server and
+    # no credentials are named, so that is the line (it was None, then NoCredentialsError).
+    made = store_problem("s3://bucket/store", create=True)
+    assert made is not None and made == bucket_problem("s3://bucket/store")
 
 
 def test_a_table_holding_no_files_is_named(tmp_path):
