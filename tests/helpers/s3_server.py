@@ -13,7 +13,7 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-START_TIMEOUT_S = 30.0
+START_TIMEOUT_S = 90.0  # a loaded shared machine (load 5+) has taken over 30 s
 
 
 @dataclass(frozen=True)
