@@ -55,6 +55,7 @@ from typing import TYPE_CHECKING, Any
 from urllib.parse import urlparse
 
 from drivecast.errors import UsageError
+from feature_store.fsio import is_remote
 
 if TYPE_CHECKING:  # the registry (numpy, pydantic) is imported when tracking is on, not for
     # --help: every tracking verb's parser calls tracking_flag
@@ -117,6 +118,10 @@ def open_tracking(mode: str | None, models_dir: str) -> MlflowTracking | None:
             log.warning(f"{URI_ENV} is set but MLflow is not installed ({EXTRA}): not tracked")
             return None
         raise UsageError(f"tracking mlflow needs the mlflow extra: {EXTRA}") from None
+    if not os.environ.get(URI_ENV) and is_remote(models_dir):
+        raise UsageError(f"--tracking mlflow with a registry at {models_dir} needs {URI_ENV} "
+                         "(a tracking server): the default file store sits beside a local "
+                         "registry")  # fmt: skip
     uri = os.environ.get(URI_ENV) or default_uri(models_dir)
     if urlparse(uri).scheme in ("", "file"):
         os.environ.setdefault(ALLOW_FILE_STORE_ENV, "true")  # see the module docstring

@@ -229,3 +229,16 @@ def test_a_cycle_reuses_a_version_trained_without_tracking():
     meta = {"store": "/s", "options": {"store": "/s", "quick": True}}  # before the key existed
     assert _same_options(meta, options | {"tracking": "mlflow"})
     assert not _same_options(meta, options | {"quick": False})
+
+
+def test_a_registry_on_object_storage_needs_a_tracking_uri(monkeypatch, tmp_path):
+    """The default file store sits beside a local registry; beside s3://... it would be a local
+    folder named 's3:'. Without MLFLOW_TRACKING_URI that is one line (UsageError), nothing
+    written."""
+    from drivecast.errors import UsageError
+
+    monkeypatch.delenv(URI_ENV, raising=False)
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(UsageError, match="needs MLFLOW_TRACKING_URI"):
+        open_tracking("mlflow", "s3://drivecast/models")
+    assert list(tmp_path.iterdir()) == []
