@@ -36,6 +36,11 @@ class ClusterError(RuntimeError):
     """The cluster could not be started (the message names the log to read)."""
 
 
+class ClusterLost(RuntimeError):
+    """A run lost its scheduler, or every worker, midway (the message names what was lost and
+    says to rerun: the store keeps what finished before, pipelines/ledger.py)."""
+
+
 def _dask(*args: str) -> list[str]:
     # The CLI modules of the running interpreter, not whatever ``dask`` is first on PATH.
     return [sys.executable, "-m", *args]

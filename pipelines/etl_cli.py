@@ -6,9 +6,10 @@ or ``--runner=PortableRunner --job_endpoint=localhost:8099`` for Flink; an optio
 recognises is refused.
 
 Exit status: 0 when the store holds everything the inputs give; 1 when it is incomplete (a
-segment the environment failed, e.g. a full disk, is pending: rerun the same command) or, with
-``--strict``, when this run dead-lettered anything; 2 for a mistake in the command line (one
-line on stderr, never a traceback).
+segment the environment failed, e.g. a full disk, is pending: rerun the same command), when a
+dask run lost its scheduler or every worker (one line; rerun), or, with ``--strict``, when this
+run dead-lettered anything; 2 for a mistake in the command line (one line on stderr, never a
+traceback).
 """
 
 from __future__ import annotations
@@ -171,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
 
     from drivecast.config import ConfigError
     from pipelines import etl
-    from pipelines.dask_cluster import ClusterError
+    from pipelines.dask_cluster import ClusterError, ClusterLost
     from pipelines.embedding.ids import WeightsUnavailable
     from pipelines.waymo.sources import MissingFilesystemError
 
@@ -204,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
                 raise
     except mistakes as exc:
         raise UsageError(exc) from None
-    except etl.StoreNotWritable as exc:
+    except (etl.StoreNotWritable, ClusterLost) as exc:
         raise RunFailed(exc) from None
     except OSError as exc:  # the environment (e.g. the store's disk) failed outside a segment
         raise RunFailed(f"the store is incomplete, rerun to finish it: {exc}") from None
