@@ -155,7 +155,8 @@ def watch(client, futures: list) -> None:
         for addr in workers.keys() - now.keys():
             lost[addr] = workers[addr]
             log.warning("dask worker %s (%s) left the cluster mid-run: the scheduler reruns "
-                        "its tasks on the %d others", workers[addr], addr, len(now))  # fmt: skip
+                        "its tasks on the workers left (%d)", workers[addr], addr,
+                        len(now))  # fmt: skip
         workers = now
         alone_since = None if now else (alone_since or time.monotonic())
         if alone_since is not None and time.monotonic() - alone_since > NO_WORKERS_TIMEOUT_S:
