@@ -172,7 +172,7 @@ def test_shell_multiline_dot_commands_errors_and_eof(store_dir, tmp_path):
     out = proc.stdout
     assert out.splitlines()[2].split() == ["3"] and "(1 row)" in out
     assert "a;b" in out
-    assert "objects  images" in out and "columns" in out  # .tables
+    assert "objects  signals  images" in out and "columns" in out  # .tables
     assert "center_x_m" in out and "vehicle" in out  # .schema: columns with their frame
     assert out.endswith("seven\n7\n")  # .mode csv applied to the last statement
     assert "nope" in proc.stderr and "unknown command '.bogus'" in proc.stderr

@@ -155,7 +155,11 @@ def test_the_stores_values_lie_inside_the_bounds(world):
         cols = ", ".join(f'min("{n}")::DOUBLE, max("{n}")::DOUBLE' for n in names)
         row = con.execute(f"SELECT {cols} FROM frames").fetchone()
     for i, name in enumerate(names):
-        lo, hi = FRAMES.column(name).bounds
+        column = FRAMES.column(name)
+        lo, hi = column.bounds
+        if row[2 * i] is None:  # every row null: only a nullable column (a v1 store's signals)
+            assert column.nullable, name
+            continue
         assert lo <= row[2 * i] and row[2 * i + 1] <= hi, (name, row[2 * i : 2 * i + 2])
 
 

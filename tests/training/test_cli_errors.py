@@ -72,7 +72,7 @@ def test_help_shows_the_registries_choices_and_defaults(capsys):
     code, out, _ = run(["train", "--help"], capsys)
     assert code == 0
     flat = " ".join(out.split())
-    assert "{corrected,paper}" in flat and "default: corrected" in flat
+    assert "{corrected,paper,womd}" in flat and "default: corrected" in flat
     assert "{resnet152,resnet18,resnet50}" in flat and "persist, zero, idm" in flat
     assert "--seed SEED seed of --weights random, as for drivecast etl" in flat
     assert "--resnet" not in flat
