@@ -185,6 +185,9 @@ def bucket_problem(store: str, flag: str = "--store", what: str = "the store") -
     except PermissionError as exc:  # AccessDenied, as fsspec maps it
         return f"no access to {bucket} for {what} {store} ({exc}): check the credentials"
     except Exception as exc:  # noqa: BLE001 (botocore's NoCredentialsError is no OSError)
+        if "could not connect" in str(exc).lower() or isinstance(exc, ConnectionError):
+            return (f"cannot reach the object storage of {bucket} ({what} {store}): {exc}; "
+                    "check AWS_ENDPOINT_URL and the network")  # fmt: skip
         if "credentials" not in str(exc).lower():
             raise
         return (

@@ -65,6 +65,28 @@ def test_the_problems():
     assert made is not None and made == bucket_problem("s3://bucket/store")
 
 
+def test_an_endpoint_that_does_not_answer_is_one_line(monkeypatch):
+    """AWS_ENDPOINT_URL naming a port nobody listens on: the line says so (it was botocore's
+    EndpointConnectionError, uncaught)."""
+    import socket
+
+    import s3fs
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}", "AWS_ACCESS_KEY_ID": "x",
+           "AWS_SECRET_ACCESS_KEY": "x", "AWS_REGION": "us-east-1"}  # fmt: skip
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    s3fs.S3FileSystem.clear_instance_cache()
+    try:
+        line = bucket_problem("s3://bucket/store")
+    finally:
+        s3fs.S3FileSystem.clear_instance_cache()
+    assert line.startswith("cannot reach the object storage of s3://bucket") and "\n" not in line
+
+
 def test_a_table_holding_no_files_is_named(tmp_path):
     store = tmp_path / "st[or]e"  # glob characters are taken as they are
     (store / "frames" / "split=training").mkdir(parents=True)

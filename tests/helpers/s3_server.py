@@ -77,6 +77,9 @@ def moto_server(log_path: str) -> Iterator[S3Server]:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+        import s3fs
+
+        s3fs.S3FileSystem.clear_instance_cache()  # made with this server's endpoint
         proc.terminate()
         try:
             proc.wait(timeout=10)
