@@ -57,6 +57,21 @@ def _draws(n_segments: int, n_boot: int, seed: int) -> np.ndarray:
     return counts
 
 
+def _segment_sums(values: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """(G, K) the sum of ``values`` (W, K) over each segment's windows (segments sorted)."""
+    names, index = np.unique(np.asarray(segments, dtype=str), return_inverse=True)
+    sums = np.zeros((len(names), values.shape[1]))
+    np.add.at(sums, index, values)
+    return sums
+
+
+def _intervals(point: np.ndarray, boot: np.ndarray) -> list[Interval]:
+    """Each column's point value with the LEVEL interval of its resamples ``boot`` (B, K)."""
+    tail = (1 - LEVEL) / 2 * 100
+    lo, hi = np.percentile(boot, [tail, 100 - tail], axis=0)
+    return [Interval(float(m), float(a), float(b)) for m, a, b in zip(point, lo, hi, strict=True)]
+
+
 def segment_bootstrap(
     values: np.ndarray, segments: np.ndarray, n_boot: int = N_BOOT, seed: int = SEED
 ) -> list[Interval]:
@@ -70,16 +85,11 @@ def segment_bootstrap(
     if len(values) == 0:
         nan = float("nan")
         return [Interval(nan, nan, nan) for _ in range(values.shape[1])]
-    names, index = np.unique(np.asarray(segments, dtype=str), return_inverse=True)
-    sums = np.zeros((len(names), values.shape[1]))
-    np.add.at(sums, index, values)  # (G, K)
-    counts = np.bincount(index, minlength=len(names)).astype(np.float64)  # (G,)
-    draws = _draws(len(names), n_boot, seed)  # (B, G)
+    sums = _segment_sums(values, segments)  # (G, K)
+    counts = _segment_sums(np.ones((len(values), 1)), segments)[:, 0]  # (G,)
+    draws = _draws(len(sums), n_boot, seed)  # (B, G)
     boot = (draws @ sums) / (draws @ counts)[:, None]  # (B, K)
-    tail = (1 - LEVEL) / 2 * 100
-    lo, hi = np.percentile(boot, [tail, 100 - tail], axis=0)
-    mean = values.mean(axis=0)
-    return [Interval(float(m), float(a), float(b)) for m, a, b in zip(mean, lo, hi, strict=True)]
+    return _intervals(values.mean(axis=0), boot)
 
 
 def segment_bootstrap_ratio(
@@ -91,16 +101,9 @@ def segment_bootstrap_ratio(
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if a.shape != b.shape or len(a) != len(segments):
         raise ValueError(f"{a.shape} and {b.shape} errors for {len(segments)} windows")
-    names, index = np.unique(np.asarray(segments, dtype=str), return_inverse=True)
-    sums = [np.zeros((len(names), a.shape[1])) for _ in (a, b)]
-    np.add.at(sums[0], index, a)
-    np.add.at(sums[1], index, b)
-    draws = _draws(len(names), n_boot, seed)  # (B, G)
-    boot = (draws @ sums[0]) / (draws @ sums[1])  # (B, K)
-    tail = (1 - LEVEL) / 2 * 100
-    lo, hi = np.percentile(boot, [tail, 100 - tail], axis=0)
-    ratio = a.sum(axis=0) / b.sum(axis=0)
-    return [Interval(float(r), float(x), float(y)) for r, x, y in zip(ratio, lo, hi, strict=True)]
+    sums_a, sums_b = _segment_sums(a, segments), _segment_sums(b, segments)  # (G, K)
+    draws = _draws(len(sums_a), n_boot, seed)  # (B, G)
+    return _intervals(a.sum(axis=0) / b.sum(axis=0), (draws @ sums_a) / (draws @ sums_b))
 
 
 def ordering(name_a: str, name_b: str, diff: Interval, what: str = "MAE") -> str:
