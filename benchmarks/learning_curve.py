@@ -119,9 +119,10 @@ def fit_point(name: str, n: int, t, cfg, persist_ev):
     return point, ev
 
 
-def read_csv(path: str) -> tuple[list[Point], bool]:
-    """The points of a ``learning_curve.csv`` and whether its run was a smoke run."""
-    points, quick = [], False
+def read_csv(path: str) -> tuple[list[Point], argparse.Namespace]:
+    """The points of a ``learning_curve.csv`` and its run's ``seed``, ``train_seed`` and
+    ``quick`` (a smoke run if any row says so), as ``write_csv`` takes them."""
+    points, run = [], argparse.Namespace(seed="", train_seed="", quick=False)
     with open(path, newline="") as f:
         for r in csv.DictReader(f):
             num = {k: float(r[k]) for k in ("val_mae_x", "val_mae_x_low", "val_mae_x_high")}
@@ -135,8 +136,9 @@ def read_csv(path: str) -> tuple[list[Point], bool]:
                 num["val_mae_x_high"]), delta, float(r["fit_seconds"]), r["target_form"],
                 r["loss"],
             ))  # fmt: skip
-            quick = quick or r["quick"] == "True"
-    return points, quick
+            run.seed, run.train_seed = r["seed"], r["train_seed"]
+            run.quick = run.quick or r["quick"] == "True"
+    return points, run
 
 
 def merge(csvs: list[str], out: str) -> list[Point]:
@@ -144,10 +146,10 @@ def merge(csvs: list[str], out: str) -> list[Point]:
     side by side, one per core): each (N, model) once, persist the same in every run (it
     fits nothing; a mismatch means the runs are not of one curve: ValueError)."""
     got: dict[tuple[int, str], Point] = {}
-    quick = False
+    runs = []
     for path in csvs:
-        points, q = read_csv(path)
-        quick = quick or q
+        points, run = read_csv(path)
+        runs.append(run)
         for p in points:
             old = got.setdefault((p.n, p.model), p)
             if old is not p and (old.model != REFERENCE or old.mae != p.mae):
@@ -155,9 +157,9 @@ def merge(csvs: list[str], out: str) -> list[Point]:
     points = sorted(got.values(), key=lambda p: (p.n, p.model != REFERENCE))
     os.makedirs(out, exist_ok=True)
     stem = os.path.join(out, NAME)
-    with open(csvs[0], newline="") as f:  # the first run's seeds and flags, as merged
-        first = next(csv.DictReader(f))
-    args = argparse.Namespace(seed=first["seed"], train_seed=first["train_seed"], quick=quick)
+    quick = any(run.quick for run in runs)
+    # the first run's seeds, as merged
+    args = argparse.Namespace(seed=runs[0].seed, train_seed=runs[0].train_seed, quick=quick)
     write_csv(points, stem + ".csv", args)
     write_md(points, stem + ".md", [f"merged from {', '.join(csvs)}"], quick)
     plot(points, stem + ".png", quick)
