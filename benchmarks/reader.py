@@ -40,6 +40,7 @@ import subprocess
 import sys
 import tarfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import crc32c
@@ -144,12 +145,9 @@ def _masked(crc: int) -> int:
     return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
 
 
-def bare_loop(path: Path) -> int:
-    """open, struct, crc32c of both CRCs, ParseFromString with Waymo's schema, touch."""
-    from pipelines.waymo.lidar_schema import waymo_frame_class
-
-    frame_class = waymo_frame_class()
-    frames = 0
+def bare_records(path: Path) -> Iterator[bytes]:
+    """The records of a TFRecord file, read the bare way every reader benchmark's baseline
+    reads them (womd_read.py too): open, struct, crc32c of both CRCs."""
     with open(path, "rb") as f:
         while header := f.read(12):
             (length,) = struct.unpack("<Q", header[:8])
@@ -159,10 +157,20 @@ def bare_loop(path: Path) -> int:
             (data_crc,) = struct.unpack("<I", f.read(4))
             if _masked(crc32c.crc32c(data)) != data_crc:
                 raise ValueError("data CRC")
-            frame = frame_class()
-            frame.ParseFromString(data)
-            touch(frame)
-            frames += 1
+            yield data
+
+
+def bare_loop(path: Path) -> int:
+    """bare_records, ParseFromString with Waymo's schema, touch."""
+    from pipelines.waymo.lidar_schema import waymo_frame_class
+
+    frame_class = waymo_frame_class()
+    frames = 0
+    for data in bare_records(path):
+        frame = frame_class()
+        frame.ParseFromString(data)
+        touch(frame)
+        frames += 1
     return frames
 
 

@@ -33,13 +33,10 @@ import argparse
 import os
 import shutil
 import statistics
-import struct
 import sys
 import tempfile
 import time
 from pathlib import Path
-
-import crc32c
 
 # The checkout this script is in, first: run as a script, its folder would be sys.path[0], and
 # the shared virtual environment's editable install would supply another checkout's packages.
@@ -73,26 +70,16 @@ def touch(scenario) -> int:
     return len(scenario.scenario_id) + scenario.sdc_track_index + len(scenario.tracks)
 
 
-def _masked(crc: int) -> int:
-    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
-
-
 def bare_loop(path: Path) -> int:
-    """open, struct, crc32c of both CRCs, Scenario.FromString, touch."""
+    """reader.py's bare_records (open, struct, crc32c of both CRCs), Scenario.FromString,
+    touch."""
+    from benchmarks.reader import bare_records
     from pipelines.waymo.protos.drivecast_waymo_pb2 import Scenario
 
     n = 0
-    with open(path, "rb") as f:
-        while header := f.read(12):
-            (length,) = struct.unpack("<Q", header[:8])
-            if _masked(crc32c.crc32c(header[:8])) != struct.unpack("<I", header[8:])[0]:
-                raise ValueError("length CRC")
-            data = f.read(length)
-            (data_crc,) = struct.unpack("<I", f.read(4))
-            if _masked(crc32c.crc32c(data)) != data_crc:
-                raise ValueError("data CRC")
-            touch(Scenario.FromString(data))
-            n += 1
+    for data in bare_records(path):
+        touch(Scenario.FromString(data))
+        n += 1
     return n
 
 
