@@ -217,10 +217,15 @@ def test_the_lstms_train_a_cosine_schedule_unless_told_otherwise():
 
 
 def test_a_cosine_fit_records_its_schedule(tiny_store, tmp_path):
-    """The schedule reaches the fit: a 2-epoch LSTM fit outside quick mode records it."""
+    """The schedule reaches the fit: a 2-epoch LSTM fit outside quick mode records it. On a
+    copy of the store: its predictions would replace the shared store's lstm_12 v0001 ones,
+    which tests/training/test_predictor.py compares with its own registry's."""
+    import shutil
+
     from training.config import TrainingConfig
 
-    cfg = TrainingConfig(store=tiny_store, models_dir=str(tmp_path / "models"), threads=1,
+    store = shutil.copytree(tiny_store, tmp_path / "store")
+    cfg = TrainingConfig(store=str(store), models_dir=str(tmp_path / "models"), threads=1,
                          epochs=2, target="residual", loss="l1")  # fmt: skip
     entry = TrainingSession(cfg).train_all(("lstm_12",))[0]
     fit = entry.meta()["train_config"]
