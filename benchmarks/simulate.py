@@ -10,10 +10,12 @@ times at once, so the batch is events x copies followers: a larger simulation's 
 - the replay: best of ``--repeat`` runs, follower-steps per second (a follower-step: one
   follower moved one frame by the model);
 - the bare forward: the replay's own smoothed windows of every step (kept by the replay)
-  through ``Predictor.forward`` in the same batches, best of ``--repeat`` (the two legs
-  alternate);
+  through ``Predictor.forward`` in the same batches, of the first predicted step as the replay
+  asks it (``steps=1``), best of ``--repeat`` (the legs alternate);
 - the ratio replay time / bare forward time: the replay's overhead (the smoothing, the
-  gathers, the kinematics, the bookkeeping).
+  gathers, the kinematics, the bookkeeping);
+- the full forward (all 5 predicted steps, what the replay ran before it asked for one) over
+  the same windows, and its time over the bare forward's: what asking for one step saves.
 
     .venv/bin/python benchmarks/simulate.py             # copies 1 and 64
     .venv/bin/python benchmarks/simulate.py --quick     # 2 segments per split, copies 1 and 8
@@ -91,22 +93,27 @@ def main(argv: list[str] | None = None) -> None:
         events = load_events(store, tests, list(p.inputs), args.min_event_s, p.history + 1)
         for k in copies:
             batch = events * k
-            best = bare = float("inf")
-            for _ in range(args.repeat):  # the legs alternate, so load hits both alike
+            best = bare = full = float("inf")
+            for _ in range(args.repeat):  # the legs alternate, so load hits all alike
                 t0 = time.perf_counter()
                 out = replay(p, batch, 2.6, keep_windows=True)
                 best = min(best, time.perf_counter() - t0)
                 t0 = time.perf_counter()
                 for xs in out.windows:
-                    p.forward(xs)
+                    p.forward(xs, steps=1)
                 bare = min(bare, time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                for xs in out.windows:
+                    p.forward(xs)
+                full = min(full, time.perf_counter() - t0)
             sizes = [len(w) for w in out.windows]
             print(
                 f"{name}: {len(events)} events x {k} copies, {out.follower_steps} follower-steps "
                 f"in {len(sizes)} batched forwards (mean batch {np.mean(sizes):.1f}): replay "
                 f"{out.follower_steps / best:,.0f} steps/s ({best * 1e3:.1f} ms), bare forward "
                 f"{out.follower_steps / bare:,.0f} steps/s ({bare * 1e3:.1f} ms), "
-                f"ratio {best / bare:.2f}x; load {os.getloadavg()[0]:.1f}"
+                f"ratio {best / bare:.2f}x; full forward {out.follower_steps / full:,.0f} "
+                f"steps/s ({full / bare:.2f}x the bare); load {os.getloadavg()[0]:.1f}"
             )
 
 

@@ -153,15 +153,21 @@ class Predictor:
         return self.trained.embedding_model_id if self.cameras else None
 
     def forward(
-        self, x_raw: np.ndarray, emb: np.ndarray | None = None, img: np.ndarray | None = None
+        self,
+        x_raw: np.ndarray,
+        emb: np.ndarray | None = None,
+        img: np.ndarray | None = None,
+        steps: int | None = None,
     ) -> np.ndarray:
         """One batched forward: ``x_raw`` (N, past, F) smoothed float32 inputs, ``emb`` (N,
         past, C, D) raw camera vectors, ``img`` (N, 3, H, W) uint8 → (N, future, K) float32
-        in the targets' units (training's ``Predictor.predict``)."""
+        in the targets' units (training's ``Predictor.predict``); ``steps``: only the first
+        ``steps`` of the future (N, steps, K), the same values, computed alone where the model
+        can (a simulation reads one)."""
         if self.kind == "torch":  # torch modules in eval mode take concurrent forwards
-            return self.trained.predict(x_raw, emb, img)
+            return self.trained.predict(x_raw, emb, img, steps)
         with self._lock:  # one booster (or fitted estimator) per caller at a time
-            return self.trained.predict(x_raw, emb, img)
+            return self.trained.predict(x_raw, emb, img, steps)
 
     def decode_front(
         self, jpegs: list[bytes], names: list[str], preview_width: int | None

@@ -9,8 +9,10 @@ carries its recent history: ``policy.history`` frames (the recipe's 10 observed 
 
 1. smooths every vehicle's window with the recipe's causal average (``serving.predictor.smooth``:
    the dataset builder's numbers) and keeps the last ``past`` frames,
-2. runs one batched forward (``Predictor.forward``, what the server and evaluation run),
-3. takes the first predicted step's ``accel_long_mps2``,
+2. runs one batched forward (``Predictor.forward``, what the server and evaluation run) of
+   the first predicted step alone (``steps=1``: the same values as the full forward's first
+   step; an LSTM then runs one decoder step instead of five),
+3. takes that step's ``accel_long_mps2``,
 4. clips it to ``ACCEL_BOUNDS_MPS2`` and brakes no harder than stops the car within ``dt``
    (speed never goes below 0): the result is the acceleration actually applied, with the
    speed it reaches. A non-finite prediction stays NaN there (the caller's failure).
@@ -140,7 +142,7 @@ class Policy:
         from serving.predictor import smooth
 
         xs = smooth(window[:, -self.history :], self.model.recipe)  # (N, past, F) float32
-        pred = self.model.forward(xs)[:, 0, self._target].astype(np.float64)  # (N,) m/s^2
+        pred = self.model.forward(xs, steps=1)[:, 0, self._target].astype(np.float64)  # (N,)
         accel, v_new = applied(pred, np.asarray(speed_mps, np.float64), dt_s, self.bounds)
         return Action(accel, v_new, xs)
 
@@ -158,5 +160,5 @@ class Policy:
         if self._weights is None or self._weights.shape[1] != n:
             self._weights = torch.from_numpy(smoothing_weights(n, self.model.recipe))
         xs = (self._weights.to(w.dtype) @ w).float()  # (N, past, F), as smooth's float32
-        pred = self.model.trained.differentiable(xs)[:, 0, self._target].double()
+        pred = self.model.trained.differentiable(xs, steps=1)[:, 0, self._target].double()
         return applied(pred, speed_mps, dt_s, self.bounds)

@@ -212,9 +212,17 @@ class Seq2Seq(nn.Module):
     def inputs(self) -> tuple[str, ...]:
         return ("x", "emb") if self.n_cameras else ("x",)
 
-    def forward(self, x: Tensor, emb: Tensor | None = None) -> Tensor:
-        """``x`` (B, T, F), ``emb`` (B, T, C, D) when the model has cameras → (B, P, K)."""
+    def forward(self, x: Tensor, emb: Tensor | None = None, steps: int | None = None) -> Tensor:
+        """``x`` (B, T, F), ``emb`` (B, T, C, D) when the model has cameras → (B, P, K).
+
+        ``steps``: only the first ``steps`` of the P predicted steps (B, steps, K). The decoder
+        runs forward in time over a repeated code, so its first outputs do not depend on the
+        later ones: they are the full forward's, for less work (a closed-loop simulation reads
+        only the first step, and skips 4 of the decoder's 5 steps)."""
         _check_last(x, 3, self.n_features, "x")
+        steps = self.n_pred if steps is None else steps
+        if not 1 <= steps <= self.n_pred:
+            raise ValueError(f"steps must be in [1, {self.n_pred}], got {steps}")
         codes = [_final_hidden(self.encoder, x)]  # [(B, H)]
         if self.n_cameras:
             if emb is None:
@@ -229,9 +237,9 @@ class Seq2Seq(nn.Module):
         elif emb is not None:
             raise ValueError("this model has no camera channel but emb was given")
         z = torch.cat(codes, dim=-1)  # (B, H + C*Hc)
-        z = z.unsqueeze(1).expand(-1, self.n_pred, -1)  # (B, P, H + C*Hc)
-        out, _ = self.decoder(z)  # (B, P, H)
-        return _add_highway(self.head(out), self.highway, x)  # (B, P, K)
+        z = z.unsqueeze(1).expand(-1, steps, -1)  # (B, steps, H + C*Hc)
+        out, _ = self.decoder(z)  # (B, steps, H)
+        return _add_highway(self.head(out), self.highway, x)  # (B, steps, K)
 
 
 class DenseNN(nn.Module):
@@ -402,7 +410,7 @@ def _add_highway(out: Tensor, highway: Highway | None, x: Tensor) -> Tensor:
     frames) when the model has one."""
     if highway is None:
         return out
-    return out + highway(x)
+    return out + highway(x)[:, : out.shape[1]]  # the steps ``out`` holds
 
 
 def _check_last(t: Tensor, dim: int, size: int, name: str) -> None:

@@ -22,10 +22,16 @@ over persistence; the Predictor adds persistence back, so every caller gets m/s^
 ``predict_split(tensors, split)`` is the same computation over a built dataset's split, and
 ``differentiable(x_raw)`` the same again on a torch tensor, with autograd (torch models that
 read ``x`` only): what closed-loop fine-tuning backpropagates through (simulation/finetune.py).
+
+``predict`` and ``differentiable`` take ``steps``: only the first ``steps`` predicted steps
+(B, steps, K), the same values. A model whose forward takes ``steps`` (the LSTMs: a decoder
+run forward in time) computes only those; any other computes all P and is cut. A closed-loop
+simulation reads the first step alone (simulation/policy.py).
 """
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -54,10 +60,13 @@ class Predictor:
     version: str = ""
     _inputs: tuple[str, ...] = field(default=(), init=False)
     _kind: Kind = field(init=False, repr=False)
+    _prefix: bool = field(default=False, init=False, repr=False)  # forward takes ``steps``
 
     def __post_init__(self) -> None:
         self._inputs = tuple(getattr(self.model, "inputs", ("x",)))
         self._kind = kind_of(self.model)
+        forward = getattr(self.model, "forward", None)
+        self._prefix = forward is not None and "steps" in inspect.signature(forward).parameters
 
     # ------------------------------------------------------------------------ description
 
@@ -132,18 +141,23 @@ class Predictor:
     # ------------------------------------------------------------------------ predicting
 
     def predict(
-        self, x_raw: np.ndarray, emb: np.ndarray | None = None, img: np.ndarray | None = None
+        self,
+        x_raw: np.ndarray,
+        emb: np.ndarray | None = None,
+        img: np.ndarray | None = None,
+        steps: int | None = None,
     ) -> np.ndarray:
-        """Raw windows → (B, P, K) float32 m/s^2 (shapes in the module docstring)."""
+        """Raw windows → (B, P, K) float32 m/s^2 (shapes in the module docstring); ``steps``:
+        the first ``steps`` of P only."""
         x_raw = np.asarray(x_raw, np.float32)
         if x_raw.ndim != 3 or x_raw.shape[1:] != (self.past, len(self.feature_names)):
             raise ValueError(
                 f"x_raw must be (B, {self.past}, {len(self.feature_names)}), got {x_raw.shape}"
             )
+        steps = self._steps(steps)
         if self._kind.predict is not None:
-            return self._add_base(
-                self._kind.predict(self.model, x_raw, self.x_norm, self.meta), x_raw
-            )
+            out = self._kind.predict(self.model, x_raw, self.x_norm, self.meta)
+            return self._add_base(out[:, :steps], x_raw)
         batch: dict[str, torch.Tensor] = {"x": torch.from_numpy(self.x_norm.transform(x_raw))}
         if "emb" in self.inputs:
             if emb is None:
@@ -153,7 +167,7 @@ class Predictor:
             if img is None:
                 raise ValueError(f"{self.name} reads the FRONT image: pass img")
             batch["img"] = torch.as_tensor(np.asarray(img))
-        return self._add_base(self._forward(batch), x_raw)
+        return self._add_base(self._forward(batch, steps), x_raw)
 
     def predict_split(self, t: Tensors, split: str) -> np.ndarray:
         """Predictions over ``split`` of tensors built with this predictor's normalisers."""
@@ -167,7 +181,7 @@ class Predictor:
             parts.append(self._forward(t.batch(split, idx, self.inputs)))
         return self._add_base(np.concatenate(parts), s.x_raw)
 
-    def differentiable(self, x_raw: torch.Tensor) -> torch.Tensor:
+    def differentiable(self, x_raw: torch.Tensor, steps: int | None = None) -> torch.Tensor:
         """``predict`` on a torch tensor, with autograd: ``x_raw`` (B, T, F) float32 raw
         windows → (B, P, K) float32 m/s^2, the same normalisers, model and persistence as
         ``predict``. ValueError for a model that is not torch or reads more than ``x``."""
@@ -176,7 +190,16 @@ class Predictor:
                 f"{self.name}:{self.version} is a {self.kind} model reading {list(self.inputs)}: "
                 "only a torch model that reads x alone has a differentiable forward"
             )
-        return self._add_base(self._model_out({"x": self.x_norm.transform(x_raw)}), x_raw)
+        x = self.x_norm.transform(x_raw)
+        return self._add_base(self._model_out({"x": x}, self._steps(steps)), x_raw)
+
+    def _steps(self, steps: int | None) -> int:
+        """``steps`` checked against ``future`` (None: all of them)."""
+        if steps is None:
+            return self.future
+        if not 1 <= steps <= self.future:
+            raise ValueError(f"steps must be in [1, {self.future}], got {steps}")
+        return steps
 
     def _add_base(self, out, x_raw):
         """The model's output (B, P, K) in m/s^2: persistence added back to a residual (numpy
@@ -185,17 +208,24 @@ class Predictor:
             return out
         if self.target_form != "residual":
             raise ValueError(f"{self.name}: unknown target_form {self.target_form!r}")
-        total = out + persistence(self.feature_names, self.target_names, self.future, x_raw)
+        steps = out.shape[1]  # persistence holds the last value: its first steps are its own
+        total = out + persistence(self.feature_names, self.target_names, steps, x_raw)
         return total.astype(np.float32) if isinstance(total, np.ndarray) else total
 
-    def _model_out(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """The torch model's output (B, P, K) in m/s^2 (its y normaliser inverted)."""
-        return self.y_norm.inverse_transform(self.model(**{k: batch[k] for k in self.inputs}))
+    def _model_out(self, batch: dict[str, torch.Tensor], steps: int | None = None) -> torch.Tensor:
+        """The torch model's output (B, P, K) in m/s^2 (its y normaliser inverted); ``steps``:
+        its first ``steps`` (B, steps, K)."""
+        args = {k: batch[k] for k in self.inputs}
+        if steps is not None and self._prefix:
+            out = self.model(**args, steps=steps)
+        else:
+            out = self.model(**args)[:, :steps]
+        return self.y_norm.inverse_transform(out)
 
-    def _forward(self, batch: dict[str, torch.Tensor]) -> np.ndarray:
+    def _forward(self, batch: dict[str, torch.Tensor], steps: int | None = None) -> np.ndarray:
         self.model.eval()
         with torch.no_grad():
-            return self._model_out(batch).numpy()
+            return self._model_out(batch, steps).numpy()
 
 
 def load(entry) -> Predictor:

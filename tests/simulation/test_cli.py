@@ -158,8 +158,8 @@ def test_simulate_platoon_prints_the_tables_writes_the_outputs_and_not_the_store
     before = sorted((p, p.stat().st_mtime_ns) for p in Path(sim_store).rglob("*"))
     forward = Predictor.forward
 
-    def nan_behind_a_brake(self, x_raw, emb=None, img=None):  # persist: NaN at -3 m/s^2 ahead
-        out = forward(self, x_raw, emb, img)
+    def nan_behind_a_brake(self, x_raw, emb=None, img=None, steps=None):  # persist: NaN at
+        out = forward(self, x_raw, emb, img, steps)  # -3 m/s^2 ahead
         if self.name == "persist":
             lead = x_raw[:, -1, list(self.inputs).index("front_accel_long_mps2")]
             out[lead < -3] = np.nan

@@ -28,9 +28,9 @@ class Stub:
         self.rule = rule
         self.calls: list[int] = []
 
-    def forward(self, xs):
+    def forward(self, xs, steps=None):
         self.calls.append(len(xs))
-        out = np.zeros((len(xs), RECIPE.future, len(CORRECTED_TARGETS)), np.float32)
+        out = np.zeros((len(xs), steps or RECIPE.future, len(CORRECTED_TARGETS)), np.float32)
         out[:, :, 0] = np.asarray(self.rule(xs))[:, None]
         return out
 

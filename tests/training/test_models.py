@@ -88,6 +88,27 @@ def test_output_shape(case, k):
     assert out.shape == (B, P, k)
 
 
+@pytest.mark.parametrize("case", ["lstm_12", "lstm_12_gru", "lstm_front"])
+def test_the_first_steps_alone_are_the_full_forwards(case):
+    """A simulation asks for the first step alone: the decoder then runs one step, and what it
+    gives is the full forward's first step (with the highway, whose map is cut alike)."""
+    args, n_cameras = CASES[case]
+    torch.manual_seed(0)
+    model = build_model(case.removesuffix("_gru"), n_targets=2, highway=True, n_obs=T,
+                        n_features=F, **args).eval()  # fmt: skip
+    torch.nn.init.normal_(model.highway.linear.weight)  # not the zero a fit starts from
+    batch = inputs(model, make_batch(2, n_cameras=n_cameras))
+    with torch.no_grad():
+        full = model(**batch)
+        for steps in (1, 3, P):
+            part = model(**batch, steps=steps)
+            assert part.shape == (B, steps, 2)
+            torch.testing.assert_close(part, full[:, :steps], rtol=1e-6, atol=1e-6)
+        for bad in (0, P + 1):
+            with pytest.raises(ValueError, match="steps must be in"):
+                model(**batch, steps=bad)
+
+
 def test_gru_option_builds_grus_everywhere():
     model = build_model("lstm_all", cell="gru", emb_dim=D, hidden=16)
     grus = [m for m in model.modules() if isinstance(m, torch.nn.GRU)]

@@ -37,6 +37,27 @@ def test_raw_inputs_give_the_evaluated_predictions(trained, name):
     assert p.describe()["feature_names"] == ds.feature_names
 
 
+@pytest.mark.parametrize("name", ["lstm_12", "nn", "xgboost", "idm", "persist"])
+def test_the_first_steps_alone_are_the_predictions_first_steps(trained, name):
+    """``steps`` (what a simulation asks for: one) gives the full prediction's first steps, by
+    every kind of model and form; a torch model given the raw tensor gives them too."""
+    import torch
+
+    session, entries = trained
+    p = load(entries[name])
+    x_raw, _ = session.dataset.numpy("test")
+    full = p.predict(x_raw)
+    for steps in (1, 2):
+        np.testing.assert_allclose(p.predict(x_raw, steps=steps), full[:, :steps], rtol=1e-5,
+                                   atol=1e-6)  # fmt: skip
+    if p.kind == "torch":
+        with torch.no_grad():
+            one = p.differentiable(torch.from_numpy(x_raw), steps=1).numpy()
+        np.testing.assert_allclose(one, full[:, :1], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="steps must be in"):
+        p.predict(x_raw, steps=p.future + 1)
+
+
 def test_predictions_table_holds_every_window_horizon_and_target(trained):
     session, entries = trained
     ev = load_evaluation(entries["lstm_12"])
