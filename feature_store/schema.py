@@ -342,7 +342,13 @@ OBJECTS = Table(
         _f64("accel_x_mps2", "metadata acceleration x", "m/s^2", VEHICLE),
         _f64("accel_y_mps2", "metadata acceleration y", "m/s^2", VEHICLE),
         _f64("accel_z_mps2", "metadata acceleration z", "m/s^2", VEHICLE),
-        Column("num_lidar_points_in_box", INT32, "lidar points inside the box"),
+        Column(
+            "num_lidar_points_in_box",
+            INT32,
+            "lidar points inside the box; NULL where the layout has no lidar (Motion dataset "
+            "scenarios: their tracks are not lidar labels, and 0 would say the box held none)",
+            nullable=True,
+        ),
     ),
 )
 

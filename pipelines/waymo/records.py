@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
+import pyarrow as pa
 
 from feature_store.features import SegmentInputs
 from feature_store.schema import MAX_TIMESTAMP_MICROS  # the store's bound (schema.py says why)
@@ -260,14 +261,16 @@ def records_from_inputs(
     segment: str,
     record_index: np.ndarray,
     inputs: SegmentInputs,
-    lidar_points: np.ndarray,
+    lidar_points: np.ndarray | None,
     context: dict[str, str],
     num_images: np.ndarray,
 ) -> SegmentRecords:
     """A segment's ``SegmentRecords`` from its feature inputs, whatever layout they were read
     from (``values_to_records`` of per-frame values here, a whole Scenario in scenarios.py):
     the one place the ``frames`` and ``objects`` columns are laid out. ``lidar_points``
-    ``(N,)``: each label's lidar points; ``num_images`` ``(T,)``: each frame's camera images."""
+    ``(N,)``: each label's lidar points, None for a layout without lidar (a Motion dataset
+    scenario: NULL, never 0, which would say the box held no point); ``num_images`` ``(T,)``:
+    each frame's camera images."""
     ts, pose = inputs.timestamp_micros, inputs.pose
     n = len(inputs.label_id)
     frame_columns = {
@@ -299,7 +302,11 @@ def records_from_inputs(
         "accel_x_mps2": acc_a[:, 0],
         "accel_y_mps2": acc_a[:, 1],
         "accel_z_mps2": acc_a[:, 2],
-        "num_lidar_points_in_box": np.asarray(lidar_points).astype(np.int32),
+        "num_lidar_points_in_box": (
+            pa.nulls(n, pa.int32())
+            if lidar_points is None
+            else np.asarray(lidar_points).astype(np.int32)
+        ),
     }
     return SegmentRecords(
         segment=segment,

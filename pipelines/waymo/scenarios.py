@@ -15,8 +15,9 @@ Every other track's valid state at a frame's step is a label of that frame, as a
 label: its box in the car's vehicle frame at that step, its type mapped to the perception
 ``Label.Type`` (``TYPE_MAP``), its speed from its velocity and its acceleration from the
 differences of its own velocities over its valid states (the same kinematics function), both
-rotated into the vehicle frame; ``object_id`` is the track id. No lidar points, no images, no
-context stats (time of day, weather, location are empty).
+rotated into the vehicle frame; ``object_id`` is the track id. No lidar points (the objects'
+``num_lidar_points_in_box`` is NULL, never 0), no images, no context stats (time of day,
+weather, location are empty).
 
 The traffic signals' lane states (``dynamic_map_states``, one per step) and the map's lanes
 (their polylines and exit lanes) become ``SegmentRecords.signals``: the ``signals`` table and
@@ -277,7 +278,7 @@ def scenario_to_records(segment: str, record_index: int, scenario: Scenario) -> 
         segment,
         np.full(len(ts), record_index, dtype=np.int64),
         inputs,
-        np.zeros(len(inputs.label_id), dtype=np.int32),
+        None,  # no lidar: NULL points, never 0
         context,
         np.zeros(len(ts), dtype=np.int32),
     )

@@ -295,6 +295,9 @@ def test_objects_map_types_and_sit_in_the_vehicle_frame():
         [objects["speed_x_mps"][row], objects["speed_y_mps"][row]], [1.0, 0.0], atol=1e-6
     )
     assert objects["length_m"][row] == pytest.approx(4.0)
+    # No lidar in the layout: the points are NULL, never 0 (0 would say the box held none).
+    points = objects["num_lidar_points_in_box"]
+    assert points.null_count == len(points) == len(objects["object_id"])
     # Track 7 was invalid at step 1: no object there, and its acceleration is not differenced
     # across the gap.
     seven = objects["object_id"] == "7"
