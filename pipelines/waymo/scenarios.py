@@ -19,6 +19,13 @@ rotated into the vehicle frame; ``object_id`` is the track id. No lidar points (
 ``num_lidar_points_in_box`` is NULL, never 0), no images, no context stats (time of day,
 weather, location are empty).
 
+Human drivers as well (``--followers all``): every vehicle track other than the SDC that can
+give a training window (``follower_tracks``) is also a segment of its own,
+``<scenario id>/<track id>`` (``scenario_segment``), read by the same ``scenario_to_records``
+with that track as the ego: its states are the frames, every other track (the SDC among them)
+its labels, and every feature (front car, kinematics, signal ahead) comes from the same
+functions as for the SDC.
+
 The traffic signals' lane states (``dynamic_map_states``, one per step) and the map's lanes
 (their polylines and exit lanes) become ``SegmentRecords.signals``: the ``signals`` table and
 the signal-ahead features (feature_store/signals.py). The map is read only when some signal
@@ -47,6 +54,7 @@ from feature_store.geometry import (
     pose_from_yaw,
     wrap_angle,
 )
+from feature_store.recipes import RECIPES
 from feature_store.schema import MAX_TIMESTAMP_MICROS
 from feature_store.signals import LaneGraph, SignalInputs
 from pipelines.waymo.protos.drivecast_waymo_pb2 import Example, Frame, Scenario, Track
@@ -67,6 +75,11 @@ TF_EXAMPLE_LAYOUT = (
     "Scenario records: convert it to the Scenario layout to read it"
 )
 _TF_EXAMPLE_PREFIXES = ("state/", "roadgraph_samples/", "traffic_light_state/", "scenario/")
+# A follower track (``--followers all``) needs a run of at least this many valid states, one
+# window of the longest recipe (past + future frames, 10 + 5): a window never spans a time gap
+# (kinematics.run_start), so a track with no such run gives no dataset a single window, and its
+# segment would be rows no recipe can use (a parked car seen for 1 s, a car passing by).
+MIN_FOLLOWER_STEPS = max(r.past + r.future for r in RECIPES.values())
 _STATE_FIELDS = ("center_x", "center_y", "center_z", "length", "width", "height", "heading",
                  "velocity_x", "velocity_y")  # fmt: skip
 
@@ -206,45 +219,90 @@ def _state_arrays(tracks, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
     return out[..., :-1], out[..., -1] != 0
 
 
-def scenario_to_records(segment: str, record_index: int, scenario: Scenario) -> SegmentRecords:
-    """One scenario's SDC frames and other tracks' labels as ``SegmentRecords`` (see the
-    module docstring)."""
+def _usable_states(scenario: Scenario):
+    """``(seconds, micros, good_time, values, ok, finite)`` of a scenario: its timestamps
+    (``(S,)``; micros 0 where ``good_time`` is False: not a time in [0, 2**53) us), every
+    track's ``_STATE_FIELDS`` (``(K, S, 9)``), whether each state is valid at a good time and
+    whether its values are finite (``(K, S)`` each). A state is used when ``ok & finite``."""
     seconds = np.asarray(scenario.timestamps_seconds, dtype=float)
-    n_steps = len(seconds)
-    reasons: list[str] = []
     with np.errstate(invalid="ignore", over="ignore"):
         micros_f = np.round(seconds * 1e6)
     good_time = np.isfinite(micros_f) & (micros_f >= 0) & (micros_f < MAX_TIMESTAMP_MICROS)
+    micros = np.where(good_time, micros_f, 0).astype(np.int64)
+    values, valid = _state_arrays(scenario.tracks, len(seconds))  # (K, S, 9), (K, S)
+    return (
+        seconds,
+        micros,
+        good_time,
+        values,
+        valid & good_time[None, :],
+        np.isfinite(values).all(axis=2),
+    )
+
+
+def follower_tracks(scenario: Scenario) -> list[int]:
+    """The indices (in ``tracks``) of the scenario's follower segments (``--followers all``):
+    every vehicle track (TYPE_VEHICLE) but the SDC whose used states (valid, finite, at a good
+    time: those that become its frames) hold a run without a time gap of at least
+    ``MIN_FOLLOWER_STEPS``, in track order."""
+    _, micros, _, _, ok, finite = _usable_states(scenario)
+    ok &= finite
+    out = []
+    for k, track in enumerate(scenario.tracks):
+        if k == scenario.sdc_track_index or track.object_type != Track.TYPE_VEHICLE:
+            continue
+        ts = np.sort(micros[ok[k]])
+        if len(ts) >= MIN_FOLLOWER_STEPS and (
+            np.bincount(kin.run_index(ts)).max() >= MIN_FOLLOWER_STEPS
+        ):
+            out.append(k)
+    return out
+
+
+def scenario_segment(scenario: Scenario, ego: int | None = None) -> str:
+    """The segment a scenario gives with the track at index ``ego`` as the ego: the scenario id
+    for the SDC (None), ``<scenario id>/<track id>`` for a follower."""
+    if ego is None or ego == scenario.sdc_track_index:
+        return scenario.scenario_id
+    return f"{scenario.scenario_id}/{scenario.tracks[ego].id}"
+
+
+def scenario_to_records(
+    segment: str, record_index: int, scenario: Scenario, ego: int | None = None
+) -> SegmentRecords:
+    """One scenario's frames of the ego, the track at index ``ego`` (None: the SDC's,
+    ``sdc_track_index``), and every other track's labels as ``SegmentRecords`` (see the module
+    docstring)."""
+    seconds, micros, good_time, values, ok, finite = _usable_states(scenario)
+    n_steps = len(seconds)
+    reasons: list[str] = []
     for k in np.flatnonzero(~good_time):
         reasons.append(f"timestamps_seconds[{k}] = {seconds[k]} is not a time in [0, 2**53) us")
-    micros = np.where(good_time, micros_f, 0).astype(np.int64)
-
     tracks = scenario.tracks
-    values, valid = _state_arrays(tracks, n_steps)  # (K, S, 9), (K, S)
-    ok = valid & good_time[None, :]
-    finite = np.isfinite(values).all(axis=2)
-    bad = np.argwhere(ok & ~finite)  # by track, then step; the SDC's first
-    sdc = scenario.sdc_track_index
-    for t, k in bad[np.argsort(bad[:, 0] != sdc, kind="stable")]:
+    ego = scenario.sdc_track_index if ego is None else ego
+    if not 0 <= ego < len(tracks):
+        raise ValueError(f"ego track index {ego} is not a track (there are {len(tracks)})")
+    bad = np.argwhere(ok & ~finite)  # by track, then step; the ego's first
+    for t, k in bad[np.argsort(bad[:, 0] != ego, kind="stable")]:
         col = int(np.flatnonzero(~np.isfinite(values[t, k]))[0])
         reasons.append(
             f"non-finite value: tracks[{t}].states[{k}].{_STATE_FIELDS[col]} = {values[t, k, col]}"
         )
     ok &= finite
 
-    ego = values[sdc]
-    steps = np.flatnonzero(ok[sdc])
+    own = values[ego]
+    steps = np.flatnonzero(ok[ego])
     steps = steps[np.argsort(micros[steps], kind="stable")]
     frame_of_step = np.full(n_steps, -1, dtype=np.int64)
     frame_of_step[steps] = np.arange(len(steps))
     ts = micros[steps]
     zeros = np.zeros(len(steps))
-    pose = pose_from_yaw(ego[steps, 6], np.stack([ego[steps, 0], ego[steps, 1], ego[steps, 2]], 1))
-    velocity = np.stack([ego[steps, 7], ego[steps, 8], zeros], axis=1)
+    pose = pose_from_yaw(own[steps, 6], np.stack([own[steps, 0], own[steps, 1], own[steps, 2]], 1))
+    velocity = np.stack([own[steps, 7], own[steps, 8], zeros], axis=1)
 
     # Every other track's own measurements, by track then time: its accelerations are the
     # differences of its own velocities, never across another track or an invalid state.
-    ok[sdc] = False
+    ok[ego] = False
     track, step = np.nonzero(ok)
     order = np.lexsort((micros[step], track))
     track, step = track[order], step[order]
@@ -267,7 +325,7 @@ def scenario_to_records(segment: str, record_index: int, scenario: Scenario) -> 
         label_type=types[track][order] if len(track) else np.zeros(0, dtype=np.int64),
         box_center=global_to_vehicle_point(p, state[:, 0:3])[order].reshape(-1, 3),
         box_size=state[order, 3:6].reshape(-1, 3),
-        box_heading=wrap_angle(state[:, 6] - ego[steps[fr], 6])[order],
+        box_heading=wrap_angle(state[:, 6] - own[steps[fr], 6])[order],
         label_speed=global_to_vehicle_direction(p, v_global)[order].reshape(-1, 3),
         label_accel=global_to_vehicle_direction(p, a_global)[order].reshape(-1, 3),
         yaw_rate=np.full(len(ts), np.nan),
