@@ -10,7 +10,7 @@ import hashlib
 import json
 from typing import Any, ClassVar, Literal
 
-from pydantic import Field
+from pydantic import Field, ValidationInfo, field_validator
 
 from drivecast.config import StrictConfig
 from pipelines.embedding import ids
@@ -55,10 +55,30 @@ class ETLConfig(StrictConfig):
         "v2 (perception Parquet folders only)",
     )
 
-    # Fields that change no output: left out of the hash that keys the ledger.
+    # Which segments a motion scenario gives (pipelines/waymo/scenarios.py): sdc, its own
+    # segment only; all, also one per vehicle track that can give a window (``follower_tracks``).
+    followers: Literal["sdc", "all"] = Field(
+        "sdc",
+        description="motion scenarios: sdc (the autonomous car's segment) or all (also every "
+        "other vehicle track as the ego of a segment <scenario id>/<track id>)",
+    )
+
+    @field_validator("followers")
+    @classmethod
+    def _followers_need_scenarios(cls, followers: str, info: ValidationInfo) -> str:
+        """``all`` with a perception layout forced is a mistake: those have no other tracks
+        to be an ego (with ``auto``, perception inputs simply have no followers)."""
+        fmt = info.data.get("format")
+        if followers == "all" and fmt in ("v1", "v2"):
+            raise ValueError(f"--followers all reads motion scenarios; --format {fmt} has none")
+        return followers
+
+    # Fields that change no output: left out of the hash that keys the ledger. ``format`` and
+    # ``followers`` decide which segments a run reads, never any segment's rows, so a run with
+    # --followers all after one with sdc adds the followers and leaves the SDC segments done.
     _RUN_ONLY: ClassVar[frozenset[str]] = frozenset(
         {"input", "store", "strict", "force", "beam_args", "batch_size", "runner",
-         "dask_address", "dask_workers", "format"}
+         "dask_address", "dask_workers", "format", "followers"}
     )  # fmt: skip
 
     def output_dict(self) -> dict[str, Any]:

@@ -92,6 +92,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "womd (motion dataset Scenarios), v2 (only perception v2 Parquet component folders) "
         f"{_default('format')}",
     )  # fmt: skip
+    parser.add_argument(
+        "--followers", default=None,
+        choices=list(typing.get_args(ETLConfig.model_fields["followers"].annotation)),
+        help="motion scenarios: sdc (the autonomous car's segment only) or all (also every other "
+        "vehicle track with a run of valid steps as long as a dataset window, as segment "
+        f"<scenario id>/<track id>; refused with --format v1 or v2) {_default('followers')}",
+    )  # fmt: skip
     parser.add_argument("beam_args", nargs=argparse.REMAINDER, help="-- then Beam options")
 
 
@@ -116,6 +123,7 @@ def config_from_args(args: argparse.Namespace) -> ETLConfig:
         "dask_address": args.dask_address,
         "dask_workers": args.dask_workers,
         "format": args.format,
+        "followers": args.followers,
     }
     return load_config(ETLConfig, args.config, overrides)
 

@@ -14,6 +14,14 @@ readable frame names its segment (one record read). Sources are then grouped by 
   letters, and their fingerprints are kept in the segment's ledger row, so a plain rerun reads
   none of them again. Deciding needs the frames counted in each source, which is done only when
   a group holds a source the ledger does not know.
+
+With ``--followers all`` each motion scenario also gives one source per follower (a vehicle
+track that can give a window, scenarios.follower_tracks): the record's bytes with that track as
+the ego (``SegmentSource.ego_track``, in its fingerprint), its segment ``<scenario id>/<track
+id>``, planned as any segment. Which tracks are followers is in the record's bytes only, so
+such a run reads every scenario record once (the peek of a record it does not know, or one
+read of a record the ledger holds), also when every segment is done: a rerun reads, but
+processes and writes nothing.
 """
 
 from __future__ import annotations
@@ -32,7 +40,7 @@ from pipelines.ledger import FAILED, is_done
 from pipelines.waymo import v2
 from pipelines.waymo.layouts import expand_layouts
 from pipelines.waymo.reader import image_sizes, read_frames
-from pipelines.waymo.scenarios import read_scenario
+from pipelines.waymo.scenarios import follower_tracks, read_scenario, scenario_segment
 from pipelines.waymo.sources import InputListing, SegmentSource, scan_inputs
 from pipelines.work_items import EmbedUnit, SegmentWork, fallback_name
 
@@ -103,7 +111,7 @@ def peek_segment(source: SegmentSource) -> tuple[str | None, frozenset[str]]:
     if isinstance(source, v2.ComponentSource):
         return v2.peek(source)
     if source.scenario_record is not None:
-        return scenario_id(source), frozenset()
+        return scenario_name(source), frozenset()
     try:
         for _, frame, record in read_frames(
             source, "skip", _ignore, fields=_IDENTITY_FIELDS, with_data=True
@@ -124,7 +132,7 @@ def count_frames(source: SegmentSource, segment: str) -> int:
             read = read_scenario(source, _ignore)
         except Exception:  # noqa: BLE001 (unreadable now: nothing of it counts)
             return 0
-        ok = read is not None and read[1].scenario_id == segment
+        ok = read is not None and _segment_of(read[1], source) == segment
         return len(read[1].timestamps_seconds) if ok else 0
     seen: set[int] = set()
     try:
@@ -136,13 +144,53 @@ def count_frames(source: SegmentSource, segment: str) -> int:
     return len(seen)
 
 
-def scenario_id(source: SegmentSource) -> str | None:
-    """The scenario id of a one-record motion source (None: the record is not a Scenario)."""
+def _segment_of(scenario, source: SegmentSource) -> str | None:
+    """The segment of a one-record motion source: its scenario's, or its follower's (None: the
+    source's ego track is not one of the scenario's tracks)."""
+    try:
+        return scenario_segment(scenario, source.ego_track)
+    except IndexError:
+        return None
+
+
+def scenario_name(source: SegmentSource) -> str | None:
+    """The segment of a one-record motion source (None: the record is not a Scenario)."""
     try:
         read = read_scenario(source, _ignore)
     except Exception:  # noqa: BLE001 (unreadable now: the stage reports it, naming the cause)
         return None
-    return None if read is None else read[1].scenario_id
+    return None if read is None else _segment_of(read[1], source)
+
+
+def follower_sources(source: SegmentSource) -> tuple[str | None, list[tuple[SegmentSource, str]]]:
+    """The scenario id of a motion record (None: not a readable Scenario) and, for each of its
+    followers (scenarios.follower_tracks), the source with that track as the ego and its
+    segment."""
+    try:
+        read = read_scenario(source, _ignore)
+    except Exception:  # noqa: BLE001 (unreadable now: the stage reports it, naming the cause)
+        return None, []
+    if read is None:
+        return None, []
+    scenario = read[1]
+    followers = [source._replace(ego_track=k) for k in follower_tracks(scenario)]
+    return scenario.scenario_id, [(f, _segment_of(scenario, f)) for f in followers]
+
+
+def add_followers(listing: InputListing, name_of: dict[str, str | None]) -> None:
+    """``--followers all``: the follower sources of every motion record of ``listing`` join it
+    (once: a listing planned again keeps them), named in ``name_of`` with their records, so
+    that neither is peeked again (see the module docstring)."""
+    records = [s for s in listing.sources if s.scenario_record is not None and s.ego_track is None]
+    present = {s.fingerprint for s in listing.sources}
+    for record, (sid, followers) in zip(records, _map(follower_sources, records), strict=True):
+        if sid is not None:
+            name_of.setdefault(record.fingerprint, sid)
+        for follower, segment in followers:
+            name_of.setdefault(follower.fingerprint, segment)
+            if follower.fingerprint not in present:
+                present.add(follower.fingerprint)
+                listing.sources.append(follower)
 
 
 def content_sha256(source: SegmentSource) -> str:
@@ -274,6 +322,8 @@ def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
     # an earlier --format v1 run of a shard) is a perception file, not read to be recognised.
     read_before = {fp for fp, seg in name_of.items() if ledger[seg]["status"] != FAILED}
     expand_layouts(listing, cfg.format, read_before)
+    if cfg.followers == "all":
+        add_followers(listing, name_of)
     unknown = list({s.fingerprint: s for s in listing.sources if s.fingerprint not in name_of})
     by_fp = {s.fingerprint: s for s in listing.sources}
     peeks = dict(zip(unknown, _map(peek_segment, [by_fp[fp] for fp in unknown]), strict=True))

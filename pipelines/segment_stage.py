@@ -47,7 +47,7 @@ from pipelines.waymo import v2
 from pipelines.waymo.calibration import calibration_values, camera_tables_of
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import CAMERA_ENUM, SegmentRecords, frame_values, values_to_records
-from pipelines.waymo.scenarios import read_scenario, scenario_to_records
+from pipelines.waymo.scenarios import read_scenario, scenario_segment, scenario_to_records
 from pipelines.waymo.sources import SegmentSource, truncation_reason
 from pipelines.waymo.tfrecord import RecordError
 from pipelines.work_items import (
@@ -223,7 +223,8 @@ def _read_v2(work: SegmentWork, cfg: StageConfig) -> _Read:
 
 
 def _read_scenario(work: SegmentWork) -> _Read:
-    """Read a motion scenario (one record of its shard) as its segment's records."""
+    """Read a motion scenario (one record of its shard) as its segment's records: the SDC's,
+    or with the source's ``ego_track`` a follower's (pipelines/waymo/scenarios.py)."""
     source = work.source
     out = _Read(work.segment, n_records=1)
 
@@ -233,9 +234,9 @@ def _read_scenario(work: SegmentWork) -> _Read:
     read = read_scenario(source, report)
     if read is not None:
         index, scenario = read
-        out.segment = scenario.scenario_id
         try:
-            out.records = scenario_to_records(scenario.scenario_id, index, scenario)
+            out.segment = scenario_segment(scenario, source.ego_track)
+            out.records = scenario_to_records(out.segment, index, scenario, source.ego_track)
         except Exception as exc:  # noqa: BLE001 (an odd scenario costs only its record)
             if is_environmental(exc):
                 raise

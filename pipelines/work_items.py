@@ -21,12 +21,14 @@ def source_split(source: SegmentSource, override: str | None) -> str:
 
 def fallback_name(source: SegmentSource) -> str:
     """The segment a source is taken for when none of its frames can be read: its file name's
-    (a motion scenario's: its shard's and record's, ``training.tfrecord-00000-of-01000#12``;
-    a v2 segment's: its context name)."""
+    (a motion scenario's: its shard's and record's, ``training.tfrecord-00000-of-01000#12``,
+    a follower's with its track index, ``...#12/tracks[5]``; a v2 segment's: its context
+    name)."""
     if isinstance(source, v2.ComponentSource):
         return source.context
     if source.scenario_record is not None:
-        return f"{posixpath.basename(source.path)}#{source.scenario_record}"
+        name = f"{posixpath.basename(source.path)}#{source.scenario_record}"
+        return name if source.ego_track is None else f"{name}/tracks[{source.ego_track}]"
     return segment_name_from_file(source.member or source.path) or source.display
 
 

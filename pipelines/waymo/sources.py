@@ -60,6 +60,9 @@ class SegmentSource(NamedTuple):
     ``scenario_record``: set for one record of a motion dataset (WOMD) shard, whose index in
     the shard it is (the source's bytes are that one record, framed): one scenario is one
     segment (pipelines/waymo/layouts.py lists a shard's records); None for a segment file.
+    ``ego_track``: set (with ``scenario_record``) for a follower segment of that scenario
+    (``--followers all``): the index in its ``tracks`` of the vehicle that is the ego; None for
+    the scenario's own segment, whose ego is the SDC (pipelines/waymo/scenarios.py).
     """
 
     path: str
@@ -69,6 +72,7 @@ class SegmentSource(NamedTuple):
     mtime_ns: int = 0
     missing_bytes: int = 0
     scenario_record: int | None = None
+    ego_track: int | None = None
 
     @property
     def display(self) -> str:
@@ -81,9 +85,11 @@ class SegmentSource(NamedTuple):
     def fingerprint(self) -> str:
         """What identifies the bytes read, wherever the file is mounted: the file or member
         name, offset, size and the file's mtime. The ledger keeps it, so a source that changed
-        (cut, completed, replaced) is processed again, and a moved tar is not."""
+        (cut, completed, replaced) is processed again, and a moved tar is not. A follower
+        segment's source reads the same bytes with another ego: its track index is added."""
         name = self.member if self.member is not None else posixpath.basename(self.path)
-        return f"{name}@{self.offset}+{self.size}:{self.mtime_ns}"
+        ego = "" if self.ego_track is None else f"/ego{self.ego_track}"
+        return f"{name}@{self.offset}+{self.size}:{self.mtime_ns}{ego}"
 
     def read_all(self) -> bytes:
         """This source's bytes in one read (fewer if the file is shorter than ``size``).

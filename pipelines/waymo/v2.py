@@ -92,6 +92,7 @@ class ComponentSource(NamedTuple):
 
     member = property(lambda self: None)
     scenario_record = property(lambda self: None)  # never one record of a motion shard
+    ego_track = property(lambda self: None)
     offset = property(lambda self: 0)
     missing_bytes = property(lambda self: 0)
     size = property(lambda self: sum(size for _, size, _ in self.components))
