@@ -394,9 +394,18 @@ def get_recipe(name: str) -> Recipe:
 # ------------------------------------------------------------------------------------- splits
 
 
+def split_group(segment: str) -> str:
+    """The name a segment's split is drawn by: a WOMD follower segment's
+    (``<scenario id>/<track id>``, ``drivecast etl --followers all``) is its scenario's, so
+    every car of one scenario lands in the same split and the same traffic, seen from two
+    cars, is never in both train and val; any other segment's is its own name."""
+    return segment.split("/", 1)[0]
+
+
 def segment_fraction(segment: str) -> float:
-    """A stable number in [0, 1) from the segment name (sha256; the same on every machine)."""
-    digest = hashlib.sha256(segment.encode()).digest()
+    """A stable number in [0, 1) from the segment's ``split_group`` (sha256; the same on every
+    machine)."""
+    digest = hashlib.sha256(split_group(segment).encode()).digest()
     return int.from_bytes(digest[:8], "big") / 2.0**64
 
 
@@ -415,6 +424,8 @@ def assign_splits(segment_splits: dict[str, str], recipe: Recipe) -> dict[str, s
     noise, so val is topped up with the lowest fractions to ``floor(val_fraction * n)``
     segments (at least one when n >= 2), and train keeps at least one; a lone training segment
     is train. An unknown segment: fraction < val → val, < val + test → test, else train.
+    The segments of one ``split_group`` (a scenario and its followers) share their fraction,
+    and the top-ups move whole groups, so a group is never split.
     """
     out: dict[str, str] = {}
     training: list[str] = []
@@ -432,13 +443,23 @@ def assign_splits(segment_splits: dict[str, str], recipe: Recipe) -> dict[str, s
                 out[seg] = "test"
             else:
                 out[seg] = "train"
-    if len(training) == 1:  # a val part needs 2 training segments: train keeps the one
-        out[training[0]] = "train"
-    elif len(training) >= 2 and recipe.val_fraction > 0:
-        ranked = sorted(training, key=segment_fraction)
+    groups: dict[str, list[str]] = {}
+    for seg in training:
+        groups.setdefault(split_group(seg), []).append(seg)
+    ranked = sorted(groups, key=lambda g: (segment_fraction(g), g))
+    if len(ranked) == 1:  # a val part needs 2 training groups: train keeps the one
+        for seg in training:
+            out[seg] = "train"
+    elif len(ranked) >= 2 and recipe.val_fraction > 0:
         wanted = max(1, int(recipe.val_fraction * len(training)))
-        for seg in ranked[:wanted]:
-            out[seg] = "val"
+        topped = 0
+        for g in ranked:
+            if topped >= wanted:
+                break
+            for seg in groups[g]:
+                out[seg] = "val"
+            topped += len(groups[g])
         if not any(out[s] == "train" for s in training):
-            out[ranked[-1]] = "train"
+            for seg in groups[ranked[-1]]:
+                out[seg] = "train"
     return out

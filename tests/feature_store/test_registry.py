@@ -143,6 +143,29 @@ def test_segment_split_rule():
     assert reg.segment_fraction("abc") == reg.segment_fraction("abc")
 
 
+def test_a_scenario_and_its_followers_share_one_split():
+    """WOMD follower segments (``<scenario>/<track>``) go where their scenario goes, by the
+    threshold and by the top-ups alike, so one scenario's traffic is never in train and val."""
+    segs = {f"sc{i}": "training" for i in range(12)}
+    segs |= {f"sc{i}/{t}": "training" for i in range(12) for t in range(1 + i % 4)}
+    segs |= {"vs": "validation", "vs/3": "validation"}
+    got = assign_splits(segs, CORRECTED_RECIPE)
+    assert set(got) == set(segs)
+    for seg in segs:
+        assert got[seg] == got[seg.split("/")[0]], seg
+    assert {got[s] for s in segs if s.startswith("sc")} == {"train", "val"}
+    assert got["vs/3"] == "test"
+    assert reg.segment_fraction("sc1/7") == reg.segment_fraction("sc1")
+    # two scenarios with followers: one group each, however many followers one has
+    two = assign_splits({"a": "training", "a/1": "training", "a/2": "training",
+                         "b": "training"}, CORRECTED_RECIPE)  # fmt: skip
+    assert two["a"] == two["a/1"] == two["a/2"] != two["b"]
+    # one scenario alone: train keeps all of it
+    assert set(assign_splits({"a": "training", "a/1": "training"}, CORRECTED_RECIPE).values()) == {
+        "train"
+    }
+
+
 def test_val_is_topped_up_to_a_fifth_of_the_training_segments():
     from feature_store.recipes import assign_splits, get_recipe, segment_fraction
 
