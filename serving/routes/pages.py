@@ -123,34 +123,11 @@ def page_data(s: vz.SegmentSeries, objects: dict[int, list[list[Any]]]) -> dict[
     }
 
 
-@router.get("/segments/{segment}", response_class=HTMLResponse)
-def segment_page(
-    segment: str, con: StoreDep, state: StateDep, model: ModelQuery = None,
-    camera: CameraQuery = "FRONT",
-) -> HTMLResponse:  # fmt: skip
-    seg = sg.segment(con, segment)
-    if seg is None:
-        return _unknown_segment(segment)
-    chosen = _choose(state, con, segment, model, camera)
-    if isinstance(chosen, HTMLResponse):
-        return chosen
-    models, model, cameras = chosen
-    series = vz.load_series(con, segment, camera, model)
-    data = page_data(series, sg.objects_by_frame(con, segment, camera))
-    data["rollouts"] = sg.rollouts(con, segment)
-    query = {"camera": camera, **({"model": model} if model else {})}
-    video_url = f"/segments/{_quote(segment)}/video.mp4?{urlencode(query)}"
-    return page("segment.html", title=segment, seg=seg, models=models, model=model,
-                cameras=cameras, camera=camera, notes=series.notes, video_url=video_url,
-                data=data, object_columns=sg.OBJECT_COLUMNS,
-                tables=sg.segment_tables(con))  # fmt: skip
-
-
 def _quote(segment: str) -> str:
     return quote(segment, safe="")
 
 
-@router.get("/segments/{segment}/video.mp4")
+@router.get("/segments/{segment:path}/video.mp4")
 def segment_video(
     segment: str, con: StoreDep, state: StateDep, model: ModelQuery = None,
     camera: CameraQuery = "FRONT",
@@ -172,7 +149,7 @@ def segment_video(
     return FileResponse(path, media_type="video/mp4")
 
 
-@router.get("/segments/{segment}/rows/{table}.{fmt}")
+@router.get("/segments/{segment:path}/rows/{table}.{fmt}")
 def segment_rows(
     segment: str, table: str, fmt: Literal["csv", "parquet"], con: StoreDep
 ) -> Response:
@@ -191,3 +168,29 @@ def segment_rows(
     buf = io.BytesIO()
     pq.write_table(rows, buf)
     return Response(buf.getvalue(), media_type="application/vnd.apache.parquet", headers=headers)
+
+
+# A segment name may hold "/" (a WOMD follower's, <scenario id>/<track id>, sent as %2F and
+# decoded before routing), so every segment route takes a path; the page's, which would also
+# match the video's and the rows' URLs, is declared after them, and routes match in order.
+@router.get("/segments/{segment:path}", response_class=HTMLResponse)
+def segment_page(
+    segment: str, con: StoreDep, state: StateDep, model: ModelQuery = None,
+    camera: CameraQuery = "FRONT",
+) -> HTMLResponse:  # fmt: skip
+    seg = sg.segment(con, segment)
+    if seg is None:
+        return _unknown_segment(segment)
+    chosen = _choose(state, con, segment, model, camera)
+    if isinstance(chosen, HTMLResponse):
+        return chosen
+    models, model, cameras = chosen
+    series = vz.load_series(con, segment, camera, model)
+    data = page_data(series, sg.objects_by_frame(con, segment, camera))
+    data["rollouts"] = sg.rollouts(con, segment)
+    query = {"camera": camera, **({"model": model} if model else {})}
+    video_url = f"/segments/{_quote(segment)}/video.mp4?{urlencode(query)}"
+    return page("segment.html", title=segment, seg=seg, models=models, model=model,
+                cameras=cameras, camera=camera, notes=series.notes, video_url=video_url,
+                data=data, object_columns=sg.OBJECT_COLUMNS,
+                tables=sg.segment_tables(con))  # fmt: skip
