@@ -11,7 +11,8 @@ which readers see all or nothing; that replaces the temporary-name-then-rename r
 
 Credentials and endpoint of ``s3://`` come from the standard variables as boto3 reads them
 (``AWS_ENDPOINT_URL`` or ``AWS_ENDPOINT_URL_S3``, ``AWS_ACCESS_KEY_ID``,
-``AWS_SECRET_ACCESS_KEY``, ``AWS_REGION``, profiles); ``gs://`` needs the ``gcsfs`` package.
+``AWS_SECRET_ACCESS_KEY``, ``AWS_REGION``, profiles); ``gs://`` needs the ``gcsfs`` package and
+takes Google's application default credentials, or ``STORAGE_EMULATOR_HOST`` for an emulator.
 """
 
 from __future__ import annotations
@@ -170,13 +171,16 @@ def bucket_problem(store: str, flag: str = "--store", what: str = "the store") -
     """One line when ``store`` is on object storage that cannot be reached as named: a
     filesystem fsspec does not know or whose package is missing (``MissingBackend``), a bucket
     that does not exist (a typo, or a bucket never made: a user's mistake, not the store's),
-    or credentials the server refuses; else None. ``flag`` and ``what`` name the path in the
-    line (``--models``, ``the model registry``), so every flag that takes a URL says it alike."""
+    an endpoint that does not answer, or credentials the server refuses; else None. ``flag``
+    and ``what`` name the path in the line (``--models``, ``the model registry``), so every
+    flag that takes a URL says it alike."""
     if not is_remote(store):
         return None
     bucket = _url(store, _bare(store).split("/", 1)[0])
+    gs = protocol(store) in ("gs", "gcs")
     try:
-        filesystem(bucket).info(_bare(bucket))
+        with _quiet_gcsfs():
+            filesystem(bucket).info(_bare(bucket))
         return None
     except MissingBackend as exc:
         return f"{exc} (or name a local folder with {flag})"
@@ -185,20 +189,41 @@ def bucket_problem(store: str, flag: str = "--store", what: str = "the store") -
     except PermissionError as exc:  # AccessDenied, as fsspec maps it
         return f"no access to {bucket} for {what} {store} ({exc}): check the credentials"
     except Exception as exc:  # noqa: BLE001 (botocore's NoCredentialsError is no OSError)
-        if "could not connect" in str(exc).lower() or isinstance(exc, ConnectionError):
-            return (f"cannot reach the object storage of {bucket} ({what} {store}): {exc}; "
-                    "check AWS_ENDPOINT_URL and the network")  # fmt: skip
-        if "credentials" not in str(exc).lower():
+        text = str(exc).lower()
+        unreachable = ("could not connect", "cannot connect")  # botocore's, aiohttp's words
+        if any(u in text for u in unreachable) or isinstance(exc, ConnectionError):
+            where = "STORAGE_EMULATOR_HOST" if gs else "AWS_ENDPOINT_URL"
+            return (f"cannot reach the object storage of {bucket} ({what} {store}): "
+                    f"{str(exc).splitlines()[0]}; check {where} and the network")  # fmt: skip
+        if gs and text.startswith(("forbidden", "unauthorized")):  # gcsfs's 403, 401
+            return f"no access to {bucket} for {what} {store}: check the credentials"
+        if "credentials" not in text:
             raise
         return (
             f"no credentials for {bucket} ({what} {store}): set AWS_ACCESS_KEY_ID and "
             "AWS_SECRET_ACCESS_KEY (or a profile), and AWS_ENDPOINT_URL for a server that is "
             "not AWS"
         )
+    make = f"gcloud storage buckets create {bucket}" if gs else f"aws s3 mb {bucket}"
     return (
-        f"no bucket {bucket} for {what} {store}: create the bucket (aws s3 mb {bucket}) "
+        f"no bucket {bucket} for {what} {store}: create the bucket ({make}) "
         f"or name another with {flag}"
     )
+
+
+@contextlib.contextmanager
+def _quiet_gcsfs():
+    """gcsfs logs each request it gives up on with a traceback (``logger.exception``); a probe
+    whose failure ``bucket_problem`` reports in one line keeps those off stderr."""
+    import logging
+
+    log = logging.getLogger("gcsfs")
+    level = log.level
+    log.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
 
 
 def store_problem(
@@ -272,18 +297,21 @@ def write_bytes(
 ) -> None:
     """Write ``data`` at a remote ``path`` in one upload (readers see all of it or nothing).
 
-    ``exclusive``: only if no object is there (S3's ``If-None-Match: *``, gcsfs's
+    ``exclusive``: only if no object is there (S3's ``If-None-Match: *``, GCS's
     ``ifGenerationMatch=0``); FileExistsError when one is. ``if_match``: only if the object is
-    still the one whose ``version_token`` that is (S3's ``If-Match``); ``Conflict`` when it
-    changed or went. Together they are a
-    compare-and-swap, which object storage offers where it has no lock and no rename.
+    still the one whose ``version_token`` that is (S3's ``If-Match`` its ETag, GCS's
+    ``ifGenerationMatch`` its generation); ``Conflict`` when it changed or went. Together they
+    are a compare-and-swap, which object storage offers where it has no lock and no rename.
     """
     fs = filesystem(path)
     if if_match is not None:
         _replace_if(fs, path, data, if_match)
         return
     try:
-        fs.pipe_file(_bare(path), data, mode="create" if exclusive else "overwrite")
+        if exclusive and _is_gcs(path):
+            _gcs_upload(fs, path, data, generation="0")
+        else:
+            fs.pipe_file(_bare(path), data, mode="create" if exclusive else "overwrite")
     except OSError as exc:
         if exclusive and _precondition_failed(exc):
             raise FileExistsError(path) from exc
@@ -294,13 +322,35 @@ class Conflict(RuntimeError):
     """A conditional write whose object changed since it was read (someone else wrote it)."""
 
 
+def _is_gcs(path: str) -> bool:
+    return protocol(path) in ("gs", "gcs")
+
+
 def _precondition_failed(exc: BaseException) -> bool:
     """Whether a write failed on its precondition (HTTP 412): s3fs maps botocore's error to an
-    OSError whose text varies, so the cause is asked too."""
+    OSError whose text varies, so the cause is asked too; gcsfs raises FileExistsError."""
     for e in (exc, exc.__cause__):
-        if e is not None and ("PreconditionFailed" in repr(e) or "412" in str(e)):
+        if e is not None and (
+            isinstance(e, FileExistsError) or "PreconditionFailed" in repr(e) or "412" in str(e)
+        ):
             return True
     return False
+
+
+def _gcs_upload(fs, path: str, data: bytes, generation: str) -> None:
+    """One upload of ``data`` to the ``gs://`` object ``path`` only while its generation is
+    ``generation`` (``"0"``: while there is none): GCS's ``ifGenerationMatch``, a 412 when it
+    fails (gcsfs raises FileExistsError). gcsfs's own writes pass only ``ifGenerationMatch=0``
+    and in the body of a multipart upload, so this is its JSON-API call with the precondition
+    and the object's name in the query (``uploadType=media``: the whole object in one
+    request)."""
+    from urllib.parse import quote
+
+    bucket, _, key = _bare(path).partition("/")
+    upload = f"{fs._location}/upload/storage/v1/b/{quote(bucket, safe='')}/o"  # gcsfs's endpoint
+    fs.call("POST", upload, uploadType="media", name=key, ifGenerationMatch=generation,
+            data=data, headers={"Content-Type": "application/octet-stream"},
+            json_out=True)  # fmt: skip
 
 
 def _replace_if(fs, path: str, data: bytes, token: str) -> None:
@@ -308,12 +358,12 @@ def _replace_if(fs, path: str, data: bytes, token: str) -> None:
     try:
         if protocol(path) == "s3":
             fs.call_s3("put_object", Bucket=bucket, Key=key, Body=data, IfMatch=token)
-        else:
-            # gs:// has the same precondition (ifGenerationMatch=<generation>), which gcsfs does not
-            # pass through yet: a refusal, never an unconditional overwrite
+        elif _is_gcs(path):
+            _gcs_upload(fs, path, data, generation=token)
+        else:  # a refusal, never an unconditional overwrite
             raise MissingBackend(
-                f"{path}: a conditional replace on {protocol(path)}:// is not "
-                "implemented (s3:// only)"
+                f"{path}: a conditional replace on {protocol(path)}:// is not implemented "
+                "(s3:// and gs:// only)"
             )
     except OSError as exc:  # FileNotFoundError too: the object went since it was read
         if _precondition_failed(exc) or isinstance(exc, FileNotFoundError):
@@ -337,7 +387,9 @@ def version_token(path: str) -> str | None:
         info = filesystem(path).info(_bare(path))
     except FileNotFoundError:
         return None
-    token = info.get("ETag") or info.get("generation")
+    # GCS's generation, not its etag: the etag changes with metadata too, and the generation
+    # is what ifGenerationMatch compares
+    token = info.get("generation") if _is_gcs(path) else info.get("ETag")
     return None if token is None else str(token)
 
 

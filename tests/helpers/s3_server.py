@@ -32,7 +32,8 @@ class S3Server:
         return f"s3://{name}"
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A TCP port on loopback that nothing listens on (now)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -41,7 +42,7 @@ def _free_port() -> int:
 def moto_server(log_path: str) -> Iterator[S3Server]:
     """Start ``moto_server``, set AWS_ENDPOINT_URL and test credentials in os.environ (and
     restore them after), yield the server; a fixture's body."""
-    port = _free_port()
+    port = free_port()
     endpoint = f"http://127.0.0.1:{port}"
     with open(log_path, "ab") as log:
         proc = subprocess.Popen(

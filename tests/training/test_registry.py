@@ -1,7 +1,10 @@
 """The registry: versions appear whole or not at all, references resolve, the champion alias.
 
-Every test that takes ``root`` runs twice, from the same code: on a local folder and on a
-bucket of a real local S3 server (``moto_server``, its own process: tests/helpers/s3_server.py).
+Every test that takes ``root`` runs three times, from the same code: on a local folder, on a
+bucket of a real local S3 server (``moto_server``) and on one of a local GCS emulator
+(``gcp-storage-emulator``), each its own process (tests/helpers/object_storage.py). The
+emulator does not enforce GCS's ``ifGenerationMatch``: what needs the refusal is shown on S3
+and locally, and on gs:// the precondition sent is read from the emulator's request log.
 """
 
 import multiprocessing as mp
@@ -9,7 +12,8 @@ import os
 import threading
 
 import pytest
-from s3_server import moto_server
+from gcs_server import IGNORES_PRECONDITIONS
+from object_storage import BACKENDS, bucket_server, forget_clients
 
 from feature_store import fsio
 from training.registry import (
@@ -26,16 +30,42 @@ from training.registry import (
 
 @pytest.fixture(scope="module")
 def s3(tmp_path_factory):
-    yield from moto_server(str(tmp_path_factory.mktemp("moto") / "moto.log"))
+    yield from bucket_server("s3", str(tmp_path_factory.mktemp("s3") / "server.log"))
 
 
-# The S3 runs start a server (~1.5 s of CPU and boto's imports): make test-fast skips them.
-@pytest.fixture(params=["local", pytest.param("s3", marks=pytest.mark.slow)])
+@pytest.fixture(scope="module")
+def gs(tmp_path_factory):
+    yield from bucket_server("gs", str(tmp_path_factory.mktemp("gs") / "server.log"))
+
+
+# The object-storage runs start a server (~1.5 s of CPU and the clients' imports): make
+# test-fast skips them.
+@pytest.fixture(params=["local", *(pytest.param(b, marks=pytest.mark.slow) for b in BACKENDS)])
 def root(request, tmp_path) -> str:
     """A registry's root: a local folder, or a prefix in a new bucket."""
     if request.param == "local":
         return str(tmp_path / "models")
-    return request.getfixturevalue("s3").bucket() + "/models"
+    return request.getfixturevalue(request.param).bucket() + "/models"
+
+
+@pytest.fixture(params=BACKENDS)
+def server(request):
+    """One object-storage server per backend (the tests of what only object storage has)."""
+    return request.getfixturevalue(request.param)
+
+
+def needs_the_refusal(root: str, request, race: bool = False) -> None:
+    """A test whose outcome needs the server to refuse a stale precondition, which the GCS
+    emulator never does: on gs:// a race (whose interleaving varies) is skipped, and a
+    deterministic test is expected to fail, strictly, so it turns red once the emulator
+    enforces ifGenerationMatch and can be run there for real."""
+    if not root.startswith("gs://"):
+        return
+    if race:
+        pytest.skip(IGNORES_PRECONDITIONS)
+    request.applymarker(
+        pytest.mark.xfail(strict=True, raises=pytest.fail.Exception, reason=IGNORES_PRECONDITIONS)
+    )
 
 
 def listing(path: str) -> set[str]:
@@ -73,10 +103,10 @@ def test_a_failed_registration_leaves_nothing(root):
     assert [p for p in listing(fsio.join(root, "nn")) if not p.startswith(".lock")] == []
 
 
-def test_a_half_uploaded_version_is_invisible_and_its_number_skipped(s3, monkeypatch):
+def test_a_half_uploaded_version_is_invisible_and_its_number_skipped(server, monkeypatch):
     """A trainer killed mid-upload (here: its second upload fails) leaves a claimed number and
     some files, but no marker: no listing, no reference and no champion sees that version."""
-    root = s3.bucket() + "/models"
+    root = server.bucket() + "/models"
     reg = Registry(root)
     first = register(reg, "nn")
     uploads, real = [], fsio.upload
@@ -105,15 +135,14 @@ def test_a_half_uploaded_version_is_invisible_and_its_number_skipped(s3, monkeyp
 
 
 def _commit_many(root: str, n: int) -> None:
-    import s3fs
-
-    s3fs.S3FileSystem.clear_instance_cache()  # the parent's client is not the child's to use
+    forget_clients()  # the parent's client is not the child's to use
     reg = Registry(root)
     for _ in range(n):
         register(reg, "lstm_12")
 
 
-def test_concurrent_trainers_get_distinct_versions(root):
+def test_concurrent_trainers_get_distinct_versions(root, request):
+    needs_the_refusal(root, request, race=True)  # two claims of one number: one must fail
     ctx = mp.get_context("fork")
     procs = [ctx.Process(target=_commit_many, args=(root, 5)) for _ in range(3)]
     for p in procs:
@@ -160,9 +189,10 @@ def test_promotion_replaces_the_alias_file_atomically(root):
     assert [f for f in listing(fsio.dirname(reg.alias_path())) if ".tmp-" in f] == []
 
 
-def test_of_two_concurrent_promoters_one_wins_and_the_other_is_told(root):
+def test_of_two_concurrent_promoters_one_wins_and_the_other_is_told(root, request):
     """Both read the champion (v0001); the other promoter writes first. The first's write then
     fails (AliasMoved, naming the new champion) instead of replacing a promotion it never saw."""
+    needs_the_refusal(root, request)
     mine, theirs = Registry(root), Registry(root)
     for _ in range(3):
         register(mine, "nn")
@@ -183,9 +213,10 @@ def test_of_two_concurrent_promoters_one_wins_and_the_other_is_told(root):
     assert rec["reason"] == "the other promoter"
 
 
-def test_racing_promoters_never_both_replace_the_same_champion(root):
+def test_racing_promoters_never_both_replace_the_same_champion(root, request):
     """Eight threads promote at once, from one starting champion: each winner's record names,
     as its previous, a champion that no other winner also replaced (no lost promotion)."""
+    needs_the_refusal(root, request, race=True)
     reg = Registry(root)
     for _ in range(8):
         register(reg, "nn")
@@ -215,6 +246,23 @@ def test_racing_promoters_never_both_replace_the_same_champion(root):
     replaced = [(r["previous"]["model"], r["previous"]["version"]) for r in won]
     assert len(set(replaced)) == len(replaced), replaced  # no champion replaced twice
     assert reg.alias_record()["version"] in {r["version"] for r in won}
+
+
+def test_on_gs_each_conditional_write_sends_the_generation_it_read(gs):
+    """What the emulator can show of the compare-and-swap (it does not refuse): a claim goes
+    out with GCS's ifGenerationMatch=0 (must not exist), and so does the first champion; a
+    promotion sends the alias's generation as that promoter read it, so real GCS refuses a
+    promoter that lost the race with a 412."""
+    root = gs.bucket() + "/models"
+    reg = Registry(root)
+    register(reg, "nn"), register(reg, "nn")
+    reg.promote("nn:1")
+    seen = reg.alias_stamp()
+    reg.promote("nn:2")
+    assert reg.alias_stamp() not in (seen, None)  # each write makes a new generation
+    for n in (1, 2):
+        assert gs.preconditions(fsio.join(root, "nn", f"v000{n}.claim")) == ["0"]
+    assert gs.preconditions(reg.alias_path()) == ["0", seen]
 
 
 def run_cli(argv):

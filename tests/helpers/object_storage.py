@@ -1,0 +1,28 @@
+"""The object-storage backends the tests run on, from the same test code: ``s3`` (moto_server,
+tests/helpers/s3_server.py) and ``gs`` (gcp-storage-emulator, tests/helpers/gcs_server.py),
+each a real server process on loopback."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+from gcs_server import GCSServer, gcs_emulator
+from s3_server import S3Server, moto_server
+
+BACKENDS = ("s3", "gs")
+
+
+def bucket_server(backend: str, log_path: str) -> Iterator[S3Server | GCSServer]:
+    """The server of ``backend``, started, the variables pointing at it; a fixture's body.
+    Either has ``bucket()``: a new empty bucket's URL."""
+    yield from (moto_server if backend == "s3" else gcs_emulator)(log_path)
+
+
+def forget_clients() -> None:
+    """Drop the filesystems' cached clients: a forked child must make its own (the parent's
+    event loop and connections are not the child's to use)."""
+    import gcsfs.core
+    import s3fs
+
+    s3fs.S3FileSystem.clear_instance_cache()
+    gcsfs.core.GCSFileSystem.clear_instance_cache()
