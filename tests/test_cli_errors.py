@@ -155,23 +155,38 @@ REGISTRY_VERBS = [
 
 
 # Why each URL cannot be a registry here: no credentials (none set: no S3 server is named), or
-# where some are, no bucket or no access; no gcsfs installed; a scheme fsspec does not know.
+# where some are, no bucket or no access; no bucket on the GCS emulator; a filesystem whose
+# package (adlfs) is not installed; a scheme fsspec does not know.
 UNREACHABLE = {
     "s3://nobucket/reg": r"(no credentials for|no bucket|no access to) s3://nobucket",
-    "gs://b/reg": "needs gcsfs",
+    "gs://nobucket/reg": "no bucket gs://nobucket",
+    "az://b/reg": "az:// needs",
     "foo://b/reg": "foo:// is no filesystem fsspec knows",
 }
 
 
+@pytest.fixture(scope="module")
+def gs(tmp_path_factory):
+    from object_storage import bucket_server
+
+    yield from bucket_server("gs", str(tmp_path_factory.mktemp("gs") / "server.log"))
+
+
+# gs:// asks a GCS emulator (its own process): make test-fast skips it.
+URLS = [pytest.param(u, marks=pytest.mark.slow) if u.startswith("gs:") else u for u in UNREACHABLE]
+
+
 @pytest.mark.parametrize("argv", REGISTRY_VERBS, ids=lambda a: " ".join(a[:2]))
-@pytest.mark.parametrize("url", list(UNREACHABLE))
+@pytest.mark.parametrize("url", URLS)
 def test_a_registry_that_cannot_be_reached_is_one_line_not_a_local_folder(
-    argv, url, tmp_path, capsys, monkeypatch
+    argv, url, tmp_path, capsys, monkeypatch, request
 ):
     """``train --models s3://nobucket/reg`` exited 0 with a local folder ./s3:/nobucket/reg. A
     registry may live on object storage now, but one that cannot be reached as named (a missing
     bucket, a missing filesystem package, an unknown scheme) is one line and exit 2 for every
     verb, before anything is written, and a URL is never taken for a local folder."""
+    if url.startswith("gs:"):
+        request.getfixturevalue("gs")
     monkeypatch.chdir(tmp_path)
     code, out, err = run([*argv, "--store", str(tmp_path / "store"), "--models", url], capsys)
     assert code == 2 and err.count("\n") == 1 and re.search(UNREACHABLE[url], err), err
