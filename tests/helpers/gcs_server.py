@@ -31,6 +31,7 @@ class GCSServer:
     endpoint: str
     env: dict[str, str]
     log: str
+    scheme = "gs"
 
     def bucket(self) -> str:
         """A new empty bucket; its ``gs://`` URL."""

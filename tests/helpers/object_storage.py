@@ -6,7 +6,8 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 
-from gcs_server import GCSServer, gcs_emulator
+import pytest
+from gcs_server import IGNORES_PRECONDITIONS, GCSServer, gcs_emulator
 from s3_server import S3Server, moto_server
 
 BACKENDS = ("s3", "gs")
@@ -26,3 +27,18 @@ def forget_clients() -> None:
 
     s3fs.S3FileSystem.clear_instance_cache()
     gcsfs.core.GCSFileSystem.clear_instance_cache()
+
+
+def needs_the_refusal(url: str, request: pytest.FixtureRequest, race: bool = False) -> None:
+    """For a test whose outcome needs the server to refuse a stale precondition (a second
+    exclusive create, a replace whose object changed), which the GCS emulator never does: on
+    gs:// a race (whose interleaving varies) is skipped, and a deterministic test is expected
+    to fail, strictly, so it turns red once the emulator enforces ifGenerationMatch and can
+    run there for real."""
+    if not url.startswith("gs://"):
+        return
+    if race:
+        pytest.skip(IGNORES_PRECONDITIONS)
+    request.applymarker(
+        pytest.mark.xfail(strict=True, raises=pytest.fail.Exception, reason=IGNORES_PRECONDITIONS)
+    )

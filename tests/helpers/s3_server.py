@@ -20,6 +20,7 @@ START_TIMEOUT_S = 90.0  # a loaded shared machine (load 5+) has taken over 30 s
 class S3Server:
     endpoint: str
     env: dict[str, str]
+    scheme = "s3"
 
     def bucket(self) -> str:
         """A new empty bucket; its ``s3://`` URL."""

@@ -12,8 +12,7 @@ import os
 import threading
 
 import pytest
-from gcs_server import IGNORES_PRECONDITIONS
-from object_storage import BACKENDS, bucket_server, forget_clients
+from object_storage import BACKENDS, bucket_server, forget_clients, needs_the_refusal
 
 from feature_store import fsio
 from training.registry import (
@@ -52,20 +51,6 @@ def root(request, tmp_path) -> str:
 def server(request):
     """One object-storage server per backend (the tests of what only object storage has)."""
     return request.getfixturevalue(request.param)
-
-
-def needs_the_refusal(root: str, request, race: bool = False) -> None:
-    """A test whose outcome needs the server to refuse a stale precondition, which the GCS
-    emulator never does: on gs:// a race (whose interleaving varies) is skipped, and a
-    deterministic test is expected to fail, strictly, so it turns red once the emulator
-    enforces ifGenerationMatch and can be run there for real."""
-    if not root.startswith("gs://"):
-        return
-    if race:
-        pytest.skip(IGNORES_PRECONDITIONS)
-    request.applymarker(
-        pytest.mark.xfail(strict=True, raises=pytest.fail.Exception, reason=IGNORES_PRECONDITIONS)
-    )
 
 
 def listing(path: str) -> set[str]:

@@ -1,9 +1,11 @@
 """The store on object storage: every command on ``s3://`` against a real local S3 server
-(``moto_server``, its own process on a loopback port; the standard AWS variables point at it).
+(``moto_server``) and on ``gs://`` against a local GCS emulator (``gcp-storage-emulator``), from
+the same code, each server its own process on a loopback port (the standard variables point at
+it: tests/helpers/object_storage.py).
 
-ETL → sql → dataset build → train (predictions) on ``s3://bucket/store`` give what they give on
-a local folder; a killed ETL resumes without duplicates; the lock is a lease object; no query
-writes into the store.
+ETL → sql → dataset build → train (predictions) on ``s3://bucket/store`` (``gs://``) give what
+they give on a local folder; a killed ETL resumes without duplicates; the lock is a lease
+object; no query writes into the store.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import time
 import numpy as np
 import pytest
 from dask_cluster import store_digests
-from s3_server import moto_server
+from object_storage import BACKENDS, bucket_server, needs_the_refusal
 
 from drivecast.cli import main
 from feature_store import fsio
@@ -36,9 +38,10 @@ WORLD = dict(tars=1, segments_per_tar=2, frames=40, seed=5, image_width=64, came
 EMBED = dict(cameras="FRONT", embedding_model="resnet18", weights="random", batch_size=8)
 
 
-@pytest.fixture(scope="module")
-def s3(tmp_path_factory):
-    yield from moto_server(str(tmp_path_factory.mktemp("moto") / "moto.log"))
+@pytest.fixture(scope="module", params=BACKENDS)
+def server(request, tmp_path_factory):
+    log = str(tmp_path_factory.mktemp(request.param) / "server.log")
+    yield from bucket_server(request.param, log)
 
 
 @pytest.fixture(scope="module")
@@ -54,28 +57,35 @@ def etl_config(world, store, **kw) -> ETLConfig:
     return ETLConfig(input=[str(world / "*.tar")], store=str(store), **kw)
 
 
+def etl_numbers(world, store) -> str:
+    summary = etl.run(etl_config(world, store, cameras="none"))
+    assert summary.complete and len(summary.processed) == 4
+    return store
+
+
 @pytest.fixture(scope="module")
-def stores(world, s3, tmp_path_factory):
-    """The same ETL (numbers and previews) into a local folder and into a bucket."""
-    local = str(tmp_path_factory.mktemp("local") / "store")
-    remote = s3.bucket() + "/stores/one"
-    for store in (local, remote):
-        summary = etl.run(etl_config(world, store, cameras="none"))
-        assert summary.complete and len(summary.processed) == 4
-    return local, remote
+def local_store(world, tmp_path_factory):
+    """The ETL (numbers and previews) into a local folder: what each bucket's must equal."""
+    return etl_numbers(world, str(tmp_path_factory.mktemp("local") / "store"))
 
 
-def test_etl_on_s3_writes_what_it_writes_locally(stores, world):
+@pytest.fixture(scope="module")
+def stores(world, server, local_store):
+    """The same ETL into a local folder and into a bucket."""
+    return local_store, etl_numbers(world, server.bucket() + "/stores/one")
+
+
+def test_etl_there_writes_what_it_writes_locally(stores, world):
     local, remote = stores
     digests = store_digests(remote)
     assert digests == store_digests(local)
     assert digests["frames"][0] == 160 and digests["dead_letters"][0] == 1  # the non-tar
     assert not [p for p in fsio.find(remote) if fstore.TMP_MARK in p or p.endswith(fstore.LEASE)]
     again = etl.run(etl_config(world, remote, cameras="none"))
-    assert again.plan.nothing_to_do  # the ledger on S3 says it is all done
+    assert again.plan.nothing_to_do  # the ledger in the bucket says it is all done
 
 
-def test_sql_on_s3_answers_as_on_a_local_store(stores, capsys):
+def test_sql_there_answers_as_on_a_local_store(stores, capsys):
     query = "SELECT segment, count(*) AS n, round(sum(speed_long_mps), 6) AS v FROM frames " \
             "GROUP BY 1 ORDER BY 1"  # fmt: skip
     answers = []
@@ -85,7 +95,7 @@ def test_sql_on_s3_answers_as_on_a_local_store(stores, capsys):
     assert answers[0] == answers[1] and answers[0].count("segment") == 4
 
 
-def test_no_query_writes_into_the_s3_store(stores, capsys):
+def test_no_query_writes_into_the_bucket_store(stores, capsys):
     _, remote = stores
     before = fsio.find(remote)
     target = f"{remote}/frames/split=training/evil.parquet"
@@ -94,7 +104,7 @@ def test_no_query_writes_into_the_s3_store(stores, capsys):
     assert fsio.find(remote) == before
 
 
-def test_dataset_train_and_serve_on_s3(stores, tmp_path):
+def test_dataset_train_and_serve_there(stores, tmp_path):
     local, remote = stores
     built = [build_dataset(store, "corrected") for store in stores]
     for split in DATASET_SPLITS:
@@ -128,11 +138,11 @@ def test_dataset_train_and_serve_on_s3(stores, tmp_path):
     rows = [sql(store, query).to_pylist() for store in stores]
     assert rows[0] == rows[1] and {r["model"] for r in rows[1]} == {"persist", "lstm_12"}
     assert fsio.glob(f"{remote}/predictions/**/*.parquet")
-    serve_from_s3(remote, str(tmp_path / "models1"))
+    serve_from_the_bucket(remote, str(tmp_path / "models1"))
 
 
-def serve_from_s3(store: str, models: str) -> None:
-    """A real uvicorn server on the S3 store: models load, pages read the store's ledger and
+def serve_from_the_bucket(store: str, models: str) -> None:
+    """A real uvicorn server on the bucket's store: models load, pages read the store's ledger and
     predictions there; SQL over HTTP (DuckDB's sandbox) is refused in one line."""
     import httpx
     from serving_server import running
@@ -160,8 +170,8 @@ def embedded_local(world, tmp_path_factory):
     return store
 
 
-def test_killed_etl_on_s3_resumes_to_the_uninterrupted_store(world, s3, embedded_local):
-    remote = s3.bucket() + "/killed"
+def test_killed_etl_there_resumes_to_the_uninterrupted_store(world, server, embedded_local):
+    remote = server.bucket() + "/killed"
     cmd = [sys.executable, "-m", "drivecast", "etl", "--input", str(world / "training_0000.tar"),
            "--store", remote, "--cameras", "FRONT", "--embedding-model", "resnet18",
            "--weights", "random", "--batch-size", "8"]  # fmt: skip
@@ -183,8 +193,9 @@ def test_killed_etl_on_s3_resumes_to_the_uninterrupted_store(world, s3, embedded
     assert not fsio.exists(f"{remote}/{fstore.LEASE}")
 
 
-def test_the_s3_lock_is_a_lease_object(s3):
-    store = s3.bucket() + "/locked"
+def test_the_lock_there_is_a_lease_object(server, request):
+    store = server.bucket() + "/locked"
+    needs_the_refusal(store, request)  # a second lease is refused by its exclusive create
     lease = f"{store}/{fstore.LEASE}"
     with fstore.store_lock(store):
         assert json.loads(fsio.read_bytes(lease))["pid"] == os.getpid()
@@ -200,10 +211,10 @@ def test_the_s3_lock_is_a_lease_object(s3):
     assert json.loads(fsio.read_bytes(lease)) == other  # another host's lease is left alone
 
 
-def test_retraining_runs_rows_on_s3_read_back_and_answer_sql(s3, capsys):
+def test_retraining_runs_rows_there_read_back_and_answer_sql(server, capsys):
     from retraining.runs import Run, new_run_id, read_runs, write_run
 
-    store = s3.bucket() + "/stores/runs"
+    store = server.bucket() + "/stores/runs"
     first = Run(new_run_id(), "manual", "2026-12-16T00:00:00+00:00", "{}", "test")
     first.finish("skipped")
     second = Run(

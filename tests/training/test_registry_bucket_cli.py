@@ -1,5 +1,6 @@
 """The registry on object storage from the command line, against a real local S3 server
-(``moto_server``, its own process): ``train --models s3://...`` then ``models``, ``evaluate``
+(``moto_server``) and a local GCS emulator (``gcp-storage-emulator``), each its own process,
+from the same code: ``train --models s3://...`` (``gs://...``) then ``models``, ``evaluate``
 and ``serve --models s3://...``; a server following the champion there picks up a promotion
 within its poll interval with no failed request; nothing is ever written to a local folder
 named after the URL."""
@@ -11,7 +12,7 @@ import time
 
 import httpx
 import pytest
-from s3_server import moto_server
+from object_storage import BACKENDS, bucket_server
 from serving_server import running
 from serving_windows import store_instances, table_windows
 
@@ -23,9 +24,10 @@ pytestmark = pytest.mark.slow
 POLL_S = 0.5  # the server's reload_interval_s here (the default is serving/settings.py's)
 
 
-@pytest.fixture(scope="module")
-def s3(tmp_path_factory):
-    yield from moto_server(str(tmp_path_factory.mktemp("moto") / "moto.log"))
+@pytest.fixture(scope="module", params=BACKENDS)
+def server(request, tmp_path_factory):
+    log = str(tmp_path_factory.mktemp(request.param) / "server.log")
+    yield from bucket_server(request.param, log)
 
 
 def run(argv, capsys) -> tuple[int, str, str]:
@@ -38,12 +40,12 @@ def run(argv, capsys) -> tuple[int, str, str]:
 
 
 @pytest.fixture(scope="module")
-def trained(s3, tiny_store, tmp_path_factory):
+def trained(server, tiny_store, tmp_path_factory):
     """Two quick lstm_12 versions (train seeds 0, 1) and a persist, into a bucket's registry,
     trained from a working directory that must stay empty."""
     import os
 
-    models = s3.bucket() + "/team/models"
+    models = server.bucket() + "/team/models"
     cwd = tmp_path_factory.mktemp("cwd")
     before = os.getcwd()
     os.chdir(cwd)
@@ -59,7 +61,7 @@ def trained(s3, tiny_store, tmp_path_factory):
     return models
 
 
-def test_train_then_models_list_promote_show_on_s3(trained, capsys):
+def test_train_then_models_list_promote_show_there(trained, capsys):
     reg = Registry(trained)
     assert reg.names() == ["lstm_12", "persist"]
     assert [e.version for e in reg.versions("lstm_12")] == ["v0001", "v0002"]
@@ -73,14 +75,14 @@ def test_train_then_models_list_promote_show_on_s3(trained, capsys):
     assert code == 0 and '"version": "v0001"' in out
 
 
-def test_evaluate_a_version_on_s3_saves_its_evaluation_there(trained, tiny_store, capsys):
+def test_evaluate_a_version_there_saves_its_evaluation_there(trained, tiny_store, capsys):
     code, out, err = run(["evaluate", "--store", tiny_store, "--models", trained, "--model",
                           "persist"], capsys)  # fmt: skip
     assert code == 0 and out.startswith("persist:v0001 on "), err
     assert Registry(trained).resolve("persist").metrics()
 
 
-def test_a_server_on_s3_follows_a_promotion_without_a_failed_request(trained, tiny_store):
+def test_a_server_there_follows_a_promotion_without_a_failed_request(trained, tiny_store):
     from serving.settings import Settings
 
     reg = Registry(trained)
@@ -128,18 +130,19 @@ def test_a_server_on_s3_follows_a_promotion_without_a_failed_request(trained, ti
     assert versions[0] == "v0001" and versions[-1] == "v0002"
 
 
-def test_train_into_a_missing_bucket_is_one_line_on_a_live_server(s3, tiny_store, tmp_path,
+def test_train_into_a_missing_bucket_is_one_line_on_a_live_server(server, tiny_store, tmp_path,
                                                                   capsys, monkeypatch):  # fmt: skip
     """The server answers, and has no such bucket: one line, exit 2, no local folder."""
     monkeypatch.chdir(tmp_path)
-    code, out, err = run(["train", "--store", tiny_store, "--models", "s3://nobucket/reg",
-                          "--model", "persist"], capsys)  # fmt: skip
+    url = f"{server.scheme}://nobucket/reg"
+    code, out, err = run(["train", "--store", tiny_store, "--models", url, "--model", "persist"],
+                         capsys)  # fmt: skip
     assert code == 2 and err.count("\n") == 1, err
-    assert "no bucket s3://nobucket for the model registry s3://nobucket/reg" in err
+    assert f"no bucket {server.scheme}://nobucket for the model registry {url}" in err
     assert list(tmp_path.iterdir()) == []
 
 
-def test_simulate_and_visualize_read_the_champion_on_s3(trained, tiny_store, tmp_path, capsys,
+def test_simulate_and_visualize_read_the_champion_there(trained, tiny_store, tmp_path, capsys,
                                                        monkeypatch):  # fmt: skip
     from feature_store.catalog import query
 
