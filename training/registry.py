@@ -22,7 +22,9 @@ conditional writes. The draft is a local temporary folder; ``commit`` claims the
 creating ``<model>/vNNNN.claim`` only if absent (``If-None-Match: *``: two trainers never share a
 number), uploads the files under ``<model>/vNNNN/`` and writes the marker
 ``<model>/vNNNN.committed`` last. Readers list only versions with a marker, so a half-uploaded
-version (a trainer killed mid-upload) is invisible, its number skipped. A checkpoint is read
+version (a trainer killed mid-upload) is invisible, its number skipped; the next trainer to
+draft removes its files once its claim is a day old (the claim stays: the number is never
+reused). A checkpoint is read
 through a local copy in the user's cache (``Entry.checkpoint``), keyed by the object's ETag.
 
 **The frozen benchmark** of the retraining cycle (retraining/frozen_set.py) is kept beside the
@@ -81,7 +83,9 @@ _STAGING = ".staging-"
 _CLAIM, _MARKER = ".claim", ".committed"
 _VERSION = re.compile(r"^v(\d{4,})$")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-_STALE_STAGING_S = 24 * 3600.0  # a draft lives seconds; one a day old is a killed trainer's
+# A draft lives seconds, an upload minutes; one a day old is a killed trainer's (a local staging
+# folder, or on object storage a claim with no marker: _clean_abandoned).
+_STALE_STAGING_S = 24 * 3600.0
 
 
 class AliasMoved(RuntimeError):
@@ -257,6 +261,7 @@ class Registry:
         if not _NAME.match(name) or name.startswith("_"):
             raise ValueError(f"model name {name!r} must be letters, digits, '_', '.', '-'")
         if self.remote:  # written locally, uploaded by commit
+            self._clean_abandoned(name)
             staging = tempfile.mkdtemp(prefix=f"drivecast-{name}-")
             try:
                 yield Entry(name, "", staging)
@@ -325,6 +330,28 @@ class Registry:
                 continue
             if stale:
                 shutil.rmtree(path, ignore_errors=True)
+
+    def _clean_abandoned(self, name: str) -> None:
+        """On object storage, the staging folder's counterpart: the files of a version claimed
+        over ``_STALE_STAGING_S`` ago and never marked (its trainer was killed mid-upload) are
+        removed. Its claim stays, so the number is never claimed again and no live trainer's
+        upload can lie under that prefix; a version whose upload takes longer than that loses
+        its files."""
+        base = join(self.root, name)
+        names = set(fsio.listdir(base))
+        for claim in sorted(n for n in names if n.endswith(_CLAIM)):
+            version = claim[: -len(_CLAIM)]
+            if not _VERSION.match(version) or version + _MARKER in names:
+                continue
+            try:
+                _, claimed_ns = fsio.stat(join(base, claim))  # the server's clock
+            except FileNotFoundError:
+                continue
+            if time.time_ns() - claimed_ns <= _STALE_STAGING_S * 1e9:
+                continue
+            for f in fsio.find(join(base, version)):
+                with contextlib.suppress(FileNotFoundError):
+                    fsio.remove(f)
 
     # --------------------------------------------------------------------------- reading
 

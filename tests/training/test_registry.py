@@ -10,6 +10,7 @@ and locally, and on gs:// the precondition sent is read from the emulator's requ
 import multiprocessing as mp
 import os
 import threading
+import time
 
 import pytest
 from object_storage import BACKENDS, bucket_server, forget_clients, needs_the_refusal
@@ -117,6 +118,35 @@ def test_a_half_uploaded_version_is_invisible_and_its_number_skipped(server, mon
     assert third.version == "v0003" and [e.version for e in reg.versions("nn")] == [
         "v0001", "v0003"
     ]  # fmt: skip
+
+
+def test_a_killed_trainers_files_go_once_its_claim_is_stale_and_its_number_stays_taken(
+    server, monkeypatch
+):
+    """What a trainer killed mid-upload leaves (a claim, some files, no marker) is kept while
+    the claim is fresh (it may still be uploading), and removed by the next draft once the
+    claim is older than the registry's limit; the claim stays, so the number is not reused,
+    and a committed version is never touched."""
+    from training import registry
+
+    root = server.bucket() + "/models"
+    reg = Registry(root)
+    first = register(reg, "nn")
+    claim = fsio.join(root, "nn", "v0002.claim")
+    left = [fsio.join(root, "nn", "v0002", f) for f in ("checkpoint.pt", "meta.json")]
+    fsio.write_bytes(claim, b"{}", exclusive=True)
+    for f in left:
+        fsio.write_bytes(f, b"half")
+    assert register(reg, "nn").version == "v0003"  # a fresh claim: its files stay
+    assert all(fsio.exists(f) for f in left)
+    time.sleep(1.1)  # past the claim's time as the server stamped it (S3's: to the second)
+    monkeypatch.setattr(registry, "_STALE_STAGING_S", 1.0)
+    fourth = register(reg, "nn")
+    assert fourth.version == "v0004" and not any(fsio.exists(f) for f in left)
+    assert fsio.exists(claim) and [e.version for e in reg.versions("nn")] == [
+        "v0001", "v0003", "v0004"
+    ]  # fmt: skip
+    assert fsio.read_bytes(fsio.join(first.path, "checkpoint.pt")) == b"weights"
 
 
 def _commit_many(root: str, n: int) -> None:
