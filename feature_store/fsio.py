@@ -71,10 +71,15 @@ def filesystem(path: str):
     import fsspec
 
     proto = protocol(path)
+    # No listing cache: other processes (workers, the next command) write the store, and a
+    # cached listing would hide their files from the plan, the ledger and the views.
+    options: dict[str, Any] = {"use_listings_cache": False}
+    if _is_gcs(path) and os.environ.get("STORAGE_EMULATOR_HOST"):
+        # An emulator takes anonymous requests: no search for Google credentials, whose GCE
+        # metadata probe logs a warning for each try before gcsfs falls back to anonymous
+        options["token"] = "anon"
     try:
-        # No listing cache: other processes (workers, the next command) write the store, and
-        # a cached listing would hide their files from the plan, the ledger and the views.
-        return fsspec.filesystem(proto, use_listings_cache=False)
+        return fsspec.filesystem(proto, **options)
     except ImportError as exc:
         extra = {"s3": "s3fs", "gs": "gcsfs", "gcs": "gcsfs"}.get(proto, f"fsspec's {proto}")
         raise MissingBackend(f"{path}: {proto}:// needs {extra} installed") from exc
@@ -177,7 +182,7 @@ def bucket_problem(store: str, flag: str = "--store", what: str = "the store") -
     if not is_remote(store):
         return None
     bucket = _url(store, _bare(store).split("/", 1)[0])
-    gs = protocol(store) in ("gs", "gcs")
+    gs = _is_gcs(store)
     try:
         with _quiet_gcsfs():
             filesystem(bucket).info(_bare(bucket))
@@ -308,7 +313,7 @@ def write_bytes(
         _replace_if(fs, path, data, if_match)
         return
     try:
-        if exclusive and _is_gcs(path):
+        if exclusive and _is_gcs(path):  # the one conditional upload of gs:// (if_match's too)
             _gcs_upload(fs, path, data, generation="0")
         else:
             fs.pipe_file(_bare(path), data, mode="create" if exclusive else "overwrite")

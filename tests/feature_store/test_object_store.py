@@ -64,15 +64,11 @@ def etl_numbers(world, store) -> str:
 
 
 @pytest.fixture(scope="module")
-def local_store(world, tmp_path_factory):
-    """The ETL (numbers and previews) into a local folder: what each bucket's must equal."""
-    return etl_numbers(world, str(tmp_path_factory.mktemp("local") / "store"))
-
-
-@pytest.fixture(scope="module")
-def stores(world, server, local_store):
-    """The same ETL into a local folder and into a bucket."""
-    return local_store, etl_numbers(world, server.bucket() + "/stores/one")
+def stores(world, server, tmp_path_factory):
+    """The same ETL (numbers and previews) into a local folder and into a bucket; a local one
+    per backend, since training writes predictions into both."""
+    local = str(tmp_path_factory.mktemp("local") / "store")
+    return etl_numbers(world, local), etl_numbers(world, server.bucket() + "/stores/one")
 
 
 def test_etl_there_writes_what_it_writes_locally(stores, world):

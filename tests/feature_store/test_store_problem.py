@@ -87,6 +87,26 @@ def test_an_endpoint_that_does_not_answer_is_one_line(monkeypatch):
     assert line.startswith("cannot reach the object storage of s3://bucket") and "\n" not in line
 
 
+@pytest.mark.slow  # gcsfs retries a refused connection 6 times, ~35 s of back-off per call
+def test_a_gcs_emulator_that_does_not_answer_is_one_line_and_exit_2(monkeypatch, capsys):
+    """STORAGE_EMULATOR_HOST naming a port nobody listens on: gcsfs retries, logging each
+    failure with a traceback, and Google's credential search logs warnings; the verb still
+    says it in one line, naming the variable to check."""
+    from object_storage import forget_clients
+    from s3_server import free_port
+
+    monkeypatch.setenv("STORAGE_EMULATOR_HOST", f"http://127.0.0.1:{free_port()}")
+    forget_clients()
+    try:
+        code = main(["sql", "SELECT 1", "--store", "gs://bucket/store"])
+    finally:
+        forget_clients()
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1, err
+    assert "cannot reach the object storage of gs://bucket" in err
+    assert "check STORAGE_EMULATOR_HOST" in err
+
+
 def test_a_table_holding_no_files_is_named(tmp_path):
     store = tmp_path / "st[or]e"  # glob characters are taken as they are
     (store / "frames" / "split=training").mkdir(parents=True)

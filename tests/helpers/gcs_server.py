@@ -17,7 +17,6 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-import fsspec.config
 from s3_server import START_TIMEOUT_S, free_port
 
 IGNORES_PRECONDITIONS = (
@@ -38,7 +37,7 @@ class GCSServer:
         import gcsfs
 
         name = f"drivecast-{uuid.uuid4().hex[:12]}"
-        gcsfs.GCSFileSystem().mkdir(name)
+        gcsfs.GCSFileSystem(token="anon").mkdir(name)
         return f"gs://{name}"
 
     def requests(self) -> list[str]:
@@ -91,11 +90,7 @@ def gcs_emulator(log_path: str) -> Iterator[GCSServer]:
             stdout=log, stderr=subprocess.STDOUT,
         )  # fmt: skip
     env = {
-        "STORAGE_EMULATOR_HOST": endpoint,
-        # The emulator takes anonymous requests: no credentials looked for (gcsfs falls back to
-        # anon), and no probe of a GCE metadata server
-        "FSSPEC_GS_TOKEN": "anon",
-        "NO_GCE_CHECK": "true",
+        "STORAGE_EMULATOR_HOST": endpoint,  # fsio asks it anonymously (token "anon")
         "GCSFS_EXPERIMENTAL_ZB_HNS_SUPPORT": "false",  # for child processes (_reset_gcsfs)
     }
     saved = {k: os.environ.get(k) for k in env}
@@ -110,7 +105,6 @@ def gcs_emulator(log_path: str) -> Iterator[GCSServer]:
                     raise RuntimeError(f"the GCS emulator did not start; see {log_path}") from None
                 time.sleep(0.1)
         os.environ.update(env)
-        fsspec.config.conf.setdefault("gs", {})["token"] = "anon"  # FSSPEC_GS_TOKEN, read on import
         _reset_gcsfs()
         yield GCSServer(endpoint, env, log_path)
     finally:
@@ -119,7 +113,6 @@ def gcs_emulator(log_path: str) -> Iterator[GCSServer]:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
-        fsspec.config.conf.get("gs", {}).pop("token", None)
         _reset_gcsfs()  # made with this server's endpoint
         proc.terminate()
         try:

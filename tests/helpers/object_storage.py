@@ -21,12 +21,15 @@ def bucket_server(backend: str, log_path: str) -> Iterator[S3Server | GCSServer]
 
 def forget_clients() -> None:
     """Drop the filesystems' cached clients: a forked child must make its own (the parent's
-    event loop and connections are not the child's to use)."""
+    event loop and connections are not the child's to use), and one made for another endpoint
+    must not be reused."""
+    import gcsfs
     import gcsfs.core
     import s3fs
 
     s3fs.S3FileSystem.clear_instance_cache()
-    gcsfs.core.GCSFileSystem.clear_instance_cache()
+    for cls in {gcsfs.GCSFileSystem, gcsfs.core.GCSFileSystem}:  # gcsfs's default may subclass
+        cls.clear_instance_cache()
 
 
 def needs_the_refusal(url: str, request: pytest.FixtureRequest, race: bool = False) -> None:
