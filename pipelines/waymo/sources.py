@@ -25,9 +25,11 @@ import posixpath
 from collections.abc import Sequence
 from typing import BinaryIO, NamedTuple
 
-# Schemes whose Beam filesystem needs an extra, and a module that the extra installs.
+# Schemes whose Beam filesystem needs an extra, and a module that the extra installs. gs://:
+# Beam's GCS credentials need google_auth_httplib2; google.cloud.storage comes with gcsfs too
+# (a store on gs://), without which Beam connects anonymously and retries for minutes.
 _SCHEME_EXTRAS: dict[str, tuple[str, str]] = {
-    "gs": ("gcp", "google.cloud.storage"),
+    "gs": ("gcp", "google_auth_httplib2"),
     "s3": ("aws", "boto3"),
 }
 _GLOB_CHARS = frozenset("*?[")

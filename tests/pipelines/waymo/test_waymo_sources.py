@@ -160,7 +160,7 @@ def test_sources_pickle(tmp_path, make_tar):
         assert stream.read() == b"data"
 
 
-@pytest.mark.skipif(_module_available("google.cloud.storage"), reason="gcp extra installed")
+@pytest.mark.skipif(_module_available("google_auth_httplib2"), reason="gcp extra installed")
 def test_gs_without_extra_names_the_extra():
     with pytest.raises(MissingFilesystemError, match=r"pip install 'drivecast\[gcp\]'"):
         list_sources("gs://waymo_open_dataset_v_1_4_3/training/training_0000.tar")
