@@ -63,7 +63,7 @@ class GCSServer:
         return found
 
 
-def _reset_gcsfs() -> None:
+def reset_gcsfs() -> None:
     """Drop gcsfs's cached instances (made for another endpoint, or before the variables were
     set), and let fsspec's gs:// be gcsfs's plain filesystem: its default subclass asks a gRPC
     control API for every bucket's layout, which an emulator has not, and logs a warning each
@@ -91,7 +91,7 @@ def gcs_emulator(log_path: str) -> Iterator[GCSServer]:
         )  # fmt: skip
     env = {
         "STORAGE_EMULATOR_HOST": endpoint,  # fsio asks it anonymously (token "anon")
-        "GCSFS_EXPERIMENTAL_ZB_HNS_SUPPORT": "false",  # for child processes (_reset_gcsfs)
+        "GCSFS_EXPERIMENTAL_ZB_HNS_SUPPORT": "false",  # for child processes (reset_gcsfs)
     }
     saved = {k: os.environ.get(k) for k in env}
     try:
@@ -105,7 +105,7 @@ def gcs_emulator(log_path: str) -> Iterator[GCSServer]:
                     raise RuntimeError(f"the GCS emulator did not start; see {log_path}") from None
                 time.sleep(0.1)
         os.environ.update(env)
-        _reset_gcsfs()
+        reset_gcsfs()
         yield GCSServer(endpoint, env, log_path)
     finally:
         for k, v in saved.items():
@@ -113,7 +113,7 @@ def gcs_emulator(log_path: str) -> Iterator[GCSServer]:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
-        _reset_gcsfs()  # made with this server's endpoint
+        reset_gcsfs()  # made with this server's endpoint
         proc.terminate()
         try:
             proc.wait(timeout=10)

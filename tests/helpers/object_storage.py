@@ -7,7 +7,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
-from gcs_server import IGNORES_PRECONDITIONS, GCSServer, gcs_emulator
+from gcs_server import IGNORES_PRECONDITIONS, GCSServer, gcs_emulator, reset_gcsfs
 from s3_server import S3Server, moto_server
 
 BACKENDS = ("s3", "gs")
@@ -23,13 +23,10 @@ def forget_clients() -> None:
     """Drop the filesystems' cached clients: a forked child must make its own (the parent's
     event loop and connections are not the child's to use), and one made for another endpoint
     must not be reused."""
-    import gcsfs
-    import gcsfs.core
     import s3fs
 
     s3fs.S3FileSystem.clear_instance_cache()
-    for cls in {gcsfs.GCSFileSystem, gcsfs.core.GCSFileSystem}:  # gcsfs's default may subclass
-        cls.clear_instance_cache()
+    reset_gcsfs()
 
 
 def needs_the_refusal(url: str, request: pytest.FixtureRequest, race: bool = False) -> None:
