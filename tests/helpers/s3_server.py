@@ -20,6 +20,7 @@ START_TIMEOUT_S = 90.0  # a loaded shared machine (load 5+) has taken over 30 s
 class S3Server:
     endpoint: str
     env: dict[str, str]
+    scheme = "s3"
 
     def bucket(self) -> str:
         """A new empty bucket; its ``s3://`` URL."""
@@ -32,7 +33,8 @@ class S3Server:
         return f"s3://{name}"
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A TCP port on loopback that nothing listens on (now)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -41,7 +43,7 @@ def _free_port() -> int:
 def moto_server(log_path: str) -> Iterator[S3Server]:
     """Start ``moto_server``, set AWS_ENDPOINT_URL and test credentials in os.environ (and
     restore them after), yield the server; a fixture's body."""
-    port = _free_port()
+    port = free_port()
     endpoint = f"http://127.0.0.1:{port}"
     with open(log_path, "ab") as log:
         proc = subprocess.Popen(
