@@ -13,7 +13,7 @@ INPUT ?=
 SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth train train-large retrain serve sql test test-fast lint format proto bench bench-etl \
+.PHONY: setup etl synth train train-large simulate-large retrain serve sql test test-fast lint format proto bench bench-etl \
 	bench-sql clean cluster cluster-down
 
 setup: $(STAMP)
@@ -77,6 +77,25 @@ train-large: $(LARGE)/synthetic/.done
 		--model $(LARGE_MODELS_2) --threads 1 $(TRAIN_ARGS); rc=$$?; \
 	wait $$first && exit $$rc
 	$(BIN)/drivecast report --store $(LARGE)/store --models $(LARGE)/models --out $(LARGE)/reports
+
+# Issue 23's larger world in closed loop (docs/simulation.md#the-larger-world), after
+# train-large: the IDM calibrated on the training events' replays beside lstm_12 fine-tuned
+# through them (once each: the stamp; each registers a new version), then the test events'
+# replays of every model, the newest versions beside v0001, train-large's. SIMULATE_ARGS='--no-store' leaves the store's rollouts as they are.
+SIMULATE_ARGS ?=
+$(LARGE)/models/.closed-loop: | $(STAMP)
+	$(BIN)/drivecast simulate --calibrate-idm --model idm:v0001 --store $(LARGE)/store \
+		--models $(LARGE)/models & first=$$!; \
+	$(BIN)/drivecast finetune --model lstm_12:v0001 --store $(LARGE)/store \
+		--models $(LARGE)/models --threads 1; rc=$$?; \
+	wait $$first && exit $$rc
+	@touch $@
+
+simulate-large: $(LARGE)/models/.closed-loop
+	$(BIN)/drivecast simulate --model lstm_12 --model lstm_12:v0001 --model idm \
+		--model idm:v0001 --model nn --model lightgbm --model persist --model zero \
+		--store $(LARGE)/store --models $(LARGE)/models --simulations $(LARGE)/simulations \
+		$(SIMULATE_ARGS)
 
 # One retraining cycle (docs/retraining.md) on the store `make etl` builds, with that ETL's
 # settings: the ETL of new tars, challengers, the gate, promotion; nothing new is a skip in
