@@ -346,7 +346,8 @@ def test_a_segment_named_with_a_slash_has_its_page_and_rows(tmp_path):
     from pipelines.synthetic.writer import write_world
 
     write_world(tmp_path / "world", splits=("training",), layout="womd", tars=1,
-                segments_per_tar=1, frames=30, seed=11, image_width=64, cameras="FRONT")  # fmt: skip
+                segments_per_tar=1, frames=30, seed=11, image_width=64,
+                cameras="FRONT")  # fmt: skip
     store = str(tmp_path / "store")
     shards = [str(p) for p in (tmp_path / "world").glob("training.tfrecord-*")]
     etl.run(ETLConfig(input=shards, store=store, cameras="none", previews=False,
