@@ -197,10 +197,16 @@ def _predictions(
 
 
 def load_series(
-    con: duckdb.DuckDBPyConnection, segment: str, camera: str = "FRONT", model: str | None = None
+    con: duckdb.DuckDBPyConnection,
+    segment: str,
+    camera: str = "FRONT",
+    model: str | None = None,
+    images: bool = True,
 ) -> SegmentSeries:
     """Everything the video of ``segment`` shows, read from a catalog connection
-    (feature_store.catalog.connect). Raises VisualizeError for an unknown segment or camera."""
+    (feature_store.catalog.connect). Raises VisualizeError for an unknown segment or camera.
+    ``images=False``: the series alone, no previews and no boxes (the browser's page of a
+    segment without camera images, as a WOMD scenario is)."""
     name, version = parse_model(model)
     frames = con.execute(
         "SELECT * FROM frames WHERE segment = ? ORDER BY frame_index", [segment]
@@ -211,12 +217,12 @@ def load_series(
             f"segment {segment!r} is not in the store "
             '(drivecast sql "SELECT DISTINCT segment FROM frames" lists them)'
         )
-    images = con.execute(
+    rows = con.execute(
         "SELECT frame_index, preview_jpeg, preview_width, preview_height FROM images "
         "WHERE segment = ? AND camera = ? ORDER BY frame_index",
         [segment, camera],
-    ).fetchall()
-    if not images:
+    ).fetchall() if images else []  # fmt: skip
+    if images and not rows:
         have = [r[0] for r in con.execute(
             "SELECT DISTINCT camera FROM images WHERE segment = ? ORDER BY 1", [segment]
         ).fetchall()]  # fmt: skip
@@ -225,12 +231,12 @@ def load_series(
             f"{', '.join(have) or 'none; rerun drivecast etl with previews'})"
         )
     previews: list[bytes | None] = [None] * n
-    for i, jpeg, _, _ in images:
+    for i, jpeg, _, _ in rows:
         if 0 <= i < n:
             previews[i] = jpeg
     predicted, model_label, targets, note = _predictions(con, segment, n, name, version)
     target = {axis: targets.get(axis, names[0]) for axis, names in TARGETS.items()}
-    has_boxes = (
+    has_boxes = images and (
         con.execute(
             "SELECT count(*) FROM calibrations WHERE segment = ? AND camera = ?", [segment, camera]
         ).fetchall()[0][0]
@@ -243,9 +249,9 @@ def load_series(
             "FROM camera_boxes WHERE segment = ? AND camera = ?",
             [segment, camera],
         ).fetchall()
-    }
+    } if images else {}  # fmt: skip
     notes = [note] if note else []
-    if not has_boxes:
+    if images and not has_boxes:
         notes.append("no camera boxes in the store: rerun drivecast etl --force")
     gap = np.where(frames["front_found"], frames["front_gap_m"], np.nan)
     return SegmentSeries(
@@ -260,7 +266,7 @@ def load_series(
         front_id=[str(s) for s in frames["front_id"]],
         paper_front_id=[str(s) for s in frames["paper_front_id"]],
         previews=previews,
-        preview_size=(int(images[0][2]), int(images[0][3])),
+        preview_size=(int(rows[0][2]), int(rows[0][3])) if rows else (0, 0),
         boxes=boxes,
         has_boxes=has_boxes,
         predicted=predicted,

@@ -83,7 +83,9 @@ def _choose(
     state: State, con: duckdb.DuckDBPyConnection, segment: str, model: str | None, camera: str
 ) -> tuple[list[str], str | None, list[str]] | HTMLResponse:
     """(the segment's model versions, the one to show, its cameras), or the error page of a
-    ``model`` or ``camera`` the segment does not have (422, naming the field)."""
+    ``model`` or ``camera`` the segment does not have (422, naming the field). A segment with
+    no camera images at all (a WOMD scenario, an ETL without previews) has no camera to pick:
+    its page shows the series without a video, and its video is a 404."""
     models = sg.model_versions(con, segment)
     if model is None and models:
         served = [f"{s.current.name}:{s.current.version}" for s in state.models.slots.values()
@@ -93,7 +95,7 @@ def _choose(
         have = ", ".join(models) or "none"
         return error_page(422, f"model: no predictions of {model!r} here (have: {have})")
     cameras = _cameras(con, segment)
-    if camera not in cameras:
+    if cameras and camera not in cameras:  # none at all: the page without a video
         have = ", ".join(cameras) or "none"
         return error_page(422, f"camera: segment has no {camera!r} images (cameras: {have})")
     return models, model, cameras
@@ -185,11 +187,11 @@ def segment_page(
     if isinstance(chosen, HTMLResponse):
         return chosen
     models, model, cameras = chosen
-    series = vz.load_series(con, segment, camera, model)
+    series = vz.load_series(con, segment, camera, model, images=bool(cameras))
     data = page_data(series, sg.objects_by_frame(con, segment, camera))
     data["rollouts"] = sg.rollouts(con, segment)
     query = {"camera": camera, **({"model": model} if model else {})}
-    video_url = f"/segments/{_quote(segment)}/video.mp4?{urlencode(query)}"
+    video_url = f"/segments/{_quote(segment)}/video.mp4?{urlencode(query)}" if cameras else None
     return page("segment.html", title=segment, seg=seg, models=models, model=model,
                 cameras=cameras, camera=camera, notes=series.notes, video_url=video_url,
                 data=data, object_columns=sg.OBJECT_COLUMNS,

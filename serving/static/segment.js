@@ -107,13 +107,16 @@
     showObjects(i);
   }
   const frameAt = (t) => Math.min(n - 1, Math.max(0, Math.floor(t * data.fps + 1e-6)));
-  function tick() { show(frameAt(video.currentTime)); requestAnimationFrame(tick); }
-  video.addEventListener("seeked", () => show(frameAt(video.currentTime)));
   plot.on("plotly_click", (ev) => {
     const i = frames.indexOf(ev.points[0].x);
-    if (i >= 0) { video.currentTime = (i + 0.5) / data.fps; show(i); }
+    if (i < 0) return;
+    if (video) video.currentTime = (i + 0.5) / data.fps;
+    show(i);
   });
   show(0);
+  if (!video) return;  // a segment without camera images: the plots alone move the cursor
+  function tick() { show(frameAt(video.currentTime)); requestAnimationFrame(tick); }
+  video.addEventListener("seeked", () => show(frameAt(video.currentTime)));
   requestAnimationFrame(tick);
   // Muted, so browsers let it start by itself.
   video.play().catch(() => {});

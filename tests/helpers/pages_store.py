@@ -94,3 +94,28 @@ def pages_app(world: PagesWorld, **settings):
 
     s = Settings(store=world.store, models_dir=world.models, cache_dir=world.cache, **settings)
     return create_app(s)
+
+
+def build_womd(root: Path) -> tuple[PagesWorld, str]:
+    """A store of one synthetic WOMD scenario ETL'd with ``--followers all`` (no images:
+    the Motion dataset has none) and one of its follower segments, ``<scenario>/<track>``."""
+    from feature_store import catalog
+    from pipelines import etl
+    from pipelines.config import ETLConfig
+    from pipelines.synthetic.writer import write_world
+
+    write_world(root / "world", splits=("training",), layout="womd", tars=1,
+                segments_per_tar=1, frames=30, seed=11, image_width=64,
+                cameras="FRONT")  # fmt: skip
+    store = str(root / "store")
+    shards = [str(p) for p in (root / "world").glob("training.tfrecord-*")]
+    etl.run(ETLConfig(input=shards, store=store, cameras="none", previews=False,
+                      followers="all"))  # fmt: skip
+    with catalog.connect(store) as con:
+        segments = dict(con.execute("SELECT split, any_value(segment) FROM frames GROUP BY 1")
+                        .fetchall())  # fmt: skip
+        (follower,) = con.execute(
+            "SELECT min(segment) FROM frames WHERE contains(segment, '/')"
+        ).fetchone()
+    world = PagesWorld(root, store, str(root / "models"), str(root / "cache"), segments)
+    return world, follower

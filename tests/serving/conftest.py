@@ -105,6 +105,17 @@ def pages_world(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def womd_pages(tmp_path_factory):
+    """A real uvicorn server of a WOMD store with follower segments (no images):
+    ``(url, world, follower segment)`` (tests/helpers/pages_store.py's ``build_womd``)."""
+    import pages_store
+
+    world, follower = pages_store.build_womd(tmp_path_factory.mktemp("womd_pages"))
+    with serving(pages_store.pages_app(world)) as url:
+        yield url, world, follower
+
+
+@pytest.fixture(scope="session")
 def pages_server(pages_world) -> Iterator[str]:
     """A real uvicorn server of the pages of ``pages_world`` (no model served)."""
     from pages_store import pages_app

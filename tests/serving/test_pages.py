@@ -334,41 +334,33 @@ def test_viewer_page_browser_view_commands_work(pages_server):
     assert csv[0] == "segment,frame_index,speed_long_mps" and len(csv) == 4
 
 
-def test_a_segment_named_with_a_slash_has_its_page_and_rows(tmp_path):
+def test_a_segment_named_with_a_slash_has_its_page_and_rows(womd_pages):
     """A WOMD follower's segment is ``<scenario id>/<track id>``: its links quote the "/"
-    (%2F), which is decoded before routing, and its routes still find it. WOMD has no images,
-    so its page is the 422 naming the missing camera (the page is built around the video);
-    its rows download."""
+    (%2F), which is decoded before routing, and its routes still find it. WOMD has no images:
+    its page shows the plots and objects without a video (no camera picker), its video is a
+    404, and its rows download."""
     from urllib.parse import quote
 
-    from pipelines import etl
-    from pipelines.config import ETLConfig
-    from pipelines.synthetic.writer import write_world
-
-    write_world(tmp_path / "world", splits=("training",), layout="womd", tars=1,
-                segments_per_tar=1, frames=30, seed=11, image_width=64,
-                cameras="FRONT")  # fmt: skip
-    store = str(tmp_path / "store")
-    shards = [str(p) for p in (tmp_path / "world").glob("training.tfrecord-*")]
-    etl.run(ETLConfig(input=shards, store=store, cameras="none", previews=False,
-                      followers="all"))  # fmt: skip
-    with catalog.connect(store) as con:
-        (follower,) = con.execute(
-            "SELECT min(segment) FROM frames WHERE contains(segment, '/')"
-        ).fetchone()
+    url, world, follower = womd_pages
     assert follower and "/" in follower
-    app = create_app(Settings(store=store, models_dir=str(tmp_path / "models"),
-                              cache_dir=str(tmp_path / "cache")))  # fmt: skip
-    with serving(app) as url, httpx.Client(base_url=url, timeout=60) as c:
+    path = f"/segments/{quote(follower, safe='')}"
+    with httpx.Client(base_url=url, timeout=60) as c:
         index = c.get("/")
         assert index.status_code == 200
-        assert f'href="/segments/{quote(follower, safe="")}"' in index.text
-        page = c.get(f"/segments/{quote(follower, safe='')}")
-        assert page.status_code == 422 and "no &#39;FRONT&#39; images" in page.text, page.text
-        rows = c.get(f"/segments/{quote(follower, safe='')}/rows/frames.csv")
+        assert f'href="{path}"' in index.text
+        page = c.get(path)
+        assert page.status_code == 200, page.text[:300]
+        assert 'id="no-video"' in page.text and "<video" not in page.text
+        assert 'id="camera"' not in page.text
+        data = page_data(page.text)
+        with catalog.connect(world.store) as con:
+            (n,) = con.execute("SELECT count(*) FROM frames WHERE segment = ?",
+                               [follower]).fetchone()  # fmt: skip
+        assert len(data["frame_index"]) == n and data["objects"]
+        assert c.get(f"{path}/video.mp4").status_code == 404
+        rows = c.get(f"{path}/rows/frames.csv")
         assert rows.status_code == 200, rows.text[:300]
         header, *lines = rows.text.splitlines()
         col = header.split(",").index("segment")
-        assert len(lines) >= 15 and {line.split(",")[col] for line in lines} == {follower}
-        missing = c.get(f"/segments/{quote(follower + '9', safe='')}")
-        assert missing.status_code == 404
+        assert len(lines) == n and {line.split(",")[col] for line in lines} == {follower}
+        assert c.get(f"/segments/{quote(follower + '9', safe='')}").status_code == 404

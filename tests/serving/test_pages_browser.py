@@ -129,6 +129,28 @@ def test_segment_page_plays_the_video_with_plots_and_objects_in_step(driver, pag
     assert browser.errors(browser.console(driver)) == []
 
 
+def test_a_page_without_images_follows_a_click_on_its_plots(driver, womd_pages):
+    """A WOMD follower's page (no camera images, a "/" in its name): no video, the plots
+    drawn, and a click on a plot moves the cursor and the objects, without a console error."""
+    from urllib.parse import quote
+
+    url, world, follower = womd_pages
+    open_page(driver, f"{url}/segments/{quote(follower, safe='')}")
+    assert driver.execute_script("return document.getElementById('video')") is None
+    n = wait_for(driver, "const p = document.getElementById('plot'); "
+                         "return p.data && p.data[0].x.length")  # fmt: skip
+    with catalog.connect(world.store) as con:
+        (frames,) = con.execute("SELECT count(*) FROM frames WHERE segment = ?",
+                                [follower]).fetchone()  # fmt: skip
+    assert n == frames
+    # plotly's click event, as a click on frame 12's point raises it
+    driver.execute_script("const p = document.getElementById('plot'); "
+                          "p.emit('plotly_click', {points: [{x: p.data[0].x[12]}]});")  # fmt: skip
+    wait_for(driver, "return document.getElementById('objects-frame').textContent === '12'")
+    assert driver.execute_script("return document.getElementById('plot').layout.shapes[0].x0") == 12
+    assert browser.errors(browser.console(driver)) == []
+
+
 def test_sql_page_shows_a_result_and_refuses_a_write(driver, pages_server, tmp_path):
     from selenium.webdriver.common.by import By
 
