@@ -380,14 +380,22 @@ def _replace_if(fs, path: str, data: bytes, token: str) -> None:
 
 def version_token(path: str) -> str | None:
     """What identifies the object at ``path`` as it is now (S3's ETag, GCS's generation; a local
-    file's inode and mtime), None when there is none: it changes whenever the file is written,
-    so a watcher compares it, and ``write_bytes(if_match=)`` takes it."""
+    file's inode, mtime and the sha256 of its bytes), None when there is none: it changes
+    whenever the file is written, so a watcher compares it, and ``write_bytes(if_match=)``
+    takes it. A local file's inode and mtime alone can repeat: a file replaced by a rename
+    within one tick of the kernel's coarse clock can get the inode just freed back, and two
+    racing promoters then both saw "their" alias unchanged. The bytes are hashed, so a local
+    token is for small files (the registry's alias records)."""
     if not is_remote(path):
+        import hashlib
+
         try:
-            st = os.stat(path)
+            with open(path, "rb") as f:
+                st = os.fstat(f.fileno())
+                digest = hashlib.sha256(f.read()).hexdigest()[:32]
         except FileNotFoundError:
             return None
-        return f"{st.st_ino}:{st.st_mtime_ns}"
+        return f"{st.st_ino}:{st.st_mtime_ns}:{digest}"
     try:
         info = filesystem(path).info(_bare(path))
     except FileNotFoundError:

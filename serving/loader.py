@@ -4,10 +4,11 @@ A slot holds one ``Predictor``. A request takes the slot's predictor once, at it
 uses that object to the end, so a swap (one reference assignment, after the new version has
 been loaded completely) never changes a model under a request in flight, and no request sees a
 half-loaded one. A pinned name (``NAME`` or ``NAME:VERSION``) is resolved once. For ``champion``
-a watcher thread looks at the registry's alias file every ``reload_interval_s`` (one ``stat``:
-``promote`` replaces the file, so its inode and mtime change; on object storage one ``HEAD``:
-its ETag changes) and resolves the alias again only when the file changed; a new target that
-fails to load (or must not be served) is logged and counted while the old one keeps serving.
+a watcher thread looks at the registry's alias file every ``reload_interval_s`` (one small
+read: ``promote`` replaces the file, so its inode, mtime and bytes change; on object storage
+one ``HEAD``: its ETag or generation changes) and resolves the alias again only when the file
+changed; a new target that fails to load (or must not be served) is logged and counted while
+the old one keeps serving.
 """
 
 from __future__ import annotations

@@ -437,8 +437,9 @@ class Registry:
         return join(self.root, ALIASES, f"{alias}.json")
 
     def alias_stamp(self, alias: str = CHAMPION) -> str | None:
-        """What changes whenever ``alias`` is promoted (a local file's inode and mtime, an
-        object's ETag; None while unset): one ``stat`` or ``HEAD``, the server's cheap watch."""
+        """What changes whenever ``alias`` is promoted (a local file's inode, mtime and content
+        hash, an object's ETag or generation; None while unset): one small read or ``HEAD``,
+        the server's cheap watch."""
         return fsio.version_token(self.alias_path(alias))
 
     def aliases(self) -> list[str]:

@@ -51,3 +51,20 @@ def test_a_location_is_recorded_relative_to_its_store(tmp_path, monkeypatch):
     assert fsio.store_relative("s3://b/store2/d1", "s3://b/store") == "s3://b/store2/d1"
     assert fsio.in_store("datasets/d1", "s3://b/store") == "s3://b/store/datasets/d1"
     assert fsio.in_store("s3://b/other/d1", "s3://b/store") == "s3://b/other/d1"
+
+
+def test_a_local_token_changes_with_the_bytes_even_on_the_same_inode_and_mtime(tmp_path):
+    """A rename within one tick of the kernel's coarse clock can give a replaced file the inode
+    just freed and the same mtime (two racing promoters then both won, once, under load): the
+    local token holds the bytes' hash, so it tells such a file from the one read before."""
+    path = tmp_path / "champion.json"
+    path.write_bytes(b'{"version": "v0001"}')
+    before = fsio.version_token(str(path))
+    st = os.stat(path)
+    with open(path, "r+b") as f:  # the same inode, the same size
+        f.write(b'{"version": "v0002"}')
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))  # and the same mtime
+    assert (os.stat(path).st_ino, os.stat(path).st_mtime_ns) == (st.st_ino, st.st_mtime_ns)
+    assert fsio.version_token(str(path)) != before
+    assert fsio.version_token(str(path)) == fsio.version_token(str(path))
+    assert fsio.version_token(str(tmp_path / "none.json")) is None
