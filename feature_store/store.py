@@ -2,10 +2,18 @@
 
 Layout under a store root ``DIR`` (hive-style partition folders, so DuckDB prunes them)::
 
-    DIR/<table>/<partition_col>=<value>/.../<segment>.parquet   (objects/split=training/S.parquet)
+    DIR/<table>/<partition_col>=<value>/.../<unit>.parquet   (objects/split=training/S.parquet)
     DIR/embeddings/model_id=<id>/camera=<CAM>/<segment>.parquet
-    DIR/ledger/<segment>.parquet          one row per segment, overwritten by every run
-    DIR/dead_letters/<name>.parquet       one file per segment or source file
+    DIR/ledger/<unit>.parquet             one row per segment of the unit, overwritten by its run
+    DIR/dead_letters/<name>.parquet       one file per unit, embedding unit or source file
+
+A *unit* is what one file holds: one segment (perception v1 and v2), or one Waymo Motion
+dataset shard (``training.tfrecord-00000-of-01000``), whose scenario and follower segments
+share one file per table, one ledger file (a row per segment) and one dead-letters file, so
+that 100,000 scenarios are ~1,000 files per table rather than 100,000 (pipelines/ledger.py
+says how a shard is committed). Every row names its segment; ``segment_files`` finds a
+one-segment unit's files by name, and a segment's ledger row lists the files holding it
+whatever its unit.
 
 Partition values are percent-encoded in paths (``urllib.parse.quote``), which DuckDB decodes
 when it reads the partitions back; plain values such as ``training`` or ``FRONT`` are unchanged.
@@ -36,11 +44,12 @@ import fcntl
 import hashlib
 import json
 import os
+import posixpath
 import re
 import socket
 import time
 import uuid
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Collection, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import quote
@@ -51,7 +60,7 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from feature_store import fsio
-from feature_store.schema import LEDGER, Table
+from feature_store.schema import DEAD_LETTERS, LEDGER, SEGMENT, Table
 
 PARQUET = ".parquet"
 TMP_MARK = ".tmp-"
@@ -125,7 +134,8 @@ def file_stem(name: str) -> str:
 def segment_file(
     store: str, table: Table, segment: str, partitions: Mapping[str, str] | None = None
 ) -> str:
-    """The path of ``segment``'s file of ``table`` in the partition ``partitions``."""
+    """The path of ``segment``'s file of ``table`` in the partition ``partitions`` (``segment``:
+    a segment, or the name of a unit holding several: a shard's)."""
     return fsio.join(partition_dir(store, table, partitions), file_stem(segment) + PARQUET)
 
 
@@ -135,8 +145,24 @@ def dead_letter_name(name: str) -> str:
 
 
 def ledger_file(store: str, segment: str) -> str:
-    """The path of ``segment``'s ledger row."""
+    """The path of ``segment``'s ledger row (or of a unit's rows: ``segment`` its name)."""
     return segment_file(store, LEDGER, segment)
+
+
+def unit_ledger_file(store: str, path: str) -> str:
+    """The ledger file of the unit whose table file (or dead-letters file) is ``path``: the
+    same file name under ``ledger/``."""
+    return fsio.join(table_dir(store, LEDGER), posixpath.basename(path))
+
+
+def unit_letters_file(store: str, path: str) -> str:
+    """The dead-letters file of the unit whose table file is ``path`` (its file name)."""
+    return fsio.join(table_dir(store, DEAD_LETTERS), posixpath.basename(path))
+
+
+def is_unit_file(path: str, segment: str) -> bool:
+    """Whether ``path`` is a file of ``segment``'s own (by its name), not of a unit of several."""
+    return posixpath.basename(path) == file_stem(segment) + PARQUET
 
 
 def table_files(store: str, table: Table | str) -> list[str]:
@@ -459,12 +485,86 @@ def write_ledger_row(
     return write_table(store, LEDGER, row["segment"], columns, metadata=metadata)
 
 
+def write_ledger_rows(
+    store: str, unit: str, rows: list[Mapping[str, Any]], metadata: Mapping[str, Any] | None = None
+) -> str:
+    """Write (overwrite) the ledger file of ``unit``: one row per segment of it (a shard's
+    scenarios and followers), each holding one value per LEDGER column; the file's path."""
+    columns = {name: [r[name] for r in rows] for name in LEDGER.names}
+    return write_table(store, LEDGER, unit, columns, metadata=metadata)
+
+
+def _rows_of(store: str, segment: str, files: list[str]) -> list[tuple[str, dict[str, Any]]]:
+    """(file, row) for each of ``segment``'s rows in the ledger ``files``; an unreadable file
+    is left out (as ``read_ledger`` does)."""
+    filesystem, paths = fsio.arrow(files)
+    schema, wanted = LEDGER.arrow_schema(), ds.field(SEGMENT.name) == segment
+    rows = ds.dataset(paths, format="parquet", schema=schema, filesystem=filesystem)
+    out = []
+    for fragment, path in zip(rows.get_fragments(), files, strict=True):
+        try:
+            found = fragment.to_table(schema=schema, filter=wanted)
+        except (OSError, pa.ArrowException):
+            continue
+        out.extend((path, r) for r in found.to_pylist())
+    return out
+
+
+def segment_row(store: str, segment: str) -> dict[str, Any] | None:
+    """``segment``'s ledger row (None: it has none), read from its own file or, for a segment
+    of a unit of several (a motion shard), filtered out of the ledger files."""
+    own = ledger_file(store, segment)
+    files = [own] if fsio.exists(own) else table_files(store, LEDGER)
+    if not files:
+        return None
+    filesystem, paths = fsio.arrow(files)
+    schema, wanted = LEDGER.arrow_schema(), ds.field(SEGMENT.name) == segment
+    try:  # one scan of every file (threaded), else file by file past an unreadable one
+        rows = ds.dataset(paths, format="parquet", schema=schema, filesystem=filesystem)
+        found = rows.to_table(filter=wanted).to_pylist()
+    except (OSError, pa.ArrowException):
+        found = [row for _, row in _rows_of(store, segment, files)]
+    return found[-1] if found else None
+
+
 def remove_ledger_row(store: str, segment: str) -> bool:
-    """Remove ``segment``'s ledger row (it becomes pending); whether there was one."""
+    """Remove ``segment``'s ledger row (it becomes pending); whether there was one. A row in
+    the ledger file of a unit of several segments is taken out of it (the file rewritten)."""
     try:
         fsio.remove(ledger_file(store, segment))
+        return True
+    except FileNotFoundError:
+        pass
+    holders = {path for path, _ in _rows_of(store, segment, table_files(store, LEDGER))}
+    for path in sorted(holders):
+        evict_segments(path, LEDGER, {segment})
+    return bool(holders)
+
+
+def evict_segments(path: str, table: Table, segments: Collection[str]) -> bool:
+    """Rewrite the file ``path`` of ``table`` without the rows of ``segments`` (atomically, its
+    metadata kept; removed when no row is left); whether it held any. A segment that moves
+    from one unit to another (a scenario now read from another shard) leaves the old one so."""
+    try:
+        data = fsio.read_table(path)
     except FileNotFoundError:
         return False
+    keep = pc.invert(pc.is_in(data.column(SEGMENT.name), pa.array(sorted(segments), pa.string())))
+    kept = data.filter(keep)
+    if kept.num_rows == data.num_rows:
+        return False
+    if kept.num_rows == 0:
+        with contextlib.suppress(FileNotFoundError):
+            fsio.remove(path)
+        return True
+    meta = {k: v for k, v in read_metadata(path).items() if k not in RESERVED_METADATA}
+    schema = table.arrow_schema(meta)
+    staged = _stage(path, schema, [kept.select(schema.names).cast(schema)])
+    try:
+        commit([staged])
+    except BaseException:
+        discard([staged])
+        raise
     return True
 
 

@@ -380,7 +380,7 @@ def _run_pipeline(cfg: ETLConfig, work: Plan, test_pipeline=None) -> None:
             spec = embedding_spec(cfg) if cameras else None
             expected = work.embedding_units(cameras)
             etl = ETL(stage_config(cfg), cameras, spec, cfg.batch_size, work.to_embed, expected)
-            _ = pipeline | "Segments to process" >> beam.Create(work.work) | "ETL" >> etl
+            _ = pipeline | "Segments to process" >> beam.Create(work.units) | "ETL" >> etl
             runners.finish(pipeline.run())
         finally:
             tempfile.tempdir = old_tmp

@@ -35,6 +35,17 @@ Failure, with at most one more write:
 
 So a run killed or failed at any point leaves every segment done as an uninterrupted run would
 leave it, or pending; the next run finishes the store as the uninterrupted run would have.
+
+A motion shard is committed as one unit (``commit_shard``): the same steps, with every segment
+of the shard in one file per table (``<table>/split=X/<shard>.parquet``, the rows of each
+segment in name order, so a rerun writes the same file), one dead-letters file and one ledger
+file of one row per segment (``ledger/<shard>.parquet``), written last. Rows the schema refuses
+fail only their segment (each segment's rows are conformed alone first). Files of the unit
+that the run did not write are removed, and a segment whose row listed another unit's files
+(it was read from another shard before) or a file of its own (a store written one segment per
+file) has its rows taken out of those, and its old row and letters too, before the ledger
+file is written. An environmental failure is RETRY for every segment of the shard, and once
+anything was renamed the shard's ledger file is removed: the next run does the shard again.
 """
 
 from __future__ import annotations
@@ -42,9 +53,12 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import posixpath
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
+
+import pyarrow as pa
 
 from feature_store import fsio, schema
 from feature_store import store as fstore
@@ -118,6 +132,17 @@ class TableFile:
     table: schema.Table
     rows: dict
     partitions: dict[str, str]
+
+
+@dataclass
+class SegmentPart:
+    """One segment of a unit, ready to commit: its outcome, table files and dead letters, and
+    the files its ledger row listed before this run (``SegmentWork.before``)."""
+
+    outcome: SegmentOutcome
+    tables: list[TableFile]
+    letters: list[dict]
+    before: tuple[str, ...] | None = None
 
 
 # ---------------------------------------------------------------------------------- done
@@ -294,3 +319,129 @@ def retry(
         "segment %s: not written, retried by the next run: %s", outcome.segment, outcome.error
     )
     return outcome
+
+
+# --------------------------------------------------------------------------- a shard's commit
+
+
+def commit_shard(cfg: StageConfig, unit: str, parts: list[SegmentPart]) -> list[SegmentOutcome]:
+    """Write the segments of the motion shard ``unit`` as one file per table, one letters file
+    and one ledger file (module docstring); the outcomes in ``parts``' order. Never raises for
+    the data's problem; RETRY for every segment when the environment failed."""
+    progress = _Progress()
+    try:
+        for part in parts:
+            _conform_part(part)
+        return _write_shard(cfg, unit, parts, progress)
+    except Exception as exc:  # noqa: BLE001 (one shard's files must not sink the run)
+        if not is_environmental(exc):
+            log.exception("shard %s: unexpected error", unit)
+        outcomes = [p.outcome for p in parts]
+        for o in outcomes:
+            o.status, o.error = RETRY, describe(exc)
+        if progress.renamed:
+            with contextlib.suppress(OSError):
+                fsio.remove(fstore.ledger_file(cfg.store, unit))
+        log.warning("shard %s: not written, retried by the next run: %s", unit, describe(exc))
+        return outcomes
+
+
+def _conform_part(part: SegmentPart) -> None:
+    """Conform each of the segment's tables (``fstore.conform``) in place; rows the schema
+    refuses make the segment failed, the reason one more letter (as ``commit`` does)."""
+    try:
+        part.tables = [
+            TableFile(t.table, fstore.conform(t.table, t.rows, t.partitions)[0], t.partitions)
+            for t in part.tables
+        ]
+    except Exception as exc:
+        if is_environmental(exc):
+            raise
+        reason = describe(exc)
+        o = part.outcome
+        part.letters.append(dead_letter(o.source, WHOLE_FILE, "segment", reason, o.segment))
+        part.outcome = dataclasses.replace(as_failed(o, reason), n_dead_letters=len(part.letters))
+        part.tables = []
+
+
+def _write_shard(
+    cfg: StageConfig, unit: str, parts: list[SegmentPart], progress: _Progress
+) -> list[SegmentOutcome]:
+    meta = file_metadata(cfg)
+    grouped: dict[tuple[str, tuple], list[TableFile]] = {}
+    for part in sorted(parts, key=lambda p: p.outcome.segment):
+        for t in part.tables:
+            grouped.setdefault((t.table.name, tuple(sorted(t.partitions.items()))), []).append(t)
+    staged: list[fstore.Staged] = []
+    letters = [d for part in sorted(parts, key=lambda p: p.outcome.segment) for d in part.letters]
+    try:
+        for files in grouped.values():
+            table, partitions = files[0].table, files[0].partitions
+            rows = pa.concat_tables([f.rows for f in files])
+            staged.append(fstore.stage_table(cfg.store, table, unit, rows, partitions, meta))
+        letters_file = stage_letters(cfg.store, unit, letters)
+        if letters_file is not None:
+            staged.append(letters_file)
+        progress.renamed = True
+        written = set(fstore.commit(staged))
+        staged = []
+    except Exception:
+        fstore.discard(staged)
+        raise
+    for table in SEGMENT_TABLES:
+        for path in fstore.segment_files(cfg.store, table, unit):
+            if path not in written:
+                fsio.remove(path)
+    for part in parts:
+        _leave_other_units(cfg.store, unit, part, written)
+    if letters_file is not None:
+        written.discard(letters_file.path)
+    rows = []
+    for part in parts:
+        o = part.outcome
+        files = written | set(embedded_images_files(cfg, o))
+        o.files = sorted(fsio.relpath(p, cfg.store) for p in files)
+        o.finished_at = fsio.utc_now()
+        rows.append(ledger_row(cfg, o))
+    rows.sort(key=lambda r: r["segment"])
+    fstore.write_ledger_rows(cfg.store, unit, rows, metadata={"config": cfg.config_json})
+    return [p.outcome for p in parts]
+
+
+def _leave_other_units(store: str, unit: str, part: SegmentPart, written: set[str]) -> None:
+    """Take the segment's rows out of every file its earlier row listed that is not ``unit``'s:
+    a file of its own is removed, with its letters and ledger row; another unit's files (it
+    was read from another shard) lose its rows, as do that unit's letters and ledger files."""
+    if part.before is None:
+        return
+    segment = part.outcome.segment
+    mine = posixpath.basename(fstore.ledger_file(store, unit))
+    paths = [fsio.join(store, f) for f in part.before]
+    if any(posixpath.basename(p) == mine for p in paths):
+        return  # its row is this unit's: the files just written replace it
+    others: set[str] = set()
+    for path in paths:
+        if path in written:
+            continue
+        if fstore.is_unit_file(path, segment):
+            with contextlib.suppress(FileNotFoundError):
+                fsio.remove(path)
+        else:
+            table = _table_of(store, path)
+            if table is not None:
+                fstore.evict_segments(path, table, {segment})
+            others.add(path)
+    for path in others:
+        fstore.evict_segments(fstore.unit_letters_file(store, path), schema.DEAD_LETTERS, {segment})
+        fstore.evict_segments(fstore.unit_ledger_file(store, path), schema.LEDGER, {segment})
+    clear_letters(store, segment)
+    for camera in schema.CAMERAS:
+        clear_letters(store, images_letters_name(segment, camera))
+    with contextlib.suppress(FileNotFoundError):
+        fsio.remove(fstore.ledger_file(store, segment))
+
+
+def _table_of(store: str, path: str) -> schema.Table | None:
+    """The segment table a store file belongs to, by its first folder."""
+    name = fsio.relpath(path, store).split("/", 1)[0]
+    return next((t for t in SEGMENT_TABLES if t.name == name), None)

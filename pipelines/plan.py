@@ -22,6 +22,12 @@ id>``, planned as any segment. Which tracks are followers is in the record's byt
 such a run reads every scenario record once (the peek of a record it does not know, or one
 read of a record the ledger holds), also when every segment is done: a rerun reads, but
 processes and writes nothing.
+
+Units (``Plan.units``, what the pipeline fans out): a perception segment is one; a motion
+shard is one (work_items.ShardWork), written as one file per table. Done-ness stays per
+segment, but a shard holding any segment to do is processed whole, every segment of it the run
+finds (done, failed or not), since its files are rewritten; ``work`` still names only the
+segments to do, and only those are the run's processed segments.
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ from pipelines.waymo.layouts import expand_layouts
 from pipelines.waymo.reader import image_sizes, read_frames
 from pipelines.waymo.scenarios import follower_tracks, read_scenario, scenario_segment
 from pipelines.waymo.sources import InputListing, SegmentSource, scan_inputs
-from pipelines.work_items import EmbedUnit, SegmentWork, fallback_name
+from pipelines.work_items import EmbedUnit, SegmentWork, ShardWork, fallback_name, shard_unit
 
 CAMERA_CHOICES = {
     "none": (),
@@ -77,6 +83,8 @@ class Plan:
     model_id: str | None = None
     # Source fingerprint -> the cameras of the first frame, for sources the plan peeked.
     cameras_of: dict[str, frozenset[str]] = field(default_factory=dict)
+    # What the pipeline processes: each segment of ``work`` alone, or in its shard's unit.
+    units: list[SegmentWork | ShardWork] = field(default_factory=list)
 
     @property
     def sources(self) -> list[SegmentSource]:
@@ -337,22 +345,32 @@ def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
             named.add(name)
     out = Plan(listing, [], [], {}, 0, model_id=model_id_of(cfg))
     out.cameras_of = {fp: cameras for fp, (name, cameras) in peeks.items() if name}
+    shards: dict[str, list[SegmentWork]] = {}  # unit -> every segment of it, to do or not
     for segment in sorted(groups):
         row = ledger.get(segment)
         group = _resolve(segment, groups[segment], row)
         out.same_sources.extend(group.same)
         out.conflicts.extend(group.conflicts)
         out.decided_before.extend(group.decided_before)
+        before = None if row is None else tuple(row.get("files") or ())
+        name = segment if segment in named else None
+        letters = tuple(group.letters)
+        seg_work = SegmentWork(group.winner, name, tuple(group.others), letters, before)
+        unit = shard_unit(group.winner)
+        if unit is not None:
+            shards.setdefault(unit, []).append(seg_work)
         if cfg.force or not is_done(cfg, row, group.winner, group.others):
-            name = segment if segment in named else None
-            letters = tuple(group.letters)
-            out.work.append(SegmentWork(group.winner, name, tuple(group.others), letters))
+            out.work.append(seg_work)
+            if unit is None:
+                out.units.append(seg_work)
         elif row["status"] == FAILED:
             out.failed_before.append(f"{group.winner.display}: {row['error']}")
             out.skipped += 1
         else:
             out.done[segment] = group.winner
             out.skipped += 1
+    pending = {shard_unit(w.source) for w in out.work}
+    out.units.extend(ShardWork(u, tuple(ws)) for u, ws in sorted(shards.items()) if u in pending)
     if out.model_id is not None:
         out.to_embed = missing_embedding_units(cfg, out.model_id, out.done)
     return out

@@ -1,4 +1,5 @@
-"""The per-segment stage of the ETL: one segment source in, its table files in the store out.
+"""The per-segment stage of the ETL: one segment source in, its table files in the store out
+(a motion shard: each of its segments so, all of them in one file per table, ``process_shard``).
 
 ``process_segment`` is the whole stage as a plain function (the Beam DoFn in stages.py is a
 thin wrapper around it): read the records (CRC-checked, bad ones dead-lettered), put frames in
@@ -35,10 +36,13 @@ from pipelines.failures import describe, is_environmental
 from pipelines.ledger import (
     OK,
     PARTIAL,
+    RETRY,
     SegmentOutcome,
+    SegmentPart,
     TableFile,
     as_failed,
     commit,
+    commit_shard,
     retry,
 )
 from pipelines.previews import Preview, images_columns, make_preview
@@ -53,6 +57,7 @@ from pipelines.waymo.tfrecord import RecordError
 from pipelines.work_items import (
     EmbedUnit,
     SegmentWork,
+    ShardWork,
     StageConfig,
     UnitImages,
     fallback_name,
@@ -97,6 +102,31 @@ def process_segment(work: SegmentWork | SegmentSource, cfg: StageConfig) -> Segm
     """
     if isinstance(work, SegmentSource):
         work = SegmentWork(work)
+    part = prepare_segment(work, cfg)
+    if isinstance(part, SegmentOutcome):
+        return part
+    return commit(cfg, part.outcome, part.tables, part.letters)
+
+
+def process_shard(work: ShardWork, cfg: StageConfig) -> list[SegmentOutcome]:
+    """The stage for a motion shard: each of its segments read and computed as by
+    ``process_segment``, then all committed together as one file per table
+    (``ledger.commit_shard``); never raises for one segment's problem. When the environment
+    fails any segment's read, nothing of the shard is written and every segment is RETRY (its
+    files cannot be complete; the next run processes the shard again)."""
+    parts = [prepare_segment(w, cfg) for w in work.segments]
+    retried = [p for p in parts if isinstance(p, SegmentOutcome)]
+    if retried:
+        outcomes = [p if isinstance(p, SegmentOutcome) else p.outcome for p in parts]
+        for o in outcomes:
+            o.status, o.error = RETRY, o.error or f"shard {work.unit}: {retried[0].error}"
+        return outcomes
+    return commit_shard(cfg, work.unit, parts)
+
+
+def prepare_segment(work: SegmentWork, cfg: StageConfig) -> SegmentPart | SegmentOutcome:
+    """Everything of the stage but the commit: the segment's outcome, table files and letters,
+    or a RETRY outcome when the environment failed."""
     source = work.source
     outcome = SegmentOutcome(
         segment=work.segment or "",
@@ -133,7 +163,7 @@ def process_segment(work: SegmentWork | SegmentSource, cfg: StageConfig) -> Segm
         d["segment"] = outcome.segment
     outcome.n_records = read.n_records
     outcome.n_dead_letters = len(letters)
-    return commit(cfg, outcome, tables, letters)
+    return SegmentPart(outcome, tables, letters, work.before)
 
 
 def _read(work: SegmentWork, cfg: StageConfig) -> _Read:

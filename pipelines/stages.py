@@ -1,6 +1,6 @@
 """The ETL's Beam stages, defined at module level as in Beam's examples.
 
-    SegmentWork ─ ExtractSegments ─┬─ SegmentOutcome ─────────────────────────┐
+    SegmentWork | ShardWork ─ ExtractSegments ─┬─ SegmentOutcome ─────────────────────────┐
                                    └─ EmbedUnit ─┬─ EmbedImages ─ EmbedOutcome ┴─ Flatten ─ outcomes
          EmbedUnits of earlier segments ─────────┘
 
@@ -28,8 +28,8 @@ from feature_store import embeddings as emb
 from pipelines.embed_stage import EmbedOutcome, embed_unit
 from pipelines.failures import describe
 from pipelines.ledger import OK, PARTIAL, RETRY, SegmentOutcome, file_metadata
-from pipelines.segment_stage import embed_units, process_segment
-from pipelines.work_items import EmbedUnit, SegmentWork, StageConfig, fallback_name
+from pipelines.segment_stage import embed_units, process_segment, process_shard
+from pipelines.work_items import EmbedUnit, SegmentWork, ShardWork, StageConfig, fallback_name
 
 log = logging.getLogger("drivecast.etl")
 EMBED = "embed"
@@ -53,29 +53,46 @@ class SegmentDoFn(beam.DoFn):
         self.dead = Metrics.counter("etl", "dead_letters")
         self.failed = Metrics.counter("etl", "segments_failed")
 
-    def process(self, work: SegmentWork):
+    def process(self, work: SegmentWork | ShardWork):
         start = time.perf_counter()
+        segments = work.segments if isinstance(work, ShardWork) else (work,)
         try:
-            outcome = process_segment(work, self.stage)
-        except Exception as exc:  # noqa: BLE001 (a defect must still cost only this segment)
-            log.exception("segment from %s: unexpected error", work.source.display)
-            outcome = SegmentOutcome(
-                work.segment or fallback_name(work.source), "", work.source.display,
-                work.source.fingerprint, status=RETRY, error=describe(exc),
+            if isinstance(work, ShardWork):
+                outcomes = process_shard(work, self.stage)
+            else:
+                outcomes = [process_segment(work, self.stage)]
+        except Exception as exc:  # noqa: BLE001 (a defect must still cost only this unit)
+            log.exception("unit %s: unexpected error", _display(work))
+            outcomes = [_retry_outcome(w, exc) for w in segments]
+        for w, outcome in zip(segments, outcomes, strict=True):
+            self.frames.inc(outcome.n_frames)
+            self.dead.inc(outcome.n_dead_letters)
+            if outcome.status not in (OK, PARTIAL):
+                self.failed.inc()
+            log.info(
+                "segment %s: %s, %d frames, %d labels, %d images, %d dead letters",
+                outcome.segment, outcome.status, outcome.n_frames, outcome.n_objects,
+                outcome.n_images, outcome.n_dead_letters,
             )  # fmt: skip
-        self.frames.inc(outcome.n_frames)
-        self.dead.inc(outcome.n_dead_letters)
-        if outcome.status not in (OK, PARTIAL):
-            self.failed.inc()
-        log.info(
-            "segment %s: %s, %d frames, %d labels, %d images, %d dead letters (%.1f s)",
-            outcome.segment, outcome.status, outcome.n_frames, outcome.n_objects,
-            outcome.n_images, outcome.n_dead_letters, time.perf_counter() - start,
-        )  # fmt: skip
-        yield outcome
-        if self.cameras:
-            for unit in embed_units(work, outcome, self.stage):
-                yield beam.pvalue.TaggedOutput(EMBED, unit)
+            yield outcome
+            if self.cameras:
+                for unit in embed_units(w, outcome, self.stage):
+                    yield beam.pvalue.TaggedOutput(EMBED, unit)
+        log.info("%s: %d segments (%.1f s)", _display(work), len(outcomes),
+                 time.perf_counter() - start)  # fmt: skip
+
+
+def _retry_outcome(work: SegmentWork, exc: Exception) -> SegmentOutcome:
+    return SegmentOutcome(
+        work.segment or fallback_name(work.source), "", work.source.display,
+        work.source.fingerprint, status=RETRY, error=describe(exc),
+    )  # fmt: skip
+
+
+def _display(work: SegmentWork | ShardWork) -> str:
+    if isinstance(work, ShardWork):
+        return f"shard {work.unit}"
+    return f"segment {work.segment or work.source.display}"
 
 
 class ExtractSegments(beam.PTransform):

@@ -50,6 +50,17 @@ class StageConfig:
     config_json: str
 
 
+def shard_unit(source: SegmentSource) -> str | None:
+    """The unit of work (and of files) a source's segment belongs to when that is not the
+    segment alone: a motion scenario's, or a follower's, is its shard's file name
+    (``training.tfrecord-00000-of-01000``), so a shard's segments share one file per table
+    (feature_store/store.py); None for a perception segment, a unit of its own. By the file
+    name, as the fingerprint: a moved shard is the same unit."""
+    if isinstance(source, v2.ComponentSource) or source.scenario_record is None:
+        return None
+    return posixpath.basename(source.path)
+
+
 @dataclass(frozen=True)
 class SegmentWork:
     """Process one segment from ``source``.
@@ -57,13 +68,26 @@ class SegmentWork:
     ``segment``: the context name the plan found in the source's first frame (None: take it
     from the frames). ``other_sources``: fingerprints of other sources of the same segment that
     are not read (kept in the ledger, so a rerun does not read them either). ``letters``:
-    dead-letter rows about those sources, written with the segment's own.
+    dead-letter rows about those sources, written with the segment's own. ``before``: the
+    files (relative to the store) its ledger row listed before this run (None: it had no
+    row), so that a shard's commit removes a segment's rows from files of another unit.
     """
 
     source: SegmentSource
     segment: str | None = None
     other_sources: tuple[str, ...] = ()
     letters: tuple[dict, ...] = ()
+    before: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
+class ShardWork:
+    """Process every segment of one motion shard as one unit written as one file per table
+    (``unit``: ``shard_unit`` of its sources): each scenario and follower segment the run
+    finds in the shard, done before or not, since the shard's files are rewritten whole."""
+
+    unit: str
+    segments: tuple[SegmentWork, ...]
 
 
 @dataclass(frozen=True)

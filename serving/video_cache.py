@@ -2,7 +2,8 @@
 
 A video's key is a hash of everything that changes it: the segment's files of each table the
 video reads (path, size and modification time: the store replaces a file by renaming a new one
-over it, so a rewrite changes them), the ``predictions`` files of the model drawn, the camera,
+over it, so a rewrite changes them; a motion shard's segment: its shard's files, which its
+ledger row lists), the ``predictions`` files of the model drawn, the camera,
 the model asked for, and the code that draws it (drivecast's version, the source of
 serving/visualize.py and serving/video.py, the versions of OpenCV, matplotlib and the ffmpeg
 that encode it). A changed input gives a new key, so a stale video is never served; files of
@@ -69,6 +70,9 @@ def prediction_files(store: str, model: str | None) -> list[str]:
 def video_key(store: str, segment: str, camera: str, model: str | None) -> str:
     """The cache key of the video of ``segment`` (see the module's docstring)."""
     files = [f for t in SEGMENT_TABLES for f in fstore.segment_files(store, t, segment)]
+    if not files:  # a segment of a motion shard: its shard's files, which its row lists
+        row = fstore.segment_row(store, segment) or {}
+        files = [fsio.join(store, f) for f in row.get("files") or []]
     files += prediction_files(store, model)
     stats = []
     for f in files:

@@ -4,25 +4,19 @@ that vehicle as the ego (pipelines/waymo/scenarios.py).
 
 A hand-made road checks the rule and the ego swap against numbers worked out by hand; the
 synthetic world checks the follower segments against the tracks' own states and against each
-other's view, and that identity, the ledger, dead letters and resume work per follower segment
-as for the SDC's.
+other's view, and that identity, the ledger and dead letters work per follower segment as for
+the SDC's (resume after a kill: test_womd_shards.py).
 """
 
 from __future__ import annotations
 
 import math
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from drivecast.cli import main
-from feature_store import schema
 from feature_store import store as fstore
 from feature_store.datasets import build_dataset
 from feature_store.features import FeatureParams, segment_features
@@ -289,52 +283,10 @@ def test_sdc_first_then_all_adds_only_the_followers(shard, scenarios, store, tmp
     processed = {r["segment"] for r in summary.processed}
     assert processed and all("/" in seg for seg in processed)
     assert processed == _expected_segments(scenarios) - {s.scenario_id for s in scenarios}
-    assert {p: store_files(mixed)[p] for p in sdc_files} == sdc_files  # untouched
+    # The shard is one file per table: rewritten with the followers, its scenarios' rows as
+    # they were (test_womd_shards.py), and no other file.
+    assert set(store_files(mixed)) == set(sdc_files)
     assert store_snapshot(mixed) == store_snapshot(store)
-
-
-def test_a_run_cut_at_any_commit_step_resumes_to_the_uninterrupted_store(shard, store, tmp_path):
-    """The states a kill leaves (ledger.py's commit order): a follower whose tables are in place
-    but whose ledger row is not, one with no file at all, and one whose row lists a file that
-    is gone. The rerun does exactly those and equals the uninterrupted run."""
-    cut = tmp_path / "store"
-    run([shard], cut, followers="all")
-    followers = sorted(s for s in fstore.read_ledger(str(cut)) if "/" in s)
-    no_row, nothing, half = followers[:3]
-    fstore.remove_ledger_row(str(cut), no_row)
-    for table in (schema.FRAMES, schema.OBJECTS, schema.SIGNALS):
-        for path in fstore.segment_files(str(cut), table, nothing):
-            os.remove(path)
-    fstore.remove_ledger_row(str(cut), nothing)
-    for path in fstore.segment_files(str(cut), schema.OBJECTS, half):
-        os.remove(path)
-    summary = run([shard], cut, followers="all")
-    assert sorted(r["segment"] for r in summary.processed) == sorted([no_row, nothing, half])
-    assert store_snapshot(cut) == store_snapshot(store)
-    assert run([shard], cut, followers="all").plan.nothing_to_do
-
-
-@pytest.mark.slow
-def test_kill_9_mid_run_then_a_rerun_equals_an_uninterrupted_run(shard, store, tmp_path):
-    cut = tmp_path / "store"
-    cmd = [sys.executable, "-m", "drivecast", "etl", "--input", str(shard), "--store", str(cut),
-           "--cameras", "none", "--no-previews", "--followers", "all"]  # fmt: skip
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)  # fmt: skip
-    deadline = time.time() + 120
-    ledger = cut / "ledger"
-    while time.time() < deadline and proc.poll() is None:
-        if ledger.is_dir() and sum(p.suffix == ".parquet" for p in ledger.iterdir()) >= 3:
-            break
-        time.sleep(0.01)
-    killed = proc.poll() is None
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    done = len(fstore.read_ledger(str(cut)))
-    assert killed and done < len(fstore.read_ledger(str(store))), "finished before the kill"
-    assert run([shard], cut, followers="all").complete
-    assert store_snapshot(cut) == store_snapshot(store)
 
 
 def test_a_followers_dead_letter_is_named_by_its_segment_and_not_redone(scenarios, tmp_path):

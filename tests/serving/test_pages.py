@@ -346,7 +346,8 @@ def test_a_segment_named_with_a_slash_has_its_page_and_rows(tmp_path):
     from pipelines.synthetic.writer import write_world
 
     write_world(tmp_path / "world", splits=("training",), layout="womd", tars=1,
-                segments_per_tar=1, frames=30, seed=11, image_width=64, cameras="FRONT")  # fmt: skip
+                segments_per_tar=1, frames=30, seed=11, image_width=64,
+                cameras="FRONT")  # fmt: skip
     store = str(tmp_path / "store")
     shards = [str(p) for p in (tmp_path / "world").glob("training.tfrecord-*")]
     etl.run(ETLConfig(input=shards, store=store, cameras="none", previews=False,
@@ -356,6 +357,12 @@ def test_a_segment_named_with_a_slash_has_its_page_and_rows(tmp_path):
             "SELECT min(segment) FROM frames WHERE contains(segment, '/')"
         ).fetchone()
     assert follower and "/" in follower
+    # Its files are its shard's, one per table: a rewritten one changes its video's key.
+    key = video_cache.video_key(store, follower, "FRONT", None)
+    (frames,) = video_cache.fstore.table_files(store, video_cache.schema.FRAMES)
+    fst = os.stat(frames)
+    os.utime(frames, ns=(fst.st_atime_ns, fst.st_mtime_ns + 10**9))
+    assert video_cache.video_key(store, follower, "FRONT", None) != key
     app = create_app(Settings(store=store, models_dir=str(tmp_path / "models"),
                               cache_dir=str(tmp_path / "cache")))  # fmt: skip
     with serving(app) as url, httpx.Client(base_url=url, timeout=60) as c:
