@@ -1,7 +1,8 @@
 """The ledger: the store's record of which segments are done, and the one rule that decides it.
 
-The store keeps one ledger row per segment (``DIR/ledger/<segment>.parquet``, read and written
-by feature_store/store.py like any table's file). A row says which source was read
+The store keeps one ledger row per segment (``DIR/ledger/<segment>.parquet``; a motion shard's
+segments' rows in one file, ``DIR/ledger/<shard>.parquet``: see the end), read and written by
+feature_store/store.py like any table's file. A row says which source was read
 (``source_fingerprint``; ``other_sources``: the other sources of the segment the plan chose not
 to read), with which settings (``config_hash``, ``code_version``, ``config_json``), into which
 split, with which outcome (``status``), and which files hold the segment (``files``, relative

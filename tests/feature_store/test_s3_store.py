@@ -230,3 +230,30 @@ def test_retraining_runs_rows_on_s3_read_back_and_answer_sql(s3, capsys):
     assert capsys.readouterr().out.split() == [
         "trigger,status,decision", "manual,skipped,", "schedule,ok,rejected"
     ]  # fmt: skip
+
+
+def test_womd_shards_on_s3_are_one_file_per_table_and_resume(s3, tmp_path):
+    """A motion shard on S3 is one object per table and one ledger object of a row per
+    segment, uploaded together (no rename there); a shard whose ledger object is missing (the
+    run killed before its last upload) is done again, alone, to the uninterrupted store."""
+    write_world(tmp_path / "womd", splits=("training",), layout="womd", **{**WORLD, "tars": 2})
+    shards = sorted(str(p) for p in (tmp_path / "womd").glob("training.tfrecord-*"))
+    local, remote = str(tmp_path / "local"), s3.bucket() + "/womd"
+
+    def run(store):
+        cfg = ETLConfig(input=shards, store=store, cameras="none", previews=False,
+                        followers="all")  # fmt: skip
+        return etl.run(cfg)
+
+    for store in (local, remote):
+        assert run(store).complete
+    assert store_digests(remote) == store_digests(local)
+    names = sorted(p.rsplit("/", 1)[-1] for p in fstore.table_files(remote, "frames"))
+    assert names == [os.path.basename(s) + ".parquet" for s in shards]
+    assert len(fstore.table_files(remote, "ledger")) == 2
+    assert len(fstore.read_ledger(remote)) > 4  # the scenarios and their followers
+    fsio.remove(fstore.ledger_file(remote, os.path.basename(shards[0])))
+    summary = run(remote)
+    assert {r["source"] for r in summary.processed} == {shards[0]}
+    assert store_digests(remote) == store_digests(local)
+    assert run(remote).plan.nothing_to_do
