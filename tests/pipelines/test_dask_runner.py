@@ -151,3 +151,32 @@ def test_without_an_address_the_run_starts_and_stops_its_own_cluster(tiny_world,
     (cluster,) = started
     assert cluster.workers == 2 and not cluster.processes  # stopped after the run
     assert any(segments_by_worker(cluster).values())  # its workers did the segments
+
+
+def test_womd_shards_on_dask_equal_in_process(tmp_path, dask_cluster):
+    """A motion shard is one unit there too (a ShardWork pickled to a worker), one file per
+    table per shard, and the store equals the in-process run's."""
+    from pipelines.synthetic.writer import write_world
+
+    world = tmp_path / "womd"
+    write_world(world, layout="womd", tars=2, segments_per_tar=2, frames=30, seed=3,
+                image_width=64, cameras="FRONT")  # fmt: skip
+    shards = sorted(str(p) for p in world.glob("*.tfrecord-*"))
+    before = segments_by_worker(dask_cluster)
+    stores = {}
+    for leg, kw in (("local", {}), ("dask", {"runner": "dask",
+                                             "dask_address": dask_cluster.address})):  # fmt: skip
+        stores[leg] = str(tmp_path / leg)
+        cfg = ETLConfig(input=shards, store=stores[leg], followers="all", **NUMBERS, **kw)
+        summary = etl.run(cfg)
+        assert summary.complete and len(summary.processed) > len(shards) * 2
+    assert store_digests(stores["dask"]) == store_digests(stores["local"])
+    with connect(stores["dask"]) as con:
+        files = con.execute(
+            "SELECT count(DISTINCT filename) FROM read_parquet("
+            f"'{stores['dask']}/frames/*/*.parquet', filename = true)"
+        ).fetchone()
+    assert files == (len(shards),)
+    after = segments_by_worker(dask_cluster)
+    did = set().union(*(after[w] - before[w] for w in after))
+    assert did == {r["segment"] for r in summary.processed}
