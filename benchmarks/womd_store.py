@@ -12,7 +12,7 @@ Store: the ETL (``etl.run``, in-process, numbers only, ``--followers sdc``) of t
 ``--etl-shards`` shards, timed: the per-shard ETL time. An ETL of all 10,000 would take ~25
 min on these 2 cores, so each other shard's files are the first shard's files with its own
 scenario ids, source and file names, written by the store's own writer
-(``store.write_table``): what the ETL would write for it, its rows in its segments' order.
+(``store.StagedFile``, a segment at a time): what the ETL would write for it.
 
 Legs, each a fresh ``python -m drivecast sql QUERY --store S --format csv`` (what a user
 waits for), alternating, medians over ``--repeats``:
@@ -137,8 +137,16 @@ def replicate(store: str, model: Path, model_j: int, target: Path, j: int, n: in
                 Path(fstore.table_dir(store, table))).parts)  # fmt: skip
             meta = fstore.read_metadata(path)
             meta = {k: v for k, v in meta.items() if k not in fstore.RESERVED_METADATA}
-            order = pc.sort_indices(t, [("segment", "ascending")])
-            fstore.write_table(store, table, new, t.take(order), parts, meta)
+            if table is schema.LEDGER:
+                order = pc.sort_indices(t, [("segment", "ascending")])
+                fstore.write_table(store, table, new, t.take(order), parts, meta)
+                continue
+            # As the ETL writes it: a segment at a time, in the segments' order.
+            staged = fstore.StagedFile(store, table, new, parts, meta)
+            segments = t.column("segment")
+            for seg in sorted(set(segments.to_pylist())):
+                staged.write(t.filter(pc.equal(segments, seg)))
+            fstore.commit([staged.finish()])
 
 
 def single_file_copy(store: str, out: str) -> None:

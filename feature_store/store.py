@@ -409,6 +409,81 @@ def stage_table(
     return _stage(path, schema, conformed())
 
 
+# Rows a file written a chunk at a time buffers before it writes them as one row group: ~20 MB
+# of objects rows, few enough row groups for DuckDB, however small the chunks (a scenario's).
+ROW_GROUP_ROWS = 100_000
+
+
+class StagedFile:
+    """One file of ``table`` (named ``name``, in the partition ``partitions``) staged a chunk at
+    a time: ``write`` each chunk (validated as by ``conform``), then ``finish`` gives what
+    ``commit`` takes, or ``abort`` leaves nothing. What ``stage_table`` does for rows given at
+    once, for a unit whose segments come one after another (a motion shard), so that only
+    ``ROW_GROUP_ROWS`` rows of each file are held in memory, not the whole shard's."""
+
+    def __init__(
+        self,
+        store: str,
+        table: Table,
+        name: str,
+        partitions: Mapping[str, str],
+        metadata: Mapping[str, Any] | None = None,
+    ):
+        self.table, self.partitions = table, dict(partitions)
+        self.schema = table.arrow_schema(_metadata(metadata))
+        self.path = segment_file(store, table, name, self.partitions)
+        self._buffer: list[pa.Table] = []
+        self._rows = 0
+        if fsio.is_remote(self.path):
+            self.tmp, self._sink = "", pa.BufferOutputStream()
+        else:
+            os.makedirs(os.path.dirname(self.path), exist_ok=True)
+            self.tmp = f"{self.path}{TMP_MARK}{uuid.uuid4().hex}"
+            self._sink = open(self.tmp, "wb")  # noqa: SIM115 (closed by finish or abort)
+        self._writer = pq.ParquetWriter(
+            self._sink,
+            self.schema,
+            compression=COMPRESSION,
+            use_dictionary=_dictionary_columns(self.schema),
+        )
+
+    def write(self, rows: Rows) -> None:
+        t = conform(self.table, rows, self.partitions)[0]
+        self._buffer.append(t)
+        self._rows += t.num_rows
+        if self._rows >= ROW_GROUP_ROWS:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._rows:
+            rows = pa.concat_tables(self._buffer).replace_schema_metadata(self.schema.metadata)
+            self._writer.write_table(rows, row_group_size=max(self._rows, 1))
+        self._buffer, self._rows = [], 0
+
+    def finish(self) -> Staged:
+        try:
+            self._flush()
+            self._writer.close()
+            if not self.tmp:
+                return Staged("", self.path, self._sink.getvalue().to_pybytes())
+            self._sink.flush()
+            os.fsync(self._sink.fileno())
+            self._sink.close()
+        except BaseException:
+            self.abort()
+            raise
+        return Staged(self.tmp, self.path)
+
+    def abort(self) -> None:
+        """Close and remove what was written (best effort, as ``discard``)."""
+        for close in (self._writer.close, self._sink.close):
+            with contextlib.suppress(Exception):
+                close()
+        if self.tmp:
+            with contextlib.suppress(OSError):
+                os.remove(self.tmp)
+
+
 def write_table(
     store: str,
     table: Table,

@@ -38,10 +38,12 @@ So a run killed or failed at any point leaves every segment done as an uninterru
 leave it, or pending; the next run finishes the store as the uninterrupted run would have.
 
 A motion shard is committed as one unit (``commit_shard``): the same steps, with every segment
-of the shard in one file per table (``<table>/split=X/<shard>.parquet``, the rows of each
-segment in name order, so a rerun writes the same file), one dead-letters file and one ledger
-file of one row per segment (``ledger/<shard>.parquet``), written last. Rows the schema refuses
-fail only their segment (each segment's rows are conformed alone first). Files of the unit
+of the shard in one file per table (``<table>/split=X/<shard>.parquet``, the segments in the
+plan's order, by name, so a rerun writes the same file), one dead-letters file and one ledger
+file of one row per segment (``ledger/<shard>.parquet``), written last. The segments come one
+at a time and each one's rows go into the staged files as it comes (``store.StagedFile``: at
+most ``ROW_GROUP_ROWS`` rows of a file in memory, never the whole shard's). Rows the schema
+refuses fail only their segment (each segment's rows are conformed alone first). Files of the unit
 that the run did not write are removed, and a segment whose row listed another unit's files
 (it was read from another shard before) or a file of its own (a store written one segment per
 file) has its rows taken out of those, and its old row and letters too, before the ledger
@@ -55,11 +57,9 @@ import contextlib
 import dataclasses
 import logging
 import posixpath
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
-
-import pyarrow as pa
 
 from feature_store import fsio, schema
 from feature_store import store as fstore
@@ -325,26 +325,54 @@ def retry(
 # --------------------------------------------------------------------------- a shard's commit
 
 
-def commit_shard(cfg: StageConfig, unit: str, parts: list[SegmentPart]) -> list[SegmentOutcome]:
+def commit_shard(
+    cfg: StageConfig, unit: str, parts: Iterable[SegmentPart | SegmentOutcome]
+) -> list[SegmentOutcome]:
     """Write the segments of the motion shard ``unit`` as one file per table, one letters file
-    and one ledger file (module docstring); the outcomes in ``parts``' order. Never raises for
-    the data's problem; RETRY for every segment when the environment failed."""
+    and one ledger file (module docstring); the outcomes in ``parts``' order. ``parts`` come
+    one at a time (a generator), and each segment's rows go into the files as it comes, so
+    that a shard is never held in memory whole; a RETRY outcome among them (the environment
+    failed its read) makes the whole shard RETRY. Never raises for the data's problem."""
     progress = _Progress()
+    files: dict[tuple, fstore.StagedFile] = {}
+    seen: list[SegmentPart | SegmentOutcome] = []
+    error = ""
+    meta = file_metadata(cfg)
     try:
         for part in parts:
-            _conform_part(part)
-        return _write_shard(cfg, unit, parts, progress)
+            seen.append(part)
+            if isinstance(part, SegmentOutcome):
+                error = error or part.error
+            elif not error:
+                _conform_part(part)
+                for t in part.tables:
+                    key = (t.table.name, tuple(sorted(t.partitions.items())))
+                    if key not in files:
+                        files[key] = fstore.StagedFile(cfg.store, t.table, unit, t.partitions, meta)
+                    files[key].write(t.rows)
+            if not isinstance(part, SegmentOutcome):
+                part.tables = []  # written: only the outcome and letters are kept
+        if error:
+            raise _ShardRetry(error)
+        return _write_shard(cfg, unit, [p for p in seen if isinstance(p, SegmentPart)],
+                            list(files.values()), progress)  # fmt: skip
     except Exception as exc:  # noqa: BLE001 (one shard's files must not sink the run)
-        if not is_environmental(exc):
+        for f in files.values():
+            f.abort()
+        if not isinstance(exc, _ShardRetry) and not is_environmental(exc):
             log.exception("shard %s: unexpected error", unit)
-        outcomes = [p.outcome for p in parts]
+        outcomes = [p if isinstance(p, SegmentOutcome) else p.outcome for p in seen]
         for o in outcomes:
-            o.status, o.error = RETRY, describe(exc)
+            o.status, o.error = RETRY, o.error or describe(exc)
         if progress.renamed:
             with contextlib.suppress(OSError):
                 fsio.remove(fstore.ledger_file(cfg.store, unit))
         log.warning("shard %s: not written, retried by the next run: %s", unit, describe(exc))
         return outcomes
+
+
+class _ShardRetry(Exception):
+    """A segment of the shard could not be read for the environment: nothing is written."""
 
 
 def _conform_part(part: SegmentPart) -> None:
@@ -366,20 +394,18 @@ def _conform_part(part: SegmentPart) -> None:
 
 
 def _write_shard(
-    cfg: StageConfig, unit: str, parts: list[SegmentPart], progress: _Progress
+    cfg: StageConfig,
+    unit: str,
+    parts: list[SegmentPart],
+    files: list[fstore.StagedFile],
+    progress: _Progress,
 ) -> list[SegmentOutcome]:
-    meta = file_metadata(cfg)
-    grouped: dict[tuple[str, tuple], list[TableFile]] = {}
-    for part in sorted(parts, key=lambda p: p.outcome.segment):
-        for t in part.tables:
-            grouped.setdefault((t.table.name, tuple(sorted(t.partitions.items()))), []).append(t)
+    """Steps 2 to 4 of a shard's commit (module docstring); raises what failed."""
     staged: list[fstore.Staged] = []
-    letters = [d for part in sorted(parts, key=lambda p: p.outcome.segment) for d in part.letters]
     try:
-        for files in grouped.values():
-            table, partitions = files[0].table, files[0].partitions
-            rows = pa.concat_tables([f.rows for f in files])
-            staged.append(fstore.stage_table(cfg.store, table, unit, rows, partitions, meta))
+        for f in files:
+            staged.append(f.finish())
+        letters = [d for part in parts for d in part.letters]
         letters_file = stage_letters(cfg.store, unit, letters)
         if letters_file is not None:
             staged.append(letters_file)
@@ -400,8 +426,8 @@ def _write_shard(
     rows = []
     for part in parts:
         o = part.outcome
-        files = written | set(embedded_images_files(cfg, o))
-        o.files = sorted(fsio.relpath(p, cfg.store) for p in files)
+        o.files = sorted(fsio.relpath(p, cfg.store) for p in written | set(
+            embedded_images_files(cfg, o)))  # fmt: skip
         o.finished_at = fsio.utc_now()
         rows.append(ledger_row(cfg, o))
     rows.sort(key=lambda r: r["segment"])

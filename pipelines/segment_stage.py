@@ -111,17 +111,23 @@ def process_segment(work: SegmentWork | SegmentSource, cfg: StageConfig) -> Segm
 def process_shard(work: ShardWork, cfg: StageConfig) -> list[SegmentOutcome]:
     """The stage for a motion shard: each of its segments read and computed as by
     ``process_segment``, then all committed together as one file per table
-    (``ledger.commit_shard``); never raises for one segment's problem. When the environment
-    fails any segment's read, nothing of the shard is written and every segment is RETRY (its
-    files cannot be complete; the next run processes the shard again)."""
-    parts = [prepare_segment(w, cfg) for w in work.segments]
-    retried = [p for p in parts if isinstance(p, SegmentOutcome)]
-    if retried:
-        outcomes = [p if isinstance(p, SegmentOutcome) else p.outcome for p in parts]
-        for o in outcomes:
-            o.status, o.error = RETRY, o.error or f"shard {work.unit}: {retried[0].error}"
-        return outcomes
-    return commit_shard(cfg, work.unit, parts)
+    (``ledger.commit_shard``), one segment in memory at a time; never raises for one segment's
+    problem. When the environment fails any segment's read, nothing of the shard is written
+    and every segment is RETRY (its files cannot be complete; the next run does the shard
+    again)."""
+    outcomes = commit_shard(cfg, work.unit, (prepare_segment(w, cfg) for w in work.segments))
+    # A commit that failed midway read no further: the segments it did not reach are RETRY too.
+    error = outcomes[-1].error if outcomes else "not processed"
+    return [*outcomes, *(retry_outcome(w, error) for w in work.segments[len(outcomes) :])]
+
+
+def retry_outcome(work: SegmentWork, error: str) -> SegmentOutcome:
+    """The RETRY outcome of a segment that was not processed (``error``: why)."""
+    source = work.source
+    return SegmentOutcome(
+        work.segment or fallback_name(source), "", source.display, source.fingerprint,
+        status=RETRY, error=error,
+    )  # fmt: skip
 
 
 def prepare_segment(work: SegmentWork, cfg: StageConfig) -> SegmentPart | SegmentOutcome:

@@ -27,9 +27,9 @@ from apache_beam.metrics import Metrics
 from feature_store import embeddings as emb
 from pipelines.embed_stage import EmbedOutcome, embed_unit
 from pipelines.failures import describe
-from pipelines.ledger import OK, PARTIAL, RETRY, SegmentOutcome, file_metadata
-from pipelines.segment_stage import embed_units, process_segment, process_shard
-from pipelines.work_items import EmbedUnit, SegmentWork, ShardWork, StageConfig, fallback_name
+from pipelines.ledger import OK, PARTIAL, SegmentOutcome, file_metadata
+from pipelines.segment_stage import embed_units, process_segment, process_shard, retry_outcome
+from pipelines.work_items import EmbedUnit, SegmentWork, ShardWork, StageConfig
 
 log = logging.getLogger("drivecast.etl")
 EMBED = "embed"
@@ -63,7 +63,7 @@ class SegmentDoFn(beam.DoFn):
                 outcomes = [process_segment(work, self.stage)]
         except Exception as exc:  # noqa: BLE001 (a defect must still cost only this unit)
             log.exception("unit %s: unexpected error", _display(work))
-            outcomes = [_retry_outcome(w, exc) for w in segments]
+            outcomes = [retry_outcome(w, describe(exc)) for w in segments]
         for w, outcome in zip(segments, outcomes, strict=True):
             self.frames.inc(outcome.n_frames)
             self.dead.inc(outcome.n_dead_letters)
@@ -80,13 +80,6 @@ class SegmentDoFn(beam.DoFn):
                     yield beam.pvalue.TaggedOutput(EMBED, unit)
         log.info("%s: %d segments (%.1f s)", _display(work), len(outcomes),
                  time.perf_counter() - start)  # fmt: skip
-
-
-def _retry_outcome(work: SegmentWork, exc: Exception) -> SegmentOutcome:
-    return SegmentOutcome(
-        work.segment or fallback_name(work.source), "", work.source.display,
-        work.source.fingerprint, status=RETRY, error=describe(exc),
-    )  # fmt: skip
 
 
 def _display(work: SegmentWork | ShardWork) -> str:

@@ -243,3 +243,28 @@ def test_an_unreadable_ledger_file_costs_only_its_segment(tmp_path):
         f.write(b"garbage")
     assert set(store.read_ledger(root)) == {"b"}
     assert store.remove_ledger_row(root, "b") and not store.remove_ledger_row(root, "b")
+
+
+def test_a_file_staged_a_chunk_at_a_time_writes_whole_row_groups_or_nothing(tmp_path):
+    """StagedFile (a motion shard's files, one segment at a time): chunks are buffered into
+    row groups of at least ROW_GROUP_ROWS rows, a file with no rows is still a valid file of
+    the schema, and an aborted one leaves nothing behind."""
+    root = str(tmp_path)
+    chunk = pa.table(example_rows(OBJECTS, store.ROW_GROUP_ROWS // 2 + 1))
+    parts = {"split": chunk.column("split")[0].as_py()}
+    chunk = chunk.drop_columns(["split"])
+    staged = store.StagedFile(root, OBJECTS, "training.tfrecord-00000-of-00001", parts)
+    for _ in range(3):
+        staged.write(chunk)
+    path = store.commit([staged.finish()])[0]
+    meta = pq.ParquetFile(path).metadata
+    assert meta.num_rows == 3 * chunk.num_rows and meta.num_row_groups == 2
+    assert (
+        pq.read_table(path).slice(0, chunk.num_rows).equals(store.conform(OBJECTS, chunk, parts)[0])
+    )
+    empty = store.StagedFile(root, OBJECTS, "empty", parts)
+    assert pq.read_table(store.commit([empty.finish()])[0]).num_rows == 0
+    gone = store.StagedFile(root, OBJECTS, "gone", parts)
+    gone.write(chunk)
+    gone.abort()
+    assert not glob.glob(os.path.join(root, "**", "gone*"), recursive=True)
