@@ -248,3 +248,23 @@ def test_sql_and_dataset_build_see_every_segment(store, capsys):
     built = build_dataset(str(store), "corrected", out_dir=str(store.parent / "datasets"))
     segments = {seg for split in ("train", "val", "test") for seg in built.split_segments(split)}
     assert segments == set(ledger)
+
+
+def test_an_environment_failure_leaves_the_whole_shard_pending(shards, store, tmp_path):
+    """A shard whose files cannot be written (here a file where its partition folder must go:
+    an OSError, as a full disk's) writes nothing and claims none of its segments; the other
+    shards are stored, and the rerun does that shard alone, to the uninterrupted store."""
+    mine = tmp_path / "store"
+    blocked = mine / "objects" / "split=validation"
+    blocked.parent.mkdir(parents=True)
+    blocked.write_bytes(b"in the way")
+    summary = run(shards, mine, followers="all")
+    validation = set().union(*(_segments_of(store, p) for p in shards[2:]))
+    assert not summary.complete
+    assert {w.segment for w in summary.pending} == validation
+    assert not validation & set(fstore.read_ledger(str(mine)))
+    assert not list((mine / "frames").glob("split=validation/*.parquet"))
+    blocked.unlink()
+    again = run(shards, mine, followers="all")
+    assert again.complete and {r["segment"] for r in again.processed} == validation
+    assert store_snapshot(mine) == store_snapshot(store)
