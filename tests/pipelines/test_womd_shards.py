@@ -6,7 +6,8 @@ Four synthetic shards of three scenarios (two training, two validation), run wit
 per table per shard, one ledger file of a row per segment), a rerun that does nothing, a
 corrected shard that rewrites only itself, a scenario that moves to another shard, a store
 written one file per segment taken over, the states a kill leaves (cut at each commit step,
-and a real ``kill -9``), and the views and datasets that see every segment.
+and a real ``kill -9``), a shard the environment fails (left wholly pending), and the views
+and datasets that see every segment.
 """
 
 from __future__ import annotations
