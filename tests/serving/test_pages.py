@@ -364,3 +364,19 @@ def test_a_segment_named_with_a_slash_has_its_page_and_rows(womd_pages):
         col = header.split(",").index("segment")
         assert len(lines) == n and {line.split(",")[col] for line in lines} == {follower}
         assert c.get(f"/segments/{quote(follower + '9', safe='')}").status_code == 404
+
+
+def test_a_rewritten_shard_changes_its_segments_video_key(tmp_path):
+    """A WOMD segment's files are its shard's, one per table: a rewritten one changes the
+    video's key of every segment in it."""
+    import pages_store
+
+    from feature_store import schema
+    from feature_store import store as fstore
+
+    world, follower = pages_store.build_womd(tmp_path)
+    key = video_cache.video_key(world.store, follower, "FRONT", None)
+    (frames,) = fstore.table_files(world.store, schema.FRAMES)
+    fst = os.stat(frames)
+    os.utime(frames, ns=(fst.st_atime_ns, fst.st_mtime_ns + 10**9))
+    assert video_cache.video_key(world.store, follower, "FRONT", None) != key
