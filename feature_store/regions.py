@@ -13,17 +13,21 @@ The rules:
   height on each side, grown to the crop's aspect (square) about its centre, shifted into the
   image and, where it is larger than the image, shrunk about its centre to fit (aspect kept).
   No front car, or a front car not visible in the camera: no box.
-- **ahead** (traffic lights, far queues): the bounds of the projections of the car's path
-  ``AHEAD_RANGE_M`` (60-160 m) out, ``AHEAD_HALF_WIDTH_M`` to either side of it and from the
-  ground to ``AHEAD_TOP_M`` above it, grown to the crop's aspect (4:1) and fitted into the
-  image as the lead's. The path is the arc of the frame's ``path_curvature_per_m`` from the
-  vehicle frame's origin (on the ground under the rear axle) along its +x; the projection is
-  feature_store/camera.py's (the calibration's distortion included), points behind the
-  camera's near plane left out. No projected point in the image: no box. The band follows the
-  car's path *now*: where the road's curvature changes within 160 m, the far end of the lane
-  can leave it (the margin is ``AHEAD_HALF_WIDTH_M``).
+- **path bands**: the bounds of the projections of a stretch of the car's path (its
+  ``Band``: from ``s_m[0]`` to ``s_m[1]`` along it, from ``d_m[0]`` to ``d_m[1]`` to its left,
+  from ``z_m[0]`` to ``z_m[1]`` above the ground), grown to the crop's aspect and fitted into
+  the image as the lead's. The path is the arc of the frame's ``path_curvature_per_m`` from
+  the vehicle frame's origin (on the ground under the rear axle) along its +x; the projection
+  is feature_store/camera.py's (the calibration's distortion included), points behind the
+  camera's near plane left out. No projected point in the image: no box. A band follows the
+  car's path *now*: where the road's curvature changes within its range, the lane can leave
+  it by more than its lateral margin.
 
-Next lanes (cut-ins, 10-40 m beside the car) are not defined yet.
+  - **ahead** (traffic lights, far queues; 4:1): 60-160 m out, 6 m to either side (the car's
+    lane and most of each next one), up to 7.5 m (a signal head 5.5 m up, its housing).
+  - **next_left**, **next_right** (indicators of cars about to cut in; 3:2): 10-40 m out,
+    1-6 m to the left (right) of the path (the next lane, and a car already moving over),
+    up to 2.5 m (a car or a van).
 """
 
 from __future__ import annotations
@@ -42,19 +46,28 @@ from feature_store.camera import (
 )
 
 LEAD_PAD = 0.15  # of the box's width (height) added on each side
-AHEAD_RANGE_M = (60.0, 160.0)  # along the path from the vehicle frame's origin
-AHEAD_HALF_WIDTH_M = 6.0  # to each side of the path: the car's lane and half of each next one
-AHEAD_TOP_M = 7.5  # above the ground: a signal head 5.5 m up and its 2.9 m housing
-_AHEAD_STEPS = 21  # samples along the path (5 m apart): the band's bounds follow an arc
+_BAND_STEP_M = 5.0  # sampling along the path: a band's bounds follow the arc
+
+
+@dataclass(frozen=True)
+class Band:
+    """A stretch of the car's path, metres: ``s_m`` along it (from the vehicle frame's
+    origin), ``d_m`` to its left (negative: right), ``z_m`` above the ground; each (lo, hi)."""
+
+    s_m: tuple[float, float]
+    d_m: tuple[float, float]
+    z_m: tuple[float, float]
 
 
 @dataclass(frozen=True)
 class Region:
-    """One region: its name (the ``regions`` table's ``region``) and crop size in pixels."""
+    """One region: its name (the ``regions`` table's ``region``), crop size in pixels and,
+    for a region of the path, its ``Band`` (None: the lead car's box)."""
 
     name: str
     width_px: int
     height_px: int
+    band: Band | None = None
 
     @property
     def aspect(self) -> float:
@@ -62,9 +75,11 @@ class Region:
 
 
 LEAD = Region("lead", 64, 64)
-AHEAD = Region("ahead", 256, 64)
-REGIONS: dict[str, Region] = {r.name: r for r in (LEAD, AHEAD)}
-# The cameras regions are cut from: the ahead band is the front camera's view of the road.
+AHEAD = Region("ahead", 256, 64, Band((60.0, 160.0), (-6.0, 6.0), (0.0, 7.5)))
+NEXT_LEFT = Region("next_left", 96, 64, Band((10.0, 40.0), (1.0, 6.0), (0.0, 2.5)))
+NEXT_RIGHT = Region("next_right", 96, 64, Band((10.0, 40.0), (-6.0, -1.0), (0.0, 2.5)))
+REGIONS: dict[str, Region] = {r.name: r for r in (LEAD, AHEAD, NEXT_LEFT, NEXT_RIGHT)}
+# The cameras regions are cut from: the path bands are the front camera's view of the road.
 REGION_CAMERAS = ("FRONT",)
 
 
@@ -113,30 +128,36 @@ def lead_boxes(
     return fit_box(out, LEAD.aspect, LEAD_PAD, width, height)
 
 
-def path_points(curvature_per_m: np.ndarray) -> np.ndarray:
-    """Vehicle-frame points ``(F, P, 3)`` (metres) of the ahead band's corners along each of F
-    frames' path arcs: ``AHEAD_RANGE_M`` out, ``AHEAD_HALF_WIDTH_M`` to each side, at the
-    ground and ``AHEAD_TOP_M`` above it."""
-    k = np.asarray(curvature_per_m, dtype=float).reshape(-1, 1)  # (F, 1), left positive
-    s = np.linspace(*AHEAD_RANGE_M, _AHEAD_STEPS)[None, :]  # (1, S) arc length
+def path_points(curvature_per_m: np.ndarray, band: Band) -> np.ndarray:
+    """Vehicle-frame points ``(F, P, 3)`` (metres) of ``band``'s edges along each of F frames'
+    path arcs (curvature ``(F,)``, 1/m, left positive): its lateral and vertical extremes,
+    every ``_BAND_STEP_M`` along the arc (a straight segment projects to a straight one, so
+    these bound its projection)."""
+    k = np.asarray(curvature_per_m, dtype=float).reshape(-1, 1)  # (F, 1)
+    n = max(2, int(np.ceil((band.s_m[1] - band.s_m[0]) / _BAND_STEP_M)) + 1)
+    s = np.linspace(*band.s_m, n)[None, :]  # (1, S) arc length
     theta = k * s  # heading along the arc
     # sin(t)/k and (1 - cos t)/k written without dividing by k (straight for k = 0).
     x = s * np.sinc(theta / np.pi)
     y = 0.5 * k * s**2 * np.sinc(theta / (2.0 * np.pi)) ** 2
     pts = []
-    for d in (-AHEAD_HALF_WIDTH_M, 0.0, AHEAD_HALF_WIDTH_M):
+    for d in band.d_m:
         px, py = x - d * np.sin(theta), y + d * np.cos(theta)
-        for z in (0.0, AHEAD_TOP_M):
+        for z in band.z_m:
             pts.append(np.stack([px, py, np.full_like(px, z)], axis=-1))  # (F, S, 3)
     return np.concatenate(pts, axis=1)
 
 
-def ahead_boxes(curvature_per_m: np.ndarray, calibration: Calibrations) -> np.ndarray:
-    """The ahead band's box ``(F, 4)`` of each frame of path curvature ``curvature_per_m``
-    ``(F,)`` (1/m, left positive) in the one camera of ``calibration``; NaN where no point of
-    the band projects into the image."""
+def band_boxes(
+    region: Region, curvature_per_m: np.ndarray, calibration: Calibrations
+) -> np.ndarray:
+    """The box ``(F, 4)`` of path band ``region`` in each frame of path curvature
+    ``curvature_per_m`` ``(F,)`` (1/m, left positive) in the one camera of ``calibration``;
+    NaN where no point of the band projects into the image."""
+    if region.band is None:
+        raise ValueError(f"region {region.name!r} is not a band of the path")
     w, h = int(calibration.width[0]), int(calibration.height[0])
-    pts = path_points(curvature_per_m)  # (F, P, 3)
+    pts = path_points(curvature_per_m, region.band)  # (F, P, 3)
     cam = vehicle_to_camera(pts, calibration.extrinsic)  # (1, F, P, 3)
     px = project_to_pixels(cam, calibration.intrinsic)[0]  # (F, P, 2)
     front = cam[0, ..., 0] >= NEAR_M
@@ -144,9 +165,9 @@ def ahead_boxes(curvature_per_m: np.ndarray, calibration: Calibrations) -> np.nd
     hi = np.where(front[..., None], px, -np.inf).max(axis=1)
     lo = np.clip(lo, 0.0, [w, h])
     hi = np.clip(hi, 0.0, [w, h])
-    band = np.concatenate([lo, hi], axis=1)
-    band[~np.all(hi > lo, axis=1)] = np.nan
-    return fit_box(band, AHEAD.aspect, 0.0, w, h)
+    box = np.concatenate([lo, hi], axis=1)
+    box[~np.all(hi > lo, axis=1)] = np.nan
+    return fit_box(box, region.aspect, 0.0, w, h)
 
 
 def camera_calibration(calibrations: Mapping[str, object], camera: str) -> Calibrations | None:
@@ -184,6 +205,8 @@ def region_boxes(
     w, h = int(cal.width[0]), int(cal.height[0])
     out = {}
     for name in regions:
+        if name not in REGIONS:
+            raise ValueError(f"unknown region {name!r}; regions are {sorted(REGIONS)}")
         if name == LEAD.name:
             mine = np.asarray(camera_boxes["camera"], dtype=object) == camera
             edges = np.stack([np.asarray(camera_boxes[e], float)[mine]
@@ -194,8 +217,7 @@ def region_boxes(
                 np.asarray(camera_boxes["label_id"], dtype=object)[mine],
                 edges, w, h,
             )  # fmt: skip
-        elif name == AHEAD.name:
-            out[name] = ahead_boxes(np.asarray(frames["path_curvature_per_m"], float), cal)
         else:
-            raise ValueError(f"unknown region {name!r}; regions are {sorted(REGIONS)}")
+            curvature = np.asarray(frames["path_curvature_per_m"], dtype=float)
+            out[name] = band_boxes(REGIONS[name], curvature, cal)
     return out

@@ -4,14 +4,16 @@ renderer's own pixels of the lead car and its own projection of the traffic ligh
 from __future__ import annotations
 
 import dataclasses
+from collections import Counter
 
 import numpy as np
 import pytest
 
 from feature_store import regions
-from feature_store.camera import Calibrations, project_boxes
+from feature_store.camera import Calibrations, box_corners, project_boxes
 from pipelines.synthetic.cameras import camera_spec
 from pipelines.synthetic.render import project_to_image, render_arrays
+from pipelines.synthetic.scene import TYPE_VEHICLE
 from pipelines.synthetic.world import simulate_segment
 
 WIDTH = 480  # the camera world's FRONT images (drivecast synth --image-width 480)
@@ -100,35 +102,37 @@ def test_the_ahead_band_holds_the_light_at_every_distance_of_its_range():
     the band, at every 10 m of the range; and so do nearly all the heads 60-160 m out, the
     rest where the road bends away from the car's present path."""
     cal, spec = front_calibration()
+    band = regions.AHEAD.band
     hits, misses, near_path, total = [], 0, 0, 0
     for seed in range(4):
         seg = simulate_segment(seed, 199, scenario="light_change")
-        bands = regions.ahead_boxes(seg.truth.curvature_per_m, cal)
+        bands = regions.band_boxes(regions.AHEAD, seg.truth.curvature_per_m, cal)
         for f, frame in enumerate(seg.frames):
             heads = np.array([light.position for light in frame.lights]).reshape(-1, 3)
             local = to_vehicle(frame.ego_pose, heads)
             uv, _ = project_to_image(spec, frame.ego_pose, heads)
             x0, y0, x1, y1 = bands[f]
             for (x, y, _), (u, v) in zip(local, uv, strict=True):
-                if not regions.AHEAD_RANGE_M[0] <= x <= regions.AHEAD_RANGE_M[1]:
+                if not band.s_m[0] <= x <= band.s_m[1]:
                     continue
                 inside = x0 <= u <= x1 and y0 <= v <= y1
                 total += 1
                 off_path = abs(y - 0.5 * seg.truth.curvature_per_m[f] * x * x)
-                if off_path <= regions.AHEAD_HALF_WIDTH_M - 1.0:
+                if off_path <= band.d_m[1] - 1.0:
                     near_path += 1
                     assert inside, f"seed {seed} frame {f}: a head {x:.0f} m out is not in it"
                     hits.append(x)
                 misses += not inside
     assert near_path > 1000
-    counts, _ = np.histogram(hits, bins=10, range=regions.AHEAD_RANGE_M)
+    counts, _ = np.histogram(hits, bins=10, range=band.s_m)
     assert counts.min() >= 20, counts
     assert misses / total < 0.05, (misses, total)
 
 
 def test_the_ahead_band_follows_the_path_and_has_the_crop_aspect():
     cal, _ = front_calibration()
-    straight, left, right = regions.ahead_boxes(np.array([0.0, 0.004, -0.004]), cal)
+    bends = np.array([0.0, 0.004, -0.004])
+    straight, left, right = regions.band_boxes(regions.AHEAD, bends, cal)
     centre = lambda b: (b[0] + b[2]) / 2  # noqa: E731
     assert centre(left) < centre(straight) < centre(right)  # a left bend is left in the image
     for b in (straight, left, right):
@@ -137,7 +141,53 @@ def test_the_ahead_band_follows_the_path_and_has_the_crop_aspect():
         assert b[1] < horizon < b[3]
     # a camera looking away from the path sees none of it
     back = dataclasses.replace(cal, extrinsic=cal.extrinsic @ np.diag([-1.0, -1.0, 1.0, 1.0]))
-    assert np.isnan(regions.ahead_boxes(np.array([0.0]), back)).all()
+    assert np.isnan(regions.band_boxes(regions.AHEAD, np.array([0.0]), back)).all()
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_the_next_lane_regions_hold_the_rendered_cars_beside_the_path(seed):
+    """Rendered with and without each vehicle whose footprint lies 10-40 m out in a next
+    lane's band (a cut-in scenario's merging car among them), the pixels that differ lie in
+    that lane's region: the car, and its indicator lamps when they blink."""
+    cal, spec = front_calibration()
+    seg = simulate_segment(seed, 120, scenario="cut_in")
+    checked = Counter()
+    for f in range(0, 120, 6):
+        frame = seg.frames[f]
+        boxes = {r.name: regions.band_boxes(r, seg.truth.curvature_per_m[f : f + 1], cal)[0]
+                 for r in (regions.NEXT_LEFT, regions.NEXT_RIGHT)}  # fmt: skip
+        full = None
+        for car in frame.actors:
+            if car.type != TYPE_VEHICLE:
+                continue
+            corners = box_corners(car.center[None], [[car.length_m, car.width_m, car.height_m]],
+                                  np.array([car.heading_rad]))[0]  # fmt: skip
+            local = to_vehicle(frame.ego_pose, corners)
+            k = seg.truth.curvature_per_m[f]
+            off = local[:, 1] - 0.5 * k * local[:, 0] ** 2  # from the path, to its left
+            for region in (regions.NEXT_LEFT, regions.NEXT_RIGHT):
+                b = region.band
+                if not (np.all((local[:, 0] >= b.s_m[0]) & (local[:, 0] <= b.s_m[1]))
+                        and np.all((off >= b.d_m[0]) & (off <= b.d_m[1]))
+                        and np.all(local[:, 2] <= b.z_m[1])):  # fmt: skip
+                    continue
+                if full is None:
+                    full = render_arrays(frame, seg.road, [spec], seg.time_of_day, seg.weather)
+                rest = dataclasses.replace(frame, actors=[a for a in frame.actors if a is not car])
+                bare = render_arrays(rest, seg.road, [spec], seg.time_of_day, seg.weather)
+                car_px = np.any(full["FRONT"] != bare["FRONT"], axis=2)
+                # what the car hides of cars behind it also changes: count only its own box
+                uv, _ = project_to_image(spec, frame.ego_pose, corners)
+                u0, v0 = np.floor(uv.min(axis=0)).astype(int)
+                u1, v1 = np.ceil(uv.max(axis=0)).astype(int)
+                own = np.zeros_like(car_px)
+                own[max(v0, 0) : v1 + 1, max(u0, 0) : u1 + 1] = True
+                car_px &= own
+                x0, y0, x1, y1 = boxes[region.name].astype(int)
+                assert car_px.sum() > 30
+                assert car_px[y0:y1, x0:x1].sum() == car_px.sum(), (f, region.name, car.id)
+                checked[region.name] += 1
+    assert sum(checked.values()) >= 3, checked
 
 
 def test_region_boxes_read_the_stores_columns():
@@ -151,7 +201,7 @@ def test_region_boxes_read_the_stores_columns():
     boxes.update(edges)
     out = regions.region_boxes("FRONT", ("lead", "ahead"), frames, boxes, cals)
     assert not np.isnan(out["lead"][0]).any() and np.isnan(out["lead"][1]).all()
-    assert np.allclose(out["ahead"], regions.ahead_boxes(np.zeros(2), cal))
+    assert np.allclose(out["ahead"], regions.band_boxes(regions.AHEAD, np.zeros(2), cal))
     none = regions.region_boxes("SIDE_LEFT", ("lead",), frames, boxes, cals)
     assert np.isnan(none["lead"]).all()
     with pytest.raises(ValueError, match="unknown region"):
