@@ -16,15 +16,17 @@ from pathlib import Path
 
 from drivecast import __version__
 
-# The modules whose source decides the frames, objects, images, calibrations and camera_boxes
-# tables (the embedding stage writes the images of the cameras it embeds).
+# The modules whose source decides the frames, objects, images, calibrations, camera_boxes and
+# regions tables (the embedding stage writes the images of the cameras it embeds).
 FEATURE_MODULES = (
     "feature_store.camera",
     "feature_store.features",
     "feature_store.front_car",
     "feature_store.geometry",
     "feature_store.kinematics",
+    "feature_store.regions",
     "feature_store.schema",
+    "pipelines.crops",
     "pipelines.embed_stage",
     "pipelines.embedding.decode",
     "pipelines.ledger",

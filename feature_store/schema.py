@@ -461,6 +461,33 @@ CAMERA_BOXES = Table(
     ),
 )
 
+REGIONS = Table(
+    name="regions",
+    description=(
+        "regions of interest of camera images (lead car, lane ahead at the horizon) cut at full "
+        "resolution and resized to a fixed size, as JPEGs; feature_store/regions.py defines "
+        "them. A frame without a region's box (no front car in the camera) has no row for it"
+    ),
+    key=("segment", "timestamp_micros", "camera", "region"),
+    partition_by=("split", "camera"),
+    columns=(
+        SEGMENT,
+        TIMESTAMP,
+        FRAME_INDEX,
+        SPLIT,
+        CAMERA,
+        Column("region", STRING, "lead | ahead (feature_store/regions.py)"),
+        IMAGE_SHA256,
+        *(
+            Column(name, INT32, f"crop box {edge} edge, image {axis}, full-image pixels", "px")
+            for name, edge, axis in _BOX_EDGES
+        ),
+        Column("width", INT32, "crop width (the region's fixed size)", "px"),
+        Column("height", INT32, "crop height (the region's fixed size)", "px"),
+        Column("jpeg", pa.binary(), "the crop, resized to width x height, as a JPEG"),
+    ),
+)
+
 EMBEDDINGS = Table(
     name="embeddings",
     description="penultimate-layer CNN features of each camera image, one row per image per model",

@@ -13,6 +13,7 @@ from typing import Any, ClassVar, Literal
 from pydantic import Field, ValidationInfo, field_validator
 
 from drivecast.config import StrictConfig
+from feature_store.regions import REGIONS
 from pipelines.embedding import ids
 
 
@@ -34,6 +35,14 @@ class ETLConfig(StrictConfig):
         True,
         description="previews of every camera in `images`; when off, only the embedded "
         "cameras' images are read (with --cameras none, no image is touched)",
+    )
+    # Regions of interest cut from the FRONT images at full resolution (feature_store/regions.py,
+    # the ``regions`` table). Off by default: each image is then decoded at full size and
+    # its bytes held until the segment's boxes are known, a cost only the camera world needs.
+    regions: list[Literal["lead", "ahead", "next_left", "next_right"]] = Field(
+        default_factory=list,
+        description="regions cut from the FRONT images into `regions`: lead, ahead, next_left, "
+        "next_right (none: [])",
     )
     split: Literal["training", "validation", "testing"] | None = Field(
         None, description="split when the file name does not tell"
@@ -63,6 +72,18 @@ class ETLConfig(StrictConfig):
         "other vehicle track as the ego of a segment <scenario id>/<track id>)",
     )
 
+    @field_validator("regions", mode="before")
+    @classmethod
+    def _regions_list(cls, regions: object) -> object:
+        """``lead,ahead`` or ``none`` (the flag's form) as a list; each region once, in
+        ``feature_store.regions.REGIONS`` order, so that the same set hashes alike."""
+        if isinstance(regions, str):
+            regions = [] if regions == "none" else [r.strip() for r in regions.split(",")]
+        if isinstance(regions, list | tuple):
+            order = {name: i for i, name in enumerate(REGIONS)}
+            return sorted(set(regions), key=lambda r: (order.get(r, len(order)), str(r)))
+        return regions
+
     @field_validator("followers")
     @classmethod
     def _followers_need_scenarios(cls, followers: str, info: ValidationInfo) -> str:
@@ -87,7 +108,14 @@ class ETLConfig(StrictConfig):
 
     # The fields that decide the frames, objects and images tables (embeddings have model ids).
     # (The split is not here: the plan compares each segment's resolved split itself.)
-    _FEATURE_FIELDS: ClassVar[tuple[str, ...]] = ("tolerance_m", "preview_width", "previews")
+    # ``regions`` is one of them: a run with regions after one without cuts them (it redoes the
+    # segments; their embeddings come from the cache).
+    _FEATURE_FIELDS: ClassVar[tuple[str, ...]] = (
+        "tolerance_m",
+        "preview_width",
+        "previews",
+        "regions",
+    )
 
     def features_hash(self) -> str:
         """A short stable hash of what decides a segment's non-embedding tables, with the code."""

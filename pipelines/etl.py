@@ -77,6 +77,7 @@ def stage_config(cfg: ETLConfig) -> StageConfig:
         config_hash=cfg.features_hash(),
         code_version=feature_code_version(),
         config_json=json.dumps(cfg.output_dict(), sort_keys=True),
+        regions=tuple(cfg.regions),
     )
 
 

@@ -68,6 +68,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="previews only of the embedded cameras (with --cameras none: no image work)",
     )
     parser.add_argument(
+        "--regions", default=None, metavar="lead,ahead,...|none",
+        help="regions of interest cut from the FRONT images at full resolution into the "
+        "regions table: lead (the front car), ahead (the lane at the horizon, 60-160 m), "
+        "next_left, next_right (the next lanes, 10-40 m) (default: none)",
+    )  # fmt: skip
+    parser.add_argument(
         "--split", default=None, help="split when the file name does not say (default: unknown)"
     )
     parser.add_argument("--strict", action="store_true", default=None, help="dead letters fail")
@@ -115,6 +121,7 @@ def config_from_args(args: argparse.Namespace) -> ETLConfig:
         "tolerance_m": args.tolerance_m,
         "preview_width": args.preview_width,
         "previews": args.previews,
+        "regions": args.regions,
         "split": args.split,
         "strict": args.strict,
         "force": args.force,

@@ -78,6 +78,7 @@ SEGMENT_TABLES = (
     schema.CALIBRATIONS,
     schema.CAMERA_BOXES,
     schema.SIGNALS,
+    schema.REGIONS,
 )
 
 

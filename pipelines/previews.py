@@ -53,6 +53,22 @@ def decode_for_preview(jpeg: bytes, width: int, name: str = "<bytes>"):
     return decode_reduced(jpeg, max(width, DECODE_MIN_PX), DECODE_MIN_PX, name), dims
 
 
+def decode_full(jpeg: bytes, name: str = "<bytes>"):
+    """``(bgr, (width, height))``: ``jpeg`` decoded at its full size (no reduction), for the
+    regions cut from it (pipelines/crops.py). Raises ``ImageDecodeError`` naming ``name``."""
+    dims = jpeg_size(jpeg) if jpeg else None
+    if dims is None:
+        raise ImageDecodeError(name, "not a JPEG (no readable frame header)")
+    return decode_reduced(jpeg, dims[0], dims[1], name), dims
+
+
+def previews_at_full_size(dims: tuple[int, int], width: int) -> bool:
+    """Whether a preview ``width`` px wide of an image of ``dims`` is decoded at full size (the
+    module docstring's rule), so that ``decode_full``'s pixels give the very same preview: the
+    synthetic 480 px images, not the real 1920 px ones (those decode at 1/4)."""
+    return choose_reduction(*dims, max(width, DECODE_MIN_PX), DECODE_MIN_PX) == 1
+
+
 def shares_decode(dims: tuple[int, int], width: int, size: int) -> bool:
     """Whether the decode of a preview ``width`` px wide of an image of ``dims`` is the one
     ``decode_image(jpeg, size)`` makes (the same reduction), so that its pixels are the

@@ -28,7 +28,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from feature_store import schema
+from feature_store.regions import REGION_CAMERAS, region_boxes
 from feature_store.schema import CAMERAS
+from pipelines.crops import cut_image, regions_columns
 from pipelines.dead_letters import WHOLE_FILE, dead_letter
 from pipelines.embedding.decode import ImageDecodeError, image_sha256
 from pipelines.failures import describe, is_environmental
@@ -81,6 +83,9 @@ class _Read:
     # (record_index, CalibrationValues of the first record that carries any), or None
     calibrations: tuple[int, list] | None = None
     images: list[ImageRow] = field(default_factory=list)
+    # (record_index, camera, JPEG bytes) of the images regions are cut from, once the segment's
+    # boxes are known (_region_tables): a segment's FRONT JPEGs, some 6 MB synthetic, 60 real
+    held: list[tuple[int, str, bytes]] = field(default_factory=list)
     handed: list[tuple[int, str]] = field(default_factory=list)  # (record_index, camera)
     letters: list[dict] = field(default_factory=list)
     n_records: int = 0  # records read: good, bad and of other segments
@@ -173,26 +178,34 @@ def _read(work: SegmentWork, cfg: StageConfig) -> _Read:
 
 
 def _image(out: _Read, cfg: StageConfig, display: str, index: int, camera: str, jpeg) -> None:
-    """One camera image of record ``index``: handed to the embedding stage (an embedded
-    camera), previewed, or left (``--no-previews``); one that does not decode is a letter."""
+    """One camera image of record ``index``: held for its regions (``--regions``), handed to
+    the embedding stage (an embedded camera), previewed, or left (``--no-previews``); one that
+    does not decode is a letter. A held image is previewed with its regions, from one decode."""
+    held = bool(cfg.regions) and camera in REGION_CAMERAS
+    if held:
+        out.held.append((index, camera, bytes(jpeg)))
     if camera in cfg.embed_cameras:
         out.handed.append((index, camera))  # the embedding stage previews it
         return
-    if not cfg.previews:
+    if not cfg.previews or held:
         return
     jpeg = bytes(jpeg)
     try:
         preview = make_preview(jpeg, cfg.preview_width, f"{display} #{index} {camera}")
-    except ImageDecodeError as exc:
-        out.letters.append(dead_letter(display, index, "images", str(exc), None))
-        return
     except Exception as exc:  # noqa: BLE001 (an odd image costs only itself)
-        if is_environmental(exc):
-            raise
-        reason = f"{camera}: {describe(exc)}"
-        out.letters.append(dead_letter(display, index, "images", reason, None))
+        out.letters.append(_image_letter(display, index, camera, exc))
         return
     out.images.append(ImageRow(index, camera, image_sha256(jpeg), preview))
+
+
+def _image_letter(display: str, index: int, camera: str, exc: Exception) -> dict:
+    """The letter of an image that cannot be previewed or cut; raises ``exc`` when the
+    environment failed (the segment is retried, not lettered)."""
+    if isinstance(exc, ImageDecodeError):
+        return dead_letter(display, index, "images", str(exc), None)
+    if is_environmental(exc):
+        raise exc
+    return dead_letter(display, index, "images", f"{camera}: {describe(exc)}", None)
 
 
 def _read_v2(work: SegmentWork, cfg: StageConfig) -> _Read:
@@ -277,6 +290,7 @@ def _tables(
     ]
     if read.records is None:  # a motion scenario has no cameras: no camera tables
         out.extend(_camera_tables(cfg, records, read, split, letters, display))
+        out.extend(_region_tables(cfg, records, read, out, split, letters, display))
     else:  # and a perception segment has no signals
         out.append(TableFile(schema.SIGNALS, signal_rows(segment, records), {"split": split}))
     by_camera = _images_rows(segment, records, read.images)
@@ -315,6 +329,58 @@ def _camera_tables(
         TableFile(schema.CALIBRATIONS, tables.calibrations, {"split": split}),
         TableFile(schema.CAMERA_BOXES, tables.camera_boxes, {"split": split}),
     ]
+
+
+def _region_tables(
+    cfg: StageConfig,
+    records: SegmentRecords,
+    read: _Read,
+    tables: list[TableFile],
+    split: str,
+    letters: list[dict],
+    display: str,
+) -> list[TableFile]:
+    """The ``regions`` files of the held images (one per camera), cut with the boxes of the
+    segment's ``tables`` (feature_store/regions.py); a held image of a camera that is not
+    embedded gets its preview from the same decode (into ``read.images``). The images of
+    frames that did not enter the store are left out, as their previews are."""
+    if not read.held:
+        return []
+    rows = {t.table.name: t.rows for t in tables}
+    frame_of_record = {int(r): i for i, r in enumerate(records.record_index)}
+    ts = records.inputs.timestamp_micros
+    cut_by_camera: dict[str, list[tuple[int, str, list]]] = {}
+    boxes: dict[str, dict] = {}
+    for index, camera, jpeg in read.held:
+        f = frame_of_record.get(index)
+        if f is None:
+            continue
+        if camera not in boxes:
+            boxes[camera] = region_boxes(
+                camera, cfg.regions, rows["frames"], rows["camera_boxes"], rows["calibrations"]
+            )
+        preview_width = (
+            cfg.preview_width if cfg.previews and camera not in cfg.embed_cameras else None
+        )
+        mine = {region: b[f] for region, b in boxes[camera].items()}
+        try:
+            cut = cut_image(jpeg, mine, preview_width, f"{display} #{index} {camera}")
+        except Exception as exc:  # noqa: BLE001 (an odd image costs only itself)
+            letters.append(_image_letter(display, index, camera, exc))
+            continue
+        sha = image_sha256(jpeg)
+        if cut.preview is not None:
+            read.images.append(ImageRow(index, camera, sha, cut.preview))
+        cut_by_camera.setdefault(camera, []).append((f, sha, cut.crops))
+    out = []
+    for camera, cuts in sorted(cut_by_camera.items()):
+        cuts.sort(key=lambda c: c[0])
+        fi = np.array([c[0] for c in cuts], dtype=np.int32)
+        cols = regions_columns(
+            records.segment, fi, ts[fi], [c[1] for c in cuts], [c[2] for c in cuts]
+        )
+        out.append(TableFile(schema.REGIONS, cols, {"split": split, "camera": camera}))
+    return out
 
 
 def embed_units(work: SegmentWork, outcome: SegmentOutcome, cfg: StageConfig) -> list[EmbedUnit]:

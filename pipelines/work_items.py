@@ -48,6 +48,8 @@ class StageConfig:
     config_hash: str
     code_version: str
     config_json: str
+    # feature_store.regions' names cut from its REGION_CAMERAS' images (pipelines/crops.py)
+    regions: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
