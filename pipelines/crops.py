@@ -6,8 +6,11 @@ preview as well, that preview from the same pixels where the preview's decode is
 one (pipelines/previews.py: the synthetic 480 px images). Real 1920 px images are previewed
 from a 1/4 decode, so there a preview costs a second, reduced decode of its own.
 
-A crop is resized with INTER_AREA when it shrinks and INTER_LINEAR when it grows (a far car's
-box is smaller than 64 px) and encoded as previews are (``PREVIEW_QUALITY``).
+A crop is resized with INTER_AREA where it shrinks by ``AREA_FROM_SHRINK`` or more (a real
+image's ahead band, 4x: averaging keeps a far lamp's light, which skipping pixels would lose)
+and with INTER_LINEAR otherwise (a far car's box grows to 64 px; the 480 px images' bands shrink
+by 1-2x, where INTER_LINEAR still reads every pixel and costs a fifth of INTER_AREA's
+non-integer path), and encoded as previews are (``PREVIEW_QUALITY``).
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ from pipelines.previews import (
     preview_from_pixels,
     previews_at_full_size,
 )
+
+AREA_FROM_SHRINK = 2.0
 
 
 class Crop(NamedTuple):
@@ -53,8 +58,9 @@ def crop_jpeg(bgr: np.ndarray, box: Sequence[int], size: tuple[int, int], name: 
     patch = bgr[y0:y1, x0:x1]
     if patch.size == 0:
         raise ImageDecodeError(name, f"crop box {tuple(box)} is outside the image")
-    grow = patch.shape[1] < size[0] or patch.shape[0] < size[1]
-    patch = cv2.resize(patch, size, interpolation=cv2.INTER_LINEAR if grow else cv2.INTER_AREA)
+    shrink = min(patch.shape[1] / size[0], patch.shape[0] / size[1])
+    mode = cv2.INTER_AREA if shrink >= AREA_FROM_SHRINK else cv2.INTER_LINEAR
+    patch = cv2.resize(patch, size, interpolation=mode)
     ok, buf = cv2.imencode(".jpg", patch, [cv2.IMWRITE_JPEG_QUALITY, PREVIEW_QUALITY])
     if not ok:
         raise ImageDecodeError(name, "crop could not be encoded")

@@ -15,11 +15,15 @@ import numpy as np
 import pytest
 
 from feature_store import regions as geometry
+from feature_store.camera import box_corners
 from feature_store.catalog import connect, query
 from pipelines import etl
 from pipelines.config import ETLConfig
 from pipelines.embedding.decode import decode_reduced, image_sha256
-from pipelines.synthetic.writer import read_truth, write_world
+from pipelines.synthetic.cameras import camera_spec
+from pipelines.synthetic.render import project_to_image
+from pipelines.synthetic.world import simulate_segment
+from pipelines.synthetic.writer import read_truth, segment_seed, write_world
 from pipelines.waymo.reader import read_frames
 from pipelines.waymo.records import camera_images
 from pipelines.waymo.sources import list_sources
@@ -200,3 +204,63 @@ def test_the_regions_flag_reaches_the_config_and_a_wrong_one_is_one_line(tmp_pat
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "regions" in err[0], err
+
+
+def simulated(world: dict, tar_index: int, index: int):
+    """A segment of a written world simulated again (the writer's seeding): its truth."""
+    sim_seed, _ = segment_seed(world["seed"], "training", tar_index, index).spawn(2)
+    return simulate_segment(sim_seed, world["frames"])
+
+
+@pytest.mark.slow
+def test_the_stored_crops_hold_the_truths_lead_car_and_lights(regions_store):
+    """With the store's own inputs (noisy labels, the path curvature estimated from poses):
+    the renderer's projection of the lead car's box lies in its lead crop wherever the
+    corrected detector found the truth's lead, and each signal head 60-160 m out near the path
+    lies in the ahead band."""
+    store, _ = regions_store
+    spec = camera_spec("FRONT", CAMERA_WORLD["image_width"])
+    boxes = {
+        (seg, f, region): (x0, y0, x1, y1)
+        for seg, f, region, x0, y0, x1, y1 in rows(
+            store, "SELECT segment, frame_index, region, x0, y0, x1, y1 FROM regions"
+        )
+    }
+    covered, heads = [], 0
+    for tar_index in range(CAMERA_WORLD["tars"]):
+        for index in range(CAMERA_WORLD["segments_per_tar"]):
+            seg = simulated(CAMERA_WORLD, tar_index, index)
+            name = seg.context_name
+            front = rows(store, f"SELECT front_id, path_curvature_per_m FROM frames WHERE "
+                                f"segment = '{name}' ORDER BY frame_index")  # fmt: skip
+            assert len(front) == len(seg.frames)
+            for f, frame in enumerate(seg.frames):
+                lead = seg.truth.lead_id[f]
+                if lead and front[f][0] == lead:
+                    car = next(a for a in frame.actors if a.id == lead)
+                    corners = box_corners(car.center[None],
+                                          [[car.length_m, car.width_m, car.height_m]],
+                                          np.array([car.heading_rad]))[0]  # fmt: skip
+                    uv, _ = project_to_image(spec, frame.ego_pose, corners)
+                    lo = np.clip(uv.min(axis=0), 0, [spec.width, spec.height])
+                    hi = np.clip(uv.max(axis=0), 0, [spec.width, spec.height])
+                    x0, y0, x1, y1 = boxes[(name, f, "lead")]
+                    inter = np.clip(np.minimum(hi, [x1, y1]) - np.maximum(lo, [x0, y0]), 0, None)
+                    covered.append(inter.prod() / (hi - lo).prod())
+                inv = np.linalg.inv(frame.ego_pose)
+                band = geometry.AHEAD.band
+                for light in frame.lights:
+                    x, y, _ = (inv @ np.r_[light.position, 1.0])[:3]
+                    off = abs(y - 0.5 * front[f][1] * x * x)
+                    if not (band.s_m[0] <= x <= band.s_m[1] and off <= band.d_m[1] - 1.0):
+                        continue
+                    uv, _ = project_to_image(spec, frame.ego_pose, light.position[None])
+                    u, v = uv[0]
+                    x0, y0, x1, y1 = boxes[(name, f, "ahead")]
+                    assert x0 <= u <= x1 and y0 <= v <= y1, (name, f, x)
+                    heads += 1
+    # The labels' noise (their centres off by up to a few pixels here) can put a sliver of
+    # the car beyond the 15 % padding: nearly every box is wholly in, none is mostly out.
+    covered = np.array(covered)
+    assert len(covered) >= 40 and heads >= 20, (len(covered), heads)
+    assert covered.min() >= 0.9 and np.mean(covered == 1.0) >= 0.9, covered
