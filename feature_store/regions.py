@@ -19,9 +19,9 @@ The rules:
   the image as the lead's. The path is the arc of the frame's ``path_curvature_per_m`` from
   the vehicle frame's origin (on the ground under the rear axle) along its +x; the projection
   is feature_store/camera.py's (the calibration's distortion included), points behind the
-  camera's near plane left out. No projected point in the image: no box. A band follows the
-  car's path *now*: where the road's curvature changes within its range, the lane can leave
-  it by more than its lateral margin.
+  camera's near plane left out. No projected point in the image, or no curvature (NaN):
+  no box. A band follows the car's path *now*: where the road's curvature changes within its
+  range, the lane can leave it by more than its lateral margin.
 
   - **ahead** (traffic lights, far queues; 4:1): 60-160 m out, 6 m to either side (the car's
     lane and most of each next one), up to 7.5 m (a signal head 5.5 m up, its housing).

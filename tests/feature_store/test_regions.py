@@ -206,3 +206,9 @@ def test_region_boxes_read_the_stores_columns():
     assert np.isnan(none["lead"]).all()
     with pytest.raises(ValueError, match="unknown region"):
         regions.region_boxes("FRONT", ("lanes",), frames, boxes, cals)
+
+
+def test_a_frame_without_a_curvature_has_no_band():
+    cal, _ = front_calibration()
+    out = regions.band_boxes(regions.NEXT_LEFT, np.array([np.nan, 0.0]), cal)
+    assert np.isnan(out[0]).all() and not np.isnan(out[1]).any()

@@ -264,3 +264,38 @@ def test_the_stored_crops_hold_the_truths_lead_car_and_lights(regions_store):
     covered = np.array(covered)
     assert len(covered) >= 40 and heads >= 20, (len(covered), heads)
     assert covered.min() >= 0.9 and np.mean(covered == 1.0) >= 0.9, covered
+
+
+@pytest.mark.slow
+def test_an_embedded_front_gets_the_same_regions_and_previews(
+    regions_store, camera_world, tmp_path
+):
+    """FRONT embedded: the embedding stage makes its previews, the segment stage still cuts
+    its regions (a second decode of the image, the embedding's reduced one aside)."""
+    reference, _ = regions_store
+    store = tmp_path / "store"
+    embed = dict(cameras="FRONT", embedding_model="resnet18", weights="random", batch_size=8)
+    cfg = ETLConfig(input=[str(camera_world / "*.tar")], store=str(store), regions=REGIONS,
+                    **embed)  # fmt: skip
+    assert etl.run(cfg).complete
+    assert rows(store, REGION_ROWS) == rows(reference, REGION_ROWS)
+    assert rows(store, IMAGE_ROWS) == rows(reference, IMAGE_ROWS)
+    assert rows(store, "SELECT count(*) FROM embeddings") == [(4 * CAMERA_WORLD["frames"],)]
+
+
+def test_an_image_that_does_not_decode_costs_only_its_own_regions(camera_world, inputs, tmp_path):
+    (name, data), *_ = inputs.members(camera_world / "training_0000.tar")
+    frames = inputs.frames(data)
+    jpeg = frames[3].images[0].image
+    frames[3].images[0].image = jpeg[: len(jpeg) // 2]  # truncated: no end-of-image marker
+    source = inputs.segment_file(tmp_path / "in", frames[0].context.name, frames)
+    store = tmp_path / "store"
+    summary = etl.run(ETLConfig(input=[str(source)], store=str(store), cameras="none",
+                                regions=REGIONS))  # fmt: skip
+    assert summary.complete
+    letters = rows(store, "SELECT record_index, stage FROM dead_letters")
+    assert letters == [(3, "images")]
+    assert rows(store, "SELECT status FROM ledger") == [("partial",)]
+    kept = rows(store, "SELECT DISTINCT frame_index FROM regions WHERE region = 'ahead' ORDER BY 1")
+    assert [f for (f,) in kept] == [f for f in range(len(frames)) if f != 3]
+    assert rows(store, "SELECT count(*) FROM images WHERE frame_index = 3") == [(0,)]
