@@ -106,16 +106,13 @@ class ETLConfig(StrictConfig):
         """The fields that decide the contents of the store."""
         return {k: v for k, v in self.model_dump().items() if k not in self._RUN_ONLY}
 
-    # The fields that decide the frames, objects and images tables (embeddings have model ids).
-    # (The split is not here: the plan compares each segment's resolved split itself.)
-    # ``regions`` is one of them: a run with regions after one without cuts them (it redoes the
-    # segments; their embeddings come from the cache).
+    # The fields that decide the frames, objects, images and regions tables (embeddings have
+    # model ids). (The split is not here: the plan compares each segment's resolved split
+    # itself.) So a run with --regions after one without redoes the segments and cuts them
+    # (their embeddings come from the cache), and one with --regions none removes them.
     _FEATURE_FIELDS: ClassVar[tuple[str, ...]] = (
-        "tolerance_m",
-        "preview_width",
-        "previews",
-        "regions",
-    )
+        "tolerance_m", "preview_width", "previews", "regions"
+    )  # fmt: skip
 
     def features_hash(self) -> str:
         """A short stable hash of what decides a segment's non-embedding tables, with the code."""

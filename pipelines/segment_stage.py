@@ -84,7 +84,7 @@ class _Read:
     calibrations: tuple[int, list] | None = None
     images: list[ImageRow] = field(default_factory=list)
     # (record_index, camera, JPEG bytes) of the images regions are cut from, once the segment's
-    # boxes are known (_region_tables): a segment's FRONT JPEGs, some 6 MB synthetic, 60 real
+    # boxes are known (_region_tables): a segment's FRONT JPEGs, ~2 MB at 480 px, ~60 MB real
     held: list[tuple[int, str, bytes]] = field(default_factory=list)
     handed: list[tuple[int, str]] = field(default_factory=list)  # (record_index, camera)
     letters: list[dict] = field(default_factory=list)
