@@ -93,6 +93,7 @@ SEGMENT_TABLES = (
     schema.CALIBRATIONS,
     schema.CAMERA_BOXES,
     schema.SIGNALS,
+    schema.REGIONS,
 )
 
 
