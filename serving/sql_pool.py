@@ -7,7 +7,10 @@ process it ran 30 s past a 10 s limit and took 4.8 GB. Here each query runs in o
 ``workers`` processes (serving/sql_worker.py: its address space bounded, a low CPU priority):
 
 - **time**: the process is ended once a query has run ``timeout_s`` (plus a quarter second
-  for DuckDB to say so itself), and the answer says so; a new process starts for the next one;
+  for DuckDB to say so itself), counted from when its connection is open (the process says
+  so: opening the store's views is not the query's time, and a process at its low priority
+  on a busy machine took longer than a 0.5 s limit for that alone), and the answer says so;
+  a new process starts for the next one;
 - **memory**: the process cannot grow by more than ``memory_bytes``: the query fails with a
   message naming the limit, and the server's own memory is untouched;
 - **bytes**: a process sends at most ``max_rows`` rows, and of them the first that fit in
@@ -103,10 +106,29 @@ class Worker:
 
     async def ask(self, request: dict[str, Any]) -> tuple[dict[str, Any], bytes] | None:
         """Send ``request``; its answer, or None when the process ended first."""
-        assert self.proc.stdin is not None and self.proc.stdout is not None
+        assert self.proc.stdin is not None
         try:
             self.proc.stdin.write(frame(request))
             await self.proc.stdin.drain()
+        except ConnectionError:
+            return None
+        return await self.answer()
+
+    async def query(
+        self, request: dict[str, Any], timeout_s: float
+    ) -> tuple[dict[str, Any], bytes] | None:
+        """Send a query; its answer within ``timeout_s`` of its start (the worker's "started"
+        frame, once its connection is open: serving/sql_worker.py), or None when the process
+        ended first. TimeoutError past either bound."""
+        started = await asyncio.wait_for(self.ask(request), START_TIMEOUT_S)
+        if started is None:
+            return None
+        return await asyncio.wait_for(self.answer(), timeout_s)
+
+    async def answer(self) -> tuple[dict[str, Any], bytes] | None:
+        """The next frame the process writes, or None when it ended first."""
+        assert self.proc.stdout is not None
+        try:
             head = await self.proc.stdout.readexactly(FRAME.size)
             n_header, n_payload = FRAME.unpack(head)
             header = json.loads(await self.proc.stdout.readexactly(n_header))
@@ -168,7 +190,7 @@ class QueryPool:
                    "timeout_s": self.timeout_s}  # fmt: skip
         t0 = time.monotonic()
         try:
-            answer = await asyncio.wait_for(worker.ask(request), self.timeout_s + GRACE_S)
+            answer = await worker.query(request, self.timeout_s + GRACE_S)
         except TimeoutError:
             answer = "timeout"
         except BaseException:  # the request was cancelled (its client went): end the query

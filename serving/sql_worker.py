@@ -4,8 +4,10 @@ serving/sql_pool.py; requests on stdin, answers on stdout.
 Each message is a frame: ``>II`` (header length, payload length), a JSON header, the payload.
 The first request sets the process up, ``{"store", "memory_bytes"}``, and is answered
 ``{"ready": true}``; then each request ``{"sql", "max_rows", "max_bytes", "timeout_s"}`` is
-answered ``{"ok": true, "truncated": null | "rows" | "bytes"}`` with the rows as an Arrow IPC
-stream, or ``{"ok": false, "error": "<one line>"}``.
+answered twice: ``{"started": true}`` once its connection is open and the query runs (the
+time limit counts from there: opening the store's views is not the query's time), then
+``{"ok": true, "truncated": null | "rows" | "bytes"}`` with the rows as an Arrow IPC stream,
+or ``{"ok": false, "error": "<one line>"}``.
 
 Each query runs on a fresh sandboxed connection (``feature_store.catalog.connect_sandboxed``:
 the store's files only, queries only, no setting or path shown), one DuckDB thread. The
@@ -95,7 +97,9 @@ class Runner:
         self.store, self.memory_bytes = store, memory_bytes
         self.duckdb_memory = f"{memory_bytes * 3 // 4 // (1 << 20)}MiB"
 
-    def run(self, req: dict[str, Any]) -> tuple[dict[str, Any], bytes]:
+    def run(self, req: dict[str, Any], started=None) -> tuple[dict[str, Any], bytes]:
+        """The answer to one request; ``started()`` is called once its connection is open,
+        before the query runs (the main loop's "started" frame)."""
         import duckdb
         import pyarrow as pa
 
@@ -107,6 +111,8 @@ class Runner:
         try:
             con = catalog.connect_sandboxed(self.store, timeout_s=timeout_s,
                                             memory_limit=self.duckdb_memory, threads=1)  # fmt: skip
+            if started is not None:
+                started()
             try:
                 table = catalog.execute_sandboxed(con, sql, max_rows + 1, max_bytes)
             finally:
@@ -168,10 +174,25 @@ def main() -> int:
     out.write(frame({"ready": True, "pid": os.getpid()}))
     out.flush()
     while (request := read_frame(stdin)) is not None:
-        header, payload = runner.run(request[0])
+        started = _Started(out)
+        header, payload = runner.run(request[0], started)
+        started()  # a request that failed before its connection opened: still two frames
         out.write(frame(header, payload))
         out.flush()
     return 0
+
+
+class _Started:
+    """Writes one request's "started" frame, once however often it is called."""
+
+    def __init__(self, out: BinaryIO) -> None:
+        self.out, self.sent = out, False
+
+    def __call__(self) -> None:
+        if not self.sent:
+            self.out.write(frame({"started": True}))
+            self.out.flush()
+            self.sent = True
 
 
 if __name__ == "__main__":

@@ -265,8 +265,9 @@ def test_sql_query_is_stopped_after_the_timeout(pages_world):
         r = httpx.get(url + "/sql", params={"q": "SELECT count(*) FROM range(10000000000000)",
                                             "format": "json"}, timeout=60)  # fmt: skip
         ok = httpx.get(url + "/sql", params={"q": "SELECT 1 AS one", "format": "json"})
-    assert r.status_code == 400
+    assert r.status_code == 400, r.text
     assert r.json()["detail"] == "the query was stopped after 0.5 s, the time limit of a query here"
+    assert ok.status_code == 200, ok.text
     assert ok.json()["rows"] == [{"one": 1}]
 
 

@@ -57,8 +57,10 @@ def test_a_long_scalar_is_stopped_at_the_time_limit(fast_limit):
     r = _sql(fast_limit, LONG_SCALAR)
     took = time.monotonic() - t0
     assert r.status_code == 400, r.text
-    assert "stopped after 0.5 s" in r.json()["detail"]
-    assert took < 2.5, f"answered after {took:.1f} s"
+    assert "stopped after 0.5 s" in r.json()["detail"]  # stopped: finished, it gives n
+    # Only a hang guard: the limit counts from the query's start, and a query process (at a
+    # low priority) on a busy machine takes seconds before that; tests check behaviour.
+    assert took < 30, f"answered after {took:.1f} s"
     assert _sql(fast_limit, "SELECT 1 AS one").json()["rows"] == [{"one": 1}]
 
 
