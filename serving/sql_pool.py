@@ -9,7 +9,8 @@ process it ran 30 s past a 10 s limit and took 4.8 GB. Here each query runs in o
 - **time**: the process is ended once a query has run ``timeout_s`` (plus a quarter second
   for DuckDB to say so itself), counted from when its connection is open (the process says
   so: opening the store's views is not the query's time, and a process at its low priority
-  on a busy machine took longer than a 0.5 s limit for that alone), and the answer says so;
+  on a busy machine took longer than a 0.5 s limit for that alone; the opening is bounded
+  apart, by ``START_TIMEOUT_S``), and the answer says so;
   a new process starts for the next one;
 - **memory**: the process cannot grow by more than ``memory_bytes``: the query fails with a
   message naming the limit, and the server's own memory is untouched;
