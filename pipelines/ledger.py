@@ -57,7 +57,7 @@ import contextlib
 import dataclasses
 import logging
 import posixpath
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -267,29 +267,16 @@ def _write(
 ) -> SegmentOutcome:
     """Steps 1 to 4 of the module docstring; raises what failed (staged files discarded)."""
     meta = file_metadata(cfg)
-    staged: list[fstore.Staged] = []
-    try:
+
+    def stage() -> Iterator[fstore.Staged]:
         for t in tables:
-            staged.append(
-                fstore.stage_table(cfg.store, t.table, outcome.segment, t.rows, t.partitions, meta)
+            yield fstore.stage_table(
+                cfg.store, t.table, outcome.segment, t.rows, t.partitions, meta
             )
-        letters_file = stage_letters(cfg.store, outcome.segment, letters)
-        if letters_file is not None:
-            staged.append(letters_file)
-        progress.renamed = True
-        written = set(fstore.commit(staged))
-        staged = []
-    except Exception:
-        fstore.discard(staged)
-        raise
-    for table in SEGMENT_TABLES:
-        for path in fstore.segment_files(cfg.store, table, outcome.segment):
-            if path not in written:
-                fsio.remove(path)
+
+    written = _swap_files(cfg, outcome.segment, stage, letters, progress)
     for camera in schema.CAMERAS:
         clear_letters(cfg.store, images_letters_name(outcome.segment, camera))
-    if letters_file is not None:
-        written.discard(letters_file.path)
     written.update(embedded_images_files(cfg, outcome))
     outcome.files = sorted(fsio.relpath(p, cfg.store) for p in written)
     outcome.finished_at = fsio.utc_now()
@@ -394,20 +381,22 @@ def _conform_part(part: SegmentPart) -> None:
         part.tables = []
 
 
-def _write_shard(
+def _swap_files(
     cfg: StageConfig,
-    unit: str,
-    parts: list[SegmentPart],
-    files: list[fstore.StagedFile],
+    name: str,
+    stage: Callable[[], Iterable[fstore.Staged]],
+    letters: list[dict],
     progress: _Progress,
-) -> list[SegmentOutcome]:
-    """Steps 2 to 4 of a shard's commit (module docstring); raises what failed."""
+) -> set[str]:
+    """Commit the table files ``stage()`` stages and the letters file of ``name`` (a segment or
+    a shard) together, then remove ``name``'s table files that commit did not write (a
+    partition it no longer has); the paths of the table files written. Raises what failed,
+    the staged files discarded; ``progress.renamed`` says whether the commit began."""
     staged: list[fstore.Staged] = []
     try:
-        for f in files:
-            staged.append(f.finish())
-        letters = [d for part in parts for d in part.letters]
-        letters_file = stage_letters(cfg.store, unit, letters)
+        for one in stage():  # one by one: a failure discards those staged before it
+            staged.append(one)
+        letters_file = stage_letters(cfg.store, name, letters)
         if letters_file is not None:
             staged.append(letters_file)
         progress.renamed = True
@@ -417,13 +406,26 @@ def _write_shard(
         fstore.discard(staged)
         raise
     for table in SEGMENT_TABLES:
-        for path in fstore.segment_files(cfg.store, table, unit):
+        for path in fstore.segment_files(cfg.store, table, name):
             if path not in written:
                 fsio.remove(path)
-    for part in parts:
-        _leave_other_units(cfg.store, unit, part, written)
     if letters_file is not None:
         written.discard(letters_file.path)
+    return written
+
+
+def _write_shard(
+    cfg: StageConfig,
+    unit: str,
+    parts: list[SegmentPart],
+    files: list[fstore.StagedFile],
+    progress: _Progress,
+) -> list[SegmentOutcome]:
+    """Steps 2 to 4 of a shard's commit (module docstring); raises what failed."""
+    letters = [d for part in parts for d in part.letters]
+    written = _swap_files(cfg, unit, lambda: (f.finish() for f in files), letters, progress)
+    for part in parts:
+        _leave_other_units(cfg.store, unit, part, written)
     rows = []
     for part in parts:
         o = part.outcome
