@@ -239,13 +239,14 @@ def test_retraining_runs_rows_there_read_back_and_answer_sql(server, capsys):
     ]  # fmt: skip
 
 
-def test_womd_shards_on_s3_are_one_file_per_table_and_resume(s3, tmp_path):
-    """A motion shard on S3 is one object per table and one ledger object of a row per
-    segment, uploaded together (no rename there); a shard whose ledger object is missing (the
-    run killed before its last upload) is done again, alone, to the uninterrupted store."""
+def test_womd_shards_there_are_one_file_per_table_and_resume(server, tmp_path):
+    """A motion shard on object storage is one object per table and one ledger object of a
+    row per segment, uploaded together (no rename there); a shard whose ledger object is
+    missing (the run killed before its last upload) is done again, alone, to the uninterrupted
+    store."""
     write_world(tmp_path / "womd", splits=("training",), layout="womd", **{**WORLD, "tars": 2})
     shards = sorted(str(p) for p in (tmp_path / "womd").glob("training.tfrecord-*"))
-    local, remote = str(tmp_path / "local"), s3.bucket() + "/womd"
+    local, remote = str(tmp_path / "local"), server.bucket() + "/womd"
 
     def run(store):
         cfg = ETLConfig(input=shards, store=store, cameras="none", previews=False,
