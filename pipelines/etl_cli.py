@@ -34,7 +34,10 @@ def _default(key: str) -> str:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--input", nargs="+", required=True, help="tars, tfrecords, dirs, globs")
+    # extend: ``--input a --input b`` keeps both, as ``--input a b`` does (with nargs alone the
+    # second flag silently replaced the first, and half of the input was never read)
+    parser.add_argument("--input", nargs="+", action="extend", required=True,
+                        help="tars, tfrecords, dirs, globs (repeatable)")  # fmt: skip
     parser.add_argument("--store", default=None, help=f"feature store folder {_default('store')}")
     parser.add_argument("--config", default=None, help="YAML file of ETL settings (flags win)")
     parser.add_argument("--cameras", choices=["FRONT", "all", "none"], default=None,

@@ -410,6 +410,8 @@ def test_cli_flags_reach_the_config():
     cfg = config_from_args(args)
     assert (cfg.previews, cfg.cameras, cfg.preview_width) == (False, "none", 96)
     assert config_from_args(build_parser("etl").parse_args(["etl", "--input", "x"])).previews
+    both = build_parser("etl").parse_args(["etl", "--input", "a", "b", "--input", "c"])
+    assert config_from_args(both).input == ["a", "b", "c"]  # a repeated flag adds, never replaces
 
 
 @pytest.mark.slow
