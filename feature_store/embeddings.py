@@ -13,6 +13,12 @@ stage, the trainer, the server) all go through this module:
   embedded again.
 - **Merging** new vectors into a (segment, camera) file rewrites it atomically (store.py's
   writer): the old rows and the new, one per timestamp, the new winning.
+- **A region's crop** (the ``regions`` table) is an image like any other: its vector is stored
+  under the same model id, in the camera partition ``<CAM>.<region>`` (``region_camera``,
+  e.g. ``camera=FRONT.lead``), with the crop's own ``image_sha256`` (of its JPEG bytes; the
+  ``regions`` row's ``image_sha256`` is its source image's). So a crop has its vector by the
+  rule above, a crop seen before is reused by content, and the table's key and schema stay as
+  they are: readers of a camera's vectors name the camera, so they never meet a region's.
 
 Nothing here embeds anything or imports torch: callers bring vectors.
 """
@@ -31,6 +37,13 @@ from feature_store import fsio, schema
 from feature_store import store as fstore
 
 _ROW_COLUMNS = ("timestamp_micros", "image_sha256", "embedding")
+# Camera names and region names hold underscores (FRONT_LEFT, next_left), never a dot.
+REGION_SEP = "."
+
+
+def region_camera(camera: str, region: str) -> str:
+    """The ``embeddings`` camera partition of ``camera``'s ``region`` crops, ``FRONT.lead``."""
+    return f"{camera}{REGION_SEP}{region}"
 
 
 def model_dir(store: str, model_id: str) -> str:
@@ -120,6 +133,60 @@ def counts(
             [model_id, *params],
         ).fetchall()[0]
     return int(got), int(total)
+
+
+def region_crops(
+    store: str,
+    model_id: str,
+    segments: Sequence[str] | None = None,
+    regions: Sequence[str] | None = None,
+    jpegs: bool = False,
+) -> pa.Table:
+    """Every ``regions`` row of ``segments`` and ``regions`` (None: all) as an image to embed:
+    ``segment, timestamp_micros, frame_index, camera`` (``region_camera``), ``image_sha256``
+    (of the crop's JPEG), ``embedded`` (whether it has its vector under ``model_id``, module
+    docstring) and, with ``jpegs``, ``jpeg``; ordered by segment, camera, time."""
+    from feature_store import catalog
+
+    sql, params = "", []
+    if segments is not None:
+        sql += " AND list_contains(?, segment)"
+        params.append(list(segments))
+    if regions is not None:
+        sql += " AND list_contains(?, region)"
+        params.append(list(regions))
+    with catalog.connect(store) as con:
+        return con.sql(
+            f"""WITH r AS (
+                  SELECT segment, timestamp_micros, frame_index, camera || ? || region AS camera,
+                         sha256(jpeg) AS image_sha256, jpeg
+                  FROM regions WHERE true {sql})
+                SELECT r.segment, r.timestamp_micros, r.frame_index, r.camera, r.image_sha256,
+                       e.segment IS NOT NULL AS embedded{", r.jpeg" if jpegs else ""}
+                FROM r LEFT JOIN (SELECT segment, timestamp_micros, camera, image_sha256
+                                  FROM embeddings WHERE model_id = ?) e
+                  USING (segment, timestamp_micros, camera, image_sha256)
+                ORDER BY r.segment, r.camera, r.timestamp_micros""",
+            params=[REGION_SEP, *params, model_id],
+        ).to_arrow_table()
+
+
+def missing_region_units(
+    store: str,
+    model_id: str,
+    segments: Sequence[str] | None = None,
+    regions: Sequence[str] | None = None,
+) -> list[tuple[str, str, int]]:
+    """``(segment, region camera, crops lacking their vector)`` of every pair with at least
+    one such crop, sorted."""
+    t = region_crops(store, model_id, segments, regions)
+    lacking = pc.invert(t.column("embedded"))
+    t = t.filter(lacking)
+    pairs = zip(t.column("segment").to_pylist(), t.column("camera").to_pylist(), strict=True)
+    n: dict[tuple[str, str], int] = {}
+    for pair in pairs:
+        n[pair] = n.get(pair, 0) + 1
+    return [(seg, cam, k) for (seg, cam), k in sorted(n.items())]
 
 
 def model_ids(store: str) -> list[str]:

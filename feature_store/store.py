@@ -3,7 +3,7 @@
 Layout under a store root ``DIR`` (hive-style partition folders, so DuckDB prunes them)::
 
     DIR/<table>/<partition_col>=<value>/.../<unit>.parquet   (objects/split=training/S.parquet)
-    DIR/embeddings/model_id=<id>/camera=<CAM>/<segment>.parquet
+    DIR/embeddings/model_id=<id>/camera=<CAM>/<segment>.parquet   (<CAM>.<region>: a crop's)
     DIR/ledger/<unit>.parquet             one row per segment of the unit, overwritten by its run
     DIR/dead_letters/<name>.parquet       one file per unit, embedding unit or source file
 

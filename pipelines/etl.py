@@ -41,6 +41,7 @@ from pipelines.plan import (  # noqa: F401 (re-exported)
     CAMERA_CHOICES,
     Plan,
     missing_embedding_units,
+    missing_region_units,
     plan,
 )
 from pipelines.waymo.sources import InputProblem, scan_inputs
@@ -192,6 +193,8 @@ class RunSummary:
     ``processed``: the ledger rows of this run's segments that are now done. ``pending``: work
     the environment failed (no matching ledger row): the next run does it. ``embed_missing``:
     units still lacking vectors. ``embedded``: embedding rows added under the model id.
+    ``regions_missing``: ``(segment, region camera)`` units still lacking vectors;
+    ``regions_embedded``: region crops embedded (``--regions``; pipelines/region_embed.py).
     ``read_only``: the store could not be written (only planned). ``input_problems``: files
     that could not be listed (dead letters, or environmental and retried).
     """
@@ -202,6 +205,8 @@ class RunSummary:
     pending: list[SegmentWork] = field(default_factory=list)
     embed_missing: list[EmbedUnit] = field(default_factory=list)
     embedded: int = 0
+    regions_missing: list[tuple[str, str]] = field(default_factory=list)
+    regions_embedded: int = 0
     read_only: str = ""
     input_problems: list[InputProblem] = field(default_factory=list)
 
@@ -212,7 +217,10 @@ class RunSummary:
     @property
     def complete(self) -> bool:
         """Whether the store holds everything this run should have written."""
-        return not (self.pending or self.embed_missing or self.environmental_problems)
+        return not (
+            self.pending or self.embed_missing or self.regions_missing
+            or self.environmental_problems
+        )  # fmt: skip
 
     @property
     def frames(self) -> int:
@@ -340,7 +348,7 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
         if work.nothing_to_do:
             summary.seconds = time.perf_counter() - start
             return summary
-        if cameras and (work.work or work.to_embed) and not weights_checked:
+        if cameras and not weights_checked:
             check_weights(cfg)
         log.info(
             "%d segment files: %d to process, %d done before, %d embedding units of earlier "
@@ -353,10 +361,31 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
         before = _embedding_rows(cfg.store, work.model_id)
         started = datetime.now(UTC).replace(microsecond=0).isoformat()
         rows_before = fstore.read_ledger(cfg.store)
-        _run_pipeline(cfg, work, test_pipeline)
+        if work.work or work.to_embed:
+            _run_pipeline(cfg, work, test_pipeline)
         _after(cfg, work, summary, before, started, rows_before)
+        if work.model_id and cfg.regions:
+            _embed_regions(cfg, work, summary)
     summary.seconds = time.perf_counter() - start
     return summary
+
+
+def _embed_regions(cfg: ETLConfig, work: Plan, summary: RunSummary) -> None:
+    """Embed the region crops the store's done segments lack, in this process after the
+    pipeline (its segments' crops are in the store only now), and say what is still missing."""
+    units = missing_region_units(cfg, work.model_id, work.done)
+    if units:
+        from pipelines.embedding.batch import Embedder
+        from pipelines.embedding.ids import EmbeddingSpec
+        from pipelines.region_embed import embed_regions
+
+        embedder = Embedder(EmbeddingSpec(**embedding_spec(cfg)), batch_size=cfg.batch_size)
+        outcomes = embed_regions(cfg.store, embedder, units)
+        summary.regions_embedded = sum(o.n_embedded for o in outcomes)
+        log.info("region crops: %d embedded, %d from the cache, %d failed",
+                 summary.regions_embedded, sum(o.n_cached for o in outcomes),
+                 sum(o.n_failed for o in outcomes))  # fmt: skip
+    summary.regions_missing = missing_region_units(cfg, work.model_id, work.done)
 
 
 def _run_pipeline(cfg: ETLConfig, work: Plan, test_pipeline=None) -> None:
@@ -453,6 +482,8 @@ def print_summary(summary: RunSummary, cfg: ETLConfig, out=None) -> None:
         ("processed this run", len(summary.processed)),
         ("frames written this run", summary.frames),
         ("embeddings written this run", summary.embedded),
+        *([("region crops embedded this run", summary.regions_embedded)]
+          if cfg.regions and work.model_id else []),
         ("pending (the next run retries)", len(summary.pending)),
         ("segments in store", segments),
         ("  ok / partial / failed", "{} / {} / {}".format(
@@ -494,5 +525,8 @@ def print_summary(summary: RunSummary, cfg: ETLConfig, out=None) -> None:
     if summary.embed_missing:
         print(f"  embedding units still missing (the next run retries): "
               f"{len(summary.embed_missing)}", file=out)  # fmt: skip
+    if summary.regions_missing:
+        print(f"  region embedding units still missing (the next run retries): "
+              f"{len(summary.regions_missing)}", file=out)  # fmt: skip
     if not summary.complete:
         print("  the store is INCOMPLETE: rerun the same command to finish it", file=out)

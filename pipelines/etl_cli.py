@@ -71,7 +71,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--regions", default=None, metavar="lead,ahead,...|none",
         help="regions of interest cut from the FRONT images at full resolution into the "
         "regions table: lead (the front car), ahead (the lane at the horizon, 60-160 m), "
-        "next_left, next_right (the next lanes, 10-40 m) (default: none)",
+        "next_left, next_right (the next lanes, 10-40 m); embedded too unless --cameras none "
+        "(default: none)",
     )  # fmt: skip
     parser.add_argument(
         "--split", default=None, help="split when the file name does not say (default: unknown)"

@@ -64,6 +64,8 @@ class Plan:
     """What a run must do, decided from the ledger and the store before any pipeline starts.
 
     ``work``: segments to process. ``to_embed``: embedding units of segments processed before.
+    ``regions_to_embed``: ``(segment, region camera)`` units of those segments whose region
+    crops lack vectors (``--regions`` and an embedding model; pipelines/region_embed.py).
     ``done``: segment -> its source, for segments the ledger holds as ok or partial.
     ``same_sources``: lines naming sources not read because they are the same bytes as the one
     read (a file listed twice, an exact copy); ``conflicts``: sources of a segment with other
@@ -85,6 +87,7 @@ class Plan:
     cameras_of: dict[str, frozenset[str]] = field(default_factory=dict)
     # What the pipeline processes: each segment of ``work`` alone, or in its shard's unit.
     units: list[SegmentWork | ShardWork] = field(default_factory=list)
+    regions_to_embed: list[tuple[str, str]] = field(default_factory=list)
 
     @property
     def sources(self) -> list[SegmentSource]:
@@ -96,7 +99,7 @@ class Plan:
 
     @property
     def nothing_to_do(self) -> bool:
-        return not self.work and not self.to_embed
+        return not self.work and not self.to_embed and not self.regions_to_embed
 
     def embedding_units(self, cameras: tuple[str, ...]) -> int:
         """How many (segment, camera) units a run embedding ``cameras`` will embed: each
@@ -302,6 +305,23 @@ def missing_embedding_units(
     ]
 
 
+def missing_region_units(
+    cfg: ETLConfig, model_id: str, done: dict[str, SegmentSource]
+) -> list[tuple[str, str]]:
+    """``(segment, region camera)`` units of processed segments whose region crops lack
+    vectors under the id (none without ``--regions``); a crop dead-lettered as not embeddable
+    is not missing, as for ``missing_embedding_units``."""
+    if not cfg.regions or not done:
+        return []
+    from feature_store.embeddings import missing_region_units as missing
+
+    return [
+        (seg, cam)
+        for seg, cam, n in missing(cfg.store, model_id, sorted(done), list(cfg.regions))
+        if n > _unembeddable(cfg.store, seg, model_id, cam)
+    ]
+
+
 def _unembeddable(store: str, segment: str, model_id: str, camera: str) -> int:
     """Images of a unit its last attempt dead-lettered as not embeddable (one letter each)."""
     letters = read_letters(store, embed_letters_name(segment, model_id, camera))
@@ -373,4 +393,5 @@ def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
     out.units.extend(ShardWork(u, tuple(ws)) for u, ws in sorted(shards.items()) if u in pending)
     if out.model_id is not None:
         out.to_embed = missing_embedding_units(cfg, out.model_id, out.done)
+        out.regions_to_embed = missing_region_units(cfg, out.model_id, out.done)
     return out

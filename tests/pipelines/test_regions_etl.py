@@ -280,7 +280,11 @@ def test_an_embedded_front_gets_the_same_regions_and_previews(
     assert etl.run(cfg).complete
     assert rows(store, REGION_ROWS) == rows(reference, REGION_ROWS)
     assert rows(store, IMAGE_ROWS) == rows(reference, IMAGE_ROWS)
-    assert rows(store, "SELECT count(*) FROM embeddings") == [(4 * CAMERA_WORLD["frames"],)]
+    whole = "SELECT count(*) FROM embeddings WHERE camera = 'FRONT'"
+    assert rows(store, whole) == [(4 * CAMERA_WORLD["frames"],)]
+    # With an embedding model the crops are embedded too (tests/pipelines/test_region_embed.py).
+    crops = "SELECT count(*) FROM embeddings WHERE camera LIKE 'FRONT.%'"
+    assert rows(store, crops) == rows(store, "SELECT count(*) FROM regions")
 
 
 def test_an_image_that_does_not_decode_costs_only_its_own_regions(camera_world, inputs, tmp_path):
