@@ -2,6 +2,7 @@
 vector tell whether each cue is on?
 
     python benchmarks/experiments/cue_probe.py STORE WORLD [WORLD ...] [--models-dir M] [--folds 5]
+        [--regions lead,ahead]
 
 For every embedding model id in STORE (the ETL's, e.g. the seeded random ResNet18, full
 512-d; and ``storecnn-...`` vectors if the store holds any) and, with ``--models-dir``, the
@@ -13,6 +14,12 @@ sidecar's per-frame flags (``cue_light``, ``cue_far_queue``, ``cue_indicator``,
 classes) by grouped K-fold over the segments. It prints, per model and cue, the out-of-fold
 ROC AUC (the mean over folds, and the pooled one), the number of positive frames and the
 segments holding them.
+
+With ``--regions``, each ETL model id is probed on the vectors of those regions' crops too
+(the ``embeddings`` table's ``FRONT.<region>`` partitions: an ETL run with ``--regions`` and an
+embedding model), beside its whole-image vectors, by the same protocol. A region probes only
+the frames that have its crop (the lead: frames with a front car in the FRONT image), so its
+row says how many frames and positives it covers.
 
 A cue lives in few segments of a small world (a 24-segment world has one to three training
 segments per cue), too few for grouped folds, so the documented run probes a separate world
@@ -28,18 +35,23 @@ from pathlib import Path
 import numpy as np
 
 from feature_store import catalog
+from feature_store.embeddings import region_camera
+from feature_store.regions import REGIONS
 from pipelines.synthetic.policy import CUES
 from pipelines.synthetic.writer import read_truth
 
 
-def vectors(store: str, model_id: str) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """(segment, timestamp_micros, vector) of every FRONT embedding of ``model_id``."""
-    mid = model_id.replace("'", "''")
-    t = catalog.query(
-        store,
-        "SELECT segment, timestamp_micros, embedding FROM embeddings "
-        f"WHERE camera = 'FRONT' AND model_id = '{mid}' ORDER BY segment, timestamp_micros",
-    )
+def vectors(
+    store: str, model_id: str, camera: str = "FRONT"
+) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(segment, timestamp_micros, vector) of every ``camera`` embedding of ``model_id`` (a
+    region's crops: ``region_camera("FRONT", region)``)."""
+    with catalog.connect(store) as con:
+        t = con.sql(
+            "SELECT segment, timestamp_micros, embedding FROM embeddings "
+            "WHERE camera = ? AND model_id = ? ORDER BY segment, timestamp_micros",
+            params=[camera, model_id],
+        ).to_arrow_table()
     seg = t.column("segment").to_pylist()
     ts = t.column("timestamp_micros").to_numpy()
     vec = np.asarray(t.column("embedding").to_pylist(), np.float32)
@@ -105,7 +117,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("world", type=Path, nargs="+", help="the worlds the store was built from")
     ap.add_argument("--models-dir", type=Path, help="also probe its latest cnn_encoder")
     ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument(
+        "--regions", default="", metavar="lead,ahead,...",
+        help="also probe these regions' crop vectors of each model id (ETL --regions)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
+    regions = [r for r in args.regions.split(",") if r]
+    unknown = sorted(set(regions) - set(REGIONS))
+    if unknown:
+        ap.error(f"unknown regions {unknown}; regions are {list(REGIONS)}")
     parts = [read_truth(w).to_pydict() for w in args.world]
     truth = {k: [v for p in parts for v in p[k]] for k in parts[0]}
     key = {
@@ -119,11 +139,19 @@ def main(argv: list[str] | None = None) -> int:
     heads = " | ".join(f"cue_{c} AUC: fold mean, pooled (frames, segments)" for c in CUES)
     print(f"| embedding model | dims | frames | {heads} |")
     print("|---|---|---|" + "---|" * len(CUES))
-    loads = [lambda m=m: (m, *vectors(args.store, m)) for m in ids.column(0).to_pylist()]
+    cameras = ["FRONT"] + [region_camera("FRONT", r) for r in regions]
+    loads = [
+        lambda m=m, c=c: (m if c == "FRONT" else f"{m} [{c}]", *vectors(args.store, m, c))
+        for m in ids.column(0).to_pylist()
+        for c in cameras
+    ]
     if args.models_dir is not None:
         loads.append(lambda: encoder_vectors(args.store, args.models_dir))
     for load in loads:
         model_id, seg, ts, vec = load()
+        if not seg:  # e.g. a model id of a run without --regions
+            print(f"| {model_id} | – | 0 | " + " | ".join("no vectors" for _ in CUES) + " |")
+            continue
         keep = np.array(
             [s in non_test and (s, int(t)) in key for s, t in zip(seg, ts, strict=True)]
         )
