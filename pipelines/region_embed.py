@@ -19,6 +19,8 @@ final (plan.missing_region_units), so it is not retried by every run.
 
 from __future__ import annotations
 
+import logging
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -27,6 +29,8 @@ import numpy as np
 from feature_store import embeddings as emb
 from feature_store import fsio, schema
 from pipelines.dead_letters import dead_letter, embed_letters_name, write_letters
+
+log = logging.getLogger("drivecast.etl")
 
 
 @dataclass
@@ -125,6 +129,12 @@ def embed_regions(store: str, embedder, units: Sequence[tuple[str, str]]) -> lis
     for segment, camera in units:
         by_segment.setdefault(segment, []).append(camera)
     out = []
-    for segment, cameras in sorted(by_segment.items()):
-        out += embed_region_units(store, embedder, segment, cameras, known)
+    for k, (segment, cameras) in enumerate(sorted(by_segment.items()), 1):
+        start = time.perf_counter()
+        done = embed_region_units(store, embedder, segment, cameras, known)
+        new = sum(o.n_embedded for o in done)
+        log.info("[%d/%d] region crops of %s: %d new, %d cached (%.1f crops/s)", k,
+                 len(by_segment), segment, new, sum(o.n_cached for o in done),
+                 new / max(time.perf_counter() - start, 1e-9))  # fmt: skip
+        out += done
     return out
