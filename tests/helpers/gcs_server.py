@@ -11,13 +11,11 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
-import urllib.request
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-from s3_server import START_TIMEOUT_S, free_port
+from s3_server import free_port, wait_until_up
 
 IGNORES_PRECONDITIONS = (
     "gcp-storage-emulator 2026.7.19 ignores ifGenerationMatch (an upload succeeds whatever the "
@@ -95,15 +93,7 @@ def gcs_emulator(log_path: str) -> Iterator[GCSServer]:
     }
     saved = {k: os.environ.get(k) for k in env}
     try:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            try:
-                urllib.request.urlopen(f"{endpoint}/storage/v1/b", timeout=1).close()
-                break
-            except OSError:
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"the GCS emulator did not start; see {log_path}") from None
-                time.sleep(0.1)
+        wait_until_up(f"{endpoint}/storage/v1/b", proc, log_path, "the GCS emulator")
         os.environ.update(env)
         reset_gcsfs()
         yield GCSServer(endpoint, env, log_path)

@@ -33,6 +33,20 @@ class S3Server:
         return f"s3://{name}"
 
 
+def wait_until_up(url: str, proc: subprocess.Popen, log_path: str, what: str) -> None:
+    """Poll ``url`` until the server ``proc`` answers it; RuntimeError naming ``what`` and its
+    log when the process ends first or ``START_TIMEOUT_S`` passes."""
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while True:
+        try:
+            urllib.request.urlopen(url, timeout=1).close()
+            return
+        except OSError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"{what} did not start; see {log_path}") from None
+            time.sleep(0.1)
+
+
 def free_port() -> int:
     """A TCP port on loopback that nothing listens on (now)."""
     with socket.socket() as s:
@@ -59,15 +73,7 @@ def moto_server(log_path: str) -> Iterator[S3Server]:
     }
     saved = {k: os.environ.get(k) for k in env}
     try:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            try:
-                urllib.request.urlopen(f"{endpoint}/moto-api/", timeout=1).close()
-                break
-            except OSError:
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"moto_server did not start; see {log_path}") from None
-                time.sleep(0.1)
+        wait_until_up(f"{endpoint}/moto-api/", proc, log_path, "moto_server")
         os.environ.update(env)
         import s3fs
 
