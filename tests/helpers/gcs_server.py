@@ -15,7 +15,7 @@ import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 
-from s3_server import free_port, wait_until_up
+from s3_server import free_port, restore_env, stop, wait_until_up
 
 IGNORES_PRECONDITIONS = (
     "gcp-storage-emulator 2026.7.19 ignores ifGenerationMatch (an upload succeeds whatever the "
@@ -98,15 +98,6 @@ def gcs_emulator(log_path: str) -> Iterator[GCSServer]:
         reset_gcsfs()
         yield GCSServer(endpoint, env, log_path)
     finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        restore_env(saved)
         reset_gcsfs()  # made with this server's endpoint
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop(proc)

@@ -47,6 +47,25 @@ def wait_until_up(url: str, proc: subprocess.Popen, log_path: str, what: str) ->
             time.sleep(0.1)
 
 
+def restore_env(saved: dict[str, str | None]) -> None:
+    """Put back the variables a server fixture set, as ``saved`` had them (None: unset)."""
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
+def stop(proc: subprocess.Popen) -> None:
+    """End a server process: terminate, then kill after 10 s."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def free_port() -> int:
     """A TCP port on loopback that nothing listens on (now)."""
     with socket.socket() as s:
@@ -80,17 +99,8 @@ def moto_server(log_path: str) -> Iterator[S3Server]:
         s3fs.S3FileSystem.clear_instance_cache()  # made before the variables were set
         yield S3Server(endpoint, env)
     finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        restore_env(saved)
         import s3fs
 
         s3fs.S3FileSystem.clear_instance_cache()  # made with this server's endpoint
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop(proc)
