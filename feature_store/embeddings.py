@@ -14,7 +14,8 @@ stage, the trainer, the server) all go through this module:
 - **Merging** new vectors into a (segment, camera) file rewrites it atomically (store.py's
   writer): the old rows and the new, one per timestamp, the new winning.
 - **A region's crop** (the ``regions`` table) is an image like any other: its vector is stored
-  under the same model id, in the camera partition ``<CAM>.<region>`` (``region_camera``,
+  under its model id (the run's model fed each crop at its own size: pipelines/embedding/ids.py's
+  ``region_model_id_of``), in the camera partition ``<CAM>.<region>`` (``region_camera``,
   e.g. ``camera=FRONT.lead``), with the crop's own ``image_sha256`` (of its JPEG bytes; the
   ``regions`` row's ``image_sha256`` is its source image's). So a crop has its vector by the
   rule above, a crop seen before is reused by content, and the table's key and schema stay as

@@ -364,7 +364,7 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
         if work.work or work.to_embed:
             _run_pipeline(cfg, work, test_pipeline)
         _after(cfg, work, summary, before, started, rows_before)
-        if work.model_id and cfg.regions:
+        if work.region_model_id:
             _embed_regions(cfg, work, summary)
     summary.seconds = time.perf_counter() - start
     return summary
@@ -373,19 +373,20 @@ def run(cfg: ETLConfig, test_pipeline=None) -> RunSummary:
 def _embed_regions(cfg: ETLConfig, work: Plan, summary: RunSummary) -> None:
     """Embed the region crops the store's done segments lack, in this process after the
     pipeline (its segments' crops are in the store only now), and say what is still missing."""
-    units = missing_region_units(cfg, work.model_id, work.done)
+    units = missing_region_units(cfg, work.region_model_id, work.done)
     if units:
         from pipelines.embedding.batch import Embedder
-        from pipelines.embedding.ids import EmbeddingSpec
+        from pipelines.embedding.ids import EmbeddingSpec, region_spec
         from pipelines.region_embed import embed_regions
 
-        embedder = Embedder(EmbeddingSpec(**embedding_spec(cfg)), batch_size=cfg.batch_size)
+        spec = region_spec(EmbeddingSpec(**embedding_spec(cfg)))
+        embedder = Embedder(spec, batch_size=cfg.batch_size)
         outcomes = embed_regions(cfg.store, embedder, units)
         summary.regions_embedded = sum(o.n_embedded for o in outcomes)
         log.info("region crops: %d embedded, %d from the cache, %d failed",
                  summary.regions_embedded, sum(o.n_cached for o in outcomes),
                  sum(o.n_failed for o in outcomes))  # fmt: skip
-    summary.regions_missing = missing_region_units(cfg, work.model_id, work.done)
+    summary.regions_missing = missing_region_units(cfg, work.region_model_id, work.done)
 
 
 def _run_pipeline(cfg: ETLConfig, work: Plan, test_pipeline=None) -> None:
@@ -483,7 +484,7 @@ def print_summary(summary: RunSummary, cfg: ETLConfig, out=None) -> None:
         ("frames written this run", summary.frames),
         ("embeddings written this run", summary.embedded),
         *([("region crops embedded this run", summary.regions_embedded)]
-          if cfg.regions and work.model_id else []),
+          if work.region_model_id else []),
         ("pending (the next run retries)", len(summary.pending)),
         ("segments in store", segments),
         ("  ok / partial / failed", "{} / {} / {}".format(
@@ -500,6 +501,8 @@ def print_summary(summary: RunSummary, cfg: ETLConfig, out=None) -> None:
         print(f"  {k:<{width}}  {v}", file=out)
     if work.model_id:
         print(f"  model id: {work.model_id}", file=out)
+    if work.region_model_id:
+        print(f"  region crops' model id: {work.region_model_id}", file=out)
     if dead:
         print(
             f"  dead letters: {fsio.join(cfg.store, schema.DEAD_LETTERS.name)}/ "

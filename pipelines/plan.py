@@ -83,6 +83,7 @@ class Plan:
     conflicts: list[str] = field(default_factory=list)
     decided_before: list[str] = field(default_factory=list)
     model_id: str | None = None
+    region_model_id: str | None = None  # the crops' (region_model_id_of)
     # Source fingerprint -> the cameras of the first frame, for sources the plan peeked.
     cameras_of: dict[str, frozenset[str]] = field(default_factory=dict)
     # What the pipeline processes: each segment of ``work`` alone, or in its shard's unit.
@@ -337,6 +338,16 @@ def model_id_of(cfg: ETLConfig) -> str | None:
     return of(cfg.embedding_model, cfg.weights, cfg.seed)
 
 
+def region_model_id_of(cfg: ETLConfig) -> str | None:
+    """The model id of ``cfg``'s region crops' vectors (None when it embeds nothing or cuts
+    no region): the run's model fed each crop at its own size (embedding/ids.py)."""
+    if not CAMERA_CHOICES[cfg.cameras] or not cfg.regions:
+        return None
+    from pipelines.embedding.ids import region_model_id_of as of
+
+    return of(cfg.embedding_model, cfg.weights, cfg.seed)
+
+
 def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
     """Decide what to do with ``cfg.input`` (``listing``: already scanned) against the store."""
     listing = scan_inputs(cfg.input) if listing is None else listing
@@ -363,7 +374,9 @@ def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
         groups.setdefault(name or fallback_name(src), []).append(src)
         if name:
             named.add(name)
-    out = Plan(listing, [], [], {}, 0, model_id=model_id_of(cfg))
+    out = Plan(
+        listing, [], [], {}, 0, model_id=model_id_of(cfg), region_model_id=region_model_id_of(cfg)
+    )
     out.cameras_of = {fp: cameras for fp, (name, cameras) in peeks.items() if name}
     shards: dict[str, list[SegmentWork]] = {}  # unit -> every segment of it, to do or not
     for segment in sorted(groups):
@@ -393,5 +406,6 @@ def plan(cfg: ETLConfig, listing: InputListing | None = None) -> Plan:
     out.units.extend(ShardWork(u, tuple(ws)) for u, ws in sorted(shards.items()) if u in pending)
     if out.model_id is not None:
         out.to_embed = missing_embedding_units(cfg, out.model_id, out.done)
-        out.regions_to_embed = missing_region_units(cfg, out.model_id, out.done)
+    if out.region_model_id is not None:
+        out.regions_to_embed = missing_region_units(cfg, out.region_model_id, out.done)
     return out

@@ -1,15 +1,17 @@
 """The regions' embeddings: the run's ResNet on each crop of the ``regions`` table, cached as
-every image's vector is (feature_store/embeddings.py: under the same model id, in the camera
-partition ``<CAM>.<region>``, keyed by the crop's own bytes).
+every image's vector is (feature_store/embeddings.py: under the id of the run's model fed each
+crop at its own size, ``region_spec`` of embedding/ids.py, in the camera partition
+``<CAM>.<region>``, keyed by the crop's own bytes).
 
 The ETL calls ``embed_regions`` after its pipeline, in its own process, when a run cuts
 regions (``--regions``) and embeds (``--cameras`` not none). The crops are then in the store,
 small JPEGs (64x64 px, 256x64 px), so a segment's crops are read back from the ``regions``
 table in one query instead of being carried through the pipeline next to the images.
 
-A crop is decoded by ``decode_image`` as a whole image is (stretched to the model's square
-input): the preprocessing the model id names. So a crop's vector under a model id is the model
-applied to those bytes, wherever they came from, and it is never computed twice.
+A crop is decoded in full and fed at its own size (``decode_native``; the crops of one unit
+share their region's size, so they batch): the preprocessing the model id names. So a crop's
+vector under a model id is the model applied to those bytes, wherever they came from, and it
+is never computed twice.
 
 A unit is one (segment, region camera): its file holds exactly the unit's crops now in the
 store (rows of a re-cut segment's old crops go). A crop that does not decode gets a dead letter

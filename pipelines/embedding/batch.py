@@ -20,7 +20,12 @@ import torch
 import torchvision
 from torch import nn
 
-from pipelines.embedding.decode import ImageDecodeError, decode_image, normalise_batch
+from pipelines.embedding.decode import (
+    ImageDecodeError,
+    decode_image,
+    decode_native,
+    normalise_batch,
+)
 from pipelines.embedding.models import (
     EmbeddingSpec,
     cached_backbone,
@@ -106,9 +111,9 @@ class Embedder:
             "model": self.spec.model,
             "weights": self.spec.weights,
             "seed": self.spec.seed if self.spec.weights_kind == "random" else None,
-            "image_size": self.spec.image_size,
+            "image_size": None if self.spec.native else self.spec.image_size,
             "dim": self.dim,
-            "preprocessing": preprocess_tag(self.spec.image_size),
+            "preprocessing": preprocess_tag(self.spec.image_size, self.spec.native),
             "device": str(self.device),
             "torch": torch.__version__,
             "torchvision": torchvision.__version__,
@@ -142,7 +147,11 @@ class Embedder:
         pixels and does more with its decode (the ETL makes previews from it) runs on the
         decode threads too.
         """
-        return self._run(jpegs, names, strict=False, decode=decode or decode_image)
+        return self._run(jpegs, names, strict=False, decode=decode or self._default_decode)
+
+    @property
+    def _default_decode(self) -> Decode:
+        return decode_native if self.spec.native else decode_image
 
     def _decode(
         self, jpegs: Sequence[bytes], names: Sequence[str], idx: range, decode: Decode
@@ -165,8 +174,9 @@ class Embedder:
         jpegs: Sequence[bytes],
         names: Sequence[str] | None,
         strict: bool,
-        decode: Decode = decode_image,
+        decode: Decode | None = None,
     ) -> EmbedResult:
+        decode = decode or self._default_decode
         n = len(jpegs)
         if names is None:
             names = [f"#{i}" for i in range(n)]

@@ -143,6 +143,14 @@ def decode_image(data: bytes, size: int, name: str = "<bytes>") -> np.ndarray:
     return embedding_input(decode_reduced(data, size, size, name), size)
 
 
+def decode_native(data: bytes, size: int = 0, name: str = "<bytes>") -> np.ndarray:
+    """Decode a JPEG to ``(H, W, 3)`` uint8 RGB at its own size (full decode, no resize):
+    the input of a ``native`` spec (the regions' crops, already cut to their fixed size).
+    ``size`` is unused, for the signature ``decode_image`` has; errors as there."""
+    full = 1 << 30  # no reduction keeps that many pixels: the full decode
+    return cv2.cvtColor(decode_reduced(data, full, full, name), cv2.COLOR_BGR2RGB)
+
+
 def embedding_input(bgr: np.ndarray, size: int) -> np.ndarray:
     """``decode_image``'s last step: BGR pixels decoded by ``decode_reduced(data, size, size)``
     → ``(size, size, 3)`` uint8 RGB (INTER_AREA resize). Callers that decode once for more than

@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib.metadata import version
 from pathlib import Path
 
@@ -44,13 +44,15 @@ class EmbeddingSpec:
 
     ``model``: resnet18 | resnet50 | resnet152 (default ``DEFAULT_EMBEDDING_MODEL``).
     ``weights``: "imagenet" | "random" | a state-dict path. ``seed``: used by "random" only.
-    ``image_size``: side of the square model input in pixels.
+    ``image_size``: side of the square model input in pixels. ``native``: each image at its
+    own size instead (the regions' crops: feature_store/regions.py), ``image_size`` unused.
     """
 
     model: str = DEFAULT_EMBEDDING_MODEL
     weights: str = "imagenet"
     seed: int = 0
     image_size: int = 224
+    native: bool = False
 
     def __post_init__(self) -> None:
         if self.model not in FEATURE_DIMS:
@@ -109,12 +111,15 @@ def weights_tag(spec: EmbeddingSpec) -> str:
     return f"file-sha256-{file_sha256(path)[:16]}"
 
 
-def preprocess_tag(image_size: int) -> str:
+def preprocess_tag(image_size: int, native: bool = False) -> str:
     """The preprocessing part of the model id (decode.py documents each step).
 
     Tokens: code version, input size, whole-frame stretch (no crop), INTER_AREA resize, reduced
     JPEG decode (largest of 1/8, 1/4, 1/2 keeping the size), RGB order, ImageNet mean/std.
+    ``native``: the image at its own size, fully decoded (no resize), RGB, ImageNet mean/std.
     """
+    if native:
+        return f"pp{PREPROCESS_VERSION}-native-full-rgb-imnorm"
     return f"pp{PREPROCESS_VERSION}-{image_size}x{image_size}-stretch-area-jpegred-rgb-imnorm"
 
 
@@ -123,7 +128,7 @@ def model_id(spec: EmbeddingSpec) -> str:
 
     E.g. ``resnet50-avgpool_imagenet1k-v2_pp1-224x224-stretch-area-jpegred-rgb-imnorm``.
     """
-    mid = f"{spec.model}-avgpool_{weights_tag(spec)}_{preprocess_tag(spec.image_size)}"
+    mid = f"{spec.model}-avgpool_{weights_tag(spec)}_{preprocess_tag(spec.image_size, spec.native)}"
     if not _SAFE_ID.match(mid):
         raise AssertionError(f"model id {mid!r} has unsafe characters")
     return mid
@@ -132,3 +137,17 @@ def model_id(spec: EmbeddingSpec) -> str:
 def model_id_of(model: str, weights: str, seed: int = 0, image_size: int = 224) -> str:
     """The model id of an embedding model given by its command-line settings."""
     return model_id(EmbeddingSpec(model, weights, seed, image_size))
+
+
+# The regions' crops (feature_store/regions.py: 64x64 to 256x64 px) go through the run's model
+# at their own size, not stretched to the whole image's 224 px square: every pixel of a crop is
+# seen once, none invented, and ResNet18 on a 64 x 256 band costs a third of a 224 px image.
+# ``native`` is in the crops' model id, so their vectors are never taken for the whole image's.
+def region_spec(spec: EmbeddingSpec) -> EmbeddingSpec:
+    """The spec the run's region crops are embedded with: ``spec``, each crop at its size."""
+    return replace(spec, native=True)
+
+
+def region_model_id_of(model: str, weights: str, seed: int = 0) -> str:
+    """The model id of the region crops' vectors of the run's embedding settings."""
+    return model_id(region_spec(EmbeddingSpec(model, weights, seed)))

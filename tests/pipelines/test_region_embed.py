@@ -18,13 +18,13 @@ from pipelines.config import ETLConfig
 from pipelines.dead_letters import embed_letters_name, read_letters
 from pipelines.embedding import Embedder, EmbeddingSpec
 from pipelines.embedding.decode import image_sha256
-from pipelines.plan import model_id_of
+from pipelines.plan import model_id_of, region_model_id_of
 from pipelines.region_embed import embed_regions
 from pipelines.synthetic.writer import write_world
 from tests.pipelines.conftest import store_files
 
 # Seed 3's first training tar: a segment without a lead and a stop_and_go one with it (as in
-# test_regions_etl.py), cut short: the model runs at 224 px on every image and crop.
+# test_regions_etl.py), cut short: the model runs on every image (224 px) and crop (its size).
 WORLD = dict(tars=1, segments_per_tar=2, frames=12, seed=3, image_width=480, cameras="FRONT")
 REGIONS = ["lead", "ahead"]
 
@@ -66,7 +66,7 @@ def test_every_region_row_has_the_vector_of_its_crops_bytes(store):
     store, summary = store
     crops = rows(store, CROPS)
     assert {c[2] for c in crops} == {"FRONT.lead", "FRONT.ahead"}
-    vectors = rows(store, VECTORS, [summary.plan.model_id])
+    vectors = rows(store, VECTORS, [summary.plan.region_model_id])
     assert [v[:3] for v in vectors] == [c[:3] for c in crops]
     assert [v[3] for v in vectors] == [image_sha256(c[3]) for c in crops]
     assert summary.regions_embedded == len({image_sha256(c[3]) for c in crops})
@@ -79,26 +79,35 @@ def test_every_region_row_has_the_vector_of_its_crops_bytes(store):
 def test_a_crops_vector_is_the_model_applied_to_that_crop(store):
     store, summary = store
     crops = rows(store, CROPS)
-    vectors = rows(store, VECTORS, [summary.plan.model_id])
-    embedder = Embedder(EmbeddingSpec("resnet18", "random", 0), batch_size=8)
-    want = embedder.embed_jpegs([c[3] for c in crops])  # (N, 512)
+    vectors = rows(store, VECTORS, [summary.plan.region_model_id])
+    embedder = Embedder(EmbeddingSpec("resnet18", "random", 0, native=True), batch_size=8)
+    want = np.concatenate([embedder.embed_jpegs([c[3]]) for c in crops])  # (N, 512)
     got = np.asarray([v[4] for v in vectors], np.float32)
     assert got.shape == want.shape == (len(crops), 512)
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
     assert np.abs(got[0] - got[-1]).max() > 1e-3, "a lead's and an ahead's crop differ"
+    # At its own size: the 256 x 64 band is not the band stretched to the 224 px square.
+    square = Embedder(EmbeddingSpec("resnet18", "random", 0), batch_size=8)
+    ahead = next(i for i, c in enumerate(crops) if c[2] == "FRONT.ahead")
+    assert np.abs(square.embed_jpegs([crops[ahead][3]])[0] - got[ahead]).max() > 1e-2
 
 
 @pytest.mark.slow
-def test_region_vectors_are_under_the_runs_model_id_only(store, world):
+def test_region_vectors_are_under_the_runs_model_at_the_crops_size_only(store, world):
     store, summary = store
     cfg = config(world, store)
-    assert summary.plan.model_id == model_id_of(cfg)
-    assert "random-seed0" in summary.plan.model_id  # never poses as pretrained
+    mid, region_mid = summary.plan.model_id, summary.plan.region_model_id
+    assert mid == model_id_of(cfg) and region_mid == region_model_id_of(cfg)
+    assert region_mid.endswith("_pp1-native-full-rgb-imnorm") and region_mid != mid
+    assert region_mid.split("_pp1")[0] == mid.split("_pp1")[0]  # the run's model and weights
+    assert "random-seed0" in region_mid  # never poses as pretrained
     got = rows(store, "SELECT DISTINCT model_id FROM embeddings WHERE camera LIKE 'FRONT.%'")
-    assert got == [(summary.plan.model_id,)]
+    assert got == [(region_mid,)]
+    got = rows(store, "SELECT DISTINCT model_id FROM embeddings WHERE camera = 'FRONT'")
+    assert got == [(mid,)]
     # Without an embedding model (--cameras none) regions are cut but nothing is embedded.
-    assert etl.plan(config(world, store, cameras="none"), etl.scan_inputs(cfg.input)).model_id \
-        is None  # fmt: skip
+    bare = etl.plan(config(world, store, cameras="none"), etl.scan_inputs(cfg.input))
+    assert bare.model_id is None and bare.region_model_id is None
 
 
 @pytest.mark.slow
@@ -115,7 +124,7 @@ def test_a_lost_region_file_alone_is_embedded_again_with_the_same_vectors(world,
     torch.set_num_threads(1)
     store = tmp_path / "store"
     first = etl.run(config(world, store))
-    mid = first.plan.model_id
+    mid = first.plan.region_model_id
     vectors = rows(store, VECTORS, [mid])
     lead = sorted({(v[0], v[2]) for v in vectors if v[2] == "FRONT.lead"})
     assert lead, "the world should have a segment with a lead car"
@@ -148,7 +157,7 @@ def test_a_crop_that_does_not_decode_is_a_dead_letter_and_not_retried(world, tmp
     segment = table.column("segment")[0].as_py()
     camera = emb.region_camera("FRONT", table.column("region")[0].as_py())
 
-    embedder = Embedder(EmbeddingSpec("resnet18", "random", 0), batch_size=8)
+    embedder = Embedder(EmbeddingSpec("resnet18", "random", 0, native=True), batch_size=8)
     units = [(s, c) for s, c, _ in emb.missing_region_units(str(store), embedder.model_id)]
     outcomes = {(o.segment, o.camera): o for o in embed_regions(str(store), embedder, units)}
     assert outcomes[(segment, camera)].n_failed == 1
