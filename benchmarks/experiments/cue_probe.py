@@ -15,9 +15,9 @@ classes) by grouped K-fold over the segments. It prints, per model and cue, the 
 ROC AUC (the mean over folds, and the pooled one), the number of positive frames and the
 segments holding them.
 
-With ``--regions``, each ETL model id is probed on the vectors of those regions' crops too
-(the ``embeddings`` table's ``FRONT.<region>`` partitions: an ETL run with ``--regions`` and an
-embedding model), beside its whole-image vectors, by the same protocol. A region probes only
+With ``--regions``, the vectors of those regions' crops are probed too (the ``embeddings``
+table's ``FRONT.<region>`` partitions under the crops' model id: an ETL run with ``--regions``
+and an embedding model), beside the whole-image vectors, by the same protocol. A region probes only
 the frames that have its crop (the lead: frames with a front car in the FRONT image), so its
 row says how many frames and positives it covers.
 
@@ -149,8 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         loads.append(lambda: encoder_vectors(args.store, args.models_dir))
     for load in loads:
         model_id, seg, ts, vec = load()
-        if not seg:  # e.g. a model id of a run without --regions
-            print(f"| {model_id} | – | 0 | " + " | ".join("no vectors" for _ in CUES) + " |")
+        if not seg:  # the crops' id has no whole-image vectors, the images' none of crops
             continue
         keep = np.array(
             [s in non_test and (s, int(t)) in key for s, t in zip(seg, ts, strict=True)]
