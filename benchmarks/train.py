@@ -24,8 +24,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import torch  # noqa: E402
 
+from feature_store.schema import CAMERAS  # noqa: E402
 from training.config import TrainingConfig  # noqa: E402
-from training.data import build_tensors, camera_list  # noqa: E402
+from training.data import build_tensors  # noqa: E402
 from training.models import build_model  # noqa: E402
 from training.session import TrainingSession  # noqa: E402
 from training.train import FitConfig, fit  # noqa: E402
@@ -80,19 +81,19 @@ def main(argv: list[str] | None = None) -> int:
                  "threads": args.threads, "kind": args.kind,
                  "train_windows": len(session.tensors()[0].splits["train"])}  # fmt: skip
     out["lstm_12"] = timed_fit("lstm_12", session.tensors()[0], o, cfg)
-    for name, n_cam in (("lstm_front", 1), ("lstm_all", 5)):
+    for name, cams in (("lstm_front", CAMERAS[:1]), ("lstm_all", CAMERAS)):
         t0 = time.perf_counter()
-        t, emb_s, _ = session.tensors(n_cam, False, args.kind)
+        t, emb_s, _ = session.tensors(cams, False, args.kind)
         build_s = time.perf_counter() - t0
         out[name] = timed_fit(name, t, o, cfg) | {
             "embedding_seconds_once": emb_s, "tensor_build_seconds": build_s - emb_s,
         }  # fmt: skip
     # No cache: the same model and windows, embeddings recomputed from previews per batch.
-    mid, model = session.embedding_model(args.kind, camera_list(5))
+    mid, model = session.embedding_model(args.kind, CAMERAS)
     if model is None:  # ETL vectors in the store: the naive run embeds previews instead
         mid, model = session.embedding_model_preview()
-    cached = session.tensors(5, False, args.kind)[0]
-    naive = build_tensors(session.dataset, args.store, mid, 5, embed_fn=model.embed_jpegs,
+    cached = session.tensors(CAMERAS, False, args.kind)[0]
+    naive = build_tensors(session.dataset, args.store, mid, CAMERAS, embed_fn=model.embed_jpegs,
                           emb_prep=cached.emb_prep)  # fmt: skip
     n_batches = math.ceil(out["train_windows"] / cfg.batch_size)
     k = min(args.no_cache_batches, n_batches)

@@ -37,21 +37,14 @@ import torch
 from torch import Tensor
 
 from feature_store import catalog
+from feature_store import embeddings as emb_store
 from feature_store.datasets import BuiltDataset
 from feature_store.recipes import DATASET_SPLITS
-from feature_store.schema import CAMERAS
 from training.models import Normalizer
 
 EMB_COMPONENTS = 64  # embeddings wider than this are reduced to this many principal components
 IMG_HW = (96, 144)  # (H, W) the CNN baselines' input: FRONT previews resized to this
 EmbedFn = Callable[[list[bytes]], np.ndarray]  # N JPEGs -> (N, D) float32
-
-
-def camera_list(n_cameras: int) -> tuple[str, ...]:
-    """The cameras of a model with ``n_cameras`` channels: FRONT, or all five by name."""
-    if n_cameras not in (1, len(CAMERAS)):
-        raise ValueError(f"n_cameras must be 1 or {len(CAMERAS)}, got {n_cameras}")
-    return CAMERAS[:n_cameras]
 
 
 @dataclass
@@ -146,7 +139,9 @@ class Tensors:
 @dataclass
 class EmbeddingPrep:
     """Standardise (``norm``), optionally project onto principal components (``components``
-    (D, D')), standardise again (``out_norm``); all fitted on training frames only."""
+    (D, D')), standardise again (``out_norm``); all fitted on training frames only. An absent
+    vector (a region not in view: NaN) is left out of the fit and prepared as zeros, the
+    training mean, which is what camera-channel dropout shows the model."""
 
     norm: Normalizer
     components: np.ndarray | None = None
@@ -158,7 +153,8 @@ class EmbeddingPrep:
 
     @classmethod
     def fit(cls, vectors: np.ndarray, max_dim: int = EMB_COMPONENTS) -> EmbeddingPrep:
-        """Fit on training vectors ``(n, D)``."""
+        """Fit on training vectors ``(n, D)`` (rows with a NaN: absent, left out)."""
+        vectors = vectors[~np.isnan(vectors).any(axis=1)]
         norm = Normalizer().fit(vectors)
         if vectors.shape[-1] <= max_dim:
             return cls(norm)
@@ -169,11 +165,14 @@ class EmbeddingPrep:
         return cls(norm, comps, Normalizer().fit(z.astype(np.float32) @ comps))
 
     def transform(self, vectors: np.ndarray) -> np.ndarray:
-        """``(..., D)`` → ``(..., D')`` float32."""
-        z = self.norm.transform(vectors.astype(np.float32, copy=False))
-        if self.components is None:
-            return z
-        return self.out_norm.transform(z @ self.components)
+        """``(..., D)`` → ``(..., D')`` float32; a vector with a NaN (absent) → zeros."""
+        vectors = vectors.astype(np.float32, copy=False)
+        absent = np.isnan(vectors).any(axis=-1)  # (...)
+        z = self.norm.transform(np.where(absent[..., None], 0.0, vectors).astype(np.float32))
+        if self.components is not None:
+            z = self.out_norm.transform(z @ self.components)
+        z[absent] = 0.0
+        return z
 
     def state_dict(self) -> dict[str, Any]:
         """Plain lists (JSON-able), for checkpoint metadata."""
@@ -252,6 +251,18 @@ def store_cameras(store: str, dataset: BuiltDataset) -> frozenset[str]:
     return frozenset(r[0] for r in rows)
 
 
+def store_regions(store: str, dataset: BuiltDataset) -> frozenset[str]:
+    """The region channels (``FRONT.lead``, ...) the store holds crops of for ``dataset``'s
+    segments (``drivecast etl --regions``): a ``-roi`` model can read only these."""
+    segments = sorted(set(dataset.frame_keys().column("segment").to_pylist()))
+    with catalog.connect(store) as con:
+        rows = con.execute(
+            "SELECT DISTINCT camera || ? || region FROM regions WHERE list_contains(?, segment)",
+            [emb_store.REGION_SEP, segments],
+        ).fetchall()
+    return frozenset(r[0] for r in rows)
+
+
 def load_previews(
     store: str, dataset: BuiltDataset, cameras: Sequence[str], rows: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -293,32 +304,43 @@ def build_tensors(
     dataset: BuiltDataset,
     store: str | None = None,
     embedding_model_id: str | None = None,
-    n_cameras: int = 0,
+    cameras: Sequence[str] = (),
     images: bool = False,
     embed_fn: EmbedFn | None = None,
     emb_prep: EmbeddingPrep | None = None,
     x_norm: Normalizer | None = None,
 ) -> Tensors:
-    """Tensors of ``dataset``; with ``n_cameras`` the embeddings of ``embedding_model_id``
-    (from ``store``), with ``images`` the FRONT previews. ``embed_fn`` selects the no-cache
-    mode: previews are kept as JPEG bytes and embedded per batch (the benchmark's naive
-    pipeline); the normaliser is still fitted on cached training embeddings when present,
-    else on one pass of ``embed_fn`` over the training frames. ``emb_prep`` reuses a fitted
-    embedding preparation (a checkpoint's) and ``x_norm`` a fitted input normaliser, instead
-    of fitting them on the training split."""
+    """Tensors of ``dataset``; with ``cameras`` the embeddings of ``embedding_model_id``
+    (from ``store``) of those camera partitions (``ModelSpec.channels``), with ``images`` the
+    FRONT previews. ``embed_fn`` selects the no-cache mode: previews are kept as JPEG bytes
+    and embedded per batch (the benchmark's naive pipeline); the normaliser is still fitted
+    on cached training embeddings when present, else on one pass of ``embed_fn`` over the
+    training frames. ``emb_prep`` reuses a fitted embedding preparation (a checkpoint's) and
+    ``x_norm`` a fitted input normaliser, instead of fitting them on the training split. A
+    region's channel (``FRONT.lead``) may be absent from a frame (no front car in view): its
+    vector is NaN there, zeros once prepared (``EmbeddingPrep``); a camera's must be present,
+    else the window is dropped."""
     past = dataset.manifest["params"]["past"]
     n = dataset.frame_keys().num_rows
     ok = np.ones(n, bool)  # frame rows with every needed input
-    cameras = camera_list(n_cameras) if n_cameras else ()
+    cameras = tuple(cameras)
     emb = present = jpegs = None
-    if n_cameras:
+    if cameras:
         if store is None or embedding_model_id is None:
             raise ValueError("camera models need a store and an embedding model id")
         if embed_fn is None:
             emb, present = load_embeddings(store, dataset, embedding_model_id, cameras)
         else:
             jpegs, present = load_previews(store, dataset, cameras, needed_rows(dataset))
-        ok &= present.all(axis=1)
+        optional = np.array([emb_store.REGION_SEP in c for c in cameras])
+        if optional.any() and (emb is None or not present[:, optional].any()):
+            raise ValueError(
+                f"the store {store} holds no region vectors under {embedding_model_id}: run "
+                "drivecast etl with --regions (and the same embedding settings)"
+            )
+        if emb is not None:
+            emb[~present & optional] = np.nan  # an absent region
+        ok &= present[:, ~optional].all(axis=1)
     img = None
     if images:
         if store is None:
@@ -357,7 +379,7 @@ def build_tensors(
         s.x = torch.from_numpy(x_norm.transform(s.x_raw))  # (W, T, F)
 
     t = Tensors(dataset, splits, x_norm, cameras, embedding_model_id, dropped=dropped, img=img)
-    if n_cameras:
+    if cameras:
         train_rows = np.unique(splits["train"].obs.numpy())
         if emb is not None:
             d = emb.shape[-1]

@@ -160,6 +160,13 @@ def store_model_ids(store: str) -> list[str]:
     return emb.model_ids(store)
 
 
+def region_coverage(store: str, dataset: BuiltDataset, model_id: str) -> float:
+    """Fraction of the region crops of ``dataset``'s segments that have their vector under
+    ``model_id`` (0.0 when the store holds no crop of them)."""
+    t = emb.region_crops(store, model_id, _segments(dataset))
+    return float(np.mean(t.column("embedded").to_numpy())) if t.num_rows else 0.0
+
+
 def etl_model_ids(store: str) -> list[str]:
     """The ids of the ETL's own vectors in the store (not the trainer's preview or store-CNN
     ones), ``DEFAULT_EMBEDDING_MODEL``'s first."""

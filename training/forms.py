@@ -107,6 +107,9 @@ SETTINGS: dict[str, tuple[dict[str, Any], ...]] = {
     "lstm_12": ({"hidden": 64}, {"weight_decay": 1e-4}),
     "lstm_front": ({"weight_decay": 1e-4},),
     "lstm_all": ({"weight_decay": 1e-4},),
+    # Its camera-channel dropout (default 0.6) chosen on validation too: one region channel
+    # carries a rare cue (a brake light, a light far ahead) that a model can lean on or ignore.
+    "lstm_front_roi": ({"cam_dropout": 0.3}, {"cam_dropout": 0.8}, {"weight_decay": 1e-4}),
 }  # fmt: skip
 
 

@@ -29,6 +29,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from training.specs import ROI_REGIONS
+
 N_OBS = 10  # observed frames per window (the paper's)
 N_PRED = 5  # predicted frames per window
 _CELLS: dict[str, type[nn.RNNBase]] = {"lstm": nn.LSTM, "gru": nn.GRU}
@@ -423,6 +425,7 @@ MODELS: dict[str, tuple[type[nn.Module], dict[str, Any]]] = {
     "lstm_12": (Seq2Seq, {"n_cameras": 0}),
     "lstm_front": (Seq2Seq, {"n_cameras": 1}),
     "lstm_all": (Seq2Seq, {"n_cameras": 5}),
+    "lstm_front_roi": (Seq2Seq, {"n_cameras": len(ROI_REGIONS)}),
     "nn": (DenseNN, {}),
     "cnn": (CNN, {}),
     "nn_cnn": (NNCNN, {}),

@@ -37,12 +37,12 @@ from feature_store.datasets import (
 from training import encoder as enc
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.config import TrainingConfig
-from training.data import Tensors, build_tensors, camera_list, store_cameras
+from training.data import Tensors, build_tensors, store_cameras, store_regions
 from training.evaluate import Evaluation, check_disjoint, write_predictions
 from training.models import build_model
 from training.predictor import Predictor, load
 from training.registry import Entry, Registry
-from training.specs import CNN_ENCODER, MODELS, get_spec
+from training.specs import CNN_ENCODER, MODELS, ROI, ROI_REGIONS, get_spec
 from training.train import History
 from training.trainers import Fitted, conv_arch, trainer_for
 
@@ -80,11 +80,14 @@ class TrainingSession:
     # ----------------------------------------------------------------------------- inputs
 
     def embedding_model(self, kind: str, cameras: tuple[str, ...]):
-        """``(model_id, embedder or None)`` for ``kind`` "resnet" or "cnnenc"; embedder None
-        means the store's ETL vectors are used as they are."""
+        """``(model_id, embedder or None)`` for ``kind`` "resnet", "cnnenc" or "roi"; embedder
+        None means the store's ETL vectors are used as they are (always, for the regions'
+        crops: the ETL embeds them, ``--regions``)."""
         if kind == "cnnenc":
             return self._store_cnn()
         c = self.config
+        if kind == ROI:
+            return self._region_model_id(), None
         if c.embedding_given:
             from pipelines.embedding.ids import model_id_of
 
@@ -96,6 +99,24 @@ class TrainingSession:
             if enc.coverage(c.store, self.dataset, mid, cameras) == 1.0:
                 return mid, None
         return self.embedding_model_preview()
+
+    def _region_model_id(self) -> str:
+        """The ETL's model id of the dataset's region crops: the configured embedding
+        model's, else the store's id that covers most of them."""
+        from pipelines.embedding.ids import preprocess_tag, region_model_id_of
+
+        c = self.config
+        if c.embedding_given:
+            return region_model_id_of(*c.embedding_settings())
+        tag = preprocess_tag(0, native=True)
+        ids = [m for m in enc.etl_model_ids(c.store) if m.endswith(tag)]
+        cover = {m: enc.region_coverage(c.store, self.dataset, m) for m in ids}
+        if not cover or max(cover.values()) == 0.0:
+            raise ValueError(
+                f"the store {c.store} holds no region vectors of this dataset's segments: run "
+                f"drivecast etl with --regions {','.join(ROI_REGIONS)}"
+            )
+        return max(cover, key=lambda m: (cover[m], -ids.index(m)))
 
     def embedding_model_preview(self):
         """``(model_id, embedder)``: the configured ResNet run on the store's previews."""
@@ -117,9 +138,13 @@ class TrainingSession:
 
     def missing_cameras(self, name: str) -> tuple[str, ...]:
         """The cameras model ``name`` reads whose images the store lacks (empty: it can be
-        trained); image models and ``-cnnenc`` models read FRONT's previews."""
+        trained); image models and ``-cnnenc`` models read FRONT's previews, ``-roi`` models
+        the ETL's region vectors only."""
         spec = get_spec(name)
-        need = list(camera_list(spec.cameras)) if spec.cameras else []
+        if spec.regions:
+            have = store_regions(self.config.store, self.dataset)
+            return tuple(c for c in spec.channels if c not in have)
+        need = list(spec.channels)
         if (spec.images or spec.embedding == "cnnenc") and "FRONT" not in need:
             need.insert(0, "FRONT")
         if not need:
@@ -133,28 +158,29 @@ class TrainingSession:
         if missing:
             raise ValueError(_cameras_line(name, missing))
 
-    def tensors(self, n_cameras: int = 0, images: bool = False, kind: str = "resnet"):
-        """``(Tensors, embedding seconds, data seconds)``, built once per kind of input (both
+    def tensors(self, cameras: tuple[str, ...] = (), images: bool = False, kind: str = "resnet"):
+        """``(Tensors, embedding seconds, data seconds)`` with the embeddings of ``cameras``
+        (``ModelSpec.channels``) from ``kind``'s model, built once per kind of input (both
         seconds are 0 when the tensors were built before)."""
-        key = (n_cameras, images, kind if n_cameras else "")
+        cameras = tuple(cameras)
+        key = (cameras, images, kind if cameras else "")
         if key in self._tensors:
             return self._tensors[key][0], 0.0, 0.0
         t0 = time.perf_counter()
         emb_s, mid, embed_fn = 0.0, None, None
         c = self.config
-        if n_cameras:
-            cameras = camera_list(n_cameras)
+        if cameras:
             mid, model = self.embedding_model(kind, cameras)
             if model is not None and c.embedding_cache:
                 rep = enc.ensure_embeddings(c.store, self.dataset, model, cameras)
                 self.embedding_reports.append(rep)
                 log.info(rep.line())
                 emb_s = rep.seconds
-            if not c.embedding_cache:
+            if not c.embedding_cache and kind != ROI:  # crops: the ETL's vectors only
                 if model is None:  # ETL vectors cannot be recomputed from the store
                     mid, model = self.embedding_model_preview()
                 embed_fn = model.embed_jpegs
-        t = build_tensors(self.dataset, c.store, mid, n_cameras, images, embed_fn)
+        t = build_tensors(self.dataset, c.store, mid, cameras, images, embed_fn)
         if any(t.dropped.values()):
             log.warning(f"windows dropped for missing embeddings or images: {t.dropped}")
         data_s = time.perf_counter() - t0 - emb_s
@@ -204,7 +230,7 @@ class TrainingSession:
             self.train("cnn", position)
         where = f"model {position[0]}/{position[1]} {name}"
         start = time.perf_counter()
-        t, emb_s, data_s = self.tensors(spec.cameras, spec.images, spec.embedding or "resnet")
+        t, emb_s, data_s = self.tensors(spec.channels, spec.images, spec.embedding or "resnet")
         s_train = set(t.splits["train"].segment) | set(t.splits["val"].segment)
         log.info(
             f"{where}: training on {len(t.splits['train'])} windows "
@@ -325,6 +351,11 @@ class TrainingSession:
 
 
 def _cameras_line(name: str, missing: tuple[str, ...]) -> str:
+    if get_spec(name).regions:
+        return (
+            f"{name}: the store has no crops of {', '.join(missing)}, which it reads (run "
+            f"drivecast etl with --regions {','.join(ROI_REGIONS)})"
+        )
     return (
         f"{name}: the store has no images of camera{'s' if len(missing) > 1 else ''} "
         f"{', '.join(missing)}, which it reads (drivecast etl kept only the embedded cameras' "
@@ -391,7 +422,7 @@ def predictor_tensors(predictor: Predictor, ds: BuiltDataset, store: str) -> Ten
         ds,
         store,
         predictor.embedding_model_id,
-        len(predictor.cameras),
+        tuple(predictor.cameras),
         "img" in predictor.inputs,
         emb_prep=predictor.emb_prep,
         x_norm=predictor.x_norm,

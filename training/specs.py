@@ -12,23 +12,35 @@ where the embeddings come from:
 - ``lstm_12``: the encoder-decoder on the numeric features; ``lstm_front`` / ``lstm_all``: +
   FRONT / all five cameras' ResNet embeddings (the ETL's vectors, else the ETL's ResNet run on
   the previews); ``lstm_front-cnnenc`` / ``lstm_all-cnnenc``: the same with the embeddings of
-  the store-trained encoder (``cnn``'s body, registered as ``cnn_encoder``).
+  the store-trained encoder (``cnn``'s body, registered as ``cnn_encoder``);
+  ``lstm_front-roi``: one channel per region of the FRONT image (``ROI_REGIONS``: the lead
+  car's box, the lane at the horizon, the next lanes; feature_store/regions.py), the ETL's
+  vectors of the crops (``drivecast etl --regions``). A frame without a region's crop (no front
+  car in view) gives that channel zeros, as camera-channel dropout does.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+from feature_store.embeddings import region_camera
+from feature_store.regions import REGIONS
+from feature_store.schema import CAMERAS
+
 TRIVIAL, IDM, TREE, TORCH = "trivial", "idm", "tree", "torch"
 CNN_ENCODER = "cnn_encoder"
+ROI = "roi"
+# The regions a ``-roi`` model reads, one channel each: every region feature_store/regions.py cuts.
+ROI_REGIONS = tuple(REGIONS)
 
 
 @dataclass(frozen=True)
 class ModelSpec:
     """One trainable model name: its ``kind`` of trainer, the ``base`` model it builds (a name of
     ``training.models.MODELS``, ``training.baselines.NAMES`` or ``training.trivial.NAMES``), how
-    many cameras' embeddings it reads, whether it reads the FRONT image, and the embedding
-    source (``resnet`` | ``cnnenc``) for camera models."""
+    many cameras' embeddings it reads, whether it reads the FRONT image, the embedding
+    source (``resnet`` | ``cnnenc`` | ``roi``) for camera models and, for ``roi``, the regions
+    of those cameras it reads."""
 
     name: str
     kind: str
@@ -36,11 +48,23 @@ class ModelSpec:
     cameras: int = 0
     images: bool = False
     embedding: str = ""
+    regions: tuple[str, ...] = ()
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        """The ``embeddings`` camera partitions it reads, one input channel each, in order:
+        the cameras (FRONT, or all five) or their regions' (``FRONT.lead``, ...)."""
+        cams = CAMERAS[: self.cameras]
+        if self.regions:
+            return tuple(region_camera(c, r) for c in cams for r in self.regions)
+        return cams
 
 
 def _spec(name: str, kind: str, **kw) -> ModelSpec:
     base, _, emb = name.partition("-")
     cams = kw.pop("cameras", 0)
+    if emb == ROI:  # its own module: one channel per region
+        base = f"{base}_{ROI}"
     return ModelSpec(name, kind, base, cams, embedding=(emb or "resnet") if cams else "", **kw)
 
 
@@ -62,6 +86,7 @@ MODELS: dict[str, ModelSpec] = {
         _spec("lstm_all", TORCH, cameras=5),
         _spec("lstm_front-cnnenc", TORCH, cameras=1),
         _spec("lstm_all-cnnenc", TORCH, cameras=5),
+        _spec("lstm_front-roi", TORCH, cameras=1, regions=ROI_REGIONS),
     )
 }
 MODEL_NAMES = tuple(MODELS)

@@ -38,11 +38,11 @@ def val_mae(session: TrainingSession, base: str, t, seed: int, **over) -> str:
 def main() -> None:
     store, models_dir, kinds, rates, seeds = sys.argv[1:6]
     session = TrainingSession(TrainingConfig(store=store, models_dir=models_dir, threads=2))
-    t12, _, _ = session.tensors(0)
+    t12, _, _ = session.tensors()
     for seed in map(int, seeds.split(",")):
         print(f"lstm_12 seed {seed}:", val_mae(session, "lstm_12", t12, seed), flush=True)
     for kind in kinds.split(","):
-        t, _, _ = session.tensors(1, False, kind)
+        t, _, _ = session.tensors(("FRONT",), False, kind)
         for p in map(float, rates.split(",")):
             for seed in map(int, seeds.split(",")):
                 line = val_mae(session, "lstm_front", t, seed, cam_dropout=p)

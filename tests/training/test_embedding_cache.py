@@ -55,7 +55,7 @@ def test_training_reads_the_cache_and_never_runs_the_cnn(tiny_store, tmp_path):
     model = make_encoder(2)
     enc.ensure_embeddings(tiny_store, session.dataset, model, ("FRONT",))
     model.calls = 0
-    t = build_tensors(session.dataset, tiny_store, model.model_id, n_cameras=1)
+    t = build_tensors(session.dataset, tiny_store, model.model_id, cameras=("FRONT",))
     net = build_model("lstm_front", n_features=len(t.feature_names), n_targets=2, hidden=8,
                       emb_dim=t.emb_dim, cam_proj=4, cam_hidden=4)  # fmt: skip
     fit(net, t, FitConfig.quick())
@@ -66,8 +66,8 @@ def test_no_cache_mode_embeds_per_batch_with_the_same_vectors(tiny_store, tmp_pa
     session = TrainingSession(quick_options(tiny_store, tmp_path))
     model = make_encoder(3)
     enc.ensure_embeddings(tiny_store, session.dataset, model, ("FRONT",))
-    cached = build_tensors(session.dataset, tiny_store, model.model_id, n_cameras=1)
-    naive = build_tensors(session.dataset, tiny_store, model.model_id, n_cameras=1,
+    cached = build_tensors(session.dataset, tiny_store, model.model_id, cameras=("FRONT",))
+    naive = build_tensors(session.dataset, tiny_store, model.model_id, cameras=("FRONT",),
                           embed_fn=model.embed_jpegs, emb_prep=cached.emb_prep)  # fmt: skip
     model.calls, model.images = 0, 0
     idx = torch.arange(6)

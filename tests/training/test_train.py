@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from feature_store import catalog
+from feature_store.schema import CAMERAS
 from training.checkpoint import load_checkpoint
 from training.session import TrainingSession, evaluate_entry
 from training.specs import MODELS
@@ -15,7 +16,16 @@ from .conftest import quick_options
 
 pytestmark = pytest.mark.slow
 
-TORCH_MODELS = ("nn", "cnn", "nn_cnn", "lstm_12", "lstm_front", "lstm_all", "lstm_all-cnnenc")
+TORCH_MODELS = (
+    "nn",
+    "cnn",
+    "nn_cnn",
+    "lstm_12",
+    "lstm_front",
+    "lstm_all",
+    "lstm_all-cnnenc",
+    "lstm_front-roi",
+)
 
 
 def test_every_model_is_registered_with_finite_metrics(trained):
@@ -63,19 +73,19 @@ def test_trees_and_idm_beat_a_constant_on_train(trained):
 
 def test_batches_index_frame_tensors(trained):
     session, _ = trained
-    t, _, _ = session.tensors(5, False, "resnet")
+    t, _, _ = session.tensors(CAMERAS, False, "resnet")
     b = t.batch("train", torch.arange(4), ("x", "emb"))
     past = session.dataset.manifest["params"]["past"]
     assert b["x"].shape == (4, past, len(t.feature_names))
     assert b["emb"].shape == (4, past, 5, t.emb_dim)  # (B, T, C, D)
     assert b["y"].shape == (4, 5, 2)
-    timg, _, _ = session.tensors(0, True)
+    timg, _, _ = session.tensors((), True)
     assert timg.batch("val", torch.arange(3), ("img",))["img"].shape == (3, 3, 96, 144)
 
 
 def test_embeddings_are_joined_by_segment_timestamp_and_camera(trained):
     session, _ = trained
-    t, _, _ = session.tensors(5, False, "resnet")
+    t, _, _ = session.tensors(CAMERAS, False, "resnet")
     keys = session.dataset.frame_keys()
     row = int(t.splits["train"].obs[0, 3])
     seg, ts = keys.column("segment")[row].as_py(), keys.column("timestamp_micros")[row].as_py()
