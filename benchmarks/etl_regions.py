@@ -18,6 +18,11 @@ tables must be equal (a held image is previewed from the decode its regions are 
 
     .venv/bin/python benchmarks/etl_regions.py            # 4 x 100 frames, FRONT 480 px
     .venv/bin/python benchmarks/etl_regions.py --quick    # 4 x 20 frames, 1 repeat
+    .venv/bin/python benchmarks/etl_regions.py --embed --repeats 3
+
+``--embed``: the ``etl`` legs only, embedding too (``--cameras FRONT``, the seeded random
+ResNet18: whole images at 224 px, and in the leg with regions every crop at 128 px), what a
+run that feeds ``lstm_front-roi`` costs against one that feeds ``lstm_front``.
 """
 
 from __future__ import annotations
@@ -38,14 +43,19 @@ def _cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def run_leg(kind: str, inputs: list[str], store: str, regions: list[str]) -> tuple[float, float]:
-    """(wall seconds, CPU seconds) of one ``kind`` (etl | stage) run into a fresh ``store``."""
+def run_leg(
+    kind: str, inputs: list[str], store: str, regions: list[str], embed: bool = False
+) -> tuple[float, float]:
+    """(wall seconds, CPU seconds) of one ``kind`` (etl | stage) run into a fresh ``store``;
+    ``embed``: with the seeded random ResNet18 on FRONT (and the crops)."""
     from pipelines import etl
     from pipelines.config import ETLConfig
     from pipelines.segment_stage import process_segment
     from pipelines.waymo.sources import list_sources
 
-    cfg = ETLConfig(input=inputs, store=store, cameras="none", regions=regions)
+    embedding = {"cameras": "FRONT", "embedding_model": "resnet18", "weights": "random"}
+    cfg = ETLConfig(input=inputs, store=store, regions=regions,
+                    **(embedding if embed else {"cameras": "none"}))  # fmt: skip
     sources = list_sources(inputs)
     c0, t0 = _cpu(), time.perf_counter()
     if kind == "etl":
@@ -74,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--image-width", type=int, default=480)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--quick", action="store_true", help="smoke run: 4 x 20 frames, 1 repeat")
+    p.add_argument("--embed", action="store_true", help="the etl legs, embedding too")
     args = p.parse_args(argv)
     if args.quick:
         args.frames, args.repeats = 20, 1
@@ -81,19 +92,20 @@ def main(argv: list[str] | None = None) -> int:
     inputs = [str(world / "*.tar")]
     images = 4 * args.frames
     with_regions = {"without": [], "with": list(REGIONS)}
-    legs = [(kind, leg) for kind in ("etl", "stage") for leg in with_regions]
+    kinds = ("etl",) if args.embed else ("etl", "stage")
+    legs = [(kind, leg) for kind in kinds for leg in with_regions]
     scratch = tempfile.mkdtemp(prefix="bench-etl-regions-", dir=args.cache)
     times: dict[tuple[str, str], list[float]] = {leg: [] for leg in legs}
     cpus: dict[tuple[str, str], list[float]] = {leg: [] for leg in legs}
     crops = 0
     try:
-        run_leg("etl", inputs, os.path.join(scratch, "warm"), with_regions["with"])
+        run_leg("etl", inputs, os.path.join(scratch, "warm"), with_regions["with"], args.embed)
         for rep in range(args.repeats):
-            for kind in ("etl", "stage"):
+            for kind in kinds:
                 order = list(with_regions) if rep % 2 == 0 else list(reversed(with_regions))
                 for leg in order:
                     store = os.path.join(scratch, f"{kind}-{leg}-{rep}")
-                    seconds, cpu = run_leg(kind, inputs, store, with_regions[leg])
+                    seconds, cpu = run_leg(kind, inputs, store, with_regions[leg], args.embed)
                     times[(kind, leg)].append(seconds)
                     cpus[(kind, leg)].append(cpu)
             with_store, without_store = (os.path.join(scratch, f"etl-{g}-{rep}") for g in
@@ -107,10 +119,11 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(scratch, ignore_errors=True)
     print(
         f"input: {world} (4 segments x {args.frames} frames, FRONT at {args.image_width} px, "
-        f"{images} images; with regions {','.join(with_regions['with'])}: {crops} crops) | "
+        f"{images} images; with regions {','.join(with_regions['with'])}: {crops} crops; "
+        f"{'embedded: resnet18 random' if args.embed else 'not embedded'}) | "
         f"load average {os.getloadavg()[0]:.2f} | {args.repeats} repetitions, alternating"
     )
-    for kind in ("etl", "stage"):
+    for kind in kinds:
         for what, values in (("wall", times), ("CPU", cpus)):
             for leg in with_regions:
                 ts = values[(kind, leg)]
