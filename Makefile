@@ -13,7 +13,7 @@ INPUT ?=
 SYNTH_ARGS ?= --tars 2 --segments-per-tar 2 --frames 199 --seed 0
 PROTO_DIR := pipelines/waymo/protos
 
-.PHONY: setup etl synth train train-large simulate-large retrain serve sql test test-fast lint format proto bench bench-etl \
+.PHONY: setup etl synth train train-large simulate-large train-camera retrain serve sql test test-fast lint format proto bench bench-etl \
 	bench-sql clean cluster cluster-down
 
 setup: $(STAMP)
@@ -96,6 +96,32 @@ simulate-large: $(LARGE)/models/.closed-loop
 		--model idm:v0001 --model nn --model lightgbm --model persist --model zero \
 		--store $(LARGE)/store --models $(LARGE)/models --simulations $(LARGE)/simulations \
 		$(SIMULATE_ARGS)
+
+# Issue 25's camera world (docs/EXPERIMENTS.md#the-camera-world-make-train-camera): 108 segments
+# (54 train and validation, 54 test) with FRONT at 480 px, the regions of interest cut at full
+# resolution and embedded with the seeded random ResNet18 (whole images at 224 px, crops at
+# 128 px), then lstm_12 (with persist and zero) beside lstm_front-roi, one thread each, each
+# choosing its loss and settings (the roi model's camera-channel dropout) on validation with
+# the residual target, and the report.
+CAMERA ?= $(DATA)/camera
+CAMERA_SYNTH_ARGS ?= --tars 9 --segments-per-tar 6 --frames 80 --seed 2504 --cameras FRONT
+CAMERA_TRAIN_ARGS ?= --target residual --loss search
+$(CAMERA)/synthetic/.done: | $(STAMP)
+	$(BIN)/drivecast synth --out $(CAMERA)/synthetic $(CAMERA_SYNTH_ARGS) --workers 2
+	@touch $@
+
+train-camera: $(CAMERA)/synthetic/.done
+	$(BIN)/drivecast etl --input '$(CAMERA)/synthetic/*.tar' --store $(CAMERA)/store \
+		--cameras FRONT --embedding-model resnet18 --weights random \
+		--regions lead,ahead,next_left,next_right
+	$(BIN)/drivecast dataset build --store $(CAMERA)/store
+	$(BIN)/drivecast train --store $(CAMERA)/store --models $(CAMERA)/models \
+		--model lstm_front-roi --threads 1 $(CAMERA_TRAIN_ARGS) $(TRAIN_ARGS) & first=$$!; \
+	$(BIN)/drivecast train --store $(CAMERA)/store --models $(CAMERA)/models \
+		--model persist,zero,lstm_12 --threads 1 $(CAMERA_TRAIN_ARGS) $(TRAIN_ARGS); rc=$$?; \
+	wait $$first && exit $$rc
+	$(BIN)/drivecast report --store $(CAMERA)/store --models $(CAMERA)/models \
+		--out $(CAMERA)/reports
 
 # One retraining cycle (docs/retraining.md) on the store `make etl` builds, with that ETL's
 # settings: the ETL of new tars, challengers, the gate, promotion; nothing new is a skip in
