@@ -428,13 +428,13 @@ def _evaluate(args: argparse.Namespace) -> int:
     _check_store(args.store, "evaluate")
     from training.registry import NotRegistered, Registry
     from training.session import IncompatibleDataset, evaluate_entry
-    from training.specs import CNN_ENCODER
+    from training.specs import ENCODERS
     from training.uncertainty import segment_bootstrap
 
     reg = Registry(args.models_dir)
     try:
         if args.model == "all":
-            entries = [reg.latest(n) for n in reg.names() if n != CNN_ENCODER]
+            entries = [reg.latest(n) for n in reg.names() if n not in ENCODERS]
             if not entries:
                 raise UsageError(f"no models in {args.models_dir}: run drivecast train")
         else:

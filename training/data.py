@@ -14,6 +14,11 @@ the camera channels' first layer would otherwise project D-wide vectors of every
 every window at every step, which alone made ``lstm_all`` several times slower than
 ``lstm_12`` on a CPU. The projection travels in the checkpoint (``Tensors.emb_prep``).
 
+The crop encoder's tensors (``with_crops``, training/crop_encoder.py) add ``crops``: per region
+of the FRONT image an (M + 1, 3, h, w) uint8 array of the crops at the last observed frame of
+the training and validation windows, decoded as the embedding decodes them, and
+``crop_index`` (N, R) into them (0: a blank crop, the region absent).
+
 A batch is then pure tensor indexing: ``emb[obs[idx]]`` (B, T, C, D) and
 ``img[obs[idx, -1]]`` (B, 3, H, W), the last observed frame's image. No Python loop over
 windows, and overlapping windows share one embedding per frame instead of one per window.
@@ -26,6 +31,7 @@ image is dropped, and the count is kept in ``Tensors.dropped`` (never zero-fille
 from __future__ import annotations
 
 import dataclasses
+import logging
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -40,7 +46,10 @@ from feature_store import catalog
 from feature_store import embeddings as emb_store
 from feature_store.datasets import BuiltDataset
 from feature_store.recipes import DATASET_SPLITS
+from feature_store.regions import REGIONS
 from training.models import Normalizer
+
+log = logging.getLogger("drivecast.train")
 
 EMB_COMPONENTS = 64  # embeddings wider than this are reduced to this many principal components
 IMG_HW = (96, 144)  # (H, W) the CNN baselines' input: FRONT previews resized to this
@@ -77,6 +86,8 @@ class Tensors:
     jpegs: np.ndarray | None = None  # (N, C) object: preview JPEG bytes (no-cache mode)
     embed_fn: EmbedFn | None = None  # no-cache mode: embeds JPEGs per batch
     dropped: dict[str, int] = field(default_factory=dict)  # windows dropped per split
+    crops: tuple[Tensor, ...] | None = None  # per region: (M + 1, 3, h, w) uint8, 0: blank
+    crop_index: Tensor | None = None  # (N, R) int64 into ``crops`` per frame row, 0: absent
 
     @property
     def feature_names(self) -> list[str]:
@@ -118,6 +129,14 @@ class Tensors:
                 if self.img is None:
                     raise RuntimeError("these tensors carry no images")
                 out["img"] = self.img[obs[:, -1]]  # (B, 3, H, W)
+            elif name in ("crops", "present"):
+                if self.crops is None or self.crop_index is None:
+                    raise RuntimeError("these tensors carry no crops")
+                ci = self.crop_index[obs[:, -1]]  # (B, R) the last observed frame's
+                if name == "crops":
+                    out[name] = [c[ci[:, r]] for r, c in enumerate(self.crops)]  # R x (B, 3, h, w)
+                else:
+                    out[name] = (ci > 0).float()  # (B, R)
             else:
                 raise KeyError(f"unknown model input {name!r}")
         return out
@@ -261,6 +280,58 @@ def store_regions(store: str, dataset: BuiltDataset) -> frozenset[str]:
             [emb_store.REGION_SEP, segments],
         ).fetchall()
     return frozenset(r[0] for r in rows)
+
+
+def load_crops(
+    store: str, dataset: BuiltDataset, channels: Sequence[str], rows: np.ndarray
+) -> tuple[tuple[np.ndarray, ...], np.ndarray, int]:
+    """The region crops (``channels``: ``FRONT.lead``, ...) of frame ``rows``, decoded as the
+    embedding decodes them (``decode_native``: full size, RGB): ``(crops, index, failed)``,
+    per channel an (M + 1, 3, h, w) uint8 array whose entry 0 is blank, ``index`` (N, C)
+    int64 into them per frame row (0: no crop there) and how many crops did not decode (they
+    count as absent; the ETL's embedding gives each a dead letter)."""
+    from pipelines.embedding.decode import ImageDecodeError, decode_native
+
+    n = dataset.frame_keys().num_rows
+    frames = frame_table(dataset).take(pa.array(np.asarray(rows, np.int64)))
+    with catalog.connect(store) as con:
+        con.register("_frames", frames)
+        t = con.sql(
+            """SELECT f.row, r.camera || ? || r.region AS channel, r.jpeg
+               FROM _frames f JOIN regions r USING (segment, timestamp_micros)
+               WHERE list_contains(?, r.camera || ? || r.region) ORDER BY f.row""",
+            params=[emb_store.REGION_SEP, list(channels), emb_store.REGION_SEP],
+        ).to_arrow_table()
+    index = np.zeros((n, len(channels)), np.int64)
+    row_of = t.column("row").to_numpy()
+    chan = np.asarray(t.column("channel").to_pylist(), dtype=object)
+    jpegs = t.column("jpeg").to_pylist()
+    crops, failed = [], 0
+    for c, name in enumerate(channels):
+        images = []
+        for i in np.flatnonzero(chan == name):
+            try:
+                images.append(decode_native(jpegs[i], 0, name).transpose(2, 0, 1))
+            except ImageDecodeError:
+                failed += 1
+                continue
+            index[row_of[i], c] = len(images)  # 1-based: entry 0 is the blank crop
+        region = REGIONS[name.partition(emb_store.REGION_SEP)[2]]
+        shape = images[0].shape if images else (3, region.height_px, region.width_px)
+        crops.append(np.stack([np.zeros(shape, np.uint8), *images]))
+    return tuple(crops), index, failed
+
+
+def with_crops(t: Tensors, store: str, channels: Sequence[str], splits=("train", "val")):
+    """``t`` with the crops of ``channels`` at the last observed frame of ``splits``' windows
+    (a batch's ``crops`` and ``present``: the crop encoder's inputs, training/crop_encoder.py)."""
+    rows = [t.splits[s].obs[:, -1].numpy() for s in splits]
+    crops, index, failed = load_crops(store, t.dataset, channels, np.unique(np.concatenate(rows)))
+    if failed:
+        log.warning(f"{failed} crops do not decode: taken as absent")
+    return dataclasses.replace(
+        t, crops=tuple(torch.from_numpy(c) for c in crops), crop_index=torch.from_numpy(index)
+    )
 
 
 def load_previews(

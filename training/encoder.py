@@ -9,12 +9,16 @@ its vectors, so a cached vector can never be served for another model:
   trainer never reads, and a preview gives slightly different vectors.
 - ``StoreCNN``: a ``CNNEncoder`` trained on the store itself (the ``cnn`` baseline's body,
   trained on training segments only); id ``storecnn-<sha256 of its weights>_...``.
+- ``CropCNN``: the crop encoder trained on the store's region crops (training/crop_encoder.py)
+  fed each crop at its own size; id ``storecnn-<sha256 of its weights>_pp1-native-rgb``.
 
 ``ensure_embeddings`` fills the store's embedding cache (feature_store/embeddings.py, the one
 home of its rules) for a dataset: it finds the images of the dataset's segments that lack their
 vector under the model id, copies vectors already computed for the same image bytes elsewhere,
 embeds only the rest (once), merges them into the ``embeddings`` table (one file per segment
-and camera, as the ETL does) and says how many it computed.
+and camera, as the ETL does) and says how many it computed. ``ensure_region_embeddings`` does
+the same for the region crops, through the ETL's own code (pipelines/region_embed.py: one file
+per segment and region, a dead letter for a crop that does not decode).
 """
 
 from __future__ import annotations
@@ -81,6 +85,41 @@ class StoreCNN:
                 "image_hw": list(self.hw), "dim": self.dim, "source": "preview_jpeg"}  # fmt: skip
 
 
+class CropCNN:
+    """A trained crop ``CNNEncoder`` as an embedding model of region crops, each decoded as the
+    ETL decodes them for the ResNet (``decode_native``: full size, RGB) and fed at its size;
+    the ``try_embed_jpegs`` of the ETL's ``Embedder``, so pipelines/region_embed.py runs it."""
+
+    def __init__(self, encoder: CNNEncoder, batch: int = 256) -> None:
+        self.encoder, self.batch, self.dim = encoder.eval(), batch, encoder.embed_dim
+        buf = io.BytesIO()
+        torch.save(encoder.state_dict(), buf)
+        digest = hashlib.sha256(buf.getvalue()).hexdigest()[:16]
+        self.model_id = f"{STORE_CNN_PREFIX}{digest}_pp1-native-rgb"
+
+    def try_embed_jpegs(self, jpegs: Sequence[bytes], names: Sequence[str]):
+        """Embed the crops that decode (one region's: one size), report the rest."""
+        from pipelines.embedding.batch import EmbedResult
+        from pipelines.embedding.decode import ImageDecodeError, decode_native
+
+        images, ok, errors = [], [], []
+        for i, (data, name) in enumerate(zip(jpegs, names, strict=True)):
+            try:
+                images.append(decode_native(data, 0, name).transpose(2, 0, 1))
+                ok.append(i)
+            except ImageDecodeError as exc:
+                errors.append(exc)
+        out = [np.zeros((0, self.dim), np.float32)]
+        for s in range(0, len(images), self.batch):
+            batch = torch.from_numpy(np.stack(images[s : s + self.batch]))  # (b, 3, h, w)
+            out.append(self.encoder.embed(batch).numpy())  # (b, D)
+        return EmbedResult(np.concatenate(out), ok, errors)
+
+    def describe(self) -> dict[str, object]:
+        return {"model_id": self.model_id, "model": "cnn_encoder", "arch": self.encoder.arch,
+                "dim": self.dim, "source": "region_crop", "trained_as": "crop encoder"}  # fmt: skip
+
+
 @dataclass
 class CacheReport:
     """What ``ensure_embeddings`` did: images computed (one per distinct image content), rows
@@ -136,6 +175,27 @@ def ensure_embeddings(
     report.copied = missing.num_rows - len(todo)  # rows served by identical image bytes
     with fstore.store_lock(store):
         _write(store, model, missing, vectors)
+    report.seconds = time.perf_counter() - start
+    return report
+
+
+def ensure_region_embeddings(store: str, dataset: BuiltDataset, model) -> CacheReport:
+    """Give every region crop of ``dataset``'s segments a vector under ``model.model_id``,
+    computing only the crops whose bytes have none under the id anywhere in the store."""
+    from pipelines.region_embed import embed_regions
+
+    start = time.perf_counter()
+    segments = _segments(dataset)
+    report = CacheReport(model.model_id)
+    lacking = emb.missing_region_units(store, model.model_id, segments)
+    total = emb.region_crops(store, model.model_id, segments).num_rows
+    if lacking:
+        with fstore.store_lock(store):
+            done = embed_regions(store, model, [(s, c) for s, c, _ in lacking])
+        report.computed = sum(o.n_embedded for o in done)
+        failed = sum(o.n_failed for o in done)  # dead letters, written by embed_regions
+        report.copied = sum(n for _, _, n in lacking) - report.computed - failed
+    report.cached = total - sum(n for _, _, n in lacking)
     report.seconds = time.perf_counter() - start
     return report
 

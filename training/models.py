@@ -23,6 +23,7 @@ calls ``model(**{k: batch[k] for k in model.inputs})`` and returns ``(B, P, K)``
 from __future__ import annotations
 
 import inspect
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -404,6 +405,41 @@ class NNCNN(nn.Module):
     def forward(self, x: Tensor, img: Tensor) -> Tensor:
         """``x`` (B, T, F), ``img`` (B, 3, H, W) → (B, P, K)."""
         h = torch.cat([self.nn.features(x), self.encoder(img)], dim=-1)  # (B, hidden[-1] + D)
+        return self.head(h).view(-1, self.n_pred, self.n_targets)
+
+
+class RegionCNN(nn.Module):
+    """The crop encoder's training model (training/crop_encoder.py): one ``CNNEncoder`` shared
+    by every region (global pooling takes each region's crop size), each region's embedding
+    zeroed where its crop is absent, and a dense head on them, their presence flags and the
+    last observed frame's numeric features → (B, P, K). With the numbers beside the crops, the
+    encoder is pushed to what the numbers do not say. Only ``encoder`` is kept once fitted."""
+
+    inputs = ("x", "crops", "present")
+
+    def __init__(
+        self,
+        n_features: int,
+        n_targets: int,
+        n_regions: int,
+        embed_dim: int = 32,
+        channels: tuple[int, ...] = (16, 32, 64),
+        pool: str = "avgmax",
+        hidden: int = 64,
+        n_pred: int = N_PRED,
+    ) -> None:
+        super().__init__()
+        self.n_targets, self.n_pred = n_targets, n_pred
+        self.encoder = CNNEncoder(embed_dim, channels, pool)
+        n_in = n_features + n_regions * (embed_dim + 1)
+        self.head = nn.Sequential(
+            nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, n_pred * n_targets)
+        )
+
+    def forward(self, x: Tensor, crops: Sequence[Tensor], present: Tensor) -> Tensor:
+        """``x`` (B, T, F), ``crops`` R x (B, 3, h_r, w_r), ``present`` (B, R) → (B, P, K)."""
+        codes = [self.encoder(c) * present[:, r : r + 1] for r, c in enumerate(crops)]
+        h = torch.cat([x[:, -1], *codes, present], dim=-1)  # (B, F + R * (D + 1))
         return self.head(h).view(-1, self.n_pred, self.n_targets)
 
 

@@ -11,7 +11,10 @@ Camera models read the store's embeddings: the ETL's vectors of the configured e
 when the store holds them for every image needed, else that model run by the trainer on the
 previews (training/encoder.py, computed once into the store); ``-cnnenc`` models read those of
 the store-trained encoder (``cnn``'s body, registered as ``cnn_encoder``; ``cnn`` is trained
-first when absent). The test split is read only after the fit; segments are checked disjoint.
+first when absent); ``-roi`` models the ETL's vectors of the region crops and ``-roienc`` those
+of the crop encoder (training/crop_encoder.py, registered as ``crop_encoder``; trained and run
+into the cache first when the dataset has none). The test split is read only after the fit;
+segments are checked disjoint.
 
 Progress goes through ``logging`` (logger ``drivecast.train``): one line per epoch with the
 model's place in the session, the losses, the best epoch, seconds per epoch and an upper bound
@@ -42,7 +45,7 @@ from training.evaluate import Evaluation, check_disjoint, write_predictions
 from training.models import build_model
 from training.predictor import Predictor, load
 from training.registry import Entry, Registry
-from training.specs import CNN_ENCODER, MODELS, ROI, ROI_REGIONS, get_spec
+from training.specs import CNN_ENCODER, CROP_ENCODER, MODELS, ROI, ROI_ENC, ROI_REGIONS, get_spec
 from training.train import History
 from training.trainers import Fitted, conv_arch, trainer_for
 
@@ -80,11 +83,13 @@ class TrainingSession:
     # ----------------------------------------------------------------------------- inputs
 
     def embedding_model(self, kind: str, cameras: tuple[str, ...]):
-        """``(model_id, embedder or None)`` for ``kind`` "resnet", "cnnenc" or "roi"; embedder
-        None means the store's ETL vectors are used as they are (always, for the regions'
-        crops: the ETL embeds them, ``--regions``)."""
+        """``(model_id, embedder or None)`` for ``kind`` "resnet", "cnnenc", "roi" or
+        "roienc"; embedder None means the store's ETL vectors are used as they are (always,
+        for "roi": the ETL embeds the crops, ``--regions``)."""
         if kind == "cnnenc":
             return self._store_cnn()
+        if kind == ROI_ENC:
+            return self._crop_cnn()
         c = self.config
         if kind == ROI:
             return self._region_model_id(), None
@@ -136,6 +141,40 @@ class TrainingSession:
         store_cnn = enc.StoreCNN(model, tuple(entry.meta()["image_hw"]))
         return store_cnn.model_id, store_cnn
 
+    def _crop_cnn(self):
+        """The dataset's crop encoder as an embedding model: the registry's latest
+        ``crop_encoder`` of the dataset, else one trained now (training/crop_encoder.py) and
+        registered."""
+        entry = self.registry.latest(CROP_ENCODER, self.dataset.dataset_id)
+        if entry is not None:
+            model, _, _ = load_checkpoint(entry.checkpoint)
+            return (crop := enc.CropCNN(model)).model_id, crop
+        from training.crop_encoder import train_crop_encoder
+
+        t, _, _ = self.tensors()
+        c = self.config
+        log.info(f"{CROP_ENCODER}: training on the crops of {len(t.splits['train'])} windows "
+                 f"({len(t.splits['val'])} validation)")  # fmt: skip
+        encoder, history = train_crop_encoder(t, c.store, c.quick, c.train_seed,
+                                              self._epoch_logger(CROP_ENCODER))  # fmt: skip
+        crop = enc.CropCNN(encoder)
+        m = dataset_record(self.dataset, c.store) | {
+            "recipe": self.dataset.recipe.name,
+            "train_segments": sorted(set(t.splits["train"].segment)),
+            "val_segments": sorted(set(t.splits["val"].segment)),
+            "embedding_model_id": crop.model_id,
+            "options": c.model_dump(mode="json"),
+            "history": history.to_dict(),
+            "trained_as": "crop encoder of every region, from the future accelerations, "
+            "training segments only (training/crop_encoder.py)",
+        }
+        with self.registry.draft(CROP_ENCODER) as d:
+            save_checkpoint(d.checkpoint, encoder, meta=m)
+            entry = self.registry.commit(d, m)
+        log.info(f"registered {CROP_ENCODER} {entry.version} as embedding model {crop.model_id} "
+                 f"({history.seconds:.1f} s, {history.epochs} epochs)")  # fmt: skip
+        return crop.model_id, crop
+
     def missing_cameras(self, name: str) -> tuple[str, ...]:
         """The cameras model ``name`` reads whose images the store lacks (empty: it can be
         trained); image models and ``-cnnenc`` models read FRONT's previews, ``-roi`` models
@@ -171,12 +210,17 @@ class TrainingSession:
         c = self.config
         if cameras:
             mid, model = self.embedding_model(kind, cameras)
-            if model is not None and c.embedding_cache:
+            if model is not None and kind == ROI_ENC:  # crops: into the cache in any mode
+                rep = enc.ensure_region_embeddings(c.store, self.dataset, model)
+                self.embedding_reports.append(rep)
+                log.info(rep.line())
+                emb_s = rep.seconds
+            elif model is not None and c.embedding_cache:
                 rep = enc.ensure_embeddings(c.store, self.dataset, model, cameras)
                 self.embedding_reports.append(rep)
                 log.info(rep.line())
                 emb_s = rep.seconds
-            if not c.embedding_cache and kind != ROI:  # crops: the ETL's vectors only
+            if not c.embedding_cache and kind not in (ROI, ROI_ENC):  # crops: cached vectors
                 if model is None:  # ETL vectors cannot be recomputed from the store
                     mid, model = self.embedding_model_preview()
                 embed_fn = model.embed_jpegs

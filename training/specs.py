@@ -16,7 +16,9 @@ where the embeddings come from:
   ``lstm_front-roi``: one channel per region of the FRONT image (``ROI_REGIONS``: the lead
   car's box, the lane at the horizon, the next lanes; feature_store/regions.py), the ETL's
   vectors of the crops (``drivecast etl --regions``). A frame without a region's crop (no front
-  car in view) gives that channel zeros, as camera-channel dropout does.
+  car in view) gives that channel zeros, as camera-channel dropout does. ``lstm_front-roienc``:
+  the same with the vectors of the store-trained crop encoder (training/crop_encoder.py,
+  registered as ``crop_encoder``, trained first when the dataset has none).
 """
 
 from __future__ import annotations
@@ -29,7 +31,10 @@ from feature_store.schema import CAMERAS
 
 TRIVIAL, IDM, TREE, TORCH = "trivial", "idm", "tree", "torch"
 CNN_ENCODER = "cnn_encoder"
-ROI = "roi"
+CROP_ENCODER = "crop_encoder"
+# The registry's embedding models: encoders, not predictors (no test evaluation, no report row).
+ENCODERS = (CNN_ENCODER, CROP_ENCODER)
+ROI, ROI_ENC = "roi", "roienc"  # the crops' vectors: the ETL's ResNet's, the crop encoder's
 # The regions a ``-roi`` model reads, one channel each: every region feature_store/regions.py cuts.
 ROI_REGIONS = tuple(REGIONS)
 
@@ -39,8 +44,8 @@ class ModelSpec:
     """One trainable model name: its ``kind`` of trainer, the ``base`` model it builds (a name of
     ``training.models.MODELS``, ``training.baselines.NAMES`` or ``training.trivial.NAMES``), how
     many cameras' embeddings it reads, whether it reads the FRONT image, the embedding
-    source (``resnet`` | ``cnnenc`` | ``roi``) for camera models and, for ``roi``, the regions
-    of those cameras it reads."""
+    source (``resnet`` | ``cnnenc`` | ``roi`` | ``roienc``) for camera models and, for the
+    region sources, the regions of those cameras it reads."""
 
     name: str
     kind: str
@@ -63,7 +68,7 @@ class ModelSpec:
 def _spec(name: str, kind: str, **kw) -> ModelSpec:
     base, _, emb = name.partition("-")
     cams = kw.pop("cameras", 0)
-    if emb == ROI:  # its own module: one channel per region
+    if emb in (ROI, ROI_ENC):  # its own module: one channel per region
         base = f"{base}_{ROI}"
     return ModelSpec(name, kind, base, cams, embedding=(emb or "resnet") if cams else "", **kw)
 
@@ -87,6 +92,7 @@ MODELS: dict[str, ModelSpec] = {
         _spec("lstm_front-cnnenc", TORCH, cameras=1),
         _spec("lstm_all-cnnenc", TORCH, cameras=5),
         _spec("lstm_front-roi", TORCH, cameras=1, regions=ROI_REGIONS),
+        _spec("lstm_front-roienc", TORCH, cameras=1, regions=ROI_REGIONS),
     )
 }
 MODEL_NAMES = tuple(MODELS)

@@ -7,7 +7,9 @@ vector tell whether each cue is on?
 For every embedding model id in STORE (the ETL's, e.g. the seeded random ResNet18, full
 512-d; and ``storecnn-...`` vectors if the store holds any) and, with ``--models-dir``, the
 latest store-trained encoder registered there (``cnn_encoder``, the body of the ``cnn`` model
-that ``lstm_front-cnnenc`` uses, run here on STORE's FRONT previews as the trainer runs it),
+that ``lstm_front-cnnenc`` uses, run here on STORE's FRONT previews as the trainer runs it,
+and, with ``--regions``, ``crop_encoder``, the one ``lstm_front-roienc`` uses, run on STORE's
+crops of those regions),
 it joins the FRONT vectors of the segments of the WORLDs' ``training`` tars with the truth
 sidecar's per-frame flags (``cue_light``, ``cue_far_queue``, ``cue_indicator``,
 ``cue_brake_light``) and fits, per cue, a logistic regression (standardised inputs, balanced
@@ -82,6 +84,33 @@ def encoder_vectors(store: str, models_dir: Path) -> tuple[str, list[str], np.nd
     return model.model_id, seg, t.column("timestamp_micros").to_numpy(), vec
 
 
+def crop_encoder_vectors(
+    store: str, models_dir: Path, region: str
+) -> tuple[str, list[str], np.ndarray, np.ndarray]:
+    """(model id [region], segment, timestamp_micros, vector) of the latest ``crop_encoder``
+    in ``models_dir`` (training/crop_encoder.py) run on every ``region`` crop of ``store``."""
+    from training.checkpoint import load_checkpoint
+    from training.encoder import CropCNN
+    from training.registry import Registry
+    from training.specs import CROP_ENCODER
+
+    versions = Registry(str(models_dir)).versions(CROP_ENCODER)
+    if not versions:
+        raise SystemExit(f"no {CROP_ENCODER} in {models_dir}: train lstm_front-roienc first")
+    encoder, _, _ = load_checkpoint(versions[-1].checkpoint)
+    model = CropCNN(encoder)
+    t = catalog.query(
+        store,
+        f"SELECT segment, timestamp_micros, jpeg FROM regions WHERE camera = 'FRONT' "
+        f"AND region = '{region}' ORDER BY segment, timestamp_micros",
+    )
+    got = model.try_embed_jpegs(t.column("jpeg").to_pylist(), [region] * t.num_rows)
+    seg = np.asarray(t.column("segment").to_pylist(), dtype=object)[got.indices].tolist()
+    ts = t.column("timestamp_micros").to_numpy()[got.indices]
+    name = f"{model.model_id} [{region_camera('FRONT', region)}]"
+    return name, seg, ts, got.vectors
+
+
 def probe_auc(x: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: int) -> tuple:
     """ROC AUC of a balanced logistic regression on standardised ``x``, grouped K-fold:
     ``(mean over the folds whose held-out segments hold both classes, how many such folds,
@@ -115,7 +144,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("store")
     ap.add_argument("world", type=Path, nargs="+", help="the worlds the store was built from")
-    ap.add_argument("--models-dir", type=Path, help="also probe its latest cnn_encoder")
+    ap.add_argument(
+        "--models-dir", type=Path,
+        help="also probe its latest cnn_encoder (and, with --regions, crop_encoder)",
+    )  # fmt: skip
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument(
         "--regions", default="", metavar="lead,ahead,...",
@@ -146,7 +178,13 @@ def main(argv: list[str] | None = None) -> int:
         for c in cameras
     ]
     if args.models_dir is not None:
-        loads.append(lambda: encoder_vectors(args.store, args.models_dir))
+        from training.registry import Registry
+        from training.specs import CNN_ENCODER
+
+        if Registry(str(args.models_dir)).versions(CNN_ENCODER) or not regions:
+            loads.append(lambda: encoder_vectors(args.store, args.models_dir))
+        loads += [lambda r=r: crop_encoder_vectors(args.store, args.models_dir, r)
+                  for r in regions]  # fmt: skip
     for load in loads:
         model_id, seg, ts, vec = load()
         if not seg:  # the crops' id has no whole-image vectors, the images' none of crops
