@@ -100,11 +100,12 @@ simulate-large: $(LARGE)/models/.closed-loop
 # Issue 25's camera world (docs/EXPERIMENTS.md#the-camera-world-make-train-camera): 108 segments
 # (54 train and validation, 54 test) with FRONT at 480 px, the regions of interest cut at full
 # resolution and embedded with the seeded random ResNet18 (whole images at 224 px, crops at
-# 128 px), then lstm_12 (with persist and zero) beside lstm_front-roi, one thread each, each
-# choosing its loss and settings (the roi model's camera-channel dropout) on validation with
-# the residual target, and the report.
+# their own size), then lstm_front-roi beside lstm_12 (with persist and zero) and
+# lstm_front-roienc (the store-trained crop encoder, trained first), one thread each, each
+# choosing its loss and settings (the region models' camera-channel dropout) on validation with
+# the residual target, and the report. Seed 2604: the first world (seed 2504) had its test read.
 CAMERA ?= $(DATA)/camera
-CAMERA_SYNTH_ARGS ?= --tars 9 --segments-per-tar 6 --frames 80 --seed 2504 --cameras FRONT
+CAMERA_SYNTH_ARGS ?= --tars 18 --segments-per-tar 6 --frames 80 --seed 2704 --cameras FRONT
 CAMERA_TRAIN_ARGS ?= --target residual --loss search
 $(CAMERA)/synthetic/.done: | $(STAMP)
 	$(BIN)/drivecast synth --out $(CAMERA)/synthetic $(CAMERA_SYNTH_ARGS) --workers 2
@@ -118,7 +119,8 @@ train-camera: $(CAMERA)/synthetic/.done
 	$(BIN)/drivecast train --store $(CAMERA)/store --models $(CAMERA)/models \
 		--model lstm_front-roi --threads 1 $(CAMERA_TRAIN_ARGS) $(TRAIN_ARGS) & first=$$!; \
 	$(BIN)/drivecast train --store $(CAMERA)/store --models $(CAMERA)/models \
-		--model persist,zero,lstm_12 --threads 1 $(CAMERA_TRAIN_ARGS) $(TRAIN_ARGS); rc=$$?; \
+		--model persist,zero,lstm_12,lstm_front-roienc --threads 1 $(CAMERA_TRAIN_ARGS) \
+		$(TRAIN_ARGS); rc=$$?; \
 	wait $$first && exit $$rc
 	$(BIN)/drivecast report --store $(CAMERA)/store --models $(CAMERA)/models \
 		--out $(CAMERA)/reports

@@ -99,9 +99,7 @@ def test_the_encoder_never_sees_a_test_window(tiny_store, tmp_path):
 
 
 @pytest.mark.slow
-def test_the_roienc_model_trains_its_encoder_once_and_reads_its_cached_vectors(
-    trained, tiny_store
-):
+def test_the_roienc_model_trains_its_encoder_once_and_reads_its_cached_vectors(trained, tiny_store):
     session, entries = trained
     meta = entries[ROIENC].meta()
     encoders = Registry(session.config.models_dir).versions(CROP_ENCODER)
