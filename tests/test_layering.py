@@ -5,7 +5,8 @@ functions too: a lazy import is still a dependency), and the test fails on
 
 - an import against the layering: ``feature_store`` uses no other package; ``pipelines`` uses
   ``feature_store``; ``training`` uses ``feature_store`` and, of ``pipelines``, only the ETL's
-  embedding code; ``serving`` may use ``training`` and ``pipelines``; ``retraining`` and
+  embedding code (``pipelines.embedding``, and ``pipelines.region_embed`` for the crops);
+  ``serving`` may use ``training`` and ``pipelines``; ``retraining`` and
   ``simulation`` (applications) sit on all of them, and neither on the other; nothing
   imports ``drivecast.cli``, the very top, but ``drivecast.__main__``; ``drivecast``'s leaves
   (its ``__init__``, ``version``, ``config``, ``errors``) import nothing of the project;
@@ -31,7 +32,7 @@ TOP = "drivecast.cli"
 ALLOWED: dict[str, tuple[str, ...]] = {
     "feature_store": (),
     "pipelines": ("feature_store",),
-    "training": ("feature_store", "pipelines.embedding"),
+    "training": ("feature_store", "pipelines.embedding", "pipelines.region_embed"),
     "serving": ("feature_store", "pipelines", "training"),
     "retraining": ("feature_store", "pipelines", "training", "serving"),
     "simulation": ("feature_store", "pipelines", "training", "serving"),

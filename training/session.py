@@ -209,12 +209,13 @@ class TrainingSession:
         emb_s, mid, embed_fn = 0.0, None, None
         c = self.config
         if cameras:
+            t_emb = time.perf_counter()
             mid, model = self.embedding_model(kind, cameras)
             if model is not None and kind == ROI_ENC:  # crops: into the cache in any mode
                 rep = enc.ensure_region_embeddings(c.store, self.dataset, model)
                 self.embedding_reports.append(rep)
                 log.info(rep.line())
-                emb_s = rep.seconds
+                emb_s = time.perf_counter() - t_emb  # the encoder's fit, when new, included
             elif model is not None and c.embedding_cache:
                 rep = enc.ensure_embeddings(c.store, self.dataset, model, cameras)
                 self.embedding_reports.append(rep)

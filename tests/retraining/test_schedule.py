@@ -65,7 +65,9 @@ def test_new_data_and_missed_cron_runs_trigger_cycles(tmp_path, caplog):
     caplog.set_level(logging.INFO, logger="drivecast")
     new_tar(tmp_path, 1)
     store = str(tmp_path / "store")
-    poll = {"cron": None, "on_new_data": True, "poll_s": 0.5}
+    # Polls every 0.1 s: a cycle in a warm process (its imports done by earlier tests) can
+    # take under 0.5 s, and a poll must fall inside it to be coalesced.
+    poll = {"cron": None, "on_new_data": True, "poll_s": 0.1}
     # Done once the cycle's row is written and the next runs are logged after it.
     logged = lambda: caplog.text.count("next runs:")  # noqa: E731
     _schedule_until(cycle_config(tmp_path, challengers=["lightgbm"], schedule=poll),
