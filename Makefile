@@ -97,13 +97,14 @@ simulate-large: $(LARGE)/models/.closed-loop
 		--store $(LARGE)/store --models $(LARGE)/models --simulations $(LARGE)/simulations \
 		$(SIMULATE_ARGS)
 
-# Issue 25's camera world (docs/EXPERIMENTS.md#the-camera-world-make-train-camera): 108 segments
-# (54 train and validation, 54 test) with FRONT at 480 px, the regions of interest cut at full
-# resolution and embedded with the seeded random ResNet18 (whole images at 224 px, crops at
-# their own size), then lstm_front-roi beside lstm_12 (with persist and zero) and
-# lstm_front-roienc (the store-trained crop encoder, trained first), one thread each, each
-# choosing its loss and settings (the region models' camera-channel dropout) on validation with
-# the residual target, and the report. Seed 2604: the first world (seed 2504) had its test read.
+# Issue 25's camera world (docs/EXPERIMENTS.md#a-store-trained-encoder-on-the-crops-issue-25-2026-12-24-later):
+# 216 segments (108 train and validation, 108 test) with FRONT at 480 px, the regions of
+# interest cut at full resolution and embedded with the seeded random ResNet18 (whole images
+# at 224 px, crops at their own size); then lstm_front-roi beside lstm_12 (with persist and
+# zero) and lstm_front-roienc (the store-trained crop encoder, trained first), one thread each,
+# each choosing its loss and settings (the region models' camera-channel dropout) on validation
+# with the residual target, and the report. Seed 2704: the worlds of seeds 2504 and 2604 (108
+# segments each) had their tests read.
 CAMERA ?= $(DATA)/camera
 CAMERA_SYNTH_ARGS ?= --tars 18 --segments-per-tar 6 --frames 80 --seed 2704 --cameras FRONT
 CAMERA_TRAIN_ARGS ?= --target residual --loss search
