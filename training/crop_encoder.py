@@ -27,8 +27,9 @@ from training.models import CNNEncoder, RegionCNN, build_model
 from training.specs import ROI_REGIONS
 from training.train import FitConfig, History, fit
 
-# The encoder's size, and its optimisation (chosen on the validation split of the camera
-# world, docs/EXPERIMENTS.md).
+# The encoder's size and its optimisation, set for cost and not tuned on validation: channels
+# 8, 16, 32 train an epoch of the 108-segment camera world's 2,904 windows in 14 s on one
+# thread, against 34 s for 16, 32, 64 (docs/EXPERIMENTS.md).
 ARCH: dict[str, Any] = {"embed_dim": 32, "channels": [8, 16, 32], "pool": "avgmax"}
 QUICK_ARCH: dict[str, Any] = {"embed_dim": 8, "channels": [8, 8, 8], "pool": "avgmax"}
 FIT = FitConfig(epochs=25, batch_size=64, lr=1e-3, weight_decay=1e-4, patience=5)
