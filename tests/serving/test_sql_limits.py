@@ -111,7 +111,9 @@ def test_wide_results_stop_at_the_byte_cap_in_every_format(pages_world):
 
 
 def test_a_full_server_answers_503_at_once(pages_world):
-    with serving(pages_app(pages_world, sql_timeout_s=2.0)) as url:
+    # A 0.5 s limit: the long scalar takes 1.5 s on an idle machine here, so every query that
+    # runs is stopped (a 2 s limit let it finish when the machine was idle).
+    with serving(pages_app(pages_world, sql_timeout_s=0.5)) as url:
         _sql(url, "SELECT 1")
 
         def one() -> tuple[int, float, str]:
