@@ -21,8 +21,8 @@ tables must be equal (a held image is previewed from the decode its regions are 
     .venv/bin/python benchmarks/etl_regions.py --embed --repeats 3
 
 ``--embed``: the ``etl`` legs only, embedding too (``--cameras FRONT``, the seeded random
-ResNet18: whole images at 224 px, and in the leg with regions every crop at 128 px), what a
-run that feeds ``lstm_front-roi`` costs against one that feeds ``lstm_front``.
+ResNet18: whole images at 224 px, and in the leg with regions every crop at its own size),
+what a run that feeds ``lstm_front-roi`` costs against one that feeds ``lstm_front``.
 """
 
 from __future__ import annotations

@@ -282,6 +282,22 @@ def store_regions(store: str, dataset: BuiltDataset) -> frozenset[str]:
     return frozenset(r[0] for r in rows)
 
 
+def decode_crops(jpegs: Sequence[bytes], names: Sequence[str]):
+    """Region crops decoded as their embedding decodes them (``decode_native``: full size,
+    RGB): ``(images, ok, errors)``, the (3, h, w) uint8 arrays of those that decode, their
+    input positions, and one ``ImageDecodeError`` per crop that does not, in input order."""
+    from pipelines.embedding.decode import ImageDecodeError, decode_native
+
+    images, ok, errors = [], [], []
+    for i, (data, name) in enumerate(zip(jpegs, names, strict=True)):
+        try:
+            images.append(decode_native(data, 0, name).transpose(2, 0, 1))
+            ok.append(i)
+        except ImageDecodeError as exc:
+            errors.append(exc)
+    return images, ok, errors
+
+
 def load_crops(
     store: str, dataset: BuiltDataset, channels: Sequence[str], rows: np.ndarray
 ) -> tuple[tuple[np.ndarray, ...], np.ndarray, int]:
@@ -290,8 +306,6 @@ def load_crops(
     per channel an (M + 1, 3, h, w) uint8 array whose entry 0 is blank, ``index`` (N, C)
     int64 into them per frame row (0: no crop there) and how many crops did not decode (they
     count as absent; the ETL's embedding gives each a dead letter)."""
-    from pipelines.embedding.decode import ImageDecodeError, decode_native
-
     n = dataset.frame_keys().num_rows
     frames = frame_table(dataset).take(pa.array(np.asarray(rows, np.int64)))
     with catalog.connect(store) as con:
@@ -308,14 +322,10 @@ def load_crops(
     jpegs = t.column("jpeg").to_pylist()
     crops, failed = [], 0
     for c, name in enumerate(channels):
-        images = []
-        for i in np.flatnonzero(chan == name):
-            try:
-                images.append(decode_native(jpegs[i], 0, name).transpose(2, 0, 1))
-            except ImageDecodeError:
-                failed += 1
-                continue
-            index[row_of[i], c] = len(images)  # 1-based: entry 0 is the blank crop
+        mine = np.flatnonzero(chan == name)
+        images, ok, errors = decode_crops([jpegs[i] for i in mine], [name] * len(mine))
+        index[row_of[mine[ok]], c] = np.arange(1, len(ok) + 1)  # entry 0 is the blank crop
+        failed += len(errors)
         region = REGIONS[name.partition(emb_store.REGION_SEP)[2]]
         shape = images[0].shape if images else (3, region.height_px, region.width_px)
         crops.append(np.stack([np.zeros(shape, np.uint8), *images]))

@@ -36,7 +36,7 @@ import torch
 from feature_store import embeddings as emb
 from feature_store import store as fstore
 from feature_store.datasets import BuiltDataset
-from training.data import IMG_HW, decode_previews
+from training.data import IMG_HW, decode_crops, decode_previews
 from training.models import CNNEncoder
 
 STORE_CNN_PREFIX = "storecnn-"
@@ -100,15 +100,8 @@ class CropCNN:
     def try_embed_jpegs(self, jpegs: Sequence[bytes], names: Sequence[str]):
         """Embed the crops that decode (one region's: one size), report the rest."""
         from pipelines.embedding.batch import EmbedResult
-        from pipelines.embedding.decode import ImageDecodeError, decode_native
 
-        images, ok, errors = [], [], []
-        for i, (data, name) in enumerate(zip(jpegs, names, strict=True)):
-            try:
-                images.append(decode_native(data, 0, name).transpose(2, 0, 1))
-                ok.append(i)
-            except ImageDecodeError as exc:
-                errors.append(exc)
+        images, ok, errors = decode_crops(jpegs, names)
         out = [np.zeros((0, self.dim), np.float32)]
         for s in range(0, len(images), self.batch):
             batch = torch.from_numpy(np.stack(images[s : s + self.batch]))  # (b, 3, h, w)

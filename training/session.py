@@ -168,11 +168,8 @@ class TrainingSession:
             "trained_as": "crop encoder of every region, from the future accelerations, "
             "training segments only (training/crop_encoder.py)",
         }
-        with self.registry.draft(CROP_ENCODER) as d:
-            save_checkpoint(d.checkpoint, encoder, meta=m)
-            entry = self.registry.commit(d, m)
-        log.info(f"registered {CROP_ENCODER} {entry.version} as embedding model {crop.model_id} "
-                 f"({history.seconds:.1f} s, {history.epochs} epochs)")  # fmt: skip
+        took = f" ({history.seconds:.1f} s, {history.epochs} epochs)"
+        self._register_embedding_model(CROP_ENCODER, encoder, m, took)
         return crop.model_id, crop
 
     def missing_cameras(self, name: str) -> tuple[str, ...]:
@@ -211,16 +208,16 @@ class TrainingSession:
         if cameras:
             t_emb = time.perf_counter()
             mid, model = self.embedding_model(kind, cameras)
-            if model is not None and kind == ROI_ENC:  # crops: into the cache in any mode
-                rep = enc.ensure_region_embeddings(c.store, self.dataset, model)
+            crops = kind == ROI_ENC  # crops: into the cache in any mode
+            if model is not None and (crops or c.embedding_cache):
+                if crops:
+                    rep = enc.ensure_region_embeddings(c.store, self.dataset, model)
+                else:
+                    rep = enc.ensure_embeddings(c.store, self.dataset, model, cameras)
                 self.embedding_reports.append(rep)
                 log.info(rep.line())
-                emb_s = time.perf_counter() - t_emb  # the encoder's fit, when new, included
-            elif model is not None and c.embedding_cache:
-                rep = enc.ensure_embeddings(c.store, self.dataset, model, cameras)
-                self.embedding_reports.append(rep)
-                log.info(rep.line())
-                emb_s = rep.seconds
+                # a crop encoder's fit, when new, is part of its embedding seconds
+                emb_s = time.perf_counter() - t_emb if crops else rep.seconds
             if not c.embedding_cache and kind not in (ROI, ROI_ENC):  # crops: cached vectors
                 if model is None:  # ETL vectors cannot be recomputed from the store
                     mid, model = self.embedding_model_preview()
@@ -387,12 +384,16 @@ class TrainingSession:
             "options": meta["options"],
             "trained_as": "penultimate layer of the cnn baseline, training segments only",
         }
-        with self.registry.draft(CNN_ENCODER) as d:
-            save_checkpoint(d.checkpoint, e, meta=m)
-            entry = self.registry.commit(d, m)
-        log.info(
-            f"registered {CNN_ENCODER} {entry.version} as embedding model {store_cnn.model_id}"
-        )
+        self._register_embedding_model(CNN_ENCODER, e, m)
+
+    def _register_embedding_model(self, name: str, encoder, meta: dict[str, Any], note=""):
+        """Register a trained encoder under ``name`` as the embedding model of
+        ``meta["embedding_model_id"]``, and say so."""
+        with self.registry.draft(name) as d:
+            save_checkpoint(d.checkpoint, encoder, meta=meta)
+            entry = self.registry.commit(d, meta)
+        log.info(f"registered {name} {entry.version} as embedding model "
+                 f"{meta['embedding_model_id']}{note}")  # fmt: skip
 
 
 def _cameras_line(name: str, missing: tuple[str, ...]) -> str:
