@@ -401,7 +401,7 @@ def _train(args: argparse.Namespace) -> int:
     if session.skipped and "all" not in cfg.model:
         # Named models the store cannot feed: the others trained, but the user asked for these.
         raise UsageError(
-            f"could not train {', '.join(session.skipped)}: the store has no images of "
+            f"could not train {', '.join(session.skipped)}: the store has no images or crops of "
             f"{', '.join(sorted(set().union(*session.skipped.values())))} (see above)"
         )
     return 0
